@@ -1,0 +1,2 @@
+//! The hopbench host library: physics model and planner, device sessions, recording,
+//! replay and campaigns. The `hopbench` binary is a thin command line over it.

@@ -1,0 +1,142 @@
+//! Frame layout: how one message becomes bytes on the wire, and back.
+//!
+//! ```text
+//! raw   = version (1 B) | postcard(seq: u32 varint, message) | crc32 (4 B, little endian)
+//! crc32 = CRC-32/ISO-HDLC over fingerprint (4 B, little endian) | version | postcard bytes
+//! wire  = COBS(raw) | 0x00
+//! ```
+//!
+//! Seeding the CRC with the [`SCHEMA_FINGERPRINT`] means a peer built from other
+//! message definitions fails every CRC instead of misreading fields. A wire frame,
+//! delimiter included, is at most [`MAX_FRAME_LEN`] bytes.
+
+use crc::{Crc, CRC_32_ISO_HDLC};
+use serde::{de::DeserializeOwned, Serialize};
+
+use crate::fingerprint::SCHEMA_FINGERPRINT;
+
+/// Version of the frame layout and message set; bumped on every incompatible change.
+pub const PROTOCOL_VERSION: u8 = 1;
+
+/// Longest frame on the wire, COBS overhead and the `0x00` delimiter included.
+pub const MAX_FRAME_LEN: usize = 320;
+
+/// Longest raw (pre-COBS) frame that still fits [`MAX_FRAME_LEN`] once encoded.
+pub const MAX_RAW_LEN: usize = MAX_FRAME_LEN - 1 - (MAX_FRAME_LEN / 254 + 1);
+
+/// Shortest possible raw frame: version, a one-byte sequence number, a one-byte
+/// message tag and the CRC.
+pub const MIN_RAW_LEN: usize = 1 + 1 + 1 + CRC_LEN;
+
+const CRC_LEN: usize = 4;
+
+/// The CRC used by every frame: CRC-32/ISO-HDLC (poly 0x04C11DB7 reflected, init
+/// 0xFFFFFFFF, xorout 0xFFFFFFFF), as in Ethernet and zlib.
+pub const CRC: Crc<u32> = Crc::<u32>::new(&CRC_32_ISO_HDLC);
+
+/// Why received bytes did not yield a frame. Each has its counter in
+/// [`crate::LinkCounters`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
+pub enum FrameError {
+    /// The bytes between two delimiters are not valid COBS.
+    #[error("invalid COBS encoding")]
+    BadCobs,
+    /// The CRC does not match the content (corruption, truncation, or a peer with a
+    /// different schema fingerprint).
+    #[error("CRC mismatch")]
+    BadCrc,
+    /// More than [`MAX_FRAME_LEN`] bytes without a delimiter; skipped to the next one.
+    #[error("frame longer than {MAX_FRAME_LEN} bytes")]
+    Oversize,
+    /// The CRC matched but the payload is not a message of this protocol.
+    #[error("payload does not decode as a message")]
+    Undecodable,
+    /// The frame was written by a peer speaking another protocol version.
+    #[error("protocol version {got}, expected {PROTOCOL_VERSION}")]
+    WrongVersion {
+        /// The version byte the frame carried.
+        got: u8,
+    },
+}
+
+/// Why a message could not be framed.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
+pub enum EncodeError {
+    /// The message does not fit in [`MAX_RAW_LEN`] bytes.
+    #[error("message longer than the maximum frame")]
+    TooLong,
+    /// The output buffer is shorter than the encoded frame.
+    #[error("output buffer too small")]
+    BufferTooSmall,
+}
+
+fn crc_of(body: &[u8]) -> u32 {
+    let mut digest = CRC.digest();
+    digest.update(&SCHEMA_FINGERPRINT.to_le_bytes());
+    digest.update(body);
+    digest.finalize()
+}
+
+/// Encodes `message` with sequence number `seq` into `out` as a complete wire frame
+/// (COBS and the trailing `0x00` included) and returns its length. `out` of
+/// [`MAX_FRAME_LEN`] bytes always suffices.
+pub fn encode_frame<M: Serialize>(
+    seq: u32,
+    message: &M,
+    out: &mut [u8],
+) -> Result<usize, EncodeError> {
+    let mut raw = [0u8; MAX_RAW_LEN];
+    raw[0] = PROTOCOL_VERSION;
+    let body_len = postcard::to_slice(&(seq, message), &mut raw[1..MAX_RAW_LEN - CRC_LEN])
+        .map_err(|_| EncodeError::TooLong)?
+        .len();
+    let crc_at = 1 + body_len;
+    let crc = crc_of(&raw[..crc_at]);
+    raw[crc_at..crc_at + CRC_LEN].copy_from_slice(&crc.to_le_bytes());
+    let raw_len = crc_at + CRC_LEN;
+    let n = cobs::try_encode(&raw[..raw_len], out).map_err(|_| EncodeError::BufferTooSmall)?;
+    let delim = out.get_mut(n).ok_or(EncodeError::BufferTooSmall)?;
+    *delim = 0;
+    Ok(n + 1)
+}
+
+/// Encodes a frame into a new `Vec` (host convenience).
+#[cfg(feature = "std")]
+pub fn encode_frame_vec<M: Serialize>(
+    seq: u32,
+    message: &M,
+) -> Result<std::vec::Vec<u8>, EncodeError> {
+    let mut out = [0u8; MAX_FRAME_LEN];
+    let n = encode_frame(seq, message, &mut out)?;
+    Ok(out[..n].to_vec())
+}
+
+/// Checks and decodes one raw (already COBS-decoded) frame into its sequence number
+/// and message.
+pub fn decode_raw<M: DeserializeOwned>(raw: &[u8]) -> Result<(u32, M), FrameError> {
+    if raw.len() < MIN_RAW_LEN {
+        return Err(match raw.first() {
+            Some(&v) if v != PROTOCOL_VERSION => FrameError::WrongVersion { got: v },
+            _ => FrameError::BadCrc,
+        });
+    }
+    let (body, crc_bytes) = raw.split_at(raw.len() - CRC_LEN);
+    let mut crc = [0u8; CRC_LEN];
+    crc.copy_from_slice(crc_bytes);
+    if crc_of(body) != u32::from_le_bytes(crc) {
+        // A peer of another version seeds its CRC with another fingerprint, so its
+        // frames fail here; the version byte says which version it speaks.
+        return Err(if body[0] != PROTOCOL_VERSION {
+            FrameError::WrongVersion { got: body[0] }
+        } else {
+            FrameError::BadCrc
+        });
+    }
+    if body[0] != PROTOCOL_VERSION {
+        return Err(FrameError::WrongVersion { got: body[0] });
+    }
+    match postcard::take_from_bytes::<(u32, M)>(&body[1..]) {
+        Ok((decoded, rest)) if rest.is_empty() => Ok(decoded),
+        _ => Err(FrameError::Undecodable),
+    }
+}

@@ -1,0 +1,1 @@
+//! End-to-end test support for hopbench (the tests live in `tests/e2e`).
