@@ -1,2 +1,5 @@
 //! The hopbench host library: physics model and planner, device sessions, recording,
 //! replay and campaigns. The `hopbench` binary is a thin command line over it.
+#![warn(missing_docs)]
+
+pub mod cli;

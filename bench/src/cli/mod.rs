@@ -1,0 +1,46 @@
+//! The command line: one module per subcommand, each with its `Args` and `run`.
+//!
+//! This is the edge of the program, so errors are `anyhow` here and typed
+//! (`thiserror`) everywhere below.
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use clap::{Parser, Subcommand};
+
+pub mod info;
+
+/// hopbench: design, plan, run, record and score flywheel-brake hops of INAHOPPER.
+#[derive(Debug, Parser)]
+#[command(name = "hopbench", version, about, long_about = None)]
+pub struct Cli {
+    /// Options shared by every command.
+    #[command(flatten)]
+    pub global: Global,
+    /// What to do.
+    #[command(subcommand)]
+    pub command: Command,
+}
+
+/// Options accepted by every command.
+#[derive(Debug, Clone, clap::Args)]
+pub struct Global {
+    /// Robot, motor and bench parameter file (TOML) replacing the compiled-in
+    /// defaults (the paper's tables).
+    #[arg(long, global = true, value_name = "FILE")]
+    pub robot: Option<PathBuf>,
+}
+
+/// The subcommands.
+#[derive(Debug, Subcommand)]
+pub enum Command {
+    /// Print the host version, protocol version and schema fingerprint.
+    Info(info::Args),
+}
+
+/// Parses the process arguments and runs the chosen command.
+pub fn main() -> anyhow::Result<ExitCode> {
+    let cli = Cli::parse();
+    match cli.command {
+        Command::Info(args) => info::run(args, &cli.global),
+    }
+}
