@@ -1,0 +1,115 @@
+//! Flywheel speed from encoder counts.
+//!
+//! The speed is the count difference over a sliding window of [`WINDOW`] ticks:
+//! `omega = (c[k] - c[k - N]) * 2 pi / (cpr * N * Ts)`. One count over the window is
+//! the resolution, `2 pi / (cpr * N * Ts)` rad/s (0.77 rad/s with 1024 counts per
+//! revolution, N = 16 and Ts = 0.5 ms), and the estimate is the mean speed over the
+//! window, so it lags the true speed by `N * Ts / 2` (4 ms). Counts wrap as `i32`; the
+//! differences use wrapping arithmetic. The deceleration, over the same window of
+//! speeds, lets the braking logic predict the zero crossing across that lag.
+
+use core::f32::consts::PI;
+
+/// Ticks in the counting window (N).
+pub const WINDOW: usize = 16;
+
+/// What the estimator knows after one tick.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct Estimate {
+    /// Mean speed over the window, rad/s.
+    pub speed_rad_s: f32,
+    /// Speed change over the window divided by its length, rad/s^2.
+    pub accel_rad_s2: f32,
+    /// Counts since the previous tick (for the encoder plausibility check).
+    pub step_counts: i32,
+}
+
+/// Sliding-window speed estimator; see the module docs.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SpeedEstimator {
+    counts: [i32; WINDOW],
+    speeds: [f32; WINDOW],
+    pos: usize,
+    primed: bool,
+    rad_per_count_window: f32,
+    window_s: f32,
+}
+
+impl SpeedEstimator {
+    /// An estimator for `counts_per_rev` counts per revolution and a tick of `ts_s`.
+    pub fn new(counts_per_rev: u32, ts_s: f32) -> Self {
+        let window_s = WINDOW as f32 * ts_s;
+        Self {
+            counts: [0; WINDOW],
+            speeds: [0.0; WINDOW],
+            pos: 0,
+            primed: false,
+            rad_per_count_window: 2.0 * PI / (counts_per_rev.max(1) as f32 * window_s),
+            window_s,
+        }
+    }
+
+    /// One count over the window, rad/s: the smallest non-zero speed it reports.
+    pub fn resolution_rad_s(&self) -> f32 {
+        self.rad_per_count_window
+    }
+
+    /// How far the estimate lags the true speed, s (half the window).
+    pub fn delay_s(&self) -> f32 {
+        self.window_s / 2.0
+    }
+
+    /// Takes this tick's count and returns the new estimate. The first call only
+    /// primes the window (speed 0).
+    pub fn update(&mut self, count: i32) -> Estimate {
+        if !self.primed {
+            self.counts = [count; WINDOW];
+            self.primed = true;
+        }
+        let last = (self.pos + WINDOW - 1) % WINDOW;
+        let step_counts = count.wrapping_sub(self.counts[last]);
+        // counts[pos] is the oldest entry: exactly WINDOW ticks ago.
+        let diff = count.wrapping_sub(self.counts[self.pos]);
+        let speed = diff as f32 * self.rad_per_count_window;
+        let accel = (speed - self.speeds[self.pos]) / self.window_s;
+        self.counts[self.pos] = count;
+        self.speeds[self.pos] = speed;
+        self.pos = (self.pos + 1) % WINDOW;
+        Estimate {
+            speed_rad_s: speed,
+            accel_rad_s2: accel,
+            step_counts,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn constant_speed_is_measured_after_one_window_with_its_resolution() {
+        let mut e = SpeedEstimator::new(1024, 0.0005);
+        let res = 2.0 * PI / (1024.0 * WINDOW as f32 * 0.0005);
+        assert!((e.resolution_rad_s() - res).abs() < 1e-6);
+        assert!((e.delay_s() - 0.004).abs() < 1e-9);
+        let mut est = Estimate::default();
+        for k in 0..40 {
+            est = e.update(k * 3);
+        }
+        assert!((est.speed_rad_s - 3.0 * 16.0 * res).abs() < 1e-3);
+        assert!(est.accel_rad_s2.abs() < 1e-3);
+        assert_eq!(est.step_counts, 3);
+    }
+
+    #[test]
+    fn counts_wrap_without_a_jump() {
+        let mut e = SpeedEstimator::new(1024, 0.0005);
+        let mut est = Estimate::default();
+        for k in 0..40i32 {
+            est = e.update(i32::MAX.wrapping_add(k.wrapping_mul(5) - 100));
+        }
+        assert_eq!(est.step_counts, 5);
+        assert!((est.speed_rad_s - 80.0 * e.resolution_rad_s()).abs() < 1e-3);
+    }
+}

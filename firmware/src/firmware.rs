@@ -1,0 +1,334 @@
+//! The [`Firmware`]: profile, controller, safety and link behind one `tick()` and one
+//! `receive()`, without allocation and without panicking on any input.
+
+use heapless::String;
+use hopbench_protocol::{
+    Config, Event, EventKind, FaultCode, FeedResult, HelloAck, HostMessage,
+    LinkCounters, NackReason, Phase, Sample, Status, PROTOCOL_VERSION, SCHEMA_FINGERPRINT,
+    VERSION_STR_MAX,
+};
+
+use crate::hardware::{CurrentSensor, Encoder, MotorDriver, Transmit};
+use crate::link::{Link, Outgoing};
+use crate::params::{validate_config, DeviceParams};
+use crate::profile::{validate_brake, validate_spin_up, Events};
+use crate::safety::SafetyLimits;
+use crate::step::{control, Core, Inputs, StepContext};
+use crate::watchdog::Watchdog;
+
+/// The flywheel controller; see the crate docs.
+#[derive(Debug, Clone)]
+pub struct Firmware {
+    params: DeviceParams,
+    ctx: StepContext,
+    configured: bool,
+    core: Core,
+    link: Link,
+    ticks: u64,
+}
+
+fn truncated(s: &str) -> String<VERSION_STR_MAX> {
+    let mut out = String::new();
+    for ch in s.chars() {
+        if out.push(ch).is_err() {
+            break;
+        }
+    }
+    out
+}
+
+impl Firmware {
+    /// A controller in Idle with `params.default_config` in force (not yet
+    /// "configured": a SpinUp needs a Configure first).
+    pub fn new(params: DeviceParams) -> Self {
+        let ts_s = params.sample_time_s();
+        let config = params.default_config;
+        let core = Core::new(
+            params.counts_per_rev,
+            ts_s,
+            Watchdog::new(config.watchdog_timeout_ms, params.sample_time_us),
+        );
+        let resolution = core.estimator.resolution_rad_s();
+        let ctx = StepContext {
+            config,
+            limits: params.limits,
+            ts_s,
+            safety: SafetyLimits::new(&params.limits, params.counts_per_rev, ts_s, resolution),
+        };
+        Self {
+            params,
+            ctx,
+            configured: false,
+            core,
+            link: Link::new(),
+            ticks: 0,
+        }
+    }
+
+    /// The device parameters it was built with.
+    pub fn params(&self) -> &DeviceParams {
+        &self.params
+    }
+
+    /// The configuration in force.
+    pub fn config(&self) -> &Config {
+        &self.ctx.config
+    }
+
+    /// Whether a Configure has been accepted.
+    pub fn configured(&self) -> bool {
+        self.configured
+    }
+
+    /// Current phase of the profile state machine.
+    pub fn phase(&self) -> Phase {
+        self.core.profile.phase()
+    }
+
+    /// Device time, microseconds: ticks run times the sample time.
+    pub fn time_us(&self) -> u64 {
+        self.ticks.wrapping_mul(u64::from(self.params.sample_time_us))
+    }
+
+    /// Ticks run since start.
+    pub fn ticks(&self) -> u64 {
+        self.ticks
+    }
+
+    /// Link counters (as reported in Status).
+    pub fn counters(&self) -> &LinkCounters {
+        self.link.counters()
+    }
+
+    /// Replies or events lost because the pending queue overflowed (not on the wire).
+    pub fn messages_dropped(&self) -> u32 {
+        self.link.messages_dropped()
+    }
+
+    /// Latched faults, one `FaultCode::bit` each.
+    pub fn latched_faults(&self) -> u16 {
+        self.core.latched_faults
+    }
+
+    /// Latest estimated speed, rad/s.
+    pub fn speed_rad_s(&self) -> f32 {
+        self.core.estimate.speed_rad_s
+    }
+
+    /// Current speed reference, rad/s.
+    pub fn reference_rad_s(&self) -> f32 {
+        self.core.profile.reference()
+    }
+
+    /// Speed estimator resolution, rad/s (one count over the window).
+    pub fn speed_resolution_rad_s(&self) -> f32 {
+        self.core.estimator.resolution_rad_s()
+    }
+
+    fn index(&self) -> u32 {
+        self.ticks as u32
+    }
+
+    fn status(&self, seq: u32) -> Status {
+        Status {
+            seq,
+            phase: self.phase(),
+            latched_faults: self.core.latched_faults,
+            configured: self.configured,
+            time_us: self.time_us(),
+            link: *self.link.counters(),
+        }
+    }
+
+    fn emit(&mut self, events: &Events, tx: &mut impl Transmit) {
+        if events.is_empty() {
+            return;
+        }
+        // Samples taken before the events go first.
+        self.link.flush_telemetry(tx);
+        let (time_us, index) = (self.time_us(), self.index());
+        for &kind in events {
+            self.link.queue(Outgoing::Event(Event {
+                time_us,
+                index,
+                kind,
+            }));
+        }
+    }
+
+    /// Feed bytes received from the host (any chunking). Decodes frames, dispatches
+    /// commands, answers each request (Ack/Nack/HelloAck/Pong/Status) through `tx`.
+    /// Every valid frame feeds the watchdog. EmergencyStop takes effect (outputs off)
+    /// at the next tick, at most one period later.
+    pub fn receive(&mut self, bytes: &[u8], tx: &mut impl Transmit) {
+        let mut input = bytes;
+        loop {
+            match self.link.decoder.feed::<HostMessage>(input) {
+                FeedResult::Consumed => break,
+                FeedResult::Frame { frame, rest } => {
+                    self.link.on_frame(frame.seq);
+                    self.core.watchdog.feed();
+                    let mut events = Events::new();
+                    let reply = self.dispatch(frame.seq, frame.message, &mut events);
+                    self.link.flush_telemetry(tx);
+                    self.link.queue(reply);
+                    self.emit(&events, tx);
+                    input = rest;
+                }
+                FeedResult::Error { error, rest } => {
+                    self.link.on_error(error);
+                    input = rest;
+                }
+            }
+        }
+        self.link.flush_pending(tx);
+    }
+
+    fn dispatch(&mut self, seq: u32, message: HostMessage, events: &mut Events) -> Outgoing {
+        match self.command(seq, message, events) {
+            Ok(reply) => reply,
+            Err(reason) => Outgoing::Nack(seq, reason),
+        }
+    }
+
+    fn command(
+        &mut self,
+        seq: u32,
+        message: HostMessage,
+        events: &mut Events,
+    ) -> Result<Outgoing, NackReason> {
+        let phase = self.phase();
+        let faulted = phase == Phase::Fault;
+        let speed = self.core.estimate.speed_rad_s;
+        match message {
+            HostMessage::Hello { protocol_version } => {
+                if protocol_version != u16::from(PROTOCOL_VERSION) {
+                    return Err(NackReason::VersionMismatch);
+                }
+                Ok(Outgoing::HelloAck(HelloAck {
+                    seq,
+                    protocol_version: u16::from(PROTOCOL_VERSION),
+                    schema_fingerprint: SCHEMA_FINGERPRINT,
+                    firmware_version: truncated(self.params.firmware_version),
+                    build_id: truncated(self.params.build_id),
+                    device_id: self.params.device_id,
+                    sample_time_us: self.params.sample_time_us,
+                    limits: self.params.limits,
+                }))
+            }
+            HostMessage::Ping { nonce } => Ok(Outgoing::Pong(seq, nonce)),
+            HostMessage::Heartbeat => Ok(Outgoing::Ack(seq)),
+            HostMessage::GetStatus => Ok(Outgoing::Status(self.status(seq))),
+            HostMessage::Configure(config) => {
+                if faulted {
+                    return Err(NackReason::Faulted);
+                }
+                if phase != Phase::Idle {
+                    return Err(NackReason::InvalidInState);
+                }
+                validate_config(&config, &self.params)?;
+                self.ctx.config = config;
+                self.configured = true;
+                self.core.watchdog =
+                    Watchdog::new(config.watchdog_timeout_ms, self.params.sample_time_us);
+                Ok(Outgoing::Ack(seq))
+            }
+            HostMessage::SpinUp(spin) => {
+                if faulted {
+                    return Err(NackReason::Faulted);
+                }
+                if phase != Phase::Idle {
+                    return Err(NackReason::InvalidInState);
+                }
+                if !self.configured {
+                    return Err(NackReason::NotConfigured);
+                }
+                let c = &self.ctx.config;
+                validate_spin_up(&spin, self.params.limits.max_speed_rad_s, c.max_speed_rad_s)?;
+                let ts_s = self.ctx.ts_s;
+                self.core.profile.start_spin_up(&spin, speed, ts_s, events);
+                Ok(Outgoing::Ack(seq))
+            }
+            HostMessage::Brake(brake) => {
+                if faulted {
+                    return Err(NackReason::Faulted);
+                }
+                if phase != Phase::Hold {
+                    return Err(NackReason::InvalidInState);
+                }
+                validate_brake(&brake)?;
+                let ts_us = self.params.sample_time_us;
+                self.core.profile.start_brake(&brake, ts_us, events);
+                Ok(Outgoing::Ack(seq))
+            }
+            HostMessage::Stop => {
+                if matches!(phase, Phase::SpinUp | Phase::Hold | Phase::Brake) {
+                    self.core.profile.stop(speed, events);
+                }
+                Ok(Outgoing::Ack(seq))
+            }
+            HostMessage::EmergencyStop => {
+                self.core.latched_faults |= FaultCode::EmergencyStop.bit();
+                if !faulted {
+                    let _ = events.push(EventKind::Fault {
+                        code: FaultCode::EmergencyStop,
+                        value: 0.0,
+                    });
+                    self.core.profile.fault(events);
+                }
+                Ok(Outgoing::Ack(seq))
+            }
+            HostMessage::ClearFault => {
+                if !faulted || !self.core.stopped() {
+                    return Err(NackReason::InvalidInState);
+                }
+                self.core.latched_faults = 0;
+                self.core.safety.reset();
+                let _ = events.push(EventKind::FaultCleared);
+                self.core.profile.clear_fault(events);
+                Ok(Outgoing::Ack(seq))
+            }
+        }
+    }
+
+    /// One control period, in ODrive order: read inputs, estimate speed, checks,
+    /// watchdog, disarm on fault, controller, outputs; then telemetry/events via `tx`
+    /// (a full tx drops telemetry and counts it; never blocks).
+    pub fn tick(
+        &mut self,
+        motor: &mut impl MotorDriver,
+        encoder: &mut impl Encoder,
+        current: &mut impl CurrentSensor,
+        tx: &mut impl Transmit,
+    ) {
+        let inputs = Inputs {
+            count: encoder.count(),
+            current_a: current.current_a(),
+        };
+        let (core, out, events) = control(&self.core, &inputs, &self.ctx);
+        self.core = core;
+        if out.enabled {
+            motor.set_enabled(true);
+            motor.set_voltage(out.voltage_v);
+        } else {
+            motor.set_voltage(0.0);
+            motor.set_enabled(false);
+        }
+        self.emit(&events, tx);
+        self.link.flush_pending(tx);
+        let decimation = self.ctx.config.telemetry_decimation.max(1);
+        if self.ticks % u64::from(decimation) == 0 {
+            let sample = Sample {
+                index: self.index(),
+                time_us: self.time_us(),
+                speed_rad_s: self.core.estimate.speed_rad_s,
+                current_a: inputs.current_a,
+                voltage_v: out.voltage_v,
+                reference_rad_s: self.core.profile.reference(),
+                phase: self.phase(),
+            };
+            self.link.push_sample(sample, decimation, tx);
+        }
+        self.ticks = self.ticks.wrapping_add(1);
+    }
+}

@@ -1,0 +1,214 @@
+//! The profile state machine: Idle -> SpinUp -> Hold -> Brake -> Idle, with Stopping
+//! (controlled stop) and Fault (outputs off, latched) reachable from every phase.
+//! Every transition pushes an [`EventKind::PhaseChange`].
+//!
+//! - SpinUp ramps the reference from the present speed to the target at the commanded
+//!   rate, then enters Hold.
+//! - Hold keeps the reference at the target and reports [`EventKind::Settled`] once the
+//!   speed has stayed within the tolerance for the hold time.
+//! - Brake either ramps the reference from the held speed omega_f to 0 over dt
+//!   (`Ramp`), or applies full inversion (`MaxEffort`).
+//! - Stopping ramps the reference from the present speed to 0 at the spin-up rate.
+//!
+//! Braking never drives the flywheel past zero: once the speed, extrapolated over the
+//! estimator delay with the measured deceleration, reaches zero, the demand becomes
+//! [`Demand::ShortBrake`] (0 V with the bridge enabled: the shorted winding brakes
+//! without reversing) until the flywheel is stopped; then the phase returns to Idle.
+
+use hopbench_protocol::{Brake, EventKind, NackReason, Phase, SpinUp};
+
+/// Most events one tick or one command can produce.
+pub const EVENTS_MAX: usize = 8;
+/// Events produced by one tick or command, in order.
+pub type Events = heapless::Vec<EventKind, EVENTS_MAX>;
+
+/// A spin-up target must stay below this fraction of the overspeed trip threshold.
+pub const TARGET_TRIP_MARGIN: f32 = 0.95;
+
+/// What the profile asks of the motor this tick.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Demand {
+    /// Bridge disabled.
+    Off,
+    /// State feedback towards this reference, rad/s.
+    Track(f32),
+    /// Full voltage inversion (−max voltage).
+    FullInversion,
+    /// 0 V with the bridge enabled: dynamic braking to rest.
+    ShortBrake,
+}
+
+/// The state machine's variables; see the module docs.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct Profile {
+    phase: Phase,
+    reference: f32,
+    target: f32,
+    ramp_per_tick: f32,
+    tolerance: f32,
+    hold_ticks: u32,
+    settled_ticks: u32,
+    settled: bool,
+    down_per_tick: f32,
+    max_effort: bool,
+    ending: bool,
+}
+
+fn finite_positive(x: f32) -> bool {
+    x.is_finite() && x > 0.0
+}
+
+/// Checks a spin-up request: `BadParameter` for a non-finite or non-positive target,
+/// ramp or tolerance; `OutOfLimits` for a target above the device's maximum speed or
+/// not below [`TARGET_TRIP_MARGIN`] of the overspeed threshold.
+pub fn validate_spin_up(s: &SpinUp, max_speed: f32, trip_speed: f32) -> Result<(), NackReason> {
+    if !finite_positive(s.target_rad_s)
+        || !finite_positive(s.ramp_rad_s2)
+        || !finite_positive(s.settle_tolerance_rad_s)
+    {
+        return Err(NackReason::BadParameter);
+    }
+    if s.target_rad_s > max_speed || s.target_rad_s >= TARGET_TRIP_MARGIN * trip_speed {
+        return Err(NackReason::OutOfLimits);
+    }
+    Ok(())
+}
+
+/// Checks a brake request: a ramp must last at least one microsecond.
+pub fn validate_brake(b: &Brake) -> Result<(), NackReason> {
+    match b {
+        Brake::Ramp { duration_us: 0 } => Err(NackReason::BadParameter),
+        _ => Ok(()),
+    }
+}
+
+impl Profile {
+    /// The current phase.
+    pub fn phase(&self) -> Phase {
+        self.phase
+    }
+
+    /// The speed reference, rad/s (0 when not tracking).
+    pub fn reference(&self) -> f32 {
+        match self.phase {
+            Phase::Idle | Phase::Fault => 0.0,
+            _ => self.reference,
+        }
+    }
+
+    /// Whether Hold has reported Settled.
+    pub fn settled(&self) -> bool {
+        self.settled
+    }
+
+    fn go(&mut self, to: Phase, events: &mut Events) {
+        if self.phase != to {
+            let _ = events.push(EventKind::PhaseChange {
+                from: self.phase,
+                to,
+            });
+            self.phase = to;
+        }
+        self.ending = false;
+    }
+
+    /// Idle -> SpinUp (the caller checked phase and parameters).
+    pub fn start_spin_up(&mut self, s: &SpinUp, speed: f32, ts_s: f32, events: &mut Events) {
+        self.target = s.target_rad_s;
+        self.reference = speed.clamp(0.0, s.target_rad_s);
+        self.ramp_per_tick = s.ramp_rad_s2 * ts_s;
+        self.tolerance = s.settle_tolerance_rad_s;
+        let ticks = libm::ceilf(s.hold_ms as f32 * 1e-3 / ts_s);
+        self.hold_ticks = ticks.clamp(0.0, u32::MAX as f32) as u32;
+        self.settled_ticks = 0;
+        self.settled = false;
+        self.max_effort = false;
+        self.go(Phase::SpinUp, events);
+    }
+
+    /// Hold -> Brake (the caller checked phase and parameters).
+    pub fn start_brake(&mut self, b: &Brake, sample_time_us: u32, events: &mut Events) {
+        self.reference = self.target;
+        match *b {
+            Brake::Ramp { duration_us } => {
+                let ticks = duration_us.div_ceil(sample_time_us.max(1)).max(1);
+                self.down_per_tick = self.target / ticks as f32;
+                self.max_effort = false;
+            }
+            Brake::MaxEffort => self.max_effort = true,
+        }
+        self.go(Phase::Brake, events);
+    }
+
+    /// Any moving phase -> Stopping: the reference ramps from the present speed to 0.
+    pub fn stop(&mut self, speed: f32, events: &mut Events) {
+        self.reference = self.reference.min(speed.max(0.0));
+        self.down_per_tick = self.ramp_per_tick;
+        self.max_effort = false;
+        self.go(Phase::Stopping, events);
+    }
+
+    /// Any phase -> Fault.
+    pub fn fault(&mut self, events: &mut Events) {
+        self.go(Phase::Fault, events);
+    }
+
+    /// Fault -> Idle (the caller cleared the latched faults).
+    pub fn clear_fault(&mut self, events: &mut Events) {
+        self.go(Phase::Idle, events);
+    }
+
+    /// Advances one tick. `predicted` is the speed extrapolated over the estimator
+    /// delay, `stopped` says the flywheel is at rest.
+    pub fn advance(
+        &mut self,
+        speed: f32,
+        predicted: f32,
+        stopped: bool,
+        events: &mut Events,
+    ) -> Demand {
+        match self.phase {
+            Phase::Idle | Phase::Fault => Demand::Off,
+            Phase::SpinUp => {
+                self.reference = (self.reference + self.ramp_per_tick).min(self.target);
+                if self.reference >= self.target {
+                    self.go(Phase::Hold, events);
+                }
+                Demand::Track(self.reference)
+            }
+            Phase::Hold => {
+                self.reference = self.target;
+                if (speed - self.target).abs() <= self.tolerance {
+                    self.settled_ticks = self.settled_ticks.saturating_add(1);
+                } else {
+                    self.settled_ticks = 0;
+                }
+                if !self.settled && self.settled_ticks > self.hold_ticks {
+                    self.settled = true;
+                    let _ = events.push(EventKind::Settled { speed_rad_s: speed });
+                }
+                Demand::Track(self.reference)
+            }
+            Phase::Brake | Phase::Stopping => {
+                if !self.max_effort {
+                    self.reference = (self.reference - self.down_per_tick).max(0.0);
+                }
+                if predicted <= 0.0 {
+                    self.ending = true;
+                }
+                let at_zero = self.ending || self.max_effort || self.reference <= 0.0;
+                if at_zero && stopped {
+                    self.reference = 0.0;
+                    self.go(Phase::Idle, events);
+                    Demand::Off
+                } else if self.ending {
+                    Demand::ShortBrake
+                } else if self.max_effort {
+                    Demand::FullInversion
+                } else {
+                    Demand::Track(self.reference)
+                }
+            }
+        }
+    }
+}

@@ -1,0 +1,146 @@
+//! The control step as a pure function of the state and the inputs:
+//! [`control`]`(core, inputs, ctx) -> (core', outputs, events)`. [`crate::Firmware::tick`]
+//! calls it between reading the hardware and writing it.
+//!
+//! Order within the step (as in ODrive's control loop): estimate the speed, run the
+//! safety checks (a trip latches the fault and enters Fault), run the watchdog (expiry
+//! in a moving phase starts a controlled stop), disarm when in Idle or Fault, then the
+//! profile and the controller produce the outputs.
+
+use hopbench_protocol::{Config, EventKind, Limits, Phase};
+
+use crate::controller::{no_reverse, state_feedback};
+use crate::estimator::{Estimate, SpeedEstimator};
+use crate::profile::{Demand, Events, Profile};
+use crate::safety::{SafetyInputs, SafetyLimits, SafetyMonitor};
+use crate::watchdog::Watchdog;
+
+/// Sensor readings of one tick.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Inputs {
+    /// Encoder count (wrapping).
+    pub count: i32,
+    /// Motor current, A.
+    pub current_a: f32,
+}
+
+/// What to write to the motor driver.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Outputs {
+    /// Bridge enabled.
+    pub enabled: bool,
+    /// Signed voltage, V (0 when disabled).
+    pub voltage_v: f32,
+}
+
+/// Everything fixed during a step.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct StepContext {
+    /// Active configuration.
+    pub config: Config,
+    /// Device limits.
+    pub limits: Limits,
+    /// Control period, s.
+    pub ts_s: f32,
+    /// Safety thresholds derived from the device.
+    pub safety: SafetyLimits,
+}
+
+/// The controller's state between ticks.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Core {
+    /// Speed estimator.
+    pub estimator: SpeedEstimator,
+    /// Profile state machine.
+    pub profile: Profile,
+    /// Windowed safety checks.
+    pub safety: SafetyMonitor,
+    /// Host-link watchdog.
+    pub watchdog: Watchdog,
+    /// Latched faults, one `FaultCode::bit` each.
+    pub latched_faults: u16,
+    /// Latest estimate.
+    pub estimate: Estimate,
+    /// Voltage applied since the last tick, V.
+    pub applied_v: f32,
+}
+
+impl Core {
+    /// Initial state: Idle, nothing latched.
+    pub fn new(counts_per_rev: u32, ts_s: f32, watchdog: Watchdog) -> Self {
+        Self {
+            estimator: SpeedEstimator::new(counts_per_rev, ts_s),
+            profile: Profile::default(),
+            safety: SafetyMonitor::default(),
+            watchdog,
+            latched_faults: 0,
+            estimate: Estimate::default(),
+            applied_v: 0.0,
+        }
+    }
+
+    /// Whether the flywheel is at rest: at most one count over the estimator window.
+    pub fn stopped(&self) -> bool {
+        self.estimate.speed_rad_s.abs() <= 1.5 * self.estimator.resolution_rad_s()
+    }
+}
+
+/// One control step; see the module docs.
+pub fn control(core: &Core, inputs: &Inputs, ctx: &StepContext) -> (Core, Outputs, Events) {
+    let mut c = core.clone();
+    let mut events = Events::new();
+    let est = c.estimator.update(inputs.count);
+    c.estimate = est;
+
+    if c.profile.phase() != Phase::Fault {
+        let checked = SafetyInputs {
+            speed_rad_s: est.speed_rad_s,
+            current_a: inputs.current_a,
+            step_counts: est.step_counts,
+            applied_v: c.applied_v,
+        };
+        if let Some((code, value)) = c.safety.check(&checked, &ctx.config, &ctx.limits, &ctx.safety)
+        {
+            c.latched_faults |= code.bit();
+            let _ = events.push(EventKind::Fault { code, value });
+            c.profile.fault(&mut events);
+        }
+    }
+
+    if c.watchdog.tick()
+        && matches!(c.profile.phase(), Phase::SpinUp | Phase::Hold | Phase::Brake)
+    {
+        let _ = events.push(EventKind::WatchdogExpired);
+        c.profile.stop(est.speed_rad_s, &mut events);
+    }
+
+    let lag_s = c.estimator.delay_s() + ctx.ts_s;
+    let predicted = est.speed_rad_s + est.accel_rad_s2.min(0.0) * lag_s;
+    let stopped = c.stopped();
+    let demand = c
+        .profile
+        .advance(est.speed_rad_s, predicted, stopped, &mut events);
+    let out = match demand {
+        Demand::Off => Outputs {
+            enabled: false,
+            voltage_v: 0.0,
+        },
+        Demand::ShortBrake => Outputs {
+            enabled: true,
+            voltage_v: 0.0,
+        },
+        Demand::FullInversion => Outputs {
+            enabled: true,
+            voltage_v: no_reverse(-ctx.config.max_voltage_v, predicted),
+        },
+        Demand::Track(r) => {
+            let u = state_feedback(&ctx.config, est.speed_rad_s, inputs.current_a, r);
+            Outputs {
+                enabled: true,
+                voltage_v: no_reverse(u, predicted),
+            }
+        }
+    };
+    c.applied_v = out.voltage_v;
+    (c, out, events)
+}
