@@ -2,5 +2,10 @@
 //! replay and campaigns. The `hopbench` binary is a thin command line over it.
 #![warn(missing_docs)]
 
+pub mod campaign;
 pub mod cli;
+pub mod daemon;
+pub mod identify;
+pub mod model;
 pub mod recording;
+pub mod replay;

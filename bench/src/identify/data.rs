@@ -1,0 +1,377 @@
+//! The measured series an identification fits: time, voltage, current and speed per
+//! sample, with the phase each sample was taken in, gathered from recordings.
+use std::collections::BTreeMap;
+use std::path::Path;
+
+use crate::recording::schema::{PhaseName, TelemetryRecord};
+
+use super::IdentifyError;
+
+/// Fewest consecutive sample steps, over all series, worth fitting.
+pub const MIN_STEPS: usize = 20;
+/// Floor of the motion threshold, rad/s: a flywheel that never turns faster than this
+/// is taken as at rest whatever the noise.
+pub const MIN_MOTION_RAD_S: f64 = 1.0;
+/// The motion threshold is at least this many times the speed's noise level.
+pub const MOTION_NOISE_FACTOR: f64 = 10.0;
+/// A voltage whose spread (max - min) is below this, V, is taken as constant.
+pub const CONSTANT_VOLTAGE_V: f64 = 1e-3;
+
+/// One recording's samples, in time order.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Series {
+    /// Where the samples came from (file name), for messages.
+    pub source: String,
+    /// Device time, µs since boot, per sample.
+    pub time_us: Vec<u64>,
+    /// Applied voltage u, V, held from this sample to the next.
+    pub voltage_v: Vec<f64>,
+    /// Measured current i, A.
+    pub current_a: Vec<f64>,
+    /// Measured flywheel speed omega, rad/s.
+    pub speed_rad_s: Vec<f64>,
+    /// Phase of each sample.
+    pub phase: Vec<PhaseName>,
+    /// Nominal step between samples, s: the control period times the decimation.
+    pub step_s: f64,
+    /// The recorded speed is the mean over this many steps before each sample (the
+    /// firmware's encoder window, [`hopbench_firmware::estimator::WINDOW`]); 1 for an
+    /// instantaneous speed.
+    pub speed_window: usize,
+}
+
+impl Series {
+    /// A series from telemetry records (sorted by time here). `step_s` is the nominal
+    /// sample step; `None` takes the median time difference. The speed window is the
+    /// firmware's; set [`Series::speed_window`] for other sources.
+    pub fn from_records(
+        source: &str,
+        mut records: Vec<TelemetryRecord>,
+        step_s: Option<f64>,
+    ) -> Result<Series, IdentifyError> {
+        let bad = |reason: String| IdentifyError::Recording {
+            path: source.to_string(),
+            reason,
+        };
+        if records.len() < 2 {
+            return Err(bad(format!(
+                "{} telemetry samples on /telemetry; at least 2 are needed",
+                records.len()
+            )));
+        }
+        records.sort_by_key(|r| r.time_us);
+        if let Some(w) = records.windows(2).find(|w| w[1].time_us == w[0].time_us) {
+            return Err(bad(format!(
+                "two telemetry samples at the same time {} µs (indices {} and {})",
+                w[0].time_us, w[0].index, w[1].index
+            )));
+        }
+        if let Some(r) = records.iter().find(|r| {
+            !(r.speed_rad_s.is_finite() && r.current_a.is_finite() && r.voltage_v.is_finite())
+        }) {
+            return Err(bad(format!(
+                "sample {} at {} µs has a non-finite speed, current or voltage",
+                r.index, r.time_us
+            )));
+        }
+        let step_s = match step_s {
+            Some(s) if s.is_finite() && s > 0.0 => s,
+            _ => {
+                let mut d: Vec<u64> = records
+                    .windows(2)
+                    .map(|w| w[1].time_us - w[0].time_us)
+                    .collect();
+                d.sort_unstable();
+                d[d.len() / 2] as f64 * 1e-6
+            }
+        };
+        Ok(Series {
+            source: source.to_string(),
+            time_us: records.iter().map(|r| r.time_us).collect(),
+            voltage_v: records.iter().map(|r| r.voltage_v as f64).collect(),
+            current_a: records.iter().map(|r| r.current_a as f64).collect(),
+            speed_rad_s: records.iter().map(|r| r.speed_rad_s as f64).collect(),
+            phase: records.iter().map(|r| r.phase).collect(),
+            step_s,
+            speed_window: hopbench_firmware::estimator::WINDOW,
+        })
+    }
+
+    /// Reads the `/telemetry` channel of an MCAP recording; the nominal step is the
+    /// experiment's control period times its decimation when the `/experiment` start
+    /// message is present, and the speed window the firmware's encoder window.
+    pub fn read(path: &Path) -> Result<Series, IdentifyError> {
+        let source = path.display().to_string();
+        let (records, start) = read_mcap(path).map_err(|reason| IdentifyError::Recording {
+            path: source.clone(),
+            reason,
+        })?;
+        let step = start.map(|(ts, dec)| ts * f64::from(dec));
+        let mut s = Series::from_records(&source, records, step)?;
+        if let Some((_, dec)) = start {
+            // With decimation the window spans fewer recorded steps (approximately).
+            s.speed_window = (hopbench_firmware::estimator::WINDOW / dec as usize).max(1);
+        }
+        Ok(s)
+    }
+
+    /// Number of samples.
+    pub fn len(&self) -> usize {
+        self.time_us.len()
+    }
+
+    /// Whether the series has no samples.
+    pub fn is_empty(&self) -> bool {
+        self.time_us.is_empty()
+    }
+
+    /// Time of sample `k` from the first sample, s.
+    pub fn t(&self, k: usize) -> f64 {
+        (self.time_us[k] - self.time_us[0]) as f64 * 1e-6
+    }
+
+    /// Step from sample `k` to `k + 1`, s.
+    pub fn dt(&self, k: usize) -> f64 {
+        (self.time_us[k + 1] - self.time_us[k]) as f64 * 1e-6
+    }
+
+    /// Whether the step from `k` to `k + 1` is a nominal one (no lost samples).
+    pub fn is_nominal_step(&self, k: usize) -> bool {
+        (self.dt(k) - self.step_s).abs() <= 0.01 * self.step_s + 1.5e-6
+    }
+
+    /// Samples per phase.
+    pub fn phase_counts(&self) -> BTreeMap<String, usize> {
+        let mut m = BTreeMap::new();
+        for p in &self.phase {
+            let name = serde_json::to_value(p)
+                .ok()
+                .and_then(|v| v.as_str().map(str::to_string))
+                .unwrap_or_default();
+            *m.entry(name).or_insert(0) += 1;
+        }
+        m
+    }
+}
+
+/// Reads telemetry, and the control period and decimation of the `/experiment` start
+/// message, from an MCAP file.
+fn read_mcap(path: &Path) -> Result<(Vec<TelemetryRecord>, Option<(f64, u32)>), String> {
+    use crate::recording::schema::{ExperimentRecord, TOPIC_EXPERIMENT, TOPIC_TELEMETRY};
+    let bytes = std::fs::read(path).map_err(|e| format!("cannot read: {e}"))?;
+    let stream = mcap::MessageStream::new(&bytes).map_err(|e| format!("not an MCAP file: {e}"))?;
+    let mut records = Vec::new();
+    let mut step = None;
+    for (n, msg) in stream.enumerate() {
+        let msg = msg.map_err(|e| format!("MCAP record {n}: {e}"))?;
+        match msg.channel.topic.as_str() {
+            TOPIC_TELEMETRY => {
+                let r: TelemetryRecord = serde_json::from_slice(&msg.data).map_err(|e| {
+                    format!(
+                        "telemetry message {} (sequence {}): {e}",
+                        records.len(),
+                        msg.sequence
+                    )
+                })?;
+                records.push(r);
+            }
+            TOPIC_EXPERIMENT => {
+                if let Ok(ExperimentRecord::Start(s)) = serde_json::from_slice(&msg.data) {
+                    step = Some((s.sample_time_s, s.decimation.max(1)));
+                }
+            }
+            _ => {}
+        }
+    }
+    Ok((records, step))
+}
+
+/// The series of one or more recordings, fitted together with one set of parameters.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Dataset {
+    /// The series, each simulated from its own first sample.
+    pub series: Vec<Series>,
+}
+
+impl Dataset {
+    /// Reads every recording in `paths`.
+    pub fn read<P: AsRef<Path>>(paths: &[P]) -> Result<Dataset, IdentifyError> {
+        if paths.is_empty() {
+            return Err(IdentifyError::NoData);
+        }
+        let series = paths
+            .iter()
+            .map(|p| Series::read(p.as_ref()))
+            .collect::<Result<_, _>>()?;
+        Ok(Dataset { series })
+    }
+
+    /// Total number of samples.
+    pub fn samples(&self) -> usize {
+        self.series.iter().map(Series::len).sum()
+    }
+
+    /// Nominal steps (k, k+1 without lost samples), over all series.
+    pub fn nominal_steps(&self) -> usize {
+        self.series
+            .iter()
+            .map(|s| (0..s.len() - 1).filter(|&k| s.is_nominal_step(k)).count())
+            .sum()
+    }
+
+    /// Robust noise level of the speed, rad/s: from the median absolute second
+    /// difference, which a smooth motion barely moves (σ ≈ 1.4826 MAD / √6).
+    pub fn speed_noise_rad_s(&self) -> f64 {
+        let mut d2: Vec<f64> = self
+            .series
+            .iter()
+            .flat_map(|s| {
+                s.speed_rad_s
+                    .windows(3)
+                    .map(|w| (w[2] - 2.0 * w[1] + w[0]).abs())
+                    .collect::<Vec<_>>()
+            })
+            .collect();
+        if d2.is_empty() {
+            return 0.0;
+        }
+        d2.sort_by(f64::total_cmp);
+        1.4826 * d2[d2.len() / 2] / 6f64.sqrt()
+    }
+
+    /// Refuses data that cannot identify anything: too few samples, no motion, or a
+    /// constant voltage.
+    pub fn check_excitation(&self) -> Result<(), IdentifyError> {
+        if self.series.is_empty() {
+            return Err(IdentifyError::NoData);
+        }
+        let steps = self.nominal_steps();
+        if steps < MIN_STEPS {
+            return Err(IdentifyError::TooFewSamples {
+                got: steps,
+                need: MIN_STEPS,
+            });
+        }
+        let all = || self.series.iter();
+        let peak = all()
+            .flat_map(|s| s.speed_rad_s.iter())
+            .fold(0.0f64, |m, w| m.max(w.abs()));
+        let threshold = MIN_MOTION_RAD_S.max(MOTION_NOISE_FACTOR * self.speed_noise_rad_s());
+        if peak < threshold {
+            return Err(IdentifyError::NoMotion {
+                peak_rad_s: peak,
+                threshold_rad_s: threshold,
+            });
+        }
+        let (lo, hi) = all()
+            .flat_map(|s| s.voltage_v.iter())
+            .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), &u| {
+                (lo.min(u), hi.max(u))
+            });
+        if hi - lo < CONSTANT_VOLTAGE_V {
+            return Err(IdentifyError::ConstantVoltage {
+                volts: 0.5 * (lo + hi),
+            });
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn rec(k: u32, w: f32, i: f32, u: f32) -> TelemetryRecord {
+        TelemetryRecord {
+            index: k,
+            time_us: 500 * k as u64,
+            speed_rad_s: w,
+            current_a: i,
+            voltage_v: u,
+            reference_rad_s: 0.0,
+            phase: PhaseName::Hold,
+        }
+    }
+
+    #[test]
+    fn records_are_sorted_and_step_is_the_median() {
+        let mut r: Vec<_> = (0..10).map(|k| rec(k, k as f32, 0.0, 1.0)).collect();
+        r.swap(2, 7);
+        r.remove(4); // a lost sample
+        let s = Series::from_records("x", r, None).unwrap();
+        assert_eq!(s.step_s, 5e-4);
+        assert!(s.time_us.windows(2).all(|w| w[0] < w[1]));
+        assert_eq!(s.len(), 9);
+        assert!(!s.is_nominal_step(3), "the gap is not a nominal step");
+        assert!(s.is_nominal_step(0));
+        assert_eq!(s.phase_counts()["hold"], 9);
+    }
+
+    #[test]
+    fn duplicate_times_and_nan_are_refused() {
+        let mut r: Vec<_> = (0..5).map(|k| rec(k, 0.0, 0.0, 0.0)).collect();
+        r[3].time_us = r[2].time_us;
+        let e = Series::from_records("f.mcap", r, None)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("f.mcap") && e.contains("same time"), "{e}");
+        let mut r: Vec<_> = (0..5).map(|k| rec(k, 0.0, 0.0, 0.0)).collect();
+        r[1].current_a = f32::NAN;
+        let e = Series::from_records("f.mcap", r, None)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("non-finite"), "{e}");
+        let e = Series::from_records("f.mcap", vec![], None)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("0 telemetry samples"), "{e}");
+    }
+
+    #[test]
+    fn no_motion_and_constant_voltage_are_refused() {
+        let still: Vec<_> = (0..100)
+            .map(|k| rec(k, 0.0, 0.01, (k % 7) as f32))
+            .collect();
+        let d = Dataset {
+            series: vec![Series::from_records("a", still, None).unwrap()],
+        };
+        assert!(matches!(
+            d.check_excitation(),
+            Err(IdentifyError::NoMotion { .. })
+        ));
+        let constant: Vec<_> = (0..100)
+            .map(|k| rec(k, 300.0 + (k % 3) as f32, 0.1, 12.0))
+            .collect();
+        let d = Dataset {
+            series: vec![Series::from_records("b", constant, None).unwrap()],
+        };
+        let e = d.check_excitation().unwrap_err();
+        assert!(
+            matches!(e, IdentifyError::ConstantVoltage { volts } if volts == 12.0),
+            "{e}"
+        );
+        let short: Vec<_> = (0..5).map(|k| rec(k, 100.0, 0.1, k as f32)).collect();
+        let d = Dataset {
+            series: vec![Series::from_records("c", short, None).unwrap()],
+        };
+        assert!(matches!(
+            d.check_excitation(),
+            Err(IdentifyError::TooFewSamples { got: 4, .. })
+        ));
+    }
+
+    #[test]
+    fn missing_file_is_named() {
+        let e = Dataset::read(&["/nonexistent/x.mcap"])
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("/nonexistent/x.mcap") && e.contains("cannot read"),
+            "{e}"
+        );
+        assert!(matches!(
+            Dataset::read::<&str>(&[]),
+            Err(IdentifyError::NoData)
+        ));
+    }
+}

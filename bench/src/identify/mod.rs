@@ -1,0 +1,309 @@
+//! Identification of the DC motor parameters J, b, K, L, R (dC10) from recordings.
+//!
+//! A recording holds, per control tick, the applied voltage u, the current i and the
+//! flywheel speed omega. The identification runs in two stages:
+//!
+//! 1. [`linear`]: an equation-error least-squares fit of the zero-order-hold
+//!    discretization, regressing the increments omega\[k+1\]-omega\[k\] and
+//!    i\[k+1\]-i\[k\] on (omega\[k\], i\[k\], u\[k\]). It gives Phi and Gamma, which are
+//!    mapped back to A, B and so to the five parameters. It is fast and needs no start
+//!    value, but it is biased when the regressors are noisy (errors in variables), so
+//!    it is only the start of
+//! 2. [`nonlinear`]: an output-error fit: the model, driven by the recorded voltage,
+//!    is simulated with [`crate::model::motor::MotorModel::discretize`] and its speed
+//!    and current are fitted to the measured ones by Levenberg-Marquardt (the
+//!    `levenberg-marquardt` crate), in the logarithms of the free parameters, any
+//!    subset being fixed.
+//! 3. [`uncertainty`]: standard errors and 95 % intervals from the Jacobian at the
+//!    optimum, the RMS residuals, and the parameter combinations the data cannot
+//!    distinguish.
+//!
+//! # Which phase carries information about which parameter
+//!
+//! The two equations of dC10 are `J dω/dt = K i − b ω` (mechanical) and
+//! `L di/dt = u − K ω − R i` (electrical). The mechanical equation alone only fixes the
+//! ratios K/J and b/J; the absolute scale comes from the electrical one, which
+//! fixes K, R and L in volts. So J is only ever known through K: J = K / (K/J).
+//!
+//! - **Idle with voltage at rest** (ω = 0): u = R i, so R alone.
+//! - **Spin-up** (voltage and current high, speed rising): the acceleration per amp
+//!   gives K/J; since i is large while ω changes, u = R i + K ω separates R from K.
+//! - **Hold** (constant speed): dω/dt = 0 gives b/K = i/ω (b from the small holding
+//!   current); u = R i + K ω with a small i mostly fixes K. Hold alone (a constant
+//!   voltage) shows one steady state only and cannot separate anything else: such
+//!   data is refused.
+//! - **Brake by voltage inversion**: u < 0 with i < 0 while ω is still high is the
+//!   strongest separation of R from K (the two terms of u = R i + K ω have opposite
+//!   signs); the deceleration per amp gives K/J again, and friction shows in the
+//!   difference between spin-up and brake.
+//! - **Voltage steps** (start of spin-up, start of braking): L only, through the
+//!   current transient of time constant L/R. With the paper's motor L/R ≈ 0.68 ms,
+//!   about one sample at Ts = 0.5 ms, so L is weakly determined; [`uncertainty`] says
+//!   so rather than printing a confident number.
+//!
+//! A recording with no motion (the speed never leaves the noise) or with a constant
+//! voltage is refused with that reason ([`IdentifyError::NoMotion`],
+//! [`IdentifyError::ConstantVoltage`]).
+//!
+//! The standard errors assume white measurement noise and the model being right; an
+//! unmodelled effect (Coulomb friction below 150 rad/s, voltage saturation not in the
+//! recorded voltage) makes the residuals correlated and the intervals too narrow.
+
+pub mod data;
+pub mod linear;
+pub mod nonlinear;
+pub mod uncertainty;
+
+use std::fmt;
+
+use serde::Serialize;
+
+use crate::model::params::MotorParams;
+
+pub use data::{Dataset, Series};
+pub use uncertainty::{Identification, ParamEstimate, WeakDirection};
+
+/// One of the five motor parameters of dC10.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize)]
+pub enum Param {
+    /// Inertia of rotor and flywheel, kg m^2.
+    J,
+    /// Viscous friction, N m s.
+    #[serde(rename = "b")]
+    B,
+    /// Back-emf / torque constant, V s/rad.
+    K,
+    /// Winding inductance, H.
+    L,
+    /// Winding resistance, ohm.
+    R,
+}
+
+impl Param {
+    /// All five, in the order J, b, K, L, R.
+    pub const ALL: [Param; 5] = [Param::J, Param::B, Param::K, Param::L, Param::R];
+
+    /// The symbol as in the paper (J, b, K, L, R).
+    pub fn symbol(self) -> &'static str {
+        match self {
+            Param::J => "J",
+            Param::B => "b",
+            Param::K => "K",
+            Param::L => "L",
+            Param::R => "R",
+        }
+    }
+
+    /// The unit of the parameter.
+    pub fn unit(self) -> &'static str {
+        match self {
+            Param::J => "kg m^2",
+            Param::B => "N m s",
+            Param::K => "V s/rad",
+            Param::L => "H",
+            Param::R => "ohm",
+        }
+    }
+
+    /// Parses a symbol (case-insensitive: the five letters are distinct).
+    pub fn from_symbol(s: &str) -> Option<Param> {
+        match s.trim().to_ascii_lowercase().as_str() {
+            "j" => Some(Param::J),
+            "b" => Some(Param::B),
+            "k" => Some(Param::K),
+            "l" => Some(Param::L),
+            "r" => Some(Param::R),
+            _ => None,
+        }
+    }
+
+    /// The value of this parameter in `m`.
+    pub fn get(self, m: &MotorParams) -> f64 {
+        match self {
+            Param::J => m.inertia_kg_m2,
+            Param::B => m.friction_n_m_s,
+            Param::K => m.emf_constant_v_s_rad,
+            Param::L => m.inductance_h,
+            Param::R => m.resistance_ohm,
+        }
+    }
+
+    /// Sets this parameter in `m` to `v`.
+    pub fn set(self, m: &mut MotorParams, v: f64) {
+        match self {
+            Param::J => m.inertia_kg_m2 = v,
+            Param::B => m.friction_n_m_s = v,
+            Param::K => m.emf_constant_v_s_rad = v,
+            Param::L => m.inductance_h = v,
+            Param::R => m.resistance_ohm = v,
+        }
+    }
+}
+
+impl fmt::Display for Param {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.symbol())
+    }
+}
+
+/// Parameters held at known values during the fit (`--fix J=3.42e-5,R=11.36`).
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Fixed(Vec<(Param, f64)>);
+
+impl Fixed {
+    /// No parameter fixed.
+    pub fn none() -> Fixed {
+        Fixed(Vec::new())
+    }
+
+    /// Fixes `p` to `v`, replacing an earlier value.
+    pub fn with(mut self, p: Param, v: f64) -> Fixed {
+        self.0.retain(|(q, _)| *q != p);
+        self.0.push((p, v));
+        self
+    }
+
+    /// The fixed value of `p`, if it is fixed.
+    pub fn get(&self, p: Param) -> Option<f64> {
+        self.0.iter().find(|(q, _)| *q == p).map(|(_, v)| *v)
+    }
+
+    /// Whether `p` is fixed.
+    pub fn contains(&self, p: Param) -> bool {
+        self.get(p).is_some()
+    }
+
+    /// Parses `NAME=VALUE[,NAME=VALUE...]`; every value must be finite and > 0
+    /// (b may be 0).
+    pub fn parse(text: &str) -> Result<Fixed, IdentifyError> {
+        let mut out = Fixed::none();
+        for item in text.split(',').map(str::trim).filter(|s| !s.is_empty()) {
+            let bad = |reason: &str| IdentifyError::BadFix {
+                item: item.to_string(),
+                reason: reason.to_string(),
+            };
+            let (name, value) = item
+                .split_once('=')
+                .ok_or_else(|| bad("expected NAME=VALUE, e.g. J=3.42e-5"))?;
+            let p = Param::from_symbol(name)
+                .ok_or_else(|| bad("unknown parameter; use one of J, b, K, L, R"))?;
+            let v: f64 = value
+                .trim()
+                .parse()
+                .map_err(|_| bad("the value is not a number"))?;
+            let ok = v.is_finite() && (v > 0.0 || (p == Param::B && v == 0.0));
+            if !ok {
+                return Err(bad(if p == Param::B {
+                    "b must be finite and >= 0"
+                } else {
+                    "the value must be finite and > 0"
+                }));
+            }
+            if out.contains(p) {
+                return Err(bad("parameter given twice"));
+            }
+            out = out.with(p, v);
+        }
+        Ok(out)
+    }
+
+    /// `m` with the fixed values written in.
+    pub fn apply(&self, mut m: MotorParams) -> MotorParams {
+        for &(p, v) in &self.0 {
+            p.set(&mut m, v);
+        }
+        m
+    }
+
+    /// The parameters left free, in the order of [`Param::ALL`].
+    pub fn free(&self) -> Vec<Param> {
+        Param::ALL
+            .into_iter()
+            .filter(|p| !self.contains(*p))
+            .collect()
+    }
+}
+
+/// Why an identification was refused or failed.
+#[derive(Debug, thiserror::Error)]
+pub enum IdentifyError {
+    /// A recording could not be read or holds no usable telemetry.
+    #[error("{path}: {reason}")]
+    Recording {
+        /// The recording.
+        path: String,
+        /// What was wrong.
+        reason: String,
+    },
+    /// No recording was given.
+    #[error("no recording given")]
+    NoData,
+    /// Too few consecutive samples to fit anything.
+    #[error("only {got} usable sample steps (at least {need} needed)")]
+    TooFewSamples {
+        /// Steps found.
+        got: usize,
+        /// Steps needed.
+        need: usize,
+    },
+    /// The flywheel never moved beyond the noise: J, b and K leave no trace.
+    #[error(
+        "no motion: the speed never exceeds {peak_rad_s:.3} rad/s (needs {threshold_rad_s:.3} rad/s \
+         above the noise); a flywheel at rest carries no information on J, b or K"
+    )]
+    NoMotion {
+        /// Largest |speed| seen, rad/s.
+        peak_rad_s: f64,
+        /// Motion threshold, rad/s.
+        threshold_rad_s: f64,
+    },
+    /// The voltage never changed: only one steady state is seen.
+    #[error(
+        "constant voltage only (u = {volts:.4} V in every sample): a constant input shows a \
+         single steady state, which cannot separate J, b, K, L and R"
+    )]
+    ConstantVoltage {
+        /// The voltage, V.
+        volts: f64,
+    },
+    /// A `--fix` item was malformed.
+    #[error("bad --fix item `{item}`: {reason}")]
+    BadFix {
+        /// The item as given.
+        item: String,
+        /// What was wrong.
+        reason: String,
+    },
+    /// Every parameter is fixed.
+    #[error("all five parameters are fixed: nothing to identify")]
+    NothingFree,
+    /// The numerical fit failed.
+    #[error("the fit failed: {0}")]
+    FitFailed(String),
+}
+
+/// Options of [`identify`].
+#[derive(Debug, Clone)]
+pub struct Options {
+    /// Parameters held at known values.
+    pub fixed: Fixed,
+    /// Fallback start for parameters the linear stage cannot give a physical value
+    /// (usually the robot file's motor section).
+    pub fallback: MotorParams,
+}
+
+/// Identifies the motor parameters from `data`: refuses uninformative data, then runs
+/// the linear start, the nonlinear refinement and the uncertainty analysis.
+pub fn identify(data: &Dataset, opts: &Options) -> Result<Identification, IdentifyError> {
+    if opts.fixed.free().is_empty() {
+        return Err(IdentifyError::NothingFree);
+    }
+    data.check_excitation()?;
+    let start = linear::fit(data)?;
+    let start_params = start.params_or(&opts.fallback);
+    let fit = nonlinear::fit(data, opts.fixed.apply(start_params), &opts.fixed)?;
+    Ok(uncertainty::analyse(data, &fit, start, &opts.fixed))
+}
+
+#[cfg(test)]
+pub(crate) mod testdata;

@@ -1,0 +1,380 @@
+//! The nonlinear refinement: an output-error fit of the simulated response.
+//!
+//! The motor model ([`MotorModel::discretize`], zero-order hold) is driven by the
+//! recorded voltage from each series' first measured state; the residuals are the
+//! simulated minus measured speed and current, each divided by its channel's noise
+//! scale so that rad/s and A weigh alike. The free parameters are fitted in their
+//! logarithms (positive by construction, steps relative) by the `levenberg-marquardt`
+//! crate; the Jacobian is by central differences of the simulation. The channel
+//! scales start at the signals' RMS and are then re-estimated from the residuals and
+//! the fit repeated, so that at the end each scaled channel has unit variance and
+//! J^T J is the Fisher information used by [`super::uncertainty`].
+//!
+//! A step across lost samples is simulated with the voltage held over the longer
+//! interval, which is what the device did when it applied that voltage.
+use std::collections::HashMap;
+
+use levenberg_marquardt::{LeastSquaresProblem, LevenbergMarquardt};
+use nalgebra::{storage::Owned, DMatrix, DVector, Dyn, Matrix2, Vector2};
+
+use crate::model::motor::MotorModel;
+use crate::model::params::MotorParams;
+
+use super::{Dataset, Fixed, IdentifyError, Param};
+
+/// Relative step of the central-difference Jacobian, in log-parameter units.
+const JACOBIAN_STEP: f64 = 1e-6;
+/// Box on the log-parameters around the start, ln units (a factor of about 8000).
+const LOG_BOX: f64 = 9.0;
+/// Weight-refinement passes (fit, re-estimate channel scales, refit).
+const PASSES: usize = 3;
+
+/// Simulated speed and current of one series, sample by sample.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Simulated {
+    /// Speed, rad/s.
+    pub speed_rad_s: Vec<f64>,
+    /// Current, A.
+    pub current_a: Vec<f64>,
+}
+
+/// Simulates every series of `data` with motor `m`, each from its first measured
+/// state under its recorded voltage; the speed is passed through the series' speed
+/// window like the recorded one. `None` when `m` cannot be discretized or the
+/// response is not finite.
+pub fn simulate(data: &Dataset, m: &MotorParams) -> Option<Vec<Simulated>> {
+    let model = MotorModel::new(*m);
+    let mut cache: HashMap<u64, (Matrix2<f64>, Vector2<f64>)> = HashMap::new();
+    let mut out = Vec::with_capacity(data.series.len());
+    for s in &data.series {
+        let n = s.len();
+        let mut x = Vector2::new(s.speed_rad_s[0], s.current_a[0]);
+        let mut w = Vec::with_capacity(n);
+        let mut c = Vec::with_capacity(n);
+        // The recorded speed is the mean over the last `window` steps; each step's mean
+        // speed is taken by the trapezoid rule (the mechanical time constant is far
+        // longer than a step). Before the first sample the speed is taken as constant.
+        let window = s.speed_window.max(1);
+        let mut steps = std::collections::VecDeque::from(vec![x[0]; window]);
+        let mut sum = x[0] * window as f64;
+        for k in 0..n {
+            w.push(if window == 1 {
+                x[0]
+            } else {
+                sum / window as f64
+            });
+            c.push(x[1]);
+            if k + 1 < n {
+                let dt_us = s.time_us[k + 1] - s.time_us[k];
+                let (phi, gamma) = match cache.get(&dt_us) {
+                    Some(d) => *d,
+                    None => {
+                        let d = model.discretize(dt_us as f64 * 1e-6).ok()?;
+                        cache.insert(dt_us, (d.phi, d.gamma));
+                        (d.phi, d.gamma)
+                    }
+                };
+                let next = phi * x + gamma * s.voltage_v[k];
+                let mean = 0.5 * (x[0] + next[0]);
+                sum += mean - steps.pop_front().unwrap_or(0.0);
+                steps.push_back(mean);
+                x = next;
+            }
+        }
+        if !(x[0].is_finite() && x[1].is_finite()) {
+            return None;
+        }
+        out.push(Simulated {
+            speed_rad_s: w,
+            current_a: c,
+        });
+    }
+    Some(out)
+}
+
+/// Result of the nonlinear refinement.
+#[derive(Debug, Clone)]
+pub struct NonlinearFit {
+    /// The fitted parameters (fixed ones at their fixed values).
+    pub params: MotorParams,
+    /// The free parameters, in the Jacobian's column order.
+    pub free: Vec<Param>,
+    /// Jacobian of the scaled residuals with respect to ln(free parameters).
+    pub jacobian: DMatrix<f64>,
+    /// Scaled residuals at the optimum (speed and current of each sample).
+    pub residuals: DVector<f64>,
+    /// Final noise scale of the speed channel, rad/s.
+    pub scale_speed_rad_s: f64,
+    /// Final noise scale of the current channel, A.
+    pub scale_current_a: f64,
+    /// Simulated response at the optimum.
+    pub simulated: Vec<Simulated>,
+    /// Residual evaluations used, over all passes.
+    pub evaluations: usize,
+    /// How the last optimisation pass ended.
+    pub termination: String,
+}
+
+/// The least-squares problem handed to the optimiser.
+struct Problem<'a> {
+    data: &'a Dataset,
+    base: MotorParams,
+    free: Vec<Param>,
+    lo: Vec<f64>,
+    hi: Vec<f64>,
+    theta: DVector<f64>,
+    scale_w: f64,
+    scale_i: f64,
+    residuals: Option<DVector<f64>>,
+}
+
+impl Problem<'_> {
+    fn motor(&self, theta: &DVector<f64>) -> MotorParams {
+        let mut m = self.base;
+        for (j, p) in self.free.iter().enumerate() {
+            p.set(&mut m, theta[j].exp());
+        }
+        m
+    }
+
+    fn n_residuals(&self) -> usize {
+        self.data.series.iter().map(|s| 2 * (s.len() - 1)).sum()
+    }
+
+    fn residuals_at(&self, theta: &DVector<f64>) -> DVector<f64> {
+        let m = self.n_residuals();
+        let Some(sim) = simulate(self.data, &self.motor(theta)) else {
+            // A rejected region: a huge finite residual makes the optimiser step back.
+            return DVector::from_element(m, 1e12);
+        };
+        let mut r = DVector::zeros(m);
+        let mut row = 0;
+        for (s, y) in self.data.series.iter().zip(&sim) {
+            for k in 1..s.len() {
+                r[row] = (y.speed_rad_s[k] - s.speed_rad_s[k]) / self.scale_w;
+                r[row + 1] = (y.current_a[k] - s.current_a[k]) / self.scale_i;
+                row += 2;
+            }
+        }
+        r
+    }
+
+    fn jacobian_at(&self, theta: &DVector<f64>) -> DMatrix<f64> {
+        let m = self.n_residuals();
+        let mut jac = DMatrix::zeros(m, self.free.len());
+        for j in 0..self.free.len() {
+            let mut tp = theta.clone();
+            let mut tm = theta.clone();
+            tp[j] += JACOBIAN_STEP;
+            tm[j] -= JACOBIAN_STEP;
+            let col = (self.residuals_at(&tp) - self.residuals_at(&tm)) / (2.0 * JACOBIAN_STEP);
+            jac.set_column(j, &col);
+        }
+        jac
+    }
+}
+
+impl LeastSquaresProblem<f64, Dyn, Dyn> for Problem<'_> {
+    type ResidualStorage = Owned<f64, Dyn>;
+    type JacobianStorage = Owned<f64, Dyn, Dyn>;
+    type ParameterStorage = Owned<f64, Dyn>;
+
+    fn set_params(&mut self, x: &DVector<f64>) {
+        let mut t = x.clone();
+        for j in 0..t.len() {
+            t[j] = t[j].clamp(self.lo[j], self.hi[j]);
+        }
+        self.residuals = Some(self.residuals_at(&t));
+        self.theta = t;
+    }
+
+    fn params(&self) -> DVector<f64> {
+        self.theta.clone()
+    }
+
+    fn residuals(&self) -> Option<DVector<f64>> {
+        self.residuals.clone()
+    }
+
+    fn jacobian(&self) -> Option<DMatrix<f64>> {
+        Some(self.jacobian_at(&self.theta))
+    }
+}
+
+fn rms(v: impl Iterator<Item = f64>) -> f64 {
+    let (s, n) = v.fold((0.0, 0usize), |(s, n), x| (s + x * x, n + 1));
+    if n == 0 {
+        0.0
+    } else {
+        (s / n as f64).sqrt()
+    }
+}
+
+/// Refines `start` (fixed parameters already written in) by the output-error fit.
+pub fn fit(
+    data: &Dataset,
+    start: MotorParams,
+    fixed: &Fixed,
+) -> Result<NonlinearFit, IdentifyError> {
+    let free = fixed.free();
+    if free.is_empty() {
+        return Err(IdentifyError::NothingFree);
+    }
+    let start = fixed.apply(start);
+    let theta0 = DVector::from_iterator(
+        free.len(),
+        free.iter().map(|p| {
+            let v = p.get(&start);
+            // b can start at 0 (no friction); the log needs a positive seed.
+            if v > 0.0 {
+                v.ln()
+            } else {
+                1e-9f64.ln()
+            }
+        }),
+    );
+    let signal_w = rms(data
+        .series
+        .iter()
+        .flat_map(|s| s.speed_rad_s.iter().copied()));
+    let signal_i = rms(data.series.iter().flat_map(|s| s.current_a.iter().copied()));
+    let floor_w = 1e-9 * signal_w.max(1e-9);
+    let floor_i = 1e-9 * signal_i.max(1e-9);
+    let mut problem = Problem {
+        data,
+        base: start,
+        lo: theta0.iter().map(|t| t - LOG_BOX).collect(),
+        hi: theta0.iter().map(|t| t + LOG_BOX).collect(),
+        free: free.clone(),
+        theta: theta0.clone(),
+        scale_w: signal_w.max(floor_w),
+        scale_i: signal_i.max(floor_i),
+        residuals: None,
+    };
+    problem.set_params(&theta0);
+    let mut evaluations = 0;
+    let mut termination = String::new();
+    for _pass in 0..PASSES {
+        let (p, report) = LevenbergMarquardt::new().minimize(problem);
+        problem = p;
+        evaluations += report.number_of_evaluations;
+        termination = format!("{:?}", report.termination);
+        if !report.termination.was_successful()
+            && !matches!(
+                report.termination,
+                levenberg_marquardt::TerminationReason::LostPatience
+                    | levenberg_marquardt::TerminationReason::NoImprovementPossible(_)
+            )
+        {
+            return Err(IdentifyError::FitFailed(format!(
+                "Levenberg-Marquardt stopped: {termination}"
+            )));
+        }
+        // Re-estimate the channel scales from the residuals in physical units.
+        let theta = problem.theta.clone();
+        let sim = simulate(data, &problem.motor(&theta))
+            .ok_or_else(|| IdentifyError::FitFailed("the fitted model does not simulate".into()))?;
+        let (rw, ri) = channel_rms(data, &sim);
+        let (new_w, new_i) = (rw.max(floor_w), ri.max(floor_i));
+        let settled = ((new_w / problem.scale_w).ln().abs() < 0.01)
+            && ((new_i / problem.scale_i).ln().abs() < 0.01);
+        problem.scale_w = new_w;
+        problem.scale_i = new_i;
+        problem.set_params(&theta);
+        if settled {
+            break;
+        }
+    }
+    let theta = problem.theta.clone();
+    let params = problem.motor(&theta);
+    if Param::ALL.iter().any(|p| !p.get(&params).is_finite()) {
+        return Err(IdentifyError::FitFailed(format!(
+            "non-finite parameters after the fit: {params:?}"
+        )));
+    }
+    let simulated = simulate(data, &params)
+        .ok_or_else(|| IdentifyError::FitFailed("the fitted model does not simulate".into()))?;
+    Ok(NonlinearFit {
+        params,
+        jacobian: problem.jacobian_at(&theta),
+        residuals: problem.residuals_at(&theta),
+        free,
+        scale_speed_rad_s: problem.scale_w,
+        scale_current_a: problem.scale_i,
+        simulated,
+        evaluations,
+        termination,
+    })
+}
+
+/// RMS of simulated minus measured speed (rad/s) and current (A), over the samples
+/// after each series' first.
+pub fn channel_rms(data: &Dataset, sim: &[Simulated]) -> (f64, f64) {
+    let pairs = || data.series.iter().zip(sim);
+    let w =
+        rms(pairs()
+            .flat_map(|(s, y)| (1..s.len()).map(move |k| y.speed_rad_s[k] - s.speed_rad_s[k])));
+    let i =
+        rms(pairs().flat_map(|(s, y)| (1..s.len()).map(move |k| y.current_a[k] - s.current_a[k])));
+    (w, i)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::identify::testdata::{paper_like, synth, Noise};
+
+    #[test]
+    fn simulation_reproduces_noise_free_data() {
+        let truth = paper_like();
+        let d = synth(&truth, 5e-4, Noise::none(), 1);
+        let sim = simulate(&d, &truth).unwrap();
+        let (w, i) = channel_rms(&d, &sim);
+        assert!(w < 1e-3 && i < 1e-5, "{w} {i}");
+    }
+
+    #[test]
+    fn recovers_parameters_from_a_poor_start() {
+        let truth = paper_like();
+        let d = synth(&truth, 5e-4, Noise::bench(), 3);
+        let mut start = truth;
+        start.inertia_kg_m2 *= 1.6;
+        start.friction_n_m_s *= 0.5;
+        start.emf_constant_v_s_rad *= 0.8;
+        start.resistance_ohm *= 1.3;
+        start.inductance_h *= 2.0;
+        let f = fit(&d, start, &Fixed::none()).unwrap();
+        for p in [Param::J, Param::B, Param::K, Param::R] {
+            let (e, t) = (p.get(&f.params), p.get(&truth));
+            assert!(
+                ((e - t) / t).abs() < 0.05,
+                "{p}: {e} vs {t} ({})",
+                f.termination
+            );
+        }
+        assert_eq!(f.jacobian.ncols(), 5);
+        assert_eq!(f.residuals.len(), f.jacobian.nrows());
+    }
+
+    #[test]
+    fn fixed_parameters_stay_fixed() {
+        let truth = paper_like();
+        let d = synth(&truth, 5e-4, Noise::bench(), 4);
+        let fixed = Fixed::none().with(Param::J, 5e-5).with(Param::L, 1e-3);
+        let f = fit(&d, truth, &fixed).unwrap();
+        assert_eq!(f.params.inertia_kg_m2, 5e-5);
+        assert_eq!(f.params.inductance_h, 1e-3);
+        assert_eq!(f.free, vec![Param::B, Param::K, Param::R]);
+        assert!(matches!(
+            fit(
+                &d,
+                truth,
+                &fixed
+                    .with(Param::B, 1.0)
+                    .with(Param::K, 1.0)
+                    .with(Param::R, 1.0)
+            ),
+            Err(IdentifyError::NothingFree)
+        ));
+    }
+}

@@ -1,0 +1,128 @@
+//! Synthetic recordings for the identification's unit tests: the ZOH motor model under
+//! a simple speed controller (idle, spin-up, hold, brake by inversion, idle), with
+//! seeded Gaussian noise and quantization on the measurements and the voltage.
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use rand_distr::{Distribution, Normal};
+
+use crate::model::motor::MotorModel;
+use crate::model::params::MotorParams;
+use crate::recording::schema::PhaseName;
+
+use super::{Dataset, Series};
+
+/// Measurement noise and quantization.
+#[derive(Debug, Clone, Copy)]
+pub struct Noise {
+    pub speed_sigma: f64,
+    pub speed_quantum: f64,
+    pub current_sigma: f64,
+    pub current_quantum: f64,
+    pub voltage_quantum: f64,
+}
+
+impl Noise {
+    pub fn none() -> Noise {
+        Noise {
+            speed_sigma: 0.0,
+            speed_quantum: 0.0,
+            current_sigma: 0.0,
+            current_quantum: 0.0,
+            voltage_quantum: 0.0,
+        }
+    }
+
+    /// Of the order of the bench's encoder, ACS712 and PWM.
+    pub fn bench() -> Noise {
+        Noise {
+            speed_sigma: 0.3,
+            speed_quantum: 0.1,
+            current_sigma: 0.01,
+            current_quantum: 0.0044,
+            voltage_quantum: 24.0 / 1000.0,
+        }
+    }
+}
+
+/// A motor unlike the paper's, so that nothing can pass by returning the default.
+pub fn paper_like() -> MotorParams {
+    MotorParams {
+        inertia_kg_m2: 4.1e-5,
+        friction_n_m_s: 3.0e-5,
+        emf_constant_v_s_rad: 0.055,
+        inductance_h: 6.0e-3,
+        resistance_ohm: 9.5,
+    }
+}
+
+fn q(v: f64, quantum: f64) -> f64 {
+    if quantum > 0.0 {
+        (v / quantum).round() * quantum
+    } else {
+        v
+    }
+}
+
+/// One synthetic experiment at step `ts` with motor `m`.
+pub fn synth(m: &MotorParams, ts: f64, noise: Noise, seed: u64) -> Dataset {
+    let model = MotorModel::new(*m);
+    let d = model.discretize(ts).unwrap();
+    let dc = model.steady_speed_rad_s(1.0);
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let nw = Normal::new(0.0, noise.speed_sigma.max(1e-300)).unwrap();
+    let ni = Normal::new(0.0, noise.current_sigma.max(1e-300)).unwrap();
+    let (target, ramp, supply) = (300.0, 1500.0, 24.0);
+    let steps = |s: f64| (s / ts).round() as usize;
+    let (idle, spin, hold) = (steps(0.02), steps(target / ramp), steps(0.3));
+    let mut x = nalgebra::Vector2::new(0.0, 0.0);
+    let mut series = Series {
+        source: format!("synthetic-{seed}"),
+        time_us: vec![],
+        voltage_v: vec![],
+        current_a: vec![],
+        speed_rad_s: vec![],
+        phase: vec![],
+        step_s: ts,
+        speed_window: 1,
+    };
+    let mut braking_done_at = None;
+    let mut k = 0usize;
+    loop {
+        let w = q(x[0] + nw.sample(&mut rng), noise.speed_quantum);
+        let i = q(x[1] + ni.sample(&mut rng), noise.current_quantum);
+        let (phase, u) = if k < idle {
+            (PhaseName::Idle, 0.0)
+        } else if k < idle + spin + hold {
+            let r = (ramp * (k - idle) as f64 * ts).min(target);
+            let phase = if k < idle + spin {
+                PhaseName::SpinUp
+            } else {
+                PhaseName::Hold
+            };
+            (phase, r / dc + 0.2 * (r - w))
+        } else if braking_done_at.is_none() {
+            if w < 2.0 {
+                braking_done_at = Some(k);
+                (PhaseName::Idle, 0.0)
+            } else {
+                (PhaseName::Brake, -supply)
+            }
+        } else {
+            (PhaseName::Idle, 0.0)
+        };
+        let u = q(u.clamp(-supply, supply), noise.voltage_quantum);
+        series.time_us.push((k as f64 * ts * 1e6).round() as u64);
+        series.speed_rad_s.push(w);
+        series.current_a.push(i);
+        series.voltage_v.push(u);
+        series.phase.push(phase);
+        x = d.phi * x + d.gamma * u;
+        k += 1;
+        if braking_done_at.is_some_and(|b| k > b + steps(0.05)) || k > steps(5.0) {
+            break;
+        }
+    }
+    Dataset {
+        series: vec![series],
+    }
+}
