@@ -4,9 +4,13 @@
 //! `omega = (c[k] - c[k - N]) * 2 pi / (cpr * N * Ts)`. One count over the window is
 //! the resolution, `2 pi / (cpr * N * Ts)` rad/s (0.77 rad/s with 1024 counts per
 //! revolution, N = 16 and Ts = 0.5 ms), and the estimate is the mean speed over the
-//! window, so it lags the true speed by `N * Ts / 2` (4 ms). Counts wrap as `i32`; the
-//! differences use wrapping arithmetic. The deceleration, over the same window of
-//! speeds, lets the braking logic predict the zero crossing across that lag.
+//! window, so it lags the true speed by `N * Ts / 2` (4 ms). The acceleration is the
+//! change of that mean over the last window; the reported speed is the mean
+//! extrapolated over the lag, `omega_mean + a * N * Ts / 2`, which keeps the speed
+//! feedback from being delayed (a lagged speed in the loop slows the designed 0.146 s
+//! 2 % settling to about 0.2 s; compensated it is about 0.13 s). Counts wrap as `i32`;
+//! the differences use wrapping arithmetic. The braking logic uses the acceleration to
+//! predict the zero crossing.
 
 use core::f32::consts::PI;
 
@@ -16,8 +20,10 @@ pub const WINDOW: usize = 16;
 /// What the estimator knows after one tick.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct Estimate {
-    /// Mean speed over the window, rad/s.
+    /// Speed now: the window mean extrapolated over the lag, rad/s.
     pub speed_rad_s: f32,
+    /// Mean speed over the window (a multiple of the resolution), rad/s.
+    pub mean_rad_s: f32,
     /// Speed change over the window divided by its length, rad/s^2.
     pub accel_rad_s2: f32,
     /// Counts since the previous tick (for the encoder plausibility check).
@@ -76,7 +82,8 @@ impl SpeedEstimator {
         self.speeds[self.pos] = speed;
         self.pos = (self.pos + 1) % WINDOW;
         Estimate {
-            speed_rad_s: speed,
+            speed_rad_s: speed + accel * self.delay_s(),
+            mean_rad_s: speed,
             accel_rad_s2: accel,
             step_counts,
         }
@@ -98,6 +105,7 @@ mod tests {
             est = e.update(k * 3);
         }
         assert!((est.speed_rad_s - 3.0 * 16.0 * res).abs() < 1e-3);
+        assert!((est.mean_rad_s - 3.0 * 16.0 * res).abs() < 1e-3);
         assert!(est.accel_rad_s2.abs() < 1e-3);
         assert_eq!(est.step_counts, 3);
     }
@@ -111,5 +119,30 @@ mod tests {
         }
         assert_eq!(est.step_counts, 5);
         assert!((est.speed_rad_s - 80.0 * e.resolution_rad_s()).abs() < 1e-3);
+    }
+
+    #[test]
+    fn a_ramp_is_extrapolated_over_the_lag() {
+        let ts = 0.0005f64;
+        let mut e = SpeedEstimator::new(1024, ts as f32);
+        let a = 1000.0f64; // rad/s^2
+        let mut est = Estimate::default();
+        let mut t = 0.0;
+        for _ in 0..100 {
+            let angle = 0.5 * a * t * t;
+            est = e.update((angle * 1024.0 / (2.0 * core::f64::consts::PI)) as i32);
+            t += ts;
+        }
+        let now = a * (t - ts);
+        let mean_lag = (now - est.mean_rad_s as f64).abs();
+        let comp_err = (now - est.speed_rad_s as f64).abs();
+        assert!(
+            mean_lag > 3.0,
+            "the mean lags by a * N * Ts / 2 = 4 rad/s: {mean_lag}"
+        );
+        assert!(
+            comp_err < 1.5,
+            "compensated within quantization: {comp_err}"
+        );
     }
 }

@@ -3,9 +3,8 @@
 
 use heapless::String;
 use hopbench_protocol::{
-    Config, Event, EventKind, FaultCode, FeedResult, HelloAck, HostMessage,
-    LinkCounters, NackReason, Phase, Sample, Status, PROTOCOL_VERSION, SCHEMA_FINGERPRINT,
-    VERSION_STR_MAX,
+    Config, Event, EventKind, FaultCode, FeedResult, HelloAck, HostMessage, LinkCounters,
+    NackReason, Phase, Sample, Status, PROTOCOL_VERSION, SCHEMA_FINGERPRINT, VERSION_STR_MAX,
 };
 
 use crate::hardware::{CurrentSensor, Encoder, MotorDriver, Transmit};
@@ -87,7 +86,8 @@ impl Firmware {
 
     /// Device time, microseconds: ticks run times the sample time.
     pub fn time_us(&self) -> u64 {
-        self.ticks.wrapping_mul(u64::from(self.params.sample_time_us))
+        self.ticks
+            .wrapping_mul(u64::from(self.params.sample_time_us))
     }
 
     /// Ticks run since start.

@@ -54,7 +54,11 @@ impl SafetyLimits {
         let max_step = SENSOR_SPEED_FACTOR * limits.max_speed_rad_s * counts_per_rad * ts_s;
         let ticks = |s: f32| libm::ceilf(s / ts_s).clamp(1.0, u32::MAX as f32) as u32;
         Self {
-            max_step_counts: if max_step.is_finite() { max_step.max(8.0) } else { 8.0 },
+            max_step_counts: if max_step.is_finite() {
+                max_step.max(8.0)
+            } else {
+                8.0
+            },
             supply_ticks: ticks(SUPPLY_WINDOW_S),
             stall_ticks: ticks(STALL_WINDOW_S),
             stall_speed: STALL_SPEED_RAD_S.max(2.0 * resolution_rad_s),

@@ -15,6 +15,13 @@ use crate::profile::{Demand, Events, Profile};
 use crate::safety::{SafetyInputs, SafetyLimits, SafetyMonitor};
 use crate::watchdog::Watchdog;
 
+/// Extra lead, beyond one period (the estimate is already compensated for its
+/// delay), with which a braking
+/// inversion is released before the predicted zero crossing, s. It covers the decay of
+/// the winding current after the release (L/R = 0.68 ms for the paper's motor, three
+/// time constants here); the shorted winding then stops the rest without reversing.
+pub const BRAKE_LEAD_S: f32 = 0.002;
+
 /// Sensor readings of one tick.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Inputs {
@@ -81,7 +88,7 @@ impl Core {
 
     /// Whether the flywheel is at rest: at most one count over the estimator window.
     pub fn stopped(&self) -> bool {
-        self.estimate.speed_rad_s.abs() <= 1.5 * self.estimator.resolution_rad_s()
+        self.estimate.mean_rad_s.abs() <= 1.5 * self.estimator.resolution_rad_s()
     }
 }
 
@@ -99,7 +106,9 @@ pub fn control(core: &Core, inputs: &Inputs, ctx: &StepContext) -> (Core, Output
             step_counts: est.step_counts,
             applied_v: c.applied_v,
         };
-        if let Some((code, value)) = c.safety.check(&checked, &ctx.config, &ctx.limits, &ctx.safety)
+        if let Some((code, value)) = c
+            .safety
+            .check(&checked, &ctx.config, &ctx.limits, &ctx.safety)
         {
             c.latched_faults |= code.bit();
             let _ = events.push(EventKind::Fault { code, value });
@@ -108,13 +117,16 @@ pub fn control(core: &Core, inputs: &Inputs, ctx: &StepContext) -> (Core, Output
     }
 
     if c.watchdog.tick()
-        && matches!(c.profile.phase(), Phase::SpinUp | Phase::Hold | Phase::Brake)
+        && matches!(
+            c.profile.phase(),
+            Phase::SpinUp | Phase::Hold | Phase::Brake
+        )
     {
         let _ = events.push(EventKind::WatchdogExpired);
         c.profile.stop(est.speed_rad_s, &mut events);
     }
 
-    let lag_s = c.estimator.delay_s() + ctx.ts_s;
+    let lag_s = ctx.ts_s + BRAKE_LEAD_S;
     let predicted = est.speed_rad_s + est.accel_rad_s2.min(0.0) * lag_s;
     let stopped = c.stopped();
     let demand = c

@@ -1,0 +1,317 @@
+//! Test bench for the firmware: the paper's DC motor discretized by a zero-order hold,
+//! an encoder and current sensor on it, and a transmit buffer that decodes what the
+//! firmware sends. Time advances only through `Bench::tick`.
+#![allow(dead_code)]
+
+use hopbench_firmware::{CurrentSensor, DeviceParams, Encoder, Firmware, MotorDriver, Transmit};
+use hopbench_protocol::{
+    frame::encode_frame_vec, Config, Decoder, DeviceMessage, EventKind, HostMessage, Phase, Sample,
+    TelemetryBatch,
+};
+
+/// The paper's "Estimated parameters of the motor".
+pub const J: f64 = 3.42e-5;
+pub const B: f64 = 2.20e-5;
+pub const KE: f64 = 47.96e-3;
+pub const L: f64 = 7.75e-3;
+pub const R: f64 = 11.36;
+
+/// Zero-order-hold discretization of x = [omega, i] for a period `ts`, by the closed
+/// form of the 2x2 matrix exponential (the eigenvalues here are real and distinct).
+pub fn zoh(ts: f64) -> ([[f64; 2]; 2], [f64; 2]) {
+    let a = [[-B / J, KE / J], [-KE / L, -R / L]];
+    let tr = a[0][0] + a[1][1];
+    let det = a[0][0] * a[1][1] - a[0][1] * a[1][0];
+    let disc = (tr * tr / 4.0 - det).sqrt();
+    let (l1, l2) = (tr / 2.0 + disc, tr / 2.0 - disc);
+    let (e1, e2) = ((l1 * ts).exp(), (l2 * ts).exp());
+    let c0 = (l1 * e2 - l2 * e1) / (l1 - l2);
+    let c1 = (e1 - e2) / (l1 - l2);
+    let phi = [
+        [c0 + c1 * a[0][0], c1 * a[0][1]],
+        [c1 * a[1][0], c0 + c1 * a[1][1]],
+    ];
+    // Gamma = A^-1 (Phi - I) B with B = [0, 1/L].
+    let m = [[phi[0][0] - 1.0, phi[0][1]], [phi[1][0], phi[1][1] - 1.0]];
+    let mb = [m[0][1] / L, m[1][1] / L];
+    let gamma = [
+        (a[1][1] * mb[0] - a[0][1] * mb[1]) / det,
+        (-a[1][0] * mb[0] + a[0][0] * mb[1]) / det,
+    ];
+    (phi, gamma)
+}
+
+/// The simulated flywheel, bridge, encoder and current sensor.
+pub struct Plant {
+    pub phi: [[f64; 2]; 2],
+    pub gamma: [f64; 2],
+    pub ts: f64,
+    pub omega: f64,
+    pub current: f64,
+    pub angle: f64,
+    pub cpr: f64,
+    pub enabled: bool,
+    pub volts: f64,
+    /// Replaces the current reading when set (fault injection).
+    pub current_override: Option<f32>,
+    /// Added to the encoder count (fault injection).
+    pub count_offset: i32,
+    /// Holds the rotor (stall injection).
+    pub locked: bool,
+    pub min_omega: f64,
+}
+
+impl Plant {
+    pub fn new(params: &DeviceParams) -> Self {
+        let ts = params.sample_time_us as f64 * 1e-6;
+        let (phi, gamma) = zoh(ts);
+        Self {
+            phi,
+            gamma,
+            ts,
+            omega: 0.0,
+            current: 0.0,
+            angle: 0.0,
+            cpr: params.counts_per_rev as f64,
+            enabled: false,
+            volts: 0.0,
+            current_override: None,
+            count_offset: 0,
+            locked: false,
+            min_omega: 0.0,
+        }
+    }
+
+    /// Advances one period with the voltage applied at its start.
+    pub fn advance(&mut self) {
+        let (w, i) = (self.omega, self.current);
+        if self.enabled {
+            let v = self.volts;
+            self.omega = self.phi[0][0] * w + self.phi[0][1] * i + self.gamma[0] * v;
+            self.current = self.phi[1][0] * w + self.phi[1][1] * i + self.gamma[1] * v;
+        } else {
+            // Bridge off: no current, the flywheel coasts against friction.
+            self.current = 0.0;
+            self.omega = w * (-B / J * self.ts).exp();
+        }
+        if self.locked {
+            self.omega = 0.0;
+        }
+        self.angle += 0.5 * (w + self.omega) * self.ts;
+        self.min_omega = self.min_omega.min(self.omega);
+    }
+}
+
+impl MotorDriver for Plant {
+    fn set_voltage(&mut self, volts: f32) {
+        self.volts = volts as f64;
+    }
+    fn set_enabled(&mut self, enabled: bool) {
+        self.enabled = enabled;
+    }
+}
+
+impl Encoder for Plant {
+    fn count(&mut self) -> i32 {
+        let c = (self.angle * self.cpr / (2.0 * std::f64::consts::PI)).floor() as i64;
+        (c as i32).wrapping_add(self.count_offset)
+    }
+}
+
+impl CurrentSensor for Plant {
+    fn current_a(&mut self) -> f32 {
+        self.current_override.unwrap_or(self.current as f32)
+    }
+}
+
+/// A transmit buffer of bounded size that decodes what it receives.
+pub struct Wire {
+    pub capacity: usize,
+    pub bytes: Vec<u8>,
+    decoder: Decoder,
+    pub received: Vec<(u32, DeviceMessage)>,
+    pub refused: usize,
+}
+
+impl Wire {
+    pub fn new(capacity: usize) -> Self {
+        Self {
+            capacity,
+            bytes: Vec::new(),
+            decoder: Decoder::new(),
+            received: Vec::new(),
+            refused: 0,
+        }
+    }
+
+    /// Hands everything sent so far to the "host" (empties the buffer).
+    pub fn drain(&mut self) {
+        let bytes = std::mem::take(&mut self.bytes);
+        let received = &mut self.received;
+        self.decoder.feed_all::<DeviceMessage>(&bytes, |r| match r {
+            Ok(f) => received.push((f.seq, f.message)),
+            Err(e) => panic!("device sent a bad frame: {e}"),
+        });
+    }
+}
+
+impl Transmit for Wire {
+    fn free(&self) -> usize {
+        self.capacity.saturating_sub(self.bytes.len())
+    }
+    fn send(&mut self, frame: &[u8]) -> bool {
+        if frame.len() > self.free() {
+            self.refused += 1;
+            return false;
+        }
+        self.bytes.extend_from_slice(frame);
+        true
+    }
+}
+
+/// Firmware, plant and wire together; the host side sends frames with its own seq.
+pub struct Bench {
+    pub fw: Firmware,
+    pub plant: Plant,
+    pub wire: Wire,
+    pub host_seq: u32,
+}
+
+impl Bench {
+    pub fn new() -> Self {
+        Self::with_params(DeviceParams::mkr1000_default())
+    }
+
+    pub fn with_params(params: DeviceParams) -> Self {
+        let plant = Plant::new(&params);
+        Self {
+            fw: Firmware::new(params),
+            plant,
+            wire: Wire::new(1 << 20),
+            host_seq: 100,
+        }
+    }
+
+    /// One control period: the firmware reads and drives the plant, then it moves.
+    pub fn tick(&mut self) {
+        let Bench {
+            fw, plant, wire, ..
+        } = self;
+        // The plant implements every hardware trait; split the borrows through copies.
+        let mut enc = EncoderView(plant.count());
+        let mut cur = CurrentView(plant.current_a());
+        fw.tick(plant, &mut enc, &mut cur, wire);
+        plant.advance();
+        wire.drain();
+    }
+
+    pub fn ticks(&mut self, n: usize) {
+        for _ in 0..n {
+            self.tick();
+        }
+    }
+
+    /// Sends one host message and returns the device's reply to it.
+    pub fn send(&mut self, msg: HostMessage) -> DeviceMessage {
+        let seq = self.host_seq;
+        self.host_seq += 1;
+        let frame = encode_frame_vec(seq, &msg).unwrap();
+        let before = self.wire.received.len();
+        self.fw.receive(&frame, &mut self.wire);
+        self.wire.drain();
+        self.wire.received[before..]
+            .iter()
+            .map(|(_, m)| m.clone())
+            .find(|m| reply_seq(m) == Some(seq))
+            .unwrap_or_else(|| panic!("no reply to {msg:?}"))
+    }
+
+    pub fn configure(&mut self, config: Config) {
+        let r = self.send(HostMessage::Configure(config));
+        assert!(matches!(r, DeviceMessage::Ack { .. }), "{r:?}");
+    }
+
+    pub fn default_config(&self) -> Config {
+        self.fw.params().default_config
+    }
+
+    pub fn events(&self) -> Vec<EventKind> {
+        self.wire
+            .received
+            .iter()
+            .filter_map(|(_, m)| match m {
+                DeviceMessage::Event(e) => Some(e.kind),
+                _ => None,
+            })
+            .collect()
+    }
+
+    pub fn phase_changes(&self) -> Vec<(Phase, Phase)> {
+        self.events()
+            .into_iter()
+            .filter_map(|k| match k {
+                EventKind::PhaseChange { from, to } => Some((from, to)),
+                _ => None,
+            })
+            .collect()
+    }
+
+    pub fn samples(&self) -> Vec<Sample> {
+        self.wire
+            .received
+            .iter()
+            .filter_map(|(_, m)| match m {
+                DeviceMessage::Telemetry(TelemetryBatch { samples }) => Some(samples.clone()),
+                _ => None,
+            })
+            .flatten()
+            .collect()
+    }
+
+    /// Runs until `phase` or `max` ticks; returns the ticks run.
+    pub fn run_until(&mut self, phase: Phase, max: usize) -> usize {
+        for n in 0..max {
+            if self.fw.phase() == phase {
+                return n;
+            }
+            self.tick();
+        }
+        panic!(
+            "phase {phase:?} not reached in {max} ticks (at {:?})",
+            self.fw.phase()
+        );
+    }
+}
+
+pub struct EncoderView(pub i32);
+impl Encoder for EncoderView {
+    fn count(&mut self) -> i32 {
+        self.0
+    }
+}
+pub struct CurrentView(pub f32);
+impl CurrentSensor for CurrentView {
+    fn current_a(&mut self) -> f32 {
+        self.0
+    }
+}
+
+/// The request sequence number a reply carries.
+pub fn reply_seq(m: &DeviceMessage) -> Option<u32> {
+    match m {
+        DeviceMessage::Ack { seq } | DeviceMessage::Nack { seq, .. } => Some(*seq),
+        DeviceMessage::Pong { seq, .. } => Some(*seq),
+        DeviceMessage::HelloAck(h) => Some(h.seq),
+        DeviceMessage::Status(s) => Some(s.seq),
+        _ => None,
+    }
+}
+
+pub fn spin(target: f32, ramp: f32) -> HostMessage {
+    HostMessage::SpinUp(hopbench_protocol::SpinUp {
+        target_rad_s: target,
+        ramp_rad_s2: ramp,
+        settle_tolerance_rad_s: 2.0,
+        hold_ms: 20,
+    })
+}
