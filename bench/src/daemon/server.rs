@@ -1,0 +1,239 @@
+//! The API listeners: the Unix socket (always) and an optional TCP address.
+//!
+//! The socket is created with mode 0600 inside a user-only folder, and every
+//! connection's peer credentials are checked as well: a process of another user is
+//! refused even where file permissions would not stop it (root). A TCP listener is
+//! only opened when asked; off loopback it requires a token, which every TCP client
+//! presents first with [`Request::Auth`].
+
+use std::net::SocketAddr;
+use std::os::unix::fs::PermissionsExt;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use futures_util::{SinkExt, StreamExt};
+use tokio::io::{AsyncRead, AsyncWrite};
+use tokio::net::{TcpListener, UnixListener};
+use tokio::sync::watch;
+use tokio_util::codec::{FramedRead, FramedWrite, LinesCodec, LinesCodecError};
+
+use super::api::{self, ErrorCode, LiveMessage, Reply, Request, MAX_LINE};
+use super::state::Shared;
+
+/// Errors of opening the listeners.
+#[derive(Debug, thiserror::Error)]
+pub enum ServerError {
+    /// The socket path could not be bound.
+    #[error("cannot create the socket {path}: {source}")]
+    Bind {
+        /// The socket.
+        path: PathBuf,
+        /// The cause.
+        source: std::io::Error,
+    },
+    /// A TCP listener off loopback was asked for without a token.
+    #[error("--listen {0} is not a loopback address: pass --token as well")]
+    TokenRequired(SocketAddr),
+    /// The TCP address could not be bound.
+    #[error("cannot listen on {addr}: {source}")]
+    Listen {
+        /// The address.
+        addr: SocketAddr,
+        /// The cause.
+        source: std::io::Error,
+    },
+}
+
+/// Binds the Unix socket with mode 0600. The caller holds the socket's lock, so a
+/// file already there is a leftover of a dead daemon and is replaced.
+pub fn bind_unix(path: &Path) -> Result<UnixListener, ServerError> {
+    let err = |source| ServerError::Bind {
+        path: path.to_path_buf(),
+        source,
+    };
+    match std::fs::remove_file(path) {
+        Ok(()) => {}
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => {}
+        Err(e) => return Err(err(e)),
+    }
+    // Created under a umask of 0177 so that it is never, even briefly, wider than 0600.
+    // SAFETY: umask only swaps the process's file-creation mask.
+    let old = unsafe { libc::umask(0o177) };
+    let listener = UnixListener::bind(path);
+    // SAFETY: as above, restoring the previous mask.
+    unsafe { libc::umask(old) };
+    let listener = listener.map_err(err)?;
+    std::fs::set_permissions(path, std::fs::Permissions::from_mode(0o600)).map_err(err)?;
+    Ok(listener)
+}
+
+/// Binds the optional TCP listener; off loopback only with a token.
+pub async fn bind_tcp(addr: SocketAddr, token: Option<&str>) -> Result<TcpListener, ServerError> {
+    if !addr.ip().is_loopback() && token.is_none() {
+        return Err(ServerError::TokenRequired(addr));
+    }
+    TcpListener::bind(addr)
+        .await
+        .map_err(|source| ServerError::Listen { addr, source })
+}
+
+/// Serves the Unix socket until shutdown.
+pub async fn serve_unix(
+    listener: UnixListener,
+    shared: Arc<Shared>,
+    mut stop: watch::Receiver<bool>,
+) {
+    // SAFETY: geteuid has no failure mode.
+    let me = unsafe { libc::geteuid() };
+    loop {
+        tokio::select! {
+            accepted = listener.accept() => {
+                let Ok((stream, _)) = accepted else { continue };
+                let peer = stream.peer_cred().ok().map(|c| c.uid());
+                let shared = shared.clone();
+                let stop = stop.clone();
+                tokio::spawn(async move {
+                    let (r, w) = stream.into_split();
+                    if peer != Some(me) {
+                        let msg = format!(
+                            "this daemon serves only its own user (uid {me}); you are uid {}",
+                            peer.map(|u| u.to_string()).unwrap_or_else(|| "unknown".into())
+                        );
+                        refuse(w, msg).await;
+                        return;
+                    }
+                    connection(r, w, shared, None, stop).await;
+                });
+            }
+            _ = stop.changed() => return,
+        }
+    }
+}
+
+/// Serves the TCP listener until shutdown; with a token, [`Request::Auth`] comes first.
+pub async fn serve_tcp(
+    listener: TcpListener,
+    shared: Arc<Shared>,
+    token: Option<String>,
+    mut stop: watch::Receiver<bool>,
+) {
+    loop {
+        tokio::select! {
+            accepted = listener.accept() => {
+                let Ok((stream, _)) = accepted else { continue };
+                let shared = shared.clone();
+                let token = token.clone();
+                let stop = stop.clone();
+                tokio::spawn(async move {
+                    let (r, w) = stream.into_split();
+                    connection(r, w, shared, token, stop).await;
+                });
+            }
+            _ = stop.changed() => return,
+        }
+    }
+}
+
+async fn refuse<W: AsyncWrite + Unpin>(w: W, message: String) {
+    let mut out = FramedWrite::new(w, LinesCodec::new());
+    let line = api::to_line(&Reply::error(ErrorCode::Unauthorized, message));
+    let _ = out.send(line.trim_end()).await;
+}
+
+/// Serves one connection: a reply per request line; a subscription turns it into a
+/// feed until the client leaves.
+async fn connection<R, W>(
+    r: R,
+    w: W,
+    shared: Arc<Shared>,
+    token: Option<String>,
+    mut stop: watch::Receiver<bool>,
+) where
+    R: AsyncRead + Unpin + Send,
+    W: AsyncWrite + Unpin + Send,
+{
+    let mut lines = FramedRead::new(r, LinesCodec::new_with_max_length(MAX_LINE));
+    let mut out = FramedWrite::new(w, LinesCodec::new());
+    let mut authed = token.is_none();
+    loop {
+        let line = tokio::select! {
+            l = lines.next() => l,
+            _ = stop.changed() => return,
+        };
+        let line = match line {
+            None => return,
+            Some(Ok(l)) => l,
+            Some(Err(LinesCodecError::MaxLineLengthExceeded)) => {
+                let reply = Reply::error(
+                    ErrorCode::BadRequest,
+                    format!("request line longer than {MAX_LINE} bytes"),
+                );
+                let _ = out.send(api::to_line(&reply).trim_end()).await;
+                return;
+            }
+            Some(Err(_)) => return,
+        };
+        if line.trim().is_empty() {
+            continue;
+        }
+        let reply = match api::parse_request(&line) {
+            Err(e) => Reply::error(ErrorCode::BadRequest, e.to_string()),
+            Ok(Request::Auth { token: given }) => match &token {
+                Some(t) if *t == given => {
+                    authed = true;
+                    Reply::Authenticated
+                }
+                Some(_) => Reply::error(ErrorCode::Unauthorized, "wrong token"),
+                None => Reply::Authenticated,
+            },
+            Ok(_) if !authed => Reply::error(
+                ErrorCode::Unauthorized,
+                "this listener needs a token: send {\"op\":\"auth\",\"token\":...} first",
+            ),
+            Ok(Request::Subscribe) => {
+                subscribe(&mut lines, out, &shared, stop).await;
+                return;
+            }
+            Ok(req) => shared.handle(req).await,
+        };
+        if out.send(api::to_line(&reply).trim_end()).await.is_err() {
+            return;
+        }
+    }
+}
+
+/// Forwards the live feed to one client. Writing may block on a client that does not
+/// read; only this task waits then, and the feed drops that client's oldest messages.
+async fn subscribe<R, W>(
+    lines: &mut FramedRead<R, LinesCodec>,
+    mut out: FramedWrite<W, LinesCodec>,
+    shared: &Shared,
+    mut stop: watch::Receiver<bool>,
+) where
+    R: AsyncRead + Unpin,
+    W: AsyncWrite + Unpin,
+{
+    let mut sub = shared.live.subscribe();
+    let hello = Reply::Subscribed {
+        capacity: shared.live.capacity(),
+    };
+    if out.send(api::to_line(&hello).trim_end()).await.is_err() {
+        return;
+    }
+    loop {
+        let msg: Option<LiveMessage> = tokio::select! {
+            m = sub.next() => m,
+            // Anything the client sends, or its hang-up, ends the feed.
+            _ = lines.next() => return,
+            _ = stop.changed() => return,
+        };
+        let Some(msg) = msg else { return };
+        if out
+            .send(api::to_line(&Reply::Live(msg)).trim_end())
+            .await
+            .is_err()
+        {
+            return;
+        }
+    }
+}
