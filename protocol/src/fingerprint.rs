@@ -1,7 +1,9 @@
 //! The schema fingerprint: a constant that changes whenever a wire type changes.
 //!
-//! It is the CRC-32/ISO-HDLC of the protocol version followed by the `Debug`
-//! rendering of the postcard-schema descriptions of [`HostMessage`] and
+//! It is the CRC-32/ISO-HDLC of a canonical text: the protocol version, the
+//! capacities that bound the wire types ([`TELEMETRY_BATCH_MAX`], [`VERSION_STR_MAX`],
+//! [`MAX_FRAME_LEN`]; postcard-schema does not record heapless capacities) and the
+//! `Debug` rendering of the postcard-schema descriptions of [`HostMessage`] and
 //! [`DeviceMessage`] (names, field order and types of every message, recursively).
 //! The constant is written out so that both ends agree at compile time; the test
 //! below recomputes it from the types and fails when they changed without it.
@@ -10,12 +12,12 @@ use core::fmt::Write;
 
 use postcard_schema::Schema;
 
-use crate::frame::{CRC, PROTOCOL_VERSION};
-use crate::message::{DeviceMessage, HostMessage};
+use crate::frame::{CRC, MAX_FRAME_LEN, PROTOCOL_VERSION};
+use crate::message::{DeviceMessage, HostMessage, TELEMETRY_BATCH_MAX, VERSION_STR_MAX};
 
 /// Fingerprint of the current message definitions; seeds every frame's CRC and is
 /// reported in [`crate::HelloAck::schema_fingerprint`].
-pub const SCHEMA_FINGERPRINT: u32 = 0xf31d_ab64;
+pub const SCHEMA_FINGERPRINT: u32 = 0x2e7f_df87;
 
 /// Recomputes the fingerprint from the message types (no allocation).
 pub fn compute() -> u32 {
@@ -30,7 +32,8 @@ pub fn compute() -> u32 {
     // Writing into a CRC cannot fail.
     let _ = write!(
         w,
-        "hopbench v{PROTOCOL_VERSION}\n{:?}\n{:?}",
+        "hopbench v{PROTOCOL_VERSION}\nTELEMETRY_BATCH_MAX={TELEMETRY_BATCH_MAX}\n\
+         VERSION_STR_MAX={VERSION_STR_MAX}\nMAX_FRAME_LEN={MAX_FRAME_LEN}\n{:?}\n{:?}",
         HostMessage::SCHEMA,
         DeviceMessage::SCHEMA
     );

@@ -30,6 +30,9 @@ pub const MIN_RAW_LEN: usize = 1 + 1 + 1 + CRC_LEN;
 
 const CRC_LEN: usize = 4;
 
+// The largest raw frame, COBS-encoded, plus its delimiter must fit MAX_FRAME_LEN.
+const _: () = assert!(cobs::max_encoding_length(MAX_RAW_LEN) + 1 <= MAX_FRAME_LEN);
+
 /// The CRC used by every frame: CRC-32/ISO-HDLC (poly 0x04C11DB7 reflected, init
 /// 0xFFFFFFFF, xorout 0xFFFFFFFF), as in Ethernet and zlib.
 pub const CRC: Crc<u32> = Crc::<u32>::new(&CRC_32_ISO_HDLC);
@@ -113,8 +116,17 @@ pub fn encode_frame_vec<M: Serialize>(
 
 /// Checks and decodes one raw (already COBS-decoded) frame into its sequence number
 /// and message.
+///
+/// The checks run in this order: a frame too short for a version byte and a CRC is
+/// [`FrameError::BadCrc`] (or [`FrameError::WrongVersion`] if its first byte is not
+/// [`PROTOCOL_VERSION`]); a CRC mismatch is [`FrameError::WrongVersion`] when the
+/// version byte differs (a peer of another version seeds its CRC with another
+/// fingerprint) and [`FrameError::BadCrc`] otherwise; a matching CRC with another
+/// version byte is [`FrameError::WrongVersion`]; a payload that is not exactly one
+/// `(u32, M)` in postcard, with no byte left over, is [`FrameError::Undecodable`].
 pub fn decode_raw<M: DeserializeOwned>(raw: &[u8]) -> Result<(u32, M), FrameError> {
-    if raw.len() < MIN_RAW_LEN {
+    // Too short to hold a version byte and a CRC: nothing to check.
+    if raw.len() <= CRC_LEN {
         return Err(match raw.first() {
             Some(&v) if v != PROTOCOL_VERSION => FrameError::WrongVersion { got: v },
             _ => FrameError::BadCrc,
@@ -138,5 +150,52 @@ pub fn decode_raw<M: DeserializeOwned>(raw: &[u8]) -> Result<(u32, M), FrameErro
     match postcard::take_from_bytes::<(u32, M)>(&body[1..]) {
         Ok((decoded, rest)) if rest.is_empty() => Ok(decoded),
         _ => Err(FrameError::Undecodable),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// COBS never grows a raw frame of up to MAX_RAW_LEN bytes past the room left
+    /// for it, whatever its zeros: the worst case for each length is no zero at all.
+    #[test]
+    fn cobs_of_every_raw_length_fits_the_frame() {
+        let mut out = [0u8; MAX_FRAME_LEN];
+        for len in 0..=MAX_RAW_LEN {
+            for fill in [0x00u8, 0x01, 0xff] {
+                let raw = [fill; MAX_RAW_LEN];
+                let n = cobs::try_encode(&raw[..len], &mut out[..MAX_FRAME_LEN - 1])
+                    .unwrap_or_else(|_| panic!("raw length {len} of {fill:#04x} overflows"));
+                assert!(n < MAX_FRAME_LEN, "raw length {len}: {n} B encoded");
+            }
+        }
+    }
+
+    #[test]
+    fn short_raw_frames_are_rejected_by_version_then_crc() {
+        assert_eq!(decode_raw::<u8>(&[]), Err(FrameError::BadCrc));
+        assert_eq!(
+            decode_raw::<u8>(&[PROTOCOL_VERSION, 0, 0]),
+            Err(FrameError::BadCrc)
+        );
+        assert_eq!(
+            decode_raw::<u8>(&[7, 0, 0]),
+            Err(FrameError::WrongVersion { got: 7 })
+        );
+    }
+
+    #[test]
+    fn encode_reports_a_short_output_buffer() {
+        let mut out = [0u8; 8];
+        assert_eq!(
+            encode_frame(1, &[0u32; 4], &mut out),
+            Err(EncodeError::BufferTooSmall)
+        );
+        let mut big = [0u8; MAX_FRAME_LEN];
+        assert_eq!(
+            encode_frame(1, &[[0xffu8; 32]; MAX_RAW_LEN / 32 + 1], &mut big),
+            Err(EncodeError::TooLong)
+        );
     }
 }

@@ -20,5 +20,7 @@ pub mod message;
 pub use counters::{LinkCounters, SeqTracker};
 pub use decoder::{Decoded, Decoder, FeedResult};
 pub use fingerprint::SCHEMA_FINGERPRINT;
-pub use frame::{encode_frame, EncodeError, FrameError, MAX_FRAME_LEN, PROTOCOL_VERSION};
+pub use frame::{
+    decode_raw, encode_frame, EncodeError, FrameError, MAX_FRAME_LEN, PROTOCOL_VERSION,
+};
 pub use message::*;

@@ -1,0 +1,131 @@
+//! The largest value of every message fits in one frame.
+
+use hopbench_protocol::*;
+
+use crate::strategies::{largest_device_messages, largest_host_messages, largest_sample};
+use crate::wire_of;
+
+/// Wire index of each host variant; exhaustive, so a new variant fails to compile
+/// here until the largest-value list covers it.
+fn host_variant(m: &HostMessage) -> usize {
+    match m {
+        HostMessage::Hello { .. } => 0,
+        HostMessage::Ping { .. } => 1,
+        HostMessage::Configure(_) => 2,
+        HostMessage::SpinUp(_) => 3,
+        HostMessage::Brake(_) => 4,
+        HostMessage::Stop => 5,
+        HostMessage::EmergencyStop => 6,
+        HostMessage::Heartbeat => 7,
+        HostMessage::GetStatus => 8,
+        HostMessage::ClearFault => 9,
+    }
+}
+
+/// Wire index of each device variant, as [`host_variant`].
+fn device_variant(m: &DeviceMessage) -> usize {
+    match m {
+        DeviceMessage::HelloAck(_) => 0,
+        DeviceMessage::Pong { .. } => 1,
+        DeviceMessage::Ack { .. } => 2,
+        DeviceMessage::Nack { .. } => 3,
+        DeviceMessage::Telemetry(_) => 4,
+        DeviceMessage::Event(_) => 5,
+        DeviceMessage::Status(_) => 6,
+    }
+}
+
+/// Raw postcard bytes of `(seq, message)`, to check the documented variant index.
+fn payload<M: serde::Serialize>(seq: u32, m: &M) -> Vec<u8> {
+    postcard::to_allocvec(&(seq, m)).unwrap()
+}
+
+#[test]
+fn every_largest_host_message_fits() {
+    let messages = largest_host_messages();
+    let mut seen = [false; 10];
+    for m in &messages {
+        let i = host_variant(m);
+        seen[i] = true;
+        // seq 0 is one byte, so the tag follows it directly.
+        assert_eq!(payload(0, m)[1] as usize, i, "{m:?} variant index");
+        let wire = wire_of(u32::MAX, m);
+        assert!(wire.len() <= MAX_FRAME_LEN, "{m:?}: {} B", wire.len());
+    }
+    assert!(
+        seen.iter().all(|&s| s),
+        "a host variant has no largest value"
+    );
+}
+
+#[test]
+fn every_largest_device_message_fits() {
+    let messages = largest_device_messages();
+    let mut seen = [false; 7];
+    for m in &messages {
+        let i = device_variant(m);
+        seen[i] = true;
+        assert_eq!(payload(0, m)[1] as usize, i, "{m:?} variant index");
+        let wire = wire_of(u32::MAX, m);
+        assert!(wire.len() <= MAX_FRAME_LEN, "{m:?}: {} B", wire.len());
+    }
+    assert!(
+        seen.iter().all(|&s| s),
+        "a device variant has no largest value"
+    );
+}
+
+/// Postcard sizes of the worst cases, as PROTOCOL.md states them.
+#[test]
+fn worst_case_sizes_are_as_documented() {
+    assert_eq!(postcard::to_allocvec(&largest_sample()).unwrap().len(), 32);
+    let largest = |want: usize| {
+        largest_device_messages()
+            .into_iter()
+            .filter(|m| device_variant(m) == want)
+            .map(|m| payload(u32::MAX, &m).len())
+            .max()
+            .unwrap()
+    };
+    // seq 5 + tag 1 + length 1 + 8 samples x 32.
+    assert_eq!(largest(4), 5 + 1 + 1 + TELEMETRY_BATCH_MAX * 32);
+    // seq 5 + tag 1 + seq 5 + u16 3 + u32 5 + 2 x (1 + 24) + 16 + u32 5 + 4 x 4.
+    assert_eq!(
+        largest(0),
+        5 + 1 + 5 + 3 + 5 + 2 * (1 + VERSION_STR_MAX) + 16 + 5 + 16
+    );
+    let full = wire_of(
+        u32::MAX,
+        &largest_device_messages()
+            .into_iter()
+            .find(|m| device_variant(m) == 4)
+            .unwrap(),
+    );
+    // version + payload + CRC, COBS adds at least one byte and at most one per
+    // started 254, then the delimiter.
+    let raw = 1 + 5 + 1 + 1 + TELEMETRY_BATCH_MAX * 32 + 4;
+    assert!(full.len() > raw + 1);
+    assert!(
+        full.len() <= raw + raw.div_ceil(254) + 1,
+        "{} B",
+        full.len()
+    );
+}
+
+// A full batch of the largest samples, framed, fits with room to spare: sample 32 B
+// at most, batch header and sequence number 7 B, version and CRC 5 B, COBS
+// overhead one byte per 254, delimiter 1.
+const _: () = {
+    let raw = 1 + 5 + 1 + 1 + TELEMETRY_BATCH_MAX * 32 + 4;
+    assert!(raw <= frame::MAX_RAW_LEN);
+    assert!(cobs::max_encoding_length(raw) + 1 <= MAX_FRAME_LEN);
+};
+
+#[test]
+fn a_batch_cannot_exceed_its_capacity() {
+    let mut batch = TelemetryBatch::default();
+    for _ in 0..TELEMETRY_BATCH_MAX {
+        batch.samples.push(largest_sample()).unwrap();
+    }
+    assert!(batch.samples.push(largest_sample()).is_err());
+}
