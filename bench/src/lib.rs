@@ -4,8 +4,13 @@
 
 pub mod campaign;
 pub mod cli;
+pub mod codec;
 pub mod daemon;
 pub mod identify;
+pub mod mock;
 pub mod model;
+pub mod recorder;
 pub mod recording;
 pub mod replay;
+pub mod session;
+pub mod transport;
