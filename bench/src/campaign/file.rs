@@ -1,0 +1,806 @@
+//! The campaign file (TOML): what a campaign flies, in which order, and how.
+//!
+//! A campaign is either a grid (`slopes_deg` x `distances_m` x `repetitions`) or an
+//! explicit list of `[[experiment]]` tables. Everything else (controller, spin-up,
+//! telemetry, retries, what to do with points the planner cannot fly) has defaults.
+//! A file is checked completely before anything moves: an unknown key, a value out
+//! of range or a malformed list is refused with its line, column and the reason.
+use std::ops::Range;
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+use toml::Spanned;
+
+/// Steepest slope a campaign may ask for, deg (either sign); the paper's range.
+pub const MAX_SLOPE_DEG: f64 = 30.0;
+
+/// Why a campaign file was refused.
+#[derive(Debug, thiserror::Error)]
+pub enum CampaignFileError {
+    /// The file could not be read.
+    #[error("cannot read campaign file {path}: {source}")]
+    Read {
+        /// The file.
+        path: PathBuf,
+        /// What the system said.
+        source: std::io::Error,
+    },
+    /// The file is not a valid campaign: where and why.
+    #[error("{path}:{line}:{column}: {reason}")]
+    Invalid {
+        /// The file (or `<campaign>` for text without a file).
+        path: PathBuf,
+        /// Line of the offending text, from 1.
+        line: usize,
+        /// Column of the offending text, from 1.
+        column: usize,
+        /// What is wrong.
+        reason: String,
+    },
+}
+
+impl CampaignFileError {
+    /// The line the error points at, if it is an [`CampaignFileError::Invalid`].
+    pub fn line(&self) -> Option<usize> {
+        match self {
+            CampaignFileError::Invalid { line, .. } => Some(*line),
+            CampaignFileError::Read { .. } => None,
+        }
+    }
+}
+
+/// Order in which the experiments are flown.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Order {
+    /// Slope by slope, distance by distance, repetition by repetition (file order).
+    #[default]
+    Grid,
+    /// A seeded shuffle of the grid order, so drifts of the bench do not alias
+    /// with slope or distance.
+    Shuffled,
+}
+
+/// Which planner solution is flown.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum PlannerChoice {
+    /// The paper's closed form.
+    #[default]
+    Paper,
+    /// Compensated for the brake's limited torque.
+    Compensated,
+}
+
+/// What happens to grid points the planner cannot fly.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Infeasible {
+    /// Refuse the whole campaign, naming the points.
+    #[default]
+    Refuse,
+    /// Skip them; the plan and the report list them with the planner's reason.
+    Skip,
+}
+
+/// The controller to configure on the device: a design target or explicit gains.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "snake_case")]
+pub enum ControllerSpec {
+    /// Design the state feedback for this settling time and overshoot.
+    Design {
+        /// 2 % settling time, s.
+        settling_time_s: f64,
+        /// Overshoot, percent.
+        overshoot_pct: f64,
+    },
+    /// Use these gains as they are: u = -(k1 omega + k2 i) + g r.
+    Gains {
+        /// Speed gain.
+        k1: f64,
+        /// Current gain.
+        k2: f64,
+        /// Reference gain.
+        g: f64,
+    },
+}
+
+/// Spin-up, hold and settle parameters of every experiment.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct SpinUp {
+    /// Reference ramp rate, rad/s^2.
+    pub ramp_rad_s2: f64,
+    /// Hold at the target before braking, s.
+    pub hold_s: f64,
+    /// Speed error under which the flywheel counts as settled, rad/s.
+    pub settle_tolerance_rad_s: f64,
+}
+
+/// One experiment point (slope, distance), possibly repeated.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct Point {
+    /// Surface slope beta, deg.
+    pub slope_deg: f64,
+    /// Target distance, m.
+    pub distance_m: f64,
+    /// Repetitions of this point.
+    pub repetitions: u32,
+}
+
+/// A validated campaign.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Campaign {
+    /// Name (used for the output folder by default).
+    pub name: String,
+    /// Free text for the operator's log.
+    pub notes: String,
+    /// Robot file, resolved against the campaign file's folder; `None` for the
+    /// `--robot` option or the compiled-in defaults.
+    pub robot: Option<PathBuf>,
+    /// The points in file order (grid: slope-major, then distance).
+    pub points: Vec<Point>,
+    /// Flying order.
+    pub order: Order,
+    /// Seed of the shuffle and of simulated devices.
+    pub seed: u64,
+    /// Planner solution flown.
+    pub planner: PlannerChoice,
+    /// What to do with points the planner cannot fly.
+    pub infeasible: Infeasible,
+    /// Relative tolerance of the score (0.10 = 10 %).
+    pub tolerance: f64,
+    /// Controller configured on the device.
+    pub controller: ControllerSpec,
+    /// Spin-up, hold and settle.
+    pub spin_up: SpinUp,
+    /// Telemetry decimation (1 = every 2 kHz sample).
+    pub decimation: u32,
+    /// Attempts per experiment in all (1 = never retry an invalid experiment).
+    pub max_attempts: u32,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawCampaign {
+    name: Spanned<String>,
+    #[serde(default)]
+    notes: String,
+    robot: Option<PathBuf>,
+    slopes_deg: Option<Spanned<Vec<Spanned<f64>>>>,
+    distances_m: Option<Spanned<Vec<Spanned<f64>>>>,
+    repetitions: Option<Spanned<i64>>,
+    experiment: Option<Spanned<Vec<Spanned<RawExperiment>>>>,
+    #[serde(default)]
+    order: Order,
+    seed: Option<Spanned<i64>>,
+    #[serde(default)]
+    planner: PlannerChoice,
+    #[serde(default)]
+    infeasible: Infeasible,
+    tolerance: Option<Spanned<f64>>,
+    controller: Option<Spanned<RawController>>,
+    spin_up: Option<Spanned<RawSpinUp>>,
+    telemetry: Option<RawTelemetry>,
+    retry: Option<RawRetry>,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawExperiment {
+    slope_deg: Spanned<f64>,
+    distance_m: Spanned<f64>,
+    repetitions: Option<Spanned<i64>>,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawController {
+    settling_time_s: Option<Spanned<f64>>,
+    overshoot_pct: Option<Spanned<f64>>,
+    k1: Option<f64>,
+    k2: Option<f64>,
+    g: Option<f64>,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawSpinUp {
+    ramp_rad_s2: Option<Spanned<f64>>,
+    hold_s: Option<Spanned<f64>>,
+    settle_tolerance_rad_s: Option<Spanned<f64>>,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawTelemetry {
+    decimation: Option<Spanned<i64>>,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawRetry {
+    max_attempts: Option<Spanned<i64>>,
+}
+
+/// Default controller design target: the paper's (0.1 s, 0 %).
+pub const DEFAULT_CONTROLLER: ControllerSpec = ControllerSpec::Design {
+    settling_time_s: 0.1,
+    overshoot_pct: 0.0,
+};
+/// Default spin-up: 1000 rad/s^2 ramp, 0.2 s hold, 2 rad/s settle tolerance.
+pub const DEFAULT_SPIN_UP: SpinUp = SpinUp {
+    ramp_rad_s2: 1000.0,
+    hold_s: 0.2,
+    settle_tolerance_rad_s: 2.0,
+};
+/// Default relative tolerance of the score: the paper's 10 %.
+pub const DEFAULT_TOLERANCE: f64 = 0.10;
+/// Default attempts per experiment (one retry).
+pub const DEFAULT_MAX_ATTEMPTS: u32 = 2;
+
+struct Ctx<'a> {
+    path: &'a Path,
+    text: &'a str,
+}
+
+impl Ctx<'_> {
+    fn err(&self, span: Range<usize>, reason: impl Into<String>) -> CampaignFileError {
+        let (line, column) = line_col(self.text, span.start);
+        CampaignFileError::Invalid {
+            path: self.path.to_path_buf(),
+            line,
+            column,
+            reason: reason.into(),
+        }
+    }
+}
+
+/// Offset of the innermost `[` still open at byte offset `at` (comments and
+/// strings are not parsed: this only refines the position of a parse error).
+fn open_bracket_before(text: &str, at: usize) -> Option<usize> {
+    let mut depth = 0usize;
+    for (i, c) in text[..at.min(text.len())].char_indices().rev() {
+        match c {
+            ']' => depth += 1,
+            '[' if depth == 0 => return Some(i),
+            '[' => depth -= 1,
+            _ => {}
+        }
+    }
+    None
+}
+
+/// Line and column (both from 1) of byte offset `at` in `text`.
+pub fn line_col(text: &str, at: usize) -> (usize, usize) {
+    let at = at.min(text.len());
+    let before = &text[..at];
+    let line = before.matches('\n').count() + 1;
+    let column = before.rfind('\n').map_or(at, |nl| at - nl - 1) + 1;
+    (line, column)
+}
+
+impl Campaign {
+    /// Reads and validates the campaign file at `path`; a relative `robot` path is
+    /// resolved against the file's folder.
+    pub fn load(path: &Path) -> Result<Self, CampaignFileError> {
+        let text = std::fs::read_to_string(path).map_err(|source| CampaignFileError::Read {
+            path: path.to_path_buf(),
+            source,
+        })?;
+        let mut campaign = Self::parse(&text, path)?;
+        if let Some(robot) = &campaign.robot {
+            if robot.is_relative() {
+                let base = path.parent().unwrap_or(Path::new("."));
+                campaign.robot = Some(base.join(robot));
+            }
+        }
+        Ok(campaign)
+    }
+
+    /// Parses and validates campaign text; `path` only names it in errors.
+    pub fn parse(text: &str, path: &Path) -> Result<Self, CampaignFileError> {
+        let cx = Ctx { path, text };
+        let raw: RawCampaign = toml::from_str(text).map_err(|e| {
+            let mut span = e.span().unwrap_or(0..0);
+            let message = e.message().trim().replace('\n', ": ");
+            if message.starts_with("invalid array") {
+                // The parser notices an unclosed list where the next item should be;
+                // the operator wants the line where the list starts.
+                if let Some(open) = open_bracket_before(text, span.start) {
+                    span = open..open;
+                }
+            }
+            cx.err(span, message)
+        })?;
+
+        let name = raw.name.get_ref().trim().to_string();
+        if name.is_empty() {
+            return Err(cx.err(raw.name.span(), "name must not be empty"));
+        }
+
+        let points = match (&raw.experiment, &raw.slopes_deg, &raw.distances_m) {
+            (Some(list), None, None) => {
+                if let Some(r) = &raw.repetitions {
+                    return Err(cx.err(
+                        r.span(),
+                        "top-level repetitions belongs to a grid; give each [[experiment]] its own",
+                    ));
+                }
+                explicit_points(&cx, list)?
+            }
+            (None, Some(slopes), Some(distances)) => {
+                grid_points(&cx, slopes, distances, raw.repetitions.as_ref())?
+            }
+            (Some(list), _, _) => {
+                return Err(cx.err(
+                    list.span(),
+                    "give either a grid (slopes_deg, distances_m) or [[experiment]] tables, not both",
+                ))
+            }
+            (None, Some(s), None) => {
+                return Err(cx.err(s.span(), "slopes_deg given without distances_m"))
+            }
+            (None, None, Some(d)) => {
+                return Err(cx.err(d.span(), "distances_m given without slopes_deg"))
+            }
+            (None, None, None) => {
+                return Err(cx.err(
+                    0..0,
+                    "no experiments: give slopes_deg, distances_m and repetitions, or [[experiment]] tables",
+                ))
+            }
+        };
+
+        let seed = match &raw.seed {
+            Some(s) if *s.get_ref() < 0 => {
+                return Err(cx.err(s.span(), "seed must be a non-negative integer"))
+            }
+            Some(s) => *s.get_ref() as u64,
+            None if raw.order == Order::Shuffled => {
+                return Err(cx.err(0..0, "order = \"shuffled\" needs a seed"))
+            }
+            None => 0,
+        };
+
+        let tolerance = match &raw.tolerance {
+            Some(t) => {
+                let v = *t.get_ref();
+                if !(v > 0.0 && v < 1.0) {
+                    return Err(cx.err(
+                        t.span(),
+                        format!("tolerance {v} must be a fraction in (0, 1), e.g. 0.10 for 10 %"),
+                    ));
+                }
+                v
+            }
+            None => DEFAULT_TOLERANCE,
+        };
+
+        let controller = match &raw.controller {
+            None => DEFAULT_CONTROLLER,
+            Some(c) => controller_spec(&cx, c)?,
+        };
+
+        let spin_up = match &raw.spin_up {
+            None => DEFAULT_SPIN_UP,
+            Some(s) => {
+                let r = s.get_ref();
+                SpinUp {
+                    ramp_rad_s2: positive(&cx, r.ramp_rad_s2.as_ref(), "ramp_rad_s2")?
+                        .unwrap_or(DEFAULT_SPIN_UP.ramp_rad_s2),
+                    hold_s: non_negative(&cx, r.hold_s.as_ref(), "hold_s")?
+                        .unwrap_or(DEFAULT_SPIN_UP.hold_s),
+                    settle_tolerance_rad_s: positive(
+                        &cx,
+                        r.settle_tolerance_rad_s.as_ref(),
+                        "settle_tolerance_rad_s",
+                    )?
+                    .unwrap_or(DEFAULT_SPIN_UP.settle_tolerance_rad_s),
+                }
+            }
+        };
+
+        let decimation = match raw.telemetry.as_ref().and_then(|t| t.decimation.as_ref()) {
+            None => 1,
+            Some(d) => count(&cx, d, "telemetry decimation", 1, u16::MAX as i64)?,
+        };
+        let max_attempts = match raw.retry.as_ref().and_then(|r| r.max_attempts.as_ref()) {
+            None => DEFAULT_MAX_ATTEMPTS,
+            Some(m) => count(&cx, m, "retry max_attempts", 1, 100)?,
+        };
+
+        Ok(Campaign {
+            name,
+            notes: raw.notes,
+            robot: raw.robot,
+            points,
+            order: raw.order,
+            seed,
+            planner: raw.planner,
+            infeasible: raw.infeasible,
+            tolerance,
+            controller,
+            spin_up,
+            decimation,
+            max_attempts,
+        })
+    }
+
+    /// Experiments in all (points times repetitions), before skipping any.
+    pub fn experiment_count(&self) -> usize {
+        self.points.iter().map(|p| p.repetitions as usize).sum()
+    }
+}
+
+fn slope(cx: &Ctx, s: &Spanned<f64>) -> Result<f64, CampaignFileError> {
+    let v = *s.get_ref();
+    if !v.is_finite() || v.abs() > MAX_SLOPE_DEG {
+        return Err(cx.err(
+            s.span(),
+            format!("slope {v} deg is out of the range -{MAX_SLOPE_DEG}..{MAX_SLOPE_DEG} deg"),
+        ));
+    }
+    Ok(v)
+}
+
+fn distance(cx: &Ctx, d: &Spanned<f64>) -> Result<f64, CampaignFileError> {
+    let v = *d.get_ref();
+    if !(v.is_finite() && v > 0.0) {
+        return Err(cx.err(d.span(), format!("distance {v} m must be positive")));
+    }
+    Ok(v)
+}
+
+fn count(
+    cx: &Ctx,
+    v: &Spanned<i64>,
+    what: &str,
+    min: i64,
+    max: i64,
+) -> Result<u32, CampaignFileError> {
+    let n = *v.get_ref();
+    if n < min || n > max {
+        return Err(cx.err(v.span(), format!("{what} {n} must be in {min}..={max}")));
+    }
+    Ok(n as u32)
+}
+
+fn positive(
+    cx: &Ctx,
+    v: Option<&Spanned<f64>>,
+    what: &str,
+) -> Result<Option<f64>, CampaignFileError> {
+    match v {
+        None => Ok(None),
+        Some(s) if s.get_ref().is_finite() && *s.get_ref() > 0.0 => Ok(Some(*s.get_ref())),
+        Some(s) => Err(cx.err(s.span(), format!("{what} {} must be positive", s.get_ref()))),
+    }
+}
+
+fn non_negative(
+    cx: &Ctx,
+    v: Option<&Spanned<f64>>,
+    what: &str,
+) -> Result<Option<f64>, CampaignFileError> {
+    match v {
+        None => Ok(None),
+        Some(s) if s.get_ref().is_finite() && *s.get_ref() >= 0.0 => Ok(Some(*s.get_ref())),
+        Some(s) => Err(cx.err(
+            s.span(),
+            format!("{what} {} must not be negative", s.get_ref()),
+        )),
+    }
+}
+
+fn grid_points(
+    cx: &Ctx,
+    slopes: &Spanned<Vec<Spanned<f64>>>,
+    distances: &Spanned<Vec<Spanned<f64>>>,
+    repetitions: Option<&Spanned<i64>>,
+) -> Result<Vec<Point>, CampaignFileError> {
+    if slopes.get_ref().is_empty() {
+        return Err(cx.err(slopes.span(), "slopes_deg is an empty list"));
+    }
+    if distances.get_ref().is_empty() {
+        return Err(cx.err(distances.span(), "distances_m is an empty list"));
+    }
+    let reps = match repetitions {
+        Some(r) => count(cx, r, "repetitions", 1, 10_000)?,
+        None => 1,
+    };
+    let mut ss = Vec::new();
+    for s in slopes.get_ref() {
+        let v = slope(cx, s)?;
+        if ss.contains(&v) {
+            return Err(cx.err(s.span(), format!("slope {v} deg is listed twice")));
+        }
+        ss.push(v);
+    }
+    let mut ds = Vec::new();
+    for d in distances.get_ref() {
+        let v = distance(cx, d)?;
+        if ds.contains(&v) {
+            return Err(cx.err(d.span(), format!("distance {v} m is listed twice")));
+        }
+        ds.push(v);
+    }
+    Ok(ss
+        .iter()
+        .flat_map(|&s| {
+            ds.iter().map(move |&d| Point {
+                slope_deg: s,
+                distance_m: d,
+                repetitions: reps,
+            })
+        })
+        .collect())
+}
+
+fn explicit_points(
+    cx: &Ctx,
+    list: &Spanned<Vec<Spanned<RawExperiment>>>,
+) -> Result<Vec<Point>, CampaignFileError> {
+    if list.get_ref().is_empty() {
+        return Err(cx.err(list.span(), "the experiment list is empty"));
+    }
+    list.get_ref()
+        .iter()
+        .map(|e| {
+            let e = e.get_ref();
+            Ok(Point {
+                slope_deg: slope(cx, &e.slope_deg)?,
+                distance_m: distance(cx, &e.distance_m)?,
+                repetitions: match &e.repetitions {
+                    Some(r) => count(cx, r, "repetitions", 1, 10_000)?,
+                    None => 1,
+                },
+            })
+        })
+        .collect()
+}
+
+fn controller_spec(
+    cx: &Ctx,
+    c: &Spanned<RawController>,
+) -> Result<ControllerSpec, CampaignFileError> {
+    let r = c.get_ref();
+    let design = r.settling_time_s.is_some() || r.overshoot_pct.is_some();
+    match (design, r.k1, r.k2, r.g) {
+        (false, Some(k1), Some(k2), Some(g)) => {
+            if [k1, k2, g].iter().all(|v| v.is_finite()) {
+                Ok(ControllerSpec::Gains { k1, k2, g })
+            } else {
+                Err(cx.err(c.span(), "controller gains must be finite numbers"))
+            }
+        }
+        (true, None, None, None) => {
+            let (ts, os) = match (&r.settling_time_s, &r.overshoot_pct) {
+                (Some(t), Some(o)) => (t, o),
+                _ => {
+                    return Err(cx.err(
+                        c.span(),
+                        "a controller design needs both settling_time_s and overshoot_pct",
+                    ))
+                }
+            };
+            let settling_time_s = positive(cx, Some(ts), "settling_time_s")?.unwrap_or_default();
+            let overshoot_pct = *os.get_ref();
+            if !(0.0..100.0).contains(&overshoot_pct) {
+                return Err(cx.err(
+                    os.span(),
+                    format!("overshoot_pct {overshoot_pct} must be in 0..100"),
+                ));
+            }
+            Ok(ControllerSpec::Design {
+                settling_time_s,
+                overshoot_pct,
+            })
+        }
+        (false, None, None, None) => Ok(DEFAULT_CONTROLLER),
+        _ => Err(cx.err(
+            c.span(),
+            "give the controller either settling_time_s and overshoot_pct, or all of k1, k2 and g",
+        )),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn parse(text: &str) -> Result<Campaign, CampaignFileError> {
+        Campaign::parse(text, Path::new("test.toml"))
+    }
+
+    fn line_of(text: &str) -> usize {
+        parse(text)
+            .expect_err("must be refused")
+            .line()
+            .expect("a line")
+    }
+
+    const GRID: &str = r#"
+name = "g"
+slopes_deg = [-10, 0, 10]
+distances_m = [5, 50]
+repetitions = 3
+"#;
+
+    #[test]
+    fn grid_with_defaults() {
+        let c = parse(GRID).unwrap();
+        assert_eq!(c.name, "g");
+        assert_eq!(c.points.len(), 6);
+        assert_eq!(c.experiment_count(), 18);
+        assert_eq!(c.points[0].slope_deg, -10.0);
+        assert_eq!(c.points[1].distance_m, 50.0);
+        assert_eq!(c.order, Order::Grid);
+        assert_eq!(c.infeasible, Infeasible::Refuse);
+        assert_eq!(c.tolerance, DEFAULT_TOLERANCE);
+        assert_eq!(c.controller, DEFAULT_CONTROLLER);
+        assert_eq!(c.decimation, 1);
+        assert_eq!(c.max_attempts, DEFAULT_MAX_ATTEMPTS);
+    }
+
+    #[test]
+    fn full_file() {
+        let c = parse(
+            r#"
+name = "full"
+notes = "new bearing"
+robot = "robot.toml"
+order = "shuffled"
+seed = 7
+planner = "compensated"
+infeasible = "skip"
+tolerance = 0.05
+[[experiment]]
+slope_deg = 12.5
+distance_m = 30
+repetitions = 2
+[[experiment]]
+slope_deg = -5
+distance_m = 10
+[controller]
+k1 = -0.02
+k2 = -9.4
+g = 0.02
+[spin_up]
+ramp_rad_s2 = 500
+hold_s = 0
+settle_tolerance_rad_s = 1
+[telemetry]
+decimation = 4
+[retry]
+max_attempts = 3
+"#,
+        )
+        .unwrap();
+        assert_eq!(c.points.len(), 2);
+        assert_eq!(c.experiment_count(), 3);
+        assert_eq!(c.order, Order::Shuffled);
+        assert_eq!(c.seed, 7);
+        assert_eq!(c.planner, PlannerChoice::Compensated);
+        assert_eq!(c.infeasible, Infeasible::Skip);
+        assert_eq!(c.tolerance, 0.05);
+        assert_eq!(
+            c.controller,
+            ControllerSpec::Gains {
+                k1: -0.02,
+                k2: -9.4,
+                g: 0.02
+            }
+        );
+        assert_eq!(c.spin_up.ramp_rad_s2, 500.0);
+        assert_eq!(c.spin_up.hold_s, 0.0);
+        assert_eq!(c.decimation, 4);
+        assert_eq!(c.max_attempts, 3);
+        assert_eq!(c.robot, Some(PathBuf::from("robot.toml")));
+    }
+
+    #[test]
+    fn unknown_key_is_refused_with_its_line() {
+        let text = "name = \"x\"\nslopes_deg = [0]\ndistances_m = [5]\nrepetitons = 3\n";
+        let err = parse(text).unwrap_err();
+        assert_eq!(err.line(), Some(4));
+        assert!(err.to_string().contains("repetitons"), "{err}");
+        assert!(err.to_string().starts_with("test.toml:4:"), "{err}");
+        // Unknown keys inside tables too.
+        let text = "name = \"x\"\nslopes_deg = [0]\ndistances_m = [5]\n[spin_up]\nramp = 3\n";
+        assert_eq!(line_of(text), 5);
+    }
+
+    #[test]
+    fn slope_out_of_range_is_refused_with_its_line() {
+        let text = "name = \"x\"\ndistances_m = [5]\nslopes_deg = [\n  0,\n  35,\n]\n";
+        let err = parse(text).unwrap_err();
+        assert_eq!(err.line(), Some(5));
+        assert!(err.to_string().contains("35"), "{err}");
+        assert!(err.to_string().contains("-30..30"), "{err}");
+        let text = "name = \"x\"\n[[experiment]]\nslope_deg = -31\ndistance_m = 5\n";
+        assert_eq!(line_of(text), 3);
+        // The range is inclusive.
+        assert!(parse("name = \"x\"\nslopes_deg = [-30, 30]\ndistances_m = [5]\n").is_ok());
+    }
+
+    #[test]
+    fn malformed_lists_are_refused_with_their_line() {
+        // Unterminated.
+        assert_eq!(
+            line_of("name = \"x\"\ndistances_m = [5]\nslopes_deg = [0, 5\n"),
+            3
+        );
+        // Wrong element type.
+        let err =
+            parse("name = \"x\"\nslopes_deg = [0]\ndistances_m = [5, \"ten\"]\n").unwrap_err();
+        assert_eq!(err.line(), Some(3));
+        // Empty.
+        assert_eq!(
+            line_of("name = \"x\"\nslopes_deg = []\ndistances_m = [5]\n"),
+            2
+        );
+        // Duplicate.
+        assert_eq!(
+            line_of("name = \"x\"\nslopes_deg = [0]\ndistances_m = [5,\n5]\n"),
+            4
+        );
+        // Not a list.
+        assert_eq!(
+            line_of("name = \"x\"\nslopes_deg = 0\ndistances_m = [5]\n"),
+            2
+        );
+        // Non-positive distance.
+        assert_eq!(
+            line_of("name = \"x\"\nslopes_deg = [0]\ndistances_m = [0]\n"),
+            3
+        );
+    }
+
+    #[test]
+    fn inconsistent_files_are_refused() {
+        assert!(parse("name = \"x\"\nslopes_deg = [0]\n").is_err());
+        assert!(parse("name = \"x\"\n").is_err());
+        assert!(parse("slopes_deg = [0]\ndistances_m = [5]\n").is_err());
+        let shuffled_without_seed =
+            "name = \"x\"\nslopes_deg = [0]\ndistances_m = [5]\norder = \"shuffled\"\n";
+        assert!(parse(shuffled_without_seed)
+            .unwrap_err()
+            .to_string()
+            .contains("seed"));
+        assert_eq!(
+            line_of("name = \"x\"\nslopes_deg = [0]\ndistances_m = [5]\norder = \"random\"\n"),
+            4
+        );
+        assert_eq!(
+            line_of("name = \"x\"\nslopes_deg = [0]\ndistances_m = [5]\ntolerance = 10\n"),
+            4
+        );
+        assert_eq!(
+            line_of("name = \"x\"\nslopes_deg = [0]\ndistances_m = [5]\nrepetitions = 0\n"),
+            4
+        );
+        assert_eq!(
+            line_of("name = \"x\"\nslopes_deg = [0]\ndistances_m = [5]\n[controller]\nk1 = 1\nsettling_time_s = 0.1\n"),
+            4
+        );
+    }
+
+    #[test]
+    fn line_col_counts_from_one() {
+        assert_eq!(line_col("ab\ncd", 0), (1, 1));
+        assert_eq!(line_col("ab\ncd", 4), (2, 2));
+        assert_eq!(line_col("ab\ncd", 99), (2, 3));
+    }
+
+    #[test]
+    fn shipped_campaigns_parse() {
+        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("campaigns");
+        let paper = Campaign::load(&dir.join("paper.toml")).unwrap();
+        assert_eq!(paper.points.len(), 13 * 6);
+        assert_eq!(paper.experiment_count(), 1092);
+        assert_eq!(paper.infeasible, Infeasible::Skip);
+        let quick = Campaign::load(&dir.join("quick.toml")).unwrap();
+        assert!(quick.experiment_count() <= 8);
+        assert_eq!(quick.decimation, 1);
+    }
+}

@@ -1,0 +1,427 @@
+//! The campaign journal: an append-only JSON-lines file in the output folder.
+//!
+//! The first line names the campaign and the checksum of its resolved plan; every
+//! further line is one finished experiment attempt (id, attempt number, recording,
+//! its SHA-256, outcome, verdict, reason). Each line is written whole and synced to
+//! disk before the next experiment starts, so a crash loses at most the experiment in
+//! progress. A torn last line (a crash in the middle of a write) is tolerated: it is
+//! cut off when the journal is reopened. A damaged line anywhere else is refused,
+//! since dropping it would lose a finished experiment.
+use std::collections::BTreeMap;
+use std::fs::{File, OpenOptions};
+use std::io::{BufRead, BufReader, Read, Write};
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+use sha2::{Digest, Sha256};
+
+/// File name of the journal inside the output folder.
+pub const JOURNAL_FILE: &str = "journal.jsonl";
+
+/// Why the journal could not be used.
+#[derive(Debug, thiserror::Error)]
+pub enum JournalError {
+    /// Reading or writing failed.
+    #[error("journal {path}: {source}")]
+    Io {
+        /// The journal (or recording) file.
+        path: PathBuf,
+        /// What the system said.
+        source: std::io::Error,
+    },
+    /// A line other than the last could not be read.
+    #[error("journal {path}:{line}: damaged entry ({reason}); refusing to guess what it held")]
+    Damaged {
+        /// The journal.
+        path: PathBuf,
+        /// The line, from 1.
+        line: usize,
+        /// The parse error.
+        reason: String,
+    },
+    /// The journal does not start with a campaign header.
+    #[error("journal {0}: no campaign header on its first line")]
+    NoHeader(PathBuf),
+    /// A new campaign was asked for in a folder that already has a journal.
+    #[error("{0} already holds a campaign journal: use --resume to continue it, or another --out")]
+    Exists(PathBuf),
+    /// Resume was asked for but there is no journal.
+    #[error("nothing to resume: {0} has no journal")]
+    Missing(PathBuf),
+}
+
+/// The first line: which campaign and which plan the journal belongs to.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct JournalHeader {
+    /// Campaign name.
+    pub campaign: String,
+    /// SHA-256 of the resolved plan (JSON), so a resume with a changed file is refused.
+    pub plan_sha256: String,
+    /// hopbench version that started the campaign.
+    pub host_version: String,
+}
+
+/// What became of one experiment attempt, as the replay scored it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum AttemptVerdict {
+    /// Landed within the tolerance.
+    Pass,
+    /// Within the tolerance by less than the marginal band.
+    Marginal,
+    /// Outside the tolerance.
+    Fail,
+    /// Not scorable (gap in the brake window, fault, Nack, aborted): retried.
+    Invalid,
+}
+
+/// One finished experiment attempt.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct JournalEntry {
+    /// Experiment id from the plan.
+    pub id: String,
+    /// Attempt number, from 1.
+    pub attempt: u32,
+    /// Recording, relative to the output folder.
+    pub file: String,
+    /// SHA-256 of the recording, hex.
+    pub sha256: String,
+    /// Whether the device ran the experiment to its end.
+    pub outcome: crate::recording::Outcome,
+    /// The replay's verdict.
+    pub verdict: AttemptVerdict,
+    /// Why the attempt is invalid or was aborted, if it is.
+    pub reason: Option<String>,
+}
+
+#[derive(Debug, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "snake_case")]
+enum Line {
+    Campaign(JournalHeader),
+    Experiment(JournalEntry),
+}
+
+/// An open journal, appending.
+#[derive(Debug)]
+pub struct Journal {
+    path: PathBuf,
+    file: File,
+}
+
+/// What a reopened journal held.
+#[derive(Debug, Clone, PartialEq)]
+pub struct JournalContents {
+    /// Its header.
+    pub header: JournalHeader,
+    /// Every complete entry, in the order written.
+    pub entries: Vec<JournalEntry>,
+    /// Bytes of a torn last line that were cut off (0 if none).
+    pub torn_bytes: usize,
+}
+
+impl JournalContents {
+    /// Attempts per experiment id, in attempt order.
+    pub fn attempts(&self) -> BTreeMap<&str, Vec<&JournalEntry>> {
+        let mut map: BTreeMap<&str, Vec<&JournalEntry>> = BTreeMap::new();
+        for e in &self.entries {
+            map.entry(e.id.as_str()).or_default().push(e);
+        }
+        for v in map.values_mut() {
+            v.sort_by_key(|e| e.attempt);
+        }
+        map
+    }
+}
+
+fn io(path: &Path) -> impl FnOnce(std::io::Error) -> JournalError + '_ {
+    move |source| JournalError::Io {
+        path: path.to_path_buf(),
+        source,
+    }
+}
+
+impl Journal {
+    /// Starts a new journal in `dir` with `header`; refuses if one exists.
+    pub fn create(dir: &Path, header: &JournalHeader) -> Result<Self, JournalError> {
+        let path = dir.join(JOURNAL_FILE);
+        let file = OpenOptions::new()
+            .append(true)
+            .create_new(true)
+            .open(&path)
+            .map_err(|e| {
+                if e.kind() == std::io::ErrorKind::AlreadyExists {
+                    JournalError::Exists(dir.to_path_buf())
+                } else {
+                    JournalError::Io {
+                        path: path.clone(),
+                        source: e,
+                    }
+                }
+            })?;
+        let mut journal = Journal { path, file };
+        journal.write_line(&Line::Campaign(header.clone()))?;
+        // The directory entry of the new file must survive a crash too.
+        if let Ok(d) = File::open(dir) {
+            let _ = d.sync_all();
+        }
+        Ok(journal)
+    }
+
+    /// Reopens the journal in `dir` for appending, cutting off a torn last line.
+    pub fn reopen(dir: &Path) -> Result<(Self, JournalContents), JournalError> {
+        let path = dir.join(JOURNAL_FILE);
+        if !path.exists() {
+            return Err(JournalError::Missing(dir.to_path_buf()));
+        }
+        let contents = Self::read(&path)?;
+        let file = OpenOptions::new()
+            .write(true)
+            .open(&path)
+            .map_err(io(&path))?;
+        if contents.torn_bytes > 0 {
+            let len = file.metadata().map_err(io(&path))?.len();
+            file.set_len(len - contents.torn_bytes as u64)
+                .map_err(io(&path))?;
+            file.sync_all().map_err(io(&path))?;
+        }
+        drop(file);
+        let file = OpenOptions::new()
+            .append(true)
+            .open(&path)
+            .map_err(io(&path))?;
+        Ok((Journal { path, file }, contents))
+    }
+
+    /// Reads a journal without opening it for writing.
+    pub fn read(path: &Path) -> Result<JournalContents, JournalError> {
+        let mut bytes = Vec::new();
+        File::open(path)
+            .and_then(|mut f| f.read_to_end(&mut bytes))
+            .map_err(io(path))?;
+        let mut header = None;
+        let mut entries = Vec::new();
+        let mut torn_bytes = 0;
+        let mut offset = 0;
+        let mut line_no = 0;
+        while offset < bytes.len() {
+            line_no += 1;
+            let rest = &bytes[offset..];
+            let (line, complete) = match rest.iter().position(|&b| b == b'\n') {
+                Some(nl) => (&rest[..nl], true),
+                None => (rest, false),
+            };
+            let consumed = line.len() + usize::from(complete);
+            let is_last = offset + consumed >= bytes.len();
+            let parsed = std::str::from_utf8(line)
+                .map_err(|e| e.to_string())
+                .and_then(|s| serde_json::from_str::<Line>(s).map_err(|e| e.to_string()));
+            match parsed {
+                Ok(_) if !complete => {
+                    // A whole record whose newline never reached the disk: keep it
+                    // out so that appending stays line-aligned; it is rewritten.
+                    torn_bytes = consumed;
+                }
+                Ok(Line::Campaign(h)) if header.is_none() && line_no == 1 => header = Some(h),
+                Ok(Line::Campaign(_)) => {
+                    return Err(JournalError::Damaged {
+                        path: path.to_path_buf(),
+                        line: line_no,
+                        reason: "a second campaign header".into(),
+                    })
+                }
+                Ok(Line::Experiment(e)) => entries.push(e),
+                Err(_) if is_last => torn_bytes = consumed,
+                Err(reason) => {
+                    return Err(JournalError::Damaged {
+                        path: path.to_path_buf(),
+                        line: line_no,
+                        reason,
+                    })
+                }
+            }
+            offset += consumed;
+        }
+        let header = header.ok_or_else(|| JournalError::NoHeader(path.to_path_buf()))?;
+        Ok(JournalContents {
+            header,
+            entries,
+            torn_bytes,
+        })
+    }
+
+    /// Appends one finished attempt and syncs it to disk before returning.
+    pub fn append(&mut self, entry: &JournalEntry) -> Result<(), JournalError> {
+        self.write_line(&Line::Experiment(entry.clone()))
+    }
+
+    fn write_line(&mut self, line: &Line) -> Result<(), JournalError> {
+        let mut text = serde_json::to_string(line).expect("journal lines serialize");
+        text.push('\n');
+        self.file
+            .write_all(text.as_bytes())
+            .and_then(|()| self.file.sync_data())
+            .map_err(io(&self.path))
+    }
+
+    /// Path of the journal file.
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+}
+
+/// SHA-256 of a file's contents, lower-case hex.
+pub fn sha256_file(path: &Path) -> Result<String, JournalError> {
+    let mut reader = BufReader::with_capacity(1 << 16, File::open(path).map_err(io(path))?);
+    let mut hasher = Sha256::new();
+    loop {
+        let buf = reader.fill_buf().map_err(io(path))?;
+        if buf.is_empty() {
+            break;
+        }
+        hasher.update(buf);
+        let n = buf.len();
+        reader.consume(n);
+    }
+    Ok(hex(&hasher.finalize()))
+}
+
+/// SHA-256 of bytes, lower-case hex.
+pub fn sha256_bytes(bytes: &[u8]) -> String {
+    hex(&Sha256::digest(bytes))
+}
+
+fn hex(bytes: &[u8]) -> String {
+    bytes.iter().map(|b| format!("{b:02x}")).collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::recording::Outcome;
+
+    fn header() -> JournalHeader {
+        JournalHeader {
+            campaign: "t".into(),
+            plan_sha256: "abc".into(),
+            host_version: "0".into(),
+        }
+    }
+
+    fn entry(id: &str, attempt: u32, verdict: AttemptVerdict) -> JournalEntry {
+        JournalEntry {
+            id: id.into(),
+            attempt,
+            file: format!("{id}.mcap"),
+            sha256: sha256_bytes(id.as_bytes()),
+            outcome: Outcome::Completed,
+            verdict,
+            reason: None,
+        }
+    }
+
+    #[test]
+    fn round_trip_and_attempts() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut j = Journal::create(dir.path(), &header()).unwrap();
+        j.append(&entry("a", 1, AttemptVerdict::Invalid)).unwrap();
+        j.append(&entry("b", 1, AttemptVerdict::Pass)).unwrap();
+        j.append(&entry("a", 2, AttemptVerdict::Fail)).unwrap();
+        drop(j);
+        let (_, c) = Journal::reopen(dir.path()).unwrap();
+        assert_eq!(c.header, header());
+        assert_eq!(c.entries.len(), 3);
+        assert_eq!(c.torn_bytes, 0);
+        let a = c.attempts();
+        assert_eq!(a["a"].len(), 2);
+        assert_eq!(a["a"][1].verdict, AttemptVerdict::Fail);
+        assert_eq!(a["b"][0].verdict, AttemptVerdict::Pass);
+    }
+
+    #[test]
+    fn torn_last_line_is_cut_and_appending_continues() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut j = Journal::create(dir.path(), &header()).unwrap();
+        j.append(&entry("a", 1, AttemptVerdict::Pass)).unwrap();
+        drop(j);
+        let path = dir.path().join(JOURNAL_FILE);
+        let mut f = OpenOptions::new().append(true).open(&path).unwrap();
+        f.write_all(br#"{"kind":"experiment","id":"b","att"#)
+            .unwrap();
+        drop(f);
+        let (mut j, c) = Journal::reopen(dir.path()).unwrap();
+        assert_eq!(c.entries.len(), 1);
+        assert!(c.torn_bytes > 0);
+        j.append(&entry("b", 1, AttemptVerdict::Pass)).unwrap();
+        drop(j);
+        let c = Journal::read(&path).unwrap();
+        assert_eq!(c.torn_bytes, 0);
+        assert_eq!(
+            c.entries.iter().map(|e| e.id.as_str()).collect::<Vec<_>>(),
+            ["a", "b"]
+        );
+    }
+
+    #[test]
+    fn complete_record_without_newline_is_cut() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut j = Journal::create(dir.path(), &header()).unwrap();
+        j.append(&entry("a", 1, AttemptVerdict::Pass)).unwrap();
+        drop(j);
+        let path = dir.path().join(JOURNAL_FILE);
+        let len = std::fs::metadata(&path).unwrap().len();
+        OpenOptions::new()
+            .write(true)
+            .open(&path)
+            .unwrap()
+            .set_len(len - 1)
+            .unwrap();
+        let (_, c) = Journal::reopen(dir.path()).unwrap();
+        assert!(c.entries.is_empty());
+        assert!(c.torn_bytes > 0);
+    }
+
+    #[test]
+    fn damaged_middle_line_is_refused() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut j = Journal::create(dir.path(), &header()).unwrap();
+        j.append(&entry("a", 1, AttemptVerdict::Pass)).unwrap();
+        j.append(&entry("b", 1, AttemptVerdict::Pass)).unwrap();
+        drop(j);
+        let path = dir.path().join(JOURNAL_FILE);
+        let text = std::fs::read_to_string(&path).unwrap();
+        std::fs::write(&path, text.replacen("\"id\":\"a\"", "\"id\":", 1)).unwrap();
+        match Journal::reopen(dir.path()) {
+            Err(JournalError::Damaged { line, .. }) => assert_eq!(line, 2),
+            other => panic!("expected a damaged line, got {other:?}"),
+        }
+    }
+
+    #[test]
+    fn create_refuses_existing_and_reopen_needs_one() {
+        let dir = tempfile::tempdir().unwrap();
+        assert!(matches!(
+            Journal::reopen(dir.path()),
+            Err(JournalError::Missing(_))
+        ));
+        Journal::create(dir.path(), &header()).unwrap();
+        assert!(matches!(
+            Journal::create(dir.path(), &header()),
+            Err(JournalError::Exists(_))
+        ));
+        std::fs::write(dir.path().join(JOURNAL_FILE), "").unwrap();
+        assert!(matches!(
+            Journal::reopen(dir.path()),
+            Err(JournalError::NoHeader(_))
+        ));
+    }
+
+    #[test]
+    fn checksums() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("x");
+        std::fs::write(&p, b"abc").unwrap();
+        let want = "ba7816bf8f01cfea414140de5dae2223b00361a396177a9cb410ff61f20015ad";
+        assert_eq!(sha256_file(&p).unwrap(), want);
+        assert_eq!(sha256_bytes(b"abc"), want);
+    }
+}

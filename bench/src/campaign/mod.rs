@@ -1,0 +1,10 @@
+//! Brake campaigns and traverses: a campaign file is planned into an ordered list of
+//! experiments, flown through a device session, recorded one file per experiment,
+//! journaled so an interrupted run resumes where it stopped, and scored by the replay.
+pub mod file;
+pub mod journal;
+pub mod plan;
+
+pub use file::{Campaign, CampaignFileError};
+pub use journal::{Journal, JournalEntry, JournalError};
+pub use plan::{PlannedExperiment, ResolvedPlan, SkippedPoint};
