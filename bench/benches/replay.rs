@@ -1,0 +1,76 @@
+//! Replay throughput against a bare MCAP message iteration on the same files.
+//!
+//! Generates a campaign of synthetic recordings (one JSON telemetry sample per
+//! message, zstd chunks, as the recorder writes them), then measures, side by side:
+//! - `bare_iteration`: `mcap::io::MessageReader` over every file, no payload decoded;
+//! - `replay_1_core`: `replay::score_paths` with one worker thread;
+//! - `replay_2_cores`: `replay::score_paths` with two worker threads.
+//!
+//! Throughput is reported in telemetry samples per second (criterion's elements/s).
+//! Run: `cargo bench -p hopbench --bench replay`.
+use std::path::PathBuf;
+
+use criterion::{criterion_group, criterion_main, Criterion, Throughput};
+use hopbench::replay::synthetic::{write_recording, SyntheticExperiment};
+use hopbench::replay::{reader, score_paths, ReplayOptions};
+
+const FILES: usize = 8;
+const EXPERIMENTS_PER_FILE: usize = 20;
+
+fn campaign(dir: &std::path::Path) -> (Vec<PathBuf>, u64) {
+    let mut paths = Vec::new();
+    let mut samples = 0;
+    for f in 0..FILES {
+        let exps: Vec<SyntheticExperiment> = (0..EXPERIMENTS_PER_FILE)
+            .map(|k| {
+                let mut e = SyntheticExperiment::new(
+                    &format!("f{f}_e{k}"),
+                    10.0,
+                    50.0,
+                    250.0 + k as f64,
+                    0.8,
+                );
+                e.hold_s = 2.0;
+                e.tail_s = 0.2;
+                e
+            })
+            .collect();
+        let path = dir.join(format!("run{f:02}.mcap"));
+        samples += write_recording(&path, &exps, 1 << 20).expect("write synthetic recording");
+        paths.push(path);
+    }
+    (paths, samples)
+}
+
+fn bench(c: &mut Criterion) {
+    let dir = tempfile::tempdir().expect("temp dir");
+    let (paths, samples) = campaign(dir.path());
+    let mut g = c.benchmark_group("replay");
+    g.sample_size(10);
+    g.throughput(Throughput::Elements(samples));
+    g.bench_function("bare_iteration", |b| {
+        b.iter(|| {
+            let n: u64 = paths
+                .iter()
+                .map(|p| reader::count_messages(p).expect("read"))
+                .sum();
+            assert!(n >= samples);
+        })
+    });
+    for threads in [1usize, 2] {
+        let options = ReplayOptions {
+            threads: Some(threads),
+            ..ReplayOptions::default()
+        };
+        g.bench_function(format!("replay_{threads}_cores"), |b| {
+            b.iter(|| {
+                let report = score_paths(&paths, &options).expect("replay");
+                assert_eq!(report.telemetry_samples(), samples);
+            })
+        });
+    }
+    g.finish();
+}
+
+criterion_group!(benches, bench);
+criterion_main!(benches);

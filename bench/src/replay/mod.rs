@@ -1,0 +1,403 @@
+//! Replay and scoring: recorded braking responses through the ballistic model.
+//!
+//! Each experiment of a recording gives a measured braking response (omega_f reached,
+//! braking time, torque, current, losses: [`analysis`]); the closed form
+//! ([`closed_form`], the paper's method) or the leverage phase integrated over the
+//! measured response ([`leverage`]) turns it into a landing, scored against the
+//! experiment's target ([`score`]) and summarised ([`report`]). Files are read
+//! streaming ([`reader`]) and in parallel, one file per worker, so memory stays
+//! bounded whatever the campaign's size.
+use std::path::{Path, PathBuf};
+
+use rayon::prelude::*;
+use serde::Serialize;
+
+use crate::model::params::Params;
+use crate::recording::ExperimentRecord;
+
+pub mod analysis;
+pub mod closed_form;
+pub mod leverage;
+pub mod plots;
+pub mod reader;
+pub mod report;
+pub mod score;
+pub mod sidecar;
+pub mod synthetic;
+
+pub use analysis::{BrakeMeasurement, BrakeSample};
+pub use closed_form::Landing;
+pub use leverage::LeverageOutcome;
+pub use reader::{ReadStats, Truncation};
+pub use report::{Report, SummaryRow};
+pub use score::Verdict;
+
+/// Which model turns a braking response into a landing.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, clap::ValueEnum)]
+#[serde(rename_all = "kebab-case")]
+pub enum ModelChoice {
+    /// The paper's closed form (hop7, hop9, hop11, hop13).
+    ClosedForm,
+    /// The leverage phase (hop2) over the measured response, then the flight.
+    Leverage,
+    /// Both; the verdict follows the closed form, the leverage landing is reported
+    /// beside it with the distance between the two.
+    Both,
+}
+
+impl ModelChoice {
+    /// The name used on the command line and in sidecars.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            ModelChoice::ClosedForm => "closed-form",
+            ModelChoice::Leverage => "leverage",
+            ModelChoice::Both => "both",
+        }
+    }
+}
+
+/// How to replay.
+#[derive(Debug, Clone)]
+pub struct ReplayOptions {
+    /// Robot parameters (the paper's by default).
+    pub params: Params,
+    /// Model used for the verdict.
+    pub model: ModelChoice,
+    /// Tolerance on the relative distance error (0.10 = 10 %).
+    pub tolerance: f64,
+    /// Keep a thinned trace of every braking response, for plots.
+    pub keep_traces: bool,
+    /// Worker threads (`None`: one per core).
+    pub threads: Option<usize>,
+}
+
+impl Default for ReplayOptions {
+    fn default() -> Self {
+        Self {
+            params: Params::default_paper(),
+            model: ModelChoice::ClosedForm,
+            tolerance: 0.10,
+            keep_traces: false,
+            threads: None,
+        }
+    }
+}
+
+/// Why a replay could not run.
+#[derive(Debug, thiserror::Error)]
+pub enum ReplayError {
+    /// A path given does not exist.
+    #[error("no such file or folder: {path}")]
+    Missing {
+        /// The path.
+        path: PathBuf,
+    },
+    /// A folder given holds no `.mcap` file.
+    #[error("folder {path} holds no .mcap recordings")]
+    EmptyFolder {
+        /// The folder.
+        path: PathBuf,
+    },
+    /// No path was given.
+    #[error("no recordings given")]
+    NoPaths,
+    /// A file does not start with the MCAP magic.
+    #[error("{path} is not an MCAP file (it does not start with the MCAP magic)")]
+    NotMcap {
+        /// The file.
+        path: PathBuf,
+    },
+    /// A file could not be read.
+    #[error("cannot read {path}: {source}")]
+    Io {
+        /// The file or folder.
+        path: PathBuf,
+        /// The OS error.
+        source: std::io::Error,
+    },
+    /// A file's MCAP structure is broken where the caller needed it whole.
+    #[error("{path}: {message}")]
+    Corrupt {
+        /// The file.
+        path: PathBuf,
+        /// What the MCAP reader reported.
+        message: String,
+    },
+    /// The tolerance is not a fraction in (0, 1).
+    #[error("tolerance {0} is not a fraction between 0 and 1 (e.g. 0.10 for 10 %)")]
+    BadTolerance(f64),
+    /// The worker pool could not start.
+    #[error("cannot start the replay workers: {0}")]
+    Pool(String),
+    /// Writing an output (plot, sidecar) failed.
+    #[error("cannot write {path}: {message}")]
+    Write {
+        /// The file.
+        path: PathBuf,
+        /// What failed.
+        message: String,
+    },
+}
+
+/// A thinned braking response for plots, time relative to brake start.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Trace {
+    /// The samples, at most [`TRACE_POINTS`] of them.
+    pub samples: Vec<BrakeSample>,
+}
+
+/// Most samples kept per trace.
+pub const TRACE_POINTS: usize = 1500;
+
+/// The replay of one experiment.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct ExperimentResult {
+    /// Experiment id.
+    pub id: String,
+    /// The recording it came from.
+    pub file: PathBuf,
+    /// Surface slope, deg, if the experiment is a hop.
+    pub slope_deg: Option<f64>,
+    /// Target distance, m, if the experiment is a hop.
+    pub target_m: Option<f64>,
+    /// Commanded omega_f, rad/s.
+    pub omega_target_rad_s: f64,
+    /// Commanded braking time, s (`None`: maximum effort).
+    pub brake_time_target_s: Option<f64>,
+    /// The measured response, when it could be measured.
+    pub measurement: Option<BrakeMeasurement>,
+    /// The closed form's landing.
+    pub closed_form: Option<Landing>,
+    /// The leverage model's result (with `leverage` or `both`).
+    pub leverage: Option<LeverageOutcome>,
+    /// Landing distance of the model used for the verdict, m.
+    pub distance_m: Option<f64>,
+    /// Relative error of that distance.
+    pub rel_error: Option<f64>,
+    /// The verdict.
+    pub verdict: Verdict,
+    /// Why the experiment is invalid, or notes (faults, missing end record).
+    pub reason: Option<String>,
+    /// The braking response, with `keep_traces`.
+    #[serde(skip)]
+    pub trace: Option<Trace>,
+}
+
+impl ExperimentResult {
+    /// Leverage landing minus closed-form landing, m, when both were computed.
+    pub fn models_apart_m(&self) -> Option<f64> {
+        Some(self.leverage?.landing.distance_m - self.closed_form?.distance_m)
+    }
+}
+
+/// The replay of one file.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct FileResult {
+    /// What reading found (messages, truncation, undecodable payloads).
+    pub stats: ReadStats,
+    /// Telemetry samples outside any experiment.
+    pub orphan_samples: u64,
+    /// Its experiments, in file order.
+    pub experiments: Vec<ExperimentResult>,
+}
+
+/// Expands `paths` (files or folders, folders searched recursively for `*.mcap`) into
+/// a sorted list of recordings.
+///
+/// Errors: a path that does not exist, a folder without recordings, no paths at all.
+pub fn collect_paths(paths: &[PathBuf]) -> Result<Vec<PathBuf>, ReplayError> {
+    if paths.is_empty() {
+        return Err(ReplayError::NoPaths);
+    }
+    let mut out = Vec::new();
+    for path in paths {
+        let meta = std::fs::metadata(path).map_err(|e| match e.kind() {
+            std::io::ErrorKind::NotFound => ReplayError::Missing { path: path.clone() },
+            _ => ReplayError::Io {
+                path: path.clone(),
+                source: e,
+            },
+        })?;
+        if meta.is_dir() {
+            let before = out.len();
+            walk(path, &mut out)?;
+            if out.len() == before {
+                return Err(ReplayError::EmptyFolder { path: path.clone() });
+            }
+        } else {
+            out.push(path.clone());
+        }
+    }
+    out.sort();
+    out.dedup();
+    Ok(out)
+}
+
+fn walk(dir: &Path, out: &mut Vec<PathBuf>) -> Result<(), ReplayError> {
+    let io = |source| ReplayError::Io {
+        path: dir.to_path_buf(),
+        source,
+    };
+    for entry in std::fs::read_dir(dir).map_err(io)? {
+        let path = entry.map_err(io)?.path();
+        if path.is_dir() {
+            walk(&path, out)?;
+        } else if path.extension().is_some_and(|e| e == "mcap") {
+            out.push(path);
+        }
+    }
+    Ok(())
+}
+
+/// Replays one recording.
+///
+/// Errors: the file cannot be read or is not an MCAP file. A truncated file is not an
+/// error: see [`ReadStats::truncation`].
+pub fn score_file(path: &Path, options: &ReplayOptions) -> Result<FileResult, ReplayError> {
+    let mut splitter = analysis::ExperimentSplitter::default();
+    let mut done = Vec::new();
+    let stats = reader::read_recording(path, |item| match item {
+        reader::RecordItem::Telemetry(t) => splitter.telemetry(&t),
+        reader::RecordItem::Event(e) => splitter.event(&e.kind),
+        reader::RecordItem::Experiment(ExperimentRecord::Start(s)) => {
+            done.extend(splitter.start(s).map(|d| evaluate(d, path, options)));
+        }
+        reader::RecordItem::Experiment(ExperimentRecord::End(e)) => {
+            done.extend(splitter.end(e).map(|d| evaluate(d, path, options)));
+        }
+        reader::RecordItem::Link(_) => {}
+    })?;
+    done.extend(splitter.finish().map(|d| evaluate(d, path, options)));
+    Ok(FileResult {
+        stats,
+        orphan_samples: splitter.orphan_samples,
+        experiments: done,
+    })
+}
+
+/// Replays every recording under `paths` (files or folders) in parallel and builds
+/// the report. This is the entry point for campaigns.
+///
+/// Errors: see [`collect_paths`] and [`score_file`]; the first failing file ends the
+/// run with an error naming it.
+pub fn score_paths(paths: &[PathBuf], options: &ReplayOptions) -> Result<Report, ReplayError> {
+    if !(options.tolerance > 0.0 && options.tolerance < 1.0) {
+        return Err(ReplayError::BadTolerance(options.tolerance));
+    }
+    let files = collect_paths(paths)?;
+    let mut builder = rayon::ThreadPoolBuilder::new();
+    if let Some(n) = options.threads {
+        builder = builder.num_threads(n);
+    }
+    let pool = builder
+        .build()
+        .map_err(|e| ReplayError::Pool(e.to_string()))?;
+    let results: Result<Vec<FileResult>, ReplayError> =
+        pool.install(|| files.par_iter().map(|f| score_file(f, options)).collect());
+    Ok(Report::new(results?, options))
+}
+
+/// Measures, models and scores one experiment.
+fn evaluate(
+    data: analysis::ExperimentData,
+    path: &Path,
+    options: &ReplayOptions,
+) -> ExperimentResult {
+    let params = &options.params;
+    let start = &data.start;
+    let mut notes = Vec::new();
+    if !data.faults.is_empty() {
+        notes.push(format!("faults: {}", data.faults.join(", ")));
+    }
+    if data.end.is_none() {
+        notes.push("no end record (recording cut?)".to_string());
+    }
+    let trace = options.keep_traces.then(|| thin_trace(&data));
+    let mut result = ExperimentResult {
+        id: start.id.clone(),
+        file: path.to_path_buf(),
+        slope_deg: start.slope_deg,
+        target_m: start.target_m,
+        omega_target_rad_s: start.omega_target_rad_s,
+        brake_time_target_s: start.brake_time_s,
+        measurement: None,
+        closed_form: None,
+        leverage: None,
+        distance_m: None,
+        rel_error: None,
+        verdict: Verdict::Invalid,
+        reason: None,
+        trace,
+    };
+    let m = match data.measurement {
+        Ok(m) => analysis::with_torque(m, params.robot.flywheel_inertia_kg_m2),
+        Err(why) => {
+            notes.insert(0, why);
+            result.reason = Some(notes.join("; "));
+            return result;
+        }
+    };
+    result.measurement = Some(m);
+    let (Some(slope), Some(target)) = (start.slope_deg, start.target_m) else {
+        notes.insert(
+            0,
+            "not a hop: no slope or target in the start record".into(),
+        );
+        result.reason = Some(notes.join("; "));
+        return result;
+    };
+    let cf = match closed_form::closed_form(params, m.omega_f_rad_s, m.brake_time_s, slope) {
+        Ok(cf) => cf,
+        Err(e) => {
+            notes.insert(0, format!("closed form refused the response: {e}"));
+            result.reason = Some(notes.join("; "));
+            return result;
+        }
+    };
+    result.closed_form = Some(cf);
+    if options.model != ModelChoice::ClosedForm {
+        result.leverage = leverage::leverage(params, &data.window, slope, m.brake_time_s);
+        if let Some(lev) = result.leverage {
+            if lev.lifted_off_early {
+                notes.push(format!(
+                    "lift-off {:.3} s after brake start, before the brake ended ({:.3} s): \
+                     the closed form's pivot assumption breaks ({:.0} % of the momentum transferred)",
+                    lev.lift_off_s,
+                    m.brake_time_s,
+                    lev.transfer_fraction * 100.0
+                ));
+            }
+        }
+    }
+    let distance = match options.model {
+        ModelChoice::ClosedForm | ModelChoice::Both => Some(cf.distance_m),
+        ModelChoice::Leverage => result.leverage.map(|l| l.landing.distance_m),
+    };
+    match distance {
+        Some(d) => {
+            let (e, v) = score::score(d, target, options.tolerance);
+            result.distance_m = Some(d);
+            result.rel_error = e.is_finite().then_some(e);
+            result.verdict = v;
+        }
+        None => notes.insert(0, "too few brake samples for the leverage model".into()),
+    }
+    result.reason = (!notes.is_empty()).then(|| notes.join("; "));
+    result
+}
+
+fn thin_trace(data: &analysis::ExperimentData) -> Trace {
+    let all = data.pre_brake.len() + data.window.len();
+    let stride = all.div_ceil(TRACE_POINTS).max(1);
+    let samples = data
+        .pre_brake
+        .iter()
+        .chain(data.window.iter())
+        .step_by(stride)
+        .copied()
+        .collect();
+    Trace { samples }
+}
+
+#[cfg(test)]
+mod tests;

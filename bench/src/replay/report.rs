@@ -1,0 +1,418 @@
+//! Reports: per-experiment rows, the summary per (slope, target), per-slope tables in
+//! the paper's layout, the overall pass rate; as text, JSON and CSV.
+use std::collections::BTreeMap;
+use std::fmt::Write as _;
+
+use comfy_table::{presets::UTF8_FULL_CONDENSED, Table};
+use serde::Serialize;
+use serde_json::{json, Value};
+
+use super::{ExperimentResult, FileResult, ModelChoice, ReplayOptions, Verdict};
+
+/// One (slope, target) group of the summary.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct SummaryRow {
+    /// Surface slope, deg.
+    pub slope_deg: f64,
+    /// Target distance, m.
+    pub target_m: f64,
+    /// Scored (valid) experiments.
+    pub n: usize,
+    /// Mean landing distance, m (`None` when nothing was scored).
+    pub mean_m: Option<f64>,
+    /// Sample standard deviation of the distance, m.
+    pub std_m: Option<f64>,
+    /// Relative error of the mean, |mean - target| / target.
+    pub rel_error: Option<f64>,
+    /// Share of scored experiments that passed (pass or marginal).
+    pub pass_rate: Option<f64>,
+    /// Experiments not scored.
+    pub invalid: usize,
+}
+
+/// The replay of a set of recordings.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Report {
+    /// Model used for the verdicts.
+    pub model: ModelChoice,
+    /// Tolerance on the relative error.
+    pub tolerance: f64,
+    /// Per-file reading results (experiments moved to `experiments`).
+    pub files: Vec<FileResult>,
+    /// Every experiment, file by file in path order.
+    pub experiments: Vec<ExperimentResult>,
+    /// Per (slope, target), slopes descending, targets ascending.
+    pub summary: Vec<SummaryRow>,
+}
+
+/// Group key: slope and target in thousandths, so that equal printed values group.
+fn key(slope: f64, target: f64) -> (i64, i64) {
+    (
+        (slope * 1000.0).round() as i64,
+        (target * 1000.0).round() as i64,
+    )
+}
+
+impl Report {
+    /// Builds the report from per-file results.
+    pub fn new(mut files: Vec<FileResult>, options: &ReplayOptions) -> Report {
+        let mut experiments = Vec::new();
+        for f in &mut files {
+            experiments.append(&mut f.experiments);
+        }
+        let summary = summarize(&experiments);
+        Report {
+            model: options.model,
+            tolerance: options.tolerance,
+            files,
+            experiments,
+            summary,
+        }
+    }
+
+    /// Experiments with a verdict other than invalid.
+    pub fn scored(&self) -> usize {
+        self.experiments
+            .iter()
+            .filter(|e| e.verdict != Verdict::Invalid)
+            .count()
+    }
+
+    /// Share of scored experiments that passed, `None` when none was scored.
+    pub fn overall_pass_rate(&self) -> Option<f64> {
+        let scored = self.scored();
+        let passed = self
+            .experiments
+            .iter()
+            .filter(|e| e.verdict.is_pass())
+            .count();
+        (scored > 0).then(|| passed as f64 / scored as f64)
+    }
+
+    /// How many experiments got `verdict`.
+    pub fn count(&self, verdict: Verdict) -> usize {
+        self.experiments
+            .iter()
+            .filter(|e| e.verdict == verdict)
+            .count()
+    }
+
+    /// Telemetry samples decoded over all files.
+    pub fn telemetry_samples(&self) -> u64 {
+        self.files.iter().map(|f| f.stats.telemetry_samples).sum()
+    }
+
+    /// One line per file that was cut, had undecodable messages or stray samples.
+    pub fn file_notes(&self) -> Vec<String> {
+        let mut notes = Vec::new();
+        for f in &self.files {
+            let p = f.stats.path.display();
+            if let Some(t) = &f.stats.truncation {
+                notes.push(format!(
+                    "{p}: truncated or corrupt ({}): read up to byte {}, skipped the last {} bytes \
+                     (an incomplete chunk or record); {} messages read",
+                    t.error, t.last_good_offset, t.skipped_bytes, f.stats.messages
+                ));
+            }
+            if f.stats.undecodable > 0 {
+                notes.push(format!(
+                    "{p}: {} undecodable messages skipped (first: {})",
+                    f.stats.undecodable,
+                    f.stats.first_undecodable.as_deref().unwrap_or("?")
+                ));
+            }
+            if f.orphan_samples > 0 {
+                notes.push(format!(
+                    "{p}: {} telemetry samples outside any experiment ignored",
+                    f.orphan_samples
+                ));
+            }
+        }
+        notes
+    }
+
+    /// The human report: experiment rows, per-slope tables, pass rates, file notes.
+    pub fn render_table(&self) -> String {
+        let mut out = String::new();
+        let both = self.experiments.iter().any(|e| e.leverage.is_some());
+        let mut t = Table::new();
+        t.load_preset(UTF8_FULL_CONDENSED);
+        let mut header = vec![
+            "experiment",
+            "slope [deg]",
+            "target [m]",
+            "omega_f [rad/s]",
+            "dt [s]",
+            "torque [N m]",
+            "peak I [A]",
+            "distance [m]",
+            "error",
+            "verdict",
+        ];
+        if both {
+            header.extend(["leverage [m]", "lift-off [s]"]);
+        }
+        header.push("note");
+        t.set_header(header);
+        for e in &self.experiments {
+            let m = e.measurement.as_ref();
+            let mut row = vec![
+                e.id.clone(),
+                opt(e.slope_deg, 1),
+                opt(e.target_m, 1),
+                opt(m.map(|m| m.omega_f_rad_s), 2),
+                opt(m.map(|m| m.brake_time_s), 3),
+                opt(m.map(|m| m.avg_torque_nm), 4),
+                opt(m.map(|m| m.peak_current_a), 2),
+                opt(e.distance_m, 2),
+                pct(e.rel_error),
+                e.verdict.as_str().to_string(),
+            ];
+            if both {
+                row.push(opt(e.leverage.map(|l| l.landing.distance_m), 2));
+                row.push(opt(e.leverage.map(|l| l.lift_off_s), 3));
+            }
+            row.push(e.reason.clone().unwrap_or_default());
+            t.add_row(row);
+        }
+        let _ = writeln!(out, "{t}");
+        let mut by_slope: BTreeMap<i64, Vec<&SummaryRow>> = BTreeMap::new();
+        for r in &self.summary {
+            by_slope.entry(key(r.slope_deg, 0.0).0).or_default().push(r);
+        }
+        for rows in by_slope.values().rev() {
+            let mut t = Table::new();
+            t.load_preset(UTF8_FULL_CONDENSED);
+            t.set_header([
+                "Target Distance",
+                "Mean Distance",
+                "Std Deviation",
+                "Relative Error",
+                "n",
+                "pass rate",
+                "invalid",
+            ]);
+            for r in rows {
+                t.add_row([
+                    format!("{} m", trim(r.target_m)),
+                    r.mean_m.map(|v| format!("{v:.1} m")).unwrap_or("-".into()),
+                    r.std_m.map(|v| format!("±{v:.1} m")).unwrap_or("-".into()),
+                    pct(r.rel_error),
+                    r.n.to_string(),
+                    pct(r.pass_rate),
+                    r.invalid.to_string(),
+                ]);
+            }
+            let _ = writeln!(
+                out,
+                "\nSurface slope beta = {} deg",
+                trim(rows[0].slope_deg)
+            );
+            let _ = writeln!(out, "{t}");
+        }
+        let _ = writeln!(
+            out,
+            "\nmodel {}, tolerance {:.1} %: {} experiments, {} scored: {} pass, {} marginal, \
+             {} fail, {} invalid; overall pass rate {}",
+            self.model.as_str(),
+            self.tolerance * 100.0,
+            self.experiments.len(),
+            self.scored(),
+            self.count(Verdict::Pass),
+            self.count(Verdict::Marginal),
+            self.count(Verdict::Fail),
+            self.count(Verdict::Invalid),
+            pct(self.overall_pass_rate())
+        );
+        for n in self.file_notes() {
+            let _ = writeln!(out, "note: {n}");
+        }
+        out
+    }
+
+    /// The JSON report. `experiments` and `summary` carry exactly the documented keys;
+    /// `details` adds per experiment the file, torque, current, losses, both models'
+    /// landings and notes; `files` the reading results.
+    pub fn to_json(&self) -> Value {
+        let experiments: Vec<Value> = self.experiments.iter().map(experiment_row).collect();
+        let details: Vec<Value> = self
+            .experiments
+            .iter()
+            .map(|e| {
+                json!({
+                    "id": e.id,
+                    "file": e.file,
+                    "measurement": e.measurement,
+                    "closed_form": e.closed_form,
+                    "leverage": e.leverage,
+                    "models_apart_m": e.models_apart_m(),
+                    "note": e.reason,
+                })
+            })
+            .collect();
+        let files: Vec<Value> = self
+            .files
+            .iter()
+            .map(|f| {
+                let mut v = serde_json::to_value(&f.stats).unwrap_or(Value::Null);
+                v["orphan_samples"] = json!(f.orphan_samples);
+                v
+            })
+            .collect();
+        json!({
+            "model": self.model.as_str(),
+            "tolerance": self.tolerance,
+            "hopbench_version": env!("CARGO_PKG_VERSION"),
+            "experiments": experiments,
+            "summary": self.summary,
+            "overall": {
+                "experiments": self.experiments.len(),
+                "scored": self.scored(),
+                "pass": self.count(Verdict::Pass),
+                "marginal": self.count(Verdict::Marginal),
+                "fail": self.count(Verdict::Fail),
+                "invalid": self.count(Verdict::Invalid),
+                "pass_rate": self.overall_pass_rate(),
+            },
+            "details": details,
+            "files": files,
+        })
+    }
+
+    /// The experiment rows as CSV, same columns as the JSON `experiments`.
+    pub fn to_csv(&self) -> String {
+        let mut out = String::from(
+            "id,slope_deg,target_m,omega_f_rad_s,brake_time_s,distance_m,rel_error,verdict\n",
+        );
+        for e in &self.experiments {
+            let m = e.measurement.as_ref();
+            let _ = writeln!(
+                out,
+                "{},{},{},{},{},{},{},{}",
+                csv_field(&e.id),
+                num(e.slope_deg),
+                num(e.target_m),
+                num(m.map(|m| m.omega_f_rad_s)),
+                num(m.map(|m| m.brake_time_s)),
+                num(e.distance_m),
+                num(e.rel_error),
+                e.verdict.as_str()
+            );
+        }
+        out
+    }
+
+    /// The summary rows as CSV, same columns as the JSON `summary`.
+    pub fn summary_csv(&self) -> String {
+        let mut out =
+            String::from("slope_deg,target_m,n,mean_m,std_m,rel_error,pass_rate,invalid\n");
+        for r in &self.summary {
+            let _ = writeln!(
+                out,
+                "{},{},{},{},{},{},{},{}",
+                r.slope_deg,
+                r.target_m,
+                r.n,
+                num(r.mean_m),
+                num(r.std_m),
+                num(r.rel_error),
+                num(r.pass_rate),
+                r.invalid
+            );
+        }
+        out
+    }
+}
+
+fn experiment_row(e: &ExperimentResult) -> Value {
+    let m = e.measurement.as_ref();
+    json!({
+        "id": e.id,
+        "slope_deg": e.slope_deg,
+        "target_m": e.target_m,
+        "omega_f_rad_s": m.map(|m| m.omega_f_rad_s),
+        "brake_time_s": m.map(|m| m.brake_time_s),
+        "distance_m": e.distance_m,
+        "rel_error": e.rel_error,
+        "verdict": e.verdict,
+    })
+}
+
+/// Groups the hop experiments by (slope, target) and summarises each group.
+pub fn summarize(experiments: &[ExperimentResult]) -> Vec<SummaryRow> {
+    let mut groups: BTreeMap<(i64, i64), (f64, f64, Vec<&ExperimentResult>)> = BTreeMap::new();
+    for e in experiments {
+        if let (Some(s), Some(t)) = (e.slope_deg, e.target_m) {
+            groups
+                .entry(key(s, t))
+                .or_insert_with(|| (s, t, Vec::new()))
+                .2
+                .push(e);
+        }
+    }
+    let mut rows: Vec<SummaryRow> = groups
+        .into_values()
+        .map(|(slope, target, es)| {
+            let d: Vec<f64> = es
+                .iter()
+                .filter(|e| e.verdict != Verdict::Invalid)
+                .filter_map(|e| e.distance_m)
+                .collect();
+            let n = d.len();
+            let mean = (n > 0).then(|| d.iter().sum::<f64>() / n as f64);
+            let std = mean.map(|m| {
+                if n > 1 {
+                    (d.iter().map(|x| (x - m).powi(2)).sum::<f64>() / (n - 1) as f64).sqrt()
+                } else {
+                    0.0
+                }
+            });
+            let passed = es.iter().filter(|e| e.verdict.is_pass()).count();
+            SummaryRow {
+                slope_deg: slope,
+                target_m: target,
+                n,
+                mean_m: mean,
+                std_m: std,
+                rel_error: mean.map(|m| super::score::relative_error(m, target)),
+                pass_rate: (n > 0).then(|| passed as f64 / n as f64),
+                invalid: es.len() - n,
+            }
+        })
+        .collect();
+    rows.sort_by(|a, b| {
+        b.slope_deg
+            .total_cmp(&a.slope_deg)
+            .then(a.target_m.total_cmp(&b.target_m))
+    });
+    rows
+}
+
+fn opt(v: Option<f64>, digits: usize) -> String {
+    v.map(|v| format!("{v:.digits$}"))
+        .unwrap_or_else(|| "-".into())
+}
+
+fn pct(v: Option<f64>) -> String {
+    v.map(|v| format!("{:.1} %", v * 100.0))
+        .unwrap_or_else(|| "-".into())
+}
+
+fn trim(v: f64) -> String {
+    let s = format!("{v:.3}");
+    s.trim_end_matches('0').trim_end_matches('.').to_string()
+}
+
+fn num(v: Option<f64>) -> String {
+    v.filter(|v| v.is_finite())
+        .map(|v| v.to_string())
+        .unwrap_or_default()
+}
+
+fn csv_field(s: &str) -> String {
+    if s.contains([',', '"', '\n']) {
+        format!("\"{}\"", s.replace('"', "\"\""))
+    } else {
+        s.to_string()
+    }
+}

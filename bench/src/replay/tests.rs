@@ -1,0 +1,333 @@
+//! Replay tests on synthetic recordings.
+use std::path::PathBuf;
+
+use super::synthetic::{write_recording, SyntheticExperiment};
+use super::*;
+use crate::model::hop::{forward, BrakeSpec};
+
+fn opts(model: ModelChoice) -> ReplayOptions {
+    ReplayOptions {
+        model,
+        threads: Some(2),
+        ..ReplayOptions::default()
+    }
+}
+
+fn write(dir: &Path, name: &str, exps: &[SyntheticExperiment]) -> PathBuf {
+    let path = dir.join(name);
+    write_recording(&path, exps, 64 * 1024).expect("synthetic recording");
+    path
+}
+
+fn model_distance(omega: f64, dt: f64, slope: f64) -> f64 {
+    forward(&Params::default_paper(), omega, BrakeSpec::Time(dt), slope)
+        .expect("model")
+        .distance_m
+}
+
+#[test]
+fn synthetic_response_reproduces_the_closed_form() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = write(
+        dir.path(),
+        "a.mcap",
+        &[SyntheticExperiment::new("e1", 20.0, 50.0, 256.67, 0.80)],
+    );
+    let r = score_paths(&[p], &opts(ModelChoice::ClosedForm)).unwrap();
+    let e = &r.experiments[0];
+    let m = e.measurement.unwrap();
+    assert!((m.omega_f_rad_s - 256.67).abs() < 1e-4, "{m:?}");
+    assert!((m.brake_time_s - 0.80).abs() < 1e-9, "{m:?}");
+    let expect = model_distance(m.omega_f_rad_s, m.brake_time_s, 20.0);
+    assert_eq!(e.distance_m, Some(expect));
+    // The measured response is the commanded one up to the f32 speed in the file.
+    let commanded = model_distance(256.67, 0.80, 20.0);
+    assert!((expect - commanded).abs() / commanded < 1e-6);
+    let i_f = Params::default_paper().robot.flywheel_inertia_kg_m2;
+    assert!((m.avg_torque_nm - i_f * m.omega_f_rad_s / 0.8).abs() < 1e-9 * m.avg_torque_nm);
+    assert_eq!(m.peak_current_a, 1.5);
+    assert_eq!(m.samples_lost, 0);
+}
+
+/// The paper's six example responses (tabSixExamples): the replayed distances agree
+/// with the model exactly and with the paper's printed distances within 0.5 %; the
+/// remaining difference is the paper's rounding of eta (all six printed values are
+/// 0.3-0.5 % above the model, the same factor each time).
+#[test]
+fn six_examples_of_the_paper() {
+    // (omega_f, dt, slope, target, printed distance)
+    let cases = [
+        (62.83, 0.06, 0.0, 5.0, 3.00),
+        (104.51, 0.86, 10.0, 10.0, 8.29),
+        (195.3, 0.30, 5.0, 30.0, 28.96),
+        (207.97, 1.31, 30.0, 30.0, 32.62),
+        (260.02, 0.79, 20.0, 50.0, 51.35),
+        (400.13, 0.16, -15.0, 100.0, 89.59),
+    ];
+    let dir = tempfile::tempdir().unwrap();
+    let exps: Vec<_> = cases
+        .iter()
+        .enumerate()
+        .map(|(i, c)| SyntheticExperiment::new(&format!("ex{i}"), c.2, c.3, c.0, c.1))
+        .collect();
+    let p = write(dir.path(), "six.mcap", &exps);
+    let r = score_paths(&[p], &opts(ModelChoice::Both)).unwrap();
+    assert_eq!(r.experiments.len(), 6);
+    for (e, c) in r.experiments.iter().zip(cases) {
+        let d = e.distance_m.unwrap();
+        let model = model_distance(c.0, c.1, c.2);
+        assert!(
+            (d - model).abs() / model < 1e-5,
+            "{}: {d} vs model {model}",
+            e.id
+        );
+        let off = (c.4 - d) / c.4;
+        assert!(off > 0.0 && off < 0.006, "{}: {d} vs printed {}", e.id, c.4);
+        let (err, verdict) = score::score(d, c.3, 0.10);
+        assert_eq!(e.rel_error, Some(err));
+        assert_eq!(e.verdict, verdict);
+    }
+    let verdicts: Vec<_> = r.experiments.iter().map(|e| e.verdict).collect();
+    // 0 deg 5 m lands at 3 m (40 %), 10 deg 10 m at 8.3 m (17 %): fails; 5 deg 30 m,
+    // 20 deg 50 m pass; 30 deg 30 m lands 8.3 % long: within 10 %, 1.7 % to spare.
+    assert_eq!(verdicts[0], Verdict::Fail);
+    assert_eq!(verdicts[1], Verdict::Fail);
+    assert_eq!(verdicts[2], Verdict::Pass);
+    assert_eq!(verdicts[3], Verdict::Pass);
+    assert_eq!(verdicts[4], Verdict::Pass);
+    assert_eq!(verdicts[5], Verdict::Fail);
+    // The leverage model: the long brakes on steep slopes (20 and 30 deg, deflections
+    // of about 20 and 26 deg) lift off before the brake ends, the others do not.
+    let early: Vec<bool> = r
+        .experiments
+        .iter()
+        .map(|e| e.leverage.unwrap().lifted_off_early)
+        .collect();
+    assert_eq!(early, [false, false, false, true, true, false]);
+    for e in &r.experiments {
+        let lev = e.leverage.unwrap();
+        if lev.lifted_off_early {
+            assert!(lev.transfer_fraction < 0.99, "{lev:?}");
+            assert!(e.reason.as_deref().unwrap().contains("lift-off"));
+        } else {
+            assert!(lev.transfer_fraction > 0.99, "{lev:?}");
+        }
+    }
+}
+
+#[test]
+fn leverage_converges_to_the_closed_form_as_the_brake_shortens() {
+    let dir = tempfile::tempdir().unwrap();
+    let dts = [0.4, 0.1, 0.02, 0.005];
+    let exps: Vec<_> = dts
+        .iter()
+        .map(|dt| SyntheticExperiment::new(&format!("dt{dt}"), 0.0, 50.0, 300.0, *dt))
+        .collect();
+    let p = write(dir.path(), "conv.mcap", &exps);
+    let r = score_paths(&[p], &opts(ModelChoice::Both)).unwrap();
+    let gaps: Vec<f64> = r
+        .experiments
+        .iter()
+        .map(|e| (e.models_apart_m().unwrap() / e.closed_form.unwrap().distance_m).abs())
+        .collect();
+    for w in gaps.windows(2) {
+        assert!(w[1] < w[0], "not converging: {gaps:?}");
+    }
+    assert!(gaps[3] < 2e-3, "{gaps:?}");
+    let ideal = model_distance(300.0, 0.0, 0.0);
+    let lev = r.experiments[3].leverage.unwrap().landing.distance_m;
+    assert!((lev - ideal).abs() / ideal < 3e-3, "{lev} vs {ideal}");
+}
+
+#[test]
+fn a_gap_in_the_brake_window_is_invalid_and_one_in_the_hold_is_not() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut in_brake = SyntheticExperiment::new("gap_brake", 10.0, 30.0, 200.0, 0.3);
+    in_brake.dropped = vec![300..303]; // hold is 200 ticks: these are in the brake
+    let mut in_hold = SyntheticExperiment::new("gap_hold", 10.0, 30.0, 200.0, 0.3);
+    in_hold.dropped = vec![50..60];
+    let p = write(dir.path(), "gaps.mcap", &[in_brake, in_hold]);
+    let r = score_paths(&[p], &opts(ModelChoice::ClosedForm)).unwrap();
+    assert_eq!(r.experiments[0].verdict, Verdict::Invalid);
+    assert_eq!(r.experiments[0].distance_m, None);
+    let why = r.experiments[0].reason.as_deref().unwrap();
+    assert!(why.contains("3 samples lost in the brake window"), "{why}");
+    assert_ne!(r.experiments[1].verdict, Verdict::Invalid);
+    assert_eq!(r.summary[0].invalid, 1);
+    assert_eq!(r.summary[0].n, 1);
+}
+
+#[test]
+fn a_truncated_recording_keeps_its_complete_experiments_and_says_what_it_skipped() {
+    let dir = tempfile::tempdir().unwrap();
+    let exps: Vec<_> = (0..3)
+        .map(|k| SyntheticExperiment::new(&format!("t{k}"), 5.0, 30.0, 198.76, 0.26))
+        .collect();
+    let full = write(dir.path(), "full.mcap", &exps);
+    let bytes = std::fs::read(&full).unwrap();
+    // Cut inside the last experiment's chunk: a writer killed mid-experiment.
+    let cut_at = bytes.len() * 5 / 6;
+    let cut = dir.path().join("cut.mcap");
+    std::fs::write(&cut, &bytes[..cut_at]).unwrap();
+    let r = score_paths(&[cut], &opts(ModelChoice::ClosedForm)).unwrap();
+    let t = r.files[0]
+        .stats
+        .truncation
+        .as_ref()
+        .expect("truncation reported");
+    assert!(t.skipped_bytes > 0 && t.last_good_offset + t.skipped_bytes == cut_at as u64);
+    let scored: Vec<_> = r
+        .experiments
+        .iter()
+        .filter(|e| e.verdict != Verdict::Invalid)
+        .map(|e| e.id.as_str())
+        .collect();
+    assert_eq!(&scored[..2], ["t0", "t1"]);
+    assert!(r.render_table().contains("truncated"));
+    // The complete file reads without a truncation.
+    let r = score_paths(&[full], &opts(ModelChoice::ClosedForm)).unwrap();
+    assert!(r.files[0].stats.truncation.is_none());
+    assert_eq!(r.count(Verdict::Pass), 3);
+}
+
+#[test]
+fn bad_paths_are_refused_with_clear_errors() {
+    let dir = tempfile::tempdir().unwrap();
+    let missing = dir.path().join("nope.mcap");
+    let e = score_paths(&[missing], &ReplayOptions::default()).unwrap_err();
+    assert!(e.to_string().starts_with("no such file or folder"), "{e}");
+    let empty = dir.path().join("empty");
+    std::fs::create_dir(&empty).unwrap();
+    let e = score_paths(&[empty], &ReplayOptions::default()).unwrap_err();
+    assert!(e.to_string().contains("holds no .mcap recordings"), "{e}");
+    let text = dir.path().join("notes.mcap");
+    std::fs::write(&text, "not a recording").unwrap();
+    let e = score_paths(&[text], &ReplayOptions::default()).unwrap_err();
+    assert!(e.to_string().contains("is not an MCAP file"), "{e}");
+    let e = score_paths(&[], &ReplayOptions::default()).unwrap_err();
+    assert!(matches!(e, ReplayError::NoPaths));
+    let bad = ReplayOptions {
+        tolerance: 1.5,
+        ..ReplayOptions::default()
+    };
+    let e = score_paths(&[dir.path().to_path_buf()], &bad).unwrap_err();
+    assert!(e.to_string().contains("tolerance"), "{e}");
+}
+
+#[test]
+fn verdict_bands() {
+    assert_eq!(score::score(100.0, 100.0, 0.1).1, Verdict::Pass);
+    assert_eq!(score::score(108.9, 100.0, 0.1).1, Verdict::Pass);
+    assert_eq!(score::score(109.5, 100.0, 0.1).1, Verdict::Marginal);
+    assert_eq!(score::score(90.5, 100.0, 0.1).1, Verdict::Marginal);
+    assert_eq!(score::score(110.5, 100.0, 0.1).1, Verdict::Fail);
+    assert_eq!(score::score(f64::NAN, 100.0, 0.1).1, Verdict::Invalid);
+}
+
+#[test]
+fn summary_json_and_csv_of_a_campaign_folder() {
+    let dir = tempfile::tempdir().unwrap();
+    for f in 0..3 {
+        let exps: Vec<_> = (0..2)
+            .map(|k| {
+                SyntheticExperiment::new(
+                    &format!("f{f}k{k}"),
+                    0.0,
+                    50.0,
+                    256.0 + 4.0 * k as f64,
+                    0.0,
+                )
+            })
+            .collect();
+        write(dir.path(), &format!("r{f}.mcap"), &exps);
+    }
+    let r = score_paths(&[dir.path().to_path_buf()], &opts(ModelChoice::ClosedForm)).unwrap();
+    assert_eq!(r.experiments.len(), 6);
+    let d: Vec<f64> = r
+        .experiments
+        .iter()
+        .map(|e| e.distance_m.unwrap())
+        .collect();
+    let mean = d.iter().sum::<f64>() / 6.0;
+    let std = (d.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / 5.0).sqrt();
+    let s = &r.summary[0];
+    assert_eq!(s.n, 6);
+    assert!((s.mean_m.unwrap() - mean).abs() < 1e-9);
+    assert!((s.std_m.unwrap() - std).abs() < 1e-9);
+    let j = r.to_json();
+    let keys = |v: &serde_json::Value| {
+        let mut k: Vec<String> = v.as_object().unwrap().keys().cloned().collect();
+        k.sort();
+        k
+    };
+    assert_eq!(
+        keys(&j["experiments"][0]),
+        [
+            "brake_time_s",
+            "distance_m",
+            "id",
+            "omega_f_rad_s",
+            "rel_error",
+            "slope_deg",
+            "target_m",
+            "verdict"
+        ]
+    );
+    assert_eq!(
+        keys(&j["summary"][0]),
+        [
+            "invalid",
+            "mean_m",
+            "n",
+            "pass_rate",
+            "rel_error",
+            "slope_deg",
+            "std_m",
+            "target_m"
+        ]
+    );
+    let csv = r.to_csv();
+    assert_eq!(csv.lines().count(), 7);
+    assert!(csv.starts_with(
+        "id,slope_deg,target_m,omega_f_rad_s,brake_time_s,distance_m,rel_error,verdict\n"
+    ));
+    let table = r.render_table();
+    assert!(table.contains("Surface slope beta = 0 deg"), "{table}");
+}
+
+#[test]
+fn plots_and_sidecars_are_written() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = write(
+        dir.path(),
+        "p.mcap",
+        &[
+            SyntheticExperiment::new("a", 20.0, 50.0, 256.67, 0.8),
+            SyntheticExperiment::new("b", 0.0, 5.0, 81.16, 0.0),
+        ],
+    );
+    let options = ReplayOptions {
+        keep_traces: true,
+        ..opts(ModelChoice::Both)
+    };
+    let r = score_paths(&[p.clone()], &options).unwrap();
+    let out = dir.path().join("fig");
+    let files = plots::write_plots(&r, &options, &out).unwrap();
+    // 2 braking responses, 2 groups, 1 heat map; each PNG and SVG.
+    assert_eq!(files.len(), 10);
+    for f in &files {
+        assert!(
+            std::fs::metadata(f).unwrap().len() > 1000,
+            "{}",
+            f.display()
+        );
+    }
+    let written = sidecar::write_sidecars(&r, &options.params).unwrap();
+    assert_eq!(written, [sidecar::sidecar_path(&p)]);
+    let doc: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(&written[0]).unwrap()).unwrap();
+    assert_eq!(doc["model"], "both");
+    assert_eq!(doc["tolerance"], 0.10);
+    assert_eq!(doc["experiments"].as_array().unwrap().len(), 2);
+    assert!(doc["hopbench_version"].is_string());
+}
