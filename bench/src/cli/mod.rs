@@ -10,10 +10,7 @@ use clap::{Parser, Subcommand};
 pub mod design;
 pub mod hop;
 pub mod identify;
-pub mod design;
-pub mod hop;
 pub mod info;
-pub mod plan;
 pub mod plan;
 pub mod replay;
 
@@ -43,12 +40,6 @@ pub struct Global {
 pub enum Command {
     /// Print the host version, protocol version and schema fingerprint.
     Info(info::Args),
-    /// Design the speed controller: discrete model, K, G, poles, simulated step.
-    Design(design::Args),
-    /// Predict a hop from a braking response (or sweep the braking torque).
-    Hop(hop::Args),
-    /// Plan a hop, the paper's table, or a traverse of several hops.
-    Plan(plan::Args),
     /// Identify the motor parameters J, b, K, L, R from recordings.
     Identify(identify::Args),
     /// Design the speed controller: discrete model, K, G, poles, simulated step.
@@ -66,9 +57,6 @@ pub fn main() -> anyhow::Result<ExitCode> {
     let cli = Cli::parse();
     match cli.command {
         Command::Info(args) => info::run(args, &cli.global),
-        Command::Design(args) => design::run(args, &cli.global),
-        Command::Hop(args) => hop::run(args, &cli.global),
-        Command::Plan(args) => plan::run(args, &cli.global),
         Command::Identify(args) => identify::run(args, &cli.global),
         Command::Design(args) => design::run(args, &cli.global),
         Command::Hop(args) => hop::run(args, &cli.global),
