@@ -9,6 +9,7 @@
 //! - ACS712 on A1 (PB02, AIN10) through a 2/3 divider; zero offset averaged at start.
 //! - Native USB CDC (usb-device + usbd-serial) carries the protocol; bytes are polled
 //!   in the USB interrupt and handed to `Firmware::receive()`.
+//!
 //! Shared state lives in `critical_section::Mutex` (thumbv6m has no CAS atomics).
 #![no_std]
 #![no_main]
@@ -20,7 +21,7 @@ use cortex_m::peripheral::NVIC;
 use cortex_m_rt::entry;
 use critical_section::Mutex;
 use hal::clock::GenericClockController;
-use hal::gpio::{AlternateF, Pins, PullUpInterrupt, PushPullOutput, AlternateB};
+use hal::gpio::{AlternateB, AlternateF, Pins, PullUpInterrupt, PushPullOutput};
 use hal::pac::{self, interrupt, CorePeripherals, Peripherals};
 use hal::prelude::*;
 use hal::pwm::{Channel, Pwm0};
@@ -53,7 +54,11 @@ struct Bridge {
 impl MotorDriver for Bridge {
     fn set_voltage(&mut self, volts: f32) {
         let max = self.pwm.get_max_duty();
-        let frac = if volts.is_finite() { (volts / self.supply_v).clamp(-1.0, 1.0) } else { 0.0 };
+        let frac = if volts.is_finite() {
+            (volts / self.supply_v).clamp(-1.0, 1.0)
+        } else {
+            0.0
+        };
         let duty = (libm_abs(frac) * max as f32) as u32;
         let (r, l) = if frac >= 0.0 { (duty, 0) } else { (0, duty) };
         self.pwm.set_duty(Channel::_2, r);
@@ -117,7 +122,11 @@ struct TxRing {
 
 impl TxRing {
     const fn new() -> Self {
-        Self { buf: [0; TX_RING], head: 0, len: 0 }
+        Self {
+            buf: [0; TX_RING],
+            head: 0,
+            len: 0,
+        }
     }
     fn pop_into(&mut self, out: &mut [u8]) -> usize {
         let n = self.len.min(out.len());
@@ -165,8 +174,9 @@ struct Board {
 }
 
 static BOARD: Mutex<RefCell<Option<Board>>> = Mutex::new(RefCell::new(None));
-static USB: Mutex<RefCell<Option<(UsbDevice<'static, UsbBus>, SerialPort<'static, UsbBus>)>>> =
-    Mutex::new(RefCell::new(None));
+/// The USB device and its CDC class, polled in the USB interrupt.
+type UsbLink = (UsbDevice<'static, UsbBus>, SerialPort<'static, UsbBus>);
+static USB: Mutex<RefCell<Option<UsbLink>>> = Mutex::new(RefCell::new(None));
 static mut USB_ALLOC: Option<UsbBusAllocator<UsbBus>> = None;
 
 fn serial_number() -> [u8; 16] {
@@ -212,9 +222,18 @@ fn main() -> ! {
     let _ = clocks.eic(&gclk0).unwrap();
     p.pm.apbamask().modify(|_, w| w.eic_().set_bit());
     p.eic.config(0).modify(|_, w| {
-        w.sense6().both().filten6().set_bit().sense7().both().filten7().set_bit()
+        w.sense6()
+            .both()
+            .filten6()
+            .set_bit()
+            .sense7()
+            .both()
+            .filten7()
+            .set_bit()
     });
-    p.eic.intenset().write(|w| w.extint6().set_bit().extint7().set_bit());
+    p.eic
+        .intenset()
+        .write(|w| w.extint6().set_bit().extint7().set_bit());
     p.eic.ctrl().write(|w| w.enable().set_bit());
     while p.eic.status().read().syncbusy().bit_is_set() {}
 
@@ -223,10 +242,14 @@ fn main() -> ! {
     let _ = clocks.adc(&gclk0).unwrap();
     p.pm.apbcmask().modify(|_, w| w.adc_().set_bit());
     p.adc.refctrl().write(|w| w.refsel().intvcc1());
-    p.adc.ctrlb().write(|w| w.prescaler().div32().ressel()._12bit());
+    p.adc
+        .ctrlb()
+        .write(|w| w.prescaler().div32().ressel()._12bit());
     while p.adc.status().read().syncbusy().bit_is_set() {}
     p.adc.sampctrl().write(|w| unsafe { w.samplen().bits(5) });
-    p.adc.inputctrl().write(|w| w.muxpos().pin10().muxneg().gnd().gain().div2());
+    p.adc
+        .inputctrl()
+        .write(|w| w.muxpos().pin10().muxneg().gnd().gain().div2());
     while p.adc.status().read().syncbusy().bit_is_set() {}
     p.adc.ctrla().write(|w| w.enable().set_bit());
     while p.adc.status().read().syncbusy().bit_is_set() {}
@@ -269,7 +292,12 @@ fn main() -> ! {
         USB.borrow(cs).replace(Some((device, serial)));
         BOARD.borrow(cs).replace(Some(Board {
             fw: Firmware::new(params),
-            bridge: Bridge { pwm, r_en, l_en, supply_v },
+            bridge: Bridge {
+                pwm,
+                r_en,
+                l_en,
+                supply_v,
+            },
             current: Acs712 { offset_counts },
             timer,
         }));
@@ -295,7 +323,8 @@ const QUAD: [i8; 16] = [0, 1, -1, 0, -1, 0, 0, 1, 1, 0, 0, -1, 0, -1, 1, 0];
 fn EIC() {
     // SAFETY: register reads/writes of the EIC and PORT from their own interrupt.
     let (eic, port) = unsafe { (&*pac::Eic::ptr(), &*pac::Port::ptr()) };
-    eic.intflag().write(|w| w.extint6().set_bit().extint7().set_bit());
+    eic.intflag()
+        .write(|w| w.extint6().set_bit().extint7().set_bit());
     let inp = port.in_(0).read().bits();
     let ab = (((inp >> 22) & 1) << 1 | ((inp >> 23) & 1)) as u8;
     critical_section::with(|cs| {
