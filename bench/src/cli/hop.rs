@@ -15,13 +15,18 @@ use crate::model::params::Params;
 #[derive(Debug, clap::Args)]
 pub struct Args {
     /// Flywheel speed when braking starts, rad/s.
-    #[arg(long, value_name = "RAD_S")]
+    #[arg(long, value_name = "RAD_S", allow_hyphen_values = true)]
     pub omega: f64,
     /// Braking time, s (0 = instant).
-    #[arg(long, value_name = "S", conflicts_with_all = ["torque", "sweep_torque"])]
+    #[arg(long, value_name = "S", allow_hyphen_values = true, conflicts_with_all = ["torque", "sweep_torque"])]
     pub brake_time: Option<f64>,
     /// Average braking torque, N m.
-    #[arg(long, value_name = "NM", conflicts_with = "sweep_torque")]
+    #[arg(
+        long,
+        value_name = "NM",
+        allow_hyphen_values = true,
+        conflicts_with = "sweep_torque"
+    )]
     pub torque: Option<f64>,
     /// Surface slope, degrees (positive uphill in the hop's direction).
     #[arg(long, value_name = "DEG", allow_hyphen_values = true)]

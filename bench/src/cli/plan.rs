@@ -17,7 +17,7 @@ use crate::model::planner::{
 #[derive(Debug, clap::Args)]
 pub struct Args {
     /// Target horizontal distance of one hop, m.
-    #[arg(long, value_name = "M", conflicts_with_all = ["table", "traverse"])]
+    #[arg(long, value_name = "M", allow_hyphen_values = true, conflicts_with_all = ["table", "traverse"])]
     pub distance: Option<f64>,
     /// Surface slope, degrees (positive uphill in the hop's direction).
     #[arg(long, value_name = "DEG", allow_hyphen_values = true)]
@@ -36,7 +36,7 @@ pub struct Args {
     #[arg(long, requires = "table", conflicts_with = "compensate")]
     pub compare: bool,
     /// Split this long distance into hops, m.
-    #[arg(long, value_name = "M")]
+    #[arg(long, value_name = "M", allow_hyphen_values = true)]
     pub traverse: Option<f64>,
     /// A traverse is done when within this of the goal, m.
     #[arg(long, value_name = "M", default_value_t = 5.0, requires = "traverse")]

@@ -62,7 +62,7 @@ fn design_reproduces_the_printed_k_from_the_printed_matrices() {
             && (ps[1].as_f64().unwrap().abs() - 12.59).abs() < 1e-6
     );
     let text = stdout(&run(&args));
-    assert!(text.contains("-9.4392"), "{text}");
+    assert!(text.contains("K     = [-0.0246, -9.439"), "{text}");
 }
 
 #[test]
