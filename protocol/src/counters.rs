@@ -7,8 +7,9 @@ use crate::frame::FrameError;
 
 /// Counts of what one end of the link received and sent.
 ///
-/// Every byte that arrives ends up in exactly one of `frames_received` or an error
-/// counter: nothing is dropped silently.
+/// Every frame that arrives (every non-empty run of bytes between `0x00`
+/// delimiters) ends up in exactly one of `frames_received` or an error counter:
+/// nothing is dropped silently.
 #[derive(Serialize, Deserialize, Schema, Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub struct LinkCounters {
     /// Frames that decoded and passed their CRC.

@@ -31,7 +31,7 @@ pub const MIN_RAW_LEN: usize = 1 + 1 + 1 + CRC_LEN;
 const CRC_LEN: usize = 4;
 
 // The largest raw frame, COBS-encoded, plus its delimiter must fit MAX_FRAME_LEN.
-const _: () = assert!(cobs::max_encoding_length(MAX_RAW_LEN) + 1 <= MAX_FRAME_LEN);
+const _: () = assert!(cobs::max_encoding_length(MAX_RAW_LEN) < MAX_FRAME_LEN);
 
 /// The CRC used by every frame: CRC-32/ISO-HDLC (poly 0x04C11DB7 reflected, init
 /// 0xFFFFFFFF, xorout 0xFFFFFFFF), as in Ethernet and zlib.
@@ -48,7 +48,8 @@ pub enum FrameError {
     /// different schema fingerprint).
     #[error("CRC mismatch")]
     BadCrc,
-    /// More than [`MAX_FRAME_LEN`] bytes without a delimiter; skipped to the next one.
+    /// [`MAX_FRAME_LEN`] bytes or more without a delimiter (a frame longer than
+    /// [`MAX_FRAME_LEN`] with it); skipped to the next delimiter.
     #[error("frame longer than {MAX_FRAME_LEN} bytes")]
     Oversize,
     /// The CRC matched but the payload is not a message of this protocol.
@@ -148,7 +149,7 @@ pub fn decode_raw<M: DeserializeOwned>(raw: &[u8]) -> Result<(u32, M), FrameErro
         return Err(FrameError::WrongVersion { got: body[0] });
     }
     match postcard::take_from_bytes::<(u32, M)>(&body[1..]) {
-        Ok((decoded, rest)) if rest.is_empty() => Ok(decoded),
+        Ok((decoded, [])) => Ok(decoded),
         _ => Err(FrameError::Undecodable),
     }
 }

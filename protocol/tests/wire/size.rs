@@ -118,7 +118,7 @@ fn worst_case_sizes_are_as_documented() {
 const _: () = {
     let raw = 1 + 5 + 1 + 1 + TELEMETRY_BATCH_MAX * 32 + 4;
     assert!(raw <= frame::MAX_RAW_LEN);
-    assert!(cobs::max_encoding_length(raw) + 1 <= MAX_FRAME_LEN);
+    assert!(cobs::max_encoding_length(raw) < MAX_FRAME_LEN);
 };
 
 #[test]
@@ -128,4 +128,27 @@ fn a_batch_cannot_exceed_its_capacity() {
         batch.samples.push(largest_sample()).unwrap();
     }
     assert!(batch.samples.push(largest_sample()).is_err());
+}
+
+/// The largest postcard payload (seq included) of each variant, as PROTOCOL.md
+/// lists them.
+#[test]
+fn largest_payloads_per_variant_are_as_documented() {
+    let mut host = [0usize; 10];
+    for m in largest_host_messages() {
+        let i = host_variant(&m);
+        host[i] = host[i].max(payload(u32::MAX, &m).len());
+    }
+    assert_eq!(host, [9, 11, 43, 23, 12, 6, 6, 6, 6, 6]);
+    let mut device = [0usize; 7];
+    for m in largest_device_messages() {
+        let i = device_variant(&m);
+        device[i] = device[i].max(payload(u32::MAX, &m).len());
+    }
+    assert_eq!(device, [106, 16, 11, 12, 263, 27, 71]);
+}
+
+#[test]
+fn smallest_sample_is_19_bytes() {
+    assert_eq!(postcard::to_allocvec(&Sample::default()).unwrap().len(), 19);
 }
