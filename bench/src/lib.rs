@@ -6,6 +6,7 @@ pub mod campaign;
 pub mod cli;
 pub mod codec;
 pub mod daemon;
+pub mod experiment;
 pub mod identify;
 pub mod mock;
 pub mod model;

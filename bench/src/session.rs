@@ -395,6 +395,12 @@ impl Session {
         self.closed.as_deref()
     }
 
+    /// Takes one message received while waiting for a reply, if any, without
+    /// waiting.
+    pub fn take_pending(&mut self) -> Option<DeviceMessage> {
+        self.pending.pop_front()
+    }
+
     /// Drops messages received but not yet read (e.g. idle telemetry before an
     /// experiment starts).
     pub fn discard_pending(&mut self) {

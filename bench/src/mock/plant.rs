@@ -63,10 +63,10 @@ impl Default for MockParams {
             seed: 1,
             counts_per_rev: 1024,
             pwm_bits: 10,
-            coulomb_friction_n_m: 5.0e-3,
-            static_friction_n_m: 7.0e-3,
+            coulomb_friction_n_m: 4.0e-3,
+            static_friction_n_m: 6.0e-3,
             stribeck_speed_rad_s: 20.0,
-            current_offset_a: 0.012,
+            current_offset_a: -0.001,
             current_noise_a: 0.015,
             current_lsb_a: 3.3 / 4096.0 / 0.185,
             substeps: 10,
@@ -281,7 +281,7 @@ impl Plant {
         let omega = self.x[1];
         let motor_torque = k * self.x[2];
         if self.stuck {
-            if motor_torque.abs() <= self.mock.static_friction_n_m {
+            if motor_torque.abs() < self.mock.static_friction_n_m {
                 // Held by static friction: the current evolves with omega = 0.
                 let u = nalgebra::Vector2::new(self.applied_v, motor_torque);
                 let next = self.phi * self.x + self.gamma * u;
@@ -317,8 +317,12 @@ impl Plant {
             next[1] = w;
             next[2] = i;
         }
-        // Friction cannot reverse the motion: crossing zero, the shaft stops there.
-        if omega != 0.0 && next[1].signum() != omega.signum() {
+        // Friction cannot reverse the motion: crossing zero, the shaft stops there
+        // unless the motor torque overcomes the breakaway torque.
+        if omega != 0.0
+            && next[1].signum() != omega.signum()
+            && (k * next[2]).abs() < self.mock.static_friction_n_m
+        {
             next[1] = 0.0;
             self.stuck = true;
         }
@@ -524,7 +528,7 @@ mod tests {
         assert_eq!(xs, ys, "same seed, same readings");
         let mean = xs.iter().sum::<f64>() / xs.len() as f64;
         let sd = (xs.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / xs.len() as f64).sqrt();
-        assert!((mean - 0.012).abs() < 0.003, "offset {mean}");
+        assert!((mean + 0.001).abs() < 0.002, "offset {mean}");
         assert!((sd - 0.015).abs() < 0.003, "noise {sd}");
         let mut c = plant(MockParams {
             seed: 2,

@@ -20,8 +20,11 @@ pub struct PtyPair {
 impl PtyPair {
     /// Opens a new pair.
     pub fn open() -> Result<Self, TransportError> {
-        let (master, mut slave) = SerialStream::pair().map_err(TransportError::Pty)?;
-        slave.set_exclusive(false).map_err(TransportError::Pty)?;
+        // The pair is made without TIOCEXCL or flock on the slave (whatever the
+        // handle's `exclusive()` flag says), so a client can open it by path and take
+        // the exclusive lock itself; `set_exclusive(false)` would take a shared flock
+        // and lock every client out.
+        let (master, slave) = SerialStream::pair().map_err(TransportError::Pty)?;
         let path = slave.name().ok_or_else(|| {
             TransportError::Pty(serialport::Error::new(
                 serialport::ErrorKind::Unknown,
@@ -61,6 +64,8 @@ mod tests {
         let path = pty.path().to_string();
         let (mut master, _guard) = pty.into_parts();
         let mut client = crate::transport::serial::open(&path).unwrap();
+        let second = crate::transport::serial::open(&path);
+        assert!(second.is_err(), "the client holds the port exclusively");
         client.write_all(b"ping\0").await.unwrap();
         let mut buf = [0u8; 5];
         master.read_exact(&mut buf).await.unwrap();

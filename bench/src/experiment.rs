@@ -1,0 +1,925 @@
+//! One braking experiment: spin up, hold, brake, stop; recorded and measured.
+//!
+//! [`run_experiment`] is the library entry point that `hopbench brake` and the
+//! campaign runner call. It records every message of the experiment, measures the
+//! reached speed `omega_f` (mean over the last [`OMEGA_WINDOW_US`] of the hold), the
+//! braking time (first Brake sample to the first sample at or below
+//! [`STOP_FRACTION`] of `omega_f`) and the peak current, and reports link
+//! statistics. Every deadline is in device time, from the telemetry, so a mock
+//! running flat out or a slow host cannot make it misfire.
+//!
+//! An experiment that cannot run to its end (a Nack, a device fault, the watchdog,
+//! the link lost, a shutdown request) ends as `aborted` with the reason; everything
+//! received up to then is in the file. Only a failing recorder is an error.
+use std::collections::VecDeque;
+use std::time::Duration;
+
+use hopbench_protocol::{
+    Brake, DeviceMessage, Event, EventKind, FaultCode, HostMessage, Phase, Sample, SpinUp,
+};
+use serde::Serialize;
+use tokio_util::sync::CancellationToken;
+
+use crate::recorder::{Recorder, RecorderError};
+use crate::recording::{
+    EventKindRecord, EventRecord, ExperimentEnd, ExperimentRecord, ExperimentStart, LinkRecord,
+    Outcome,
+};
+use crate::session::{nack_name, request_name, SampleGaps, Session, SessionError};
+
+/// `omega_f` is the mean speed over this much device time before the brake, µs.
+pub const OMEGA_WINDOW_US: u64 = 20_000;
+/// Braking ends at the first sample at or below this fraction of `omega_f`.
+pub const STOP_FRACTION: f64 = 0.02;
+/// Device time between two `/link` records, µs.
+const LINK_PERIOD_US: u64 = 500_000;
+
+/// How to brake.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum BrakeMode {
+    /// Linear reference ramp to zero in this many seconds.
+    Ramp {
+        /// Braking time dt, s.
+        time_s: f64,
+    },
+    /// Full voltage inversion until stopped.
+    MaxEffort,
+}
+
+/// What to run.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct ExperimentSpec {
+    /// Identifier, unique within a campaign; names the record in the file.
+    pub id: String,
+    /// Target flywheel speed omega_f, rad/s.
+    pub omega_rad_s: f64,
+    /// How to brake.
+    pub brake: BrakeMode,
+    /// Spin-up ramp, rad/s^2.
+    pub ramp_rad_s2: f64,
+    /// Settle tolerance, rad/s.
+    pub settle_tolerance_rad_s: f64,
+    /// Time the speed must stay settled before braking, s.
+    pub hold_s: f64,
+    /// Extra device time allowed for settling after the ramp and the hold, s; when it
+    /// runs out in Hold, the brake starts anyway (the speed under-tracks) and the
+    /// outcome says `settled: false`.
+    pub settle_timeout_s: f64,
+    /// Device time allowed after the braking time for the flywheel to stop, s.
+    pub stop_timeout_s: f64,
+    /// Telemetry decimation (1 = every tick).
+    pub decimation: u16,
+    /// Slope of the planned hop, deg, if this is a hop.
+    pub slope_deg: Option<f64>,
+    /// Target distance of the planned hop, m, if this is a hop.
+    pub target_m: Option<f64>,
+}
+
+impl ExperimentSpec {
+    /// An experiment with the bench's usual profile: 2000 rad/s^2 ramp, 3 % (at
+    /// least 2 rad/s) tolerance, 0.2 s hold, every sample recorded.
+    pub fn new(id: impl Into<String>, omega_rad_s: f64, brake: BrakeMode) -> Self {
+        Self {
+            id: id.into(),
+            omega_rad_s,
+            brake,
+            ramp_rad_s2: 2000.0,
+            settle_tolerance_rad_s: (0.03 * omega_rad_s).max(2.0),
+            hold_s: 0.2,
+            settle_timeout_s: 1.0,
+            stop_timeout_s: 2.0,
+            decimation: 1,
+            slope_deg: None,
+            target_m: None,
+        }
+    }
+
+    /// Checks the numbers before anything moves.
+    pub fn validate(&self) -> Result<(), ExperimentError> {
+        let bad = |field: &'static str, value: f64| ExperimentError::BadSpec { field, value };
+        let pos = |x: f64| x.is_finite() && x > 0.0;
+        let nonneg = |x: f64| x.is_finite() && x >= 0.0;
+        if !pos(self.omega_rad_s) {
+            return Err(bad("omega", self.omega_rad_s));
+        }
+        if let BrakeMode::Ramp { time_s } = self.brake {
+            if !pos(time_s) || time_s * 1e6 > u32::MAX as f64 {
+                return Err(bad("brake time", time_s));
+            }
+        }
+        for (field, v) in [
+            ("ramp", self.ramp_rad_s2),
+            ("settle tolerance", self.settle_tolerance_rad_s),
+        ] {
+            if !pos(v) {
+                return Err(bad(field, v));
+            }
+        }
+        for (field, v) in [
+            ("hold time", self.hold_s),
+            ("settle timeout", self.settle_timeout_s),
+            ("stop timeout", self.stop_timeout_s),
+        ] {
+            if !nonneg(v) || v > 3600.0 {
+                return Err(bad(field, v));
+            }
+        }
+        if self.decimation == 0 {
+            return Err(bad("decimation", 0.0));
+        }
+        Ok(())
+    }
+
+    fn brake_time_s(&self) -> Option<f64> {
+        match self.brake {
+            BrakeMode::Ramp { time_s } => Some(time_s),
+            BrakeMode::MaxEffort => None,
+        }
+    }
+}
+
+/// What came out of one experiment.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct ExperimentOutcome {
+    /// The spec's id.
+    pub id: String,
+    /// `completed` or `aborted`.
+    pub outcome: Outcome,
+    /// Why it was aborted.
+    pub reason: Option<String>,
+    /// Whether the device reported the speed settled before the brake.
+    pub settled: bool,
+    /// Speed reached before braking (mean over the last 20 ms of the hold), rad/s.
+    pub omega_f_rad_s: Option<f64>,
+    /// Measured braking time, s: first Brake sample to the first sample at or
+    /// below 2 % of omega_f.
+    pub braking_time_s: Option<f64>,
+    /// Largest current magnitude over the experiment, A.
+    pub peak_current_a: f64,
+    /// Samples recorded.
+    pub samples: u64,
+    /// Samples missing by their indices.
+    pub samples_lost: u64,
+    /// Device time the experiment took, s.
+    pub duration_s: f64,
+    /// Host-side link counters at the end (since the session began).
+    pub host_link: LinkRecord,
+    /// Device-side link counters at the end, if they could be read.
+    pub device_link: Option<LinkRecord>,
+}
+
+/// Why an experiment could not be run or recorded.
+#[derive(Debug, thiserror::Error)]
+pub enum ExperimentError {
+    /// The spec has an unusable number; nothing was sent.
+    #[error("experiment {field} = {value} is invalid")]
+    BadSpec {
+        /// Which field.
+        field: &'static str,
+        /// Its value.
+        value: f64,
+    },
+    /// The session has no configuration to run with.
+    #[error("the session is not configured: send a Configure first")]
+    NotConfigured,
+    /// Writing the recording failed.
+    #[error(transparent)]
+    Recorder(#[from] RecorderError),
+}
+
+/// Why no controller configuration could be made.
+#[derive(Debug, thiserror::Error)]
+pub enum ConfigError {
+    /// The motor model could not be discretized.
+    #[error(transparent)]
+    Motor(#[from] crate::model::motor::MotorError),
+    /// The pole placement failed.
+    #[error(transparent)]
+    Design(#[from] crate::model::design::DesignError),
+}
+
+/// Settling time the bench's speed controller is designed for, s (the paper's).
+pub const DESIGN_SETTLING_S: f64 = 0.1;
+/// Overshoot the bench's speed controller is designed for, % (the paper's).
+pub const DESIGN_OVERSHOOT_PCT: f64 = 0.0;
+/// Host-link watchdog the host configures, ms: far above the heartbeat period.
+pub const WATCHDOG_TIMEOUT_MS: u32 = 500;
+
+/// The configuration the host sends: gains from the host's design
+/// ([`crate::model::design::design`], the same as `hopbench design` with its
+/// defaults) for the device's control period, the device's limits, and
+/// `decimation`.
+pub fn bench_config(
+    params: &crate::model::params::Params,
+    info: &crate::session::DeviceInfo,
+    decimation: u16,
+) -> Result<hopbench_protocol::Config, ConfigError> {
+    use crate::model::design::{design, Plant, PoleSpec, SimSpec};
+    use crate::model::motor::MotorModel;
+    let ts = info.sample_time_us as f64 * 1e-6;
+    let motor = MotorModel::new(params.motor);
+    let d = motor.discretize(ts)?;
+    let plant = Plant {
+        phi: d.phi,
+        gamma: d.gamma,
+        ts,
+        continuous: Some(motor.continuous()),
+    };
+    let des = design(
+        &plant,
+        &PoleSpec::Response {
+            settling_s: DESIGN_SETTLING_S,
+            overshoot_pct: DESIGN_OVERSHOOT_PCT,
+        },
+        &SimSpec {
+            step_rad_s: 100.0,
+            supply_v: params.bench.supply_voltage_v,
+            duration_s: 0.5,
+        },
+    )?;
+    let supply = (params.bench.supply_voltage_v as f32).min(info.limits.supply_voltage_v);
+    Ok(hopbench_protocol::Config {
+        k1: des.k[0] as f32,
+        k2: des.k[1] as f32,
+        g: des.g as f32,
+        sample_time_us: info.sample_time_us,
+        max_speed_rad_s: info.limits.max_speed_rad_s,
+        max_voltage_v: supply,
+        max_current_a: info.limits.max_current_a * 0.9,
+        telemetry_decimation: decimation.max(1),
+        watchdog_timeout_ms: WATCHDOG_TIMEOUT_MS,
+    })
+}
+
+/// Snake-case name of a fault code, as in recordings.
+pub fn fault_name(code: FaultCode) -> &'static str {
+    match code {
+        FaultCode::Overspeed => "overspeed",
+        FaultCode::Overcurrent => "overcurrent",
+        FaultCode::Stall => "stall",
+        FaultCode::Supply => "supply",
+        FaultCode::Sensor => "sensor",
+        FaultCode::EmergencyStop => "emergency_stop",
+    }
+}
+
+fn event_record(e: &Event) -> EventRecord {
+    let kind = match e.kind {
+        EventKind::PhaseChange { from, to } => EventKindRecord::PhaseChange {
+            from: from.into(),
+            to: to.into(),
+        },
+        EventKind::Fault { code, value } => EventKindRecord::Fault {
+            code: fault_name(code).into(),
+            value,
+        },
+        EventKind::Settled { speed_rad_s } => EventKindRecord::Settled { speed_rad_s },
+        EventKind::WatchdogExpired => EventKindRecord::WatchdogExpired,
+        EventKind::FaultCleared => EventKindRecord::FaultCleared,
+    };
+    EventRecord {
+        index: e.index,
+        time_us: e.time_us,
+        kind,
+    }
+}
+
+/// Where the experiment is.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Stage {
+    SpinningUp,
+    Braking,
+    Stopping,
+}
+
+/// Why the loop ended early.
+enum Abort {
+    Reason(String),
+    Link(SessionError),
+}
+
+/// Measurements and bookkeeping while the experiment runs.
+struct Run<'a> {
+    spec: &'a ExperimentSpec,
+    recorder: &'a mut Recorder,
+    gaps: SampleGaps,
+    peak_current: f64,
+    recent: VecDeque<(u64, f64)>,
+    omega_f: Option<f64>,
+    brake_start_us: Option<u64>,
+    braking_time_s: Option<f64>,
+    phase: Phase,
+    left_idle: bool,
+    settled: bool,
+    fault: Option<String>,
+    watchdog: bool,
+    start_us: u64,
+    last_us: u64,
+    last_link_us: u64,
+}
+
+impl Run<'_> {
+    fn on_sample(&mut self, s: &Sample) -> Result<(), RecorderError> {
+        self.recorder.telemetry(s)?;
+        self.gaps.observe(s.index);
+        self.last_us = self.last_us.max(s.time_us);
+        self.peak_current = self.peak_current.max(s.current_a.abs() as f64);
+        self.phase = s.phase;
+        if s.phase != Phase::Idle {
+            self.left_idle = true;
+        }
+        match (s.phase, self.brake_start_us) {
+            (Phase::SpinUp | Phase::Hold, None) => {
+                self.recent.push_back((s.time_us, s.speed_rad_s as f64));
+                while self
+                    .recent
+                    .front()
+                    .is_some_and(|&(t, _)| t + OMEGA_WINDOW_US <= s.time_us)
+                {
+                    self.recent.pop_front();
+                }
+            }
+            (Phase::Brake, None) => {
+                self.brake_start_us = Some(s.time_us);
+                if !self.recent.is_empty() {
+                    let sum: f64 = self.recent.iter().map(|&(_, w)| w).sum();
+                    self.omega_f = Some(sum / self.recent.len() as f64);
+                }
+            }
+            _ => {}
+        }
+        if let (Some(t0), None, Some(w)) = (self.brake_start_us, self.braking_time_s, self.omega_f)
+        {
+            if s.time_us > t0 && (s.speed_rad_s as f64) <= STOP_FRACTION * w {
+                self.braking_time_s = Some((s.time_us - t0) as f64 * 1e-6);
+            }
+        }
+        Ok(())
+    }
+
+    fn on_message(&mut self, msg: DeviceMessage, session: &Session) -> Result<(), RecorderError> {
+        match msg {
+            DeviceMessage::Telemetry(batch) => {
+                for s in &batch.samples {
+                    self.on_sample(s)?;
+                }
+                if self.last_us >= self.last_link_us + LINK_PERIOD_US {
+                    self.last_link_us = self.last_us;
+                    self.recorder
+                        .link(&LinkRecord::from_counters(self.last_us, session.counters()))?;
+                }
+            }
+            DeviceMessage::Event(e) => {
+                self.recorder.event(&event_record(&e))?;
+                self.last_us = self.last_us.max(e.time_us);
+                match e.kind {
+                    EventKind::Settled { .. } => self.settled = true,
+                    EventKind::Fault { code, value } => {
+                        self.fault
+                            .get_or_insert(format!("device fault: {} ({value})", fault_name(code)));
+                    }
+                    EventKind::WatchdogExpired => self.watchdog = true,
+                    EventKind::PhaseChange { to, .. } => {
+                        self.phase = to;
+                        if to != Phase::Idle {
+                            self.left_idle = true;
+                        }
+                    }
+                    EventKind::FaultCleared => {}
+                }
+            }
+            // Replies nobody waits for are not part of the experiment.
+            _ => {}
+        }
+        Ok(())
+    }
+
+    fn nack(&mut self, request: &HostMessage, reason: hopbench_protocol::NackReason) -> Result<(), RecorderError> {
+        self.recorder.event(&EventRecord {
+            index: 0,
+            time_us: self.last_us,
+            kind: EventKindRecord::Nack {
+                request: request_name(request).into(),
+                reason: nack_name(reason).into(),
+            },
+        })
+    }
+}
+
+/// Sends a command once; a Nack is recorded and becomes an abort.
+async fn command(
+    session: &mut Session,
+    run: &mut Run<'_>,
+    msg: HostMessage,
+) -> Result<Result<(), Abort>, RecorderError> {
+    let r = session.command_attempts(msg.clone(), 1).await;
+    drain_pending(session, run)?;
+    Ok(match r {
+        Ok(()) => Ok(()),
+        Err(SessionError::Nack { reason, .. }) => {
+            run.nack(&msg, reason)?;
+            Err(Abort::Reason(format!(
+                "device refused {}: {}",
+                request_name(&msg),
+                nack_name(reason)
+            )))
+        }
+        Err(SessionError::NoReply { .. }) => {
+            // The reply may have been lost while the command took effect; the phase
+            // in the telemetry decides.
+            Ok(())
+        }
+        Err(e) => Err(Abort::Link(e)),
+    })
+}
+
+/// Records the messages that arrived while a request waited for its reply.
+fn drain_pending(session: &mut Session, run: &mut Run<'_>) -> Result<(), RecorderError> {
+    while let Some(m) = session.take_pending() {
+        run.on_message(m, session)?;
+    }
+    Ok(())
+}
+
+/// Runs one experiment on a configured session, recording into `recorder`, and
+/// returns its outcome. `shutdown` asks for a controlled stop: the motor is
+/// stopped, the experiment ends as aborted and the file stays complete.
+pub async fn run_experiment(
+    session: &mut Session,
+    spec: &ExperimentSpec,
+    recorder: &mut Recorder,
+    shutdown: &CancellationToken,
+) -> Result<ExperimentOutcome, ExperimentError> {
+    spec.validate()?;
+    let base = *session.config().ok_or(ExperimentError::NotConfigured)?;
+    recorder.set_epoch(session.epoch_ns());
+    let sample_time_us = base.sample_time_us.max(1) as u64;
+    let start_us = session.device_time_us();
+    recorder.experiment(
+        &ExperimentRecord::Start(ExperimentStart {
+            id: spec.id.clone(),
+            epoch_ns: session.epoch_ns(),
+            omega_target_rad_s: spec.omega_rad_s,
+            brake_time_s: spec.brake_time_s(),
+            ramp_rad_s2: spec.ramp_rad_s2,
+            settle_tolerance_rad_s: spec.settle_tolerance_rad_s,
+            hold_s: spec.hold_s,
+            decimation: spec.decimation as u32,
+            sample_time_s: sample_time_us as f64 * 1e-6,
+            slope_deg: spec.slope_deg,
+            target_m: spec.target_m,
+        }),
+        start_us,
+    )?;
+    let mut run = Run {
+        spec,
+        recorder,
+        gaps: SampleGaps::new(spec.decimation as u32),
+        peak_current: 0.0,
+        recent: VecDeque::new(),
+        omega_f: None,
+        brake_start_us: None,
+        braking_time_s: None,
+        phase: Phase::Idle,
+        left_idle: false,
+        settled: false,
+        fault: None,
+        watchdog: false,
+        start_us,
+        last_us: start_us,
+        last_link_us: start_us,
+    };
+    let result = drive(session, &mut run, base, shutdown).await?;
+    finish(session, run, result).await
+}
+
+async fn drive(
+    session: &mut Session,
+    run: &mut Run<'_>,
+    base: hopbench_protocol::Config,
+    shutdown: &CancellationToken,
+) -> Result<Result<(), Abort>, RecorderError> {
+    let spec = run.spec;
+    // Start from Idle, with this experiment's decimation.
+    match session.ensure_idle(Duration::from_secs(10)).await {
+        Ok(_) => {}
+        Err(SessionError::Nack { reason, request }) => {
+            return Ok(Err(Abort::Reason(format!(
+                "device refused {request}: {}",
+                nack_name(reason)
+            ))))
+        }
+        Err(e) => return Ok(Err(Abort::Link(e))),
+    }
+    session.discard_pending();
+    if base.telemetry_decimation != spec.decimation {
+        let cfg = hopbench_protocol::Config {
+            telemetry_decimation: spec.decimation,
+            ..base
+        };
+        match session.configure(cfg).await {
+            Ok(()) => {}
+            Err(SessionError::Nack { reason, .. }) => {
+                run.nack(&HostMessage::Configure(cfg), reason)?;
+                return Ok(Err(Abort::Reason(format!(
+                    "device refused configure: {}",
+                    nack_name(reason)
+                ))));
+            }
+            Err(e) => return Ok(Err(Abort::Link(e))),
+        }
+        session.discard_pending();
+    }
+    let spin = HostMessage::SpinUp(SpinUp {
+        target_rad_s: spec.omega_rad_s as f32,
+        ramp_rad_s2: spec.ramp_rad_s2 as f32,
+        settle_tolerance_rad_s: spec.settle_tolerance_rad_s as f32,
+        hold_ms: (spec.hold_s * 1000.0).round() as u32,
+    });
+    let t_spin = session.device_time_us();
+    if let Err(a) = command(session, run, spin).await? {
+        return Ok(Err(a));
+    }
+    let us = |s: f64| (s * 1e6).round() as u64;
+    let settle_deadline = t_spin
+        + us(spec.omega_rad_s / spec.ramp_rad_s2 + spec.hold_s + spec.settle_timeout_s);
+    let mut stage = Stage::SpinningUp;
+    let mut stop_deadline = u64::MAX;
+    let mut stop_sent = false;
+    loop {
+        if shutdown.is_cancelled() && !stop_sent {
+            stop_sent = true;
+            stage = Stage::Stopping;
+            stop_deadline = run.last_us + us(10.0);
+            let _ = command(session, run, HostMessage::Stop).await?;
+        }
+        if let Some(f) = &run.fault {
+            return Ok(Err(Abort::Reason(f.clone())));
+        }
+        if run.watchdog {
+            return Ok(Err(Abort::Reason(
+                "device watchdog expired: the host link was silent".into(),
+            )));
+        }
+        match stage {
+            Stage::SpinningUp => {
+                let in_hold = run.phase == Phase::Hold;
+                let timed_out = run.last_us >= settle_deadline;
+                if run.settled || (in_hold && timed_out) {
+                    let brake = match spec.brake {
+                        BrakeMode::Ramp { time_s } => Brake::Ramp {
+                            duration_us: us(time_s) as u32,
+                        },
+                        BrakeMode::MaxEffort => Brake::MaxEffort,
+                    };
+                    if let Err(a) = command(session, run, HostMessage::Brake(brake)).await? {
+                        return Ok(Err(a));
+                    }
+                    stage = Stage::Braking;
+                    stop_deadline =
+                        run.last_us + us(spec.brake_time_s().unwrap_or(0.0) + spec.stop_timeout_s);
+                } else if timed_out && run.last_us >= settle_deadline + us(spec.stop_timeout_s) {
+                    return Ok(Err(Abort::Reason(format!(
+                        "spin-up did not reach Hold within {:.3} s of device time (phase {})",
+                        (run.last_us - t_spin) as f64 * 1e-6,
+                        run.phase.name()
+                    ))));
+                } else if run.left_idle && run.phase == Phase::Idle {
+                    return Ok(Err(Abort::Reason(
+                        "the device returned to idle during spin-up".into(),
+                    )));
+                }
+            }
+            Stage::Braking | Stage::Stopping => {
+                if run.phase == Phase::Idle && run.brake_start_us.is_some() || stop_sent && run.phase == Phase::Idle {
+                    return Ok(if stop_sent {
+                        Err(Abort::Reason("interrupted: controlled stop on request".into()))
+                    } else {
+                        Ok(())
+                    });
+                }
+                if run.last_us > stop_deadline {
+                    return Ok(Err(Abort::Reason(format!(
+                        "the flywheel did not stop in time (phase {} at {:.3} s of device time)",
+                        run.phase.name(),
+                        (run.last_us - run.start_us) as f64 * 1e-6
+                    ))));
+                }
+            }
+        }
+        let msg = tokio::select! {
+            biased;
+            _ = shutdown.cancelled(), if !stop_sent => continue,
+            m = session.next_message() => m,
+        };
+        match msg {
+            Ok(m) => run.on_message(m, session)?,
+            Err(e) => return Ok(Err(Abort::Link(e))),
+        }
+    }
+}
+
+async fn finish(
+    session: &mut Session,
+    run: Run<'_>,
+    result: Result<(), Abort>,
+) -> Result<ExperimentOutcome, ExperimentError> {
+    let (outcome, reason) = match result {
+        Ok(()) => (Outcome::Completed, None),
+        Err(Abort::Reason(r)) => (Outcome::Aborted, Some(r)),
+        Err(Abort::Link(e)) => (Outcome::Aborted, Some(format!("link lost: {e}"))),
+    };
+    let mut run = run;
+    // Leave the motor stopped whatever happened, if the link still works.
+    if outcome == Outcome::Aborted && session.closed().is_none() {
+        if run.phase != Phase::Idle && run.phase != Phase::Fault && run.phase != Phase::Stopping {
+            let _ = session.command_attempts(HostMessage::Stop, 1).await;
+        }
+    }
+    let device_link = if session.closed().is_none() {
+        match session.status().await {
+            Ok(st) => Some(LinkRecord::from_counters(st.time_us, &st.link)),
+            Err(_) => None,
+        }
+    } else {
+        None
+    };
+    drain_pending(session, &mut run)?;
+    session.discard_pending();
+    let host_link = LinkRecord::from_counters(run.last_us, session.counters());
+    run.recorder.link(&host_link)?;
+    let end = ExperimentEnd {
+        id: run.spec.id.clone(),
+        outcome,
+        reason: reason.clone(),
+        samples: run.gaps.received,
+        samples_lost: run.gaps.lost,
+        host_link,
+        device_link,
+    };
+    run.recorder
+        .experiment(&ExperimentRecord::End(end), run.last_us)?;
+    run.recorder.flush()?;
+    Ok(ExperimentOutcome {
+        id: run.spec.id.clone(),
+        outcome,
+        reason,
+        settled: run.settled,
+        omega_f_rad_s: run.omega_f,
+        braking_time_s: run.braking_time_s,
+        peak_current_a: run.peak_current,
+        samples: run.gaps.received,
+        samples_lost: run.gaps.lost,
+        duration_s: (run.last_us - run.start_us) as f64 * 1e-6,
+        host_link,
+        device_link,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::mock::{spawn_in_process, Advertise, FaultConfig, MockOptions, MockSummary};
+    use crate::model::params::Params;
+    use crate::recorder::RecordingInfo;
+    use crate::recording::{TelemetryRecord, TOPIC_EXPERIMENT, TOPIC_TELEMETRY};
+    use crate::session::SessionOptions;
+    use tokio::task::JoinHandle;
+
+    async fn connect(options: MockOptions) -> (Session, JoinHandle<MockSummary>, CancellationToken) {
+        let params = Params::default_paper();
+        let stop = CancellationToken::new();
+        let (stream, task) = spawn_in_process(&params, options, stop.clone()).unwrap();
+        let mut s = Session::connect(stream, SessionOptions::default()).await.unwrap();
+        let cfg = bench_config(&params, s.info(), 1).unwrap();
+        s.configure(cfg).await.unwrap();
+        (s, task, stop)
+    }
+
+    fn recorder(dir: &tempfile::TempDir, s: &Session) -> Recorder {
+        Recorder::create(
+            &dir.path().join("e.mcap"),
+            &RecordingInfo {
+                run: s.run_metadata(),
+                robot_toml: Params::default_paper().to_toml_string(),
+            },
+        )
+        .unwrap()
+    }
+
+    fn telemetry(path: &std::path::Path) -> (Vec<TelemetryRecord>, Vec<serde_json::Value>) {
+        let bytes = std::fs::read(path).unwrap();
+        let mut t = Vec::new();
+        let mut e = Vec::new();
+        for m in mcap::MessageStream::new(&bytes).unwrap() {
+            let m = m.unwrap();
+            if m.channel.topic == TOPIC_TELEMETRY {
+                t.push(serde_json::from_slice(&m.data).unwrap());
+            } else if m.channel.topic == TOPIC_EXPERIMENT {
+                e.push(serde_json::from_slice(&m.data).unwrap());
+            }
+        }
+        (t, e)
+    }
+
+    fn spec(omega: f64, dt: f64) -> ExperimentSpec {
+        ExperimentSpec::new("t", omega, BrakeMode::Ramp { time_s: dt })
+    }
+
+    #[tokio::test(start_paused = true)]
+    async fn a_brake_completes_and_every_sample_is_recorded() {
+        let (mut s, _task, _stop) = connect(MockOptions::default()).await;
+        let dir = tempfile::tempdir().unwrap();
+        let mut rec = recorder(&dir, &s);
+        let out = run_experiment(&mut s, &spec(300.0, 0.3), &mut rec, &CancellationToken::new())
+            .await
+            .unwrap();
+        let path = rec.finish().unwrap();
+        assert_eq!(out.outcome, Outcome::Completed, "{:?}", out.reason);
+        assert!(out.settled);
+        let w = out.omega_f_rad_s.unwrap();
+        assert!((w - 300.0).abs() < 0.03 * 300.0, "omega_f {w}");
+        let dt = out.braking_time_s.unwrap();
+        assert!((0.25..0.45).contains(&dt), "braking time {dt}");
+        assert!(out.peak_current_a > 0.5 && out.peak_current_a < 2.2, "{}", out.peak_current_a);
+        assert_eq!(out.samples_lost, 0);
+        let (t, e) = telemetry(&path);
+        assert_eq!(t.len() as u64, out.samples);
+        assert!(t.windows(2).all(|p| p[1].index == p[0].index + 1), "contiguous");
+        let span_us = t.last().unwrap().time_us - t[0].time_us;
+        assert_eq!(span_us / 500 + 1, out.samples, "one sample per tick");
+        assert_eq!(e.len(), 2);
+        assert_eq!(e[1]["outcome"], "completed");
+    }
+
+    #[tokio::test(start_paused = true)]
+    async fn low_speeds_under_track_and_still_brake() {
+        let (mut s, _task, _stop) = connect(MockOptions::default()).await;
+        let dir = tempfile::tempdir().unwrap();
+        let mut rec = recorder(&dir, &s);
+        let mut sp = spec(60.0, 0.2);
+        sp.settle_tolerance_rad_s = 1.0;
+        sp.settle_timeout_s = 0.3;
+        let out = run_experiment(&mut s, &sp, &mut rec, &CancellationToken::new())
+            .await
+            .unwrap();
+        rec.finish().unwrap();
+        assert_eq!(out.outcome, Outcome::Completed, "{:?}", out.reason);
+        let w = out.omega_f_rad_s.unwrap();
+        assert!(w < 0.95 * 60.0, "Coulomb friction leaves a deficit: {w}");
+        assert!(!out.settled);
+    }
+
+    #[tokio::test(start_paused = true)]
+    async fn decimation_thins_the_telemetry_without_counting_loss() {
+        let (mut s, _task, _stop) = connect(MockOptions::default()).await;
+        let dir = tempfile::tempdir().unwrap();
+        let mut rec = recorder(&dir, &s);
+        let mut sp = spec(200.0, 0.2);
+        sp.decimation = 10;
+        let out = run_experiment(&mut s, &sp, &mut rec, &CancellationToken::new())
+            .await
+            .unwrap();
+        let path = rec.finish().unwrap();
+        assert_eq!(out.outcome, Outcome::Completed, "{:?}", out.reason);
+        let (t, _) = telemetry(&path);
+        assert!(t.windows(2).all(|p| p[1].index == p[0].index + 10));
+        assert_eq!(out.samples_lost, 0);
+        assert_eq!(t.len() as u64, out.samples);
+    }
+
+    #[tokio::test(start_paused = true)]
+    async fn corruption_is_counted_and_survived() {
+        let (mut s, _task, _stop) = connect(MockOptions {
+            faults: FaultConfig {
+                seed: 3,
+                corrupt_rate: 2e-4,
+                ..FaultConfig::default()
+            },
+            ..MockOptions::default()
+        })
+        .await;
+        let dir = tempfile::tempdir().unwrap();
+        let mut rec = recorder(&dir, &s);
+        let out = run_experiment(&mut s, &spec(300.0, 0.3), &mut rec, &CancellationToken::new())
+            .await
+            .unwrap();
+        rec.finish().unwrap();
+        assert_eq!(out.outcome, Outcome::Completed, "{:?}", out.reason);
+        let rejected = out.host_link.bad_crc + out.host_link.bad_cobs;
+        assert!(rejected > 0, "{:?}", out.host_link);
+        assert!(out.samples_lost > 0, "lost samples are counted, never silent");
+        assert!(out.samples > 1000);
+    }
+
+    #[tokio::test(start_paused = true)]
+    async fn a_disconnect_mid_experiment_aborts_and_keeps_what_arrived() {
+        let (mut s, task, _stop) = connect(MockOptions {
+            faults: FaultConfig {
+                disconnect_after_frames: Some(150),
+                ..FaultConfig::default()
+            },
+            ..MockOptions::default()
+        })
+        .await;
+        let dir = tempfile::tempdir().unwrap();
+        let mut rec = recorder(&dir, &s);
+        let out = run_experiment(&mut s, &spec(300.0, 0.3), &mut rec, &CancellationToken::new())
+            .await
+            .unwrap();
+        let path = rec.finish().unwrap();
+        assert_eq!(out.outcome, Outcome::Aborted);
+        let reason = out.reason.unwrap();
+        assert!(reason.contains("link lost"), "{reason}");
+        let (t, e) = telemetry(&path);
+        assert_eq!(t.len() as u64, out.samples);
+        assert!(out.samples > 100);
+        assert_eq!(e[1]["outcome"], "aborted");
+        assert_eq!(task.await.unwrap().exit, crate::mock::MockExit::Disconnected);
+    }
+
+    #[tokio::test(start_paused = true)]
+    async fn shutdown_stops_the_motor_and_aborts() {
+        let (mut s, _task, _stop) = connect(MockOptions::default()).await;
+        let dir = tempfile::tempdir().unwrap();
+        let mut rec = recorder(&dir, &s);
+        let shutdown = CancellationToken::new();
+        shutdown.cancel();
+        let out = run_experiment(&mut s, &spec(300.0, 0.3), &mut rec, &shutdown)
+            .await
+            .unwrap();
+        rec.finish().unwrap();
+        assert_eq!(out.outcome, Outcome::Aborted);
+        assert!(out.reason.unwrap().contains("interrupted"));
+        let st = s.status().await.unwrap();
+        assert_eq!(st.phase, Phase::Idle);
+    }
+
+    #[tokio::test(start_paused = true)]
+    async fn a_refused_spin_up_is_recorded_as_a_nack() {
+        let (mut s, _task, _stop) = connect(MockOptions::default()).await;
+        let dir = tempfile::tempdir().unwrap();
+        let mut rec = recorder(&dir, &s);
+        let out = run_experiment(&mut s, &spec(5000.0, 0.3), &mut rec, &CancellationToken::new())
+            .await
+            .unwrap();
+        rec.finish().unwrap();
+        assert_eq!(out.outcome, Outcome::Aborted);
+        let reason = out.reason.unwrap();
+        assert!(reason.contains("spin_up") && reason.contains("out_of_limits"), "{reason}");
+    }
+
+    #[tokio::test(start_paused = true)]
+    async fn a_version_mismatch_is_refused_naming_both_versions() {
+        let params = Params::default_paper();
+        let (stream, _task) = spawn_in_process(
+            &params,
+            MockOptions {
+                advertise: Advertise {
+                    protocol_version: Some(9),
+                    schema_fingerprint: Some(0xdead_beef),
+                },
+                ..MockOptions::default()
+            },
+            CancellationToken::new(),
+        )
+        .unwrap();
+        let err = Session::connect(stream, SessionOptions::default())
+            .await
+            .err()
+            .unwrap();
+        let msg = err.to_string();
+        assert!(msg.contains("version 9") && msg.contains("0xdeadbeef"), "{msg}");
+        assert!(
+            msg.contains(&format!("version {}", hopbench_protocol::PROTOCOL_VERSION)),
+            "{msg}"
+        );
+    }
+
+    #[tokio::test(start_paused = true)]
+    async fn the_same_seed_gives_the_same_recording() {
+        let run = || async {
+            let (mut s, _task, _stop) = connect(MockOptions::default()).await;
+            let dir = tempfile::tempdir().unwrap();
+            let mut rec = recorder(&dir, &s);
+            run_experiment(&mut s, &spec(250.0, 0.2), &mut rec, &CancellationToken::new())
+                .await
+                .unwrap();
+            let (t, _) = telemetry(&rec.finish().unwrap());
+            t
+        };
+        let a = run().await;
+        let b = run().await;
+        assert_eq!(a, b);
+    }
+
+    #[test]
+    fn specs_are_checked_before_anything_moves() {
+        let mut sp = spec(300.0, 0.3);
+        sp.omega_rad_s = f64::NAN;
+        assert!(sp.validate().unwrap_err().to_string().contains("omega"));
+        let sp = spec(300.0, -1.0);
+        assert!(sp.validate().unwrap_err().to_string().contains("brake time"));
+    }
+}
