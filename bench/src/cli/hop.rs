@@ -161,6 +161,9 @@ fn sweep(params: &Params, args: &Args, range: &str) -> anyhow::Result<ExitCode> 
     Ok(ExitCode::SUCCESS)
 }
 
+/// One plotted curve: axis label, value of a prediction, colour.
+type Series = (&'static str, fn(&HopPrediction) -> f64, RGBColor);
+
 fn register_font() -> anyhow::Result<()> {
     static ONCE: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
     let ok = *ONCE.get_or_init(|| {
@@ -222,7 +225,7 @@ where
     }
     let (lo, hi) = (points[0].0, points[points.len() - 1].0);
     let panels = root.split_evenly((2, 1));
-    let series: [(&str, fn(&HopPrediction) -> f64, RGBColor); 2] = [
+    let series: [Series; 2] = [
         ("launch angle [deg]", |h| h.launch_angle_deg, BLUE),
         ("distance d_h [m]", |h| h.distance_m, RED),
     ];

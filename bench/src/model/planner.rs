@@ -482,7 +482,7 @@ mod tests {
                 t[i]
             );
             assert!(
-                close(pl.launch_speed_m_s * 100.0, ls[i]),
+                close_ls(pl.launch_speed_m_s * 100.0, ls[i]),
                 "{d} m L_s {} vs {}",
                 pl.launch_speed_m_s,
                 ls[i]
