@@ -4,6 +4,8 @@
 pub mod file;
 pub mod journal;
 pub mod plan;
+pub mod runner;
+pub mod schedule;
 
 pub use file::{Campaign, CampaignFileError};
 pub use journal::{Journal, JournalEntry, JournalError};

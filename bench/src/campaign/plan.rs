@@ -204,7 +204,6 @@ impl ResolvedPlan {
             "launch [deg]",
             "v [cm/s]",
             "flight [s]",
-            "warnings",
         ]);
         let mut seen: Vec<(f64, f64)> = Vec::new();
         let mut rows: Vec<(&PlannedExperiment, usize)> = Vec::new();
@@ -222,8 +221,12 @@ impl ResolvedPlan {
                 .partial_cmp(&(b.0.slope_deg, b.0.distance_m))
                 .expect("finite")
         });
+        let mut warnings = Vec::new();
         for (e, n) in rows {
             let p = &e.plan;
+            for w in &p.warnings {
+                warnings.push(format!("{:+} deg, {} m: {w}", e.slope_deg, e.distance_m));
+            }
             t.add_row([
                 format!("{:+}", e.slope_deg),
                 format!("{}", e.distance_m),
@@ -233,10 +236,15 @@ impl ResolvedPlan {
                 format!("{:.2}", p.launch_angle_deg),
                 format!("{:.3}", p.launch_speed_m_s * 100.0),
                 format!("{:.0}", p.flight_time_s),
-                p.warnings.join("; "),
             ]);
         }
         let _ = writeln!(out, "{t}");
+        if !warnings.is_empty() {
+            let _ = writeln!(out, "planner warnings:");
+            for w in warnings {
+                let _ = writeln!(out, "  {w}");
+            }
+        }
         if !self.skipped.is_empty() {
             let _ = writeln!(out, "skipped (the planner cannot fly them):");
             for s in &self.skipped {

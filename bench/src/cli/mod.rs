@@ -7,6 +7,7 @@ use std::process::ExitCode;
 
 use clap::{Parser, Subcommand};
 
+pub mod campaign;
 pub mod design;
 pub mod hop;
 pub mod identify;
@@ -50,6 +51,8 @@ pub enum Command {
     Plan(plan::Args),
     /// Score recorded braking responses: landing distances, verdicts, summaries.
     Replay(replay::Args),
+    /// Fly a campaign of braking experiments, or check its plan.
+    Campaign(campaign::Args),
 }
 
 /// Parses the process arguments and runs the chosen command.
@@ -62,5 +65,6 @@ pub fn main() -> anyhow::Result<ExitCode> {
         Command::Hop(args) => hop::run(args, &cli.global),
         Command::Plan(args) => plan::run(args, &cli.global),
         Command::Replay(args) => replay::run(args, &cli.global),
+        Command::Campaign(args) => campaign::run(args, &cli.global),
     }
 }

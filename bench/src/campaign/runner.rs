@@ -1,0 +1,811 @@
+//! Flies a resolved campaign: every experiment through a device session, one
+//! recording each, journaled as it finishes, invalid ones retried at the end, and the
+//! replay report of the whole output folder at the end.
+//!
+//! Against the mock, experiments run concurrently, one worker per core, each worker
+//! a thread with its own single-threaded runtime, and each experiment on a fresh
+//! simulated device seeded from the campaign seed, the experiment id and the attempt
+//! ([`super::plan::device_seed`]): results do not depend on which worker flew what,
+//! nor on an interruption. With a real board there is one device: one worker, one
+//! session for the whole campaign.
+//!
+//! A shutdown request (Ctrl-C, SIGTERM) is one signal for everything: each worker
+//! stops its motor (a controlled stop inside the experiment), no new experiment
+//! starts, and the experiments cut short are not journaled, so `--resume` flies them
+//! again; nothing journaled is redone.
+use std::collections::VecDeque;
+use std::io::IsTerminal;
+use std::path::{Path, PathBuf};
+use std::sync::{mpsc, Mutex};
+use std::time::Instant;
+
+use hopbench_protocol::Config;
+use indicatif::{ProgressBar, ProgressStyle};
+use serde::Serialize;
+use tokio_util::sync::CancellationToken;
+
+use super::file::{Campaign, CampaignFileError, ControllerSpec};
+use super::journal::{
+    sha256_bytes, sha256_file, AttemptVerdict, Journal, JournalEntry, JournalError, JournalHeader,
+};
+use super::plan::{campaign_params, device_seed, PlannedExperiment, PlanningError, ResolvedPlan};
+use super::schedule::{next_round, recording_name, Task};
+use crate::experiment::{run_experiment, BrakeMode, ExperimentSpec};
+use crate::model::design::{design, PoleSpec, SimSpec};
+use crate::model::motor::MotorModel;
+use crate::model::params::{Params, ParamsError};
+use crate::recorder::{partial_path, Recorder, RecordingInfo};
+use crate::recording::Outcome;
+use crate::replay::{self, ModelChoice, Report, ReplayOptions, Verdict};
+use crate::session::{Session, SessionOptions};
+use crate::transport::{BoxStream, DeviceSpec};
+
+/// Name of the copy of the campaign file stored with the recordings.
+pub const CAMPAIGN_COPY: &str = "campaign.toml";
+/// Name of the robot file stored with the recordings.
+pub const ROBOT_COPY: &str = "robot.toml";
+/// Name of the resolved plan stored with the recordings.
+pub const PLAN_FILE: &str = "plan.json";
+/// Host silence after which the device stops the motor, ms.
+pub const WATCHDOG_MS: u32 = 500;
+
+/// Why a campaign could not run.
+#[derive(Debug, thiserror::Error)]
+pub enum RunError {
+    /// The campaign file was refused.
+    #[error(transparent)]
+    File(#[from] CampaignFileError),
+    /// The robot file was refused.
+    #[error(transparent)]
+    Params(#[from] ParamsError),
+    /// The plan was refused.
+    #[error(transparent)]
+    Planning(#[from] PlanningError),
+    /// The journal could not be used.
+    #[error(transparent)]
+    Journal(#[from] JournalError),
+    /// The controller could not be designed.
+    #[error("controller design: {0}")]
+    Design(String),
+    /// A file of the output folder could not be written or read.
+    #[error("{path}: {source}")]
+    Io {
+        /// The file.
+        path: PathBuf,
+        /// What the system said.
+        source: std::io::Error,
+    },
+    /// `--resume` with a campaign whose plan differs from the journaled one.
+    #[error(
+        "cannot resume {out}: its journal belongs to campaign {journaled:?} with another plan \
+         (the campaign file, robot file or planner changed); use another --out"
+    )]
+    PlanChanged {
+        /// The output folder.
+        out: PathBuf,
+        /// The campaign named in the journal.
+        journaled: String,
+    },
+    /// A journaled recording is missing or no longer matches its checksum.
+    #[error("journaled recording {0} is missing or changed since it was written; refusing to resume over it")]
+    RecordingChanged(PathBuf),
+    /// More than one worker asked for with one real device.
+    #[error("a real device runs one experiment at a time: --workers {0} needs --device mock")]
+    Workers(usize),
+    /// The device could not be reached or a recording could not be written; the
+    /// campaign stopped there (resume with `--resume`).
+    #[error("experiment {id}: {reason}")]
+    Experiment {
+        /// The experiment.
+        id: String,
+        /// What failed.
+        reason: String,
+    },
+    /// The final replay failed.
+    #[error("replay of the campaign folder: {0}")]
+    Replay(#[from] replay::ReplayError),
+}
+
+/// A campaign loaded, validated and planned; nothing has moved yet.
+#[derive(Debug, Clone)]
+pub struct Prepared {
+    /// The campaign file's text, stored with the recordings.
+    pub text: String,
+    /// The validated campaign.
+    pub campaign: Campaign,
+    /// The robot parameters flown with.
+    pub params: Params,
+    /// The resolved plan.
+    pub plan: ResolvedPlan,
+}
+
+impl Prepared {
+    /// Loads `file`, its robot file (or `global_robot`, or the defaults) and plans it.
+    pub fn load(file: &Path, global_robot: Option<&Path>) -> Result<Self, RunError> {
+        let campaign = Campaign::load(file)?;
+        let text = std::fs::read_to_string(file).map_err(|source| RunError::Io {
+            path: file.to_path_buf(),
+            source,
+        })?;
+        let params = campaign_params(&campaign, global_robot)?;
+        let plan = ResolvedPlan::resolve(&campaign, &params)?;
+        Ok(Prepared {
+            text,
+            campaign,
+            params,
+            plan,
+        })
+    }
+
+    /// The replay options the campaign is scored with (also for `hopbench replay`
+    /// with the same robot file and tolerance).
+    pub fn replay_options(&self, threads: Option<usize>) -> ReplayOptions {
+        ReplayOptions {
+            params: self.params.clone(),
+            model: ModelChoice::ClosedForm,
+            tolerance: self.campaign.tolerance,
+            keep_traces: false,
+            threads,
+        }
+    }
+}
+
+/// How to run.
+#[derive(Debug, Clone)]
+pub struct RunOptions {
+    /// The device.
+    pub device: DeviceSpec,
+    /// Output folder.
+    pub out: PathBuf,
+    /// Continue the journal in `out` instead of starting a new campaign.
+    pub resume: bool,
+    /// Concurrent experiments (mock only); `None`: one per core with the mock.
+    pub workers: Option<usize>,
+    /// Draw the progress bar (only drawn on a terminal).
+    pub progress: bool,
+}
+
+/// One attempt flown in this run.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Flown {
+    /// Its journal entry.
+    pub entry: JournalEntry,
+    /// Device time it took, s.
+    pub device_time_s: f64,
+    /// Telemetry samples recorded.
+    pub samples: u64,
+}
+
+/// What a run did.
+#[derive(Debug, Serialize)]
+pub struct RunSummary {
+    /// Output folder.
+    pub out: PathBuf,
+    /// Attempts found in the journal when the run started.
+    pub resumed_attempts: usize,
+    /// Attempts flown by this run, in the order they finished.
+    pub flown: Vec<Flown>,
+    /// Every journal entry at the end (earlier runs included).
+    pub entries: Vec<JournalEntry>,
+    /// Set when a shutdown request cut the run short.
+    pub interrupted: bool,
+    /// Device time of the attempts flown by this run, s.
+    pub device_time_s: f64,
+    /// Wall time of this run's flying, s.
+    pub wall_s: f64,
+    /// Concurrent workers used.
+    pub workers: usize,
+    /// The replay of the output folder (absent when interrupted).
+    #[serde(skip)]
+    pub report: Option<Report>,
+}
+
+impl RunSummary {
+    /// Experiments whose latest attempt is still invalid, with the reason.
+    pub fn still_invalid(&self) -> Vec<&JournalEntry> {
+        let mut latest: Vec<&JournalEntry> = Vec::new();
+        for e in &self.entries {
+            match latest.iter_mut().find(|l| l.id == e.id) {
+                Some(l) if l.attempt < e.attempt => *l = e,
+                Some(_) => {}
+                None => latest.push(e),
+            }
+        }
+        latest
+            .into_iter()
+            .filter(|e| e.verdict == AttemptVerdict::Invalid)
+            .collect()
+    }
+
+    /// Attempts that were retried (an invalid attempt followed by another).
+    pub fn retried(&self) -> Vec<&JournalEntry> {
+        self.entries
+            .iter()
+            .filter(|e| {
+                e.verdict == AttemptVerdict::Invalid
+                    && self
+                        .entries
+                        .iter()
+                        .any(|n| n.id == e.id && n.attempt == e.attempt + 1)
+            })
+            .collect()
+    }
+}
+
+/// The controller configuration sent to the device: gains from the campaign's
+/// controller spec (designed on the robot file's motor, or given), limits from what
+/// the device reports.
+pub fn device_config(
+    params: &Params,
+    spec: &ControllerSpec,
+    session: &Session,
+    decimation: u16,
+) -> Result<Config, RunError> {
+    let (k1, k2, g) = match *spec {
+        ControllerSpec::Gains { k1, k2, g } => (k1, k2, g),
+        ControllerSpec::Design {
+            settling_time_s,
+            overshoot_pct,
+        } => {
+            let ts = params.bench.sample_time_s;
+            let motor = MotorModel::new(params.motor);
+            let d = motor
+                .discretize(ts)
+                .map_err(|e| RunError::Design(e.to_string()))?;
+            let plant = crate::model::design::Plant {
+                phi: d.phi,
+                gamma: d.gamma,
+                ts,
+                continuous: Some(motor.continuous()),
+            };
+            let sim = SimSpec {
+                step_rad_s: 100.0,
+                supply_v: params.bench.supply_voltage_v,
+                duration_s: (settling_time_s * 5.0).max(0.1),
+            };
+            let dz = design(
+                &plant,
+                &PoleSpec::Response {
+                    settling_s: settling_time_s,
+                    overshoot_pct,
+                },
+                &sim,
+            )
+            .map_err(|e| RunError::Design(e.to_string()))?;
+            (dz.k[0], dz.k[1], dz.g)
+        }
+    };
+    let limits = session.info().limits;
+    Ok(Config {
+        k1: k1 as f32,
+        k2: k2 as f32,
+        g: g as f32,
+        sample_time_us: (params.bench.sample_time_s * 1e6).round() as u32,
+        max_speed_rad_s: limits.max_speed_rad_s,
+        max_voltage_v: (params.bench.supply_voltage_v as f32).min(limits.supply_voltage_v),
+        max_current_a: limits.max_current_a,
+        telemetry_decimation: decimation,
+        watchdog_timeout_ms: WATCHDOG_MS,
+    })
+}
+
+/// The experiment spec of one planned experiment under the campaign's profile.
+pub fn experiment_spec(campaign: &Campaign, e: &PlannedExperiment) -> ExperimentSpec {
+    let brake = if e.plan.brake_time_s > 0.0 {
+        BrakeMode::Ramp {
+            time_s: e.plan.brake_time_s,
+        }
+    } else {
+        BrakeMode::MaxEffort
+    };
+    let mut spec = ExperimentSpec::new(e.id.clone(), e.plan.omega_f_rad_s, brake);
+    spec.ramp_rad_s2 = campaign.spin_up.ramp_rad_s2;
+    spec.hold_s = campaign.spin_up.hold_s;
+    spec.settle_tolerance_rad_s = campaign.spin_up.settle_tolerance_rad_s;
+    spec.decimation = campaign.decimation as u16;
+    spec.slope_deg = Some(e.slope_deg);
+    spec.target_m = Some(e.distance_m);
+    spec
+}
+
+fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> RunError + '_ {
+    move |source| RunError::Io {
+        path: path.to_path_buf(),
+        source,
+    }
+}
+
+fn write_synced(path: &Path, bytes: &[u8]) -> Result<(), RunError> {
+    use std::io::Write;
+    let mut f = std::fs::File::create(path).map_err(io_err(path))?;
+    f.write_all(bytes)
+        .and_then(|()| f.sync_all())
+        .map_err(io_err(path))
+}
+
+/// Opens the journal of `out`: a new one (storing the campaign file, robot file and
+/// plan beside it) or, with `resume`, the existing one after checking that it
+/// belongs to the same plan and that every journaled recording is intact.
+fn open_journal(
+    prepared: &Prepared,
+    out: &Path,
+    resume: bool,
+) -> Result<(Journal, Vec<JournalEntry>), RunError> {
+    let plan_json = prepared.plan.to_json();
+    let header = JournalHeader {
+        campaign: prepared.campaign.name.clone(),
+        plan_sha256: sha256_bytes(plan_json.as_bytes()),
+        host_version: env!("CARGO_PKG_VERSION").to_string(),
+    };
+    if !resume {
+        if out.join(super::journal::JOURNAL_FILE).exists() {
+            return Err(JournalError::Exists(out.to_path_buf()).into());
+        }
+        std::fs::create_dir_all(out).map_err(io_err(out))?;
+        write_synced(&out.join(CAMPAIGN_COPY), prepared.text.as_bytes())?;
+        write_synced(
+            &out.join(ROBOT_COPY),
+            prepared.params.to_toml_string().as_bytes(),
+        )?;
+        write_synced(&out.join(PLAN_FILE), plan_json.as_bytes())?;
+        let journal = Journal::create(out, &header)?;
+        return Ok((journal, Vec::new()));
+    }
+    let (journal, contents) = Journal::reopen(out)?;
+    if contents.header.plan_sha256 != header.plan_sha256 {
+        return Err(RunError::PlanChanged {
+            out: out.to_path_buf(),
+            journaled: contents.header.campaign,
+        });
+    }
+    for e in &contents.entries {
+        let path = out.join(&e.file);
+        match sha256_file(&path) {
+            Ok(sum) if sum == e.sha256 => {}
+            _ => return Err(RunError::RecordingChanged(path)),
+        }
+    }
+    Ok((journal, contents.entries))
+}
+
+/// Removes what an interrupted run left of experiments that are not journaled:
+/// `.partial` files and recordings finished but never journaled. They are flown again.
+fn clear_unfinished(out: &Path, plan: &ResolvedPlan, tasks: &[Task]) -> Result<(), RunError> {
+    for t in tasks {
+        let path = out.join(recording_name(&plan.experiments[t.experiment].id, t.attempt));
+        for p in [partial_path(&path), path] {
+            match std::fs::remove_file(&p) {
+                Ok(()) => {}
+                Err(e) if e.kind() == std::io::ErrorKind::NotFound => {}
+                Err(e) => return Err(io_err(&p)(e)),
+            }
+        }
+    }
+    Ok(())
+}
+
+/// The device of a run.
+#[derive(Debug, Clone)]
+enum Device {
+    /// A fresh in-process mock per experiment.
+    Mock,
+    /// One serial device.
+    Serial(String),
+}
+
+/// What a worker reports for one attempt.
+enum Report1 {
+    Flown(Box<Flown>),
+    /// Cut short by the shutdown request: not journaled, flown again on resume.
+    Interrupted,
+    /// The device or the recorder failed: the campaign stops.
+    Failed { id: String, reason: String },
+}
+
+struct Ctx<'a> {
+    prepared: &'a Prepared,
+    out: &'a Path,
+    device: Device,
+    replay: ReplayOptions,
+    shutdown: &'a CancellationToken,
+}
+
+async fn connect(ctx: &Ctx<'_>, params: &Params) -> Result<Session, String> {
+    let stream: BoxStream = match &ctx.device {
+        Device::Mock => unreachable!("mock sessions are made per experiment"),
+        Device::Serial(path) => Box::new(
+            crate::transport::serial::open(path).map_err(|e| e.to_string())?,
+        ),
+    };
+    let mut session = Session::connect(stream, SessionOptions::default())
+        .await
+        .map_err(|e| e.to_string())?;
+    let cfg = device_config(
+        params,
+        &ctx.prepared.campaign.controller,
+        &session,
+        ctx.prepared.campaign.decimation as u16,
+    )
+    .map_err(|e| e.to_string())?;
+    session.configure(cfg).await.map_err(|e| e.to_string())?;
+    Ok(session)
+}
+
+/// Flies one attempt and scores its recording.
+async fn fly(ctx: &Ctx<'_>, task: Task, serial: &mut Option<Session>) -> Report1 {
+    let prepared = ctx.prepared;
+    let e = &prepared.plan.experiments[task.experiment];
+    let failed = |reason: String| Report1::Failed {
+        id: e.id.clone(),
+        reason,
+    };
+    let name = recording_name(&e.id, task.attempt);
+    let path = ctx.out.join(&name);
+    let spec = experiment_spec(&prepared.campaign, e);
+
+    let mut params = prepared.params.clone();
+    let mut mock = None;
+    let mut session = match &ctx.device {
+        Device::Mock => {
+            let seed = device_seed(prepared.campaign.seed, &e.id, task.attempt) >> 1;
+            params
+                .mock
+                .get_or_insert_with(Default::default)
+                .insert("seed".into(), toml::Value::Integer(seed as i64));
+            let stop = CancellationToken::new();
+            let (stream, handle) = match crate::mock::spawn_in_process(
+                &params,
+                crate::mock::MockOptions::default(),
+                stop.clone(),
+            ) {
+                Ok(x) => x,
+                Err(err) => return failed(format!("mock device: {err}")),
+            };
+            mock = Some((stop, handle));
+            let mut s = match Session::connect(stream, SessionOptions::default()).await {
+                Ok(s) => s,
+                Err(err) => return failed(err.to_string()),
+            };
+            let cfg = match device_config(
+                &params,
+                &prepared.campaign.controller,
+                &s,
+                spec.decimation,
+            ) {
+                Ok(c) => c,
+                Err(err) => return failed(err.to_string()),
+            };
+            if let Err(err) = s.configure(cfg).await {
+                return failed(err.to_string());
+            }
+            Some(s)
+        }
+        Device::Serial(_) => None,
+    };
+    let session_ref: &mut Session = match (&mut session, &ctx.device) {
+        (Some(s), _) => s,
+        (None, _) => {
+            if serial.is_none() {
+                match connect(ctx, &params).await {
+                    Ok(s) => *serial = Some(s),
+                    Err(err) => return failed(err),
+                }
+            }
+            serial.as_mut().expect("connected above")
+        }
+    };
+    let info = RecordingInfo {
+        run: session_ref.run_metadata(),
+        robot_toml: params.to_toml_string(),
+    };
+    let mut recorder = match Recorder::create(&path, &info) {
+        Ok(r) => r,
+        Err(err) => return failed(err.to_string()),
+    };
+    let outcome = match run_experiment(session_ref, &spec, &mut recorder, ctx.shutdown).await {
+        Ok(o) => o,
+        Err(err) => return failed(err.to_string()),
+    };
+    if let Err(err) = recorder.finish() {
+        return failed(err.to_string());
+    }
+    let link_lost = session_ref.closed().is_some();
+    drop(session);
+    if let Some((stop, handle)) = mock {
+        stop.cancel();
+        let _ = handle.await;
+    }
+    if link_lost {
+        // A real device that went away: reconnect before the next experiment.
+        *serial = None;
+    }
+    if ctx.shutdown.is_cancelled() && outcome.outcome == Outcome::Aborted {
+        return Report1::Interrupted;
+    }
+    let scored = match replay::score_file(&path, &ctx.replay) {
+        Ok(f) => f,
+        Err(err) => return failed(format!("scoring {}: {err}", path.display())),
+    };
+    let result = scored.experiments.iter().find(|r| r.id == e.id);
+    let (verdict, mut reason) = match result {
+        Some(r) => (
+            match r.verdict {
+                Verdict::Pass => AttemptVerdict::Pass,
+                Verdict::Marginal => AttemptVerdict::Marginal,
+                Verdict::Fail => AttemptVerdict::Fail,
+                Verdict::Invalid => AttemptVerdict::Invalid,
+            },
+            r.reason.clone(),
+        ),
+        None => (
+            AttemptVerdict::Invalid,
+            Some("the recording holds no experiment record".into()),
+        ),
+    };
+    if outcome.outcome == Outcome::Aborted {
+        // An aborted experiment is never scored, whatever its samples say.
+        reason = outcome.reason.clone().or(reason);
+    }
+    let verdict = if outcome.outcome == Outcome::Aborted {
+        AttemptVerdict::Invalid
+    } else {
+        verdict
+    };
+    let sha256 = match sha256_file(&path) {
+        Ok(s) => s,
+        Err(err) => return failed(err.to_string()),
+    };
+    Report1::Flown(Box::new(Flown {
+        entry: JournalEntry {
+            id: e.id.clone(),
+            attempt: task.attempt,
+            file: name,
+            sha256,
+            outcome: outcome.outcome,
+            verdict,
+            reason: if verdict == AttemptVerdict::Invalid {
+                reason
+            } else {
+                None
+            },
+        },
+        device_time_s: outcome.duration_s,
+        samples: outcome.samples,
+    }))
+}
+
+fn worker(ctx: &Ctx<'_>, queue: &Mutex<VecDeque<Task>>, stop: &CancellationToken, tx: mpsc::Sender<Report1>) {
+    let rt = match tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+    {
+        Ok(rt) => rt,
+        Err(err) => {
+            let _ = tx.send(Report1::Failed {
+                id: "-".into(),
+                reason: format!("cannot start a runtime: {err}"),
+            });
+            return;
+        }
+    };
+    rt.block_on(async {
+        let mut serial = None;
+        loop {
+            if stop.is_cancelled() || ctx.shutdown.is_cancelled() {
+                break;
+            }
+            let Some(task) = queue.lock().expect("queue lock").pop_front() else {
+                break;
+            };
+            let r = fly(ctx, task, &mut serial).await;
+            let fatal = matches!(r, Report1::Failed { .. });
+            if tx.send(r).is_err() || fatal {
+                break;
+            }
+        }
+    });
+}
+
+fn latest_verdicts(entries: &[JournalEntry]) -> (usize, usize, usize) {
+    let mut latest: std::collections::BTreeMap<&str, &JournalEntry> = Default::default();
+    for e in entries {
+        let slot = latest.entry(e.id.as_str()).or_insert(e);
+        if e.attempt > slot.attempt {
+            *slot = e;
+        }
+    }
+    let pass = latest
+        .values()
+        .filter(|e| matches!(e.verdict, AttemptVerdict::Pass | AttemptVerdict::Marginal))
+        .count();
+    let invalid = latest
+        .values()
+        .filter(|e| e.verdict == AttemptVerdict::Invalid)
+        .count();
+    (latest.len(), pass, invalid)
+}
+
+fn progress_message(entries: &[JournalEntry]) -> String {
+    let (n, pass, invalid) = latest_verdicts(entries);
+    let scored = n - invalid;
+    if scored == 0 {
+        format!("pass rate -, {invalid} invalid")
+    } else {
+        format!(
+            "pass rate {:.1} %, {invalid} invalid",
+            100.0 * pass as f64 / scored as f64
+        )
+    }
+}
+
+/// Runs the campaign into `options.out` until done or interrupted, then replays the
+/// folder. `shutdown` is the one shutdown signal (Ctrl-C, SIGTERM).
+pub fn run(
+    prepared: &Prepared,
+    options: &RunOptions,
+    shutdown: &CancellationToken,
+) -> Result<RunSummary, RunError> {
+    let device = match &options.device {
+        DeviceSpec::Mock => Device::Mock,
+        DeviceSpec::Auto => Device::Serial(
+            crate::transport::serial::find_auto().map_err(|e| RunError::Experiment {
+                id: "-".into(),
+                reason: e.to_string(),
+            })?,
+        ),
+        DeviceSpec::Path(p) => Device::Serial(p.display().to_string()),
+    };
+    let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+    let workers = match (&device, options.workers) {
+        (Device::Mock, Some(n)) => n.max(1),
+        (Device::Mock, None) => cores,
+        (Device::Serial(_), Some(n)) if n > 1 => return Err(RunError::Workers(n)),
+        (Device::Serial(_), _) => 1,
+    };
+    let out = options.out.as_path();
+    let (mut journal, mut entries) = open_journal(prepared, out, options.resume)?;
+    let resumed_attempts = entries.len();
+    let max_attempts = prepared.campaign.max_attempts;
+    let ctx = Ctx {
+        prepared,
+        out,
+        device,
+        // Scoring inside a worker uses that worker's thread only.
+        replay: prepared.replay_options(Some(1)),
+        shutdown,
+    };
+
+    let bar = if options.progress && std::io::stderr().is_terminal() {
+        ProgressBar::new(0)
+    } else {
+        ProgressBar::hidden()
+    };
+    bar.set_style(
+        ProgressStyle::with_template(
+            "{spinner} [{elapsed_precise}] {bar:30} {pos}/{len} experiments, ETA {eta} · {msg}",
+        )
+        .expect("valid template"),
+    );
+    let plan_len = prepared.plan.experiments.len() as u64;
+    let done_now = |entries: &[JournalEntry]| latest_verdicts(entries).0 as u64;
+    bar.set_length(plan_len);
+    bar.set_position(done_now(&entries));
+    bar.set_message(progress_message(&entries));
+    bar.reset_eta();
+
+    let started = Instant::now();
+    let mut flown = Vec::new();
+    let mut device_time_s = 0.0;
+    let mut failure = None;
+    let stop = CancellationToken::new();
+    loop {
+        let tasks = next_round(&prepared.plan, &entries, max_attempts);
+        if tasks.is_empty() || shutdown.is_cancelled() {
+            break;
+        }
+        clear_unfinished(out, &prepared.plan, &tasks)?;
+        let retry_round = tasks.iter().any(|t| t.attempt > 1);
+        if retry_round {
+            bar.inc_length(tasks.len() as u64);
+        }
+        let n = tasks.len().min(workers).max(1);
+        let queue = Mutex::new(VecDeque::from(tasks));
+        let (tx, rx) = mpsc::channel();
+        std::thread::scope(|scope| -> Result<(), RunError> {
+            for _ in 0..n {
+                let tx = tx.clone();
+                let (ctx, queue, stop) = (&ctx, &queue, &stop);
+                scope.spawn(move || worker(ctx, queue, stop, tx));
+            }
+            drop(tx);
+            for r in rx {
+                match r {
+                    Report1::Flown(f) => {
+                        journal.append(&f.entry)?;
+                        device_time_s += f.device_time_s;
+                        entries.push(f.entry.clone());
+                        flown.push(*f);
+                        bar.inc(1);
+                        bar.set_message(progress_message(&entries));
+                    }
+                    Report1::Interrupted => {}
+                    Report1::Failed { id, reason } => {
+                        stop.cancel();
+                        failure.get_or_insert(RunError::Experiment { id, reason });
+                    }
+                }
+            }
+            Ok(())
+        })?;
+        if failure.is_some() {
+            break;
+        }
+    }
+    bar.finish_and_clear();
+    let wall_s = started.elapsed().as_secs_f64();
+    if let Some(f) = failure {
+        return Err(f);
+    }
+    let interrupted = shutdown.is_cancelled()
+        && !next_round(&prepared.plan, &entries, max_attempts).is_empty();
+    let report = if interrupted {
+        None
+    } else {
+        Some(replay::score_paths(
+            &[out.to_path_buf()],
+            &prepared.replay_options(None),
+        )?)
+    };
+    Ok(RunSummary {
+        out: out.to_path_buf(),
+        resumed_attempts,
+        flown,
+        entries,
+        interrupted,
+        device_time_s,
+        wall_s,
+        workers,
+        report,
+    })
+}
+
+/// Waits for Ctrl-C or SIGTERM and cancels `shutdown` (the one shutdown signal);
+/// returns when either happened or `done` is cancelled.
+pub async fn watch_signals(shutdown: CancellationToken, done: CancellationToken) {
+    #[cfg(unix)]
+    let term = async {
+        match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
+            Ok(mut s) => {
+                s.recv().await;
+            }
+            Err(_) => std::future::pending::<()>().await,
+        }
+    };
+    #[cfg(not(unix))]
+    let term = std::future::pending::<()>();
+    tokio::select! {
+        _ = tokio::signal::ctrl_c() => shutdown.cancel(),
+        _ = term => shutdown.cancel(),
+        _ = done.cancelled() => {}
+    }
+}
+
+/// Runs `f` with a thread that turns Ctrl-C and SIGTERM into `shutdown`.
+pub fn with_signals<T>(shutdown: &CancellationToken, f: impl FnOnce() -> T) -> T {
+    let done = CancellationToken::new();
+    let watcher = {
+        let (shutdown, done) = (shutdown.clone(), done.clone());
+        std::thread::spawn(move || {
+            if let Ok(rt) = tokio::runtime::Builder::new_current_thread()
+                .enable_all()
+                .build()
+            {
+                rt.block_on(watch_signals(shutdown, done));
+            }
+        })
+    };
+    let out = f();
+    done.cancel();
+    let _ = watcher.join();
+    out
+}

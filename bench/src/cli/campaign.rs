@@ -1,0 +1,206 @@
+//! `hopbench campaign`: check a campaign file and its plan, or run it.
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use tokio_util::sync::CancellationToken;
+
+use super::Global;
+use crate::campaign::runner::{self, Prepared, RunOptions, RunSummary};
+use crate::transport::DeviceSpec;
+
+/// Arguments of `hopbench campaign`.
+#[derive(Debug, clap::Args)]
+pub struct Args {
+    /// What to do with the campaign.
+    #[command(subcommand)]
+    pub action: Action,
+}
+
+/// The campaign actions.
+#[derive(Debug, clap::Subcommand)]
+pub enum Action {
+    /// Validate the file and print the plan, with every skipped point and the
+    /// planner's reason; nothing moves.
+    Check(CheckArgs),
+    /// Fly the campaign: plan, run and record every experiment, retry invalid ones,
+    /// print the replay report.
+    Run(RunArgs),
+}
+
+/// Arguments of `hopbench campaign check`.
+#[derive(Debug, clap::Args)]
+pub struct CheckArgs {
+    /// Campaign file (TOML).
+    pub file: PathBuf,
+    /// Print the resolved plan as JSON.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// Arguments of `hopbench campaign run`.
+#[derive(Debug, clap::Args)]
+pub struct RunArgs {
+    /// Campaign file (TOML).
+    pub file: PathBuf,
+    /// Device: `auto` (the attached MKR1000), `mock` (simulated, in process) or a
+    /// serial device path.
+    #[arg(long, default_value = "auto")]
+    pub device: DeviceSpec,
+    /// Output folder for recordings, journal, campaign, robot file and plan
+    /// (default: `campaigns/<name>` under the current folder).
+    #[arg(long, value_name = "DIR")]
+    pub out: Option<PathBuf>,
+    /// Continue the campaign journaled in the output folder with its first
+    /// unfinished experiment.
+    #[arg(long)]
+    pub resume: bool,
+    /// Print the result as JSON (plan, attempts, report); no progress bar.
+    #[arg(long)]
+    pub json: bool,
+    /// Experiments flown at once with the mock (default: one per core); a real
+    /// device always flies one at a time.
+    #[arg(long, value_name = "N")]
+    pub workers: Option<usize>,
+}
+
+/// Runs the chosen action.
+pub fn run(args: Args, global: &Global) -> anyhow::Result<ExitCode> {
+    match args.action {
+        Action::Check(a) => check(a, global),
+        Action::Run(a) => run_campaign(a, global),
+    }
+}
+
+fn check(args: CheckArgs, global: &Global) -> anyhow::Result<ExitCode> {
+    let prepared = Prepared::load(&args.file, global.robot.as_deref())?;
+    if args.json {
+        println!("{}", prepared.plan.to_json());
+    } else {
+        print!("{}", prepared.plan.render());
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
+fn run_campaign(args: RunArgs, global: &Global) -> anyhow::Result<ExitCode> {
+    // Everything is checked before anything moves.
+    let prepared = Prepared::load(&args.file, global.robot.as_deref())?;
+    let out = args
+        .out
+        .clone()
+        .unwrap_or_else(|| PathBuf::from("campaigns").join(&prepared.campaign.name));
+    if !args.json {
+        print!("{}", prepared.plan.render());
+        println!("output folder: {}", out.display());
+    }
+    let options = RunOptions {
+        device: args.device.clone(),
+        out,
+        resume: args.resume,
+        workers: args.workers,
+        progress: !args.json,
+    };
+    let shutdown = CancellationToken::new();
+    let summary = runner::with_signals(&shutdown, || runner::run(&prepared, &options, &shutdown))?;
+    if args.json {
+        print_json(&prepared, &summary)?;
+    } else {
+        print_text(&prepared, &summary);
+    }
+    if summary.interrupted {
+        eprintln!(
+            "hopbench: campaign interrupted (motor stopped); {} of {} experiments done; \
+             continue with: hopbench campaign run {} --out {} --resume",
+            summary
+                .entries
+                .iter()
+                .map(|e| &e.id)
+                .collect::<std::collections::BTreeSet<_>>()
+                .len(),
+            prepared.plan.experiments.len(),
+            args.file.display(),
+            summary.out.display()
+        );
+        return Ok(ExitCode::from(130));
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
+fn print_text(prepared: &Prepared, s: &RunSummary) {
+    if let Some(report) = &s.report {
+        print!("{}", report.render_table());
+    }
+    if s.resumed_attempts > 0 {
+        println!(
+            "resumed: {} attempt(s) were already journaled",
+            s.resumed_attempts
+        );
+    }
+    let retried = s.retried();
+    if !retried.is_empty() {
+        println!("retried ({}):", retried.len());
+        for e in retried {
+            println!(
+                "  {} attempt {}: {}",
+                e.id,
+                e.attempt,
+                e.reason.as_deref().unwrap_or("invalid")
+            );
+        }
+    }
+    let invalid = s.still_invalid();
+    if !invalid.is_empty() {
+        println!(
+            "still invalid after {} attempt(s) ({}):",
+            prepared.campaign.max_attempts,
+            invalid.len()
+        );
+        for e in invalid {
+            println!(
+                "  {}: {}",
+                e.id,
+                e.reason.as_deref().unwrap_or("invalid")
+            );
+        }
+    }
+    if !prepared.plan.skipped.is_empty() {
+        println!("skipped (the planner cannot fly them):");
+        for p in &prepared.plan.skipped {
+            println!("  {p}");
+        }
+    }
+    let ratio = if s.wall_s > 0.0 {
+        s.device_time_s / s.wall_s
+    } else {
+        0.0
+    };
+    println!(
+        "flew {} attempt(s) on {} worker(s): {:.1} s of device time in {:.2} s wall ({:.0}x); \
+         recordings in {}",
+        s.flown.len(),
+        s.workers,
+        s.device_time_s,
+        s.wall_s,
+        ratio,
+        s.out.display()
+    );
+}
+
+fn print_json(prepared: &Prepared, s: &RunSummary) -> anyhow::Result<()> {
+    let v = serde_json::json!({
+        "campaign": prepared.campaign.name,
+        "out": s.out,
+        "plan": prepared.plan,
+        "interrupted": s.interrupted,
+        "resumed_attempts": s.resumed_attempts,
+        "attempts": s.entries,
+        "retried": s.retried(),
+        "still_invalid": s.still_invalid(),
+        "flown": s.flown.len(),
+        "workers": s.workers,
+        "device_time_s": s.device_time_s,
+        "wall_s": s.wall_s,
+        "report": s.report.as_ref().map(|r| r.to_json()),
+    });
+    println!("{}", serde_json::to_string_pretty(&v)?);
+    Ok(())
+}
