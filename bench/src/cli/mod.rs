@@ -8,6 +8,13 @@ use std::process::ExitCode;
 use clap::{Parser, Subcommand};
 
 pub mod campaign;
+pub mod cancel;
+pub mod daemon;
+pub mod estop;
+pub mod jobs;
+pub mod status;
+pub mod submit;
+pub mod watch;
 pub mod design;
 pub mod hop;
 pub mod identify;
@@ -53,6 +60,20 @@ pub enum Command {
     Replay(replay::Args),
     /// Fly a campaign of braking experiments, or check its plan.
     Campaign(campaign::Args),
+    /// Run the bench daemon: owns the device, runs the job queue, serves the API.
+    Daemon(daemon::Args),
+    /// Queue a campaign file or a single brake on the daemon.
+    Submit(submit::Args),
+    /// List the daemon's jobs; pause or resume its queue.
+    Jobs(jobs::Args),
+    /// Cancel a daemon job (a running one stops the motor first).
+    Cancel(cancel::Args),
+    /// Show the daemon, device, link and current job.
+    Status(status::Args),
+    /// Draw the live speed and current from the daemon.
+    Watch(watch::Args),
+    /// Emergency stop through the daemon.
+    Estop(estop::Args),
 }
 
 /// Parses the process arguments and runs the chosen command.
@@ -66,5 +87,12 @@ pub fn main() -> anyhow::Result<ExitCode> {
         Command::Plan(args) => plan::run(args, &cli.global),
         Command::Replay(args) => replay::run(args, &cli.global),
         Command::Campaign(args) => campaign::run(args, &cli.global),
+        Command::Daemon(args) => daemon::run(args, &cli.global),
+        Command::Submit(args) => submit::run(args, &cli.global),
+        Command::Jobs(args) => jobs::run(args, &cli.global),
+        Command::Cancel(args) => cancel::run(args, &cli.global),
+        Command::Status(args) => status::run(args, &cli.global),
+        Command::Watch(args) => watch::run(args, &cli.global),
+        Command::Estop(args) => estop::run(args, &cli.global),
     }
 }

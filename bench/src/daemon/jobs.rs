@@ -70,7 +70,7 @@ pub fn validate(spec: &JobSpec) -> Result<(), String> {
             if let Some(m) = max_hop_m {
                 positive("max_hop_m", *m)?;
             }
-            Ok(())
+            Err("traverse jobs are not run by the daemon in this version; use `hopbench traverse`".into())
         }
     }
 }
@@ -113,6 +113,13 @@ mod tests {
             max_hop_m: None,
         };
         assert!(validate(&t).unwrap_err().contains("slope 31"));
+        let ok = JobSpec::Traverse {
+            distance_m: 385.0,
+            tolerance_m: 5.0,
+            slope_deg: 0.0,
+            max_hop_m: None,
+        };
+        assert!(validate(&ok).unwrap_err().contains("hopbench traverse"));
     }
 
     #[test]

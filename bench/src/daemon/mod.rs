@@ -17,3 +17,8 @@ pub mod paths;
 pub mod queue;
 pub mod server;
 pub mod state;
+pub mod tap;
+pub mod device;
+pub mod worker;
+pub mod run;
+pub mod exec;

@@ -1,0 +1,147 @@
+//! The worker: takes jobs off the queue one at a time and runs them on the device.
+//!
+//! It keeps the device connected (reconnecting after an unplug), starts the next job
+//! when the queue is not paused, and settles each job's end: done, failed, cancelled
+//! by a client, or left `running` for a resume (emergency stop, shutdown, device
+//! lost). A job that is resumed runs through the same library code with its journal,
+//! so nothing it finished is redone.
+
+use std::future::Future;
+use std::pin::Pin;
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+
+use tokio::sync::watch;
+use tokio_util::sync::CancellationToken;
+
+use super::api::{JobInfo, JobState, Progress};
+use super::device::{Connected, DeviceManager};
+use super::state::{RunningJob, Shared, StopReason};
+
+/// How often an idle daemon checks that the device is still there.
+pub const IDLE_PROBE: Duration = Duration::from_secs(1);
+
+/// How a job ended, as the executor saw it.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum JobError {
+    /// The job cannot succeed (bad file, planning error, recorder failure).
+    #[error("{0}")]
+    Failed(String),
+    /// The device went away mid-job: resumed after the reconnection.
+    #[error("device lost: {0}")]
+    DeviceLost(String),
+    /// The job stopped because it was told to (cancel, emergency stop, shutdown).
+    #[error("stopped: {0}")]
+    Stopped(String),
+}
+
+/// Reports progress of the running job.
+pub type ProgressFn<'a> = &'a (dyn Fn(Progress) + Send + Sync);
+
+/// The future an [`Executor`] returns.
+pub type JobFuture<'a> = Pin<Box<dyn Future<Output = Result<serde_json::Value, JobError>> + Send + 'a>>;
+
+/// Runs one job on the device: the bridge to the campaign, brake and traverse code.
+/// The worker closes its own session first; the executor opens the device through
+/// the [`DeviceManager`] (tapped, so the live feed and emergency stop keep working).
+pub trait Executor: Send + Sync {
+    /// Runs `job` (resuming its journal when `resume`) until done or `stop` fires;
+    /// on `stop` the motor is stopped and the recording finished before returning.
+    fn execute<'a>(
+        &'a self,
+        device: &'a mut DeviceManager,
+        job: &'a JobInfo,
+        resume: bool,
+        stop: &'a CancellationToken,
+        progress: ProgressFn<'a>,
+    ) -> JobFuture<'a>;
+}
+
+/// Runs the queue until `shutdown` fires.
+pub async fn run(
+    shared: Arc<Shared>,
+    mut device: DeviceManager,
+    executor: Arc<dyn Executor>,
+    shutdown: CancellationToken,
+) {
+    let mut conn: Option<Connected> = None;
+    loop {
+        if shutdown.is_cancelled() || shared.shutting_down() {
+            return;
+        }
+        let Some(c) = conn.as_mut() else {
+            conn = device.connect(&shutdown).await;
+            continue;
+        };
+        let next = shared.with_queue(|q| q.start_next());
+        let (job, resume) = match next {
+            Err(e) => {
+                eprintln!("hopbench daemon: queue: {e}");
+                tokio::select! {
+                    _ = tokio::time::sleep(IDLE_PROBE) => {}
+                    _ = shutdown.cancelled() => return,
+                }
+                continue;
+            }
+            Ok(None) => {
+                let notified = shared.wake.notified();
+                tokio::select! {
+                    _ = notified => {}
+                    _ = tokio::time::sleep(IDLE_PROBE) => {
+                        // An unplug while idle is noticed here, not at the next job.
+                        if let Err(e) = c.session.status().await {
+                            device.mark_disconnected(Some(e.to_string()));
+                            conn = None;
+                        }
+                    }
+                    _ = shutdown.cancelled() => return,
+                }
+                continue;
+            }
+            Ok(Some(j)) => j,
+        };
+        shared.publish_job(&job);
+        let stop = shutdown.child_token();
+        let (done_tx, done_rx) = watch::channel(false);
+        let running = RunningJob {
+            id: job.id,
+            stop: stop.clone(),
+            stop_reason: Arc::new(Mutex::new(None)),
+            finished: done_rx,
+        };
+        shared.set_current(Some(running.clone()));
+        let progress_shared = shared.clone();
+        let id = job.id;
+        let progress = move |p: Progress| {
+            if let Some(j) = progress_shared.with_queue(|q| q.set_progress(id, p)) {
+                progress_shared.publish_job(&j);
+            }
+        };
+        // The job opens the device itself; the idle session is closed for it.
+        conn = None;
+        let result = executor
+            .execute(&mut device, &job, resume, &stop, &progress)
+            .await;
+        let reason = *running
+            .stop_reason
+            .lock()
+            .unwrap_or_else(|p| p.into_inner());
+        match (reason, result) {
+            (Some(StopReason::Cancel), _) => shared.end_job(
+                id,
+                JobState::Cancelled,
+                Some("cancelled by a client".into()),
+                None,
+            ),
+            // Left running in the queue: resumed when the queue resumes or the
+            // daemon restarts.
+            (Some(StopReason::EmergencyStop | StopReason::Shutdown), _) => {}
+            // Left running: the job resumes through its journal once reconnected.
+            (None, Err(JobError::DeviceLost(e))) => device.mark_disconnected(Some(e)),
+            (None, Ok(result)) => shared.end_job(id, JobState::Done, None, Some(result)),
+            (None, Err(e)) => shared.end_job(id, JobState::Failed, Some(e.to_string()), None),
+        }
+        shared.set_current(None);
+        let _ = done_tx.send(true);
+    }
+}
