@@ -258,9 +258,13 @@ pub fn plan(
 }
 
 fn short_brake_warning(params: &Params, hop: &HopPrediction, dt_min: f64) -> String {
+    let asked = if hop.brake_time_s == 0.0 {
+        "an instant brake".to_string()
+    } else {
+        format!("brake time {:.4} s", hop.brake_time_s)
+    };
     let head = format!(
-        "brake time {:.4} s is shorter than the supply can brake ({} A x K = {:.4} N m): the shortest is {:.4} s",
-        hop.brake_time_s,
+        "{asked} is shorter than the supply can brake ({} A x K = {:.4} N m): the shortest is {:.4} s",
         params.bench.supply_current_limit_a,
         params.max_brake_torque_nm(),
         dt_min

@@ -217,7 +217,11 @@ fn plan_paper_mode_warns_about_the_real_brake() {
         "{}",
         stdout(&o)
     );
-    assert!(stderr(&o).contains("warning: brake time"), "{}", stderr(&o));
+    assert!(
+        stderr(&o).contains("warning: an instant brake is shorter than the supply can brake"),
+        "{}",
+        stderr(&o)
+    );
 }
 
 #[test]
