@@ -69,7 +69,25 @@ fn design_reproduces_the_printed_k_from_the_printed_matrices() {
 fn design_from_the_motor_table_settles() {
     let v = json(&["design", "--settling", "0.1", "--overshoot", "0", "--json"]);
     // Computed, not the printed canonD1.
-    assert!((f(&v, "g") - 0.0229).abs() > 1e-3 || v["phi"][0][1].as_f64().unwrap() < 0.55);
+    // Computed from the motor table (NOTES.md: Phi12 0.4967, Gamma2 0.0457), not canonD1.
+    assert!(
+        (v["phi"][0][1].as_f64().unwrap() - 0.4967).abs() < 1e-4,
+        "{v}"
+    );
+    assert!(
+        (v["gamma"][1].as_f64().unwrap() - 0.0457).abs() < 1e-4,
+        "{v}"
+    );
+    // Critically damped: a double pole at s = -4 / 0.1 s, z = exp(s Ts).
+    let z = v["poles_z"][0][0].as_f64().unwrap();
+    assert!((z - (-40.0f64 * 5e-4).exp()).abs() < 1e-6, "{v}");
+    // The same poles given in the z-plane give the same gains.
+    let zs = format!("{z},{z}");
+    let w = json(&["design", "--poles-z", &zs, "--json"]);
+    assert!(
+        (f(&w, "g") - f(&v, "g")).abs() < 1e-6 * f(&v, "g").abs(),
+        "{w}"
+    );
     let st = f(&v, "settling_time_s");
     assert!(st > 0.05 && st < 0.3, "{v}");
     assert!(f(&v, "overshoot_pct") < 0.5, "{v}");
