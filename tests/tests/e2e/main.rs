@@ -1,3 +1,4 @@
 //! End-to-end tests: one binary, a module per topic.
 mod common;
+mod daemon;
 mod model;
