@@ -2,10 +2,12 @@
 //! experiments, flown through a device session, recorded one file per experiment,
 //! journaled so an interrupted run resumes where it stopped, and scored by the replay.
 pub mod file;
+pub mod flight;
 pub mod journal;
 pub mod plan;
 pub mod runner;
 pub mod schedule;
+pub mod traverse;
 
 pub use file::{Campaign, CampaignFileError};
 pub use journal::{Journal, JournalEntry, JournalError};

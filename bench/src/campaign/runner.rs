@@ -19,26 +19,23 @@ use std::path::{Path, PathBuf};
 use std::sync::{mpsc, Mutex};
 use std::time::Instant;
 
-use hopbench_protocol::Config;
 use indicatif::{ProgressBar, ProgressStyle};
 use serde::Serialize;
 use tokio_util::sync::CancellationToken;
 
-use super::file::{Campaign, CampaignFileError, ControllerSpec};
+use super::file::{Campaign, CampaignFileError};
 use super::journal::{
     sha256_bytes, sha256_file, AttemptVerdict, Journal, JournalEntry, JournalError, JournalHeader,
 };
 use super::plan::{campaign_params, device_seed, PlannedExperiment, PlanningError, ResolvedPlan};
 use super::schedule::{next_round, recording_name, Task};
-use crate::experiment::{run_experiment, BrakeMode, ExperimentSpec};
-use crate::model::design::{design, PoleSpec, SimSpec};
-use crate::model::motor::MotorModel;
+use super::flight::{spec_for_plan, Flyer, Target};
+use crate::experiment::ExperimentSpec;
 use crate::model::params::{Params, ParamsError};
-use crate::recorder::{partial_path, Recorder, RecordingInfo};
+use crate::recorder::partial_path;
 use crate::recording::Outcome;
 use crate::replay::{self, ModelChoice, Report, ReplayOptions, Verdict};
-use crate::session::{Session, SessionOptions};
-use crate::transport::{BoxStream, DeviceSpec};
+use crate::transport::DeviceSpec;
 
 /// Name of the copy of the campaign file stored with the recordings.
 pub const CAMPAIGN_COPY: &str = "campaign.toml";
@@ -46,8 +43,6 @@ pub const CAMPAIGN_COPY: &str = "campaign.toml";
 pub const ROBOT_COPY: &str = "robot.toml";
 /// Name of the resolved plan stored with the recordings.
 pub const PLAN_FILE: &str = "plan.json";
-/// Host silence after which the device stops the motor, ms.
-pub const WATCHDOG_MS: u32 = 500;
 
 /// Why a campaign could not run.
 #[derive(Debug, thiserror::Error)]
@@ -64,9 +59,6 @@ pub enum RunError {
     /// The journal could not be used.
     #[error(transparent)]
     Journal(#[from] JournalError),
-    /// The controller could not be designed.
-    #[error("controller design: {0}")]
-    Design(String),
     /// A file of the output folder could not be written or read.
     #[error("{path}: {source}")]
     Io {
@@ -232,80 +224,9 @@ impl RunSummary {
     }
 }
 
-/// The controller configuration sent to the device: gains from the campaign's
-/// controller spec (designed on the robot file's motor, or given), limits from what
-/// the device reports.
-pub fn device_config(
-    params: &Params,
-    spec: &ControllerSpec,
-    session: &Session,
-    decimation: u16,
-) -> Result<Config, RunError> {
-    let (k1, k2, g) = match *spec {
-        ControllerSpec::Gains { k1, k2, g } => (k1, k2, g),
-        ControllerSpec::Design {
-            settling_time_s,
-            overshoot_pct,
-        } => {
-            let ts = params.bench.sample_time_s;
-            let motor = MotorModel::new(params.motor);
-            let d = motor
-                .discretize(ts)
-                .map_err(|e| RunError::Design(e.to_string()))?;
-            let plant = crate::model::design::Plant {
-                phi: d.phi,
-                gamma: d.gamma,
-                ts,
-                continuous: Some(motor.continuous()),
-            };
-            let sim = SimSpec {
-                step_rad_s: 100.0,
-                supply_v: params.bench.supply_voltage_v,
-                duration_s: (settling_time_s * 5.0).max(0.1),
-            };
-            let dz = design(
-                &plant,
-                &PoleSpec::Response {
-                    settling_s: settling_time_s,
-                    overshoot_pct,
-                },
-                &sim,
-            )
-            .map_err(|e| RunError::Design(e.to_string()))?;
-            (dz.k[0], dz.k[1], dz.g)
-        }
-    };
-    let limits = session.info().limits;
-    Ok(Config {
-        k1: k1 as f32,
-        k2: k2 as f32,
-        g: g as f32,
-        sample_time_us: (params.bench.sample_time_s * 1e6).round() as u32,
-        max_speed_rad_s: limits.max_speed_rad_s,
-        max_voltage_v: (params.bench.supply_voltage_v as f32).min(limits.supply_voltage_v),
-        max_current_a: limits.max_current_a,
-        telemetry_decimation: decimation,
-        watchdog_timeout_ms: WATCHDOG_MS,
-    })
-}
-
 /// The experiment spec of one planned experiment under the campaign's profile.
 pub fn experiment_spec(campaign: &Campaign, e: &PlannedExperiment) -> ExperimentSpec {
-    let brake = if e.plan.brake_time_s > 0.0 {
-        BrakeMode::Ramp {
-            time_s: e.plan.brake_time_s,
-        }
-    } else {
-        BrakeMode::MaxEffort
-    };
-    let mut spec = ExperimentSpec::new(e.id.clone(), e.plan.omega_f_rad_s, brake);
-    spec.ramp_rad_s2 = campaign.spin_up.ramp_rad_s2;
-    spec.hold_s = campaign.spin_up.hold_s;
-    spec.settle_tolerance_rad_s = campaign.spin_up.settle_tolerance_rad_s;
-    spec.decimation = campaign.decimation as u16;
-    spec.slope_deg = Some(e.slope_deg);
-    spec.target_m = Some(e.distance_m);
-    spec
+    spec_for_plan(&e.id, &e.plan, &campaign.spin_up, campaign.decimation as u16)
 }
 
 fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> RunError + '_ {
@@ -384,15 +305,6 @@ fn clear_unfinished(out: &Path, plan: &ResolvedPlan, tasks: &[Task]) -> Result<(
     Ok(())
 }
 
-/// The device of a run.
-#[derive(Debug, Clone)]
-enum Device {
-    /// A fresh in-process mock per experiment.
-    Mock,
-    /// One serial device.
-    Serial(String),
-}
-
 /// What a worker reports for one attempt.
 enum Report1 {
     Flown(Box<Flown>),
@@ -405,34 +317,23 @@ enum Report1 {
 struct Ctx<'a> {
     prepared: &'a Prepared,
     out: &'a Path,
-    device: Device,
+    target: Target,
     replay: ReplayOptions,
     shutdown: &'a CancellationToken,
 }
 
-async fn connect(ctx: &Ctx<'_>, params: &Params) -> Result<Session, String> {
-    let stream: BoxStream = match &ctx.device {
-        Device::Mock => unreachable!("mock sessions are made per experiment"),
-        Device::Serial(path) => Box::new(
-            crate::transport::serial::open(path).map_err(|e| e.to_string())?,
-        ),
-    };
-    let mut session = Session::connect(stream, SessionOptions::default())
-        .await
-        .map_err(|e| e.to_string())?;
-    let cfg = device_config(
-        params,
-        &ctx.prepared.campaign.controller,
-        &session,
-        ctx.prepared.campaign.decimation as u16,
-    )
-    .map_err(|e| e.to_string())?;
-    session.configure(cfg).await.map_err(|e| e.to_string())?;
-    Ok(session)
+/// The journal verdict of a replay verdict.
+pub fn attempt_verdict(v: Verdict) -> AttemptVerdict {
+    match v {
+        Verdict::Pass => AttemptVerdict::Pass,
+        Verdict::Marginal => AttemptVerdict::Marginal,
+        Verdict::Fail => AttemptVerdict::Fail,
+        Verdict::Invalid => AttemptVerdict::Invalid,
+    }
 }
 
 /// Flies one attempt and scores its recording.
-async fn fly(ctx: &Ctx<'_>, task: Task, serial: &mut Option<Session>) -> Report1 {
+async fn fly(ctx: &Ctx<'_>, task: Task, flyer: &mut Flyer) -> Report1 {
     let prepared = ctx.prepared;
     let e = &prepared.plan.experiments[task.experiment];
     let failed = |reason: String| Report1::Failed {
@@ -442,83 +343,11 @@ async fn fly(ctx: &Ctx<'_>, task: Task, serial: &mut Option<Session>) -> Report1
     let name = recording_name(&e.id, task.attempt);
     let path = ctx.out.join(&name);
     let spec = experiment_spec(&prepared.campaign, e);
-
-    let mut params = prepared.params.clone();
-    let mut mock = None;
-    let mut session = match &ctx.device {
-        Device::Mock => {
-            let seed = device_seed(prepared.campaign.seed, &e.id, task.attempt) >> 1;
-            params
-                .mock
-                .get_or_insert_with(Default::default)
-                .insert("seed".into(), toml::Value::Integer(seed as i64));
-            let stop = CancellationToken::new();
-            let (stream, handle) = match crate::mock::spawn_in_process(
-                &params,
-                crate::mock::MockOptions::default(),
-                stop.clone(),
-            ) {
-                Ok(x) => x,
-                Err(err) => return failed(format!("mock device: {err}")),
-            };
-            mock = Some((stop, handle));
-            let mut s = match Session::connect(stream, SessionOptions::default()).await {
-                Ok(s) => s,
-                Err(err) => return failed(err.to_string()),
-            };
-            let cfg = match device_config(
-                &params,
-                &prepared.campaign.controller,
-                &s,
-                spec.decimation,
-            ) {
-                Ok(c) => c,
-                Err(err) => return failed(err.to_string()),
-            };
-            if let Err(err) = s.configure(cfg).await {
-                return failed(err.to_string());
-            }
-            Some(s)
-        }
-        Device::Serial(_) => None,
-    };
-    let session_ref: &mut Session = match (&mut session, &ctx.device) {
-        (Some(s), _) => s,
-        (None, _) => {
-            if serial.is_none() {
-                match connect(ctx, &params).await {
-                    Ok(s) => *serial = Some(s),
-                    Err(err) => return failed(err),
-                }
-            }
-            serial.as_mut().expect("connected above")
-        }
-    };
-    let info = RecordingInfo {
-        run: session_ref.run_metadata(),
-        robot_toml: params.to_toml_string(),
-    };
-    let mut recorder = match Recorder::create(&path, &info) {
-        Ok(r) => r,
-        Err(err) => return failed(err.to_string()),
-    };
-    let outcome = match run_experiment(session_ref, &spec, &mut recorder, ctx.shutdown).await {
+    let seed = device_seed(prepared.campaign.seed, &e.id, task.attempt);
+    let outcome = match flyer.fly(&spec, seed, &path, ctx.shutdown).await {
         Ok(o) => o,
         Err(err) => return failed(err.to_string()),
     };
-    if let Err(err) = recorder.finish() {
-        return failed(err.to_string());
-    }
-    let link_lost = session_ref.closed().is_some();
-    drop(session);
-    if let Some((stop, handle)) = mock {
-        stop.cancel();
-        let _ = handle.await;
-    }
-    if link_lost {
-        // A real device that went away: reconnect before the next experiment.
-        *serial = None;
-    }
     if ctx.shutdown.is_cancelled() && outcome.outcome == Outcome::Aborted {
         return Report1::Interrupted;
     }
@@ -526,17 +355,8 @@ async fn fly(ctx: &Ctx<'_>, task: Task, serial: &mut Option<Session>) -> Report1
         Ok(f) => f,
         Err(err) => return failed(format!("scoring {}: {err}", path.display())),
     };
-    let result = scored.experiments.iter().find(|r| r.id == e.id);
-    let (verdict, mut reason) = match result {
-        Some(r) => (
-            match r.verdict {
-                Verdict::Pass => AttemptVerdict::Pass,
-                Verdict::Marginal => AttemptVerdict::Marginal,
-                Verdict::Fail => AttemptVerdict::Fail,
-                Verdict::Invalid => AttemptVerdict::Invalid,
-            },
-            r.reason.clone(),
-        ),
+    let (mut verdict, mut reason) = match scored.experiments.iter().find(|r| r.id == e.id) {
+        Some(r) => (attempt_verdict(r.verdict), r.reason.clone()),
         None => (
             AttemptVerdict::Invalid,
             Some("the recording holds no experiment record".into()),
@@ -544,13 +364,9 @@ async fn fly(ctx: &Ctx<'_>, task: Task, serial: &mut Option<Session>) -> Report1
     };
     if outcome.outcome == Outcome::Aborted {
         // An aborted experiment is never scored, whatever its samples say.
+        verdict = AttemptVerdict::Invalid;
         reason = outcome.reason.clone().or(reason);
     }
-    let verdict = if outcome.outcome == Outcome::Aborted {
-        AttemptVerdict::Invalid
-    } else {
-        verdict
-    };
     let sha256 = match sha256_file(&path) {
         Ok(s) => s,
         Err(err) => return failed(err.to_string()),
@@ -588,8 +404,21 @@ fn worker(ctx: &Ctx<'_>, queue: &Mutex<VecDeque<Task>>, stop: &CancellationToken
             return;
         }
     };
+    let mut flyer = match Flyer::new(
+        ctx.target.clone(),
+        ctx.prepared.params.clone(),
+        &ctx.prepared.campaign.controller,
+    ) {
+        Ok(f) => f,
+        Err(err) => {
+            let _ = tx.send(Report1::Failed {
+                id: "-".into(),
+                reason: err.to_string(),
+            });
+            return;
+        }
+    };
     rt.block_on(async {
-        let mut serial = None;
         loop {
             if stop.is_cancelled() || ctx.shutdown.is_cancelled() {
                 break;
@@ -597,7 +426,7 @@ fn worker(ctx: &Ctx<'_>, queue: &Mutex<VecDeque<Task>>, stop: &CancellationToken
             let Some(task) = queue.lock().expect("queue lock").pop_front() else {
                 break;
             };
-            let r = fly(ctx, task, &mut serial).await;
+            let r = fly(ctx, task, &mut flyer).await;
             let fatal = matches!(r, Report1::Failed { .. });
             if tx.send(r).is_err() || fatal {
                 break;
@@ -645,22 +474,16 @@ pub fn run(
     options: &RunOptions,
     shutdown: &CancellationToken,
 ) -> Result<RunSummary, RunError> {
-    let device = match &options.device {
-        DeviceSpec::Mock => Device::Mock,
-        DeviceSpec::Auto => Device::Serial(
-            crate::transport::serial::find_auto().map_err(|e| RunError::Experiment {
-                id: "-".into(),
-                reason: e.to_string(),
-            })?,
-        ),
-        DeviceSpec::Path(p) => Device::Serial(p.display().to_string()),
-    };
+    let target = Target::from_spec(&options.device).map_err(|e| RunError::Experiment {
+        id: "-".into(),
+        reason: e.to_string(),
+    })?;
     let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
-    let workers = match (&device, options.workers) {
-        (Device::Mock, Some(n)) => n.max(1),
-        (Device::Mock, None) => cores,
-        (Device::Serial(_), Some(n)) if n > 1 => return Err(RunError::Workers(n)),
-        (Device::Serial(_), _) => 1,
+    let workers = match (target.is_mock(), options.workers) {
+        (true, Some(n)) => n.max(1),
+        (true, None) => cores,
+        (false, Some(n)) if n > 1 => return Err(RunError::Workers(n)),
+        (false, _) => 1,
     };
     let out = options.out.as_path();
     let (mut journal, mut entries) = open_journal(prepared, out, options.resume)?;
@@ -669,7 +492,7 @@ pub fn run(
     let ctx = Ctx {
         prepared,
         out,
-        device,
+        target,
         // Scoring inside a worker uses that worker's thread only.
         replay: prepared.replay_options(Some(1)),
         shutdown,

@@ -21,6 +21,7 @@ pub mod identify;
 pub mod info;
 pub mod plan;
 pub mod replay;
+pub mod traverse;
 
 /// hopbench: design, plan, run, record and score flywheel-brake hops of INAHOPPER.
 #[derive(Debug, Parser)]
@@ -60,6 +61,8 @@ pub enum Command {
     Replay(replay::Args),
     /// Fly a campaign of braking experiments, or check its plan.
     Campaign(campaign::Args),
+    /// Cover a long distance hop after hop, each planned from the last landing.
+    Traverse(traverse::Args),
     /// Run the bench daemon: owns the device, runs the job queue, serves the API.
     Daemon(daemon::Args),
     /// Queue a campaign file or a single brake on the daemon.
@@ -87,6 +90,7 @@ pub fn main() -> anyhow::Result<ExitCode> {
         Command::Plan(args) => plan::run(args, &cli.global),
         Command::Replay(args) => replay::run(args, &cli.global),
         Command::Campaign(args) => campaign::run(args, &cli.global),
+        Command::Traverse(args) => traverse::run(args, &cli.global),
         Command::Daemon(args) => daemon::run(args, &cli.global),
         Command::Submit(args) => submit::run(args, &cli.global),
         Command::Jobs(args) => jobs::run(args, &cli.global),

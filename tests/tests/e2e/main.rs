@@ -1,4 +1,5 @@
 //! End-to-end tests: one binary, a module per topic.
+mod campaign;
 mod common;
 mod daemon;
 mod model;

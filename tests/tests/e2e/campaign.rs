@@ -1,0 +1,390 @@
+//! Campaigns and traverses against the mock device: recordings, report, resume
+//! after SIGKILL, refusal of bad campaign files.
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::process::Stdio;
+use std::time::{Duration, Instant};
+
+use serde_json::Value;
+
+use crate::common::{hopbench, run, scratch_dir, stderr, stdout};
+
+fn campaigns_dir() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("..")
+        .join("bench")
+        .join("campaigns")
+}
+
+fn json(out: &std::process::Output) -> Value {
+    serde_json::from_str(&stdout(out)).unwrap_or_else(|e| {
+        panic!(
+            "not JSON ({e}):\nstdout: {}\nstderr: {}",
+            stdout(out),
+            stderr(out)
+        )
+    })
+}
+
+fn journal(dir: &Path) -> Vec<Value> {
+    std::fs::read_to_string(dir.join("journal.jsonl"))
+        .expect("journal")
+        .lines()
+        .map(|l| serde_json::from_str(l).expect("journal line"))
+        .collect()
+}
+
+fn replay_json(dir: &Path) -> Value {
+    let out = run(&["replay", dir.to_str().unwrap(), "--json"]);
+    assert!(out.status.success(), "replay failed: {}", stderr(&out));
+    json(&out)
+}
+
+#[test]
+fn quick_campaign_records_every_experiment_and_reports_like_replay() {
+    let dir = scratch_dir("campaign-quick");
+    let out_dir = dir.join("out");
+    let quick = campaigns_dir().join("quick.toml");
+    let started = Instant::now();
+    let out = run(&[
+        "campaign",
+        "run",
+        quick.to_str().unwrap(),
+        "--device",
+        "mock",
+        "--out",
+        out_dir.to_str().unwrap(),
+        "--json",
+    ]);
+    let wall = started.elapsed();
+    assert!(out.status.success(), "campaign failed: {}", stderr(&out));
+    let v = json(&out);
+    let planned: Vec<String> = v["plan"]["experiments"]
+        .as_array()
+        .expect("plan experiments")
+        .iter()
+        .map(|e| e["id"].as_str().unwrap().to_string())
+        .collect();
+    assert!(!planned.is_empty());
+    // One valid recording per planned experiment.
+    for id in &planned {
+        let file = out_dir.join(format!("{id}.mcap"));
+        assert!(file.is_file(), "missing recording {}", file.display());
+    }
+    let report = &v["report"];
+    let rows = report["experiments"].as_array().expect("report rows");
+    let mut by_id: BTreeMap<&str, Vec<&Value>> = BTreeMap::new();
+    for r in rows {
+        by_id.entry(r["id"].as_str().unwrap()).or_default().push(r);
+    }
+    for id in &planned {
+        let attempts = &by_id[id.as_str()];
+        let last = attempts.last().unwrap();
+        assert_ne!(last["verdict"], "invalid", "{id} has no valid recording");
+        assert!(last["distance_m"].as_f64().unwrap() > 0.0);
+    }
+    // The campaign, robot file and plan are stored beside the recordings.
+    for f in ["campaign.toml", "robot.toml", "plan.json", "journal.jsonl"] {
+        assert!(out_dir.join(f).is_file(), "{f} missing");
+    }
+    // The printed report is replay's on the same folder.
+    let replayed = replay_json(&out_dir);
+    assert_eq!(report["experiments"], replayed["experiments"]);
+    assert_eq!(report["summary"], replayed["summary"]);
+    // Journal: one line per recording, with its checksum.
+    let entries: Vec<Value> = journal(&out_dir)
+        .into_iter()
+        .filter(|e| e["kind"] == "experiment")
+        .collect();
+    assert_eq!(entries.len(), rows.len());
+    for e in &entries {
+        assert_eq!(e["sha256"].as_str().unwrap().len(), 64);
+        assert!(out_dir.join(e["file"].as_str().unwrap()).is_file());
+    }
+    // A second run into the same folder is refused (it would mix campaigns).
+    let again = run(&[
+        "campaign",
+        "run",
+        quick.to_str().unwrap(),
+        "--device",
+        "mock",
+        "--out",
+        out_dir.to_str().unwrap(),
+    ]);
+    assert!(!again.status.success());
+    assert!(stderr(&again).contains("--resume"), "{}", stderr(&again));
+    eprintln!("quick campaign: {:.2} s wall", wall.as_secs_f64());
+}
+
+const SMALL: &str = r#"
+name = "small"
+slopes_deg = [-10, 0, 10, 20]
+distances_m = [10, 30]
+repetitions = 2
+order = "shuffled"
+seed = 42
+infeasible = "skip"
+[spin_up]
+ramp_rad_s2 = 2000
+hold_s = 0.05
+settle_tolerance_rad_s = 2
+[telemetry]
+decimation = 1
+"#;
+
+fn scored(v: &Value) -> Vec<(String, String, String)> {
+    let mut rows: Vec<(String, String, String)> = v["experiments"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|r| {
+            (
+                r["id"].as_str().unwrap().to_string(),
+                r["distance_m"].to_string(),
+                r["verdict"].to_string(),
+            )
+        })
+        .collect();
+    rows.sort();
+    rows
+}
+
+#[test]
+fn campaign_killed_mid_run_resumes_to_the_same_results() {
+    let dir = scratch_dir("campaign-resume");
+    let file = dir.join("small.toml");
+    std::fs::write(&file, SMALL).unwrap();
+    let whole = dir.join("whole");
+    let cut = dir.join("cut");
+
+    let out = run(&[
+        "campaign",
+        "run",
+        file.to_str().unwrap(),
+        "--device",
+        "mock",
+        "--out",
+        whole.to_str().unwrap(),
+        "--json",
+    ]);
+    assert!(out.status.success(), "{}", stderr(&out));
+
+    // Same campaign, killed with SIGKILL once two experiments are journaled.
+    let mut child = hopbench()
+        .args([
+            "campaign",
+            "run",
+            file.to_str().unwrap(),
+            "--device",
+            "mock",
+            "--workers",
+            "1",
+            "--out",
+            cut.to_str().unwrap(),
+            "--json",
+        ])
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let deadline = Instant::now() + Duration::from_secs(60);
+    loop {
+        let n = std::fs::read_to_string(cut.join("journal.jsonl"))
+            .map(|t| t.lines().filter(|l| l.contains("\"experiment\"")).count())
+            .unwrap_or(0);
+        if n >= 2 {
+            break;
+        }
+        assert!(
+            child.try_wait().unwrap().is_none(),
+            "campaign ended before it could be killed"
+        );
+        assert!(Instant::now() < deadline, "no progress in the journal");
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    assert!(
+        child.try_wait().unwrap().is_none(),
+        "campaign finished before the kill"
+    );
+    child.kill().unwrap(); // SIGKILL
+    child.wait().unwrap();
+    let before: Vec<Value> = journal(&cut)
+        .into_iter()
+        .filter(|e| e["kind"] == "experiment")
+        .collect();
+    assert!(before.len() < 16, "the kill came too late to test a resume");
+
+    let out = run(&[
+        "campaign",
+        "run",
+        file.to_str().unwrap(),
+        "--device",
+        "mock",
+        "--out",
+        cut.to_str().unwrap(),
+        "--resume",
+        "--json",
+    ]);
+    assert!(out.status.success(), "resume failed: {}", stderr(&out));
+
+    // Nothing finished before the kill was redone or lost.
+    let after: Vec<Value> = journal(&cut)
+        .into_iter()
+        .filter(|e| e["kind"] == "experiment")
+        .collect();
+    for b in &before {
+        let same: Vec<&Value> = after
+            .iter()
+            .filter(|a| a["id"] == b["id"] && a["attempt"] == b["attempt"])
+            .collect();
+        assert_eq!(same.len(), 1, "{} was redone or lost", b["id"]);
+        assert_eq!(same[0]["sha256"], b["sha256"]);
+    }
+    let mut first_attempts: Vec<&str> = after
+        .iter()
+        .filter(|a| a["attempt"] == 1)
+        .map(|a| a["id"].as_str().unwrap())
+        .collect();
+    first_attempts.sort();
+    let n = first_attempts.len();
+    first_attempts.dedup();
+    assert_eq!(first_attempts.len(), n, "an experiment ran twice");
+    assert_eq!(n, 16);
+    // No stale partial file is left.
+    for entry in std::fs::read_dir(&cut).unwrap() {
+        let name = entry.unwrap().file_name().into_string().unwrap();
+        assert!(!name.ends_with(".partial"), "left over: {name}");
+    }
+    // Same results as the uninterrupted run.
+    assert_eq!(scored(&replay_json(&whole)), scored(&replay_json(&cut)));
+}
+
+#[test]
+fn invalid_campaign_files_are_refused_with_their_line() {
+    let dir = scratch_dir("campaign-invalid");
+    let cases = [
+        (
+            "unknown.toml",
+            "name = \"x\"\nslopes_deg = [0]\ndistances_m = [10]\nrepetitons = 2\n",
+            4,
+            "repetitons",
+        ),
+        (
+            "slope.toml",
+            "name = \"x\"\ndistances_m = [10]\nslopes_deg = [0,\n  45]\n",
+            4,
+            "out of the range",
+        ),
+        (
+            "list.toml",
+            "name = \"x\"\ndistances_m = [10]\nslopes_deg = [0, 5\norder = \"grid\"\n",
+            3,
+            "array",
+        ),
+        (
+            "elem.toml",
+            "name = \"x\"\nslopes_deg = [0]\n\ndistances_m = [10, \"far\"]\n",
+            4,
+            "",
+        ),
+    ];
+    for (name, text, line, what) in cases {
+        let file = dir.join(name);
+        std::fs::write(&file, text).unwrap();
+        let out_dir = dir.join(format!("{name}.out"));
+        for args in [
+            vec!["campaign", "check", file.to_str().unwrap()],
+            vec![
+                "campaign",
+                "run",
+                file.to_str().unwrap(),
+                "--device",
+                "mock",
+                "--out",
+                out_dir.to_str().unwrap(),
+            ],
+        ] {
+            let out = run(&args);
+            assert!(!out.status.success(), "{name} accepted");
+            let err = stderr(&out);
+            assert!(
+                err.contains(&format!("{name}:{line}:")),
+                "{name}: expected line {line} in: {err}"
+            );
+            assert!(err.contains(what), "{name}: expected {what:?} in: {err}");
+        }
+        assert!(!out_dir.exists(), "{name}: something was written");
+    }
+}
+
+#[test]
+fn check_prints_the_plan_with_skipped_points() {
+    let paper = campaigns_dir().join("paper.toml");
+    let out = run(&["campaign", "check", paper.to_str().unwrap()]);
+    assert!(out.status.success(), "{}", stderr(&out));
+    let text = stdout(&out);
+    assert!(text.contains("skipped"), "{text}");
+    let out = run(&["campaign", "check", paper.to_str().unwrap(), "--json"]);
+    let v = json(&out);
+    let experiments = v["experiments"].as_array().unwrap().len();
+    let skipped = v["skipped"].as_array().unwrap();
+    let skipped_runs: u64 = skipped
+        .iter()
+        .map(|s| s["repetitions"].as_u64().unwrap())
+        .sum();
+    assert_eq!(experiments as u64 + skipped_runs, 1092);
+    let has = |slope: f64, d: f64| {
+        skipped.iter().any(|s| {
+            s["slope_deg"].as_f64() == Some(slope)
+                && s["distance_m"].as_f64() == Some(d)
+                && !s["reason"].as_str().unwrap().is_empty()
+        })
+    };
+    assert!(has(-30.0, 100.0), "{skipped:?}");
+    assert!(has(-25.0, 100.0), "{skipped:?}");
+}
+
+#[test]
+fn traverse_hops_until_within_tolerance_and_records_each_hop() {
+    let dir = scratch_dir("traverse");
+    let out = run(&[
+        "traverse",
+        "--distance",
+        "385",
+        "--tolerance",
+        "5",
+        "--slope",
+        "0",
+        "--device",
+        "mock",
+        "--out",
+        dir.to_str().unwrap(),
+        "--json",
+    ]);
+    assert!(out.status.success(), "{}", stderr(&out));
+    let v = json(&out);
+    let hops = v["hops"].as_array().unwrap();
+    assert!(hops.len() >= 4, "{hops:?}");
+    let mut total = 0.0;
+    for (i, h) in hops.iter().enumerate() {
+        let target = h["target_m"].as_f64().unwrap();
+        assert!(target > 0.0 && target <= 100.0 + 1e-9, "hop {i}: {target}");
+        let landing = h["landing_m"].as_f64().unwrap();
+        total += if h["backwards"].as_bool().unwrap() {
+            -landing
+        } else {
+            landing
+        };
+        assert!((h["total_m"].as_f64().unwrap() - total).abs() < 1e-6);
+        assert!(dir.join(h["file"].as_str().unwrap()).is_file());
+    }
+    if v["reached"].as_bool().unwrap() {
+        assert!((total - 385.0).abs() <= 5.0, "{total}");
+    }
+    let text = run(&["replay", dir.to_str().unwrap(), "--json"]);
+    assert!(text.status.success());
+    assert_eq!(
+        json(&text)["experiments"].as_array().unwrap().len(),
+        hops.len()
+    );
+}
