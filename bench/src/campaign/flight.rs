@@ -65,7 +65,10 @@ impl Target {
 
 /// The controller gains of `spec`: designed on the robot file's motor for the
 /// settling time and overshoot, or given.
-pub fn controller_gains(params: &Params, spec: &ControllerSpec) -> Result<(f64, f64, f64), FlightError> {
+pub fn controller_gains(
+    params: &Params,
+    spec: &ControllerSpec,
+) -> Result<(f64, f64, f64), FlightError> {
     match *spec {
         ControllerSpec::Gains { k1, k2, g } => Ok((k1, k2, g)),
         ControllerSpec::Design {

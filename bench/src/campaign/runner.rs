@@ -24,17 +24,17 @@ use serde::Serialize;
 use tokio_util::sync::CancellationToken;
 
 use super::file::{Campaign, CampaignFileError};
+use super::flight::{spec_for_plan, Flyer, Target};
 use super::journal::{
     sha256_bytes, sha256_file, AttemptVerdict, Journal, JournalEntry, JournalError, JournalHeader,
 };
 use super::plan::{campaign_params, device_seed, PlannedExperiment, PlanningError, ResolvedPlan};
 use super::schedule::{next_round, recording_name, Task};
-use super::flight::{spec_for_plan, Flyer, Target};
 use crate::experiment::ExperimentSpec;
 use crate::model::params::{Params, ParamsError};
 use crate::recorder::partial_path;
 use crate::recording::Outcome;
-use crate::replay::{self, ModelChoice, Report, ReplayOptions, Verdict};
+use crate::replay::{self, ModelChoice, ReplayOptions, Report, Verdict};
 use crate::transport::DeviceSpec;
 
 /// Name of the copy of the campaign file stored with the recordings.
@@ -226,7 +226,12 @@ impl RunSummary {
 
 /// The experiment spec of one planned experiment under the campaign's profile.
 pub fn experiment_spec(campaign: &Campaign, e: &PlannedExperiment) -> ExperimentSpec {
-    spec_for_plan(&e.id, &e.plan, &campaign.spin_up, campaign.decimation as u16)
+    spec_for_plan(
+        &e.id,
+        &e.plan,
+        &campaign.spin_up,
+        campaign.decimation as u16,
+    )
 }
 
 fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> RunError + '_ {
@@ -293,7 +298,10 @@ fn open_journal(
 /// `.partial` files and recordings finished but never journaled. They are flown again.
 fn clear_unfinished(out: &Path, plan: &ResolvedPlan, tasks: &[Task]) -> Result<(), RunError> {
     for t in tasks {
-        let path = out.join(recording_name(&plan.experiments[t.experiment].id, t.attempt));
+        let path = out.join(recording_name(
+            &plan.experiments[t.experiment].id,
+            t.attempt,
+        ));
         for p in [partial_path(&path), path] {
             match std::fs::remove_file(&p) {
                 Ok(()) => {}
@@ -311,7 +319,10 @@ enum Report1 {
     /// Cut short by the shutdown request: not journaled, flown again on resume.
     Interrupted,
     /// The device or the recorder failed: the campaign stops.
-    Failed { id: String, reason: String },
+    Failed {
+        id: String,
+        reason: String,
+    },
 }
 
 struct Ctx<'a> {
@@ -390,7 +401,12 @@ async fn fly(ctx: &Ctx<'_>, task: Task, flyer: &mut Flyer) -> Report1 {
     }))
 }
 
-fn worker(ctx: &Ctx<'_>, queue: &Mutex<VecDeque<Task>>, stop: &CancellationToken, tx: mpsc::Sender<Report1>) {
+fn worker(
+    ctx: &Ctx<'_>,
+    queue: &Mutex<VecDeque<Task>>,
+    stop: &CancellationToken,
+    tx: mpsc::Sender<Report1>,
+) {
     let rt = match tokio::runtime::Builder::new_current_thread()
         .enable_all()
         .build()
@@ -569,8 +585,8 @@ pub fn run(
     if let Some(f) = failure {
         return Err(f);
     }
-    let interrupted = shutdown.is_cancelled()
-        && !next_round(&prepared.plan, &entries, max_attempts).is_empty();
+    let interrupted =
+        shutdown.is_cancelled() && !next_round(&prepared.plan, &entries, max_attempts).is_empty();
     let report = if interrupted {
         None
     } else {

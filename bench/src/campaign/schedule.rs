@@ -162,6 +162,9 @@ mod tests {
         );
         all.push(entry(ids[0], 3, AttemptVerdict::Invalid));
         assert!(next_round(&p, &all, 3).is_empty());
-        assert!(next_round(&p, &all[..4], 1).is_empty(), "max_attempts 1 never retries");
+        assert!(
+            next_round(&p, &all[..4], 1).is_empty(),
+            "max_attempts 1 never retries"
+        );
     }
 }

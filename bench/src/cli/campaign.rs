@@ -155,11 +155,7 @@ fn print_text(prepared: &Prepared, s: &RunSummary) {
             invalid.len()
         );
         for e in invalid {
-            println!(
-                "  {}: {}",
-                e.id,
-                e.reason.as_deref().unwrap_or("invalid")
-            );
+            println!("  {}: {}", e.id, e.reason.as_deref().unwrap_or("invalid"));
         }
     }
     if !prepared.plan.skipped.is_empty() {
