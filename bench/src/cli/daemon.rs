@@ -61,7 +61,10 @@ impl ConnectArgs {
             });
         }
         let data = paths::data_dir(self.data.as_deref())?;
-        Ok(Endpoint::Unix(paths::socket_path(self.socket.as_deref(), &data)))
+        Ok(Endpoint::Unix(paths::socket_path(
+            self.socket.as_deref(),
+            &data,
+        )))
     }
 
     /// Connects, saying clearly when no daemon runs.
@@ -116,7 +119,9 @@ pub fn run(args: Args, global: &Global) -> anyhow::Result<ExitCode> {
                 args.device,
                 s.socket.display(),
                 s.data_dir.display(),
-                s.listen.map(|a| format!(", api on tcp {a}")).unwrap_or_default(),
+                s.listen
+                    .map(|a| format!(", api on tcp {a}"))
+                    .unwrap_or_default(),
                 s.foxglove
                     .map(|a| format!(", Foxglove live view ws://{a}"))
                     .unwrap_or_default(),

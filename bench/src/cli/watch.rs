@@ -42,7 +42,11 @@ impl View {
     fn push(&mut self, t: f64, w: f64, i: f64) {
         self.speed.push_back((t, w));
         self.current.push_back((t, i));
-        while self.speed.front().is_some_and(|&(t0, _)| t - t0 > self.window) {
+        while self
+            .speed
+            .front()
+            .is_some_and(|&(t0, _)| t - t0 > self.window)
+        {
             self.speed.pop_front();
             self.current.pop_front();
         }
@@ -51,10 +55,14 @@ impl View {
     fn bounds(data: &VecDeque<(f64, f64)>) -> ([f64; 2], [f64; 2]) {
         let t0 = data.front().map_or(0.0, |p| p.0);
         let t1 = data.back().map_or(1.0, |p| p.0).max(t0 + 1e-3);
-        let (lo, hi) = data
-            .iter()
-            .fold((f64::MAX, f64::MIN), |(lo, hi), p| (lo.min(p.1), hi.max(p.1)));
-        let (lo, hi) = if lo > hi { (0.0, 1.0) } else { (lo.min(0.0), hi.max(lo + 1e-3)) };
+        let (lo, hi) = data.iter().fold((f64::MAX, f64::MIN), |(lo, hi), p| {
+            (lo.min(p.1), hi.max(p.1))
+        });
+        let (lo, hi) = if lo > hi {
+            (0.0, 1.0)
+        } else {
+            (lo.min(0.0), hi.max(lo + 1e-3))
+        };
         ([t0, t1], [lo, hi])
     }
 

@@ -260,7 +260,10 @@ impl DeviceManager {
                 Err(e) => {
                     self.mark_disconnected(Some(e.to_string()));
                     // A protocol mismatch will not heal by retrying fast.
-                    if matches!(e, DeviceError::Session(SessionError::VersionMismatch { .. })) {
+                    if matches!(
+                        e,
+                        DeviceError::Session(SessionError::VersionMismatch { .. })
+                    ) {
                         wait = BACKOFF_MAX;
                     }
                 }
@@ -304,7 +307,10 @@ mod tests {
     #[test]
     fn a_board_is_found_by_its_serial_on_whatever_path_it_returns() {
         let id = UsbIdentity::of(&port("/dev/ttyACM0", Some("ABC"))).unwrap();
-        let after_replug = [port("/dev/ttyACM0", Some("XYZ")), port("/dev/ttyACM1", Some("ABC"))];
+        let after_replug = [
+            port("/dev/ttyACM0", Some("XYZ")),
+            port("/dev/ttyACM1", Some("ABC")),
+        ];
         assert_eq!(id.find(&after_replug).unwrap().path, "/dev/ttyACM1");
         assert!(id.find(&[port("/dev/ttyACM0", Some("XYZ"))]).is_none());
         assert!(UsbIdentity::of(&port("/dev/pts/3", None)).is_none());

@@ -64,6 +64,7 @@ fn journal_progress(out: &Path, total: u64) -> Option<Progress> {
 }
 
 impl LibraryExecutor {
+    #[allow(clippy::too_many_arguments)] // each is one part of the job's context
     async fn campaign(
         &self,
         device: &mut DeviceManager,
@@ -85,8 +86,9 @@ impl LibraryExecutor {
         let runner_device = if mock {
             DeviceSpec::Mock
         } else {
-            let (mut dev, _tap, _port) =
-                device.open_tapped().map_err(|e| JobError::DeviceLost(e.to_string()))?;
+            let (mut dev, _tap, _port) = device
+                .open_tapped()
+                .map_err(|e| JobError::DeviceLost(e.to_string()))?;
             let pty = PtyPair::open().map_err(failed)?;
             let slave = PathBuf::from(pty.path());
             let (mut master, guard) = pty.into_parts();
@@ -167,7 +169,11 @@ impl LibraryExecutor {
                     .map_err(failed)?;
                 (p.omega_f_rad_s, p.brake_time_s)
             }
-            _ => return Err(failed("a brake needs omega and time, or slope and distance")),
+            _ => {
+                return Err(failed(
+                    "a brake needs omega and time, or slope and distance",
+                ))
+            }
         };
         let brake = if dt > 0.0 {
             BrakeMode::Ramp { time_s: dt }
@@ -192,8 +198,13 @@ impl LibraryExecutor {
             .ensure_idle(Duration::from_secs(10))
             .await
             .map_err(|e| lost(&e))?;
-        let cfg = crate::campaign::flight::device_config(&params, &DEFAULT_CONTROLLER, &session, spec.decimation)
-            .map_err(failed)?;
+        let cfg = crate::campaign::flight::device_config(
+            &params,
+            &DEFAULT_CONTROLLER,
+            &session,
+            spec.decimation,
+        )
+        .map_err(failed)?;
         session.configure(cfg).await.map_err(|e| lost(&e))?;
         std::fs::create_dir_all(&job.out_dir).map_err(failed)?;
         let path = job.out_dir.join("brake.mcap");

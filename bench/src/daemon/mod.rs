@@ -9,16 +9,16 @@
 
 pub mod api;
 pub mod client;
+pub mod device;
+pub mod exec;
 pub mod foxglove;
 pub mod jobs;
 pub mod live;
 pub mod lock;
 pub mod paths;
 pub mod queue;
+pub mod run;
 pub mod server;
 pub mod state;
 pub mod tap;
-pub mod device;
 pub mod worker;
-pub mod run;
-pub mod exec;

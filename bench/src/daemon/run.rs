@@ -18,8 +18,8 @@ use super::server::{self, ServerError};
 use super::state::Shared;
 use super::worker::{self, Executor};
 use crate::recording::{
-    SCHEMA_EVENT, SCHEMA_EXPERIMENT, SCHEMA_LINK, SCHEMA_TELEMETRY, TOPIC_EVENTS,
-    TOPIC_EXPERIMENT, TOPIC_LINK, TOPIC_TELEMETRY,
+    SCHEMA_EVENT, SCHEMA_EXPERIMENT, SCHEMA_LINK, SCHEMA_TELEMETRY, TOPIC_EVENTS, TOPIC_EXPERIMENT,
+    TOPIC_LINK, TOPIC_TELEMETRY,
 };
 use crate::session::SessionOptions;
 use crate::transport::DeviceSpec;
@@ -87,9 +87,17 @@ pub fn foxglove_channels() -> Vec<Channel> {
         json_schema_experiment, json_schema_link, JSON_SCHEMA_EVENT, JSON_SCHEMA_TELEMETRY,
     };
     [
-        (TOPIC_TELEMETRY, SCHEMA_TELEMETRY, JSON_SCHEMA_TELEMETRY.to_string()),
+        (
+            TOPIC_TELEMETRY,
+            SCHEMA_TELEMETRY,
+            JSON_SCHEMA_TELEMETRY.to_string(),
+        ),
         (TOPIC_EVENTS, SCHEMA_EVENT, JSON_SCHEMA_EVENT.to_string()),
-        (TOPIC_EXPERIMENT, SCHEMA_EXPERIMENT, json_schema_experiment()),
+        (
+            TOPIC_EXPERIMENT,
+            SCHEMA_EXPERIMENT,
+            json_schema_experiment(),
+        ),
         (TOPIC_LINK, SCHEMA_LINK, json_schema_link()),
     ]
     .into_iter()
@@ -132,10 +140,8 @@ pub async fn run(
         paths::ensure_private_dir(parent)?;
     }
     let lock_path = PathBuf::from(format!("{}.lock", socket.display()));
-    let _socket_lock = LockFile::try_acquire(
-        &lock_path,
-        &format!("the socket {}", socket.display()),
-    )?;
+    let _socket_lock =
+        LockFile::try_acquire(&lock_path, &format!("the socket {}", socket.display()))?;
     let _data_lock = LockFile::try_acquire(
         &data_dir.join("daemon.lock"),
         &format!("the data folder {}", data_dir.display()),
@@ -176,7 +182,11 @@ pub async fn run(
     let (stop_tx, stop_rx) = watch::channel(false);
     let shutdown = CancellationToken::new();
     let mut tasks = Vec::new();
-    tasks.push(tokio::spawn(server::serve_unix(unix, shared.clone(), stop_rx.clone())));
+    tasks.push(tokio::spawn(server::serve_unix(
+        unix,
+        shared.clone(),
+        stop_rx.clone(),
+    )));
     if let Some(l) = tcp {
         tasks.push(tokio::spawn(server::serve_tcp(
             l,

@@ -13,8 +13,8 @@ use std::sync::{Arc, Mutex};
 use std::task::{Context, Poll, Waker};
 
 use hopbench_protocol::{
-    frame::encode_frame_vec, Decoder, DeviceMessage, EventKind, FaultCode, HostMessage, LinkCounters,
-    Phase,
+    frame::encode_frame_vec, Decoder, DeviceMessage, EventKind, FaultCode, HostMessage,
+    LinkCounters, Phase,
 };
 use tokio::io::{AsyncRead, AsyncWrite, ReadBuf};
 
@@ -288,10 +288,7 @@ impl AsyncWrite for TappedStream {
         Pin::new(&mut self.inner).poll_flush(cx)
     }
 
-    fn poll_shutdown(
-        mut self: Pin<&mut Self>,
-        cx: &mut Context<'_>,
-    ) -> Poll<std::io::Result<()>> {
+    fn poll_shutdown(mut self: Pin<&mut Self>, cx: &mut Context<'_>) -> Poll<std::io::Result<()>> {
         Pin::new(&mut self.inner).poll_shutdown(cx)
     }
 }
@@ -347,7 +344,10 @@ mod tests {
         assert_eq!(link.samples, 5);
         assert_eq!(link.samples_lost, 2);
         assert_eq!(link.host.frames_received, 2);
-        assert_eq!(link.host.bad_cobs + link.host.bad_crc + link.host.undecodable, 1);
+        assert_eq!(
+            link.host.bad_cobs + link.host.bad_crc + link.host.undecodable,
+            1
+        );
         match sub.next().await.unwrap() {
             LiveMessage::Telemetry(t) => assert_eq!(t.index, 10),
             other => panic!("{other:?}"),

@@ -39,7 +39,8 @@ pub enum JobError {
 pub type ProgressFn<'a> = &'a (dyn Fn(Progress) + Send + Sync);
 
 /// The future an [`Executor`] returns.
-pub type JobFuture<'a> = Pin<Box<dyn Future<Output = Result<serde_json::Value, JobError>> + Send + 'a>>;
+pub type JobFuture<'a> =
+    Pin<Box<dyn Future<Output = Result<serde_json::Value, JobError>> + Send + 'a>>;
 
 /// Runs one job on the device: the bridge to the campaign, brake and traverse code.
 /// The worker closes its own session first; the executor opens the device through

@@ -31,7 +31,10 @@ impl Daemon {
             .expect("start the daemon");
         let deadline = Instant::now() + Duration::from_secs(20);
         while !socket.exists() {
-            assert!(Instant::now() < deadline, "the daemon did not create its socket");
+            assert!(
+                Instant::now() < deadline,
+                "the daemon did not create its socket"
+            );
             std::thread::sleep(Duration::from_millis(20));
         }
         Daemon { child, socket }
@@ -94,7 +97,13 @@ fn journal(dir: &Path) -> Vec<(String, u64, String, String)> {
 fn clients_say_clearly_that_no_daemon_is_running() {
     let dir = scratch_dir("daemon-none");
     let sock = dir.join("nobody.sock");
-    for cmd in [&["status"][..], &["jobs"], &["estop"], &["cancel", "1"], &["watch", "--plain"]] {
+    for cmd in [
+        &["status"][..],
+        &["jobs"],
+        &["estop"],
+        &["cancel", "1"],
+        &["watch", "--plain"],
+    ] {
         let o = hopbench()
             .args(cmd)
             .arg("--socket")
@@ -108,8 +117,17 @@ fn clients_say_clearly_that_no_daemon_is_running() {
             stderr(&o)
         );
     }
-    let o = run(&["submit", "/nonexistent/campaign.toml", "--socket", sock.to_str().unwrap()]);
-    assert!(stderr(&o).contains("/nonexistent/campaign.toml"), "{}", stderr(&o));
+    let o = run(&[
+        "submit",
+        "/nonexistent/campaign.toml",
+        "--socket",
+        sock.to_str().unwrap(),
+    ]);
+    assert!(
+        stderr(&o).contains("/nonexistent/campaign.toml"),
+        "{}",
+        stderr(&o)
+    );
 }
 
 #[test]
@@ -177,7 +195,10 @@ fn a_campaign_through_the_daemon_gives_the_results_of_campaign_run() {
     let via_daemon = dir.join("data/jobs").join(id.to_string());
     assert_eq!(journal(&via_daemon), journal(&direct));
     assert!(!journal(&direct).is_empty());
-    assert!(d.terminate().success(), "SIGTERM ends the daemon with status 0");
+    assert!(
+        d.terminate().success(),
+        "SIGTERM ends the daemon with status 0"
+    );
     // The queue survived the stop.
     let q: Value =
         serde_json::from_str(&std::fs::read_to_string(dir.join("data/queue.json")).unwrap())
