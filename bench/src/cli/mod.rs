@@ -7,6 +7,7 @@ use std::process::ExitCode;
 
 use clap::{Parser, Subcommand};
 
+pub mod brake;
 pub mod campaign;
 pub mod cancel;
 pub mod daemon;
@@ -16,9 +17,11 @@ pub mod status;
 pub mod submit;
 pub mod watch;
 pub mod design;
+pub mod devices;
 pub mod hop;
 pub mod identify;
 pub mod info;
+pub mod mock;
 pub mod plan;
 pub mod replay;
 pub mod traverse;
@@ -49,6 +52,12 @@ pub struct Global {
 pub enum Command {
     /// Print the host version, protocol version and schema fingerprint.
     Info(info::Args),
+    /// Run one braking experiment (spin-up, hold, brake) and record it to MCAP.
+    Brake(brake::Args),
+    /// Serve the simulated bench on a pseudo-terminal.
+    Mock(mock::Args),
+    /// List serial ports with their USB ids.
+    Devices(devices::Args),
     /// Identify the motor parameters J, b, K, L, R from recordings.
     Identify(identify::Args),
     /// Design the speed controller: discrete model, K, G, poles, simulated step.
@@ -84,6 +93,9 @@ pub fn main() -> anyhow::Result<ExitCode> {
     let cli = Cli::parse();
     match cli.command {
         Command::Info(args) => info::run(args, &cli.global),
+        Command::Brake(args) => brake::run(args, &cli.global),
+        Command::Mock(args) => mock::run(args, &cli.global),
+        Command::Devices(args) => devices::run(args, &cli.global),
         Command::Identify(args) => identify::run(args, &cli.global),
         Command::Design(args) => design::run(args, &cli.global),
         Command::Hop(args) => hop::run(args, &cli.global),

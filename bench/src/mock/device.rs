@@ -122,6 +122,9 @@ struct TxQueue {
     pending: Option<FrameFate>,
     advertise: Advertise,
     disconnected: bool,
+    /// Faults act from the first byte a host sends on: a PTY mock streams idle
+    /// telemetry before any client opens it, and that does not count.
+    armed: bool,
 }
 
 impl TxQueue {
@@ -164,6 +167,10 @@ impl Transmit for TxQueue {
             None
         };
         let frame = patched.as_deref().unwrap_or(frame);
+        if !self.armed {
+            self.buf.extend_from_slice(frame);
+            return true;
+        }
         match self.faults.apply(frame, &mut self.buf) {
             FrameFate::Send => {}
             FrameFate::Disconnect => {
@@ -278,6 +285,7 @@ impl MockDevice {
                 pending: None,
                 advertise: options.advertise,
                 disconnected: false,
+                armed: false,
             },
             ticks: 0,
             sample_time_us,
@@ -287,6 +295,7 @@ impl MockDevice {
 
     /// Feeds host bytes to the firmware.
     pub fn receive(&mut self, bytes: &[u8]) {
+        self.tx.armed = true;
         self.firmware.receive(bytes, &mut self.tx);
     }
 
@@ -371,10 +380,11 @@ impl MockDevice {
         };
         reader.abort();
         drop(out_tx);
-        if exit == MockExit::Disconnected {
-            writer.abort();
-        } else {
-            let _ = writer.await;
+        // What the device sent before the end goes out, unless the host stopped
+        // reading (then the link is dead anyway).
+        let abort = writer.abort_handle();
+        if tokio::time::timeout(Duration::from_secs(1), writer).await.is_err() {
+            abort.abort();
         }
         self.summary(exit)
     }

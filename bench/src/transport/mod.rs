@@ -84,3 +84,62 @@ pub enum TransportError {
     #[error("cannot create a pseudo-terminal: {0}")]
     Pty(#[source] serialport::Error),
 }
+
+/// Why `--device` could not be opened.
+#[derive(Debug, thiserror::Error)]
+pub enum OpenError {
+    /// The serial side failed.
+    #[error(transparent)]
+    Transport(#[from] TransportError),
+    /// The in-process mock could not start.
+    #[error(transparent)]
+    Mock(#[from] crate::mock::MockError),
+}
+
+/// An open link to a device.
+pub struct Opened {
+    /// The byte stream.
+    pub stream: BoxStream,
+    /// The in-process mock serving it, if `--device mock`.
+    pub mock: Option<tokio::task::JoinHandle<crate::mock::MockSummary>>,
+    /// What was opened, for messages (a path, or "mock").
+    pub description: String,
+}
+
+/// Opens the device `spec` names. `mock` and `shutdown` configure and stop the
+/// in-process mock (ignored for real ports). Must run inside a tokio runtime.
+pub fn open(
+    spec: &DeviceSpec,
+    params: &crate::model::params::Params,
+    mock: crate::mock::MockOptions,
+    shutdown: tokio_util::sync::CancellationToken,
+) -> Result<Opened, OpenError> {
+    match spec {
+        DeviceSpec::Mock => {
+            let (stream, task) = crate::mock::spawn_in_process(params, mock, shutdown)?;
+            Ok(Opened {
+                stream,
+                mock: Some(task),
+                description: "mock (in process)".into(),
+            })
+        }
+        DeviceSpec::Auto => {
+            let path = serial::find_auto()?;
+            let port = serial::open(&path)?;
+            Ok(Opened {
+                stream: Box::new(port),
+                mock: None,
+                description: path,
+            })
+        }
+        DeviceSpec::Path(p) => {
+            let path = p.to_string_lossy().into_owned();
+            let port = serial::open(&path)?;
+            Ok(Opened {
+                stream: Box::new(port),
+                mock: None,
+                description: path,
+            })
+        }
+    }
+}

@@ -3,3 +3,4 @@ mod campaign;
 mod common;
 mod daemon;
 mod model;
+mod recording;

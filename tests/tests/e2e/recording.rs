@@ -1,0 +1,260 @@
+//! Recording end to end over a real pseudo-terminal: `hopbench mock --pty` serves
+//! the simulated bench, `hopbench brake --device /dev/pts/N` runs and records.
+use std::io::{BufRead, BufReader};
+use std::path::Path;
+use std::process::{Child, Stdio};
+
+use serde_json::Value;
+
+use crate::common::{hopbench, scratch_dir, stderr, stdout};
+
+/// A running `hopbench mock --pty`; killed when dropped.
+struct Mock {
+    child: Child,
+    path: String,
+}
+
+impl Mock {
+    fn start(extra: &[&str]) -> Mock {
+        let mut child = hopbench()
+            .args(["mock", "--pty"])
+            .args(extra)
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped())
+            .spawn()
+            .expect("start hopbench mock");
+        let mut line = String::new();
+        BufReader::new(child.stdout.take().unwrap())
+            .read_line(&mut line)
+            .expect("read the PTY path");
+        let path = line.trim().to_string();
+        assert!(path.starts_with("/dev/"), "mock printed {line:?}");
+        Mock { child, path }
+    }
+}
+
+impl Drop for Mock {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+/// Messages of one topic as JSON, with the file's schemas and metadata.
+struct Recording {
+    topics: Vec<(String, Value)>,
+    schemas: Vec<(String, String, Value)>,
+    metadata: Vec<mcap::records::Metadata>,
+}
+
+fn read_recording(path: &Path) -> Recording {
+    let bytes = std::fs::read(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    let mut topics = Vec::new();
+    let mut schemas = Vec::new();
+    for m in mcap::MessageStream::new(&bytes).expect("a valid MCAP file") {
+        let m = m.expect("a readable message");
+        assert_eq!(m.channel.message_encoding, "json");
+        let s = m.channel.schema.as_ref().expect("every channel has a schema");
+        if !schemas.iter().any(|(t, _, _): &(String, String, Value)| t == &m.channel.topic) {
+            assert_eq!(s.encoding, "jsonschema");
+            let doc: Value = serde_json::from_slice(&s.data).expect("schema is JSON");
+            schemas.push((m.channel.topic.clone(), s.name.clone(), doc));
+        }
+        topics.push((
+            m.channel.topic.clone(),
+            serde_json::from_slice(&m.data).expect("message is JSON"),
+        ));
+    }
+    let mut metadata = Vec::new();
+    let summary = mcap::Summary::read(&bytes).unwrap().expect("a summary section");
+    for idx in &summary.metadata_indexes {
+        metadata.push(mcap::read::metadata(&bytes, idx).unwrap());
+    }
+    Recording {
+        topics,
+        schemas,
+        metadata,
+    }
+}
+
+impl Recording {
+    fn of(&self, topic: &str) -> Vec<&Value> {
+        self.topics
+            .iter()
+            .filter(|(t, _)| t == topic)
+            .map(|(_, v)| v)
+            .collect()
+    }
+}
+
+fn brake(device: &str, out: &Path, extra: &[&str]) -> std::process::Output {
+    hopbench()
+        .args(["brake", "--device", device, "--json", "--out"])
+        .arg(out)
+        .args(extra)
+        .output()
+        .expect("run hopbench brake")
+}
+
+#[test]
+fn a_brake_over_a_pty_records_every_sample_with_metadata_and_schemas() {
+    let mock = Mock::start(&["--seed", "5"]);
+    let dir = scratch_dir("recording-pty");
+    let out = dir.join("brake.mcap");
+    let o = brake(
+        &mock.path,
+        &out,
+        &[
+            "--omega", "250", "--brake-time", "0.2", "--decimation", "4", "--slope", "10",
+            "--distance", "50",
+        ],
+    );
+    assert!(o.status.success(), "{}\n{}", stdout(&o), stderr(&o));
+    let v: Value = serde_json::from_str(&stdout(&o)).expect("JSON result");
+    let r = &v["result"];
+    assert_eq!(r["outcome"], "completed");
+    let omega_f = r["omega_f_rad_s"].as_f64().unwrap();
+    assert!((omega_f - 250.0).abs() < 10.0, "{omega_f}");
+    assert!(r["braking_time_s"].as_f64().unwrap() > 0.1);
+    assert!(r["peak_current_a"].as_f64().unwrap() > 0.0);
+    assert!(v["hop"]["distance_m"].as_f64().unwrap() > 0.0, "{}", v["hop"]);
+    assert!(!dir.join("brake.mcap.partial").exists());
+
+    let rec = read_recording(&out);
+    let samples = rec.of("/telemetry");
+    let idx: Vec<u64> = samples.iter().map(|s| s["index"].as_u64().unwrap()).collect();
+    assert!(idx.windows(2).all(|p| p[1] == p[0] + 4), "contiguous at decimation 4");
+    assert_eq!(samples.len() as u64, r["samples"].as_u64().unwrap());
+    let t0 = samples[0]["time_us"].as_u64().unwrap();
+    let t1 = samples.last().unwrap()["time_us"].as_u64().unwrap();
+    assert_eq!((t1 - t0) / (4 * 500) + 1, samples.len() as u64, "count matches duration");
+    assert_eq!(r["samples_lost"], 0);
+    let phases: Vec<&str> = samples.iter().map(|s| s["phase"].as_str().unwrap()).collect();
+    for p in ["spin_up", "hold", "brake"] {
+        assert!(phases.contains(&p), "phase {p} recorded");
+    }
+    let exp = rec.of("/experiment");
+    assert_eq!(exp.len(), 2);
+    assert_eq!(exp[0]["kind"], "start");
+    assert_eq!(exp[0]["omega_target_rad_s"], 250.0);
+    assert_eq!(exp[1]["kind"], "end");
+    assert!(!rec.of("/events").is_empty());
+    assert!(!rec.of("/link").is_empty());
+    let mut topics: Vec<&str> = rec.schemas.iter().map(|(t, _, _)| t.as_str()).collect();
+    topics.sort();
+    assert_eq!(topics, ["/events", "/experiment", "/link", "/telemetry"]);
+    for (_, name, doc) in &rec.schemas {
+        assert_eq!(doc["title"].as_str(), Some(name.as_str()));
+    }
+    let run = rec
+        .metadata
+        .iter()
+        .find(|m| m.name == "hopbench.run")
+        .expect("run metadata");
+    for key in [
+        "host_version",
+        "firmware_version",
+        "build_id",
+        "device_id",
+        "protocol_version",
+        "schema_fingerprint",
+        "controller",
+    ] {
+        assert!(run.metadata.contains_key(key), "hopbench.run lacks {key}");
+    }
+    let fp = format!("{:#010x}", hopbench_protocol::SCHEMA_FINGERPRINT);
+    assert_eq!(run.metadata["schema_fingerprint"], fp);
+    let robot = rec
+        .metadata
+        .iter()
+        .find(|m| m.name == "hopbench.robot")
+        .expect("robot metadata");
+    assert!(robot.metadata["toml"].contains("resistance_ohm"));
+}
+
+#[test]
+fn injected_corruption_is_counted_and_survived() {
+    let mock = Mock::start(&["--corrupt-rate", "0.0005", "--fault-seed", "11"]);
+    let dir = scratch_dir("recording-corrupt");
+    let out = dir.join("c.mcap");
+    let o = brake(&mock.path, &out, &["--omega", "300", "--brake-time", "0.3"]);
+    assert!(o.status.success(), "{}\n{}", stdout(&o), stderr(&o));
+    let v: Value = serde_json::from_str(&stdout(&o)).unwrap();
+    let r = &v["result"];
+    assert_eq!(r["outcome"], "completed");
+    let host = &r["host_link"];
+    let rejected = host["bad_crc"].as_u64().unwrap() + host["bad_cobs"].as_u64().unwrap();
+    assert!(rejected > 0, "{host}");
+    let lost = r["samples_lost"].as_u64().unwrap();
+    assert!(lost > 0, "lost samples are reported");
+    let rec = read_recording(&out);
+    assert_eq!(rec.of("/telemetry").len() as u64, r["samples"].as_u64().unwrap());
+    let end = rec.of("/experiment")[1];
+    assert_eq!(end["samples_lost"].as_u64().unwrap(), lost);
+}
+
+#[test]
+fn an_unplug_mid_brake_aborts_the_experiment_and_leaves_a_readable_file() {
+    // Eight samples a frame (250 frames per second of device time), counted from
+    // the host's first byte: handshake, a 0.15 s ramp, the hold and the settling
+    // take under 200 frames, the 2 s brake another 500, so the cable is pulled
+    // mid-brake (a PTY loses the bytes still in flight when its master closes).
+    let mut mock = Mock::start(&["--disconnect-after-frames", "400"]);
+    let dir = scratch_dir("recording-unplug");
+    let out = dir.join("u.mcap");
+    let o = brake(&mock.path, &out, &["--omega", "300", "--brake-time", "2.0", "--hold", "0.1"]);
+    assert_eq!(o.status.code(), Some(1), "{}\n{}", stdout(&o), stderr(&o));
+    let v: Value = serde_json::from_str(&stdout(&o)).unwrap();
+    let r = &v["result"];
+    assert_eq!(r["outcome"], "aborted");
+    assert!(r["reason"].as_str().unwrap().contains("link lost"), "{}", r["reason"]);
+    let rec = read_recording(&out);
+    let samples = rec.of("/telemetry");
+    assert!(samples.len() > 100);
+    let last = samples.last().unwrap();
+    assert_eq!(last["phase"], "brake", "the cable was pulled mid-brake");
+    assert_eq!(samples.len() as u64, r["samples"].as_u64().unwrap());
+    assert_eq!(rec.of("/experiment")[1]["outcome"], "aborted");
+    let status = mock.child.wait().unwrap();
+    assert!(status.success(), "the mock ends by itself after the unplug");
+}
+
+#[test]
+fn a_device_of_another_protocol_version_is_refused_by_name() {
+    let mock = Mock::start(&["--advertise-version", "7", "--advertise-fingerprint", "0x12345678"]);
+    let dir = scratch_dir("recording-version");
+    let out = dir.join("v.mcap");
+    let o = brake(&mock.path, &out, &["--omega", "200", "--brake-time", "0.2"]);
+    assert_eq!(o.status.code(), Some(2));
+    let err = stderr(&o);
+    assert!(err.contains("protocol version 7") && err.contains("0x12345678"), "{err}");
+    assert!(
+        err.contains(&format!("speaks version {}", hopbench_protocol::PROTOCOL_VERSION)),
+        "{err}"
+    );
+    assert!(!out.exists(), "nothing recorded for a refused device");
+}
+
+#[test]
+fn brake_refuses_bad_numbers_before_opening_anything() {
+    let o = hopbench()
+        .args(["brake", "--device", "/dev/does-not-exist", "--omega", "-5", "--brake-time", "0.2"])
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(2));
+    assert!(stderr(&o).contains("omega"), "{}", stderr(&o));
+    let o = hopbench()
+        .args(["brake", "--device", "/dev/does-not-exist", "--omega", "100", "--brake-time", "0.2"])
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(2));
+    assert!(stderr(&o).contains("/dev/does-not-exist"), "{}", stderr(&o));
+}
+
+#[test]
+fn devices_lists_ports_as_json() {
+    let o = hopbench().args(["devices", "--json"]).output().unwrap();
+    assert!(o.status.success(), "{}", stderr(&o));
+    let v: Value = serde_json::from_str(&stdout(&o)).unwrap();
+    assert!(v.is_array());
+}
