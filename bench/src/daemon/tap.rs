@@ -345,7 +345,11 @@ mod tests {
         assert_eq!(link.samples_lost, 2);
         assert_eq!(link.host.frames_received, 2);
         assert_eq!(
-            link.host.bad_cobs + link.host.bad_crc + link.host.undecodable,
+            link.host.bad_cobs
+                + link.host.bad_crc
+                + link.host.undecodable
+                + link.host.oversize
+                + link.host.wrong_version,
             1
         );
         match sub.next().await.unwrap() {
