@@ -34,16 +34,45 @@ pub struct Series {
     pub phase: Vec<PhaseName>,
     /// Nominal step between samples, s: the control period times the decimation.
     pub step_s: f64,
-    /// The recorded speed is the mean over this many steps before each sample (the
-    /// firmware's encoder window, [`hopbench_firmware::estimator::WINDOW`]); 1 for an
-    /// instantaneous speed.
-    pub speed_window: usize,
+    /// How the recorded speed was estimated from the encoder.
+    pub speed_estimate: SpeedEstimate,
+}
+
+/// How a recorded speed relates to the true one: the firmware's encoder estimator
+/// ([`hopbench_firmware::estimator`]) reports the mean speed over the last `window`
+/// steps, m\[k\], extrapolated over its lag of half a window when `extrapolated`:
+/// `m[k] + (m[k] - m[k - window]) / 2`. The fit passes its simulated speed through the
+/// same filter; a unit test holds it to the firmware's estimator.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct SpeedEstimate {
+    /// Steps in the counting window (1 with `extrapolated = false`: instantaneous).
+    pub window: usize,
+    /// Whether the mean is extrapolated over half the window.
+    pub extrapolated: bool,
+}
+
+impl SpeedEstimate {
+    /// An instantaneous speed measurement.
+    pub const INSTANT: SpeedEstimate = SpeedEstimate {
+        window: 1,
+        extrapolated: false,
+    };
+
+    /// The firmware's estimator at a telemetry decimation of `decimation` (the window
+    /// then spans fewer recorded steps; approximately, as the steps in between are
+    /// not recorded).
+    pub fn firmware(decimation: u32) -> SpeedEstimate {
+        SpeedEstimate {
+            window: (hopbench_firmware::estimator::WINDOW / decimation.max(1) as usize).max(1),
+            extrapolated: true,
+        }
+    }
 }
 
 impl Series {
     /// A series from telemetry records (sorted by time here). `step_s` is the nominal
-    /// sample step; `None` takes the median time difference. The speed window is the
-    /// firmware's; set [`Series::speed_window`] for other sources.
+    /// sample step; `None` takes the median time difference. The speed estimate is the
+    /// firmware's; set [`Series::speed_estimate`] for other sources.
     pub fn from_records(
         source: &str,
         mut records: Vec<TelemetryRecord>,
@@ -93,13 +122,13 @@ impl Series {
             speed_rad_s: records.iter().map(|r| r.speed_rad_s as f64).collect(),
             phase: records.iter().map(|r| r.phase).collect(),
             step_s,
-            speed_window: hopbench_firmware::estimator::WINDOW,
+            speed_estimate: SpeedEstimate::firmware(1),
         })
     }
 
     /// Reads the `/telemetry` channel of an MCAP recording; the nominal step is the
     /// experiment's control period times its decimation when the `/experiment` start
-    /// message is present, and the speed window the firmware's encoder window.
+    /// message is present; the speed is the firmware's estimate.
     pub fn read(path: &Path) -> Result<Series, IdentifyError> {
         let source = path.display().to_string();
         let (records, start) = read_mcap(path).map_err(|reason| IdentifyError::Recording {
@@ -109,8 +138,7 @@ impl Series {
         let step = start.map(|(ts, dec)| ts * f64::from(dec));
         let mut s = Series::from_records(&source, records, step)?;
         if let Some((_, dec)) = start {
-            // With decimation the window spans fewer recorded steps (approximately).
-            s.speed_window = (hopbench_firmware::estimator::WINDOW / dec as usize).max(1);
+            s.speed_estimate = SpeedEstimate::firmware(dec);
         }
         Ok(s)
     }
@@ -140,6 +168,12 @@ impl Series {
         (self.dt(k) - self.step_s).abs() <= 0.01 * self.step_s + 1.5e-6
     }
 
+    /// Whether the bridge outputs were off from sample `k` on (phases idle and fault):
+    /// the winding is then open and the electrical equation does not hold.
+    pub fn outputs_off(&self, k: usize) -> bool {
+        matches!(self.phase[k], PhaseName::Idle | PhaseName::Fault)
+    }
+
     /// Samples per phase.
     pub fn phase_counts(&self) -> BTreeMap<String, usize> {
         let mut m = BTreeMap::new();
@@ -154,36 +188,34 @@ impl Series {
     }
 }
 
+/// Control period (s) and telemetry decimation of an experiment.
+type ControlTiming = (f64, u32);
+
 /// Reads telemetry, and the control period and decimation of the `/experiment` start
-/// message, from an MCAP file.
-fn read_mcap(path: &Path) -> Result<(Vec<TelemetryRecord>, Option<(f64, u32)>), String> {
-    use crate::recording::schema::{ExperimentRecord, TOPIC_EXPERIMENT, TOPIC_TELEMETRY};
-    let bytes = std::fs::read(path).map_err(|e| format!("cannot read: {e}"))?;
-    let stream = mcap::MessageStream::new(&bytes).map_err(|e| format!("not an MCAP file: {e}"))?;
+/// message, from a recording through the streaming reader
+/// ([`crate::replay::reader::read_recording`]). A file cut short yields its complete
+/// part (the missing tail is simply not fitted); an undecodable telemetry message
+/// refuses the file, naming it.
+fn read_mcap(path: &Path) -> Result<(Vec<TelemetryRecord>, Option<ControlTiming>), String> {
+    use crate::recording::schema::ExperimentRecord;
+    use crate::replay::reader::{read_recording, RecordItem};
     let mut records = Vec::new();
-    let mut step = None;
-    for (n, msg) in stream.enumerate() {
-        let msg = msg.map_err(|e| format!("MCAP record {n}: {e}"))?;
-        match msg.channel.topic.as_str() {
-            TOPIC_TELEMETRY => {
-                let r: TelemetryRecord = serde_json::from_slice(&msg.data).map_err(|e| {
-                    format!(
-                        "telemetry message {} (sequence {}): {e}",
-                        records.len(),
-                        msg.sequence
-                    )
-                })?;
-                records.push(r);
-            }
-            TOPIC_EXPERIMENT => {
-                if let Ok(ExperimentRecord::Start(s)) = serde_json::from_slice(&msg.data) {
-                    step = Some((s.sample_time_s, s.decimation.max(1)));
-                }
-            }
-            _ => {}
+    let mut start = None;
+    let stats = read_recording(path, |item| match item {
+        RecordItem::Telemetry(r) => records.push(r),
+        RecordItem::Experiment(ExperimentRecord::Start(s)) if start.is_none() => {
+            start = Some((s.sample_time_s, s.decimation.max(1)));
         }
+        _ => {}
+    })
+    .map_err(|e| e.to_string())?;
+    if let Some(first) = stats.first_undecodable {
+        return Err(format!(
+            "{} undecodable message(s), the first: {first}",
+            stats.undecodable
+        ));
     }
-    Ok((records, step))
+    Ok((records, start))
 }
 
 /// The series of one or more recordings, fitted together with one set of parameters.

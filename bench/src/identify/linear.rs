@@ -1,6 +1,6 @@
 //! The linear start: least squares on the discretized equations.
 //!
-//! Over every nominal step k → k+1 (no lost sample between them), the zero-order-hold
+//! Over every nominal step k → k+1 (no lost sample between them, outputs on), the zero-order-hold
 //! model x\[k+1\] = Phi x\[k\] + Gamma u\[k\] is rewritten as two regressions of the
 //! increments,
 //!
@@ -12,8 +12,13 @@
 //! solved by SVD. Phi and Gamma are mapped back to continuous time exactly
 //! (A = log(Phi)/Ts, B = (Phi - I)^-1 A Gamma) when Phi has distinct positive real
 //! eigenvalues, and by the Euler approximation otherwise; A and B give L = 1/B2,
-//! K = -A21 L, R = -A22 L, J = K/A12, b = -A11 J. Noise in the regressors biases this
-//! (errors in variables), so the result only starts [`super::nonlinear`].
+//! K = -A21 L, R = -A22 L, J = K/A12, b = -A11 J. When the current settles within a
+//! step Phi22 is near 0 and that mapping is ill-conditioned, so a second candidate
+//! regresses the continuous equations with difference quotients, the electrical one
+//! solved for the voltage (u = R i + K omega + L di/dt, domega/dt = -b/J omega +
+//! K/J i). Noise in the regressors biases both (errors in variables), so
+//! [`super::identify`] starts [`super::nonlinear`] from whichever candidate (or the
+//! robot file's motor) simulates closest to the data.
 use std::collections::BTreeMap;
 
 use nalgebra::{DMatrix, DVector, Matrix2, Vector2};
@@ -38,6 +43,10 @@ pub struct LinearFit {
     pub exact_log: bool,
     /// Parameters from (Phi, Gamma); any may be non-physical (negative, not finite).
     pub raw: MotorParams,
+    /// Parameters from the continuous equations with difference quotients (the
+    /// electrical one solved for u); robust when the current settles within a step,
+    /// where Phi22 is near 0 and the mapping of Phi is ill-conditioned.
+    pub algebraic: MotorParams,
     /// RMS equation error of the speed increments, rad/s.
     pub rms_speed_increment: f64,
     /// RMS equation error of the current increments, A.
@@ -45,16 +54,15 @@ pub struct LinearFit {
 }
 
 impl LinearFit {
-    /// The raw parameters, each replaced by `fallback`'s when it is not finite and > 0.
+    /// The ZOH-mapped parameters, each replaced by `fallback`'s when it is not finite
+    /// and > 0.
     pub fn params_or(&self, fallback: &MotorParams) -> MotorParams {
-        let mut m = self.raw;
-        for p in Param::ALL {
-            let v = p.get(&m);
-            if !(v.is_finite() && v > 0.0) {
-                p.set(&mut m, p.get(fallback));
-            }
-        }
-        m
+        physical_or(self.raw, fallback)
+    }
+
+    /// The algebraic-regression parameters, with the same fallback.
+    pub fn algebraic_or(&self, fallback: &MotorParams) -> MotorParams {
+        physical_or(self.algebraic, fallback)
     }
 
     /// Which parameters the linear stage could not give a physical value.
@@ -69,13 +77,24 @@ impl LinearFit {
     }
 }
 
+/// `m` with every parameter that is not finite and > 0 taken from `fallback`.
+fn physical_or(mut m: MotorParams, fallback: &MotorParams) -> MotorParams {
+    for p in Param::ALL {
+        let v = p.get(&m);
+        if !(v.is_finite() && v > 0.0) {
+            p.set(&mut m, p.get(fallback));
+        }
+    }
+    m
+}
+
 /// Fits Phi and Gamma to the nominal steps with the most common sample step.
 pub fn fit(data: &Dataset) -> Result<LinearFit, IdentifyError> {
     // Group series by nominal step (µs); use the group with the most steps.
     let mut groups: BTreeMap<u64, usize> = BTreeMap::new();
     for s in &data.series {
         let n = (0..s.len().saturating_sub(1))
-            .filter(|&k| s.is_nominal_step(k))
+            .filter(|&k| s.is_nominal_step(k) && !s.outputs_off(k))
             .count();
         *groups.entry((s.step_s * 1e6).round() as u64).or_default() += n;
     }
@@ -100,7 +119,7 @@ pub fn fit(data: &Dataset) -> Result<LinearFit, IdentifyError> {
         .iter()
         .filter(|s| (s.step_s * 1e6).round() as u64 == step_us)
     {
-        for k in (0..s.len() - 1).filter(|&k| s.is_nominal_step(k)) {
+        for k in (0..s.len() - 1).filter(|&k| s.is_nominal_step(k) && !s.outputs_off(k)) {
             x[(row, 0)] = s.speed_rad_s[k];
             x[(row, 1)] = s.current_a[k];
             x[(row, 2)] = s.voltage_v[k];
@@ -109,33 +128,8 @@ pub fn fit(data: &Dataset) -> Result<LinearFit, IdentifyError> {
             row += 1;
         }
     }
-    // Scale the columns to unit RMS so the SVD's rank decision is unit-free.
-    let scale: Vec<f64> = (0..3)
-        .map(|c| {
-            let r = (x.column(c).norm_squared() / n as f64).sqrt();
-            if r > 0.0 {
-                r
-            } else {
-                1.0
-            }
-        })
-        .collect();
-    let mut xs = x.clone();
-    for (c, sc) in scale.iter().enumerate() {
-        xs.column_mut(c).scale_mut(1.0 / sc);
-    }
-    let svd = xs.svd(true, true);
-    let solve = |y: &DVector<f64>| -> Result<DVector<f64>, IdentifyError> {
-        let mut beta = svd
-            .solve(y, 1e-10)
-            .map_err(|e| IdentifyError::FitFailed(format!("linear least squares: {e}")))?;
-        for (c, sc) in scale.iter().enumerate() {
-            beta[c] /= sc;
-        }
-        Ok(beta)
-    };
-    let bw = solve(&dw)?;
-    let bi = solve(&di)?;
+    let bw = lstsq(&x, &dw)?;
+    let bi = lstsq(&x, &di)?;
     let rms =
         |y: &DVector<f64>, beta: &DVector<f64>| ((y - &x * beta).norm_squared() / n as f64).sqrt();
     let phi = Matrix2::new(bw[0] + 1.0, bw[1], bi[0], bi[1] + 1.0);
@@ -146,6 +140,21 @@ pub fn fit(data: &Dataset) -> Result<LinearFit, IdentifyError> {
     let r = -a[(1, 1)] * l;
     let j = k / a[(0, 1)];
     let bf = -a[(0, 0)] * j;
+    // The continuous equations with difference quotients, electrical one solved for
+    // the voltage: u = R i + K omega + L di/dt, domega/dt = -b/J omega + K/J i.
+    let mut xe = DMatrix::<f64>::zeros(n, 3);
+    let mut xm = DMatrix::<f64>::zeros(n, 2);
+    for row in 0..n {
+        xe[(row, 0)] = x[(row, 1)];
+        xe[(row, 1)] = x[(row, 0)];
+        xe[(row, 2)] = di[row] / ts;
+        xm[(row, 0)] = x[(row, 0)];
+        xm[(row, 1)] = x[(row, 1)];
+    }
+    let ue = lstsq(&xe, &x.column(2).into_owned())?;
+    let me = lstsq(&xm, &(&dw / ts))?;
+    let (r2, k2, l2) = (ue[0], ue[1], ue[2]);
+    let j2 = k2 / me[1];
     Ok(LinearFit {
         phi: [[phi[(0, 0)], phi[(0, 1)]], [phi[(1, 0)], phi[(1, 1)]]],
         gamma: [gamma[0], gamma[1]],
@@ -159,9 +168,44 @@ pub fn fit(data: &Dataset) -> Result<LinearFit, IdentifyError> {
             inductance_h: l,
             resistance_ohm: r,
         },
+        algebraic: MotorParams {
+            inertia_kg_m2: j2,
+            friction_n_m_s: -me[0] * j2,
+            emf_constant_v_s_rad: k2,
+            inductance_h: l2,
+            resistance_ohm: r2,
+        },
         rms_speed_increment: rms(&dw, &bw),
         rms_current_increment: rms(&di, &bi),
     })
+}
+
+/// Least squares by SVD, the columns scaled to unit RMS first so that the rank
+/// decision does not depend on their units.
+fn lstsq(x: &DMatrix<f64>, y: &DVector<f64>) -> Result<DVector<f64>, IdentifyError> {
+    let n = x.nrows().max(1) as f64;
+    let scale: Vec<f64> = (0..x.ncols())
+        .map(|c| {
+            let r = (x.column(c).norm_squared() / n).sqrt();
+            if r > 0.0 {
+                r
+            } else {
+                1.0
+            }
+        })
+        .collect();
+    let mut xs = x.clone();
+    for (c, sc) in scale.iter().enumerate() {
+        xs.column_mut(c).scale_mut(1.0 / sc);
+    }
+    let mut beta = xs
+        .svd(true, true)
+        .solve(y, 1e-10)
+        .map_err(|e| IdentifyError::FitFailed(format!("linear least squares: {e}")))?;
+    for (c, sc) in scale.iter().enumerate() {
+        beta[c] /= sc;
+    }
+    Ok(beta)
 }
 
 /// (A, B) of a ZOH pair (Phi, Gamma) at step `ts`, and whether the exact matrix
@@ -219,6 +263,18 @@ mod tests {
         for p in [Param::J, Param::K, Param::R] {
             let (e, t) = (p.get(&start), p.get(&truth));
             assert!(e / t > 0.3 && e / t < 3.0, "{p}: {e} vs {t}");
+        }
+    }
+
+    #[test]
+    fn algebraic_candidate_holds_when_the_current_settles_within_a_step() {
+        let mut truth = paper_like();
+        truth.inductance_h = truth.resistance_ohm * 5e-5; // L/R = 0.05 ms, Ts = 2 ms
+        let d = synth(&truth, 2e-3, Noise::bench(), 5);
+        let f = fit(&d).unwrap();
+        for p in [Param::K, Param::R, Param::J] {
+            let (e, t) = (p.get(&f.algebraic), p.get(&truth));
+            assert!(((e - t) / t).abs() < 0.1, "{p}: {e} vs {t}");
         }
     }
 

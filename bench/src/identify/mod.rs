@@ -52,6 +52,7 @@
 pub mod data;
 pub mod linear;
 pub mod nonlinear;
+pub mod plot;
 pub mod uncertainty;
 
 use std::fmt;
@@ -60,7 +61,7 @@ use serde::Serialize;
 
 use crate::model::params::MotorParams;
 
-pub use data::{Dataset, Series};
+pub use data::{Dataset, Series, SpeedEstimate};
 pub use uncertainty::{Identification, ParamEstimate, WeakDirection};
 
 /// One of the five motor parameters of dC10.
@@ -280,6 +281,14 @@ pub enum IdentifyError {
     /// The numerical fit failed.
     #[error("the fit failed: {0}")]
     FitFailed(String),
+    /// The plot could not be drawn or written.
+    #[error("cannot write plot {path}: {message}")]
+    Plot {
+        /// The plot file.
+        path: String,
+        /// What went wrong.
+        message: String,
+    },
 }
 
 /// Options of [`identify`].
@@ -300,10 +309,66 @@ pub fn identify(data: &Dataset, opts: &Options) -> Result<Identification, Identi
     }
     data.check_excitation()?;
     let start = linear::fit(data)?;
-    let start_params = start.params_or(&opts.fallback);
-    let fit = nonlinear::fit(data, opts.fixed.apply(start_params), &opts.fixed)?;
+    let candidates = [
+        start.params_or(&opts.fallback),
+        start.algebraic_or(&opts.fallback),
+        opts.fallback,
+    ];
+    let start_params = candidates
+        .into_iter()
+        .map(|m| opts.fixed.apply(m))
+        .min_by(|a, b| nonlinear::start_cost(data, a).total_cmp(&nonlinear::start_cost(data, b)))
+        .unwrap_or(opts.fallback);
+    let fit = nonlinear::fit(data, start_params, &opts.fixed)?;
     Ok(uncertainty::analyse(data, &fit, start, &opts.fixed))
 }
 
 #[cfg(test)]
 pub(crate) mod testdata;
+
+#[cfg(test)]
+mod tests {
+    use super::testdata::{mock_plant_params, mock_run, paper_like};
+    use super::*;
+
+    fn opts(fixed: Fixed) -> Options {
+        Options {
+            fixed,
+            fallback: crate::model::params::Params::default_paper().motor,
+        }
+    }
+
+    #[test]
+    fn recovers_the_mock_plant_within_5_percent() {
+        let truth = paper_like();
+        let d = mock_run(&truth, mock_plant_params(), 300.0);
+        let id = identify(&d, &opts(Fixed::none())).unwrap();
+        for p in [Param::J, Param::B, Param::K, Param::R] {
+            let (e, t) = (id.estimate(p).value, p.get(&truth));
+            assert!(((e - t) / t).abs() < 0.05, "{p}: {e} vs {t}");
+        }
+    }
+
+    #[test]
+    fn fix_parsing() {
+        let f = Fixed::parse("J=3.42e-5, r=11.36").unwrap();
+        assert_eq!(f.get(Param::J), Some(3.42e-5));
+        assert_eq!(f.get(Param::R), Some(11.36));
+        assert_eq!(f.free(), vec![Param::B, Param::K, Param::L]);
+        assert!(Fixed::parse("b=0").is_ok());
+        for (bad, why) in [
+            ("J", "NAME=VALUE"),
+            ("Q=1", "unknown parameter"),
+            ("K=abc", "not a number"),
+            ("R=-1", "> 0"),
+            ("L=inf", "> 0"),
+            ("J=1,J=2", "twice"),
+        ] {
+            let e = Fixed::parse(bad).unwrap_err().to_string();
+            assert!(
+                e.contains(why) && e.contains(bad.split(',').next_back().unwrap()),
+                "{bad}: {e}"
+            );
+        }
+    }
+}

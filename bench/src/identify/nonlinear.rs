@@ -11,8 +11,10 @@
 //! J^T J is the Fisher information used by [`super::uncertainty`].
 //!
 //! A step across lost samples is simulated with the voltage held over the longer
-//! interval, which is what the device did when it applied that voltage.
-use std::collections::HashMap;
+//! interval, which is what the device did when it applied that voltage. A step taken
+//! with the outputs off (phase idle or fault) is an open winding: no current, the
+//! flywheel coasting on its viscous friction.
+use std::collections::{HashMap, VecDeque};
 
 use levenberg_marquardt::{LeastSquaresProblem, LevenbergMarquardt};
 use nalgebra::{storage::Owned, DMatrix, DVector, Dyn, Matrix2, Vector2};
@@ -40,7 +42,7 @@ pub struct Simulated {
 
 /// Simulates every series of `data` with motor `m`, each from its first measured
 /// state under its recorded voltage; the speed is passed through the series' speed
-/// window like the recorded one. `None` when `m` cannot be discretized or the
+/// estimate ([`super::SpeedEstimate`]) like the recorded one. `None` when `m` cannot be discretized or the
 /// response is not finite.
 pub fn simulate(data: &Dataset, m: &MotorParams) -> Option<Vec<Simulated>> {
     let model = MotorModel::new(*m);
@@ -51,17 +53,27 @@ pub fn simulate(data: &Dataset, m: &MotorParams) -> Option<Vec<Simulated>> {
         let mut x = Vector2::new(s.speed_rad_s[0], s.current_a[0]);
         let mut w = Vec::with_capacity(n);
         let mut c = Vec::with_capacity(n);
-        // The recorded speed is the mean over the last `window` steps; each step's mean
-        // speed is taken by the trapezoid rule (the mechanical time constant is far
-        // longer than a step). Before the first sample the speed is taken as constant.
-        let window = s.speed_window.max(1);
-        let mut steps = std::collections::VecDeque::from(vec![x[0]; window]);
+        // The recorded speed is the mean over the last `window` steps (each step's
+        // mean speed by the trapezoid rule: the mechanical time constant is far longer
+        // than a step), optionally extrapolated over half the window; before the
+        // first sample the speed is taken as constant.
+        let est = s.speed_estimate;
+        let window = est.window.max(1);
+        let mut steps = VecDeque::from(vec![x[0]; window]);
+        let mut means = VecDeque::from(vec![x[0]; window]);
         let mut sum = x[0] * window as f64;
         for k in 0..n {
-            w.push(if window == 1 {
+            let mean = if window == 1 && !est.extrapolated {
                 x[0]
             } else {
                 sum / window as f64
+            };
+            let old = means.pop_front().unwrap_or(mean);
+            means.push_back(mean);
+            w.push(if est.extrapolated {
+                mean + 0.5 * (mean - old)
+            } else {
+                mean
             });
             c.push(x[1]);
             if k + 1 < n {
@@ -74,7 +86,14 @@ pub fn simulate(data: &Dataset, m: &MotorParams) -> Option<Vec<Simulated>> {
                         (d.phi, d.gamma)
                     }
                 };
-                let next = phi * x + gamma * s.voltage_v[k];
+                let next = if s.outputs_off(k) {
+                    // Bridge off: the winding is open, its current gone within
+                    // microseconds; the flywheel coasts on viscous friction.
+                    let dt = dt_us as f64 * 1e-6;
+                    Vector2::new(x[0] * (-m.friction_n_m_s / m.inertia_kg_m2 * dt).exp(), 0.0)
+                } else {
+                    phi * x + gamma * s.voltage_v[k]
+                };
                 let mean = 0.5 * (x[0] + next[0]);
                 sum += mean - steps.pop_front().unwrap_or(0.0);
                 steps.push_back(mean);
@@ -307,6 +326,27 @@ pub fn fit(
     })
 }
 
+/// How far `m`'s simulation is from the data, each channel relative to its signal's
+/// RMS (infinite when it does not simulate): used to choose a start.
+pub fn start_cost(data: &Dataset, m: &MotorParams) -> f64 {
+    let Some(sim) = simulate(data, m) else {
+        return f64::INFINITY;
+    };
+    let (ew, ei) = channel_rms(data, &sim);
+    let sw = rms(data
+        .series
+        .iter()
+        .flat_map(|s| s.speed_rad_s.iter().copied()))
+    .max(1e-12);
+    let si = rms(data.series.iter().flat_map(|s| s.current_a.iter().copied())).max(1e-12);
+    let c = (ew / sw).powi(2) + (ei / si).powi(2);
+    if c.is_finite() {
+        c
+    } else {
+        f64::INFINITY
+    }
+}
+
 /// RMS of simulated minus measured speed (rad/s) and current (A), over the samples
 /// after each series' first.
 pub fn channel_rms(data: &Dataset, sim: &[Simulated]) -> (f64, f64) {
@@ -323,6 +363,41 @@ pub fn channel_rms(data: &Dataset, sim: &[Simulated]) -> (f64, f64) {
 mod tests {
     use super::*;
     use crate::identify::testdata::{paper_like, synth, Noise};
+
+    #[test]
+    fn speed_filter_is_the_firmware_estimator() {
+        // A fine encoder (no visible quantization) on the model's own angle: the
+        // filtered simulation must match what the firmware's estimator reports.
+        use hopbench_firmware::estimator::SpeedEstimator;
+        let truth = paper_like();
+        let mut d = synth(&truth, 5e-4, Noise::none(), 1);
+        d.series[0].speed_estimate = crate::identify::SpeedEstimate::firmware(1);
+        let raw = {
+            let mut instant = d.clone();
+            instant.series[0].speed_estimate = crate::identify::SpeedEstimate::INSTANT;
+            simulate(&instant, &truth).unwrap()
+        };
+        let cpr = 1 << 22;
+        let mut est = SpeedEstimator::new(cpr, 5e-4);
+        let filtered = simulate(&d, &truth).unwrap();
+        let mut angle = 0.0;
+        let mut worst: f64 = 0.0;
+        let w = &raw[0].speed_rad_s;
+        for k in 0..w.len() {
+            if k > 0 {
+                angle += 0.5 * (w[k - 1] + w[k]) * 5e-4;
+            }
+            let count = (angle * cpr as f64 / std::f64::consts::TAU).floor() as i64 as i32;
+            let e = est.update(count).speed_rad_s as f64;
+            if k > 40 {
+                worst = worst.max((e - filtered[0].speed_rad_s[k]).abs());
+            }
+        }
+        assert!(
+            worst < 0.05,
+            "filter differs from the firmware estimator by {worst} rad/s"
+        );
+    }
 
     #[test]
     fn simulation_reproduces_noise_free_data() {

@@ -83,7 +83,7 @@ pub fn synth(m: &MotorParams, ts: f64, noise: Noise, seed: u64) -> Dataset {
         speed_rad_s: vec![],
         phase: vec![],
         step_s: ts,
-        speed_window: 1,
+        speed_estimate: super::SpeedEstimate::INSTANT,
     };
     let mut braking_done_at = None;
     let mut k = 0usize;
@@ -116,9 +116,89 @@ pub fn synth(m: &MotorParams, ts: f64, noise: Noise, seed: u64) -> Dataset {
         series.current_a.push(i);
         series.voltage_v.push(u);
         series.phase.push(phase);
-        x = d.phi * x + d.gamma * u;
+        x = if phase == PhaseName::Idle {
+            // Outputs off: open winding, coasting.
+            nalgebra::Vector2::new(x[0] * (-m.friction_n_m_s / m.inertia_kg_m2 * ts).exp(), 0.0)
+        } else {
+            d.phi * x + d.gamma * u
+        };
         k += 1;
         if braking_done_at.is_some_and(|b| k > b + steps(0.05)) || k > steps(5.0) {
+            break;
+        }
+    }
+    Dataset {
+        series: vec![series],
+    }
+}
+
+/// The mock's plant with noise and quantization on (encoder counts through the
+/// firmware's window estimator, current-sensor noise and ADC steps, PWM steps) and
+/// without the effects dC10 does not model (Coulomb friction, sensor offset); the
+/// supply limit is raised to 5 A so braking by inversion at 24 V stays linear.
+pub fn mock_plant_params() -> crate::mock::MockParams {
+    crate::mock::MockParams {
+        coulomb_friction_n_m: 0.0,
+        static_friction_n_m: 0.0,
+        current_offset_a: 0.0,
+        ..crate::mock::MockParams::default()
+    }
+}
+
+/// One experiment on the mock's plant: idle, spin-up under a speed controller on the
+/// firmware's speed estimate, hold, brake at -24 V, idle; recorded as the firmware
+/// records (f32 values, commanded voltage, windowed speed).
+pub fn mock_run(m: &MotorParams, mock: crate::mock::MockParams, target: f64) -> Dataset {
+    use crate::mock::Plant;
+    use hopbench_firmware::estimator::SpeedEstimator;
+    let mut bench = crate::model::params::Params::default_paper().bench;
+    bench.supply_current_limit_a = 5.0;
+    let ts = bench.sample_time_s;
+    let mut plant = Plant::new(*m, bench, mock, ts).unwrap();
+    let mut est = SpeedEstimator::new(mock.counts_per_rev, ts as f32);
+    let dc = MotorModel::new(*m).steady_speed_rad_s(1.0);
+    let steps = |s: f64| (s / ts).round() as usize;
+    let (idle, spin, hold) = (steps(0.02), steps(target / 1500.0), steps(0.3));
+    let mut series = Series {
+        source: format!("mock-seed-{}", mock.seed),
+        time_us: vec![],
+        voltage_v: vec![],
+        current_a: vec![],
+        speed_rad_s: vec![],
+        phase: vec![],
+        step_s: ts,
+        speed_estimate: super::SpeedEstimate::firmware(1),
+    };
+    let mut stop_at = None;
+    for k in 0..steps(5.0) {
+        let w = est.update(plant.encoder_count()).speed_rad_s as f64;
+        let i = plant.sense_current_a() as f32 as f64;
+        let (phase, u) = if k < idle {
+            (PhaseName::Idle, 0.0)
+        } else if k < idle + spin + hold {
+            let r = (1500.0 * (k - idle) as f64 * ts).min(target);
+            let ph = if k < idle + spin {
+                PhaseName::SpinUp
+            } else {
+                PhaseName::Hold
+            };
+            (ph, r / dc + 0.2 * (r - w))
+        } else if stop_at.is_none() && w > 5.0 {
+            (PhaseName::Brake, -24.0)
+        } else {
+            stop_at.get_or_insert(k);
+            (PhaseName::Idle, 0.0)
+        };
+        let u = (u.clamp(-24.0, 24.0) as f32) as f64;
+        series.time_us.push((k as f64 * ts * 1e6).round() as u64);
+        series.speed_rad_s.push(w);
+        series.current_a.push(i);
+        series.voltage_v.push(u);
+        series.phase.push(phase);
+        plant.set_enabled(phase != PhaseName::Idle);
+        plant.set_voltage(u);
+        plant.step();
+        if stop_at.is_some_and(|s| k > s + steps(0.05)) {
             break;
         }
     }

@@ -221,7 +221,7 @@ pub fn analyse(
                         std_error: Some(value * se_ln),
                         relative_std_error: Some(se_ln),
                         ci95: Some([value * (-Z95 * se_ln).exp(), value * (Z95 * se_ln).exp()]),
-                        poorly_determined: !(se_ln <= POORLY_DETERMINED),
+                        poorly_determined: se_ln.is_nan() || se_ln > POORLY_DETERMINED,
                     }
                 }
             }
@@ -307,10 +307,15 @@ mod tests {
             "{:?}",
             id.estimate(Param::L)
         );
-        assert!(id.weak_directions.iter().any(|w| w
-            .components
-            .iter()
-            .any(|(p, c)| *p == Param::L && c.abs() > 0.9)));
+        assert!(
+            id.weak_directions.iter().any(|w| w
+                .components
+                .iter()
+                .any(|(p, c)| *p == Param::L && c.abs() > 0.9)),
+            "{:?} {:?}",
+            id.weak_directions,
+            id.params
+        );
         for p in [Param::J, Param::K, Param::R] {
             assert!(!id.poorly_determined.contains(&p), "{p}");
         }
