@@ -100,7 +100,7 @@ pub struct DeviceManager {
     shared: Arc<Shared>,
     options: SessionOptions,
     mock: Option<MockOpener>,
-    connected_once: bool,
+    lost: bool,
     _lock: Option<LockFile>,
 }
 
@@ -172,7 +172,7 @@ impl DeviceManager {
             shared,
             options,
             mock,
-            connected_once: false,
+            lost: false,
             _lock: lock,
         })
     }
@@ -230,8 +230,7 @@ impl DeviceManager {
         let tap = Tap::new(self.shared.clone());
         let session = Session::connect(Box::new(tap.wrap(stream)), self.options.clone()).await?;
         let info = session.info().clone();
-        let reconnect = self.connected_once;
-        self.connected_once = true;
+        let reconnect = std::mem::take(&mut self.lost);
         let serial = self.identity.as_ref().map(|i| i.serial.clone());
         self.shared.with_device(|d| {
             d.state = DeviceState::Connected;
@@ -276,8 +275,10 @@ impl DeviceManager {
         }
     }
 
-    /// Records that the device is gone (and why).
-    pub fn mark_disconnected(&self, error: Option<String>) {
+    /// Records that the device is gone (and why); the next connection counts as a
+    /// reconnection.
+    pub fn mark_disconnected(&mut self, error: Option<String>) {
+        self.lost = true;
         self.shared.set_emergency_line(None);
         self.shared.with_device(|d| {
             d.state = DeviceState::Disconnected;

@@ -19,13 +19,16 @@ use tokio_util::sync::CancellationToken;
 use super::api::{JobInfo, JobSpec, Progress};
 use super::device::DeviceManager;
 use super::worker::{Executor, JobError, JobFuture, ProgressFn};
-use crate::campaign::file::DEFAULT_CONTROLLER;
+use crate::campaign::file::{DEFAULT_CONTROLLER, DEFAULT_SPIN_UP};
+use crate::campaign::flight::Target;
 use crate::campaign::journal::{Journal, JOURNAL_FILE};
 use crate::campaign::plan::{campaign_params, plan_mode};
 use crate::campaign::runner::{self, Prepared, RunError, RunOptions};
+use crate::campaign::traverse::{run_traverse, TraverseError, TraverseOptions};
 use crate::campaign::{Campaign, ResolvedPlan};
 use crate::experiment::{run_experiment, BrakeMode, ExperimentSpec};
 use crate::model::params::Params;
+use crate::model::planner::PlanMode;
 use crate::recorder::{Recorder, RecordingInfo};
 use crate::session::{Session, SessionOptions};
 use crate::transport::pty::PtyPair;
@@ -33,6 +36,11 @@ use crate::transport::DeviceSpec;
 
 /// How often the progress of a running campaign is read from its journal.
 pub const PROGRESS_PERIOD: Duration = Duration::from_millis(250);
+
+/// Longest hop of a traverse that names none, m (as `hopbench traverse`).
+pub const TRAVERSE_MAX_HOP_M: f64 = 100.0;
+/// Most hops of a traverse (as `hopbench traverse`).
+pub const TRAVERSE_MAX_HOPS: u32 = 10;
 
 /// Runs jobs with the library; `robot` is the daemon's `--robot`.
 #[derive(Debug, Clone, Default)]
@@ -63,6 +71,30 @@ fn journal_progress(out: &Path, total: u64) -> Option<Progress> {
     Some(Progress { done, total })
 }
 
+/// The device for a library call that opens its device by path: the daemon's device
+/// (opened through its tap) served on a private PTY, or the in-process mock as is.
+/// The relay task ends when the device's link does (unplug).
+type Relay = Option<tokio::task::JoinHandle<std::io::Result<(u64, u64)>>>;
+
+fn relay(device: &mut DeviceManager) -> Result<(DeviceSpec, Relay), JobError> {
+    if matches!(device.spec(), DeviceSpec::Mock) {
+        return Ok((DeviceSpec::Mock, None));
+    }
+    let (mut dev, _tap, _port) = device
+        .open_tapped()
+        .map_err(|e| JobError::DeviceLost(e.to_string()))?;
+    let pty = PtyPair::open().map_err(failed)?;
+    let slave = PathBuf::from(pty.path());
+    let (mut master, guard) = pty.into_parts();
+    let task = tokio::spawn(async move {
+        let r = tokio::io::copy_bidirectional(&mut master, &mut dev).await;
+        // Closing both ends makes the library's session see the unplug at once.
+        drop(guard);
+        r
+    });
+    Ok((DeviceSpec::Path(slave), Some(task)))
+}
+
 impl LibraryExecutor {
     #[allow(clippy::too_many_arguments)] // each is one part of the job's context
     async fn campaign(
@@ -81,30 +113,14 @@ impl LibraryExecutor {
         let out = job.out_dir.clone();
         let resume = resume || out.join(JOURNAL_FILE).exists();
         let mock = matches!(device.spec(), DeviceSpec::Mock);
-        // The relay: the daemon's tapped device, served to the runner on a PTY.
-        let mut relay = None;
-        let runner_device = if mock {
-            DeviceSpec::Mock
-        } else {
-            let (mut dev, _tap, _port) = device
-                .open_tapped()
-                .map_err(|e| JobError::DeviceLost(e.to_string()))?;
-            let pty = PtyPair::open().map_err(failed)?;
-            let slave = PathBuf::from(pty.path());
-            let (mut master, guard) = pty.into_parts();
-            relay = Some(tokio::spawn(async move {
-                let r = tokio::io::copy_bidirectional(&mut master, &mut dev).await;
-                drop(guard);
-                r
-            }));
-            DeviceSpec::Path(slave)
-        };
+        let (runner_device, relay) = relay(device)?;
         let options = RunOptions {
             device: runner_device,
             out: out.clone(),
             resume,
             workers: if mock { None } else { Some(1) },
             progress: false,
+            mock_faults: Default::default(),
         };
         let token = stop.clone();
         let mut run = tokio::task::spawn_blocking(move || runner::run(&prepared, &options, &token));
@@ -143,6 +159,77 @@ impl LibraryExecutor {
         let mut value = serde_json::to_value(&summary).map_err(failed)?;
         value["still_invalid"] = serde_json::json!(summary.still_invalid().len());
         Ok(value)
+    }
+
+    async fn traverse(
+        &self,
+        device: &mut DeviceManager,
+        job: &JobInfo,
+        stop: &CancellationToken,
+        progress: ProgressFn<'_>,
+    ) -> Result<serde_json::Value, JobError> {
+        let JobSpec::Traverse {
+            distance_m,
+            tolerance_m,
+            slope_deg,
+            max_hop_m,
+        } = &job.spec
+        else {
+            return Err(failed("not a traverse job"));
+        };
+        let params = Params::load_or_default(self.robot.as_deref()).map_err(failed)?;
+        // A traverse has no journal: one interrupted is flown again from the start,
+        // in a new folder (the earlier hops stay on disk).
+        let out = job.out_dir.join(format!("run{}", job.resumes + 1));
+        let options = TraverseOptions {
+            distance_m: *distance_m,
+            tolerance_m: *tolerance_m,
+            slope_deg: *slope_deg,
+            max_hop_m: max_hop_m.unwrap_or(TRAVERSE_MAX_HOP_M),
+            max_hops: TRAVERSE_MAX_HOPS,
+            attempts: 2,
+            mode: PlanMode::Paper,
+            controller: DEFAULT_CONTROLLER,
+            spin_up: DEFAULT_SPIN_UP,
+            decimation: 1,
+            seed: 1,
+            out,
+        };
+        let (spec, relay) = relay(device)?;
+        let target = Target::from_spec(&spec).map_err(failed)?;
+        let token = stop.clone();
+        let hops = Arc::new(std::sync::atomic::AtomicU64::new(0));
+        let counter = hops.clone();
+        let mut run = tokio::task::spawn_blocking(move || {
+            run_traverse(&params, &options, target, &token, |_| {
+                counter.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+            })
+        });
+        let result = loop {
+            tokio::select! {
+                r = &mut run => break r,
+                _ = tokio::time::sleep(PROGRESS_PERIOD) => {
+                    let done = hops.load(std::sync::atomic::Ordering::Relaxed);
+                    progress(Progress { done, total: 0 });
+                }
+            }
+        };
+        let relay_ended = relay.as_ref().is_some_and(|r| r.is_finished());
+        if let Some(r) = relay {
+            r.abort();
+        }
+        match result.map_err(failed)? {
+            Ok(r) if r.interrupted => Err(JobError::Stopped("interrupted".into())),
+            Ok(r) => {
+                let n = r.hops.len() as u64;
+                progress(Progress { done: n, total: n });
+                serde_json::to_value(&r).map_err(failed)
+            }
+            Err(TraverseError::Flight(e)) if relay_ended => {
+                Err(JobError::DeviceLost(e.to_string()))
+            }
+            Err(e) => Err(failed(e)),
+        }
     }
 
     async fn brake(
@@ -185,12 +272,7 @@ impl LibraryExecutor {
         spec.target_m = *distance_m;
         progress(Progress { done: 0, total: 1 });
         let lost = |e: &dyn std::fmt::Display| JobError::DeviceLost(e.to_string());
-        let (stream, _tap, _port) = match device.spec() {
-            DeviceSpec::Mock => return Err(failed(
-                "single brakes on --device mock run in process: use `hopbench brake --device mock`",
-            )),
-            _ => device.open_tapped().map_err(|e| lost(&e))?,
-        };
+        let (stream, _tap, _port) = device.open_tapped().map_err(|e| lost(&e))?;
         let mut session = Session::connect(Box::new(stream), SessionOptions::default())
             .await
             .map_err(|e| lost(&e))?;
@@ -246,10 +328,7 @@ impl Executor for LibraryExecutor {
                         .await
                 }
                 JobSpec::Brake { .. } => self.brake(device, job, stop, progress).await,
-                // Refused at submission (see `jobs::validate`).
-                JobSpec::Traverse { .. } => Err(JobError::Failed(
-                    "traverse jobs are not run by the daemon in this version".into(),
-                )),
+                JobSpec::Traverse { .. } => self.traverse(device, job, stop, progress).await,
             }
         })
     }

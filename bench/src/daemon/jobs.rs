@@ -122,7 +122,7 @@ mod tests {
             slope_deg: 0.0,
             max_hop_m: None,
         };
-        assert!(validate(&ok).unwrap_err().contains("hopbench traverse"));
+        validate(&ok).unwrap();
     }
 
     #[test]

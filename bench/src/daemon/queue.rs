@@ -162,6 +162,16 @@ impl Queue {
             .count() as u64
     }
 
+    /// Whether [`Queue::start_next`] would start a job.
+    pub fn has_work(&self) -> bool {
+        !self.stored.paused
+            && self
+                .stored
+                .jobs
+                .iter()
+                .any(|j| matches!(j.state, JobState::Queued | JobState::Running))
+    }
+
     /// The running job, if any.
     pub fn running(&self) -> Option<&JobInfo> {
         self.stored
@@ -324,10 +334,12 @@ mod tests {
         let mut q = Queue::open(dir.path()).unwrap();
         q.submit(brake()).unwrap();
         q.set_paused(true).unwrap();
+        assert!(!q.has_work());
         assert!(q.start_next().unwrap().is_none());
         let mut q = Queue::open(dir.path()).unwrap();
         assert!(q.paused());
         q.set_paused(false).unwrap();
+        assert!(q.has_work());
         assert!(q.start_next().unwrap().is_some());
     }
 

@@ -18,6 +18,8 @@ use super::api::{JobInfo, JobState, Progress};
 use super::device::{Connected, DeviceManager};
 use super::state::{RunningJob, Shared, StopReason};
 
+/// Device time allowed to bring the device to Idle before a job.
+pub const IDLE_WITHIN: Duration = Duration::from_secs(10);
 /// How often an idle daemon checks that the device is still there.
 pub const IDLE_PROBE: Duration = Duration::from_secs(1);
 
@@ -74,6 +76,15 @@ pub async fn run(
             conn = device.connect(&shutdown).await;
             continue;
         };
+        // A profile left running by a killed host, or a fault latched by an
+        // emergency stop, is settled before a job starts.
+        if shared.with_queue(|q| q.has_work()) {
+            if let Err(e) = c.session.ensure_idle(IDLE_WITHIN).await {
+                device.mark_disconnected(Some(e.to_string()));
+                conn = None;
+                continue;
+            }
+        }
         let next = shared.with_queue(|q| q.start_next());
         let (job, resume) = match next {
             Err(e) => {
