@@ -2,7 +2,10 @@
 //!
 //! Generates a campaign of synthetic recordings (one JSON telemetry sample per
 //! message, zstd chunks, as the recorder writes them), then measures, side by side:
-//! - `bare_iteration`: `mcap::io::MessageReader` over every file, no payload decoded;
+//! - `bare_iteration`: the records walk replay uses (`mcap::sans_io::LinearReader`,
+//!   chunk CRCs checked), every message visited, no payload decoded;
+//! - `bare_message_reader`: the crate's `mcap::io::MessageReader` (copies each
+//!   message out), no payload decoded;
 //! - `replay_1_core`: `replay::score_paths` with one worker thread;
 //! - `replay_2_cores`: `replay::score_paths` with two worker threads.
 //!
@@ -53,6 +56,15 @@ fn bench(c: &mut Criterion) {
             let n: u64 = paths
                 .iter()
                 .map(|p| reader::count_messages(p).expect("read"))
+                .sum();
+            assert!(n >= samples);
+        })
+    });
+    g.bench_function("bare_message_reader", |b| {
+        b.iter(|| {
+            let n: u64 = paths
+                .iter()
+                .map(|p| reader::count_messages_with_message_reader(p).expect("read"))
                 .sum();
             assert!(n >= samples);
         })

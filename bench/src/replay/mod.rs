@@ -24,6 +24,7 @@ pub mod report;
 pub mod score;
 pub mod sidecar;
 pub mod synthetic;
+pub mod telemetry_json;
 
 pub use analysis::{BrakeMeasurement, BrakeSample};
 pub use closed_form::Landing;
@@ -168,7 +169,7 @@ pub struct ExperimentResult {
     pub measurement: Option<BrakeMeasurement>,
     /// The closed form's landing.
     pub closed_form: Option<Landing>,
-    /// The leverage model's result (with `leverage` or `both`).
+    /// The leverage model's result (computed for every measured hop).
     pub leverage: Option<LeverageOutcome>,
     /// Landing distance of the model used for the verdict, m.
     pub distance_m: Option<f64>,
@@ -355,18 +356,19 @@ fn evaluate(
         }
     };
     result.closed_form = Some(cf);
-    if options.model != ModelChoice::ClosedForm {
-        result.leverage = leverage::leverage(params, &data.window, slope, m.brake_time_s);
-        if let Some(lev) = result.leverage {
-            if lev.lifted_off_early {
-                notes.push(format!(
-                    "lift-off {:.3} s after brake start, before the brake ended ({:.3} s): \
-                     the closed form's pivot assumption breaks ({:.0} % of the momentum transferred)",
-                    lev.lift_off_s,
-                    m.brake_time_s,
-                    lev.transfer_fraction * 100.0
-                ));
-            }
+    // The leverage phase is integrated for every experiment (cheap next to reading
+    // the file), so that every report says whether the closed form's assumption held;
+    // `model` only chooses which landing is scored.
+    result.leverage = leverage::leverage(params, &data.window, slope, m.brake_time_s);
+    if let Some(lev) = result.leverage {
+        if lev.lifted_off_early {
+            notes.push(format!(
+                "lift-off {:.3} s after brake start, before the brake ended ({:.3} s): \
+                 the closed form's pivot assumption breaks ({:.0} % of the momentum transferred)",
+                lev.lift_off_s,
+                m.brake_time_s,
+                lev.transfer_fraction * 100.0
+            ));
         }
     }
     let distance = match options.model {

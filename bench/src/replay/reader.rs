@@ -1,22 +1,23 @@
 //! Streaming reader of one recording, in bounded memory.
 //!
-//! The file is read front to back through `mcap::io::MessageReader` over a buffered
-//! file, so memory is bounded by the largest chunk, not by the file. The summary and
+//! The file is read front to back with the sans-io `mcap::sans_io::LinearReader` over a
+//! buffered file, so memory is bounded by the largest chunk, not by the file, and each
+//! message is used where it lies in the decompressed chunk (no copy per message). The summary and
 //! footer are never needed: reading stops at the data end record, so a recording whose
 //! writer was killed (no summary, no footer, a cut last chunk) still yields every
 //! complete chunk, and [`ReadStats::truncation`] says where reading stopped and how many
 //! bytes after the last complete message were skipped. Chunk CRCs are checked.
 //!
-//! Telemetry payloads are decoded with `serde_json::from_slice` straight into
-//! [`TelemetryRecord`] (numbers and an enum tag, nothing allocated), which is the
-//! per-sample fast path that keeps replay above a million samples per second.
-use std::cell::Cell;
+//! Telemetry payloads are decoded by [`super::telemetry_json::parse_telemetry`] (a
+//! fast path for the recorder's layout, `serde_json` otherwise) into
+//! [`TelemetryRecord`], nothing allocated per sample.
+use std::cell::RefCell;
 use std::fs::File;
 use std::io::{self, BufReader, Read};
 use std::path::{Path, PathBuf};
-use std::rc::Rc;
 
-use mcap::sans_io::LinearReaderOptions;
+use mcap::records::{op, Record};
+use mcap::sans_io::{LinearReadEvent, LinearReader, LinearReaderOptions};
 
 use crate::recording::{
     EventRecord, ExperimentRecord, LinkRecord, TelemetryRecord, TOPIC_EVENTS, TOPIC_EXPERIMENT,
@@ -77,20 +78,6 @@ pub struct ReadStats {
     pub truncation: Option<Truncation>,
 }
 
-/// Counts the bytes handed to the MCAP reader, so a truncation can say where it was.
-struct Counting<R> {
-    inner: R,
-    count: Rc<Cell<u64>>,
-}
-
-impl<R: Read> Read for Counting<R> {
-    fn read(&mut self, buf: &mut [u8]) -> io::Result<usize> {
-        let n = self.inner.read(buf)?;
-        self.count.set(self.count.get() + n as u64);
-        Ok(n)
-    }
-}
-
 /// Which of the schema's channels a channel id is.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 enum Topic {
@@ -136,90 +123,178 @@ fn open_checked(path: &Path) -> Result<(File, u64), ReplayError> {
     Ok((file, len))
 }
 
-/// Reads `path` front to back and hands every message of the schema's channels to
-/// `visit`, in file order. A file that ends early is not an error: the complete part
-/// is visited and the returned [`ReadStats::truncation`] says what was skipped.
-///
-/// Errors: the file cannot be opened, or it is not an MCAP file.
-pub fn read_recording(
+/// A message record's fixed header: channel id u16, sequence u32, log time u64,
+/// publish time u64 (little endian), then the payload.
+const MESSAGE_HEADER: usize = 2 + 4 + 8 + 8;
+
+/// Walks the records of `path` with the sans-io linear reader, which hands out each
+/// record borrowed from its (decompressed) chunk buffer: no copy, no allocation per
+/// message. Calls `on_message(channel_id, sequence, payload)` for every message and
+/// `on_channel(id, topic)` for every channel record, and stops at the data end record.
+/// Returns the file size and, if the file ended early or was corrupt, the truncation.
+fn walk_messages(
     path: &Path,
-    mut visit: impl FnMut(RecordItem),
-) -> Result<ReadStats, ReplayError> {
+    mut on_channel: impl FnMut(u16, &str),
+    mut on_message: impl FnMut(u16, u32, &[u8]),
+) -> Result<(u64, Option<Truncation>), ReplayError> {
     let (file, file_bytes) = open_checked(path)?;
-    // The magic was consumed by the check: let the reader skip it.
-    let count = Rc::new(Cell::new(8u64));
-    let source = Counting {
-        inner: BufReader::with_capacity(READ_BUFFER, file),
-        count: Rc::clone(&count),
-    };
+    let mut source = BufReader::with_capacity(READ_BUFFER, file);
     let options = LinearReaderOptions::default()
         .with_skip_start_magic(true)
         .with_skip_end_magic(true)
         .with_validate_chunk_crcs(true);
-    let reader = mcap::io::MessageReader::new_with_options(source, options);
+    let mut reader = LinearReader::new_with_options(options);
+    // The magic was consumed by the check.
+    let mut consumed = MCAP_MAGIC.len() as u64;
+    let mut last_good = consumed;
+    let mut in_chunk_messages = false;
+    let truncated = |error: String, last_good: u64| Truncation {
+        error,
+        last_good_offset: last_good,
+        skipped_bytes: file_bytes.saturating_sub(last_good),
+    };
+    loop {
+        let event = match reader.next_event() {
+            None => {
+                let t = truncated(
+                    "no data end record: the writer did not finish the file".into(),
+                    last_good,
+                );
+                return Ok((file_bytes, Some(t)));
+            }
+            Some(Err(e)) => return Ok((file_bytes, Some(truncated(e.to_string(), last_good)))),
+            Some(Ok(event)) => event,
+        };
+        match event {
+            LinearReadEvent::ReadRequest(need) => {
+                let buf = reader.insert(need);
+                let n = loop {
+                    match source.read(buf) {
+                        Ok(n) => break n,
+                        Err(e) if e.kind() == io::ErrorKind::Interrupted => continue,
+                        Err(e) => {
+                            return Err(ReplayError::Io {
+                                path: path.to_path_buf(),
+                                source: e,
+                            })
+                        }
+                    }
+                };
+                reader.notify_read(n);
+                consumed += n as u64;
+                if in_chunk_messages {
+                    // A read after messages: the chunk they came from was complete.
+                    last_good = consumed - n as u64;
+                    in_chunk_messages = false;
+                }
+            }
+            LinearReadEvent::Record { opcode, data } => match opcode {
+                op::MESSAGE if data.len() >= MESSAGE_HEADER => {
+                    let channel = u16::from_le_bytes([data[0], data[1]]);
+                    let sequence = u32::from_le_bytes([data[2], data[3], data[4], data[5]]);
+                    on_message(channel, sequence, &data[MESSAGE_HEADER..]);
+                    in_chunk_messages = true;
+                }
+                op::CHANNEL => {
+                    if let Ok(Record::Channel(ch)) = mcap::parse_record(opcode, data) {
+                        on_channel(ch.id, &ch.topic);
+                    }
+                }
+                op::DATA_END => return Ok((file_bytes, None)),
+                _ => {}
+            },
+        }
+    }
+}
+
+/// Reads `path` front to back and hands every message of the schema's channels to
+/// `visit`, in file order. A file that ends early is not an error: the complete part
+/// is visited and the returned [`ReadStats::truncation`] says what was skipped.
+///
+/// Errors: the file cannot be opened or read, or it is not an MCAP file.
+pub fn read_recording(
+    path: &Path,
+    mut visit: impl FnMut(RecordItem),
+) -> Result<ReadStats, ReplayError> {
     let mut stats = ReadStats {
         path: path.to_path_buf(),
-        file_bytes,
         ..ReadStats::default()
     };
     // Channel ids are small; a dense table avoids a hash per message.
-    let mut topics: Vec<Option<Topic>> = Vec::new();
-    let mut last_good = count.get();
-    for message in reader {
-        let message = match message {
-            Ok(m) => m,
-            Err(err) => {
-                stats.truncation = Some(Truncation {
-                    error: err.to_string(),
-                    last_good_offset: last_good,
-                    skipped_bytes: file_bytes.saturating_sub(last_good),
-                });
-                break;
+    let topics = RefCell::new(Vec::<(Topic, String)>::new());
+    let (file_bytes, truncation) = walk_messages(
+        path,
+        |id, topic| {
+            let mut t = topics.borrow_mut();
+            let id = usize::from(id);
+            if id >= t.len() {
+                t.resize(id + 1, (Topic::Other, String::new()));
             }
-        };
-        stats.messages += 1;
-        let id = usize::from(message.channel.id);
-        if id >= topics.len() {
-            topics.resize(id + 1, None);
-        }
-        let topic = *topics[id].get_or_insert_with(|| topic_of(&message.channel.topic));
-        let data: &[u8] = &message.data;
-        let item = match topic {
-            Topic::Telemetry => serde_json::from_slice(data).map(|t| {
-                stats.telemetry_samples += 1;
-                RecordItem::Telemetry(t)
-            }),
-            Topic::Events => serde_json::from_slice(data).map(RecordItem::Event),
-            Topic::Experiment => serde_json::from_slice(data).map(RecordItem::Experiment),
-            Topic::Link => serde_json::from_slice(data).map(RecordItem::Link),
-            Topic::Other => {
-                stats.other_messages += 1;
-                last_good = count.get();
-                continue;
-            }
-        };
-        match item {
-            Ok(item) => visit(item),
-            Err(err) => {
-                stats.undecodable += 1;
-                if stats.first_undecodable.is_none() {
-                    stats.first_undecodable = Some(format!(
-                        "{} message {}: {err}",
-                        message.channel.topic, message.sequence
-                    ));
+            t[id] = (topic_of(topic), topic.to_string());
+        },
+        |channel, sequence, data| {
+            stats.messages += 1;
+            let t = topics.borrow();
+            let topic = t
+                .get(usize::from(channel))
+                .map(|(k, _)| *k)
+                .unwrap_or(Topic::Other);
+            let item = match topic {
+                Topic::Telemetry => super::telemetry_json::parse_telemetry(data).map(|t| {
+                    stats.telemetry_samples += 1;
+                    RecordItem::Telemetry(t)
+                }),
+                Topic::Events => serde_json::from_slice(data).map(RecordItem::Event),
+                Topic::Experiment => serde_json::from_slice(data).map(RecordItem::Experiment),
+                Topic::Link => serde_json::from_slice(data).map(RecordItem::Link),
+                Topic::Other => {
+                    stats.other_messages += 1;
+                    return;
+                }
+            };
+            match item {
+                Ok(item) => visit(item),
+                Err(err) => {
+                    stats.undecodable += 1;
+                    if stats.first_undecodable.is_none() {
+                        let name = &t[usize::from(channel)].1;
+                        stats.first_undecodable = Some(format!("{name} message {sequence}: {err}"));
+                    }
                 }
             }
-        }
-        last_good = count.get();
-    }
+        },
+    )?;
+    stats.file_bytes = file_bytes;
+    stats.truncation = truncation;
     Ok(stats)
 }
 
-/// Iterates the messages of `path` without decoding any payload: the baseline the
-/// replay benchmark compares against. Returns the number of messages.
+/// Iterates the messages of `path` without decoding any payload, the way replay walks
+/// the file: the baseline of the replay benchmark. Returns the number of messages.
 ///
 /// Errors: as [`read_recording`], plus a corrupt or cut file.
 pub fn count_messages(path: &Path) -> Result<u64, ReplayError> {
+    let mut n = 0u64;
+    let (_, truncation) = walk_messages(
+        path,
+        |_, _| {},
+        |_, _, data| n += u64::from(!data.is_empty()),
+    )?;
+    match truncation {
+        Some(t) => Err(ReplayError::Corrupt {
+            path: path.to_path_buf(),
+            message: t.error,
+        }),
+        None => Ok(n),
+    }
+}
+
+/// Iterates the messages of `path` with the crate's own streaming reader,
+/// `mcap::io::MessageReader` (each message copied out with its channel), without
+/// decoding any payload: the second baseline of the replay benchmark.
+///
+/// Errors: as [`count_messages`].
+pub fn count_messages_with_message_reader(path: &Path) -> Result<u64, ReplayError> {
     let (file, _) = open_checked(path)?;
     let options = LinearReaderOptions::default()
         .with_skip_start_magic(true)

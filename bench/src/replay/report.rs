@@ -134,7 +134,7 @@ impl Report {
     /// The human report: experiment rows, per-slope tables, pass rates, file notes.
     pub fn render_table(&self) -> String {
         let mut out = String::new();
-        let both = self.experiments.iter().any(|e| e.leverage.is_some());
+        let both = self.model != ModelChoice::ClosedForm;
         let mut t = Table::new();
         t.load_preset(UTF8_FULL_CONDENSED);
         let mut header = vec![
