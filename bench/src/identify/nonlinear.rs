@@ -14,10 +14,9 @@
 //! interval, which is what the device did when it applied that voltage. A step taken
 //! with the outputs off (phase idle or fault) is an open winding: no current, the
 //! flywheel coasting on its viscous friction.
-use std::collections::{HashMap, VecDeque};
 
 use levenberg_marquardt::{LeastSquaresProblem, LevenbergMarquardt};
-use nalgebra::{storage::Owned, DMatrix, DVector, Dyn, Matrix2, Vector2};
+use nalgebra::{storage::Owned, DMatrix, DVector, Dyn};
 
 use crate::model::motor::MotorModel;
 use crate::model::params::MotorParams;
@@ -40,67 +39,95 @@ pub struct Simulated {
     pub current_a: Vec<f64>,
 }
 
+/// One step's discretization, as plain numbers for a fast inner loop:
+/// Phi (row-major), Gamma and the coasting decay exp(-b/J dt).
+#[derive(Clone, Copy)]
+struct StepMatrices {
+    dt_us: u64,
+    phi: [f64; 4],
+    gamma: [f64; 2],
+    coast: f64,
+}
+
 /// Simulates every series of `data` with motor `m`, each from its first measured
 /// state under its recorded voltage; the speed is passed through the series' speed
-/// estimate ([`super::SpeedEstimate`]) like the recorded one. `None` when `m` cannot be discretized or the
-/// response is not finite.
+/// estimate ([`super::SpeedEstimate`]) like the recorded one. `None` when `m` cannot
+/// be discretized or the response is not finite.
 pub fn simulate(data: &Dataset, m: &MotorParams) -> Option<Vec<Simulated>> {
     let model = MotorModel::new(*m);
-    let mut cache: HashMap<u64, (Matrix2<f64>, Vector2<f64>)> = HashMap::new();
+    let mut cache: Vec<StepMatrices> = Vec::new();
+    let mut matrices = |dt_us: u64| -> Option<StepMatrices> {
+        if let Some(c) = cache.iter().find(|c| c.dt_us == dt_us) {
+            return Some(*c);
+        }
+        let dt = dt_us as f64 * 1e-6;
+        let d = model.discretize(dt).ok()?;
+        let c = StepMatrices {
+            dt_us,
+            phi: [d.phi[(0, 0)], d.phi[(0, 1)], d.phi[(1, 0)], d.phi[(1, 1)]],
+            gamma: [d.gamma[0], d.gamma[1]],
+            coast: (-m.friction_n_m_s / m.inertia_kg_m2 * dt).exp(),
+        };
+        cache.push(c);
+        Some(c)
+    };
     let mut out = Vec::with_capacity(data.series.len());
     for s in &data.series {
         let n = s.len();
-        let mut x = Vector2::new(s.speed_rad_s[0], s.current_a[0]);
+        let (mut w0, mut i0) = (s.speed_rad_s[0], s.current_a[0]);
         let mut w = Vec::with_capacity(n);
         let mut c = Vec::with_capacity(n);
         // The recorded speed is the mean over the last `window` steps (each step's
         // mean speed by the trapezoid rule: the mechanical time constant is far longer
         // than a step), optionally extrapolated over half the window; before the
-        // first sample the speed is taken as constant.
+        // first sample the speed is taken as constant. Two ring buffers hold the
+        // step means and the window means.
         let est = s.speed_estimate;
         let window = est.window.max(1);
-        let mut steps = VecDeque::from(vec![x[0]; window]);
-        let mut means = VecDeque::from(vec![x[0]; window]);
-        let mut sum = x[0] * window as f64;
+        let mut steps = vec![w0; window];
+        let mut means = vec![w0; window];
+        let mut pos = 0;
+        let mut sum = w0 * window as f64;
+        let mut last = matrices(s.time_us.get(1).map_or(1, |t| t - s.time_us[0]))?;
         for k in 0..n {
             let mean = if window == 1 && !est.extrapolated {
-                x[0]
+                w0
             } else {
                 sum / window as f64
             };
-            let old = means.pop_front().unwrap_or(mean);
-            means.push_back(mean);
+            let old = means[pos];
+            means[pos] = mean;
             w.push(if est.extrapolated {
                 mean + 0.5 * (mean - old)
             } else {
                 mean
             });
-            c.push(x[1]);
+            c.push(i0);
             if k + 1 < n {
                 let dt_us = s.time_us[k + 1] - s.time_us[k];
-                let (phi, gamma) = match cache.get(&dt_us) {
-                    Some(d) => *d,
-                    None => {
-                        let d = model.discretize(dt_us as f64 * 1e-6).ok()?;
-                        cache.insert(dt_us, (d.phi, d.gamma));
-                        (d.phi, d.gamma)
-                    }
-                };
-                let next = if s.outputs_off(k) {
+                if dt_us != last.dt_us {
+                    last = matrices(dt_us)?;
+                }
+                let (p, g) = (&last.phi, &last.gamma);
+                let (w1, i1) = if s.outputs_off(k) {
                     // Bridge off: the winding is open, its current gone within
                     // microseconds; the flywheel coasts on viscous friction.
-                    let dt = dt_us as f64 * 1e-6;
-                    Vector2::new(x[0] * (-m.friction_n_m_s / m.inertia_kg_m2 * dt).exp(), 0.0)
+                    (w0 * last.coast, 0.0)
                 } else {
-                    phi * x + gamma * s.voltage_v[k]
+                    let u = s.voltage_v[k];
+                    (
+                        p[0] * w0 + p[1] * i0 + g[0] * u,
+                        p[2] * w0 + p[3] * i0 + g[1] * u,
+                    )
                 };
-                let mean = 0.5 * (x[0] + next[0]);
-                sum += mean - steps.pop_front().unwrap_or(0.0);
-                steps.push_back(mean);
-                x = next;
+                let step_mean = 0.5 * (w0 + w1);
+                sum += step_mean - steps[pos];
+                steps[pos] = step_mean;
+                pos = (pos + 1) % window;
+                (w0, i0) = (w1, i1);
             }
         }
-        if !(x[0].is_finite() && x[1].is_finite()) {
+        if !(w0.is_finite() && i0.is_finite()) {
             return None;
         }
         out.push(Simulated {

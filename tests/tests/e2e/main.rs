@@ -2,5 +2,7 @@
 mod campaign;
 mod common;
 mod daemon;
+mod identify;
 mod model;
 mod recording;
+mod replay;
