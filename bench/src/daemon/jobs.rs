@@ -70,10 +70,7 @@ pub fn validate(spec: &JobSpec) -> Result<(), String> {
             if let Some(m) = max_hop_m {
                 positive("max_hop_m", *m)?;
             }
-            Err(
-                "traverse jobs are not run by the daemon in this version; use `hopbench traverse`"
-                    .into(),
-            )
+            Ok(())
         }
     }
 }
