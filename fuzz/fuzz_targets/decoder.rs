@@ -36,15 +36,13 @@ where
 
     // Every accepted frame re-encodes, and the re-encoding decodes to the same
     // frame (postcard accepts over-long varints, so the bytes may differ).
-    for outcome in &whole {
-        if let Ok(frame) = outcome {
-            let mut out = [0u8; MAX_FRAME_LEN];
-            let n = encode_frame(frame.seq, &frame.message, &mut out)
-                .expect("decoded frames re-encode");
-            let again = feed_chunked::<M>(&out[..n], &[]);
-            assert_eq!(again.len(), 1);
-            assert_eq!(again[0].as_ref().ok(), Some(frame), "re-encoding differs");
-        }
+    for frame in whole.iter().flatten() {
+        let mut out = [0u8; MAX_FRAME_LEN];
+        let n =
+            encode_frame(frame.seq, &frame.message, &mut out).expect("decoded frames re-encode");
+        let again = feed_chunked::<M>(&out[..n], &[]);
+        assert_eq!(again.len(), 1);
+        assert_eq!(again[0].as_ref().ok(), Some(frame), "re-encoding differs");
     }
 
     // A delimiter then a good frame always decodes.
@@ -89,9 +87,15 @@ fn feed_chunked<M: DeserializeOwned>(
                     piece = rest;
                 }
             }
-            assert!(decoder.buffered() < MAX_FRAME_LEN, "buffer grew past a frame");
+            assert!(
+                decoder.buffered() < MAX_FRAME_LEN,
+                "buffer grew past a frame"
+            );
         }
-        assert!(decoder.buffered() < MAX_FRAME_LEN, "buffer grew past a frame");
+        assert!(
+            decoder.buffered() < MAX_FRAME_LEN,
+            "buffer grew past a frame"
+        );
     }
     outcomes
 }

@@ -21,7 +21,7 @@ pub const SCHEMA_FINGERPRINT: u32 = 0x2e7f_df87;
 
 /// Recomputes the fingerprint from the message types (no allocation).
 pub fn compute() -> u32 {
-    struct CrcWriter<'a>(crc::Digest<'a, u32>);
+    struct CrcWriter<'a>(crc::Digest<'a, u32, crate::frame::CrcTable>);
     impl Write for CrcWriter<'_> {
         fn write_str(&mut self, s: &str) -> core::fmt::Result {
             self.0.update(s.as_bytes());

@@ -33,9 +33,20 @@ const CRC_LEN: usize = 4;
 // The largest raw frame, COBS-encoded, plus its delimiter must fit MAX_FRAME_LEN.
 const _: () = assert!(cobs::max_encoding_length(MAX_RAW_LEN) < MAX_FRAME_LEN);
 
+/// Lookup table of [`CRC`]: slice-by-16 (16 KiB) on the host, where it makes the CRC
+/// about twice as fast; one 1 KiB byte-wise table on the device, where flash counts.
+/// Both compute the same CRC.
+#[cfg(feature = "std")]
+pub type CrcTable = crc::Table<16>;
+/// Lookup table of [`CRC`]: slice-by-16 (16 KiB) on the host, where it makes the CRC
+/// about twice as fast; one 1 KiB byte-wise table on the device, where flash counts.
+/// Both compute the same CRC.
+#[cfg(not(feature = "std"))]
+pub type CrcTable = crc::Table<1>;
+
 /// The CRC used by every frame: CRC-32/ISO-HDLC (poly 0x04C11DB7 reflected, init
 /// 0xFFFFFFFF, xorout 0xFFFFFFFF), as in Ethernet and zlib.
-pub const CRC: Crc<u32> = Crc::<u32>::new(&CRC_32_ISO_HDLC);
+pub const CRC: Crc<u32, CrcTable> = Crc::<u32, CrcTable>::new(&CRC_32_ISO_HDLC);
 
 /// Why received bytes did not yield a frame. Each has its counter in
 /// [`crate::LinkCounters`].
@@ -170,6 +181,18 @@ mod tests {
                     .unwrap_or_else(|_| panic!("raw length {len} of {fill:#04x} overflows"));
                 assert!(n < MAX_FRAME_LEN, "raw length {len}: {n} B encoded");
             }
+        }
+    }
+
+    /// The host's and the device's CRC tables compute the same CRC, and it is
+    /// CRC-32/ISO-HDLC (check value of "123456789").
+    #[test]
+    fn crc_tables_agree() {
+        let byte_wise = Crc::<u32, crc::Table<1>>::new(&CRC_32_ISO_HDLC);
+        assert_eq!(CRC.checksum(b"123456789"), 0xcbf4_3926);
+        let data: [u8; 300] = core::array::from_fn(|i| (i * 151 % 256) as u8);
+        for len in 0..data.len() {
+            assert_eq!(CRC.checksum(&data[..len]), byte_wise.checksum(&data[..len]));
         }
     }
 

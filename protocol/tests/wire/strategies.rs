@@ -17,22 +17,23 @@ pub fn float() -> impl Strategy<Value = f32> {
     ]
 }
 
-/// A string of at most `N` bytes, often filled to the last byte, mixing one- to
-/// four-byte characters.
+/// A string of at most `N` bytes mixing one- to four-byte characters; half of
+/// them are topped up with ASCII to exactly `N` bytes.
 pub fn heapless_string<const N: usize>() -> impl Strategy<Value = String<N>> {
-    proptest::collection::vec(any::<char>(), 0..=N).prop_map(|chars| {
-        let mut s = String::new();
-        for c in chars {
-            if s.push(c).is_err() {
-                break;
+    (
+        proptest::collection::vec(any::<char>(), 0..=N),
+        any::<bool>(),
+    )
+        .prop_map(|(chars, fill)| {
+            let mut s = String::new();
+            for c in chars {
+                if s.push(c).is_err() {
+                    break;
+                }
             }
-        }
-        // Top up with ASCII so that full-length strings are common.
-        while s.len() < N && s.len() % 3 == 1 {
-            let _ = s.push('x');
-        }
-        s
-    })
+            while fill && s.push('x').is_ok() {}
+            s
+        })
 }
 
 pub fn phase() -> impl Strategy<Value = Phase> {
