@@ -814,6 +814,32 @@ mod tests {
     }
 
     #[tokio::test(start_paused = true)]
+    async fn heavy_corruption_drops_and_stalls_never_hang_the_host() {
+        let (mut s, _task, _stop) = connect(MockOptions {
+            faults: FaultConfig {
+                seed: 9,
+                corrupt_rate: 1e-3,
+                drop_rate: 5e-4,
+                stall_after_frames: Some(100),
+                stall_ms: 2000,
+                ..FaultConfig::default()
+            },
+            ..MockOptions::default()
+        })
+        .await;
+        let dir = tempfile::tempdir().unwrap();
+        let mut rec = recorder(&dir, &s);
+        let out = run_experiment(&mut s, &spec(300.0, 0.3), &mut rec, &CancellationToken::new())
+            .await
+            .unwrap();
+        let path = rec.finish().unwrap();
+        assert_eq!(out.outcome, Outcome::Completed, "{:?}", out.reason);
+        assert!((out.host_link.bad_crc + out.host_link.bad_cobs + out.host_link.undecodable) > 10, "{:?}", out.host_link);
+        assert!(out.samples_lost > 0);
+        assert_eq!(telemetry(&path).0.len() as u64, out.samples);
+    }
+
+    #[tokio::test(start_paused = true)]
     async fn a_disconnect_mid_experiment_aborts_and_keeps_what_arrived() {
         let (mut s, task, _stop) = connect(MockOptions {
             faults: FaultConfig {
@@ -911,6 +937,33 @@ mod tests {
         };
         let a = run().await;
         let b = run().await;
+        assert_eq!(a, b);
+    }
+
+    #[test]
+    fn the_same_seed_gives_the_same_recording_with_real_threads_and_clock() {
+        // Host and mock on two worker threads, racing for real: the sync points
+        // make the commands land on the same ticks anyway.
+        let run = || {
+            let rt = tokio::runtime::Builder::new_multi_thread()
+                .worker_threads(2)
+                .enable_all()
+                .build()
+                .unwrap();
+            rt.block_on(async {
+                let (mut s, _task, _stop) = connect(MockOptions::default()).await;
+                let dir = tempfile::tempdir().unwrap();
+                let mut rec = recorder(&dir, &s);
+                let out = run_experiment(&mut s, &spec(320.0, 0.25), &mut rec, &CancellationToken::new())
+                    .await
+                    .unwrap();
+                assert_eq!(out.outcome, Outcome::Completed, "{:?}", out.reason);
+                telemetry(&rec.finish().unwrap()).0
+            })
+        };
+        let a = run();
+        let b = run();
+        assert!(a.len() > 1000);
         assert_eq!(a, b);
     }
 

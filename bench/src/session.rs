@@ -224,6 +224,9 @@ pub struct Session {
     options: SessionOptions,
     stray_replies: u64,
     last_wrong_version: Option<u8>,
+    /// An event or a reply was handed out and nothing has been sent since: the
+    /// device (a mock running flat out) waits for our next bytes.
+    owe_answer: bool,
 }
 
 fn wall_ns() -> u64 {
@@ -293,6 +296,7 @@ impl Session {
             options,
             stray_replies: 0,
             last_wrong_version: None,
+            owe_answer: false,
         };
         s.handshake().await?;
         Ok(s)
@@ -355,7 +359,7 @@ impl Session {
         // The Status left the device between the two wall-clock readings.
         let host_ns = before / 2 + after / 2;
         self.epoch_ns = host_ns.saturating_sub(status.time_us.saturating_mul(1000));
-        self.pending.clear();
+        self.discard_pending();
         Ok(())
     }
 
@@ -398,13 +402,20 @@ impl Session {
     /// Takes one message received while waiting for a reply, if any, without
     /// waiting.
     pub fn take_pending(&mut self) -> Option<DeviceMessage> {
-        self.pending.pop_front()
+        let m = self.pending.pop_front()?;
+        Some(self.handed_out(m))
     }
 
     /// Drops messages received but not yet read (e.g. idle telemetry before an
     /// experiment starts).
     pub fn discard_pending(&mut self) {
-        self.pending.clear();
+        if self
+            .pending
+            .drain(..)
+            .any(|m| matches!(m, DeviceMessage::Event(_)))
+        {
+            self.owe_answer = true;
+        }
     }
 
     /// Metadata for a recording made in this session.
@@ -462,6 +473,7 @@ impl Session {
             }
         }
         self.last_send = Instant::now();
+        self.owe_answer = false;
         if matches!(msg, HostMessage::Heartbeat) {
             self.last_heartbeat_device_us = self.device_time_us;
         }
@@ -496,7 +508,9 @@ impl Session {
                     if let Some(t) = message_time_us(&frame.message) {
                         self.device_time_us = self.device_time_us.max(t);
                     }
-                    self.heartbeat_if_due().await?;
+                    if matches!(frame.message, DeviceMessage::Telemetry(_)) {
+                        self.heartbeat_if_due().await?;
+                    }
                     return Ok(Some(frame));
                 }
                 Ok(Some(Err(e))) => {
@@ -543,7 +557,12 @@ impl Session {
     /// for), first those received while waiting for replies.
     pub async fn next_message(&mut self) -> Result<DeviceMessage, SessionError> {
         if let Some(m) = self.pending.pop_front() {
-            return Ok(m);
+            return Ok(self.handed_out(m));
+        }
+        if self.owe_answer {
+            // A device waiting at a sync point goes on at this frame.
+            let nonce = self.next_seq;
+            self.send(&HostMessage::Ping { nonce }).await?;
         }
         loop {
             let frame = self
@@ -554,8 +573,17 @@ impl Session {
                 // Acks of heartbeats and late replies: nothing waits for them.
                 continue;
             }
-            return Ok(frame.message);
+            return Ok(self.handed_out(frame.message));
         }
+    }
+
+    /// Notes that an event goes to the caller, who answers it with a command or,
+    /// by calling [`Session::next_message`] again, a heartbeat.
+    fn handed_out(&mut self, m: DeviceMessage) -> DeviceMessage {
+        if matches!(m, DeviceMessage::Event(_)) {
+            self.owe_answer = true;
+        }
+        m
     }
 
     /// Sends `msg` and waits for the reply carrying its sequence number, sending it
@@ -577,9 +605,17 @@ impl Session {
             let deadline = Instant::now() + self.options.reply_timeout;
             while let Some(frame) = self.read_frame(Some(deadline)).await? {
                 match reply_seq(&frame.message) {
-                    Some(s) if s == seq => return Ok(frame.message),
+                    Some(s) if s == seq => {
+                        if !matches!(msg, HostMessage::Heartbeat | HostMessage::Ping { .. }) {
+                            self.owe_answer = true;
+                        }
+                        return Ok(frame.message);
+                    }
                     Some(_) => {
-                        if !matches!(frame.message, DeviceMessage::Ack { .. }) {
+                        if !matches!(
+                            frame.message,
+                            DeviceMessage::Ack { .. } | DeviceMessage::Pong { .. }
+                        ) {
                             self.stray_replies += 1;
                         }
                     }

@@ -12,6 +12,12 @@
 //!   more than [`MockOptions::max_lead_us`] of device time past the last bytes it
 //!   received, so the firmware's watchdog sees the host exactly as often as the host
 //!   sees the device's clock advance. A silent host freezes the device's time.
+//!   The mock also stops at *sync points* until the host's next frame other than
+//!   a Heartbeat: after each event it sends and after answering any request other
+//!   than a Heartbeat or a Ping. The session answers every event or reply it hands
+//!   out with its next command or, if it has none, a Ping, so commands take effect
+//!   at ticks fixed by the device's own history: with the same seed a run is the
+//!   same bit for bit however fast or slow the host is.
 //! - **Real time** (`--realtime`): ticks are paced by the wall clock; the transmit
 //!   buffer has the board's size and a full buffer drops telemetry (counted by the
 //!   firmware) exactly as the board does.
@@ -19,7 +25,8 @@ use std::time::Duration;
 
 use hopbench_firmware::{CurrentSensor, DeviceParams, Encoder, Firmware, MotorDriver, Transmit};
 use hopbench_protocol::{
-    encode_frame, Decoder, DeviceMessage, FeedResult, LinkCounters, Phase, MAX_FRAME_LEN,
+    encode_frame, Decoded, Decoder, DeviceMessage, FeedResult, HostMessage, LinkCounters, Phase,
+    MAX_FRAME_LEN,
 };
 use serde::Serialize;
 use tokio::io::{AsyncReadExt, AsyncWriteExt};
@@ -37,6 +44,9 @@ pub const BOARD_TX_BUFFER: usize = 1024;
 const FLUSH_BYTES: usize = 8 * 1024;
 /// Most ticks run between two looks at the link (flat out).
 const TICKS_PER_BATCH: u32 = 64;
+/// Longest wall-clock wait at a sync point (the host answers within microseconds
+/// unless the event was lost).
+const SYNC_TIMEOUT: Duration = Duration::from_millis(250);
 
 /// Identity the mock claims in its HelloAck instead of the real one, to test how a
 /// host handles a device of another protocol.
@@ -125,6 +135,8 @@ struct TxQueue {
     /// Faults act from the first byte a host sends on: a PTY mock streams idle
     /// telemetry before any client opens it, and that does not count.
     armed: bool,
+    /// An event was queued since the last flush: a sync point (flat out).
+    urgent: bool,
 }
 
 impl TxQueue {
@@ -170,6 +182,9 @@ impl Transmit for TxQueue {
         if !self.armed {
             self.buf.extend_from_slice(frame);
             return true;
+        }
+        if message_tag(frame) == Some(EVENT_TAG) {
+            self.urgent = true;
         }
         match self.faults.apply(frame, &mut self.buf) {
             FrameFate::Send => {}
@@ -229,6 +244,8 @@ pub struct MockDevice {
     ticks: u64,
     sample_time_us: u32,
     options: MockOptions,
+    /// The host's frames, decoded a second time to find the sync points.
+    host_frames: Decoder,
 }
 
 /// The device parameters the mock's firmware gets: the board's, with the sample
@@ -286,17 +303,39 @@ impl MockDevice {
                 advertise: options.advertise,
                 disconnected: false,
                 armed: false,
+                urgent: false,
             },
             ticks: 0,
             sample_time_us,
             options,
+            host_frames: Decoder::new(),
         })
     }
 
-    /// Feeds host bytes to the firmware.
-    pub fn receive(&mut self, bytes: &[u8]) {
+    /// Feeds host bytes to the firmware; true if they held a frame other than a
+    /// Heartbeat (what ends a sync point).
+    pub fn receive(&mut self, bytes: &[u8]) -> bool {
         self.tx.armed = true;
+        let (mut answer, mut request) = (false, false);
+        self.host_frames.feed_all::<HostMessage>(bytes, |f| match f {
+            Ok(Decoded {
+                message: HostMessage::Heartbeat,
+                ..
+            }) => {}
+            Ok(Decoded {
+                message: HostMessage::Ping { .. },
+                ..
+            }) => answer = true,
+            _ => {
+                answer = true;
+                request = true;
+            }
+        });
+        if request {
+            self.tx.urgent = true;
+        }
         self.firmware.receive(bytes, &mut self.tx);
+        answer
     }
 
     /// One control period: sample sensors, run the firmware, drive the plant.
@@ -439,7 +478,7 @@ impl MockDevice {
                     Ok(bytes) => {
                         self.receive(&bytes);
                         last_rx_tick = self.ticks;
-                        replied = true;
+                        replied = !self.tx.buf.is_empty();
                     }
                     Err(mpsc::error::TryRecvError::Empty) => break,
                     Err(mpsc::error::TryRecvError::Disconnected) => return MockExit::HostClosed,
@@ -451,7 +490,8 @@ impl MockDevice {
             if let Err(exit) = self.handle_fate(out).await {
                 return exit;
             }
-            let waiting = self.ticks - last_rx_tick >= lead_ticks;
+            let sync = std::mem::take(&mut self.tx.urgent);
+            let waiting = sync || self.ticks - last_rx_tick >= lead_ticks;
             if (replied || waiting || self.tx.buf.len() >= FLUSH_BYTES) && !self.tx.buf.is_empty() {
                 let chunk = self.take_chunk();
                 if out.send(chunk).await.is_err() {
@@ -459,24 +499,34 @@ impl MockDevice {
                 }
             }
             if waiting {
-                // The clock waits for the host.
-                tokio::select! {
-                    biased;
-                    _ = shutdown.cancelled() => return MockExit::Shutdown,
-                    bytes = input.recv() => match bytes {
-                        Some(bytes) => {
-                            self.receive(&bytes);
-                            last_rx_tick = self.ticks;
-                        }
-                        None => return MockExit::HostClosed,
-                    },
+                // The clock waits for the host: any bytes end a lead wait, only an
+                // answer (a frame other than a Heartbeat) ends a sync point.
+                // A sync point gives up after SYNC_TIMEOUT of wall time: the event it
+                // waits to be answered may have been lost on a faulty link.
+                let give_up = tokio::time::Instant::now() + SYNC_TIMEOUT;
+                loop {
+                    tokio::select! {
+                        biased;
+                        _ = shutdown.cancelled() => return MockExit::Shutdown,
+                        _ = tokio::time::sleep_until(give_up), if sync => break,
+                        bytes = input.recv() => match bytes {
+                            Some(bytes) => {
+                                let answer = self.receive(&bytes);
+                                last_rx_tick = self.ticks;
+                                if answer || !sync {
+                                    break;
+                                }
+                            }
+                            None => return MockExit::HostClosed,
+                        },
+                    }
                 }
                 continue;
             }
             let batch = TICKS_PER_BATCH.min((lead_ticks - (self.ticks - last_rx_tick)) as u32);
             for _ in 0..batch {
                 self.tick();
-                if self.tx.pending.is_some() || self.tx.buf.len() >= FLUSH_BYTES {
+                if self.tx.pending.is_some() || self.tx.urgent || self.tx.buf.len() >= FLUSH_BYTES {
                     break;
                 }
             }
@@ -499,7 +549,9 @@ impl MockDevice {
                 biased;
                 _ = shutdown.cancelled() => return MockExit::Shutdown,
                 bytes = input.recv() => match bytes {
-                    Some(bytes) => self.receive(&bytes),
+                    Some(bytes) => {
+                        self.receive(&bytes);
+                    }
                     None => return MockExit::HostClosed,
                 },
                 _ = interval.tick() => {
@@ -533,6 +585,40 @@ impl MockDevice {
     }
 }
 
+/// Variant index of [`DeviceMessage::Event`] on the wire (postcard's enum tag).
+const EVENT_TAG: u8 = 5;
+
+/// The enum tag of the message in a wire frame, read from the first COBS block(s)
+/// without decoding the frame: version byte, varint sequence number, varint tag.
+fn message_tag(frame: &[u8]) -> Option<u8> {
+    let mut raw = [0u8; 12];
+    let (mut n, mut i) = (0, 0);
+    while i < frame.len() && n < raw.len() {
+        let code = frame[i] as usize;
+        if code == 0 {
+            break;
+        }
+        i += 1;
+        for _ in 1..code {
+            if i >= frame.len() || n >= raw.len() {
+                break;
+            }
+            raw[n] = frame[i];
+            n += 1;
+            i += 1;
+        }
+        if code < 0xFF && n < raw.len() {
+            raw[n] = 0;
+            n += 1;
+        }
+    }
+    let mut j = 1;
+    while j < n && raw[j] & 0x80 != 0 {
+        j += 1;
+    }
+    raw[..n].get(j + 1).copied()
+}
+
 /// Splits a chunk before its last frame (the one a fault applies to).
 fn split_last_frame(mut chunk: Vec<u8>) -> (Vec<u8>, Vec<u8>) {
     let end = chunk.len().saturating_sub(1);
@@ -548,6 +634,27 @@ fn split_last_frame(mut chunk: Vec<u8>) -> (Vec<u8>, Vec<u8>) {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use hopbench_protocol::{EventKind, Sample, TelemetryBatch};
+
+    #[test]
+    fn message_tag_reads_the_variant_without_decoding() {
+        let ev = DeviceMessage::Event(hopbench_protocol::Event {
+            time_us: 1,
+            index: 2,
+            kind: EventKind::WatchdogExpired,
+        });
+        let mut batch = TelemetryBatch::default();
+        batch.samples.push(Sample::default()).unwrap();
+        for (seq, msg, tag) in [
+            (3u32, ev.clone(), EVENT_TAG),
+            (300_000, ev, EVENT_TAG),
+            (0, DeviceMessage::Ack { seq: 0 }, 2),
+            (129, DeviceMessage::Telemetry(batch), 4),
+        ] {
+            let f = hopbench_protocol::frame::encode_frame_vec(seq, &msg).unwrap();
+            assert_eq!(message_tag(&f), Some(tag), "{msg:?} seq {seq}");
+        }
+    }
 
     #[test]
     fn split_keeps_whole_frames_before_the_last() {

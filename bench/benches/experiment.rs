@@ -1,0 +1,108 @@
+//! Throughput of one braking experiment on the mock running flat out, layer by
+//! layer, side by side:
+//! - `mock_ticks`: the firmware and the plant alone (`MockDevice::tick`), the same
+//!   number of ticks as one experiment, output discarded: the ceiling;
+//! - `mock_session`: the mock in process, the session and `run_experiment`, the
+//!   recorder writing to a file on a RAM-backed temp dir when one exists;
+//! - `mock_session_2_parallel`: two experiments on two sessions at once (the
+//!   campaign runner's two cores).
+//!
+//! Throughput is in telemetry samples (one per 0.5 ms tick, decimation 1), so
+//! samples/s divided by 2000 is the ratio of simulated device time to wall time.
+//! Run: `cargo bench -p hopbench --bench experiment`.
+use std::time::Duration;
+
+use criterion::{criterion_group, criterion_main, Criterion, Throughput};
+use hopbench::experiment::{bench_config, run_experiment, BrakeMode, ExperimentSpec};
+use hopbench::mock::{spawn_in_process, MockDevice, MockOptions};
+use hopbench::model::params::Params;
+use hopbench::recorder::{Recorder, RecordingInfo};
+use hopbench::session::{Session, SessionOptions};
+use tokio_util::sync::CancellationToken;
+
+fn spec() -> ExperimentSpec {
+    ExperimentSpec::new("bench", 350.0, BrakeMode::Ramp { time_s: 0.5 })
+}
+
+fn scratch() -> tempfile::TempDir {
+    let shm = std::path::Path::new("/dev/shm");
+    if shm.is_dir() {
+        tempfile::tempdir_in(shm).unwrap()
+    } else {
+        tempfile::tempdir().unwrap()
+    }
+}
+
+/// Runs one experiment end to end and returns the samples recorded.
+async fn one(params: &Params, dir: &std::path::Path, n: usize) -> u64 {
+    let stop = CancellationToken::new();
+    let (stream, _task) = spawn_in_process(params, MockOptions::default(), stop.clone()).unwrap();
+    let mut s = Session::connect(stream, SessionOptions::default())
+        .await
+        .unwrap();
+    let cfg = bench_config(params, s.info(), 1).unwrap();
+    s.configure(cfg).await.unwrap();
+    let info = RecordingInfo {
+        run: s.run_metadata(),
+        robot_toml: params.to_toml_string(),
+    };
+    let mut rec = Recorder::create(&dir.join(format!("e{n}.mcap")), &info).unwrap();
+    let out = run_experiment(&mut s, &spec(), &mut rec, &CancellationToken::new())
+        .await
+        .unwrap();
+    rec.finish().unwrap();
+    stop.cancel();
+    assert_eq!(out.samples_lost, 0);
+    out.samples
+}
+
+fn benches(c: &mut Criterion) {
+    let params = Params::default_paper();
+    let dir = scratch();
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+        .unwrap();
+    let samples = rt.block_on(one(&params, dir.path(), 0));
+    eprintln!("one experiment: {samples} samples ({:.3} s of device time)", samples as f64 / 2000.0);
+
+    let mut g = c.benchmark_group("experiment");
+    g.sample_size(20).measurement_time(Duration::from_secs(8));
+    g.throughput(Throughput::Elements(samples));
+    g.bench_function("mock_ticks", |b| {
+        b.iter(|| {
+            let mut m = MockDevice::new(&params, MockOptions::default()).unwrap();
+            for _ in 0..samples {
+                m.tick();
+                m.output().clear();
+            }
+            m.time_us()
+        })
+    });
+    g.bench_function("mock_session", |b| {
+        b.iter(|| rt.block_on(one(&params, dir.path(), 1)))
+    });
+    g.throughput(Throughput::Elements(2 * samples));
+    g.bench_function("mock_session_2_parallel", |b| {
+        b.iter(|| {
+            rt.block_on(async {
+                let (a, b) = tokio::join!(
+                    tokio::spawn({
+                        let (p, d) = (params.clone(), dir.path().to_path_buf());
+                        async move { one(&p, &d, 2).await }
+                    }),
+                    tokio::spawn({
+                        let (p, d) = (params.clone(), dir.path().to_path_buf());
+                        async move { one(&p, &d, 3).await }
+                    })
+                );
+                a.unwrap() + b.unwrap()
+            })
+        })
+    });
+    g.finish();
+}
+
+criterion_group!(group, benches);
+criterion_main!(group);
