@@ -38,7 +38,7 @@ pub fn run(args: Args, global: &Global) -> anyhow::Result<ExitCode> {
         Some(text) => Fixed::parse(text)?,
         None => Fixed::none(),
     };
-    let data = Dataset::read(&args.paths)?;
+    let data = Dataset::read(&args.paths)?.with_current_limit(base.bench.supply_current_limit_a);
     let id = identify::identify(
         &data,
         &Options {

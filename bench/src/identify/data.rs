@@ -14,6 +14,9 @@ pub const MIN_STEPS: usize = 20;
 pub const MIN_MOTION_RAD_S: f64 = 1.0;
 /// The motion threshold is at least this many times the speed's noise level.
 pub const MOTION_NOISE_FACTOR: f64 = 10.0;
+/// A current at or above this fraction of the supply limit is taken as limited (the
+/// margin covers the current sensor's noise).
+pub const LIMIT_FRACTION: f64 = 0.97;
 /// A voltage whose spread (max - min) is below this, V, is taken as constant.
 pub const CONSTANT_VOLTAGE_V: f64 = 1e-3;
 
@@ -36,6 +39,9 @@ pub struct Series {
     pub step_s: f64,
     /// How the recorded speed was estimated from the encoder.
     pub speed_estimate: SpeedEstimate,
+    /// The supply's current limit, A, when known: at the limit the supply sags and
+    /// the recorded voltage is no longer the applied one.
+    pub current_limit_a: Option<f64>,
 }
 
 /// How a recorded speed relates to the true one: the firmware's encoder estimator
@@ -123,6 +129,7 @@ impl Series {
             phase: records.iter().map(|r| r.phase).collect(),
             step_s,
             speed_estimate: SpeedEstimate::firmware(1),
+            current_limit_a: None,
         })
     }
 
@@ -172,6 +179,20 @@ impl Series {
     /// the winding is then open and the electrical equation does not hold.
     pub fn outputs_off(&self, k: usize) -> bool {
         matches!(self.phase[k], PhaseName::Idle | PhaseName::Fault)
+    }
+
+    /// Whether sample `k`'s current is at the supply limit (within
+    /// [`LIMIT_FRACTION`] of it).
+    pub fn current_limited(&self, k: usize) -> bool {
+        self.current_limit_a
+            .is_some_and(|l| self.current_a[k].abs() >= LIMIT_FRACTION * l)
+    }
+
+    /// Whether the step from `k` to `k + 1` touches the supply limit: its voltage is
+    /// unknown, so the current is taken as measured (the mechanical equation still
+    /// holds) and the electrical equation is not used.
+    pub fn current_driven_step(&self, k: usize) -> bool {
+        self.current_limited(k) || self.current_limited(k + 1)
     }
 
     /// Samples per phase.
@@ -236,6 +257,14 @@ impl Dataset {
             .map(|p| Series::read(p.as_ref()))
             .collect::<Result<_, _>>()?;
         Ok(Dataset { series })
+    }
+
+    /// The dataset with the supply current limit `limit_a` (A) set on every series.
+    pub fn with_current_limit(mut self, limit_a: f64) -> Dataset {
+        for s in &mut self.series {
+            s.current_limit_a = Some(limit_a);
+        }
+        self
     }
 
     /// Total number of samples.

@@ -1,6 +1,6 @@
 //! The linear start: least squares on the discretized equations.
 //!
-//! Over every nominal step k → k+1 (no lost sample between them, outputs on), the zero-order-hold
+//! Over every nominal step k → k+1 (no lost sample between them, outputs on, current below the supply limit), the zero-order-hold
 //! model x\[k+1\] = Phi x\[k\] + Gamma u\[k\] is rewritten as two regressions of the
 //! increments,
 //!
@@ -94,7 +94,7 @@ pub fn fit(data: &Dataset) -> Result<LinearFit, IdentifyError> {
     let mut groups: BTreeMap<u64, usize> = BTreeMap::new();
     for s in &data.series {
         let n = (0..s.len().saturating_sub(1))
-            .filter(|&k| s.is_nominal_step(k) && !s.outputs_off(k))
+            .filter(|&k| s.is_nominal_step(k) && !s.outputs_off(k) && !s.current_driven_step(k))
             .count();
         *groups.entry((s.step_s * 1e6).round() as u64).or_default() += n;
     }
@@ -119,7 +119,9 @@ pub fn fit(data: &Dataset) -> Result<LinearFit, IdentifyError> {
         .iter()
         .filter(|s| (s.step_s * 1e6).round() as u64 == step_us)
     {
-        for k in (0..s.len() - 1).filter(|&k| s.is_nominal_step(k) && !s.outputs_off(k)) {
+        for k in (0..s.len() - 1)
+            .filter(|&k| s.is_nominal_step(k) && !s.outputs_off(k) && !s.current_driven_step(k))
+        {
             x[(row, 0)] = s.speed_rad_s[k];
             x[(row, 1)] = s.current_a[k];
             x[(row, 2)] = s.voltage_v[k];

@@ -341,12 +341,42 @@ mod tests {
     #[test]
     fn recovers_the_mock_plant_within_5_percent() {
         let truth = paper_like();
-        let d = mock_run(&truth, mock_plant_params(), 300.0);
+        // A 5 A supply: braking at -24 V from 300 rad/s (4.3 A) stays linear.
+        let d = mock_run(&truth, mock_plant_params(), 300.0, 5.0);
         let id = identify(&d, &opts(Fixed::none())).unwrap();
         for p in [Param::J, Param::B, Param::K, Param::R] {
             let (e, t) = (id.estimate(p).value, p.get(&truth));
             assert!(((e - t) / t).abs() < 0.05, "{p}: {e} vs {t}");
         }
+    }
+
+    #[test]
+    fn braking_at_the_supply_limit_is_fitted_through_the_measured_current() {
+        // A 2 A supply: the brake at -24 V runs at the limit, the recorded voltage
+        // is not the applied one there.
+        let truth = paper_like();
+        let d = mock_run(&truth, mock_plant_params(), 300.0, 2.0);
+        let limited = d.series[0]
+            .current_a
+            .iter()
+            .filter(|i| i.abs() > 1.94)
+            .count();
+        assert!(
+            limited > 50,
+            "the test must reach the limit ({limited} samples)"
+        );
+        let id = identify(&d.clone().with_current_limit(2.0), &opts(Fixed::none())).unwrap();
+        for p in [Param::J, Param::B, Param::K, Param::R] {
+            let (e, t) = (id.estimate(p).value, p.get(&truth));
+            assert!(((e - t) / t).abs() < 0.05, "{p}: {e} vs {t}");
+        }
+        // Without knowing the limit the fit is wrong: the handling is what recovers it.
+        let blind = identify(&d, &opts(Fixed::none())).unwrap();
+        let worst = [Param::J, Param::K, Param::R]
+            .iter()
+            .map(|p| ((blind.estimate(*p).value - p.get(&truth)) / p.get(&truth)).abs())
+            .fold(0.0, f64::max);
+        assert!(worst > 0.05, "blind fit unexpectedly good: {worst}");
     }
 
     #[test]

@@ -13,7 +13,10 @@
 //! A step across lost samples is simulated with the voltage held over the longer
 //! interval, which is what the device did when it applied that voltage. A step taken
 //! with the outputs off (phase idle or fault) is an open winding: no current, the
-//! flywheel coasting on its viscous friction.
+//! flywheel coasting on its viscous friction. A step at the supply's current limit
+//! (the supply sags, so the recorded voltage is not the applied one) takes the
+//! measured current as the input of the mechanical equation; its current residual is
+//! then zero and not counted.
 
 use levenberg_marquardt::{LeastSquaresProblem, LevenbergMarquardt};
 use nalgebra::{storage::Owned, DMatrix, DVector, Dyn};
@@ -113,6 +116,17 @@ pub fn simulate(data: &Dataset, m: &MotorParams) -> Option<Vec<Simulated>> {
                     // Bridge off: the winding is open, its current gone within
                     // microseconds; the flywheel coasts on viscous friction.
                     (w0 * last.coast, 0.0)
+                } else if s.current_driven_step(k) {
+                    // At the supply limit the applied voltage is unknown: the
+                    // measured current drives the mechanical equation exactly.
+                    let i = 0.5 * (s.current_a[k] + s.current_a[k + 1]);
+                    let torque = m.emf_constant_v_s_rad * i;
+                    let w1 = if m.friction_n_m_s > 0.0 {
+                        w0 * last.coast + torque / m.friction_n_m_s * (1.0 - last.coast)
+                    } else {
+                        w0 + torque / m.inertia_kg_m2 * (last.dt_us as f64 * 1e-6)
+                    };
+                    (w1, s.current_a[k + 1])
                 } else {
                     let u = s.voltage_v[k];
                     (
@@ -159,6 +173,8 @@ pub struct NonlinearFit {
     pub evaluations: usize,
     /// How the last optimisation pass ended.
     pub termination: String,
+    /// Current residuals not counted (steps at the supply limit).
+    pub excluded_residuals: usize,
 }
 
 /// The least-squares problem handed to the optimiser.
@@ -350,6 +366,15 @@ pub fn fit(
         simulated,
         evaluations,
         termination,
+        excluded_residuals: data
+            .series
+            .iter()
+            .map(|s| {
+                (0..s.len() - 1)
+                    .filter(|&k| s.current_driven_step(k))
+                    .count()
+            })
+            .sum(),
     })
 }
 
@@ -375,14 +400,18 @@ pub fn start_cost(data: &Dataset, m: &MotorParams) -> f64 {
 }
 
 /// RMS of simulated minus measured speed (rad/s) and current (A), over the samples
-/// after each series' first.
+/// after each series' first (the current only where it was simulated, not at the
+/// supply limit).
 pub fn channel_rms(data: &Dataset, sim: &[Simulated]) -> (f64, f64) {
     let pairs = || data.series.iter().zip(sim);
     let w =
         rms(pairs()
             .flat_map(|(s, y)| (1..s.len()).map(move |k| y.speed_rad_s[k] - s.speed_rad_s[k])));
-    let i =
-        rms(pairs().flat_map(|(s, y)| (1..s.len()).map(move |k| y.current_a[k] - s.current_a[k])));
+    let i = rms(pairs().flat_map(|(s, y)| {
+        (1..s.len())
+            .filter(move |&k| !s.current_driven_step(k - 1))
+            .map(move |k| y.current_a[k] - s.current_a[k])
+    }));
     (w, i)
 }
 

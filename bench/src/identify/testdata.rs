@@ -84,6 +84,7 @@ pub fn synth(m: &MotorParams, ts: f64, noise: Noise, seed: u64) -> Dataset {
         phase: vec![],
         step_s: ts,
         speed_estimate: super::SpeedEstimate::INSTANT,
+        current_limit_a: None,
     };
     let mut braking_done_at = None;
     let mut k = 0usize;
@@ -134,8 +135,7 @@ pub fn synth(m: &MotorParams, ts: f64, noise: Noise, seed: u64) -> Dataset {
 
 /// The mock's plant with noise and quantization on (encoder counts through the
 /// firmware's window estimator, current-sensor noise and ADC steps, PWM steps) and
-/// without the effects dC10 does not model (Coulomb friction, sensor offset); the
-/// supply limit is raised to 5 A so braking by inversion at 24 V stays linear.
+/// without the effects dC10 does not model (Coulomb friction, sensor offset).
 pub fn mock_plant_params() -> crate::mock::MockParams {
     crate::mock::MockParams {
         coulomb_friction_n_m: 0.0,
@@ -145,14 +145,20 @@ pub fn mock_plant_params() -> crate::mock::MockParams {
     }
 }
 
-/// One experiment on the mock's plant: idle, spin-up under a speed controller on the
-/// firmware's speed estimate, hold, brake at -24 V, idle; recorded as the firmware
-/// records (f32 values, commanded voltage, windowed speed).
-pub fn mock_run(m: &MotorParams, mock: crate::mock::MockParams, target: f64) -> Dataset {
+/// One experiment on the mock's plant with a supply limited to `current_limit_a`:
+/// idle, spin-up under a speed controller on the firmware's speed estimate, hold,
+/// brake at -24 V, idle; recorded as the firmware records (f32 values, commanded
+/// voltage, estimated speed).
+pub fn mock_run(
+    m: &MotorParams,
+    mock: crate::mock::MockParams,
+    target: f64,
+    current_limit_a: f64,
+) -> Dataset {
     use crate::mock::Plant;
     use hopbench_firmware::estimator::SpeedEstimator;
     let mut bench = crate::model::params::Params::default_paper().bench;
-    bench.supply_current_limit_a = 5.0;
+    bench.supply_current_limit_a = current_limit_a;
     let ts = bench.sample_time_s;
     let mut plant = Plant::new(*m, bench, mock, ts).unwrap();
     let mut est = SpeedEstimator::new(mock.counts_per_rev, ts as f32);
@@ -168,6 +174,7 @@ pub fn mock_run(m: &MotorParams, mock: crate::mock::MockParams, target: f64) -> 
         phase: vec![],
         step_s: ts,
         speed_estimate: super::SpeedEstimate::firmware(1),
+        current_limit_a: None,
     };
     let mut stop_at = None;
     for k in 0..steps(5.0) {

@@ -128,7 +128,7 @@ pub fn analyse(
     fixed: &Fixed,
 ) -> Identification {
     let p = fit.free.len();
-    let m = fit.residuals.len();
+    let m = fit.residuals.len() - fit.excluded_residuals;
     let ssr = fit.residuals.norm_squared();
     let s2 = if m > p {
         ssr / (m - p) as f64

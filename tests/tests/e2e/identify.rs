@@ -36,8 +36,13 @@ fn robot_file(dir: &Path, l: f64) -> PathBuf {
 
 /// Records one spin-up, hold and timed brake on the mock.
 fn record(dir: &Path, robot: &Path, name: &str) -> PathBuf {
+    record_with(dir, robot, name, &["--brake-time", "0.3"])
+}
+
+/// Records one spin-up to 300 rad/s, hold and brake (`brake` arguments) on the mock.
+fn record_with(dir: &Path, robot: &Path, name: &str, brake: &[&str]) -> PathBuf {
     let out = dir.join(name);
-    let o = run(&[
+    let mut args = vec![
         "--robot",
         robot.to_str().unwrap(),
         "brake",
@@ -45,11 +50,11 @@ fn record(dir: &Path, robot: &Path, name: &str) -> PathBuf {
         "mock",
         "--omega",
         "300",
-        "--brake-time",
-        "0.3",
         "--out",
         out.to_str().unwrap(),
-    ]);
+    ];
+    args.extend_from_slice(brake);
+    let o = run(&args);
     assert!(
         o.status.success(),
         "brake failed: {}{}",
@@ -172,6 +177,19 @@ fn l_is_reported_poorly_determined_when_the_current_settles_within_a_sample() {
         "{}",
         v["params"]
     );
+    for (p, truth) in TRUTH.iter().filter(|(p, _)| *p != "L") {
+        let e = estimate(&v, p)["value"].as_f64().unwrap();
+        assert!(((e - truth) / truth).abs() < 0.05, "{p}: {e} vs {truth}");
+    }
+}
+
+#[test]
+fn maximum_effort_braking_at_the_supply_limit_is_fitted() {
+    let dir = scratch_dir("identify-max-effort");
+    let robot = robot_file(&dir, 6.0e-3);
+    // (24 V + K 300 rad/s) / R = 4.3 A: the 2 A supply limits the whole brake.
+    let rec = record_with(&dir, &robot, "rec.mcap", &["--max-effort"]);
+    let v = identify_json(&["--robot", robot.to_str().unwrap(), rec.to_str().unwrap()]);
     for (p, truth) in TRUTH.iter().filter(|(p, _)| *p != "L") {
         let e = estimate(&v, p)["value"].as_f64().unwrap();
         assert!(((e - truth) / truth).abs() < 0.05, "{p}: {e} vs {truth}");
