@@ -13,6 +13,15 @@ use crate::daemon::api::{JobSpec, Reply, Request};
 pub struct Args {
     /// Campaign file (TOML) to queue; omit with --omega/--brake-time or --slope/--distance.
     pub file: Option<PathBuf>,
+    /// Queue a traverse of this many metres (with --slope, --tolerance, --max-hop).
+    #[arg(long, conflicts_with_all = ["file", "omega", "brake_time"])]
+    pub traverse: Option<f64>,
+    /// Traverse: done within this distance of the goal, m.
+    #[arg(long, default_value_t = 5.0)]
+    pub tolerance: f64,
+    /// Traverse: longest single hop, m.
+    #[arg(long)]
+    pub max_hop: Option<f64>,
     /// Single brake: flywheel speed, rad/s.
     #[arg(long, allow_hyphen_values = true)]
     pub omega: Option<f64>,
@@ -35,19 +44,27 @@ pub struct Args {
 
 /// Queues the job and prints its id.
 pub fn run(args: Args, _global: &Global) -> anyhow::Result<ExitCode> {
-    let job = match &args.file {
-        Some(file) => {
-            let path = std::fs::canonicalize(file)
-                .with_context(|| format!("campaign file {}", file.display()))?;
-            let toml = std::fs::read_to_string(&path)
-                .with_context(|| format!("campaign file {}", path.display()))?;
-            JobSpec::Campaign { path, toml }
-        }
-        None => JobSpec::Brake {
-            omega_rad_s: args.omega,
-            brake_time_s: args.brake_time,
-            slope_deg: args.slope,
-            distance_m: args.distance,
+    let job = match (&args.file, args.traverse) {
+        (None, Some(distance_m)) => JobSpec::Traverse {
+            distance_m,
+            tolerance_m: args.tolerance,
+            slope_deg: args.slope.unwrap_or(0.0),
+            max_hop_m: args.max_hop,
+        },
+        _ => match &args.file {
+            Some(file) => {
+                let path = std::fs::canonicalize(file)
+                    .with_context(|| format!("campaign file {}", file.display()))?;
+                let toml = std::fs::read_to_string(&path)
+                    .with_context(|| format!("campaign file {}", path.display()))?;
+                JobSpec::Campaign { path, toml }
+            }
+            None => JobSpec::Brake {
+                omega_rad_s: args.omega,
+                brake_time_s: args.brake_time,
+                slope_deg: args.slope,
+                distance_m: args.distance,
+            },
         },
     };
     runtime()?.block_on(async {

@@ -133,7 +133,15 @@ impl Client {
     /// Sends a request and reads its reply; an error reply becomes
     /// [`ClientError::Refused`].
     pub async fn request(&mut self, req: &Request) -> Result<Reply, ClientError> {
-        self.send(req).await?;
+        if let Err(e) = self.send(req).await {
+            // A daemon that refused this connection said why before closing it.
+            return match self.next().await {
+                Ok(Some(Reply::Error { code, message })) => {
+                    Err(ClientError::Refused { code, message })
+                }
+                _ => Err(e),
+            };
+        }
         match self.next().await? {
             None => Err(ClientError::Closed),
             Some(Reply::Error { code, message }) => Err(ClientError::Refused { code, message }),

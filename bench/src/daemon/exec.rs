@@ -136,7 +136,9 @@ impl LibraryExecutor {
         };
         let relay_ended = relay.as_ref().map(|r| r.is_finished()).unwrap_or(false);
         if let Some(r) = relay {
+            // Waiting for the aborted relay closes the device before the next open.
             r.abort();
+            let _ = r.await;
         }
         if let Some(p) = journal_progress(&out, total) {
             progress(p);
@@ -216,7 +218,9 @@ impl LibraryExecutor {
         };
         let relay_ended = relay.as_ref().is_some_and(|r| r.is_finished());
         if let Some(r) = relay {
+            // Waiting for the aborted relay closes the device before the next open.
             r.abort();
+            let _ = r.await;
         }
         match result.map_err(failed)? {
             Ok(r) if r.interrupted => Err(JobError::Stopped("interrupted".into())),

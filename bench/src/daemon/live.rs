@@ -37,6 +37,12 @@ impl LiveFeed {
     /// Publishes a message; never waits, and costs almost nothing with no subscriber.
     pub fn publish(&self, msg: LiveMessage) {
         if self.tx.receiver_count() > 0 {
+            // The ring is full: this message overwrites the oldest one, which the
+            // slowest subscriber has not read (counted here, since a stuck
+            // subscriber never comes to read its lag).
+            if self.tx.len() >= self.capacity {
+                self.dropped.fetch_add(1, Ordering::Relaxed);
+            }
             // An error only means that every subscriber left meanwhile.
             let _ = self.tx.send(msg);
         }
@@ -46,7 +52,6 @@ impl LiveFeed {
     pub fn subscribe(&self) -> Subscriber {
         Subscriber {
             rx: self.tx.subscribe(),
-            dropped: self.dropped.clone(),
         }
     }
 
@@ -55,7 +60,8 @@ impl LiveFeed {
         self.capacity
     }
 
-    /// Subscribers now and messages dropped so far.
+    /// Subscribers now, and messages overwritten before the slowest subscriber read
+    /// them so far.
     pub fn status(&self) -> LiveStatus {
         LiveStatus {
             subscribers: self.tx.receiver_count() as u64,
@@ -68,7 +74,6 @@ impl LiveFeed {
 #[derive(Debug)]
 pub struct Subscriber {
     rx: broadcast::Receiver<LiveMessage>,
-    dropped: Arc<AtomicU64>,
 }
 
 impl Subscriber {
@@ -77,10 +82,7 @@ impl Subscriber {
     pub async fn next(&mut self) -> Option<LiveMessage> {
         match self.rx.recv().await {
             Ok(m) => Some(m),
-            Err(broadcast::error::RecvError::Lagged(n)) => {
-                self.dropped.fetch_add(n, Ordering::Relaxed);
-                Some(LiveMessage::Lagged { missed: n })
-            }
+            Err(broadcast::error::RecvError::Lagged(n)) => Some(LiveMessage::Lagged { missed: n }),
             Err(broadcast::error::RecvError::Closed) => None,
         }
     }
@@ -106,6 +108,8 @@ mod tests {
         for t in 0..1000 {
             feed.publish(link(t));
         }
+        // Counted at once, though the subscriber has read nothing yet.
+        assert_eq!(feed.status().dropped, 992);
         assert_eq!(slow.next().await, Some(LiveMessage::Lagged { missed: 992 }));
         // Then the newest eight, in order.
         for t in 992..1000 {

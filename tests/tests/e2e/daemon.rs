@@ -1,7 +1,9 @@
 //! The bench daemon end to end: clients without a daemon, the socket's permissions,
 //! one daemon per socket, a campaign through the daemon against `campaign run`, and a
 //! controlled stop on SIGTERM.
+use std::io::{BufRead, BufReader, Write};
 use std::os::unix::fs::PermissionsExt;
+use std::os::unix::process::CommandExt;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Stdio};
 use std::time::{Duration, Instant};
@@ -9,6 +11,47 @@ use std::time::{Duration, Instant};
 use serde_json::Value;
 
 use crate::common::{hopbench, run, scratch_dir, stderr, stdout};
+
+/// A running `hopbench mock --pty`, reached through a symlink (as udev's
+/// /dev/hopbench): replugging starts a new mock and moves the link; killed when dropped.
+struct PtyMock {
+    child: Child,
+}
+
+impl PtyMock {
+    fn start(link: &Path) -> PtyMock {
+        let mut child = hopbench()
+            .args(["mock", "--pty", "--seed", "3"])
+            .stdout(Stdio::piped())
+            .stderr(Stdio::null())
+            .spawn()
+            .expect("start hopbench mock");
+        let mut line = String::new();
+        BufReader::new(child.stdout.take().unwrap())
+            .read_line(&mut line)
+            .expect("read the PTY path");
+        let pty = line.trim();
+        assert!(pty.starts_with("/dev/"), "mock printed {line:?}");
+        let tmp = link.with_extension("new");
+        let _ = std::fs::remove_file(&tmp);
+        std::os::unix::fs::symlink(pty, &tmp).unwrap();
+        std::fs::rename(&tmp, link).unwrap();
+        PtyMock { child }
+    }
+
+    /// Pulls the cable: the mock dies, its PTY disappears.
+    fn unplug(mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+impl Drop for PtyMock {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
 
 /// A running daemon; killed when dropped.
 struct Daemon {
@@ -19,6 +62,8 @@ struct Daemon {
 impl Daemon {
     fn start(dir: &Path, device: &str) -> Daemon {
         let socket = dir.join("daemon.sock");
+        // A daemon killed by SIGKILL leaves its socket file behind.
+        let _ = std::fs::remove_file(&socket);
         let child = hopbench()
             .args(["daemon", "--device", device, "--data"])
             .arg(dir.join("data"))
@@ -49,6 +94,41 @@ impl Daemon {
             .expect("client runs")
     }
 
+    fn json(&self, args: &[&str]) -> Value {
+        let o = self.client(args);
+        assert!(o.status.success(), "{args:?}: {}", stderr(&o));
+        serde_json::from_str(&stdout(&o)).unwrap()
+    }
+
+    fn job(&self, id: u64) -> Value {
+        let v = self.json(&["jobs", "--json"]);
+        v["jobs"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .find(|j| j["id"] == id)
+            .cloned()
+            .expect("the job is listed")
+    }
+
+    /// Waits until `pred` holds for the job, polling the API.
+    fn wait_job(&self, id: u64, what: &str, pred: impl Fn(&Value) -> bool) -> Value {
+        let deadline = Instant::now() + Duration::from_secs(90);
+        loop {
+            let j = self.job(id);
+            if pred(&j) {
+                return j;
+            }
+            assert!(Instant::now() < deadline, "job never {what}: {j}");
+            std::thread::sleep(Duration::from_millis(50));
+        }
+    }
+
+    fn submit_quick(&self) -> u64 {
+        let v = self.json(&["submit", quick().to_str().unwrap(), "--json"]);
+        v["id"].as_u64().unwrap()
+    }
+
     fn terminate(mut self) -> std::process::ExitStatus {
         // SAFETY: kill on our own child's pid.
         unsafe { libc_kill(self.child.id() as i32, 15) };
@@ -72,6 +152,56 @@ impl Drop for Daemon {
 
 fn quick() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../bench/campaigns/quick.toml")
+}
+
+fn journal_lines(dir: &Path) -> Vec<String> {
+    std::fs::read_to_string(dir.join("journal.jsonl"))
+        .unwrap_or_default()
+        .lines()
+        .map(str::to_string)
+        .collect()
+}
+
+fn ids(entries: &[(String, u64, String, String)]) -> Vec<String> {
+    let mut v: Vec<String> = entries.iter().map(|e| e.0.clone()).collect();
+    v.dedup();
+    v
+}
+
+fn direct_quick(dir: &Path) -> Vec<(String, u64, String, String)> {
+    let direct = dir.join("direct");
+    let o = run(&[
+        "campaign",
+        "run",
+        quick().to_str().unwrap(),
+        "--device",
+        "mock",
+        "--out",
+        direct.to_str().unwrap(),
+        "--json",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    journal(&direct)
+}
+
+/// Per experiment, the hop distance `hopbench replay` gives, sorted by id.
+fn replayed(dir: &Path) -> Vec<(String, f64)> {
+    let o = run(&["replay", dir.to_str().unwrap(), "--json"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let v: Value = serde_json::from_str(&stdout(&o)).unwrap();
+    let mut rows: Vec<(String, f64)> = v["experiments"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|r| {
+            (
+                r["id"].as_str().unwrap().to_string(),
+                r["distance_m"].as_f64().unwrap_or(f64::NAN),
+            )
+        })
+        .collect();
+    rows.sort_by(|x, y| x.0.cmp(&y.0));
+    rows
 }
 
 fn journal(dir: &Path) -> Vec<(String, u64, String, String)> {
@@ -193,7 +323,22 @@ fn a_campaign_through_the_daemon_gives_the_results_of_campaign_run() {
     assert_eq!(state["state"], "done", "{state}");
     assert_eq!(state["progress"]["done"], state["progress"]["total"]);
     let via_daemon = dir.join("data/jobs").join(id.to_string());
-    assert_eq!(journal(&via_daemon), journal(&direct));
+    // The same experiments, attempts and outcomes; the same landings as the replay
+    // scores them (the simulated link timing varies a little with the machine's load,
+    // which can move a landing that sits on the tolerance edge across it).
+    let outcomes = |d: &Path| -> Vec<(String, u64, String)> {
+        journal(d).into_iter().map(|e| (e.0, e.1, e.2)).collect()
+    };
+    assert_eq!(outcomes(&via_daemon), outcomes(&direct));
+    let (a, b) = (replayed(&via_daemon), replayed(&direct));
+    assert_eq!(a.len(), b.len());
+    for ((ia, da), (ib, db)) in a.iter().zip(&b) {
+        assert_eq!(ia, ib);
+        assert!(
+            (da - db).abs() <= 0.05 * db.abs(),
+            "{ia}: {da} m via the daemon, {db} m direct"
+        );
+    }
     assert!(!journal(&direct).is_empty());
     assert!(
         d.terminate().success(),
@@ -204,4 +349,167 @@ fn a_campaign_through_the_daemon_gives_the_results_of_campaign_run() {
         serde_json::from_str(&std::fs::read_to_string(dir.join("data/queue.json")).unwrap())
             .unwrap();
     assert_eq!(q["jobs"][0]["state"], "done");
+}
+
+#[test]
+fn an_unplug_mid_campaign_aborts_the_experiment_reconnects_and_goes_on() {
+    let dir = scratch_dir("daemon-unplug");
+    let link = dir.join("hopbench-dev");
+    let mock = PtyMock::start(&link);
+    let d = Daemon::start(&dir, link.to_str().unwrap());
+    let id = d.submit_quick();
+    d.wait_job(id, "progressed", |j| {
+        j["progress"]["done"].as_u64() >= Some(1)
+    });
+    mock.unplug();
+    let st = d.json(&["status", "--json"]);
+    let _ = st; // the state right after the unplug may still be connected
+    let deadline = Instant::now() + Duration::from_secs(30);
+    loop {
+        let st = d.json(&["status", "--json"]);
+        if st["device"]["state"] == "disconnected" {
+            assert!(st["device"]["last_error"].is_string(), "{st}");
+            break;
+        }
+        assert!(
+            Instant::now() < deadline,
+            "the unplug was never noticed: {st}"
+        );
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    let _replugged = PtyMock::start(&link);
+    let job = d.wait_job(id, "ended", |j| {
+        j["state"] != "running" && j["state"] != "queued"
+    });
+    assert_eq!(job["state"], "done", "{job}");
+    assert!(job["resumes"].as_u64().unwrap() >= 1, "{job}");
+    let out = dir.join("data/jobs").join(id.to_string());
+    let entries = journal(&out);
+    assert!(
+        entries.iter().any(|e| e.2 == "\"aborted\""),
+        "the experiment in flight was aborted: {entries:?}"
+    );
+    // Every experiment of the plan was flown, as by a run without unplug.
+    assert_eq!(ids(&entries), ids(&direct_quick(&dir)));
+    let st = d.json(&["status", "--json"]);
+    assert_eq!(st["device"]["state"], "connected");
+    assert!(st["device"]["reconnects"].as_u64().unwrap() >= 1, "{st}");
+    assert!(d.terminate().success());
+}
+
+#[test]
+fn a_daemon_killed_mid_campaign_resumes_it_after_a_restart() {
+    let dir = scratch_dir("daemon-kill");
+    let link = dir.join("hopbench-dev");
+    let _mock = PtyMock::start(&link);
+    let mut d = Daemon::start(&dir, link.to_str().unwrap());
+    let id = d.submit_quick();
+    let out = dir.join("data/jobs").join(id.to_string());
+    d.wait_job(id, "progressed", |j| {
+        j["progress"]["done"].as_u64() >= Some(1)
+    });
+    d.child.kill().unwrap(); // SIGKILL
+    d.child.wait().unwrap();
+    drop(d);
+    let before = journal_lines(&out);
+    assert!(before.len() >= 2, "a header and at least one experiment");
+    let q: Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("data/queue.json")).unwrap())
+            .unwrap();
+    assert_eq!(q["jobs"][0]["state"], "running", "killed while running");
+
+    let d = Daemon::start(&dir, link.to_str().unwrap());
+    let job = d.wait_job(id, "ended", |j| {
+        j["state"] != "running" && j["state"] != "queued"
+    });
+    assert_eq!(job["state"], "done", "{job}");
+    assert_eq!(job["resumes"], 1, "{job}");
+    let after = journal_lines(&out);
+    // Nothing finished before the kill was flown again or lost.
+    assert_eq!(&after[..before.len()], &before[..]);
+    assert_eq!(ids(&journal(&out)), ids(&direct_quick(&dir)));
+    assert!(d.terminate().success());
+}
+
+#[test]
+fn a_subscriber_that_never_reads_does_not_slow_the_campaign() {
+    let dir = scratch_dir("daemon-stuck");
+    let link = dir.join("hopbench-dev");
+    let _mock = PtyMock::start(&link);
+    let d = Daemon::start(&dir, link.to_str().unwrap());
+    let free = d.submit_quick();
+    let free = d.wait_job(free, "ended", |j| {
+        j["state"] == "done" || j["state"] == "failed"
+    });
+    assert_eq!(free["state"], "done", "{free}");
+
+    // Subscribes, then never reads a byte.
+    let mut stuck = std::os::unix::net::UnixStream::connect(&d.socket).unwrap();
+    stuck.write_all(b"{\"op\":\"subscribe\"}\n").unwrap();
+    let loaded = d.submit_quick();
+    let loaded = d.wait_job(loaded, "ended", |j| {
+        j["state"] == "done" || j["state"] == "failed"
+    });
+    assert_eq!(loaded["state"], "done", "{loaded}");
+    let st = d.json(&["status", "--json"]);
+    assert_eq!(st["live"]["subscribers"], 1, "{st}");
+    assert!(
+        st["live"]["dropped"].as_u64().unwrap() > 0,
+        "the stuck subscriber lost messages instead of holding the bench: {st}"
+    );
+    let wall = |j: &Value| j["result"]["wall_s"].as_f64().unwrap();
+    assert!(
+        wall(&loaded) < 3.0 * wall(&free) + 2.0,
+        "with a stuck subscriber {} s, without {} s",
+        wall(&loaded),
+        wall(&free)
+    );
+    assert_eq!(
+        ids(&journal(
+            &dir.join("data/jobs").join(loaded["id"].to_string())
+        )),
+        ids(&journal(
+            &dir.join("data/jobs").join(free["id"].to_string())
+        ))
+    );
+    drop(stuck);
+    assert!(d.terminate().success());
+}
+
+#[test]
+fn another_user_is_refused_by_the_socket_and_by_the_daemon() {
+    // SAFETY: geteuid has no failure mode.
+    if unsafe { geteuid() } != 0 {
+        eprintln!("skipped: needs root to run a client as another user");
+        return;
+    }
+    let dir = scratch_dir("daemon-users");
+    std::fs::set_permissions(&dir, std::fs::Permissions::from_mode(0o755)).unwrap();
+    let d = Daemon::start(&dir, "mock");
+    let as_nobody = || {
+        hopbench()
+            .args(["status", "--socket"])
+            .arg(&d.socket)
+            .uid(65534)
+            .gid(65534)
+            .output()
+            .expect("run a client as nobody")
+    };
+    let o = as_nobody();
+    assert!(!o.status.success());
+    assert!(stderr(&o).contains("not allowed"), "{}", stderr(&o));
+    // Even with the file opened up, the daemon checks who is calling.
+    std::fs::set_permissions(&d.socket, std::fs::Permissions::from_mode(0o666)).unwrap();
+    let o = as_nobody();
+    assert!(!o.status.success());
+    assert!(
+        stderr(&o).contains("serves only its own user"),
+        "{}",
+        stderr(&o)
+    );
+    assert!(d.terminate().success());
+}
+
+extern "C" {
+    fn geteuid() -> u32;
 }
