@@ -8,6 +8,7 @@ use tokio_util::sync::CancellationToken;
 
 use super::file::{ControllerSpec, SpinUp};
 use crate::experiment::{run_experiment, BrakeMode, ExperimentOutcome, ExperimentSpec};
+use crate::mock::{FaultConfig, MockOptions};
 use crate::model::design::{design, PoleSpec, SimSpec};
 use crate::model::motor::MotorModel;
 use crate::model::params::Params;
@@ -169,6 +170,7 @@ pub struct Flyer {
     params: Params,
     gains: (f64, f64, f64),
     serial: Option<Session>,
+    faults: FaultConfig,
 }
 
 async fn configured(
@@ -196,7 +198,15 @@ impl Flyer {
             params,
             gains,
             serial: None,
+            faults: FaultConfig::default(),
         })
+    }
+
+    /// Injects these link faults into every simulated device (for tests of
+    /// invalid experiments and retries); their seed follows each experiment's.
+    pub fn with_mock_faults(mut self, faults: FaultConfig) -> Self {
+        self.faults = faults;
+        self
     }
 
     /// Flies `spec` and records it to `path` (written as `.partial`, then renamed).
@@ -217,12 +227,16 @@ impl Flyer {
                     .get_or_insert_with(Default::default)
                     .insert("seed".into(), toml::Value::Integer((mock_seed >> 1) as i64));
                 let stop = CancellationToken::new();
-                let (stream, handle) = crate::mock::spawn_in_process(
-                    &params,
-                    crate::mock::MockOptions::default(),
-                    stop.clone(),
-                )
-                .map_err(|e| FlightError::Device(format!("mock device: {e}")))?;
+                let options = MockOptions {
+                    faults: FaultConfig {
+                        seed: mock_seed,
+                        ..self.faults
+                    },
+                    ..MockOptions::default()
+                };
+                let (stream, handle) =
+                    crate::mock::spawn_in_process(&params, options, stop.clone())
+                        .map_err(|e| FlightError::Device(format!("mock device: {e}")))?;
                 let result = async {
                     let mut session =
                         configured(stream, &params, self.gains, spec.decimation).await?;

@@ -31,6 +31,7 @@ use super::journal::{
 use super::plan::{campaign_params, device_seed, PlannedExperiment, PlanningError, ResolvedPlan};
 use super::schedule::{next_round, recording_name, Task};
 use crate::experiment::ExperimentSpec;
+use crate::mock::FaultConfig;
 use crate::model::params::{Params, ParamsError};
 use crate::recorder::partial_path;
 use crate::recording::Outcome;
@@ -155,6 +156,8 @@ pub struct RunOptions {
     pub workers: Option<usize>,
     /// Draw the progress bar (only drawn on a terminal).
     pub progress: bool,
+    /// Link faults injected into the simulated devices (none by default; tests).
+    pub mock_faults: FaultConfig,
 }
 
 /// One attempt flown in this run.
@@ -331,6 +334,7 @@ struct Ctx<'a> {
     target: Target,
     replay: ReplayOptions,
     shutdown: &'a CancellationToken,
+    faults: FaultConfig,
 }
 
 /// The journal verdict of a replay verdict.
@@ -425,7 +429,7 @@ fn worker(
         ctx.prepared.params.clone(),
         &ctx.prepared.campaign.controller,
     ) {
-        Ok(f) => f,
+        Ok(f) => f.with_mock_faults(ctx.faults),
         Err(err) => {
             let _ = tx.send(Report1::Failed {
                 id: "-".into(),
@@ -512,6 +516,7 @@ pub fn run(
         // Scoring inside a worker uses that worker's thread only.
         replay: prepared.replay_options(Some(1)),
         shutdown,
+        faults: options.mock_faults,
     };
 
     let bar = if options.progress && std::io::stderr().is_terminal() {
@@ -647,4 +652,199 @@ pub fn with_signals<T>(shutdown: &CancellationToken, f: impl FnOnce() -> T) -> T
     done.cancel();
     let _ = watcher.join();
     out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const TINY: &str = "name = \"tiny\"\nslopes_deg = [10]\ndistances_m = [30]\n\
+        [spin_up]\nramp_rad_s2 = 4000\nhold_s = 0.02\nsettle_tolerance_rad_s = 3\n";
+
+    fn prepared(dir: &Path, text: &str) -> Prepared {
+        let file = dir.join("c.toml");
+        std::fs::write(&file, text).unwrap();
+        Prepared::load(&file, None).unwrap()
+    }
+
+    fn options(out: &Path, resume: bool) -> RunOptions {
+        RunOptions {
+            device: DeviceSpec::Mock,
+            out: out.to_path_buf(),
+            resume,
+            workers: Some(1),
+            progress: false,
+            mock_faults: FaultConfig::default(),
+        }
+    }
+
+    #[test]
+    fn runs_journals_and_guards_its_folder() {
+        let dir = tempfile::tempdir().unwrap();
+        let out = dir.path().join("out");
+        let p = prepared(dir.path(), TINY);
+        let none = CancellationToken::new();
+        let s = run(&p, &options(&out, false), &none).unwrap();
+        assert!(!s.interrupted);
+        assert_eq!(s.flown.len(), 1);
+        assert!(s.device_time_s > 0.0);
+        let report = s.report.as_ref().unwrap();
+        assert_eq!(report.experiments.len(), 1);
+        assert_eq!(report.experiments[0].id, p.plan.experiments[0].id);
+        for f in [CAMPAIGN_COPY, ROBOT_COPY, PLAN_FILE] {
+            assert!(out.join(f).is_file(), "{f}");
+        }
+        assert_eq!(
+            std::fs::read_to_string(out.join(CAMPAIGN_COPY)).unwrap(),
+            TINY
+        );
+
+        // A new campaign into the same folder is refused.
+        assert!(matches!(
+            run(&p, &options(&out, false), &none),
+            Err(RunError::Journal(JournalError::Exists(_)))
+        ));
+        // Resuming a finished campaign flies nothing and reports the same.
+        let again = run(&p, &options(&out, true), &none).unwrap();
+        assert!(again.flown.is_empty());
+        assert_eq!(again.resumed_attempts, 1);
+        assert_eq!(
+            again.report.unwrap().experiments,
+            s.report.as_ref().unwrap().experiments
+        );
+        // Resuming with another plan is refused.
+        let changed = prepared(dir.path(), &format!("tolerance = 0.2\n{TINY}"));
+        assert!(matches!(
+            run(&changed, &options(&out, true), &none),
+            Err(RunError::PlanChanged { .. })
+        ));
+        // So is resuming over a journaled recording that changed.
+        let rec = out.join(&s.entries[0].file);
+        let mut bytes = std::fs::read(&rec).unwrap();
+        let last = bytes.len() - 1;
+        bytes[last] ^= 0xff;
+        std::fs::write(&rec, bytes).unwrap();
+        assert!(matches!(
+            run(&p, &options(&out, true), &none),
+            Err(RunError::RecordingChanged(_))
+        ));
+    }
+
+    #[test]
+    fn invalid_experiments_are_retried_at_the_end_with_their_reason() {
+        let dir = tempfile::tempdir().unwrap();
+        let out = dir.path().join("out");
+        let p = prepared(
+            dir.path(),
+            &TINY.replace(
+                "distances_m = [30]",
+                "distances_m = [30, 50]\n[retry]\nmax_attempts = 2",
+            ),
+        );
+        let mut o = options(&out, false);
+        // A link that corrupts bytes loses telemetry in every brake window.
+        o.mock_faults = FaultConfig {
+            corrupt_rate: 0.003,
+            ..FaultConfig::default()
+        };
+        let s = run(&p, &o, &CancellationToken::new()).unwrap();
+        let order: Vec<(String, u32)> = s
+            .flown
+            .iter()
+            .map(|f| (f.entry.id.clone(), f.entry.attempt))
+            .collect();
+        assert_eq!(order.len(), 4, "{order:?}");
+        assert!(
+            order[..2].iter().all(|(_, a)| *a == 1),
+            "first attempts first"
+        );
+        assert!(order[2..].iter().all(|(_, a)| *a == 2), "then the retries");
+        for f in &s.flown {
+            assert_eq!(f.entry.verdict, AttemptVerdict::Invalid);
+            assert!(f.entry.reason.as_deref().is_some_and(|r| !r.is_empty()));
+            assert!(out.join(&f.entry.file).is_file());
+        }
+        assert_eq!(s.still_invalid().len(), 2);
+        assert_eq!(s.retried().len(), 2);
+        // Every attempt's recording is in the report, invalid.
+        let report = s.report.unwrap();
+        assert_eq!(report.experiments.len(), 4);
+        assert_eq!(report.count(Verdict::Invalid), 4);
+        // Resuming does not retry beyond the limit.
+        let again = run(&p, &options(&out, true), &CancellationToken::new()).unwrap();
+        assert!(again.flown.is_empty());
+    }
+
+    #[test]
+    fn a_shutdown_before_the_start_flies_nothing() {
+        let dir = tempfile::tempdir().unwrap();
+        let out = dir.path().join("out");
+        let p = prepared(dir.path(), TINY);
+        let stop = CancellationToken::new();
+        stop.cancel();
+        let s = run(&p, &options(&out, false), &stop).unwrap();
+        assert!(s.interrupted);
+        assert!(s.flown.is_empty() && s.report.is_none());
+        // The campaign resumes from its first experiment.
+        let s = run(&p, &options(&out, true), &CancellationToken::new()).unwrap();
+        assert_eq!(s.flown.len(), 1);
+        assert_eq!(s.flown[0].entry.attempt, 1);
+    }
+
+    #[test]
+    fn real_devices_fly_one_at_a_time() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = prepared(dir.path(), TINY);
+        let mut o = options(&dir.path().join("out"), false);
+        o.device = DeviceSpec::Path("/dev/null-device".into());
+        o.workers = Some(2);
+        assert!(matches!(
+            run(&p, &o, &CancellationToken::new()),
+            Err(RunError::Workers(2))
+        ));
+        assert!(!dir.path().join("out").exists(), "nothing written");
+    }
+
+    #[test]
+    fn summaries_name_retries_and_what_stayed_invalid() {
+        let e = |id: &str, attempt, verdict| JournalEntry {
+            id: id.into(),
+            attempt,
+            file: String::new(),
+            sha256: String::new(),
+            outcome: Outcome::Completed,
+            verdict,
+            reason: Some("gap".into()),
+        };
+        let s = RunSummary {
+            out: PathBuf::new(),
+            resumed_attempts: 0,
+            flown: Vec::new(),
+            entries: vec![
+                e("a", 1, AttemptVerdict::Invalid),
+                e("b", 1, AttemptVerdict::Invalid),
+                e("a", 2, AttemptVerdict::Pass),
+                e("b", 2, AttemptVerdict::Invalid),
+                e("c", 1, AttemptVerdict::Fail),
+            ],
+            interrupted: false,
+            device_time_s: 0.0,
+            wall_s: 0.0,
+            workers: 1,
+            report: None,
+        };
+        let retried: Vec<_> = s
+            .retried()
+            .iter()
+            .map(|e| (e.id.clone(), e.attempt))
+            .collect();
+        assert_eq!(retried, [("a".to_string(), 1), ("b".to_string(), 1)]);
+        let invalid: Vec<_> = s
+            .still_invalid()
+            .iter()
+            .map(|e| (e.id.clone(), e.attempt))
+            .collect();
+        assert_eq!(invalid, [("b".to_string(), 2)]);
+        assert_eq!(progress_message(&s.entries), "pass rate 50.0 %, 1 invalid");
+    }
 }

@@ -47,7 +47,8 @@ pub struct RunArgs {
     #[arg(long, default_value = "auto")]
     pub device: DeviceSpec,
     /// Output folder for recordings, journal, campaign, robot file and plan
-    /// (default: `campaigns/<name>` under the current folder).
+    /// (default: `campaign-runs/<name>-<UTC time>` under the current folder; with
+    /// `--resume`, the latest such folder).
     #[arg(long, value_name = "DIR")]
     pub out: Option<PathBuf>,
     /// Continue the campaign journaled in the output folder with its first
@@ -61,6 +62,53 @@ pub struct RunArgs {
     /// device always flies one at a time.
     #[arg(long, value_name = "N")]
     pub workers: Option<usize>,
+}
+
+/// Folder under the current one that holds campaign runs without `--out`.
+pub const RUNS_DIR: &str = "campaign-runs";
+
+/// `YYYYmmdd-HHMMSS` (UTC) of `t`, for run folder names that sort by time.
+pub fn utc_stamp(t: std::time::SystemTime) -> String {
+    let secs = t
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_secs()) as i64;
+    let (days, rem) = (secs.div_euclid(86_400), secs.rem_euclid(86_400));
+    // Civil date from days since 1970-01-01 (proleptic Gregorian calendar).
+    let z = days + 719_468;
+    let era = z.div_euclid(146_097);
+    let doe = z - era * 146_097;
+    let yoe = (doe - doe / 1460 + doe / 36_524 - doe / 146_096) / 365;
+    let doy = doe - (365 * yoe + yoe / 4 - yoe / 100);
+    let mp = (5 * doy + 2) / 153;
+    let day = doy - (153 * mp + 2) / 5 + 1;
+    let month = if mp < 10 { mp + 3 } else { mp - 9 };
+    let year = yoe + era * 400 + i64::from(month <= 2);
+    format!(
+        "{year:04}{month:02}{day:02}-{:02}{:02}{:02}",
+        rem / 3600,
+        rem / 60 % 60,
+        rem % 60
+    )
+}
+
+/// The most recent run folder of campaign `name` under [`RUNS_DIR`] (for
+/// `--resume` without `--out`).
+fn latest_run(name: &str) -> anyhow::Result<PathBuf> {
+    let prefix = format!("{name}-");
+    let mut runs: Vec<PathBuf> = std::fs::read_dir(RUNS_DIR)
+        .map(|d| {
+            d.filter_map(Result::ok)
+                .filter(|e| e.file_name().to_string_lossy().starts_with(&prefix))
+                .map(|e| e.path())
+                .collect()
+        })
+        .unwrap_or_default();
+    runs.sort();
+    runs.pop().ok_or_else(|| {
+        anyhow::anyhow!(
+            "nothing to resume: no run of campaign {name:?} under {RUNS_DIR}/; pass --out DIR"
+        )
+    })
 }
 
 /// Runs the chosen action.
@@ -84,10 +132,15 @@ fn check(args: CheckArgs, global: &Global) -> anyhow::Result<ExitCode> {
 fn run_campaign(args: RunArgs, global: &Global) -> anyhow::Result<ExitCode> {
     // Everything is checked before anything moves.
     let prepared = Prepared::load(&args.file, global.robot.as_deref())?;
-    let out = args
-        .out
-        .clone()
-        .unwrap_or_else(|| PathBuf::from("campaigns").join(&prepared.campaign.name));
+    let out = match (&args.out, args.resume) {
+        (Some(out), _) => out.clone(),
+        (None, false) => PathBuf::from(RUNS_DIR).join(format!(
+            "{}-{}",
+            prepared.campaign.name,
+            utc_stamp(std::time::SystemTime::now())
+        )),
+        (None, true) => latest_run(&prepared.campaign.name)?,
+    };
     if !args.json {
         print!("{}", prepared.plan.render());
         println!("output folder: {}", out.display());
@@ -98,6 +151,7 @@ fn run_campaign(args: RunArgs, global: &Global) -> anyhow::Result<ExitCode> {
         resume: args.resume,
         workers: args.workers,
         progress: !args.json,
+        mock_faults: Default::default(),
     };
     let shutdown = CancellationToken::new();
     let summary = runner::with_signals(&shutdown, || runner::run(&prepared, &options, &shutdown))?;
@@ -199,4 +253,19 @@ fn print_json(prepared: &Prepared, s: &RunSummary) -> anyhow::Result<()> {
     });
     println!("{}", serde_json::to_string_pretty(&v)?);
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::time::{Duration, UNIX_EPOCH};
+
+    #[test]
+    fn stamps_are_utc_civil_times() {
+        assert_eq!(utc_stamp(UNIX_EPOCH), "19700101-000000");
+        let t = |s: u64| utc_stamp(UNIX_EPOCH + Duration::from_secs(s));
+        assert_eq!(t(951_782_400), "20000229-000000");
+        assert_eq!(t(1_765_596_599), "20251213-032959");
+        assert_eq!(t(4_107_542_400), "21000301-000000");
+    }
 }

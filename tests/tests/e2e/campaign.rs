@@ -388,3 +388,100 @@ fn traverse_hops_until_within_tolerance_and_records_each_hop() {
         hops.len()
     );
 }
+
+/// Starts `hopbench campaign run FILE --out OUT --workers 1` and returns it once
+/// `n` experiments are journaled.
+fn start_and_wait(file: &Path, out: &Path, n: usize) -> std::process::Child {
+    let mut child = hopbench()
+        .args([
+            "campaign",
+            "run",
+            file.to_str().unwrap(),
+            "--device",
+            "mock",
+            "--workers",
+            "1",
+            "--out",
+            out.to_str().unwrap(),
+            "--json",
+        ])
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let deadline = Instant::now() + Duration::from_secs(60);
+    loop {
+        let done = std::fs::read_to_string(out.join("journal.jsonl"))
+            .map(|t| t.lines().filter(|l| l.contains("\"experiment\"")).count())
+            .unwrap_or(0);
+        if done >= n {
+            return child;
+        }
+        assert!(
+            child.try_wait().unwrap().is_none(),
+            "campaign ended before {n} experiments were journaled"
+        );
+        assert!(Instant::now() < deadline, "no progress in the journal");
+        std::thread::sleep(Duration::from_millis(5));
+    }
+}
+
+#[test]
+fn sigterm_stops_the_motor_and_resume_finishes_the_campaign() {
+    let dir = scratch_dir("campaign-sigterm");
+    let file = dir.join("small.toml");
+    std::fs::write(&file, SMALL).unwrap();
+    let out_dir = dir.join("out");
+    let child = start_and_wait(&file, &out_dir, 1);
+    let status = std::process::Command::new("kill")
+        .args(["-TERM", &child.id().to_string()])
+        .status()
+        .unwrap();
+    assert!(status.success());
+    let out = child.wait_with_output().unwrap();
+    assert_eq!(out.status.code(), Some(130), "{}", stderr(&out));
+    let err = stderr(&out);
+    assert!(
+        err.contains("interrupted") && err.contains("--resume"),
+        "{err}"
+    );
+    let journaled: Vec<String> = journal(&out_dir)
+        .iter()
+        .filter(|e| e["kind"] == "experiment")
+        .map(|e| e["file"].as_str().unwrap().to_string())
+        .collect();
+    assert!(!journaled.is_empty() && journaled.len() < 16);
+    // The experiment cut short, if one was flying, stopped its motor under control
+    // and is not journaled: it is flown again on resume.
+    for entry in std::fs::read_dir(&out_dir).unwrap() {
+        let path = entry.unwrap().path();
+        let name = path.file_name().unwrap().to_string_lossy().into_owned();
+        if name.ends_with(".mcap") && !journaled.contains(&name) {
+            let v = replay_json(&path);
+            let row = &v["experiments"][0];
+            assert_eq!(row["verdict"], "invalid", "{row}");
+            let note = v["details"][0]["note"].to_string();
+            assert!(note.contains("interrupted"), "{v}");
+        }
+    }
+    let out = run(&[
+        "campaign",
+        "run",
+        file.to_str().unwrap(),
+        "--device",
+        "mock",
+        "--out",
+        out_dir.to_str().unwrap(),
+        "--resume",
+        "--json",
+    ]);
+    assert!(out.status.success(), "{}", stderr(&out));
+    let v = json(&out);
+    assert_eq!(v["interrupted"], false);
+    assert_eq!(
+        v["resumed_attempts"].as_u64().unwrap() as usize,
+        journaled.len()
+    );
+    let rows = v["report"]["experiments"].as_array().unwrap();
+    assert!(rows.len() >= 16);
+}
