@@ -7,7 +7,7 @@ use anyhow::Context;
 use comfy_table::{presets::UTF8_FULL_CONDENSED, Table};
 
 use super::Global;
-use crate::identify::{self, plot, Dataset, Fixed, Identification, Options};
+use crate::identify::{self, plot, Dataset, Extra, Fixed, Identification, Options};
 use crate::model::params::Params;
 
 /// Arguments of `hopbench identify`.
@@ -26,6 +26,13 @@ pub struct Args {
     /// Prints JSON instead of a table.
     #[arg(long)]
     pub json: bool,
+    /// Also fits a Coulomb friction torque (not in dC10; its mock has one). Without
+    /// it such friction shows up as a too-large b.
+    #[arg(long)]
+    pub coulomb: bool,
+    /// Also fits an offset of the current sensor (measured = true + offset).
+    #[arg(long)]
+    pub current_offset: bool,
     /// Writes measured and simulated speed and current (PNG, or SVG for `.svg`).
     #[arg(long, value_name = "FILE")]
     pub plot: Option<PathBuf>,
@@ -44,6 +51,13 @@ pub fn run(args: Args, global: &Global) -> anyhow::Result<ExitCode> {
         &Options {
             fixed,
             fallback: base.motor,
+            extras: [
+                (args.coulomb, Extra::Coulomb),
+                (args.current_offset, Extra::CurrentOffset),
+            ]
+            .into_iter()
+            .filter_map(|(on, x)| on.then_some(x))
+            .collect(),
         },
     )?;
     if let Some(out) = &args.out {
@@ -124,6 +138,12 @@ fn print_text(data: &Dataset, id: &Identification) {
         ]);
     }
     println!("{t}");
+    for e in &id.effects {
+        println!(
+            "{}: {:.4e} {} (std error {:.2e})",
+            e.name, e.value, e.unit, e.std_error
+        );
+    }
     println!(
         "RMS residual: speed {:.4} rad/s, current {:.5} A ({} samples, {} residuals, {} evaluations)",
         id.rms_speed_rad_s,

@@ -62,7 +62,8 @@ use serde::Serialize;
 use crate::model::params::MotorParams;
 
 pub use data::{Dataset, Series, SpeedEstimate};
-pub use uncertainty::{Identification, ParamEstimate, WeakDirection};
+pub use nonlinear::{Effects, Extra};
+pub use uncertainty::{EffectEstimate, Identification, ParamEstimate, WeakDirection};
 
 /// One of the five motor parameters of dC10.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize)]
@@ -299,6 +300,8 @@ pub struct Options {
     /// Fallback start for parameters the linear stage cannot give a physical value
     /// (usually the robot file's motor section).
     pub fallback: MotorParams,
+    /// Effects beyond dC10 to fit as well (Coulomb friction, current-sensor offset).
+    pub extras: Vec<Extra>,
 }
 
 /// Identifies the motor parameters from `data`: refuses uninformative data, then runs
@@ -319,7 +322,7 @@ pub fn identify(data: &Dataset, opts: &Options) -> Result<Identification, Identi
         .map(|m| opts.fixed.apply(m))
         .min_by(|a, b| nonlinear::start_cost(data, a).total_cmp(&nonlinear::start_cost(data, b)))
         .unwrap_or(opts.fallback);
-    let fit = nonlinear::fit(data, start_params, &opts.fixed)?;
+    let fit = nonlinear::fit(data, start_params, &opts.fixed, &opts.extras)?;
     Ok(uncertainty::analyse(data, &fit, start, &opts.fixed))
 }
 
@@ -335,6 +338,7 @@ mod tests {
         Options {
             fixed,
             fallback: crate::model::params::Params::default_paper().motor,
+            extras: vec![],
         }
     }
 
@@ -377,6 +381,42 @@ mod tests {
             .map(|p| ((blind.estimate(*p).value - p.get(&truth)) / p.get(&truth)).abs())
             .fold(0.0, f64::max);
         assert!(worst > 0.05, "blind fit unexpectedly good: {worst}");
+    }
+
+    #[test]
+    fn coulomb_friction_and_sensor_offset_are_fitted_on_request() {
+        let truth = paper_like();
+        let mock = crate::mock::MockParams {
+            coulomb_friction_n_m: 4e-3,
+            static_friction_n_m: 4e-3,
+            current_offset_a: 0.012,
+            ..mock_plant_params()
+        };
+        let d = mock_run(&truth, mock, 300.0, 5.0);
+        let plain = identify(&d, &opts(Fixed::none())).unwrap();
+        let b_plain = plain.estimate(Param::B).value;
+        assert!(
+            b_plain > 1.2 * truth.friction_n_m_s,
+            "Coulomb friction inflates b: {b_plain}"
+        );
+        let mut o = opts(Fixed::none());
+        o.extras = vec![Extra::Coulomb, Extra::CurrentOffset];
+        let id = identify(&d, &o).unwrap();
+        for p in [Param::J, Param::B, Param::K, Param::R] {
+            let (e, t) = (id.estimate(p).value, p.get(&truth));
+            assert!(((e - t) / t).abs() < 0.05, "{p}: {e} vs {t}");
+        }
+        let get = |x: Extra| id.effects.iter().find(|e| e.effect == x).unwrap().value;
+        assert!(
+            (get(Extra::Coulomb) - 4e-3).abs() < 0.4e-3,
+            "{}",
+            get(Extra::Coulomb)
+        );
+        assert!(
+            (get(Extra::CurrentOffset) - 0.012).abs() < 0.004,
+            "{}",
+            get(Extra::CurrentOffset)
+        );
     }
 
     #[test]

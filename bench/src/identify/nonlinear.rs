@@ -42,22 +42,106 @@ pub struct Simulated {
     pub current_a: Vec<f64>,
 }
 
-/// One step's discretization, as plain numbers for a fast inner loop:
-/// Phi (row-major), Gamma and the coasting decay exp(-b/J dt).
+/// Effects beyond dC10 that the fit can estimate on request (they are zero, and
+/// not fitted, otherwise).
+#[derive(Debug, Clone, Copy, PartialEq, Default, serde::Serialize)]
+pub struct Effects {
+    /// Coulomb friction torque opposing the motion, N m (the mock's
+    /// `coulomb_friction_n_m`).
+    pub coulomb_n_m: f64,
+    /// Offset of the current sensor, A: measured = true + offset.
+    pub current_offset_a: f64,
+}
+
+/// An effect beyond dC10 to fit along with the motor parameters.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Extra {
+    /// [`Effects::coulomb_n_m`], fitted in units of 1 mN m, >= 0.
+    Coulomb,
+    /// [`Effects::current_offset_a`], fitted in units of 10 mA.
+    CurrentOffset,
+}
+
+impl Extra {
+    /// Name as printed.
+    pub fn name(self) -> &'static str {
+        match self {
+            Extra::Coulomb => "coulomb friction",
+            Extra::CurrentOffset => "current offset",
+        }
+    }
+
+    /// Unit of the value.
+    pub fn unit(self) -> &'static str {
+        match self {
+            Extra::Coulomb => "N m",
+            Extra::CurrentOffset => "A",
+        }
+    }
+
+    /// Physical value per fitted unit.
+    pub(crate) fn scale(self) -> f64 {
+        match self {
+            Extra::Coulomb => 1e-3,
+            Extra::CurrentOffset => 1e-2,
+        }
+    }
+
+    /// Range of the fitted (scaled) value.
+    fn bounds(self) -> (f64, f64) {
+        match self {
+            Extra::Coulomb => (0.0, 1e3),
+            Extra::CurrentOffset => (-1e2, 1e2),
+        }
+    }
+
+    /// The value of this effect in `e`.
+    pub fn get(self, e: &Effects) -> f64 {
+        match self {
+            Extra::Coulomb => e.coulomb_n_m,
+            Extra::CurrentOffset => e.current_offset_a,
+        }
+    }
+
+    fn set(self, e: &mut Effects, v: f64) {
+        match self {
+            Extra::Coulomb => e.coulomb_n_m = v,
+            Extra::CurrentOffset => e.current_offset_a = v,
+        }
+    }
+}
+
+/// Speed scale of the smoothed sign of the Coulomb friction, rad/s: below it the
+/// friction fades out, so the simulation does not chatter at standstill.
+const COULOMB_SMOOTHING_RAD_S: f64 = 0.5;
+
+/// One step's discretization, as plain numbers for a fast inner loop: Phi
+/// (row-major), Gamma, the response to a friction torque (Psi [-1/J, 0] with
+/// Psi = A^-1 (Phi - I)) and the coasting decay exp(-b/J dt).
 #[derive(Clone, Copy)]
 struct StepMatrices {
     dt_us: u64,
     phi: [f64; 4],
     gamma: [f64; 2],
+    friction: [f64; 2],
     coast: f64,
 }
 
-/// Simulates every series of `data` with motor `m`, each from its first measured
-/// state under its recorded voltage; the speed is passed through the series' speed
-/// estimate ([`super::SpeedEstimate`]) like the recorded one. `None` when `m` cannot
-/// be discretized or the response is not finite.
+/// Simulates every series of `data` with motor `m` and no effects beyond dC10; see
+/// [`simulate_with`].
 pub fn simulate(data: &Dataset, m: &MotorParams) -> Option<Vec<Simulated>> {
+    simulate_with(data, m, &Effects::default())
+}
+
+/// Simulates every series of `data` with motor `m` and `effects`, each from its
+/// first measured state under its recorded voltage; the speed is passed through the
+/// series' speed estimate ([`super::SpeedEstimate`]) like the recorded one. `None`
+/// when `m` cannot be discretized or the response is not finite.
+pub fn simulate_with(data: &Dataset, m: &MotorParams, effects: &Effects) -> Option<Vec<Simulated>> {
     let model = MotorModel::new(*m);
+    let (a, _) = model.continuous();
+    let a_inv = a.try_inverse()?;
     let mut cache: Vec<StepMatrices> = Vec::new();
     let mut matrices = |dt_us: u64| -> Option<StepMatrices> {
         if let Some(c) = cache.iter().find(|c| c.dt_us == dt_us) {
@@ -65,19 +149,24 @@ pub fn simulate(data: &Dataset, m: &MotorParams) -> Option<Vec<Simulated>> {
         }
         let dt = dt_us as f64 * 1e-6;
         let d = model.discretize(dt).ok()?;
+        let psi = a_inv * (d.phi - nalgebra::Matrix2::identity());
+        let f = psi * nalgebra::Vector2::new(-1.0 / m.inertia_kg_m2, 0.0);
         let c = StepMatrices {
             dt_us,
             phi: [d.phi[(0, 0)], d.phi[(0, 1)], d.phi[(1, 0)], d.phi[(1, 1)]],
             gamma: [d.gamma[0], d.gamma[1]],
+            friction: [f[0], f[1]],
             coast: (-m.friction_n_m_s / m.inertia_kg_m2 * dt).exp(),
         };
         cache.push(c);
         Some(c)
     };
+    let (tau_c, offset) = (effects.coulomb_n_m, effects.current_offset_a);
+    let sign = |w: f64| (w / COULOMB_SMOOTHING_RAD_S).tanh();
     let mut out = Vec::with_capacity(data.series.len());
     for s in &data.series {
         let n = s.len();
-        let (mut w0, mut i0) = (s.speed_rad_s[0], s.current_a[0]);
+        let (mut w0, mut i0) = (s.speed_rad_s[0], s.current_a[0] - offset);
         let mut w = Vec::with_capacity(n);
         let mut c = Vec::with_capacity(n);
         // The recorded speed is the mean over the last `window` steps (each step's
@@ -105,35 +194,46 @@ pub fn simulate(data: &Dataset, m: &MotorParams) -> Option<Vec<Simulated>> {
             } else {
                 mean
             });
-            c.push(i0);
+            c.push(i0 + offset);
             if k + 1 < n {
                 let dt_us = s.time_us[k + 1] - s.time_us[k];
                 if dt_us != last.dt_us {
                     last = matrices(dt_us)?;
                 }
                 let (p, g) = (&last.phi, &last.gamma);
-                let (w1, i1) = if s.outputs_off(k) {
-                    // Bridge off: the winding is open, its current gone within
-                    // microseconds; the flywheel coasts on viscous friction.
-                    (w0 * last.coast, 0.0)
-                } else if s.current_driven_step(k) {
-                    // At the supply limit the applied voltage is unknown: the
-                    // measured current drives the mechanical equation exactly.
-                    let i = 0.5 * (s.current_a[k] + s.current_a[k + 1]);
-                    let torque = m.emf_constant_v_s_rad * i;
-                    let w1 = if m.friction_n_m_s > 0.0 {
+                let friction = tau_c * sign(w0);
+                // A torque held over the step: the exact mechanical response.
+                let mechanical = |torque: f64| {
+                    if m.friction_n_m_s > 0.0 {
                         w0 * last.coast + torque / m.friction_n_m_s * (1.0 - last.coast)
                     } else {
                         w0 + torque / m.inertia_kg_m2 * (last.dt_us as f64 * 1e-6)
-                    };
-                    (w1, s.current_a[k + 1])
+                    }
+                };
+                let (mut w1, i1) = if s.outputs_off(k) {
+                    // Bridge off: the winding is open, its current gone within
+                    // microseconds; the flywheel coasts on its friction.
+                    (mechanical(-friction), 0.0)
+                } else if s.current_driven_step(k) {
+                    // At the supply limit the applied voltage is unknown: the
+                    // measured current drives the mechanical equation exactly.
+                    let i = 0.5 * (s.current_a[k] + s.current_a[k + 1]) - offset;
+                    (
+                        mechanical(m.emf_constant_v_s_rad * i - friction),
+                        s.current_a[k + 1] - offset,
+                    )
                 } else {
                     let u = s.voltage_v[k];
+                    let f = &last.friction;
                     (
-                        p[0] * w0 + p[1] * i0 + g[0] * u,
-                        p[2] * w0 + p[3] * i0 + g[1] * u,
+                        p[0] * w0 + p[1] * i0 + g[0] * u + f[0] * friction,
+                        p[2] * w0 + p[3] * i0 + g[1] * u + f[1] * friction,
                     )
                 };
+                if friction != 0.0 && w1.signum() != w0.signum() && s.outputs_off(k) {
+                    // Friction alone cannot reverse the motion.
+                    w1 = 0.0;
+                }
                 let step_mean = 0.5 * (w0 + w1);
                 sum += step_mean - steps[pos];
                 steps[pos] = step_mean;
@@ -157,9 +257,15 @@ pub fn simulate(data: &Dataset, m: &MotorParams) -> Option<Vec<Simulated>> {
 pub struct NonlinearFit {
     /// The fitted parameters (fixed ones at their fixed values).
     pub params: MotorParams,
-    /// The free parameters, in the Jacobian's column order.
+    /// The free parameters, in the Jacobian's first columns.
     pub free: Vec<Param>,
-    /// Jacobian of the scaled residuals with respect to ln(free parameters).
+    /// The fitted effects beyond dC10, in the Jacobian's last columns (scaled units:
+    /// a column is the derivative with respect to the value divided by its scale).
+    pub extras: Vec<Extra>,
+    /// Their values (zero when not fitted).
+    pub effects: Effects,
+    /// Jacobian of the scaled residuals with respect to ln(free parameters) and the
+    /// scaled extras.
     pub jacobian: DMatrix<f64>,
     /// Scaled residuals at the optimum (speed and current of each sample).
     pub residuals: DVector<f64>,
@@ -182,6 +288,7 @@ struct Problem<'a> {
     data: &'a Dataset,
     base: MotorParams,
     free: Vec<Param>,
+    extras: Vec<Extra>,
     lo: Vec<f64>,
     hi: Vec<f64>,
     theta: DVector<f64>,
@@ -199,13 +306,21 @@ impl Problem<'_> {
         m
     }
 
+    fn effects(&self, theta: &DVector<f64>) -> Effects {
+        let mut e = Effects::default();
+        for (j, x) in self.extras.iter().enumerate() {
+            x.set(&mut e, theta[self.free.len() + j] * x.scale());
+        }
+        e
+    }
+
     fn n_residuals(&self) -> usize {
         self.data.series.iter().map(|s| 2 * (s.len() - 1)).sum()
     }
 
     fn residuals_at(&self, theta: &DVector<f64>) -> DVector<f64> {
         let m = self.n_residuals();
-        let Some(sim) = simulate(self.data, &self.motor(theta)) else {
+        let Some(sim) = simulate_with(self.data, &self.motor(theta), &self.effects(theta)) else {
             // A rejected region: a huge finite residual makes the optimiser step back.
             return DVector::from_element(m, 1e12);
         };
@@ -223,8 +338,8 @@ impl Problem<'_> {
 
     fn jacobian_at(&self, theta: &DVector<f64>) -> DMatrix<f64> {
         let m = self.n_residuals();
-        let mut jac = DMatrix::zeros(m, self.free.len());
-        for j in 0..self.free.len() {
+        let mut jac = DMatrix::zeros(m, theta.len());
+        for j in 0..theta.len() {
             let mut tp = theta.clone();
             let mut tm = theta.clone();
             tp[j] += JACOBIAN_STEP;
@@ -277,6 +392,7 @@ pub fn fit(
     data: &Dataset,
     start: MotorParams,
     fixed: &Fixed,
+    extras: &[Extra],
 ) -> Result<NonlinearFit, IdentifyError> {
     let free = fixed.free();
     if free.is_empty() {
@@ -284,17 +400,28 @@ pub fn fit(
     }
     let start = fixed.apply(start);
     let theta0 = DVector::from_iterator(
-        free.len(),
-        free.iter().map(|p| {
-            let v = p.get(&start);
-            // b can start at 0 (no friction); the log needs a positive seed.
-            if v > 0.0 {
-                v.ln()
-            } else {
-                1e-9f64.ln()
-            }
-        }),
+        free.len() + extras.len(),
+        free.iter()
+            .map(|p| {
+                let v = p.get(&start);
+                // b can start at 0 (no friction); the log needs a positive seed.
+                if v > 0.0 {
+                    v.ln()
+                } else {
+                    1e-9f64.ln()
+                }
+            })
+            .chain(extras.iter().map(|_| 0.0)),
     );
+    let (mut lo, mut hi): (Vec<f64>, Vec<f64>) = theta0
+        .iter()
+        .take(free.len())
+        .map(|t| (t - LOG_BOX, t + LOG_BOX))
+        .unzip();
+    for x in extras {
+        lo.push(x.bounds().0);
+        hi.push(x.bounds().1);
+    }
     let signal_w = rms(data
         .series
         .iter()
@@ -305,9 +432,10 @@ pub fn fit(
     let mut problem = Problem {
         data,
         base: start,
-        lo: theta0.iter().map(|t| t - LOG_BOX).collect(),
-        hi: theta0.iter().map(|t| t + LOG_BOX).collect(),
+        lo,
+        hi,
         free: free.clone(),
+        extras: extras.to_vec(),
         theta: theta0.clone(),
         scale_w: signal_w.max(floor_w),
         scale_i: signal_i.max(floor_i),
@@ -334,7 +462,7 @@ pub fn fit(
         }
         // Re-estimate the channel scales from the residuals in physical units.
         let theta = problem.theta.clone();
-        let sim = simulate(data, &problem.motor(&theta))
+        let sim = simulate_with(data, &problem.motor(&theta), &problem.effects(&theta))
             .ok_or_else(|| IdentifyError::FitFailed("the fitted model does not simulate".into()))?;
         let (rw, ri) = channel_rms(data, &sim);
         let (new_w, new_i) = (rw.max(floor_w), ri.max(floor_i));
@@ -354,13 +482,16 @@ pub fn fit(
             "non-finite parameters after the fit: {params:?}"
         )));
     }
-    let simulated = simulate(data, &params)
+    let effects = problem.effects(&theta);
+    let simulated = simulate_with(data, &params, &effects)
         .ok_or_else(|| IdentifyError::FitFailed("the fitted model does not simulate".into()))?;
     Ok(NonlinearFit {
         params,
         jacobian: problem.jacobian_at(&theta),
         residuals: problem.residuals_at(&theta),
         free,
+        extras: extras.to_vec(),
+        effects,
         scale_speed_rad_s: problem.scale_w,
         scale_current_a: problem.scale_i,
         simulated,
@@ -474,7 +605,7 @@ mod tests {
         start.emf_constant_v_s_rad *= 0.8;
         start.resistance_ohm *= 1.3;
         start.inductance_h *= 2.0;
-        let f = fit(&d, start, &Fixed::none()).unwrap();
+        let f = fit(&d, start, &Fixed::none(), &[]).unwrap();
         for p in [Param::J, Param::B, Param::K, Param::R] {
             let (e, t) = (p.get(&f.params), p.get(&truth));
             assert!(
@@ -492,7 +623,7 @@ mod tests {
         let truth = paper_like();
         let d = synth(&truth, 5e-4, Noise::bench(), 4);
         let fixed = Fixed::none().with(Param::J, 5e-5).with(Param::L, 1e-3);
-        let f = fit(&d, truth, &fixed).unwrap();
+        let f = fit(&d, truth, &fixed, &[]).unwrap();
         assert_eq!(f.params.inertia_kg_m2, 5e-5);
         assert_eq!(f.params.inductance_h, 1e-3);
         assert_eq!(f.free, vec![Param::B, Param::K, Param::R]);
@@ -503,7 +634,8 @@ mod tests {
                 &fixed
                     .with(Param::B, 1.0)
                     .with(Param::K, 1.0)
-                    .with(Param::R, 1.0)
+                    .with(Param::R, 1.0),
+                &[]
             ),
             Err(IdentifyError::NothingFree)
         ));

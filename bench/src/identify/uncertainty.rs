@@ -17,7 +17,7 @@ use serde::Serialize;
 use crate::model::params::MotorParams;
 
 use super::linear::LinearFit;
-use super::nonlinear::{channel_rms, NonlinearFit, Simulated};
+use super::nonlinear::{channel_rms, Extra, NonlinearFit, Simulated};
 use super::{Dataset, Fixed, Param};
 
 /// Relative standard error above which a parameter (or a direction) is reported as
@@ -41,7 +41,7 @@ pub struct ParamEstimate {
     pub fixed: bool,
     /// Value from the linear start (before any fallback), for comparison.
     pub linear_start: f64,
-    /// Standard error, same unit (`None` when fixed; infinite when not determined).
+    /// Standard error, same unit (`None` when fixed; huge when not determined).
     pub std_error: Option<f64>,
     /// Standard error relative to the value.
     pub relative_std_error: Option<f64>,
@@ -56,8 +56,23 @@ pub struct ParamEstimate {
 pub struct WeakDirection {
     /// Components of the unit direction in ln-parameter space (|c| >= 0.1 only).
     pub components: Vec<(Param, f64)>,
-    /// Standard error along the direction (relative, as ln units); infinite when
-    /// the data carry no information on it at all.
+    /// Standard error along the direction (relative, as ln units); huge when the
+    /// data carry no information on it at all.
+    pub std_error: f64,
+}
+
+/// An effect beyond dC10, fitted on request.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct EffectEstimate {
+    /// Which effect.
+    pub effect: Extra,
+    /// Its name.
+    pub name: &'static str,
+    /// Its unit.
+    pub unit: &'static str,
+    /// Estimated value.
+    pub value: f64,
+    /// Standard error, same unit.
     pub std_error: f64,
 }
 
@@ -93,6 +108,8 @@ pub struct Identification {
     pub poorly_determined: Vec<Param>,
     /// Directions of parameter space the data hardly constrain.
     pub weak_directions: Vec<WeakDirection>,
+    /// Effects beyond dC10 that were fitted on request.
+    pub effects: Vec<EffectEstimate>,
     /// Correlations of the free log-parameters, row by row in `free` order.
     pub correlation: Vec<Vec<f64>>,
     /// Free parameters.
@@ -128,44 +145,35 @@ pub fn analyse(
     fixed: &Fixed,
 ) -> Identification {
     let p = fit.free.len();
+    let p_all = fit.jacobian.ncols();
     let m = fit.residuals.len() - fit.excluded_residuals;
     let ssr = fit.residuals.norm_squared();
-    let s2 = if m > p {
-        ssr / (m - p) as f64
+    let s2 = if m > p_all {
+        ssr / (m - p_all) as f64
     } else {
         f64::INFINITY
     };
     let info = fit.jacobian.transpose() * &fit.jacobian;
     let eig = SymmetricEigen::new(info);
     let lmax = eig.eigenvalues.iter().fold(0.0f64, |a, &b| a.max(b));
-    // Inverse eigenvalues, infinite in singular directions.
+    // Inverse eigenvalues; a singular direction gets the largest finite variance the
+    // ratio allows, which is flagged like any other poorly determined one.
+    let floor = (SINGULAR_RATIO * lmax).max(f64::MIN_POSITIVE);
     let inv: Vec<f64> = eig
         .eigenvalues
         .iter()
-        .map(|&l| {
-            if l > SINGULAR_RATIO * lmax && l > 0.0 {
-                1.0 / l
-            } else {
-                f64::INFINITY
-            }
-        })
+        .map(|&l| 1.0 / l.max(floor))
         .collect();
-    let mut cov = vec![vec![0.0; p]; p];
-    for (a, row) in cov.iter_mut().enumerate() {
-        for (b, c) in row.iter_mut().enumerate() {
-            *c = s2
-                * (0..p)
-                    .map(|k| {
-                        let w = eig.eigenvectors[(a, k)] * eig.eigenvectors[(b, k)];
-                        if w == 0.0 {
-                            0.0
-                        } else {
-                            w * inv[k]
-                        }
-                    })
-                    .sum::<f64>();
-        }
-    }
+    let cov_full = nalgebra::DMatrix::from_fn(p_all, p_all, |a, b| {
+        s2 * (0..p_all)
+            .map(|k| eig.eigenvectors[(a, k)] * eig.eigenvectors[(b, k)] * inv[k])
+            .sum::<f64>()
+    });
+    // The motor parameters' block, the extras marginalised out.
+    let cov_m = cov_full.view((0, 0), (p, p)).into_owned();
+    let cov: Vec<Vec<f64>> = (0..p)
+        .map(|a| (0..p).map(|b| cov_m[(a, b)]).collect())
+        .collect();
     let correlation = (0..p)
         .map(|a| {
             (0..p)
@@ -180,16 +188,29 @@ pub fn analyse(
                 .collect()
         })
         .collect();
+    let weak_eig = SymmetricEigen::new(cov_m);
     let mut weak_directions: Vec<WeakDirection> = (0..p)
         .filter_map(|k| {
-            let se = (s2 * inv[k]).sqrt();
-            (se > POORLY_DETERMINED).then(|| WeakDirection {
+            let se = weak_eig.eigenvalues[k].max(0.0).sqrt();
+            (se.is_nan() || se > POORLY_DETERMINED).then(|| WeakDirection {
                 components: (0..p)
-                    .filter(|&j| eig.eigenvectors[(j, k)].abs() >= 0.1)
-                    .map(|j| (fit.free[j], eig.eigenvectors[(j, k)]))
+                    .filter(|&j| weak_eig.eigenvectors[(j, k)].abs() >= 0.1)
+                    .map(|j| (fit.free[j], weak_eig.eigenvectors[(j, k)]))
                     .collect(),
                 std_error: se,
             })
+        })
+        .collect();
+    let effects: Vec<EffectEstimate> = fit
+        .extras
+        .iter()
+        .enumerate()
+        .map(|(j, x)| EffectEstimate {
+            effect: *x,
+            name: x.name(),
+            unit: x.unit(),
+            value: x.get(&fit.effects),
+            std_error: cov_full[(p + j, p + j)].max(0.0).sqrt() * x.scale(),
         })
         .collect();
     weak_directions.sort_by(|a, b| b.std_error.total_cmp(&a.std_error));
@@ -241,6 +262,7 @@ pub fn analyse(
         residual_sigma: s2.sqrt(),
         residuals: m,
         weak_directions,
+        effects,
         correlation,
         free: fit.free.clone(),
         linear,
@@ -269,6 +291,7 @@ mod tests {
         Options {
             fixed,
             fallback: crate::model::params::Params::default_paper().motor,
+            extras: vec![],
         }
     }
 
