@@ -395,7 +395,11 @@ impl Run<'_> {
         Ok(())
     }
 
-    fn nack(&mut self, request: &HostMessage, reason: hopbench_protocol::NackReason) -> Result<(), RecorderError> {
+    fn nack(
+        &mut self,
+        request: &HostMessage,
+        reason: hopbench_protocol::NackReason,
+    ) -> Result<(), RecorderError> {
         self.recorder.event(&EventRecord {
             index: 0,
             time_us: self.last_us,
@@ -542,8 +546,8 @@ async fn drive(
         return Ok(Err(a));
     }
     let us = |s: f64| (s * 1e6).round() as u64;
-    let settle_deadline = t_spin
-        + us(spec.omega_rad_s / spec.ramp_rad_s2 + spec.hold_s + spec.settle_timeout_s);
+    let settle_deadline =
+        t_spin + us(spec.omega_rad_s / spec.ramp_rad_s2 + spec.hold_s + spec.settle_timeout_s);
     let mut stage = Stage::SpinningUp;
     let mut stop_deadline = u64::MAX;
     let mut stop_sent = false;
@@ -592,9 +596,11 @@ async fn drive(
                 }
             }
             Stage::Braking | Stage::Stopping => {
-                if run.phase == Phase::Idle && run.brake_start_us.is_some() || stop_sent && run.phase == Phase::Idle {
+                if run.phase == Phase::Idle && (stop_sent || run.brake_start_us.is_some()) {
                     return Ok(if stop_sent {
-                        Err(Abort::Reason("interrupted: controlled stop on request".into()))
+                        Err(Abort::Reason(
+                            "interrupted: controlled stop on request".into(),
+                        ))
                     } else {
                         Ok(())
                     });
@@ -632,10 +638,9 @@ async fn finish(
     };
     let mut run = run;
     // Leave the motor stopped whatever happened, if the link still works.
-    if outcome == Outcome::Aborted && session.closed().is_none() {
-        if run.phase != Phase::Idle && run.phase != Phase::Fault && run.phase != Phase::Stopping {
-            let _ = session.command_attempts(HostMessage::Stop, 1).await;
-        }
+    let moving = !matches!(run.phase, Phase::Idle | Phase::Fault | Phase::Stopping);
+    if outcome == Outcome::Aborted && session.closed().is_none() && moving {
+        let _ = session.command_attempts(HostMessage::Stop, 1).await;
     }
     let device_link = if session.closed().is_none() {
         match session.status().await {
@@ -687,11 +692,15 @@ mod tests {
     use crate::session::SessionOptions;
     use tokio::task::JoinHandle;
 
-    async fn connect(options: MockOptions) -> (Session, JoinHandle<MockSummary>, CancellationToken) {
+    async fn connect(
+        options: MockOptions,
+    ) -> (Session, JoinHandle<MockSummary>, CancellationToken) {
         let params = Params::default_paper();
         let stop = CancellationToken::new();
         let (stream, task) = spawn_in_process(&params, options, stop.clone()).unwrap();
-        let mut s = Session::connect(stream, SessionOptions::default()).await.unwrap();
+        let mut s = Session::connect(stream, SessionOptions::default())
+            .await
+            .unwrap();
         let cfg = bench_config(&params, s.info(), 1).unwrap();
         s.configure(cfg).await.unwrap();
         (s, task, stop)
@@ -732,9 +741,14 @@ mod tests {
         let (mut s, _task, _stop) = connect(MockOptions::default()).await;
         let dir = tempfile::tempdir().unwrap();
         let mut rec = recorder(&dir, &s);
-        let out = run_experiment(&mut s, &spec(300.0, 0.3), &mut rec, &CancellationToken::new())
-            .await
-            .unwrap();
+        let out = run_experiment(
+            &mut s,
+            &spec(300.0, 0.3),
+            &mut rec,
+            &CancellationToken::new(),
+        )
+        .await
+        .unwrap();
         let path = rec.finish().unwrap();
         assert_eq!(out.outcome, Outcome::Completed, "{:?}", out.reason);
         assert!(out.settled);
@@ -742,11 +756,18 @@ mod tests {
         assert!((w - 300.0).abs() < 0.03 * 300.0, "omega_f {w}");
         let dt = out.braking_time_s.unwrap();
         assert!((0.25..0.45).contains(&dt), "braking time {dt}");
-        assert!(out.peak_current_a > 0.5 && out.peak_current_a < 2.2, "{}", out.peak_current_a);
+        assert!(
+            out.peak_current_a > 0.5 && out.peak_current_a < 2.2,
+            "{}",
+            out.peak_current_a
+        );
         assert_eq!(out.samples_lost, 0);
         let (t, e) = telemetry(&path);
         assert_eq!(t.len() as u64, out.samples);
-        assert!(t.windows(2).all(|p| p[1].index == p[0].index + 1), "contiguous");
+        assert!(
+            t.windows(2).all(|p| p[1].index == p[0].index + 1),
+            "contiguous"
+        );
         let span_us = t.last().unwrap().time_us - t[0].time_us;
         assert_eq!(span_us / 500 + 1, out.samples, "one sample per tick");
         assert_eq!(e.len(), 2);
@@ -802,14 +823,22 @@ mod tests {
         .await;
         let dir = tempfile::tempdir().unwrap();
         let mut rec = recorder(&dir, &s);
-        let out = run_experiment(&mut s, &spec(300.0, 0.3), &mut rec, &CancellationToken::new())
-            .await
-            .unwrap();
+        let out = run_experiment(
+            &mut s,
+            &spec(300.0, 0.3),
+            &mut rec,
+            &CancellationToken::new(),
+        )
+        .await
+        .unwrap();
         rec.finish().unwrap();
         assert_eq!(out.outcome, Outcome::Completed, "{:?}", out.reason);
         let rejected = out.host_link.bad_crc + out.host_link.bad_cobs;
         assert!(rejected > 0, "{:?}", out.host_link);
-        assert!(out.samples_lost > 0, "lost samples are counted, never silent");
+        assert!(
+            out.samples_lost > 0,
+            "lost samples are counted, never silent"
+        );
         assert!(out.samples > 1000);
     }
 
@@ -829,12 +858,21 @@ mod tests {
         .await;
         let dir = tempfile::tempdir().unwrap();
         let mut rec = recorder(&dir, &s);
-        let out = run_experiment(&mut s, &spec(300.0, 0.3), &mut rec, &CancellationToken::new())
-            .await
-            .unwrap();
+        let out = run_experiment(
+            &mut s,
+            &spec(300.0, 0.3),
+            &mut rec,
+            &CancellationToken::new(),
+        )
+        .await
+        .unwrap();
         let path = rec.finish().unwrap();
         assert_eq!(out.outcome, Outcome::Completed, "{:?}", out.reason);
-        assert!((out.host_link.bad_crc + out.host_link.bad_cobs + out.host_link.undecodable) > 10, "{:?}", out.host_link);
+        assert!(
+            (out.host_link.bad_crc + out.host_link.bad_cobs + out.host_link.undecodable) > 10,
+            "{:?}",
+            out.host_link
+        );
         assert!(out.samples_lost > 0);
         assert_eq!(telemetry(&path).0.len() as u64, out.samples);
     }
@@ -851,9 +889,14 @@ mod tests {
         .await;
         let dir = tempfile::tempdir().unwrap();
         let mut rec = recorder(&dir, &s);
-        let out = run_experiment(&mut s, &spec(300.0, 0.3), &mut rec, &CancellationToken::new())
-            .await
-            .unwrap();
+        let out = run_experiment(
+            &mut s,
+            &spec(300.0, 0.3),
+            &mut rec,
+            &CancellationToken::new(),
+        )
+        .await
+        .unwrap();
         let path = rec.finish().unwrap();
         assert_eq!(out.outcome, Outcome::Aborted);
         let reason = out.reason.unwrap();
@@ -862,7 +905,10 @@ mod tests {
         assert_eq!(t.len() as u64, out.samples);
         assert!(out.samples > 100);
         assert_eq!(e[1]["outcome"], "aborted");
-        assert_eq!(task.await.unwrap().exit, crate::mock::MockExit::Disconnected);
+        assert_eq!(
+            task.await.unwrap().exit,
+            crate::mock::MockExit::Disconnected
+        );
     }
 
     #[tokio::test(start_paused = true)]
@@ -887,13 +933,21 @@ mod tests {
         let (mut s, _task, _stop) = connect(MockOptions::default()).await;
         let dir = tempfile::tempdir().unwrap();
         let mut rec = recorder(&dir, &s);
-        let out = run_experiment(&mut s, &spec(5000.0, 0.3), &mut rec, &CancellationToken::new())
-            .await
-            .unwrap();
+        let out = run_experiment(
+            &mut s,
+            &spec(5000.0, 0.3),
+            &mut rec,
+            &CancellationToken::new(),
+        )
+        .await
+        .unwrap();
         rec.finish().unwrap();
         assert_eq!(out.outcome, Outcome::Aborted);
         let reason = out.reason.unwrap();
-        assert!(reason.contains("spin_up") && reason.contains("out_of_limits"), "{reason}");
+        assert!(
+            reason.contains("spin_up") && reason.contains("out_of_limits"),
+            "{reason}"
+        );
     }
 
     #[tokio::test(start_paused = true)]
@@ -916,7 +970,10 @@ mod tests {
             .err()
             .unwrap();
         let msg = err.to_string();
-        assert!(msg.contains("version 9") && msg.contains("0xdeadbeef"), "{msg}");
+        assert!(
+            msg.contains("version 9") && msg.contains("0xdeadbeef"),
+            "{msg}"
+        );
         assert!(
             msg.contains(&format!("version {}", hopbench_protocol::PROTOCOL_VERSION)),
             "{msg}"
@@ -929,9 +986,14 @@ mod tests {
             let (mut s, _task, _stop) = connect(MockOptions::default()).await;
             let dir = tempfile::tempdir().unwrap();
             let mut rec = recorder(&dir, &s);
-            run_experiment(&mut s, &spec(250.0, 0.2), &mut rec, &CancellationToken::new())
-                .await
-                .unwrap();
+            run_experiment(
+                &mut s,
+                &spec(250.0, 0.2),
+                &mut rec,
+                &CancellationToken::new(),
+            )
+            .await
+            .unwrap();
             let (t, _) = telemetry(&rec.finish().unwrap());
             t
         };
@@ -954,9 +1016,14 @@ mod tests {
                 let (mut s, _task, _stop) = connect(MockOptions::default()).await;
                 let dir = tempfile::tempdir().unwrap();
                 let mut rec = recorder(&dir, &s);
-                let out = run_experiment(&mut s, &spec(320.0, 0.25), &mut rec, &CancellationToken::new())
-                    .await
-                    .unwrap();
+                let out = run_experiment(
+                    &mut s,
+                    &spec(320.0, 0.25),
+                    &mut rec,
+                    &CancellationToken::new(),
+                )
+                .await
+                .unwrap();
                 assert_eq!(out.outcome, Outcome::Completed, "{:?}", out.reason);
                 telemetry(&rec.finish().unwrap()).0
             })
@@ -973,6 +1040,10 @@ mod tests {
         sp.omega_rad_s = f64::NAN;
         assert!(sp.validate().unwrap_err().to_string().contains("omega"));
         let sp = spec(300.0, -1.0);
-        assert!(sp.validate().unwrap_err().to_string().contains("brake time"));
+        assert!(sp
+            .validate()
+            .unwrap_err()
+            .to_string()
+            .contains("brake time"));
     }
 }

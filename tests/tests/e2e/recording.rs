@@ -54,8 +54,15 @@ fn read_recording(path: &Path) -> Recording {
     for m in mcap::MessageStream::new(&bytes).expect("a valid MCAP file") {
         let m = m.expect("a readable message");
         assert_eq!(m.channel.message_encoding, "json");
-        let s = m.channel.schema.as_ref().expect("every channel has a schema");
-        if !schemas.iter().any(|(t, _, _): &(String, String, Value)| t == &m.channel.topic) {
+        let s = m
+            .channel
+            .schema
+            .as_ref()
+            .expect("every channel has a schema");
+        if !schemas
+            .iter()
+            .any(|(t, _, _): &(String, String, Value)| t == &m.channel.topic)
+        {
             assert_eq!(s.encoding, "jsonschema");
             let doc: Value = serde_json::from_slice(&s.data).expect("schema is JSON");
             schemas.push((m.channel.topic.clone(), s.name.clone(), doc));
@@ -66,7 +73,9 @@ fn read_recording(path: &Path) -> Recording {
         ));
     }
     let mut metadata = Vec::new();
-    let summary = mcap::Summary::read(&bytes).unwrap().expect("a summary section");
+    let summary = mcap::Summary::read(&bytes)
+        .unwrap()
+        .expect("a summary section");
     for idx in &summary.metadata_indexes {
         metadata.push(mcap::read::metadata(&bytes, idx).unwrap());
     }
@@ -105,8 +114,16 @@ fn a_brake_over_a_pty_records_every_sample_with_metadata_and_schemas() {
         &mock.path,
         &out,
         &[
-            "--omega", "250", "--brake-time", "0.2", "--decimation", "4", "--slope", "10",
-            "--distance", "50",
+            "--omega",
+            "250",
+            "--brake-time",
+            "0.2",
+            "--decimation",
+            "4",
+            "--slope",
+            "10",
+            "--distance",
+            "50",
         ],
     );
     assert!(o.status.success(), "{}\n{}", stdout(&o), stderr(&o));
@@ -117,19 +134,36 @@ fn a_brake_over_a_pty_records_every_sample_with_metadata_and_schemas() {
     assert!((omega_f - 250.0).abs() < 10.0, "{omega_f}");
     assert!(r["braking_time_s"].as_f64().unwrap() > 0.1);
     assert!(r["peak_current_a"].as_f64().unwrap() > 0.0);
-    assert!(v["hop"]["distance_m"].as_f64().unwrap() > 0.0, "{}", v["hop"]);
+    assert!(
+        v["hop"]["distance_m"].as_f64().unwrap() > 0.0,
+        "{}",
+        v["hop"]
+    );
     assert!(!dir.join("brake.mcap.partial").exists());
 
     let rec = read_recording(&out);
     let samples = rec.of("/telemetry");
-    let idx: Vec<u64> = samples.iter().map(|s| s["index"].as_u64().unwrap()).collect();
-    assert!(idx.windows(2).all(|p| p[1] == p[0] + 4), "contiguous at decimation 4");
+    let idx: Vec<u64> = samples
+        .iter()
+        .map(|s| s["index"].as_u64().unwrap())
+        .collect();
+    assert!(
+        idx.windows(2).all(|p| p[1] == p[0] + 4),
+        "contiguous at decimation 4"
+    );
     assert_eq!(samples.len() as u64, r["samples"].as_u64().unwrap());
     let t0 = samples[0]["time_us"].as_u64().unwrap();
     let t1 = samples.last().unwrap()["time_us"].as_u64().unwrap();
-    assert_eq!((t1 - t0) / (4 * 500) + 1, samples.len() as u64, "count matches duration");
+    assert_eq!(
+        (t1 - t0) / (4 * 500) + 1,
+        samples.len() as u64,
+        "count matches duration"
+    );
     assert_eq!(r["samples_lost"], 0);
-    let phases: Vec<&str> = samples.iter().map(|s| s["phase"].as_str().unwrap()).collect();
+    let phases: Vec<&str> = samples
+        .iter()
+        .map(|s| s["phase"].as_str().unwrap())
+        .collect();
     for p in ["spin_up", "hold", "brake"] {
         assert!(phases.contains(&p), "phase {p} recorded");
     }
@@ -188,7 +222,10 @@ fn injected_corruption_is_counted_and_survived() {
     let lost = r["samples_lost"].as_u64().unwrap();
     assert!(lost > 0, "lost samples are reported");
     let rec = read_recording(&out);
-    assert_eq!(rec.of("/telemetry").len() as u64, r["samples"].as_u64().unwrap());
+    assert_eq!(
+        rec.of("/telemetry").len() as u64,
+        r["samples"].as_u64().unwrap()
+    );
     let end = rec.of("/experiment")[1];
     assert_eq!(end["samples_lost"].as_u64().unwrap(), lost);
 }
@@ -202,12 +239,20 @@ fn an_unplug_mid_brake_aborts_the_experiment_and_leaves_a_readable_file() {
     let mut mock = Mock::start(&["--disconnect-after-frames", "400"]);
     let dir = scratch_dir("recording-unplug");
     let out = dir.join("u.mcap");
-    let o = brake(&mock.path, &out, &["--omega", "300", "--brake-time", "2.0", "--hold", "0.1"]);
+    let o = brake(
+        &mock.path,
+        &out,
+        &["--omega", "300", "--brake-time", "2.0", "--hold", "0.1"],
+    );
     assert_eq!(o.status.code(), Some(1), "{}\n{}", stdout(&o), stderr(&o));
     let v: Value = serde_json::from_str(&stdout(&o)).unwrap();
     let r = &v["result"];
     assert_eq!(r["outcome"], "aborted");
-    assert!(r["reason"].as_str().unwrap().contains("link lost"), "{}", r["reason"]);
+    assert!(
+        r["reason"].as_str().unwrap().contains("link lost"),
+        "{}",
+        r["reason"]
+    );
     let rec = read_recording(&out);
     let samples = rec.of("/telemetry");
     assert!(samples.len() > 100);
@@ -221,15 +266,26 @@ fn an_unplug_mid_brake_aborts_the_experiment_and_leaves_a_readable_file() {
 
 #[test]
 fn a_device_of_another_protocol_version_is_refused_by_name() {
-    let mock = Mock::start(&["--advertise-version", "7", "--advertise-fingerprint", "0x12345678"]);
+    let mock = Mock::start(&[
+        "--advertise-version",
+        "7",
+        "--advertise-fingerprint",
+        "0x12345678",
+    ]);
     let dir = scratch_dir("recording-version");
     let out = dir.join("v.mcap");
     let o = brake(&mock.path, &out, &["--omega", "200", "--brake-time", "0.2"]);
     assert_eq!(o.status.code(), Some(2));
     let err = stderr(&o);
-    assert!(err.contains("protocol version 7") && err.contains("0x12345678"), "{err}");
     assert!(
-        err.contains(&format!("speaks version {}", hopbench_protocol::PROTOCOL_VERSION)),
+        err.contains("protocol version 7") && err.contains("0x12345678"),
+        "{err}"
+    );
+    assert!(
+        err.contains(&format!(
+            "speaks version {}",
+            hopbench_protocol::PROTOCOL_VERSION
+        )),
         "{err}"
     );
     assert!(!out.exists(), "nothing recorded for a refused device");
@@ -238,13 +294,29 @@ fn a_device_of_another_protocol_version_is_refused_by_name() {
 #[test]
 fn brake_refuses_bad_numbers_before_opening_anything() {
     let o = hopbench()
-        .args(["brake", "--device", "/dev/does-not-exist", "--omega", "-5", "--brake-time", "0.2"])
+        .args([
+            "brake",
+            "--device",
+            "/dev/does-not-exist",
+            "--omega",
+            "-5",
+            "--brake-time",
+            "0.2",
+        ])
         .output()
         .unwrap();
     assert_eq!(o.status.code(), Some(2));
     assert!(stderr(&o).contains("omega"), "{}", stderr(&o));
     let o = hopbench()
-        .args(["brake", "--device", "/dev/does-not-exist", "--omega", "100", "--brake-time", "0.2"])
+        .args([
+            "brake",
+            "--device",
+            "/dev/does-not-exist",
+            "--omega",
+            "100",
+            "--brake-time",
+            "0.2",
+        ])
         .output()
         .unwrap();
     assert_eq!(o.status.code(), Some(2));
@@ -257,4 +329,45 @@ fn devices_lists_ports_as_json() {
     assert!(o.status.success(), "{}", stderr(&o));
     let v: Value = serde_json::from_str(&stdout(&o)).unwrap();
     assert!(v.is_array());
+}
+
+#[test]
+fn sigterm_stops_the_motor_finishes_the_file_and_exits_non_zero() {
+    // Paced to real time, so the experiment is still holding when the signal comes.
+    let mock = Mock::start(&["--realtime"]);
+    let dir = scratch_dir("recording-sigterm");
+    let out = dir.join("s.mcap");
+    let child = hopbench()
+        .args([
+            "brake", "--device", &mock.path, "--json", "--hold", "30", "--out",
+        ])
+        .arg(&out)
+        .args(["--omega", "200", "--brake-time", "0.2"])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    std::thread::sleep(std::time::Duration::from_millis(1500));
+    let killed = std::process::Command::new("kill")
+        .args(["-TERM", &child.id().to_string()])
+        .status()
+        .unwrap();
+    assert!(killed.success());
+    let o = child.wait_with_output().unwrap();
+    assert_eq!(o.status.code(), Some(130), "{}\n{}", stdout(&o), stderr(&o));
+    let v: Value = serde_json::from_str(&stdout(&o)).unwrap();
+    assert_eq!(v["result"]["outcome"], "aborted");
+    assert!(v["result"]["reason"]
+        .as_str()
+        .unwrap()
+        .contains("interrupted"));
+    let rec = read_recording(&out);
+    let samples = rec.of("/telemetry");
+    assert!(samples.len() > 500, "{} samples", samples.len());
+    let last = samples.last().unwrap();
+    assert_eq!(
+        last["phase"], "idle",
+        "the motor was stopped before the end"
+    );
+    assert_eq!(rec.of("/experiment")[1]["outcome"], "aborted");
 }
