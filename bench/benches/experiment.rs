@@ -65,7 +65,10 @@ fn benches(c: &mut Criterion) {
         .build()
         .unwrap();
     let samples = rt.block_on(one(&params, dir.path(), 0));
-    eprintln!("one experiment: {samples} samples ({:.3} s of device time)", samples as f64 / 2000.0);
+    eprintln!(
+        "one experiment: {samples} samples ({:.3} s of device time)",
+        samples as f64 / 2000.0
+    );
 
     let mut g = c.benchmark_group("experiment");
     g.sample_size(20).measurement_time(Duration::from_secs(8));

@@ -14,7 +14,9 @@ use tokio_util::sync::CancellationToken;
 
 use super::mock::MockArgs;
 use super::Global;
-use crate::experiment::{bench_config, run_experiment, BrakeMode, ExperimentOutcome, ExperimentSpec};
+use crate::experiment::{
+    bench_config, run_experiment, BrakeMode, ExperimentOutcome, ExperimentSpec,
+};
 use crate::model::hop::{forward, BrakeSpec, HopPrediction};
 use crate::model::params::Params;
 use crate::model::planner::{plan, PlanMode};
@@ -41,10 +43,20 @@ pub enum PlanModeArg {
 #[derive(Debug, clap::Args)]
 pub struct Args {
     /// Flywheel speed to reach before braking, rad/s.
-    #[arg(long, value_name = "W", required_unless_present = "plan", allow_negative_numbers = true)]
+    #[arg(
+        long,
+        value_name = "W",
+        required_unless_present = "plan",
+        allow_negative_numbers = true
+    )]
     pub omega: Option<f64>,
     /// Braking time dt, s (a linear ramp to zero).
-    #[arg(long, value_name = "S", conflicts_with = "max_effort", allow_negative_numbers = true)]
+    #[arg(
+        long,
+        value_name = "S",
+        conflicts_with = "max_effort",
+        allow_negative_numbers = true
+    )]
     pub brake_time: Option<f64>,
     /// Brake at maximum effort (full voltage inversion) instead of a timed ramp.
     #[arg(long)]
@@ -124,7 +136,8 @@ fn spec_of(args: &Args, params: &Params) -> anyhow::Result<ExperimentSpec> {
             PlanModeArg::Paper => PlanMode::Paper,
             PlanModeArg::Compensated => PlanMode::Compensated,
         };
-        let p = plan(params, d, s, mode).with_context(|| format!("cannot plan {d} m on {s} deg"))?;
+        let p =
+            plan(params, d, s, mode).with_context(|| format!("cannot plan {d} m on {s} deg"))?;
         for w in &p.warnings {
             eprintln!("hopbench brake: plan warning: {w}");
         }
@@ -176,8 +189,13 @@ pub fn run(args: Args, global: &Global) -> anyhow::Result<ExitCode> {
     rt.block_on(async move {
         let shutdown = CancellationToken::new();
         cancel_on_signals(shutdown.clone())?;
-        let opened = crate::transport::open(&args.device, &params, mock_options, CancellationToken::new())
-            .with_context(|| format!("cannot open device {}", args.device))?;
+        let opened = crate::transport::open(
+            &args.device,
+            &params,
+            mock_options,
+            CancellationToken::new(),
+        )
+        .with_context(|| format!("cannot open device {}", args.device))?;
         let options = SessionOptions {
             link_silence: std::time::Duration::from_secs_f64(args.link_timeout),
             ..SessionOptions::default()
@@ -202,13 +220,25 @@ pub fn run(args: Args, global: &Global) -> anyhow::Result<ExitCode> {
         let finished = recorder.finish();
         let outcome = result?;
         let path = finished?;
-        let hop = match (spec.slope_deg, outcome.omega_f_rad_s, outcome.braking_time_s) {
+        let hop = match (
+            spec.slope_deg,
+            outcome.omega_f_rad_s,
+            outcome.braking_time_s,
+        ) {
             (Some(slope), Some(w), Some(dt)) if outcome.outcome == Outcome::Completed => {
                 Some(forward(&params, w, BrakeSpec::Time(dt), slope))
             }
             _ => None,
         };
-        report(&args, &opened.description, &session, &spec, &outcome, &path, hop)?;
+        report(
+            &args,
+            &opened.description,
+            &session,
+            &spec,
+            &outcome,
+            &path,
+            hop,
+        )?;
         Ok(if shutdown.is_cancelled() {
             ExitCode::from(EXIT_INTERRUPTED)
         } else if outcome.outcome == Outcome::Aborted {
@@ -301,7 +331,10 @@ fn report(
         spec.omega_rad_s,
         if o.settled { "" } else { ", did not settle" }
     );
-    println!("braking time    {} ({commanded})", opt(o.braking_time_s, "s", 4));
+    println!(
+        "braking time    {} ({commanded})",
+        opt(o.braking_time_s, "s", 4)
+    );
     println!("peak current    {:.3} A", o.peak_current_a);
     println!(
         "samples         {} recorded, {} lost (decimation {}), {:.3} s of device time",

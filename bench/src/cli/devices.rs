@@ -24,7 +24,10 @@ pub fn run(args: Args, _global: &Global) -> anyhow::Result<ExitCode> {
         return Ok(ExitCode::SUCCESS);
     }
     let hex = |v: Option<u16>| v.map(|v| format!("{v:04x}")).unwrap_or_else(|| "-".into());
-    println!("{:<24} {:>4} {:>4}  {:<20} PRODUCT", "PORT", "VID", "PID", "SERIAL");
+    println!(
+        "{:<24} {:>4} {:>4}  {:<20} PRODUCT",
+        "PORT", "VID", "PID", "SERIAL"
+    );
     for p in &ports {
         println!(
             "{:<24} {:>4} {:>4}  {:<20} {}{}",

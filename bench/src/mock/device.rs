@@ -317,20 +317,21 @@ impl MockDevice {
     pub fn receive(&mut self, bytes: &[u8]) -> bool {
         self.tx.armed = true;
         let (mut answer, mut request) = (false, false);
-        self.host_frames.feed_all::<HostMessage>(bytes, |f| match f {
-            Ok(Decoded {
-                message: HostMessage::Heartbeat,
-                ..
-            }) => {}
-            Ok(Decoded {
-                message: HostMessage::Ping { .. },
-                ..
-            }) => answer = true,
-            _ => {
-                answer = true;
-                request = true;
-            }
-        });
+        self.host_frames
+            .feed_all::<HostMessage>(bytes, |f| match f {
+                Ok(Decoded {
+                    message: HostMessage::Heartbeat,
+                    ..
+                }) => {}
+                Ok(Decoded {
+                    message: HostMessage::Ping { .. },
+                    ..
+                }) => answer = true,
+                _ => {
+                    answer = true;
+                    request = true;
+                }
+            });
         if request {
             self.tx.urgent = true;
         }
@@ -422,7 +423,10 @@ impl MockDevice {
         // What the device sent before the end goes out, unless the host stopped
         // reading (then the link is dead anyway).
         let abort = writer.abort_handle();
-        if tokio::time::timeout(Duration::from_secs(1), writer).await.is_err() {
+        if tokio::time::timeout(Duration::from_secs(1), writer)
+            .await
+            .is_err()
+        {
             abort.abort();
         }
         self.summary(exit)
