@@ -128,7 +128,8 @@ mod tests {
             feed.publish(link(t));
             assert_eq!(fast.next().await, Some(link(t)));
         }
-        assert_eq!(feed.status().dropped, 0);
+        // Only the stuck one lost messages: all but the last four.
+        assert_eq!(feed.status().dropped, 96);
     }
 
     #[tokio::test]
