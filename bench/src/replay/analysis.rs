@@ -19,9 +19,8 @@ use std::collections::VecDeque;
 
 use serde::Serialize;
 
-use crate::recording::{
-    EventKindRecord, ExperimentEnd, ExperimentStart, Outcome, PhaseName, TelemetryRecord,
-};
+use super::telemetry_json::ReplaySample;
+use crate::recording::{EventKindRecord, ExperimentEnd, ExperimentStart, Outcome, PhaseName};
 
 /// The stop threshold, as a fraction of omega_f.
 pub const STOP_FRACTION: f64 = 0.01;
@@ -102,7 +101,7 @@ pub struct ExperimentAccumulator {
     last_index: Option<u32>,
     lost_total: u64,
     brake: Option<BrakeState>,
-    pre: VecDeque<(u64, TelemetryRecord)>,
+    pre: VecDeque<(u64, ReplaySample)>,
     window: Vec<BrakeSample>,
     faults: Vec<String>,
 }
@@ -128,7 +127,7 @@ impl ExperimentAccumulator {
 
     /// Takes one telemetry sample.
     #[inline]
-    pub fn telemetry(&mut self, s: &TelemetryRecord) {
+    pub fn telemetry(&mut self, s: &ReplaySample) {
         let step = self.start.decimation.max(1);
         let lost = match self.last_index {
             Some(last) => {
@@ -229,7 +228,7 @@ impl ExperimentAccumulator {
         let Some(b) = &self.brake else {
             return Err("no brake phase in the telemetry".into());
         };
-        if !(b.omega_f > 0.0) {
+        if b.omega_f.is_nan() || b.omega_f <= 0.0 {
             return Err(format!("speed at brake start is {} rad/s", b.omega_f));
         }
         if b.lost > 0 {
@@ -259,7 +258,7 @@ impl ExperimentAccumulator {
     }
 }
 
-fn sample_at(s: &TelemetryRecord, t_s: f64) -> BrakeSample {
+fn sample_at(s: &ReplaySample, t_s: f64) -> BrakeSample {
     BrakeSample {
         t_s,
         speed_rad_s: s.speed_rad_s,
@@ -289,7 +288,7 @@ pub struct ExperimentSplitter {
 impl ExperimentSplitter {
     /// Takes one telemetry sample.
     #[inline]
-    pub fn telemetry(&mut self, s: &TelemetryRecord) {
+    pub fn telemetry(&mut self, s: &ReplaySample) {
         match &mut self.current {
             Some(acc) => acc.telemetry(s),
             None => self.orphan_samples += 1,

@@ -257,17 +257,18 @@ fn walk(dir: &Path, out: &mut Vec<PathBuf>) -> Result<(), ReplayError> {
 pub fn score_file(path: &Path, options: &ReplayOptions) -> Result<FileResult, ReplayError> {
     let mut splitter = analysis::ExperimentSplitter::default();
     let mut done = Vec::new();
-    let stats = reader::read_recording(path, |item| match item {
-        reader::RecordItem::Telemetry(t) => splitter.telemetry(&t),
-        reader::RecordItem::Event(e) => splitter.event(&e.kind),
-        reader::RecordItem::Experiment(ExperimentRecord::Start(s)) => {
-            done.extend(splitter.start(s).map(|d| evaluate(d, path, options)));
-        }
-        reader::RecordItem::Experiment(ExperimentRecord::End(e)) => {
-            done.extend(splitter.end(e).map(|d| evaluate(d, path, options)));
-        }
-        reader::RecordItem::Link(_) => {}
-    })?;
+    let stats =
+        reader::read_recording_as::<telemetry_json::ReplaySample>(path, |item| match item {
+            reader::RecordItem::Telemetry(t) => splitter.telemetry(&t),
+            reader::RecordItem::Event(e) => splitter.event(&e.kind),
+            reader::RecordItem::Experiment(ExperimentRecord::Start(s)) => {
+                done.extend(splitter.start(s).map(|d| evaluate(d, path, options)));
+            }
+            reader::RecordItem::Experiment(ExperimentRecord::End(e)) => {
+                done.extend(splitter.end(e).map(|d| evaluate(d, path, options)));
+            }
+            reader::RecordItem::Link(_) => {}
+        })?;
     done.extend(splitter.finish().map(|d| evaluate(d, path, options)));
     Ok(FileResult {
         stats,
@@ -282,7 +283,7 @@ pub fn score_file(path: &Path, options: &ReplayOptions) -> Result<FileResult, Re
 /// Errors: see [`collect_paths`] and [`score_file`]; the first failing file ends the
 /// run with an error naming it.
 pub fn score_paths(paths: &[PathBuf], options: &ReplayOptions) -> Result<Report, ReplayError> {
-    if !(options.tolerance > 0.0 && options.tolerance < 1.0) {
+    if !(0.0..1.0).contains(&options.tolerance) || options.tolerance == 0.0 {
         return Err(ReplayError::BadTolerance(options.tolerance));
     }
     let files = collect_paths(paths)?;

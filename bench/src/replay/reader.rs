@@ -10,7 +10,7 @@
 //!
 //! Telemetry payloads are decoded by [`super::telemetry_json::parse_telemetry`] (a
 //! fast path for the recorder's layout, `serde_json` otherwise) into
-//! [`TelemetryRecord`], nothing allocated per sample.
+//! [`ReplaySample`](super::telemetry_json::ReplaySample), nothing allocated per sample.
 use std::cell::RefCell;
 use std::fs::File;
 use std::io::{self, BufReader, Read};
@@ -24,6 +24,7 @@ use crate::recording::{
     TOPIC_LINK, TOPIC_TELEMETRY,
 };
 
+use super::telemetry_json::TelemetryDecode;
 use super::ReplayError;
 
 /// The MCAP magic every recording starts with.
@@ -32,11 +33,12 @@ const MCAP_MAGIC: &[u8; 8] = b"\x89MCAP0\r\n";
 /// Read buffer size: large enough to pull a chunk in few system calls.
 const READ_BUFFER: usize = 256 * 1024;
 
-/// One decoded message of a recording, in file order.
+/// One decoded message of a recording, in file order; telemetry decoded as `T` (the
+/// full [`TelemetryRecord`] by default, [`ReplaySample`](super::telemetry_json::ReplaySample) for replay).
 #[derive(Debug, Clone, PartialEq)]
-pub enum RecordItem {
+pub enum RecordItem<T = TelemetryRecord> {
     /// A `/telemetry` sample.
-    Telemetry(TelemetryRecord),
+    Telemetry(T),
     /// An `/events` message.
     Event(EventRecord),
     /// An `/experiment` start or end.
@@ -214,7 +216,18 @@ fn walk_messages(
 /// Errors: the file cannot be opened or read, or it is not an MCAP file.
 pub fn read_recording(
     path: &Path,
-    mut visit: impl FnMut(RecordItem),
+    visit: impl FnMut(RecordItem),
+) -> Result<ReadStats, ReplayError> {
+    read_recording_as::<TelemetryRecord>(path, visit)
+}
+
+/// [`read_recording`] with telemetry decoded as `T`: replay reads [`ReplaySample`](super::telemetry_json::ReplaySample)s,
+/// which skip the voltage it does not use.
+///
+/// Errors: as [`read_recording`].
+pub fn read_recording_as<T: TelemetryDecode>(
+    path: &Path,
+    mut visit: impl FnMut(RecordItem<T>),
 ) -> Result<ReadStats, ReplayError> {
     let mut stats = ReadStats {
         path: path.to_path_buf(),
@@ -240,7 +253,7 @@ pub fn read_recording(
                 .map(|(k, _)| *k)
                 .unwrap_or(Topic::Other);
             let item = match topic {
-                Topic::Telemetry => super::telemetry_json::parse_telemetry(data).map(|t| {
+                Topic::Telemetry => T::decode(data).map(|t| {
                     stats.telemetry_samples += 1;
                     RecordItem::Telemetry(t)
                 }),

@@ -44,7 +44,7 @@ pub fn relative_error(distance_m: f64, target_m: f64) -> f64 {
 /// Scores `distance_m` against `target_m` with `tolerance` (a fraction, 0.10 = 10 %).
 /// Returns the relative error and the verdict; a non-finite distance is invalid.
 pub fn score(distance_m: f64, target_m: f64, tolerance: f64) -> (f64, Verdict) {
-    if !distance_m.is_finite() || !(target_m > 0.0) {
+    if !distance_m.is_finite() || target_m.is_nan() || target_m <= 0.0 {
         return (f64::NAN, Verdict::Invalid);
     }
     let e = relative_error(distance_m, target_m);

@@ -4,20 +4,42 @@
 //! writes them with `serde_json` in the schema's field order, compact, so nearly every
 //! payload has exactly the layout
 //! `{"index":N,"time_us":N,"speed_rad_s":X,"current_a":X,"voltage_v":X,"reference_rad_s":X,"phase":"name"}`.
-//! [`parse_telemetry`] matches that layout byte by byte and parses the numbers with
-//! the standard library's (correctly rounded) float parser; anything else (other key
-//! order, whitespace, escapes, `null`) falls back to `serde_json`, so the result is
-//! the same as decoding every payload with `serde_json`, only faster. Measured on this
+//! [`parse_telemetry`] matches that layout byte by byte, parses the numbers replay needs
+//! with the standard library's (correctly rounded) float parser and steps over the
+//! voltage; anything else (other key order, whitespace, escapes, `null`) falls back to
+//! `serde_json` into the same [`ReplaySample`], so the result is the same as decoding
+//! every payload with `serde_json`, only faster. Measured on this
 //! project's machine: `serde_json::from_slice` took 620-770 ns per sample and
 //! `sonic-rs` 790-880 ns, too slow for a million samples per second with the reading
 //! itself on top.
+use serde::Deserialize;
+
 use crate::recording::{PhaseName, TelemetryRecord};
+
+/// The fields of a [`crate::recording::TelemetryRecord`] that replay uses (the
+/// voltage is not needed, so it is neither parsed nor stored).
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+pub struct ReplaySample {
+    /// Device tick index.
+    pub index: u32,
+    /// Device time, µs.
+    pub time_us: u64,
+    /// Flywheel speed, rad/s.
+    pub speed_rad_s: f32,
+    /// Motor current, A.
+    pub current_a: f32,
+    /// Speed reference, rad/s.
+    pub reference_rad_s: f32,
+    /// Phase.
+    pub phase: PhaseName,
+}
 
 /// Decodes one `/telemetry` payload: the fast path, else `serde_json`.
 ///
-/// Errors: the payload is not a [`TelemetryRecord`] (serde_json's error).
+/// Errors: the payload lacks a field replay needs or has a wrong type
+/// (serde_json's error).
 #[inline]
-pub fn parse_telemetry(data: &[u8]) -> Result<TelemetryRecord, serde_json::Error> {
+pub fn parse_telemetry(data: &[u8]) -> Result<ReplaySample, serde_json::Error> {
     match fast(data) {
         Some(t) => Ok(t),
         None => serde_json::from_slice(data),
@@ -52,6 +74,19 @@ impl Cursor<'_> {
         (len > 0 && (len == 1 || self.b[start] != b'0')).then_some(v)
     }
 
+    /// Steps over a number without converting it.
+    #[inline]
+    fn skip_number(&mut self) -> Option<()> {
+        let start = self.i;
+        while let Some(&c) = self.b.get(self.i) {
+            if !matches!(c, b'0'..=b'9' | b'-' | b'+' | b'.' | b'e' | b'E') {
+                break;
+            }
+            self.i += 1;
+        }
+        (self.i > start).then_some(())
+    }
+
     #[inline]
     fn float(&mut self) -> Option<f32> {
         let start = self.i;
@@ -71,7 +106,55 @@ impl Cursor<'_> {
 }
 
 #[inline]
-fn fast(b: &[u8]) -> Option<TelemetryRecord> {
+fn fast(b: &[u8]) -> Option<ReplaySample> {
+    fast_core::<false>(b).map(|(s, _)| s)
+}
+
+/// Decodes one payload into the full [`TelemetryRecord`]: the fast path (voltage
+/// parsed too), else `serde_json`.
+///
+/// Errors: the payload is not a [`TelemetryRecord`] (serde_json's error).
+#[inline]
+pub fn parse_telemetry_record(data: &[u8]) -> Result<TelemetryRecord, serde_json::Error> {
+    match fast_core::<true>(data) {
+        Some((s, voltage_v)) => Ok(TelemetryRecord {
+            index: s.index,
+            time_us: s.time_us,
+            speed_rad_s: s.speed_rad_s,
+            current_a: s.current_a,
+            voltage_v,
+            reference_rad_s: s.reference_rad_s,
+            phase: s.phase,
+        }),
+        None => serde_json::from_slice(data),
+    }
+}
+
+/// A telemetry type the reader can decode payloads into.
+pub trait TelemetryDecode: Sized {
+    /// Decodes one `/telemetry` payload.
+    ///
+    /// Errors: serde_json's, for a payload that is not this type.
+    fn decode(data: &[u8]) -> Result<Self, serde_json::Error>;
+}
+
+impl TelemetryDecode for ReplaySample {
+    #[inline]
+    fn decode(data: &[u8]) -> Result<Self, serde_json::Error> {
+        parse_telemetry(data)
+    }
+}
+
+impl TelemetryDecode for TelemetryRecord {
+    #[inline]
+    fn decode(data: &[u8]) -> Result<Self, serde_json::Error> {
+        parse_telemetry_record(data)
+    }
+}
+
+/// The fast path; with `VOLTAGE` the voltage is parsed, else stepped over (NaN).
+#[inline]
+fn fast_core<const VOLTAGE: bool>(b: &[u8]) -> Option<(ReplaySample, f32)> {
     let mut c = Cursor { b, i: 0 };
     c.lit(b"{\"index\":")?;
     let index = u32::try_from(c.uint()?).ok()?;
@@ -82,7 +165,12 @@ fn fast(b: &[u8]) -> Option<TelemetryRecord> {
     c.lit(b",\"current_a\":")?;
     let current_a = c.float()?;
     c.lit(b",\"voltage_v\":")?;
-    let voltage_v = c.float()?;
+    let voltage_v = if VOLTAGE {
+        c.float()?
+    } else {
+        c.skip_number()?;
+        f32::NAN
+    };
     c.lit(b",\"reference_rad_s\":")?;
     let reference_rad_s = c.float()?;
     c.lit(b",\"phase\":\"")?;
@@ -95,15 +183,17 @@ fn fast(b: &[u8]) -> Option<TelemetryRecord> {
         b"fault\"}" => PhaseName::Fault,
         _ => return None,
     };
-    Some(TelemetryRecord {
-        index,
-        time_us,
-        speed_rad_s,
-        current_a,
+    Some((
+        ReplaySample {
+            index,
+            time_us,
+            speed_rad_s,
+            current_a,
+            reference_rad_s,
+            phase,
+        },
         voltage_v,
-        reference_rad_s,
-        phase,
-    })
+    ))
 }
 
 #[cfg(test)]
@@ -133,8 +223,11 @@ mod tests {
             let rec = TelemetryRecord { index, time_us, speed_rad_s: s, current_a: i,
                 voltage_v: v, reference_rad_s: r, phase };
             let bytes = serde_json::to_vec(&rec).unwrap();
-            prop_assert_eq!(fast(&bytes), Some(rec));
-            prop_assert_eq!(parse_telemetry(&bytes).unwrap(), rec);
+            let want = ReplaySample { index, time_us, speed_rad_s: s, current_a: i,
+                reference_rad_s: r, phase };
+            prop_assert_eq!(fast(&bytes), Some(want));
+            prop_assert_eq!(serde_json::from_slice::<ReplaySample>(&bytes).unwrap(), want);
+            prop_assert_eq!(parse_telemetry_record(&bytes).unwrap(), rec);
         }
     }
 
@@ -144,7 +237,7 @@ mod tests {
             "voltage_v": 2e1, "reference_rad_s": 1.5, "phase": "hold" }"#;
         assert!(fast(spaced).is_none());
         let t = parse_telemetry(spaced).unwrap();
-        assert_eq!((t.index, t.voltage_v, t.phase), (3, 20.0, PhaseName::Hold));
+        assert_eq!((t.index, t.current_a, t.phase), (3, 0.0, PhaseName::Hold));
         let reordered = br#"{"phase":"brake","index":1,"time_us":2,"speed_rad_s":3,"current_a":4,"voltage_v":5,"reference_rad_s":6}"#;
         assert_eq!(parse_telemetry(reordered).unwrap().phase, PhaseName::Brake);
         for bad in [

@@ -143,9 +143,9 @@ fn leverage_converges_to_the_closed_form_as_the_brake_shortens() {
 fn a_gap_in_the_brake_window_is_invalid_and_one_in_the_hold_is_not() {
     let dir = tempfile::tempdir().unwrap();
     let mut in_brake = SyntheticExperiment::new("gap_brake", 10.0, 30.0, 200.0, 0.3);
-    in_brake.dropped = vec![300..303]; // hold is 200 ticks: these are in the brake
+    in_brake.dropped.push(300..303); // hold is 200 ticks: these are in the brake
     let mut in_hold = SyntheticExperiment::new("gap_hold", 10.0, 30.0, 200.0, 0.3);
-    in_hold.dropped = vec![50..60];
+    in_hold.dropped.push(50..60);
     let p = write(dir.path(), "gaps.mcap", &[in_brake, in_hold]);
     let r = score_paths(&[p], &opts(ModelChoice::ClosedForm)).unwrap();
     assert_eq!(r.experiments[0].verdict, Verdict::Invalid);
@@ -310,7 +310,7 @@ fn plots_and_sidecars_are_written() {
         keep_traces: true,
         ..opts(ModelChoice::Both)
     };
-    let r = score_paths(&[p.clone()], &options).unwrap();
+    let r = score_paths(std::slice::from_ref(&p), &options).unwrap();
     let out = dir.path().join("fig");
     let files = plots::write_plots(&r, &options, &out).unwrap();
     // 2 braking responses, 2 groups, 1 heat map; each PNG and SVG.
