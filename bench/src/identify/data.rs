@@ -440,6 +440,20 @@ mod tests {
     }
 
     #[test]
+    fn a_file_that_is_not_mcap_is_refused_by_name() {
+        let dir = std::env::temp_dir().join(format!("hopbench-identify-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("notes.mcap");
+        std::fs::write(&path, "speed,current\n1,2\n").unwrap();
+        let e = Dataset::read(&[&path]).unwrap_err().to_string();
+        assert!(
+            e.contains("notes.mcap") && e.contains("not an MCAP file"),
+            "{e}"
+        );
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
     fn missing_file_is_named() {
         let e = Dataset::read(&["/nonexistent/x.mcap"])
             .unwrap_err()

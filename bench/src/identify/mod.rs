@@ -1,53 +1,69 @@
 //! Identification of the DC motor parameters J, b, K, L, R (dC10) from recordings.
 //!
 //! A recording holds, per control tick, the applied voltage u, the current i and the
-//! flywheel speed omega. The identification runs in two stages:
+//! flywheel speed omega. The identification runs in three stages:
 //!
-//! 1. [`linear`]: an equation-error least-squares fit of the zero-order-hold
-//!    discretization, regressing the increments omega\[k+1\]-omega\[k\] and
-//!    i\[k+1\]-i\[k\] on (omega\[k\], i\[k\], u\[k\]). It gives Phi and Gamma, which are
-//!    mapped back to A, B and so to the five parameters. It is fast and needs no start
-//!    value, but it is biased when the regressors are noisy (errors in variables), so
-//!    it is only the start of
-//! 2. [`nonlinear`]: an output-error fit: the model, driven by the recorded voltage,
-//!    is simulated with [`crate::model::motor::MotorModel::discretize`] and its speed
-//!    and current are fitted to the measured ones by Levenberg-Marquardt (the
-//!    `levenberg-marquardt` crate), in the logarithms of the free parameters, any
-//!    subset being fixed.
+//! 1. [`linear`]: equation-error least squares on the discretized equations,
+//!    regressing the increments omega\[k+1\]-omega\[k\] and i\[k+1\]-i\[k\] on
+//!    (omega\[k\], i\[k\], u\[k\]); Phi and Gamma are mapped back to the five
+//!    parameters. A second candidate regresses the continuous equations with
+//!    difference quotients. Both are fast and need no start value but are biased by
+//!    noisy regressors (errors in variables) and by the speed estimate's filtering,
+//!    so they only start
+//! 2. [`nonlinear`]: an output-error fit. The model, driven by the recorded voltage,
+//!    is simulated with [`crate::model::motor::MotorModel::discretize`]; its speed
+//!    goes through the same filter as the firmware's encoder estimate (window mean
+//!    extrapolated over its lag, [`SpeedEstimate`]); its speed and current are fitted
+//!    to the measured ones by Levenberg-Marquardt (the `levenberg-marquardt` crate)
+//!    in the logarithms of the free parameters, any subset being fixed. The start is
+//!    whichever linear candidate (or the robot file's motor) simulates closest.
 //! 3. [`uncertainty`]: standard errors and 95 % intervals from the Jacobian at the
-//!    optimum, the RMS residuals, and the parameter combinations the data cannot
-//!    distinguish.
+//!    optimum (`s^2 (J^T J)^-1`), the RMS residuals, and the parameter combinations
+//!    the data cannot distinguish.
+//!
+//! Samples with the outputs off (phases idle and fault) are an open winding: no
+//! current, the flywheel coasting. Samples at the supply's current limit (the supply
+//! sags there, so the recorded voltage is not the applied one) are simulated with
+//! the measured current driving the mechanical equation only
+//! ([`Dataset::with_current_limit`]). On request the fit adds a Coulomb friction
+//! torque and a current-sensor offset ([`Extra`]), which dC10 does not have.
 //!
 //! # Which phase carries information about which parameter
 //!
 //! The two equations of dC10 are `J dω/dt = K i − b ω` (mechanical) and
-//! `L di/dt = u − K ω − R i` (electrical). The mechanical equation alone only fixes the
-//! ratios K/J and b/J; the absolute scale comes from the electrical one, which
-//! fixes K, R and L in volts. So J is only ever known through K: J = K / (K/J).
+//! `L di/dt = u − K ω − R i` (electrical). The mechanical equation alone only fixes
+//! the ratios K/J and b/J; the absolute scale comes from the electrical one, which
+//! fixes K, R and L in volts. So J is only ever known through K: J = K / (K/J), and
+//! fixing J (known from the flywheel's geometry, as the paper did) tightens K and b.
 //!
-//! - **Idle with voltage at rest** (ω = 0): u = R i, so R alone.
+//! - **Voltage at rest** (ω = 0, start of spin-up): u = R i, so R alone.
 //! - **Spin-up** (voltage and current high, speed rising): the acceleration per amp
 //!   gives K/J; since i is large while ω changes, u = R i + K ω separates R from K.
-//! - **Hold** (constant speed): dω/dt = 0 gives b/K = i/ω (b from the small holding
-//!   current); u = R i + K ω with a small i mostly fixes K. Hold alone (a constant
-//!   voltage) shows one steady state only and cannot separate anything else: such
-//!   data is refused.
+//! - **Hold** (constant speed): dω/dt = 0 gives b/K = i/ω, so b from the small
+//!   holding current (an offset of the current sensor or a Coulomb friction lands
+//!   here: both inflate b unless fitted); u = R i + K ω with a small i mostly
+//!   fixes K. Hold alone (a constant voltage) shows one steady state only and cannot
+//!   separate anything: such data is refused.
 //! - **Brake by voltage inversion**: u < 0 with i < 0 while ω is still high is the
 //!   strongest separation of R from K (the two terms of u = R i + K ω have opposite
-//!   signs); the deceleration per amp gives K/J again, and friction shows in the
-//!   difference between spin-up and brake.
-//! - **Voltage steps** (start of spin-up, start of braking): L only, through the
-//!   current transient of time constant L/R. With the paper's motor L/R ≈ 0.68 ms,
-//!   about one sample at Ts = 0.5 ms, so L is weakly determined; [`uncertainty`] says
-//!   so rather than printing a confident number.
+//!   signs); the deceleration per amp gives K/J again. At the supply's current limit
+//!   the voltage is unknown and the brake informs K/J and b/J only.
+//! - **Voltage steps** (start of spin-up and of braking, and the controller's
+//!   corrections on a noisy current): L only, through the current transient of time
+//!   constant L/R. With the paper's motor L/R = 0.68 ms, one or two samples at
+//!   Ts = 0.5 ms: L is then found to a few percent on the mock's noise, but a motor
+//!   with L/R well below the sample time, or decimated telemetry, leaves L
+//!   undetermined, and [`uncertainty`] says so (poorly determined, weak direction
+//!   along ln L) rather than printing a confident number.
 //!
 //! A recording with no motion (the speed never leaves the noise) or with a constant
 //! voltage is refused with that reason ([`IdentifyError::NoMotion`],
 //! [`IdentifyError::ConstantVoltage`]).
 //!
-//! The standard errors assume white measurement noise and the model being right; an
-//! unmodelled effect (Coulomb friction below 150 rad/s, voltage saturation not in the
-//! recorded voltage) makes the residuals correlated and the intervals too narrow.
+//! The standard errors assume white measurement noise and a correct model; an
+//! unmodelled effect (Stribeck friction below 150 rad/s, a sensor lag) makes the
+//! residuals correlated and the intervals too narrow: a large RMS residual next to
+//! small standard errors is the sign of it.
 
 pub mod data;
 pub mod linear;
@@ -417,6 +433,31 @@ mod tests {
             "{}",
             get(Extra::CurrentOffset)
         );
+    }
+
+    #[test]
+    fn several_recordings_are_fitted_together() {
+        use super::testdata::{synth, Noise};
+        let truth = paper_like();
+        let mut d = synth(&truth, 5e-4, Noise::bench(), 21);
+        d.series
+            .extend(synth(&truth, 5e-4, Noise::bench(), 22).series);
+        let one = identify(
+            &synth(&truth, 5e-4, Noise::bench(), 21),
+            &opts(Fixed::none()),
+        )
+        .unwrap();
+        let two = identify(&d, &opts(Fixed::none())).unwrap();
+        assert_eq!(two.series.len(), 2);
+        for p in [Param::J, Param::B, Param::K, Param::R] {
+            let (e, t) = (two.estimate(p).value, p.get(&truth));
+            assert!(((e - t) / t).abs() < 0.05, "{p}: {e} vs {t}");
+            let (a, b) = (
+                one.estimate(p).relative_std_error.unwrap(),
+                two.estimate(p).relative_std_error.unwrap(),
+            );
+            assert!(b < a, "{p}: twice the data, standard error {b} vs {a}");
+        }
     }
 
     #[test]

@@ -11,6 +11,8 @@ use super::{Dataset, Identification, IdentifyError};
 
 const FONT: &str = "sans-serif";
 const SIZE: (u32, u32) = (1000, 700);
+/// Measured curves: wide and grey, so the thin simulated curve shows on top.
+const MEASURED: RGBColor = RGBColor(150, 150, 150);
 
 fn register_font() {
     static ONCE: Once = Once::new();
@@ -78,14 +80,14 @@ fn panel<DB: DrawingBackend>(
     chart
         .draw_series(LineSeries::new(
             c.t.iter().copied().zip(c.measured.iter().copied()),
-            BLACK.stroke_width(1),
+            MEASURED.stroke_width(3),
         ))?
         .label("measured")
-        .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], BLACK));
+        .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], MEASURED.stroke_width(3)));
     chart
         .draw_series(LineSeries::new(
             c.t.iter().copied().zip(c.simulated.iter().copied()),
-            RED.stroke_width(2),
+            RED.stroke_width(1),
         ))?
         .label("simulated (identified model)")
         .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], RED));
