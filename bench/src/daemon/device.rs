@@ -111,8 +111,13 @@ fn lock_key(spec: &DeviceSpec, identity: Option<&UsbIdentity>) -> Option<String>
     match spec {
         DeviceSpec::Mock => None,
         DeviceSpec::Auto => Some("auto".into()),
+        // A port without USB identity is locked by the name it is reached by, not
+        // by where that name points now: a symlink (udev's, or a PTY mock's) follows
+        // the device across replugs, and the /dev/pts number behind it is reused by
+        // others. A second opener by another name is still stopped by the port's
+        // exclusive open.
         DeviceSpec::Path(p) => Some(
-            std::fs::canonicalize(p)
+            std::path::absolute(p)
                 .unwrap_or_else(|_| p.clone())
                 .display()
                 .to_string(),
@@ -318,7 +323,7 @@ mod tests {
     }
 
     #[test]
-    fn lock_keys_follow_the_board_or_the_real_path() {
+    fn lock_keys_follow_the_board_or_the_name_of_the_port() {
         let id = UsbIdentity {
             vid: 0x2341,
             pid: 0x804e,
@@ -330,14 +335,16 @@ mod tests {
         );
         assert_eq!(lock_key(&DeviceSpec::Mock, None), None);
         let dir = tempfile::tempdir().unwrap();
-        let real = dir.path().join("real");
-        std::fs::write(&real, "").unwrap();
         let link = dir.path().join("link");
-        std::os::unix::fs::symlink(&real, &link).unwrap();
-        // Two names of one device share one lock.
+        std::os::unix::fs::symlink("/dev/pts/7", &link).unwrap();
+        // The name, not the PTY it points at now.
         assert_eq!(
+            lock_key(&DeviceSpec::Path(link.clone()), None).unwrap(),
+            link.display().to_string()
+        );
+        assert_ne!(
             lock_key(&DeviceSpec::Path(link), None),
-            lock_key(&DeviceSpec::Path(real), None)
+            lock_key(&DeviceSpec::Path("/dev/pts/7".into()), None)
         );
     }
 }

@@ -289,6 +289,29 @@ fn the_socket_is_user_only_and_a_second_daemon_is_refused() {
 }
 
 #[test]
+fn a_second_daemon_on_the_same_device_is_refused() {
+    let dir = scratch_dir("daemon-device");
+    let link = dir.join("hopbench-dev");
+    let _mock = PtyMock::start(&link);
+    let d = Daemon::start(&dir, link.to_str().unwrap());
+    let second = hopbench()
+        .args(["daemon", "--device", link.to_str().unwrap(), "--data"])
+        .arg(dir.join("data2"))
+        .arg("--socket")
+        .arg(dir.join("second.sock"))
+        .env_remove("XDG_RUNTIME_DIR")
+        .output()
+        .unwrap();
+    assert!(!second.status.success());
+    let msg = stderr(&second);
+    assert!(
+        msg.contains("already owns the device") && msg.contains("hopbench-dev"),
+        "{msg}"
+    );
+    assert!(d.terminate().success());
+}
+
+#[test]
 fn a_campaign_through_the_daemon_gives_the_results_of_campaign_run() {
     let dir = scratch_dir("daemon-campaign");
     let direct = dir.join("direct");
