@@ -34,7 +34,13 @@
 //! closed form's assumption (the spike holds for the whole momentum transfer) breaks
 //! once the deflection passes about 16 deg, i.e. for long brakes on steep slopes, and
 //! for brakes whose torque falls off before the flywheel has stopped. For N the torque
-//! is smoothed over about 2 ms (finite differences of a measured speed are noisy).
+//! is smoothed over about 5 ms (finite differences of a measured speed are noisy).
+//!
+//! A torque that turns negative while the rotation is still slow (the centripetal
+//! demand `l phi'^2 cos a` below gravity's `g cos beta`), as measurement noise or a
+//! controller's first samples can make it, would rock the body back onto its face
+//! rather than launch it: that is not counted as lift-off, the body keeps rotating
+//! about the spike (or rests, phi' >= 0).
 //!
 //! After lift-off the internal torque only spins the body about its centre of mass, so
 //! the launch is the centre of mass's velocity at lift-off, `l phi'`, at
@@ -46,7 +52,7 @@ use super::closed_form::Landing;
 use crate::model::params::Params;
 
 /// Half-width of the torque smoothing used for the contact condition, s.
-pub const TORQUE_SMOOTHING_S: f64 = 0.001;
+pub const TORQUE_SMOOTHING_S: f64 = 0.0025;
 
 /// The leverage model's result for one braking response.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
@@ -112,7 +118,15 @@ pub fn leverage(
             phi_ddot = 0.0; // at rest on its face
         }
         let ang = alpha - phi;
-        l * phi_ddot * ang.sin() - l * phi_dot * phi_dot * ang.cos() + g * beta.cos()
+        let centripetal = l * phi_dot * phi_dot * ang.cos();
+        let n = l * phi_ddot * ang.sin() - centripetal + g * beta.cos();
+        // A negative normal force counts as lift-off only when the rotation's demand
+        // exceeds what gravity alone holds (see the module documentation).
+        if n < 0.0 && centripetal < g * beta.cos() {
+            f64::MIN_POSITIVE
+        } else {
+            n
+        }
     };
     let (mut phi, mut phi_dot) = (0.0f64, 0.0f64);
     let mut n_prev = normal(0, phi, phi_dot);
