@@ -536,3 +536,61 @@ fn another_user_is_refused_by_the_socket_and_by_the_daemon() {
 extern "C" {
     fn geteuid() -> u32;
 }
+
+#[test]
+fn cancel_and_emergency_stop_stop_the_motor_and_the_queue_goes_on() {
+    let dir = scratch_dir("daemon-stop");
+    let link = dir.join("hopbench-dev");
+    let _mock = PtyMock::start(&link);
+    let d = Daemon::start(&dir, link.to_str().unwrap());
+
+    // Emergency stop mid-campaign: delivered, job aborted but kept, queue paused.
+    let id = d.submit_quick();
+    d.wait_job(id, "progressed", |j| {
+        j["progress"]["done"].as_u64() >= Some(1)
+    });
+    let o = d.client(&["estop"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let text = stdout(&o);
+    assert!(
+        text.contains("sent to the device") && text.contains(&format!("job {id} aborted")),
+        "{text}"
+    );
+    let v = d.json(&["jobs", "--json"]);
+    assert_eq!(v["paused"], true);
+    assert_eq!(d.job(id)["state"], "running");
+    let o = d.client(&["jobs", "--resume", "--json"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let job = d.wait_job(id, "ended", |j| {
+        j["state"] != "running" && j["state"] != "queued"
+    });
+    assert_eq!(job["state"], "done", "{job}");
+    let out = dir.join("data/jobs").join(id.to_string());
+    let mut firsts: Vec<String> = journal(&out)
+        .into_iter()
+        .filter(|e| e.1 == 1)
+        .map(|e| e.0)
+        .collect();
+    let n = firsts.len();
+    firsts.dedup();
+    assert_eq!(firsts.len(), n, "an experiment was flown twice");
+
+    // Cancel a running campaign: it ends cancelled, and the next job runs normally.
+    let id = d.submit_quick();
+    d.wait_job(id, "started", |j| j["state"] == "running");
+    let o = d.client(&["cancel", &id.to_string()]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert_eq!(d.job(id)["state"], "cancelled");
+    let o = d.client(&["cancel", &id.to_string()]);
+    assert!(stderr(&o).contains("already ended"), "{}", stderr(&o));
+    let o = d.client(&["cancel", "999"]);
+    assert!(stderr(&o).contains("no job 999"), "{}", stderr(&o));
+    let v = d.json(&["submit", "--omega", "200", "--brake-time", "0.2", "--json"]);
+    let brake = v["id"].as_u64().unwrap();
+    let job = d.wait_job(brake, "ended", |j| {
+        j["state"] != "running" && j["state"] != "queued"
+    });
+    assert_eq!(job["state"], "done", "{job}");
+    assert_eq!(job["result"]["outcome"], "completed", "{job}");
+    assert!(d.terminate().success());
+}
