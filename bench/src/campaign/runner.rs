@@ -24,7 +24,7 @@ use serde::Serialize;
 use tokio_util::sync::CancellationToken;
 
 use super::file::{Campaign, CampaignFileError};
-use super::flight::{spec_for_plan, Flyer, Target};
+use super::flight::{spec_for_plan, FlightError, Flyer, Target};
 use super::journal::{
     sha256_bytes, sha256_file, AttemptVerdict, Journal, JournalEntry, JournalError, JournalHeader,
 };
@@ -82,12 +82,17 @@ pub enum RunError {
     /// A journaled recording is missing or no longer matches its checksum.
     #[error("journaled recording {0} is missing or changed since it was written; refusing to resume over it")]
     RecordingChanged(PathBuf),
+    /// The device could not be found; nothing was written.
+    #[error(transparent)]
+    Device(#[from] FlightError),
     /// More than one worker asked for with one real device.
     #[error("a real device runs one experiment at a time: --workers {0} needs --device mock")]
     Workers(usize),
     /// The device could not be reached or a recording could not be written; the
     /// campaign stopped there (resume with `--resume`).
-    #[error("experiment {id}: {reason}")]
+    #[error(
+        "experiment {id}: {reason}; every journaled experiment is kept: continue with --resume"
+    )]
     Experiment {
         /// The experiment.
         id: String,
@@ -317,7 +322,7 @@ fn clear_unfinished(out: &Path, plan: &ResolvedPlan, tasks: &[Task]) -> Result<(
 }
 
 /// What a worker reports for one attempt.
-enum Report1 {
+enum WorkerReport {
     Flown(Box<Flown>),
     /// Cut short by the shutdown request: not journaled, flown again on resume.
     Interrupted,
@@ -348,10 +353,10 @@ pub fn attempt_verdict(v: Verdict) -> AttemptVerdict {
 }
 
 /// Flies one attempt and scores its recording.
-async fn fly(ctx: &Ctx<'_>, task: Task, flyer: &mut Flyer) -> Report1 {
+async fn fly(ctx: &Ctx<'_>, task: Task, flyer: &mut Flyer) -> WorkerReport {
     let prepared = ctx.prepared;
     let e = &prepared.plan.experiments[task.experiment];
-    let failed = |reason: String| Report1::Failed {
+    let failed = |reason: String| WorkerReport::Failed {
         id: e.id.clone(),
         reason,
     };
@@ -364,7 +369,7 @@ async fn fly(ctx: &Ctx<'_>, task: Task, flyer: &mut Flyer) -> Report1 {
         Err(err) => return failed(err.to_string()),
     };
     if ctx.shutdown.is_cancelled() && outcome.outcome == Outcome::Aborted {
-        return Report1::Interrupted;
+        return WorkerReport::Interrupted;
     }
     let scored = match replay::score_file(&path, &ctx.replay) {
         Ok(f) => f,
@@ -386,7 +391,7 @@ async fn fly(ctx: &Ctx<'_>, task: Task, flyer: &mut Flyer) -> Report1 {
         Ok(s) => s,
         Err(err) => return failed(err.to_string()),
     };
-    Report1::Flown(Box::new(Flown {
+    WorkerReport::Flown(Box::new(Flown {
         entry: JournalEntry {
             id: e.id.clone(),
             attempt: task.attempt,
@@ -409,7 +414,7 @@ fn worker(
     ctx: &Ctx<'_>,
     queue: &Mutex<VecDeque<Task>>,
     stop: &CancellationToken,
-    tx: mpsc::Sender<Report1>,
+    tx: mpsc::Sender<WorkerReport>,
 ) {
     let rt = match tokio::runtime::Builder::new_current_thread()
         .enable_all()
@@ -417,7 +422,7 @@ fn worker(
     {
         Ok(rt) => rt,
         Err(err) => {
-            let _ = tx.send(Report1::Failed {
+            let _ = tx.send(WorkerReport::Failed {
                 id: "-".into(),
                 reason: format!("cannot start a runtime: {err}"),
             });
@@ -431,7 +436,7 @@ fn worker(
     ) {
         Ok(f) => f.with_mock_faults(ctx.faults),
         Err(err) => {
-            let _ = tx.send(Report1::Failed {
+            let _ = tx.send(WorkerReport::Failed {
                 id: "-".into(),
                 reason: err.to_string(),
             });
@@ -447,7 +452,7 @@ fn worker(
                 break;
             };
             let r = fly(ctx, task, &mut flyer).await;
-            let fatal = matches!(r, Report1::Failed { .. });
+            let fatal = matches!(r, WorkerReport::Failed { .. });
             if tx.send(r).is_err() || fatal {
                 break;
             }
@@ -494,10 +499,7 @@ pub fn run(
     options: &RunOptions,
     shutdown: &CancellationToken,
 ) -> Result<RunSummary, RunError> {
-    let target = Target::from_spec(&options.device).map_err(|e| RunError::Experiment {
-        id: "-".into(),
-        reason: e.to_string(),
-    })?;
+    let target = Target::from_spec(&options.device)?;
     let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
     let workers = match (target.is_mock(), options.workers) {
         (true, Some(n)) => n.max(1),
@@ -564,7 +566,7 @@ pub fn run(
             drop(tx);
             for r in rx {
                 match r {
-                    Report1::Flown(f) => {
+                    WorkerReport::Flown(f) => {
                         journal.append(&f.entry)?;
                         device_time_s += f.device_time_s;
                         entries.push(f.entry.clone());
@@ -572,8 +574,8 @@ pub fn run(
                         bar.inc(1);
                         bar.set_message(progress_message(&entries));
                     }
-                    Report1::Interrupted => {}
-                    Report1::Failed { id, reason } => {
+                    WorkerReport::Interrupted => {}
+                    WorkerReport::Failed { id, reason } => {
                         stop.cancel();
                         failure.get_or_insert(RunError::Experiment { id, reason });
                     }
