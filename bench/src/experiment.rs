@@ -569,7 +569,9 @@ async fn drive(
         match stage {
             Stage::SpinningUp => {
                 let in_hold = run.phase == Phase::Hold;
-                let timed_out = run.last_us >= settle_deadline;
+                // Deadlines are taken where the device waits for us, so a mock run
+                // flat out brakes on the same tick every time.
+                let timed_out = session.device_waiting() && run.last_us >= settle_deadline;
                 if run.settled || (in_hold && timed_out) {
                     let brake = match spec.brake {
                         BrakeMode::Ramp { time_s } => Brake::Ramp {
@@ -605,7 +607,7 @@ async fn drive(
                         Ok(())
                     });
                 }
-                if run.last_us > stop_deadline {
+                if run.last_us > stop_deadline && session.device_waiting() {
                     return Ok(Err(Abort::Reason(format!(
                         "the flywheel did not stop in time (phase {} at {:.3} s of device time)",
                         run.phase.name(),
@@ -1005,8 +1007,10 @@ mod tests {
     #[test]
     fn the_same_seed_gives_the_same_recording_with_real_threads_and_clock() {
         // Host and mock on two worker threads, racing for real: the sync points
-        // make the commands land on the same ticks anyway.
-        let run = || {
+        // make the commands land on the same ticks anyway, whether the brake
+        // follows the Settled event or the settle deadline (an under-tracking
+        // low speed never settles).
+        let run = |sp: ExperimentSpec| {
             let rt = tokio::runtime::Builder::new_multi_thread()
                 .worker_threads(2)
                 .enable_all()
@@ -1016,22 +1020,23 @@ mod tests {
                 let (mut s, _task, _stop) = connect(MockOptions::default()).await;
                 let dir = tempfile::tempdir().unwrap();
                 let mut rec = recorder(&dir, &s);
-                let out = run_experiment(
-                    &mut s,
-                    &spec(320.0, 0.25),
-                    &mut rec,
-                    &CancellationToken::new(),
-                )
-                .await
-                .unwrap();
+                let out = run_experiment(&mut s, &sp, &mut rec, &CancellationToken::new())
+                    .await
+                    .unwrap();
                 assert_eq!(out.outcome, Outcome::Completed, "{:?}", out.reason);
-                telemetry(&rec.finish().unwrap()).0
+                (out.settled, telemetry(&rec.finish().unwrap()).0)
             })
         };
-        let a = run();
-        let b = run();
-        assert!(a.len() > 1000);
-        assert_eq!(a, b);
+        let mut slow = spec(60.0, 0.2);
+        slow.settle_tolerance_rad_s = 1.0;
+        slow.settle_timeout_s = 0.5;
+        for (sp, settles) in [(spec(320.0, 0.25), true), (slow, false)] {
+            let (settled, a) = run(sp.clone());
+            let (_, b) = run(sp);
+            assert_eq!(settled, settles);
+            assert!(a.len() > 1000);
+            assert!(a == b, "runs differ ({} and {} samples)", a.len(), b.len());
+        }
     }
 
     #[test]

@@ -138,6 +138,19 @@ pub fn request_name(msg: &HostMessage) -> &'static str {
     }
 }
 
+/// Device ticks between two checkpoint samples at `decimation`: the smallest
+/// multiple of the decimation of at least 200 ticks (0.1 s at 2 kHz).
+///
+/// A mock running flat out waits after sending the telemetry frame that holds a
+/// checkpoint sample until the host answers (see [`crate::mock::device`]); the
+/// session answers with a Ping unless the caller sends a command first, and
+/// [`Session::device_waiting`] tells the caller it may take time-based decisions.
+pub fn checkpoint_ticks(decimation: u16) -> u64 {
+    const CHECKPOINT_TICKS: u64 = 200;
+    let d = decimation.max(1) as u64;
+    d * CHECKPOINT_TICKS.div_ceil(d)
+}
+
 /// What the device said about itself in the handshake.
 #[derive(Debug, Clone, PartialEq)]
 pub struct DeviceInfo {
@@ -402,20 +415,21 @@ impl Session {
     /// Takes one message received while waiting for a reply, if any, without
     /// waiting.
     pub fn take_pending(&mut self) -> Option<DeviceMessage> {
-        let m = self.pending.pop_front()?;
-        Some(self.handed_out(m))
+        self.pending.pop_front()
     }
 
     /// Drops messages received but not yet read (e.g. idle telemetry before an
     /// experiment starts).
     pub fn discard_pending(&mut self) {
-        if self
-            .pending
-            .drain(..)
-            .any(|m| matches!(m, DeviceMessage::Event(_)))
-        {
-            self.owe_answer = true;
-        }
+        self.pending.clear();
+    }
+
+    /// Whether the device (a mock running flat out) is waiting for this host's
+    /// next frame: the last message handed out was an event, a checkpoint sample or
+    /// a reply, and nothing was sent since. Decisions taken now (a deadline that
+    /// passed) land on a tick fixed by the device's history.
+    pub fn device_waiting(&self) -> bool {
+        self.owe_answer
     }
 
     /// Metadata for a recording made in this session.
@@ -517,6 +531,9 @@ impl Session {
                     if let FrameError::WrongVersion { got } = e {
                         self.last_wrong_version = Some(got);
                     }
+                    // The lost frame may have been one the device waits to see
+                    // answered.
+                    self.owe_answer = true;
                     continue;
                 }
                 Ok(None) => {}
@@ -557,7 +574,8 @@ impl Session {
     /// for), first those received while waiting for replies.
     pub async fn next_message(&mut self) -> Result<DeviceMessage, SessionError> {
         if let Some(m) = self.pending.pop_front() {
-            return Ok(self.handed_out(m));
+            // Received while a request was out: the request itself answered it.
+            return Ok(m);
         }
         if self.owe_answer {
             // A device waiting at a sync point goes on at this frame.
@@ -580,7 +598,15 @@ impl Session {
     /// Notes that an event goes to the caller, who answers it with a command or,
     /// by calling [`Session::next_message`] again, a heartbeat.
     fn handed_out(&mut self, m: DeviceMessage) -> DeviceMessage {
-        if matches!(m, DeviceMessage::Event(_)) {
+        let checkpoint = checkpoint_ticks(self.config.map_or(1, |c| c.telemetry_decimation));
+        let waits = match &m {
+            DeviceMessage::Event(_) => true,
+            DeviceMessage::Telemetry(b) => {
+                b.samples.iter().any(|s| s.index as u64 % checkpoint == 0)
+            }
+            _ => false,
+        };
+        if waits {
             self.owe_answer = true;
         }
         m

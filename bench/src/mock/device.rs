@@ -13,9 +13,11 @@
 //!   received, so the firmware's watchdog sees the host exactly as often as the host
 //!   sees the device's clock advance. A silent host freezes the device's time.
 //!   The mock also stops at *sync points* until the host's next frame other than
-//!   a Heartbeat: after each event it sends and after answering any request other
-//!   than a Heartbeat or a Ping. The session answers every event or reply it hands
-//!   out with its next command or, if it has none, a Ping, so commands take effect
+//!   a Heartbeat: after each event it sends, after answering any request other
+//!   than a Heartbeat or a Ping, and after sending the telemetry frame holding a
+//!   checkpoint sample (every [`crate::session::checkpoint_ticks`] ticks). The
+//!   session answers each of them with its next command or, if it has none, a
+//!   Ping, and takes its time-based decisions only there, so commands take effect
 //!   at ticks fixed by the device's own history: with the same seed a run is the
 //!   same bit for bit however fast or slow the host is.
 //! - **Real time** (`--realtime`): ticks are paced by the wall clock; the transmit
@@ -137,6 +139,8 @@ struct TxQueue {
     armed: bool,
     /// An event was queued since the last flush: a sync point (flat out).
     urgent: bool,
+    /// A checkpoint sample was taken and its telemetry frame is not sent yet.
+    checkpoint: bool,
 }
 
 impl TxQueue {
@@ -183,8 +187,13 @@ impl Transmit for TxQueue {
             self.buf.extend_from_slice(frame);
             return true;
         }
-        if message_tag(frame) == Some(EVENT_TAG) {
-            self.urgent = true;
+        match message_tag(frame) {
+            Some(EVENT_TAG) => self.urgent = true,
+            Some(TELEMETRY_TAG) if self.checkpoint => {
+                self.checkpoint = false;
+                self.urgent = true;
+            }
+            _ => {}
         }
         match self.faults.apply(frame, &mut self.buf) {
             FrameFate::Send => {}
@@ -304,6 +313,7 @@ impl MockDevice {
                 disconnected: false,
                 armed: false,
                 urgent: false,
+                checkpoint: false,
             },
             ticks: 0,
             sample_time_us,
@@ -341,6 +351,10 @@ impl MockDevice {
 
     /// One control period: sample sensors, run the firmware, drive the plant.
     pub fn tick(&mut self) {
+        let decimation = self.firmware.config().telemetry_decimation;
+        if self.firmware.ticks() % crate::session::checkpoint_ticks(decimation) == 0 {
+            self.tx.checkpoint = true;
+        }
         let mut enc = EncoderReading(self.plant.encoder_count());
         let mut cur = CurrentReading(self.plant.sense_current_a() as f32);
         self.firmware
@@ -591,6 +605,8 @@ impl MockDevice {
 
 /// Variant index of [`DeviceMessage::Event`] on the wire (postcard's enum tag).
 const EVENT_TAG: u8 = 5;
+/// Variant index of [`DeviceMessage::Telemetry`] on the wire.
+const TELEMETRY_TAG: u8 = 4;
 
 /// The enum tag of the message in a wire frame, read from the first COBS block(s)
 /// without decoding the frame: version byte, varint sequence number, varint tag.
@@ -653,7 +669,7 @@ mod tests {
             (3u32, ev.clone(), EVENT_TAG),
             (300_000, ev, EVENT_TAG),
             (0, DeviceMessage::Ack { seq: 0 }, 2),
-            (129, DeviceMessage::Telemetry(batch), 4),
+            (129, DeviceMessage::Telemetry(batch), TELEMETRY_TAG),
         ] {
             let f = hopbench_protocol::frame::encode_frame_vec(seq, &msg).unwrap();
             assert_eq!(message_tag(&f), Some(tag), "{msg:?} seq {seq}");
