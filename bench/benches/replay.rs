@@ -10,8 +10,11 @@
 //! - `replay_2_cores`: `replay::score_paths` with two worker threads.
 //!
 //! Throughput is reported in telemetry samples per second (criterion's elements/s).
+//! Before the criterion groups, an interleaved best-of-7 run of the three prints the
+//! same figures and their ratios, less disturbed by other jobs on a shared machine.
 //! Run: `cargo bench -p hopbench --bench replay`.
 use std::path::PathBuf;
+use std::time::Instant;
 
 use criterion::{criterion_group, criterion_main, Criterion, Throughput};
 use hopbench::replay::synthetic::{write_recording, SyntheticExperiment};
@@ -48,6 +51,7 @@ fn campaign(dir: &std::path::Path) -> (Vec<PathBuf>, u64) {
 fn bench(c: &mut Criterion) {
     let dir = tempfile::tempdir().expect("temp dir");
     let (paths, samples) = campaign(dir.path());
+    interleaved(&paths, samples);
     let mut g = c.benchmark_group("replay");
     g.sample_size(10);
     g.throughput(Throughput::Elements(samples));
@@ -82,6 +86,48 @@ fn bench(c: &mut Criterion) {
         });
     }
     g.finish();
+}
+
+/// Best of `ROUNDS` runs of each variant, the variants interleaved round by round:
+/// on a shared machine other jobs slow some runs down, and the fastest run of each is
+/// the least disturbed, so their ratio is the fairer comparison.
+fn interleaved(paths: &[PathBuf], samples: u64) {
+    const ROUNDS: usize = 7;
+    let one = ReplayOptions {
+        threads: Some(1),
+        ..ReplayOptions::default()
+    };
+    let two = ReplayOptions {
+        threads: Some(2),
+        ..ReplayOptions::default()
+    };
+    let mut best = [f64::INFINITY; 3];
+    for _ in 0..ROUNDS {
+        let t = Instant::now();
+        let n: u64 = paths
+            .iter()
+            .map(|p| reader::count_messages(p).expect("read"))
+            .sum();
+        assert!(n >= samples);
+        best[0] = best[0].min(t.elapsed().as_secs_f64());
+        for (k, o) in [(1, &one), (2, &two)] {
+            let t = Instant::now();
+            let r = score_paths(paths, o).expect("replay");
+            assert_eq!(r.telemetry_samples(), samples);
+            best[k] = best[k].min(t.elapsed().as_secs_f64());
+        }
+    }
+    let rate = |t: f64| samples as f64 / t / 1e6;
+    println!(
+        "interleaved best of {ROUNDS}, {samples} samples in {} files: bare iteration {:.2} M/s, \
+         replay 1 core {:.2} M/s ({:.2} of bare), replay 2 cores {:.2} M/s ({:.2}x 1 core)",
+        paths.len(),
+        rate(best[0]),
+        rate(best[1]),
+        best[0] / best[1],
+        rate(best[2]),
+        best[1] / best[2],
+    );
 }
 
 criterion_group!(benches, bench);
