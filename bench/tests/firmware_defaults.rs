@@ -12,13 +12,28 @@ fn firmware_default_gains_match_the_host_design() {
     let ts = f64::from(DEFAULT_SAMPLE_TIME_US) * 1e-6;
     let motor = MotorModel::new(params.motor);
     let d = motor.discretize(ts).expect("paper motor discretizes");
-    let plant = Plant { phi: d.phi, gamma: d.gamma, ts, continuous: Some(motor.continuous()) };
-    let poles = PoleSpec::Response { settling_s: 0.1, overshoot_pct: 0.0 };
-    let sim = SimSpec { step_rad_s: 100.0, supply_v: 24.0, duration_s: 0.5 };
+    let plant = Plant {
+        phi: d.phi,
+        gamma: d.gamma,
+        ts,
+        continuous: Some(motor.continuous()),
+    };
+    let poles = PoleSpec::Response {
+        settling_s: 0.1,
+        overshoot_pct: 0.0,
+    };
+    let sim = SimSpec {
+        step_rad_s: 100.0,
+        supply_v: 24.0,
+        duration_s: 0.5,
+    };
     let host = design(&plant, &poles, &sim).expect("design succeeds");
     let close = |fw: f32, host: f64, what: &str| {
         let rel = (f64::from(fw) - host).abs() / host.abs();
-        assert!(rel < 1e-4, "{what}: firmware {fw} vs host design {host} (rel {rel:e})");
+        assert!(
+            rel < 1e-4,
+            "{what}: firmware {fw} vs host design {host} (rel {rel:e})"
+        );
     };
     close(DEFAULT_K1, host.k[0], "K1");
     close(DEFAULT_K2, host.k[1], "K2");

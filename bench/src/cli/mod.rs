@@ -11,20 +11,20 @@ pub mod brake;
 pub mod campaign;
 pub mod cancel;
 pub mod daemon;
-pub mod estop;
-pub mod jobs;
-pub mod status;
-pub mod submit;
-pub mod watch;
 pub mod design;
 pub mod devices;
+pub mod estop;
 pub mod hop;
 pub mod identify;
 pub mod info;
+pub mod jobs;
 pub mod mock;
 pub mod plan;
 pub mod replay;
+pub mod status;
+pub mod submit;
 pub mod traverse;
+pub mod watch;
 
 /// hopbench: design, plan, run, record and score flywheel-brake hops of INAHOPPER.
 #[derive(Debug, Parser)]
