@@ -39,3 +39,16 @@ fn firmware_default_gains_match_the_host_design() {
     close(DEFAULT_K2, host.k[1], "K2");
     close(DEFAULT_G, host.g, "G");
 }
+
+#[test]
+fn every_speed_the_planner_accepts_is_a_target_the_device_accepts() {
+    let params = Params::default_paper();
+    let device = hopbench_firmware::DeviceParams::mkr1000_default();
+    let highest_target =
+        device.limits.max_speed_rad_s * hopbench_firmware::profile::TARGET_TRIP_MARGIN;
+    let reach = params.max_motor_speed_rad_s();
+    assert!(
+        reach < f64::from(highest_target),
+        "planner allows omega_f up to {reach} rad/s, the device only {highest_target} rad/s"
+    );
+}

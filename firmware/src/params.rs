@@ -34,8 +34,14 @@ pub const MKR1000_SENSOR_RANGE_A: f32 = 5.0;
 /// Encoder counts per flywheel revolution on the bench (256-line encoder, x4
 /// quadrature); change it with the encoder.
 pub const MKR1000_COUNTS_PER_REV: u32 = 1024;
-/// Fraction of the no-load speed (supply / back-EMF constant) a profile may command.
-pub const SPEED_HEADROOM: f32 = 0.9;
+/// Overspeed trip as a fraction of the no-load speed (supply / back-EMF constant).
+///
+/// On its own supply the motor cannot pass its no-load speed, so reaching it means a
+/// measurement fault or an outside drive; spin-up targets must stay below
+/// [`crate::profile::TARGET_TRIP_MARGIN`] of the trip. With friction the motor reaches
+/// about 90 % of the no-load speed, so every speed the host planner accepts (it bounds
+/// omega_f by the steady-state speed at the supply) stays within the targets allowed.
+pub const SPEED_HEADROOM: f32 = 1.0;
 
 /// Fixed facts about the device (compiled into the board; from the robot file in the mock).
 #[derive(Debug, Clone, PartialEq)]
