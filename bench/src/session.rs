@@ -240,6 +240,8 @@ pub struct Session {
     /// An event or a reply was handed out and nothing has been sent since: the
     /// device (a mock running flat out) waits for our next bytes.
     owe_answer: bool,
+    /// Sequence number of the last valid device frame.
+    last_device_seq: u32,
 }
 
 fn wall_ns() -> u64 {
@@ -310,6 +312,7 @@ impl Session {
             stray_replies: 0,
             last_wrong_version: None,
             owe_answer: false,
+            last_device_seq: 0,
         };
         s.handshake().await?;
         Ok(s)
@@ -519,6 +522,7 @@ impl Session {
         loop {
             match self.codec.decode(&mut self.rbuf) {
                 Ok(Some(Ok(frame))) => {
+                    self.last_device_seq = frame.seq;
                     if let Some(t) = message_time_us(&frame.message) {
                         self.device_time_us = self.device_time_us.max(t);
                     }
@@ -578,8 +582,9 @@ impl Session {
             return Ok(m);
         }
         if self.owe_answer {
-            // A device waiting at a sync point goes on at this frame.
-            let nonce = self.next_seq;
+            // A device waiting at a sync point goes on at this frame; the nonce
+            // says up to which device frame this host has read.
+            let nonce = self.last_device_seq;
             self.send(&HostMessage::Ping { nonce }).await?;
         }
         loop {

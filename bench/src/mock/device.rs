@@ -12,7 +12,8 @@
 //!   more than [`MockOptions::max_lead_us`] of device time past the last bytes it
 //!   received, so the firmware's watchdog sees the host exactly as often as the host
 //!   sees the device's clock advance. A silent host freezes the device's time.
-//!   The mock also stops at *sync points* until the host's next frame other than
+//!   The clock starts when the first host bytes arrive. The mock also stops at
+//!   *sync points* until the host's next frame other than
 //!   a Heartbeat: after each event it sends, after answering any request other
 //!   than a Heartbeat or a Ping, and after sending the telemetry frame holding a
 //!   checkpoint sample (every [`crate::session::checkpoint_ticks`] ticks). The
@@ -48,7 +49,7 @@ const FLUSH_BYTES: usize = 8 * 1024;
 const TICKS_PER_BATCH: u32 = 64;
 /// Longest wall-clock wait at a sync point (the host answers within microseconds
 /// unless the event was lost).
-const SYNC_TIMEOUT: Duration = Duration::from_millis(250);
+const SYNC_TIMEOUT: Duration = Duration::from_millis(100);
 
 /// Identity the mock claims in its HelloAck instead of the real one, to test how a
 /// host handles a device of another protocol.
@@ -141,6 +142,12 @@ struct TxQueue {
     urgent: bool,
     /// A checkpoint sample was taken and its telemetry frame is not sent yet.
     checkpoint: bool,
+    /// Sequence number of the last frame queued.
+    last_seq: u32,
+    /// Sequence number of the last frame before the current sync point: a Ping
+    /// answers the sync point only if its nonce is at least this (the host has
+    /// seen everything up to here), so a late Ping cannot end a later one.
+    sync_seq: Option<u32>,
 }
 
 impl TxQueue {
@@ -184,10 +191,15 @@ impl Transmit for TxQueue {
         };
         let frame = patched.as_deref().unwrap_or(frame);
         if !self.armed {
+            self.checkpoint = false;
             self.buf.extend_from_slice(frame);
             return true;
         }
-        match message_tag(frame) {
+        let head = frame_head(frame);
+        if let Some((seq, _)) = head {
+            self.last_seq = seq;
+        }
+        match head.map(|h| h.1) {
             Some(EVENT_TAG) => self.urgent = true,
             Some(TELEMETRY_TAG) if self.checkpoint => {
                 self.checkpoint = false;
@@ -314,6 +326,8 @@ impl MockDevice {
                 armed: false,
                 urgent: false,
                 checkpoint: false,
+                last_seq: 0,
+                sync_seq: None,
             },
             ticks: 0,
             sample_time_us,
@@ -327,6 +341,7 @@ impl MockDevice {
     pub fn receive(&mut self, bytes: &[u8]) -> bool {
         self.tx.armed = true;
         let (mut answer, mut request) = (false, false);
+        let sync_seq = self.tx.sync_seq;
         self.host_frames
             .feed_all::<HostMessage>(bytes, |f| match f {
                 Ok(Decoded {
@@ -334,9 +349,13 @@ impl MockDevice {
                     ..
                 }) => {}
                 Ok(Decoded {
-                    message: HostMessage::Ping { .. },
+                    message: HostMessage::Ping { nonce },
                     ..
-                }) => answer = true,
+                }) => {
+                    if sync_seq.is_none_or(|s| nonce.wrapping_sub(s) < 1 << 31) {
+                        answer = true;
+                    }
+                }
                 _ => {
                     answer = true;
                     request = true;
@@ -488,6 +507,18 @@ impl MockDevice {
     ) -> MockExit {
         let lead_ticks = (self.options.max_lead_us / self.sample_time_us as u64).max(1);
         let mut last_rx_tick = 0u64;
+        // The clock starts with the host's first bytes, so a run does not depend on
+        // how long the host took to connect.
+        tokio::select! {
+            biased;
+            _ = shutdown.cancelled() => return MockExit::Shutdown,
+            bytes = input.recv() => match bytes {
+                Some(bytes) => {
+                    self.receive(&bytes);
+                }
+                None => return MockExit::HostClosed,
+            },
+        }
         loop {
             // Host bytes first, so commands act at the earliest tick.
             let mut replied = false;
@@ -522,6 +553,7 @@ impl MockDevice {
                 // A sync point gives up after SYNC_TIMEOUT of wall time: the event it
                 // waits to be answered may have been lost on a faulty link.
                 let give_up = tokio::time::Instant::now() + SYNC_TIMEOUT;
+                self.tx.sync_seq = sync.then_some(self.tx.last_seq);
                 loop {
                     tokio::select! {
                         biased;
@@ -539,6 +571,7 @@ impl MockDevice {
                         },
                     }
                 }
+                self.tx.sync_seq = None;
                 continue;
             }
             let batch = TICKS_PER_BATCH.min((lead_ticks - (self.ticks - last_rx_tick)) as u32);
@@ -608,9 +641,10 @@ const EVENT_TAG: u8 = 5;
 /// Variant index of [`DeviceMessage::Telemetry`] on the wire.
 const TELEMETRY_TAG: u8 = 4;
 
-/// The enum tag of the message in a wire frame, read from the first COBS block(s)
-/// without decoding the frame: version byte, varint sequence number, varint tag.
-fn message_tag(frame: &[u8]) -> Option<u8> {
+/// The sequence number and the enum tag of the message in a wire frame, read from
+/// the first COBS block(s) without decoding the frame: version byte, varint
+/// sequence number, varint tag.
+fn frame_head(frame: &[u8]) -> Option<(u32, u8)> {
     let mut raw = [0u8; 12];
     let (mut n, mut i) = (0, 0);
     while i < frame.len() && n < raw.len() {
@@ -632,11 +666,21 @@ fn message_tag(frame: &[u8]) -> Option<u8> {
             n += 1;
         }
     }
+    // Sequence number: a LEB128 varint of at most five bytes after the version.
+    let mut seq: u32 = 0;
     let mut j = 1;
-    while j < n && raw[j] & 0x80 != 0 {
+    loop {
+        let b = *raw[..n].get(j)?;
+        seq |= ((b & 0x7f) as u32).checked_shl(7 * (j as u32 - 1))?;
         j += 1;
+        if b & 0x80 == 0 {
+            break;
+        }
+        if j > 5 {
+            return None;
+        }
     }
-    raw[..n].get(j + 1).copied()
+    raw[..n].get(j).map(|&tag| (seq, tag))
 }
 
 /// Splits a chunk before its last frame (the one a fault applies to).
@@ -657,7 +701,7 @@ mod tests {
     use hopbench_protocol::{EventKind, Sample, TelemetryBatch};
 
     #[test]
-    fn message_tag_reads_the_variant_without_decoding() {
+    fn frame_head_reads_seq_and_variant_without_decoding() {
         let ev = DeviceMessage::Event(hopbench_protocol::Event {
             time_us: 1,
             index: 2,
@@ -672,7 +716,7 @@ mod tests {
             (129, DeviceMessage::Telemetry(batch), TELEMETRY_TAG),
         ] {
             let f = hopbench_protocol::frame::encode_frame_vec(seq, &msg).unwrap();
-            assert_eq!(message_tag(&f), Some(tag), "{msg:?} seq {seq}");
+            assert_eq!(frame_head(&f), Some((seq, tag)), "{msg:?} seq {seq}");
         }
     }
 
