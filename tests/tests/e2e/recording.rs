@@ -371,3 +371,28 @@ fn sigterm_stops_the_motor_finishes_the_file_and_exits_non_zero() {
     );
     assert_eq!(rec.of("/experiment")[1]["outcome"], "aborted");
 }
+
+#[test]
+fn the_same_seed_over_a_pty_records_the_same_samples_bit_for_bit() {
+    let run = |name: &str| {
+        let mock = Mock::start(&["--seed", "21"]);
+        let out = scratch_dir(name).join("r.mcap");
+        // 120 rad/s under-tracks by more than the 3 % settle tolerance: it never
+        // settles, so the brake starts at the settle deadline, a host-side decision.
+        let o = brake(
+            &mock.path,
+            &out,
+            &["--omega", "120", "--brake-time", "0.3", "--hold", "0.5"],
+        );
+        assert!(o.status.success(), "{}\n{}", stdout(&o), stderr(&o));
+        let rec = read_recording(&out);
+        let samples: Vec<Value> = rec.of("/telemetry").into_iter().cloned().collect();
+        let events: Vec<Value> = rec.of("/events").into_iter().cloned().collect();
+        (samples, events)
+    };
+    let (a, ea) = run("recording-seed-a");
+    let (b, eb) = run("recording-seed-b");
+    assert!(a.len() > 1000);
+    assert_eq!(ea, eb);
+    assert!(a == b, "{} and {} samples", a.len(), b.len());
+}
