@@ -346,9 +346,8 @@ fn a_campaign_through_the_daemon_gives_the_results_of_campaign_run() {
     assert_eq!(state["state"], "done", "{state}");
     assert_eq!(state["progress"]["done"], state["progress"]["total"]);
     let via_daemon = dir.join("data/jobs").join(id.to_string());
-    // The same experiments, attempts and outcomes; the same landings as the replay
-    // scores them (the simulated link timing varies a little with the machine's load,
-    // which can move a landing that sits on the tolerance edge across it).
+    // The same experiments, attempts and outcomes, and the same landings to the bit:
+    // a seeded mock is deterministic whatever the machine's load.
     let outcomes = |d: &Path| -> Vec<(String, u64, String)> {
         journal(d).into_iter().map(|e| (e.0, e.1, e.2)).collect()
     };
@@ -357,10 +356,7 @@ fn a_campaign_through_the_daemon_gives_the_results_of_campaign_run() {
     assert_eq!(a.len(), b.len());
     for ((ia, da), (ib, db)) in a.iter().zip(&b) {
         assert_eq!(ia, ib);
-        assert!(
-            (da - db).abs() <= 0.05 * db.abs(),
-            "{ia}: {da} m via the daemon, {db} m direct"
-        );
+        assert_eq!(da, db, "{ia}: {da} m via the daemon, {db} m direct");
     }
     assert!(!journal(&direct).is_empty());
     assert!(
