@@ -14,16 +14,14 @@
 use std::collections::VecDeque;
 use std::time::Duration;
 
-use hopbench_protocol::{
-    Brake, DeviceMessage, Event, EventKind, FaultCode, HostMessage, Phase, Sample, SpinUp,
-};
+use hopbench_protocol::{Brake, DeviceMessage, EventKind, HostMessage, Phase, Sample, SpinUp};
 use serde::Serialize;
 use tokio_util::sync::CancellationToken;
 
 use crate::recorder::{Recorder, RecorderError};
 use crate::recording::{
-    EventKindRecord, EventRecord, ExperimentEnd, ExperimentRecord, ExperimentStart, LinkRecord,
-    Outcome,
+    fault_name, EventKindRecord, EventRecord, ExperimentEnd, ExperimentRecord, ExperimentStart,
+    LinkRecord, Outcome,
 };
 use crate::session::{nack_name, request_name, SampleGaps, Session, SessionError};
 
@@ -252,39 +250,6 @@ pub fn bench_config(
     })
 }
 
-/// Snake-case name of a fault code, as in recordings.
-pub fn fault_name(code: FaultCode) -> &'static str {
-    match code {
-        FaultCode::Overspeed => "overspeed",
-        FaultCode::Overcurrent => "overcurrent",
-        FaultCode::Stall => "stall",
-        FaultCode::Supply => "supply",
-        FaultCode::Sensor => "sensor",
-        FaultCode::EmergencyStop => "emergency_stop",
-    }
-}
-
-fn event_record(e: &Event) -> EventRecord {
-    let kind = match e.kind {
-        EventKind::PhaseChange { from, to } => EventKindRecord::PhaseChange {
-            from: from.into(),
-            to: to.into(),
-        },
-        EventKind::Fault { code, value } => EventKindRecord::Fault {
-            code: fault_name(code).into(),
-            value,
-        },
-        EventKind::Settled { speed_rad_s } => EventKindRecord::Settled { speed_rad_s },
-        EventKind::WatchdogExpired => EventKindRecord::WatchdogExpired,
-        EventKind::FaultCleared => EventKindRecord::FaultCleared,
-    };
-    EventRecord {
-        index: e.index,
-        time_us: e.time_us,
-        kind,
-    }
-}
-
 /// Where the experiment is.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 enum Stage {
@@ -371,7 +336,7 @@ impl Run<'_> {
                 }
             }
             DeviceMessage::Event(e) => {
-                self.recorder.event(&event_record(&e))?;
+                self.recorder.event(&EventRecord::from(&e))?;
                 self.last_us = self.last_us.max(e.time_us);
                 match e.kind {
                     EventKind::Settled { .. } => self.settled = true,

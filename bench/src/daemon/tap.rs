@@ -13,54 +13,19 @@ use std::sync::{Arc, Mutex};
 use std::task::{Context, Poll, Waker};
 
 use hopbench_protocol::{
-    frame::encode_frame_vec, Decoder, DeviceMessage, EventKind, FaultCode, HostMessage,
-    LinkCounters, Phase,
+    frame::encode_frame_vec, Decoder, DeviceMessage, EventKind, HostMessage, LinkCounters, Phase,
 };
 use tokio::io::{AsyncRead, AsyncWrite, ReadBuf};
 
 use super::api::LiveMessage;
 use super::live::LiveFeed;
 use super::state::{EmergencyLine, Shared};
-use crate::recording::{EventKindRecord, EventRecord, LinkRecord, PhaseName, TelemetryRecord};
+use crate::recording::{EventRecord, LinkRecord, TelemetryRecord};
 use crate::transport::BoxStream;
 
 /// Sequence number of the EmergencyStop frames the tap injects (far from the
 /// session's own numbers, so the device's answer is recognisably not the session's).
 pub const EMERGENCY_SEQ: u32 = 0xE5E5_0000;
-
-/// Snake-case name of a fault code, as the recordings write it.
-pub fn fault_name(code: FaultCode) -> &'static str {
-    match code {
-        FaultCode::Overspeed => "overspeed",
-        FaultCode::Overcurrent => "overcurrent",
-        FaultCode::Stall => "stall",
-        FaultCode::Supply => "supply",
-        FaultCode::Sensor => "sensor",
-        FaultCode::EmergencyStop => "emergency_stop",
-    }
-}
-
-/// The `/events` record of a device event.
-pub fn event_record(e: &hopbench_protocol::Event) -> EventRecord {
-    let kind = match e.kind {
-        EventKind::PhaseChange { from, to } => EventKindRecord::PhaseChange {
-            from: PhaseName::from(from),
-            to: PhaseName::from(to),
-        },
-        EventKind::Fault { code, value } => EventKindRecord::Fault {
-            code: fault_name(code).to_string(),
-            value,
-        },
-        EventKind::Settled { speed_rad_s } => EventKindRecord::Settled { speed_rad_s },
-        EventKind::WatchdogExpired => EventKindRecord::WatchdogExpired,
-        EventKind::FaultCleared => EventKindRecord::FaultCleared,
-    };
-    EventRecord {
-        index: e.index,
-        time_us: e.time_us,
-        kind,
-    }
-}
 
 /// Watches decoded device frames: link counters, sample loss, live messages.
 #[derive(Debug, Default)]
@@ -154,7 +119,7 @@ impl Tap {
                             // Telemetry pauses between experiments: not a loss.
                             w.last_index = None;
                         }
-                        out.push(LiveMessage::Event(event_record(&e)));
+                        out.push(LiveMessage::Event(EventRecord::from(&e)));
                     }
                     DeviceMessage::Status(s) => {
                         out.push(LiveMessage::Link(LinkRecord::from_counters(

@@ -150,6 +150,43 @@ pub enum EventKindRecord {
     },
 }
 
+/// Snake-case name of a fault code, as recordings write it.
+pub fn fault_name(code: hopbench_protocol::FaultCode) -> &'static str {
+    use hopbench_protocol::FaultCode as F;
+    match code {
+        F::Overspeed => "overspeed",
+        F::Overcurrent => "overcurrent",
+        F::Stall => "stall",
+        F::Supply => "supply",
+        F::Sensor => "sensor",
+        F::EmergencyStop => "emergency_stop",
+    }
+}
+
+impl From<&hopbench_protocol::Event> for EventRecord {
+    fn from(e: &hopbench_protocol::Event) -> Self {
+        use hopbench_protocol::EventKind as K;
+        let kind = match e.kind {
+            K::PhaseChange { from, to } => EventKindRecord::PhaseChange {
+                from: from.into(),
+                to: to.into(),
+            },
+            K::Fault { code, value } => EventKindRecord::Fault {
+                code: fault_name(code).into(),
+                value,
+            },
+            K::Settled { speed_rad_s } => EventKindRecord::Settled { speed_rad_s },
+            K::WatchdogExpired => EventKindRecord::WatchdogExpired,
+            K::FaultCleared => EventKindRecord::FaultCleared,
+        };
+        EventRecord {
+            index: e.index,
+            time_us: e.time_us,
+            kind,
+        }
+    }
+}
+
 /// One message on `/experiment`: a `start` when the experiment begins, an `end` when
 /// it finishes or is aborted.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
