@@ -5,12 +5,6 @@
 use std::process::ExitCode;
 
 fn main() -> ExitCode {
-    // Like other Unix tools, end quietly when the reader of our output goes away
-    // (`hopbench jobs | head -1`) instead of panicking on a broken pipe.
-    // SAFETY: restoring the default disposition of SIGPIPE before any thread starts.
-    unsafe {
-        libc::signal(libc::SIGPIPE, libc::SIG_DFL);
-    }
     match hopbench::cli::main() {
         Ok(code) => code,
         Err(err) => {
