@@ -1,20 +1,38 @@
 //! A traverse: a long distance flown hop after hop on the device, each hop planned
 //! from where the replay of the previous hop's recording says it landed, until the
 //! robot is within the tolerance of the goal or the hops run out.
+//!
+//! A traverse is resumable the way a campaign is: its output folder holds the
+//! traverse parameters ([`PARAMETERS_FILE`]) and the campaign journal
+//! ([`super::journal`]), one entry per finished hop attempt with the checksum of its
+//! recording. A resume checks the parameters and the recordings, recovers every
+//! journaled landing by replaying its recording, and flies on from the next hop.
+//! Device seeds depend only on the traverse seed, the hop and the attempt, so a
+//! resumed traverse flies the same hops as an uninterrupted one.
+use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
 
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 use tokio_util::sync::CancellationToken;
 
 use super::file::{ControllerSpec, SpinUp};
 use super::flight::{spec_for_plan, FlightError, Flyer, Target};
-use super::journal::{sha256_file, AttemptVerdict};
+use super::journal::{
+    sha256_bytes, sha256_file, AttemptVerdict, Journal, JournalEntry, JournalError, JournalHeader,
+    JOURNAL_FILE,
+};
 use super::plan::device_seed;
 use super::runner::attempt_verdict;
 use crate::model::params::Params;
 use crate::model::planner::{plan_traverse, replan_from, PlanError, PlanMode, TraversePlan};
 use crate::recording::Outcome;
 use crate::replay::{self, ReplayOptions};
+
+/// File name of the traverse parameters inside the output folder.
+pub const PARAMETERS_FILE: &str = "traverse.json";
+
+/// Name the journal header of a traverse carries in place of a campaign name.
+pub const JOURNAL_NAME: &str = "traverse";
 
 /// Why a traverse could not go on.
 #[derive(Debug, thiserror::Error)]
@@ -49,6 +67,23 @@ pub enum TraverseError {
     /// No runtime could be started.
     #[error("cannot start a runtime: {0}")]
     Runtime(String),
+    /// The journal could not be used.
+    #[error(transparent)]
+    Journal(#[from] JournalError),
+    /// `resume` with parameters other than the ones the traverse was started with.
+    #[error(
+        "cannot resume {out}: the traverse there was started with other parameters \
+         ({changes}); resume with the same ones or choose another --out"
+    )]
+    ParametersChanged {
+        /// The output folder.
+        out: PathBuf,
+        /// Each parameter that differs, with its stored and its requested value.
+        changes: String,
+    },
+    /// A journaled recording is missing or no longer matches its checksum.
+    #[error("journaled recording {0} is missing or changed since it was written; refusing to resume over it")]
+    RecordingChanged(PathBuf),
 }
 
 /// What to fly.
@@ -78,6 +113,51 @@ pub struct TraverseOptions {
     pub seed: u64,
     /// Output folder.
     pub out: PathBuf,
+    /// Continue the traverse journaled in `out` instead of starting a new one.
+    pub resume: bool,
+}
+
+/// What a traverse is flown with, stored in its folder so that a resume can refuse
+/// other parameters (a changed goal, slope, tolerance, hop limit, planner, seed or
+/// robot would give other hops).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TraverseParameters {
+    /// Goal, m.
+    pub distance_m: f64,
+    /// Ground slope, deg.
+    pub slope_deg: f64,
+    /// Tolerance, m.
+    pub tolerance_m: f64,
+    /// Longest hop, m.
+    pub max_hop_m: f64,
+    /// Planner.
+    pub mode: PlanMode,
+    /// Seed of the simulated devices.
+    pub seed: u64,
+    /// SHA-256 of the robot parameters (as TOML).
+    pub robot_sha256: String,
+}
+
+impl TraverseParameters {
+    /// The parameters of `options` flown with the robot `params`.
+    pub fn new(params: &Params, options: &TraverseOptions) -> Self {
+        TraverseParameters {
+            distance_m: options.distance_m,
+            slope_deg: options.slope_deg,
+            tolerance_m: options.tolerance_m,
+            max_hop_m: options.max_hop_m,
+            mode: options.mode,
+            seed: options.seed,
+            robot_sha256: sha256_bytes(params.to_toml_string().as_bytes()),
+        }
+    }
+
+    /// The JSON text stored in the folder.
+    pub fn to_json(&self) -> String {
+        let mut text = serde_json::to_string_pretty(self).expect("parameters serialize");
+        text.push('\n');
+        text
+    }
 }
 
 /// One hop flown.
@@ -113,6 +193,8 @@ pub struct HopResult {
     pub total_m: f64,
     /// Left to the goal after the hop, m (negative past it).
     pub remaining_m: f64,
+    /// True when the hop was flown before a resume and taken from the journal.
+    pub resumed: bool,
 }
 
 /// The traverse as flown.
@@ -136,12 +218,17 @@ pub struct TraverseResult {
     pub reached: bool,
     /// Set when a shutdown request ended the traverse.
     pub interrupted: bool,
-    /// Device time of all attempts, s.
+    /// Device time of the attempts flown by this run (not the resumed ones), s.
     pub device_time_s: f64,
+    /// Hops taken from the journal of an earlier run.
+    pub resumed_hops: u32,
+    /// Unfinished recordings of an earlier run that were deleted to be flown again.
+    pub discarded: Vec<String>,
 }
 
-/// Flies the traverse on `target`. `on_hop` is called after every hop (for the
-/// terminal); `shutdown` stops the motor and ends the traverse.
+/// Flies the traverse on `target`, or with `options.resume` continues the one
+/// journaled in `options.out`. `on_hop` is called after every hop, resumed ones
+/// included (for the terminal); `shutdown` stops the motor and ends the traverse.
 pub fn run_traverse(
     params: &Params,
     options: &TraverseOptions,
@@ -157,7 +244,12 @@ pub fn run_traverse(
         options.tolerance_m,
         options.mode,
     )?;
-    prepare_out(&options.out)?;
+    let parameters = TraverseParameters::new(params, options);
+    let (mut journal, journaled, discarded) = open_out(&options.out, &parameters, options.resume)?;
+    let journaled: BTreeMap<(String, u32), JournalEntry> = journaled
+        .into_iter()
+        .map(|e| ((e.id.clone(), e.attempt), e))
+        .collect();
     let rt = tokio::runtime::Builder::new_current_thread()
         .enable_all()
         .build()
@@ -179,6 +271,8 @@ pub fn run_traverse(
         reached: false,
         interrupted: false,
         device_time_s: 0.0,
+        resumed_hops: 0,
+        discarded,
     };
     let mut plan = initial;
     let mut hop_no = 0u32;
@@ -198,24 +292,55 @@ pub fn run_traverse(
                 format!("{id}.a{attempt}.mcap")
             };
             let path = options.out.join(&file);
-            let seed = device_seed(options.seed, &id, attempt);
-            let outcome = rt.block_on(flyer.fly(&spec, seed, &path, shutdown))?;
-            result.device_time_s += outcome.duration_s;
-            if shutdown.is_cancelled() {
-                result.interrupted = true;
-                break;
-            }
+            let stored = journaled.get(&(id.clone(), attempt));
+            let (outcome, outcome_reason) = match stored {
+                Some(e) => (e.outcome, e.reason.clone()),
+                None => {
+                    let seed = device_seed(options.seed, &id, attempt);
+                    let flown = rt.block_on(flyer.fly(&spec, seed, &path, shutdown))?;
+                    result.device_time_s += flown.duration_s;
+                    if shutdown.is_cancelled() {
+                        // Cut short: not journaled, so a resume flies it again.
+                        result.interrupted = true;
+                        break;
+                    }
+                    (flown.outcome, flown.reason)
+                }
+            };
             let scored = replay::score_file(&path, &replay_options)?;
             let r = scored.experiments.into_iter().find(|r| r.id == id);
+            if stored.is_none() {
+                let (verdict, reason) = match &r {
+                    Some(_) if outcome == Outcome::Aborted => {
+                        (AttemptVerdict::Invalid, outcome_reason.clone())
+                    }
+                    Some(r) => (attempt_verdict(r.verdict), r.reason.clone()),
+                    None => (
+                        AttemptVerdict::Invalid,
+                        Some("the recording holds no experiment record".into()),
+                    ),
+                };
+                journal.append(&JournalEntry {
+                    id: id.clone(),
+                    attempt,
+                    file: file.clone(),
+                    sha256: sha256_file(&path)?,
+                    outcome,
+                    verdict,
+                    reason: if verdict == AttemptVerdict::Invalid {
+                        reason
+                    } else {
+                        None
+                    },
+                })?;
+            }
             match r {
-                Some(r) if outcome.outcome == Outcome::Completed && r.distance_m.is_some() => {
-                    landing = Some((file, attempt, r));
+                Some(r) if outcome == Outcome::Completed && r.distance_m.is_some() => {
+                    landing = Some((file, attempt, r, stored.is_some()));
                     break;
                 }
                 Some(r) => {
-                    last_reason = outcome
-                        .reason
-                        .clone()
+                    last_reason = outcome_reason
                         .or(r.reason)
                         .unwrap_or_else(|| "invalid".into())
                 }
@@ -225,7 +350,7 @@ pub fn run_traverse(
         if result.interrupted {
             break;
         }
-        let Some((file, attempt, r)) = landing else {
+        let Some((file, attempt, r, resumed)) = landing else {
             return Err(TraverseError::NoLanding {
                 hop: hop_no,
                 attempts: options.attempts.max(1),
@@ -237,10 +362,7 @@ pub fn run_traverse(
         let position = result.position_m + sign * landed;
         let hop = HopResult {
             hop: hop_no,
-            sha256: sha256_file(&options.out.join(&file)).map_err(|e| TraverseError::Out {
-                path: options.out.join(&file),
-                reason: e.to_string(),
-            })?,
+            sha256: sha256_file(&options.out.join(&file))?,
             file,
             attempt,
             from_m: result.position_m,
@@ -254,14 +376,135 @@ pub fn run_traverse(
             verdict: attempt_verdict(r.verdict),
             total_m: position,
             remaining_m: options.distance_m - position,
+            resumed,
         };
         on_hop(&hop);
+        result.resumed_hops += u32::from(resumed);
         result.position_m = position;
         result.hops.push(hop);
         plan = replan_from(params, &plan, position)?;
     }
     result.reached = (options.distance_m - result.position_m).abs() <= options.tolerance_m;
     Ok(result)
+}
+
+fn out_err(path: &Path) -> impl FnOnce(std::io::Error) -> TraverseError + '_ {
+    move |e| TraverseError::Out {
+        path: path.to_path_buf(),
+        reason: e.to_string(),
+    }
+}
+
+fn write_synced(path: &Path, bytes: &[u8]) -> Result<(), TraverseError> {
+    use std::io::Write;
+    let mut f = std::fs::File::create(path).map_err(out_err(path))?;
+    f.write_all(bytes)
+        .and_then(|()| f.sync_all())
+        .map_err(out_err(path))
+}
+
+/// The journal header of a traverse with these parameters.
+fn header(parameters_json: &str) -> JournalHeader {
+    JournalHeader {
+        campaign: JOURNAL_NAME.into(),
+        plan_sha256: sha256_bytes(parameters_json.as_bytes()),
+        host_version: env!("CARGO_PKG_VERSION").to_string(),
+    }
+}
+
+/// Opens the output folder: a new traverse (an empty folder gets the parameters and
+/// a new journal) or, with `resume`, the journaled one after checking its parameters
+/// and recordings. Returns the journal, its entries and the unfinished recordings
+/// that were deleted.
+fn open_out(
+    out: &Path,
+    parameters: &TraverseParameters,
+    resume: bool,
+) -> Result<(Journal, Vec<JournalEntry>, Vec<String>), TraverseError> {
+    let json = parameters.to_json();
+    if !resume {
+        if out.join(JOURNAL_FILE).exists() {
+            return Err(JournalError::Exists(out.to_path_buf()).into());
+        }
+        prepare_out(out)?;
+        write_synced(&out.join(PARAMETERS_FILE), json.as_bytes())?;
+        let journal = Journal::create(out, &header(&json))?;
+        return Ok((journal, Vec::new(), Vec::new()));
+    }
+    let (journal, contents) = Journal::reopen(out)?;
+    let stored_path = out.join(PARAMETERS_FILE);
+    let stored = std::fs::read_to_string(&stored_path).map_err(out_err(&stored_path))?;
+    if contents.header.campaign != JOURNAL_NAME
+        || contents.header.plan_sha256 != sha256_bytes(stored.as_bytes())
+    {
+        return Err(TraverseError::Out {
+            path: out.to_path_buf(),
+            reason: format!(
+                "its journal does not belong to the traverse described in {PARAMETERS_FILE}"
+            ),
+        });
+    }
+    if stored != json {
+        return Err(TraverseError::ParametersChanged {
+            out: out.to_path_buf(),
+            changes: parameter_changes(&stored, &json),
+        });
+    }
+    for e in &contents.entries {
+        let path = out.join(&e.file);
+        match sha256_file(&path) {
+            Ok(sum) if sum == e.sha256 => {}
+            _ => return Err(TraverseError::RecordingChanged(path)),
+        }
+    }
+    let discarded = clear_unfinished(out, &contents.entries)?;
+    Ok((journal, contents.entries, discarded))
+}
+
+/// Each parameter that differs between the stored and the requested JSON, named.
+fn parameter_changes(stored: &str, requested: &str) -> String {
+    let parse = |s: &str| {
+        serde_json::from_str::<serde_json::Map<String, serde_json::Value>>(s).unwrap_or_default()
+    };
+    let (stored, requested) = (parse(stored), parse(requested));
+    let keys: BTreeSet<&String> = stored.keys().chain(requested.keys()).collect();
+    let none = serde_json::Value::Null;
+    let changes: Vec<String> = keys
+        .into_iter()
+        .filter_map(|k| {
+            let (a, b) = (
+                stored.get(k).unwrap_or(&none),
+                requested.get(k).unwrap_or(&none),
+            );
+            (a != b).then(|| format!("{k}: stored {a}, requested {b}"))
+        })
+        .collect();
+    if changes.is_empty() {
+        format!("{PARAMETERS_FILE} differs")
+    } else {
+        changes.join("; ")
+    }
+}
+
+/// Deletes what an interrupted run left of hop attempts that are not journaled:
+/// `.partial` recordings and recordings finished but never journaled. They are
+/// flown again.
+fn clear_unfinished(out: &Path, entries: &[JournalEntry]) -> Result<Vec<String>, TraverseError> {
+    let kept: BTreeSet<&str> = entries.iter().map(|e| e.file.as_str()).collect();
+    let mut discarded = Vec::new();
+    for dir_entry in std::fs::read_dir(out).map_err(out_err(out))? {
+        let dir_entry = dir_entry.map_err(out_err(out))?;
+        let name = dir_entry.file_name().to_string_lossy().into_owned();
+        let unfinished = name.ends_with(".mcap.partial")
+            || (name.ends_with(".mcap") && !kept.contains(name.as_str()));
+        if unfinished {
+            let path = dir_entry.path();
+            std::fs::remove_file(&path).map_err(out_err(&path))?;
+            discarded.push(name);
+        }
+    }
+    discarded.sort();
+    Ok(discarded)
 }
 
 /// Creates the output folder; refuses one that already holds recordings.
@@ -285,4 +528,146 @@ fn prepare_out(out: &Path) -> Result<(), TraverseError> {
         ));
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::campaign::file::{DEFAULT_CONTROLLER, DEFAULT_SPIN_UP};
+
+    fn options(out: &Path, resume: bool) -> TraverseOptions {
+        TraverseOptions {
+            distance_m: 150.0,
+            tolerance_m: 5.0,
+            slope_deg: 0.0,
+            max_hop_m: 100.0,
+            max_hops: 4,
+            attempts: 2,
+            mode: PlanMode::Paper,
+            controller: DEFAULT_CONTROLLER,
+            spin_up: DEFAULT_SPIN_UP,
+            decimation: 1,
+            seed: 7,
+            out: out.to_path_buf(),
+            resume,
+        }
+    }
+
+    fn fly(params: &Params, o: &TraverseOptions) -> Result<TraverseResult, TraverseError> {
+        run_traverse(params, o, Target::Mock, &CancellationToken::new(), |_| {})
+    }
+
+    /// The hops without the flag that tells resumed ones apart and without the
+    /// checksums (a recording holds the wall-clock time it was made).
+    fn flown(r: &TraverseResult) -> Vec<HopResult> {
+        r.hops
+            .iter()
+            .map(|h| HopResult {
+                resumed: false,
+                sha256: String::new(),
+                ..h.clone()
+            })
+            .collect()
+    }
+
+    #[test]
+    fn a_resume_keeps_the_journaled_hops_and_flies_the_rest_the_same() {
+        let params = Params::default_paper();
+        let dir = tempfile::tempdir().unwrap();
+        let whole = fly(&params, &options(&dir.path().join("whole"), false)).unwrap();
+        assert!(whole.hops.len() >= 2, "{:?}", whole.hops);
+
+        // The same traverse, cut after its first hop: a later hop half written.
+        let cut = dir.path().join("cut");
+        fly(&params, &options(&cut, false)).unwrap();
+        let journal = cut.join(JOURNAL_FILE);
+        let text = std::fs::read_to_string(&journal).unwrap();
+        let kept: Vec<&str> = text.lines().take(2).collect();
+        std::fs::write(&journal, format!("{}\n", kept.join("\n"))).unwrap();
+        let first = &whole.hops[0];
+        let first_bytes = std::fs::read(cut.join(&first.file)).unwrap();
+        for h in &whole.hops[1..] {
+            std::fs::remove_file(cut.join(&h.file)).unwrap();
+        }
+        std::fs::write(cut.join("hop02.mcap.partial"), b"torn").unwrap();
+
+        let again = fly(&params, &options(&cut, true)).unwrap();
+        assert_eq!(flown(&again), flown(&whole));
+        assert_eq!(again.resumed_hops, 1);
+        assert!(again.hops[0].resumed && !again.hops[1].resumed);
+        assert_eq!(again.discarded, ["hop02.mcap.partial"]);
+        assert_eq!(std::fs::read(cut.join(&first.file)).unwrap(), first_bytes);
+        assert_eq!(again.hops[0].sha256, sha256_bytes(&first_bytes));
+        assert_eq!(again.position_m, whole.position_m);
+        assert_eq!(again.reached, whole.reached);
+        // Every hop is journaled once.
+        let entries = Journal::read(&journal).unwrap().entries;
+        let ids: BTreeSet<(&str, u32)> =
+            entries.iter().map(|e| (e.id.as_str(), e.attempt)).collect();
+        assert_eq!(ids.len(), entries.len());
+        assert_eq!(
+            entries.iter().filter(|e| e.attempt == 1).count(),
+            whole.hops.len()
+        );
+
+        // A finished traverse resumed again flies nothing.
+        let done = fly(&params, &options(&cut, true)).unwrap();
+        assert_eq!(done.resumed_hops as usize, whole.hops.len());
+        assert_eq!(done.device_time_s, 0.0);
+    }
+
+    #[test]
+    fn a_resume_refuses_other_parameters_changed_recordings_and_no_journal() {
+        let params = Params::default_paper();
+        let dir = tempfile::tempdir().unwrap();
+        let out = dir.path().join("t");
+        let mut first = options(&out, false);
+        first.max_hops = 1;
+        let r = fly(&params, &first).unwrap();
+        assert_eq!(r.hops.len(), 1);
+
+        // A new traverse in a journaled folder.
+        match fly(&params, &first) {
+            Err(TraverseError::Journal(JournalError::Exists(_))) => {}
+            other => panic!("expected the folder to be refused, got {other:?}"),
+        }
+        // Other parameters, each named.
+        let mut other = options(&out, true);
+        other.slope_deg = 2.0;
+        other.tolerance_m = 1.0;
+        match fly(&params, &other) {
+            Err(e @ TraverseError::ParametersChanged { .. }) => {
+                let text = e.to_string();
+                assert!(
+                    text.contains("slope_deg: stored 0.0, requested 2.0"),
+                    "{text}"
+                );
+                assert!(text.contains("tolerance_m"), "{text}");
+                assert!(!text.contains("distance_m"), "{text}");
+            }
+            other => panic!("expected changed parameters, got {other:?}"),
+        }
+        let mut robot = params.clone();
+        robot.robot.platform_mass_kg *= 1.01;
+        match fly(&robot, &options(&out, true)) {
+            Err(e @ TraverseError::ParametersChanged { .. }) => {
+                assert!(e.to_string().contains("robot_sha256"), "{e}");
+            }
+            other => panic!("expected a changed robot, got {other:?}"),
+        }
+        // A journaled recording that changed.
+        let file = out.join(&r.hops[0].file);
+        let mut bytes = std::fs::read(&file).unwrap();
+        bytes.push(0);
+        std::fs::write(&file, bytes).unwrap();
+        match fly(&params, &options(&out, true)) {
+            Err(TraverseError::RecordingChanged(p)) => assert_eq!(p, file),
+            other => panic!("expected a changed recording, got {other:?}"),
+        }
+        // Nothing to resume.
+        match fly(&params, &options(&dir.path().join("empty"), true)) {
+            Err(TraverseError::Journal(JournalError::Missing(_))) => {}
+            other => panic!("expected nothing to resume, got {other:?}"),
+        }
+    }
 }

@@ -38,9 +38,14 @@ pub struct Args {
     /// Device: `auto`, `mock` or a serial device path.
     #[arg(long, default_value = "auto")]
     pub device: DeviceSpec,
-    /// Output folder for the hops' recordings (must hold none yet).
+    /// Output folder for the hops' recordings (must hold none yet, unless --resume).
     #[arg(long, value_name = "DIR")]
     pub out: Option<PathBuf>,
+    /// Continue the interrupted traverse in --out: its finished hops are kept (after
+    /// checking their recordings) and the flight goes on from the next hop. The
+    /// traverse parameters and robot must be the ones it was started with.
+    #[arg(long)]
+    pub resume: bool,
     /// Seed of the simulated device.
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
@@ -72,12 +77,18 @@ pub fn run(args: Args, global: &Global) -> anyhow::Result<ExitCode> {
         decimation: 1,
         seed: args.seed,
         out: out.clone(),
+        resume: args.resume,
     };
     let target = Target::from_spec(&args.device)?;
     let json = args.json;
     if !json {
         println!(
-            "traverse {} m on {:+} deg, tolerance {} m, hops of at most {} m; recordings in {}",
+            "{} {} m on {:+} deg, tolerance {} m, hops of at most {} m; recordings in {}",
+            if args.resume {
+                "resuming traverse"
+            } else {
+                "traverse"
+            },
             args.distance,
             args.slope,
             args.tolerance,
@@ -90,7 +101,7 @@ pub fn run(args: Args, global: &Global) -> anyhow::Result<ExitCode> {
         run_traverse(&params, &options, target, &shutdown, |h| {
             if !json {
                 println!(
-                    "hop {:>2}: target {:>7.2} m {} (omega_f {:.2} rad/s, dt {:.3} s) -> landed {:>7.2} m ({}) | total {:>8.2} m, {:>+8.2} m to go  [{}]",
+                    "hop {:>2}: target {:>7.2} m {} (omega_f {:.2} rad/s, dt {:.3} s) -> landed {:>7.2} m ({}) | total {:>8.2} m, {:>+8.2} m to go  [{}{}]",
                     h.hop,
                     h.target_m,
                     if h.backwards { "back" } else { "fwd " },
@@ -102,7 +113,8 @@ pub fn run(args: Args, global: &Global) -> anyhow::Result<ExitCode> {
                         .unwrap_or_else(|| "-".into()),
                     h.total_m,
                     h.remaining_m,
-                    h.file
+                    h.file,
+                    if h.resumed { ", from the journal" } else { "" }
                 );
             }
         })
@@ -110,6 +122,9 @@ pub fn run(args: Args, global: &Global) -> anyhow::Result<ExitCode> {
     if json {
         println!("{}", serde_json::to_string_pretty(&result)?);
     } else {
+        for name in &result.discarded {
+            println!("discarded the unfinished recording {name}; its hop was flown again");
+        }
         println!(
             "{} after {} hop(s): at {:.2} m of {} m ({:+.2} m){}",
             if result.reached {

@@ -8,7 +8,8 @@
 //! and emergency stop work during campaigns, and an unplug ends the relay (the
 //! experiment in flight aborts) until the daemon has reconnected and resumes the job
 //! through its journal. With `--device mock` the runner flies a fresh seeded mock per
-//! experiment exactly as `hopbench campaign run --device mock` does.
+//! experiment exactly as `hopbench campaign run --device mock` does. Traverses
+//! resume the same way: through their journal, in the job's own folder.
 
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -167,6 +168,7 @@ impl LibraryExecutor {
         &self,
         device: &mut DeviceManager,
         job: &JobInfo,
+        resume: bool,
         stop: &CancellationToken,
         progress: ProgressFn<'_>,
     ) -> Result<serde_json::Value, JobError> {
@@ -180,9 +182,9 @@ impl LibraryExecutor {
             return Err(failed("not a traverse job"));
         };
         let params = Params::load_or_default(self.robot.as_deref()).map_err(failed)?;
-        // A traverse has no journal: one interrupted is flown again from the start,
-        // in a new folder (the earlier hops stay on disk).
-        let out = job.out_dir.join(format!("run{}", job.resumes + 1));
+        // An interrupted traverse resumes through its journal in the same folder.
+        let out = job.out_dir.clone();
+        let resume = resume || out.join(JOURNAL_FILE).exists();
         let options = TraverseOptions {
             distance_m: *distance_m,
             tolerance_m: *tolerance_m,
@@ -196,6 +198,7 @@ impl LibraryExecutor {
             decimation: 1,
             seed: 1,
             out,
+            resume,
         };
         let (spec, relay) = relay(device)?;
         let target = Target::from_spec(&spec).map_err(failed)?;
@@ -332,7 +335,9 @@ impl Executor for LibraryExecutor {
                         .await
                 }
                 JobSpec::Brake { .. } => self.brake(device, job, stop, progress).await,
-                JobSpec::Traverse { .. } => self.traverse(device, job, stop, progress).await,
+                JobSpec::Traverse { .. } => {
+                    self.traverse(device, job, resume, stop, progress).await
+                }
             }
         })
     }

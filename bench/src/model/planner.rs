@@ -11,13 +11,13 @@
 //! least c omega_f^2, c = eta I_f / (2 K I_max). [`PlanMode::Compensated`] plans with
 //! that: deflection max(aim, c omega_f^2), and solves omega_f by bisection (to the last
 //! bit) so that the predicted landing is the target.
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 use super::hop::{check_slope, forward, BrakeSpec, HopError, HopPrediction};
 use super::params::Params;
 
 /// Which planner.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum PlanMode {
     /// The paper's: ideal brake, dt = 0 where no deflection is needed.

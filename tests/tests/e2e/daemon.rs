@@ -451,6 +451,65 @@ fn a_daemon_killed_mid_campaign_resumes_it_after_a_restart() {
 }
 
 #[test]
+fn a_daemon_killed_mid_traverse_resumes_it_in_the_same_folder() {
+    let dir = scratch_dir("daemon-kill-traverse");
+    let mut d = Daemon::start(&dir, "mock");
+    let v = d.json(&[
+        "submit",
+        "--traverse",
+        "300",
+        "--max-hop",
+        "40",
+        "--slope",
+        "0",
+        "--json",
+    ]);
+    let id = v["id"].as_u64().unwrap();
+    let out = dir.join("data/jobs").join(id.to_string());
+    let deadline = Instant::now() + Duration::from_secs(60);
+    while journal_lines(&out).len() < 2 {
+        assert!(Instant::now() < deadline, "no hop was journaled");
+        std::thread::sleep(Duration::from_millis(2));
+    }
+    d.child.kill().unwrap(); // SIGKILL
+    d.child.wait().unwrap();
+    drop(d);
+    let before = journal_lines(&out);
+    let first = std::fs::read(out.join("hop01.mcap")).unwrap();
+    let q: Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("data/queue.json")).unwrap())
+            .unwrap();
+    assert_eq!(q["jobs"][0]["state"], "running", "killed while running");
+
+    let d = Daemon::start(&dir, "mock");
+    let job = d.wait_job(id, "ended", |j| {
+        j["state"] != "running" && j["state"] != "queued"
+    });
+    assert_eq!(job["state"], "done", "{job}");
+    assert_eq!(job["resumes"], 1, "{job}");
+    // Resumed in the same folder: nothing finished before the kill was flown again.
+    let after = journal_lines(&out);
+    assert!(
+        after.len() > before.len(),
+        "the traverse went on: {after:?}"
+    );
+    assert_eq!(&after[..before.len()], &before[..]);
+    assert_eq!(std::fs::read(out.join("hop01.mcap")).unwrap(), first);
+    let folders: Vec<String> = std::fs::read_dir(&out)
+        .unwrap()
+        .map(|e| e.unwrap().file_name().into_string().unwrap())
+        .filter(|n| n.starts_with("run"))
+        .collect();
+    assert!(folders.is_empty(), "flown again elsewhere: {folders:?}");
+    let hops = job["result"]["hops"]
+        .as_array()
+        .expect("the traverse report");
+    assert_eq!(hops.len(), after.len() - 1, "{job}");
+    assert_eq!(hops[0]["resumed"], true, "{job}");
+    assert!(d.terminate().success());
+}
+
+#[test]
 fn a_subscriber_that_never_reads_does_not_slow_the_campaign() {
     let dir = scratch_dir("daemon-stuck");
     let link = dir.join("hopbench-dev");

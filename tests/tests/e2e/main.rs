@@ -6,3 +6,4 @@ mod identify;
 mod model;
 mod recording;
 mod replay;
+mod traverse;
