@@ -213,46 +213,32 @@ impl Series {
 type ControlTiming = (f64, u32);
 
 /// Reads telemetry, and the control period and decimation of the `/experiment` start
-/// message, from a recording. The `mcap` crate's streaming reader is used directly:
-/// the replay reader keeps only the fields replay needs, not the voltage. A file cut
-/// short yields its complete part (the missing tail is simply not fitted); a
-/// telemetry message that does not decode refuses the file, naming the message.
+/// message, from a recording through the replay's streaming reader. A file cut short
+/// yields its complete part (the missing tail is simply not fitted); a telemetry
+/// message that does not decode refuses the file, naming the message.
 fn read_mcap(path: &Path) -> Result<(Vec<TelemetryRecord>, Option<ControlTiming>), String> {
-    use std::io::Read;
-
-    use crate::recording::schema::{ExperimentRecord, TOPIC_EXPERIMENT, TOPIC_TELEMETRY};
-    let mut file = std::fs::File::open(path).map_err(|e| format!("cannot read: {e}"))?;
-    let mut magic = [0u8; 8];
-    if file.read_exact(&mut magic).is_err() || &magic != b"\x89MCAP0\r\n" {
-        return Err("not an MCAP file (it does not start with the MCAP magic)".into());
-    }
-    let options = mcap::sans_io::LinearReaderOptions::default()
-        .with_skip_start_magic(true)
-        .with_skip_end_magic(true)
-        .with_validate_chunk_crcs(true);
-    let reader = mcap::io::MessageReader::new_with_options(std::io::BufReader::new(file), options);
+    use crate::recording::schema::ExperimentRecord;
+    use crate::replay::reader::{read_recording, RecordItem};
     let mut records = Vec::new();
     let mut start = None;
-    for message in reader {
-        // A cut file ends in an error: keep what came before it.
-        let Ok(message) = message else { break };
-        match message.channel.topic.as_str() {
-            TOPIC_TELEMETRY => {
-                let r: TelemetryRecord = serde_json::from_slice(&message.data).map_err(|e| {
-                    format!(
-                        "telemetry message {} does not decode: {e}",
-                        message.sequence
-                    )
-                })?;
-                records.push(r);
-            }
-            TOPIC_EXPERIMENT if start.is_none() => {
-                if let Ok(ExperimentRecord::Start(s)) = serde_json::from_slice(&message.data) {
-                    start = Some((s.sample_time_s, s.decimation.max(1)));
-                }
-            }
-            _ => {}
+    let stats = read_recording(path, |item| match item {
+        RecordItem::Telemetry(r) => records.push(r),
+        RecordItem::Experiment(ExperimentRecord::Start(s)) if start.is_none() => {
+            start = Some((s.sample_time_s, s.decimation.max(1)));
         }
+        _ => {}
+    })
+    .map_err(|e| match e {
+        crate::replay::ReplayError::NotMcap { .. } => {
+            "not an MCAP file (it does not start with the MCAP magic)".to_string()
+        }
+        other => other.to_string(),
+    })?;
+    if let Some(first) = stats
+        .first_undecodable
+        .filter(|m| m.starts_with("/telemetry"))
+    {
+        return Err(format!("a telemetry message does not decode: {first}"));
     }
     Ok((records, start))
 }
