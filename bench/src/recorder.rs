@@ -495,6 +495,35 @@ mod tests {
     }
 
     #[test]
+    fn schema_enums_list_exactly_the_names_recordings_write() {
+        let enum_of = |schema: &str, field: &str| -> Vec<String> {
+            let s: serde_json::Value = serde_json::from_str(schema).unwrap();
+            s["properties"][field]["enum"]
+                .as_array()
+                .unwrap_or_else(|| panic!("{field} has no enum"))
+                .iter()
+                .map(|v| v.as_str().unwrap().to_string())
+                .collect()
+        };
+        let phases: Vec<String> = hopbench_protocol::Phase::ALL
+            .iter()
+            .map(|&p| serde_json::to_value(PhaseName::from(p)).unwrap())
+            .map(|v| v.as_str().unwrap().to_string())
+            .collect();
+        assert_eq!(enum_of(JSON_SCHEMA_TELEMETRY, "phase"), phases);
+        let wire_names: Vec<&str> = hopbench_protocol::Phase::ALL
+            .iter()
+            .map(|p| p.name())
+            .collect();
+        assert_eq!(phases, wire_names, "recordings and logs name phases alike");
+        let faults: Vec<String> = hopbench_protocol::FaultCode::ALL
+            .iter()
+            .map(|&c| crate::recording::fault_name(c).to_string())
+            .collect();
+        assert_eq!(enum_of(JSON_SCHEMA_EVENT, "code"), faults);
+    }
+
+    #[test]
     fn schemas_are_json_and_list_every_serialized_field() {
         let check = |schema: &str, value: serde_json::Value| {
             let s: serde_json::Value = serde_json::from_str(schema).unwrap();
