@@ -9,15 +9,15 @@
 //!
 //! Throughput is in telemetry samples (one per 0.5 ms tick, decimation 1), so
 //! samples/s divided by 2000 is the ratio of simulated device time to wall time.
-//! Run: `cargo bench -p hopbench --bench experiment`.
+//! Run: `cargo bench -p hopbench-bench --bench experiment`.
 use std::time::Duration;
 
 use criterion::{criterion_group, criterion_main, Criterion, Throughput};
-use hopbench::experiment::{bench_config, run_experiment, BrakeMode, ExperimentSpec};
-use hopbench::mock::{spawn_in_process, MockDevice, MockOptions};
-use hopbench::model::params::Params;
-use hopbench::recorder::{Recorder, RecordingInfo};
-use hopbench::session::{Session, SessionOptions};
+use hopbench_bench::experiment::{bench_config, run_experiment, BrakeMode, ExperimentSpec};
+use hopbench_bench::link::session::{Session, SessionOptions};
+use hopbench_model::params::Params;
+use hopbench_recording::writer::{Recorder, RecordingInfo};
+use hopbench_sim::{spawn_in_process, MockDevice, MockOptions};
 use tokio_util::sync::CancellationToken;
 
 fn spec() -> ExperimentSpec {

@@ -12,13 +12,14 @@
 //! Throughput is reported in telemetry samples per second (criterion's elements/s).
 //! Before the criterion groups, an interleaved best-of-7 run of the three prints the
 //! same figures and their ratios, less disturbed by other jobs on a shared machine.
-//! Run: `cargo bench -p hopbench --bench replay`.
+//! Run: `cargo bench -p hopbench-bench --bench replay`.
 use std::path::PathBuf;
 use std::time::Instant;
 
 use criterion::{criterion_group, criterion_main, Criterion, Throughput};
-use hopbench::replay::synthetic::{write_recording, SyntheticExperiment};
-use hopbench::replay::{reader, score_paths, ReplayOptions};
+use hopbench_bench::replay::{score_paths, ReplayOptions};
+use hopbench_recording::reader;
+use hopbench_recording::synthetic::{write_recording, SyntheticExperiment};
 
 const FILES: usize = 8;
 const EXPERIMENTS_PER_FILE: usize = 20;

@@ -18,12 +18,12 @@ use hopbench_protocol::{Brake, DeviceMessage, EventKind, HostMessage, Phase, Sam
 use serde::Serialize;
 use tokio_util::sync::CancellationToken;
 
-use crate::recorder::{Recorder, RecorderError};
-use crate::recording::{
-    fault_name, EventKindRecord, EventRecord, ExperimentEnd, ExperimentRecord, ExperimentStart,
-    LinkRecord, Outcome,
+use crate::link::session::{SampleGaps, Session, SessionError};
+use hopbench_recording::writer::{Recorder, RecorderError};
+use hopbench_recording::{
+    EventKindRecord, EventRecord, ExperimentEnd, ExperimentRecord, ExperimentStart, LinkRecord,
+    Outcome,
 };
-use crate::session::{nack_name, request_name, SampleGaps, Session, SessionError};
 
 /// `omega_f` is the mean speed over this much device time before the brake, µs.
 pub const OMEGA_WINDOW_US: u64 = 20_000;
@@ -191,10 +191,10 @@ pub enum ExperimentError {
 pub enum ConfigError {
     /// The motor model could not be discretized.
     #[error(transparent)]
-    Motor(#[from] crate::model::motor::MotorError),
+    Motor(#[from] hopbench_model::motor::MotorError),
     /// The pole placement failed.
     #[error(transparent)]
-    Design(#[from] crate::model::design::DesignError),
+    Design(#[from] hopbench_model::design::DesignError),
 }
 
 /// Settling time the bench's speed controller is designed for, s (the paper's).
@@ -205,16 +205,16 @@ pub const DESIGN_OVERSHOOT_PCT: f64 = 0.0;
 pub const WATCHDOG_TIMEOUT_MS: u32 = 500;
 
 /// The configuration the host sends: gains from the host's design
-/// ([`crate::model::design::design`], the same as `hopbench design` with its
+/// ([`hopbench_model::design::design`], the same as `hopbench design` with its
 /// defaults) for the device's control period, the device's limits, and
 /// `decimation`.
 pub fn bench_config(
-    params: &crate::model::params::Params,
-    info: &crate::session::DeviceInfo,
+    params: &hopbench_model::params::Params,
+    info: &crate::link::session::DeviceInfo,
     decimation: u16,
 ) -> Result<hopbench_protocol::Config, ConfigError> {
-    use crate::model::design::{design, Plant, PoleSpec, SimSpec};
-    use crate::model::motor::MotorModel;
+    use hopbench_model::design::{design, Plant, PoleSpec, SimSpec};
+    use hopbench_model::motor::MotorModel;
     let ts = info.sample_time_us as f64 * 1e-6;
     let motor = MotorModel::new(params.motor);
     let d = motor.discretize(ts)?;
@@ -342,7 +342,7 @@ impl Run<'_> {
                     EventKind::Settled { .. } => self.settled = true,
                     EventKind::Fault { code, value } => {
                         self.fault
-                            .get_or_insert(format!("device fault: {} ({value})", fault_name(code)));
+                            .get_or_insert(format!("device fault: {} ({value})", code.name()));
                     }
                     EventKind::WatchdogExpired => self.watchdog = true,
                     EventKind::PhaseChange { to, .. } => {
@@ -369,8 +369,8 @@ impl Run<'_> {
             index: 0,
             time_us: self.last_us,
             kind: EventKindRecord::Nack {
-                request: request_name(request).into(),
-                reason: nack_name(reason).into(),
+                request: request.name().into(),
+                reason: reason.name().into(),
             },
         })
     }
@@ -390,8 +390,8 @@ async fn command(
             run.nack(&msg, reason)?;
             Err(Abort::Reason(format!(
                 "device refused {}: {}",
-                request_name(&msg),
-                nack_name(reason)
+                msg.name(),
+                reason.name()
             )))
         }
         Err(SessionError::NoReply { .. }) => {
@@ -476,7 +476,7 @@ async fn drive(
         Err(SessionError::Nack { reason, request }) => {
             return Ok(Err(Abort::Reason(format!(
                 "device refused {request}: {}",
-                nack_name(reason)
+                reason.name()
             ))))
         }
         Err(e) => return Ok(Err(Abort::Link(e))),
@@ -493,7 +493,7 @@ async fn drive(
                 run.nack(&HostMessage::Configure(cfg), reason)?;
                 return Ok(Err(Abort::Reason(format!(
                     "device refused configure: {}",
-                    nack_name(reason)
+                    reason.name()
                 ))));
             }
             Err(e) => return Ok(Err(Abort::Link(e))),
@@ -652,11 +652,11 @@ async fn finish(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::mock::{spawn_in_process, Advertise, FaultConfig, MockOptions, MockSummary};
-    use crate::model::params::Params;
-    use crate::recorder::RecordingInfo;
-    use crate::recording::{TelemetryRecord, TOPIC_EXPERIMENT, TOPIC_TELEMETRY};
-    use crate::session::SessionOptions;
+    use crate::link::session::SessionOptions;
+    use hopbench_model::params::Params;
+    use hopbench_recording::writer::RecordingInfo;
+    use hopbench_recording::{TelemetryRecord, TOPIC_EXPERIMENT, TOPIC_TELEMETRY};
+    use hopbench_sim::{spawn_in_process, Advertise, FaultConfig, MockOptions, MockSummary};
     use tokio::task::JoinHandle;
 
     async fn connect(
@@ -874,7 +874,7 @@ mod tests {
         assert_eq!(e[1]["outcome"], "aborted");
         assert_eq!(
             task.await.unwrap().exit,
-            crate::mock::MockExit::Disconnected
+            hopbench_sim::MockExit::Disconnected
         );
     }
 

@@ -1,17 +1,19 @@
-//! The hopbench host library: physics model and planner, device sessions, recording,
-//! replay and campaigns. The `hopbench` binary is a thin command line over it.
+//! The bench layer of hopbench: everything between a device's bytes and a scored
+//! campaign.
+//!
+//! - [`link`]: the framed codec, the session (handshake, requests, telemetry) and the
+//!   transports (serial port, PTY, in-process mock);
+//! - [`experiment`]: one spin-up, hold and brake on an open session, recorded;
+//! - [`campaign`]: campaign files, plans, the journal and the runner; traverses;
+//! - [`replay`]: scoring recordings through the ballistic and leverage models;
+//! - [`identify`]: fitting the motor's parameters to recordings.
+//!
+//! It depends on the model, the recording format and the mock device, never on the
+//! daemon or the command line.
 #![warn(missing_docs)]
 
 pub mod campaign;
-pub mod cli;
-pub mod codec;
-pub mod daemon;
 pub mod experiment;
 pub mod identify;
-pub mod mock;
-pub mod model;
-pub mod recorder;
-pub mod recording;
+pub mod link;
 pub mod replay;
-pub mod session;
-pub mod transport;

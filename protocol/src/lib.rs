@@ -16,6 +16,7 @@ pub mod decoder;
 pub mod fingerprint;
 pub mod frame;
 pub mod message;
+pub mod sync;
 
 pub use counters::{LinkCounters, SeqTracker};
 pub use decoder::{Decoded, Decoder, FeedResult};

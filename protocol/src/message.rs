@@ -51,6 +51,24 @@ pub enum HostMessage {
     ClearFault,
 }
 
+impl HostMessage {
+    /// The snake-case name of the request, as recordings and messages write it.
+    pub const fn name(&self) -> &'static str {
+        match self {
+            HostMessage::Hello { .. } => "hello",
+            HostMessage::Ping { .. } => "ping",
+            HostMessage::Configure(_) => "configure",
+            HostMessage::SpinUp(_) => "spin_up",
+            HostMessage::Brake(_) => "brake",
+            HostMessage::Stop => "stop",
+            HostMessage::EmergencyStop => "emergency_stop",
+            HostMessage::Heartbeat => "heartbeat",
+            HostMessage::GetStatus => "get_status",
+            HostMessage::ClearFault => "clear_fault",
+        }
+    }
+}
+
 /// Controller and safety configuration ([`HostMessage::Configure`]).
 #[derive(Serialize, Deserialize, Schema, Debug, Clone, Copy, PartialEq)]
 pub struct Config {
@@ -184,6 +202,21 @@ pub enum NackReason {
     Undecodable,
 }
 
+impl NackReason {
+    /// The snake-case name used in recordings, logs and error messages.
+    pub const fn name(self) -> &'static str {
+        match self {
+            NackReason::InvalidInState => "invalid_in_state",
+            NackReason::OutOfLimits => "out_of_limits",
+            NackReason::BadParameter => "bad_parameter",
+            NackReason::Faulted => "faulted",
+            NackReason::NotConfigured => "not_configured",
+            NackReason::VersionMismatch => "version_mismatch",
+            NackReason::Undecodable => "undecodable",
+        }
+    }
+}
+
 /// Phase of the device's profile state machine.
 #[derive(Serialize, Deserialize, Schema, Debug, Clone, Copy, PartialEq, Eq, Hash, Default)]
 pub enum Phase {
@@ -213,7 +246,12 @@ impl Phase {
         Phase::Fault,
     ];
 
-    /// The lower-case name used in recordings and logs.
+    /// The phase named `name` (as [`Phase::name`] writes it), if any.
+    pub fn from_name(name: &str) -> Option<Phase> {
+        Phase::ALL.into_iter().find(|p| p.name() == name)
+    }
+
+    /// The snake-case name used in recordings and logs.
     pub const fn name(self) -> &'static str {
         match self {
             Phase::Idle => "idle",
@@ -318,6 +356,18 @@ impl FaultCode {
         FaultCode::Sensor,
         FaultCode::EmergencyStop,
     ];
+
+    /// The snake-case name used in recordings, logs and the daemon's API.
+    pub const fn name(self) -> &'static str {
+        match self {
+            FaultCode::Overspeed => "overspeed",
+            FaultCode::Overcurrent => "overcurrent",
+            FaultCode::Stall => "stall",
+            FaultCode::Supply => "supply",
+            FaultCode::Sensor => "sensor",
+            FaultCode::EmergencyStop => "emergency_stop",
+        }
+    }
 
     /// This code's bit in [`Status::latched_faults`].
     pub const fn bit(self) -> u16 {

@@ -8,14 +8,14 @@ use tokio_util::sync::CancellationToken;
 
 use super::file::{ControllerSpec, SpinUp};
 use crate::experiment::{run_experiment, BrakeMode, ExperimentOutcome, ExperimentSpec};
-use crate::mock::{FaultConfig, MockOptions};
-use crate::model::design::{design, PoleSpec, SimSpec};
-use crate::model::motor::MotorModel;
-use crate::model::params::Params;
-use crate::model::planner::Plan;
-use crate::recorder::{Recorder, RecordingInfo};
-use crate::session::{Session, SessionOptions};
-use crate::transport::{BoxStream, DeviceSpec};
+use crate::link::session::{Session, SessionOptions};
+use crate::link::transport::{BoxStream, DeviceSpec};
+use hopbench_model::design::{design, PoleSpec, SimSpec};
+use hopbench_model::motor::MotorModel;
+use hopbench_model::params::Params;
+use hopbench_model::planner::Plan;
+use hopbench_recording::writer::{Recorder, RecordingInfo};
+use hopbench_sim::{FaultConfig, MockOptions};
 
 /// Host silence after which the device stops the motor, ms.
 pub const WATCHDOG_MS: u32 = 500;
@@ -51,7 +51,7 @@ impl Target {
         Ok(match spec {
             DeviceSpec::Mock => Target::Mock,
             DeviceSpec::Auto => Target::Serial(
-                crate::transport::serial::find_auto()
+                crate::link::transport::serial::find_auto()
                     .map_err(|e| FlightError::Device(e.to_string()))?,
             ),
             DeviceSpec::Path(p) => Target::Serial(p.display().to_string()),
@@ -81,7 +81,7 @@ pub fn controller_gains(
             let d = motor
                 .discretize(ts)
                 .map_err(|e| FlightError::Design(e.to_string()))?;
-            let plant = crate::model::design::Plant {
+            let plant = hopbench_model::design::Plant {
                 phi: d.phi,
                 gamma: d.gamma,
                 ts,
@@ -235,11 +235,11 @@ impl Flyer {
                     ..MockOptions::default()
                 };
                 let (stream, handle) =
-                    crate::mock::spawn_in_process(&params, options, stop.clone())
+                    hopbench_sim::spawn_in_process(&params, options, stop.clone())
                         .map_err(|e| FlightError::Device(format!("mock device: {e}")))?;
                 let result = async {
                     let mut session =
-                        configured(stream, &params, self.gains, spec.decimation).await?;
+                        configured(Box::new(stream), &params, self.gains, spec.decimation).await?;
                     record(&mut session, &params, spec, path, shutdown).await
                 }
                 .await;
@@ -250,7 +250,7 @@ impl Flyer {
             Target::Serial(port) => {
                 if self.serial.is_none() {
                     let stream: BoxStream = Box::new(
-                        crate::transport::serial::open(&port)
+                        crate::link::transport::serial::open(&port)
                             .map_err(|e| FlightError::Device(e.to_string()))?,
                     );
                     self.serial =

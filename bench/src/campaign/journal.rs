@@ -87,7 +87,7 @@ pub struct JournalEntry {
     /// SHA-256 of the recording, hex.
     pub sha256: String,
     /// Whether the device ran the experiment to its end.
-    pub outcome: crate::recording::Outcome,
+    pub outcome: hopbench_recording::Outcome,
     /// The replay's verdict.
     pub verdict: AttemptVerdict,
     /// Why the attempt is invalid or was aborted, if it is.
@@ -297,7 +297,7 @@ fn hex(bytes: &[u8]) -> String {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::recording::Outcome;
+    use hopbench_recording::Outcome;
 
     fn header() -> JournalHeader {
         JournalHeader {

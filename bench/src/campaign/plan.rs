@@ -8,8 +8,8 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use super::file::{Campaign, Infeasible, Order, PlannerChoice};
-use crate::model::params::Params;
-use crate::model::planner::{self, Plan, PlanMode};
+use hopbench_model::params::Params;
+use hopbench_model::planner::{self, Plan, PlanMode};
 
 /// Why a campaign cannot be planned.
 #[derive(Debug, thiserror::Error)]
@@ -273,7 +273,7 @@ pub fn device_seed(campaign_seed: u64, id: &str, attempt: u32) -> u64 {
 pub fn campaign_params(
     campaign: &Campaign,
     global_robot: Option<&Path>,
-) -> Result<Params, crate::model::params::ParamsError> {
+) -> Result<Params, hopbench_model::params::ParamsError> {
     Params::load_or_default(campaign.robot.as_deref().or(global_robot))
 }
 

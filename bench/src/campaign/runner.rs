@@ -31,12 +31,12 @@ use super::journal::{
 use super::plan::{campaign_params, device_seed, PlannedExperiment, PlanningError, ResolvedPlan};
 use super::schedule::{next_round, recording_name, Task};
 use crate::experiment::ExperimentSpec;
-use crate::mock::FaultConfig;
-use crate::model::params::{Params, ParamsError};
-use crate::recorder::partial_path;
-use crate::recording::Outcome;
+use crate::link::transport::DeviceSpec;
 use crate::replay::{self, ModelChoice, ReplayOptions, Report, Verdict};
-use crate::transport::DeviceSpec;
+use hopbench_model::params::{Params, ParamsError};
+use hopbench_recording::writer::partial_path;
+use hopbench_recording::Outcome;
+use hopbench_sim::FaultConfig;
 
 /// Name of the copy of the campaign file stored with the recordings.
 pub const CAMPAIGN_COPY: &str = "campaign.toml";

@@ -78,8 +78,8 @@ pub fn next_round(plan: &ResolvedPlan, entries: &[JournalEntry], max_attempts: u
 mod tests {
     use super::*;
     use crate::campaign::file::Campaign;
-    use crate::model::params::Params;
-    use crate::recording::Outcome;
+    use hopbench_model::params::Params;
+    use hopbench_recording::Outcome;
     use std::path::Path;
 
     fn plan() -> ResolvedPlan {

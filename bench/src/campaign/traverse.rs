@@ -23,10 +23,10 @@ use super::journal::{
 };
 use super::plan::device_seed;
 use super::runner::attempt_verdict;
-use crate::model::params::Params;
-use crate::model::planner::{plan_traverse, replan_from, PlanError, PlanMode, TraversePlan};
-use crate::recording::Outcome;
 use crate::replay::{self, ReplayOptions};
+use hopbench_model::params::Params;
+use hopbench_model::planner::{plan_traverse, replan_from, PlanError, PlanMode, TraversePlan};
+use hopbench_recording::Outcome;
 
 /// File name of the traverse parameters inside the output folder.
 pub const PARAMETERS_FILE: &str = "traverse.json";

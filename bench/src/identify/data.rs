@@ -3,7 +3,7 @@
 use std::collections::BTreeMap;
 use std::path::Path;
 
-use crate::recording::schema::{PhaseName, TelemetryRecord};
+use hopbench_recording::schema::{PhaseName, TelemetryRecord};
 
 use super::IdentifyError;
 
@@ -217,8 +217,8 @@ type ControlTiming = (f64, u32);
 /// yields its complete part (the missing tail is simply not fitted); a telemetry
 /// message that does not decode refuses the file, naming the message.
 fn read_mcap(path: &Path) -> Result<(Vec<TelemetryRecord>, Option<ControlTiming>), String> {
-    use crate::recording::schema::ExperimentRecord;
-    use crate::replay::reader::{read_recording, RecordItem};
+    use hopbench_recording::reader::{read_recording, RecordItem};
+    use hopbench_recording::schema::ExperimentRecord;
     let mut records = Vec::new();
     let mut start = None;
     let stats = read_recording(path, |item| match item {
@@ -229,7 +229,7 @@ fn read_mcap(path: &Path) -> Result<(Vec<TelemetryRecord>, Option<ControlTiming>
         _ => {}
     })
     .map_err(|e| match e {
-        crate::replay::ReplayError::NotMcap { .. } => {
+        hopbench_recording::reader::ReadError::NotMcap { .. } => {
             "not an MCAP file (it does not start with the MCAP magic)".to_string()
         }
         other => other.to_string(),

@@ -24,7 +24,7 @@ use std::collections::BTreeMap;
 use nalgebra::{DMatrix, DVector, Matrix2, Vector2};
 use serde::Serialize;
 
-use crate::model::params::MotorParams;
+use hopbench_model::params::MotorParams;
 
 use super::{Dataset, IdentifyError, Param};
 
@@ -240,7 +240,7 @@ fn to_continuous(
 mod tests {
     use super::*;
     use crate::identify::testdata::{paper_like, synth, Noise};
-    use crate::model::motor::MotorModel;
+    use hopbench_model::motor::MotorModel;
 
     #[test]
     fn exact_on_noise_free_data() {
@@ -288,7 +288,7 @@ mod tests {
         f.raw.inductance_h = -1.0;
         f.raw.friction_n_m_s = f64::NAN;
         assert_eq!(f.non_physical(), vec![Param::B, Param::L]);
-        let fb = crate::model::params::Params::default_paper().motor;
+        let fb = hopbench_model::params::Params::default_paper().motor;
         let m = f.params_or(&fb);
         assert_eq!(m.inductance_h, fb.inductance_h);
         assert_eq!(m.friction_n_m_s, fb.friction_n_m_s);

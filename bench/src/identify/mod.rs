@@ -11,7 +11,7 @@
 //!    noisy regressors (errors in variables) and by the speed estimate's filtering,
 //!    so they only start
 //! 2. [`nonlinear`]: an output-error fit. The model, driven by the recorded voltage,
-//!    is simulated with [`crate::model::motor::MotorModel::discretize`]; its speed
+//!    is simulated with [`hopbench_model::motor::MotorModel::discretize`]; its speed
 //!    goes through the same filter as the firmware's encoder estimate (window mean
 //!    extrapolated over its lag, [`SpeedEstimate`]); its speed and current are fitted
 //!    to the measured ones by Levenberg-Marquardt (the `levenberg-marquardt` crate)
@@ -75,7 +75,7 @@ use std::fmt;
 
 use serde::Serialize;
 
-use crate::model::params::MotorParams;
+use hopbench_model::params::MotorParams;
 
 pub use data::{Dataset, Series, SpeedEstimate};
 pub use nonlinear::{Effects, Extra};
@@ -353,7 +353,7 @@ mod tests {
     fn opts(fixed: Fixed) -> Options {
         Options {
             fixed,
-            fallback: crate::model::params::Params::default_paper().motor,
+            fallback: hopbench_model::params::Params::default_paper().motor,
             extras: vec![],
         }
     }
@@ -402,7 +402,7 @@ mod tests {
     #[test]
     fn coulomb_friction_and_sensor_offset_are_fitted_on_request() {
         let truth = paper_like();
-        let mock = crate::mock::MockParams {
+        let mock = hopbench_sim::MockParams {
             coulomb_friction_n_m: 4e-3,
             static_friction_n_m: 4e-3,
             current_offset_a: 0.012,

@@ -21,8 +21,8 @@
 use levenberg_marquardt::{LeastSquaresProblem, LevenbergMarquardt};
 use nalgebra::{storage::Owned, DMatrix, DVector, Dyn};
 
-use crate::model::motor::MotorModel;
-use crate::model::params::MotorParams;
+use hopbench_model::motor::MotorModel;
+use hopbench_model::params::MotorParams;
 
 use super::{Dataset, Fixed, IdentifyError, Param};
 

@@ -5,9 +5,9 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, Normal};
 
-use crate::model::motor::MotorModel;
-use crate::model::params::MotorParams;
-use crate::recording::schema::PhaseName;
+use hopbench_model::motor::MotorModel;
+use hopbench_model::params::MotorParams;
+use hopbench_recording::schema::PhaseName;
 
 use super::{Dataset, Series};
 
@@ -136,12 +136,12 @@ pub fn synth(m: &MotorParams, ts: f64, noise: Noise, seed: u64) -> Dataset {
 /// The mock's plant with noise and quantization on (encoder counts through the
 /// firmware's window estimator, current-sensor noise and ADC steps, PWM steps) and
 /// without the effects dC10 does not model (Coulomb friction, sensor offset).
-pub fn mock_plant_params() -> crate::mock::MockParams {
-    crate::mock::MockParams {
+pub fn mock_plant_params() -> hopbench_sim::MockParams {
+    hopbench_sim::MockParams {
         coulomb_friction_n_m: 0.0,
         static_friction_n_m: 0.0,
         current_offset_a: 0.0,
-        ..crate::mock::MockParams::default()
+        ..hopbench_sim::MockParams::default()
     }
 }
 
@@ -151,13 +151,13 @@ pub fn mock_plant_params() -> crate::mock::MockParams {
 /// voltage, estimated speed).
 pub fn mock_run(
     m: &MotorParams,
-    mock: crate::mock::MockParams,
+    mock: hopbench_sim::MockParams,
     target: f64,
     current_limit_a: f64,
 ) -> Dataset {
-    use crate::mock::Plant;
     use hopbench_firmware::estimator::SpeedEstimator;
-    let mut bench = crate::model::params::Params::default_paper().bench;
+    use hopbench_sim::Plant;
+    let mut bench = hopbench_model::params::Params::default_paper().bench;
     bench.supply_current_limit_a = current_limit_a;
     let ts = bench.sample_time_s;
     let mut plant = Plant::new(*m, bench, mock, ts).unwrap();

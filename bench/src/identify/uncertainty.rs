@@ -14,7 +14,7 @@ use std::collections::BTreeMap;
 use nalgebra::SymmetricEigen;
 use serde::Serialize;
 
-use crate::model::params::MotorParams;
+use hopbench_model::params::MotorParams;
 
 use super::linear::LinearFit;
 use super::nonlinear::{channel_rms, Extra, NonlinearFit, Simulated};
@@ -290,7 +290,7 @@ mod tests {
     fn opts(fixed: Fixed) -> Options {
         Options {
             fixed,
-            fallback: crate::model::params::Params::default_paper().motor,
+            fallback: hopbench_model::params::Params::default_paper().motor,
             extras: vec![],
         }
     }

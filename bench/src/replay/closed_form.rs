@@ -1,12 +1,12 @@
 //! The paper's closed form applied to a measured braking response.
 //!
-//! A response (omega_f, dt) on slope beta goes through [`crate::model::hop::forward`]:
+//! A response (omega_f, dt) on slope beta goes through [`hopbench_model::hop::forward`]:
 //! launch angle with deflection (hop13 with hop11), launch speed (hop7), distance
 //! (hop9) and flight time.
 use serde::Serialize;
 
-use crate::model::hop::{forward, BrakeSpec, HopError};
-use crate::model::params::Params;
+use hopbench_model::hop::{forward, BrakeSpec, HopError};
+use hopbench_model::params::Params;
 
 /// Where a launch lands, by either model.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]

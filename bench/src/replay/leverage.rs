@@ -47,9 +47,9 @@
 //! `alpha + beta - phi` above the horizontal; the flight is ballistic (hop9).
 use serde::Serialize;
 
-use super::analysis::BrakeSample;
 use super::closed_form::Landing;
-use crate::model::params::Params;
+use hopbench_model::params::Params;
+use hopbench_recording::measurement::BrakeSample;
 
 /// Half-width of the torque smoothing used for the contact condition, s.
 pub const TORQUE_SMOOTHING_S: f64 = 0.0025;

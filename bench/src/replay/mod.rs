@@ -12,29 +12,25 @@ use std::path::{Path, PathBuf};
 use rayon::prelude::*;
 use serde::Serialize;
 
-use crate::model::params::Params;
-use crate::recording::ExperimentRecord;
+use hopbench_model::params::Params;
+use hopbench_recording::ExperimentRecord;
 
-pub mod analysis;
 pub mod closed_form;
 pub mod leverage;
 pub mod plots;
-pub mod reader;
 pub mod report;
 pub mod score;
 pub mod sidecar;
-pub mod synthetic;
-pub mod telemetry_json;
 
-pub use analysis::{BrakeMeasurement, BrakeSample};
 pub use closed_form::Landing;
+pub use hopbench_recording::measurement::{BrakeMeasurement, BrakeSample};
+pub use hopbench_recording::reader::{ReadStats, Truncation};
 pub use leverage::LeverageOutcome;
-pub use reader::{ReadStats, Truncation};
 pub use report::{Report, SummaryRow};
 pub use score::Verdict;
 
 /// Which model turns a braking response into a landing.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, clap::ValueEnum)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum ModelChoice {
     /// The paper's closed form (hop7, hop9, hop11, hop13).
@@ -47,6 +43,18 @@ pub enum ModelChoice {
 }
 
 impl ModelChoice {
+    /// Every choice, in the order the command line lists them.
+    pub const ALL: [ModelChoice; 3] = [
+        ModelChoice::ClosedForm,
+        ModelChoice::Leverage,
+        ModelChoice::Both,
+    ];
+
+    /// The choice named `name` ([`ModelChoice::as_str`]), if any.
+    pub fn from_name(name: &str) -> Option<ModelChoice> {
+        Self::ALL.into_iter().find(|m| m.as_str() == name)
+    }
+
     /// The name used on the command line and in sidecars.
     pub fn as_str(self) -> &'static str {
         match self {
@@ -102,12 +110,6 @@ pub enum ReplayError {
     /// No path was given.
     #[error("no recordings given")]
     NoPaths,
-    /// A file does not start with the MCAP magic.
-    #[error("{path} is not an MCAP file (it does not start with the MCAP magic)")]
-    NotMcap {
-        /// The file.
-        path: PathBuf,
-    },
     /// A file could not be read.
     #[error("cannot read {path}: {source}")]
     Io {
@@ -116,14 +118,9 @@ pub enum ReplayError {
         /// The OS error.
         source: std::io::Error,
     },
-    /// A file's MCAP structure is broken where the caller needed it whole.
-    #[error("{path}: {message}")]
-    Corrupt {
-        /// The file.
-        path: PathBuf,
-        /// What the MCAP reader reported.
-        message: String,
-    },
+    /// A recording could not be read.
+    #[error(transparent)]
+    Read(#[from] hopbench_recording::reader::ReadError),
     /// The tolerance is not a fraction in (0, 1).
     #[error("tolerance {0} is not a fraction between 0 and 1 (e.g. 0.10 for 10 %)")]
     BadTolerance(f64),
@@ -255,20 +252,21 @@ fn walk(dir: &Path, out: &mut Vec<PathBuf>) -> Result<(), ReplayError> {
 /// Errors: the file cannot be read or is not an MCAP file. A truncated file is not an
 /// error: see [`ReadStats::truncation`].
 pub fn score_file(path: &Path, options: &ReplayOptions) -> Result<FileResult, ReplayError> {
-    let mut splitter = analysis::ExperimentSplitter::default();
+    let mut splitter = hopbench_recording::measurement::ExperimentSplitter::default();
     let mut done = Vec::new();
-    let stats =
-        reader::read_recording_as::<telemetry_json::ReplaySample>(path, |item| match item {
-            reader::RecordItem::Telemetry(t) => splitter.telemetry(&t),
-            reader::RecordItem::Event(e) => splitter.event(&e.kind),
-            reader::RecordItem::Experiment(ExperimentRecord::Start(s)) => {
-                done.extend(splitter.start(s).map(|d| evaluate(d, path, options)));
-            }
-            reader::RecordItem::Experiment(ExperimentRecord::End(e)) => {
-                done.extend(splitter.end(e).map(|d| evaluate(d, path, options)));
-            }
-            reader::RecordItem::Link(_) => {}
-        })?;
+    let stats = hopbench_recording::reader::read_recording_as::<
+        hopbench_recording::telemetry_json::ReplaySample,
+    >(path, |item| match item {
+        hopbench_recording::reader::RecordItem::Telemetry(t) => splitter.telemetry(&t),
+        hopbench_recording::reader::RecordItem::Event(e) => splitter.event(&e.kind),
+        hopbench_recording::reader::RecordItem::Experiment(ExperimentRecord::Start(s)) => {
+            done.extend(splitter.start(s).map(|d| evaluate(d, path, options)));
+        }
+        hopbench_recording::reader::RecordItem::Experiment(ExperimentRecord::End(e)) => {
+            done.extend(splitter.end(e).map(|d| evaluate(d, path, options)));
+        }
+        hopbench_recording::reader::RecordItem::Link(_) => {}
+    })?;
     done.extend(splitter.finish().map(|d| evaluate(d, path, options)));
     Ok(FileResult {
         stats,
@@ -301,7 +299,7 @@ pub fn score_paths(paths: &[PathBuf], options: &ReplayOptions) -> Result<Report,
 
 /// Measures, models and scores one experiment.
 fn evaluate(
-    data: analysis::ExperimentData,
+    data: hopbench_recording::measurement::ExperimentData,
     path: &Path,
     options: &ReplayOptions,
 ) -> ExperimentResult {
@@ -332,7 +330,9 @@ fn evaluate(
         trace,
     };
     let m = match data.measurement {
-        Ok(m) => analysis::with_torque(m, params.robot.flywheel_inertia_kg_m2),
+        Ok(m) => {
+            hopbench_recording::measurement::with_torque(m, params.robot.flywheel_inertia_kg_m2)
+        }
         Err(why) => {
             notes.insert(0, why);
             result.reason = Some(notes.join("; "));
@@ -389,7 +389,7 @@ fn evaluate(
     result
 }
 
-fn thin_trace(data: &analysis::ExperimentData) -> Trace {
+fn thin_trace(data: &hopbench_recording::measurement::ExperimentData) -> Trace {
     let all = data.pre_brake.len() + data.window.len();
     let stride = all.div_ceil(TRACE_POINTS).max(1);
     let samples = data

@@ -22,7 +22,7 @@ pub fn sidecar_path(recording: &Path) -> PathBuf {
 /// Errors: a sidecar cannot be written (the error names it).
 pub fn write_sidecars(
     report: &Report,
-    params: &crate::model::params::Params,
+    params: &hopbench_model::params::Params,
 ) -> Result<Vec<PathBuf>, ReplayError> {
     let all = report.to_json();
     let empty = Vec::new();

@@ -1,9 +1,9 @@
 //! Replay tests on synthetic recordings.
 use std::path::PathBuf;
 
-use super::synthetic::{write_recording, SyntheticExperiment};
 use super::*;
-use crate::model::hop::{forward, BrakeSpec};
+use hopbench_model::hop::{forward, BrakeSpec};
+use hopbench_recording::synthetic::{write_recording, SyntheticExperiment};
 
 fn opts(model: ModelChoice) -> ReplayOptions {
     ReplayOptions {

@@ -1,0 +1,726 @@
+//! A session with one device: handshake, configuration, requests matched to their
+//! replies, heartbeats and link supervision.
+//!
+//! Time: the device's clock is the experiment's. The session tracks the latest
+//! device time seen in telemetry, events and status replies, and sends a heartbeat
+//! every [`SessionOptions::heartbeat_device`] of device time (so the firmware's
+//! watchdog is fed however fast the device runs) and at least every
+//! [`SessionOptions::heartbeat_wall`] of wall time. Wall-clock limits are only for a
+//! reply to arrive and for a link that falls silent; both are generous.
+use std::collections::VecDeque;
+use std::time::{Duration, SystemTime, UNIX_EPOCH};
+
+use bytes::BytesMut;
+use hopbench_protocol::{
+    Config, Decoded, DeviceMessage, FrameError, HostMessage, Limits, LinkCounters, NackReason,
+    Phase, Status, PROTOCOL_VERSION, SCHEMA_FINGERPRINT,
+};
+use tokio::io::{AsyncReadExt, AsyncWriteExt, ReadHalf, WriteHalf};
+use tokio::time::Instant;
+use tokio_util::codec::{Decoder as _, Encoder as _};
+
+use hopbench_protocol::sync;
+
+use crate::link::codec::{CodecError, FrameCodec};
+use crate::link::transport::{BoxStream, ByteStream};
+use hopbench_recording::RunMetadata;
+
+/// Timing of a session.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SessionOptions {
+    /// Wall time a request waits for its reply before it is sent again.
+    pub reply_timeout: Duration,
+    /// How many times a request is sent before the session gives up.
+    pub attempts: u32,
+    /// Wall time without a single byte from the device after which the link counts
+    /// as lost.
+    pub link_silence: Duration,
+    /// Device time between heartbeats.
+    pub heartbeat_device: Duration,
+    /// Wall time between heartbeats when the device's clock does not advance.
+    pub heartbeat_wall: Duration,
+}
+
+impl Default for SessionOptions {
+    fn default() -> Self {
+        Self {
+            reply_timeout: Duration::from_millis(1000),
+            attempts: 3,
+            link_silence: Duration::from_secs(5),
+            heartbeat_device: Duration::from_millis(25),
+            heartbeat_wall: Duration::from_millis(100),
+        }
+    }
+}
+
+/// Why a session operation failed.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum SessionError {
+    /// The device speaks another protocol.
+    #[error(
+        "protocol mismatch: the device speaks protocol version {device_version} with schema \
+         fingerprint {device_fingerprint:#010x}, this host speaks version {host_version} with \
+         fingerprint {host_fingerprint:#010x}; flash firmware and host from the same release"
+    )]
+    VersionMismatch {
+        /// The device's version.
+        device_version: u16,
+        /// The device's fingerprint (0 when it only sent frames of another version).
+        device_fingerprint: u32,
+        /// This host's version.
+        host_version: u16,
+        /// This host's fingerprint.
+        host_fingerprint: u32,
+    },
+    /// The link ended (EOF, I/O error, unplug).
+    #[error("device disconnected: {0}")]
+    Disconnected(String),
+    /// No byte arrived for the link-silence timeout.
+    #[error("no data from the device for {0:?}")]
+    LinkSilent(Duration),
+    /// A request got no reply after every attempt.
+    #[error("no reply to {request} after {attempts} attempts of {timeout:?}{detail}")]
+    NoReply {
+        /// The request.
+        request: &'static str,
+        /// Attempts made.
+        attempts: u32,
+        /// Wait per attempt.
+        timeout: Duration,
+        /// What was received meanwhile, if it explains the silence.
+        detail: String,
+    },
+    /// The device refused a request.
+    #[error("device refused {request}: {}", reason.name())]
+    Nack {
+        /// The request.
+        request: &'static str,
+        /// Why.
+        reason: NackReason,
+    },
+    /// A reply of the wrong kind arrived for a request.
+    #[error("unexpected reply to {request}: {got}")]
+    UnexpectedReply {
+        /// The request.
+        request: &'static str,
+        /// What came.
+        got: String,
+    },
+    /// A message could not be framed (a bug).
+    #[error("cannot send {0}")]
+    Encode(String),
+}
+
+/// What the device said about itself in the handshake.
+#[derive(Debug, Clone, PartialEq)]
+pub struct DeviceInfo {
+    /// Protocol version.
+    pub protocol_version: u16,
+    /// Schema fingerprint.
+    pub schema_fingerprint: u32,
+    /// Firmware version.
+    pub firmware_version: String,
+    /// Firmware build id.
+    pub build_id: String,
+    /// Device id.
+    pub device_id: [u8; 16],
+    /// Control period, µs.
+    pub sample_time_us: u32,
+    /// Hard limits.
+    pub limits: Limits,
+}
+
+impl DeviceInfo {
+    /// The device id as lower-case hex.
+    pub fn device_id_hex(&self) -> String {
+        self.device_id.iter().map(|b| format!("{b:02x}")).collect()
+    }
+}
+
+/// Counts samples missing from a telemetry stream by their indices.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct SampleGaps {
+    next: Option<u32>,
+    decimation: u32,
+    /// Samples received.
+    pub received: u64,
+    /// Samples missing between those received.
+    pub lost: u64,
+}
+
+impl SampleGaps {
+    /// A tracker for samples `decimation` ticks apart.
+    pub fn new(decimation: u32) -> Self {
+        Self {
+            decimation: decimation.max(1),
+            ..Self::default()
+        }
+    }
+
+    /// Observes one sample index; returns how many samples before it are missing.
+    pub fn observe(&mut self, index: u32) -> u64 {
+        self.received += 1;
+        let lost = match self.next {
+            Some(next) => {
+                let d = index.wrapping_sub(next);
+                if d < (1 << 30) {
+                    (d / self.decimation) as u64
+                } else {
+                    0 // repeated or older sample: not a gap
+                }
+            }
+            None => 0,
+        };
+        self.next = Some(index.wrapping_add(self.decimation));
+        self.lost += lost;
+        lost
+    }
+}
+
+/// An open session with a device that passed the handshake.
+pub struct Session {
+    reader: ReadHalf<BoxStream>,
+    writer: WriteHalf<BoxStream>,
+    rbuf: BytesMut,
+    wbuf: BytesMut,
+    codec: FrameCodec,
+    next_seq: u32,
+    info: DeviceInfo,
+    config: Option<Config>,
+    pending: VecDeque<DeviceMessage>,
+    device_time_us: u64,
+    last_heartbeat_device_us: u64,
+    last_send: Instant,
+    last_receive: Instant,
+    closed: Option<String>,
+    epoch_ns: u64,
+    options: SessionOptions,
+    stray_replies: u64,
+    last_wrong_version: Option<u8>,
+    /// An event or a reply was handed out and nothing has been sent since: the
+    /// device (a mock running flat out) waits for our next bytes.
+    owe_answer: bool,
+    /// Sequence number of the last valid device frame.
+    last_device_seq: u32,
+}
+
+fn wall_ns() -> u64 {
+    SystemTime::now()
+        .duration_since(UNIX_EPOCH)
+        .map(|d| d.as_nanos() as u64)
+        .unwrap_or(0)
+}
+
+fn message_time_us(msg: &DeviceMessage) -> Option<u64> {
+    match msg {
+        DeviceMessage::Telemetry(b) => b.samples.last().map(|s| s.time_us),
+        DeviceMessage::Event(e) => Some(e.time_us),
+        DeviceMessage::Status(s) => Some(s.time_us),
+        _ => None,
+    }
+}
+
+/// The sequence number a reply answers, if the message is a reply.
+fn reply_seq(msg: &DeviceMessage) -> Option<u32> {
+    match msg {
+        DeviceMessage::HelloAck(h) => Some(h.seq),
+        DeviceMessage::Pong { seq, .. }
+        | DeviceMessage::Ack { seq }
+        | DeviceMessage::Nack { seq, .. } => Some(*seq),
+        DeviceMessage::Status(s) => Some(s.seq),
+        DeviceMessage::Telemetry(_) | DeviceMessage::Event(_) => None,
+    }
+}
+
+impl Session {
+    /// Opens a session over `stream`: Hello (protocol version and schema
+    /// fingerprint must match), then a Status to align the device's clock with the
+    /// host's wall clock.
+    pub async fn connect(
+        stream: impl ByteStream + 'static,
+        options: SessionOptions,
+    ) -> Result<Self, SessionError> {
+        let stream: BoxStream = Box::new(stream);
+        let (reader, writer) = tokio::io::split(stream);
+        let now = Instant::now();
+        let mut s = Session {
+            reader,
+            writer,
+            rbuf: BytesMut::with_capacity(64 * 1024),
+            wbuf: BytesMut::with_capacity(1024),
+            codec: FrameCodec::new(),
+            next_seq: 1,
+            info: DeviceInfo {
+                protocol_version: 0,
+                schema_fingerprint: 0,
+                firmware_version: String::new(),
+                build_id: String::new(),
+                device_id: [0; 16],
+                sample_time_us: 0,
+                limits: Limits {
+                    supply_voltage_v: 0.0,
+                    supply_current_a: 0.0,
+                    max_speed_rad_s: 0.0,
+                    max_current_a: 0.0,
+                },
+            },
+            config: None,
+            pending: VecDeque::new(),
+            device_time_us: 0,
+            last_heartbeat_device_us: 0,
+            last_send: now,
+            last_receive: now,
+            closed: None,
+            epoch_ns: 0,
+            options,
+            stray_replies: 0,
+            last_wrong_version: None,
+            owe_answer: false,
+            last_device_seq: 0,
+        };
+        s.handshake().await?;
+        Ok(s)
+    }
+
+    async fn handshake(&mut self) -> Result<(), SessionError> {
+        let hello = HostMessage::Hello {
+            protocol_version: PROTOCOL_VERSION as u16,
+        };
+        let mismatch = |device_version, device_fingerprint| SessionError::VersionMismatch {
+            device_version,
+            device_fingerprint,
+            host_version: PROTOCOL_VERSION as u16,
+            host_fingerprint: SCHEMA_FINGERPRINT,
+        };
+        let reply = match self.request(hello).await {
+            Ok(r) => r,
+            Err(SessionError::NoReply { .. }) if self.codec.counters().wrong_version > 0 => {
+                return Err(mismatch(self.last_wrong_version.unwrap_or(0) as u16, 0));
+            }
+            Err(e) => return Err(e),
+        };
+        match reply {
+            DeviceMessage::HelloAck(h) => {
+                if h.protocol_version != PROTOCOL_VERSION as u16
+                    || h.schema_fingerprint != SCHEMA_FINGERPRINT
+                {
+                    return Err(mismatch(h.protocol_version, h.schema_fingerprint));
+                }
+                self.info = DeviceInfo {
+                    protocol_version: h.protocol_version,
+                    schema_fingerprint: h.schema_fingerprint,
+                    firmware_version: h.firmware_version.as_str().to_string(),
+                    build_id: h.build_id.as_str().to_string(),
+                    device_id: h.device_id,
+                    sample_time_us: h.sample_time_us,
+                    limits: h.limits,
+                };
+            }
+            DeviceMessage::Nack {
+                reason: NackReason::VersionMismatch,
+                ..
+            } => return Err(mismatch(0, 0)),
+            DeviceMessage::Nack { reason, .. } => {
+                return Err(SessionError::Nack {
+                    request: "hello",
+                    reason,
+                })
+            }
+            other => {
+                return Err(SessionError::UnexpectedReply {
+                    request: "hello",
+                    got: format!("{other:?}"),
+                })
+            }
+        }
+        let before = wall_ns();
+        let status = self.status().await?;
+        let after = wall_ns();
+        // The Status left the device between the two wall-clock readings.
+        let host_ns = before / 2 + after / 2;
+        self.epoch_ns = host_ns.saturating_sub(status.time_us.saturating_mul(1000));
+        self.discard_pending();
+        Ok(())
+    }
+
+    /// The device's identity from the handshake.
+    pub fn info(&self) -> &DeviceInfo {
+        &self.info
+    }
+
+    /// The configuration last accepted by the device, if any.
+    pub fn config(&self) -> Option<&Config> {
+        self.config.as_ref()
+    }
+
+    /// Host wall-clock time at device time 0, ns since the Unix epoch.
+    pub fn epoch_ns(&self) -> u64 {
+        self.epoch_ns
+    }
+
+    /// Latest device time seen, µs.
+    pub fn device_time_us(&self) -> u64 {
+        self.device_time_us
+    }
+
+    /// Host-side link counters (frames received, rejected by cause, gaps, sent).
+    pub fn counters(&self) -> &LinkCounters {
+        self.codec.counters()
+    }
+
+    /// Replies that matched no outstanding request (late answers to retried
+    /// requests, heartbeat Acks are not counted).
+    pub fn stray_replies(&self) -> u64 {
+        self.stray_replies
+    }
+
+    /// Why the link ended, if it did.
+    pub fn closed(&self) -> Option<&str> {
+        self.closed.as_deref()
+    }
+
+    /// Takes one message received while waiting for a reply, if any, without
+    /// waiting.
+    pub fn take_pending(&mut self) -> Option<DeviceMessage> {
+        self.pending.pop_front()
+    }
+
+    /// Drops messages received but not yet read (e.g. idle telemetry before an
+    /// experiment starts).
+    pub fn discard_pending(&mut self) {
+        self.pending.clear();
+    }
+
+    /// Whether the device (a mock running flat out) is waiting for this host's
+    /// next frame: the last message handed out was an event, a checkpoint sample or
+    /// a reply, and nothing was sent since. Decisions taken now (a deadline that
+    /// passed) land on a tick fixed by the device's history.
+    pub fn device_waiting(&self) -> bool {
+        self.owe_answer
+    }
+
+    /// Metadata for a recording made in this session.
+    pub fn run_metadata(&self) -> RunMetadata {
+        let controller = self
+            .config
+            .map(|c| {
+                serde_json::json!({
+                    "k1": c.k1,
+                    "k2": c.k2,
+                    "g": c.g,
+                    "sample_time_s": c.sample_time_us as f64 * 1e-6,
+                    "max_speed_rad_s": c.max_speed_rad_s,
+                    "max_voltage_v": c.max_voltage_v,
+                    "max_current_a": c.max_current_a,
+                    "telemetry_decimation": c.telemetry_decimation,
+                    "watchdog_timeout_ms": c.watchdog_timeout_ms,
+                })
+                .to_string()
+            })
+            .unwrap_or_else(|| "null".into());
+        RunMetadata {
+            host_version: env!("CARGO_PKG_VERSION").to_string(),
+            firmware_version: self.info.firmware_version.clone(),
+            build_id: self.info.build_id.clone(),
+            device_id: self.info.device_id_hex(),
+            protocol_version: self.info.protocol_version.to_string(),
+            schema_fingerprint: format!("{:#010x}", self.info.schema_fingerprint),
+            controller,
+        }
+    }
+
+    async fn send(&mut self, msg: &HostMessage) -> Result<u32, SessionError> {
+        if let Some(reason) = &self.closed {
+            return Err(SessionError::Disconnected(reason.clone()));
+        }
+        let seq = self.next_seq;
+        self.next_seq = self.next_seq.wrapping_add(1);
+        self.wbuf.clear();
+        self.codec
+            .encode((seq, msg), &mut self.wbuf)
+            .map_err(|e: CodecError| SessionError::Encode(e.to_string()))?;
+        let write = async {
+            self.writer.write_all(&self.wbuf).await?;
+            self.writer.flush().await
+        };
+        match tokio::time::timeout(self.options.link_silence, write).await {
+            Ok(Ok(())) => {}
+            Ok(Err(e)) => return Err(self.close(format!("write failed: {e}"))),
+            Err(_) => {
+                return Err(self.close(format!(
+                    "the device accepted no bytes for {:?}",
+                    self.options.link_silence
+                )))
+            }
+        }
+        self.last_send = Instant::now();
+        self.owe_answer = false;
+        if matches!(msg, HostMessage::Heartbeat) {
+            self.last_heartbeat_device_us = self.device_time_us;
+        }
+        Ok(seq)
+    }
+
+    fn close(&mut self, reason: String) -> SessionError {
+        self.closed.get_or_insert(reason.clone());
+        SessionError::Disconnected(reason)
+    }
+
+    async fn heartbeat_if_due(&mut self) -> Result<(), SessionError> {
+        let device_due = self
+            .device_time_us
+            .saturating_sub(self.last_heartbeat_device_us)
+            >= self.options.heartbeat_device.as_micros() as u64;
+        if device_due || self.last_send.elapsed() >= self.options.heartbeat_wall {
+            self.send(&HostMessage::Heartbeat).await?;
+        }
+        Ok(())
+    }
+
+    /// Reads the next valid frame, or `None` at `deadline`. Rejected frames are
+    /// counted and skipped; heartbeats go out as due.
+    async fn read_frame(
+        &mut self,
+        deadline: Option<Instant>,
+    ) -> Result<Option<Decoded<DeviceMessage>>, SessionError> {
+        loop {
+            match self.codec.decode(&mut self.rbuf) {
+                Ok(Some(Ok(frame))) => {
+                    self.last_device_seq = frame.seq;
+                    if let Some(t) = message_time_us(&frame.message) {
+                        self.device_time_us = self.device_time_us.max(t);
+                    }
+                    if matches!(frame.message, DeviceMessage::Telemetry(_)) {
+                        self.heartbeat_if_due().await?;
+                    }
+                    return Ok(Some(frame));
+                }
+                Ok(Some(Err(e))) => {
+                    if let FrameError::WrongVersion { got } = e {
+                        self.last_wrong_version = Some(got);
+                    }
+                    // The lost frame may have been one the device waits to see
+                    // answered.
+                    self.owe_answer = true;
+                    continue;
+                }
+                Ok(None) => {}
+                Err(e) => return Err(self.close(e.to_string())),
+            }
+            if let Some(reason) = &self.closed {
+                return Err(SessionError::Disconnected(reason.clone()));
+            }
+            let hb_at = self.last_send + self.options.heartbeat_wall;
+            let silent_at = self.last_receive + self.options.link_silence;
+            let wake = deadline.map_or(hb_at.min(silent_at), |d| d.min(hb_at).min(silent_at));
+            if self.rbuf.capacity() - self.rbuf.len() < 4096 {
+                self.rbuf.reserve(64 * 1024);
+            }
+            tokio::select! {
+                r = self.reader.read_buf(&mut self.rbuf) => match r {
+                    Ok(0) => return Err(self.close("end of stream (device closed the link)".into())),
+                    Ok(_) => self.last_receive = Instant::now(),
+                    Err(e) => return Err(self.close(format!("read failed: {e}"))),
+                },
+                _ = tokio::time::sleep_until(wake) => {
+                    let now = Instant::now();
+                    if now >= silent_at {
+                        let d = self.options.link_silence;
+                        self.closed.get_or_insert(format!("no data for {d:?}"));
+                        return Err(SessionError::LinkSilent(d));
+                    }
+                    if deadline.is_some_and(|d| now >= d) {
+                        return Ok(None);
+                    }
+                    self.heartbeat_if_due().await?;
+                }
+            }
+        }
+    }
+
+    /// The next message from the device (telemetry, event, or a reply nobody waits
+    /// for), first those received while waiting for replies.
+    pub async fn next_message(&mut self) -> Result<DeviceMessage, SessionError> {
+        if let Some(m) = self.pending.pop_front() {
+            // Received while a request was out: the request itself answered it.
+            return Ok(m);
+        }
+        if self.owe_answer {
+            // A device waiting at a sync point goes on at this frame; the nonce
+            // says up to which device frame this host has read.
+            let nonce = self.last_device_seq;
+            self.send(&HostMessage::Ping { nonce }).await?;
+        }
+        loop {
+            let frame = self
+                .read_frame(None)
+                .await?
+                .expect("no deadline: read_frame returns a frame or an error");
+            if reply_seq(&frame.message).is_some() {
+                // Acks of heartbeats and late replies: nothing waits for them.
+                continue;
+            }
+            return Ok(self.handed_out(frame.message));
+        }
+    }
+
+    /// Notes that an event goes to the caller, who answers it with a command or,
+    /// by calling [`Session::next_message`] again, a heartbeat.
+    fn handed_out(&mut self, m: DeviceMessage) -> DeviceMessage {
+        let decimation = self.config.map_or(1, |c| c.telemetry_decimation);
+        let waits = sync::unsolicited_is_sync_point(&m, decimation);
+        if waits {
+            self.owe_answer = true;
+        }
+        m
+    }
+
+    /// Sends `msg` and waits for the reply carrying its sequence number, sending it
+    /// again (with a new sequence number) after each reply timeout, up to the
+    /// configured attempts. Telemetry and events received meanwhile are kept for
+    /// [`Session::next_message`]. A Nack is returned as a reply, not an error.
+    pub async fn request(&mut self, msg: HostMessage) -> Result<DeviceMessage, SessionError> {
+        self.request_attempts(msg, self.options.attempts).await
+    }
+
+    async fn request_attempts(
+        &mut self,
+        msg: HostMessage,
+        attempts: u32,
+    ) -> Result<DeviceMessage, SessionError> {
+        let name = msg.name();
+        for _ in 0..attempts.max(1) {
+            let seq = self.send(&msg).await?;
+            let deadline = Instant::now() + self.options.reply_timeout;
+            while let Some(frame) = self.read_frame(Some(deadline)).await? {
+                match reply_seq(&frame.message) {
+                    Some(s) if s == seq => {
+                        if !matches!(msg, HostMessage::Heartbeat | HostMessage::Ping { .. }) {
+                            self.owe_answer = true;
+                        }
+                        return Ok(frame.message);
+                    }
+                    Some(_) => {
+                        if !matches!(
+                            frame.message,
+                            DeviceMessage::Ack { .. } | DeviceMessage::Pong { .. }
+                        ) {
+                            self.stray_replies += 1;
+                        }
+                    }
+                    None => self.pending.push_back(frame.message),
+                }
+            }
+        }
+        let c = self.codec.counters();
+        let detail = if c.rejected() > 0 {
+            format!(
+                " ({} frames rejected meanwhile: {} bad CRC, {} bad COBS, {} wrong version)",
+                c.rejected(),
+                c.bad_crc,
+                c.bad_cobs,
+                c.wrong_version
+            )
+        } else {
+            String::new()
+        };
+        Err(SessionError::NoReply {
+            request: name,
+            attempts: attempts.max(1),
+            timeout: self.options.reply_timeout,
+            detail,
+        })
+    }
+
+    /// Sends a command that is answered by Ack or Nack; a Nack is an error.
+    pub async fn command(&mut self, msg: HostMessage) -> Result<(), SessionError> {
+        self.command_attempts(msg, self.options.attempts).await
+    }
+
+    /// Like [`Session::command`], sending at most `attempts` times (1 for commands
+    /// that must not be repeated blindly, such as SpinUp and Brake).
+    pub async fn command_attempts(
+        &mut self,
+        msg: HostMessage,
+        attempts: u32,
+    ) -> Result<(), SessionError> {
+        let name = msg.name();
+        match self.request_attempts(msg, attempts).await? {
+            DeviceMessage::Ack { .. } => Ok(()),
+            DeviceMessage::Nack { reason, .. } => Err(SessionError::Nack {
+                request: name,
+                reason,
+            }),
+            other => Err(SessionError::UnexpectedReply {
+                request: name,
+                got: format!("{other:?}"),
+            }),
+        }
+    }
+
+    /// Asks for the device's status.
+    pub async fn status(&mut self) -> Result<Status, SessionError> {
+        match self.request(HostMessage::GetStatus).await? {
+            DeviceMessage::Status(s) => Ok(s),
+            DeviceMessage::Nack { reason, .. } => Err(SessionError::Nack {
+                request: "get_status",
+                reason,
+            }),
+            other => Err(SessionError::UnexpectedReply {
+                request: "get_status",
+                got: format!("{other:?}"),
+            }),
+        }
+    }
+
+    /// Sends a configuration; remembered once accepted.
+    pub async fn configure(&mut self, config: Config) -> Result<(), SessionError> {
+        self.command(HostMessage::Configure(config)).await?;
+        self.config = Some(config);
+        Ok(())
+    }
+
+    /// Brings the device to Idle: clears a latched fault once the flywheel is
+    /// still, stops a profile left running by an earlier client. Waits at most
+    /// `within` of device time.
+    pub async fn ensure_idle(&mut self, within: Duration) -> Result<Status, SessionError> {
+        let start = self.status().await?;
+        let limit = start.time_us + within.as_micros() as u64;
+        let mut status = start;
+        let mut stop_sent = false;
+        loop {
+            match status.phase {
+                Phase::Idle => return Ok(status),
+                Phase::Fault => match self.command(HostMessage::ClearFault).await {
+                    Ok(()) | Err(SessionError::Nack { .. }) => {}
+                    Err(e) => return Err(e),
+                },
+                Phase::SpinUp | Phase::Hold | Phase::Brake => {
+                    if !stop_sent {
+                        match self.command(HostMessage::Stop).await {
+                            Ok(()) | Err(SessionError::Nack { .. }) => stop_sent = true,
+                            Err(e) => return Err(e),
+                        }
+                    }
+                }
+                Phase::Stopping => {}
+            }
+            if status.time_us > limit {
+                return Err(SessionError::UnexpectedReply {
+                    request: "stop",
+                    got: format!(
+                        "device still in phase {} after {within:?} of device time",
+                        status.phase.name()
+                    ),
+                });
+            }
+            // Let device time pass (telemetry) before asking again.
+            let until = self.device_time_us + 20_000;
+            while self.device_time_us < until {
+                self.next_message().await?;
+            }
+            self.discard_pending();
+            status = self.status().await?;
+        }
+    }
+}

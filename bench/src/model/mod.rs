@@ -1,7 +1,0 @@
-//! The paper's physics: parameters, DC motor, speed controller design, hop model and
-//! the jump planner. Pure computation, no I/O besides reading a parameter file.
-pub mod design;
-pub mod hop;
-pub mod motor;
-pub mod params;
-pub mod planner;

@@ -1,0 +1,365 @@
+//! `hopbench brake`: one braking experiment on a device, recorded to MCAP.
+//!
+//! Spin up to omega, hold, brake in the given time (or at maximum effort), stop;
+//! print the reached omega_f, the measured braking time, the peak current, link
+//! statistics and, with a slope and a distance, where the model says the hop lands.
+//! SIGINT/SIGTERM stop the motor (controlled stop), finish the file and exit with
+//! status 130.
+use std::path::PathBuf;
+use std::process::ExitCode;
+use std::time::{SystemTime, UNIX_EPOCH};
+
+use anyhow::{bail, Context};
+use tokio_util::sync::CancellationToken;
+
+use super::mock::MockArgs;
+use super::Global;
+use hopbench_bench::experiment::{
+    bench_config, run_experiment, BrakeMode, ExperimentOutcome, ExperimentSpec,
+};
+use hopbench_bench::link::session::{Session, SessionOptions};
+use hopbench_bench::link::transport::DeviceSpec;
+use hopbench_model::hop::{forward, BrakeSpec, HopPrediction};
+use hopbench_model::params::Params;
+use hopbench_model::planner::{plan, PlanMode};
+use hopbench_recording::writer::{Recorder, RecordingInfo};
+use hopbench_recording::{LinkRecord, Outcome};
+
+/// Exit status after a shutdown signal.
+pub const EXIT_INTERRUPTED: u8 = 130;
+/// Exit status of an aborted experiment.
+pub const EXIT_ABORTED: u8 = 1;
+
+/// Which planner `--plan` uses.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum PlanModeArg {
+    /// The paper's ideal brake.
+    Paper,
+    /// The supply-limited brake.
+    Compensated,
+}
+
+/// Arguments of `hopbench brake`.
+#[derive(Debug, clap::Args)]
+pub struct Args {
+    /// Flywheel speed to reach before braking, rad/s.
+    #[arg(
+        long,
+        value_name = "W",
+        required_unless_present = "plan",
+        allow_negative_numbers = true
+    )]
+    pub omega: Option<f64>,
+    /// Braking time dt, s (a linear ramp to zero).
+    #[arg(
+        long,
+        value_name = "S",
+        conflicts_with = "max_effort",
+        allow_negative_numbers = true
+    )]
+    pub brake_time: Option<f64>,
+    /// Brake at maximum effort (full voltage inversion) instead of a timed ramp.
+    #[arg(long)]
+    pub max_effort: bool,
+    /// Take omega and the braking time from the planner for --distance on --slope.
+    #[arg(long, requires_all = ["distance", "slope"], conflicts_with_all = ["omega", "brake_time", "max_effort"])]
+    pub plan: bool,
+    /// Planner for --plan.
+    #[arg(long, value_enum, default_value_t = PlanModeArg::Compensated)]
+    pub plan_mode: PlanModeArg,
+    /// Surface slope of the hop, degrees (with --distance: predict the landing).
+    #[arg(long, value_name = "DEG", allow_hyphen_values = true)]
+    pub slope: Option<f64>,
+    /// Target hop distance, m.
+    #[arg(long, value_name = "M")]
+    pub distance: Option<f64>,
+    /// The device: auto (the single attached MKR1000), mock (in process) or a path.
+    #[arg(long, value_name = "DEV", default_value = "auto")]
+    pub device: DeviceSpec,
+    /// Recording to write (default brake-<unix time>.mcap).
+    #[arg(long, value_name = "FILE.mcap")]
+    pub out: Option<PathBuf>,
+    /// Telemetry decimation: record one sample every N ticks.
+    #[arg(long, value_name = "N", default_value_t = 1)]
+    pub decimation: u16,
+    /// Spin-up ramp, rad/s^2.
+    #[arg(long, value_name = "RATE", default_value_t = 2000.0)]
+    pub ramp: f64,
+    /// Hold time before braking, s.
+    #[arg(long, value_name = "S", default_value_t = 0.2)]
+    pub hold: f64,
+    /// Experiment id in the recording.
+    #[arg(long, default_value = "brake")]
+    pub id: String,
+    /// Wall-clock time without data after which the link counts as lost, s.
+    #[arg(long, value_name = "S", default_value_t = 5.0)]
+    pub link_timeout: f64,
+    /// Print the result as JSON.
+    #[arg(long)]
+    pub json: bool,
+    /// Options of `--device mock`.
+    #[command(flatten)]
+    pub mock: MockArgs,
+}
+
+/// Cancels `token` on SIGINT or SIGTERM (the first one; a second SIGINT kills).
+pub fn cancel_on_signals(token: CancellationToken) -> std::io::Result<()> {
+    use tokio::signal::unix::{signal, SignalKind};
+    let mut term = signal(SignalKind::terminate())?;
+    let mut int = signal(SignalKind::interrupt())?;
+    tokio::spawn(async move {
+        tokio::select! {
+            _ = term.recv() => {}
+            _ = int.recv() => {}
+        }
+        token.cancel();
+        // A second Ctrl-C ends at once.
+        int.recv().await;
+        std::process::exit(EXIT_INTERRUPTED as i32);
+    });
+    Ok(())
+}
+
+fn default_out() -> PathBuf {
+    let secs = SystemTime::now()
+        .duration_since(UNIX_EPOCH)
+        .map(|d| d.as_secs())
+        .unwrap_or(0);
+    PathBuf::from(format!("brake-{secs}.mcap"))
+}
+
+/// The experiment the arguments ask for.
+fn spec_of(args: &Args, params: &Params) -> anyhow::Result<ExperimentSpec> {
+    let (omega, brake) = if args.plan {
+        let (d, s) = (args.distance.unwrap_or(0.0), args.slope.unwrap_or(0.0));
+        let mode = match args.plan_mode {
+            PlanModeArg::Paper => PlanMode::Paper,
+            PlanModeArg::Compensated => PlanMode::Compensated,
+        };
+        let p =
+            plan(params, d, s, mode).with_context(|| format!("cannot plan {d} m on {s} deg"))?;
+        for w in &p.warnings {
+            eprintln!("hopbench brake: plan warning: {w}");
+        }
+        let brake = if p.brake_time_s > 0.0 {
+            BrakeMode::Ramp {
+                time_s: p.brake_time_s,
+            }
+        } else {
+            BrakeMode::MaxEffort
+        };
+        (p.omega_f_rad_s, brake)
+    } else {
+        let omega = args.omega.context("--omega is required without --plan")?;
+        let brake = match (args.brake_time, args.max_effort) {
+            (Some(t), false) => BrakeMode::Ramp { time_s: t },
+            (None, true) => BrakeMode::MaxEffort,
+            _ => bail!("give --brake-time S or --max-effort"),
+        };
+        (omega, brake)
+    };
+    if args.slope.is_some() != args.distance.is_some() && !args.plan {
+        bail!("--slope and --distance go together (to predict the landing)");
+    }
+    let mut spec = ExperimentSpec::new(args.id.clone(), omega, brake);
+    spec.ramp_rad_s2 = args.ramp;
+    spec.hold_s = args.hold;
+    spec.decimation = args.decimation;
+    spec.slope_deg = args.slope;
+    spec.target_m = args.distance;
+    spec.validate()?;
+    Ok(spec)
+}
+
+/// Runs the command.
+pub fn run(args: Args, global: &Global) -> anyhow::Result<ExitCode> {
+    let mut params = Params::load_or_default(global.robot.as_deref())?;
+    args.mock.apply_seed(&mut params);
+    let spec = spec_of(&args, &params)?;
+    if !(args.link_timeout.is_finite() && args.link_timeout > 0.0) {
+        bail!("--link-timeout must be a positive number of seconds");
+    }
+    let mock_options = args.mock.options()?;
+    let out = args.out.clone().unwrap_or_else(default_out);
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+        .context("cannot start the async runtime")?;
+    rt.block_on(async move {
+        let shutdown = CancellationToken::new();
+        cancel_on_signals(shutdown.clone())?;
+        let opened = hopbench_bench::link::transport::open(
+            &args.device,
+            &params,
+            mock_options,
+            CancellationToken::new(),
+        )
+        .with_context(|| format!("cannot open device {}", args.device))?;
+        let options = SessionOptions {
+            link_silence: std::time::Duration::from_secs_f64(args.link_timeout),
+            ..SessionOptions::default()
+        };
+        let mut session = tokio::select! {
+            s = Session::connect(opened.stream, options) => s
+                .with_context(|| format!("handshake with {} failed", opened.description))?,
+            _ = shutdown.cancelled() => bail!("interrupted before the device answered"),
+        };
+        let config = bench_config(&params, session.info(), spec.decimation)?;
+        session
+            .configure(config)
+            .await
+            .context("the device refused the controller configuration")?;
+        let info = RecordingInfo {
+            run: session.run_metadata(),
+            robot_toml: params.to_toml_string(),
+        };
+        let mut recorder = Recorder::create(&out, &info)?;
+        let result = run_experiment(&mut session, &spec, &mut recorder, &shutdown).await;
+        // Whatever happened, finish the file before reporting.
+        let finished = recorder.finish();
+        let outcome = result?;
+        let path = finished?;
+        let hop = match (
+            spec.slope_deg,
+            outcome.omega_f_rad_s,
+            outcome.braking_time_s,
+        ) {
+            (Some(slope), Some(w), Some(dt)) if outcome.outcome == Outcome::Completed => {
+                Some(forward(&params, w, BrakeSpec::Time(dt), slope))
+            }
+            _ => None,
+        };
+        report(
+            &args,
+            &opened.description,
+            &session,
+            &spec,
+            &outcome,
+            &path,
+            hop,
+        )?;
+        Ok(if shutdown.is_cancelled() {
+            ExitCode::from(EXIT_INTERRUPTED)
+        } else if outcome.outcome == Outcome::Aborted {
+            ExitCode::from(EXIT_ABORTED)
+        } else {
+            ExitCode::SUCCESS
+        })
+    })
+}
+
+fn link_line(l: &LinkRecord) -> String {
+    format!(
+        "{} frames received, {} sent, rejected: {} bad CRC, {} bad COBS, {} undecodable, \
+         {} oversize, {} wrong version; {} sequence gaps, {} telemetry dropped",
+        l.frames_received,
+        l.frames_sent,
+        l.bad_crc,
+        l.bad_cobs,
+        l.undecodable,
+        l.oversize,
+        l.wrong_version,
+        l.sequence_gaps,
+        l.telemetry_dropped
+    )
+}
+
+fn report(
+    args: &Args,
+    device: &str,
+    session: &Session,
+    spec: &ExperimentSpec,
+    o: &ExperimentOutcome,
+    path: &std::path::Path,
+    hop: Option<Result<HopPrediction, hopbench_model::hop::HopError>>,
+) -> anyhow::Result<()> {
+    let info = session.info();
+    if args.json {
+        let hop_json = match &hop {
+            Some(Ok(h)) => serde_json::json!({
+                "slope_deg": h.slope_deg,
+                "omega_f_rad_s": h.omega_f_rad_s,
+                "brake_time_s": h.brake_time_s,
+                "launch_angle_deg": h.launch_angle_deg,
+                "launch_speed_m_s": h.launch_speed_m_s,
+                "distance_m": h.distance_m,
+                "flight_time_s": h.flight_time_s,
+                "target_m": spec.target_m,
+            }),
+            Some(Err(e)) => serde_json::json!({ "error": e.to_string() }),
+            None => serde_json::Value::Null,
+        };
+        let v = serde_json::json!({
+            "device": device,
+            "firmware_version": info.firmware_version,
+            "build_id": info.build_id,
+            "device_id": info.device_id_hex(),
+            "spec": spec,
+            "result": o,
+            "hop": hop_json,
+            "recording": path,
+        });
+        println!("{}", serde_json::to_string_pretty(&v)?);
+        return Ok(());
+    }
+    let commanded = match spec.brake {
+        BrakeMode::Ramp { time_s } => format!("commanded {time_s:.3} s"),
+        BrakeMode::MaxEffort => "maximum effort".into(),
+    };
+    let opt = |x: Option<f64>, unit: &str, prec: usize| {
+        x.map(|v| format!("{v:.prec$} {unit}"))
+            .unwrap_or_else(|| "not measured".into())
+    };
+    println!(
+        "device          {device}: firmware {} ({}), id {}",
+        info.firmware_version,
+        info.build_id,
+        info.device_id_hex()
+    );
+    match (&o.outcome, &o.reason) {
+        (Outcome::Completed, _) => println!("experiment      {}: completed", o.id),
+        (_, r) => println!(
+            "experiment      {}: ABORTED: {}",
+            o.id,
+            r.as_deref().unwrap_or("no reason given")
+        ),
+    }
+    println!(
+        "omega_f         {} (target {:.2} rad/s{})",
+        opt(o.omega_f_rad_s, "rad/s", 2),
+        spec.omega_rad_s,
+        if o.settled { "" } else { ", did not settle" }
+    );
+    println!(
+        "braking time    {} ({commanded})",
+        opt(o.braking_time_s, "s", 4)
+    );
+    println!("peak current    {:.3} A", o.peak_current_a);
+    println!(
+        "samples         {} recorded, {} lost (decimation {}), {:.3} s of device time",
+        o.samples, o.samples_lost, spec.decimation, o.duration_s
+    );
+    println!("link (host)     {}", link_line(&o.host_link));
+    match &o.device_link {
+        Some(l) => println!("link (device)   {}", link_line(l)),
+        None => println!("link (device)   not read (link lost)"),
+    }
+    match hop {
+        Some(Ok(h)) => println!(
+            "hop             on {:.1} deg lands at {:.2} m{} (launch {:.2} deg at {:.4} m/s, flight {:.0} s)",
+            h.slope_deg,
+            h.distance_m,
+            spec.target_m
+                .map(|t| format!(" (target {t} m, error {:+.1} %)", (h.distance_m - t) / t * 100.0))
+                .unwrap_or_default(),
+            h.launch_angle_deg,
+            h.launch_speed_m_s,
+            h.flight_time_s
+        ),
+        Some(Err(e)) => println!("hop             no prediction: {e}"),
+        None => {}
+    }
+    println!("recording       {}", path.display());
+    Ok(())
+}

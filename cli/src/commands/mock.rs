@@ -1,0 +1,158 @@
+//! `hopbench mock`: serve the simulated bench on a pseudo-terminal, so any serial
+//! client (`hopbench brake --device /dev/pts/N`, a terminal program) can talk to it.
+use std::io::Write;
+use std::process::ExitCode;
+
+use anyhow::Context;
+use tokio_util::sync::CancellationToken;
+
+use super::Global;
+use hopbench_bench::link::transport::pty::PtyPair;
+use hopbench_model::params::Params;
+use hopbench_sim::{Advertise, FaultConfig, MockDevice, MockOptions};
+
+/// Options of the mock device, shared by `hopbench mock` and `--device mock`.
+#[derive(Debug, Clone, clap::Args)]
+#[command(next_help_heading = "Mock device")]
+pub struct MockArgs {
+    /// Seed of the plant's noise (replaces `[mock] seed` of the robot file).
+    #[arg(long, value_name = "N")]
+    pub seed: Option<u64>,
+    /// Pace the device to real time (default: flat out, the clock waiting for the
+    /// link); a full transmit buffer then drops telemetry as the board does.
+    #[arg(long)]
+    pub realtime: bool,
+    /// Probability that a sent byte is corrupted (one bit flipped).
+    #[arg(long, value_name = "P", default_value_t = 0.0)]
+    pub corrupt_rate: f64,
+    /// Probability that a sent byte is dropped.
+    #[arg(long, value_name = "P", default_value_t = 0.0)]
+    pub drop_rate: f64,
+    /// Probability that a sent frame is delayed by --delay-ms.
+    #[arg(long, value_name = "P", default_value_t = 0.0)]
+    pub delay_rate: f64,
+    /// Delay of a delayed frame, ms of wall time.
+    #[arg(long, value_name = "MS", default_value_t = 20)]
+    pub delay_ms: u64,
+    /// Freeze the device after sending this many frames...
+    #[arg(long, value_name = "N")]
+    pub stall_after_frames: Option<u64>,
+    /// ...for this long, ms of wall time.
+    #[arg(long, value_name = "MS", default_value_t = 1000)]
+    pub stall_ms: u64,
+    /// Disconnect (pull the cable) after sending this many frames.
+    #[arg(long, value_name = "N")]
+    pub disconnect_after_frames: Option<u64>,
+    /// Seed of the fault injector.
+    #[arg(long, value_name = "N", default_value_t = 0)]
+    pub fault_seed: u64,
+    /// Claim this protocol version in the HelloAck (to test a mismatch).
+    #[arg(long, value_name = "V")]
+    pub advertise_version: Option<u16>,
+    /// Claim this schema fingerprint in the HelloAck, hex (to test a mismatch).
+    #[arg(long, value_name = "HEX", value_parser = parse_hex_u32)]
+    pub advertise_fingerprint: Option<u32>,
+}
+
+fn parse_hex_u32(s: &str) -> Result<u32, String> {
+    let digits = s.trim_start_matches("0x").trim_start_matches("0X");
+    u32::from_str_radix(digits, 16).map_err(|e| format!("not a 32-bit hex number: {e}"))
+}
+
+impl MockArgs {
+    /// The mock's run options.
+    pub fn options(&self) -> anyhow::Result<MockOptions> {
+        let faults = FaultConfig {
+            seed: self.fault_seed,
+            drop_rate: self.drop_rate,
+            corrupt_rate: self.corrupt_rate,
+            delay_rate: self.delay_rate,
+            delay_ms: self.delay_ms,
+            stall_after_frames: self.stall_after_frames,
+            stall_ms: self.stall_ms,
+            disconnect_after_frames: self.disconnect_after_frames,
+        };
+        faults.validate()?;
+        Ok(MockOptions {
+            realtime: self.realtime,
+            faults,
+            advertise: Advertise {
+                protocol_version: self.advertise_version,
+                schema_fingerprint: self.advertise_fingerprint,
+            },
+            ..MockOptions::default()
+        })
+    }
+
+    /// Writes `--seed` into the robot parameters' `[mock]` table.
+    pub fn apply_seed(&self, params: &mut Params) {
+        if let Some(seed) = self.seed {
+            let table = params.mock.get_or_insert_with(toml::Table::new);
+            // TOML integers are i64; the seed's bits are kept.
+            table.insert("seed".into(), toml::Value::Integer(seed as i64));
+        }
+    }
+}
+
+/// Arguments of `hopbench mock`.
+#[derive(Debug, clap::Args)]
+pub struct Args {
+    /// Serve on a new pseudo-terminal and print its path (the only server kind;
+    /// in-process use is `--device mock` of the other commands).
+    #[arg(long)]
+    pub pty: bool,
+    /// Print the summary at exit as JSON.
+    #[arg(long)]
+    pub json: bool,
+    /// Mock options.
+    #[command(flatten)]
+    pub mock: MockArgs,
+}
+
+/// Serves the mock until SIGINT/SIGTERM or the injected disconnect.
+pub fn run(args: Args, global: &Global) -> anyhow::Result<ExitCode> {
+    if !args.pty {
+        anyhow::bail!(
+            "nothing to serve: pass --pty to serve the mock on a pseudo-terminal \
+             (other commands reach it in process with --device mock)"
+        );
+    }
+    let mut params = Params::load_or_default(global.robot.as_deref())?;
+    args.mock.apply_seed(&mut params);
+    let options = args.mock.options()?;
+    let device = MockDevice::new(&params, options)?;
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .context("cannot start the async runtime")?;
+    rt.block_on(async move {
+        let pty = PtyPair::open()?;
+        let path = pty.path().to_string();
+        let (master, guard) = pty.into_parts();
+        let mut out = std::io::stdout().lock();
+        writeln!(out, "{path}")?;
+        out.flush()?;
+        drop(out);
+        let shutdown = CancellationToken::new();
+        super::brake::cancel_on_signals(shutdown.clone())?;
+        let summary = device.serve(master, shutdown).await;
+        drop(guard);
+        if args.json {
+            eprintln!("{}", serde_json::to_string(&summary)?);
+        } else {
+            eprintln!(
+                "hopbench mock: {:?} after {} ticks ({:.3} s of device time); \
+                 {} frames sent, {} received, {} rejected; injected {} corrupted and {} dropped bytes",
+                summary.exit,
+                summary.ticks,
+                summary.time_us as f64 * 1e-6,
+                summary.link.frames_sent,
+                summary.link.frames_received,
+                summary.link.rejected(),
+                summary.faults.bytes_corrupted,
+                summary.faults.bytes_dropped
+            );
+        }
+        Ok(ExitCode::SUCCESS)
+    })
+}

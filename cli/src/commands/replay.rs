@@ -1,0 +1,107 @@
+//! `hopbench replay`: score recorded braking responses through the ballistic model.
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use anyhow::Context;
+
+use super::Global;
+use hopbench_bench::replay::{plots, score_paths, sidecar, ModelChoice, ReplayOptions};
+use hopbench_model::params::Params;
+
+/// The command line's spelling of [`ModelChoice`] (the library stays free of clap).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum ModelArg {
+    /// The paper's closed form.
+    ClosedForm,
+    /// The leverage phase over the measured response, then the flight.
+    Leverage,
+    /// Both; the verdict follows the closed form.
+    Both,
+}
+
+impl From<ModelArg> for ModelChoice {
+    fn from(m: ModelArg) -> Self {
+        match m {
+            ModelArg::ClosedForm => ModelChoice::ClosedForm,
+            ModelArg::Leverage => ModelChoice::Leverage,
+            ModelArg::Both => ModelChoice::Both,
+        }
+    }
+}
+
+/// Arguments of `hopbench replay`.
+#[derive(Debug, clap::Args)]
+pub struct Args {
+    /// Recordings (.mcap) or folders of them (searched recursively): a whole campaign.
+    #[arg(required = true, value_name = "PATH")]
+    pub paths: Vec<PathBuf>,
+    /// Model that turns a braking response into a landing; `both` scores with the
+    /// closed form and reports the leverage landing beside it.
+    #[arg(long, value_enum, default_value_t = ModelArg::ClosedForm)]
+    pub model: ModelArg,
+    /// Tolerance on the relative distance error (0.10 = 10 %).
+    #[arg(long, default_value_t = 0.10)]
+    pub tolerance: f64,
+    /// Print the report as JSON.
+    #[arg(long, conflicts_with = "csv")]
+    pub json: bool,
+    /// Print the experiment rows as CSV.
+    #[arg(long)]
+    pub csv: bool,
+    /// With --csv, print the summary rows (per slope and target) instead.
+    #[arg(long, requires = "csv")]
+    pub summary: bool,
+    /// Write the figures (PNG and SVG) into this folder.
+    #[arg(long, value_name = "DIR")]
+    pub plots: Option<PathBuf>,
+    /// Write the scoring results next to each recording (`<file>.replay.json`).
+    #[arg(long)]
+    pub sidecar: bool,
+    /// Worker threads (default: one per core).
+    #[arg(long)]
+    pub threads: Option<usize>,
+}
+
+/// Replays the recordings and prints the report.
+pub fn run(args: Args, global: &Global) -> anyhow::Result<ExitCode> {
+    let params = Params::load_or_default(global.robot.as_deref())?;
+    let options = ReplayOptions {
+        params,
+        model: args.model.into(),
+        tolerance: args.tolerance,
+        keep_traces: args.plots.is_some(),
+        threads: args.threads,
+    };
+    let report = score_paths(&args.paths, &options)?;
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&report.to_json())?);
+    } else if args.csv {
+        if args.summary {
+            print!("{}", report.summary_csv());
+        } else {
+            print!("{}", report.to_csv());
+        }
+    } else {
+        print!("{}", report.render_table());
+    }
+    if args.json || args.csv {
+        // The table carries the notes itself; machine formats get them on stderr.
+        for note in report.file_notes() {
+            eprintln!("hopbench: note: {note}");
+        }
+    }
+    if let Some(dir) = &args.plots {
+        let files = plots::write_plots(&report, &options, dir)
+            .with_context(|| format!("writing plots into {}", dir.display()))?;
+        eprintln!(
+            "hopbench: wrote {} figures into {}",
+            files.len(),
+            dir.display()
+        );
+    }
+    if args.sidecar {
+        let files = sidecar::write_sidecars(&report, &options.params)?;
+        eprintln!("hopbench: wrote {} sidecars", files.len());
+    }
+    Ok(ExitCode::SUCCESS)
+}

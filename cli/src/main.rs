@@ -1,0 +1,17 @@
+//! `hopbench`: the command line of the INAHOPPER flywheel-brake bench.
+//!
+//! Parsing and dispatch live in [`commands`]; this file only turns an error into a
+//! message and an exit code.
+use std::process::ExitCode;
+
+mod commands;
+
+fn main() -> ExitCode {
+    match commands::main() {
+        Ok(code) => code,
+        Err(err) => {
+            eprintln!("hopbench: error: {err:#}");
+            ExitCode::from(2)
+        }
+    }
+}

@@ -1,0 +1,333 @@
+//! A Foxglove WebSocket live view (protocol `foxglove.websocket.v1`) on loopback.
+//!
+//! The server advertises the recording channels (`/telemetry`, `/events`,
+//! `/experiment`, `/link`) with the same JSON Schemas the recordings carry, so the
+//! Foxglove app shows live what it shows from a file. Only the subset of the protocol
+//! a viewer needs is served: `serverInfo`, `advertise`, `subscribe`, `unsubscribe` and
+//! binary `messageData`. Each client reads its own lossy [`Subscriber`], so a slow
+//! viewer loses messages rather than delaying the bench.
+
+use std::collections::HashMap;
+use std::net::SocketAddr;
+use std::sync::Arc;
+use std::time::{SystemTime, UNIX_EPOCH};
+
+use futures_util::{SinkExt, StreamExt};
+use serde::Deserialize;
+use serde_json::json;
+use tokio::net::{TcpListener, TcpStream};
+use tokio::sync::watch;
+use tokio_tungstenite::tungstenite::handshake::server::{Request, Response};
+use tokio_tungstenite::tungstenite::http::HeaderValue;
+use tokio_tungstenite::tungstenite::Message;
+
+use super::api::LiveMessage;
+use super::live::{LiveFeed, Subscriber};
+
+/// The WebSocket subprotocol of the Foxglove live protocol.
+pub const SUBPROTOCOL: &str = "foxglove.websocket.v1";
+/// Opcode of a binary `messageData` frame.
+pub const OP_MESSAGE_DATA: u8 = 0x01;
+
+/// Errors of the live view.
+#[derive(Debug, thiserror::Error)]
+pub enum FoxgloveError {
+    /// Only loopback addresses are served (the view has no authentication).
+    #[error("the Foxglove live view listens on loopback only, not {0}")]
+    NotLoopback(SocketAddr),
+    /// The address could not be bound.
+    #[error("cannot listen on {addr}: {source}")]
+    Bind {
+        /// The address.
+        addr: SocketAddr,
+        /// The cause.
+        source: std::io::Error,
+    },
+}
+
+/// One advertised channel.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Channel {
+    /// Channel id, unique on this server.
+    pub id: u32,
+    /// Topic, as in the recordings (`/telemetry`).
+    pub topic: String,
+    /// Schema name, as in the recordings (`hopbench.Telemetry`).
+    pub schema_name: String,
+    /// The JSON Schema text.
+    pub schema: String,
+}
+
+/// The topic and JSON payload of a live message, if it belongs to a recording channel.
+pub fn payload(msg: &LiveMessage) -> Option<(&'static str, Vec<u8>)> {
+    use hopbench_recording::{TOPIC_EVENTS, TOPIC_EXPERIMENT, TOPIC_LINK, TOPIC_TELEMETRY};
+    let (topic, bytes) = match msg {
+        LiveMessage::Telemetry(m) => (TOPIC_TELEMETRY, serde_json::to_vec(m)),
+        LiveMessage::Event(m) => (TOPIC_EVENTS, serde_json::to_vec(m)),
+        LiveMessage::Experiment(m) => (TOPIC_EXPERIMENT, serde_json::to_vec(m)),
+        LiveMessage::Link(m) => (TOPIC_LINK, serde_json::to_vec(m)),
+        LiveMessage::Job(_) | LiveMessage::Lagged { .. } => return None,
+    };
+    bytes.ok().map(|b| (topic, b))
+}
+
+/// A binary `messageData` frame: opcode, subscription id (u32 LE), timestamp in ns
+/// (u64 LE), payload.
+pub fn message_data(subscription: u32, timestamp_ns: u64, payload: &[u8]) -> Vec<u8> {
+    let mut out = Vec::with_capacity(13 + payload.len());
+    out.push(OP_MESSAGE_DATA);
+    out.extend_from_slice(&subscription.to_le_bytes());
+    out.extend_from_slice(&timestamp_ns.to_le_bytes());
+    out.extend_from_slice(payload);
+    out
+}
+
+/// Binds the live view; refuses any address that is not loopback.
+pub async fn bind(addr: SocketAddr) -> Result<TcpListener, FoxgloveError> {
+    if !addr.ip().is_loopback() {
+        return Err(FoxgloveError::NotLoopback(addr));
+    }
+    TcpListener::bind(addr)
+        .await
+        .map_err(|source| FoxgloveError::Bind { addr, source })
+}
+
+/// Serves viewers until `shutdown` turns true.
+pub async fn serve(
+    listener: TcpListener,
+    channels: Arc<Vec<Channel>>,
+    feed: LiveFeed,
+    mut shutdown: watch::Receiver<bool>,
+) {
+    loop {
+        tokio::select! {
+            accepted = listener.accept() => {
+                if let Ok((stream, _)) = accepted {
+                    let sub = feed.subscribe();
+                    let channels = channels.clone();
+                    let shutdown = shutdown.clone();
+                    tokio::spawn(async move {
+                        let _ = client(stream, channels, sub, shutdown).await;
+                    });
+                }
+            }
+            _ = shutdown.changed() => return,
+        }
+    }
+}
+
+#[derive(Deserialize)]
+#[serde(tag = "op", rename_all = "camelCase")]
+enum ClientOp {
+    Subscribe {
+        subscriptions: Vec<Subscription>,
+    },
+    #[serde(rename_all = "camelCase")]
+    Unsubscribe {
+        subscription_ids: Vec<u32>,
+    },
+    #[serde(other)]
+    Other,
+}
+
+#[derive(Deserialize)]
+#[serde(rename_all = "camelCase")]
+struct Subscription {
+    id: u32,
+    channel_id: u32,
+}
+
+fn now_ns() -> u64 {
+    SystemTime::now()
+        .duration_since(UNIX_EPOCH)
+        .map(|d| d.as_nanos() as u64)
+        .unwrap_or(0)
+}
+
+async fn client(
+    stream: TcpStream,
+    channels: Arc<Vec<Channel>>,
+    mut sub: Subscriber,
+    mut shutdown: watch::Receiver<bool>,
+) -> Result<(), tokio_tungstenite::tungstenite::Error> {
+    let callback = |req: &Request, mut resp: Response| {
+        let offered = req
+            .headers()
+            .get_all("sec-websocket-protocol")
+            .iter()
+            .filter_map(|v| v.to_str().ok())
+            .flat_map(|v| v.split(','))
+            .any(|p| p.trim() == SUBPROTOCOL);
+        if offered {
+            resp.headers_mut().insert(
+                "sec-websocket-protocol",
+                HeaderValue::from_static(SUBPROTOCOL),
+            );
+        }
+        Ok(resp)
+    };
+    let mut ws = tokio_tungstenite::accept_hdr_async(stream, callback).await?;
+    let info = json!({
+        "op": "serverInfo",
+        "name": format!("hopbench {}", env!("CARGO_PKG_VERSION")),
+        "capabilities": [],
+        "supportedEncodings": [],
+        "metadata": {},
+        "sessionId": format!("{}", std::process::id()),
+    });
+    ws.send(Message::text(info.to_string())).await?;
+    let adv: Vec<_> = channels
+        .iter()
+        .map(|c| {
+            json!({
+                "id": c.id,
+                "topic": c.topic,
+                "encoding": "json",
+                "schemaName": c.schema_name,
+                "schema": c.schema,
+                "schemaEncoding": "jsonschema",
+            })
+        })
+        .collect();
+    ws.send(Message::text(
+        json!({"op": "advertise", "channels": adv}).to_string(),
+    ))
+    .await?;
+    // topic -> subscription ids
+    let mut subs: HashMap<String, Vec<u32>> = HashMap::new();
+    loop {
+        tokio::select! {
+            incoming = ws.next() => {
+                let Some(msg) = incoming else { return Ok(()) };
+                match msg? {
+                    Message::Text(t) => match serde_json::from_str::<ClientOp>(&t) {
+                        Ok(ClientOp::Subscribe { subscriptions }) => {
+                            for s in subscriptions {
+                                if let Some(c) = channels.iter().find(|c| c.id == s.channel_id) {
+                                    subs.entry(c.topic.clone()).or_default().push(s.id);
+                                }
+                            }
+                        }
+                        Ok(ClientOp::Unsubscribe { subscription_ids }) => {
+                            for ids in subs.values_mut() {
+                                ids.retain(|i| !subscription_ids.contains(i));
+                            }
+                        }
+                        Ok(ClientOp::Other) | Err(_) => {}
+                    },
+                    Message::Close(_) => return Ok(()),
+                    _ => {}
+                }
+            }
+            live = sub.next() => {
+                let Some(live) = live else { return Ok(()) };
+                if let Some((topic, bytes)) = payload(&live) {
+                    if let Some(ids) = subs.get(topic) {
+                        let t = now_ns();
+                        for &id in ids {
+                            ws.send(Message::binary(message_data(id, t, &bytes))).await?;
+                        }
+                    }
+                }
+            }
+            _ = shutdown.changed() => {
+                let _ = ws.close(None).await;
+                return Ok(());
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use hopbench_recording::{LinkRecord, PhaseName, TelemetryRecord};
+    use tokio_tungstenite::tungstenite::client::IntoClientRequest;
+
+    #[test]
+    fn message_data_frames_follow_the_protocol_layout() {
+        let f = message_data(7, 0x0102030405060708, b"{}");
+        assert_eq!(f[0], 0x01);
+        assert_eq!(&f[1..5], &7u32.to_le_bytes());
+        assert_eq!(&f[5..13], &0x0102030405060708u64.to_le_bytes());
+        assert_eq!(&f[13..], b"{}");
+    }
+
+    #[tokio::test]
+    async fn non_loopback_addresses_are_refused() {
+        let e = bind("0.0.0.0:0".parse().unwrap()).await.unwrap_err();
+        assert!(e.to_string().contains("loopback only"), "{e}");
+    }
+
+    #[tokio::test]
+    async fn a_viewer_gets_the_channels_and_the_messages_it_subscribed_to() {
+        let listener = bind("127.0.0.1:0".parse().unwrap()).await.unwrap();
+        let addr = listener.local_addr().unwrap();
+        let channels = Arc::new(vec![
+            Channel {
+                id: 1,
+                topic: "/telemetry".into(),
+                schema_name: "hopbench.Telemetry".into(),
+                schema: "{\"type\":\"object\"}".into(),
+            },
+            Channel {
+                id: 2,
+                topic: "/link".into(),
+                schema_name: "hopbench.Link".into(),
+                schema: "{\"type\":\"object\"}".into(),
+            },
+        ]);
+        let feed = LiveFeed::new(64);
+        let (stop_tx, stop_rx) = watch::channel(false);
+        let server = tokio::spawn(serve(listener, channels, feed.clone(), stop_rx));
+
+        let mut req = format!("ws://{addr}").into_client_request().unwrap();
+        req.headers_mut().insert(
+            "sec-websocket-protocol",
+            HeaderValue::from_static(SUBPROTOCOL),
+        );
+        let (mut ws, resp) = tokio_tungstenite::connect_async(req).await.unwrap();
+        assert_eq!(
+            resp.headers().get("sec-websocket-protocol").unwrap(),
+            SUBPROTOCOL
+        );
+        let text =
+            |m: Message| serde_json::from_str::<serde_json::Value>(m.to_text().unwrap()).unwrap();
+        let info = text(ws.next().await.unwrap().unwrap());
+        assert_eq!(info["op"], "serverInfo");
+        let adv = text(ws.next().await.unwrap().unwrap());
+        assert_eq!(adv["op"], "advertise");
+        assert_eq!(adv["channels"][0]["topic"], "/telemetry");
+        assert_eq!(adv["channels"][0]["schemaEncoding"], "jsonschema");
+        ws.send(Message::text(
+            r#"{"op":"subscribe","subscriptions":[{"id":42,"channelId":1}]}"#,
+        ))
+        .await
+        .unwrap();
+        // Publish until the subscription is in place; only /telemetry is subscribed.
+        let sample = TelemetryRecord {
+            index: 5,
+            time_us: 2500,
+            speed_rad_s: 1.5,
+            current_a: 0.25,
+            voltage_v: 3.0,
+            reference_rad_s: 2.0,
+            phase: PhaseName::Hold,
+        };
+        let frame = loop {
+            feed.publish(LiveMessage::Link(LinkRecord::default()));
+            feed.publish(LiveMessage::Telemetry(sample));
+            match tokio::time::timeout(std::time::Duration::from_millis(50), ws.next()).await {
+                Ok(Some(Ok(Message::Binary(b)))) => break b,
+                Ok(other) => panic!("unexpected {other:?}"),
+                Err(_) => continue,
+            }
+        };
+        assert_eq!(frame[0], OP_MESSAGE_DATA);
+        assert_eq!(&frame[1..5], &42u32.to_le_bytes());
+        let back: TelemetryRecord = serde_json::from_slice(&frame[13..]).unwrap();
+        assert_eq!(back, sample);
+        stop_tx.send(true).unwrap();
+        server.await.unwrap();
+    }
+}

@@ -1,0 +1,458 @@
+//! Speed controller design by pole placement (dC15..dC21) and its closed-loop simulation.
+//!
+//! The law is u = -K x + G r. K comes from Ackermann's formula, for the discrete model
+//! (Phi, Gamma) and for the continuous one (A, B); G from dC21 (discrete) or dC20
+//! (continuous) so that the speed settles on the reference. Poles are given explicitly
+//! (s- or z-plane) or derived from a 2 % settling time and an overshoot with the standard
+//! second-order mapping zeta = -ln(OS)/sqrt(pi^2 + ln^2 OS), omega_n = 4/(zeta T_s);
+//! an overshoot of 0 means critically damped (zeta = 1, a double pole at -4/T_s).
+use nalgebra::{Complex, Matrix2, RowVector2, Vector2};
+
+/// A complex number (a pole).
+pub type C64 = Complex<f64>;
+
+/// Where the closed-loop poles come from.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum PoleSpec {
+    /// From a 2 % settling time (s) and a percent overshoot (0 = critically damped).
+    Response {
+        /// 2 % settling time, s.
+        settling_s: f64,
+        /// Overshoot, percent, in [0, 100).
+        overshoot_pct: f64,
+    },
+    /// Two s-plane poles (real, or a conjugate pair).
+    S([C64; 2]),
+    /// Two z-plane poles (real, or a conjugate pair).
+    Z([C64; 2]),
+}
+
+/// The plant to design for.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Plant {
+    /// Discrete state transition Phi.
+    pub phi: Matrix2<f64>,
+    /// Discrete input matrix Gamma.
+    pub gamma: Vector2<f64>,
+    /// Sample time, s.
+    pub ts: f64,
+    /// The continuous model (A, B) when known (not when Phi/Gamma were given by hand).
+    pub continuous: Option<(Matrix2<f64>, Vector2<f64>)>,
+}
+
+/// What the step simulation does.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SimSpec {
+    /// Reference speed of the step from rest, rad/s.
+    pub step_rad_s: f64,
+    /// Supply voltage: the controller output is clamped to +/- this, V.
+    pub supply_v: f64,
+    /// Simulated duration, s.
+    pub duration_s: f64,
+}
+
+/// A designed controller with its simulated step response figures.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Design {
+    /// Discrete Phi used.
+    pub phi: Matrix2<f64>,
+    /// Discrete Gamma used.
+    pub gamma: Vector2<f64>,
+    /// Sample time, s.
+    pub ts: f64,
+    /// Discrete state-feedback gain K (Ackermann on Phi, Gamma).
+    pub k: RowVector2<f64>,
+    /// Discrete reference gain G (dC21).
+    pub g: f64,
+    /// Continuous gain (Ackermann on A, B), when the continuous model is known.
+    pub k_continuous: Option<RowVector2<f64>>,
+    /// Continuous reference gain (dC20), when the continuous model is known.
+    pub g_continuous: Option<f64>,
+    /// Closed-loop poles: eigenvalues of Phi - Gamma K.
+    pub poles_z: [C64; 2],
+    /// The same poles mapped to the s-plane, ln(z)/Ts.
+    pub poles_s: [C64; 2],
+    /// Simulated 2 % settling time of the saturated step response, s (None: never settles).
+    pub settling_time_s: Option<f64>,
+    /// Simulated overshoot, percent of the reference (0 when none).
+    pub overshoot_pct: f64,
+}
+
+/// A simulated closed-loop step response.
+#[derive(Debug, Clone, PartialEq)]
+pub struct StepResponse {
+    /// Sample times, s.
+    pub t: Vec<f64>,
+    /// Flywheel speed, rad/s.
+    pub omega: Vec<f64>,
+    /// Motor current, A.
+    pub current: Vec<f64>,
+    /// Applied (saturated) voltage, V.
+    pub voltage: Vec<f64>,
+    /// 2 % settling time, s (None if still outside the band at the end).
+    pub settling_time_s: Option<f64>,
+    /// Overshoot in percent of the reference (0 when none).
+    pub overshoot_pct: f64,
+}
+
+/// Why a design was refused.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum DesignError {
+    /// Settling time not positive.
+    #[error("settling time must be finite and > 0 s, got {0}")]
+    BadSettling(f64),
+    /// Overshoot outside [0, 100).
+    #[error("overshoot must be in [0, 100) percent, got {0}")]
+    BadOvershoot(f64),
+    /// Poles that are neither real nor a conjugate pair give complex gains.
+    #[error("poles {0} and {1} must both be real or a complex-conjugate pair")]
+    NotConjugate(String, String),
+    /// The controllability matrix is singular.
+    #[error("the model is not controllable (controllability matrix is singular)")]
+    Uncontrollable,
+    /// dC20/dC21 divide by zero: the closed loop has a zero DC gain.
+    #[error("the reference gain G is undefined: the closed loop has no DC gain")]
+    NoDcGain,
+    /// Bad simulation input.
+    #[error("simulation {0} must be finite and > 0, got {1}")]
+    BadSim(&'static str, f64),
+}
+
+/// Closed-loop s-plane poles for a 2 % settling time and an overshoot (see module docs).
+pub fn poles_from_response(settling_s: f64, overshoot_pct: f64) -> Result<[C64; 2], DesignError> {
+    if !(settling_s.is_finite() && settling_s > 0.0) {
+        return Err(DesignError::BadSettling(settling_s));
+    }
+    if !(overshoot_pct.is_finite() && (0.0..100.0).contains(&overshoot_pct)) {
+        return Err(DesignError::BadOvershoot(overshoot_pct));
+    }
+    let zeta = if overshoot_pct == 0.0 {
+        1.0
+    } else {
+        let ln = (overshoot_pct / 100.0).ln();
+        -ln / (std::f64::consts::PI.powi(2) + ln * ln).sqrt()
+    };
+    let wn = 4.0 / (zeta * settling_s);
+    let re = -zeta * wn;
+    let im = wn * (1.0 - zeta * zeta).max(0.0).sqrt();
+    Ok([C64::new(re, im), C64::new(re, -im)])
+}
+
+/// Coefficients (a1, a0) of the real polynomial (x - p1)(x - p2) = x^2 + a1 x + a0.
+fn char_poly(p: [C64; 2]) -> Result<(f64, f64), DesignError> {
+    let sum = p[0] + p[1];
+    let prod = p[0] * p[1];
+    let scale = 1e-9 * (1.0 + p[0].norm() + p[1].norm()).powi(2);
+    if sum.im.abs() > scale || prod.im.abs() > scale {
+        return Err(DesignError::NotConjugate(fmt_c(p[0]), fmt_c(p[1])));
+    }
+    Ok((-sum.re, prod.re))
+}
+
+fn fmt_c(c: C64) -> String {
+    format!("{}{:+}j", c.re, c.im)
+}
+
+/// Ackermann's formula: K = [0 1] [B, M B]^-1 phi_d(M), for x' = M x + B u (either
+/// continuous (A, B) or discrete (Phi, Gamma)), placing the eigenvalues of M - B K.
+pub fn ackermann(
+    m: &Matrix2<f64>,
+    b: &Vector2<f64>,
+    poles: [C64; 2],
+) -> Result<RowVector2<f64>, DesignError> {
+    let (a1, a0) = char_poly(poles)?;
+    let wc = Matrix2::from_columns(&[*b, m * b]);
+    let wc_inv = wc.try_inverse().ok_or(DesignError::Uncontrollable)?;
+    let phi_d = m * m + m * a1 + Matrix2::identity() * a0;
+    Ok(RowVector2::new(0.0, 1.0) * wc_inv * phi_d)
+}
+
+/// Reference gain for discrete time, dC21: G = (H (I - Phi + Gamma K)^-1 Gamma)^-1, H = [1 0].
+pub fn reference_gain_discrete(
+    phi: &Matrix2<f64>,
+    gamma: &Vector2<f64>,
+    k: &RowVector2<f64>,
+) -> Result<f64, DesignError> {
+    let m = Matrix2::identity() - phi + gamma * k;
+    let inv = m.try_inverse().ok_or(DesignError::NoDcGain)?;
+    let dc = (inv * gamma)[0];
+    if dc == 0.0 || !dc.is_finite() {
+        return Err(DesignError::NoDcGain);
+    }
+    Ok(1.0 / dc)
+}
+
+/// Reference gain for continuous time, dC20: G = (C (-A + B K)^-1 B)^-1, C = [1 0].
+pub fn reference_gain_continuous(
+    a: &Matrix2<f64>,
+    b: &Vector2<f64>,
+    k: &RowVector2<f64>,
+) -> Result<f64, DesignError> {
+    let m = -a + b * k;
+    let inv = m.try_inverse().ok_or(DesignError::NoDcGain)?;
+    let dc = (inv * b)[0];
+    if dc == 0.0 || !dc.is_finite() {
+        return Err(DesignError::NoDcGain);
+    }
+    Ok(1.0 / dc)
+}
+
+/// Eigenvalues of a real 2x2 matrix, closed form.
+pub fn eigenvalues(m: &Matrix2<f64>) -> [C64; 2] {
+    let half_tr = m.trace() / 2.0;
+    let disc = C64::new(half_tr * half_tr - m.determinant(), 0.0).sqrt();
+    // Larger imaginary part first, so conjugate pairs print as +j then -j.
+    let (p, q) = (C64::new(half_tr, 0.0) + disc, C64::new(half_tr, 0.0) - disc);
+    [p, q]
+}
+
+/// Designs K and G for the plant and poles, and simulates the saturated step.
+pub fn design(plant: &Plant, poles: &PoleSpec, sim: &SimSpec) -> Result<Design, DesignError> {
+    let ts = plant.ts;
+    if !(ts.is_finite() && ts > 0.0) {
+        return Err(DesignError::BadSim("sample time", ts));
+    }
+    let (s_poles, z_poles) = match *poles {
+        PoleSpec::Response {
+            settling_s,
+            overshoot_pct,
+        } => {
+            let s = poles_from_response(settling_s, overshoot_pct)?;
+            (s, s.map(|p| (p * ts).exp()))
+        }
+        PoleSpec::S(s) => (s, s.map(|p| (p * ts).exp())),
+        PoleSpec::Z(z) => (z.map(|p| p.ln() / ts), z),
+    };
+    let k = ackermann(&plant.phi, &plant.gamma, z_poles)?;
+    let g = reference_gain_discrete(&plant.phi, &plant.gamma, &k)?;
+    let (k_continuous, g_continuous) = match plant.continuous {
+        Some((a, b)) => {
+            let kc = ackermann(&a, &b, s_poles)?;
+            let gc = reference_gain_continuous(&a, &b, &kc)?;
+            (Some(kc), Some(gc))
+        }
+        None => (None, None),
+    };
+    let cl = plant.phi - plant.gamma * k;
+    let poles_z = eigenvalues(&cl);
+    let poles_s = poles_z.map(|z| z.ln() / ts);
+    let resp = simulate_step(plant, &k, g, sim)?;
+    Ok(Design {
+        phi: plant.phi,
+        gamma: plant.gamma,
+        ts,
+        k,
+        g,
+        k_continuous,
+        g_continuous,
+        poles_z,
+        poles_s,
+        settling_time_s: resp.settling_time_s,
+        overshoot_pct: resp.overshoot_pct,
+    })
+}
+
+/// Simulates the discrete closed loop u = sat(-K x + G r) from rest with a constant
+/// reference, the voltage clamped at +/- the supply.
+pub fn simulate_step(
+    plant: &Plant,
+    k: &RowVector2<f64>,
+    g: f64,
+    sim: &SimSpec,
+) -> Result<StepResponse, DesignError> {
+    for (name, v) in [
+        ("step", sim.step_rad_s),
+        ("supply voltage", sim.supply_v),
+        ("duration", sim.duration_s),
+    ] {
+        if !(v.is_finite() && v > 0.0) {
+            return Err(DesignError::BadSim(name, v));
+        }
+    }
+    let n = (sim.duration_s / plant.ts).ceil() as usize + 1;
+    let r = sim.step_rad_s;
+    let mut x = Vector2::zeros();
+    let mut out = StepResponse {
+        t: Vec::with_capacity(n),
+        omega: Vec::with_capacity(n),
+        current: Vec::with_capacity(n),
+        voltage: Vec::with_capacity(n),
+        settling_time_s: None,
+        overshoot_pct: 0.0,
+    };
+    for i in 0..n {
+        let u = (-(k * x)[0] + g * r).clamp(-sim.supply_v, sim.supply_v);
+        out.t.push(i as f64 * plant.ts);
+        out.omega.push(x[0]);
+        out.current.push(x[1]);
+        out.voltage.push(u);
+        x = plant.phi * x + plant.gamma * u;
+    }
+    let band = 0.02 * r.abs();
+    let last_out = out.omega.iter().rposition(|y| (y - r).abs() > band);
+    out.settling_time_s = match last_out {
+        None => Some(0.0),
+        Some(i) if i + 1 < n => Some(out.t[i + 1]),
+        Some(_) => None,
+    };
+    let peak = out.omega.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
+    out.overshoot_pct = ((peak - r) / r * 100.0).max(0.0);
+    Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::motor::MotorModel;
+    use crate::params::Params;
+
+    fn paper_printed() -> Plant {
+        Plant {
+            phi: Matrix2::new(0.9992, 0.5821, -0.0012, 0.7242),
+            gamma: Vector2::new(0.0090, 0.0252),
+            ts: 5e-4,
+            continuous: None,
+        }
+    }
+
+    fn sim() -> SimSpec {
+        SimSpec {
+            step_rad_s: 300.0,
+            supply_v: 24.0,
+            duration_s: 1.0,
+        }
+    }
+
+    #[test]
+    fn printed_k_from_printed_matrices() {
+        let s = [C64::new(-38.85, 12.59), C64::new(-38.85, -12.59)];
+        let d = design(&paper_printed(), &PoleSpec::S(s), &sim()).unwrap();
+        assert!((d.k[0] - (-0.0246)).abs() < 1e-3, "{}", d.k);
+        assert!((d.k[1] - (-9.4392)).abs() < 1e-3, "{}", d.k);
+        // NOTES.md: dC21 gives 0.0238 on the printed matrices.
+        assert!((d.g - 0.0238).abs() < 5e-5, "{}", d.g);
+    }
+
+    #[test]
+    fn placed_poles_are_the_closed_loop_eigenvalues() {
+        let p = Params::default_paper();
+        let m = MotorModel::new(p.motor);
+        let dz = m.discretize(5e-4).unwrap();
+        let plant = Plant {
+            phi: dz.phi,
+            gamma: dz.gamma,
+            ts: dz.ts,
+            continuous: Some(m.continuous()),
+        };
+        let want = [C64::new(-38.85, 12.59), C64::new(-38.85, -12.59)];
+        let d = design(&plant, &PoleSpec::S(want), &sim()).unwrap();
+        for (got, w) in d.poles_s.iter().zip(want) {
+            assert!((got - w).norm() < 1e-6, "{got} vs {w}");
+        }
+        // Continuous design: eigenvalues of A - B Kc.
+        let (a, b) = plant.continuous.unwrap();
+        let ev = eigenvalues(&(a - b * d.k_continuous.unwrap()));
+        for (got, w) in ev.iter().zip(want) {
+            assert!((got - w).norm() < 1e-6, "{got} vs {w}");
+        }
+        // Unit DC gain of both closed loops.
+        let gc = d.g_continuous.unwrap();
+        let dc_c = -((a - b * d.k_continuous.unwrap()).try_inverse().unwrap() * b * gc)[0];
+        assert!((dc_c - 1.0).abs() < 1e-9);
+        let cl = plant.phi - plant.gamma * d.k;
+        let dc_d = ((Matrix2::identity() - cl).try_inverse().unwrap() * plant.gamma * d.g)[0];
+        assert!((dc_d - 1.0).abs() < 1e-9);
+    }
+
+    #[test]
+    fn response_mapping() {
+        let p = poles_from_response(0.1, 0.0).unwrap();
+        assert_eq!(p[0], C64::new(-40.0, 0.0));
+        assert_eq!(p[1], C64::new(-40.0, 0.0));
+        let p = poles_from_response(0.1, 10.0).unwrap();
+        let zeta = -p[0].re / p[0].norm();
+        let os = (-std::f64::consts::PI * zeta / (1.0 - zeta * zeta).sqrt()).exp();
+        assert!((os - 0.1).abs() < 1e-12);
+        assert!((4.0 / -p[0].re - 0.1).abs() < 1e-12);
+        assert!(poles_from_response(0.0, 0.0).is_err());
+        assert!(poles_from_response(0.1, -1.0).is_err());
+        assert!(poles_from_response(0.1, 100.0).is_err());
+    }
+
+    #[test]
+    fn simulation_settles_without_overshoot_when_critically_damped() {
+        let p = Params::default_paper();
+        let m = MotorModel::new(p.motor);
+        let dz = m.discretize(5e-4).unwrap();
+        let plant = Plant {
+            phi: dz.phi,
+            gamma: dz.gamma,
+            ts: dz.ts,
+            continuous: None,
+        };
+        let poles = PoleSpec::Response {
+            settling_s: 0.1,
+            overshoot_pct: 0.0,
+        };
+        // A step small enough that the voltage never saturates: the linear response.
+        let small = SimSpec {
+            step_rad_s: 50.0,
+            ..sim()
+        };
+        let d = design(&plant, &poles, &small).unwrap();
+        let resp = simulate_step(&plant, &d.k, d.g, &small).unwrap();
+        assert!(resp.voltage.iter().all(|v| v.abs() < 24.0));
+        assert!(d.overshoot_pct < 1e-6, "{}", d.overshoot_pct);
+        // Critically damped second order: 2 % settling at about 5.83 / omega_n.
+        let st = d.settling_time_s.unwrap();
+        assert!((st - 5.834 / 40.0).abs() < 0.01, "{st}");
+    }
+
+    #[test]
+    fn saturation_clamps_voltage_and_slows_the_step() {
+        let p = Params::default_paper();
+        let m = MotorModel::new(p.motor);
+        let dz = m.discretize(5e-4).unwrap();
+        let plant = Plant {
+            phi: dz.phi,
+            gamma: dz.gamma,
+            ts: dz.ts,
+            continuous: None,
+        };
+        let s = poles_from_response(0.02, 5.0).unwrap();
+        let k = ackermann(&plant.phi, &plant.gamma, s.map(|p| (p * 5e-4).exp())).unwrap();
+        let g = reference_gain_discrete(&plant.phi, &plant.gamma, &k).unwrap();
+        let fast = simulate_step(
+            &plant,
+            &k,
+            g,
+            &SimSpec {
+                supply_v: 1e6,
+                ..sim()
+            },
+        )
+        .unwrap();
+        let sat = simulate_step(&plant, &k, g, &sim()).unwrap();
+        assert!(sat.voltage.iter().all(|v| v.abs() <= 24.0));
+        assert!(fast.voltage.iter().any(|v| v.abs() > 24.0));
+        assert!(sat.settling_time_s.unwrap() > fast.settling_time_s.unwrap());
+    }
+
+    #[test]
+    fn non_conjugate_poles_are_refused() {
+        let bad = PoleSpec::S([C64::new(-10.0, 1.0), C64::new(-20.0, 3.0)]);
+        let err = design(&paper_printed(), &bad, &sim()).unwrap_err();
+        assert!(matches!(err, DesignError::NotConjugate(..)), "{err}");
+    }
+
+    #[test]
+    fn uncontrollable_model_is_refused() {
+        let plant = Plant {
+            phi: Matrix2::identity(),
+            gamma: Vector2::new(1.0, 0.0),
+            ..paper_printed()
+        };
+        let err = design(&plant, &PoleSpec::Z([C64::new(0.5, 0.0); 2]), &sim()).unwrap_err();
+        assert_eq!(err, DesignError::Uncontrollable);
+    }
+}

@@ -1,0 +1,330 @@
+//! Per-experiment measurement of a recorded braking response.
+//!
+//! Fed the messages of a recording in file order, [`ExperimentAccumulator`] follows one
+//! experiment from its `/experiment` start to its end and measures:
+//! - the brake start: the first telemetry sample in the `brake` phase; its speed is
+//!   the omega_f actually reached;
+//! - the braking time: from brake start until the speed falls below the stop threshold
+//!   `max(STOP_FRACTION * omega_f, STOP_FLOOR_RAD_S)`, the crossing interpolated
+//!   linearly between the two samples around it, then extrapolated to zero speed along
+//!   the same slope: `dt = t_cross / (1 - threshold / omega_f)`. The extrapolation
+//!   removes the bias of stopping the clock at the threshold (exact for a linear ramp,
+//!   the ideal response), while the threshold keeps encoder noise near standstill
+//!   from deciding when the brake ended;
+//! - the average braking torque `I_f omega_f / dt` (hop11) and the peak |current|;
+//! - the samples lost in the brake window (brake start to the crossing, including a
+//!   gap just before the first brake sample), from the device tick indices: any loss
+//!   makes the experiment invalid rather than scored on a guess.
+use std::collections::VecDeque;
+
+use serde::Serialize;
+
+use super::telemetry_json::ReplaySample;
+use crate::{EventKindRecord, ExperimentEnd, ExperimentStart, Outcome, PhaseName};
+
+/// The stop threshold, as a fraction of omega_f.
+pub const STOP_FRACTION: f64 = 0.01;
+/// The stop threshold's floor, rad/s: below it the speed measurement is noise.
+pub const STOP_FLOOR_RAD_S: f64 = 0.5;
+/// Samples kept from brake start on (16 s at 2 kHz): bounds memory per experiment.
+pub const WINDOW_CAP: usize = 32 * 1024;
+/// Samples kept before the brake start, for plots.
+pub const PRE_BRAKE_CAP: usize = 400;
+
+/// One telemetry sample of the braking window, time relative to brake start.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct BrakeSample {
+    /// Time since brake start, s (negative before it).
+    pub t_s: f64,
+    /// Measured flywheel speed, rad/s.
+    pub speed_rad_s: f32,
+    /// Speed reference, rad/s.
+    pub reference_rad_s: f32,
+    /// Motor current, A.
+    pub current_a: f32,
+}
+
+/// What was measured of one braking response.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct BrakeMeasurement {
+    /// Speed at brake start, rad/s.
+    pub omega_f_rad_s: f64,
+    /// Measured braking time, s (see the module documentation).
+    pub brake_time_s: f64,
+    /// Stop threshold used, rad/s.
+    pub threshold_rad_s: f64,
+    /// Average braking torque I_f omega_f / dt, N m.
+    pub avg_torque_nm: f64,
+    /// Largest |current| in the brake window, A.
+    pub peak_current_a: f64,
+    /// Samples lost in the brake window.
+    pub samples_lost: u64,
+    /// Samples received in the brake window.
+    pub window_samples: u64,
+}
+
+/// Everything kept of one experiment once it ended.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ExperimentData {
+    /// What was asked.
+    pub start: ExperimentStart,
+    /// How it ended; `None` when the recording has no end record for it.
+    pub end: Option<ExperimentEnd>,
+    /// The measurement, or why there is none (the experiment is then invalid).
+    pub measurement: Result<BrakeMeasurement, String>,
+    /// Samples from brake start on (at most [`WINDOW_CAP`]).
+    pub window: Vec<BrakeSample>,
+    /// Samples just before brake start (at most [`PRE_BRAKE_CAP`]).
+    pub pre_brake: Vec<BrakeSample>,
+    /// Telemetry samples lost anywhere in the experiment.
+    pub samples_lost_total: u64,
+    /// Device faults reported on `/events` during the experiment.
+    pub faults: Vec<String>,
+}
+
+#[derive(Debug)]
+struct BrakeState {
+    t0_us: u64,
+    omega_f: f64,
+    threshold: f64,
+    lost: u64,
+    samples: u64,
+    peak_current: f32,
+    prev: (f64, f64),
+    crossing_s: Option<f64>,
+}
+
+/// Follows one experiment sample by sample.
+#[derive(Debug)]
+pub struct ExperimentAccumulator {
+    start: ExperimentStart,
+    last_index: Option<u32>,
+    lost_total: u64,
+    brake: Option<BrakeState>,
+    pre: VecDeque<(u64, ReplaySample)>,
+    window: Vec<BrakeSample>,
+    faults: Vec<String>,
+}
+
+impl ExperimentAccumulator {
+    /// Starts following the experiment announced by `start`.
+    pub fn new(start: ExperimentStart) -> Self {
+        Self {
+            start,
+            last_index: None,
+            lost_total: 0,
+            brake: None,
+            pre: VecDeque::with_capacity(PRE_BRAKE_CAP),
+            window: Vec::new(),
+            faults: Vec::new(),
+        }
+    }
+
+    /// The experiment's id.
+    pub fn id(&self) -> &str {
+        &self.start.id
+    }
+
+    /// Takes one telemetry sample.
+    #[inline]
+    pub fn telemetry(&mut self, s: &ReplaySample) {
+        let step = self.start.decimation.max(1);
+        let lost = match self.last_index {
+            Some(last) => {
+                let diff = s.index.wrapping_sub(last);
+                if diff == 0 || diff > u32::MAX / 2 {
+                    // A repeated or out-of-order sample: not a loss, not used.
+                    return;
+                }
+                u64::from(diff.div_ceil(step) - 1)
+            }
+            None => 0,
+        };
+        self.last_index = Some(s.index);
+        self.lost_total += lost;
+        let speed = f64::from(s.speed_rad_s);
+        match &mut self.brake {
+            None if s.phase == PhaseName::Brake => {
+                let omega_f = speed;
+                let threshold = (STOP_FRACTION * omega_f).max(STOP_FLOOR_RAD_S);
+                self.brake = Some(BrakeState {
+                    t0_us: s.time_us,
+                    omega_f,
+                    threshold,
+                    lost,
+                    samples: 1,
+                    peak_current: s.current_a.abs(),
+                    prev: (0.0, speed),
+                    crossing_s: (speed < threshold).then_some(0.0),
+                });
+                self.window.push(sample_at(s, 0.0));
+            }
+            None => {
+                if self.pre.len() == PRE_BRAKE_CAP {
+                    self.pre.pop_front();
+                }
+                self.pre.push_back((s.time_us, *s));
+            }
+            Some(b) => {
+                let t = s.time_us.wrapping_sub(b.t0_us) as f64 * 1e-6;
+                if b.crossing_s.is_none() {
+                    b.lost += lost;
+                    b.samples += 1;
+                    b.peak_current = b.peak_current.max(s.current_a.abs());
+                    if speed < b.threshold {
+                        let (tp, vp) = b.prev;
+                        let frac = if vp > speed {
+                            ((vp - b.threshold) / (vp - speed)).clamp(0.0, 1.0)
+                        } else {
+                            1.0
+                        };
+                        b.crossing_s = Some(tp + frac * (t - tp));
+                    }
+                    b.prev = (t, speed);
+                }
+                if self.window.len() < WINDOW_CAP {
+                    self.window.push(sample_at(s, t));
+                }
+            }
+        }
+    }
+
+    /// Takes an `/events` fault.
+    pub fn fault(&mut self, code: &str, value: f32) {
+        self.faults.push(format!("{code} ({value})"));
+    }
+
+    /// Ends the experiment with its end record, or `None` when the recording had none.
+    pub fn finish(self, end: Option<ExperimentEnd>) -> ExperimentData {
+        let measurement = self.measure(end.as_ref());
+        let pre_brake = match &self.brake {
+            Some(b) => self
+                .pre
+                .iter()
+                .map(|(t, s)| sample_at(s, -(b.t0_us.wrapping_sub(*t) as f64) * 1e-6))
+                .collect(),
+            None => Vec::new(),
+        };
+        ExperimentData {
+            start: self.start,
+            end,
+            measurement,
+            window: self.window,
+            pre_brake,
+            samples_lost_total: self.lost_total,
+            faults: self.faults,
+        }
+    }
+
+    fn measure(&self, end: Option<&ExperimentEnd>) -> Result<BrakeMeasurement, String> {
+        if let Some(end) = end {
+            if end.outcome == Outcome::Aborted {
+                return Err(format!(
+                    "aborted: {}",
+                    end.reason.as_deref().unwrap_or("no reason recorded")
+                ));
+            }
+        }
+        let Some(b) = &self.brake else {
+            return Err("no brake phase in the telemetry".into());
+        };
+        if b.omega_f.is_nan() || b.omega_f <= 0.0 {
+            return Err(format!("speed at brake start is {} rad/s", b.omega_f));
+        }
+        if b.lost > 0 {
+            return Err(format!("{} samples lost in the brake window", b.lost));
+        }
+        let Some(t_cross) = b.crossing_s else {
+            let cut = if end.is_none() {
+                " (recording ends inside the brake)"
+            } else {
+                ""
+            };
+            return Err(format!(
+                "speed never fell below the stop threshold {:.3} rad/s{cut}",
+                b.threshold
+            ));
+        };
+        let brake_time_s = t_cross / (1.0 - b.threshold / b.omega_f);
+        Ok(BrakeMeasurement {
+            omega_f_rad_s: b.omega_f,
+            brake_time_s,
+            threshold_rad_s: b.threshold,
+            avg_torque_nm: f64::NAN,
+            peak_current_a: f64::from(b.peak_current),
+            samples_lost: b.lost,
+            window_samples: b.samples,
+        })
+    }
+}
+
+fn sample_at(s: &ReplaySample, t_s: f64) -> BrakeSample {
+    BrakeSample {
+        t_s,
+        speed_rad_s: s.speed_rad_s,
+        reference_rad_s: s.reference_rad_s,
+        current_a: s.current_a,
+    }
+}
+
+/// Fills in what needs the robot's parameters: the average torque I_f omega_f / dt.
+pub fn with_torque(mut m: BrakeMeasurement, flywheel_inertia_kg_m2: f64) -> BrakeMeasurement {
+    m.avg_torque_nm = if m.brake_time_s > 0.0 {
+        flywheel_inertia_kg_m2 * m.omega_f_rad_s / m.brake_time_s
+    } else {
+        f64::INFINITY
+    };
+    m
+}
+
+/// Splits a recording's message stream into experiments.
+#[derive(Debug, Default)]
+pub struct ExperimentSplitter {
+    current: Option<ExperimentAccumulator>,
+    /// Telemetry samples outside any experiment.
+    pub orphan_samples: u64,
+}
+
+impl ExperimentSplitter {
+    /// Takes one telemetry sample.
+    #[inline]
+    pub fn telemetry(&mut self, s: &ReplaySample) {
+        match &mut self.current {
+            Some(acc) => acc.telemetry(s),
+            None => self.orphan_samples += 1,
+        }
+    }
+
+    /// Takes an `/events` message.
+    pub fn event(&mut self, kind: &EventKindRecord) {
+        if let (Some(acc), EventKindRecord::Fault { code, value }) = (&mut self.current, kind) {
+            acc.fault(code, *value);
+        }
+    }
+
+    /// Takes an experiment start; returns the previous experiment if it had no end.
+    pub fn start(&mut self, start: ExperimentStart) -> Option<ExperimentData> {
+        let previous = self.current.take().map(|acc| acc.finish(None));
+        self.current = Some(ExperimentAccumulator::new(start));
+        previous
+    }
+
+    /// Takes an experiment end; returns the finished experiment, or `None` for an end
+    /// without a matching start.
+    pub fn end(&mut self, end: ExperimentEnd) -> Option<ExperimentData> {
+        match self.current.take() {
+            Some(acc) if acc.id() == end.id => Some(acc.finish(Some(end))),
+            Some(acc) => {
+                // An end of another experiment: keep following the current one.
+                self.current = Some(acc);
+                None
+            }
+            None => None,
+        }
+    }
+
+    /// Ends the recording; returns the experiment still open, if any.
+    pub fn finish(&mut self) -> Option<ExperimentData> {
+        self.current.take().map(|acc| acc.finish(None))
+    }
+}

@@ -1,0 +1,582 @@
+//! MCAP recorder: one file per experiment, in the format of
+//! [`crate::schema`].
+//!
+//! A file is written as `NAME.mcap.partial` and becomes `NAME.mcap` only after
+//! [`Recorder::finish`]: the MCAP summary is written (its error checked, not left to
+//! `Drop`), the buffer flushed, the file synced and then renamed. An interrupted run
+//! leaves at most the experiment in progress as a `.partial` file, readable up to its
+//! last flushed chunk. Chunks are zstd-compressed on the writing thread
+//! (`compression_threads(0)`: a worker pool only slowed small chunks down).
+//!
+//! Every channel carries JSON messages with a JSON Schema (the constants below), so
+//! Foxglove plots them and the Python `mcap` package reads them unaided. Log and
+//! publish times are device time on the host-aligned epoch:
+//! `log_time_ns = epoch_ns + time_us * 1000`.
+use std::collections::BTreeMap;
+use std::fs::File;
+use std::io::{BufWriter, Write};
+use std::path::{Path, PathBuf};
+
+use hopbench_protocol::Sample;
+use mcap::records::{MessageHeader, Metadata};
+use serde::Serialize;
+
+use crate::{
+    EventRecord, ExperimentRecord, LinkRecord, RunMetadata, TelemetryRecord, METADATA_ROBOT,
+    METADATA_RUN, SCHEMA_EVENT, SCHEMA_EXPERIMENT, SCHEMA_LINK, SCHEMA_TELEMETRY, TOPIC_EVENTS,
+    TOPIC_EXPERIMENT, TOPIC_LINK, TOPIC_TELEMETRY,
+};
+
+/// JSON Schema of `/telemetry` ([`TelemetryRecord`]).
+pub const JSON_SCHEMA_TELEMETRY: &str = r#"{
+  "$schema": "https://json-schema.org/draft/2020-12/schema",
+  "title": "hopbench.Telemetry",
+  "description": "One control-tick sample as the device sent it.",
+  "type": "object",
+  "properties": {
+    "index": {"type": "integer", "minimum": 0, "description": "device tick index; consecutive samples differ by the decimation"},
+    "time_us": {"type": "integer", "minimum": 0, "description": "device time, microseconds since boot"},
+    "speed_rad_s": {"type": "number", "description": "estimated flywheel speed, rad/s"},
+    "current_a": {"type": "number", "description": "measured motor current, A"},
+    "voltage_v": {"type": "number", "description": "voltage applied to the motor, V (negative when braking by inversion)"},
+    "reference_rad_s": {"type": "number", "description": "speed reference, rad/s"},
+    "phase": {"type": "string", "enum": ["idle", "spin_up", "hold", "brake", "stopping", "fault"], "description": "phase at the tick"}
+  },
+  "required": ["index", "time_us", "speed_rad_s", "current_a", "voltage_v", "reference_rad_s", "phase"]
+}"#;
+
+/// JSON Schema of `/events` ([`EventRecord`]).
+pub const JSON_SCHEMA_EVENT: &str = r#"{
+  "$schema": "https://json-schema.org/draft/2020-12/schema",
+  "title": "hopbench.Event",
+  "description": "A phase change, a fault, a settle, a watchdog expiry, a cleared fault or a refused request; the fields present depend on kind.",
+  "type": "object",
+  "properties": {
+    "index": {"type": "integer", "minimum": 0, "description": "device tick index (0 for host-side events)"},
+    "time_us": {"type": "integer", "minimum": 0, "description": "device time, microseconds since boot"},
+    "kind": {"type": "string", "enum": ["phase_change", "fault", "settled", "watchdog_expired", "fault_cleared", "nack"]},
+    "from": {"type": "string", "description": "phase_change: phase left"},
+    "to": {"type": "string", "description": "phase_change: phase entered"},
+    "code": {"type": "string", "enum": ["overspeed", "overcurrent", "stall", "supply", "sensor", "emergency_stop"], "description": "fault: which check tripped"},
+    "value": {"type": "number", "description": "fault: the offending measurement (rad/s, A or V per code)"},
+    "speed_rad_s": {"type": "number", "description": "settled: speed when settled, rad/s"},
+    "request": {"type": "string", "description": "nack: the refused request"},
+    "reason": {"type": "string", "description": "nack: why it was refused"}
+  },
+  "required": ["index", "time_us", "kind"]
+}"#;
+
+/// JSON Schema of the link counters, shared by `/link` and `/experiment` ends.
+const LINK_PROPERTIES: &str = r#"{
+    "time_us": {"type": "integer", "minimum": 0, "description": "device time when read, microseconds"},
+    "frames_received": {"type": "integer", "minimum": 0, "description": "frames that passed every check"},
+    "bad_crc": {"type": "integer", "minimum": 0, "description": "frames with a bad CRC"},
+    "bad_cobs": {"type": "integer", "minimum": 0, "description": "frames with invalid COBS"},
+    "undecodable": {"type": "integer", "minimum": 0, "description": "frames whose message did not decode"},
+    "oversize": {"type": "integer", "minimum": 0, "description": "frames longer than the maximum"},
+    "wrong_version": {"type": "integer", "minimum": 0, "description": "frames of another protocol version"},
+    "sequence_gaps": {"type": "integer", "minimum": 0, "description": "frames lost per the sequence numbers"},
+    "frames_sent": {"type": "integer", "minimum": 0, "description": "frames sent"},
+    "telemetry_dropped": {"type": "integer", "minimum": 0, "description": "telemetry samples dropped by a full transmit buffer"}
+  }"#;
+
+/// The JSON Schema of `/link` ([`LinkRecord`]).
+pub fn json_schema_link() -> String {
+    format!(
+        r#"{{
+  "$schema": "https://json-schema.org/draft/2020-12/schema",
+  "title": "hopbench.Link",
+  "description": "Link counters of one end (the host's on /link; both inside /experiment end).",
+  "type": "object",
+  "properties": {LINK_PROPERTIES},
+  "required": ["time_us", "frames_received", "bad_crc", "bad_cobs", "undecodable", "oversize", "wrong_version", "sequence_gaps", "frames_sent", "telemetry_dropped"]
+}}"#
+    )
+}
+
+/// The JSON Schema of `/experiment` ([`ExperimentRecord`]).
+pub fn json_schema_experiment() -> String {
+    format!(
+        r#"{{
+  "$schema": "https://json-schema.org/draft/2020-12/schema",
+  "title": "hopbench.Experiment",
+  "description": "kind start: the parameters when the experiment begins; kind end: its outcome and link statistics.",
+  "type": "object",
+  "properties": {{
+    "kind": {{"type": "string", "enum": ["start", "end"]}},
+    "id": {{"type": "string", "description": "experiment identifier"}},
+    "epoch_ns": {{"type": "integer", "description": "start: host wall clock (ns since the Unix epoch) at device time 0; log_time_ns = epoch_ns + time_us * 1000"}},
+    "omega_target_rad_s": {{"type": "number", "description": "start: commanded flywheel speed omega_f, rad/s"}},
+    "brake_time_s": {{"type": ["number", "null"], "description": "start: commanded braking time dt, s; null for maximum effort"}},
+    "ramp_rad_s2": {{"type": "number", "description": "start: spin-up ramp rate, rad/s^2"}},
+    "settle_tolerance_rad_s": {{"type": "number", "description": "start: settle tolerance, rad/s"}},
+    "hold_s": {{"type": "number", "description": "start: hold time, s"}},
+    "decimation": {{"type": "integer", "minimum": 1, "description": "start: telemetry decimation (1 = every tick)"}},
+    "sample_time_s": {{"type": "number", "description": "start: control period, s"}},
+    "slope_deg": {{"type": ["number", "null"], "description": "start: surface slope of the planned hop, deg"}},
+    "target_m": {{"type": ["number", "null"], "description": "start: target distance of the planned hop, m"}},
+    "outcome": {{"type": "string", "enum": ["completed", "aborted"], "description": "end: whether it ran to its end"}},
+    "reason": {{"type": ["string", "null"], "description": "end: why it was aborted"}},
+    "samples": {{"type": "integer", "minimum": 0, "description": "end: telemetry samples recorded"}},
+    "samples_lost": {{"type": "integer", "minimum": 0, "description": "end: samples missing per the sample indices"}},
+    "host_link": {{"type": "object", "properties": {LINK_PROPERTIES}, "description": "end: host-side link counters"}},
+    "device_link": {{"type": ["object", "null"], "properties": {LINK_PROPERTIES}, "description": "end: device-side link counters, if read"}}
+  }},
+  "required": ["kind", "id"]
+}}"#
+    )
+}
+
+/// Why recording failed.
+#[derive(Debug, thiserror::Error)]
+pub enum RecorderError {
+    /// Creating, writing, syncing or renaming the file failed.
+    #[error("recording {path}: {source}")]
+    Io {
+        /// The file.
+        path: PathBuf,
+        /// The cause.
+        #[source]
+        source: std::io::Error,
+    },
+    /// The MCAP writer failed.
+    #[error("recording {path}: MCAP: {source}")]
+    Mcap {
+        /// The file.
+        path: PathBuf,
+        /// The cause.
+        #[source]
+        source: mcap::McapError,
+    },
+    /// The output name does not end in `.mcap`.
+    #[error("recording path {0} must end in .mcap")]
+    BadName(PathBuf),
+    /// A message did not serialize (a bug).
+    #[error("recording: cannot serialize a {0} message: {1}")]
+    Json(&'static str, String),
+}
+
+/// What a recording says about itself (metadata records).
+#[derive(Debug, Clone, PartialEq)]
+pub struct RecordingInfo {
+    /// Host, firmware, device and controller identity ([`METADATA_RUN`]).
+    pub run: RunMetadata,
+    /// The robot file in force, as TOML ([`METADATA_ROBOT`], key `toml`).
+    pub robot_toml: String,
+}
+
+/// Channel ids and per-channel sequence counters.
+#[derive(Debug, Clone, Copy)]
+struct Channel {
+    id: u16,
+    sequence: u32,
+}
+
+/// Writes one experiment's MCAP file.
+pub struct Recorder {
+    writer: Option<mcap::Writer<BufWriter<File>>>,
+    path: PathBuf,
+    partial: PathBuf,
+    telemetry: Channel,
+    events: Channel,
+    experiment: Channel,
+    link: Channel,
+    epoch_ns: u64,
+    buf: Vec<u8>,
+    samples: u64,
+}
+
+/// The `.partial` name a recording is written under.
+pub fn partial_path(path: &Path) -> PathBuf {
+    let mut s = path.as_os_str().to_owned();
+    s.push(".partial");
+    PathBuf::from(s)
+}
+
+impl Recorder {
+    /// Creates `path` (as `path.partial` until finished) with schemas, channels and
+    /// the metadata records.
+    pub fn create(path: &Path, info: &RecordingInfo) -> Result<Self, RecorderError> {
+        if path.extension().and_then(|e| e.to_str()) != Some("mcap") {
+            return Err(RecorderError::BadName(path.to_path_buf()));
+        }
+        let partial = partial_path(path);
+        let io = |source| RecorderError::Io {
+            path: partial.clone(),
+            source,
+        };
+        if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+            std::fs::create_dir_all(dir).map_err(io)?;
+        }
+        let file = File::create(&partial).map_err(io)?;
+        let mc = |source| RecorderError::Mcap {
+            path: partial.clone(),
+            source,
+        };
+        let mut w = mcap::WriteOptions::new()
+            .compression(Some(mcap::Compression::Zstd))
+            .compression_threads(0)
+            .chunk_size(Some(1024 * 1024))
+            .profile("")
+            .library(concat!("hopbench ", env!("CARGO_PKG_VERSION")))
+            .create(BufWriter::with_capacity(256 * 1024, file))
+            .map_err(mc)?;
+        let none = BTreeMap::new();
+        let mut channel =
+            |schema: &str, json: &str, topic: &str| -> Result<Channel, RecorderError> {
+                let sid = w
+                    .add_schema(schema, "jsonschema", json.as_bytes())
+                    .map_err(mc)?;
+                let id = w.add_channel(sid, topic, "json", &none).map_err(mc)?;
+                Ok(Channel { id, sequence: 0 })
+            };
+        let telemetry = channel(SCHEMA_TELEMETRY, JSON_SCHEMA_TELEMETRY, TOPIC_TELEMETRY)?;
+        let events = channel(SCHEMA_EVENT, JSON_SCHEMA_EVENT, TOPIC_EVENTS)?;
+        let experiment = channel(
+            SCHEMA_EXPERIMENT,
+            &json_schema_experiment(),
+            TOPIC_EXPERIMENT,
+        )?;
+        let link = channel(SCHEMA_LINK, &json_schema_link(), TOPIC_LINK)?;
+        let r = &info.run;
+        let run: BTreeMap<String, String> = [
+            ("host_version", &r.host_version),
+            ("firmware_version", &r.firmware_version),
+            ("build_id", &r.build_id),
+            ("device_id", &r.device_id),
+            ("protocol_version", &r.protocol_version),
+            ("schema_fingerprint", &r.schema_fingerprint),
+            ("controller", &r.controller),
+        ]
+        .into_iter()
+        .map(|(k, v)| (k.to_string(), v.clone()))
+        .collect();
+        w.write_metadata(&Metadata {
+            name: METADATA_RUN.into(),
+            metadata: run,
+        })
+        .map_err(mc)?;
+        w.write_metadata(&Metadata {
+            name: METADATA_ROBOT.into(),
+            metadata: BTreeMap::from([("toml".to_string(), info.robot_toml.clone())]),
+        })
+        .map_err(mc)?;
+        Ok(Self {
+            writer: Some(w),
+            path: path.to_path_buf(),
+            partial,
+            telemetry,
+            events,
+            experiment,
+            link,
+            epoch_ns: 0,
+            buf: Vec::with_capacity(512),
+            samples: 0,
+        })
+    }
+
+    /// The final path (valid once finished).
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+
+    /// Sets the host-aligned epoch of the log times (ns at device time 0).
+    pub fn set_epoch(&mut self, epoch_ns: u64) {
+        self.epoch_ns = epoch_ns;
+    }
+
+    /// Telemetry samples written so far.
+    pub fn samples(&self) -> u64 {
+        self.samples
+    }
+
+    fn mcap_err(&self, source: mcap::McapError) -> RecorderError {
+        RecorderError::Mcap {
+            path: self.partial.clone(),
+            source,
+        }
+    }
+
+    fn write<T: Serialize>(
+        &mut self,
+        which: fn(&mut Self) -> &mut Channel,
+        name: &'static str,
+        time_us: u64,
+        value: &T,
+    ) -> Result<(), RecorderError> {
+        self.buf.clear();
+        serde_json::to_writer(&mut self.buf, value)
+            .map_err(|e| RecorderError::Json(name, e.to_string()))?;
+        let t = self.epoch_ns.saturating_add(time_us.saturating_mul(1000));
+        let ch = which(self);
+        let header = MessageHeader {
+            channel_id: ch.id,
+            sequence: ch.sequence,
+            log_time: t,
+            publish_time: t,
+        };
+        ch.sequence = ch.sequence.wrapping_add(1);
+        let Some(w) = self.writer.as_mut() else {
+            unreachable!("the writer lives until finish() consumes the recorder")
+        };
+        let r = w.write_to_known_channel(&header, &self.buf);
+        r.map_err(|e| self.mcap_err(e))
+    }
+
+    /// Writes one telemetry sample.
+    pub fn telemetry(&mut self, sample: &Sample) -> Result<(), RecorderError> {
+        self.samples += 1;
+        self.write(
+            |s| &mut s.telemetry,
+            "telemetry",
+            sample.time_us,
+            &TelemetryRecord::from(sample),
+        )
+    }
+
+    /// Writes one event.
+    pub fn event(&mut self, event: &EventRecord) -> Result<(), RecorderError> {
+        self.write(|s| &mut s.events, "event", event.time_us, event)
+    }
+
+    /// Writes an experiment start or end at device time `time_us`.
+    pub fn experiment(
+        &mut self,
+        record: &ExperimentRecord,
+        time_us: u64,
+    ) -> Result<(), RecorderError> {
+        self.write(|s| &mut s.experiment, "experiment", time_us, record)
+    }
+
+    /// Writes link counters.
+    pub fn link(&mut self, record: &LinkRecord) -> Result<(), RecorderError> {
+        self.write(|s| &mut s.link, "link", record.time_us, record)
+    }
+
+    /// Closes the current chunk and pushes it to the file (an interruption after
+    /// this loses nothing written before).
+    pub fn flush(&mut self) -> Result<(), RecorderError> {
+        let Some(w) = self.writer.as_mut() else {
+            return Ok(());
+        };
+        let r = w.flush();
+        r.map_err(|e| self.mcap_err(e))
+    }
+
+    /// Finishes the file: summary, flush, fsync, rename to the final name.
+    pub fn finish(mut self) -> Result<PathBuf, RecorderError> {
+        let mut w = self
+            .writer
+            .take()
+            .expect("the writer lives until finish() consumes the recorder");
+        w.finish().map_err(|e| self.mcap_err(e))?;
+        let buf = w.into_inner();
+        let io = |source| RecorderError::Io {
+            path: self.partial.clone(),
+            source,
+        };
+        let file = buf.into_inner().map_err(|e| io(e.into_error()))?;
+        file.sync_all().map_err(io)?;
+        drop(file);
+        std::fs::rename(&self.partial, &self.path).map_err(|source| RecorderError::Io {
+            path: self.path.clone(),
+            source,
+        })?;
+        if let Some(dir) = self.path.parent().filter(|d| !d.as_os_str().is_empty()) {
+            // Make the rename itself durable.
+            if let Ok(d) = File::open(dir) {
+                let _ = d.sync_all();
+            }
+        }
+        Ok(self.path.clone())
+    }
+}
+
+impl Drop for Recorder {
+    fn drop(&mut self) {
+        // Not finished (an error unwound past it): close the current chunk so the
+        // .partial file is readable up to here; the summary is left out.
+        if let Some(mut w) = self.writer.take() {
+            let _ = w.flush();
+            let mut inner = w.into_inner();
+            let _ = inner.flush();
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::{EventKindRecord, PhaseName};
+    use hopbench_protocol::Phase;
+
+    fn info() -> RecordingInfo {
+        RecordingInfo {
+            run: RunMetadata {
+                host_version: "0.1.0".into(),
+                firmware_version: "0.1.0".into(),
+                build_id: "dev".into(),
+                device_id: "00".into(),
+                protocol_version: "1".into(),
+                schema_fingerprint: "0x00000000".into(),
+                controller: "{}".into(),
+            },
+            robot_toml: "[robot]\n".into(),
+        }
+    }
+
+    fn sample(i: u32) -> Sample {
+        Sample {
+            index: i,
+            time_us: i as u64 * 500,
+            speed_rad_s: i as f32,
+            current_a: 0.5,
+            voltage_v: 3.0,
+            reference_rad_s: 10.0,
+            phase: Phase::Hold,
+        }
+    }
+
+    #[test]
+    fn writes_partial_then_renames_with_every_message_and_metadata() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("x.mcap");
+        let mut r = Recorder::create(&path, &info()).unwrap();
+        r.set_epoch(1_000_000_000);
+        assert!(partial_path(&path).exists());
+        for i in 0..1000 {
+            r.telemetry(&sample(i)).unwrap();
+        }
+        r.event(&EventRecord {
+            index: 3,
+            time_us: 1500,
+            kind: EventKindRecord::PhaseChange {
+                from: PhaseName::Idle,
+                to: PhaseName::SpinUp,
+            },
+        })
+        .unwrap();
+        let out = r.finish().unwrap();
+        assert_eq!(out, path);
+        assert!(!partial_path(&path).exists());
+        let bytes = std::fs::read(&path).unwrap();
+        let mut n = 0;
+        for m in mcap::MessageStream::new(&bytes).unwrap() {
+            let m = m.unwrap();
+            if m.channel.topic == TOPIC_TELEMETRY {
+                let rec: TelemetryRecord = serde_json::from_slice(&m.data).unwrap();
+                assert_eq!(rec.index, n);
+                assert_eq!(m.log_time, 1_000_000_000 + n as u64 * 500_000);
+                assert_eq!(m.channel.message_encoding, "json");
+                let schema = m.channel.schema.as_ref().unwrap();
+                assert_eq!(schema.encoding, "jsonschema");
+                n += 1;
+            }
+        }
+        assert_eq!(n, 1000);
+        let summary = mcap::Summary::read(&bytes).unwrap().unwrap();
+        assert_eq!(summary.metadata_indexes.len(), 2);
+    }
+
+    #[test]
+    fn refuses_a_name_without_mcap() {
+        let e = Recorder::create(Path::new("/tmp/x.json"), &info())
+            .err()
+            .unwrap();
+        assert!(e.to_string().contains("must end in .mcap"), "{e}");
+    }
+
+    #[test]
+    fn unwritable_directory_is_named() {
+        let e = Recorder::create(Path::new("/proc/hopbench/x.mcap"), &info())
+            .err()
+            .unwrap();
+        assert!(e.to_string().contains("/proc/hopbench"), "{e}");
+    }
+
+    #[test]
+    fn schema_enums_list_exactly_the_names_recordings_write() {
+        let enum_of = |schema: &str, field: &str| -> Vec<String> {
+            let s: serde_json::Value = serde_json::from_str(schema).unwrap();
+            s["properties"][field]["enum"]
+                .as_array()
+                .unwrap_or_else(|| panic!("{field} has no enum"))
+                .iter()
+                .map(|v| v.as_str().unwrap().to_string())
+                .collect()
+        };
+        let phases: Vec<String> = hopbench_protocol::Phase::ALL
+            .iter()
+            .map(|&p| serde_json::to_value(PhaseName::from(p)).unwrap())
+            .map(|v| v.as_str().unwrap().to_string())
+            .collect();
+        assert_eq!(enum_of(JSON_SCHEMA_TELEMETRY, "phase"), phases);
+        let wire_names: Vec<&str> = hopbench_protocol::Phase::ALL
+            .iter()
+            .map(|p| p.name())
+            .collect();
+        assert_eq!(phases, wire_names, "recordings and logs name phases alike");
+        let faults: Vec<String> = hopbench_protocol::FaultCode::ALL
+            .iter()
+            .map(|&c| c.name().to_string())
+            .collect();
+        assert_eq!(enum_of(JSON_SCHEMA_EVENT, "code"), faults);
+    }
+
+    #[test]
+    fn schemas_are_json_and_list_every_serialized_field() {
+        let check = |schema: &str, value: serde_json::Value| {
+            let s: serde_json::Value = serde_json::from_str(schema).unwrap();
+            let props = s["properties"].as_object().unwrap();
+            for key in value.as_object().unwrap().keys() {
+                assert!(props.contains_key(key), "{} lacks {key}", s["title"]);
+            }
+        };
+        check(
+            JSON_SCHEMA_TELEMETRY,
+            serde_json::to_value(TelemetryRecord::from(&sample(1))).unwrap(),
+        );
+        for kind in [
+            EventKindRecord::PhaseChange {
+                from: PhaseName::Hold,
+                to: PhaseName::Brake,
+            },
+            EventKindRecord::Fault {
+                code: "stall".into(),
+                value: 1.0,
+            },
+            EventKindRecord::Settled { speed_rad_s: 1.0 },
+            EventKindRecord::Nack {
+                request: "brake".into(),
+                reason: "faulted".into(),
+            },
+        ] {
+            check(
+                JSON_SCHEMA_EVENT,
+                serde_json::to_value(EventRecord {
+                    index: 0,
+                    time_us: 0,
+                    kind,
+                })
+                .unwrap(),
+            );
+        }
+        check(
+            &json_schema_link(),
+            serde_json::to_value(LinkRecord::default()).unwrap(),
+        );
+        let end = ExperimentRecord::End(crate::ExperimentEnd {
+            id: "a".into(),
+            outcome: crate::Outcome::Aborted,
+            reason: Some("x".into()),
+            samples: 1,
+            samples_lost: 0,
+            host_link: LinkRecord::default(),
+            device_link: None,
+        });
+        check(
+            &json_schema_experiment(),
+            serde_json::to_value(end).unwrap(),
+        );
+    }
+}

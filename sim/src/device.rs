@@ -1,0 +1,733 @@
+//! The mock device: the real firmware library driving the simulated plant, served
+//! over any byte stream.
+//!
+//! Each control period the mock samples the encoder and the current sensor, runs
+//! one [`Firmware::tick`], applies the commanded bridge voltage and advances the
+//! plant by one period. The device's clock is the tick count, so the experiment's
+//! time is the device's whatever the wall clock does:
+//!
+//! - **Flat out** (default): ticks run as fast as the CPU allows, but the clock
+//!   waits for the link. Output is flushed in chunks and a full link blocks the
+//!   mock (nothing is dropped because the host is slower), and the mock never runs
+//!   more than [`MockOptions::max_lead_us`] of device time past the last bytes it
+//!   received, so the firmware's watchdog sees the host exactly as often as the host
+//!   sees the device's clock advance. A silent host freezes the device's time.
+//!   The clock starts when the first host bytes arrive. The mock also stops at
+//!   *sync points* until the host's next frame other than
+//!   a Heartbeat: after each event it sends, after answering any request other
+//!   than a Heartbeat or a Ping, and after sending the telemetry frame holding a
+//!   checkpoint sample (every [`hopbench_protocol::sync::checkpoint_ticks`] ticks). The
+//!   session answers each of them with its next command or, if it has none, a
+//!   Ping, and takes its time-based decisions only there, so commands take effect
+//!   at ticks fixed by the device's own history: with the same seed a run is the
+//!   same bit for bit however fast or slow the host is.
+//! - **Real time** (`--realtime`): ticks are paced by the wall clock; the transmit
+//!   buffer has the board's size and a full buffer drops telemetry (counted by the
+//!   firmware) exactly as the board does.
+use std::time::Duration;
+
+use hopbench_firmware::{CurrentSensor, DeviceParams, Encoder, Firmware, MotorDriver, Transmit};
+use hopbench_protocol::sync;
+use hopbench_protocol::{
+    encode_frame, Decoded, Decoder, DeviceMessage, FeedResult, HostMessage, LinkCounters, Phase,
+    MAX_FRAME_LEN,
+};
+use serde::Serialize;
+use tokio::io::{AsyncRead, AsyncReadExt, AsyncWrite, AsyncWriteExt};
+use tokio::sync::mpsc;
+use tokio_util::sync::CancellationToken;
+
+use super::faults::{FaultConfig, FaultCounts, FaultError, FaultInjector, FrameFate};
+use super::plant::{MockParams, Plant, PlantError};
+use hopbench_model::params::Params;
+
+/// Transmit buffer of the board's USB CDC stack, bytes (real-time mode).
+pub const BOARD_TX_BUFFER: usize = 1024;
+/// Output is handed to the link in chunks of about this size (flat out).
+const FLUSH_BYTES: usize = 8 * 1024;
+/// Most ticks run between two looks at the link (flat out).
+const TICKS_PER_BATCH: u32 = 64;
+/// Longest wall-clock wait at a sync point (the host answers within microseconds
+/// unless the event was lost).
+const SYNC_TIMEOUT: Duration = Duration::from_millis(100);
+
+/// Identity the mock claims in its HelloAck instead of the real one, to test how a
+/// host handles a device of another protocol.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct Advertise {
+    /// Protocol version to report.
+    pub protocol_version: Option<u16>,
+    /// Schema fingerprint to report.
+    pub schema_fingerprint: Option<u32>,
+}
+
+/// How the mock runs.
+#[derive(Debug, Clone, PartialEq)]
+pub struct MockOptions {
+    /// Pace ticks by the wall clock instead of running flat out.
+    pub realtime: bool,
+    /// Flat out: most device time run past the last bytes received from the host, µs.
+    /// Must stay below the watchdog timeout the host configures.
+    pub max_lead_us: u64,
+    /// Link faults to inject.
+    pub faults: FaultConfig,
+    /// HelloAck fields to misreport.
+    pub advertise: Advertise,
+}
+
+impl Default for MockOptions {
+    fn default() -> Self {
+        Self {
+            realtime: false,
+            max_lead_us: 100_000,
+            faults: FaultConfig::default(),
+            advertise: Advertise::default(),
+        }
+    }
+}
+
+/// Why the mock could not start.
+#[derive(Debug, thiserror::Error)]
+pub enum MockError {
+    /// Bad plant parameters.
+    #[error(transparent)]
+    Plant(#[from] PlantError),
+    /// Bad fault options.
+    #[error(transparent)]
+    Faults(#[from] FaultError),
+    /// Parameters that do not fit the device.
+    #[error("mock device: {0}")]
+    Params(String),
+}
+
+/// How a served connection ended.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum MockExit {
+    /// The host closed its end.
+    HostClosed,
+    /// The injected disconnect fired.
+    Disconnected,
+    /// The shutdown signal arrived.
+    Shutdown,
+}
+
+/// What the mock did, for its summary line and tests.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct MockSummary {
+    /// How it ended.
+    pub exit: MockExit,
+    /// Control ticks run.
+    pub ticks: u64,
+    /// Device time at the end, µs.
+    pub time_us: u64,
+    /// The firmware's link counters.
+    pub link: LinkCounters,
+    /// What the fault injector did.
+    pub faults: FaultCounts,
+}
+
+/// The firmware's transmit side: a bounded byte queue with fault injection.
+struct TxQueue {
+    buf: Vec<u8>,
+    capacity: usize,
+    faults: FaultInjector,
+    pending: Option<FrameFate>,
+    advertise: Advertise,
+    disconnected: bool,
+    /// Faults act from the first byte a host sends on: a PTY mock streams idle
+    /// telemetry before any client opens it, and that does not count.
+    armed: bool,
+    /// An event was queued since the last flush: a sync point (flat out).
+    urgent: bool,
+    /// A checkpoint sample was taken and its telemetry frame is not sent yet.
+    checkpoint: bool,
+    /// Sequence number of the last frame queued.
+    last_seq: u32,
+    /// Sequence number of the last frame before the current sync point: a Ping
+    /// answers the sync point only if its nonce is at least this (the host has
+    /// seen everything up to here), so a late Ping cannot end a later one.
+    sync_seq: Option<u32>,
+}
+
+impl TxQueue {
+    fn patch_hello(&self, frame: &[u8]) -> Option<Vec<u8>> {
+        let FeedResult::Frame { frame, .. } = Decoder::new().feed::<DeviceMessage>(frame) else {
+            return None;
+        };
+        let (seq, msg) = (frame.seq, frame.message);
+        let DeviceMessage::HelloAck(mut ack) = msg else {
+            return None;
+        };
+        if let Some(v) = self.advertise.protocol_version {
+            ack.protocol_version = v;
+        }
+        if let Some(f) = self.advertise.schema_fingerprint {
+            ack.schema_fingerprint = f;
+        }
+        let mut out = [0u8; MAX_FRAME_LEN];
+        let len = encode_frame(seq, &DeviceMessage::HelloAck(ack), &mut out).ok()?;
+        Some(out[..len].to_vec())
+    }
+}
+
+impl Transmit for TxQueue {
+    fn free(&self) -> usize {
+        self.capacity.saturating_sub(self.buf.len())
+    }
+
+    fn send(&mut self, frame: &[u8]) -> bool {
+        if frame.len() > self.free() {
+            return false;
+        }
+        if self.disconnected {
+            // The cable is out: the firmware keeps writing into the void.
+            return true;
+        }
+        let patched = if self.advertise != Advertise::default() {
+            self.patch_hello(frame)
+        } else {
+            None
+        };
+        let frame = patched.as_deref().unwrap_or(frame);
+        if !self.armed {
+            self.checkpoint = false;
+            self.buf.extend_from_slice(frame);
+            return true;
+        }
+        let head = frame_head(frame);
+        if let Some((seq, _)) = head {
+            self.last_seq = seq;
+        }
+        match head.map(|h| h.1) {
+            Some(EVENT_TAG) => self.urgent = true,
+            Some(TELEMETRY_TAG) if self.checkpoint => {
+                self.checkpoint = false;
+                self.urgent = true;
+            }
+            _ => {}
+        }
+        match self.faults.apply(frame, &mut self.buf) {
+            FrameFate::Send => {}
+            FrameFate::Disconnect => {
+                self.disconnected = true;
+                self.pending = Some(FrameFate::Disconnect);
+            }
+            fate => {
+                if self.pending.is_none() {
+                    self.pending = Some(fate);
+                }
+            }
+        }
+        true
+    }
+}
+
+/// The bridge command the firmware set during a tick.
+struct Bridge {
+    volts: f32,
+    enabled: bool,
+}
+
+impl MotorDriver for Bridge {
+    fn set_voltage(&mut self, volts: f32) {
+        self.volts = volts;
+    }
+    fn set_enabled(&mut self, enabled: bool) {
+        self.enabled = enabled;
+    }
+}
+
+/// The encoder count latched at the start of a tick.
+struct EncoderReading(i32);
+
+impl Encoder for EncoderReading {
+    fn count(&mut self) -> i32 {
+        self.0
+    }
+}
+
+/// The current-sensor conversion made at the start of a tick.
+struct CurrentReading(f32);
+
+impl CurrentSensor for CurrentReading {
+    fn current_a(&mut self) -> f32 {
+        self.0
+    }
+}
+
+/// The firmware and the plant, stepped together.
+pub struct MockDevice {
+    firmware: Firmware,
+    plant: Plant,
+    bridge: Bridge,
+    tx: TxQueue,
+    ticks: u64,
+    sample_time_us: u32,
+    options: MockOptions,
+    /// The host's frames, decoded a second time to find the sync points.
+    host_frames: Decoder,
+}
+
+/// The device parameters the mock's firmware gets: the board's, with the sample
+/// time and encoder of the robot file and a device id marking it as a mock.
+pub fn mock_device_params(params: &Params, mock: &MockParams) -> Result<DeviceParams, MockError> {
+    let mut dp = DeviceParams::mkr1000_default();
+    let ts_us = (params.bench.sample_time_s * 1e6).round();
+    if !(1.0..=1e6).contains(&ts_us) {
+        return Err(MockError::Params(format!(
+            "sample time {} s is not a whole number of microseconds between 1 us and 1 s",
+            params.bench.sample_time_s
+        )));
+    }
+    dp.sample_time_us = ts_us as u32;
+    dp.default_config.sample_time_us = dp.sample_time_us;
+    dp.counts_per_rev = mock.counts_per_rev;
+    dp.limits.supply_voltage_v = params.bench.supply_voltage_v as f32;
+    dp.limits.supply_current_a = params.bench.supply_current_limit_a as f32;
+    let mut id = [0u8; 16];
+    id[..4].copy_from_slice(b"MOCK");
+    id[8..].copy_from_slice(&mock.seed.to_be_bytes());
+    dp.device_id = id;
+    Ok(dp)
+}
+
+impl MockDevice {
+    /// A mock at rest from the robot file's parameters and its `[mock]` table.
+    pub fn new(params: &Params, options: MockOptions) -> Result<Self, MockError> {
+        let mock = MockParams::from_table(params.mock.as_ref())?;
+        let dp = mock_device_params(params, &mock)?;
+        let sample_time_us = dp.sample_time_us;
+        let plant = Plant::new(
+            params.motor,
+            params.bench,
+            mock,
+            sample_time_us as f64 * 1e-6,
+        )?;
+        let capacity = if options.realtime {
+            BOARD_TX_BUFFER
+        } else {
+            FLUSH_BYTES + 64 * MAX_FRAME_LEN
+        };
+        Ok(Self {
+            firmware: Firmware::new(dp),
+            plant,
+            bridge: Bridge {
+                volts: 0.0,
+                enabled: false,
+            },
+            tx: TxQueue {
+                buf: Vec::with_capacity(capacity),
+                capacity,
+                faults: FaultInjector::new(options.faults)?,
+                pending: None,
+                advertise: options.advertise,
+                disconnected: false,
+                armed: false,
+                urgent: false,
+                checkpoint: false,
+                last_seq: 0,
+                sync_seq: None,
+            },
+            ticks: 0,
+            sample_time_us,
+            options,
+            host_frames: Decoder::new(),
+        })
+    }
+
+    /// Feeds host bytes to the firmware; true if they held a frame other than a
+    /// Heartbeat (what ends a sync point).
+    pub fn receive(&mut self, bytes: &[u8]) -> bool {
+        self.tx.armed = true;
+        let (mut answer, mut request) = (false, false);
+        let sync_seq = self.tx.sync_seq;
+        self.host_frames
+            .feed_all::<HostMessage>(bytes, |f| match f {
+                Ok(Decoded {
+                    message: HostMessage::Heartbeat,
+                    ..
+                }) => {}
+                Ok(Decoded {
+                    message: HostMessage::Ping { nonce },
+                    ..
+                }) => {
+                    if sync::ping_ends_sync_point(nonce, sync_seq) {
+                        answer = true;
+                    }
+                }
+                _ => {
+                    answer = true;
+                    request = true;
+                }
+            });
+        if request {
+            self.tx.urgent = true;
+        }
+        self.firmware.receive(bytes, &mut self.tx);
+        answer
+    }
+
+    /// One control period: sample sensors, run the firmware, drive the plant.
+    pub fn tick(&mut self) {
+        let decimation = self.firmware.config().telemetry_decimation;
+        if sync::is_checkpoint_tick(self.firmware.ticks(), decimation) {
+            self.tx.checkpoint = true;
+        }
+        let mut enc = EncoderReading(self.plant.encoder_count());
+        let mut cur = CurrentReading(self.plant.sense_current_a() as f32);
+        self.firmware
+            .tick(&mut self.bridge, &mut enc, &mut cur, &mut self.tx);
+        self.plant.set_enabled(self.bridge.enabled);
+        self.plant.set_voltage(self.bridge.volts as f64);
+        self.plant.step();
+        self.ticks += 1;
+    }
+
+    /// Bytes the device has sent and not yet been taken.
+    pub fn output(&mut self) -> &mut Vec<u8> {
+        &mut self.tx.buf
+    }
+
+    /// The firmware's phase.
+    pub fn phase(&self) -> Phase {
+        self.firmware.phase()
+    }
+
+    /// Device time, µs.
+    pub fn time_us(&self) -> u64 {
+        self.firmware.time_us()
+    }
+
+    /// The simulated plant (true speed and current, for checks).
+    pub fn plant(&self) -> &Plant {
+        &self.plant
+    }
+
+    fn summary(&self, exit: MockExit) -> MockSummary {
+        MockSummary {
+            exit,
+            ticks: self.ticks,
+            time_us: self.firmware.time_us(),
+            link: *self.firmware.counters(),
+            faults: self.tx.faults.counts(),
+        }
+    }
+
+    /// Serves the device over `stream` until the host closes it, the injected
+    /// disconnect fires or `shutdown` is cancelled.
+    pub async fn serve<S: AsyncRead + AsyncWrite + Unpin + Send + 'static>(
+        mut self,
+        stream: S,
+        shutdown: CancellationToken,
+    ) -> MockSummary {
+        let (mut rd, mut wr) = tokio::io::split(stream);
+        let (in_tx, mut in_rx) = mpsc::unbounded_channel::<Vec<u8>>();
+        let reader = tokio::spawn(async move {
+            let mut buf = vec![0u8; 4096];
+            loop {
+                match rd.read(&mut buf).await {
+                    Ok(0) | Err(_) => return,
+                    Ok(n) => {
+                        if in_tx.send(buf[..n].to_vec()).is_err() {
+                            return;
+                        }
+                    }
+                }
+            }
+        });
+        let (out_tx, mut out_rx) =
+            mpsc::channel::<Vec<u8>>(if self.options.realtime { 1 } else { 2 });
+        let writer = tokio::spawn(async move {
+            while let Some(chunk) = out_rx.recv().await {
+                if wr.write_all(&chunk).await.is_err() || wr.flush().await.is_err() {
+                    return;
+                }
+            }
+            let _ = wr.shutdown().await;
+        });
+        let exit = if self.options.realtime {
+            self.run_realtime(&mut in_rx, &out_tx, &shutdown).await
+        } else {
+            self.run_flat_out(&mut in_rx, &out_tx, &shutdown).await
+        };
+        reader.abort();
+        drop(out_tx);
+        // What the device sent before the end goes out, unless the host stopped
+        // reading (then the link is dead anyway).
+        let abort = writer.abort_handle();
+        if tokio::time::timeout(Duration::from_secs(1), writer)
+            .await
+            .is_err()
+        {
+            abort.abort();
+        }
+        self.summary(exit)
+    }
+
+    /// Takes the pending output as one chunk.
+    fn take_chunk(&mut self) -> Vec<u8> {
+        std::mem::replace(&mut self.tx.buf, Vec::with_capacity(self.tx.capacity))
+    }
+
+    /// Acts on a fault decided while sending; `Some` ends the connection.
+    async fn handle_fate(&mut self, out: &mpsc::Sender<Vec<u8>>) -> Result<(), MockExit> {
+        let Some(fate) = self.tx.pending.take() else {
+            return Ok(());
+        };
+        let chunk = self.take_chunk();
+        match fate {
+            FrameFate::Disconnect => {
+                if !chunk.is_empty() {
+                    let _ = out.send(chunk).await;
+                }
+                Err(MockExit::Disconnected)
+            }
+            FrameFate::Delay(ms) | FrameFate::StallAfter(ms) => {
+                // Everything before the fault goes out; the rest waits with the device.
+                let (before, after) = split_last_frame(chunk);
+                if !before.is_empty() && out.send(before).await.is_err() {
+                    return Err(MockExit::HostClosed);
+                }
+                tokio::time::sleep(Duration::from_millis(ms)).await;
+                if !after.is_empty() && out.send(after).await.is_err() {
+                    return Err(MockExit::HostClosed);
+                }
+                Ok(())
+            }
+            FrameFate::Send => Ok(()),
+        }
+    }
+
+    async fn run_flat_out(
+        &mut self,
+        input: &mut mpsc::UnboundedReceiver<Vec<u8>>,
+        out: &mpsc::Sender<Vec<u8>>,
+        shutdown: &CancellationToken,
+    ) -> MockExit {
+        let lead_ticks = (self.options.max_lead_us / self.sample_time_us as u64).max(1);
+        let mut last_rx_tick = 0u64;
+        // The clock starts with the host's first bytes, so a run does not depend on
+        // how long the host took to connect.
+        tokio::select! {
+            biased;
+            _ = shutdown.cancelled() => return MockExit::Shutdown,
+            bytes = input.recv() => match bytes {
+                Some(bytes) => {
+                    self.receive(&bytes);
+                }
+                None => return MockExit::HostClosed,
+            },
+        }
+        loop {
+            // Host bytes first, so commands act at the earliest tick.
+            let mut replied = false;
+            loop {
+                match input.try_recv() {
+                    Ok(bytes) => {
+                        self.receive(&bytes);
+                        last_rx_tick = self.ticks;
+                        replied = !self.tx.buf.is_empty();
+                    }
+                    Err(mpsc::error::TryRecvError::Empty) => break,
+                    Err(mpsc::error::TryRecvError::Disconnected) => return MockExit::HostClosed,
+                }
+            }
+            if shutdown.is_cancelled() {
+                return MockExit::Shutdown;
+            }
+            if let Err(exit) = self.handle_fate(out).await {
+                return exit;
+            }
+            let sync = std::mem::take(&mut self.tx.urgent);
+            let waiting = sync || self.ticks - last_rx_tick >= lead_ticks;
+            if (replied || waiting || self.tx.buf.len() >= FLUSH_BYTES) && !self.tx.buf.is_empty() {
+                let chunk = self.take_chunk();
+                if out.send(chunk).await.is_err() {
+                    return MockExit::HostClosed;
+                }
+            }
+            if waiting {
+                // The clock waits for the host: any bytes end a lead wait, only an
+                // answer (a frame other than a Heartbeat) ends a sync point.
+                // A sync point gives up after SYNC_TIMEOUT of wall time: the event it
+                // waits to be answered may have been lost on a faulty link.
+                let give_up = tokio::time::Instant::now() + SYNC_TIMEOUT;
+                self.tx.sync_seq = sync.then_some(self.tx.last_seq);
+                loop {
+                    tokio::select! {
+                        biased;
+                        _ = shutdown.cancelled() => return MockExit::Shutdown,
+                        _ = tokio::time::sleep_until(give_up), if sync => break,
+                        bytes = input.recv() => match bytes {
+                            Some(bytes) => {
+                                let answer = self.receive(&bytes);
+                                last_rx_tick = self.ticks;
+                                if answer || !sync {
+                                    break;
+                                }
+                            }
+                            None => return MockExit::HostClosed,
+                        },
+                    }
+                }
+                self.tx.sync_seq = None;
+                continue;
+            }
+            let batch = TICKS_PER_BATCH.min((lead_ticks - (self.ticks - last_rx_tick)) as u32);
+            for _ in 0..batch {
+                self.tick();
+                if self.tx.pending.is_some() || self.tx.urgent || self.tx.buf.len() >= FLUSH_BYTES {
+                    break;
+                }
+            }
+            tokio::task::yield_now().await;
+        }
+    }
+
+    async fn run_realtime(
+        &mut self,
+        input: &mut mpsc::UnboundedReceiver<Vec<u8>>,
+        out: &mpsc::Sender<Vec<u8>>,
+        shutdown: &CancellationToken,
+    ) -> MockExit {
+        let period = Duration::from_micros(self.sample_time_us as u64);
+        let start = tokio::time::Instant::now();
+        let mut interval = tokio::time::interval(Duration::from_millis(1));
+        interval.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
+        loop {
+            tokio::select! {
+                biased;
+                _ = shutdown.cancelled() => return MockExit::Shutdown,
+                bytes = input.recv() => match bytes {
+                    Some(bytes) => {
+                        self.receive(&bytes);
+                    }
+                    None => return MockExit::HostClosed,
+                },
+                _ = interval.tick() => {
+                    let due = (start.elapsed().as_nanos() / period.as_nanos()) as u64;
+                    while self.ticks < due {
+                        self.tick();
+                        self.drain_nonblocking(out);
+                    }
+                }
+            }
+            if let Err(exit) = self.handle_fate(out).await {
+                return exit;
+            }
+            self.drain_nonblocking(out);
+            if out.is_closed() {
+                return MockExit::HostClosed;
+            }
+        }
+    }
+
+    /// Real time: moves queued bytes to the link if it has room, never waiting; what
+    /// does not fit stays queued and the firmware sees a fuller buffer.
+    fn drain_nonblocking(&mut self, out: &mpsc::Sender<Vec<u8>>) {
+        if self.tx.buf.is_empty() || self.tx.pending.is_some() {
+            return;
+        }
+        if let Ok(permit) = out.try_reserve() {
+            let chunk = self.take_chunk();
+            permit.send(chunk);
+        }
+    }
+}
+
+/// Variant index of [`DeviceMessage::Event`] on the wire (postcard's enum tag).
+const EVENT_TAG: u8 = 5;
+/// Variant index of [`DeviceMessage::Telemetry`] on the wire.
+const TELEMETRY_TAG: u8 = 4;
+
+/// The sequence number and the enum tag of the message in a wire frame, read from
+/// the first COBS block(s) without decoding the frame: version byte, varint
+/// sequence number, varint tag.
+fn frame_head(frame: &[u8]) -> Option<(u32, u8)> {
+    let mut raw = [0u8; 12];
+    let (mut n, mut i) = (0, 0);
+    while i < frame.len() && n < raw.len() {
+        let code = frame[i] as usize;
+        if code == 0 {
+            break;
+        }
+        i += 1;
+        for _ in 1..code {
+            if i >= frame.len() || n >= raw.len() {
+                break;
+            }
+            raw[n] = frame[i];
+            n += 1;
+            i += 1;
+        }
+        if code < 0xFF && n < raw.len() {
+            raw[n] = 0;
+            n += 1;
+        }
+    }
+    // Sequence number: a LEB128 varint of at most five bytes after the version.
+    let mut seq: u32 = 0;
+    let mut j = 1;
+    loop {
+        let b = *raw[..n].get(j)?;
+        seq |= ((b & 0x7f) as u32).checked_shl(7 * (j as u32 - 1))?;
+        j += 1;
+        if b & 0x80 == 0 {
+            break;
+        }
+        if j > 5 {
+            return None;
+        }
+    }
+    raw[..n].get(j).map(|&tag| (seq, tag))
+}
+
+/// Splits a chunk before its last frame (the one a fault applies to).
+fn split_last_frame(mut chunk: Vec<u8>) -> (Vec<u8>, Vec<u8>) {
+    let end = chunk.len().saturating_sub(1);
+    let cut = chunk[..end]
+        .iter()
+        .rposition(|&b| b == 0)
+        .map(|p| p + 1)
+        .unwrap_or(0);
+    let after = chunk.split_off(cut);
+    (chunk, after)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use hopbench_protocol::{EventKind, Sample, TelemetryBatch};
+
+    #[test]
+    fn frame_head_reads_seq_and_variant_without_decoding() {
+        let ev = DeviceMessage::Event(hopbench_protocol::Event {
+            time_us: 1,
+            index: 2,
+            kind: EventKind::WatchdogExpired,
+        });
+        let mut batch = TelemetryBatch::default();
+        batch.samples.push(Sample::default()).unwrap();
+        for (seq, msg, tag) in [
+            (3u32, ev.clone(), EVENT_TAG),
+            (300_000, ev, EVENT_TAG),
+            (0, DeviceMessage::Ack { seq: 0 }, 2),
+            (129, DeviceMessage::Telemetry(batch), TELEMETRY_TAG),
+        ] {
+            let f = hopbench_protocol::frame::encode_frame_vec(seq, &msg).unwrap();
+            assert_eq!(frame_head(&f), Some((seq, tag)), "{msg:?} seq {seq}");
+        }
+    }
+
+    #[test]
+    fn split_keeps_whole_frames_before_the_last() {
+        let (a, b) = split_last_frame(b"ab\0cd\0ef\0".to_vec());
+        assert_eq!(
+            (a.as_slice(), b.as_slice()),
+            (&b"ab\0cd\0"[..], &b"ef\0"[..])
+        );
+        let (a, b) = split_last_frame(b"ef\0".to_vec());
+        assert_eq!((a.as_slice(), b.as_slice()), (&b""[..], &b"ef\0"[..]));
+    }
+}
