@@ -13,8 +13,9 @@
 use std::time::Duration;
 
 use criterion::{criterion_group, criterion_main, Criterion, Throughput};
-use hopbench_bench::experiment::{bench_config, run_experiment, BrakeMode, ExperimentSpec};
+use hopbench_bench::experiment::{run_experiment, BrakeMode, ExperimentSpec};
 use hopbench_bench::link::session::{Session, SessionOptions};
+use hopbench_model::experiment::{device_config, ControllerSpec};
 use hopbench_model::params::Params;
 use hopbench_recording::writer::{Recorder, RecordingInfo};
 use hopbench_sim::{spawn_in_process, MockDevice, MockOptions};
@@ -40,7 +41,7 @@ async fn one(params: &Params, dir: &std::path::Path, n: usize) -> u64 {
     let mut s = Session::connect(stream, SessionOptions::default())
         .await
         .unwrap();
-    let cfg = bench_config(params, s.info(), 1).unwrap();
+    let cfg = device_config(params, &ControllerSpec::DEFAULT, &s.info().facts(), 1).unwrap();
     s.configure(cfg).await.unwrap();
     let info = RecordingInfo {
         run: s.run_metadata(),

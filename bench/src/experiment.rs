@@ -18,6 +18,8 @@ use hopbench_protocol::{Brake, DeviceMessage, EventKind, HostMessage, Phase, Sam
 use serde::Serialize;
 use tokio_util::sync::CancellationToken;
 
+pub use hopbench_model::experiment::{BrakeMode, ExperimentSpec, SpecError};
+
 use crate::link::session::{SampleGaps, Session, SessionError};
 use hopbench_recording::writer::{Recorder, RecorderError};
 use hopbench_recording::{
@@ -31,111 +33,6 @@ pub const OMEGA_WINDOW_US: u64 = 20_000;
 pub const STOP_FRACTION: f64 = 0.02;
 /// Device time between two `/link` records, µs.
 const LINK_PERIOD_US: u64 = 500_000;
-
-/// How to brake.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
-#[serde(rename_all = "snake_case")]
-pub enum BrakeMode {
-    /// Linear reference ramp to zero in this many seconds.
-    Ramp {
-        /// Braking time dt, s.
-        time_s: f64,
-    },
-    /// Full voltage inversion until stopped.
-    MaxEffort,
-}
-
-/// What to run.
-#[derive(Debug, Clone, PartialEq, Serialize)]
-pub struct ExperimentSpec {
-    /// Identifier, unique within a campaign; names the record in the file.
-    pub id: String,
-    /// Target flywheel speed omega_f, rad/s.
-    pub omega_rad_s: f64,
-    /// How to brake.
-    pub brake: BrakeMode,
-    /// Spin-up ramp, rad/s^2.
-    pub ramp_rad_s2: f64,
-    /// Settle tolerance, rad/s.
-    pub settle_tolerance_rad_s: f64,
-    /// Time the speed must stay settled before braking, s.
-    pub hold_s: f64,
-    /// Extra device time allowed for settling after the ramp and the hold, s; when it
-    /// runs out in Hold, the brake starts anyway (the speed under-tracks) and the
-    /// outcome says `settled: false`.
-    pub settle_timeout_s: f64,
-    /// Device time allowed after the braking time for the flywheel to stop, s.
-    pub stop_timeout_s: f64,
-    /// Telemetry decimation (1 = every tick).
-    pub decimation: u16,
-    /// Slope of the planned hop, deg, if this is a hop.
-    pub slope_deg: Option<f64>,
-    /// Target distance of the planned hop, m, if this is a hop.
-    pub target_m: Option<f64>,
-}
-
-impl ExperimentSpec {
-    /// An experiment with the bench's usual profile: 2000 rad/s^2 ramp, 3 % (at
-    /// least 2 rad/s) tolerance, 0.2 s hold, every sample recorded.
-    pub fn new(id: impl Into<String>, omega_rad_s: f64, brake: BrakeMode) -> Self {
-        Self {
-            id: id.into(),
-            omega_rad_s,
-            brake,
-            ramp_rad_s2: 2000.0,
-            settle_tolerance_rad_s: (0.03 * omega_rad_s).max(2.0),
-            hold_s: 0.2,
-            settle_timeout_s: 1.0,
-            stop_timeout_s: 2.0,
-            decimation: 1,
-            slope_deg: None,
-            target_m: None,
-        }
-    }
-
-    /// Checks the numbers before anything moves.
-    pub fn validate(&self) -> Result<(), ExperimentError> {
-        let bad = |field: &'static str, value: f64| ExperimentError::BadSpec { field, value };
-        let pos = |x: f64| x.is_finite() && x > 0.0;
-        let nonneg = |x: f64| x.is_finite() && x >= 0.0;
-        if !pos(self.omega_rad_s) {
-            return Err(bad("omega", self.omega_rad_s));
-        }
-        if let BrakeMode::Ramp { time_s } = self.brake {
-            if !pos(time_s) || time_s * 1e6 > u32::MAX as f64 {
-                return Err(bad("brake time", time_s));
-            }
-        }
-        for (field, v) in [
-            ("ramp", self.ramp_rad_s2),
-            ("settle tolerance", self.settle_tolerance_rad_s),
-        ] {
-            if !pos(v) {
-                return Err(bad(field, v));
-            }
-        }
-        for (field, v) in [
-            ("hold time", self.hold_s),
-            ("settle timeout", self.settle_timeout_s),
-            ("stop timeout", self.stop_timeout_s),
-        ] {
-            if !nonneg(v) || v > 3600.0 {
-                return Err(bad(field, v));
-            }
-        }
-        if self.decimation == 0 {
-            return Err(bad("decimation", 0.0));
-        }
-        Ok(())
-    }
-
-    fn brake_time_s(&self) -> Option<f64> {
-        match self.brake {
-            BrakeMode::Ramp { time_s } => Some(time_s),
-            BrakeMode::MaxEffort => None,
-        }
-    }
-}
 
 /// What came out of one experiment.
 #[derive(Debug, Clone, PartialEq, Serialize)]
@@ -171,83 +68,14 @@ pub struct ExperimentOutcome {
 #[derive(Debug, thiserror::Error)]
 pub enum ExperimentError {
     /// The spec has an unusable number; nothing was sent.
-    #[error("experiment {field} = {value} is invalid")]
-    BadSpec {
-        /// Which field.
-        field: &'static str,
-        /// Its value.
-        value: f64,
-    },
+    #[error(transparent)]
+    BadSpec(#[from] SpecError),
     /// The session has no configuration to run with.
     #[error("the session is not configured: send a Configure first")]
     NotConfigured,
     /// Writing the recording failed.
     #[error(transparent)]
     Recorder(#[from] RecorderError),
-}
-
-/// Why no controller configuration could be made.
-#[derive(Debug, thiserror::Error)]
-pub enum ConfigError {
-    /// The motor model could not be discretized.
-    #[error(transparent)]
-    Motor(#[from] hopbench_model::motor::MotorError),
-    /// The pole placement failed.
-    #[error(transparent)]
-    Design(#[from] hopbench_model::design::DesignError),
-}
-
-/// Settling time the bench's speed controller is designed for, s (the paper's).
-pub const DESIGN_SETTLING_S: f64 = 0.1;
-/// Overshoot the bench's speed controller is designed for, % (the paper's).
-pub const DESIGN_OVERSHOOT_PCT: f64 = 0.0;
-/// Host-link watchdog the host configures, ms: far above the heartbeat period.
-pub const WATCHDOG_TIMEOUT_MS: u32 = 500;
-
-/// The configuration the host sends: gains from the host's design
-/// ([`hopbench_model::design::design`], the same as `hopbench design` with its
-/// defaults) for the device's control period, the device's limits, and
-/// `decimation`.
-pub fn bench_config(
-    params: &hopbench_model::params::Params,
-    info: &crate::link::session::DeviceInfo,
-    decimation: u16,
-) -> Result<hopbench_protocol::Config, ConfigError> {
-    use hopbench_model::design::{design, Plant, PoleSpec, SimSpec};
-    use hopbench_model::motor::MotorModel;
-    let ts = info.sample_time_us as f64 * 1e-6;
-    let motor = MotorModel::new(params.motor);
-    let d = motor.discretize(ts)?;
-    let plant = Plant {
-        phi: d.phi,
-        gamma: d.gamma,
-        ts,
-        continuous: Some(motor.continuous()),
-    };
-    let des = design(
-        &plant,
-        &PoleSpec::Response {
-            settling_s: DESIGN_SETTLING_S,
-            overshoot_pct: DESIGN_OVERSHOOT_PCT,
-        },
-        &SimSpec {
-            step_rad_s: 100.0,
-            supply_v: params.bench.supply_voltage_v,
-            duration_s: 0.5,
-        },
-    )?;
-    let supply = (params.bench.supply_voltage_v as f32).min(info.limits.supply_voltage_v);
-    Ok(hopbench_protocol::Config {
-        k1: des.k[0] as f32,
-        k2: des.k[1] as f32,
-        g: des.g as f32,
-        sample_time_us: info.sample_time_us,
-        max_speed_rad_s: info.limits.max_speed_rad_s,
-        max_voltage_v: supply,
-        max_current_a: info.limits.max_current_a * 0.9,
-        telemetry_decimation: decimation.max(1),
-        watchdog_timeout_ms: WATCHDOG_TIMEOUT_MS,
-    })
 }
 
 /// Where the experiment is.
@@ -668,7 +496,13 @@ mod tests {
         let mut s = Session::connect(stream, SessionOptions::default())
             .await
             .unwrap();
-        let cfg = bench_config(&params, s.info(), 1).unwrap();
+        let cfg = hopbench_model::experiment::device_config(
+            &params,
+            &hopbench_model::experiment::ControllerSpec::DEFAULT,
+            &s.info().facts(),
+            1,
+        )
+        .unwrap();
         s.configure(cfg).await.unwrap();
         (s, task, stop)
     }
@@ -699,8 +533,13 @@ mod tests {
         (t, e)
     }
 
+    /// A ramp brake from `omega`, settled within 3 %: the state feedback without
+    /// integral action holds a few rad/s short of its reference on the mock's
+    /// friction, more than the default 2 rad/s tolerance at these speeds.
     fn spec(omega: f64, dt: f64) -> ExperimentSpec {
-        ExperimentSpec::new("t", omega, BrakeMode::Ramp { time_s: dt })
+        let mut spec = ExperimentSpec::new("t", omega, BrakeMode::Ramp { time_s: dt });
+        spec.settle_tolerance_rad_s = 0.03 * omega;
+        spec
     }
 
     #[tokio::test(start_paused = true)]

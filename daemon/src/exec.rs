@@ -23,7 +23,7 @@ use super::worker::{Executor, JobError, JobFuture, ProgressFn};
 use hopbench_bench::campaign::file::{DEFAULT_CONTROLLER, DEFAULT_SPIN_UP};
 use hopbench_bench::campaign::flight::Target;
 use hopbench_bench::campaign::journal::{Journal, JOURNAL_FILE};
-use hopbench_bench::campaign::plan::{campaign_params, plan_mode};
+use hopbench_bench::campaign::plan::campaign_params;
 use hopbench_bench::campaign::runner::{self, Prepared, RunError, RunOptions};
 use hopbench_bench::campaign::traverse::{run_traverse, TraverseError, TraverseOptions};
 use hopbench_bench::campaign::{Campaign, ResolvedPlan};
@@ -31,6 +31,7 @@ use hopbench_bench::experiment::{run_experiment, BrakeMode, ExperimentSpec};
 use hopbench_bench::link::session::{Session, SessionOptions};
 use hopbench_bench::link::transport::pty::PtyPair;
 use hopbench_bench::link::transport::DeviceSpec;
+use hopbench_model::experiment::{device_config, spec_for_plan, ControllerSpec, SpinUpProfile};
 use hopbench_model::params::Params;
 use hopbench_model::planner::PlanMode;
 use hopbench_recording::writer::{Recorder, RecordingInfo};
@@ -256,13 +257,23 @@ impl LibraryExecutor {
             return Err(failed("not a brake job"));
         };
         let params = Params::load_or_default(self.robot.as_deref()).map_err(failed)?;
-        let (omega, dt) = match (omega_rad_s, brake_time_s, slope_deg, distance_m) {
-            (Some(w), Some(t), _, _) => (*w, *t),
+        let id = format!("job{}", job.id);
+        let spec = match (omega_rad_s, brake_time_s, slope_deg, distance_m) {
+            (Some(w), Some(t), _, _) => {
+                let brake = if *t > 0.0 {
+                    BrakeMode::Ramp { time_s: *t }
+                } else {
+                    BrakeMode::MaxEffort
+                };
+                let mut spec = ExperimentSpec::new(id, *w, brake);
+                spec.slope_deg = *slope_deg;
+                spec.target_m = *distance_m;
+                spec
+            }
             (_, _, Some(s), Some(d)) => {
-                let p =
-                    hopbench_model::planner::plan(&params, *d, *s, plan_mode(Default::default()))
-                        .map_err(failed)?;
-                (p.omega_f_rad_s, p.brake_time_s)
+                let p = hopbench_model::planner::plan(&params, *d, *s, PlanMode::default())
+                    .map_err(failed)?;
+                spec_for_plan(&id, &p, &SpinUpProfile::DEFAULT, 1)
             }
             _ => {
                 return Err(failed(
@@ -270,14 +281,6 @@ impl LibraryExecutor {
                 ))
             }
         };
-        let brake = if dt > 0.0 {
-            BrakeMode::Ramp { time_s: dt }
-        } else {
-            BrakeMode::MaxEffort
-        };
-        let mut spec = ExperimentSpec::new(format!("job{}", job.id), omega, brake);
-        spec.slope_deg = *slope_deg;
-        spec.target_m = *distance_m;
         progress(Progress { done: 0, total: 1 });
         let lost = |e: &dyn std::fmt::Display| JobError::DeviceLost(e.to_string());
         let (stream, _tap, _port) = device.open_tapped().map_err(|e| lost(&e))?;
@@ -288,10 +291,10 @@ impl LibraryExecutor {
             .ensure_idle(Duration::from_secs(10))
             .await
             .map_err(|e| lost(&e))?;
-        let cfg = hopbench_bench::campaign::flight::device_config(
+        let cfg = device_config(
             &params,
-            &DEFAULT_CONTROLLER,
-            &session,
+            &ControllerSpec::DEFAULT,
+            &session.info().facts(),
             spec.decimation,
         )
         .map_err(failed)?;

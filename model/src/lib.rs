@@ -3,6 +3,7 @@
 #![warn(missing_docs)]
 
 pub mod design;
+pub mod experiment;
 pub mod hop;
 pub mod motor;
 pub mod params;

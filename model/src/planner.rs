@@ -16,11 +16,13 @@ use serde::{Deserialize, Serialize};
 use super::hop::{check_slope, forward, BrakeSpec, HopError, HopPrediction};
 use super::params::Params;
 
-/// Which planner.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+/// Which planner. The default, the paper's, is what every command flies unless
+/// told otherwise (`brake --plan`, campaigns, traverses and daemon jobs).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum PlanMode {
     /// The paper's: ideal brake, dt = 0 where no deflection is needed.
+    #[default]
     Paper,
     /// Supply-limited brake: the shortest achievable dt, omega_f solved to hit the target.
     Compensated,

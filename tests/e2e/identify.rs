@@ -125,15 +125,19 @@ fn recovers_the_mock_plant_and_round_trips_through_robot() {
     );
 
     // --out: a robot file with the identified motor, everything else from the default.
+    // (to 1e-12: serde_json's default float parser may land one ulp off the value
+    // the TOML file carries exactly).
     let p = Params::load(&out).expect("the written robot file loads");
-    assert_eq!(
-        p.motor.inertia_kg_m2,
-        v["motor"]["inertia_kg_m2"].as_f64().unwrap()
-    );
-    assert_eq!(
-        p.motor.resistance_ohm,
-        v["motor"]["resistance_ohm"].as_f64().unwrap()
-    );
+    for (got, key) in [
+        (p.motor.inertia_kg_m2, "inertia_kg_m2"),
+        (p.motor.resistance_ohm, "resistance_ohm"),
+    ] {
+        let want = v["motor"][key].as_f64().unwrap();
+        assert!(
+            ((got - want) / want).abs() < 1e-12,
+            "{key}: {got} vs {want}"
+        );
+    }
     assert_eq!(p.robot, Params::default_paper().robot);
     // ... accepted through --robot by other commands, and used there as the start.
     let again = identify_json(&["--robot", out.to_str().unwrap(), rec.to_str().unwrap()]);

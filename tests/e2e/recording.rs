@@ -242,7 +242,18 @@ fn an_unplug_mid_brake_aborts_the_experiment_and_leaves_a_readable_file() {
     let o = brake(
         &mock.path,
         &out,
-        &["--omega", "300", "--brake-time", "2.0", "--hold", "0.1"],
+        &[
+            "--omega",
+            "300",
+            "--brake-time",
+            "2.0",
+            "--hold",
+            "0.1",
+            "--ramp",
+            "2000",
+            "--settle-tolerance",
+            "9",
+        ],
     );
     assert_eq!(o.status.code(), Some(1), "{}\n{}", stdout(&o), stderr(&o));
     let v: Value = serde_json::from_str(&stdout(&o)).unwrap();

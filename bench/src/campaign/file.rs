@@ -61,16 +61,9 @@ pub enum Order {
     Shuffled,
 }
 
-/// Which planner solution is flown.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum PlannerChoice {
-    /// The paper's closed form.
-    #[default]
-    Paper,
-    /// Compensated for the brake's limited torque.
-    Compensated,
-}
+/// Which planner solution is flown (the model's [`PlanMode`], named as campaign
+/// files write it).
+pub use hopbench_model::planner::PlanMode as PlannerChoice;
 
 /// What happens to grid points the planner cannot fly.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
@@ -83,38 +76,7 @@ pub enum Infeasible {
     Skip,
 }
 
-/// The controller to configure on the device: a design target or explicit gains.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-#[serde(tag = "kind", rename_all = "snake_case")]
-pub enum ControllerSpec {
-    /// Design the state feedback for this settling time and overshoot.
-    Design {
-        /// 2 % settling time, s.
-        settling_time_s: f64,
-        /// Overshoot, percent.
-        overshoot_pct: f64,
-    },
-    /// Use these gains as they are: u = -(k1 omega + k2 i) + g r.
-    Gains {
-        /// Speed gain.
-        k1: f64,
-        /// Current gain.
-        k2: f64,
-        /// Reference gain.
-        g: f64,
-    },
-}
-
-/// Spin-up, hold and settle parameters of every experiment.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-pub struct SpinUp {
-    /// Reference ramp rate, rad/s^2.
-    pub ramp_rad_s2: f64,
-    /// Hold at the target before braking, s.
-    pub hold_s: f64,
-    /// Speed error under which the flywheel counts as settled, rad/s.
-    pub settle_tolerance_rad_s: f64,
-}
+pub use hopbench_model::experiment::{ControllerSpec, SpinUpProfile as SpinUp};
 
 /// One experiment point (slope, distance), possibly repeated.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -223,16 +185,9 @@ struct RawRetry {
 }
 
 /// Default controller design target: the paper's (0.1 s, 0 %).
-pub const DEFAULT_CONTROLLER: ControllerSpec = ControllerSpec::Design {
-    settling_time_s: 0.1,
-    overshoot_pct: 0.0,
-};
-/// Default spin-up: 1000 rad/s^2 ramp, 0.2 s hold, 2 rad/s settle tolerance.
-pub const DEFAULT_SPIN_UP: SpinUp = SpinUp {
-    ramp_rad_s2: 1000.0,
-    hold_s: 0.2,
-    settle_tolerance_rad_s: 2.0,
-};
+pub const DEFAULT_CONTROLLER: ControllerSpec = ControllerSpec::DEFAULT;
+/// Default spin-up ([`SpinUp::DEFAULT`]).
+pub const DEFAULT_SPIN_UP: SpinUp = SpinUp::DEFAULT;
 /// Default relative tolerance of the score: the paper's 10 %.
 pub const DEFAULT_TOLERANCE: f64 = 0.10;
 /// Default attempts per experiment (one retry).

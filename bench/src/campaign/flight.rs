@@ -3,37 +3,37 @@
 //! for the whole run. Used by the campaign runner and by traverses.
 use std::path::Path;
 
-use hopbench_protocol::Config;
 use tokio_util::sync::CancellationToken;
 
-use super::file::{ControllerSpec, SpinUp};
-use crate::experiment::{run_experiment, BrakeMode, ExperimentOutcome, ExperimentSpec};
-use crate::link::session::{Session, SessionOptions};
-use crate::link::transport::{BoxStream, DeviceSpec};
-use hopbench_model::design::{design, PoleSpec, SimSpec};
-use hopbench_model::motor::MotorModel;
+use super::file::ControllerSpec;
+use crate::experiment::{run_experiment, ExperimentError, ExperimentOutcome, ExperimentSpec};
+use crate::link::session::{Session, SessionError, SessionOptions};
+use crate::link::transport::{BoxStream, DeviceSpec, OpenError};
+use hopbench_model::experiment::{controller_gains, device_config, ConfigError};
 use hopbench_model::params::Params;
-use hopbench_model::planner::Plan;
-use hopbench_recording::writer::{Recorder, RecordingInfo};
+use hopbench_recording::writer::{Recorder, RecorderError, RecordingInfo};
 use hopbench_sim::{FaultConfig, MockOptions};
-
-/// Host silence after which the device stops the motor, ms.
-pub const WATCHDOG_MS: u32 = 500;
 
 /// Why an experiment could not be flown or recorded (the device could not be
 /// reached, configured, or the file written). An experiment that ran and was
 /// aborted is not an error: see [`ExperimentOutcome::outcome`].
 #[derive(Debug, thiserror::Error)]
 pub enum FlightError {
-    /// The device could not be found, opened or talked to.
+    /// The device could not be found or opened.
     #[error("device: {0}")]
-    Device(String),
+    Open(#[from] OpenError),
+    /// The device did not answer the handshake or refused the configuration.
+    #[error("device: {0}")]
+    Session(#[from] SessionError),
     /// The controller could not be designed.
     #[error("controller design: {0}")]
-    Design(String),
-    /// The recording could not be written.
+    Design(#[from] ConfigError),
+    /// The experiment could not be run or its recording written.
     #[error("recording: {0}")]
-    Recording(String),
+    Experiment(#[from] ExperimentError),
+    /// The recording could not be finished.
+    #[error("recording: {0}")]
+    Recording(#[from] RecorderError),
 }
 
 /// Which device experiments fly on.
@@ -51,8 +51,7 @@ impl Target {
         Ok(match spec {
             DeviceSpec::Mock => Target::Mock,
             DeviceSpec::Auto => Target::Serial(
-                crate::link::transport::serial::find_auto()
-                    .map_err(|e| FlightError::Device(e.to_string()))?,
+                crate::link::transport::serial::find_auto().map_err(OpenError::from)?,
             ),
             DeviceSpec::Path(p) => Target::Serial(p.display().to_string()),
         })
@@ -64,139 +63,41 @@ impl Target {
     }
 }
 
-/// The controller gains of `spec`: designed on the robot file's motor for the
-/// settling time and overshoot, or given.
-pub fn controller_gains(
-    params: &Params,
-    spec: &ControllerSpec,
-) -> Result<(f64, f64, f64), FlightError> {
-    match *spec {
-        ControllerSpec::Gains { k1, k2, g } => Ok((k1, k2, g)),
-        ControllerSpec::Design {
-            settling_time_s,
-            overshoot_pct,
-        } => {
-            let ts = params.bench.sample_time_s;
-            let motor = MotorModel::new(params.motor);
-            let d = motor
-                .discretize(ts)
-                .map_err(|e| FlightError::Design(e.to_string()))?;
-            let plant = hopbench_model::design::Plant {
-                phi: d.phi,
-                gamma: d.gamma,
-                ts,
-                continuous: Some(motor.continuous()),
-            };
-            let sim = SimSpec {
-                step_rad_s: 100.0,
-                supply_v: params.bench.supply_voltage_v,
-                duration_s: (settling_time_s * 5.0).max(0.1),
-            };
-            let dz = design(
-                &plant,
-                &PoleSpec::Response {
-                    settling_s: settling_time_s,
-                    overshoot_pct,
-                },
-                &sim,
-            )
-            .map_err(|e| FlightError::Design(e.to_string()))?;
-            Ok((dz.k[0], dz.k[1], dz.g))
-        }
-    }
-}
-
-/// The configuration sent to the device: the gains of the controller `spec`, the
-/// robot file's control period and supply, the device's own trip limits, the
-/// telemetry decimation.
-pub fn device_config(
-    params: &Params,
-    spec: &ControllerSpec,
-    session: &Session,
-    decimation: u16,
-) -> Result<Config, FlightError> {
-    Ok(config_with_gains(
-        params,
-        controller_gains(params, spec)?,
-        session,
-        decimation,
-    ))
-}
-
-fn config_with_gains(
-    params: &Params,
-    gains: (f64, f64, f64),
-    session: &Session,
-    decimation: u16,
-) -> Config {
-    let limits = session.info().limits;
-    Config {
-        k1: gains.0 as f32,
-        k2: gains.1 as f32,
-        g: gains.2 as f32,
-        sample_time_us: (params.bench.sample_time_s * 1e6).round() as u32,
-        max_speed_rad_s: limits.max_speed_rad_s,
-        max_voltage_v: (params.bench.supply_voltage_v as f32).min(limits.supply_voltage_v),
-        max_current_a: limits.max_current_a,
-        telemetry_decimation: decimation,
-        watchdog_timeout_ms: WATCHDOG_MS,
-    }
-}
-
-/// The experiment that flies `plan`: its omega_f, a ramp brake over its braking
-/// time (maximum effort where the plan brakes instantly), the hop's slope and
-/// target, under the spin-up profile and decimation given.
-pub fn spec_for_plan(id: &str, plan: &Plan, spin_up: &SpinUp, decimation: u16) -> ExperimentSpec {
-    let brake = if plan.brake_time_s > 0.0 {
-        BrakeMode::Ramp {
-            time_s: plan.brake_time_s,
-        }
-    } else {
-        BrakeMode::MaxEffort
-    };
-    let mut spec = ExperimentSpec::new(id, plan.omega_f_rad_s, brake);
-    spec.ramp_rad_s2 = spin_up.ramp_rad_s2;
-    spec.hold_s = spin_up.hold_s;
-    spec.settle_tolerance_rad_s = spin_up.settle_tolerance_rad_s;
-    spec.decimation = decimation;
-    spec.slope_deg = Some(plan.slope_deg);
-    spec.target_m = Some(plan.distance_m);
-    spec
-}
+pub use hopbench_model::experiment::spec_for_plan;
 
 /// Flies experiments on one [`Target`]; one per worker.
 pub struct Flyer {
     target: Target,
     params: Params,
-    gains: (f64, f64, f64),
+    controller: ControllerSpec,
     serial: Option<Session>,
     faults: FaultConfig,
 }
 
+/// Connects to the device and sends it [`device_config`], the one configuration
+/// every command sends for `controller`.
 async fn configured(
     stream: BoxStream,
     params: &Params,
-    gains: (f64, f64, f64),
+    controller: &ControllerSpec,
     decimation: u16,
 ) -> Result<Session, FlightError> {
-    let mut s = Session::connect(stream, SessionOptions::default())
-        .await
-        .map_err(|e| FlightError::Device(e.to_string()))?;
-    let cfg = config_with_gains(params, gains, &s, decimation);
-    s.configure(cfg)
-        .await
-        .map_err(|e| FlightError::Device(e.to_string()))?;
+    let mut s = Session::connect(stream, SessionOptions::default()).await?;
+    let cfg = device_config(params, controller, &s.info().facts(), decimation)?;
+    s.configure(cfg).await?;
     Ok(s)
 }
 
 impl Flyer {
     /// A flyer for `target` with the robot file `params` and the controller `spec`.
     pub fn new(target: Target, params: Params, spec: &ControllerSpec) -> Result<Self, FlightError> {
-        let gains = controller_gains(&params, spec)?;
+        // Refused before anything moves: a target the design cannot meet at the
+        // robot file's control period (the device's own is used once connected).
+        controller_gains(&params, spec, params.bench.sample_time_s)?;
         Ok(Flyer {
             target,
             params,
-            gains,
+            controller: *spec,
             serial: None,
             faults: FaultConfig::default(),
         })
@@ -236,10 +137,11 @@ impl Flyer {
                 };
                 let (stream, handle) =
                     hopbench_sim::spawn_in_process(&params, options, stop.clone())
-                        .map_err(|e| FlightError::Device(format!("mock device: {e}")))?;
+                        .map_err(OpenError::from)?;
                 let result = async {
                     let mut session =
-                        configured(Box::new(stream), &params, self.gains, spec.decimation).await?;
+                        configured(Box::new(stream), &params, &self.controller, spec.decimation)
+                            .await?;
                     record(&mut session, &params, spec, path, shutdown).await
                 }
                 .await;
@@ -250,11 +152,11 @@ impl Flyer {
             Target::Serial(port) => {
                 if self.serial.is_none() {
                     let stream: BoxStream = Box::new(
-                        crate::link::transport::serial::open(&port)
-                            .map_err(|e| FlightError::Device(e.to_string()))?,
+                        crate::link::transport::serial::open(&port).map_err(OpenError::from)?,
                     );
-                    self.serial =
-                        Some(configured(stream, &self.params, self.gains, spec.decimation).await?);
+                    let session =
+                        configured(stream, &self.params, &self.controller, spec.decimation).await?;
+                    self.serial = Some(session);
                 }
                 let session = self.serial.as_mut().expect("connected above");
                 let result = record(session, &self.params, spec, path, shutdown).await;
@@ -279,13 +181,8 @@ async fn record(
         run: session.run_metadata(),
         robot_toml: params.to_toml_string(),
     };
-    let mut recorder =
-        Recorder::create(path, &info).map_err(|e| FlightError::Recording(e.to_string()))?;
-    let outcome = run_experiment(session, spec, &mut recorder, shutdown)
-        .await
-        .map_err(|e| FlightError::Recording(e.to_string()))?;
-    recorder
-        .finish()
-        .map_err(|e| FlightError::Recording(e.to_string()))?;
+    let mut recorder = Recorder::create(path, &info)?;
+    let outcome = run_experiment(session, spec, &mut recorder, shutdown).await?;
+    recorder.finish()?;
     Ok(outcome)
 }

@@ -9,7 +9,7 @@ use serde::{Deserialize, Serialize};
 
 use super::file::{Campaign, Infeasible, Order, PlannerChoice};
 use hopbench_model::params::Params;
-use hopbench_model::planner::{self, Plan, PlanMode};
+use hopbench_model::planner::{self, Plan};
 
 /// Why a campaign cannot be planned.
 #[derive(Debug, thiserror::Error)]
@@ -96,19 +96,11 @@ pub fn flying_order(campaign: &Campaign) -> Vec<(usize, u32)> {
     order
 }
 
-/// The planner mode a campaign asks for.
-pub fn plan_mode(choice: PlannerChoice) -> PlanMode {
-    match choice {
-        PlannerChoice::Paper => PlanMode::Paper,
-        PlannerChoice::Compensated => PlanMode::Compensated,
-    }
-}
-
 impl ResolvedPlan {
     /// Plans every point of `campaign` with `params`; skips or refuses the points
     /// the planner cannot fly, as the campaign says.
     pub fn resolve(campaign: &Campaign, params: &Params) -> Result<Self, PlanningError> {
-        let mode = plan_mode(campaign.planner);
+        let mode = campaign.planner;
         let mut point_plans = Vec::with_capacity(campaign.points.len());
         let mut skipped = Vec::new();
         for p in &campaign.points {
@@ -337,7 +329,7 @@ mod tests {
         // The planner, not this module, decides: every skipped point is one it refuses,
         // every flown one is one it accepts.
         for s in &plan.skipped {
-            let err = planner::plan(&params, s.distance_m, s.slope_deg, PlanMode::Paper)
+            let err = planner::plan(&params, s.distance_m, s.slope_deg, planner::PlanMode::Paper)
                 .expect_err("skipped point must be refused by the planner");
             assert_eq!(s.reason, err.to_string());
         }

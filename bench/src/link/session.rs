@@ -131,6 +131,15 @@ pub struct DeviceInfo {
 }
 
 impl DeviceInfo {
+    /// The facts the device configuration depends on
+    /// ([`hopbench_model::experiment::device_config`]).
+    pub fn facts(&self) -> hopbench_model::experiment::DeviceFacts {
+        hopbench_model::experiment::DeviceFacts {
+            sample_time_us: self.sample_time_us,
+            limits: self.limits,
+        }
+    }
+
     /// The device id as lower-case hex.
     pub fn device_id_hex(&self) -> String {
         self.device_id.iter().map(|b| format!("{b:02x}")).collect()

@@ -14,11 +14,10 @@ use tokio_util::sync::CancellationToken;
 
 use super::mock::MockArgs;
 use super::Global;
-use hopbench_bench::experiment::{
-    bench_config, run_experiment, BrakeMode, ExperimentOutcome, ExperimentSpec,
-};
+use hopbench_bench::experiment::{run_experiment, BrakeMode, ExperimentOutcome, ExperimentSpec};
 use hopbench_bench::link::session::{Session, SessionOptions};
 use hopbench_bench::link::transport::DeviceSpec;
+use hopbench_model::experiment::{device_config, spec_for_plan, ControllerSpec, SpinUpProfile};
 use hopbench_model::hop::{forward, BrakeSpec, HopPrediction};
 use hopbench_model::params::Params;
 use hopbench_model::planner::{plan, PlanMode};
@@ -64,8 +63,8 @@ pub struct Args {
     /// Take omega and the braking time from the planner for --distance on --slope.
     #[arg(long, requires_all = ["distance", "slope"], conflicts_with_all = ["omega", "brake_time", "max_effort"])]
     pub plan: bool,
-    /// Planner for --plan.
-    #[arg(long, value_enum, default_value_t = PlanModeArg::Compensated)]
+    /// Planner for --plan (the paper's by default, as campaigns and daemon jobs).
+    #[arg(long, value_enum, default_value_t = PlanModeArg::Paper)]
     pub plan_mode: PlanModeArg,
     /// Surface slope of the hop, degrees (with --distance: predict the landing).
     #[arg(long, value_name = "DEG", allow_hyphen_values = true)]
@@ -83,11 +82,14 @@ pub struct Args {
     #[arg(long, value_name = "N", default_value_t = 1)]
     pub decimation: u16,
     /// Spin-up ramp, rad/s^2.
-    #[arg(long, value_name = "RATE", default_value_t = 2000.0)]
+    #[arg(long, value_name = "RATE", default_value_t = SpinUpProfile::DEFAULT.ramp_rad_s2)]
     pub ramp: f64,
     /// Hold time before braking, s.
-    #[arg(long, value_name = "S", default_value_t = 0.2)]
+    #[arg(long, value_name = "S", default_value_t = SpinUpProfile::DEFAULT.hold_s)]
     pub hold: f64,
+    /// Speed error under which the flywheel counts as settled, rad/s.
+    #[arg(long, value_name = "W", default_value_t = SpinUpProfile::DEFAULT.settle_tolerance_rad_s)]
+    pub settle_tolerance: f64,
     /// Experiment id in the recording.
     #[arg(long, default_value = "brake")]
     pub id: String,
@@ -128,9 +130,15 @@ fn default_out() -> PathBuf {
     PathBuf::from(format!("brake-{secs}.mcap"))
 }
 
-/// The experiment the arguments ask for.
+/// The experiment the arguments ask for: with `--plan`, the one
+/// [`spec_for_plan`] that campaigns and the daemon fly too.
 fn spec_of(args: &Args, params: &Params) -> anyhow::Result<ExperimentSpec> {
-    let (omega, brake) = if args.plan {
+    let profile = SpinUpProfile {
+        ramp_rad_s2: args.ramp,
+        hold_s: args.hold,
+        settle_tolerance_rad_s: args.settle_tolerance,
+    };
+    let spec = if args.plan {
         let (d, s) = (args.distance.unwrap_or(0.0), args.slope.unwrap_or(0.0));
         let mode = match args.plan_mode {
             PlanModeArg::Paper => PlanMode::Paper,
@@ -141,14 +149,7 @@ fn spec_of(args: &Args, params: &Params) -> anyhow::Result<ExperimentSpec> {
         for w in &p.warnings {
             eprintln!("hopbench brake: plan warning: {w}");
         }
-        let brake = if p.brake_time_s > 0.0 {
-            BrakeMode::Ramp {
-                time_s: p.brake_time_s,
-            }
-        } else {
-            BrakeMode::MaxEffort
-        };
-        (p.omega_f_rad_s, brake)
+        spec_for_plan(&args.id, &p, &profile, args.decimation)
     } else {
         let omega = args.omega.context("--omega is required without --plan")?;
         let brake = match (args.brake_time, args.max_effort) {
@@ -156,17 +157,18 @@ fn spec_of(args: &Args, params: &Params) -> anyhow::Result<ExperimentSpec> {
             (None, true) => BrakeMode::MaxEffort,
             _ => bail!("give --brake-time S or --max-effort"),
         };
-        (omega, brake)
+        if args.slope.is_some() != args.distance.is_some() {
+            bail!("--slope and --distance go together (to predict the landing)");
+        }
+        let mut spec = ExperimentSpec::new(args.id.clone(), omega, brake);
+        spec.ramp_rad_s2 = profile.ramp_rad_s2;
+        spec.hold_s = profile.hold_s;
+        spec.settle_tolerance_rad_s = profile.settle_tolerance_rad_s;
+        spec.decimation = args.decimation;
+        spec.slope_deg = args.slope;
+        spec.target_m = args.distance;
+        spec
     };
-    if args.slope.is_some() != args.distance.is_some() && !args.plan {
-        bail!("--slope and --distance go together (to predict the landing)");
-    }
-    let mut spec = ExperimentSpec::new(args.id.clone(), omega, brake);
-    spec.ramp_rad_s2 = args.ramp;
-    spec.hold_s = args.hold;
-    spec.decimation = args.decimation;
-    spec.slope_deg = args.slope;
-    spec.target_m = args.distance;
     spec.validate()?;
     Ok(spec)
 }
@@ -205,7 +207,12 @@ pub fn run(args: Args, global: &Global) -> anyhow::Result<ExitCode> {
                 .with_context(|| format!("handshake with {} failed", opened.description))?,
             _ = shutdown.cancelled() => bail!("interrupted before the device answered"),
         };
-        let config = bench_config(&params, session.info(), spec.decimation)?;
+        let config = device_config(
+            &params,
+            &ControllerSpec::DEFAULT,
+            &session.info().facts(),
+            spec.decimation,
+        )?;
         session
             .configure(config)
             .await
