@@ -1,17 +1,17 @@
 //! One braking experiment: spin up, hold, brake, stop; recorded and measured.
 //!
 //! [`run_experiment`] is the library entry point that `hopbench brake` and the
-//! campaign runner call. It records every message of the experiment, measures the
-//! reached speed `omega_f` (mean over the last [`OMEGA_WINDOW_US`] of the hold), the
-//! braking time (first Brake sample to the first sample at or below
-//! [`STOP_FRACTION`] of `omega_f`) and the peak current, and reports link
+//! campaign runner call. It records every message of the experiment and measures
+//! the reached speed `omega_f` and the braking time with the recording's own
+//! measurement ([`hopbench_recording::measurement`], the one replay uses, fed the
+//! same samples as they are recorded), so `hopbench brake` and `hopbench replay`
+//! print the same figures for one file; it also reports the peak current and link
 //! statistics. Every deadline is in device time, from the telemetry, so a mock
 //! running flat out or a slow host cannot make it misfire.
 //!
 //! An experiment that cannot run to its end (a Nack, a device fault, the watchdog,
 //! the link lost, a shutdown request) ends as `aborted` with the reason; everything
 //! received up to then is in the file. Only a failing recorder is an error.
-use std::collections::VecDeque;
 use std::time::Duration;
 
 use hopbench_protocol::{Brake, DeviceMessage, EventKind, HostMessage, Phase, Sample, SpinUp};
@@ -21,16 +21,14 @@ use tokio_util::sync::CancellationToken;
 pub use hopbench_model::experiment::{BrakeMode, ExperimentSpec, SpecError};
 
 use crate::link::session::{SampleGaps, Session, SessionError};
+use hopbench_recording::measurement::ExperimentAccumulator;
+use hopbench_recording::telemetry_json::ReplaySample;
 use hopbench_recording::writer::{Recorder, RecorderError};
 use hopbench_recording::{
     EventKindRecord, EventRecord, ExperimentEnd, ExperimentRecord, ExperimentStart, LinkRecord,
     Outcome,
 };
 
-/// `omega_f` is the mean speed over this much device time before the brake, µs.
-pub const OMEGA_WINDOW_US: u64 = 20_000;
-/// Braking ends at the first sample at or below this fraction of `omega_f`.
-pub const STOP_FRACTION: f64 = 0.02;
 /// Device time between two `/link` records, µs.
 const LINK_PERIOD_US: u64 = 500_000;
 
@@ -45,11 +43,14 @@ pub struct ExperimentOutcome {
     pub reason: Option<String>,
     /// Whether the device reported the speed settled before the brake.
     pub settled: bool,
-    /// Speed reached before braking (mean over the last 20 ms of the hold), rad/s.
+    /// Speed reached before braking (the speed of the first Brake sample, as
+    /// [`hopbench_recording::measurement`] measures it), rad/s.
     pub omega_f_rad_s: Option<f64>,
-    /// Measured braking time, s: first Brake sample to the first sample at or
-    /// below 2 % of omega_f.
+    /// Measured braking time, s ([`hopbench_recording::measurement`]).
     pub braking_time_s: Option<f64>,
+    /// Why omega_f and the braking time could not be measured, when they could not
+    /// (the measurement's own reason: samples lost in the brake window, no stop, ...).
+    pub not_measured: Option<String>,
     /// Largest current magnitude over the experiment, A.
     pub peak_current_a: f64,
     /// Samples recorded.
@@ -98,10 +99,8 @@ struct Run<'a> {
     recorder: &'a mut Recorder,
     gaps: SampleGaps,
     peak_current: f64,
-    recent: VecDeque<(u64, f64)>,
-    omega_f: Option<f64>,
+    measure: ExperimentAccumulator,
     brake_start_us: Option<u64>,
-    braking_time_s: Option<f64>,
     phase: Phase,
     left_idle: bool,
     settled: bool,
@@ -122,32 +121,10 @@ impl Run<'_> {
         if s.phase != Phase::Idle {
             self.left_idle = true;
         }
-        match (s.phase, self.brake_start_us) {
-            (Phase::SpinUp | Phase::Hold, None) => {
-                self.recent.push_back((s.time_us, s.speed_rad_s as f64));
-                while self
-                    .recent
-                    .front()
-                    .is_some_and(|&(t, _)| t + OMEGA_WINDOW_US <= s.time_us)
-                {
-                    self.recent.pop_front();
-                }
-            }
-            (Phase::Brake, None) => {
-                self.brake_start_us = Some(s.time_us);
-                if !self.recent.is_empty() {
-                    let sum: f64 = self.recent.iter().map(|&(_, w)| w).sum();
-                    self.omega_f = Some(sum / self.recent.len() as f64);
-                }
-            }
-            _ => {}
+        if s.phase == Phase::Brake && self.brake_start_us.is_none() {
+            self.brake_start_us = Some(s.time_us);
         }
-        if let (Some(t0), None, Some(w)) = (self.brake_start_us, self.braking_time_s, self.omega_f)
-        {
-            if s.time_us > t0 && (s.speed_rad_s as f64) <= STOP_FRACTION * w {
-                self.braking_time_s = Some((s.time_us - t0) as f64 * 1e-6);
-            }
-        }
+        self.measure.telemetry(&ReplaySample::from(s));
         Ok(())
     }
 
@@ -253,31 +230,27 @@ pub async fn run_experiment(
     recorder.set_epoch(session.epoch_ns());
     let sample_time_us = base.sample_time_us.max(1) as u64;
     let start_us = session.device_time_us();
-    recorder.experiment(
-        &ExperimentRecord::Start(ExperimentStart {
-            id: spec.id.clone(),
-            epoch_ns: session.epoch_ns(),
-            omega_target_rad_s: spec.omega_rad_s,
-            brake_time_s: spec.brake_time_s(),
-            ramp_rad_s2: spec.ramp_rad_s2,
-            settle_tolerance_rad_s: spec.settle_tolerance_rad_s,
-            hold_s: spec.hold_s,
-            decimation: spec.decimation as u32,
-            sample_time_s: sample_time_us as f64 * 1e-6,
-            slope_deg: spec.slope_deg,
-            target_m: spec.target_m,
-        }),
-        start_us,
-    )?;
+    let start = ExperimentStart {
+        id: spec.id.clone(),
+        epoch_ns: session.epoch_ns(),
+        omega_target_rad_s: spec.omega_rad_s,
+        brake_time_s: spec.brake_time_s(),
+        ramp_rad_s2: spec.ramp_rad_s2,
+        settle_tolerance_rad_s: spec.settle_tolerance_rad_s,
+        hold_s: spec.hold_s,
+        decimation: spec.decimation as u32,
+        sample_time_s: sample_time_us as f64 * 1e-6,
+        slope_deg: spec.slope_deg,
+        target_m: spec.target_m,
+    };
+    recorder.experiment(&ExperimentRecord::Start(start.clone()), start_us)?;
     let mut run = Run {
         spec,
         recorder,
         gaps: SampleGaps::new(spec.decimation as u32),
         peak_current: 0.0,
-        recent: VecDeque::new(),
-        omega_f: None,
+        measure: ExperimentAccumulator::new(start),
         brake_start_us: None,
-        braking_time_s: None,
         phase: Phase::Idle,
         left_idle: false,
         settled: false,
@@ -459,15 +432,17 @@ async fn finish(
         device_link,
     };
     run.recorder
-        .experiment(&ExperimentRecord::End(end), run.last_us)?;
+        .experiment(&ExperimentRecord::End(end.clone()), run.last_us)?;
     run.recorder.flush()?;
+    let measured = run.measure.finish(Some(end)).measurement;
     Ok(ExperimentOutcome {
         id: run.spec.id.clone(),
         outcome,
         reason,
         settled: run.settled,
-        omega_f_rad_s: run.omega_f,
-        braking_time_s: run.braking_time_s,
+        omega_f_rad_s: measured.as_ref().ok().map(|m| m.omega_f_rad_s),
+        braking_time_s: measured.as_ref().ok().map(|m| m.brake_time_s),
+        not_measured: measured.err(),
         peak_current_a: run.peak_current,
         samples: run.gaps.received,
         samples_lost: run.gaps.lost,

@@ -34,6 +34,21 @@ pub struct ReplaySample {
     pub phase: PhaseName,
 }
 
+impl From<&hopbench_protocol::Sample> for ReplaySample {
+    /// The fields replay uses of a sample as the device sent it (what the writer
+    /// records, so a live measurement sees what a replay of the file sees).
+    fn from(s: &hopbench_protocol::Sample) -> Self {
+        ReplaySample {
+            index: s.index,
+            time_us: s.time_us,
+            speed_rad_s: s.speed_rad_s,
+            current_a: s.current_a,
+            reference_rad_s: s.reference_rad_s,
+            phase: s.phase.into(),
+        }
+    }
+}
+
 /// Decodes one `/telemetry` payload: the fast path, else `serde_json`.
 ///
 /// Errors: the payload lacks a field replay needs or has a wrong type

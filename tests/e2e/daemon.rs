@@ -54,13 +54,13 @@ impl Drop for PtyMock {
 }
 
 /// A running daemon; killed when dropped.
-struct Daemon {
+pub(crate) struct Daemon {
     child: Child,
     socket: PathBuf,
 }
 
 impl Daemon {
-    fn start(dir: &Path, device: &str) -> Daemon {
+    pub(crate) fn start(dir: &Path, device: &str) -> Daemon {
         let socket = dir.join("daemon.sock");
         // A daemon killed by SIGKILL leaves its socket file behind.
         let _ = std::fs::remove_file(&socket);
@@ -94,7 +94,7 @@ impl Daemon {
             .expect("client runs")
     }
 
-    fn json(&self, args: &[&str]) -> Value {
+    pub(crate) fn json(&self, args: &[&str]) -> Value {
         let o = self.client(args);
         assert!(o.status.success(), "{args:?}: {}", stderr(&o));
         serde_json::from_str(&stdout(&o)).unwrap()
@@ -112,7 +112,7 @@ impl Daemon {
     }
 
     /// Waits until `pred` holds for the job, polling the API.
-    fn wait_job(&self, id: u64, what: &str, pred: impl Fn(&Value) -> bool) -> Value {
+    pub(crate) fn wait_job(&self, id: u64, what: &str, pred: impl Fn(&Value) -> bool) -> Value {
         let deadline = Instant::now() + Duration::from_secs(90);
         loop {
             let j = self.job(id);

@@ -2,6 +2,7 @@
 mod campaign;
 mod common;
 mod daemon;
+mod decisions;
 mod identify;
 mod model;
 mod recording;

@@ -41,13 +41,13 @@ impl Drop for Mock {
 }
 
 /// Messages of one topic as JSON, with the file's schemas and metadata.
-struct Recording {
+pub(crate) struct Recording {
     topics: Vec<(String, Value)>,
     schemas: Vec<(String, String, Value)>,
-    metadata: Vec<mcap::records::Metadata>,
+    pub(crate) metadata: Vec<mcap::records::Metadata>,
 }
 
-fn read_recording(path: &Path) -> Recording {
+pub(crate) fn read_recording(path: &Path) -> Recording {
     let bytes = std::fs::read(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
     let mut topics = Vec::new();
     let mut schemas = Vec::new();
@@ -87,7 +87,8 @@ fn read_recording(path: &Path) -> Recording {
 }
 
 impl Recording {
-    fn of(&self, topic: &str) -> Vec<&Value> {
+    /// The messages of `topic`, in file order.
+    pub(crate) fn of(&self, topic: &str) -> Vec<&Value> {
         self.topics
             .iter()
             .filter(|(t, _)| t == topic)

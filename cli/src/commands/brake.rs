@@ -342,6 +342,9 @@ fn report(
         "braking time    {} ({commanded})",
         opt(o.braking_time_s, "s", 4)
     );
+    if let Some(why) = &o.not_measured {
+        println!("not measured    {why}");
+    }
     println!("peak current    {:.3} A", o.peak_current_a);
     println!(
         "samples         {} recorded, {} lost (decimation {}), {:.3} s of device time",
