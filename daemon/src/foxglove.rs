@@ -241,7 +241,7 @@ async fn client(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use hopbench_recording::{LinkRecord, PhaseName, TelemetryRecord};
+    use hopbench_recording::{LinkRecord, Phase, TelemetryRecord};
     use tokio_tungstenite::tungstenite::client::IntoClientRequest;
 
     #[test]
@@ -312,7 +312,7 @@ mod tests {
             current_a: 0.25,
             voltage_v: 3.0,
             reference_rad_s: 2.0,
-            phase: PhaseName::Hold,
+            phase: Phase::Hold,
         };
         let frame = loop {
             feed.publish(LiveMessage::Link(LinkRecord::default()));

@@ -20,7 +20,7 @@ use std::collections::VecDeque;
 use serde::Serialize;
 
 use super::telemetry_json::ReplaySample;
-use crate::{EventKindRecord, ExperimentEnd, ExperimentStart, Outcome, PhaseName};
+use crate::{EventKindRecord, ExperimentEnd, ExperimentStart, Outcome, Phase};
 
 /// The stop threshold, as a fraction of omega_f.
 pub const STOP_FRACTION: f64 = 0.01;
@@ -144,7 +144,7 @@ impl ExperimentAccumulator {
         self.lost_total += lost;
         let speed = f64::from(s.speed_rad_s);
         match &mut self.brake {
-            None if s.phase == PhaseName::Brake => {
+            None if s.phase == Phase::Brake => {
                 let omega_f = speed;
                 let threshold = (STOP_FRACTION * omega_f).max(STOP_FLOOR_RAD_S);
                 self.brake = Some(BrakeState {

@@ -52,38 +52,33 @@ pub struct TelemetryRecord {
     /// Speed reference, rad/s.
     pub reference_rad_s: f32,
     /// Phase name: idle, spin_up, hold, brake, stopping, fault.
-    pub phase: PhaseName,
+    #[serde(with = "phase_name")]
+    pub phase: Phase,
 }
 
-/// Phase names as they appear in recordings (lower snake case).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum PhaseName {
-    /// Outputs off.
-    Idle,
-    /// Reference ramping up.
-    SpinUp,
-    /// Holding the target speed.
-    Hold,
-    /// Braking.
-    Brake,
-    /// Controlled stop.
-    Stopping,
-    /// Fault latched.
-    Fault,
-}
+/// The device's phase, written in recordings by its snake-case name
+/// ([`Phase::name`]): one enum for the wire and the recordings.
+pub use hopbench_protocol::Phase;
 
-impl From<hopbench_protocol::Phase> for PhaseName {
-    fn from(p: hopbench_protocol::Phase) -> Self {
-        use hopbench_protocol::Phase as P;
-        match p {
-            P::Idle => PhaseName::Idle,
-            P::SpinUp => PhaseName::SpinUp,
-            P::Hold => PhaseName::Hold,
-            P::Brake => PhaseName::Brake,
-            P::Stopping => PhaseName::Stopping,
-            P::Fault => PhaseName::Fault,
-        }
+/// Serde for a [`Phase`] as its snake-case name (`#[serde(with = "phase_name")]`).
+pub mod phase_name {
+    use hopbench_protocol::Phase;
+    use serde::{Deserialize, Deserializer, Serializer};
+
+    /// Writes the phase's name.
+    pub fn serialize<S: Serializer>(p: &Phase, s: S) -> Result<S::Ok, S::Error> {
+        s.serialize_str(p.name())
+    }
+
+    /// Reads a phase name, refusing unknown ones.
+    pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<Phase, D::Error> {
+        let name = <std::borrow::Cow<'de, str>>::deserialize(d)?;
+        Phase::from_name(&name).ok_or_else(|| {
+            serde::de::Error::unknown_variant(
+                &name,
+                &["idle", "spin_up", "hold", "brake", "stopping", "fault"],
+            )
+        })
     }
 }
 
@@ -96,7 +91,7 @@ impl From<&hopbench_protocol::Sample> for TelemetryRecord {
             current_a: s.current_a,
             voltage_v: s.voltage_v,
             reference_rad_s: s.reference_rad_s,
-            phase: s.phase.into(),
+            phase: s.phase,
         }
     }
 }
@@ -120,9 +115,11 @@ pub enum EventKindRecord {
     /// Phase change: `from` and `to` phase names.
     PhaseChange {
         /// Phase left.
-        from: PhaseName,
+        #[serde(with = "phase_name")]
+        from: Phase,
         /// Phase entered.
-        to: PhaseName,
+        #[serde(with = "phase_name")]
+        to: Phase,
     },
     /// A device safety trip.
     Fault {
@@ -154,10 +151,7 @@ impl From<&hopbench_protocol::Event> for EventRecord {
     fn from(e: &hopbench_protocol::Event) -> Self {
         use hopbench_protocol::EventKind as K;
         let kind = match e.kind {
-            K::PhaseChange { from, to } => EventKindRecord::PhaseChange {
-                from: from.into(),
-                to: to.into(),
-            },
+            K::PhaseChange { from, to } => EventKindRecord::PhaseChange { from, to },
             K::Fault { code, value } => EventKindRecord::Fault {
                 code: code.name().into(),
                 value,

@@ -13,7 +13,7 @@ use mcap::{Compression, WriteOptions};
 
 use crate::{
     EventKindRecord, EventRecord, ExperimentEnd, ExperimentRecord, ExperimentStart, LinkRecord,
-    Outcome, PhaseName, TelemetryRecord, SCHEMA_EVENT, SCHEMA_EXPERIMENT, SCHEMA_TELEMETRY,
+    Outcome, Phase, TelemetryRecord, SCHEMA_EVENT, SCHEMA_EXPERIMENT, SCHEMA_TELEMETRY,
     TOPIC_EVENTS, TOPIC_EXPERIMENT, TOPIC_TELEMETRY,
 };
 
@@ -129,24 +129,24 @@ pub fn write_recording(
         for k in 0..n {
             let t_brake = (k as f64 - hold_ticks as f64) * e.sample_time_s;
             let (phase, speed, current) = if k < hold_ticks {
-                (PhaseName::Hold, e.omega_f_rad_s, 0.2)
+                (Phase::Hold, e.omega_f_rad_s, 0.2)
             } else if k == hold_ticks || t_brake < e.brake_time_s {
                 let v = if k == hold_ticks {
                     e.omega_f_rad_s
                 } else {
                     e.omega_f_rad_s * (1.0 - t_brake / e.brake_time_s)
                 };
-                (PhaseName::Brake, v, e.brake_current_a)
+                (Phase::Brake, v, e.brake_current_a)
             } else {
-                (PhaseName::Stopping, 0.0, 0.0)
+                (Phase::Stopping, 0.0, 0.0)
             };
             if k == hold_ticks {
                 let ev = EventRecord {
                     index,
                     time_us,
                     kind: EventKindRecord::PhaseChange {
-                        from: PhaseName::Hold,
-                        to: PhaseName::Brake,
+                        from: Phase::Hold,
+                        to: Phase::Brake,
                     },
                 };
                 put(&mut w, evt, time_us, &json(&ev))?;
@@ -155,7 +155,7 @@ pub fn write_recording(
             if e.dropped.iter().any(|r| r.contains(&rel)) {
                 lost += 1;
             } else {
-                let reference = if phase == PhaseName::Hold {
+                let reference = if phase == Phase::Hold {
                     e.omega_f_rad_s
                 } else {
                     speed
@@ -165,11 +165,7 @@ pub fn write_recording(
                     time_us,
                     speed_rad_s: speed as f32,
                     current_a: current,
-                    voltage_v: if phase == PhaseName::Brake {
-                        -24.0
-                    } else {
-                        1.0
-                    },
+                    voltage_v: if phase == Phase::Brake { -24.0 } else { 1.0 },
                     reference_rad_s: reference as f32,
                     phase,
                 };

@@ -14,7 +14,7 @@
 //! itself on top.
 use serde::Deserialize;
 
-use crate::{PhaseName, TelemetryRecord};
+use crate::{Phase, TelemetryRecord};
 
 /// The fields of a [`crate::TelemetryRecord`] that replay uses (the
 /// voltage is not needed, so it is neither parsed nor stored).
@@ -31,7 +31,8 @@ pub struct ReplaySample {
     /// Speed reference, rad/s.
     pub reference_rad_s: f32,
     /// Phase.
-    pub phase: PhaseName,
+    #[serde(with = "crate::schema::phase_name")]
+    pub phase: Phase,
 }
 
 impl From<&hopbench_protocol::Sample> for ReplaySample {
@@ -44,7 +45,7 @@ impl From<&hopbench_protocol::Sample> for ReplaySample {
             speed_rad_s: s.speed_rad_s,
             current_a: s.current_a,
             reference_rad_s: s.reference_rad_s,
-            phase: s.phase.into(),
+            phase: s.phase,
         }
     }
 }
@@ -190,12 +191,12 @@ fn fast_core<const VOLTAGE: bool>(b: &[u8]) -> Option<(ReplaySample, f32)> {
     let reference_rad_s = c.float()?;
     c.lit(b",\"phase\":\"")?;
     let phase = match &b[c.i..] {
-        b"brake\"}" => PhaseName::Brake,
-        b"hold\"}" => PhaseName::Hold,
-        b"spin_up\"}" => PhaseName::SpinUp,
-        b"idle\"}" => PhaseName::Idle,
-        b"stopping\"}" => PhaseName::Stopping,
-        b"fault\"}" => PhaseName::Fault,
+        b"brake\"}" => Phase::Brake,
+        b"hold\"}" => Phase::Hold,
+        b"spin_up\"}" => Phase::SpinUp,
+        b"idle\"}" => Phase::Idle,
+        b"stopping\"}" => Phase::Stopping,
+        b"fault\"}" => Phase::Fault,
         _ => return None,
     };
     Some((
@@ -216,14 +217,14 @@ mod tests {
     use super::*;
     use proptest::prelude::*;
 
-    fn phase() -> impl Strategy<Value = PhaseName> {
+    fn phase() -> impl Strategy<Value = Phase> {
         prop_oneof![
-            Just(PhaseName::Idle),
-            Just(PhaseName::SpinUp),
-            Just(PhaseName::Hold),
-            Just(PhaseName::Brake),
-            Just(PhaseName::Stopping),
-            Just(PhaseName::Fault),
+            Just(Phase::Idle),
+            Just(Phase::SpinUp),
+            Just(Phase::Hold),
+            Just(Phase::Brake),
+            Just(Phase::Stopping),
+            Just(Phase::Fault),
         ]
     }
 
@@ -252,9 +253,9 @@ mod tests {
             "voltage_v": 2e1, "reference_rad_s": 1.5, "phase": "hold" }"#;
         assert!(fast(spaced).is_none());
         let t = parse_telemetry(spaced).unwrap();
-        assert_eq!((t.index, t.current_a, t.phase), (3, 0.0, PhaseName::Hold));
+        assert_eq!((t.index, t.current_a, t.phase), (3, 0.0, Phase::Hold));
         let reordered = br#"{"phase":"brake","index":1,"time_us":2,"speed_rad_s":3,"current_a":4,"voltage_v":5,"reference_rad_s":6}"#;
-        assert_eq!(parse_telemetry(reordered).unwrap().phase, PhaseName::Brake);
+        assert_eq!(parse_telemetry(reordered).unwrap().phase, Phase::Brake);
         for bad in [
             &br#"{"index":01,"time_us":2,"speed_rad_s":3,"current_a":4,"voltage_v":5,"reference_rad_s":6,"phase":"brake"}"#[..],
             br#"{"index":1,"time_us":2,"speed_rad_s":null,"current_a":4,"voltage_v":5,"reference_rad_s":6,"phase":"brake"}"#,

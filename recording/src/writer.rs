@@ -407,7 +407,7 @@ impl Drop for Recorder {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::{EventKindRecord, PhaseName};
+    use crate::EventKindRecord;
     use hopbench_protocol::Phase;
 
     fn info() -> RecordingInfo {
@@ -451,8 +451,8 @@ mod tests {
             index: 3,
             time_us: 1500,
             kind: EventKindRecord::PhaseChange {
-                from: PhaseName::Idle,
-                to: PhaseName::SpinUp,
+                from: Phase::Idle,
+                to: Phase::SpinUp,
             },
         })
         .unwrap();
@@ -505,10 +505,19 @@ mod tests {
                 .map(|v| v.as_str().unwrap().to_string())
                 .collect()
         };
+        // What the writer puts in a telemetry record for each phase.
         let phases: Vec<String> = hopbench_protocol::Phase::ALL
             .iter()
-            .map(|&p| serde_json::to_value(PhaseName::from(p)).unwrap())
-            .map(|v| v.as_str().unwrap().to_string())
+            .map(|&phase| {
+                let sample = hopbench_protocol::Sample {
+                    phase,
+                    ..Default::default()
+                };
+                serde_json::to_value(crate::TelemetryRecord::from(&sample)).unwrap()["phase"]
+                    .as_str()
+                    .unwrap()
+                    .to_string()
+            })
             .collect();
         assert_eq!(enum_of(JSON_SCHEMA_TELEMETRY, "phase"), phases);
         let wire_names: Vec<&str> = hopbench_protocol::Phase::ALL
@@ -538,8 +547,8 @@ mod tests {
         );
         for kind in [
             EventKindRecord::PhaseChange {
-                from: PhaseName::Hold,
-                to: PhaseName::Brake,
+                from: Phase::Hold,
+                to: Phase::Brake,
             },
             EventKindRecord::Fault {
                 code: "stall".into(),

@@ -3,7 +3,7 @@
 use std::collections::BTreeMap;
 use std::path::Path;
 
-use hopbench_recording::schema::{PhaseName, TelemetryRecord};
+use hopbench_recording::schema::{Phase, TelemetryRecord};
 
 use super::IdentifyError;
 
@@ -34,7 +34,7 @@ pub struct Series {
     /// Measured flywheel speed omega, rad/s.
     pub speed_rad_s: Vec<f64>,
     /// Phase of each sample.
-    pub phase: Vec<PhaseName>,
+    pub phase: Vec<Phase>,
     /// Nominal step between samples, s: the control period times the decimation.
     pub step_s: f64,
     /// How the recorded speed was estimated from the encoder.
@@ -178,7 +178,7 @@ impl Series {
     /// Whether the bridge outputs were off from sample `k` on (phases idle and fault):
     /// the winding is then open and the electrical equation does not hold.
     pub fn outputs_off(&self, k: usize) -> bool {
-        matches!(self.phase[k], PhaseName::Idle | PhaseName::Fault)
+        matches!(self.phase[k], Phase::Idle | Phase::Fault)
     }
 
     /// Whether sample `k`'s current is at the supply limit (within
@@ -199,11 +199,7 @@ impl Series {
     pub fn phase_counts(&self) -> BTreeMap<String, usize> {
         let mut m = BTreeMap::new();
         for p in &self.phase {
-            let name = serde_json::to_value(p)
-                .ok()
-                .and_then(|v| v.as_str().map(str::to_string))
-                .unwrap_or_default();
-            *m.entry(name).or_insert(0) += 1;
+            *m.entry(p.name().to_string()).or_insert(0) += 1;
         }
         m
     }
@@ -354,7 +350,7 @@ mod tests {
             current_a: i,
             voltage_v: u,
             reference_rad_s: 0.0,
-            phase: PhaseName::Hold,
+            phase: Phase::Hold,
         }
     }
 

@@ -7,7 +7,7 @@ use rand_distr::{Distribution, Normal};
 
 use hopbench_model::motor::MotorModel;
 use hopbench_model::params::MotorParams;
-use hopbench_recording::schema::PhaseName;
+use hopbench_recording::schema::Phase;
 
 use super::{Dataset, Series};
 
@@ -92,24 +92,24 @@ pub fn synth(m: &MotorParams, ts: f64, noise: Noise, seed: u64) -> Dataset {
         let w = q(x[0] + nw.sample(&mut rng), noise.speed_quantum);
         let i = q(x[1] + ni.sample(&mut rng), noise.current_quantum);
         let (phase, u) = if k < idle {
-            (PhaseName::Idle, 0.0)
+            (Phase::Idle, 0.0)
         } else if k < idle + spin + hold {
             let r = (ramp * (k - idle) as f64 * ts).min(target);
             let phase = if k < idle + spin {
-                PhaseName::SpinUp
+                Phase::SpinUp
             } else {
-                PhaseName::Hold
+                Phase::Hold
             };
             (phase, r / dc + 0.2 * (r - w))
         } else if braking_done_at.is_none() {
             if w < 2.0 {
                 braking_done_at = Some(k);
-                (PhaseName::Idle, 0.0)
+                (Phase::Idle, 0.0)
             } else {
-                (PhaseName::Brake, -supply)
+                (Phase::Brake, -supply)
             }
         } else {
-            (PhaseName::Idle, 0.0)
+            (Phase::Idle, 0.0)
         };
         let u = q(u.clamp(-supply, supply), noise.voltage_quantum);
         series.time_us.push((k as f64 * ts * 1e6).round() as u64);
@@ -117,7 +117,7 @@ pub fn synth(m: &MotorParams, ts: f64, noise: Noise, seed: u64) -> Dataset {
         series.current_a.push(i);
         series.voltage_v.push(u);
         series.phase.push(phase);
-        x = if phase == PhaseName::Idle {
+        x = if phase == Phase::Idle {
             // Outputs off: open winding, coasting.
             nalgebra::Vector2::new(x[0] * (-m.friction_n_m_s / m.inertia_kg_m2 * ts).exp(), 0.0)
         } else {
@@ -181,20 +181,20 @@ pub fn mock_run(
         let w = est.update(plant.encoder_count()).speed_rad_s as f64;
         let i = plant.sense_current_a() as f32 as f64;
         let (phase, u) = if k < idle {
-            (PhaseName::Idle, 0.0)
+            (Phase::Idle, 0.0)
         } else if k < idle + spin + hold {
             let r = (1500.0 * (k - idle) as f64 * ts).min(target);
             let ph = if k < idle + spin {
-                PhaseName::SpinUp
+                Phase::SpinUp
             } else {
-                PhaseName::Hold
+                Phase::Hold
             };
             (ph, r / dc + 0.2 * (r - w))
         } else if stop_at.is_none() && w > 5.0 {
-            (PhaseName::Brake, -24.0)
+            (Phase::Brake, -24.0)
         } else {
             stop_at.get_or_insert(k);
-            (PhaseName::Idle, 0.0)
+            (Phase::Idle, 0.0)
         };
         let u = (u.clamp(-24.0, 24.0) as f32) as f64;
         series.time_us.push((k as f64 * ts * 1e6).round() as u64);
@@ -202,7 +202,7 @@ pub fn mock_run(
         series.current_a.push(i);
         series.voltage_v.push(u);
         series.phase.push(phase);
-        plant.set_enabled(phase != PhaseName::Idle);
+        plant.set_enabled(phase != Phase::Idle);
         plant.set_voltage(u);
         plant.step();
         if stop_at.is_some_and(|s| k > s + steps(0.05)) {
