@@ -5,7 +5,8 @@ use serde::{Deserialize, Serialize};
 
 use crate::frame::FrameError;
 
-/// Counts of what one end of the link received and sent.
+/// Counts of what one end of the link received and sent, and the device's tick
+/// timing (which decides whether its telemetry came at the period it claims).
 ///
 /// Every frame that arrives (every non-empty run of bytes between `0x00`
 /// delimiters) ends up in exactly one of `frames_received` or an error counter:
@@ -30,6 +31,11 @@ pub struct LinkCounters {
     pub frames_sent: u32,
     /// Telemetry samples dropped because the transmit buffer was full.
     pub telemetry_dropped: u32,
+    /// Device only (0 on the host): control ticks that ran into the next period.
+    pub tick_overruns: u32,
+    /// Device only (0 on the host, and where no period timer measures the tick):
+    /// longest control tick since boot, µs, from the start of its period.
+    pub longest_tick_us: u32,
 }
 
 impl LinkCounters {

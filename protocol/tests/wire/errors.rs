@@ -181,8 +181,8 @@ fn feed_returns_the_unread_rest() {
 fn garbage_between_frames_is_counted_and_skipped() {
     let frames = sample_frames();
     let garbage: [&[u8]; 4] = [
-        // Valid COBS of 1..=10: version byte 1, CRC wrong.
-        &[0x0b, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 0],
+        // Valid COBS of this version's byte, then 2..=10: CRC wrong.
+        &[0x0b, PROTOCOL_VERSION, 2, 3, 4, 5, 6, 7, 8, 9, 10, 0],
         // Not COBS: 'h' announces 103 bytes.
         b"hello world\x00",
         // No delimiter: it swallows the frame after it (one BadCobs, frame lost).
@@ -260,12 +260,13 @@ fn oversize_boundary_is_exactly_max_frame_len() {
 
 #[test]
 fn wrong_version_is_reported_with_the_version_seen() {
-    // Version 2 with a CRC valid under this fingerprint, and under another one.
+    // Another version with a CRC valid under this fingerprint, and under another one.
+    let other = PROTOCOL_VERSION + 1;
     for fingerprint in [SCHEMA_FINGERPRINT, 0x1234_5678] {
-        let wire = wrap_raw(&[2, 0x05, 0x07], fingerprint);
+        let wire = wrap_raw(&[other, 0x05, 0x07], fingerprint);
         assert_eq!(
             decode_all::<HostMessage>(&wire),
-            vec![Err(FrameError::WrongVersion { got: 2 })]
+            vec![Err(FrameError::WrongVersion { got: other })]
         );
     }
     // The right version and a CRC from another fingerprint: a schema mismatch.

@@ -145,7 +145,7 @@ fn largest_payloads_per_variant_are_as_documented() {
         let i = device_variant(&m);
         device[i] = device[i].max(payload(u32::MAX, &m).len());
     }
-    assert_eq!(device, [106, 16, 11, 12, 263, 27, 71]);
+    assert_eq!(device, [106, 16, 11, 12, 263, 27, 81]);
 }
 
 #[test]

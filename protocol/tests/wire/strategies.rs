@@ -207,7 +207,7 @@ pub fn event() -> impl Strategy<Value = Event> {
 }
 
 pub fn link_counters() -> impl Strategy<Value = LinkCounters> {
-    proptest::array::uniform9(any::<u32>()).prop_map(|c| LinkCounters {
+    proptest::array::uniform11(any::<u32>()).prop_map(|c| LinkCounters {
         frames_received: c[0],
         bad_crc: c[1],
         bad_cobs: c[2],
@@ -217,6 +217,8 @@ pub fn link_counters() -> impl Strategy<Value = LinkCounters> {
         sequence_gaps: c[6],
         frames_sent: c[7],
         telemetry_dropped: c[8],
+        tick_overruns: c[9],
+        longest_tick_us: c[10],
     })
 }
 
@@ -333,6 +335,8 @@ pub fn largest_device_messages() -> std::vec::Vec<DeviceMessage> {
         sequence_gaps: u32::MAX,
         frames_sent: u32::MAX,
         telemetry_dropped: u32::MAX,
+        tick_overruns: u32::MAX,
+        longest_tick_us: u32::MAX,
     };
     let mut out = vec![
         DeviceMessage::HelloAck(HelloAck {
