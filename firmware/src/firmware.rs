@@ -13,6 +13,7 @@ use crate::params::{validate_config, DeviceParams};
 use crate::profile::{validate_brake, validate_spin_up, Events};
 use crate::safety::SafetyLimits;
 use crate::step::{control, Core, Inputs, StepContext};
+use crate::tick_timing::{TickClock, TickMonitor, TickTiming};
 use crate::watchdog::Watchdog;
 
 /// The flywheel controller; see the crate docs.
@@ -24,6 +25,7 @@ pub struct Firmware {
     core: Core,
     link: Link,
     ticks: u64,
+    timing: TickMonitor,
 }
 
 fn truncated(s: &str) -> String<VERSION_STR_MAX> {
@@ -54,6 +56,7 @@ impl Firmware {
             ts_s,
             safety: SafetyLimits::new(&params.limits, params.counts_per_rev, ts_s, resolution),
         };
+        let timing = TickMonitor::new(params.sample_time_us);
         Self {
             params,
             ctx,
@@ -61,6 +64,7 @@ impl Firmware {
             core,
             link: Link::new(),
             ticks: 0,
+            timing,
         }
     }
 
@@ -98,6 +102,22 @@ impl Firmware {
     /// Link counters (as reported in Status).
     pub fn counters(&self) -> &LinkCounters {
         self.link.counters()
+    }
+
+    /// Tick overruns and the longest tick measured by [`Firmware::end_tick`].
+    pub fn tick_timing(&self) -> &TickMonitor {
+        &self.timing
+    }
+
+    /// Measures the tick just run with the control period's timer (call it after
+    /// [`Firmware::tick`], last thing in the tick interrupt): counts an overrun when
+    /// the tick ran into the next period and keeps the longest tick, both reported in
+    /// `Status.link`. Without it (the mock, host tests) both stay 0.
+    pub fn end_tick(&mut self, clock: &mut impl TickClock) -> TickTiming {
+        let timing = self.timing.end_tick(clock);
+        self.link
+            .set_tick_figures(self.timing.overruns(), self.timing.longest_tick_us());
+        timing
     }
 
     /// Replies or events lost because the pending queue overflowed (not on the wire).

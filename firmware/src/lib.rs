@@ -11,20 +11,32 @@
 //! - [`step`]: the pure control step `control(core, inputs, ctx)`.
 //! - [`link`]: counters, replies, events and telemetry batching.
 //! - [`firmware`]: [`Firmware`], which ties them together behind `tick()`/`receive()`.
+//! - [`safe_state`]: the bridge's safe state for panic, fault and boot handlers.
+//! - [`tick_timing`]: tick overruns and the longest tick, from the period timer.
+//! - [`hw_watchdog`]: when the board may feed its hardware watchdog.
+//! - [`quadrature`]: A/B decoding with lost-edge detection.
+//! - [`bootloader`]: the 1200-baud touch that asks for the SAM-BA bootloader.
 #![no_std]
 #![warn(missing_docs)]
 
+pub mod bootloader;
 pub mod controller;
 pub mod estimator;
 pub mod firmware;
 pub mod hardware;
+pub mod hw_watchdog;
 pub mod link;
 pub mod params;
 pub mod profile;
+pub mod quadrature;
+pub mod safe_state;
 pub mod safety;
 pub mod step;
+pub mod tick_timing;
 pub mod watchdog;
 
 pub use firmware::Firmware;
 pub use hardware::{CurrentSensor, Encoder, MotorDriver, Transmit};
 pub use params::DeviceParams;
+pub use safe_state::{enter_safe_state, SafeStateOutputs};
+pub use tick_timing::{TickClock, TickMonitor, TickTiming};

@@ -92,6 +92,13 @@ impl Link {
         &self.counters
     }
 
+    /// Records the tick timing figures reported with the counters (`tick_overruns`,
+    /// `longest_tick_us`).
+    pub fn set_tick_figures(&mut self, overruns: u32, longest_tick_us: u32) {
+        self.counters.tick_overruns = overruns;
+        self.counters.longest_tick_us = longest_tick_us;
+    }
+
     /// Replies or events lost because the pending queue overflowed.
     pub fn messages_dropped(&self) -> u32 {
         self.messages_dropped

@@ -107,7 +107,8 @@ fn finite_positive(x: f32) -> bool {
 }
 
 /// Checks a `Configure` against the device: `BadParameter` for non-finite gains, a
-/// period other than the device's, a non-positive threshold or a zero decimation;
+/// period other than the device's, a non-positive threshold, a zero decimation or a
+/// link-watchdog timeout of 0 (the device never runs without its host-link watchdog);
 /// `OutOfLimits` for a voltage above the supply, a current above the sensor range or
 /// an overspeed threshold above the device's maximum speed.
 pub fn validate_config(
@@ -122,6 +123,7 @@ pub fn validate_config(
         || !finite_positive(config.max_voltage_v)
         || !finite_positive(config.max_current_a)
         || config.telemetry_decimation == 0
+        || config.watchdog_timeout_ms == 0
     {
         return Err(BadParameter);
     }
