@@ -77,7 +77,9 @@ const LINK_PROPERTIES: &str = r#"{
     "wrong_version": {"type": "integer", "minimum": 0, "description": "frames of another protocol version"},
     "sequence_gaps": {"type": "integer", "minimum": 0, "description": "frames lost per the sequence numbers"},
     "frames_sent": {"type": "integer", "minimum": 0, "description": "frames sent"},
-    "telemetry_dropped": {"type": "integer", "minimum": 0, "description": "telemetry samples dropped by a full transmit buffer"}
+    "telemetry_dropped": {"type": "integer", "minimum": 0, "description": "telemetry samples dropped by a full transmit buffer"},
+    "tick_overruns": {"type": "integer", "minimum": 0, "description": "device only (0 on the host): control ticks that ran into the next period"},
+    "longest_tick_us": {"type": "integer", "minimum": 0, "description": "device only (0 on the host and the mock): longest control tick since boot, microseconds"}
   }"#;
 
 /// The JSON Schema of `/link` ([`LinkRecord`]).
@@ -89,7 +91,7 @@ pub fn json_schema_link() -> String {
   "description": "Link counters of one end (the host's on /link; both inside /experiment end).",
   "type": "object",
   "properties": {LINK_PROPERTIES},
-  "required": ["time_us", "frames_received", "bad_crc", "bad_cobs", "undecodable", "oversize", "wrong_version", "sequence_gaps", "frames_sent", "telemetry_dropped"]
+  "required": ["time_us", "frames_received", "bad_crc", "bad_cobs", "undecodable", "oversize", "wrong_version", "sequence_gaps", "frames_sent", "telemetry_dropped", "tick_overruns", "longest_tick_us"]
 }}"#
     )
 }

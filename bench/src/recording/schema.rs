@@ -277,6 +277,14 @@ pub struct LinkRecord {
     pub frames_sent: u32,
     /// Telemetry samples dropped by a full transmit buffer.
     pub telemetry_dropped: u32,
+    /// Device only (0 on the host): control ticks that ran into the next period.
+    /// Absent from recordings made before protocol version 2, read as 0.
+    #[serde(default)]
+    pub tick_overruns: u32,
+    /// Device only (0 on the host and on the mock): longest control tick since
+    /// boot, µs. Absent from recordings made before protocol version 2, read as 0.
+    #[serde(default)]
+    pub longest_tick_us: u32,
 }
 
 impl LinkRecord {
@@ -293,6 +301,8 @@ impl LinkRecord {
             sequence_gaps: c.sequence_gaps,
             frames_sent: c.frames_sent,
             telemetry_dropped: c.telemetry_dropped,
+            tick_overruns: c.tick_overruns,
+            longest_tick_us: c.longest_tick_us,
         }
     }
 }
