@@ -37,9 +37,10 @@ pub struct MockParams {
     /// Encoder counts per flywheel revolution, x4 quadrature (the bench's 256-line
     /// optical encoder gives 1024; the firmware is told the same number).
     pub counts_per_rev: u32,
-    /// PWM resolution of the bridge drive, bits (the SAMD21 TCC runs 10-bit PWM at
-    /// about 47 kHz).
-    pub pwm_bits: u32,
+    /// PWM resolution of the bridge drive, steps from zero to full duty (the board's
+    /// TCC0 at 20 kHz from the 48 MHz clock counts 48e6 / 20e3 = 2400 per period:
+    /// 2400 steps, about 11.2 bits).
+    pub pwm_steps: u32,
     /// Coulomb (kinetic) friction torque, N m.
     pub coulomb_friction_n_m: f64,
     /// Breakaway (static) friction torque, N m; at least the Coulomb torque.
@@ -50,8 +51,10 @@ pub struct MockParams {
     pub current_offset_a: f64,
     /// Standard deviation of the current-sensor noise, A.
     pub current_noise_a: f64,
-    /// Current-sensor resolution, A per ADC count (ACS712-05B, 185 mV/A, on a
-    /// 12-bit 3.3 V ADC: about 4.4 mA).
+    /// Current-sensor resolution, A per ADC count, as on the board: one count of the
+    /// 12-bit ADC over 3.3 V is 3.3 / 4096 = 0.806 mV at the pin, 1.5 times that
+    /// (1.209 mV) at the ACS712 output behind the 2/3 divider, and the ACS712-05B
+    /// gives 185 mV/A: 1.209 mV / 185 mV/A = 6.53 mA.
     pub current_lsb_a: f64,
     /// Integration substeps per control period.
     pub substeps: u32,
@@ -62,13 +65,13 @@ impl Default for MockParams {
         Self {
             seed: 1,
             counts_per_rev: 1024,
-            pwm_bits: 10,
+            pwm_steps: 2400,
             coulomb_friction_n_m: 4.0e-3,
             static_friction_n_m: 6.0e-3,
             stribeck_speed_rad_s: 20.0,
             current_offset_a: -0.001,
             current_noise_a: 0.015,
-            current_lsb_a: 3.3 / 4096.0 / 0.185,
+            current_lsb_a: 3.3 / 4096.0 * 1.5 / 0.185,
             substeps: 10,
         }
     }
@@ -113,8 +116,8 @@ impl MockParams {
         if self.counts_per_rev == 0 {
             return bad("counts_per_rev", 0.0, "must be at least 1");
         }
-        if !(1..=16).contains(&self.pwm_bits) {
-            return bad("pwm_bits", self.pwm_bits as f64, "must be 1 to 16");
+        if !(1..=1 << 24).contains(&self.pwm_steps) {
+            return bad("pwm_steps", self.pwm_steps as f64, "must be 1 to 2^24");
         }
         if !(1..=1000).contains(&self.substeps) {
             return bad("substeps", self.substeps as f64, "must be 1 to 1000");
@@ -228,7 +231,7 @@ impl Plant {
             voltage_cmd: 0.0,
             enabled: false,
             applied_v: 0.0,
-            pwm_levels: ((1u32 << mock.pwm_bits) - 1) as f64,
+            pwm_levels: mock.pwm_steps as f64,
             rng: ChaCha8Rng::seed_from_u64(mock.seed),
             noise,
         })
@@ -394,7 +397,7 @@ mod tests {
         MockParams {
             coulomb_friction_n_m: 0.0,
             static_friction_n_m: 0.0,
-            pwm_bits: 16,
+            pwm_steps: 65535,
             ..MockParams::default()
         }
     }
@@ -491,7 +494,7 @@ mod tests {
     #[test]
     fn pwm_quantizes_the_voltage() {
         let mut pl = plant(MockParams {
-            pwm_bits: 4,
+            pwm_steps: 15,
             ..MockParams::default()
         });
         pl.set_enabled(true);
@@ -540,14 +543,14 @@ mod tests {
 
     #[test]
     fn mock_table_is_validated_with_the_field_named() {
-        let t: toml::Table = toml::from_str("pwm_bits = 0").unwrap();
+        let t: toml::Table = toml::from_str("pwm_steps = 0").unwrap();
         let e = MockParams::from_table(Some(&t)).unwrap_err();
-        assert!(e.to_string().contains("pwm_bits"), "{e}");
+        assert!(e.to_string().contains("pwm_steps"), "{e}");
         let t: toml::Table = toml::from_str("bogus = 1").unwrap();
         let e = MockParams::from_table(Some(&t)).unwrap_err();
         assert!(e.to_string().contains("bogus"), "{e}");
         let t: toml::Table = toml::from_str("seed = 9\ncounts_per_rev = 4096").unwrap();
         let p = MockParams::from_table(Some(&t)).unwrap();
-        assert_eq!((p.seed, p.counts_per_rev, p.pwm_bits), (9, 4096, 10));
+        assert_eq!((p.seed, p.counts_per_rev, p.pwm_steps), (9, 4096, 2400));
     }
 }
