@@ -2,25 +2,44 @@
 //!
 //! Thin board layer: it implements the `hopbench-firmware` hardware traits and wires
 //! them to the chip; every decision is made by the library.
-//! - TC4 overflow at 2 kHz runs `Firmware::tick()`.
-//! - TCC0 PWM at 20 kHz on D2 (PA10, WO[2] -> RPWM) and D3 (PA11, WO[3] -> LPWM);
-//!   D4 (PB10) = R_EN, D5 (PB11) = L_EN of the BTS7960.
-//! - Quadrature encoder A on D0 (PA22, EXTINT6), B on D1 (PA23, EXTINT7), both edges.
-//! - ACS712 on A1 (PB02, AIN10) through a 2/3 divider; zero offset averaged at start.
-//! - Native USB CDC (usb-device + usbd-serial) carries the protocol; bytes are polled
-//!   in the USB interrupt and handed to `Firmware::receive()`.
+//! - First thing at boot, and from the panic, HardFault and unexpected-interrupt
+//!   handlers: the library's safe state through raw port and timer registers
+//!   (R_EN/L_EN low, RPWM/LPWM off the timer and low, TCC0 stopped), then a reset.
+//! - TC4 overflow at 2 kHz runs the tick: bytes the USB interrupt queued go to
+//!   `Firmware::receive()`, then `Firmware::tick()`, then `Firmware::end_tick()`
+//!   measures it against TC4's count (overruns, longest tick, in Status). D7 (PA21)
+//!   is high while the tick runs, for a scope.
+//! - TCC0 PWM at 20 kHz (2400 steps) on D2 (PA10, WO[2] -> RPWM) and D3 (PA11, WO[3]
+//!   -> LPWM), duty written to the buffered CCB registers (applied at the period's
+//!   end); D4 (PB10) = R_EN, D5 (PB11) = L_EN of the BTS7960.
+//! - Quadrature encoder A on D0 (PA22, EXTINT6), B on D1 (PA23, EXTINT7), both edges,
+//!   decoded by the library's `QuadDecoder` in the EIC interrupt, the highest priority.
+//! - ACS712 on A1 (PB02, AIN10) through a 2/3 divider: the ADC (factory calibration
+//!   loaded, 4 samples averaged in hardware) is started by TCC0's overflow event, at
+//!   the same PWM phase every period; the tick reads the latest result.
+//! - Native USB CDC (usb-device + usbd-serial) in the USB interrupt, the lowest
+//!   priority; bytes cross to and from the tick through lock-free SPSC queues, and
+//!   the tick pends the USB interrupt when it queued bytes. A 1200-baud touch sends
+//!   the board to the SAM-BA bootloader.
+//! - The SAMD21 WDT (about 30 ms) is fed from the main loop, only when the tick
+//!   counter advanced (the library's `FeedRule`).
 //!
-//! Shared state lives in `critical_section::Mutex` (thumbv6m has no CAS atomics).
+//! No interrupt handler takes a global critical section: each piece of state belongs
+//! to one handler, or is a single word read and written whole (thumbv6m has no CAS
+//! atomics, but 32-bit loads and stores are atomic). Only the HAL's USB bus masks
+//! interrupts, for the few microseconds of one endpoint access.
 #![no_std]
 #![no_main]
 
-use core::cell::RefCell;
+use core::mem::MaybeUninit;
+use core::panic::PanicInfo;
+use core::ptr::addr_of_mut;
+use core::sync::atomic::{AtomicBool, AtomicI32, AtomicU32, Ordering};
 
 use atsamd_hal as hal;
-use cortex_m::peripheral::NVIC;
-use cortex_m_rt::entry;
-use critical_section::Mutex;
-use hal::clock::GenericClockController;
+use cortex_m::peripheral::{NVIC, SCB};
+use cortex_m_rt::{entry, exception, ExceptionFrame};
+use hal::clock::{ClockGenId, ClockSource, GenericClockController};
 use hal::gpio::{AlternateB, AlternateF, Pins, PullUpInterrupt, PushPullOutput};
 use hal::pac::{self, interrupt, CorePeripherals, Peripherals};
 use hal::prelude::*;
@@ -28,42 +47,172 @@ use hal::pwm::{Channel, Pwm0};
 use hal::timer::TimerCounter4;
 use hal::timer_traits::InterruptDrivenTimer;
 use hal::usb::UsbBus;
-use hopbench_firmware::{CurrentSensor, DeviceParams, Encoder, Firmware, MotorDriver, Transmit};
-use panic_halt as _;
+use hal::watchdog::WatchdogTimeout;
+use heapless::spsc::{Consumer, Producer, Queue};
+use hopbench_firmware::bootloader::{touch_requested, DOUBLE_TAP_ADDRESS, DOUBLE_TAP_MAGIC};
+use hopbench_firmware::hw_watchdog::FeedRule;
+use hopbench_firmware::quadrature::{ab, QuadDecoder};
+use hopbench_firmware::{
+    enter_safe_state, CurrentSensor, DeviceParams, Encoder, Firmware, MotorDriver,
+    SafeStateOutputs, TickClock, Transmit,
+};
 use usb_device::bus::UsbBusAllocator;
 use usb_device::prelude::*;
 use usbd_serial::{SerialPort, USB_CLASS_CDC};
 
-/// Transmit ring between the control tick and the USB interrupt, bytes.
-const TX_RING: usize = 2048;
-/// ADC counts per volt at the pin: 12 bit over VDDANA = 3.3 V.
-const ADC_COUNTS_PER_V: f32 = 4096.0 / 3.3;
-/// ACS712-05B sensitivity, 185 mV/A, seen through the 2/3 divider.
-const ACS712_V_PER_A: f32 = 0.185 * 2.0 / 3.0;
-/// Samples averaged for the zero-current offset at start.
+/// Transmit queue between the tick and the USB interrupt, bytes (one slot is kept
+/// free by the SPSC queue).
+const TX_QUEUE: usize = 2049;
+/// Receive queue between the USB interrupt and the tick, bytes.
+const RX_QUEUE: usize = 513;
+/// Most received bytes one tick hands to the firmware (bounds the tick's length).
+const RX_PER_TICK: usize = 256;
+/// One USB full-speed bulk packet, bytes.
+const USB_PACKET: usize = 64;
+/// Amperes per ADC count: 3.3 V / 4096 at the pin, times 1.5 for the 2/3 divider,
+/// over the ACS712-05B's 185 mV/A: 6.53 mA (the mock's `current_lsb_a` is the same).
+const AMPS_PER_COUNT: f32 = 3.3 / 4096.0 * 1.5 / 0.185;
+/// Gain correction of the current reading, from a calibration against a known
+/// current (README, bring-up step 4); 1.0 until measured on the bench.
+const CURRENT_GAIN_CAL: f32 = 1.0;
+/// Averaged ADC results for the zero-current offset at start.
 const OFFSET_SAMPLES: u32 = 256;
+/// Polls of RESRDY per offset sample before giving up (a result is due every 50 µs;
+/// this is about 2 ms at 48 MHz).
+const ADC_WAIT_POLLS: u32 = 20_000;
+/// EVSYS generator: TCC0 overflow (SAMD21 datasheet, EVSYS CHANNEL.EVGEN table).
+const EVGEN_TCC0_OVF: u8 = 0x22;
+/// EVSYS user: ADC start conversion (SAMD21 datasheet, EVSYS USER.USER table).
+const EVUSER_ADC_START: u8 = 0x17;
+/// Ticks between the 1200-baud touch and the reset, so the USB request completes
+/// (50 ms).
+const BOOTLOADER_DELAY_TICKS: u32 = 100;
+
+// Pins, as PORT group and bit.
+const PORT_A: usize = 0;
+const PORT_B: usize = 1;
+const R_EN: u32 = 10; // PB10
+const L_EN: u32 = 11; // PB11
+const RPWM: usize = 10; // PA10
+const LPWM: usize = 11; // PA11
+const ENC_A: u32 = 22; // PA22
+const ENC_B: u32 = 23; // PA23
+const SCOPE: u32 = 21; // PA21, D7
+
+/// Control ticks run; written by the tick only, read by the main loop.
+static TICKS: AtomicU32 = AtomicU32::new(0);
+/// Encoder count; written by the EIC interrupt only.
+static ENC_COUNT: AtomicI32 = AtomicI32::new(0);
+/// Two-channel encoder changes (lost edges); written by the EIC interrupt only.
+static ENC_ILLEGAL: AtomicU32 = AtomicU32::new(0);
+/// Set by the USB interrupt on a 1200-baud touch; from then on the tick holds the
+/// safe state and the main loop resets into the bootloader.
+static BOOTLOADER: AtomicBool = AtomicBool::new(false);
+
+/// The safe state at register level: usable from any handler, in any chip state.
+struct RawBridge;
+
+impl SafeStateOutputs for RawBridge {
+    fn disable_bridge(&mut self) {
+        // SAFETY: PORT is clocked from reset; these writes touch only PB10/PB11
+        // (OUTCLR/DIRSET set or clear just the bits written).
+        let port = unsafe { &*pac::Port::ptr() };
+        let bits = (1 << R_EN) | (1 << L_EN);
+        port.outclr(PORT_B).write(|w| unsafe { w.bits(bits) });
+        port.dirset(PORT_B).write(|w| unsafe { w.bits(bits) });
+        port.pincfg1_0(R_EN as usize).write(|w| w);
+        port.pincfg1_0(L_EN as usize).write(|w| w);
+    }
+
+    fn pwm_pins_low(&mut self) {
+        // SAFETY: as above, PA10/PA11 only; PINCFG written to 0 takes them off the
+        // peripheral multiplexer, so they follow OUT (low).
+        let port = unsafe { &*pac::Port::ptr() };
+        let bits = (1 << RPWM) | (1 << LPWM);
+        port.outclr(PORT_A).write(|w| unsafe { w.bits(bits) });
+        port.dirset(PORT_A).write(|w| unsafe { w.bits(bits) });
+        port.pincfg0_(RPWM).write(|w| w);
+        port.pincfg0_(LPWM).write(|w| w);
+    }
+
+    fn stop_pwm_timer(&mut self) {
+        // SAFETY: PM is always clocked; TCC0 is touched only when its bus clock is on
+        // (at boot it is off and TCC0 is in its reset state, stopped).
+        let pm = unsafe { &*pac::Pm::ptr() };
+        if pm.apbcmask().read().tcc0_().bit_is_clear() {
+            return;
+        }
+        let tcc = unsafe { &*pac::Tcc0::ptr() };
+        tcc.ctrla().modify(|_, w| w.enable().clear_bit());
+        // Bounded: the handlers calling this must reach their reset.
+        for _ in 0..1000 {
+            if tcc.syncbusy().read().enable().bit_is_clear() {
+                break;
+            }
+        }
+    }
+}
+
+/// Safe state, then a system reset: the end of every fatal path.
+fn safe_state_and_reset() -> ! {
+    cortex_m::interrupt::disable();
+    enter_safe_state(&mut RawBridge);
+    SCB::sys_reset()
+}
+
+#[panic_handler]
+fn panic(_info: &PanicInfo) -> ! {
+    safe_state_and_reset()
+}
+
+#[exception]
+unsafe fn HardFault(_frame: &ExceptionFrame) -> ! {
+    safe_state_and_reset()
+}
+
+#[exception]
+unsafe fn DefaultHandler(_irqn: i16) {
+    safe_state_and_reset()
+}
+
+/// Safe state, the SAM-BA double-tap word, reset: the board restarts in its
+/// bootloader.
+fn reset_into_bootloader() -> ! {
+    cortex_m::interrupt::disable();
+    enter_safe_state(&mut RawBridge);
+    // SAFETY: memory.x keeps the last 8 bytes of RAM, this word included, out of the
+    // stack and of every section; nothing runs after the write but the reset.
+    unsafe { core::ptr::write_volatile(DOUBLE_TAP_ADDRESS as *mut u32, DOUBLE_TAP_MAGIC) };
+    SCB::sys_reset()
+}
 
 /// BTS7960 on TCC0: positive voltage on RPWM (CC2), negative on LPWM (CC3).
 struct Bridge {
-    pwm: Pwm0,
     r_en: hal::gpio::Pin<hal::gpio::PB10, PushPullOutput>,
     l_en: hal::gpio::Pin<hal::gpio::PB11, PushPullOutput>,
     supply_v: f32,
+    /// Counts of one PWM period (PER + 1): duty 0 to this value is 0 to 100 %.
+    max_duty: u32,
 }
 
 impl MotorDriver for Bridge {
     fn set_voltage(&mut self, volts: f32) {
-        let max = self.pwm.get_max_duty();
         let frac = if volts.is_finite() {
             (volts / self.supply_v).clamp(-1.0, 1.0)
         } else {
             0.0
         };
-        let duty = (libm_abs(frac) * max as f32) as u32;
+        // Rounded to the nearest step, as the mock's PWM does.
+        let duty = (abs(frac) * self.max_duty as f32 + 0.5) as u32;
+        let duty = duty.min(self.max_duty);
         let (r, l) = if frac >= 0.0 { (duty, 0) } else { (0, duty) };
-        self.pwm.set_duty(Channel::_2, r);
-        self.pwm.set_duty(Channel::_3, l);
+        // SAFETY: only the tick writes TCC0's CCB registers. CCB is buffered: the
+        // new duty takes effect at the end of the running period, never mid-period.
+        let tcc = unsafe { &*pac::Tcc0::ptr() };
+        tcc.ccb(2).write(|w| unsafe { w.ccb().bits(r) });
+        tcc.ccb(3).write(|w| unsafe { w.ccb().bits(l) });
     }
+
     fn set_enabled(&mut self, enabled: bool) {
         if enabled {
             let _ = self.r_en.set_high();
@@ -75,7 +224,7 @@ impl MotorDriver for Bridge {
     }
 }
 
-fn libm_abs(x: f32) -> f32 {
+fn abs(x: f32) -> f32 {
     if x < 0.0 {
         -x
     } else {
@@ -83,101 +232,115 @@ fn libm_abs(x: f32) -> f32 {
     }
 }
 
-/// Quadrature count kept by the EIC interrupt.
-static COUNT: Mutex<RefCell<(i32, u8)>> = Mutex::new(RefCell::new((0, 0)));
-
+/// The count kept by the EIC interrupt.
 struct QuadEncoder;
+
 impl Encoder for QuadEncoder {
     fn count(&mut self) -> i32 {
-        critical_section::with(|cs| COUNT.borrow(cs).borrow().0)
+        ENC_COUNT.load(Ordering::Relaxed)
     }
 }
 
-/// ACS712 on AIN10, read by a software-triggered 12-bit conversion.
+/// ACS712 on AIN10: the ADC result of the latest TCC0-triggered, averaged conversion.
 struct Acs712 {
     offset_counts: f32,
 }
 
-fn adc_read() -> u16 {
-    // SAFETY: the ADC is used only from the tick (and once at start, before it runs).
+/// Waits for the next ADC result; None if none arrives (the trigger is not running).
+fn adc_next_result() -> Option<u16> {
+    // SAFETY: the ADC is read only at start (here) and by the tick.
     let adc = unsafe { &*pac::Adc::ptr() };
-    adc.swtrig().write(|w| w.start().set_bit());
-    while adc.intflag().read().resrdy().bit_is_clear() {}
-    adc.result().read().result().bits()
+    adc.intflag().write(|w| w.resrdy().set_bit());
+    for _ in 0..ADC_WAIT_POLLS {
+        if adc.intflag().read().resrdy().bit_is_set() {
+            return Some(adc.result().read().result().bits());
+        }
+    }
+    None
 }
 
 impl CurrentSensor for Acs712 {
+    /// NaN when no conversion finished since the last tick (the PWM trigger stopped):
+    /// the library's sensor check then latches a Sensor fault.
     fn current_a(&mut self) -> f32 {
-        let counts = adc_read() as f32 - self.offset_counts;
-        counts / ADC_COUNTS_PER_V / ACS712_V_PER_A
-    }
-}
-
-/// Fixed-size byte ring drained by the USB interrupt.
-struct TxRing {
-    buf: [u8; TX_RING],
-    head: usize,
-    len: usize,
-}
-
-impl TxRing {
-    const fn new() -> Self {
-        Self {
-            buf: [0; TX_RING],
-            head: 0,
-            len: 0,
+        // SAFETY: only the tick reads the ADC once the tick runs.
+        let adc = unsafe { &*pac::Adc::ptr() };
+        if adc.intflag().read().resrdy().bit_is_clear() {
+            return f32::NAN;
         }
-    }
-    fn pop_into(&mut self, out: &mut [u8]) -> usize {
-        let n = self.len.min(out.len());
-        for (i, b) in out.iter_mut().take(n).enumerate() {
-            *b = self.buf[(self.head + i) % TX_RING];
-        }
-        n
-    }
-    fn consume(&mut self, n: usize) {
-        let n = n.min(self.len);
-        self.head = (self.head + n) % TX_RING;
-        self.len -= n;
+        let counts = adc.result().read().result().bits();
+        adc.intflag().write(|w| w.resrdy().set_bit());
+        (f32::from(counts) - self.offset_counts) * AMPS_PER_COUNT * CURRENT_GAIN_CAL
     }
 }
 
-static TX: Mutex<RefCell<TxRing>> = Mutex::new(RefCell::new(TxRing::new()));
+/// `Transmit` over the tick's end of the transmit queue; never blocks.
+struct QueueTx<'a>(&'a mut Producer<'static, u8, TX_QUEUE>);
 
-/// `Transmit` over the ring; never blocks.
-struct RingTx;
-impl Transmit for RingTx {
+impl Transmit for QueueTx<'_> {
     fn free(&self) -> usize {
-        critical_section::with(|cs| TX_RING - TX.borrow(cs).borrow().len)
+        self.0.capacity() - self.0.len()
     }
     fn send(&mut self, frame: &[u8]) -> bool {
-        critical_section::with(|cs| {
-            let mut r = TX.borrow(cs).borrow_mut();
-            if frame.len() > TX_RING - r.len {
-                return false;
-            }
-            for &b in frame {
-                let at = (r.head + r.len) % TX_RING;
-                r.buf[at] = b;
-                r.len += 1;
-            }
-            true
-        })
+        if frame.len() > self.free() {
+            return false;
+        }
+        for &b in frame {
+            let _ = self.0.enqueue(b);
+        }
+        true
     }
 }
 
-struct Board {
+/// TC4 as the period timer: counts at 48 MHz from 0 at each overflow (MFRQ mode).
+struct Tc4Clock {
+    counts_per_us: u32,
+}
+
+impl TickClock for Tc4Clock {
+    fn elapsed_us(&mut self) -> u32 {
+        // SAFETY: read-only; READREQ.RCONT keeps COUNT synchronized for reading.
+        let tc = unsafe { &*pac::Tc4::ptr() }.count16();
+        u32::from(tc.count().read().count().bits()) / self.counts_per_us
+    }
+    fn overflowed(&mut self) -> bool {
+        // SAFETY: read-only.
+        let tc = unsafe { &*pac::Tc4::ptr() }.count16();
+        tc.intflag().read().ovf().bit_is_set()
+    }
+}
+
+/// What the tick owns.
+struct TickState {
     fw: Firmware,
     bridge: Bridge,
     current: Acs712,
-    timer: TimerCounter4,
+    clock: Tc4Clock,
+    tx: Producer<'static, u8, TX_QUEUE>,
+    rx: Consumer<'static, u8, RX_QUEUE>,
 }
 
-static BOARD: Mutex<RefCell<Option<Board>>> = Mutex::new(RefCell::new(None));
-/// The USB device and its CDC class, polled in the USB interrupt.
-type UsbLink = (UsbDevice<'static, UsbBus>, SerialPort<'static, UsbBus>);
-static USB: Mutex<RefCell<Option<UsbLink>>> = Mutex::new(RefCell::new(None));
+/// The USB device, its CDC class and the USB interrupt's ends of the queues.
+struct UsbState {
+    device: UsbDevice<'static, UsbBus>,
+    serial: SerialPort<'static, UsbBus>,
+    rx: Producer<'static, u8, RX_QUEUE>,
+    tx: Consumer<'static, u8, TX_QUEUE>,
+    /// Bytes taken from the transmit queue and not yet accepted by the CDC class.
+    chunk: [u8; USB_PACKET],
+    chunk_at: usize,
+    chunk_len: usize,
+}
+
+// Each of these is set once in `main` before its interrupt is unmasked and from then
+// on touched only by that interrupt. (Uninitialized rather than `Option`, so they sit
+// in .bss instead of costing their size in flash as .data.)
+static mut TICK: MaybeUninit<TickState> = MaybeUninit::uninit();
+static mut USB_STATE: MaybeUninit<UsbState> = MaybeUninit::uninit();
+static mut DECODER: QuadDecoder = QuadDecoder::new(0);
 static mut USB_ALLOC: Option<UsbBusAllocator<UsbBus>> = None;
+static mut TX_Q: Queue<u8, TX_QUEUE> = Queue::new();
+static mut RX_Q: Queue<u8, RX_QUEUE> = Queue::new();
 
 fn serial_number() -> [u8; 16] {
     // SAMD21 128-bit serial number words.
@@ -191,8 +354,19 @@ fn serial_number() -> [u8; 16] {
     id
 }
 
+/// The encoder pins' state as the decoder takes it.
+fn encoder_ab() -> u8 {
+    // SAFETY: read-only PORT access.
+    let inp = unsafe { &*pac::Port::ptr() }.in_(PORT_A).read().bits();
+    ab((inp >> ENC_A) & 1 != 0, (inp >> ENC_B) & 1 != 0)
+}
+
 #[entry]
 fn main() -> ! {
+    // The bridge is off before anything else runs, in particular before the 32 kHz
+    // crystal's start-up wait in the clock set-up (about 2 s).
+    enter_safe_state(&mut RawBridge);
+
     let mut p = Peripherals::take().unwrap();
     let mut core = CorePeripherals::take().unwrap();
     let mut clocks = GenericClockController::with_external_32kosc(
@@ -204,21 +378,48 @@ fn main() -> ! {
     let gclk0 = clocks.gclk0();
     let pins = Pins::new(p.port);
 
-    // Bridge: disabled until the firmware enables it.
+    // Bridge: disabled until the firmware enables it (the pins are already low).
     let mut r_en = pins.pb10.into_push_pull_output();
     let mut l_en = pins.pb11.into_push_pull_output();
     let _ = r_en.set_low();
     let _ = l_en.set_low();
-    let _rpwm = pins.pa10.into_mode::<AlternateF>();
-    let _lpwm = pins.pa11.into_mode::<AlternateF>();
+    // Scope pin, high while the tick runs.
+    let _scope = pins.pa21.into_push_pull_output();
+
+    // PWM: TCC0 set up at 0 % duty before its pins are handed to it, then stopped
+    // for a moment to enable its overflow event (EVCTRL is enable-protected).
     let tcc_clock = clocks.tcc0_tcc1(&gclk0).unwrap();
     let mut pwm = Pwm0::new(&tcc_clock, 20.kHz(), p.tcc0, &mut p.pm);
     pwm.set_duty(Channel::_2, 0);
     pwm.set_duty(Channel::_3, 0);
+    let max_duty = pwm.get_max_duty();
+    {
+        // SAFETY: TCC0 is configured here only, before any interrupt runs.
+        let tcc = unsafe { &*pac::Tcc0::ptr() };
+        tcc.ctrla().modify(|_, w| w.enable().clear_bit());
+        while tcc.syncbusy().read().enable().bit_is_set() {}
+        tcc.evctrl().modify(|_, w| w.ovfeo().set_bit());
+        tcc.ctrla().modify(|_, w| w.enable().set_bit());
+        while tcc.syncbusy().read().enable().bit_is_set() {}
+    }
+    let _rpwm = pins.pa10.into_mode::<AlternateF>();
+    let _lpwm = pins.pa11.into_mode::<AlternateF>();
 
-    // Encoder on EXTINT6/7, both edges, filtered.
+    // Encoder on EXTINT6/7, both edges, filtered; input buffers on so the handler can
+    // read PORT.IN; the decoder starts from the pins' present state.
     let _enc_a = pins.pa22.into_mode::<PullUpInterrupt>();
     let _enc_b = pins.pa23.into_mode::<PullUpInterrupt>();
+    {
+        // SAFETY: PORT configuration before the EIC interrupt is unmasked.
+        let port = unsafe { &*pac::Port::ptr() };
+        port.pincfg0_(ENC_A as usize)
+            .modify(|_, w| w.inen().set_bit());
+        port.pincfg0_(ENC_B as usize)
+            .modify(|_, w| w.inen().set_bit());
+    }
+    cortex_m::asm::delay(64); // the input synchronizer needs a few cycles
+                              // SAFETY: the EIC interrupt, the decoder's only other user, is still masked.
+    unsafe { *addr_of_mut!(DECODER) = QuadDecoder::new(encoder_ab()) };
     let _ = clocks.eic(&gclk0).unwrap();
     p.pm.apbamask().modify(|_, w| w.eic_().set_bit());
     p.eic.config(0).modify(|_, w| {
@@ -237,36 +438,72 @@ fn main() -> ! {
     p.eic.ctrl().write(|w| w.enable().set_bit());
     while p.eic.status().read().syncbusy().bit_is_set() {}
 
-    // ADC: 12 bit, reference VDDANA/2 with gain 1/2 (full scale VDDANA), AIN10 (PB02).
+    // ADC: factory calibration, 12-bit result averaged over 4 conversions in hardware
+    // (16-bit mode, ADJRES 2), reference VDDANA/2 with gain 1/2 (full scale VDDANA),
+    // AIN10 (PB02); started by TCC0's overflow through EVSYS channel 0.
     let _a1 = pins.pb02.into_mode::<AlternateB>();
     let _ = clocks.adc(&gclk0).unwrap();
-    p.pm.apbcmask().modify(|_, w| w.adc_().set_bit());
+    p.pm.apbcmask()
+        .modify(|_, w| w.adc_().set_bit().evsys_().set_bit());
+    let linearity = hal::calibration::adc_linearity_cal();
+    let bias = hal::calibration::adc_bias_cal();
+    p.adc
+        .calib()
+        .write(|w| unsafe { w.linearity_cal().bits(linearity).bias_cal().bits(bias) });
     p.adc.refctrl().write(|w| w.refsel().intvcc1());
     p.adc
         .ctrlb()
-        .write(|w| w.prescaler().div32().ressel()._12bit());
+        .write(|w| w.prescaler().div32().ressel()._16bit());
     while p.adc.status().read().syncbusy().bit_is_set() {}
+    p.adc
+        .avgctrl()
+        .write(|w| unsafe { w.samplenum()._4().adjres().bits(2) });
     p.adc.sampctrl().write(|w| unsafe { w.samplen().bits(5) });
     p.adc
         .inputctrl()
         .write(|w| w.muxpos().pin10().muxneg().gnd().gain().div2());
     while p.adc.status().read().syncbusy().bit_is_set() {}
+    p.adc.evctrl().write(|w| w.startei().set_bit());
+    p.evsys
+        .user()
+        .write(|w| unsafe { w.user().bits(EVUSER_ADC_START).channel().bits(1) });
+    p.evsys.channel().write(|w| unsafe {
+        w.channel()
+            .bits(0)
+            .evgen()
+            .bits(EVGEN_TCC0_OVF)
+            .path()
+            .asynchronous()
+            .edgsel()
+            .no_evt_output()
+    });
     p.adc.ctrla().write(|w| w.enable().set_bit());
     while p.adc.status().read().syncbusy().bit_is_set() {}
-    let _ = adc_read(); // the first conversion after enabling is discarded
+    // Zero-current offset with the bridge off; the first result after enabling is
+    // discarded. No result at all leaves the offset NaN: every reading is then NaN and
+    // the firmware latches a Sensor fault at its first tick.
+    let _ = adc_next_result();
     let mut sum = 0u32;
+    let mut got = 0u32;
     for _ in 0..OFFSET_SAMPLES {
-        sum += u32::from(adc_read());
+        if let Some(r) = adc_next_result() {
+            sum += u32::from(r);
+            got += 1;
+        }
     }
-    let offset_counts = sum as f32 / OFFSET_SAMPLES as f32;
+    let offset_counts = if got == OFFSET_SAMPLES {
+        sum as f32 / OFFSET_SAMPLES as f32
+    } else {
+        f32::NAN
+    };
 
     // USB CDC.
     let usb_clock = clocks.usb(&gclk0).unwrap();
     let bus = UsbBus::new(&usb_clock, &mut p.pm, pins.pa24, pins.pa25, p.usb);
     // SAFETY: written once here, before the USB interrupt is unmasked.
     let alloc: &'static UsbBusAllocator<UsbBus> = unsafe {
-        USB_ALLOC = Some(UsbBusAllocator::new(bus));
-        (*core::ptr::addr_of!(USB_ALLOC)).as_ref().unwrap()
+        *addr_of_mut!(USB_ALLOC) = Some(UsbBusAllocator::new(bus));
+        (*addr_of_mut!(USB_ALLOC)).as_ref().unwrap()
     };
     let serial = SerialPort::new(alloc);
     let device = UsbDeviceBuilder::new(alloc, UsbVidPid(0x2341, 0x804e))
@@ -282,92 +519,204 @@ fn main() -> ! {
     params.device_id = serial_number();
     let supply_v = params.limits.supply_voltage_v;
 
-    // 2 kHz control tick on TC4.
+    // 2 kHz control tick on TC4, its count readable without a stall.
     let tc45 = clocks.tc4_tc5(&gclk0).unwrap();
     let mut timer = TimerCounter4::tc4_(&tc45, p.tc4, &mut p.pm);
     InterruptDrivenTimer::start(&mut timer, 500.micros());
+    {
+        // SAFETY: TC4 configuration before its interrupt is unmasked.
+        let tc = unsafe { &*pac::Tc4::ptr() }.count16();
+        tc.readreq()
+            .write(|w| unsafe { w.rreq().set_bit().rcont().set_bit().addr().bits(0x10) });
+    }
     timer.enable_interrupt();
+    let counts_per_us = (tc45.freq().to_Hz() / 1_000_000).max(1);
 
-    critical_section::with(|cs| {
-        USB.borrow(cs).replace(Some((device, serial)));
-        BOARD.borrow(cs).replace(Some(Board {
+    // SAFETY: the queues are split once, here; each end goes to one handler.
+    let (tx_prod, tx_cons) = unsafe { (*addr_of_mut!(TX_Q)).split() };
+    let (rx_prod, rx_cons) = unsafe { (*addr_of_mut!(RX_Q)).split() };
+    // SAFETY: the tick and USB interrupts, these statics' only other users, are
+    // still masked.
+    unsafe {
+        (*addr_of_mut!(USB_STATE)).write(UsbState {
+            device,
+            serial,
+            rx: rx_prod,
+            tx: tx_cons,
+            chunk: [0; USB_PACKET],
+            chunk_at: 0,
+            chunk_len: 0,
+        });
+        (*addr_of_mut!(TICK)).write(TickState {
             fw: Firmware::new(params),
             bridge: Bridge {
-                pwm,
                 r_en,
                 l_en,
                 supply_v,
+                max_duty,
             },
             current: Acs712 { offset_counts },
-            timer,
-        }));
-    });
+            clock: Tc4Clock { counts_per_us },
+            tx: tx_prod,
+            rx: rx_cons,
+        });
+    }
+
+    // Hardware watchdog: GCLK2 = OSCULP32K / 31 (about 1.06 kHz), 32 cycles: about
+    // 30 ms without a feed resets the chip.
+    let gclk2 = clocks
+        .configure_gclk_divider_and_source(ClockGenId::Gclk2, 31, ClockSource::Osculp32k, false)
+        .unwrap();
+    let _ = clocks.wdt(&gclk2).unwrap();
+    p.wdt
+        .config()
+        .write(|w| unsafe { w.per().bits(WatchdogTimeout::Cycles32 as u8) });
+    p.wdt.ctrl().write(|w| w.enable().set_bit());
+    while p.wdt.status().read().syncbusy().bit_is_set() {}
+    let mut feed = FeedRule::new(TICKS.load(Ordering::Relaxed));
+
     // SAFETY: handlers and their state are ready.
     unsafe {
-        core.NVIC.set_priority(interrupt::TC4, 0x40);
         core.NVIC.set_priority(interrupt::EIC, 0x00);
+        core.NVIC.set_priority(interrupt::TC4, 0x40);
         core.NVIC.set_priority(interrupt::USB, 0x80);
         NVIC::unmask(interrupt::EIC);
         NVIC::unmask(interrupt::TC4);
         NVIC::unmask(interrupt::USB);
     }
+
+    let mut bootloader_at: Option<u32> = None;
     loop {
+        let ticks = TICKS.load(Ordering::Relaxed);
+        // SAFETY: the main loop is the WDT's only user after the set-up. A CLEAR
+        // written while the previous one synchronizes would stall the bus for
+        // milliseconds, so a busy WDT waits for the next pass.
+        let wdt = unsafe { &*pac::Wdt::ptr() };
+        if wdt.status().read().syncbusy().bit_is_clear() && feed.should_feed(ticks) {
+            wdt.clear().write(|w| unsafe { w.clear().bits(0xA5) });
+        }
+        if BOOTLOADER.load(Ordering::Relaxed) {
+            let since = *bootloader_at.get_or_insert(ticks);
+            if ticks.wrapping_sub(since) >= BOOTLOADER_DELAY_TICKS {
+                reset_into_bootloader();
+            }
+        }
         cortex_m::asm::wfi();
     }
 }
 
-/// Quadrature decoding: a table from (previous AB, new AB) to -1, 0, +1.
-const QUAD: [i8; 16] = [0, 1, -1, 0, -1, 0, 0, 1, 1, 0, 0, -1, 0, -1, 1, 0];
-
 #[interrupt]
 fn EIC() {
-    // SAFETY: register reads/writes of the EIC and PORT from their own interrupt.
-    let (eic, port) = unsafe { (&*pac::Eic::ptr(), &*pac::Port::ptr()) };
+    // SAFETY: EIC flags of its own interrupt; the decoder is this handler's alone
+    // (set before the interrupt was unmasked), and nothing preempts the highest
+    // priority.
+    let eic = unsafe { &*pac::Eic::ptr() };
     eic.intflag()
         .write(|w| w.extint6().set_bit().extint7().set_bit());
-    let inp = port.in_(0).read().bits();
-    let ab = (((inp >> 22) & 1) << 1 | ((inp >> 23) & 1)) as u8;
-    critical_section::with(|cs| {
-        let mut c = COUNT.borrow(cs).borrow_mut();
-        let step = QUAD[usize::from((c.1 << 2) | ab) & 15];
-        c.0 = c.0.wrapping_add(i32::from(step));
-        c.1 = ab;
-    });
+    let decoder = unsafe { &mut *addr_of_mut!(DECODER) };
+    decoder.update(encoder_ab());
+    ENC_COUNT.store(decoder.count(), Ordering::Relaxed);
+    ENC_ILLEGAL.store(decoder.illegal(), Ordering::Relaxed);
 }
 
 #[interrupt]
 fn TC4() {
-    critical_section::with(|cs| {
-        if let Some(b) = BOARD.borrow(cs).borrow_mut().as_mut() {
-            let _ = InterruptDrivenTimer::wait(&mut b.timer);
-            b.fw.tick(&mut b.bridge, &mut QuadEncoder, &mut b.current, &mut RingTx);
+    // SAFETY: PORT set/clear registers touch only the scope pin; TC4's flag is its
+    // own interrupt's.
+    let port = unsafe { &*pac::Port::ptr() };
+    port.outset(PORT_A).write(|w| unsafe { w.bits(1 << SCOPE) });
+    let tc = unsafe { &*pac::Tc4::ptr() }.count16();
+    tc.intflag().write(|w| w.ovf().set_bit());
+    // SAFETY: written before this interrupt was unmasked; touched only here.
+    let t = unsafe { (*addr_of_mut!(TICK)).assume_init_mut() };
+    if BOOTLOADER.load(Ordering::Relaxed) {
+        enter_safe_state(&mut RawBridge);
+    } else {
+        let mut buf = [0u8; USB_PACKET];
+        let mut handed = 0;
+        while handed < RX_PER_TICK {
+            let mut n = 0;
+            while n < buf.len() {
+                match t.rx.dequeue() {
+                    Some(b) => {
+                        buf[n] = b;
+                        n += 1;
+                    }
+                    None => break,
+                }
+            }
+            if n == 0 {
+                break;
+            }
+            t.fw.receive(&buf[..n], &mut QueueTx(&mut t.tx));
+            handed += n;
         }
-    });
+        t.fw.tick(
+            &mut t.bridge,
+            &mut QuadEncoder,
+            &mut t.current,
+            &mut QueueTx(&mut t.tx),
+        );
+        // The USB interrupt sends what was queued and reads what the host sent while
+        // the receive queue was full; without this, both would wait for host traffic.
+        if t.tx.len() > 0 || handed > 0 {
+            NVIC::pend(interrupt::USB);
+        }
+    }
+    TICKS.store(
+        TICKS.load(Ordering::Relaxed).wrapping_add(1),
+        Ordering::Relaxed,
+    );
+    t.fw.end_tick(&mut t.clock);
+    port.outclr(PORT_A).write(|w| unsafe { w.bits(1 << SCOPE) });
 }
 
 #[interrupt]
 fn USB() {
-    let mut rx = [0u8; 64];
-    let mut n_rx = 0;
-    critical_section::with(|cs| {
-        if let Some((dev, serial)) = USB.borrow(cs).borrow_mut().as_mut() {
-            dev.poll(&mut [serial]);
-            n_rx = serial.read(&mut rx).unwrap_or(0);
-            let mut chunk = [0u8; 64];
-            let mut tx = TX.borrow(cs).borrow_mut();
-            let n = tx.pop_into(&mut chunk);
-            if n > 0 {
-                if let Ok(sent) = serial.write(&chunk[..n]) {
-                    tx.consume(sent);
+    // SAFETY: written before this interrupt was unmasked; touched only here.
+    let u = unsafe { (*addr_of_mut!(USB_STATE)).assume_init_mut() };
+    u.device.poll(&mut [&mut u.serial]);
+    // Host to device: only as much as the queue can take, so the rest waits in the
+    // USB stack (the host is held off, nothing is dropped).
+    let mut buf = [0u8; USB_PACKET];
+    while u.rx.capacity() - u.rx.len() >= USB_PACKET {
+        match u.serial.read(&mut buf) {
+            Ok(n) if n > 0 => {
+                for &b in &buf[..n] {
+                    let _ = u.rx.enqueue(b);
                 }
             }
+            _ => break,
         }
-    });
-    if n_rx > 0 {
-        critical_section::with(|cs| {
-            if let Some(b) = BOARD.borrow(cs).borrow_mut().as_mut() {
-                b.fw.receive(&rx[..n_rx], &mut RingTx);
+    }
+    // Device to host: whatever the tick queued, a packet at a time.
+    loop {
+        if u.chunk_at == u.chunk_len {
+            u.chunk_at = 0;
+            u.chunk_len = 0;
+            while u.chunk_len < USB_PACKET {
+                match u.tx.dequeue() {
+                    Some(b) => {
+                        u.chunk[u.chunk_len] = b;
+                        u.chunk_len += 1;
+                    }
+                    None => break,
+                }
             }
-        });
+            if u.chunk_len == 0 {
+                break;
+            }
+        }
+        match u.serial.write(&u.chunk[u.chunk_at..u.chunk_len]) {
+            Ok(n) if n > 0 => u.chunk_at += n,
+            _ => break,
+        }
+    }
+    // 1200-baud touch: bridge off now, the reset follows from the main loop.
+    if touch_requested(u.serial.line_coding().data_rate(), u.serial.dtr())
+        && !BOOTLOADER.load(Ordering::Relaxed)
+    {
+        enter_safe_state(&mut RawBridge);
+        BOOTLOADER.store(true, Ordering::Relaxed);
     }
 }
