@@ -103,8 +103,11 @@ const SCOPE: u32 = 21; // PA21, D7
 static TICKS: AtomicU32 = AtomicU32::new(0);
 /// Encoder count; written by the EIC interrupt only.
 static ENC_COUNT: AtomicI32 = AtomicI32::new(0);
-/// Two-channel encoder changes (lost edges); written by the EIC interrupt only.
-static ENC_ILLEGAL: AtomicU32 = AtomicU32::new(0);
+/// Two-channel encoder changes (lost edges), written by the EIC interrupt only, for a
+/// debug probe: unmangled, so it is `ENC_ILLEGAL` in the symbol table, and written
+/// with volatile stores, which optimisation keeps although nothing here reads it.
+#[no_mangle]
+static mut ENC_ILLEGAL: u32 = 0;
 /// Set by the USB interrupt on a 1200-baud touch; from then on the tick holds the
 /// safe state and the main loop resets into the bootloader.
 static BOOTLOADER: AtomicBool = AtomicBool::new(false);
@@ -616,7 +619,8 @@ fn EIC() {
     let decoder = unsafe { &mut *addr_of_mut!(DECODER) };
     decoder.update(encoder_ab());
     ENC_COUNT.store(decoder.count(), Ordering::Relaxed);
-    ENC_ILLEGAL.store(decoder.illegal(), Ordering::Relaxed);
+    // SAFETY: this handler is the variable's only writer.
+    unsafe { core::ptr::write_volatile(addr_of_mut!(ENC_ILLEGAL), decoder.illegal()) };
 }
 
 #[interrupt]
