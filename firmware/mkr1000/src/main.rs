@@ -420,8 +420,9 @@ fn main() -> ! {
         port.pincfg0_(ENC_B as usize)
             .modify(|_, w| w.inen().set_bit());
     }
-    cortex_m::asm::delay(64); // the input synchronizer needs a few cycles
-                              // SAFETY: the EIC interrupt, the decoder's only other user, is still masked.
+    // The input synchronizer needs a few cycles before PORT.IN shows the pins.
+    cortex_m::asm::delay(64);
+    // SAFETY: the EIC interrupt, the decoder's only other user, is still masked.
     unsafe { *addr_of_mut!(DECODER) = QuadDecoder::new(encoder_ab()) };
     let _ = clocks.eic(&gclk0).unwrap();
     p.pm.apbamask().modify(|_, w| w.eic_().set_bit());
