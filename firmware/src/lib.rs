@@ -15,6 +15,7 @@
 //! - [`tick_timing`]: tick overruns and the longest tick, from the period timer.
 //! - [`hw_watchdog`]: when the board may feed its hardware watchdog.
 //! - [`quadrature`]: A/B decoding with lost-edge detection.
+//! - [`pwm`]: a signed voltage as duty counts on the bridge's two inputs.
 //! - [`bootloader`]: the 1200-baud touch that asks for the SAM-BA bootloader.
 #![no_std]
 #![warn(missing_docs)]
@@ -28,6 +29,7 @@ pub mod hw_watchdog;
 pub mod link;
 pub mod params;
 pub mod profile;
+pub mod pwm;
 pub mod quadrature;
 pub mod safe_state;
 pub mod safety;

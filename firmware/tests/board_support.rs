@@ -1,7 +1,7 @@
 //! What the board binary relies on from the library, tested on the host with fakes:
 //! the safe-state sequence, the tick-overrun monitor, the hardware-watchdog feed rule,
-//! the refused link-watchdog timeout of 0, quadrature decoding from the pins' state
-//! and the 1200-baud touch.
+//! the refused link-watchdog timeout of 0, quadrature decoding from the pins' state,
+//! the 1200-baud touch and the bridge's duty counts.
 mod common;
 
 use common::*;
@@ -9,6 +9,7 @@ use hopbench_firmware::bootloader::{
     touch_requested, DOUBLE_TAP_ADDRESS, DOUBLE_TAP_MAGIC, TOUCH_BAUD,
 };
 use hopbench_firmware::hw_watchdog::FeedRule;
+use hopbench_firmware::pwm::bridge_duty;
 use hopbench_firmware::quadrature::{ab, QuadDecoder};
 use hopbench_firmware::safe_state::{
     apply, enter_safe_state, SafeStateOutputs, SafeStep, SAFE_STATE_SEQUENCE,
@@ -371,4 +372,30 @@ fn only_a_closed_port_at_1200_baud_asks_for_the_bootloader() {
     // board's linker script keeps out of its stack.
     assert_eq!(DOUBLE_TAP_ADDRESS, 0x2000_0000 + 32 * 1024 - 4);
     assert_eq!(DOUBLE_TAP_MAGIC, 0x0773_8135);
+}
+
+// ---------------------------------------------------------------- PWM
+
+#[test]
+fn duty_is_the_voltage_over_the_supply_rounded_to_the_nearest_step() {
+    assert_eq!(bridge_duty(12.0, 24.0, 2400), (1200, 0));
+    assert_eq!(bridge_duty(-6.0, 24.0, 2400), (0, 600));
+    assert_eq!(bridge_duty(0.0, 24.0, 2400), (0, 0));
+    // One step is 10 mV at 24 V: 14 mV rounds to one step, 16 mV to two.
+    assert_eq!(bridge_duty(0.014, 24.0, 2400), (1, 0));
+    assert_eq!(bridge_duty(0.016, 24.0, 2400), (2, 0));
+    assert_eq!(bridge_duty(-0.004, 24.0, 2400), (0, 0));
+}
+
+#[test]
+fn duty_saturates_at_full_and_is_off_for_anything_not_a_number() {
+    assert_eq!(bridge_duty(100.0, 24.0, 2400), (2400, 0));
+    assert_eq!(bridge_duty(-24.0, 24.0, 2400), (0, 2400));
+    assert_eq!(bridge_duty(f32::NAN, 24.0, 2400), (0, 0));
+    assert_eq!(bridge_duty(f32::INFINITY, 24.0, 2400), (0, 0));
+    assert_eq!(bridge_duty(f32::NEG_INFINITY, 24.0, 2400), (0, 0));
+    // A broken supply figure never means full duty.
+    assert_eq!(bridge_duty(12.0, 0.0, 2400), (0, 0));
+    assert_eq!(bridge_duty(12.0, -24.0, 2400), (0, 0));
+    assert_eq!(bridge_duty(12.0, f32::NAN, 2400), (0, 0));
 }
