@@ -51,6 +51,7 @@ use hal::watchdog::WatchdogTimeout;
 use heapless::spsc::{Consumer, Producer, Queue};
 use hopbench_firmware::bootloader::{touch_requested, DOUBLE_TAP_ADDRESS, DOUBLE_TAP_MAGIC};
 use hopbench_firmware::hw_watchdog::FeedRule;
+use hopbench_firmware::pwm::bridge_duty;
 use hopbench_firmware::quadrature::{ab, QuadDecoder};
 use hopbench_firmware::{
     enter_safe_state, CurrentSensor, DeviceParams, Encoder, Firmware, MotorDriver,
@@ -200,15 +201,8 @@ struct Bridge {
 
 impl MotorDriver for Bridge {
     fn set_voltage(&mut self, volts: f32) {
-        let frac = if volts.is_finite() {
-            (volts / self.supply_v).clamp(-1.0, 1.0)
-        } else {
-            0.0
-        };
         // Rounded to the nearest step, as the mock's PWM does.
-        let duty = (abs(frac) * self.max_duty as f32 + 0.5) as u32;
-        let duty = duty.min(self.max_duty);
-        let (r, l) = if frac >= 0.0 { (duty, 0) } else { (0, duty) };
+        let (r, l) = bridge_duty(volts, self.supply_v, self.max_duty);
         // SAFETY: only the tick writes TCC0's CCB registers. CCB is buffered: the
         // new duty takes effect at the end of the running period, never mid-period.
         let tcc = unsafe { &*pac::Tcc0::ptr() };
@@ -224,14 +218,6 @@ impl MotorDriver for Bridge {
             let _ = self.r_en.set_low();
             let _ = self.l_en.set_low();
         }
-    }
-}
-
-fn abs(x: f32) -> f32 {
-    if x < 0.0 {
-        -x
-    } else {
-        x
     }
 }
 
