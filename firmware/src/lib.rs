@@ -16,6 +16,7 @@
 //! - [`hw_watchdog`]: when the board may feed its hardware watchdog.
 //! - [`quadrature`]: A/B decoding with lost-edge detection.
 //! - [`pwm`]: a signed voltage as duty counts on the bridge's two inputs.
+//! - [`queues`]: the lock-free byte queues between the board's USB and its tick.
 //! - [`bootloader`]: the 1200-baud touch that asks for the SAM-BA bootloader.
 #![no_std]
 #![warn(missing_docs)]
@@ -31,6 +32,7 @@ pub mod params;
 pub mod profile;
 pub mod pwm;
 pub mod quadrature;
+pub mod queues;
 pub mod safe_state;
 pub mod safety;
 pub mod step;

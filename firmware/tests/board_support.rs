@@ -1,21 +1,25 @@
 //! What the board binary relies on from the library, tested on the host with fakes:
 //! the safe-state sequence, the tick-overrun monitor, the hardware-watchdog feed rule,
 //! the refused link-watchdog timeout of 0, quadrature decoding from the pins' state,
-//! the 1200-baud touch and the bridge's duty counts.
+//! the 1200-baud touch, the bridge's duty counts and the queues between USB and tick.
 mod common;
 
 use common::*;
+use heapless::spsc::Queue;
 use hopbench_firmware::bootloader::{
     touch_requested, DOUBLE_TAP_ADDRESS, DOUBLE_TAP_MAGIC, TOUCH_BAUD,
 };
 use hopbench_firmware::hw_watchdog::FeedRule;
 use hopbench_firmware::pwm::bridge_duty;
 use hopbench_firmware::quadrature::{ab, QuadDecoder};
+use hopbench_firmware::queues::{receive_queued, QueueTx};
 use hopbench_firmware::safe_state::{
     apply, enter_safe_state, SafeStateOutputs, SafeStep, SAFE_STATE_SEQUENCE,
 };
-use hopbench_firmware::{TickClock, TickMonitor, TickTiming};
-use hopbench_protocol::{DeviceMessage, EventKind, HostMessage, NackReason, Phase};
+use hopbench_firmware::{Firmware, TickClock, TickMonitor, TickTiming, Transmit};
+use hopbench_protocol::{
+    frame::encode_frame_vec, Decoder, DeviceMessage, EventKind, HostMessage, NackReason, Phase,
+};
 
 // ---------------------------------------------------------------- safe state
 
@@ -398,4 +402,84 @@ fn duty_saturates_at_full_and_is_off_for_anything_not_a_number() {
     assert_eq!(bridge_duty(12.0, 0.0, 2400), (0, 0));
     assert_eq!(bridge_duty(12.0, -24.0, 2400), (0, 0));
     assert_eq!(bridge_duty(12.0, f32::NAN, 2400), (0, 0));
+}
+
+// ---------------------------------------------------------------- queues
+
+#[test]
+fn a_queue_takes_whole_frames_or_nothing() {
+    let mut q: Queue<u8, 17> = Queue::new();
+    let (mut prod, mut cons) = q.split();
+    let mut tx = QueueTx(&mut prod);
+    assert_eq!(tx.free(), 16);
+    assert!(tx.send(&[1; 10]));
+    assert_eq!(tx.free(), 6);
+    assert!(!tx.send(&[2; 7]), "7 bytes do not fit in 6");
+    assert_eq!(tx.free(), 6, "a refused frame writes nothing");
+    assert!(tx.send(&[3; 6]));
+    assert_eq!(tx.free(), 0);
+    let got: Vec<u8> = std::iter::from_fn(|| cons.dequeue()).collect();
+    assert_eq!(got, [[1u8; 10].as_slice(), &[3; 6]].concat());
+}
+
+/// Frames the device sent into a queue, decoded.
+fn drain_replies<const N: usize>(
+    cons: &mut heapless::spsc::Consumer<'_, u8, N>,
+    decoder: &mut Decoder,
+) -> Vec<DeviceMessage> {
+    let bytes: Vec<u8> = std::iter::from_fn(|| cons.dequeue()).collect();
+    let mut out = Vec::new();
+    decoder.feed_all::<DeviceMessage>(&bytes, |r| out.push(r.expect("a good frame").message));
+    out
+}
+
+#[test]
+fn queued_bytes_reach_the_firmware_within_the_bound_and_the_rest_waits() {
+    let mut fw = Firmware::new(hopbench_firmware::DeviceParams::mkr1000_default());
+    let mut rx_q: Queue<u8, 513> = Queue::new();
+    let (mut rx_prod, mut rx_cons) = rx_q.split();
+    let mut tx_q: Queue<u8, 2049> = Queue::new();
+    let (mut tx_prod, mut tx_cons) = tx_q.split();
+    // Ten Pings, 100 bytes or so in all, as the USB interrupt would queue them.
+    let mut sent = 0;
+    for nonce in 0..10 {
+        for b in encode_frame_vec(nonce, &HostMessage::Ping { nonce }).unwrap() {
+            rx_prod.enqueue(b).unwrap();
+            sent += 1;
+        }
+    }
+    let handed = receive_queued(&mut fw, &mut rx_cons, 40, &mut QueueTx(&mut tx_prod));
+    assert_eq!(handed, 40, "at most the bound per call");
+    assert_eq!(rx_cons.len(), sent - 40, "the rest waits in the queue");
+    let mut decoder = Decoder::new();
+    let first = drain_replies(&mut tx_cons, &mut decoder);
+    assert!(!first.is_empty() && first.len() < 10, "{first:?}");
+    let rest = receive_queued(&mut fw, &mut rx_cons, 1000, &mut QueueTx(&mut tx_prod));
+    assert_eq!(rest, sent - 40);
+    assert_eq!(
+        receive_queued(&mut fw, &mut rx_cons, 1000, &mut QueueTx(&mut tx_prod)),
+        0
+    );
+    let all: Vec<DeviceMessage> = first
+        .into_iter()
+        .chain(drain_replies(&mut tx_cons, &mut decoder))
+        .collect();
+    let nonces: Vec<u32> = all
+        .iter()
+        .map(|m| match m {
+            DeviceMessage::Pong { nonce, .. } => *nonce,
+            m => panic!("{m:?}"),
+        })
+        .collect();
+    assert_eq!(
+        nonces,
+        (0..10).collect::<Vec<_>>(),
+        "every Ping answered once, in order"
+    );
+    assert_eq!(fw.counters().frames_received, 10);
+    assert_eq!(
+        fw.counters().rejected(),
+        0,
+        "frames split across calls still decode"
+    );
 }
