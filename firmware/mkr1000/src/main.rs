@@ -53,9 +53,10 @@ use hopbench_firmware::bootloader::{touch_requested, DOUBLE_TAP_ADDRESS, DOUBLE_
 use hopbench_firmware::hw_watchdog::FeedRule;
 use hopbench_firmware::pwm::bridge_duty;
 use hopbench_firmware::quadrature::{ab, QuadDecoder};
+use hopbench_firmware::queues::{receive_queued, QueueTx};
 use hopbench_firmware::{
     enter_safe_state, CurrentSensor, DeviceParams, Encoder, Firmware, MotorDriver,
-    SafeStateOutputs, TickClock, Transmit,
+    SafeStateOutputs, TickClock,
 };
 use usb_device::bus::UsbBusAllocator;
 use usb_device::prelude::*;
@@ -260,24 +261,6 @@ impl CurrentSensor for Acs712 {
         let counts = adc.result().read().result().bits();
         adc.intflag().write(|w| w.resrdy().set_bit());
         (f32::from(counts) - self.offset_counts) * AMPS_PER_COUNT * CURRENT_GAIN_CAL
-    }
-}
-
-/// `Transmit` over the tick's end of the transmit queue; never blocks.
-struct QueueTx<'a>(&'a mut Producer<'static, u8, TX_QUEUE>);
-
-impl Transmit for QueueTx<'_> {
-    fn free(&self) -> usize {
-        self.0.capacity() - self.0.len()
-    }
-    fn send(&mut self, frame: &[u8]) -> bool {
-        if frame.len() > self.free() {
-            return false;
-        }
-        for &b in frame {
-            let _ = self.0.enqueue(b);
-        }
-        true
     }
 }
 
@@ -623,25 +606,7 @@ fn TC4() {
     if BOOTLOADER.load(Ordering::Relaxed) {
         enter_safe_state(&mut RawBridge);
     } else {
-        let mut buf = [0u8; USB_PACKET];
-        let mut handed = 0;
-        while handed < RX_PER_TICK {
-            let mut n = 0;
-            while n < buf.len() {
-                match t.rx.dequeue() {
-                    Some(b) => {
-                        buf[n] = b;
-                        n += 1;
-                    }
-                    None => break,
-                }
-            }
-            if n == 0 {
-                break;
-            }
-            t.fw.receive(&buf[..n], &mut QueueTx(&mut t.tx));
-            handed += n;
-        }
+        let handed = receive_queued(&mut t.fw, &mut t.rx, RX_PER_TICK, &mut QueueTx(&mut t.tx));
         t.fw.tick(
             &mut t.bridge,
             &mut QuadEncoder,
