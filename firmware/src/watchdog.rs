@@ -11,7 +11,8 @@ pub struct Watchdog {
 
 impl Watchdog {
     /// A watchdog expiring after `timeout_ms` of silence with ticks of `sample_time_us`
-    /// (rounded up to whole ticks); `timeout_ms == 0` disables it.
+    /// (rounded up to whole ticks); `timeout_ms == 0` disables it (a `Configure` never
+    /// sets 0: [`crate::params::validate_config`] refuses it).
     pub fn new(timeout_ms: u32, sample_time_us: u32) -> Self {
         let us = u64::from(timeout_ms) * 1000;
         let ts = u64::from(sample_time_us.max(1));

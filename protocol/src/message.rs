@@ -70,7 +70,8 @@ pub struct Config {
     pub max_current_a: f32,
     /// Send one telemetry sample every this many ticks (1 = every tick).
     pub telemetry_decimation: u16,
-    /// Host silence after which the device stops the motor, ms (0 disables).
+    /// Host silence after which the device stops the motor, ms; at least 1 (the device
+    /// refuses 0, which would disable its watchdog, with `NackReason::BadParameter`).
     pub watchdog_timeout_ms: u32,
 }
 
