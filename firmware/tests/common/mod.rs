@@ -315,3 +315,220 @@ pub fn spin(target: f32, ramp: f32) -> HostMessage {
         hold_ms: 20,
     })
 }
+
+/// The motor driver as the firmware left it after its last tick.
+#[derive(Debug, Default, Clone, Copy, PartialEq)]
+pub struct Bridge {
+    pub enabled: bool,
+    pub volts: f32,
+}
+
+impl MotorDriver for Bridge {
+    fn set_voltage(&mut self, volts: f32) {
+        self.volts = volts;
+    }
+    fn set_enabled(&mut self, enabled: bool) {
+        self.enabled = enabled;
+    }
+}
+
+/// The firmware with scripted sensors: a wheel turning at a set number of encoder
+/// counts per estimator window (so the speed estimate is an exact multiple of its
+/// resolution once the speed has been steady for two windows), jumps of the encoder
+/// and a set current. Nothing moves unless the test says so, which makes the tick on
+/// which a safety window closes exact.
+pub struct Rig {
+    pub fw: Firmware,
+    pub bridge: Bridge,
+    pub wire: Wire,
+    pub host_seq: u32,
+    /// Wheel speed, encoder counts per estimator window.
+    pub counts_per_window: i64,
+    /// Wheel position in 1/WINDOW counts.
+    position: i64,
+    /// Motor current reported to the firmware, A.
+    pub current: f32,
+}
+
+impl Rig {
+    pub fn new() -> Self {
+        Self::with_params(DeviceParams::mkr1000_default())
+    }
+
+    pub fn with_params(params: DeviceParams) -> Self {
+        Self {
+            fw: Firmware::new(params),
+            bridge: Bridge::default(),
+            wire: Wire::new(1 << 20),
+            host_seq: 1,
+            counts_per_window: 0,
+            position: 0,
+            current: 0.0,
+        }
+    }
+
+    /// The wheel's encoder count now.
+    pub fn wheel_count(&self) -> i32 {
+        self.position
+            .div_euclid(hopbench_firmware::estimator::WINDOW as i64) as i32
+    }
+
+    pub fn tick(&mut self) {
+        self.position += self.counts_per_window;
+        let mut enc = EncoderView(self.wheel_count());
+        let mut cur = CurrentView(self.current);
+        self.fw
+            .tick(&mut self.bridge, &mut enc, &mut cur, &mut self.wire);
+        self.wire.drain();
+    }
+
+    pub fn ticks(&mut self, n: usize) {
+        for _ in 0..n {
+            self.tick();
+        }
+    }
+
+    /// Moves the encoder on by `counts` at once (the wheel keeps its speed): the
+    /// next tick's step is this many counts more than the wheel's own.
+    pub fn jump(&mut self, counts: i64) {
+        self.position += counts * hopbench_firmware::estimator::WINDOW as i64;
+    }
+
+    /// Sets the wheel speed in counts per window, changing it every window by at
+    /// most `step` and half what is left (the estimate leads the window mean by half
+    /// the change, so it never passes the final speed), then runs two more windows so
+    /// the estimate is exactly `counts_per_window` resolutions.
+    pub fn spin_wheel_to(&mut self, counts_per_window: i64, step: i64) {
+        let w = hopbench_firmware::estimator::WINDOW;
+        while self.counts_per_window != counts_per_window {
+            // At most half the rest: the lead never reaches the final speed.
+            let rest = counts_per_window - self.counts_per_window;
+            let d = (rest / 2).clamp(-step, step);
+            let d = if d == 0 { rest.signum() } else { d };
+            self.counts_per_window += d;
+            self.ticks(w);
+        }
+        self.ticks(2 * w);
+    }
+
+    /// Speed of `counts` counts per window as the firmware computes it, rad/s.
+    pub fn speed_of(&self, counts: i64) -> f32 {
+        counts as f32 * self.fw.speed_resolution_rad_s()
+    }
+
+    /// Sends one host message as a frame and returns the reply carrying its seq.
+    pub fn send(&mut self, msg: HostMessage) -> DeviceMessage {
+        let seq = self.host_seq;
+        self.host_seq += 1;
+        let frame = encode_frame_vec(seq, &msg).unwrap();
+        let before = self.wire.received.len();
+        self.fw.receive(&frame, &mut self.wire);
+        self.wire.drain();
+        self.wire.received[before..]
+            .iter()
+            .map(|(_, m)| m.clone())
+            .find(|m| reply_seq(m) == Some(seq))
+            .unwrap_or_else(|| panic!("no reply to {msg:?}"))
+    }
+
+    /// Sends a message that must be accepted.
+    pub fn accept(&mut self, msg: HostMessage) {
+        let r = self.send(msg.clone());
+        assert!(matches!(r, DeviceMessage::Ack { .. }), "{msg:?}: {r:?}");
+    }
+
+    pub fn events(&self) -> Vec<EventKind> {
+        self.wire
+            .received
+            .iter()
+            .filter_map(|(_, m)| match m {
+                DeviceMessage::Event(e) => Some(e.kind),
+                _ => None,
+            })
+            .collect()
+    }
+
+    /// The fault events reported so far, in order.
+    pub fn faults(&self) -> Vec<(hopbench_protocol::FaultCode, f32)> {
+        self.events()
+            .into_iter()
+            .filter_map(|k| match k {
+                EventKind::Fault { code, value } => Some((code, value)),
+                _ => None,
+            })
+            .collect()
+    }
+}
+
+/// The phases in which the bridge drives the motor, as a test enters them.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Moving {
+    SpinUp,
+    Hold,
+    BrakeRamp,
+    BrakeMaxEffort,
+}
+
+/// Every driven phase, both kinds of brake.
+pub const MOVING: [Moving; 4] = [
+    Moving::SpinUp,
+    Moving::Hold,
+    Moving::BrakeRamp,
+    Moving::BrakeMaxEffort,
+];
+
+impl Moving {
+    pub fn phase(self) -> Phase {
+        match self {
+            Moving::SpinUp => Phase::SpinUp,
+            Moving::Hold => Phase::Hold,
+            Moving::BrakeRamp | Moving::BrakeMaxEffort => Phase::Brake,
+        }
+    }
+}
+
+impl Rig {
+    /// The default configuration with the watchdog off, so that only the check
+    /// under test can stop a run.
+    pub fn quiet_config(&self) -> Config {
+        Config {
+            watchdog_timeout_ms: 0,
+            ..self.fw.params().default_config
+        }
+    }
+
+    /// Configures `config` and enters `m` whatever the wheel does: SpinUp towards
+    /// 90 % of the overspeed threshold at 10 rad/s^2 (seconds of SpinUp), Hold one
+    /// tick after a step SpinUp to that target, Brake from that Hold (a 20 s ramp or
+    /// maximum effort). Returns in the phase, no tick run since a Brake or SpinUp
+    /// command.
+    pub fn enter(&mut self, m: Moving, config: Config) {
+        self.accept(HostMessage::Configure(config));
+        let target = 0.9 * config.max_speed_rad_s;
+        let spin = |ramp_rad_s2| {
+            HostMessage::SpinUp(hopbench_protocol::SpinUp {
+                target_rad_s: target,
+                ramp_rad_s2,
+                settle_tolerance_rad_s: 2.0,
+                hold_ms: 0,
+            })
+        };
+        if m == Moving::SpinUp {
+            self.accept(spin(10.0));
+        } else {
+            self.accept(spin(1e9));
+            self.tick();
+            assert_eq!(self.fw.phase(), Phase::Hold);
+        }
+        match m {
+            Moving::BrakeRamp => self.accept(HostMessage::Brake(hopbench_protocol::Brake::Ramp {
+                duration_us: 20_000_000,
+            })),
+            Moving::BrakeMaxEffort => {
+                self.accept(HostMessage::Brake(hopbench_protocol::Brake::MaxEffort))
+            }
+            _ => {}
+        }
+        assert_eq!(self.fw.phase(), m.phase());
+    }
+}
