@@ -1,12 +1,13 @@
-//! The link: replies carry the request's seq, counters, telemetry, a full transmitter,
-//! and arbitrary bytes and sensor values that never panic.
+//! The link: replies carry the request's seq, counters, telemetry, a full transmitter;
+//! then sessions of valid frames, with line noise between some, on the simulated
+//! motor with noisy sensors, checked against the firmware's invariants on every tick.
 mod common;
 
 use common::*;
 use hopbench_firmware::{DeviceParams, Firmware};
 use hopbench_protocol::{
-    frame::encode_frame_vec, DeviceMessage, HostMessage, NackReason, Phase, PROTOCOL_VERSION,
-    TELEMETRY_BATCH_MAX,
+    frame::encode_frame_vec, DeviceMessage, FaultCode, HostMessage, NackReason, Phase,
+    PROTOCOL_VERSION, TELEMETRY_BATCH_MAX,
 };
 use proptest::prelude::*;
 
@@ -128,28 +129,66 @@ fn telemetry_is_decimated_batched_and_contiguous() {
 
 #[test]
 fn events_and_samples_stay_ordered() {
+    // A whole profile: Idle, SpinUp, Hold, Brake, Idle, every tick sampled.
     let mut b = Bench::new();
     let c = b.default_config();
+    b.ticks(30);
     b.configure(c);
-    b.send(spin(100.0, 1e9));
-    b.ticks(50);
-    // Every sample after an event carries the event's phase or a later one.
+    b.send(spin(100.0, 2000.0));
+    b.run_until(Phase::Hold, 400);
+    b.ticks(100);
+    b.send(HostMessage::Brake(hopbench_protocol::Brake::Ramp {
+        duration_us: 100_000,
+    }));
+    b.run_until(Phase::Idle, 2000);
+    b.ticks(30);
+    // Every sample carries the phase the last phase change before it entered, and
+    // the samples of each phase form one run, in the order of the changes.
     let mut phase = Phase::Idle;
+    let mut runs: Vec<(Phase, usize)> = Vec::new();
+    let mut next_index = 0u32;
     for (_, m) in &b.wire.received {
         match m {
             DeviceMessage::Event(e) => {
-                if let hopbench_protocol::EventKind::PhaseChange { to, .. } = e.kind {
+                if let hopbench_protocol::EventKind::PhaseChange { from, to } = e.kind {
+                    assert_eq!(from, phase, "change at {}", e.index);
                     phase = to;
                 }
             }
             DeviceMessage::Telemetry(t) => {
                 for s in &t.samples {
                     assert_eq!(s.phase, phase, "sample {} out of order", s.index);
+                    assert_eq!(s.index, next_index, "samples missing");
+                    next_index += 1;
+                    match runs.last_mut() {
+                        Some((p, n)) if *p == s.phase => *n += 1,
+                        _ => runs.push((s.phase, 1)),
+                    }
                 }
             }
             _ => {}
         }
     }
+    let order: Vec<Phase> = runs.iter().map(|r| r.0).collect();
+    assert_eq!(
+        order,
+        [
+            Phase::Idle,
+            Phase::SpinUp,
+            Phase::Hold,
+            Phase::Brake,
+            Phase::Idle
+        ],
+        "{runs:?}"
+    );
+    assert!(runs.iter().all(|r| r.1 >= 10), "{runs:?}");
+    // Every tick sampled; only the batch being filled is still to come.
+    let unsent = b.fw.ticks() - u64::from(next_index);
+    assert!(
+        unsent < TELEMETRY_BATCH_MAX as u64,
+        "{unsent} samples not sent"
+    );
+    assert_eq!(b.fw.counters().telemetry_dropped, 0);
 }
 
 #[test]
@@ -174,46 +213,459 @@ fn full_transmitter_drops_and_counts_telemetry_never_stalls() {
     assert_eq!(b.fw.counters().telemetry_dropped, dropped);
 }
 
-struct Fixed(i32, f32);
-impl hopbench_firmware::Encoder for Fixed {
-    fn count(&mut self) -> i32 {
-        self.0
-    }
+// Sessions of valid frames against the simulated motor.
+//
+// The protocol's own strategies (protocol/tests/wire/strategies.rs, compiled in
+// here as they are: one source for both crates' tests) give any value of every
+// host message; most of those are refused, so plausible commands within the
+// device's limits are mixed in, and they reach every phase.
+
+#[path = "../../protocol/tests/wire/strategies.rs"]
+#[allow(dead_code)]
+mod strategies;
+
+/// One host action: after `wait` ticks, optional line noise closed by a delimiter,
+/// then `messages` as frames, cut at `cut` so that the rest arrives after the next
+/// tick.
+#[derive(Debug, Clone)]
+struct Step {
+    wait: usize,
+    noise: Option<Vec<u8>>,
+    messages: Vec<HostMessage>,
+    cut: prop::sample::Index,
 }
-impl hopbench_firmware::CurrentSensor for Fixed {
-    fn current_a(&mut self) -> f32 {
-        self.1
+
+#[derive(Debug, Clone)]
+struct Session {
+    first_seq: u32,
+    /// Transmit room per tick, bytes.
+    capacity: usize,
+    /// Seeds the sensor noise.
+    seed: u64,
+    /// Peak current-sensor noise, A.
+    current_noise_a: f32,
+    steps: Vec<Step>,
+}
+
+fn between(lo: f32, hi: f32) -> impl Strategy<Value = f32> {
+    (0.0f32..=1.0).prop_map(move |t| lo + t * (hi - lo))
+}
+
+/// Configurations a host would send: the default gains give or take 20 %, limits
+/// within the device's, and now and then another period (refused).
+fn plausible_config() -> impl Strategy<Value = hopbench_protocol::Config> {
+    let d = DeviceParams::mkr1000_default();
+    let (c, l) = (d.default_config, d.limits);
+    (
+        (between(0.8, 1.2), between(0.8, 1.2), between(0.8, 1.2)),
+        prop_oneof![9 => Just(c.sample_time_us), 1 => any::<u32>()],
+        (
+            between(50.0, l.max_speed_rad_s),
+            between(3.0, l.supply_voltage_v),
+            between(1.0, l.max_current_a),
+        ),
+        1u16..=20,
+        prop_oneof![1 => Just(0u32), 4 => 20u32..1000],
+    )
+        .prop_map(
+            move |((f1, f2, fg), sample_time_us, (speed, volts, amps), dec, wd)| {
+                hopbench_protocol::Config {
+                    k1: c.k1 * f1,
+                    k2: c.k2 * f2,
+                    g: c.g * fg,
+                    sample_time_us,
+                    max_speed_rad_s: speed,
+                    max_voltage_v: volts,
+                    max_current_a: amps,
+                    telemetry_decimation: dec,
+                    watchdog_timeout_ms: wd,
+                }
+            },
+        )
+}
+
+fn plausible_spin_up() -> impl Strategy<Value = hopbench_protocol::SpinUp> {
+    (
+        between(5.0, 480.0),
+        between(200.0, 20_000.0),
+        between(0.5, 20.0),
+        0u32..200,
+    )
+        .prop_map(
+            |(target_rad_s, ramp_rad_s2, settle_tolerance_rad_s, hold_ms)| {
+                hopbench_protocol::SpinUp {
+                    target_rad_s,
+                    ramp_rad_s2,
+                    settle_tolerance_rad_s,
+                    hold_ms,
+                }
+            },
+        )
+}
+
+fn plausible_brake() -> impl Strategy<Value = hopbench_protocol::Brake> {
+    prop_oneof![
+        (10_000u32..1_000_000)
+            .prop_map(|duration_us| hopbench_protocol::Brake::Ramp { duration_us }),
+        Just(hopbench_protocol::Brake::MaxEffort),
+    ]
+}
+
+fn command() -> impl Strategy<Value = HostMessage> {
+    prop_oneof![
+        3 => plausible_config().prop_map(HostMessage::Configure),
+        4 => plausible_spin_up().prop_map(HostMessage::SpinUp),
+        4 => plausible_brake().prop_map(HostMessage::Brake),
+        2 => Just(HostMessage::Stop),
+        1 => Just(HostMessage::EmergencyStop),
+        1 => Just(HostMessage::ClearFault),
+        3 => Just(HostMessage::Heartbeat),
+        2 => Just(HostMessage::GetStatus),
+        1 => any::<u32>().prop_map(|nonce| HostMessage::Ping { nonce }),
+        1 => Just(HostMessage::Hello { protocol_version: PROTOCOL_VERSION.into() }),
+        2 => strategies::host_message(),
+    ]
+}
+
+fn step() -> impl Strategy<Value = Step> {
+    (
+        prop_oneof![1 => Just(0usize), 6 => 1usize..600],
+        prop::option::weighted(0.15, prop::collection::vec(any::<u8>(), 0..400)),
+        prop::collection::vec(command(), 1..=3),
+        any::<prop::sample::Index>(),
+    )
+        .prop_map(|(wait, noise, messages, cut)| Step {
+            wait,
+            noise,
+            messages,
+            cut,
+        })
+}
+
+/// What a host does for one experiment: configure, spin up to a speed the
+/// configuration allows, wait for Hold (the watchdog off or longer than the wait)
+/// and brake.
+fn experiment() -> impl Strategy<Value = Vec<Step>> {
+    (
+        plausible_config(),
+        prop_oneof![Just(0u32), 1000u32..3000],
+        (between(0.05, 0.9), between(2000.0, 20_000.0)),
+        plausible_brake(),
+        500usize..1500,
+        any::<[prop::sample::Index; 3]>(),
+    )
+        .prop_map(|(config, wd, (frac, ramp), brake, wait, cuts)| {
+            let config = hopbench_protocol::Config {
+                sample_time_us: DeviceParams::mkr1000_default().sample_time_us,
+                watchdog_timeout_ms: wd,
+                ..config
+            };
+            let spin = hopbench_protocol::SpinUp {
+                target_rad_s: frac * config.max_speed_rad_s,
+                ramp_rad_s2: ramp,
+                settle_tolerance_rad_s: 2.0,
+                hold_ms: 0,
+            };
+            let steps = [
+                (1, HostMessage::Configure(config)),
+                (1, HostMessage::SpinUp(spin)),
+                (wait, HostMessage::Brake(brake)),
+            ];
+            steps
+                .into_iter()
+                .zip(cuts)
+                .map(|((wait, m), cut)| Step {
+                    wait,
+                    noise: None,
+                    messages: vec![m],
+                    cut,
+                })
+                .collect()
+        })
+}
+
+fn session() -> impl Strategy<Value = Session> {
+    let steps = prop_oneof![
+        3 => step().prop_map(|s| vec![s]),
+        1 => experiment(),
+    ];
+    (
+        any::<u32>(),
+        512usize..4096,
+        any::<u64>(),
+        between(0.0, 0.05),
+        prop::collection::vec(steps, 1..16),
+    )
+        .prop_map(
+            |(first_seq, capacity, seed, current_noise_a, steps)| Session {
+                first_seq,
+                capacity,
+                seed,
+                current_noise_a,
+                steps: steps.into_iter().flatten().collect(),
+            },
+        )
+}
+
+/// What a session reached.
+#[derive(Debug, Default)]
+struct Reached {
+    phases: std::collections::BTreeSet<&'static str>,
+    accepted: std::collections::BTreeSet<&'static str>,
+    refused: usize,
+    ticks: usize,
+    /// Every fault latched at some point, one `FaultCode::bit` each.
+    faults: u16,
+}
+
+/// The device under a session: the firmware on the simulated motor with noisy
+/// sensors (the encoder off by a count now and then, the current by up to the
+/// session's noise), the transmitter emptied after every tick and every receive.
+struct Flight {
+    fw: Firmware,
+    plant: Plant,
+    wire: Wire,
+    rng: u64,
+    noise_a: f32,
+    reached: Reached,
+}
+
+impl Flight {
+    fn random(&mut self) -> u64 {
+        // xorshift64
+        self.rng ^= self.rng << 13;
+        self.rng ^= self.rng >> 7;
+        self.rng ^= self.rng << 17;
+        self.rng
+    }
+
+    fn receive(&mut self, bytes: &[u8]) {
+        self.fw.receive(bytes, &mut self.wire);
+        self.wire.drain();
+    }
+
+    /// One tick, then the invariants that hold on every tick.
+    fn tick(&mut self) -> Result<(), TestCaseError> {
+        let r = self.random();
+        let jitter = match r % 16 {
+            0 => -1,
+            1 => 1,
+            _ => 0,
+        };
+        let unit = ((r >> 8) % 2001) as f32 / 1000.0 - 1.0;
+        let count = hopbench_firmware::Encoder::count(&mut self.plant);
+        let mut enc = EncoderView(count.wrapping_add(jitter));
+        let mut cur = CurrentView(self.plant.current as f32 + unit * self.noise_a);
+        self.fw
+            .tick(&mut self.plant, &mut enc, &mut cur, &mut self.wire);
+        let phase = self.fw.phase();
+        let volts = self.plant.volts;
+        let limit = self.fw.config().max_voltage_v as f64;
+        prop_assert!(volts.is_finite(), "{volts} V");
+        prop_assert!(
+            volts.abs() <= limit,
+            "{volts} V over {limit} V in {phase:?}"
+        );
+        prop_assert!(volts.abs() <= self.fw.params().limits.supply_voltage_v as f64);
+        if matches!(phase, Phase::Idle | Phase::Fault) {
+            prop_assert!(
+                !self.plant.enabled && volts == 0.0,
+                "bridge on in {phase:?}: {volts} V"
+            );
+        }
+        self.reached.phases.insert(phase.name());
+        self.reached.faults |= self.fw.latched_faults();
+        self.reached.ticks += 1;
+        self.plant.advance();
+        self.wire.drain();
+        Ok(())
     }
 }
 
-proptest! {
-    #![proptest_config(ProptestConfig { cases: 256, ..ProptestConfig::default() })]
-    #[test]
-    fn arbitrary_bytes_and_sensor_values_never_panic(
-        chunks in prop::collection::vec(prop::collection::vec(any::<u8>(), 0..200), 0..12),
-        sensors in prop::collection::vec((any::<i32>(), any::<f32>()), 0..40),
-        capacity in 0usize..2000,
-    ) {
-        let mut fw = Firmware::new(DeviceParams::mkr1000_default());
-        let mut wire = Wire::new(capacity);
-        let mut plant = Plant::new(fw.params());
-        // A session that reaches a moving phase, so the bytes hit every state.
-        let cfg = fw.params().default_config;
-        fw.receive(&encode_frame_vec(1, &HostMessage::Configure(cfg)).unwrap(), &mut wire);
-        fw.receive(&encode_frame_vec(2, &spin(100.0, 1e9)).unwrap(), &mut wire);
-        for (k, chunk) in chunks.iter().enumerate() {
-            fw.receive(chunk, &mut wire);
-            for &(count, current) in sensors.iter().skip(k) {
-                let mut s = Fixed(count, current);
-                let mut s2 = Fixed(count, current);
-                fw.tick(&mut plant, &mut s, &mut s2, &mut wire);
-                prop_assert!(plant.volts.is_finite());
-                prop_assert!(plant.volts.abs() <= cfg.max_voltage_v as f64);
-                if fw.phase() == Phase::Fault || fw.phase() == Phase::Idle {
-                    prop_assert!(!plant.enabled);
-                }
+fn reply_fits(request: &HostMessage, reply: &DeviceMessage) -> bool {
+    let version = u16::from(PROTOCOL_VERSION);
+    match (request, reply) {
+        (HostMessage::Ping { nonce }, DeviceMessage::Pong { nonce: n, .. }) => n == nonce,
+        (HostMessage::Hello { protocol_version }, DeviceMessage::HelloAck(h)) => {
+            *protocol_version == version && h.protocol_version == version
+        }
+        (
+            HostMessage::Hello { protocol_version },
+            DeviceMessage::Nack {
+                reason: NackReason::VersionMismatch,
+                ..
+            },
+        ) => *protocol_version != version,
+        (HostMessage::GetStatus, DeviceMessage::Status(_)) => true,
+        (HostMessage::Ping { .. } | HostMessage::Hello { .. } | HostMessage::GetStatus, _) => false,
+        (_, DeviceMessage::Ack { .. } | DeviceMessage::Nack { .. }) => true,
+        _ => false,
+    }
+}
+
+fn name(m: &HostMessage) -> &'static str {
+    match m {
+        HostMessage::Hello { .. } => "Hello",
+        HostMessage::Ping { .. } => "Ping",
+        HostMessage::Configure(_) => "Configure",
+        HostMessage::SpinUp(_) => "SpinUp",
+        HostMessage::Brake(hopbench_protocol::Brake::Ramp { .. }) => "Brake(Ramp)",
+        HostMessage::Brake(hopbench_protocol::Brake::MaxEffort) => "Brake(MaxEffort)",
+        HostMessage::Stop => "Stop",
+        HostMessage::EmergencyStop => "EmergencyStop",
+        HostMessage::Heartbeat => "Heartbeat",
+        HostMessage::GetStatus => "GetStatus",
+        HostMessage::ClearFault => "ClearFault",
+    }
+}
+
+/// Flies `session`, checking the invariants on every tick and, at the end, that
+/// every request got exactly one reply of its kind, matched by its seq.
+fn fly(session: &Session) -> Result<Reached, TestCaseError> {
+    let params = DeviceParams::mkr1000_default();
+    let mut f = Flight {
+        fw: Firmware::new(params.clone()),
+        plant: Plant::new(&params),
+        wire: Wire::new(session.capacity),
+        rng: session.seed | 1,
+        noise_a: session.current_noise_a,
+        reached: Reached::default(),
+    };
+    let mut seq = session.first_seq;
+    let mut sent: Vec<(u32, HostMessage)> = Vec::new();
+    let mut rest: Vec<u8> = Vec::new();
+    for step in &session.steps {
+        for _ in 0..step.wait {
+            f.tick()?;
+            if !rest.is_empty() {
+                let bytes = std::mem::take(&mut rest);
+                f.receive(&bytes);
             }
-            wire.bytes.clear();
+        }
+        let mut bytes = std::mem::take(&mut rest);
+        if let Some(noise) = &step.noise {
+            bytes.extend_from_slice(noise);
+            bytes.push(0);
+        }
+        for m in &step.messages {
+            bytes.extend(encode_frame_vec(seq, m).unwrap());
+            sent.push((seq, m.clone()));
+            seq = seq.wrapping_add(1);
+        }
+        let cut = step.cut.index(bytes.len() + 1);
+        rest = bytes.split_off(cut);
+        f.receive(&bytes);
+    }
+    f.tick()?;
+    f.receive(&rest);
+    // Long enough for anything still queued to go out.
+    for _ in 0..100 {
+        f.tick()?;
+    }
+
+    // Every valid frame reached the dispatcher once; nothing else did.
+    let counters = *f.fw.counters();
+    prop_assert_eq!(counters.frames_received as usize, sent.len());
+    prop_assert_eq!(counters.undecodable, 0);
+    prop_assert_eq!(f.fw.messages_dropped(), 0);
+    let mut replies: std::collections::HashMap<u32, Vec<&DeviceMessage>> = Default::default();
+    for (_, m) in &f.wire.received {
+        if let Some(s) = reply_seq(m) {
+            replies.entry(s).or_default().push(m);
         }
     }
+    for (s, request) in &sent {
+        let got = replies.remove(s).unwrap_or_default();
+        prop_assert_eq!(
+            got.len(),
+            1,
+            "seq {}: {:?} answered by {:?}",
+            s,
+            request,
+            got
+        );
+        prop_assert!(
+            reply_fits(request, got[0]),
+            "{:?} answered by {:?}",
+            request,
+            got[0]
+        );
+        match got[0] {
+            DeviceMessage::Nack { .. } => f.reached.refused += 1,
+            _ => {
+                f.reached.accepted.insert(name(request));
+            }
+        }
+    }
+    prop_assert!(replies.is_empty(), "replies to nothing sent: {:?}", replies);
+    // Device frames are numbered consecutively from 0.
+    for (i, (s, _)) in f.wire.received.iter().enumerate() {
+        prop_assert_eq!(*s, i as u32);
+    }
+    prop_assert_eq!(counters.frames_sent as usize, f.wire.received.len());
+    Ok(f.reached)
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig { cases: 48, ..ProptestConfig::default() })]
+
+    /// Valid frames (with line noise between some) and plausible sensor values:
+    /// the bridge is off in Idle and Fault, the voltage within the configured limit
+    /// on every tick, every request answered once, and nothing panics.
+    #[test]
+    fn sessions_of_valid_frames_keep_the_firmware_invariants(session in session()) {
+        fly(&session)?;
+    }
+}
+
+/// The sessions the property test draws reach every phase and get every command
+/// accepted, so its invariants are checked where they matter.
+#[test]
+fn the_sessions_reach_every_phase_and_every_command() {
+    use proptest::strategy::ValueTree;
+    use proptest::test_runner::TestRunner;
+    let mut runner = TestRunner::deterministic();
+    let strategy = session();
+    let mut all = Reached::default();
+    let mut braked = 0;
+    for _ in 0..48 {
+        let s = strategy.new_tree(&mut runner).unwrap().current();
+        let r = fly(&s).unwrap_or_else(|e| panic!("{e}: {s:?}"));
+        if r.accepted.iter().any(|a| a.starts_with("Brake")) {
+            braked += 1;
+        }
+        all.phases.extend(r.phases);
+        all.accepted.extend(r.accepted);
+        all.refused += r.refused;
+        all.faults |= r.faults;
+        all.ticks += r.ticks;
+    }
+    for p in Phase::ALL {
+        assert!(
+            all.phases.contains(p.name()),
+            "{p:?} never reached: {all:?}"
+        );
+    }
+    // Trips of the checks themselves, not only emergency stops.
+    assert!(
+        all.faults & !FaultCode::EmergencyStop.bit() != 0,
+        "no safety trip: {all:?}"
+    );
+    for m in [
+        "Hello",
+        "Ping",
+        "Configure",
+        "SpinUp",
+        "Brake(Ramp)",
+        "Brake(MaxEffort)",
+        "Stop",
+        "EmergencyStop",
+        "Heartbeat",
+        "GetStatus",
+        "ClearFault",
+    ] {
+        assert!(all.accepted.contains(m), "{m} never accepted: {all:?}");
+    }
+    assert!(all.refused > 0);
+    assert!(braked >= 16, "{braked} of 48 sessions braked");
 }
