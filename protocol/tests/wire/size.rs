@@ -3,7 +3,7 @@
 use hopbench_protocol::*;
 
 use crate::strategies::{largest_device_messages, largest_host_messages, largest_sample};
-use crate::wire_of;
+use crate::{decode_all, wire_of, wrap_raw};
 
 /// Wire index of each host variant; exhaustive, so a new variant fails to compile
 /// here until the largest-value list covers it.
@@ -121,13 +121,34 @@ const _: () = {
     assert!(cobs::max_encoding_length(raw) < MAX_FRAME_LEN);
 };
 
+/// On the wire a batch holds up to TELEMETRY_BATCH_MAX samples: a frame of that
+/// many decodes (the largest samples, so it is also the longest telemetry frame), a
+/// frame of one more, otherwise valid, is refused as undecodable.
 #[test]
-fn a_batch_cannot_exceed_its_capacity() {
-    let mut batch = TelemetryBatch::default();
-    for _ in 0..TELEMETRY_BATCH_MAX {
-        batch.samples.push(largest_sample()).unwrap();
-    }
-    assert!(batch.samples.push(largest_sample()).is_err());
+fn a_batch_of_its_capacity_decodes_and_one_more_is_undecodable() {
+    let body = |n: usize| {
+        let mut body = vec![PROTOCOL_VERSION, 0x05, 4, n as u8];
+        for _ in 0..n {
+            body.extend(postcard::to_allocvec(&largest_sample()).unwrap());
+        }
+        body
+    };
+    let full = wrap_raw(&body(TELEMETRY_BATCH_MAX), SCHEMA_FINGERPRINT);
+    assert!(full.len() <= MAX_FRAME_LEN, "{} B", full.len());
+    let samples = heapless::Vec::from_slice(&[largest_sample(); TELEMETRY_BATCH_MAX]).unwrap();
+    assert_eq!(
+        decode_all::<DeviceMessage>(&full),
+        vec![Ok(Decoded {
+            seq: 5,
+            message: DeviceMessage::Telemetry(TelemetryBatch { samples })
+        })]
+    );
+    let over = wrap_raw(&body(TELEMETRY_BATCH_MAX + 1), SCHEMA_FINGERPRINT);
+    assert!(over.len() <= MAX_FRAME_LEN, "{} B", over.len());
+    assert_eq!(
+        decode_all::<DeviceMessage>(&over),
+        vec![Err(FrameError::Undecodable)]
+    );
 }
 
 /// The largest postcard payload (seq included) of each variant, as PROTOCOL.md
