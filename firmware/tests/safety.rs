@@ -1,8 +1,9 @@
 //! Safety trips at their edges. Through the firmware's own tick, with scripted
 //! sensors: every check one tick (or one step of its value) short of its threshold,
-//! then at it, in SpinUp, Hold and both kinds of Brake; the trip latches Fault and
-//! turns the outputs off on the tick it happens. Then the checks on their own, and
-//! the simulated motor for the realistic cases (locked rotor, overload, latching).
+//! then at it, in SpinUp, Hold, both kinds of Brake and Stopping; the trip latches
+//! Fault and turns the outputs off on the tick it happens. Then the checks on their
+//! own, and the simulated motor for the realistic cases (locked rotor, overload,
+//! latching).
 //!
 //! The windows are the safety module's documented ones, in ticks of the default
 //! 0.5 ms period: they are written out here, not read from the firmware, so that a
@@ -78,7 +79,7 @@ fn turning(m: Moving) -> (Rig, Config) {
 
 #[test]
 fn overspeed_trips_on_the_first_tick_above_the_threshold_in_every_phase() {
-    for m in MOVING {
+    for m in DRIVEN {
         let mut rig = Rig::new();
         // A threshold on an exact multiple of the estimator's resolution.
         let n = 320;
@@ -110,7 +111,7 @@ fn overspeed_trips_on_the_first_tick_above_the_threshold_in_every_phase() {
 
 #[test]
 fn overcurrent_trips_just_above_the_threshold_in_every_phase_and_direction() {
-    for m in MOVING {
+    for m in DRIVEN {
         for sign in [1.0f32, -1.0] {
             let (mut rig, config) = turning(m);
             let max = config.max_current_a;
@@ -145,7 +146,7 @@ fn largest_step(rig: &Rig) -> i64 {
 
 #[test]
 fn encoder_jumps_trip_the_sensor_check_one_count_past_the_largest_step() {
-    for m in MOVING {
+    for m in DRIVEN {
         let (mut rig, _) = turning(m);
         let largest = largest_step(&rig);
         assert_eq!(largest, 163, "1024 counts per turn, 500 rad/s, 0.5 ms");
@@ -169,7 +170,7 @@ fn encoder_jumps_trip_the_sensor_check_one_count_past_the_largest_step() {
 
 #[test]
 fn unreadable_currents_trip_the_sensor_check_in_every_phase() {
-    for m in MOVING {
+    for m in DRIVEN {
         for bad in [f32::NAN, f32::INFINITY, f32::NEG_INFINITY] {
             let (mut rig, _) = turning(m);
             rig.current = bad;
@@ -190,7 +191,7 @@ fn draw(rig: &mut Rig, magnitude: f32) {
 
 #[test]
 fn supply_trips_after_exactly_its_window_in_every_phase() {
-    for m in MOVING {
+    for m in DRIVEN {
         let (mut rig, _) = turning(m);
         let over = above(rig.fw.params().limits.supply_current_a);
         for _ in 1..SUPPLY_TICKS {
@@ -206,7 +207,7 @@ fn supply_trips_after_exactly_its_window_in_every_phase() {
 
 #[test]
 fn the_supply_window_restarts_after_a_dip_or_a_regenerating_tick() {
-    for m in MOVING {
+    for m in DRIVEN {
         let (mut rig, _) = turning(m);
         let rating = rig.fw.params().limits.supply_current_a;
         let over = above(rating);
@@ -256,7 +257,7 @@ fn creeping(m: Moving, counts_per_window: i64) -> Rig {
 
 #[test]
 fn stall_trips_after_exactly_its_window_of_large_voltage_in_every_phase() {
-    for m in MOVING {
+    for m in DRIVEN {
         let mut rig = creeping(m, 2);
         assert!(rig.speed_of(2) < 2.0 && rig.speed_of(2) > 1.5 * rig.speed_of(1));
         // This tick applies the large voltage; the window counts the periods under it.
@@ -279,7 +280,7 @@ fn stall_trips_after_exactly_its_window_of_large_voltage_in_every_phase() {
 
 #[test]
 fn a_wheel_turning_at_2_rad_s_is_not_stalled_in_any_phase() {
-    for m in MOVING {
+    for m in DRIVEN {
         // Three counts per window: 2.3 rad/s.
         let mut rig = creeping(m, 3);
         assert!(rig.speed_of(3) >= 2.0);

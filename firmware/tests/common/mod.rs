@@ -467,14 +467,25 @@ pub enum Moving {
     Hold,
     BrakeRamp,
     BrakeMaxEffort,
+    /// A controlled stop from Hold.
+    Stopping,
 }
 
-/// Every driven phase, both kinds of brake.
+/// The phases a host command puts in motion, both kinds of brake.
 pub const MOVING: [Moving; 4] = [
     Moving::SpinUp,
     Moving::Hold,
     Moving::BrakeRamp,
     Moving::BrakeMaxEffort,
+];
+
+/// Every phase with the bridge driving: the moving ones and a controlled stop.
+pub const DRIVEN: [Moving; 5] = [
+    Moving::SpinUp,
+    Moving::Hold,
+    Moving::BrakeRamp,
+    Moving::BrakeMaxEffort,
+    Moving::Stopping,
 ];
 
 impl Moving {
@@ -483,6 +494,7 @@ impl Moving {
             Moving::SpinUp => Phase::SpinUp,
             Moving::Hold => Phase::Hold,
             Moving::BrakeRamp | Moving::BrakeMaxEffort => Phase::Brake,
+            Moving::Stopping => Phase::Stopping,
         }
     }
 }
@@ -500,7 +512,8 @@ impl Rig {
     /// Configures `config` and enters `m` whatever the wheel does: SpinUp towards
     /// 90 % of the overspeed threshold at 10 rad/s^2 (seconds of SpinUp), Hold one
     /// tick after a step SpinUp to that target, Brake from that Hold (a 20 s ramp or
-    /// maximum effort). Returns in the phase, no tick run since a Brake or SpinUp
+    /// maximum effort), Stopping by a Stop from that Hold (a stop that lasts while the
+    /// wheel turns). Returns in the phase, no tick run since a Brake, Stop or SpinUp
     /// command.
     pub fn enter(&mut self, m: Moving, config: Config) {
         self.accept(HostMessage::Configure(config));
@@ -527,6 +540,7 @@ impl Rig {
             Moving::BrakeMaxEffort => {
                 self.accept(HostMessage::Brake(hopbench_protocol::Brake::MaxEffort))
             }
+            Moving::Stopping => self.accept(HostMessage::Stop),
             _ => {}
         }
         assert_eq!(self.fw.phase(), m.phase());
