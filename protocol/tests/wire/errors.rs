@@ -65,7 +65,8 @@ fn every_truncation_is_rejected() {
             assert_eq!(got.len(), 1, "cut at {cut}");
             assert!(got[0].is_err(), "cut at {cut} of {wire:02x?} decoded");
             let got = decode_all::<HostMessage>(&truncated);
-            assert!(got.iter().all(Result::is_err), "cut at {cut} decoded");
+            assert_eq!(got.len(), 1, "cut at {cut}");
+            assert!(got[0].is_err(), "cut at {cut} decoded");
         }
     }
 }
@@ -243,12 +244,14 @@ fn oversize_run_is_reported_once_then_a_good_frame_decodes() {
 
 #[test]
 fn oversize_boundary_is_exactly_max_frame_len() {
-    // MAX_FRAME_LEN - 1 bytes and the delimiter: a full-size frame, not oversize.
+    // MAX_FRAME_LEN - 1 bytes and the delimiter: a full-size frame, not oversize,
+    // so it gets as far as COBS (its last code byte, 0x42, promises 65 bytes and
+    // only 54 follow).
     let mut fits = vec![0x42; MAX_FRAME_LEN - 1];
     fits.push(0);
-    assert_ne!(
+    assert_eq!(
         decode_all::<HostMessage>(&fits),
-        vec![Err(FrameError::Oversize)]
+        vec![Err(FrameError::BadCobs)]
     );
     let mut over = vec![0x42; MAX_FRAME_LEN];
     over.push(0);
