@@ -178,6 +178,35 @@ fn max_effort_brake_inverts_fully_and_never_reverses() {
     }
 }
 
+/// From a low speed full inversion stops the flywheel within a few ticks, before
+/// the windowed speed estimate shows the deceleration: the brake must still end at
+/// rest, not with the flywheel turning backwards.
+#[test]
+fn a_max_effort_brake_from_a_low_speed_does_not_reverse() {
+    for target in [2.0f32, 5.0, 10.0, 20.0, 30.0, 35.0, 45.0] {
+        let mut b = Bench::new();
+        // A watchdog longer than the test.
+        let c = hopbench_protocol::Config {
+            watchdog_timeout_ms: 600_000,
+            ..b.default_config()
+        };
+        b.configure(c);
+        b.send(spin(target, 3000.0));
+        b.run_until(Phase::Hold, 2000);
+        b.ticks(600);
+        let r = b.send(HostMessage::Brake(Brake::MaxEffort));
+        assert!(matches!(r, DeviceMessage::Ack { .. }), "{r:?}");
+        b.run_until(Phase::Idle, 4000);
+        assert!(
+            b.plant.min_omega > -0.5,
+            "target {target}: reversed to {}",
+            b.plant.min_omega
+        );
+        assert!(b.plant.omega.abs() < 2.0, "stopped, at {}", b.plant.omega);
+        assert_eq!(b.fw.latched_faults(), 0, "{:?}", b.events());
+    }
+}
+
 #[test]
 fn stop_ramps_down_to_idle_from_every_moving_phase() {
     for stop_in in [Phase::SpinUp, Phase::Hold, Phase::Brake] {
