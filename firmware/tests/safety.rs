@@ -64,12 +64,16 @@ fn assert_tripped_now(rig: &Rig, m: Moving, code: FaultCode) -> f32 {
     faults[0].1
 }
 
-/// A rig in `m` with the wheel turning at one count per tick (12 rad/s: moving, so
-/// no stall) and its estimate settled.
+/// Encoder counts per tick of the wheel in [`turning`].
+const TURNING_STEP: i64 = 8;
+
+/// A rig in `m` with the wheel turning at eight counts per tick (98 rad/s: moving,
+/// so no stall, and fast enough for a maximum-effort brake to invert) and its
+/// estimate settled.
 fn turning(m: Moving) -> (Rig, Config) {
     let mut rig = Rig::new();
     let config = rig.quiet_config();
-    rig.counts_per_window = 16;
+    rig.counts_per_window = TURNING_STEP * 16;
     rig.ticks(40);
     rig.enter(m, config);
     rig.ticks(40);
@@ -88,7 +92,7 @@ fn overspeed_trips_on_the_first_tick_above_the_threshold_in_every_phase() {
             max_speed_rad_s: threshold,
             ..rig.quiet_config()
         };
-        rig.counts_per_window = 16;
+        rig.counts_per_window = TURNING_STEP * 16;
         rig.ticks(40);
         rig.enter(m, config);
         // The wheel runs up to one count per window below the threshold and stays.
@@ -150,9 +154,9 @@ fn encoder_jumps_trip_the_sensor_check_one_count_past_the_largest_step() {
         let (mut rig, _) = turning(m);
         let largest = largest_step(&rig);
         assert_eq!(largest, 163, "1024 counts per turn, 500 rad/s, 0.5 ms");
-        // The wheel's own count per tick plus the jump make the step.
+        // The wheel's own counts per tick plus the jump make the step.
         for step in [largest, -largest] {
-            rig.jump(step - 1);
+            rig.jump(step - TURNING_STEP);
             rig.tick();
             assert_running(&rig, m, &format!("step of {step} counts"));
             rig.ticks(40);
@@ -160,7 +164,7 @@ fn encoder_jumps_trip_the_sensor_check_one_count_past_the_largest_step() {
         }
         for step in [largest + 1, -(largest + 1)] {
             let (mut rig, _) = turning(m);
-            rig.jump(step - 1);
+            rig.jump(step - TURNING_STEP);
             rig.tick();
             let v = assert_tripped_now(&rig, m, FaultCode::Sensor);
             assert_eq!(v, step as f32, "{m:?}");
@@ -235,46 +239,74 @@ fn the_supply_window_restarts_after_a_dip_or_a_regenerating_tick() {
     }
 }
 
-/// A rig in `m` with the wheel creeping at two counts per window (1.5 rad/s, under
-/// the 2 rad/s the stall check calls motion, over what the profile calls stopped) and
-/// a small voltage applied so far.
-fn creeping(m: Moving, counts_per_window: i64) -> Rig {
-    let mut rig = Rig::new();
-    let config = rig.quiet_config();
-    rig.counts_per_window = counts_per_window;
-    rig.ticks(40);
-    rig.enter(m, config);
-    assert!(
-        rig.bridge.volts.abs() < STALL_VOLTS,
-        "{m:?}: {:?}",
-        rig.bridge
-    );
-    // 1.5 A (under the supply rating) asks the state feedback for about 16 V; the
-    // maximum-effort brake applies the full supply anyway.
+/// A rig in `m` with the wheel at 98 rad/s and 1.5 A measured (under the supply
+/// rating; the state feedback asks for about 16 V, the maximum-effort brake applies
+/// the full supply anyway).
+fn loaded(m: Moving) -> Rig {
+    let (mut rig, _) = turning(m);
     rig.current = 1.5;
     rig
+}
+
+/// Counts, tick by tick, what the stall check is documented to count: periods
+/// under at least half the supply with the speed estimate below 2 rad/s.
+#[derive(Default)]
+struct StallClock {
+    run: usize,
+}
+
+impl StallClock {
+    fn tick(&mut self, rig: &mut Rig) {
+        let large = rig.bridge.volts.abs() >= STALL_VOLTS;
+        rig.tick();
+        if large && rig.fw.speed_rad_s().abs() < 2.0 {
+            self.run += 1;
+        } else {
+            self.run = 0;
+        }
+    }
+}
+
+/// Slows the wheel to `counts` per window as [`Rig::spin_wheel_to`] would (gently
+/// enough for no brake to let go), then holds it there for `hold` ticks, counting
+/// with `clock` and asserting `m` holds until the clock reaches the stall window.
+/// Returns whether the stall tripped, on the tick the clock reached the window.
+fn slow_down(rig: &mut Rig, m: Moving, counts: i64, hold: usize, clock: &mut StallClock) -> bool {
+    let w = hopbench_firmware::estimator::WINDOW;
+    let mut schedule = Vec::new();
+    let mut speed = rig.counts_per_window;
+    while speed != counts {
+        let rest = counts - speed;
+        let d = (rest / 2).clamp(-4, 4);
+        speed += if d == 0 { rest.signum() } else { d };
+        schedule.extend(std::iter::repeat_n(speed, w));
+    }
+    schedule.extend(std::iter::repeat_n(counts, hold));
+    for speed in schedule {
+        rig.counts_per_window = speed;
+        clock.tick(rig);
+        if clock.run >= STALL_TICKS {
+            let v = assert_tripped_now(rig, m, FaultCode::Stall);
+            assert!(v.abs() >= STALL_VOLTS, "{m:?}: {v}");
+            return true;
+        }
+        assert_running(rig, m, &format!("{} ticks of stall", clock.run));
+    }
+    false
 }
 
 #[test]
 fn stall_trips_after_exactly_its_window_of_large_voltage_in_every_phase() {
     for m in DRIVEN {
-        let mut rig = creeping(m, 2);
+        let mut rig = loaded(m);
+        let mut clock = StallClock::default();
+        // Down to two counts per window (1.5 rad/s: under the 2 rad/s the stall
+        // check calls motion, over what the profile calls stopped).
         assert!(rig.speed_of(2) < 2.0 && rig.speed_of(2) > 1.5 * rig.speed_of(1));
-        // This tick applies the large voltage; the window counts the periods under it.
-        rig.tick();
         assert!(
-            rig.bridge.volts.abs() >= STALL_VOLTS,
-            "{m:?}: {:?}",
-            rig.bridge
+            slow_down(&mut rig, m, 2, 2 * STALL_TICKS, &mut clock),
+            "{m:?}: no stall"
         );
-        for _ in 1..STALL_TICKS {
-            rig.tick();
-            assert_running(&rig, m, "inside the stall window");
-            assert!(rig.bridge.volts.abs() >= STALL_VOLTS, "{m:?}");
-        }
-        rig.tick();
-        let v = assert_tripped_now(&rig, m, FaultCode::Stall);
-        assert!(v.abs() >= STALL_VOLTS, "{m:?}: {v}");
     }
 }
 
@@ -282,37 +314,38 @@ fn stall_trips_after_exactly_its_window_of_large_voltage_in_every_phase() {
 fn a_wheel_turning_at_2_rad_s_is_not_stalled_in_any_phase() {
     for m in DRIVEN {
         // Three counts per window: 2.3 rad/s.
-        let mut rig = creeping(m, 3);
+        let mut rig = loaded(m);
         assert!(rig.speed_of(3) >= 2.0);
-        for _ in 0..2 * STALL_TICKS {
-            rig.tick();
-            assert_running(&rig, m, "turning under a large voltage");
-        }
+        let mut clock = StallClock::default();
+        assert!(!slow_down(&mut rig, m, 3, 2 * STALL_TICKS, &mut clock));
+        assert_eq!(clock.run, 0, "{m:?}");
         assert!(rig.bridge.volts.abs() >= STALL_VOLTS, "{m:?}");
     }
 }
 
 #[test]
 fn a_moment_of_motion_restarts_the_stall_window() {
-    let m = Moving::Hold;
-    let mut rig = creeping(m, 2);
-    rig.ticks(STALL_TICKS);
-    assert_running(&rig, m, "one tick before the trip");
-    // The wheel jumps a count: the estimate rises over 2 rad/s for one window.
-    rig.jump(1);
-    let mut last_moving = 0;
-    for k in 1..=3 * STALL_TICKS {
-        rig.tick();
-        if rig.fw.phase() == Phase::Fault {
-            assert_eq!(k - last_moving, STALL_TICKS, "trip at tick {k}");
-            assert_tripped_now(&rig, m, FaultCode::Stall);
-            return;
+    for m in DRIVEN {
+        let mut rig = loaded(m);
+        let mut clock = StallClock::default();
+        // Stalled to one tick before the trip.
+        let mut k = 0;
+        while clock.run < STALL_TICKS - 1 {
+            assert!(!slow_down(&mut rig, m, 2, 1, &mut clock), "{m:?}");
+            k += 1;
+            assert!(k < 4000, "{m:?}: no stall building up");
         }
-        if rig.fw.speed_rad_s().abs() >= 2.0 {
-            last_moving = k;
-        }
+        // The wheel jumps a count: the estimate rises over 2 rad/s for one window
+        // and the count starts again.
+        rig.jump(1);
+        clock.tick(&mut rig);
+        assert_eq!(clock.run, 0, "{m:?}");
+        assert_running(&rig, m, "after the jump");
+        assert!(
+            slow_down(&mut rig, m, 2, 2 * STALL_TICKS, &mut clock),
+            "{m:?}"
+        );
     }
-    panic!("no stall after the motion");
 }
 
 /// The bench's checks on their own, at the edges of their values and windows.

@@ -29,11 +29,11 @@ fn expiries(rig: &Rig) -> usize {
         .count()
 }
 
-/// A rig in `m` with the wheel turning (so no brake or stop ever ends) and a 50 ms
-/// watchdog fed just now.
+/// A rig in `m` with the wheel turning at 98 rad/s (so no brake or stop ever ends)
+/// and a 50 ms watchdog fed just now.
 fn driven(m: Moving) -> Rig {
     let mut rig = Rig::new();
-    rig.counts_per_window = 16;
+    rig.counts_per_window = 128;
     rig.ticks(40);
     let c = config(&rig, 50);
     rig.enter(m, c);
@@ -256,16 +256,6 @@ fn a_frame_still_arriving_does_not_feed_it() {
         Some((_, DeviceMessage::Ack { .. }))
     ));
     assert_eq!(rig.fw.phase(), Phase::Stopping);
-}
-
-#[test]
-fn a_zero_timeout_disables_it() {
-    let mut rig = Rig::new();
-    rig.counts_per_window = 16;
-    rig.ticks(40);
-    let c = config(&rig, 0);
-    rig.enter(Moving::Hold, c);
-    silent_in(&mut rig, Phase::Hold, 100 * TIMEOUT_TICKS, "disabled");
 }
 
 #[test]

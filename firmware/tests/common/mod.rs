@@ -500,11 +500,11 @@ impl Moving {
 }
 
 impl Rig {
-    /// The default configuration with the watchdog off, so that only the check
-    /// under test can stop a run.
+    /// The default configuration with a watchdog of ten minutes, longer than any
+    /// test, so that only the check under test can stop a run.
     pub fn quiet_config(&self) -> Config {
         Config {
-            watchdog_timeout_ms: 0,
+            watchdog_timeout_ms: 600_000,
             ..self.fw.params().default_config
         }
     }
