@@ -7,7 +7,8 @@
 //! - Hold keeps the reference at the target and reports [`EventKind::Settled`] once the
 //!   speed has stayed within the tolerance for the hold time.
 //! - Brake either ramps the reference from the held speed omega_f to 0 over dt
-//!   (`Ramp`), or applies full inversion (`MaxEffort`).
+//!   (`Ramp`), or applies full inversion (`MaxEffort`; from below
+//!   [`MAX_EFFORT_MIN_SPEED_RAD_S`], short braking).
 //! - Stopping ramps the reference from the present speed to 0 at the spin-up rate.
 //!
 //! Braking never drives the flywheel past zero: once the speed, extrapolated over the
@@ -24,6 +25,14 @@ pub type Events = heapless::Vec<EventKind, EVENTS_MAX>;
 
 /// A spin-up target must stay below this fraction of the overspeed trip threshold.
 pub const TARGET_TRIP_MARGIN: f32 = 0.95;
+
+/// A maximum-effort brake that starts below this speed short-brakes (0 V, winding
+/// shorted) instead of inverting, rad/s. Full inversion decelerates the paper's motor
+/// at about 3000 rad/s^2 (24 V over 11.36 ohm, K = 47.96e-3 V s/rad, J = 3.42e-5
+/// kg m^2): from below about 40 rad/s it stops the flywheel before the windowed speed
+/// estimate shows the deceleration, and the inversion would turn it backwards. From
+/// above, the estimate sees the deceleration in time to release the inversion.
+pub const MAX_EFFORT_MIN_SPEED_RAD_S: f32 = 50.0;
 
 /// What the profile asks of the motor this tick.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -52,6 +61,8 @@ pub struct Profile {
     down_per_tick: f32,
     max_effort: bool,
     ending: bool,
+    /// A brake that has not run a tick yet.
+    brake_starting: bool,
 }
 
 fn finite_positive(x: f32) -> bool {
@@ -138,6 +149,7 @@ impl Profile {
             Brake::MaxEffort => self.max_effort = true,
         }
         self.go(Phase::Brake, events);
+        self.brake_starting = true;
     }
 
     /// Any moving phase -> Stopping: the reference ramps from the present speed to 0.
@@ -193,7 +205,12 @@ impl Profile {
                 if !self.max_effort {
                     self.reference = (self.reference - self.down_per_tick).max(0.0);
                 }
-                if predicted <= 0.0 {
+                let too_slow_to_invert = self.phase == Phase::Brake
+                    && self.brake_starting
+                    && self.max_effort
+                    && predicted < MAX_EFFORT_MIN_SPEED_RAD_S;
+                self.brake_starting = false;
+                if predicted <= 0.0 || too_slow_to_invert {
                     self.ending = true;
                 }
                 let at_zero = self.ending || self.max_effort || self.reference <= 0.0;
