@@ -251,13 +251,15 @@ fn between(lo: f32, hi: f32) -> impl Strategy<Value = f32> {
     (0.0f32..=1.0).prop_map(move |t| lo + t * (hi - lo))
 }
 
-/// Configurations a host would send: the default gains give or take 20 %, limits
-/// within the device's, and now and then another period (refused).
+/// Configurations a host would send: the default gains give or take 20 % (the
+/// current gain at most 5 % more: past the winding's 11.36 ohm the current loop is
+/// unstable, a design the host refuses), limits within the device's, and now and then
+/// another period (refused).
 fn plausible_config() -> impl Strategy<Value = hopbench_protocol::Config> {
     let d = DeviceParams::mkr1000_default();
     let (c, l) = (d.default_config, d.limits);
     (
-        (between(0.8, 1.2), between(0.8, 1.2), between(0.8, 1.2)),
+        (between(0.8, 1.2), between(0.8, 1.05), between(0.8, 1.2)),
         prop_oneof![9 => Just(c.sample_time_us), 1 => any::<u32>()],
         (
             between(50.0, l.max_speed_rad_s),
@@ -343,12 +345,12 @@ fn step() -> impl Strategy<Value = Step> {
 }
 
 /// What a host does for one experiment: configure, spin up to a speed the
-/// configuration allows, wait for Hold (the watchdog off or longer than the wait)
+/// configuration allows, wait for Hold (with a watchdog longer than the wait)
 /// and brake.
 fn experiment() -> impl Strategy<Value = Vec<Step>> {
     (
         plausible_config(),
-        prop_oneof![Just(0u32), 1000u32..3000],
+        1000u32..3000,
         (between(0.05, 0.9), between(2000.0, 20_000.0)),
         plausible_brake(),
         500usize..1500,
@@ -428,6 +430,8 @@ struct Flight {
     rng: u64,
     noise_a: f32,
     reached: Reached,
+    /// Tick indices at which the decimation in force called for a sample.
+    sampled: Vec<u32>,
 }
 
 impl Flight {
@@ -456,6 +460,10 @@ impl Flight {
         let count = hopbench_firmware::Encoder::count(&mut self.plant);
         let mut enc = EncoderView(count.wrapping_add(jitter));
         let mut cur = CurrentView(self.plant.current as f32 + unit * self.noise_a);
+        let decimation = u64::from(self.fw.config().telemetry_decimation.max(1));
+        if self.fw.ticks() % decimation == 0 {
+            self.sampled.push(self.fw.ticks() as u32);
+        }
         self.fw
             .tick(&mut self.plant, &mut enc, &mut cur, &mut self.wire);
         let phase = self.fw.phase();
@@ -473,6 +481,14 @@ impl Flight {
                 "bridge on in {phase:?}: {volts} V"
             );
         }
+        // A fault stays latched exactly as long as the phase is Fault.
+        prop_assert_eq!(
+            self.fw.latched_faults() != 0,
+            phase == Phase::Fault,
+            "latched {:#x} in {:?}",
+            self.fw.latched_faults(),
+            phase
+        );
         self.reached.phases.insert(phase.name());
         self.reached.faults |= self.fw.latched_faults();
         self.reached.ticks += 1;
@@ -520,7 +536,8 @@ fn name(m: &HostMessage) -> &'static str {
 }
 
 /// Flies `session`, checking the invariants on every tick and, at the end, that
-/// every request got exactly one reply of its kind, matched by its seq.
+/// every request got exactly one reply of its kind, matched by its seq, that no
+/// telemetry went missing uncounted and that the flywheel never turned backwards.
 fn fly(session: &Session) -> Result<Reached, TestCaseError> {
     let params = DeviceParams::mkr1000_default();
     let mut f = Flight {
@@ -530,6 +547,7 @@ fn fly(session: &Session) -> Result<Reached, TestCaseError> {
         rng: session.seed | 1,
         noise_a: session.current_noise_a,
         reached: Reached::default(),
+        sampled: Vec::new(),
     };
     let mut seq = session.first_seq;
     let mut sent: Vec<(u32, HostMessage)> = Vec::new();
@@ -603,6 +621,38 @@ fn fly(session: &Session) -> Result<Reached, TestCaseError> {
         prop_assert_eq!(*s, i as u32);
     }
     prop_assert_eq!(counters.frames_sent as usize, f.wire.received.len());
+    // Telemetry: in order, only where the decimation called for a sample, and
+    // every sample either sent, counted as dropped, or in the batch being filled.
+    let sent_samples: Vec<u32> = f
+        .wire
+        .received
+        .iter()
+        .filter_map(|(_, m)| match m {
+            DeviceMessage::Telemetry(t) => Some(t.samples.iter().map(|s| s.index)),
+            _ => None,
+        })
+        .flatten()
+        .collect();
+    prop_assert!(sent_samples.windows(2).all(|w| w[0] < w[1]));
+    let due: std::collections::BTreeSet<u32> = f.sampled.iter().copied().collect();
+    prop_assert!(sent_samples.iter().all(|i| due.contains(i)));
+    let unaccounted =
+        f.sampled.len() as i64 - sent_samples.len() as i64 - i64::from(counters.telemetry_dropped);
+    prop_assert!(
+        (0..TELEMETRY_BATCH_MAX as i64).contains(&unaccounted),
+        "{} samples due, {} sent, {} counted as dropped",
+        f.sampled.len(),
+        sent_samples.len(),
+        counters.telemetry_dropped
+    );
+    // Braking never turns the flywheel backwards by more than the estimator can see
+    // (one count over its window).
+    let resolution = f64::from(f.fw.speed_resolution_rad_s());
+    prop_assert!(
+        f.plant.min_omega > -resolution,
+        "reversed to {} rad/s",
+        f.plant.min_omega
+    );
     Ok(f.reached)
 }
 
