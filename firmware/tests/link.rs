@@ -7,7 +7,7 @@ use common::*;
 use hopbench_firmware::{DeviceParams, Firmware};
 use hopbench_protocol::{
     frame::encode_frame_vec, DeviceMessage, FaultCode, HostMessage, NackReason, Phase,
-    PROTOCOL_VERSION, TELEMETRY_BATCH_MAX,
+    MAX_FRAME_LEN, PROTOCOL_VERSION, TELEMETRY_BATCH_MAX,
 };
 use proptest::prelude::*;
 
@@ -238,8 +238,11 @@ struct Step {
 #[derive(Debug, Clone)]
 struct Session {
     first_seq: u32,
-    /// Transmit room per tick, bytes.
+    /// Transmit buffer, bytes: at least one frame (so no reply waits for ever), at
+    /// most a few, so telemetry is dropped at times.
     capacity: usize,
+    /// The host reads the buffer every this many ticks (and around each write).
+    read_every: usize,
     /// Seeds the sensor noise.
     seed: u64,
     /// Peak current-sensor noise, A.
@@ -393,15 +396,16 @@ fn session() -> impl Strategy<Value = Session> {
     ];
     (
         any::<u32>(),
-        512usize..4096,
+        (MAX_FRAME_LEN..1024, 1usize..=40),
         any::<u64>(),
         between(0.0, 0.05),
         prop::collection::vec(steps, 1..16),
     )
         .prop_map(
-            |(first_seq, capacity, seed, current_noise_a, steps)| Session {
+            |(first_seq, (capacity, read_every), seed, current_noise_a, steps)| Session {
                 first_seq,
                 capacity,
+                read_every,
                 seed,
                 current_noise_a,
                 steps: steps.into_iter().flatten().collect(),
@@ -418,15 +422,19 @@ struct Reached {
     ticks: usize,
     /// Every fault latched at some point, one `FaultCode::bit` each.
     faults: u16,
+    /// Telemetry samples the device counted as dropped.
+    telemetry_dropped: u32,
 }
 
 /// The device under a session: the firmware on the simulated motor with noisy
 /// sensors (the encoder off by a count now and then, the current by up to the
-/// session's noise), the transmitter emptied after every tick and every receive.
+/// session's noise), the transmitter read by the host every few ticks and around
+/// every write.
 struct Flight {
     fw: Firmware,
     plant: Plant,
     wire: Wire,
+    read_every: usize,
     rng: u64,
     noise_a: f32,
     reached: Reached,
@@ -444,6 +452,7 @@ impl Flight {
     }
 
     fn receive(&mut self, bytes: &[u8]) {
+        self.wire.drain();
         self.fw.receive(bytes, &mut self.wire);
         self.wire.drain();
     }
@@ -493,7 +502,9 @@ impl Flight {
         self.reached.faults |= self.fw.latched_faults();
         self.reached.ticks += 1;
         self.plant.advance();
-        self.wire.drain();
+        if self.reached.ticks % self.read_every == 0 {
+            self.wire.drain();
+        }
         Ok(())
     }
 }
@@ -544,6 +555,7 @@ fn fly(session: &Session) -> Result<Reached, TestCaseError> {
         fw: Firmware::new(params.clone()),
         plant: Plant::new(&params),
         wire: Wire::new(session.capacity),
+        read_every: session.read_every,
         rng: session.seed | 1,
         noise_a: session.current_noise_a,
         reached: Reached::default(),
@@ -580,6 +592,7 @@ fn fly(session: &Session) -> Result<Reached, TestCaseError> {
     for _ in 0..100 {
         f.tick()?;
     }
+    f.wire.drain();
 
     // Every valid frame reached the dispatcher once; nothing else did.
     let counters = *f.fw.counters();
@@ -621,6 +634,7 @@ fn fly(session: &Session) -> Result<Reached, TestCaseError> {
         prop_assert_eq!(*s, i as u32);
     }
     prop_assert_eq!(counters.frames_sent as usize, f.wire.received.len());
+    f.reached.telemetry_dropped = counters.telemetry_dropped;
     // Telemetry: in order, only where the decimation called for a sample, and
     // every sample either sent, counted as dropped, or in the batch being filled.
     let sent_samples: Vec<u32> = f
@@ -678,6 +692,7 @@ fn the_sessions_reach_every_phase_and_every_command() {
     let strategy = session();
     let mut all = Reached::default();
     let mut braked = 0;
+    let mut dropping = 0;
     for _ in 0..48 {
         let s = strategy.new_tree(&mut runner).unwrap().current();
         let r = fly(&s).unwrap_or_else(|e| panic!("{e}: {s:?}"));
@@ -688,6 +703,9 @@ fn the_sessions_reach_every_phase_and_every_command() {
         all.accepted.extend(r.accepted);
         all.refused += r.refused;
         all.faults |= r.faults;
+        if r.telemetry_dropped > 0 {
+            dropping += 1;
+        }
         all.ticks += r.ticks;
     }
     for p in Phase::ALL {
@@ -718,4 +736,5 @@ fn the_sessions_reach_every_phase_and_every_command() {
     }
     assert!(all.refused > 0);
     assert!(braked >= 16, "{braked} of 48 sessions braked");
+    assert!(dropping >= 8, "{dropping} of 48 sessions dropped telemetry");
 }
