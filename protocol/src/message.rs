@@ -95,7 +95,8 @@ pub enum Brake {
         /// Braking time dt, microseconds.
         duration_us: u32,
     },
-    /// Full voltage inversion until the flywheel stops.
+    /// Full voltage inversion until the flywheel stops (the winding shorted instead
+    /// when the brake starts below the device's floor, 50 rad/s on the bench).
     MaxEffort,
 }
 
