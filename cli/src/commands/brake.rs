@@ -352,7 +352,15 @@ fn report(
     );
     println!("link (host)     {}", link_line(&o.host_link));
     match &o.device_link {
-        Some(l) => println!("link (device)   {}", link_line(l)),
+        Some(l) => {
+            println!("link (device)   {}", link_line(l));
+            println!(
+                "ticks (device)  {} overruns, longest {} µs of the {} µs period",
+                l.tick_overruns,
+                l.longest_tick_us,
+                session.info().sample_time_us
+            );
+        }
         None => println!("link (device)   not read (link lost)"),
     }
     match hop {
