@@ -724,3 +724,6 @@ impl Session {
         }
     }
 }
+
+#[cfg(test)]
+mod tests;
