@@ -364,7 +364,15 @@ impl Recorder {
     }
 
     /// Finishes the file: summary, flush, fsync, rename to the final name.
-    pub fn finish(mut self) -> Result<PathBuf, RecorderError> {
+    pub fn finish(self) -> Result<PathBuf, RecorderError> {
+        self.finish_syncing(File::sync_all)
+    }
+
+    /// [`Recorder::finish`] with `sync` making the file durable (tests make it fail).
+    fn finish_syncing(
+        mut self,
+        sync: impl FnOnce(&File) -> std::io::Result<()>,
+    ) -> Result<PathBuf, RecorderError> {
         let mut w = self
             .writer
             .take()
@@ -376,7 +384,7 @@ impl Recorder {
             source,
         };
         let file = buf.into_inner().map_err(|e| io(e.into_error()))?;
-        file.sync_all().map_err(io)?;
+        sync(&file).map_err(io)?;
         drop(file);
         std::fs::rename(&self.partial, &self.path).map_err(|source| RecorderError::Io {
             path: self.path.clone(),
@@ -403,6 +411,9 @@ impl Drop for Recorder {
         }
     }
 }
+
+#[cfg(test)]
+mod failure_tests;
 
 #[cfg(test)]
 mod tests {
