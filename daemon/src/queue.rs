@@ -363,15 +363,36 @@ mod tests {
 
     #[test]
     fn the_save_is_atomic_and_leaves_no_temporary_file() {
+        use std::io::Read;
         let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join(QUEUE_FILE);
         let mut q = Queue::open(dir.path()).unwrap();
         q.submit(brake()).unwrap();
-        assert!(dir.path().join(QUEUE_FILE).exists());
+        let before = fs::read_to_string(&path).unwrap();
+        // A reader that opened the file before a save reads the old queue whole:
+        // the save replaces the file, it never rewrites it in place.
+        let mut reader = File::open(&path).unwrap();
+        q.submit(brake()).unwrap();
+        let mut seen = String::new();
+        reader.read_to_string(&mut seen).unwrap();
+        assert_eq!(seen, before);
+        let after: serde_json::Value =
+            serde_json::from_str(&fs::read_to_string(&path).unwrap()).unwrap();
+        assert_eq!(after["jobs"].as_array().unwrap().len(), 2);
         assert!(!dir.path().join("queue.json.tmp").exists());
+
+        // A save that cannot write its temporary file fails and leaves the last
+        // complete queue in place (a folder squats the temporary name).
+        fs::create_dir(dir.path().join("queue.json.tmp")).unwrap();
+        let saved = fs::read_to_string(&path).unwrap();
+        assert!(q.submit(brake()).is_err());
+        assert_eq!(fs::read_to_string(&path).unwrap(), saved);
+        fs::remove_dir(dir.path().join("queue.json.tmp")).unwrap();
+
         // A stale temporary file from a crash mid-write does not matter.
         fs::write(dir.path().join("queue.json.tmp"), "{torn").unwrap();
         let q = Queue::open(dir.path()).unwrap();
-        assert_eq!(q.jobs().len(), 1);
+        assert_eq!(q.jobs().len(), 2);
     }
 
     #[test]

@@ -77,14 +77,35 @@ pub async fn bind_tcp(addr: SocketAddr, token: Option<&str>) -> Result<TcpListen
         .map_err(|source| ServerError::Listen { addr, source })
 }
 
-/// Serves the Unix socket until shutdown.
-pub async fn serve_unix(
+/// Whether a Unix-socket peer of user `peer_uid` (`None`: its credentials could not
+/// be read) may use a daemon running as `daemon_uid`: only the daemon's own user may.
+/// Errors: the refusal, as the peer is told it.
+pub fn check_peer(peer_uid: Option<u32>, daemon_uid: u32) -> Result<(), String> {
+    if peer_uid == Some(daemon_uid) {
+        return Ok(());
+    }
+    Err(format!(
+        "this daemon serves only its own user (uid {daemon_uid}); you are uid {}",
+        peer_uid
+            .map(|u| u.to_string())
+            .unwrap_or_else(|| "unknown".into())
+    ))
+}
+
+/// Serves the Unix socket until shutdown, to this process's own user only.
+pub async fn serve_unix(listener: UnixListener, shared: Arc<Shared>, stop: watch::Receiver<bool>) {
+    // SAFETY: geteuid has no failure mode.
+    let me = unsafe { libc::geteuid() };
+    serve_unix_as(listener, shared, stop, me).await
+}
+
+/// [`serve_unix`] for a daemon of user `me` (tests make it another user's daemon).
+async fn serve_unix_as(
     listener: UnixListener,
     shared: Arc<Shared>,
     mut stop: watch::Receiver<bool>,
+    me: u32,
 ) {
-    // SAFETY: geteuid has no failure mode.
-    let me = unsafe { libc::geteuid() };
     loop {
         tokio::select! {
             accepted = listener.accept() => {
@@ -94,11 +115,7 @@ pub async fn serve_unix(
                 let stop = stop.clone();
                 tokio::spawn(async move {
                     let (r, w) = stream.into_split();
-                    if peer != Some(me) {
-                        let msg = format!(
-                            "this daemon serves only its own user (uid {me}); you are uid {}",
-                            peer.map(|u| u.to_string()).unwrap_or_else(|| "unknown".into())
-                        );
+                    if let Err(msg) = check_peer(peer, me) {
                         refuse(w, msg).await;
                         return;
                     }
@@ -237,3 +254,6 @@ async fn subscribe<R, W>(
         }
     }
 }
+
+#[cfg(test)]
+mod tests;
