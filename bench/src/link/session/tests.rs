@@ -765,6 +765,10 @@ fn sample_gaps_follow_indices_across_the_wrap() {
     g.observe(u32::MAX);
     assert_eq!(g.observe(2), 2, "0 and 1 are missing across the wrap");
 
+    let mut g = SampleGaps::new(1);
+    g.observe(u32::MAX - 2);
+    assert_eq!(g.observe(1), 3, "u32::MAX - 1, u32::MAX and 0 are missing");
+
     let mut g = SampleGaps::new(8);
     g.observe(u32::MAX - 7);
     assert_eq!(
