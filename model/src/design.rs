@@ -329,7 +329,9 @@ mod tests {
         let d = design(&paper_printed(), &PoleSpec::S(s), &sim()).unwrap();
         assert!((d.k[0] - (-0.0246)).abs() < 1e-3, "{}", d.k);
         assert!((d.k[1] - (-9.4392)).abs() < 1e-3, "{}", d.k);
-        // NOTES.md: dC21 gives 0.0238 on the printed matrices.
+        // The paper's dC21 (section "State Feedback by Pole Placement") evaluated on
+        // its printed canonD1 matrices and these gains gives G = 0.0238 (the paper
+        // prints 0.0229).
         assert!((d.g - 0.0238).abs() < 5e-5, "{}", d.g);
     }
 

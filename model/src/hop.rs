@@ -162,7 +162,12 @@ mod tests {
 
     #[test]
     fn tau_sweep_45_degree_point() {
-        // NOTES.md: omega 366.5, beta 15, tau 0.03 -> 45.09 deg and 101.6 m.
+        // The paper's braking-torque sweep (section "Braking Torque, Launch Angle and
+        // Jump Distance Relationships") reads 45 deg and 102.03 m at omega_f = 366.5
+        // rad/s, beta = 15 deg, tau = 0.03 N m. From hop13 and hop9 with
+        // model/robot/default.toml: theta_h = 60 deg - eta I_f omega_f^2 / (2 tau) =
+        // 45.089 deg and d_h = (eta omega_f l)^2 sin(2 theta_h) / g = 101.60 m (the
+        // paper rounds eta).
         let p = Params::default_paper();
         let h = forward(&p, 366.5, BrakeSpec::Torque(0.03), 15.0).unwrap();
         assert!(

@@ -494,12 +494,16 @@ mod tests {
 
     #[test]
     fn exact_dt_not_the_printed_rounding() {
-        // NOTES.md: exact dt 2.53 s at 5 m and 0.565 s at 100 m on 20 deg.
+        // The paper's table "Surface slope beta = 20 deg" (section "Deflecting the
+        // Launch Angle") prints dt 2.78 s at 5 m and 0.56 s at 100 m. The closed form
+        // gives: theta_h = 45 deg, so v_h = sqrt(d g) (hop9), omega_f = v_h / (eta l)
+        // (hop7) and dt = 2 beta / (eta omega_f) (hop13 with hop11); with
+        // model/robot/default.toml (eta = 3.399e-3) that is 2.526 s and 0.5649 s.
         let a = plan(&p(), 5.0, 20.0, PlanMode::Paper).unwrap();
         let b = plan(&p(), 100.0, 20.0, PlanMode::Paper).unwrap();
-        assert!((a.brake_time_s - 2.53).abs() < 0.005, "{}", a.brake_time_s);
+        assert!((a.brake_time_s - 2.5262).abs() < 1e-4, "{}", a.brake_time_s);
         assert!(
-            (b.brake_time_s - 0.565).abs() < 0.0005,
+            (b.brake_time_s - 0.56487).abs() < 1e-5,
             "{}",
             b.brake_time_s
         );
@@ -557,17 +561,24 @@ mod tests {
         assert_eq!(pl.brake_time_s, 0.0);
         assert_eq!(pl.brake_torque_nm, None);
         assert!(
-            (pl.omega_f_rad_s - 390.0).abs() < 1.0,
+            (pl.omega_f_rad_s - 390.713).abs() < 1e-3,
             "{}",
             pl.omega_f_rad_s
         );
+        // Expected figures, from model/robot/default.toml: the paper's plan brakes
+        // instantly, theta_h = 45 - 15 = 30 deg, so v_h = sqrt(100 g / sin 60 deg)
+        // (hop9) and omega_f = v_h / (eta l) = 390.71 rad/s (hop7). The supply brakes
+        // it in dt = I_f omega_f / (K I_max) = 3.42e-5 * 390.71 / (47.96e-3 * 2.0) =
+        // 0.13931 s, which deflects the launch by eta omega_f dt / 2 = 5.300 deg (hop13
+        // with hop11): theta_h = 24.70 deg, and the hop lands
+        // 1 - sin(49.40 deg) / sin(60 deg) = 12.33 % short.
         let dt = min_brake_time(&params, pl.omega_f_rad_s);
-        assert!((dt - 0.14).abs() < 0.005, "{dt}");
+        assert!((dt - 0.13931).abs() < 1e-5, "{dt}");
         let real = forward(&params, pl.omega_f_rad_s, BrakeSpec::Time(dt), -15.0).unwrap();
         let short = 1.0 - real.distance_m / 100.0;
-        assert!((0.10..0.14).contains(&short), "{short}");
+        assert!((short - 0.12327).abs() < 1e-4, "{short}");
         assert!(
-            (real.deflection_deg - 5.0).abs() < 0.5,
+            (real.deflection_deg - 5.3002).abs() < 1e-3,
             "{}",
             real.deflection_deg
         );

@@ -68,8 +68,11 @@ fn design_reproduces_the_printed_k_from_the_printed_matrices() {
 #[test]
 fn design_from_the_motor_table_settles() {
     let v = json(&["design", "--settling", "0.1", "--overshoot", "0", "--json"]);
-    // Computed, not the printed canonD1.
-    // Computed from the motor table (NOTES.md: Phi12 0.4967, Gamma2 0.0457), not canonD1.
+    // Computed from the motor table, not copied from the paper's printed canonD1
+    // (Phi12 0.5821, Gamma2 0.0252, which match no sample time for that table): the
+    // zero-order hold of dC10 with model/robot/default.toml's motor at Ts = 0.5 ms,
+    // exp([[A, B], [0, 0]] Ts) summed as a Taylor series, gives Phi12 = 0.49673 and
+    // Gamma2 = 0.045713.
     assert!(
         (v["phi"][0][1].as_f64().unwrap() - 0.4967).abs() < 1e-4,
         "{v}"
