@@ -123,11 +123,32 @@ const _: () = {
 
 #[test]
 fn a_batch_cannot_exceed_its_capacity() {
-    let mut batch = TelemetryBatch::default();
-    for _ in 0..TELEMETRY_BATCH_MAX {
-        batch.samples.push(largest_sample()).unwrap();
+    // DeviceMessage::Telemetry's layout (variant 4, a sample sequence) with a plain
+    // Vec, so that a frame can claim any number of samples.
+    #[derive(serde::Serialize)]
+    enum Claim {
+        _HelloAck,
+        _Pong,
+        _Ack,
+        _Nack,
+        Telemetry(Vec<Sample>),
     }
-    assert!(batch.samples.push(largest_sample()).is_err());
+    let claim = |n: usize| {
+        frame::encode_frame_vec(7, &Claim::Telemetry(vec![largest_sample(); n])).unwrap()
+    };
+    let decode = |wire: &[u8]| match Decoder::new().feed::<DeviceMessage>(wire) {
+        FeedResult::Frame { frame, rest } if rest.is_empty() => Ok(frame.message),
+        FeedResult::Error { error, rest } if rest.is_empty() => Err(error),
+        other => panic!("not one whole frame: {other:?}"),
+    };
+    match decode(&claim(TELEMETRY_BATCH_MAX)) {
+        Ok(DeviceMessage::Telemetry(b)) => assert_eq!(b.samples.len(), TELEMETRY_BATCH_MAX),
+        other => panic!("a full batch decodes: {other:?}"),
+    }
+    // One sample more still fits a frame, and is refused as a message.
+    let over = claim(TELEMETRY_BATCH_MAX + 1);
+    assert!(over.len() <= MAX_FRAME_LEN);
+    assert_eq!(decode(&over), Err(FrameError::Undecodable));
 }
 
 /// The largest postcard payload (seq included) of each variant, as PROTOCOL.md
