@@ -6,4 +6,5 @@ mod identify;
 mod model;
 mod recording;
 mod replay;
+mod sample;
 mod traverse;
