@@ -772,6 +772,7 @@ mod tests {
         let path = rec.finish().unwrap();
         assert_eq!(out.outcome, Outcome::Completed, "{:?}", out.reason);
         let (t, _) = telemetry(&path);
+        assert!(t.len() > 50, "{} samples", t.len());
         assert!(t.windows(2).all(|p| p[1].index == p[0].index + 10));
         assert_eq!(out.samples_lost, 0);
         assert_eq!(t.len() as u64, out.samples);

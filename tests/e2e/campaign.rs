@@ -378,9 +378,14 @@ fn traverse_hops_until_within_tolerance_and_records_each_hop() {
         assert!((h["total_m"].as_f64().unwrap() - total).abs() < 1e-6);
         assert!(dir.join(h["file"].as_str().unwrap()).is_file());
     }
-    if v["reached"].as_bool().unwrap() {
-        assert!((total - 385.0).abs() <= 5.0, "{total}");
-    }
+    // It stops only once within tolerance (the mock's seed is fixed, so it gets
+    // there), and where it says it is.
+    assert_eq!(v["reached"], true, "{v}");
+    assert!((total - 385.0).abs() <= 5.0, "{total}");
+    assert!(
+        (v["position_m"].as_f64().unwrap() - total).abs() < 1e-6,
+        "{v}"
+    );
     let text = run(&["replay", dir.to_str().unwrap(), "--json"]);
     assert!(text.status.success());
     assert_eq!(

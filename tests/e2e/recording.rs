@@ -4,6 +4,10 @@ use std::io::{BufRead, BufReader};
 use std::path::Path;
 use std::process::{Child, Stdio};
 
+use std::time::{Duration, Instant};
+
+use hopbench_recording::reader::RecordItem;
+use hopbench_recording::PhaseName;
 use serde_json::Value;
 
 use crate::common::{hopbench, scratch_dir, stderr, stdout};
@@ -328,7 +332,45 @@ fn devices_lists_ports_as_json() {
     let o = hopbench().args(["devices", "--json"]).output().unwrap();
     assert!(o.status.success(), "{}", stderr(&o));
     let v: Value = serde_json::from_str(&stdout(&o)).unwrap();
-    assert!(v.is_array());
+    let ports = v.as_array().expect("a JSON array of ports");
+    // The same ports as the table, each with its USB fields (null when not USB).
+    let table = hopbench().args(["devices"]).output().unwrap();
+    assert!(table.status.success(), "{}", stderr(&table));
+    let table = stdout(&table);
+    let rows: Vec<&str> = table
+        .lines()
+        .skip(1)
+        .filter_map(|l| l.split_whitespace().next())
+        .collect();
+    if ports.is_empty() {
+        assert_eq!(table.trim(), "no serial ports found");
+    } else {
+        let paths: Vec<&str> = ports.iter().map(|p| p["path"].as_str().unwrap()).collect();
+        assert_eq!(paths, rows, "JSON and table list the same ports");
+    }
+    for p in ports {
+        let mut fields: Vec<&str> = p.as_object().unwrap().keys().map(|k| k.as_str()).collect();
+        fields.sort_unstable();
+        assert_eq!(
+            fields,
+            [
+                "manufacturer",
+                "path",
+                "pid",
+                "product",
+                "serial_number",
+                "vid"
+            ],
+            "{p}"
+        );
+        for id in ["vid", "pid"] {
+            assert!(
+                p[id].is_null() || p[id].as_u64().is_some_and(|n| n <= 0xffff),
+                "{p}"
+            );
+        }
+        assert_eq!(p["vid"].is_null(), p["pid"].is_null(), "{p}");
+    }
 }
 
 #[test]
@@ -347,7 +389,30 @@ fn sigterm_stops_the_motor_finishes_the_file_and_exits_non_zero() {
         .stderr(Stdio::piped())
         .spawn()
         .unwrap();
-    std::thread::sleep(std::time::Duration::from_millis(1500));
+    // The signal comes once the recording holds a sample of the hold: the motor
+    // is at speed, and the 30 s hold in real time cannot end before the signal.
+    let partial = hopbench_recording::writer::partial_path(&out);
+    let deadline = Instant::now() + Duration::from_secs(60);
+    loop {
+        let mut holding = false;
+        if partial.is_file() {
+            // Complete chunks only: the recorder writes one per 1 MiB of messages.
+            let _ = hopbench_recording::reader::read_recording(&partial, |item| {
+                if let RecordItem::Telemetry(t) = item {
+                    holding |= t.phase == PhaseName::Hold;
+                }
+            });
+        }
+        if holding {
+            break;
+        }
+        assert!(
+            Instant::now() < deadline,
+            "no sample of the hold reached {}",
+            partial.display()
+        );
+        std::thread::sleep(Duration::from_millis(50));
+    }
     let killed = std::process::Command::new("kill")
         .args(["-TERM", &child.id().to_string()])
         .status()
