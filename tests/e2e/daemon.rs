@@ -569,6 +569,9 @@ fn a_subscriber_that_never_reads_does_not_slow_the_campaign() {
 fn another_user_is_refused_by_the_socket_and_by_the_daemon() {
     // SAFETY: geteuid has no failure mode.
     if unsafe { geteuid() } != 0 {
+        // The daemon's own check is tested for every user, with injected
+        // credentials, in daemon/src/server/tests.rs; this end-to-end run also
+        // covers the socket file's permissions and needs a second real user.
         eprintln!("skipped: needs root to run a client as another user");
         return;
     }
