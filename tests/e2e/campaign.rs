@@ -376,6 +376,12 @@ fn traverse_hops_until_within_tolerance_and_records_each_hop() {
             landing
         };
         assert!((h["total_m"].as_f64().unwrap() - total).abs() < 1e-6);
+        if i + 1 < hops.len() {
+            assert!(
+                (total - 385.0).abs() > 5.0,
+                "hop {i} already within tolerance"
+            );
+        }
         assert!(dir.join(h["file"].as_str().unwrap()).is_file());
     }
     // It stops only once within tolerance (the mock's seed is fixed, so it gets
