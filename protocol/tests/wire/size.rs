@@ -137,8 +137,8 @@ fn a_batch_cannot_exceed_its_capacity() {
         frame::encode_frame_vec(7, &Claim::Telemetry(vec![largest_sample(); n])).unwrap()
     };
     let decode = |wire: &[u8]| match Decoder::new().feed::<DeviceMessage>(wire) {
-        FeedResult::Frame { frame, rest } if rest.is_empty() => Ok(frame.message),
-        FeedResult::Error { error, rest } if rest.is_empty() => Err(error),
+        FeedResult::Frame { frame, rest: [] } => Ok(frame.message),
+        FeedResult::Error { error, rest: [] } => Err(error),
         other => panic!("not one whole frame: {other:?}"),
     };
     match decode(&claim(TELEMETRY_BATCH_MAX)) {

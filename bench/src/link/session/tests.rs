@@ -16,7 +16,9 @@ use tokio::io::DuplexStream;
 
 use super::*;
 
-/// What the scripted device does in answer to one host frame.
+/// What the scripted device does in answer to one host frame (a few per frame:
+/// their size does not matter).
+#[allow(clippy::large_enum_variant)]
 enum Out {
     /// Sends this message in a valid frame.
     Msg(DeviceMessage),
@@ -694,10 +696,8 @@ async fn the_idle_check_stops_a_running_profile_and_waits_for_idle() {
                 dev.phase = Phase::Stopping;
                 stopped_at = Some(dev.time_us);
             }
-            HostMessage::GetStatus => {
-                if stopped_at.is_some_and(|t| dev.time_us >= t + 50_000) {
-                    dev.phase = Phase::Idle;
-                }
+            HostMessage::GetStatus if stopped_at.is_some_and(|t| dev.time_us >= t + 50_000) => {
+                dev.phase = Phase::Idle;
             }
             _ => {}
         }
