@@ -733,3 +733,6 @@ impl Session {
         }
     }
 }
+
+#[cfg(test)]
+mod tests;
