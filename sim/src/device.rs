@@ -47,14 +47,9 @@ pub const BOARD_TX_BUFFER: usize = 1024;
 const FLUSH_BYTES: usize = 8 * 1024;
 /// Most ticks run between two looks at the link (flat out).
 const TICKS_PER_BATCH: u32 = 64;
-/// Longest wall-clock wait at a sync point when injected byte faults may have lost
-/// the frame the host would answer (it answers within microseconds otherwise).
-const SYNC_TIMEOUT_LOSSY: Duration = Duration::from_millis(100);
-/// Longest wall-clock wait at a sync point on a link that loses nothing: every sync
-/// point is answered, however loaded the host's machine, so the device's history
-/// (and a seeded run) does not depend on the host's speed. The bound only keeps a
-/// host that stopped answering (but keeps the link open) from freezing the device.
-const SYNC_TIMEOUT_LOSSLESS: Duration = Duration::from_secs(30);
+/// Longest wall-clock wait at a sync point (the host answers within microseconds
+/// unless the event was lost).
+const SYNC_TIMEOUT: Duration = Duration::from_millis(100);
 
 /// Identity the mock claims in its HelloAck instead of the real one, to test how a
 /// host handles a device of another protocol.
@@ -555,14 +550,9 @@ impl MockDevice {
             if waiting {
                 // The clock waits for the host: any bytes end a lead wait, only an
                 // answer (a frame other than a Heartbeat) ends a sync point.
-                // A sync point gives up after a while of wall time: on a faulty link
-                // the frame it waits to be answered may have been lost.
-                let patience = if self.options.faults.touches_bytes() {
-                    SYNC_TIMEOUT_LOSSY
-                } else {
-                    SYNC_TIMEOUT_LOSSLESS
-                };
-                let give_up = tokio::time::Instant::now() + patience;
+                // A sync point gives up after SYNC_TIMEOUT of wall time: the event it
+                // waits to be answered may have been lost on a faulty link.
+                let give_up = tokio::time::Instant::now() + SYNC_TIMEOUT;
                 self.tx.sync_seq = sync.then_some(self.tx.last_seq);
                 loop {
                     tokio::select! {

@@ -57,9 +57,8 @@ impl FaultConfig {
         Ok(())
     }
 
-    /// Whether any byte-level fault is on (the fast path skips the generator): then
-    /// a frame the device sends may never reach the host.
-    pub fn touches_bytes(&self) -> bool {
+    /// Whether any byte-level fault is on (the fast path skips the generator).
+    fn touches_bytes(&self) -> bool {
         self.drop_rate > 0.0 || self.corrupt_rate > 0.0
     }
 }
