@@ -7,7 +7,7 @@ use std::process::{Child, Stdio};
 use std::time::{Duration, Instant};
 
 use hopbench_recording::reader::RecordItem;
-use hopbench_recording::PhaseName;
+use hopbench_recording::Phase;
 use serde_json::Value;
 
 use crate::common::{hopbench, scratch_dir, stderr, stdout};
@@ -411,7 +411,7 @@ fn sigterm_stops_the_motor_finishes_the_file_and_exits_non_zero() {
             // Complete chunks only: the recorder writes one per 1 MiB of messages.
             let _ = hopbench_recording::reader::read_recording(&partial, |item| {
                 if let RecordItem::Telemetry(t) = item {
-                    holding |= t.phase == PhaseName::Hold;
+                    holding |= t.phase == Phase::Hold;
                 }
             });
         }

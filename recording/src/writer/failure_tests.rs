@@ -6,7 +6,7 @@ use std::path::Path;
 
 use super::*;
 use crate::reader::{read_recording, RecordItem};
-use crate::{EventKindRecord, PhaseName};
+use crate::EventKindRecord;
 use hopbench_protocol::Phase;
 
 fn info() -> RecordingInfo {
@@ -139,8 +139,8 @@ fn a_recorder_dropped_unfinished_leaves_a_readable_partial_with_everything_writt
         index: 799,
         time_us: 799 * 500,
         kind: EventKindRecord::PhaseChange {
-            from: PhaseName::Hold,
-            to: PhaseName::Brake,
+            from: Phase::Hold,
+            to: Phase::Brake,
         },
     })
     .unwrap();
