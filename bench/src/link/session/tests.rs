@@ -111,6 +111,9 @@ fn handshake_frame(msg: &HostMessage, statuses: &mut u32) -> bool {
 /// A device frame whose version byte says `version`, as a peer of another protocol
 /// version sends it. The raw frame starts with the (non-zero) version byte, so in
 /// COBS it is the byte right after the leading code byte.
+/// A protocol version other than this host's.
+const OTHER_VERSION: u8 = PROTOCOL_VERSION + 1;
+
 fn wrong_version_frame(seq: u32, msg: &DeviceMessage, version: u8) -> Vec<u8> {
     let mut buf = [0u8; MAX_FRAME_LEN];
     let n = encode_frame(seq, msg, &mut buf).unwrap();
@@ -494,23 +497,26 @@ async fn a_handshake_seeing_only_frames_of_another_version_is_a_version_mismatch
                 HostMessage::Hello { .. } => DeviceMessage::HelloAck(hello_ack(seq)),
                 _ => DeviceMessage::Ack { seq },
             };
-            vec![Out::Raw(wrong_version_frame(seq, &reply, 2))]
+            vec![Out::Raw(wrong_version_frame(seq, &reply, OTHER_VERSION))]
         }),
     );
     let e = bounded(Session::connect(stream, SessionOptions::default()))
         .await
         .err()
-        .expect("no session with a device of version 2");
+        .expect("no session with a device of another version");
     assert_eq!(
         e,
         SessionError::VersionMismatch {
-            device_version: 2,
+            device_version: OTHER_VERSION as u16,
             device_fingerprint: 0,
             host_version: PROTOCOL_VERSION as u16,
             host_fingerprint: SCHEMA_FINGERPRINT,
         }
     );
-    assert!(e.to_string().contains("version 2"), "{e}");
+    assert!(
+        e.to_string().contains(&format!("version {OTHER_VERSION}")),
+        "{e}"
+    );
     assert_eq!(
         log.count("hello"),
         SessionOptions::default().attempts as usize
