@@ -1,10 +1,12 @@
 //! `hopbench`: the command line of the INAHOPPER flywheel-brake bench.
 //!
-//! Parsing and dispatch live in [`commands`]; this file only turns an error into a
-//! message and an exit code.
+//! Parsing and dispatch live in [`commands`]; the one shutdown signal of every
+//! command in [`shutdown`]; this file only turns an error into a message and an exit
+//! code.
 use std::process::ExitCode;
 
 mod commands;
+mod shutdown;
 
 fn main() -> ExitCode {
     match commands::main() {

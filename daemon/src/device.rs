@@ -17,7 +17,7 @@ use super::api::DeviceState;
 use super::lock::{LockError, LockFile};
 use super::paths;
 use super::state::Shared;
-use super::tap::{Tap, TappedStream};
+use super::tap::{Tap, TapWatch, TappedStream};
 use hopbench_bench::link::session::{Session, SessionError, SessionOptions};
 use hopbench_bench::link::transport::serial::{self, PortInfo};
 use hopbench_bench::link::transport::{BoxStream, DeviceSpec, TransportError};
@@ -182,7 +182,8 @@ impl DeviceManager {
         })
     }
 
-    fn open(&mut self) -> Result<(BoxStream, String), DeviceError> {
+    /// Opens the device's stream, untapped, and names the port it was found on.
+    pub fn open(&mut self) -> Result<(BoxStream, String), DeviceError> {
         match &self.spec {
             DeviceSpec::Mock => {
                 let open = self
@@ -229,11 +230,21 @@ impl DeviceManager {
         Ok((tapped, tap, port))
     }
 
+    /// A watch that puts a tap of its own on every link a campaign or traverse opens
+    /// (the lent device's, or each fresh mock's); it is the emergency line from now
+    /// on, until the next connection.
+    pub fn link_watch(&self) -> Arc<TapWatch> {
+        let watch = TapWatch::new(self.shared.clone());
+        self.shared.set_emergency_line(Some(watch.clone()));
+        watch
+    }
+
     /// Opens the device and runs the handshake once.
     pub async fn try_connect(&mut self) -> Result<Connected, DeviceError> {
         let (stream, port) = self.open()?;
         let tap = Tap::new(self.shared.clone());
         let session = Session::connect(Box::new(tap.wrap(stream)), self.options.clone()).await?;
+        tap.set_epoch(session.epoch_ns());
         let info = session.info().clone();
         let reconnect = std::mem::take(&mut self.lost);
         let serial = self.identity.as_ref().map(|i| i.serial.clone());

@@ -1,43 +1,48 @@
 //! The executor the daemon runs jobs with: the same library code as the one-shot
-//! commands (`campaign::runner` for campaigns, `experiment::run_experiment` for single
-//! brakes), with the daemon's device underneath.
+//! commands (`campaign::runner` for campaigns, `campaign::traverse` for traverses,
+//! `experiment::run_experiment` for single brakes), with the daemon's device
+//! underneath.
 //!
-//! The campaign runner opens its device by path. With a board (or a PTY mock) the
-//! daemon keeps owning it: it opens the device itself, through its tap, and serves it
-//! to the runner on a private pseudo-terminal relay, so the live feed, link health
-//! and emergency stop work during campaigns, and an unplug ends the relay (the
-//! experiment in flight aborts) until the daemon has reconnected and resumes the job
-//! through its journal. With `--device mock` the runner flies a fresh seeded mock per
-//! experiment exactly as `hopbench campaign run --device mock` does. Traverses
-//! resume the same way: through their journal, in the job's own folder.
+//! The daemon keeps owning its device during campaigns and traverses. With a board
+//! (or a PTY mock) it opens the device itself and lends the open stream to the
+//! runner ([`LentDevice`]); with `--device mock` the runner flies a fresh seeded mock
+//! per experiment exactly as `hopbench campaign run --device mock` does, so a daemon
+//! campaign lands where a direct one does. Either way every link passes through the
+//! daemon's tap ([`TapWatch`]): the live feed (stamped with the recordings' log
+//! times), link health and the emergency stop work during every job.
+//!
+//! An unplug ends the lent link: the experiment in flight aborts, and the next one
+//! finds the link ended ([`OpenError::Ended`]). The job then ends as
+//! [`JobError::DeviceLost`], decided from the error's kind
+//! ([`FlightError::is_device_lost`](hopbench_bench::campaign::flight::FlightError::is_device_lost)),
+//! and resumes through its journal, in its own folder, once the daemon has
+//! reconnected. Progress comes from the runner's and the traverse's one progress
+//! call ([`hopbench_bench::campaign::progress`]).
 
 use std::path::{Path, PathBuf};
-use std::sync::Arc;
+use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
 use tokio_util::sync::CancellationToken;
 
 use super::api::{JobInfo, JobSpec, Progress};
 use super::device::DeviceManager;
-use super::worker::{Executor, JobError, JobFuture, ProgressFn};
+use super::tap::TapWatch;
+use super::worker::{Executor, JobError, JobFailure, JobFuture, ProgressFn};
 use hopbench_bench::campaign::file::{DEFAULT_CONTROLLER, DEFAULT_SPIN_UP};
-use hopbench_bench::campaign::flight::Target;
-use hopbench_bench::campaign::journal::{Journal, JOURNAL_FILE};
+use hopbench_bench::campaign::flight::{OpenDevice, Target};
+use hopbench_bench::campaign::journal::JOURNAL_FILE;
 use hopbench_bench::campaign::plan::campaign_params;
 use hopbench_bench::campaign::runner::{self, Prepared, RunError, RunOptions};
 use hopbench_bench::campaign::traverse::{run_traverse, TraverseError, TraverseOptions};
 use hopbench_bench::campaign::{Campaign, ResolvedPlan};
 use hopbench_bench::experiment::{run_experiment, BrakeMode, ExperimentSpec};
-use hopbench_bench::link::session::{Session, SessionOptions};
-use hopbench_bench::link::transport::pty::PtyPair;
-use hopbench_bench::link::transport::DeviceSpec;
+use hopbench_bench::link::session::{Session, SessionError, SessionOptions};
+use hopbench_bench::link::transport::{BoxStream, DeviceSpec, OpenError};
 use hopbench_model::experiment::{device_config, spec_for_plan, ControllerSpec, SpinUpProfile};
 use hopbench_model::params::Params;
 use hopbench_model::planner::PlanMode;
 use hopbench_recording::writer::{Recorder, RecordingInfo};
-
-/// How often the progress of a running campaign is read from its journal.
-pub const PROGRESS_PERIOD: Duration = Duration::from_millis(250);
 
 /// Longest hop of a traverse that names none, m (as `hopbench traverse`).
 pub const TRAVERSE_MAX_HOP_M: f64 = 100.0;
@@ -51,14 +56,10 @@ pub struct LibraryExecutor {
     pub robot: Option<PathBuf>,
 }
 
-fn failed(e: impl std::fmt::Display) -> JobError {
-    JobError::Failed(e.to_string())
-}
-
 fn prepare(path: &Path, toml: &str, robot: Option<&Path>) -> Result<Prepared, JobError> {
-    let campaign = Campaign::parse(toml, path).map_err(failed)?;
-    let params = campaign_params(&campaign, robot).map_err(failed)?;
-    let plan = ResolvedPlan::resolve(&campaign, &params).map_err(failed)?;
+    let campaign = Campaign::parse(toml, path).map_err(JobError::failed)?;
+    let params = campaign_params(&campaign, robot).map_err(JobError::failed)?;
+    let plan = ResolvedPlan::resolve(&campaign, &params).map_err(JobError::failed)?;
     Ok(Prepared {
         text: toml.to_string(),
         campaign,
@@ -67,34 +68,44 @@ fn prepare(path: &Path, toml: &str, robot: Option<&Path>) -> Result<Prepared, Jo
     })
 }
 
-fn journal_progress(out: &Path, total: u64) -> Option<Progress> {
-    let contents = Journal::read(&out.join(JOURNAL_FILE)).ok()?;
-    let done = contents.attempts().len() as u64;
-    Some(Progress { done, total })
+/// The daemon's open device, lent to a campaign or traverse: its stream for the
+/// run's one session, then [`OpenError::Ended`] once that link is gone (the daemon
+/// reconnects between jobs).
+pub struct LentDevice {
+    stream: Mutex<Option<BoxStream>>,
 }
 
-/// The device for a library call that opens its device by path: the daemon's device
-/// (opened through its tap) served on a private PTY, or the in-process mock as is.
-/// The relay task ends when the device's link does (unplug).
-type Relay = Option<tokio::task::JoinHandle<std::io::Result<(u64, u64)>>>;
-
-fn relay(device: &mut DeviceManager) -> Result<(DeviceSpec, Relay), JobError> {
-    if matches!(device.spec(), DeviceSpec::Mock) {
-        return Ok((DeviceSpec::Mock, None));
+impl LentDevice {
+    /// Lends `stream`, opened by the daemon.
+    pub fn new(stream: BoxStream) -> Self {
+        Self {
+            stream: Mutex::new(Some(stream)),
+        }
     }
-    let (mut dev, _tap, _port) = device
-        .open_tapped()
-        .map_err(|e| JobError::DeviceLost(e.to_string()))?;
-    let pty = PtyPair::open().map_err(failed)?;
-    let slave = PathBuf::from(pty.path());
-    let (mut master, guard) = pty.into_parts();
-    let task = tokio::spawn(async move {
-        let r = tokio::io::copy_bidirectional(&mut master, &mut dev).await;
-        // Closing both ends makes the library's session see the unplug at once.
-        drop(guard);
-        r
-    });
-    Ok((DeviceSpec::Path(slave), Some(task)))
+}
+
+impl OpenDevice for LentDevice {
+    fn open(&self) -> Result<BoxStream, OpenError> {
+        self.stream
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .take()
+            .ok_or(OpenError::Ended)
+    }
+}
+
+/// The target a campaign or traverse flies on: fresh seeded mocks with `--device
+/// mock`, else the daemon's device, opened now and lent; every link through the
+/// daemon's tap.
+fn target(device: &mut DeviceManager) -> Result<Target, JobError> {
+    let watch = device.link_watch();
+    let target = if matches!(device.spec(), DeviceSpec::Mock) {
+        Target::mock()
+    } else {
+        let (stream, _port) = device.open().map_err(JobError::device_lost)?;
+        Target::open(Arc::new(LentDevice::new(stream)))
+    };
+    Ok(target.watched(watch as Arc<TapWatch>))
 }
 
 impl LibraryExecutor {
@@ -107,60 +118,40 @@ impl LibraryExecutor {
         toml: &str,
         resume: bool,
         stop: &CancellationToken,
-        progress: ProgressFn<'_>,
+        progress: ProgressFn,
     ) -> Result<serde_json::Value, JobError> {
         let prepared = prepare(path, toml, self.robot.as_deref())?;
-        let total = prepared.plan.experiments.len() as u64;
-        progress(Progress { done: 0, total });
         let out = job.out_dir.clone();
         let resume = resume || out.join(JOURNAL_FILE).exists();
         let mock = matches!(device.spec(), DeviceSpec::Mock);
-        let (runner_device, relay) = relay(device)?;
         let options = RunOptions {
-            device: runner_device,
-            out: out.clone(),
+            target: target(device)?,
+            out,
             resume,
             workers: if mock { None } else { Some(1) },
-            progress: false,
             mock_faults: Default::default(),
         };
         let token = stop.clone();
-        let mut run = tokio::task::spawn_blocking(move || runner::run(&prepared, &options, &token));
-        let result = loop {
-            tokio::select! {
-                r = &mut run => break r,
-                _ = tokio::time::sleep(PROGRESS_PERIOD) => {
-                    if let Some(p) = journal_progress(&out, total) {
-                        progress(p);
-                    }
-                }
-            }
-        };
-        let relay_ended = relay.as_ref().map(|r| r.is_finished()).unwrap_or(false);
-        if let Some(r) = relay {
-            // Waiting for the aborted relay closes the device before the next open.
-            r.abort();
-            let _ = r.await;
-        }
-        if let Some(p) = journal_progress(&out, total) {
-            progress(p);
-        }
-        let summary = match result.map_err(failed)? {
+        let result = tokio::task::spawn_blocking(move || {
+            runner::run(&prepared, &options, &token, |p| {
+                progress(Progress {
+                    done: p.done,
+                    total: p.total,
+                })
+            })
+        })
+        .await
+        .map_err(JobError::failed)?;
+        let summary = match result {
             Ok(s) => s,
             // The device failed under the runner: resumed once reconnected.
-            Err(RunError::Experiment { id, reason }) if !mock || relay_ended => {
-                return Err(JobError::DeviceLost(format!("experiment {id}: {reason}")))
-            }
-            Err(e) => return Err(failed(e)),
+            Err(e) if !mock && lost_under_runner(&e) => return Err(JobError::device_lost(e)),
+            Err(e) => return Err(JobError::failed(e)),
         };
         if summary.interrupted {
-            return Err(JobError::Stopped("interrupted".into()));
+            return Err(JobError::Stopped);
         }
-        if relay_ended {
-            // Unplugged after the last experiment: the results are complete anyway.
-            device.mark_disconnected(Some("device link ended".into()));
-        }
-        let mut value = serde_json::to_value(&summary).map_err(failed)?;
+        let mut value = serde_json::to_value(&summary).map_err(JobError::failed)?;
         value["still_invalid"] = serde_json::json!(summary.still_invalid().len());
         Ok(value)
     }
@@ -171,7 +162,7 @@ impl LibraryExecutor {
         job: &JobInfo,
         resume: bool,
         stop: &CancellationToken,
-        progress: ProgressFn<'_>,
+        progress: ProgressFn,
     ) -> Result<serde_json::Value, JobError> {
         let JobSpec::Traverse {
             distance_m,
@@ -180,9 +171,9 @@ impl LibraryExecutor {
             max_hop_m,
         } = &job.spec
         else {
-            return Err(failed("not a traverse job"));
+            return Err(JobError::failed(JobFailure::Spec("not a traverse job")));
         };
-        let params = Params::load_or_default(self.robot.as_deref()).map_err(failed)?;
+        let params = Params::load_or_default(self.robot.as_deref()).map_err(JobError::failed)?;
         // An interrupted traverse resumes through its journal in the same folder.
         let out = job.out_dir.clone();
         let resume = resume || out.join(JOURNAL_FILE).exists();
@@ -201,42 +192,26 @@ impl LibraryExecutor {
             out,
             resume,
         };
-        let (spec, relay) = relay(device)?;
-        let target = Target::from_spec(&spec).map_err(failed)?;
+        let mock = matches!(device.spec(), DeviceSpec::Mock);
+        let target = target(device)?;
         let token = stop.clone();
-        let hops = Arc::new(std::sync::atomic::AtomicU64::new(0));
-        let counter = hops.clone();
-        let mut run = tokio::task::spawn_blocking(move || {
-            run_traverse(&params, &options, target, &token, |_| {
-                counter.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        let result = tokio::task::spawn_blocking(move || {
+            run_traverse(&params, &options, target, &token, |p| {
+                progress(Progress {
+                    done: p.done,
+                    total: p.total,
+                })
             })
-        });
-        let result = loop {
-            tokio::select! {
-                r = &mut run => break r,
-                _ = tokio::time::sleep(PROGRESS_PERIOD) => {
-                    let done = hops.load(std::sync::atomic::Ordering::Relaxed);
-                    progress(Progress { done, total: 0 });
-                }
+        })
+        .await
+        .map_err(JobError::failed)?;
+        match result {
+            Ok(r) if r.interrupted => Err(JobError::Stopped),
+            Ok(r) => serde_json::to_value(&r).map_err(JobError::failed),
+            Err(TraverseError::Flight(e)) if !mock && e.is_device_lost() => {
+                Err(JobError::device_lost(TraverseError::Flight(e)))
             }
-        };
-        let relay_ended = relay.as_ref().is_some_and(|r| r.is_finished());
-        if let Some(r) = relay {
-            // Waiting for the aborted relay closes the device before the next open.
-            r.abort();
-            let _ = r.await;
-        }
-        match result.map_err(failed)? {
-            Ok(r) if r.interrupted => Err(JobError::Stopped("interrupted".into())),
-            Ok(r) => {
-                let n = r.hops.len() as u64;
-                progress(Progress { done: n, total: n });
-                serde_json::to_value(&r).map_err(failed)
-            }
-            Err(TraverseError::Flight(e)) if relay_ended => {
-                Err(JobError::DeviceLost(e.to_string()))
-            }
-            Err(e) => Err(failed(e)),
+            Err(e) => Err(JobError::failed(e)),
         }
     }
 
@@ -245,7 +220,7 @@ impl LibraryExecutor {
         device: &mut DeviceManager,
         job: &JobInfo,
         stop: &CancellationToken,
-        progress: ProgressFn<'_>,
+        progress: ProgressFn,
     ) -> Result<serde_json::Value, JobError> {
         let JobSpec::Brake {
             omega_rad_s,
@@ -254,9 +229,9 @@ impl LibraryExecutor {
             distance_m,
         } = &job.spec
         else {
-            return Err(failed("not a brake job"));
+            return Err(JobError::failed(JobFailure::Spec("not a brake job")));
         };
-        let params = Params::load_or_default(self.robot.as_deref()).map_err(failed)?;
+        let params = Params::load_or_default(self.robot.as_deref()).map_err(JobError::failed)?;
         let id = format!("job{}", job.id);
         let spec = match (omega_rad_s, brake_time_s, slope_deg, distance_m) {
             (Some(w), Some(t), _, _) => {
@@ -272,52 +247,63 @@ impl LibraryExecutor {
             }
             (_, _, Some(s), Some(d)) => {
                 let p = hopbench_model::planner::plan(&params, *d, *s, PlanMode::default())
-                    .map_err(failed)?;
+                    .map_err(JobError::failed)?;
                 spec_for_plan(&id, &p, &SpinUpProfile::DEFAULT, 1)
             }
             _ => {
-                return Err(failed(
+                return Err(JobError::failed(JobFailure::Spec(
                     "a brake needs omega and time, or slope and distance",
-                ))
+                )))
             }
         };
         progress(Progress { done: 0, total: 1 });
-        let lost = |e: &dyn std::fmt::Display| JobError::DeviceLost(e.to_string());
-        let (stream, _tap, _port) = device.open_tapped().map_err(|e| lost(&e))?;
+        // The device not answering as it should means it went away: reconnected.
+        let (stream, tap, _port) = device.open_tapped().map_err(JobError::device_lost)?;
         let mut session = Session::connect(Box::new(stream), SessionOptions::default())
             .await
-            .map_err(|e| lost(&e))?;
+            .map_err(JobError::device_lost)?;
+        tap.set_epoch(session.epoch_ns());
         session
             .ensure_idle(Duration::from_secs(10))
             .await
-            .map_err(|e| lost(&e))?;
+            .map_err(JobError::device_lost)?;
         let cfg = device_config(
             &params,
             &ControllerSpec::DEFAULT,
             &session.info().facts(),
             spec.decimation,
         )
-        .map_err(failed)?;
-        session.configure(cfg).await.map_err(|e| lost(&e))?;
-        std::fs::create_dir_all(&job.out_dir).map_err(failed)?;
+        .map_err(JobError::failed)?;
+        session
+            .configure(cfg)
+            .await
+            .map_err(JobError::device_lost)?;
+        std::fs::create_dir_all(&job.out_dir).map_err(|source| {
+            JobError::failed(JobFailure::Io {
+                path: job.out_dir.clone(),
+                source,
+            })
+        })?;
         let path = job.out_dir.join("brake.mcap");
         let info = RecordingInfo {
             run: session.run_metadata(),
             robot_toml: params.to_toml_string(),
         };
-        let mut recorder = Recorder::create(&path, &info).map_err(failed)?;
+        let mut recorder = Recorder::create(&path, &info).map_err(JobError::failed)?;
         let outcome = run_experiment(&mut session, &spec, &mut recorder, stop)
             .await
-            .map_err(failed)?;
-        recorder.finish().map_err(failed)?;
+            .map_err(JobError::failed)?;
+        recorder.finish().map_err(JobError::failed)?;
         if let Some(why) = session.closed() {
-            return Err(JobError::DeviceLost(why.to_string()));
+            return Err(JobError::device_lost(SessionError::Disconnected(
+                why.to_string(),
+            )));
         }
         if stop.is_cancelled() {
-            return Err(JobError::Stopped("interrupted".into()));
+            return Err(JobError::Stopped);
         }
         progress(Progress { done: 1, total: 1 });
-        let mut v = serde_json::to_value(&outcome).map_err(failed)?;
+        let mut v = serde_json::to_value(&outcome).map_err(JobError::failed)?;
         v["recording"] = serde_json::Value::String(path.display().to_string());
         Ok(v)
     }
@@ -330,7 +316,7 @@ impl Executor for LibraryExecutor {
         job: &'a JobInfo,
         resume: bool,
         stop: &'a CancellationToken,
-        progress: ProgressFn<'a>,
+        progress: ProgressFn,
     ) -> JobFuture<'a> {
         Box::pin(async move {
             match &job.spec {
@@ -345,6 +331,12 @@ impl Executor for LibraryExecutor {
             }
         })
     }
+}
+
+/// Whether a campaign stopped because the device itself failed under it (not a
+/// refused design, an unwritable recording or a device that said no).
+fn lost_under_runner(e: &RunError) -> bool {
+    matches!(e, RunError::Experiment { source, .. } if source.is_device_lost())
 }
 
 /// The executor as the daemon holds it.

@@ -6,6 +6,11 @@
 //! a viewer needs is served: `serverInfo`, `advertise`, `subscribe`, `unsubscribe` and
 //! binary `messageData`. Each client reads its own lossy [`Subscriber`], so a slow
 //! viewer loses messages rather than delaying the bench.
+//!
+//! A message's timestamp is its log time in the recording of the same experiment
+//! (device time on the session's epoch, [`crate::live::Stamped`]), not the moment of
+//! sending: a brake of 1.5 s of device time spans 1.5 s on the viewer's axis
+//! however fast the mock flies it, the same for every client.
 
 use std::collections::HashMap;
 use std::net::SocketAddr;
@@ -16,10 +21,10 @@ use futures_util::{SinkExt, StreamExt};
 use serde::Deserialize;
 use serde_json::json;
 use tokio::net::{TcpListener, TcpStream};
-use tokio::sync::watch;
 use tokio_tungstenite::tungstenite::handshake::server::{Request, Response};
 use tokio_tungstenite::tungstenite::http::HeaderValue;
 use tokio_tungstenite::tungstenite::Message;
+use tokio_util::sync::CancellationToken;
 
 use super::api::LiveMessage;
 use super::live::{LiveFeed, Subscriber};
@@ -92,12 +97,12 @@ pub async fn bind(addr: SocketAddr) -> Result<TcpListener, FoxgloveError> {
         .map_err(|source| FoxgloveError::Bind { addr, source })
 }
 
-/// Serves viewers until `shutdown` turns true.
+/// Serves viewers until `shutdown` is cancelled.
 pub async fn serve(
     listener: TcpListener,
     channels: Arc<Vec<Channel>>,
     feed: LiveFeed,
-    mut shutdown: watch::Receiver<bool>,
+    shutdown: CancellationToken,
 ) {
     loop {
         tokio::select! {
@@ -111,7 +116,7 @@ pub async fn serve(
                     });
                 }
             }
-            _ = shutdown.changed() => return,
+            _ = shutdown.cancelled() => return,
         }
     }
 }
@@ -148,7 +153,7 @@ async fn client(
     stream: TcpStream,
     channels: Arc<Vec<Channel>>,
     mut sub: Subscriber,
-    mut shutdown: watch::Receiver<bool>,
+    shutdown: CancellationToken,
 ) -> Result<(), tokio_tungstenite::tungstenite::Error> {
     let callback = |req: &Request, mut resp: Response| {
         let offered = req
@@ -219,18 +224,20 @@ async fn client(
                     _ => {}
                 }
             }
-            live = sub.next() => {
+            live = sub.next_stamped() => {
                 let Some(live) = live else { return Ok(()) };
-                if let Some((topic, bytes)) = payload(&live) {
+                if let Some((topic, bytes)) = payload(&live.message) {
                     if let Some(ids) = subs.get(topic) {
-                        let t = now_ns();
+                        // The recording's log time; the moment of sending only for a
+                        // message without device time.
+                        let t = live.log_time_ns.unwrap_or_else(now_ns);
                         for &id in ids {
                             ws.send(Message::binary(message_data(id, t, &bytes))).await?;
                         }
                     }
                 }
             }
-            _ = shutdown.changed() => {
+            _ = shutdown.cancelled() => {
                 let _ = ws.close(None).await;
                 return Ok(());
             }
@@ -278,8 +285,8 @@ mod tests {
             },
         ]);
         let feed = LiveFeed::new(64);
-        let (stop_tx, stop_rx) = watch::channel(false);
-        let server = tokio::spawn(serve(listener, channels, feed.clone(), stop_rx));
+        let stop = CancellationToken::new();
+        let server = tokio::spawn(serve(listener, channels, feed.clone(), stop.clone()));
 
         let mut req = format!("ws://{addr}").into_client_request().unwrap();
         req.headers_mut().insert(
@@ -327,7 +334,105 @@ mod tests {
         assert_eq!(&frame[1..5], &42u32.to_le_bytes());
         let back: TelemetryRecord = serde_json::from_slice(&frame[13..]).unwrap();
         assert_eq!(back, sample);
-        stop_tx.send(true).unwrap();
+        stop.cancel();
+        server.await.unwrap();
+    }
+
+    /// A viewer subscribed to channel 1 (`/telemetry`) of `addr`.
+    async fn viewer(
+        addr: SocketAddr,
+    ) -> tokio_tungstenite::WebSocketStream<tokio_tungstenite::MaybeTlsStream<tokio::net::TcpStream>>
+    {
+        let mut req = format!("ws://{addr}").into_client_request().unwrap();
+        req.headers_mut().insert(
+            "sec-websocket-protocol",
+            HeaderValue::from_static(SUBPROTOCOL),
+        );
+        let (mut ws, _) = tokio_tungstenite::connect_async(req).await.unwrap();
+        for _ in 0..2 {
+            // serverInfo, advertise
+            assert!(ws.next().await.unwrap().unwrap().is_text());
+        }
+        ws.send(Message::text(
+            r#"{"op":"subscribe","subscriptions":[{"id":1,"channelId":1}]}"#,
+        ))
+        .await
+        .unwrap();
+        ws
+    }
+
+    /// The timestamp and the sample of a `messageData` frame.
+    fn stamped(m: Message) -> (u64, TelemetryRecord) {
+        let Message::Binary(b) = m else {
+            panic!("not a messageData frame: {m:?}")
+        };
+        let t = u64::from_le_bytes(b[5..13].try_into().unwrap());
+        (t, serde_json::from_slice(&b[13..]).unwrap())
+    }
+
+    #[tokio::test]
+    async fn messages_carry_their_log_time_the_same_for_every_viewer() {
+        let listener = bind("127.0.0.1:0".parse().unwrap()).await.unwrap();
+        let addr = listener.local_addr().unwrap();
+        let channels = Arc::new(vec![Channel {
+            id: 1,
+            topic: "/telemetry".into(),
+            schema_name: "hopbench.Telemetry".into(),
+            schema: "{\"type\":\"object\"}".into(),
+        }]);
+        let feed = LiveFeed::new(256);
+        let stop = CancellationToken::new();
+        let server = tokio::spawn(serve(listener, channels, feed.clone(), stop.clone()));
+        let mut viewers = vec![viewer(addr).await, viewer(addr).await];
+        let sample = |index: u32, time_us: u64| TelemetryRecord {
+            index,
+            time_us,
+            speed_rad_s: 1.0,
+            current_a: 0.0,
+            voltage_v: 0.0,
+            reference_rad_s: 0.0,
+            phase: PhaseName::Brake,
+        };
+        // Published until both subscriptions are in place (index 0 is only a marker).
+        for ws in &mut viewers {
+            loop {
+                feed.publish_at(Some(1), LiveMessage::Telemetry(sample(0, 0)));
+                match tokio::time::timeout(std::time::Duration::from_millis(50), ws.next()).await {
+                    Ok(Some(Ok(m))) => {
+                        assert_eq!(stamped(m).0, 1);
+                        break;
+                    }
+                    Ok(other) => panic!("unexpected {other:?}"),
+                    Err(_) => continue,
+                }
+            }
+        }
+        // A brake of 1.5 s of device time, published all at once as the flat-out
+        // mock does, on a session epoch far from now.
+        let epoch_ns = 1_000_000_000_000_000_000u64;
+        let times: Vec<u64> = (0..=30).map(|i| 1_000_000 + i * 50_000).collect();
+        for (i, t) in times.iter().enumerate() {
+            feed.publish_at(
+                Some(epoch_ns + t * 1000),
+                LiveMessage::Telemetry(sample(i as u32 + 1, *t)),
+            );
+        }
+        let mut seen = Vec::new();
+        for ws in &mut viewers {
+            let mut got = Vec::new();
+            while got.len() < times.len() {
+                let (t, s) = stamped(ws.next().await.unwrap().unwrap());
+                if s.index > 0 {
+                    assert_eq!(t, epoch_ns + s.time_us * 1000, "sample {}", s.index);
+                    got.push(t);
+                }
+            }
+            let span = got.last().unwrap() - got.first().unwrap();
+            assert_eq!(span, 1_500_000_000, "1.5 s on the viewer's axis");
+            seen.push(got);
+        }
+        assert_eq!(seen[0], seen[1], "the same timestamps for every viewer");
+        stop.cancel();
         server.await.unwrap();
     }
 }

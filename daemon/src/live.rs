@@ -4,6 +4,11 @@
 //! publishing never waits. A subscriber that falls more than the ring behind loses the
 //! oldest messages and is told how many (a [`LiveMessage::Lagged`]), so a slow or
 //! stuck client never delays control or recording and never makes the daemon grow.
+//!
+//! Each message of a device travels with its log time: the time the recording of
+//! the same experiment logs it at (`epoch_ns + time_us * 1000`, device time on the
+//! session's host-aligned epoch), so that the Foxglove view places it where the
+//! recording does, whenever it is sent and to whichever client.
 
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Arc;
@@ -15,10 +20,20 @@ use super::api::{LiveMessage, LiveStatus};
 /// Messages buffered per subscriber before the oldest are dropped.
 pub const DEFAULT_CAPACITY: usize = 4096;
 
+/// A live message with its log time.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Stamped {
+    /// Log time, ns since the Unix epoch, as the recording logs the message; `None`
+    /// for messages that are not the device's (job changes).
+    pub log_time_ns: Option<u64>,
+    /// The message.
+    pub message: LiveMessage,
+}
+
 /// The publishing side; cheap to clone.
 #[derive(Debug, Clone)]
 pub struct LiveFeed {
-    tx: broadcast::Sender<LiveMessage>,
+    tx: broadcast::Sender<Stamped>,
     dropped: Arc<AtomicU64>,
     capacity: usize,
 }
@@ -34,8 +49,14 @@ impl LiveFeed {
         }
     }
 
-    /// Publishes a message; never waits, and costs almost nothing with no subscriber.
+    /// Publishes a message without a log time; never waits.
     pub fn publish(&self, msg: LiveMessage) {
+        self.publish_at(None, msg);
+    }
+
+    /// Publishes a message logged at `log_time_ns` (see [`Stamped`]); never waits,
+    /// and costs almost nothing with no subscriber.
+    pub fn publish_at(&self, log_time_ns: Option<u64>, msg: LiveMessage) {
         if self.tx.receiver_count() > 0 {
             // The ring is full: this message overwrites the oldest one, which the
             // slowest subscriber has not read (counted here, since a stuck
@@ -44,7 +65,10 @@ impl LiveFeed {
                 self.dropped.fetch_add(1, Ordering::Relaxed);
             }
             // An error only means that every subscriber left meanwhile.
-            let _ = self.tx.send(msg);
+            let _ = self.tx.send(Stamped {
+                log_time_ns,
+                message: msg,
+            });
         }
     }
 
@@ -73,16 +97,24 @@ impl LiveFeed {
 /// One subscriber's end of the feed.
 #[derive(Debug)]
 pub struct Subscriber {
-    rx: broadcast::Receiver<LiveMessage>,
+    rx: broadcast::Receiver<Stamped>,
 }
 
 impl Subscriber {
     /// The next message, or a [`LiveMessage::Lagged`] saying how many were skipped
     /// because this subscriber was too slow; `None` once the feed is closed.
     pub async fn next(&mut self) -> Option<LiveMessage> {
+        self.next_stamped().await.map(|s| s.message)
+    }
+
+    /// As [`Subscriber::next`], with the message's log time (a `Lagged` has none).
+    pub async fn next_stamped(&mut self) -> Option<Stamped> {
         match self.rx.recv().await {
             Ok(m) => Some(m),
-            Err(broadcast::error::RecvError::Lagged(n)) => Some(LiveMessage::Lagged { missed: n }),
+            Err(broadcast::error::RecvError::Lagged(n)) => Some(Stamped {
+                log_time_ns: None,
+                message: LiveMessage::Lagged { missed: n },
+            }),
             Err(broadcast::error::RecvError::Closed) => None,
         }
     }

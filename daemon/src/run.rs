@@ -1,11 +1,15 @@
-//! Starting and stopping the daemon: folders, locks, listeners, the worker, signals.
+//! Starting and stopping the daemon: folders, locks, listeners, the worker.
+//!
+//! The daemon stops on the one shutdown token its caller hands it (the command
+//! line's, cancelled by SIGINT or SIGTERM): the running job's stop token is a child
+//! of it, so the job stops its motor and finishes its recording; once the worker has
+//! returned, the listeners are stopped (until then they answer `shutting_down`) and
+//! the queue is saved.
 
 use std::net::SocketAddr;
 use std::path::PathBuf;
 use std::sync::Arc;
 
-use tokio::signal::unix::{signal, SignalKind};
-use tokio::sync::watch;
 use tokio_util::sync::CancellationToken;
 
 use super::device::{DeviceManager, MockOpener};
@@ -76,9 +80,6 @@ pub enum DaemonError {
     /// The Foxglove view.
     #[error(transparent)]
     Foxglove(#[from] foxglove::FoxgloveError),
-    /// Installing the signal handlers failed.
-    #[error("cannot install signal handlers: {0}")]
-    Signals(std::io::Error),
 }
 
 /// The channels of the live view: those of the recordings, same schemas.
@@ -124,13 +125,15 @@ pub struct Started {
     pub listen: Option<SocketAddr>,
 }
 
-/// Runs the daemon until SIGTERM or SIGINT: then the running job stops the motor and
-/// finishes its recording, the queue is saved (the job stays `running` for a resume)
-/// and this returns `Ok`. `on_start` is called once everything listens.
+/// Runs the daemon until `shutdown` is cancelled (the process's shutdown signal,
+/// SIGINT or SIGTERM): then the running job stops the motor and finishes its
+/// recording, the queue is saved (the job stays `running` for a resume) and this
+/// returns `Ok`. `on_start` is called once everything listens.
 pub async fn run(
     config: DaemonConfig,
     executor: Arc<dyn Executor>,
     mock: Option<MockOpener>,
+    shutdown: CancellationToken,
     on_start: impl FnOnce(&Started),
 ) -> Result<(), DaemonError> {
     let data_dir = paths::data_dir(config.data_dir.as_deref())?;
@@ -148,20 +151,21 @@ pub async fn run(
     )?;
     let queue = Queue::open(&data_dir)?;
     let live = LiveFeed::new(config.live_capacity);
-    let shared = Arc::new(Shared::new(
-        data_dir.clone(),
-        queue,
-        config.device.to_string(),
-        live.clone(),
-    ));
+    let shared = Arc::new(
+        Shared::new(
+            data_dir.clone(),
+            queue,
+            config.device.to_string(),
+            live.clone(),
+        )
+        .with_shutdown(shutdown.clone()),
+    );
     let device = DeviceManager::new(
         config.device.clone(),
         shared.clone(),
         SessionOptions::default(),
         mock,
     )?;
-    let mut sigterm = signal(SignalKind::terminate()).map_err(DaemonError::Signals)?;
-    let mut sigint = signal(SignalKind::interrupt()).map_err(DaemonError::Signals)?;
 
     let unix = server::bind_unix(&socket)?;
     let tcp = match config.listen {
@@ -179,20 +183,20 @@ pub async fn run(
         listen: tcp.as_ref().and_then(|l| l.local_addr().ok()),
     };
 
-    let (stop_tx, stop_rx) = watch::channel(false);
-    let shutdown = CancellationToken::new();
+    // Stopped after the worker, so that clients hear `shutting_down` until then.
+    let listeners = CancellationToken::new();
     let mut tasks = Vec::new();
     tasks.push(tokio::spawn(server::serve_unix(
         unix,
         shared.clone(),
-        stop_rx.clone(),
+        listeners.clone(),
     )));
     if let Some(l) = tcp {
         tasks.push(tokio::spawn(server::serve_tcp(
             l,
             shared.clone(),
             config.token.clone(),
-            stop_rx.clone(),
+            listeners.clone(),
         )));
     }
     if let Some(l) = fox {
@@ -200,27 +204,17 @@ pub async fn run(
             l,
             Arc::new(foxglove_channels()),
             live.clone(),
-            stop_rx.clone(),
+            listeners.clone(),
         )));
     }
-    let worker = tokio::spawn(worker::run(
-        shared.clone(),
-        device,
-        executor,
-        shutdown.clone(),
-    ));
+    let worker = tokio::spawn(worker::run(shared.clone(), device, executor));
     on_start(&started);
 
-    tokio::select! {
-        _ = sigterm.recv() => {}
-        _ = sigint.recv() => {}
-    }
     // Controlled stop: the job stops the motor and finishes its file; the queue keeps
     // it as running, so a restart resumes it.
-    shared.begin_shutdown();
-    shutdown.cancel();
+    shutdown.cancelled().await;
     let _ = worker.await;
-    let _ = stop_tx.send(true);
+    listeners.cancel();
     for t in tasks {
         let _ = t.await;
     }

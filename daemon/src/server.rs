@@ -14,8 +14,8 @@ use std::sync::Arc;
 use futures_util::{SinkExt, StreamExt};
 use tokio::io::{AsyncRead, AsyncWrite};
 use tokio::net::{TcpListener, UnixListener};
-use tokio::sync::watch;
 use tokio_util::codec::{FramedRead, FramedWrite, LinesCodec, LinesCodecError};
+use tokio_util::sync::CancellationToken;
 
 use super::api::{self, ErrorCode, LiveMessage, Reply, Request, MAX_LINE};
 use super::state::Shared;
@@ -78,11 +78,7 @@ pub async fn bind_tcp(addr: SocketAddr, token: Option<&str>) -> Result<TcpListen
 }
 
 /// Serves the Unix socket until shutdown.
-pub async fn serve_unix(
-    listener: UnixListener,
-    shared: Arc<Shared>,
-    mut stop: watch::Receiver<bool>,
-) {
+pub async fn serve_unix(listener: UnixListener, shared: Arc<Shared>, stop: CancellationToken) {
     // SAFETY: geteuid has no failure mode.
     let me = unsafe { libc::geteuid() };
     loop {
@@ -105,7 +101,7 @@ pub async fn serve_unix(
                     connection(r, w, shared, None, stop).await;
                 });
             }
-            _ = stop.changed() => return,
+            _ = stop.cancelled() => return,
         }
     }
 }
@@ -115,7 +111,7 @@ pub async fn serve_tcp(
     listener: TcpListener,
     shared: Arc<Shared>,
     token: Option<String>,
-    mut stop: watch::Receiver<bool>,
+    stop: CancellationToken,
 ) {
     loop {
         tokio::select! {
@@ -129,7 +125,7 @@ pub async fn serve_tcp(
                     connection(r, w, shared, token, stop).await;
                 });
             }
-            _ = stop.changed() => return,
+            _ = stop.cancelled() => return,
         }
     }
 }
@@ -147,7 +143,7 @@ async fn connection<R, W>(
     w: W,
     shared: Arc<Shared>,
     token: Option<String>,
-    mut stop: watch::Receiver<bool>,
+    stop: CancellationToken,
 ) where
     R: AsyncRead + Unpin + Send,
     W: AsyncWrite + Unpin + Send,
@@ -158,7 +154,7 @@ async fn connection<R, W>(
     loop {
         let line = tokio::select! {
             l = lines.next() => l,
-            _ = stop.changed() => return,
+            _ = stop.cancelled() => return,
         };
         let line = match line {
             None => return,
@@ -208,7 +204,7 @@ async fn subscribe<R, W>(
     lines: &mut FramedRead<R, LinesCodec>,
     mut out: FramedWrite<W, LinesCodec>,
     shared: &Shared,
-    mut stop: watch::Receiver<bool>,
+    stop: CancellationToken,
 ) where
     R: AsyncRead + Unpin,
     W: AsyncWrite + Unpin,
@@ -225,7 +221,7 @@ async fn subscribe<R, W>(
             m = sub.next() => m,
             // Anything the client sends, or its hang-up, ends the feed.
             _ = lines.next() => return,
-            _ = stop.changed() => return,
+            _ = stop.cancelled() => return,
         };
         let Some(msg) = msg else { return };
         if out

@@ -1,8 +1,12 @@
 //! What the daemon's tasks share: the queue, the device's state, the running job and
 //! the live feed, and the operations the API offers on them.
+//!
+//! Stopping has one mechanism: the daemon's shutdown token (the process's one
+//! shutdown signal) and its child tokens. The running job's stop token is a child
+//! ([`Shared::job_token`]), cancelled by a client's cancel, an emergency stop or the
+//! shutdown itself; [`RunningJob::stop_reason`] says which.
 
 use std::path::PathBuf;
-use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex, MutexGuard};
 use std::time::{Duration, Instant};
 
@@ -24,9 +28,10 @@ pub const CANCEL_TIMEOUT: Duration = Duration::from_secs(60);
 pub struct RunningJob {
     /// Its id.
     pub id: u64,
-    /// Cancelled to make the job stop the motor and return.
+    /// Cancelled to make the job stop the motor and return (a child of the
+    /// daemon's shutdown token).
     pub stop: CancellationToken,
-    /// Why it was stopped.
+    /// Why it was stopped by a client (none: not, or by the shutdown).
     pub stop_reason: Arc<Mutex<Option<StopReason>>>,
     /// Turns true once the job has returned (motor stopped, recording finished).
     pub finished: watch::Receiver<bool>,
@@ -65,7 +70,7 @@ pub struct Shared {
     link: Mutex<LinkHealth>,
     current: Mutex<Option<RunningJob>>,
     emergency: Mutex<Option<Arc<dyn EmergencyLine>>>,
-    shutting_down: AtomicBool,
+    shutdown: CancellationToken,
 }
 
 impl std::fmt::Debug for Shared {
@@ -113,8 +118,26 @@ impl Shared {
             link: Mutex::new(LinkHealth::default()),
             current: Mutex::new(None),
             emergency: Mutex::new(None),
-            shutting_down: AtomicBool::new(false),
+            shutdown: CancellationToken::new(),
         }
+    }
+
+    /// The same state stopped by `shutdown` (the process's shutdown token) instead of
+    /// a token of its own.
+    pub fn with_shutdown(mut self, shutdown: CancellationToken) -> Self {
+        self.shutdown = shutdown;
+        self
+    }
+
+    /// The daemon's shutdown token: cancelled once, by the process's shutdown signal
+    /// (or [`Shared::shut_down`]).
+    pub fn shutdown(&self) -> &CancellationToken {
+        &self.shutdown
+    }
+
+    /// A stop token for the next job: a child of the shutdown token.
+    pub fn job_token(&self) -> CancellationToken {
+        self.shutdown.child_token()
     }
 
     /// Runs `f` on the queue.
@@ -159,15 +182,14 @@ impl Shared {
 
     /// Whether shutdown has begun.
     pub fn shutting_down(&self) -> bool {
-        self.shutting_down.load(Ordering::SeqCst)
+        self.shutdown.is_cancelled()
     }
 
-    /// Begins shutdown: no new job starts; the running one is told to stop (motor
-    /// stopped, recording finished) and stays `running` in the queue for a resume.
-    pub fn begin_shutdown(&self) {
-        self.shutting_down.store(true, Ordering::SeqCst);
-        self.stop_current(StopReason::Shutdown);
-        self.wake.notify_waiters();
+    /// Begins shutdown: no new job starts; the running one is stopped through its
+    /// child token (motor stopped, recording finished) and stays `running` in the
+    /// queue for a resume.
+    pub fn shut_down(&self) {
+        self.shutdown.cancel();
     }
 
     fn stop_current(&self, reason: StopReason) -> Option<RunningJob> {

@@ -6,11 +6,21 @@
 //! watches the bytes go by. Decoding a copy of the stream costs far less than the
 //! session's own work (the codec runs at millions of frames per second), and
 //! publishing never waits, so the tap cannot slow an experiment down.
+//!
+//! Every message is published with the log time its recording gives it
+//! ([`crate::live::Stamped`]): device time on the session's epoch, which the session
+//! hands the tap once its handshake is done ([`Tap::set_epoch`]). Until then (the
+//! handshake's own Status) the tap estimates the epoch as the session does, from
+//! the first device time it sees and the wall clock.
+//!
+//! [`TapWatch`] puts a tap of its own on every link a campaign or traverse opens,
+//! the daemon's board or each experiment's fresh mock alike.
 
 use std::pin::Pin;
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::{Arc, Mutex};
+use std::sync::{Arc, Mutex, Weak};
 use std::task::{Context, Poll, Waker};
+use std::time::{SystemTime, UNIX_EPOCH};
 
 use hopbench_protocol::{
     frame::encode_frame_vec, Decoder, DeviceMessage, EventKind, HostMessage, LinkCounters, Phase,
@@ -20,6 +30,7 @@ use tokio::io::{AsyncRead, AsyncWrite, ReadBuf};
 use super::api::LiveMessage;
 use super::live::LiveFeed;
 use super::state::{EmergencyLine, Shared};
+use hopbench_bench::campaign::flight::{LinkWatch, WatchedLink};
 use hopbench_bench::link::transport::BoxStream;
 use hopbench_recording::{EventRecord, LinkRecord, TelemetryRecord};
 
@@ -35,6 +46,26 @@ struct Watch {
     last_index: Option<u32>,
     decimation: Option<u32>,
     last_time_us: u64,
+    /// The session's epoch (host wall-clock ns at device time 0), once known.
+    epoch_ns: Option<u64>,
+}
+
+fn wall_ns() -> u64 {
+    SystemTime::now()
+        .duration_since(UNIX_EPOCH)
+        .map(|d| d.as_nanos() as u64)
+        .unwrap_or(0)
+}
+
+impl Watch {
+    /// The log time of device time `time_us`, as the recording computes it.
+    fn log_time(&mut self, time_us: u64) -> u64 {
+        // Before the session's epoch is known: estimated as the session does.
+        let epoch = *self
+            .epoch_ns
+            .get_or_insert_with(|| wall_ns().saturating_sub(time_us.saturating_mul(1000)));
+        epoch.saturating_add(time_us.saturating_mul(1000))
+    }
 }
 
 #[derive(Default)]
@@ -82,12 +113,19 @@ impl Tap {
         self.alive.store(false, Ordering::SeqCst);
     }
 
+    /// Sets the session's epoch (host wall-clock ns at device time 0, from its
+    /// handshake): from now on messages are stamped with the recording's log times.
+    pub fn set_epoch(&self, epoch_ns: u64) {
+        let mut w = self.watch.lock().unwrap_or_else(|p| p.into_inner());
+        w.epoch_ns = Some(epoch_ns);
+    }
+
     fn observe(&self, bytes: &[u8]) {
         let mut w = self.watch.lock().unwrap_or_else(|p| p.into_inner());
         let w = &mut *w;
         let mut samples = 0u64;
         let mut lost = 0u64;
-        let mut out: Vec<LiveMessage> = Vec::new();
+        let mut out: Vec<(u64, LiveMessage)> = Vec::new();
         let mut decoder = std::mem::take(&mut w.decoder);
         decoder.feed_all::<DeviceMessage>(bytes, |frame| match frame {
             Err(e) => w.counters.count_error(e),
@@ -107,7 +145,7 @@ impl Tap {
                             }
                             w.last_index = Some(s.index);
                             w.last_time_us = s.time_us;
-                            out.push(LiveMessage::Telemetry(TelemetryRecord::from(s)));
+                            out.push((s.time_us, LiveMessage::Telemetry(TelemetryRecord::from(s))));
                         }
                     }
                     DeviceMessage::Event(e) => {
@@ -119,26 +157,29 @@ impl Tap {
                             // Telemetry pauses between experiments: not a loss.
                             w.last_index = None;
                         }
-                        out.push(LiveMessage::Event(EventRecord::from(&e)));
+                        out.push((e.time_us, LiveMessage::Event(EventRecord::from(&e))));
                     }
                     DeviceMessage::Status(s) => {
-                        out.push(LiveMessage::Link(LinkRecord::from_counters(
-                            s.time_us, &s.link,
-                        )));
+                        out.push((
+                            s.time_us,
+                            LiveMessage::Link(LinkRecord::from_counters(s.time_us, &s.link)),
+                        ));
                     }
                     _ => {}
                 }
             }
         });
         w.decoder = decoder;
+        let stamped: Vec<(u64, LiveMessage)> =
+            out.into_iter().map(|(t, m)| (w.log_time(t), m)).collect();
         let host = LinkRecord::from_counters(w.last_time_us, &w.counters);
         self.shared.with_link(|l| {
             l.host = host;
             l.samples += samples;
             l.samples_lost += lost;
         });
-        for m in out {
-            self.live.publish(m);
+        for (t, m) in stamped {
+            self.live.publish_at(Some(t), m);
         }
     }
 }
@@ -159,6 +200,55 @@ impl EmergencyLine for Tap {
             w.wake();
         }
         true
+    }
+}
+
+/// The daemon's [`LinkWatch`]: each link a campaign or traverse opens gets a [`Tap`]
+/// of its own, told its session's epoch after the handshake, and an emergency stop
+/// goes to every link still open (concurrent mock experiments included).
+pub struct TapWatch {
+    shared: Arc<Shared>,
+    taps: Mutex<Vec<Weak<Tap>>>,
+}
+
+impl TapWatch {
+    /// A watch reporting into `shared`; the caller makes it the emergency line.
+    pub fn new(shared: Arc<Shared>) -> Arc<Self> {
+        Arc::new(Self {
+            shared,
+            taps: Mutex::new(Vec::new()),
+        })
+    }
+}
+
+impl LinkWatch for TapWatch {
+    fn watch(&self, stream: BoxStream) -> WatchedLink {
+        let tap = Tap::new(self.shared.clone());
+        let tapped = tap.wrap(stream);
+        let mut taps = self.taps.lock().unwrap_or_else(|p| p.into_inner());
+        // A link whose session is gone has dropped its tap.
+        taps.retain(|t| t.strong_count() > 0);
+        taps.push(Arc::downgrade(&tap));
+        WatchedLink {
+            stream: Box::new(tapped),
+            on_connected: Box::new(move |epoch_ns| tap.set_epoch(epoch_ns)),
+        }
+    }
+}
+
+impl EmergencyLine for TapWatch {
+    fn emergency_stop(&self) -> bool {
+        let taps: Vec<Arc<Tap>> = self
+            .taps
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .iter()
+            .filter_map(Weak::upgrade)
+            .collect();
+        // Every open link gets the stop, whichever answered first.
+        taps.iter()
+            .map(|t| t.emergency_stop())
+            .fold(false, |reached, r| reached | r)
     }
 }
 
@@ -263,6 +353,7 @@ mod tests {
     use super::*;
     use crate::queue::Queue;
     use hopbench_protocol::{Sample, TelemetryBatch};
+    use hopbench_recording::PhaseName;
     use tokio::io::{AsyncReadExt, AsyncWriteExt};
 
     fn shared(dir: &std::path::Path) -> Arc<Shared> {
@@ -353,6 +444,74 @@ mod tests {
         device.read_exact(&mut got).await.unwrap();
         assert_eq!(&got[..4], &[5, 6, 7, 0]);
         assert_eq!(&got[4..], &expected[..]);
+    }
+
+    #[tokio::test]
+    async fn live_messages_carry_the_log_times_of_the_recording() {
+        use hopbench_bench::campaign::file::DEFAULT_CONTROLLER;
+        use hopbench_bench::campaign::flight::{Flyer, Target};
+        use hopbench_bench::experiment::{BrakeMode, ExperimentSpec};
+        use hopbench_model::params::Params;
+        use hopbench_recording::TOPIC_TELEMETRY;
+        use std::collections::BTreeMap;
+        use tokio_util::sync::CancellationToken;
+
+        let dir = tempfile::tempdir().unwrap();
+        let shared = Arc::new(Shared::new(
+            dir.path().to_path_buf(),
+            Queue::open(dir.path()).unwrap(),
+            "mock".into(),
+            LiveFeed::new(1 << 16),
+        ));
+        let mut sub = shared.live.subscribe();
+        // A 1.5 s brake on the flat-out mock, watched as the daemon watches campaigns.
+        let target = Target::mock().watched(TapWatch::new(shared.clone()));
+        drop(shared);
+        let mut flyer = Flyer::new(target, Params::default_paper(), &DEFAULT_CONTROLLER).unwrap();
+        let spec = ExperimentSpec::new("t", 300.0, BrakeMode::Ramp { time_s: 1.5 });
+        let path = dir.path().join("t.mcap");
+        let outcome = flyer
+            .fly(&spec, 7, &path, &CancellationToken::new())
+            .await
+            .unwrap();
+        assert_eq!(outcome.outcome, hopbench_recording::Outcome::Completed);
+        // The feed ends with its last publisher.
+        drop(flyer);
+        let mut live: BTreeMap<u32, (u64, PhaseName)> = BTreeMap::new();
+        while let Some(m) = sub.next_stamped().await {
+            match m.message {
+                LiveMessage::Telemetry(t) => {
+                    live.insert(t.index, (m.log_time_ns.expect("stamped"), t.phase));
+                }
+                LiveMessage::Lagged { missed } => panic!("lost {missed} messages"),
+                _ => assert!(m.log_time_ns.is_some(), "{m:?}"),
+            }
+        }
+        let bytes = std::fs::read(&path).unwrap();
+        let mut recorded: BTreeMap<u32, u64> = BTreeMap::new();
+        for m in mcap::MessageStream::new(&bytes).unwrap() {
+            let m = m.unwrap();
+            if m.channel.topic == TOPIC_TELEMETRY {
+                let t: TelemetryRecord = serde_json::from_slice(&m.data).unwrap();
+                recorded.insert(t.index, m.log_time);
+            }
+        }
+        assert!(recorded.len() > 1000, "{} samples", recorded.len());
+        for (index, log_time) in &recorded {
+            assert_eq!(
+                live.get(index).map(|l| l.0),
+                Some(*log_time),
+                "sample {index}"
+            );
+        }
+        // On the viewer's axis the brake spans its device time.
+        let brake: Vec<u64> = live
+            .values()
+            .filter(|l| l.1 == PhaseName::Brake)
+            .map(|l| l.0)
+            .collect();
+        let span_s = (brake.last().unwrap() - brake.first().unwrap()) as f64 * 1e-9;
+        assert!((span_s - 1.5).abs() < 0.01, "the brake spans {span_s} s");
     }
 
     #[tokio::test]

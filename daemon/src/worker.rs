@@ -7,6 +7,7 @@
 //! so nothing it finished is redone.
 
 use std::future::Future;
+use std::path::PathBuf;
 use std::pin::Pin;
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
@@ -15,8 +16,18 @@ use tokio::sync::watch;
 use tokio_util::sync::CancellationToken;
 
 use super::api::{JobInfo, JobState, Progress};
-use super::device::{Connected, DeviceManager};
+use super::device::{Connected, DeviceError, DeviceManager};
 use super::state::{RunningJob, Shared, StopReason};
+use hopbench_bench::campaign::plan::PlanningError;
+use hopbench_bench::campaign::runner::RunError;
+use hopbench_bench::campaign::traverse::TraverseError;
+use hopbench_bench::campaign::CampaignFileError;
+use hopbench_bench::experiment::ExperimentError;
+use hopbench_bench::link::session::SessionError;
+use hopbench_model::experiment::ConfigError;
+use hopbench_model::params::ParamsError;
+use hopbench_model::planner::PlanError;
+use hopbench_recording::writer::RecorderError;
 
 /// Device time allowed to bring the device to Idle before a job.
 pub const IDLE_WITHIN: Duration = Duration::from_secs(10);
@@ -24,21 +35,89 @@ pub const IDLE_WITHIN: Duration = Duration::from_secs(10);
 pub const IDLE_PROBE: Duration = Duration::from_secs(1);
 
 /// How a job ended, as the executor saw it.
-#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[derive(Debug, thiserror::Error)]
 pub enum JobError {
     /// The job cannot succeed (bad file, planning error, recorder failure).
-    #[error("{0}")]
-    Failed(String),
+    #[error(transparent)]
+    Failed(#[from] JobFailure),
     /// The device went away mid-job: resumed after the reconnection.
     #[error("device lost: {0}")]
-    DeviceLost(String),
+    DeviceLost(#[source] JobFailure),
     /// The job stopped because it was told to (cancel, emergency stop, shutdown).
-    #[error("stopped: {0}")]
-    Stopped(String),
+    #[error("stopped")]
+    Stopped,
 }
 
-/// Reports progress of the running job.
-pub type ProgressFn<'a> = &'a (dyn Fn(Progress) + Send + Sync);
+impl JobError {
+    /// A job that cannot succeed, because of `e`.
+    pub fn failed(e: impl Into<JobFailure>) -> Self {
+        JobError::Failed(e.into())
+    }
+
+    /// A job cut short by the device going away, because of `e`.
+    pub fn device_lost(e: impl Into<JobFailure>) -> Self {
+        JobError::DeviceLost(e.into())
+    }
+}
+
+/// What went wrong in a job, with its source.
+#[derive(Debug, thiserror::Error)]
+pub enum JobFailure {
+    /// The robot file was refused.
+    #[error(transparent)]
+    Params(#[from] ParamsError),
+    /// The campaign file was refused.
+    #[error(transparent)]
+    CampaignFile(#[from] CampaignFileError),
+    /// The campaign could not be planned.
+    #[error(transparent)]
+    Planning(#[from] PlanningError),
+    /// A brake could not be planned.
+    #[error(transparent)]
+    Plan(#[from] PlanError),
+    /// The campaign stopped.
+    #[error(transparent)]
+    Campaign(#[from] RunError),
+    /// The traverse stopped.
+    #[error(transparent)]
+    Traverse(#[from] TraverseError),
+    /// The device could not be opened.
+    #[error(transparent)]
+    Device(#[from] DeviceError),
+    /// The session with the device failed.
+    #[error(transparent)]
+    Session(#[from] SessionError),
+    /// No controller configuration fits the device.
+    #[error(transparent)]
+    Config(#[from] ConfigError),
+    /// The recording could not be written.
+    #[error(transparent)]
+    Recorder(#[from] RecorderError),
+    /// The experiment could not run.
+    #[error(transparent)]
+    Experiment(#[from] ExperimentError),
+    /// The job's folder could not be made.
+    #[error("{path}: {source}")]
+    Io {
+        /// The folder.
+        path: PathBuf,
+        /// What the system said.
+        #[source]
+        source: std::io::Error,
+    },
+    /// The job's task panicked.
+    #[error("the job's task ended abnormally: {0}")]
+    Task(#[from] tokio::task::JoinError),
+    /// The job's result could not be written out.
+    #[error("cannot write the job's result: {0}")]
+    Result(#[from] serde_json::Error),
+    /// The job's spec cannot be run (jobs are checked when submitted).
+    #[error("{0}")]
+    Spec(&'static str),
+}
+
+/// Reports progress of the running job (from any thread).
+pub type ProgressFn = Arc<dyn Fn(Progress) + Send + Sync>;
 
 /// The future an [`Executor`] returns.
 pub type JobFuture<'a> =
@@ -56,20 +135,16 @@ pub trait Executor: Send + Sync {
         job: &'a JobInfo,
         resume: bool,
         stop: &'a CancellationToken,
-        progress: ProgressFn<'a>,
+        progress: ProgressFn,
     ) -> JobFuture<'a>;
 }
 
-/// Runs the queue until `shutdown` fires.
-pub async fn run(
-    shared: Arc<Shared>,
-    mut device: DeviceManager,
-    executor: Arc<dyn Executor>,
-    shutdown: CancellationToken,
-) {
+/// Runs the queue until the daemon's shutdown token fires.
+pub async fn run(shared: Arc<Shared>, mut device: DeviceManager, executor: Arc<dyn Executor>) {
+    let shutdown = shared.shutdown().clone();
     let mut conn: Option<Connected> = None;
     loop {
-        if shutdown.is_cancelled() || shared.shutting_down() {
+        if shutdown.is_cancelled() {
             return;
         }
         let Some(c) = conn.as_mut() else {
@@ -113,7 +188,7 @@ pub async fn run(
             Ok(Some(j)) => j,
         };
         shared.publish_job(&job);
-        let stop = shutdown.child_token();
+        let stop = shared.job_token();
         let (done_tx, done_rx) = watch::channel(false);
         let running = RunningJob {
             id: job.id,
@@ -124,20 +199,21 @@ pub async fn run(
         shared.set_current(Some(running.clone()));
         let progress_shared = shared.clone();
         let id = job.id;
-        let progress = move |p: Progress| {
+        let progress: ProgressFn = Arc::new(move |p: Progress| {
             if let Some(j) = progress_shared.with_queue(|q| q.set_progress(id, p)) {
                 progress_shared.publish_job(&j);
             }
-        };
+        });
         // The job opens the device itself; the idle session is closed for it.
         conn = None;
         let result = executor
-            .execute(&mut device, &job, resume, &stop, &progress)
+            .execute(&mut device, &job, resume, &stop, progress)
             .await;
-        let reason = *running
+        let asked = *running
             .stop_reason
             .lock()
             .unwrap_or_else(|p| p.into_inner());
+        let reason = asked.or(shutdown.is_cancelled().then_some(StopReason::Shutdown));
         match (reason, result) {
             (Some(StopReason::Cancel), _) => shared.end_job(
                 id,
@@ -149,7 +225,7 @@ pub async fn run(
             // daemon restarts.
             (Some(StopReason::EmergencyStop | StopReason::Shutdown), _) => {}
             // Left running: the job resumes through its journal once reconnected.
-            (None, Err(JobError::DeviceLost(e))) => device.mark_disconnected(Some(e)),
+            (None, Err(JobError::DeviceLost(e))) => device.mark_disconnected(Some(e.to_string())),
             (None, Ok(result)) => shared.end_job(id, JobState::Done, None, Some(result)),
             (None, Err(e)) => shared.end_job(id, JobState::Failed, Some(e.to_string()), None),
         }

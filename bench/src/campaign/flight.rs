@@ -1,7 +1,13 @@
 //! Flying one experiment spec on the campaign's device and recording it: a fresh,
-//! seeded in-process mock per experiment, or one session with a serial device kept
-//! for the whole run. Used by the campaign runner and by traverses.
+//! seeded in-process mock per experiment, one session with a serial device kept for
+//! the whole run, or one session on a device the caller already holds open (the
+//! daemon's). Used by the campaign runner and by traverses.
+//!
+//! Every link a flyer opens can pass through the caller's [`LinkWatch`] before the
+//! handshake: the daemon sees the bytes of every experiment that way (its live feed,
+//! link health and emergency stop), whichever device they fly on.
 use std::path::Path;
+use std::sync::Arc;
 
 use tokio_util::sync::CancellationToken;
 
@@ -36,30 +42,130 @@ pub enum FlightError {
     Recording(#[from] RecorderError),
 }
 
-/// Which device experiments fly on.
-#[derive(Debug, Clone, PartialEq, Eq)]
-pub enum Target {
+impl FlightError {
+    /// Whether the device itself failed: it could not be opened or its link ended or
+    /// went silent, as opposed to a refused design, a device that answered "no", or
+    /// a recording that could not be written. A holder of the device (the daemon)
+    /// reconnects and resumes after the first kind.
+    pub fn is_device_lost(&self) -> bool {
+        match self {
+            FlightError::Open(e) => !matches!(e, OpenError::Mock(_)),
+            FlightError::Session(e) => matches!(
+                e,
+                SessionError::Disconnected(_)
+                    | SessionError::LinkSilent(_)
+                    | SessionError::NoReply { .. }
+            ),
+            FlightError::Design(_) | FlightError::Experiment(_) | FlightError::Recording(_) => {
+                false
+            }
+        }
+    }
+}
+
+/// A device the caller holds open and lends to a flyer (the daemon lends its board):
+/// one session over it for the whole run.
+pub trait OpenDevice: Send + Sync {
+    /// The device's stream for a new session. Once the link has ended (an unplug),
+    /// [`OpenError::Ended`] until the holder has reconnected it.
+    fn open(&self) -> Result<BoxStream, OpenError>;
+}
+
+/// Sees every device link a flyer opens, before its handshake.
+pub trait LinkWatch: Send + Sync {
+    /// Wraps the stream of a new link; the session runs on the returned one.
+    fn watch(&self, stream: BoxStream) -> WatchedLink;
+}
+
+/// A link as a [`LinkWatch`] handed it back.
+pub struct WatchedLink {
+    /// The stream the session runs on.
+    pub stream: BoxStream,
+    /// Told the session's clock once the handshake is done: the host wall-clock time
+    /// at device time 0, ns since the Unix epoch, the time base of the recording
+    /// (`log_time_ns = epoch_ns + time_us * 1000`).
+    pub on_connected: Box<dyn FnOnce(u64) + Send>,
+}
+
+/// The kinds of device experiments fly on.
+#[derive(Clone)]
+pub enum Device {
     /// A fresh in-process mock for each experiment.
     Mock,
     /// One serial device (a board or a PTY from `hopbench mock --pty`).
     Serial(String),
+    /// A device the caller holds open.
+    Open(Arc<dyn OpenDevice>),
+}
+
+/// Which device experiments fly on, and who watches their links.
+#[derive(Clone)]
+pub struct Target {
+    /// The device.
+    pub device: Device,
+    /// Sees every link opened to it, if set.
+    pub watch: Option<Arc<dyn LinkWatch>>,
+}
+
+impl std::fmt::Debug for Target {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let device = match &self.device {
+            Device::Mock => "mock".to_string(),
+            Device::Serial(p) => p.clone(),
+            Device::Open(_) => "an open device".to_string(),
+        };
+        f.debug_struct("Target")
+            .field("device", &device)
+            .field("watched", &self.watch.is_some())
+            .finish()
+    }
 }
 
 impl Target {
+    /// A fresh in-process mock per experiment, unwatched.
+    pub fn mock() -> Self {
+        Self::of(Device::Mock)
+    }
+
+    /// One serial device by path, unwatched.
+    pub fn serial(path: impl Into<String>) -> Self {
+        Self::of(Device::Serial(path.into()))
+    }
+
+    /// A device the caller holds open, unwatched.
+    pub fn open(device: Arc<dyn OpenDevice>) -> Self {
+        Self::of(Device::Open(device))
+    }
+
+    fn of(device: Device) -> Self {
+        Self {
+            device,
+            watch: None,
+        }
+    }
+
+    /// The same device with every link passing through `watch`.
+    pub fn watched(self, watch: Arc<dyn LinkWatch>) -> Self {
+        Self {
+            watch: Some(watch),
+            ..self
+        }
+    }
+
     /// Resolves `--device`: `auto` finds the attached board now.
     pub fn from_spec(spec: &DeviceSpec) -> Result<Self, FlightError> {
         Ok(match spec {
-            DeviceSpec::Mock => Target::Mock,
-            DeviceSpec::Auto => Target::Serial(
+            DeviceSpec::Mock => Target::mock(),
+            DeviceSpec::Auto => Target::serial(
                 crate::link::transport::serial::find_auto().map_err(OpenError::from)?,
             ),
-            DeviceSpec::Path(p) => Target::Serial(p.display().to_string()),
+            DeviceSpec::Path(p) => Target::serial(p.display().to_string()),
         })
     }
 
     /// Whether experiments can fly concurrently (one simulated device each).
     pub fn is_mock(&self) -> bool {
-        matches!(self, Target::Mock)
+        matches!(self.device, Device::Mock)
     }
 }
 
@@ -70,19 +176,31 @@ pub struct Flyer {
     target: Target,
     params: Params,
     controller: ControllerSpec,
-    serial: Option<Session>,
+    /// The session kept for the run on a serial or open device.
+    session: Option<Session>,
     faults: FaultConfig,
 }
 
-/// Connects to the device and sends it [`device_config`], the one configuration
-/// every command sends for `controller`.
+/// Connects to the device (through `watch`, if any) and sends it [`device_config`],
+/// the one configuration every command sends for `controller`.
 async fn configured(
     stream: BoxStream,
+    watch: Option<&Arc<dyn LinkWatch>>,
     params: &Params,
     controller: &ControllerSpec,
     decimation: u16,
 ) -> Result<Session, FlightError> {
+    let (stream, on_connected) = match watch {
+        Some(w) => {
+            let l = w.watch(stream);
+            (l.stream, Some(l.on_connected))
+        }
+        None => (stream, None),
+    };
     let mut s = Session::connect(stream, SessionOptions::default()).await?;
+    if let Some(f) = on_connected {
+        f(s.epoch_ns());
+    }
     let cfg = device_config(params, controller, &s.info().facts(), decimation)?;
     s.configure(cfg).await?;
     Ok(s)
@@ -98,7 +216,7 @@ impl Flyer {
             target,
             params,
             controller: *spec,
-            serial: None,
+            session: None,
             faults: FaultConfig::default(),
         })
     }
@@ -120,8 +238,12 @@ impl Flyer {
         path: &Path,
         shutdown: &CancellationToken,
     ) -> Result<ExperimentOutcome, FlightError> {
-        match self.target.clone() {
-            Target::Mock => {
+        let watch = self.target.watch.clone();
+        if self.session.is_some() && !self.target.is_mock() {
+            return self.fly_kept(spec, path, shutdown).await;
+        }
+        let stream: BoxStream = match &self.target.device {
+            Device::Mock => {
                 let mut params = self.params.clone();
                 params
                     .mock
@@ -139,34 +261,52 @@ impl Flyer {
                     hopbench_sim::spawn_in_process(&params, options, stop.clone())
                         .map_err(OpenError::from)?;
                 let result = async {
-                    let mut session =
-                        configured(Box::new(stream), &params, &self.controller, spec.decimation)
-                            .await?;
+                    let mut session = configured(
+                        Box::new(stream),
+                        watch.as_ref(),
+                        &params,
+                        &self.controller,
+                        spec.decimation,
+                    )
+                    .await?;
                     record(&mut session, &params, spec, path, shutdown).await
                 }
                 .await;
                 stop.cancel();
                 let _ = handle.await;
-                result
+                return result;
             }
-            Target::Serial(port) => {
-                if self.serial.is_none() {
-                    let stream: BoxStream = Box::new(
-                        crate::link::transport::serial::open(&port).map_err(OpenError::from)?,
-                    );
-                    let session =
-                        configured(stream, &self.params, &self.controller, spec.decimation).await?;
-                    self.serial = Some(session);
-                }
-                let session = self.serial.as_mut().expect("connected above");
-                let result = record(session, &self.params, spec, path, shutdown).await;
-                if session.closed().is_some() {
-                    // The device went away: reconnect before the next experiment.
-                    self.serial = None;
-                }
-                result
+            Device::Serial(port) => {
+                Box::new(crate::link::transport::serial::open(port).map_err(OpenError::from)?)
             }
+            Device::Open(device) => device.open()?,
+        };
+        let session = configured(
+            stream,
+            watch.as_ref(),
+            &self.params,
+            &self.controller,
+            spec.decimation,
+        )
+        .await?;
+        self.session = Some(session);
+        self.fly_kept(spec, path, shutdown).await
+    }
+
+    /// Flies on the session kept for the run.
+    async fn fly_kept(
+        &mut self,
+        spec: &ExperimentSpec,
+        path: &Path,
+        shutdown: &CancellationToken,
+    ) -> Result<ExperimentOutcome, FlightError> {
+        let session = self.session.as_mut().expect("connected before");
+        let result = record(session, &self.params, spec, path, shutdown).await;
+        if session.closed().is_some() {
+            // The device went away: reconnect before the next experiment.
+            self.session = None;
         }
+        result
     }
 }
 

@@ -9,17 +9,20 @@
 //! nor on an interruption. With a real board there is one device: one worker, one
 //! session for the whole campaign.
 //!
+//! The device is a [`Target`]: the mock, a serial port, or a device the caller holds
+//! open (the daemon's), with the caller's [`super::flight::LinkWatch`] on every link.
+//! Progress goes to the caller's function ([`super::progress`]) after every
+//! journaled attempt.
+//!
 //! A shutdown request (Ctrl-C, SIGTERM) is one signal for everything: each worker
 //! stops its motor (a controlled stop inside the experiment), no new experiment
 //! starts, and the experiments cut short are not journaled, so `--resume` flies them
 //! again; nothing journaled is redone.
 use std::collections::VecDeque;
-use std::io::IsTerminal;
 use std::path::{Path, PathBuf};
 use std::sync::{mpsc, Mutex};
 use std::time::Instant;
 
-use indicatif::{ProgressBar, ProgressStyle};
 use serde::Serialize;
 use tokio_util::sync::CancellationToken;
 
@@ -29,9 +32,9 @@ use super::journal::{
     sha256_bytes, sha256_file, AttemptVerdict, Journal, JournalEntry, JournalError, JournalHeader,
 };
 use super::plan::{campaign_params, device_seed, PlannedExperiment, PlanningError, ResolvedPlan};
+use super::progress::{Progress, Step};
 use super::schedule::{next_round, recording_name, Task};
 use crate::experiment::ExperimentSpec;
-use crate::link::transport::DeviceSpec;
 use crate::replay::{self, ModelChoice, ReplayOptions, Report, Verdict};
 use hopbench_model::params::{Params, ParamsError};
 use hopbench_recording::writer::partial_path;
@@ -91,17 +94,49 @@ pub enum RunError {
     /// The device could not be reached or a recording could not be written; the
     /// campaign stopped there (resume with `--resume`).
     #[error(
-        "experiment {id}: {reason}; every journaled experiment is kept: continue with --resume"
+        "experiment {id}: {source}; every journaled experiment is kept: continue with --resume"
     )]
     Experiment {
-        /// The experiment.
+        /// The experiment (`-` when a worker failed before its first one).
         id: String,
         /// What failed.
-        reason: String,
+        #[source]
+        source: AttemptError,
     },
     /// The final replay failed.
     #[error("replay of the campaign folder: {0}")]
     Replay(#[from] replay::ReplayError),
+}
+
+/// Why one attempt could not be flown, scored or journaled (see
+/// [`RunError::Experiment`]).
+#[derive(Debug, thiserror::Error)]
+pub enum AttemptError {
+    /// The device, the design or the recording failed.
+    #[error(transparent)]
+    Flight(#[from] FlightError),
+    /// The recording could not be scored.
+    #[error("scoring {path}: {source}")]
+    Score {
+        /// The recording.
+        path: PathBuf,
+        /// What the replay said.
+        #[source]
+        source: replay::ReplayError,
+    },
+    /// The recording's checksum could not be computed.
+    #[error(transparent)]
+    Checksum(#[from] JournalError),
+    /// A worker could not start its runtime.
+    #[error("cannot start a runtime: {0}")]
+    Runtime(#[source] std::io::Error),
+}
+
+impl AttemptError {
+    /// Whether the device itself failed ([`FlightError::is_device_lost`]).
+    pub fn is_device_lost(&self) -> bool {
+        matches!(self, AttemptError::Flight(e) if e.is_device_lost())
+    }
 }
 
 /// A campaign loaded, validated and planned; nothing has moved yet.
@@ -151,16 +186,14 @@ impl Prepared {
 /// How to run.
 #[derive(Debug, Clone)]
 pub struct RunOptions {
-    /// The device.
-    pub device: DeviceSpec,
+    /// The device, and who watches its links.
+    pub target: Target,
     /// Output folder.
     pub out: PathBuf,
     /// Continue the journal in `out` instead of starting a new campaign.
     pub resume: bool,
     /// Concurrent experiments (mock only); `None`: one per core with the mock.
     pub workers: Option<usize>,
-    /// Draw the progress bar (only drawn on a terminal).
-    pub progress: bool,
     /// Link faults injected into the simulated devices (none by default; tests).
     pub mock_faults: FaultConfig,
 }
@@ -329,7 +362,7 @@ enum WorkerReport {
     /// The device or the recorder failed: the campaign stops.
     Failed {
         id: String,
-        reason: String,
+        source: AttemptError,
     },
 }
 
@@ -356,9 +389,9 @@ pub fn attempt_verdict(v: Verdict) -> AttemptVerdict {
 async fn fly(ctx: &Ctx<'_>, task: Task, flyer: &mut Flyer) -> WorkerReport {
     let prepared = ctx.prepared;
     let e = &prepared.plan.experiments[task.experiment];
-    let failed = |reason: String| WorkerReport::Failed {
+    let failed = |source: AttemptError| WorkerReport::Failed {
         id: e.id.clone(),
-        reason,
+        source,
     };
     let name = recording_name(&e.id, task.attempt);
     let path = ctx.out.join(&name);
@@ -366,14 +399,19 @@ async fn fly(ctx: &Ctx<'_>, task: Task, flyer: &mut Flyer) -> WorkerReport {
     let seed = device_seed(prepared.campaign.seed, &e.id, task.attempt);
     let outcome = match flyer.fly(&spec, seed, &path, ctx.shutdown).await {
         Ok(o) => o,
-        Err(err) => return failed(err.to_string()),
+        Err(err) => return failed(err.into()),
     };
     if ctx.shutdown.is_cancelled() && outcome.outcome == Outcome::Aborted {
         return WorkerReport::Interrupted;
     }
     let scored = match replay::score_file(&path, &ctx.replay) {
         Ok(f) => f,
-        Err(err) => return failed(format!("scoring {}: {err}", path.display())),
+        Err(source) => {
+            return failed(AttemptError::Score {
+                path: path.clone(),
+                source,
+            })
+        }
     };
     let (mut verdict, mut reason) = match scored.experiments.iter().find(|r| r.id == e.id) {
         Some(r) => (attempt_verdict(r.verdict), r.reason.clone()),
@@ -389,7 +427,7 @@ async fn fly(ctx: &Ctx<'_>, task: Task, flyer: &mut Flyer) -> WorkerReport {
     }
     let sha256 = match sha256_file(&path) {
         Ok(s) => s,
-        Err(err) => return failed(err.to_string()),
+        Err(err) => return failed(err.into()),
     };
     WorkerReport::Flown(Box::new(Flown {
         entry: JournalEntry {
@@ -424,7 +462,7 @@ fn worker(
         Err(err) => {
             let _ = tx.send(WorkerReport::Failed {
                 id: "-".into(),
-                reason: format!("cannot start a runtime: {err}"),
+                source: AttemptError::Runtime(err),
             });
             return;
         }
@@ -438,7 +476,7 @@ fn worker(
         Err(err) => {
             let _ = tx.send(WorkerReport::Failed {
                 id: "-".into(),
-                reason: err.to_string(),
+                source: err.into(),
             });
             return;
         }
@@ -479,7 +517,9 @@ fn latest_verdicts(entries: &[JournalEntry]) -> (usize, usize, usize) {
     (latest.len(), pass, invalid)
 }
 
-fn progress_message(entries: &[JournalEntry]) -> String {
+/// The pass rate over the latest attempt of each experiment and the count still
+/// invalid, as the progress bar shows them.
+pub fn progress_message(entries: &[JournalEntry]) -> String {
     let (n, pass, invalid) = latest_verdicts(entries);
     let scored = n - invalid;
     if scored == 0 {
@@ -493,13 +533,15 @@ fn progress_message(entries: &[JournalEntry]) -> String {
 }
 
 /// Runs the campaign into `options.out` until done or interrupted, then replays the
-/// folder. `shutdown` is the one shutdown signal (Ctrl-C, SIGTERM).
+/// folder. `shutdown` is the one shutdown signal (Ctrl-C, SIGTERM); `on_progress` is
+/// called on this thread at the start and after every journaled attempt.
 pub fn run(
     prepared: &Prepared,
     options: &RunOptions,
     shutdown: &CancellationToken,
+    mut on_progress: impl FnMut(Progress<'_>),
 ) -> Result<RunSummary, RunError> {
-    let target = Target::from_spec(&options.device)?;
+    let target = options.target.clone();
     let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
     let workers = match (target.is_mock(), options.workers) {
         (true, Some(n)) => n.max(1),
@@ -521,23 +563,14 @@ pub fn run(
         faults: options.mock_faults,
     };
 
-    let bar = if options.progress && std::io::stderr().is_terminal() {
-        ProgressBar::new(0)
-    } else {
-        ProgressBar::hidden()
-    };
-    bar.set_style(
-        ProgressStyle::with_template(
-            "{spinner} [{elapsed_precise}] {bar:30} {pos}/{len} experiments, ETA {eta} · {msg}",
-        )
-        .expect("valid template"),
-    );
-    let plan_len = prepared.plan.experiments.len() as u64;
-    let done_now = |entries: &[JournalEntry]| latest_verdicts(entries).0 as u64;
-    bar.set_length(plan_len);
-    bar.set_position(done_now(&entries));
-    bar.set_message(progress_message(&entries));
-    bar.reset_eta();
+    // Every planned experiment once, and every retry journaled or scheduled.
+    let mut total = prepared.plan.experiments.len() as u64
+        + entries.iter().filter(|e| e.attempt > 1).count() as u64;
+    on_progress(Progress {
+        done: entries.len() as u64,
+        total,
+        step: None,
+    });
 
     let started = Instant::now();
     let mut flown = Vec::new();
@@ -550,10 +583,7 @@ pub fn run(
             break;
         }
         clear_unfinished(out, &prepared.plan, &tasks)?;
-        let retry_round = tasks.iter().any(|t| t.attempt > 1);
-        if retry_round {
-            bar.inc_length(tasks.len() as u64);
-        }
+        total += tasks.iter().filter(|t| t.attempt > 1).count() as u64;
         let n = tasks.len().min(workers).max(1);
         let queue = Mutex::new(VecDeque::from(tasks));
         let (tx, rx) = mpsc::channel();
@@ -571,13 +601,19 @@ pub fn run(
                         device_time_s += f.device_time_s;
                         entries.push(f.entry.clone());
                         flown.push(*f);
-                        bar.inc(1);
-                        bar.set_message(progress_message(&entries));
+                        on_progress(Progress {
+                            done: entries.len() as u64,
+                            total,
+                            step: Some(Step::Attempt {
+                                entry: entries.last().expect("just pushed"),
+                                journal: &entries,
+                            }),
+                        });
                     }
                     WorkerReport::Interrupted => {}
-                    WorkerReport::Failed { id, reason } => {
+                    WorkerReport::Failed { id, source } => {
                         stop.cancel();
-                        failure.get_or_insert(RunError::Experiment { id, reason });
+                        failure.get_or_insert(RunError::Experiment { id, source });
                     }
                 }
             }
@@ -587,7 +623,6 @@ pub fn run(
             break;
         }
     }
-    bar.finish_and_clear();
     let wall_s = started.elapsed().as_secs_f64();
     if let Some(f) = failure {
         return Err(f);
@@ -615,47 +650,6 @@ pub fn run(
     })
 }
 
-/// Waits for Ctrl-C or SIGTERM and cancels `shutdown` (the one shutdown signal);
-/// returns when either happened or `done` is cancelled.
-pub async fn watch_signals(shutdown: CancellationToken, done: CancellationToken) {
-    #[cfg(unix)]
-    let term = async {
-        match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
-            Ok(mut s) => {
-                s.recv().await;
-            }
-            Err(_) => std::future::pending::<()>().await,
-        }
-    };
-    #[cfg(not(unix))]
-    let term = std::future::pending::<()>();
-    tokio::select! {
-        _ = tokio::signal::ctrl_c() => shutdown.cancel(),
-        _ = term => shutdown.cancel(),
-        _ = done.cancelled() => {}
-    }
-}
-
-/// Runs `f` with a thread that turns Ctrl-C and SIGTERM into `shutdown`.
-pub fn with_signals<T>(shutdown: &CancellationToken, f: impl FnOnce() -> T) -> T {
-    let done = CancellationToken::new();
-    let watcher = {
-        let (shutdown, done) = (shutdown.clone(), done.clone());
-        std::thread::spawn(move || {
-            if let Ok(rt) = tokio::runtime::Builder::new_current_thread()
-                .enable_all()
-                .build()
-            {
-                rt.block_on(watch_signals(shutdown, done));
-            }
-        })
-    };
-    let out = f();
-    done.cancel();
-    let _ = watcher.join();
-    out
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -671,11 +665,10 @@ mod tests {
 
     fn options(out: &Path, resume: bool) -> RunOptions {
         RunOptions {
-            device: DeviceSpec::Mock,
+            target: Target::mock(),
             out: out.to_path_buf(),
             resume,
             workers: Some(1),
-            progress: false,
             mock_faults: FaultConfig::default(),
         }
     }
@@ -686,7 +679,7 @@ mod tests {
         let out = dir.path().join("out");
         let p = prepared(dir.path(), TINY);
         let none = CancellationToken::new();
-        let s = run(&p, &options(&out, false), &none).unwrap();
+        let s = run(&p, &options(&out, false), &none, |_| {}).unwrap();
         assert!(!s.interrupted);
         assert_eq!(s.flown.len(), 1);
         assert!(s.device_time_s > 0.0);
@@ -703,11 +696,11 @@ mod tests {
 
         // A new campaign into the same folder is refused.
         assert!(matches!(
-            run(&p, &options(&out, false), &none),
+            run(&p, &options(&out, false), &none, |_| {}),
             Err(RunError::Journal(JournalError::Exists(_)))
         ));
         // Resuming a finished campaign flies nothing and reports the same.
-        let again = run(&p, &options(&out, true), &none).unwrap();
+        let again = run(&p, &options(&out, true), &none, |_| {}).unwrap();
         assert!(again.flown.is_empty());
         assert_eq!(again.resumed_attempts, 1);
         assert_eq!(
@@ -717,7 +710,7 @@ mod tests {
         // Resuming with another plan is refused.
         let changed = prepared(dir.path(), &format!("tolerance = 0.2\n{TINY}"));
         assert!(matches!(
-            run(&changed, &options(&out, true), &none),
+            run(&changed, &options(&out, true), &none, |_| {}),
             Err(RunError::PlanChanged { .. })
         ));
         // So is resuming over a journaled recording that changed.
@@ -727,7 +720,7 @@ mod tests {
         bytes[last] ^= 0xff;
         std::fs::write(&rec, bytes).unwrap();
         assert!(matches!(
-            run(&p, &options(&out, true), &none),
+            run(&p, &options(&out, true), &none, |_| {}),
             Err(RunError::RecordingChanged(_))
         ));
     }
@@ -749,13 +742,31 @@ mod tests {
             corrupt_rate: 0.003,
             ..FaultConfig::default()
         };
-        let s = run(&p, &o, &CancellationToken::new()).unwrap();
+        let mut reports = Vec::new();
+        let s = run(&p, &o, &CancellationToken::new(), |p| {
+            let step = p.step.map(|s| match s {
+                Step::Attempt { entry, journal } => {
+                    assert_eq!(journal.last(), Some(entry));
+                    (entry.id.clone(), entry.attempt)
+                }
+                Step::Hop(_) => panic!("a campaign has no hops"),
+            });
+            reports.push((p.done, p.total, step));
+        })
+        .unwrap();
+        // One report at the start and one per journaled attempt; the retries join the
+        // total when their round is scheduled.
+        let counts: Vec<(u64, u64)> = reports.iter().map(|r| (r.0, r.1)).collect();
+        assert_eq!(counts, [(0, 2), (1, 2), (2, 2), (3, 4), (4, 4)]);
+        assert!(reports[0].2.is_none());
         let order: Vec<(String, u32)> = s
             .flown
             .iter()
             .map(|f| (f.entry.id.clone(), f.entry.attempt))
             .collect();
         assert_eq!(order.len(), 4, "{order:?}");
+        let reported: Vec<(String, u32)> = reports.into_iter().filter_map(|r| r.2).collect();
+        assert_eq!(reported, order, "reported in the order journaled");
         assert!(
             order[..2].iter().all(|(_, a)| *a == 1),
             "first attempts first"
@@ -773,7 +784,7 @@ mod tests {
         assert_eq!(report.experiments.len(), 4);
         assert_eq!(report.count(Verdict::Invalid), 4);
         // Resuming does not retry beyond the limit.
-        let again = run(&p, &options(&out, true), &CancellationToken::new()).unwrap();
+        let again = run(&p, &options(&out, true), &CancellationToken::new(), |_| {}).unwrap();
         assert!(again.flown.is_empty());
     }
 
@@ -784,11 +795,11 @@ mod tests {
         let p = prepared(dir.path(), TINY);
         let stop = CancellationToken::new();
         stop.cancel();
-        let s = run(&p, &options(&out, false), &stop).unwrap();
+        let s = run(&p, &options(&out, false), &stop, |_| {}).unwrap();
         assert!(s.interrupted);
         assert!(s.flown.is_empty() && s.report.is_none());
         // The campaign resumes from its first experiment.
-        let s = run(&p, &options(&out, true), &CancellationToken::new()).unwrap();
+        let s = run(&p, &options(&out, true), &CancellationToken::new(), |_| {}).unwrap();
         assert_eq!(s.flown.len(), 1);
         assert_eq!(s.flown[0].entry.attempt, 1);
     }
@@ -798,10 +809,10 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let p = prepared(dir.path(), TINY);
         let mut o = options(&dir.path().join("out"), false);
-        o.device = DeviceSpec::Path("/dev/null-device".into());
+        o.target = Target::serial("/dev/null-device");
         o.workers = Some(2);
         assert!(matches!(
-            run(&p, &o, &CancellationToken::new()),
+            run(&p, &o, &CancellationToken::new(), |_| {}),
             Err(RunError::Workers(2))
         ));
         assert!(!dir.path().join("out").exists(), "nothing written");

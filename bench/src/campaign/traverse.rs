@@ -22,6 +22,7 @@ use super::journal::{
     JOURNAL_FILE,
 };
 use super::plan::device_seed;
+use super::progress::{Progress, Step};
 use super::runner::attempt_verdict;
 use crate::replay::{self, ReplayOptions};
 use hopbench_model::params::Params;
@@ -227,14 +228,15 @@ pub struct TraverseResult {
 }
 
 /// Flies the traverse on `target`, or with `options.resume` continues the one
-/// journaled in `options.out`. `on_hop` is called after every hop, resumed ones
-/// included (for the terminal); `shutdown` stops the motor and ends the traverse.
+/// journaled in `options.out`. `on_progress` is called on this thread at the start
+/// and after every hop, resumed ones included ([`Step::Hop`]); `shutdown` stops the
+/// motor and ends the traverse.
 pub fn run_traverse(
     params: &Params,
     options: &TraverseOptions,
     target: Target,
     shutdown: &CancellationToken,
-    mut on_hop: impl FnMut(&HopResult),
+    mut on_progress: impl FnMut(Progress<'_>),
 ) -> Result<TraverseResult, TraverseError> {
     let initial = plan_traverse(
         params,
@@ -276,6 +278,16 @@ pub fn run_traverse(
     };
     let mut plan = initial;
     let mut hop_no = 0u32;
+    // Hops done and those the plan still holds, within the hop limit.
+    let total = |done: u32, plan: &TraversePlan| {
+        u64::from(done)
+            + (plan.hops.len() as u64).min(u64::from(options.max_hops - done.min(options.max_hops)))
+    };
+    on_progress(Progress {
+        done: 0,
+        total: total(0, &plan),
+        step: None,
+    });
     while let Some(next) = plan.hops.first().cloned() {
         if hop_no >= options.max_hops || shutdown.is_cancelled() {
             break;
@@ -378,11 +390,18 @@ pub fn run_traverse(
             remaining_m: options.distance_m - position,
             resumed,
         };
-        on_hop(&hop);
         result.resumed_hops += u32::from(resumed);
         result.position_m = position;
         result.hops.push(hop);
-        plan = replan_from(params, &plan, position)?;
+        let next_plan = replan_from(params, &plan, position);
+        on_progress(Progress {
+            done: u64::from(hop_no),
+            total: next_plan
+                .as_ref()
+                .map_or(u64::from(hop_no), |p| total(hop_no, p)),
+            step: result.hops.last().map(Step::Hop),
+        });
+        plan = next_plan?;
     }
     result.reached = (options.distance_m - result.position_m).abs() <= options.tolerance_m;
     Ok(result)
@@ -554,7 +573,7 @@ mod tests {
     }
 
     fn fly(params: &Params, o: &TraverseOptions) -> Result<TraverseResult, TraverseError> {
-        run_traverse(params, o, Target::Mock, &CancellationToken::new(), |_| {})
+        run_traverse(params, o, Target::mock(), &CancellationToken::new(), |_| {})
     }
 
     /// The hops without the flag that tells resumed ones apart and without the
@@ -574,8 +593,31 @@ mod tests {
     fn a_resume_keeps_the_journaled_hops_and_flies_the_rest_the_same() {
         let params = Params::default_paper();
         let dir = tempfile::tempdir().unwrap();
-        let whole = fly(&params, &options(&dir.path().join("whole"), false)).unwrap();
+        let mut reports = Vec::new();
+        let whole = run_traverse(
+            &params,
+            &options(&dir.path().join("whole"), false),
+            Target::mock(),
+            &CancellationToken::new(),
+            |p| {
+                let hop = p.step.map(|s| match s {
+                    Step::Hop(h) => h.hop,
+                    Step::Attempt { .. } => panic!("a traverse has no campaign attempts"),
+                });
+                reports.push((p.done, p.total, hop));
+            },
+        )
+        .unwrap();
         assert!(whole.hops.len() >= 2, "{:?}", whole.hops);
+        assert!(whole.reached);
+        // A report at the start, with the initial plan's hops, then one per hop.
+        let n = whole.hops.len() as u64;
+        assert_eq!(reports.len() as u64, n + 1);
+        assert_eq!(reports[0], (0, whole.initial_plan.hops.len() as u64, None));
+        for (i, r) in reports.iter().enumerate().skip(1) {
+            assert_eq!((r.0, r.2), (i as u64, Some(i as u32)));
+        }
+        assert_eq!(reports.last().map(|r| r.1), Some(n), "done once reached");
 
         // The same traverse, cut after its first hop: a later hop half written.
         let cut = dir.path().join("cut");

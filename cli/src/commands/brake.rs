@@ -4,7 +4,7 @@
 //! print the reached omega_f, the measured braking time, the peak current, link
 //! statistics and, with a slope and a distance, where the model says the hop lands.
 //! SIGINT/SIGTERM stop the motor (controlled stop), finish the file and exit with
-//! status 130.
+//! status 130 ([`crate::shutdown`]); a second SIGINT exits at once.
 use std::path::PathBuf;
 use std::process::ExitCode;
 use std::time::{SystemTime, UNIX_EPOCH};
@@ -24,8 +24,6 @@ use hopbench_model::planner::{plan, PlanMode};
 use hopbench_recording::writer::{Recorder, RecordingInfo};
 use hopbench_recording::{LinkRecord, Outcome};
 
-/// Exit status after a shutdown signal.
-pub const EXIT_INTERRUPTED: u8 = 130;
 /// Exit status of an aborted experiment.
 pub const EXIT_ABORTED: u8 = 1;
 
@@ -104,24 +102,6 @@ pub struct Args {
     pub mock: MockArgs,
 }
 
-/// Cancels `token` on SIGINT or SIGTERM (the first one; a second SIGINT kills).
-pub fn cancel_on_signals(token: CancellationToken) -> std::io::Result<()> {
-    use tokio::signal::unix::{signal, SignalKind};
-    let mut term = signal(SignalKind::terminate())?;
-    let mut int = signal(SignalKind::interrupt())?;
-    tokio::spawn(async move {
-        tokio::select! {
-            _ = term.recv() => {}
-            _ = int.recv() => {}
-        }
-        token.cancel();
-        // A second Ctrl-C ends at once.
-        int.recv().await;
-        std::process::exit(EXIT_INTERRUPTED as i32);
-    });
-    Ok(())
-}
-
 fn default_out() -> PathBuf {
     let secs = SystemTime::now()
         .duration_since(UNIX_EPOCH)
@@ -189,8 +169,7 @@ pub fn run(args: Args, global: &Global) -> anyhow::Result<ExitCode> {
         .build()
         .context("cannot start the async runtime")?;
     rt.block_on(async move {
-        let shutdown = CancellationToken::new();
-        cancel_on_signals(shutdown.clone())?;
+        let shutdown = crate::shutdown::token()?;
         let opened = hopbench_bench::link::transport::open(
             &args.device,
             &params,
@@ -247,7 +226,7 @@ pub fn run(args: Args, global: &Global) -> anyhow::Result<ExitCode> {
             hop,
         )?;
         Ok(if shutdown.is_cancelled() {
-            ExitCode::from(EXIT_INTERRUPTED)
+            ExitCode::from(crate::shutdown::EXIT_INTERRUPTED)
         } else if outcome.outcome == Outcome::Aborted {
             ExitCode::from(EXIT_ABORTED)
         } else {

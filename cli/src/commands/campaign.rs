@@ -2,10 +2,15 @@
 use std::path::PathBuf;
 use std::process::ExitCode;
 
-use tokio_util::sync::CancellationToken;
+use std::io::IsTerminal;
+
+use indicatif::{ProgressBar, ProgressStyle};
 
 use super::Global;
+use crate::shutdown::{self, EXIT_INTERRUPTED};
+use hopbench_bench::campaign::flight::Target;
 use hopbench_bench::campaign::runner::{self, Prepared, RunOptions, RunSummary};
+use hopbench_bench::campaign::{Progress, Step};
 use hopbench_bench::link::transport::DeviceSpec;
 
 /// Arguments of `hopbench campaign`.
@@ -146,15 +151,17 @@ fn run_campaign(args: RunArgs, global: &Global) -> anyhow::Result<ExitCode> {
         println!("output folder: {}", out.display());
     }
     let options = RunOptions {
-        device: args.device.clone(),
+        target: Target::from_spec(&args.device)?,
         out,
         resume: args.resume,
         workers: args.workers,
-        progress: !args.json,
         mock_faults: Default::default(),
     };
-    let shutdown = CancellationToken::new();
-    let summary = runner::with_signals(&shutdown, || runner::run(&prepared, &options, &shutdown))?;
+    let shutdown = shutdown::token()?;
+    let bar = progress_bar(!args.json);
+    let summary = runner::run(&prepared, &options, &shutdown, |p| show_progress(&bar, p));
+    bar.finish_and_clear();
+    let summary = summary?;
     if args.json {
         print_json(&prepared, &summary)?;
     } else {
@@ -174,9 +181,36 @@ fn run_campaign(args: RunArgs, global: &Global) -> anyhow::Result<ExitCode> {
             args.file.display(),
             summary.out.display()
         );
-        return Ok(ExitCode::from(130));
+        return Ok(ExitCode::from(EXIT_INTERRUPTED));
     }
     Ok(ExitCode::SUCCESS)
+}
+
+/// The progress bar on stderr (hidden unless `show` and stderr is a terminal).
+fn progress_bar(show: bool) -> ProgressBar {
+    let bar = if show && std::io::stderr().is_terminal() {
+        ProgressBar::new(0)
+    } else {
+        ProgressBar::hidden()
+    };
+    bar.set_style(
+        ProgressStyle::with_template(
+            "{spinner} [{elapsed_precise}] {bar:30} {pos}/{len} experiments, ETA {eta} · {msg}",
+        )
+        .expect("valid template"),
+    );
+    bar
+}
+
+/// Draws one report of the runner's progress.
+fn show_progress(bar: &ProgressBar, p: Progress<'_>) {
+    bar.set_length(p.total);
+    bar.set_position(p.done);
+    match p.step {
+        None => bar.reset_eta(),
+        Some(Step::Attempt { journal, .. }) => bar.set_message(runner::progress_message(journal)),
+        Some(Step::Hop(_)) => {}
+    }
 }
 
 fn print_text(prepared: &Prepared, s: &RunSummary) {

@@ -111,10 +111,12 @@ pub fn run(args: Args, global: &Global) -> anyhow::Result<ExitCode> {
         }
         _ => None,
     };
+    let shutdown = crate::shutdown::token()?;
     rt.block_on(run::run(
         config,
         exec::library(global.robot.clone()),
         mock,
+        shutdown,
         |s| {
             eprintln!(
                 "hopbench daemon: device {}, socket {}, data {}{}{}",

@@ -4,7 +4,6 @@ use std::io::Write;
 use std::process::ExitCode;
 
 use anyhow::Context;
-use tokio_util::sync::CancellationToken;
 
 use super::Global;
 use hopbench_bench::link::transport::pty::PtyPair;
@@ -133,8 +132,7 @@ pub fn run(args: Args, global: &Global) -> anyhow::Result<ExitCode> {
         writeln!(out, "{path}")?;
         out.flush()?;
         drop(out);
-        let shutdown = CancellationToken::new();
-        super::brake::cancel_on_signals(shutdown.clone())?;
+        let shutdown = crate::shutdown::token()?;
         let summary = device.serve(master, shutdown).await;
         drop(guard);
         if args.json {

@@ -3,13 +3,12 @@
 use std::path::PathBuf;
 use std::process::ExitCode;
 
-use tokio_util::sync::CancellationToken;
-
 use super::Global;
+use crate::shutdown::{self, EXIT_INTERRUPTED};
 use hopbench_bench::campaign::file::{DEFAULT_CONTROLLER, DEFAULT_SPIN_UP};
 use hopbench_bench::campaign::flight::Target;
-use hopbench_bench::campaign::runner::with_signals;
 use hopbench_bench::campaign::traverse::{run_traverse, TraverseOptions};
+use hopbench_bench::campaign::Step;
 use hopbench_bench::link::transport::DeviceSpec;
 use hopbench_model::params::Params;
 use hopbench_model::planner::PlanMode;
@@ -96,28 +95,26 @@ pub fn run(args: Args, global: &Global) -> anyhow::Result<ExitCode> {
             out.display()
         );
     }
-    let shutdown = CancellationToken::new();
-    let result = with_signals(&shutdown, || {
-        run_traverse(&params, &options, target, &shutdown, |h| {
-            if !json {
-                println!(
-                    "hop {:>2}: target {:>7.2} m {} (omega_f {:.2} rad/s, dt {:.3} s) -> landed {:>7.2} m ({}) | total {:>8.2} m, {:>+8.2} m to go  [{}{}]",
-                    h.hop,
-                    h.target_m,
-                    if h.backwards { "back" } else { "fwd " },
-                    h.omega_f_rad_s,
-                    h.brake_time_s,
-                    h.landing_m,
-                    h.rel_error
-                        .map(|e| format!("{:.1} %", e * 100.0))
-                        .unwrap_or_else(|| "-".into()),
-                    h.total_m,
-                    h.remaining_m,
-                    h.file,
-                    if h.resumed { ", from the journal" } else { "" }
-                );
-            }
-        })
+    let shutdown = shutdown::token()?;
+    let result = run_traverse(&params, &options, target, &shutdown, |p| {
+        if let (false, Some(Step::Hop(h))) = (json, p.step) {
+            println!(
+                "hop {:>2}: target {:>7.2} m {} (omega_f {:.2} rad/s, dt {:.3} s) -> landed {:>7.2} m ({}) | total {:>8.2} m, {:>+8.2} m to go  [{}{}]",
+                h.hop,
+                h.target_m,
+                if h.backwards { "back" } else { "fwd " },
+                h.omega_f_rad_s,
+                h.brake_time_s,
+                h.landing_m,
+                h.rel_error
+                    .map(|e| format!("{:.1} %", e * 100.0))
+                    .unwrap_or_else(|| "-".into()),
+                h.total_m,
+                h.remaining_m,
+                h.file,
+                if h.resumed { ", from the journal" } else { "" }
+            );
+        }
     })?;
     if json {
         println!("{}", serde_json::to_string_pretty(&result)?);
@@ -144,7 +141,7 @@ pub fn run(args: Args, global: &Global) -> anyhow::Result<ExitCode> {
         );
     }
     Ok(if result.interrupted {
-        ExitCode::from(130)
+        ExitCode::from(EXIT_INTERRUPTED)
     } else if result.reached {
         ExitCode::SUCCESS
     } else {

@@ -94,6 +94,10 @@ pub enum OpenError {
     /// The in-process mock could not start.
     #[error(transparent)]
     Mock(#[from] hopbench_sim::MockError),
+    /// A device lent by the process holding it has lost its link (unplugged); that
+    /// process reconnects it.
+    #[error("the device's link has ended; it must be reconnected")]
+    Ended,
 }
 
 /// An open link to a device.
