@@ -343,3 +343,21 @@ fn lost_under_runner(e: &RunError) -> bool {
 pub fn library(robot: Option<PathBuf>) -> Arc<dyn Executor> {
     Arc::new(LibraryExecutor { robot })
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use tokio::io::{AsyncReadExt, AsyncWriteExt};
+
+    #[tokio::test]
+    async fn a_lent_device_gives_its_stream_once_then_says_its_link_ended() {
+        let (mut device, host) = tokio::io::duplex(64);
+        let lent = LentDevice::new(Box::new(host));
+        let mut stream = lent.open().unwrap();
+        stream.write_all(b"hi").await.unwrap();
+        let mut got = [0u8; 2];
+        device.read_exact(&mut got).await.unwrap();
+        assert_eq!(&got, b"hi");
+        assert!(matches!(lent.open(), Err(OpenError::Ended)));
+    }
+}

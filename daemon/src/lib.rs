@@ -5,7 +5,14 @@
 //! - [`api`]: the requests and replies (JSON lines over a Unix socket);
 //! - [`paths`], [`lock`]: where things live, and one daemon per socket and device;
 //! - [`queue`]: the job queue, stored atomically in the data folder;
-//! - [`live`], [`foxglove`]: the lossy live feed and the Foxglove WebSocket view.
+//! - [`device`], [`tap`]: the hold on the device, and the tap on every link to it
+//!   (live feed, link health, emergency stop);
+//! - [`worker`], [`exec`]: the job loop, and the executor that hands the daemon's
+//!   device (or per-experiment mocks, through the tap) to the campaign runner;
+//! - [`state`], [`server`]: what the tasks share, and the API listeners;
+//! - [`live`], [`foxglove`]: the lossy live feed, stamped with the recordings' log
+//!   times, and the Foxglove WebSocket view;
+//! - [`run`]: starting, and stopping on the caller's one shutdown token.
 
 #![warn(missing_docs)]
 

@@ -129,8 +129,10 @@ impl Shared {
         self
     }
 
-    /// The daemon's shutdown token: cancelled once, by the process's shutdown signal
-    /// (or [`Shared::shut_down`]).
+    /// The daemon's shutdown token: cancelled once, by the process's shutdown
+    /// signal. Cancelling it stops the daemon: no new job starts; the running one is
+    /// stopped through its child token (motor stopped, recording finished) and stays
+    /// `running` in the queue for a resume.
     pub fn shutdown(&self) -> &CancellationToken {
         &self.shutdown
     }
@@ -183,13 +185,6 @@ impl Shared {
     /// Whether shutdown has begun.
     pub fn shutting_down(&self) -> bool {
         self.shutdown.is_cancelled()
-    }
-
-    /// Begins shutdown: no new job starts; the running one is stopped through its
-    /// child token (motor stopped, recording finished) and stays `running` in the
-    /// queue for a resume.
-    pub fn shut_down(&self) {
-        self.shutdown.cancel();
     }
 
     fn stop_current(&self, reason: StopReason) -> Option<RunningJob> {

@@ -233,3 +233,110 @@ pub async fn run(shared: Arc<Shared>, mut device: DeviceManager, executor: Arc<d
         let _ = done_tx.send(true);
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::api::{JobSpec, Reply, Request};
+    use crate::device::MockOpener;
+    use crate::live::LiveFeed;
+    use crate::queue::Queue;
+    use hopbench_bench::link::session::SessionOptions;
+    use hopbench_bench::link::transport::{BoxStream, DeviceSpec};
+    use tokio::sync::mpsc;
+
+    /// Runs until stopped, reporting each start.
+    struct UntilStopped(mpsc::UnboundedSender<u64>);
+
+    impl Executor for UntilStopped {
+        fn execute<'a>(
+            &'a self,
+            _device: &'a mut DeviceManager,
+            job: &'a JobInfo,
+            _resume: bool,
+            stop: &'a CancellationToken,
+            _progress: ProgressFn,
+        ) -> JobFuture<'a> {
+            Box::pin(async move {
+                let _ = self.0.send(job.id);
+                stop.cancelled().await;
+                Err(JobError::Stopped)
+            })
+        }
+    }
+
+    fn mock() -> MockOpener {
+        let params = hopbench_model::params::Params::default_paper();
+        Box::new(move || {
+            hopbench_sim::spawn_in_process(
+                &params,
+                hopbench_sim::MockOptions::default(),
+                CancellationToken::new(),
+            )
+            .map(|(stream, _)| Box::new(stream) as BoxStream)
+            .map_err(|e| e.to_string())
+        })
+    }
+
+    fn submit(shared: &Shared) -> u64 {
+        let job = JobSpec::Brake {
+            omega_rad_s: Some(300.0),
+            brake_time_s: Some(0.2),
+            slope_deg: None,
+            distance_m: None,
+        };
+        match shared.with_queue(|q| q.submit(job)) {
+            Ok(j) => {
+                shared.wake.notify_one();
+                j.id
+            }
+            Err(e) => panic!("{e}"),
+        }
+    }
+
+    fn state(shared: &Shared, id: u64) -> JobState {
+        shared.with_queue(|q| q.get(id).map(|j| j.state)).unwrap()
+    }
+
+    #[tokio::test]
+    async fn a_cancel_ends_the_job_and_the_shutdown_token_stops_the_next_for_a_resume() {
+        let dir = tempfile::tempdir().unwrap();
+        let shutdown = CancellationToken::new();
+        let shared = Arc::new(
+            Shared::new(
+                dir.path().to_path_buf(),
+                Queue::open(dir.path()).unwrap(),
+                "mock".into(),
+                LiveFeed::new(16),
+            )
+            .with_shutdown(shutdown.clone()),
+        );
+        let device = DeviceManager::new(
+            DeviceSpec::Mock,
+            shared.clone(),
+            SessionOptions::default(),
+            Some(mock()),
+        )
+        .unwrap();
+        let (tx, mut started) = mpsc::unbounded_channel();
+        let worker = tokio::spawn(run(shared.clone(), device, Arc::new(UntilStopped(tx))));
+
+        // A client's cancel stops the job through its child token: it ends cancelled
+        // and the daemon goes on.
+        let first = submit(&shared);
+        assert_eq!(started.recv().await, Some(first));
+        let reply = shared.handle(Request::Cancel { id: first }).await;
+        assert!(matches!(reply, Reply::Cancelled { .. }), "{reply:?}");
+        assert_eq!(state(&shared, first), JobState::Cancelled);
+        assert!(!shutdown.is_cancelled());
+
+        // The daemon's shutdown token stops the running job too, which stays running
+        // in the queue to be resumed, and ends the worker.
+        let second = submit(&shared);
+        assert_eq!(started.recv().await, Some(second));
+        shutdown.cancel();
+        worker.await.unwrap();
+        assert_eq!(state(&shared, second), JobState::Running);
+        assert!(shared.shutting_down());
+    }
+}

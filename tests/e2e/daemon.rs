@@ -649,3 +649,37 @@ fn cancel_and_emergency_stop_stop_the_motor_and_the_queue_goes_on() {
     assert_eq!(job["result"]["outcome"], "completed", "{job}");
     assert!(d.terminate().success());
 }
+
+#[test]
+fn a_campaign_on_the_mock_sends_its_telemetry_to_the_live_feed() {
+    let dir = scratch_dir("daemon-live-mock");
+    let d = Daemon::start(&dir, "mock");
+    let feed = std::os::unix::net::UnixStream::connect(&d.socket).unwrap();
+    // Only a guard against a hang: the loop below ends on what it reads.
+    feed.set_read_timeout(Some(Duration::from_secs(90)))
+        .unwrap();
+    (&feed).write_all(b"{\"op\":\"subscribe\"}\n").unwrap();
+    let mut lines = BufReader::new(feed.try_clone().unwrap()).lines();
+    let hello: Value = serde_json::from_str(&lines.next().unwrap().unwrap()).unwrap();
+    assert_eq!(hello["reply"], "subscribed", "{hello}");
+    let id = d.submit_quick();
+    // The idle mock sends no telemetry: braking samples come from the campaign's.
+    let braking = loop {
+        let line = lines.next().expect("the feed went on").expect("a line");
+        let v: Value = serde_json::from_str(&line).unwrap();
+        if v["topic"] == "/telemetry" && v["message"]["phase"] == "brake" {
+            break v;
+        }
+    };
+    assert!(
+        braking["message"]["time_us"].as_u64().is_some(),
+        "{braking}"
+    );
+    drop(lines);
+    drop(feed);
+    let job = d.wait_job(id, "ended", |j| {
+        j["state"] != "running" && j["state"] != "queued"
+    });
+    assert_eq!(job["state"], "done", "{job}");
+    assert!(d.terminate().success());
+}

@@ -326,3 +326,38 @@ async fn record(
     recorder.finish()?;
     Ok(outcome)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use hopbench_protocol::NackReason;
+    use std::time::Duration;
+
+    #[test]
+    fn a_lost_device_is_told_apart_by_the_kind_of_error() {
+        let lost = [
+            FlightError::Open(OpenError::Ended),
+            FlightError::Session(SessionError::Disconnected("EOF".into())),
+            FlightError::Session(SessionError::LinkSilent(Duration::from_secs(5))),
+            FlightError::Session(SessionError::NoReply {
+                request: "status",
+                attempts: 3,
+                timeout: Duration::from_millis(200),
+                detail: String::new(),
+            }),
+        ];
+        for e in &lost {
+            assert!(e.is_device_lost(), "{e}");
+        }
+        let not_lost = [
+            FlightError::Session(SessionError::Nack {
+                request: "configure",
+                reason: NackReason::OutOfLimits,
+            }),
+            FlightError::Experiment(ExperimentError::NotConfigured),
+        ];
+        for e in &not_lost {
+            assert!(!e.is_device_lost(), "{e}");
+        }
+    }
+}

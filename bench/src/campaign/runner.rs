@@ -85,9 +85,6 @@ pub enum RunError {
     /// A journaled recording is missing or no longer matches its checksum.
     #[error("journaled recording {0} is missing or changed since it was written; refusing to resume over it")]
     RecordingChanged(PathBuf),
-    /// The device could not be found; nothing was written.
-    #[error(transparent)]
-    Device(#[from] FlightError),
     /// More than one worker asked for with one real device.
     #[error("a real device runs one experiment at a time: --workers {0} needs --device mock")]
     Workers(usize),
