@@ -20,7 +20,7 @@ use super::state::Shared;
 use super::tap::{Tap, TapWatch, TappedStream};
 use hopbench_bench::link::session::{Session, SessionError, SessionOptions};
 use hopbench_bench::link::transport::serial::{self, PortInfo};
-use hopbench_bench::link::transport::{BoxStream, DeviceSpec, TransportError};
+use hopbench_bench::link::transport::{BoxStream, DeviceSpec, OpenError, TransportError};
 
 /// First wait before a reconnection attempt.
 pub const BACKOFF_MIN: Duration = Duration::from_millis(100);
@@ -77,11 +77,14 @@ pub enum DeviceError {
     },
     /// The in-process mock could not be started.
     #[error("cannot start the mock device: {0}")]
-    Mock(String),
+    Mock(#[source] OpenError),
+    /// `--device mock` in a daemon started without a mock.
+    #[error("no mock device in this build")]
+    NoMock,
 }
 
 /// Opens the in-process mock device (the daemon's `--device mock`).
-pub type MockOpener = Box<dyn Fn() -> Result<BoxStream, String> + Send + Sync>;
+pub type MockOpener = Box<dyn Fn() -> Result<BoxStream, OpenError> + Send + Sync>;
 
 /// An open, handshaken device.
 pub struct Connected {
@@ -186,10 +189,7 @@ impl DeviceManager {
     pub fn open(&mut self) -> Result<(BoxStream, String), DeviceError> {
         match &self.spec {
             DeviceSpec::Mock => {
-                let open = self
-                    .mock
-                    .as_ref()
-                    .ok_or_else(|| DeviceError::Mock("no mock device in this build".into()))?;
+                let open = self.mock.as_ref().ok_or(DeviceError::NoMock)?;
                 Ok((open().map_err(DeviceError::Mock)?, "mock".into()))
             }
             DeviceSpec::Auto | DeviceSpec::Path(_) if self.identity.is_some() => {

@@ -8,7 +8,7 @@
 //! runner ([`LentDevice`]); with `--device mock` the runner flies a fresh seeded mock
 //! per experiment exactly as `hopbench campaign run --device mock` does, so a daemon
 //! campaign lands where a direct one does. Either way every link passes through the
-//! daemon's tap ([`TapWatch`]): the live feed (stamped with the recordings' log
+//! daemon's tap ([`TapWatch`](super::tap::TapWatch)): the live feed (stamped with the recordings' log
 //! times), link health and the emergency stop work during every job.
 //!
 //! An unplug ends the lent link: the experiment in flight aborts, and the next one
@@ -27,7 +27,6 @@ use tokio_util::sync::CancellationToken;
 
 use super::api::{JobInfo, JobSpec, Progress};
 use super::device::DeviceManager;
-use super::tap::TapWatch;
 use super::worker::{Executor, JobError, JobFailure, JobFuture, ProgressFn};
 use hopbench_bench::campaign::file::{DEFAULT_CONTROLLER, DEFAULT_SPIN_UP};
 use hopbench_bench::campaign::flight::{OpenDevice, Target};
@@ -105,7 +104,7 @@ fn target(device: &mut DeviceManager) -> Result<Target, JobError> {
         let (stream, _port) = device.open().map_err(JobError::device_lost)?;
         Target::open(Arc::new(LentDevice::new(stream)))
     };
-    Ok(target.watched(watch as Arc<TapWatch>))
+    Ok(target.watched(watch))
 }
 
 impl LibraryExecutor {

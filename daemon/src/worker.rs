@@ -242,7 +242,7 @@ mod tests {
     use crate::live::LiveFeed;
     use crate::queue::Queue;
     use hopbench_bench::link::session::SessionOptions;
-    use hopbench_bench::link::transport::{BoxStream, DeviceSpec};
+    use hopbench_bench::link::transport::{BoxStream, DeviceSpec, OpenError};
     use tokio::sync::mpsc;
 
     /// Runs until stopped, reporting each start.
@@ -274,7 +274,7 @@ mod tests {
                 CancellationToken::new(),
             )
             .map(|(stream, _)| Box::new(stream) as BoxStream)
-            .map_err(|e| e.to_string())
+            .map_err(OpenError::from)
         })
     }
 

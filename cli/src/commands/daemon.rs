@@ -106,7 +106,7 @@ pub fn run(args: Args, global: &Global) -> anyhow::Result<ExitCode> {
                 .map(|(stream, _task)| {
                     Box::new(stream) as hopbench_bench::link::transport::BoxStream
                 })
-                .map_err(|e| e.to_string())
+                .map_err(hopbench_bench::link::transport::OpenError::from)
             }))
         }
         _ => None,
