@@ -5,6 +5,12 @@
 //! by a client, or left `running` for a resume (emergency stop, shutdown, device
 //! lost). A job that is resumed runs through the same library code with its journal,
 //! so nothing it finished is redone.
+//!
+//! Each job runs with a child of the daemon's shutdown token: a client's cancel, an
+//! emergency stop and the shutdown all stop it through that one token, and the
+//! reason recorded with it (none: the shutdown) decides how the job is settled.
+//! "Device lost" is a kind of [`JobError`], chosen by the executor from the kind of
+//! the library's error, never from its text.
 
 use std::future::Future;
 use std::path::PathBuf;

@@ -67,7 +67,7 @@ pub enum TraverseError {
     Replay(#[from] replay::ReplayError),
     /// No runtime could be started.
     #[error("cannot start a runtime: {0}")]
-    Runtime(String),
+    Runtime(#[source] std::io::Error),
     /// The journal could not be used.
     #[error(transparent)]
     Journal(#[from] JournalError),
@@ -255,7 +255,7 @@ pub fn run_traverse(
     let rt = tokio::runtime::Builder::new_current_thread()
         .enable_all()
         .build()
-        .map_err(|e| TraverseError::Runtime(e.to_string()))?;
+        .map_err(TraverseError::Runtime)?;
     let mut flyer = Flyer::new(target, params.clone(), &options.controller)?;
     let replay_options = ReplayOptions {
         params: params.clone(),
