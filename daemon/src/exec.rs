@@ -6,10 +6,12 @@
 //! The daemon keeps owning its device during campaigns and traverses. With a board
 //! (or a PTY mock) it opens the device itself and lends the open stream to the
 //! runner ([`LentDevice`]); with `--device mock` the runner flies a fresh seeded mock
-//! per experiment exactly as `hopbench campaign run --device mock` does, so a daemon
-//! campaign lands where a direct one does. Either way every link passes through the
-//! daemon's tap ([`TapWatch`](super::tap::TapWatch)): the live feed (stamped with the recordings' log
-//! times), link health and the emergency stop work during every job.
+//! per experiment exactly as `hopbench campaign run --device mock` does (one at a
+//! time, as on a board, so that the live view follows one experiment after another),
+//! so a daemon campaign lands where a direct one does. Either way every link passes
+//! through the daemon's tap ([`TapWatch`](super::tap::TapWatch)): the live feed
+//! (stamped with the recordings' log times), link health and the emergency stop
+//! work during every job.
 //!
 //! An unplug ends the lent link: the experiment in flight aborts, and the next one
 //! finds the link ended ([`OpenError::Ended`]). The job then ends as
@@ -127,7 +129,9 @@ impl LibraryExecutor {
             target: target(device)?,
             out,
             resume,
-            workers: if mock { None } else { Some(1) },
+            // One experiment at a time, as on a board, so that the live view shows one
+            // coherent experiment after another (the results do not depend on it).
+            workers: Some(1),
             mock_faults: Default::default(),
         };
         let token = stop.clone();
