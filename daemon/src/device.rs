@@ -17,10 +17,10 @@ use super::api::DeviceState;
 use super::lock::{LockError, LockFile};
 use super::paths;
 use super::state::Shared;
-use super::tap::{Tap, TappedStream};
+use super::tap::{Tap, TapWatch, TappedStream};
 use hopbench_bench::link::session::{Session, SessionError, SessionOptions};
 use hopbench_bench::link::transport::serial::{self, PortInfo};
-use hopbench_bench::link::transport::{BoxStream, DeviceSpec, TransportError};
+use hopbench_bench::link::transport::{BoxStream, DeviceSpec, OpenError, TransportError};
 
 /// First wait before a reconnection attempt.
 pub const BACKOFF_MIN: Duration = Duration::from_millis(100);
@@ -77,11 +77,14 @@ pub enum DeviceError {
     },
     /// The in-process mock could not be started.
     #[error("cannot start the mock device: {0}")]
-    Mock(String),
+    Mock(#[source] OpenError),
+    /// `--device mock` in a daemon started without a mock.
+    #[error("no mock device in this build")]
+    NoMock,
 }
 
 /// Opens the in-process mock device (the daemon's `--device mock`).
-pub type MockOpener = Box<dyn Fn() -> Result<BoxStream, String> + Send + Sync>;
+pub type MockOpener = Box<dyn Fn() -> Result<BoxStream, OpenError> + Send + Sync>;
 
 /// An open, handshaken device.
 pub struct Connected {
@@ -182,13 +185,11 @@ impl DeviceManager {
         })
     }
 
-    fn open(&mut self) -> Result<(BoxStream, String), DeviceError> {
+    /// Opens the device's stream, untapped, and names the port it was found on.
+    pub fn open(&mut self) -> Result<(BoxStream, String), DeviceError> {
         match &self.spec {
             DeviceSpec::Mock => {
-                let open = self
-                    .mock
-                    .as_ref()
-                    .ok_or_else(|| DeviceError::Mock("no mock device in this build".into()))?;
+                let open = self.mock.as_ref().ok_or(DeviceError::NoMock)?;
                 Ok((open().map_err(DeviceError::Mock)?, "mock".into()))
             }
             DeviceSpec::Auto | DeviceSpec::Path(_) if self.identity.is_some() => {
@@ -229,11 +230,21 @@ impl DeviceManager {
         Ok((tapped, tap, port))
     }
 
+    /// A watch that puts a tap of its own on every link a campaign or traverse opens
+    /// (the lent device's, or each fresh mock's); it is the emergency line from now
+    /// on, until the next connection.
+    pub fn link_watch(&self) -> Arc<TapWatch> {
+        let watch = TapWatch::new(self.shared.clone());
+        self.shared.set_emergency_line(Some(watch.clone()));
+        watch
+    }
+
     /// Opens the device and runs the handshake once.
     pub async fn try_connect(&mut self) -> Result<Connected, DeviceError> {
         let (stream, port) = self.open()?;
         let tap = Tap::new(self.shared.clone());
         let session = Session::connect(Box::new(tap.wrap(stream)), self.options.clone()).await?;
+        tap.set_epoch(session.epoch_ns());
         let info = session.info().clone();
         let reconnect = std::mem::take(&mut self.lost);
         let serial = self.identity.as_ref().map(|i| i.serial.clone());

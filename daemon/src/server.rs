@@ -14,8 +14,8 @@ use std::sync::Arc;
 use futures_util::{SinkExt, StreamExt};
 use tokio::io::{AsyncRead, AsyncWrite};
 use tokio::net::{TcpListener, UnixListener};
-use tokio::sync::watch;
 use tokio_util::codec::{FramedRead, FramedWrite, LinesCodec, LinesCodecError};
+use tokio_util::sync::CancellationToken;
 
 use super::api::{self, ErrorCode, LiveMessage, Reply, Request, MAX_LINE};
 use super::state::Shared;
@@ -93,7 +93,7 @@ pub fn check_peer(peer_uid: Option<u32>, daemon_uid: u32) -> Result<(), String> 
 }
 
 /// Serves the Unix socket until shutdown, to this process's own user only.
-pub async fn serve_unix(listener: UnixListener, shared: Arc<Shared>, stop: watch::Receiver<bool>) {
+pub async fn serve_unix(listener: UnixListener, shared: Arc<Shared>, stop: CancellationToken) {
     // SAFETY: geteuid has no failure mode.
     let me = unsafe { libc::geteuid() };
     serve_unix_as(listener, shared, stop, me).await
@@ -103,7 +103,7 @@ pub async fn serve_unix(listener: UnixListener, shared: Arc<Shared>, stop: watch
 async fn serve_unix_as(
     listener: UnixListener,
     shared: Arc<Shared>,
-    mut stop: watch::Receiver<bool>,
+    stop: CancellationToken,
     me: u32,
 ) {
     loop {
@@ -122,7 +122,7 @@ async fn serve_unix_as(
                     connection(r, w, shared, None, stop).await;
                 });
             }
-            _ = stop.changed() => return,
+            _ = stop.cancelled() => return,
         }
     }
 }
@@ -132,7 +132,7 @@ pub async fn serve_tcp(
     listener: TcpListener,
     shared: Arc<Shared>,
     token: Option<String>,
-    mut stop: watch::Receiver<bool>,
+    stop: CancellationToken,
 ) {
     loop {
         tokio::select! {
@@ -146,7 +146,7 @@ pub async fn serve_tcp(
                     connection(r, w, shared, token, stop).await;
                 });
             }
-            _ = stop.changed() => return,
+            _ = stop.cancelled() => return,
         }
     }
 }
@@ -164,7 +164,7 @@ async fn connection<R, W>(
     w: W,
     shared: Arc<Shared>,
     token: Option<String>,
-    mut stop: watch::Receiver<bool>,
+    stop: CancellationToken,
 ) where
     R: AsyncRead + Unpin + Send,
     W: AsyncWrite + Unpin + Send,
@@ -175,7 +175,7 @@ async fn connection<R, W>(
     loop {
         let line = tokio::select! {
             l = lines.next() => l,
-            _ = stop.changed() => return,
+            _ = stop.cancelled() => return,
         };
         let line = match line {
             None => return,
@@ -225,7 +225,7 @@ async fn subscribe<R, W>(
     lines: &mut FramedRead<R, LinesCodec>,
     mut out: FramedWrite<W, LinesCodec>,
     shared: &Shared,
-    mut stop: watch::Receiver<bool>,
+    stop: CancellationToken,
 ) where
     R: AsyncRead + Unpin,
     W: AsyncWrite + Unpin,
@@ -242,7 +242,7 @@ async fn subscribe<R, W>(
             m = sub.next() => m,
             // Anything the client sends, or its hang-up, ends the feed.
             _ = lines.next() => return,
-            _ = stop.changed() => return,
+            _ = stop.cancelled() => return,
         };
         let Some(msg) = msg else { return };
         if out

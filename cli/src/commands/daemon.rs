@@ -106,15 +106,17 @@ pub fn run(args: Args, global: &Global) -> anyhow::Result<ExitCode> {
                 .map(|(stream, _task)| {
                     Box::new(stream) as hopbench_bench::link::transport::BoxStream
                 })
-                .map_err(|e| e.to_string())
+                .map_err(hopbench_bench::link::transport::OpenError::from)
             }))
         }
         _ => None,
     };
+    let shutdown = crate::shutdown::token()?;
     rt.block_on(run::run(
         config,
         exec::library(global.robot.clone()),
         mock,
+        shutdown,
         |s| {
             eprintln!(
                 "hopbench daemon: device {}, socket {}, data {}{}{}",

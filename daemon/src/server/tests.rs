@@ -4,6 +4,7 @@ use std::sync::Arc;
 
 use tokio::io::{AsyncBufReadExt, AsyncWriteExt, BufReader};
 use tokio::net::{TcpStream, UnixStream};
+use tokio_util::sync::{CancellationToken, DropGuard};
 
 use super::*;
 use crate::client::{Client, ClientError, Endpoint};
@@ -70,10 +71,11 @@ fn only_the_daemons_own_user_passes_the_peer_check() {
 }
 
 /// Serves a Unix socket as if the daemon ran as `daemon_uid`; returns its path.
-async fn unix_daemon_as(dir: &Path, daemon_uid: u32) -> (PathBuf, watch::Sender<bool>) {
+async fn unix_daemon_as(dir: &Path, daemon_uid: u32) -> (PathBuf, DropGuard) {
     let sock = dir.join("daemon.sock");
     let listener = bind_unix(&sock).unwrap();
-    let (stop_tx, stop) = watch::channel(false);
+    let stop = CancellationToken::new();
+    let stop_tx = stop.clone().drop_guard();
     tokio::spawn(serve_unix_as(listener, shared(dir), stop, daemon_uid));
     (sock, stop_tx)
 }
@@ -115,12 +117,13 @@ async fn the_unix_socket_serves_its_own_user() {
 }
 
 /// Serves TCP on an ephemeral port of 127.0.0.1; returns its address.
-async fn tcp_daemon(dir: &Path, token: Option<&str>) -> (SocketAddr, watch::Sender<bool>) {
+async fn tcp_daemon(dir: &Path, token: Option<&str>) -> (SocketAddr, DropGuard) {
     let listener = bind_tcp("127.0.0.1:0".parse().unwrap(), token)
         .await
         .unwrap();
     let addr = listener.local_addr().unwrap();
-    let (stop_tx, stop) = watch::channel(false);
+    let stop = CancellationToken::new();
+    let stop_tx = stop.clone().drop_guard();
     tokio::spawn(serve_tcp(
         listener,
         shared(dir),
