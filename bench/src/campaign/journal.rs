@@ -1,7 +1,9 @@
-//! The campaign journal: an append-only JSON-lines file in the output folder.
+//! The journal of a run folder: an append-only JSON-lines file in the output folder
+//! of a campaign or a traverse ([`super::run_folder`]).
 //!
-//! The first line names the campaign and the checksum of its resolved plan; every
-//! further line is one finished experiment attempt (id, attempt number, recording,
+//! The first line says which kind of run the folder holds, names the campaign, and
+//! keeps the checksum of the run's key input (a campaign's resolved plan, a
+//! traverse's parameters); every further line is one finished experiment attempt (id, attempt number, recording,
 //! its SHA-256, outcome, verdict, reason). Each line is written whole and synced to
 //! disk before the next experiment starts, so a crash loses at most the experiment in
 //! progress. A torn last line (a crash in the middle of a write) is tolerated: it is
@@ -36,29 +38,109 @@ pub enum JournalError {
         path: PathBuf,
         /// The line, from 1.
         line: usize,
-        /// The parse error.
-        reason: String,
+        /// What is wrong with it.
+        #[source]
+        reason: DamagedLine,
     },
-    /// The journal does not start with a campaign header.
-    #[error("journal {0}: no campaign header on its first line")]
+    /// The journal does not start with a header.
+    #[error("journal {0}: no header on its first line")]
     NoHeader(PathBuf),
-    /// A new campaign was asked for in a folder that already has a journal.
-    #[error("{0} already holds a campaign journal: use --resume to continue it, or another --out")]
+    /// A new run was asked for in a folder that already has a journal.
+    #[error("{0} already holds a journal: use --resume to continue it, or another --out")]
     Exists(PathBuf),
     /// Resume was asked for but there is no journal.
     #[error("nothing to resume: {0} has no journal")]
     Missing(PathBuf),
 }
 
-/// The first line: which campaign and which plan the journal belongs to.
+/// What is wrong with a damaged journal line.
+#[derive(Debug, thiserror::Error)]
+pub enum DamagedLine {
+    /// The line is not UTF-8.
+    #[error("{0}")]
+    Utf8(#[from] std::str::Utf8Error),
+    /// The line is not a journal record.
+    #[error("{0}")]
+    Json(#[from] serde_json::Error),
+    /// A header after the first line.
+    #[error("a second header")]
+    SecondHeader,
+}
+
+/// What kind of run a folder holds.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum RunKind {
+    /// A campaign ([`super::runner`]).
+    Campaign,
+    /// A traverse ([`super::traverse`]).
+    Traverse,
+}
+
+impl RunKind {
+    /// The kind's name as the journal writes it.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            RunKind::Campaign => "campaign",
+            RunKind::Traverse => "traverse",
+        }
+    }
+}
+
+impl std::fmt::Display for RunKind {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.as_str())
+    }
+}
+
+/// The campaign name that journals written before the header had a kind carried for
+/// a traverse.
+pub const LEGACY_TRAVERSE_NAME: &str = "traverse";
+
+/// The first line: which run, and which key input, the journal belongs to.
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(from = "RawHeader")]
 pub struct JournalHeader {
-    /// Campaign name.
-    pub campaign: String,
-    /// SHA-256 of the resolved plan (JSON), so a resume with a changed file is refused.
+    /// What the folder holds.
+    pub run: RunKind,
+    /// Campaign name (none for a traverse).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub campaign: Option<String>,
+    /// SHA-256 of the run's key input (a campaign's resolved plan, a traverse's
+    /// parameters, as stored in the folder), so a resume with other inputs is refused.
     pub plan_sha256: String,
-    /// hopbench version that started the campaign.
+    /// hopbench version that started the run.
     pub host_version: String,
+}
+
+/// The header as read: journals written before the header had a kind lack `run`.
+#[derive(Deserialize)]
+struct RawHeader {
+    #[serde(default)]
+    run: Option<RunKind>,
+    #[serde(default)]
+    campaign: Option<String>,
+    plan_sha256: String,
+    host_version: String,
+}
+
+impl From<RawHeader> for JournalHeader {
+    fn from(raw: RawHeader) -> Self {
+        let (run, campaign) = match raw.run {
+            Some(run) => (run, raw.campaign),
+            // An old journal: a traverse wrote its marker in place of a campaign name.
+            None if raw.campaign.as_deref() == Some(LEGACY_TRAVERSE_NAME) => {
+                (RunKind::Traverse, None)
+            }
+            None => (RunKind::Campaign, raw.campaign),
+        };
+        JournalHeader {
+            run,
+            campaign,
+            plan_sha256: raw.plan_sha256,
+            host_version: raw.host_version,
+        }
+    }
 }
 
 /// What became of one experiment attempt, as the replay scored it.
@@ -97,7 +179,9 @@ pub struct JournalEntry {
 #[derive(Debug, Serialize, Deserialize)]
 #[serde(tag = "kind", rename_all = "snake_case")]
 enum Line {
-    Campaign(JournalHeader),
+    /// Journals written before the header had a kind tagged it `campaign`.
+    #[serde(alias = "campaign")]
+    Header(JournalHeader),
     Experiment(JournalEntry),
 }
 
@@ -159,7 +243,7 @@ impl Journal {
                 }
             })?;
         let mut journal = Journal { path, file };
-        journal.write_line(&Line::Campaign(header.clone()))?;
+        journal.write_line(&Line::Header(header.clone()))?;
         // The directory entry of the new file must survive a crash too.
         if let Ok(d) = File::open(dir) {
             let _ = d.sync_all();
@@ -213,20 +297,20 @@ impl Journal {
             let consumed = line.len() + usize::from(complete);
             let is_last = offset + consumed >= bytes.len();
             let parsed = std::str::from_utf8(line)
-                .map_err(|e| e.to_string())
-                .and_then(|s| serde_json::from_str::<Line>(s).map_err(|e| e.to_string()));
+                .map_err(DamagedLine::from)
+                .and_then(|s| serde_json::from_str::<Line>(s).map_err(DamagedLine::from));
             match parsed {
                 Ok(_) if !complete => {
                     // A whole record whose newline never reached the disk: keep it
                     // out so that appending stays line-aligned; it is rewritten.
                     torn_bytes = consumed;
                 }
-                Ok(Line::Campaign(h)) if header.is_none() && line_no == 1 => header = Some(h),
-                Ok(Line::Campaign(_)) => {
+                Ok(Line::Header(h)) if header.is_none() && line_no == 1 => header = Some(h),
+                Ok(Line::Header(_)) => {
                     return Err(JournalError::Damaged {
                         path: path.to_path_buf(),
                         line: line_no,
-                        reason: "a second campaign header".into(),
+                        reason: DamagedLine::SecondHeader,
                     })
                 }
                 Ok(Line::Experiment(e)) => entries.push(e),
@@ -301,7 +385,8 @@ mod tests {
 
     fn header() -> JournalHeader {
         JournalHeader {
-            campaign: "t".into(),
+            run: RunKind::Campaign,
+            campaign: Some("t".into()),
             plan_sha256: "abc".into(),
             host_version: "0".into(),
         }
@@ -423,5 +508,66 @@ mod tests {
         let want = "ba7816bf8f01cfea414140de5dae2223b00361a396177a9cb410ff61f20015ad";
         assert_eq!(sha256_file(&p).unwrap(), want);
         assert_eq!(sha256_bytes(b"abc"), want);
+    }
+
+    #[test]
+    fn the_header_says_its_kind_and_a_traverse_has_no_campaign_name() {
+        let dir = tempfile::tempdir().unwrap();
+        let traverse = JournalHeader {
+            run: RunKind::Traverse,
+            campaign: None,
+            plan_sha256: "abc".into(),
+            host_version: "0".into(),
+        };
+        Journal::create(dir.path(), &traverse).unwrap();
+        let path = dir.path().join(JOURNAL_FILE);
+        let text = std::fs::read_to_string(&path).unwrap();
+        let first: serde_json::Value = serde_json::from_str(text.lines().next().unwrap()).unwrap();
+        assert_eq!(first["kind"], "header");
+        assert_eq!(first["run"], "traverse");
+        assert!(first.get("campaign").is_none(), "{first}");
+        assert_eq!(Journal::read(&path).unwrap().header, traverse);
+    }
+
+    #[test]
+    fn headers_written_before_the_kind_are_read_by_their_name() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join(JOURNAL_FILE);
+        let line = r#"{"kind":"experiment","id":"a","attempt":1,"file":"a.mcap","sha256":"00","outcome":"completed","verdict":"pass","reason":null}"#;
+        let old = |name: &str| {
+            format!(
+                "{{\"kind\":\"campaign\",\"campaign\":\"{name}\",\"plan_sha256\":\"abc\",\"host_version\":\"0.1.0\"}}\n{line}\n"
+            )
+        };
+        std::fs::write(&path, old("quick")).unwrap();
+        let c = Journal::read(&path).unwrap();
+        assert_eq!(c.header.run, RunKind::Campaign);
+        assert_eq!(c.header.campaign.as_deref(), Some("quick"));
+        assert_eq!(c.header.plan_sha256, "abc");
+        assert_eq!(c.entries.len(), 1);
+        std::fs::write(&path, old(LEGACY_TRAVERSE_NAME)).unwrap();
+        let c = Journal::read(&path).unwrap();
+        assert_eq!(c.header.run, RunKind::Traverse);
+        assert_eq!(c.header.campaign, None);
+        // Appending to an old journal keeps it readable.
+        let (mut j, _) = Journal::reopen(dir.path()).unwrap();
+        j.append(&entry("b", 1, AttemptVerdict::Pass)).unwrap();
+        assert_eq!(Journal::read(&path).unwrap().entries.len(), 2);
+    }
+
+    #[test]
+    fn a_second_header_is_refused() {
+        let dir = tempfile::tempdir().unwrap();
+        Journal::create(dir.path(), &header()).unwrap();
+        let path = dir.path().join(JOURNAL_FILE);
+        let text = std::fs::read_to_string(&path).unwrap();
+        std::fs::write(&path, format!("{text}{text}{text}")).unwrap();
+        match Journal::read(&path) {
+            Err(e @ JournalError::Damaged { line: 2, .. }) => {
+                assert!(e.to_string().contains("a second header"), "{e}");
+                assert!(std::error::Error::source(&e).is_some());
+            }
+            other => panic!("expected a damaged line, got {other:?}"),
+        }
     }
 }

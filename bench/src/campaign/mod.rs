@@ -5,10 +5,12 @@ pub mod file;
 pub mod flight;
 pub mod journal;
 pub mod plan;
+pub mod run_folder;
 pub mod runner;
 pub mod schedule;
 pub mod traverse;
 
 pub use file::{Campaign, CampaignFileError};
-pub use journal::{Journal, JournalEntry, JournalError};
+pub use journal::{Journal, JournalEntry, JournalError, RunKind};
 pub use plan::{PlannedExperiment, ResolvedPlan, SkippedPoint};
+pub use run_folder::RunFolderError;

@@ -25,16 +25,14 @@ use tokio_util::sync::CancellationToken;
 
 use super::file::{Campaign, CampaignFileError};
 use super::flight::{spec_for_plan, FlightError, Flyer, Target};
-use super::journal::{
-    sha256_bytes, sha256_file, AttemptVerdict, Journal, JournalEntry, JournalError, JournalHeader,
-};
+use super::journal::{sha256_file, AttemptVerdict, Journal, JournalEntry, JournalError, RunKind};
 use super::plan::{campaign_params, device_seed, PlannedExperiment, PlanningError, ResolvedPlan};
+use super::run_folder::{self, RunFolderError, RunInputs, StoredInput};
 use super::schedule::{next_round, recording_name, Task};
 use crate::experiment::ExperimentSpec;
 use crate::link::transport::DeviceSpec;
 use crate::replay::{self, ModelChoice, ReplayOptions, Report, Verdict};
 use hopbench_model::params::{Params, ParamsError};
-use hopbench_recording::writer::partial_path;
 use hopbench_recording::Outcome;
 use hopbench_sim::FaultConfig;
 
@@ -60,7 +58,10 @@ pub enum RunError {
     /// The journal could not be used.
     #[error(transparent)]
     Journal(#[from] JournalError),
-    /// A file of the output folder could not be written or read.
+    /// The output folder could not be used (see [`run_folder`]).
+    #[error(transparent)]
+    Folder(#[from] RunFolderError),
+    /// The campaign file could not be read.
     #[error("{path}: {source}")]
     Io {
         /// The file.
@@ -79,9 +80,6 @@ pub enum RunError {
         /// The campaign named in the journal.
         journaled: String,
     },
-    /// A journaled recording is missing or no longer matches its checksum.
-    #[error("journaled recording {0} is missing or changed since it was written; refusing to resume over it")]
-    RecordingChanged(PathBuf),
     /// The device could not be found; nothing was written.
     #[error(transparent)]
     Device(#[from] FlightError),
@@ -242,83 +240,44 @@ pub fn experiment_spec(campaign: &Campaign, e: &PlannedExperiment) -> Experiment
     )
 }
 
-fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> RunError + '_ {
-    move |source| RunError::Io {
-        path: path.to_path_buf(),
-        source,
-    }
-}
-
-fn write_synced(path: &Path, bytes: &[u8]) -> Result<(), RunError> {
-    use std::io::Write;
-    let mut f = std::fs::File::create(path).map_err(io_err(path))?;
-    f.write_all(bytes)
-        .and_then(|()| f.sync_all())
-        .map_err(io_err(path))
-}
-
-/// Opens the journal of `out`: a new one (storing the campaign file, robot file and
-/// plan beside it) or, with `resume`, the existing one after checking that it
-/// belongs to the same plan and that every journaled recording is intact.
+/// Opens the output folder `out` through [`run_folder`]: a new campaign (storing the
+/// campaign file, robot file and plan beside the journal) or, with `resume`, the
+/// journaled one after checking that it belongs to the same plan and that every
+/// journaled recording is intact; what an interrupted run left unfinished is deleted.
 fn open_journal(
     prepared: &Prepared,
     out: &Path,
     resume: bool,
 ) -> Result<(Journal, Vec<JournalEntry>), RunError> {
     let plan_json = prepared.plan.to_json();
-    let header = JournalHeader {
-        campaign: prepared.campaign.name.clone(),
-        plan_sha256: sha256_bytes(plan_json.as_bytes()),
-        host_version: env!("CARGO_PKG_VERSION").to_string(),
+    let robot = prepared.params.to_toml_string();
+    let others = [
+        StoredInput {
+            name: CAMPAIGN_COPY,
+            contents: prepared.text.as_bytes(),
+        },
+        StoredInput {
+            name: ROBOT_COPY,
+            contents: robot.as_bytes(),
+        },
+    ];
+    let inputs = RunInputs {
+        kind: RunKind::Campaign,
+        campaign: Some(&prepared.campaign.name),
+        key: StoredInput {
+            name: PLAN_FILE,
+            contents: plan_json.as_bytes(),
+        },
+        others: &others,
     };
-    if !resume {
-        if out.join(super::journal::JOURNAL_FILE).exists() {
-            return Err(JournalError::Exists(out.to_path_buf()).into());
-        }
-        std::fs::create_dir_all(out).map_err(io_err(out))?;
-        write_synced(&out.join(CAMPAIGN_COPY), prepared.text.as_bytes())?;
-        write_synced(
-            &out.join(ROBOT_COPY),
-            prepared.params.to_toml_string().as_bytes(),
-        )?;
-        write_synced(&out.join(PLAN_FILE), plan_json.as_bytes())?;
-        let journal = Journal::create(out, &header)?;
-        return Ok((journal, Vec::new()));
-    }
-    let (journal, contents) = Journal::reopen(out)?;
-    if contents.header.plan_sha256 != header.plan_sha256 {
-        return Err(RunError::PlanChanged {
+    match run_folder::open(out, &inputs, resume) {
+        Ok(opened) => Ok((opened.journal, opened.entries)),
+        Err(RunFolderError::InputChanged { campaign, .. }) => Err(RunError::PlanChanged {
             out: out.to_path_buf(),
-            journaled: contents.header.campaign,
-        });
+            journaled: campaign.unwrap_or_default(),
+        }),
+        Err(e) => Err(e.into()),
     }
-    for e in &contents.entries {
-        let path = out.join(&e.file);
-        match sha256_file(&path) {
-            Ok(sum) if sum == e.sha256 => {}
-            _ => return Err(RunError::RecordingChanged(path)),
-        }
-    }
-    Ok((journal, contents.entries))
-}
-
-/// Removes what an interrupted run left of experiments that are not journaled:
-/// `.partial` files and recordings finished but never journaled. They are flown again.
-fn clear_unfinished(out: &Path, plan: &ResolvedPlan, tasks: &[Task]) -> Result<(), RunError> {
-    for t in tasks {
-        let path = out.join(recording_name(
-            &plan.experiments[t.experiment].id,
-            t.attempt,
-        ));
-        for p in [partial_path(&path), path] {
-            match std::fs::remove_file(&p) {
-                Ok(()) => {}
-                Err(e) if e.kind() == std::io::ErrorKind::NotFound => {}
-                Err(e) => return Err(io_err(&p)(e)),
-            }
-        }
-    }
-    Ok(())
 }
 
 /// What a worker reports for one attempt.
@@ -549,7 +508,6 @@ pub fn run(
         if tasks.is_empty() || shutdown.is_cancelled() {
             break;
         }
-        clear_unfinished(out, &prepared.plan, &tasks)?;
         let retry_round = tasks.iter().any(|t| t.attempt > 1);
         if retry_round {
             bar.inc_length(tasks.len() as u64);
@@ -704,7 +662,9 @@ mod tests {
         // A new campaign into the same folder is refused.
         assert!(matches!(
             run(&p, &options(&out, false), &none),
-            Err(RunError::Journal(JournalError::Exists(_)))
+            Err(RunError::Folder(RunFolderError::Journal(
+                JournalError::Exists(_)
+            )))
         ));
         // Resuming a finished campaign flies nothing and reports the same.
         let again = run(&p, &options(&out, true), &none).unwrap();
@@ -714,6 +674,18 @@ mod tests {
             again.report.unwrap().experiments,
             s.report.as_ref().unwrap().experiments
         );
+        // So does resuming a journal written before its header had a kind.
+        let journal = out.join(super::super::journal::JOURNAL_FILE);
+        let text = std::fs::read_to_string(&journal).unwrap();
+        let (first, rest) = text.split_once('\n').unwrap();
+        let mut header: serde_json::Value = serde_json::from_str(first).unwrap();
+        assert_eq!(header["run"], "campaign");
+        header.as_object_mut().unwrap().remove("run");
+        header["kind"] = "campaign".into();
+        std::fs::write(&journal, format!("{header}\n{rest}")).unwrap();
+        let old = run(&p, &options(&out, true), &none).unwrap();
+        assert!(old.flown.is_empty());
+        assert_eq!(old.resumed_attempts, 1);
         // Resuming with another plan is refused.
         let changed = prepared(dir.path(), &format!("tolerance = 0.2\n{TINY}"));
         assert!(matches!(
@@ -728,7 +700,7 @@ mod tests {
         std::fs::write(&rec, bytes).unwrap();
         assert!(matches!(
             run(&p, &options(&out, true), &none),
-            Err(RunError::RecordingChanged(_))
+            Err(RunError::Folder(RunFolderError::RecordingChanged(_)))
         ));
     }
 

@@ -2,10 +2,10 @@
 //! from where the replay of the previous hop's recording says it landed, until the
 //! robot is within the tolerance of the goal or the hops run out.
 //!
-//! A traverse is resumable the way a campaign is: its output folder holds the
-//! traverse parameters ([`PARAMETERS_FILE`]) and the campaign journal
-//! ([`super::journal`]), one entry per finished hop attempt with the checksum of its
-//! recording. A resume checks the parameters and the recordings, recovers every
+//! A traverse is resumable the way a campaign is: its output folder is a run folder
+//! ([`super::run_folder`]) holding the traverse parameters ([`PARAMETERS_FILE`], its
+//! key input) and the journal, one entry per finished hop attempt with the checksum
+//! of its recording. A resume checks the parameters and the recordings, recovers every
 //! journaled landing by replaying its recording, and flies on from the next hop.
 //! Device seeds depend only on the traverse seed, the hop and the attempt, so a
 //! resumed traverse flies the same hops as an uninterrupted one.
@@ -18,10 +18,10 @@ use tokio_util::sync::CancellationToken;
 use super::file::{ControllerSpec, SpinUp};
 use super::flight::{spec_for_plan, FlightError, Flyer, Target};
 use super::journal::{
-    sha256_bytes, sha256_file, AttemptVerdict, Journal, JournalEntry, JournalError, JournalHeader,
-    JOURNAL_FILE,
+    sha256_bytes, sha256_file, AttemptVerdict, Journal, JournalEntry, JournalError, RunKind,
 };
 use super::plan::device_seed;
+use super::run_folder::{self, OpenedRun, RunFolderError, RunInputs, StoredInput};
 use super::runner::attempt_verdict;
 use crate::replay::{self, ReplayOptions};
 use hopbench_model::params::Params;
@@ -30,9 +30,6 @@ use hopbench_recording::Outcome;
 
 /// File name of the traverse parameters inside the output folder.
 pub const PARAMETERS_FILE: &str = "traverse.json";
-
-/// Name the journal header of a traverse carries in place of a campaign name.
-pub const JOURNAL_NAME: &str = "traverse";
 
 /// Why a traverse could not go on.
 #[derive(Debug, thiserror::Error)]
@@ -43,14 +40,9 @@ pub enum TraverseError {
     /// The device or the recorder failed.
     #[error(transparent)]
     Flight(#[from] FlightError),
-    /// The output folder is unusable.
-    #[error("{path}: {reason}")]
-    Out {
-        /// The folder or file.
-        path: PathBuf,
-        /// What is wrong.
-        reason: String,
-    },
+    /// The output folder is unusable (see [`run_folder`]).
+    #[error(transparent)]
+    Folder(#[from] RunFolderError),
     /// A hop stayed invalid after every attempt: its landing is unknown.
     #[error("hop {hop} has no valid landing after {attempts} attempt(s): {reason}")]
     NoLanding {
@@ -66,7 +58,7 @@ pub enum TraverseError {
     Replay(#[from] replay::ReplayError),
     /// No runtime could be started.
     #[error("cannot start a runtime: {0}")]
-    Runtime(String),
+    Runtime(#[source] std::io::Error),
     /// The journal could not be used.
     #[error(transparent)]
     Journal(#[from] JournalError),
@@ -81,9 +73,6 @@ pub enum TraverseError {
         /// Each parameter that differs, with its stored and its requested value.
         changes: String,
     },
-    /// A journaled recording is missing or no longer matches its checksum.
-    #[error("journaled recording {0} is missing or changed since it was written; refusing to resume over it")]
-    RecordingChanged(PathBuf),
 }
 
 /// What to fly.
@@ -253,7 +242,7 @@ pub fn run_traverse(
     let rt = tokio::runtime::Builder::new_current_thread()
         .enable_all()
         .build()
-        .map_err(|e| TraverseError::Runtime(e.to_string()))?;
+        .map_err(TraverseError::Runtime)?;
     let mut flyer = Flyer::new(target, params.clone(), &options.controller)?;
     let replay_options = ReplayOptions {
         params: params.clone(),
@@ -388,77 +377,37 @@ pub fn run_traverse(
     Ok(result)
 }
 
-fn out_err(path: &Path) -> impl FnOnce(std::io::Error) -> TraverseError + '_ {
-    move |e| TraverseError::Out {
-        path: path.to_path_buf(),
-        reason: e.to_string(),
-    }
-}
-
-fn write_synced(path: &Path, bytes: &[u8]) -> Result<(), TraverseError> {
-    use std::io::Write;
-    let mut f = std::fs::File::create(path).map_err(out_err(path))?;
-    f.write_all(bytes)
-        .and_then(|()| f.sync_all())
-        .map_err(out_err(path))
-}
-
-/// The journal header of a traverse with these parameters.
-fn header(parameters_json: &str) -> JournalHeader {
-    JournalHeader {
-        campaign: JOURNAL_NAME.into(),
-        plan_sha256: sha256_bytes(parameters_json.as_bytes()),
-        host_version: env!("CARGO_PKG_VERSION").to_string(),
-    }
-}
-
-/// Opens the output folder: a new traverse (an empty folder gets the parameters and
-/// a new journal) or, with `resume`, the journaled one after checking its parameters
-/// and recordings. Returns the journal, its entries and the unfinished recordings
-/// that were deleted.
+/// Opens the output folder through [`run_folder`]: a new traverse (an empty folder
+/// gets the parameters and a new journal) or, with `resume`, the journaled one after
+/// checking its parameters and recordings. Returns the journal, its entries and the
+/// unfinished recordings that were deleted.
 fn open_out(
     out: &Path,
     parameters: &TraverseParameters,
     resume: bool,
 ) -> Result<(Journal, Vec<JournalEntry>, Vec<String>), TraverseError> {
     let json = parameters.to_json();
-    if !resume {
-        if out.join(JOURNAL_FILE).exists() {
-            return Err(JournalError::Exists(out.to_path_buf()).into());
-        }
-        prepare_out(out)?;
-        write_synced(&out.join(PARAMETERS_FILE), json.as_bytes())?;
-        let journal = Journal::create(out, &header(&json))?;
-        return Ok((journal, Vec::new(), Vec::new()));
-    }
-    let (journal, contents) = Journal::reopen(out)?;
-    let stored_path = out.join(PARAMETERS_FILE);
-    let stored = std::fs::read_to_string(&stored_path).map_err(out_err(&stored_path))?;
-    if contents.header.campaign != JOURNAL_NAME
-        || contents.header.plan_sha256 != sha256_bytes(stored.as_bytes())
-    {
-        return Err(TraverseError::Out {
-            path: out.to_path_buf(),
-            reason: format!(
-                "its journal does not belong to the traverse described in {PARAMETERS_FILE}"
-            ),
-        });
-    }
-    if stored != json {
-        return Err(TraverseError::ParametersChanged {
+    let inputs = RunInputs {
+        kind: RunKind::Traverse,
+        campaign: None,
+        key: StoredInput {
+            name: PARAMETERS_FILE,
+            contents: json.as_bytes(),
+        },
+        others: &[],
+    };
+    match run_folder::open(out, &inputs, resume) {
+        Ok(OpenedRun {
+            journal,
+            entries,
+            discarded,
+        }) => Ok((journal, entries, discarded)),
+        Err(RunFolderError::InputChanged { stored, .. }) => Err(TraverseError::ParametersChanged {
             out: out.to_path_buf(),
             changes: parameter_changes(&stored, &json),
-        });
+        }),
+        Err(e) => Err(e.into()),
     }
-    for e in &contents.entries {
-        let path = out.join(&e.file);
-        match sha256_file(&path) {
-            Ok(sum) if sum == e.sha256 => {}
-            _ => return Err(TraverseError::RecordingChanged(path)),
-        }
-    }
-    let discarded = clear_unfinished(out, &contents.entries)?;
-    Ok((journal, contents.entries, discarded))
 }
 
 /// Each parameter that differs between the stored and the requested JSON, named.
@@ -486,54 +435,11 @@ fn parameter_changes(stored: &str, requested: &str) -> String {
     }
 }
 
-/// Deletes what an interrupted run left of hop attempts that are not journaled:
-/// `.partial` recordings and recordings finished but never journaled. They are
-/// flown again.
-fn clear_unfinished(out: &Path, entries: &[JournalEntry]) -> Result<Vec<String>, TraverseError> {
-    let kept: BTreeSet<&str> = entries.iter().map(|e| e.file.as_str()).collect();
-    let mut discarded = Vec::new();
-    for dir_entry in std::fs::read_dir(out).map_err(out_err(out))? {
-        let dir_entry = dir_entry.map_err(out_err(out))?;
-        let name = dir_entry.file_name().to_string_lossy().into_owned();
-        let unfinished = name.ends_with(".mcap.partial")
-            || (name.ends_with(".mcap") && !kept.contains(name.as_str()));
-        if unfinished {
-            let path = dir_entry.path();
-            std::fs::remove_file(&path).map_err(out_err(&path))?;
-            discarded.push(name);
-        }
-    }
-    discarded.sort();
-    Ok(discarded)
-}
-
-/// Creates the output folder; refuses one that already holds recordings.
-fn prepare_out(out: &Path) -> Result<(), TraverseError> {
-    let err = |reason: String| TraverseError::Out {
-        path: out.to_path_buf(),
-        reason,
-    };
-    std::fs::create_dir_all(out).map_err(|e| err(e.to_string()))?;
-    let taken = std::fs::read_dir(out)
-        .map_err(|e| err(e.to_string()))?
-        .filter_map(Result::ok)
-        .any(|e| {
-            let name = e.file_name();
-            let name = name.to_string_lossy();
-            name.ends_with(".mcap") || name.ends_with(".mcap.partial")
-        });
-    if taken {
-        return Err(err(
-            "already holds recordings; choose an empty --out folder".into(),
-        ));
-    }
-    Ok(())
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
     use crate::campaign::file::{DEFAULT_CONTROLLER, DEFAULT_SPIN_UP};
+    use crate::campaign::journal::JOURNAL_FILE;
 
     fn options(out: &Path, resume: bool) -> TraverseOptions {
         TraverseOptions {
@@ -628,7 +534,7 @@ mod tests {
 
         // A new traverse in a journaled folder.
         match fly(&params, &first) {
-            Err(TraverseError::Journal(JournalError::Exists(_))) => {}
+            Err(TraverseError::Folder(RunFolderError::Journal(JournalError::Exists(_)))) => {}
             other => panic!("expected the folder to be refused, got {other:?}"),
         }
         // Other parameters, each named.
@@ -661,13 +567,68 @@ mod tests {
         bytes.push(0);
         std::fs::write(&file, bytes).unwrap();
         match fly(&params, &options(&out, true)) {
-            Err(TraverseError::RecordingChanged(p)) => assert_eq!(p, file),
+            Err(TraverseError::Folder(RunFolderError::RecordingChanged(p))) => {
+                assert_eq!(p, file)
+            }
             other => panic!("expected a changed recording, got {other:?}"),
         }
         // Nothing to resume.
         match fly(&params, &options(&dir.path().join("empty"), true)) {
-            Err(TraverseError::Journal(JournalError::Missing(_))) => {}
+            Err(TraverseError::Folder(RunFolderError::Journal(JournalError::Missing(_)))) => {}
             other => panic!("expected nothing to resume, got {other:?}"),
+        }
+    }
+
+    /// Rewrites the header of the journal in `out` with `edit`.
+    fn edit_header(out: &Path, edit: impl FnOnce(&mut serde_json::Map<String, serde_json::Value>)) {
+        let journal = out.join(JOURNAL_FILE);
+        let text = std::fs::read_to_string(&journal).unwrap();
+        let (first, rest) = text.split_once('\n').unwrap();
+        let mut header: serde_json::Map<String, serde_json::Value> =
+            serde_json::from_str(first).unwrap();
+        edit(&mut header);
+        let first = serde_json::Value::Object(header);
+        std::fs::write(&journal, format!("{first}\n{rest}")).unwrap();
+    }
+
+    #[test]
+    fn a_journal_from_before_the_header_kind_resumes_and_a_campaign_journal_is_refused() {
+        let params = Params::default_paper();
+        let dir = tempfile::tempdir().unwrap();
+        let out = dir.path().join("t");
+        let mut first = options(&out, false);
+        first.max_hops = 1;
+        let r = fly(&params, &first).unwrap();
+        assert_eq!(r.hops.len(), 1);
+        // The header as traverses wrote it before it had a kind: a campaign name
+        // "traverse" under a campaign tag.
+        edit_header(&out, |h| {
+            assert_eq!(h.remove("run"), Some("traverse".into()));
+            assert!(!h.contains_key("campaign"));
+            h.insert("kind".into(), "campaign".into());
+            h.insert(
+                "campaign".into(),
+                crate::campaign::journal::LEGACY_TRAVERSE_NAME.into(),
+            );
+        });
+        let mut more = options(&out, true);
+        more.max_hops = 2;
+        let again = fly(&params, &more).unwrap();
+        assert_eq!(again.resumed_hops, 1);
+        assert_eq!(again.hops.len(), 2, "{:?}", again.hops);
+        assert!(!again.hops[1].resumed);
+
+        // A folder whose journal says it holds a campaign.
+        edit_header(&out, |h| {
+            h.insert("kind".into(), "header".into());
+            h.insert("run".into(), "campaign".into());
+            h.insert("campaign".into(), "quick".into());
+        });
+        match fly(&params, &options(&out, true)) {
+            Err(e @ TraverseError::Folder(RunFolderError::WrongKind { .. })) => {
+                assert!(e.to_string().contains("belongs to a campaign"), "{e}")
+            }
+            other => panic!("expected a campaign folder to be refused, got {other:?}"),
         }
     }
 }
