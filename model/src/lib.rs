@@ -5,6 +5,7 @@
 pub mod design;
 pub mod experiment;
 pub mod hop;
+pub mod mock;
 pub mod motor;
 pub mod params;
 pub mod planner;

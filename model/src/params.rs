@@ -9,6 +9,8 @@ use std::path::{Path, PathBuf};
 use serde::{Deserialize, Serialize};
 use toml::Spanned;
 
+use crate::mock::{MockParams, MockParamsError};
+
 /// The shipped parameter file: the paper's robot, motor and bench tables.
 pub const DEFAULT_TOML: &str = include_str!("../robot/default.toml");
 
@@ -71,9 +73,10 @@ pub struct Params {
     pub motor: MotorParams,
     /// Bench supply and controller.
     pub bench: BenchParams,
-    /// The mock device's table, kept raw: it is validated by the mock device.
+    /// The mock device's `[mock]` table, when the file has one (the mock runs on
+    /// [`MockParams::default`] otherwise; see [`Params::mock_params`]).
     #[serde(skip_serializing_if = "Option::is_none")]
-    pub mock: Option<toml::Table>,
+    pub mock: Option<MockParams>,
 }
 
 /// Why a parameter file was refused.
@@ -111,6 +114,14 @@ pub enum ParamsError {
         /// Which range it must be in.
         reason: &'static str,
     },
+    /// A `[mock]` field is out of its range.
+    #[error("{source_name}: {source}")]
+    Mock {
+        /// File name.
+        source_name: String,
+        /// The field and its range.
+        source: MockParamsError,
+    },
 }
 
 fn line_suffix(line: Option<usize>) -> String {
@@ -123,7 +134,7 @@ struct RawFile {
     robot: RawRobot,
     motor: RawMotor,
     bench: RawBench,
-    mock: Option<toml::Table>,
+    mock: Option<MockParams>,
 }
 
 #[derive(Deserialize)]
@@ -294,12 +305,29 @@ impl Params {
             )?,
             sample_time_s: c.get("bench", "sample_time_s", &b.sample_time_s, Positive)?,
         };
+        if let Some(mock) = &raw.mock {
+            mock.validate().map_err(|source| ParamsError::Mock {
+                source_name: source_name.to_string(),
+                source,
+            })?;
+        }
         Ok(Params {
             robot,
             motor,
             bench,
             mock: raw.mock,
         })
+    }
+
+    /// The mock device's parameters: the `[mock]` table, or the defaults without one.
+    pub fn mock_params(&self) -> MockParams {
+        self.mock.unwrap_or_default()
+    }
+
+    /// Sets the seed of the mock device's noise (creating the `[mock]` table with
+    /// the defaults if there is none).
+    pub fn set_mock_seed(&mut self, seed: u64) {
+        self.mock.get_or_insert_with(MockParams::default).seed = seed;
     }
 
     /// The parameters as robot-file TOML, readable back by [`Params::from_toml_str`].
@@ -353,11 +381,99 @@ mod tests {
     fn round_trips_through_toml() {
         let mut p = Params::default_paper();
         p.robot.platform_mass_kg = 1.25;
-        let mut mock = toml::Table::new();
-        mock.insert("noise".into(), toml::Value::Float(0.5));
-        p.mock = Some(mock);
+        p.mock = Some(MockParams {
+            current_noise_a: 0.5,
+            ..MockParams::default()
+        });
         let text = p.to_toml_string();
         assert_eq!(Params::from_toml_str(&text, "x").unwrap(), p);
+        // Every seed survives, those above i64::MAX included.
+        for seed in [0, 9, u64::MAX, 1 << 63] {
+            p.set_mock_seed(seed);
+            let back = Params::from_toml_str(&p.to_toml_string(), "x").unwrap();
+            assert_eq!(back.mock_params().seed, seed);
+            assert_eq!(back, p);
+        }
+    }
+
+    #[test]
+    fn the_mock_table_is_typed_with_defaults_for_what_it_omits() {
+        let text = format!("{DEFAULT_TOML}\n[mock]\nseed = 9\ncounts_per_rev = 4096\n");
+        let p = Params::from_toml_str(&text, "r.toml").unwrap();
+        let m = p.mock.expect("a [mock] table");
+        assert_eq!((m.seed, m.counts_per_rev), (9, 4096));
+        assert_eq!(
+            MockParams {
+                seed: 9,
+                counts_per_rev: 4096,
+                ..MockParams::default()
+            },
+            m
+        );
+        assert_eq!(p.mock_params(), m);
+        let mut none = Params::default_paper();
+        assert_eq!(none.mock_params(), MockParams::default());
+        none.set_mock_seed(5);
+        assert_eq!(
+            none.mock,
+            Some(MockParams {
+                seed: 5,
+                ..MockParams::default()
+            })
+        );
+    }
+
+    #[test]
+    fn an_unknown_mock_key_is_refused_by_name_and_line() {
+        let text = format!("{DEFAULT_TOML}\n[mock]\nseed = 9\nnoise = 0.5\n");
+        let line = text.lines().position(|l| l.starts_with("noise")).unwrap() + 1;
+        let msg = Params::from_toml_str(&text, "r.toml")
+            .unwrap_err()
+            .to_string();
+        assert!(msg.contains("unknown field `noise`"), "{msg}");
+        assert!(msg.starts_with(&format!("r.toml:{line}:")), "{msg}");
+    }
+
+    #[test]
+    fn mock_fields_are_checked_by_type_and_range_with_the_field_named() {
+        let with = |mock: &str| format!("{DEFAULT_TOML}\n[mock]\n{mock}\n");
+        let err = Params::from_toml_str(&with("pwm_bits = 0"), "r.toml").unwrap_err();
+        assert!(
+            matches!(
+                err,
+                ParamsError::Mock {
+                    source: MockParamsError::Field {
+                        field: "pwm_bits",
+                        ..
+                    },
+                    ..
+                }
+            ),
+            "{err:?}"
+        );
+        let msg = err.to_string();
+        assert!(
+            msg.starts_with("r.toml: [mock] pwm_bits = 0 is invalid"),
+            "{msg}"
+        );
+        let msg = Params::from_toml_str(
+            &with("coulomb_friction_n_m = 0.01\nstatic_friction_n_m = 0.001"),
+            "r.toml",
+        )
+        .unwrap_err()
+        .to_string();
+        assert!(msg.contains("static_friction_n_m"), "{msg}");
+        let msg = Params::from_toml_str(&with("counts_per_rev = \"many\""), "r.toml")
+            .unwrap_err()
+            .to_string();
+        assert!(
+            msg.contains("r.toml:") && msg.contains("invalid type"),
+            "{msg}"
+        );
+        let msg = Params::from_toml_str(&with("counts_per_rev = -4"), "r.toml")
+            .unwrap_err()
+            .to_string();
+        assert!(msg.contains("r.toml:"), "{msg}");
     }
 
     #[test]

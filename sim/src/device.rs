@@ -295,7 +295,8 @@ pub fn mock_device_params(params: &Params, mock: &MockParams) -> Result<DevicePa
 impl MockDevice {
     /// A mock at rest from the robot file's parameters and its `[mock]` table.
     pub fn new(params: &Params, options: MockOptions) -> Result<Self, MockError> {
-        let mock = MockParams::from_table(params.mock.as_ref())?;
+        let mock = params.mock_params();
+        mock.validate().map_err(PlantError::from)?;
         let dp = mock_device_params(params, &mock)?;
         let sample_time_us = dp.sample_time_us;
         let plant = Plant::new(

@@ -8,7 +8,7 @@ pub mod plant;
 
 pub use device::{Advertise, MockDevice, MockError, MockExit, MockOptions, MockSummary};
 pub use faults::FaultConfig;
-pub use plant::{MockParams, Plant};
+pub use plant::{MockParams, MockParamsError, Plant, PlantError};
 
 use tokio::io::DuplexStream;
 use tokio::task::JoinHandle;

@@ -23,132 +23,25 @@ use nalgebra::{SMatrix, SVector};
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, Normal};
-use serde::{Deserialize, Serialize};
 
 use hopbench_model::params::{BenchParams, MotorParams};
 
-/// The `[mock]` table of the robot file: what the paper's tables do not say about
-/// the bench hardware. Every field has a default, documented on the field.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-#[serde(default, deny_unknown_fields)]
-pub struct MockParams {
-    /// Seed of the noise generator; the same seed gives the same run bit for bit.
-    pub seed: u64,
-    /// Encoder counts per flywheel revolution, x4 quadrature (the bench's 256-line
-    /// optical encoder gives 1024; the firmware is told the same number).
-    pub counts_per_rev: u32,
-    /// PWM resolution of the bridge drive, bits (the SAMD21 TCC runs 10-bit PWM at
-    /// about 47 kHz).
-    pub pwm_bits: u32,
-    /// Coulomb (kinetic) friction torque, N m.
-    pub coulomb_friction_n_m: f64,
-    /// Breakaway (static) friction torque, N m; at least the Coulomb torque.
-    pub static_friction_n_m: f64,
-    /// Speed scale of the Stribeck decay from static to Coulomb friction, rad/s.
-    pub stribeck_speed_rad_s: f64,
-    /// Residual offset of the current sensor after calibration, A.
-    pub current_offset_a: f64,
-    /// Standard deviation of the current-sensor noise, A.
-    pub current_noise_a: f64,
-    /// Current-sensor resolution, A per ADC count (ACS712-05B, 185 mV/A, on a
-    /// 12-bit 3.3 V ADC: about 4.4 mA).
-    pub current_lsb_a: f64,
-    /// Integration substeps per control period.
-    pub substeps: u32,
-}
+pub use hopbench_model::mock::{MockParams, MockParamsError};
 
-impl Default for MockParams {
-    fn default() -> Self {
-        Self {
-            seed: 1,
-            counts_per_rev: 1024,
-            pwm_bits: 10,
-            coulomb_friction_n_m: 4.0e-3,
-            static_friction_n_m: 6.0e-3,
-            stribeck_speed_rad_s: 20.0,
-            current_offset_a: -0.001,
-            current_noise_a: 0.015,
-            current_lsb_a: 3.3 / 4096.0 / 0.185,
-            substeps: 10,
-        }
-    }
-}
-
-/// Why plant parameters were refused.
+/// Why a plant could not be built.
 #[derive(Debug, thiserror::Error, PartialEq)]
 pub enum PlantError {
     /// A `[mock]` field is out of its range.
-    #[error("[mock] {field} = {value} is invalid: {why}")]
-    Field {
-        /// The field.
-        field: &'static str,
-        /// Its value.
+    #[error(transparent)]
+    Mock(#[from] MockParamsError),
+    /// The current-sensor noise has no normal distribution.
+    #[error("[mock] current_noise_a = {value}: {source}")]
+    Noise {
+        /// The standard deviation.
         value: f64,
-        /// What it must be.
-        why: &'static str,
+        /// What the distribution said.
+        source: rand_distr::NormalError,
     },
-    /// The `[mock]` table does not parse.
-    #[error("[mock] table: {0}")]
-    Parse(String),
-}
-
-impl MockParams {
-    /// Reads the `[mock]` table (absent: all defaults) and checks every field.
-    pub fn from_table(table: Option<&toml::Table>) -> Result<Self, PlantError> {
-        let p: MockParams = match table {
-            None => MockParams::default(),
-            Some(t) => t
-                .clone()
-                .try_into()
-                .map_err(|e: toml::de::Error| PlantError::Parse(e.message().to_string()))?,
-        };
-        p.validate()?;
-        Ok(p)
-    }
-
-    /// Checks every field's range.
-    pub fn validate(&self) -> Result<(), PlantError> {
-        let bad = |field, value, why| Err(PlantError::Field { field, value, why });
-        let nonneg = |x: f64| x.is_finite() && x >= 0.0;
-        if self.counts_per_rev == 0 {
-            return bad("counts_per_rev", 0.0, "must be at least 1");
-        }
-        if !(1..=16).contains(&self.pwm_bits) {
-            return bad("pwm_bits", self.pwm_bits as f64, "must be 1 to 16");
-        }
-        if !(1..=1000).contains(&self.substeps) {
-            return bad("substeps", self.substeps as f64, "must be 1 to 1000");
-        }
-        for (field, v) in [
-            ("coulomb_friction_n_m", self.coulomb_friction_n_m),
-            ("current_noise_a", self.current_noise_a),
-            ("current_lsb_a", self.current_lsb_a),
-        ] {
-            if !nonneg(v) {
-                return bad(field, v, "must be finite and >= 0");
-            }
-        }
-        if !(self.static_friction_n_m.is_finite()
-            && self.static_friction_n_m >= self.coulomb_friction_n_m)
-        {
-            return bad(
-                "static_friction_n_m",
-                self.static_friction_n_m,
-                "must be finite and >= coulomb_friction_n_m",
-            );
-        }
-        if !(self.stribeck_speed_rad_s.is_finite() && self.stribeck_speed_rad_s > 0.0) {
-            return bad(
-                "stribeck_speed_rad_s",
-                self.stribeck_speed_rad_s,
-                "must be finite and > 0",
-            );
-        }
-        if !self.current_offset_a.is_finite() {
-            return bad("current_offset_a", self.current_offset_a, "must be finite");
-        }
-        Ok(())
-    }
 }
 
 type M3 = SMatrix<f64, 3, 3>;
@@ -208,10 +101,9 @@ impl Plant {
         let e = (aug * h).exp();
         let phi = e.fixed_view::<3, 3>(0, 0).into_owned();
         let gamma = e.fixed_view::<3, 2>(0, 3).into_owned();
-        let noise = Normal::new(0.0, mock.current_noise_a).map_err(|_| PlantError::Field {
-            field: "current_noise_a",
+        let noise = Normal::new(0.0, mock.current_noise_a).map_err(|source| PlantError::Noise {
             value: mock.current_noise_a,
-            why: "must be finite and >= 0",
+            source,
         })?;
         use rand::SeedableRng;
         Ok(Self {
@@ -539,15 +431,23 @@ mod tests {
     }
 
     #[test]
-    fn mock_table_is_validated_with_the_field_named() {
-        let t: toml::Table = toml::from_str("pwm_bits = 0").unwrap();
-        let e = MockParams::from_table(Some(&t)).unwrap_err();
-        assert!(e.to_string().contains("pwm_bits"), "{e}");
-        let t: toml::Table = toml::from_str("bogus = 1").unwrap();
-        let e = MockParams::from_table(Some(&t)).unwrap_err();
-        assert!(e.to_string().contains("bogus"), "{e}");
-        let t: toml::Table = toml::from_str("seed = 9\ncounts_per_rev = 4096").unwrap();
-        let p = MockParams::from_table(Some(&t)).unwrap();
-        assert_eq!((p.seed, p.counts_per_rev, p.pwm_bits), (9, 4096, 10));
+    fn a_plant_refuses_mock_parameters_out_of_range_by_name() {
+        let p = Params::default_paper();
+        let bad = MockParams {
+            pwm_bits: 0,
+            ..MockParams::default()
+        };
+        let e = Plant::new(p.motor, p.bench, bad, p.bench.sample_time_s).unwrap_err();
+        assert!(
+            matches!(
+                e,
+                PlantError::Mock(MockParamsError::Field {
+                    field: "pwm_bits",
+                    ..
+                })
+            ),
+            "{e:?}"
+        );
+        assert!(e.to_string().contains("[mock] pwm_bits = 0"), "{e}");
     }
 }

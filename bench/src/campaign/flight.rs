@@ -123,10 +123,7 @@ impl Flyer {
         match self.target.clone() {
             Target::Mock => {
                 let mut params = self.params.clone();
-                params
-                    .mock
-                    .get_or_insert_with(Default::default)
-                    .insert("seed".into(), toml::Value::Integer((mock_seed >> 1) as i64));
+                params.set_mock_seed(mock_seed >> 1);
                 let stop = CancellationToken::new();
                 let options = MockOptions {
                     faults: FaultConfig {

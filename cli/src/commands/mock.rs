@@ -84,12 +84,10 @@ impl MockArgs {
         })
     }
 
-    /// Writes `--seed` into the robot parameters' `[mock]` table.
+    /// Sets `--seed` as the seed of the robot parameters' `[mock]` table.
     pub fn apply_seed(&self, params: &mut Params) {
         if let Some(seed) = self.seed {
-            let table = params.mock.get_or_insert_with(toml::Table::new);
-            // TOML integers are i64; the seed's bits are kept.
-            table.insert("seed".into(), toml::Value::Integer(seed as i64));
+            params.set_mock_seed(seed);
         }
     }
 }
