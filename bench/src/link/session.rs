@@ -8,12 +8,13 @@
 //! [`SessionOptions::heartbeat_wall`] of wall time. Wall-clock limits are only for a
 //! reply to arrive and for a link that falls silent; both are generous.
 use std::collections::VecDeque;
+use std::sync::Arc;
 use std::time::{Duration, SystemTime, UNIX_EPOCH};
 
 use bytes::BytesMut;
 use hopbench_protocol::{
-    Config, Decoded, DeviceMessage, FrameError, HostMessage, Limits, LinkCounters, NackReason,
-    Phase, Status, PROTOCOL_VERSION, SCHEMA_FINGERPRINT,
+    Config, Decoded, DeviceMessage, EncodeError, FrameError, HostMessage, Limits, LinkCounters,
+    NackReason, Phase, Status, PROTOCOL_VERSION, SCHEMA_FINGERPRINT,
 };
 use tokio::io::{AsyncReadExt, AsyncWriteExt, ReadHalf, WriteHalf};
 use tokio::time::Instant;
@@ -74,7 +75,7 @@ pub enum SessionError {
     },
     /// The link ended (EOF, I/O error, unplug).
     #[error("device disconnected: {0}")]
-    Disconnected(String),
+    Disconnected(#[source] Disconnect),
     /// No byte arrived for the link-silence timeout.
     #[error("no data from the device for {0:?}")]
     LinkSilent(Duration),
@@ -107,8 +108,65 @@ pub enum SessionError {
         got: String,
     },
     /// A message could not be framed (a bug).
-    #[error("cannot send {0}")]
-    Encode(String),
+    #[error("cannot send a message: {0}")]
+    Encode(#[source] EncodeError),
+}
+
+/// Why the link to the device ended; kept by the session and reported by every
+/// later call.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum Disconnect {
+    /// The device closed its end (EOF).
+    #[error("end of stream (device closed the link)")]
+    EndOfStream,
+    /// Reading from the link failed.
+    #[error("read failed: {0}")]
+    Read(#[source] LinkIoError),
+    /// Writing to the link failed.
+    #[error("write failed: {0}")]
+    Write(#[source] LinkIoError),
+    /// The device took no bytes for this long.
+    #[error("the device accepted no bytes for {0:?}")]
+    WriteStalled(Duration),
+    /// No byte arrived for this long.
+    #[error("no data for {0:?}")]
+    Silent(Duration),
+}
+
+/// An I/O error of the link, shared by the copies of the error that report it, and
+/// compared by its kind and message.
+#[derive(Debug, Clone)]
+pub struct LinkIoError(Arc<std::io::Error>);
+
+impl LinkIoError {
+    /// The I/O error.
+    pub fn get(&self) -> &std::io::Error {
+        &self.0
+    }
+}
+
+impl From<std::io::Error> for LinkIoError {
+    fn from(e: std::io::Error) -> Self {
+        LinkIoError(Arc::new(e))
+    }
+}
+
+impl std::fmt::Display for LinkIoError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        self.0.fmt(f)
+    }
+}
+
+impl std::error::Error for LinkIoError {
+    fn source(&self) -> Option<&(dyn std::error::Error + 'static)> {
+        self.0.source()
+    }
+}
+
+impl PartialEq for LinkIoError {
+    fn eq(&self, other: &Self) -> bool {
+        self.0.kind() == other.0.kind() && self.0.to_string() == other.0.to_string()
+    }
 }
 
 /// What the device said about itself in the handshake.
@@ -201,7 +259,7 @@ pub struct Session {
     last_heartbeat_device_us: u64,
     last_send: Instant,
     last_receive: Instant,
-    closed: Option<String>,
+    closed: Option<Disconnect>,
     epoch_ns: u64,
     options: SessionOptions,
     stray_replies: u64,
@@ -384,8 +442,8 @@ impl Session {
     }
 
     /// Why the link ended, if it did.
-    pub fn closed(&self) -> Option<&str> {
-        self.closed.as_deref()
+    pub fn closed(&self) -> Option<&Disconnect> {
+        self.closed.as_ref()
     }
 
     /// Takes one message received while waiting for a reply, if any, without
@@ -445,22 +503,19 @@ impl Session {
         let seq = self.next_seq;
         self.next_seq = self.next_seq.wrapping_add(1);
         self.wbuf.clear();
-        self.codec
-            .encode((seq, msg), &mut self.wbuf)
-            .map_err(|e: CodecError| SessionError::Encode(e.to_string()))?;
+        match self.codec.encode((seq, msg), &mut self.wbuf) {
+            Ok(()) => {}
+            Err(CodecError::Encode(e)) => return Err(SessionError::Encode(e)),
+            Err(CodecError::Io(e)) => return Err(self.close(Disconnect::Write(e.into()))),
+        }
         let write = async {
             self.writer.write_all(&self.wbuf).await?;
             self.writer.flush().await
         };
         match tokio::time::timeout(self.options.link_silence, write).await {
             Ok(Ok(())) => {}
-            Ok(Err(e)) => return Err(self.close(format!("write failed: {e}"))),
-            Err(_) => {
-                return Err(self.close(format!(
-                    "the device accepted no bytes for {:?}",
-                    self.options.link_silence
-                )))
-            }
+            Ok(Err(e)) => return Err(self.close(Disconnect::Write(e.into()))),
+            Err(_) => return Err(self.close(Disconnect::WriteStalled(self.options.link_silence))),
         }
         self.last_send = Instant::now();
         self.owe_answer = false;
@@ -470,7 +525,7 @@ impl Session {
         Ok(seq)
     }
 
-    fn close(&mut self, reason: String) -> SessionError {
+    fn close(&mut self, reason: Disconnect) -> SessionError {
         self.closed.get_or_insert(reason.clone());
         SessionError::Disconnected(reason)
     }
@@ -514,7 +569,7 @@ impl Session {
                     continue;
                 }
                 Ok(None) => {}
-                Err(e) => return Err(self.close(e.to_string())),
+                Err(e) => return Err(self.close(Disconnect::Read(e.into()))),
             }
             if let Some(reason) = &self.closed {
                 return Err(SessionError::Disconnected(reason.clone()));
@@ -527,15 +582,15 @@ impl Session {
             }
             tokio::select! {
                 r = self.reader.read_buf(&mut self.rbuf) => match r {
-                    Ok(0) => return Err(self.close("end of stream (device closed the link)".into())),
+                    Ok(0) => return Err(self.close(Disconnect::EndOfStream)),
                     Ok(_) => self.last_receive = Instant::now(),
-                    Err(e) => return Err(self.close(format!("read failed: {e}"))),
+                    Err(e) => return Err(self.close(Disconnect::Read(e.into()))),
                 },
                 _ = tokio::time::sleep_until(wake) => {
                     let now = Instant::now();
                     if now >= silent_at {
                         let d = self.options.link_silence;
-                        self.closed.get_or_insert(format!("no data for {d:?}"));
+                        self.closed.get_or_insert(Disconnect::Silent(d));
                         return Err(SessionError::LinkSilent(d));
                     }
                     if deadline.is_some_and(|d| now >= d) {
@@ -731,5 +786,45 @@ impl Session {
             self.discard_pending();
             status = self.status().await?;
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[tokio::test]
+    async fn a_closed_link_is_reported_with_its_cause() {
+        // The device's end shut for writing: the host reads the end of the stream.
+        let (host, mut dev) = tokio::io::duplex(4096);
+        dev.shutdown().await.unwrap();
+        let err = Session::connect(host, SessionOptions::default())
+            .await
+            .err()
+            .expect("no device answered");
+        assert_eq!(err, SessionError::Disconnected(Disconnect::EndOfStream));
+        assert_eq!(
+            err.to_string(),
+            "device disconnected: end of stream (device closed the link)"
+        );
+        drop(dev);
+
+        // The device's end gone: the Hello cannot be written, and the I/O error is
+        // the source.
+        let (host, dev) = tokio::io::duplex(4096);
+        drop(dev);
+        let err = Session::connect(host, SessionOptions::default())
+            .await
+            .err()
+            .expect("no device answered");
+        let SessionError::Disconnected(Disconnect::Write(io)) = &err else {
+            panic!("expected a failed write, got {err:?}");
+        };
+        assert_eq!(io.get().kind(), std::io::ErrorKind::BrokenPipe);
+        assert!(err
+            .to_string()
+            .starts_with("device disconnected: write failed: "));
+        let cause = std::error::Error::source(&err).expect("the disconnect");
+        assert!(std::error::Error::source(cause).is_some(), "the I/O error");
     }
 }
