@@ -152,8 +152,14 @@ pub enum RecorderError {
     #[error("recording path {0} must end in .mcap")]
     BadName(PathBuf),
     /// A message did not serialize (a bug).
-    #[error("recording: cannot serialize a {0} message: {1}")]
-    Json(&'static str, String),
+    #[error("recording: cannot serialize a message of channel {channel}: {source}")]
+    Json {
+        /// The message's channel.
+        channel: &'static str,
+        /// What the serializer said.
+        #[source]
+        source: serde_json::Error,
+    },
 }
 
 /// What a recording says about itself (metadata records).
@@ -305,8 +311,10 @@ impl Recorder {
         value: &T,
     ) -> Result<(), RecorderError> {
         self.buf.clear();
-        serde_json::to_writer(&mut self.buf, value)
-            .map_err(|e| RecorderError::Json(name, e.to_string()))?;
+        serde_json::to_writer(&mut self.buf, value).map_err(|source| RecorderError::Json {
+            channel: name,
+            source,
+        })?;
         let t = self.epoch_ns.saturating_add(time_us.saturating_mul(1000));
         let ch = which(self);
         let header = MessageHeader {
@@ -476,6 +484,31 @@ mod tests {
         assert_eq!(n, 1000);
         let summary = mcap::Summary::read(&bytes).unwrap().unwrap();
         assert_eq!(summary.metadata_indexes.len(), 2);
+    }
+
+    #[test]
+    fn a_message_that_does_not_serialize_names_its_channel_and_keeps_the_cause() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut r = Recorder::create(&dir.path().join("x.mcap"), &info()).unwrap();
+        // JSON object keys must be strings.
+        let bad = std::collections::BTreeMap::from([((1u8, 2u8), 3u8)]);
+        let e = r.write(|s| &mut s.events, "event", 0, &bad).unwrap_err();
+        assert!(
+            matches!(
+                e,
+                RecorderError::Json {
+                    channel: "event",
+                    ..
+                }
+            ),
+            "{e:?}"
+        );
+        assert!(
+            e.to_string()
+                .starts_with("recording: cannot serialize a message of channel event: "),
+            "{e}"
+        );
+        assert!(std::error::Error::source(&e).is_some());
     }
 
     #[test]

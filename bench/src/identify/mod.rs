@@ -299,12 +299,12 @@ pub enum IdentifyError {
     #[error("the fit failed: {0}")]
     FitFailed(String),
     /// The plot could not be drawn or written.
-    #[error("cannot write plot {path}: {message}")]
+    #[error("cannot write plot {path}: {source}")]
     Plot {
         /// The plot file.
         path: String,
-        /// What went wrong.
-        message: String,
+        /// What went wrong (the plotting backend's error).
+        source: Box<dyn std::error::Error + Send + Sync>,
     },
 }
 

@@ -127,18 +127,17 @@ fn draw<DB: DrawingBackend>(
 /// Writes the overlay of `id`'s simulated response on `data` to `path`.
 pub fn write_plot(path: &Path, data: &Dataset, id: &Identification) -> Result<(), IdentifyError> {
     register_font();
-    let fail = |e: String| IdentifyError::Plot {
+    let fail = |e: Box<dyn std::error::Error + Send + Sync>| IdentifyError::Plot {
         path: path.display().to_string(),
-        message: e,
+        source: e,
     };
     let svg = path
         .extension()
         .is_some_and(|e| e.eq_ignore_ascii_case("svg"));
     if svg {
-        draw(SVGBackend::new(path, SIZE).into_drawing_area(), data, id)
-            .map_err(|e| fail(e.to_string()))
+        draw(SVGBackend::new(path, SIZE).into_drawing_area(), data, id).map_err(|e| fail(e.into()))
     } else {
         draw(BitMapBackend::new(path, SIZE).into_drawing_area(), data, id)
-            .map_err(|e| fail(e.to_string()))
+            .map_err(|e| fail(e.into()))
     }
 }

@@ -126,15 +126,29 @@ pub enum ReplayError {
     BadTolerance(f64),
     /// The worker pool could not start.
     #[error("cannot start the replay workers: {0}")]
-    Pool(String),
+    Pool(#[source] rayon::ThreadPoolBuildError),
     /// Writing an output (plot, sidecar) failed.
-    #[error("cannot write {path}: {message}")]
+    #[error("cannot write {path}: {source}")]
     Write {
         /// The file.
         path: PathBuf,
         /// What failed.
-        message: String,
+        source: OutputError,
     },
+}
+
+/// What failed while writing an output file of the replay.
+#[derive(Debug, thiserror::Error)]
+pub enum OutputError {
+    /// The file or its folder could not be written.
+    #[error("{0}")]
+    Io(#[from] std::io::Error),
+    /// The sidecar could not be serialized.
+    #[error("{0}")]
+    Json(#[from] serde_json::Error),
+    /// A figure could not be drawn (the plotting backend's error).
+    #[error("{0}")]
+    Draw(#[source] Box<dyn std::error::Error + Send + Sync>),
 }
 
 /// A thinned braking response for plots, time relative to brake start.
@@ -289,9 +303,7 @@ pub fn score_paths(paths: &[PathBuf], options: &ReplayOptions) -> Result<Report,
     if let Some(n) = options.threads {
         builder = builder.num_threads(n);
     }
-    let pool = builder
-        .build()
-        .map_err(|e| ReplayError::Pool(e.to_string()))?;
+    let pool = builder.build().map_err(ReplayError::Pool)?;
     let results: Result<Vec<FileResult>, ReplayError> =
         pool.install(|| files.par_iter().map(|f| score_file(f, options)).collect());
     Ok(Report::new(results?, options))

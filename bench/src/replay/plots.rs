@@ -13,7 +13,7 @@ use rayon::prelude::*;
 
 use super::closed_form::{closed_form, Landing};
 use super::report::Report;
-use super::{ExperimentResult, ReplayError, ReplayOptions};
+use super::{ExperimentResult, OutputError, ReplayError, ReplayOptions};
 
 const FONT: &str = "sans-serif";
 const SIZE: (u32, u32) = (900, 600);
@@ -37,20 +37,20 @@ macro_rules! both {
         let stem: String = $stem;
         let png = dir.join(format!("{stem}.png"));
         let svg = dir.join(format!("{stem}.svg"));
-        let fail = |path: &Path, e: String| ReplayError::Write {
+        let fail = |path: &Path, e: Box<dyn std::error::Error + Send + Sync>| ReplayError::Write {
             path: path.to_path_buf(),
-            message: e,
+            source: OutputError::Draw(e),
         };
         (|| {
             {
                 let $a = BitMapBackend::new(&png, SIZE).into_drawing_area();
-                $draw.map_err(|e| fail(&png, e.to_string()))?;
-                $a.present().map_err(|e| fail(&png, e.to_string()))?;
+                $draw.map_err(|e| fail(&png, e.into()))?;
+                $a.present().map_err(|e| fail(&png, e.into()))?;
             }
             {
                 let $a = SVGBackend::new(&svg, SIZE).into_drawing_area();
-                $draw.map_err(|e| fail(&svg, e.to_string()))?;
-                $a.present().map_err(|e| fail(&svg, e.to_string()))?;
+                $draw.map_err(|e| fail(&svg, e.into()))?;
+                $a.present().map_err(|e| fail(&svg, e.into()))?;
             }
             Ok::<Vec<PathBuf>, ReplayError>(vec![png.clone(), svg.clone()])
         })()
@@ -87,7 +87,7 @@ pub fn write_plots(
     register_font();
     std::fs::create_dir_all(dir).map_err(|e| ReplayError::Write {
         path: dir.to_path_buf(),
-        message: e.to_string(),
+        source: e.into(),
     })?;
     let mut files: Vec<PathBuf> = report
         .experiments

@@ -55,13 +55,13 @@ pub fn write_sidecars(
         let tmp = PathBuf::from(tmp);
         let text = serde_json::to_string_pretty(&doc).map_err(|e| ReplayError::Write {
             path: target.clone(),
-            message: e.to_string(),
+            source: e.into(),
         })?;
         std::fs::write(&tmp, text)
             .and_then(|()| std::fs::rename(&tmp, &target))
             .map_err(|e| ReplayError::Write {
                 path: target.clone(),
-                message: e.to_string(),
+                source: e.into(),
             })?;
         written.push(target);
     }

@@ -331,3 +331,51 @@ fn plots_and_sidecars_are_written() {
     assert_eq!(doc["experiments"].as_array().unwrap().len(), 2);
     assert!(doc["hopbench_version"].is_string());
 }
+
+#[test]
+fn an_unwritable_figure_names_its_file_and_keeps_the_cause() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = write(
+        dir.path(),
+        "p.mcap",
+        &[SyntheticExperiment::new("a", 20.0, 50.0, 256.67, 0.8)],
+    );
+    let options = ReplayOptions {
+        keep_traces: true,
+        ..opts(ModelChoice::ClosedForm)
+    };
+    let r = score_paths(std::slice::from_ref(&p), &options).unwrap();
+    // The folder is a file.
+    let taken = dir.path().join("taken");
+    std::fs::write(&taken, b"").unwrap();
+    match plots::write_plots(&r, &options, &taken) {
+        Err(ReplayError::Write {
+            path,
+            source: OutputError::Io(_),
+        }) => assert_eq!(path, taken),
+        other => panic!("expected an I/O error, got {other:?}"),
+    }
+    // A figure's file name is taken by a folder: the backend's error is the source.
+    let out = dir.path().join("fig");
+    std::fs::create_dir_all(out.join("pass_rate.png")).unwrap();
+    match plots::write_plots(&r, &options, &out) {
+        Err(e @ ReplayError::Write { .. }) => {
+            assert!(
+                e.to_string().starts_with(&format!(
+                    "cannot write {}",
+                    out.join("pass_rate.png").display()
+                )),
+                "{e}"
+            );
+            assert!(matches!(
+                e,
+                ReplayError::Write {
+                    source: OutputError::Draw(_),
+                    ..
+                }
+            ));
+            assert!(std::error::Error::source(&e).is_some());
+        }
+        other => panic!("expected a drawing error, got {other:?}"),
+    }
+}
