@@ -115,10 +115,12 @@ pub enum ParamsError {
         reason: &'static str,
     },
     /// A `[mock]` field is out of its range.
-    #[error("{source_name}: {source}")]
+    #[error("{source_name}{}: {source}", line_suffix(*.line))]
     Mock {
         /// File name.
         source_name: String,
+        /// 1-based line of the field, when it can be found.
+        line: Option<usize>,
         /// The field and its range.
         source: MockParamsError,
     },
@@ -126,6 +128,25 @@ pub enum ParamsError {
 
 fn line_suffix(line: Option<usize>) -> String {
     line.map(|l| format!(":{l}")).unwrap_or_default()
+}
+
+/// 1-based line of `key = ...` under the `[table]` header of `text`, if written so.
+fn line_in_table(text: &str, table: &str, key: &str) -> Option<usize> {
+    let header = format!("[{table}]");
+    let mut inside = false;
+    for (i, line) in text.lines().enumerate() {
+        let line = line.trim();
+        if line.starts_with('[') {
+            inside = line == header;
+        } else if inside
+            && line
+                .strip_prefix(key)
+                .is_some_and(|rest| rest.trim_start().starts_with('='))
+        {
+            return Some(i + 1);
+        }
+    }
+    None
 }
 
 #[derive(Deserialize)]
@@ -306,9 +327,13 @@ impl Params {
             sample_time_s: c.get("bench", "sample_time_s", &b.sample_time_s, Positive)?,
         };
         if let Some(mock) = &raw.mock {
-            mock.validate().map_err(|source| ParamsError::Mock {
-                source_name: source_name.to_string(),
-                source,
+            mock.validate().map_err(|source| {
+                let MockParamsError::Field { field, .. } = &source;
+                ParamsError::Mock {
+                    source_name: source_name.to_string(),
+                    line: line_in_table(text, "mock", field),
+                    source,
+                }
             })?;
         }
         Ok(Params {
@@ -451,9 +476,14 @@ mod tests {
             ),
             "{err:?}"
         );
+        let line = with("pwm_bits = 0")
+            .lines()
+            .position(|l| l == "pwm_bits = 0")
+            .unwrap()
+            + 1;
         let msg = err.to_string();
         assert!(
-            msg.starts_with("r.toml: [mock] pwm_bits = 0 is invalid"),
+            msg.starts_with(&format!("r.toml:{line}: [mock] pwm_bits = 0 is invalid")),
             "{msg}"
         );
         let msg = Params::from_toml_str(
