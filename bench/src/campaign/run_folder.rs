@@ -26,6 +26,17 @@ const RECORDING: &str = ".mcap";
 /// Extension of a recording being written.
 const PARTIAL: &str = ".mcap.partial";
 
+/// Recording file name of an attempt, relative to the run folder: `ID.mcap` for
+/// the first, `ID.aN.mcap` for attempt N (a retry of a campaign experiment, another
+/// attempt at a traverse hop).
+pub fn recording_name(id: &str, attempt: u32) -> String {
+    if attempt <= 1 {
+        format!("{id}{RECORDING}")
+    } else {
+        format!("{id}.a{attempt}{RECORDING}")
+    }
+}
+
 /// A file stored in the run folder when the run starts.
 #[derive(Debug, Clone, Copy)]
 pub struct StoredInput<'a> {

@@ -12,15 +12,7 @@ pub struct Task {
     pub attempt: u32,
 }
 
-/// Recording file name of an attempt, relative to the output folder:
-/// `ID.mcap` for the first, `ID.aN.mcap` for retry N.
-pub fn recording_name(id: &str, attempt: u32) -> String {
-    if attempt <= 1 {
-        format!("{id}.mcap")
-    } else {
-        format!("{id}.a{attempt}.mcap")
-    }
-}
+pub use super::run_folder::recording_name;
 
 fn last_attempt<'a>(entries: &'a [JournalEntry], id: &str) -> Option<&'a JournalEntry> {
     entries

@@ -275,11 +275,7 @@ pub fn run_traverse(
         let mut landing = None;
         let mut last_reason = String::new();
         for attempt in 1..=options.attempts.max(1) {
-            let file = if attempt == 1 {
-                format!("{id}.mcap")
-            } else {
-                format!("{id}.a{attempt}.mcap")
-            };
+            let file = run_folder::recording_name(&id, attempt);
             let path = options.out.join(&file);
             let stored = journaled.get(&(id.clone(), attempt));
             let (outcome, outcome_reason) = match stored {
