@@ -790,7 +790,7 @@ impl Session {
 }
 
 #[cfg(test)]
-mod tests {
+mod disconnect_tests {
     use super::*;
 
     #[tokio::test]
