@@ -299,7 +299,7 @@ impl LibraryExecutor {
         recorder.finish().map_err(JobError::failed)?;
         if let Some(why) = session.closed() {
             return Err(JobError::device_lost(SessionError::Disconnected(
-                why.to_string(),
+                why.clone(),
             )));
         }
         if stop.is_cancelled() {

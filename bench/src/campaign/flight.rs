@@ -245,10 +245,7 @@ impl Flyer {
         let stream: BoxStream = match &self.target.device {
             Device::Mock => {
                 let mut params = self.params.clone();
-                params
-                    .mock
-                    .get_or_insert_with(Default::default)
-                    .insert("seed".into(), toml::Value::Integer((mock_seed >> 1) as i64));
+                params.set_mock_seed(mock_seed >> 1);
                 let stop = CancellationToken::new();
                 let options = MockOptions {
                     faults: FaultConfig {
@@ -330,6 +327,7 @@ async fn record(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::link::session::Disconnect;
     use hopbench_protocol::NackReason;
     use std::time::Duration;
 
@@ -337,7 +335,7 @@ mod tests {
     fn a_lost_device_is_told_apart_by_the_kind_of_error() {
         let lost = [
             FlightError::Open(OpenError::Ended),
-            FlightError::Session(SessionError::Disconnected("EOF".into())),
+            FlightError::Session(SessionError::Disconnected(Disconnect::EndOfStream)),
             FlightError::Session(SessionError::LinkSilent(Duration::from_secs(5))),
             FlightError::Session(SessionError::NoReply {
                 request: "status",

@@ -327,7 +327,11 @@ async fn a_silent_link_is_lost_after_the_silence_timeout() {
         waited >= options.link_silence && waited < options.link_silence + Duration::from_millis(10),
         "declared silent after {waited:?}"
     );
-    assert!(s.closed().unwrap().contains("no data"), "{:?}", s.closed());
+    assert!(
+        matches!(s.closed(), Some(Disconnect::Silent(_))),
+        "{:?}",
+        s.closed()
+    );
     // The session stays closed: nothing is sent on a lost link.
     let e = bounded(s.status()).await.unwrap_err();
     assert!(matches!(e, SessionError::Disconnected(_)), "{e:?}");
@@ -375,7 +379,7 @@ async fn a_device_that_hangs_up_ends_the_session() {
     let mut s = connect(stream).await;
     let e = bounded(s.command(HostMessage::Stop)).await.unwrap_err();
     assert!(
-        matches!(&e, SessionError::Disconnected(m) if m.contains("end of stream")),
+        matches!(&e, SessionError::Disconnected(Disconnect::EndOfStream)),
         "{e:?}"
     );
     assert!(s.closed().is_some());
