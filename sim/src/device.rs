@@ -66,6 +66,10 @@ pub struct Advertise {
 pub struct MockOptions {
     /// Pace ticks by the wall clock instead of running flat out.
     pub realtime: bool,
+    /// Real time: the transmit buffer, bytes (`None`: the board's). A buffer far
+    /// larger than the board's lets a test pace the device by the wall clock without
+    /// a busy host losing telemetry to it.
+    pub tx_buffer: Option<usize>,
     /// Flat out: most device time run past the last bytes received from the host, µs.
     /// Must stay below the watchdog timeout the host configures.
     pub max_lead_us: u64,
@@ -79,6 +83,7 @@ impl Default for MockOptions {
     fn default() -> Self {
         Self {
             realtime: false,
+            tx_buffer: None,
             max_lead_us: 100_000,
             faults: FaultConfig::default(),
             advertise: Advertise::default(),
@@ -306,7 +311,10 @@ impl MockDevice {
             sample_time_us as f64 * 1e-6,
         )?;
         let capacity = if options.realtime {
-            BOARD_TX_BUFFER
+            options
+                .tx_buffer
+                .unwrap_or(BOARD_TX_BUFFER)
+                .max(MAX_FRAME_LEN)
         } else {
             FLUSH_BYTES + 64 * MAX_FRAME_LEN
         };

@@ -28,8 +28,11 @@ impl PtyMock {
     /// whatever the host's speed, so a test that acts on a running job (a kill, an
     /// unplug, a cancel, an emergency stop) after seeing it progress acts while it
     /// still runs.
+    /// A mock paced by the wall clock, so a test can act on a running job before it
+    /// ends; its transmit buffer (1 MiB, about 40 s of telemetry) is large enough that
+    /// a host slowed by a busy machine loses no sample to it.
     fn start_realtime(link: &Path) -> PtyMock {
-        Self::start_with(link, &["--realtime"])
+        Self::start_with(link, &["--realtime", "--tx-buffer", "1048576"])
     }
 
     fn start_with(link: &Path, extra: &[&str]) -> PtyMock {

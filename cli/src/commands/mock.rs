@@ -21,6 +21,11 @@ pub struct MockArgs {
     /// link); a full transmit buffer then drops telemetry as the board does.
     #[arg(long)]
     pub realtime: bool,
+    /// With --realtime: the device's transmit buffer, bytes (default the board's
+    /// 1024). A large one paces the device by the wall clock without a busy host
+    /// losing telemetry.
+    #[arg(long, value_name = "BYTES", requires = "realtime")]
+    pub tx_buffer: Option<usize>,
     /// Probability that a sent byte is corrupted (one bit flipped).
     #[arg(long, value_name = "P", default_value_t = 0.0)]
     pub corrupt_rate: f64,
@@ -74,6 +79,7 @@ impl MockArgs {
         faults.validate()?;
         Ok(MockOptions {
             realtime: self.realtime,
+            tx_buffer: self.tx_buffer,
             faults,
             advertise: Advertise {
                 protocol_version: self.advertise_version,
