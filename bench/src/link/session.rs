@@ -518,9 +518,11 @@ impl Session {
             Err(_) => return Err(self.close(Disconnect::WriteStalled(self.options.link_silence))),
         }
         self.last_send = Instant::now();
-        self.owe_answer = false;
         if matches!(msg, HostMessage::Heartbeat) {
+            // A Heartbeat ends no sync point: a device waiting there still waits.
             self.last_heartbeat_device_us = self.device_time_us;
+        } else {
+            self.owe_answer = false;
         }
         Ok(seq)
     }
