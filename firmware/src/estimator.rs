@@ -39,6 +39,8 @@ pub struct SpeedEstimator {
     primed: bool,
     rad_per_count_window: f32,
     window_s: f32,
+    /// `1 / window_s`, so that the tick multiplies instead of dividing.
+    per_window_s: f32,
 }
 
 impl SpeedEstimator {
@@ -52,6 +54,7 @@ impl SpeedEstimator {
             primed: false,
             rad_per_count_window: 2.0 * PI / (counts_per_rev.max(1) as f32 * window_s),
             window_s,
+            per_window_s: 1.0 / window_s,
         }
     }
 
@@ -77,12 +80,14 @@ impl SpeedEstimator {
         // counts[pos] is the oldest entry: exactly WINDOW ticks ago.
         let diff = count.wrapping_sub(self.counts[self.pos]);
         let speed = diff as f32 * self.rad_per_count_window;
-        let accel = (speed - self.speeds[self.pos]) / self.window_s;
+        let change = speed - self.speeds[self.pos];
+        let accel = change * self.per_window_s;
         self.counts[self.pos] = count;
         self.speeds[self.pos] = speed;
         self.pos = (self.pos + 1) % WINDOW;
         Estimate {
-            speed_rad_s: speed + accel * self.delay_s(),
+            // accel * delay_s() with the delay half the window: half the change.
+            speed_rad_s: speed + 0.5 * change,
             mean_rad_s: speed,
             accel_rad_s2: accel,
             step_counts,

@@ -24,6 +24,9 @@ pub struct Firmware {
     core: Core,
     link: Link,
     ticks: u64,
+    /// Ticks until the next telemetry sample (taken on the ticks whose number is a
+    /// multiple of the decimation): a countdown, so the tick needs no 64-bit division.
+    until_sample: u16,
 }
 
 fn truncated(s: &str) -> String<VERSION_STR_MAX> {
@@ -61,6 +64,7 @@ impl Firmware {
             core,
             link: Link::new(),
             ticks: 0,
+            until_sample: 0,
         }
     }
 
@@ -127,6 +131,13 @@ impl Firmware {
 
     fn index(&self) -> u32 {
         self.ticks as u32
+    }
+
+    /// Ticks from the next tick to the next one whose number is a multiple of the
+    /// decimation in force.
+    fn ticks_to_next_sample(&self) -> u16 {
+        let decimation = u64::from(self.ctx.config.telemetry_decimation.max(1));
+        ((decimation - self.ticks % decimation) % decimation) as u16
     }
 
     fn status(&self, seq: u32) -> Status {
@@ -228,6 +239,7 @@ impl Firmware {
                 }
                 validate_config(&config, &self.params)?;
                 self.ctx.config = config;
+                self.until_sample = self.ticks_to_next_sample();
                 self.configured = true;
                 self.core.watchdog =
                     Watchdog::new(config.watchdog_timeout_ms, self.params.sample_time_us);
@@ -317,7 +329,10 @@ impl Firmware {
         self.emit(&events, tx);
         self.link.flush_pending(tx);
         let decimation = self.ctx.config.telemetry_decimation.max(1);
-        if self.ticks % u64::from(decimation) == 0 {
+        if let Some(left) = self.until_sample.checked_sub(1) {
+            self.until_sample = left;
+        } else {
+            self.until_sample = decimation - 1;
             let sample = Sample {
                 index: self.index(),
                 time_us: self.time_us(),

@@ -10,11 +10,15 @@
 //! that does not fit the transmitter, or that would overtake a waiting reply or event,
 //! is dropped and its samples are counted in `telemetry_dropped`: the control loop
 //! never waits for the link. Every frame sent carries the next device sequence number.
+//!
+//! The batch is encoded as its samples are taken ([`TelemetryFrame`]: postcard, CRC
+//! and COBS of each sample when it is pushed), so the tick that sends a batch only
+//! closes its frame: the control tick's cost stays bounded whatever the batch size.
 
 use heapless::Deque;
 use hopbench_protocol::{
     encode_frame, DeviceMessage, Event, FrameError, HelloAck, LinkCounters, NackReason, Sample,
-    SeqTracker, Status, TelemetryBatch, MAX_FRAME_LEN, TELEMETRY_BATCH_MAX,
+    SeqTracker, Status, TelemetryFrame, MAX_FRAME_LEN,
 };
 
 use crate::hardware::Transmit;
@@ -63,7 +67,9 @@ pub struct Link {
     tx_seq: u32,
     counters: LinkCounters,
     pending: Deque<Outgoing, PENDING_MAX>,
-    batch: TelemetryBatch,
+    batch: TelemetryFrame,
+    /// Where replies and events are encoded (kept, so no frame buffer is cleared per send).
+    scratch: [u8; MAX_FRAME_LEN],
     messages_dropped: u32,
 }
 
@@ -82,7 +88,8 @@ impl Link {
             tx_seq: 0,
             counters: LinkCounters::default(),
             pending: Deque::new(),
-            batch: TelemetryBatch::default(),
+            batch: TelemetryFrame::new(),
+            scratch: [0; MAX_FRAME_LEN],
             messages_dropped: 0,
         }
     }
@@ -126,15 +133,9 @@ impl Link {
     }
 
     fn send(&mut self, message: &DeviceMessage, tx: &mut impl Transmit) -> Result<(), ()> {
-        let mut buf = [0u8; MAX_FRAME_LEN];
-        let n = encode_frame(self.tx_seq, message, &mut buf).map_err(|_| ())?;
-        let frame = buf.get(..n).ok_or(())?;
-        if n > tx.free() || !tx.send(frame) {
-            return Err(());
-        }
-        self.tx_seq = self.tx_seq.wrapping_add(1);
-        self.counters.frames_sent = self.counters.frames_sent.wrapping_add(1);
-        Ok(())
+        let n = encode_frame(self.tx_seq, message, &mut self.scratch).map_err(|_| ())?;
+        let frame = self.scratch.get(..n).ok_or(())?;
+        transmit(frame, tx, &mut self.tx_seq, &mut self.counters)
     }
 
     /// Sends waiting replies and events, oldest first, while they fit.
@@ -150,12 +151,17 @@ impl Link {
 
     /// Sends the telemetry batch now (or drops and counts it; see the module docs).
     pub fn flush_telemetry(&mut self, tx: &mut impl Transmit) {
-        if self.batch.samples.is_empty() {
+        if self.batch.is_empty() {
             return;
         }
-        let batch = core::mem::take(&mut self.batch);
-        let n = batch.samples.len() as u32;
-        if !self.pending.is_empty() || self.send(&DeviceMessage::Telemetry(batch), tx).is_err() {
+        let n = self.batch.len() as u32;
+        let sent = self.pending.is_empty()
+            && match self.batch.finish(self.tx_seq) {
+                Some(frame) => transmit(frame, tx, &mut self.tx_seq, &mut self.counters).is_ok(),
+                None => false,
+            };
+        self.batch.clear();
+        if !sent {
             self.counters.telemetry_dropped = self.counters.telemetry_dropped.wrapping_add(n);
         }
     }
@@ -163,16 +169,31 @@ impl Link {
     /// Adds one sample to the batch, sending the batch when due. `decimation` is the
     /// tick distance to the next sample.
     pub fn push_sample(&mut self, sample: Sample, decimation: u16, tx: &mut impl Transmit) {
-        if self.batch.samples.push(sample).is_err() {
+        if self.batch.push(&sample, self.tx_seq).is_err() {
             // Cannot happen (the batch is sent when full); keep the sample anyway.
             self.flush_telemetry(tx);
-            let _ = self.batch.samples.push(sample);
+            let _ = self.batch.push(&sample, self.tx_seq);
         }
-        let first = self.batch.samples.first().map_or(sample.index, |s| s.index);
+        let first = self.batch.first_index().unwrap_or(sample.index);
         let span = sample.index.wrapping_sub(first);
-        let full = self.batch.samples.len() >= TELEMETRY_BATCH_MAX;
+        let full = self.batch.is_full();
         if full || span.saturating_add(u32::from(decimation)) > TELEMETRY_FLUSH_TICKS {
             self.flush_telemetry(tx);
         }
     }
+}
+
+/// Hands one encoded frame, carrying `tx_seq`, to the transmitter, and counts it.
+fn transmit(
+    frame: &[u8],
+    tx: &mut impl Transmit,
+    tx_seq: &mut u32,
+    counters: &mut LinkCounters,
+) -> Result<(), ()> {
+    if frame.len() > tx.free() || !tx.send(frame) {
+        return Err(());
+    }
+    *tx_seq = tx_seq.wrapping_add(1);
+    counters.frames_sent = counters.frames_sent.wrapping_add(1);
+    Ok(())
 }

@@ -13,7 +13,7 @@
 use crc::{Crc, CRC_32_ISO_HDLC};
 use serde::{de::DeserializeOwned, Serialize};
 
-use crate::fingerprint::SCHEMA_FINGERPRINT;
+use crate::stream::{cobs_in_place, crc_update, crc_value, SEEDED};
 
 /// Version of the frame layout and message set; bumped on every incompatible change.
 pub const PROTOCOL_VERSION: u8 = 1;
@@ -28,7 +28,7 @@ pub const MAX_RAW_LEN: usize = MAX_FRAME_LEN - 1 - (MAX_FRAME_LEN / 254 + 1);
 /// message tag and the CRC.
 pub const MIN_RAW_LEN: usize = 1 + 1 + 1 + CRC_LEN;
 
-const CRC_LEN: usize = 4;
+pub(crate) const CRC_LEN: usize = 4;
 
 // The largest raw frame, COBS-encoded, plus its delimiter must fit MAX_FRAME_LEN.
 const _: () = assert!(cobs::max_encoding_length(MAX_RAW_LEN) < MAX_FRAME_LEN);
@@ -85,34 +85,60 @@ pub enum EncodeError {
     BufferTooSmall,
 }
 
+/// [`CRC`] of the fingerprint and `body`: the fingerprint's part is computed at
+/// compile time, the rest byte by byte with the same table.
 fn crc_of(body: &[u8]) -> u32 {
-    let mut digest = CRC.digest();
-    digest.update(&SCHEMA_FINGERPRINT.to_le_bytes());
-    digest.update(body);
-    digest.finalize()
+    crc_value(crc_update(SEEDED, body))
 }
+
+/// Where [`encode_frame`] builds the raw frame in `out` before COBS-encoding it in place
+/// towards the front: one byte for the first COBS code, one for the code a full block
+/// of 254 bytes adds (a raw frame has fewer than 2 x 254 bytes).
+const IN_PLACE_AT: usize = 2;
+const _: () = assert!(IN_PLACE_AT > MAX_RAW_LEN / 254);
 
 /// Encodes `message` with sequence number `seq` into `out` as a complete wire frame
 /// (COBS and the trailing `0x00` included) and returns its length. `out` of
 /// [`MAX_FRAME_LEN`] bytes always suffices.
+///
+/// The raw frame is written into `out` itself and COBS-encoded in place: no other
+/// buffer is filled or cleared.
 pub fn encode_frame<M: Serialize>(
     seq: u32,
     message: &M,
     out: &mut [u8],
 ) -> Result<usize, EncodeError> {
-    let mut raw = [0u8; MAX_RAW_LEN];
-    raw[0] = PROTOCOL_VERSION;
-    let body_len = postcard::to_slice(&(seq, message), &mut raw[1..MAX_RAW_LEN - CRC_LEN])
-        .map_err(|_| EncodeError::TooLong)?
-        .len();
-    let crc_at = 1 + body_len;
-    let crc = crc_of(&raw[..crc_at]);
-    raw[crc_at..crc_at + CRC_LEN].copy_from_slice(&crc.to_le_bytes());
-    let raw_len = crc_at + CRC_LEN;
-    let n = cobs::try_encode(&raw[..raw_len], out).map_err(|_| EncodeError::BufferTooSmall)?;
+    let end = out.len().min(IN_PLACE_AT + MAX_RAW_LEN);
+    let body = out
+        .get_mut(IN_PLACE_AT + 1..end.saturating_sub(CRC_LEN))
+        .and_then(|room| postcard::to_slice(&(seq, message), room).ok())
+        .map(|b| b.len());
+    let Some(body_len) = body else {
+        // Too long for the frame, or for `out` alone: say which.
+        return Err(
+            if end == IN_PLACE_AT + MAX_RAW_LEN || !fits_raw(seq, message) {
+                EncodeError::TooLong
+            } else {
+                EncodeError::BufferTooSmall
+            },
+        );
+    };
+    out[IN_PLACE_AT] = PROTOCOL_VERSION;
+    let crc_at = IN_PLACE_AT + 1 + body_len;
+    let crc = crc_of(&out[IN_PLACE_AT..crc_at]);
+    out[crc_at..crc_at + CRC_LEN].copy_from_slice(&crc.to_le_bytes());
+    let raw_len = 1 + body_len + CRC_LEN;
+    let n = cobs_in_place(out, IN_PLACE_AT, raw_len)?;
     let delim = out.get_mut(n).ok_or(EncodeError::BufferTooSmall)?;
     *delim = 0;
     Ok(n + 1)
+}
+
+/// Whether `(seq, message)` fits a raw frame (only asked when `out` was too short to
+/// tell).
+fn fits_raw<M: Serialize>(seq: u32, message: &M) -> bool {
+    let mut raw = [0u8; MAX_RAW_LEN];
+    postcard::to_slice(&(seq, message), &mut raw[1..MAX_RAW_LEN - CRC_LEN]).is_ok()
 }
 
 /// Encodes a frame into a new `Vec` (host convenience).
@@ -168,6 +194,7 @@ pub fn decode_raw<M: DeserializeOwned>(raw: &[u8]) -> Result<(u32, M), FrameErro
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::fingerprint::SCHEMA_FINGERPRINT;
 
     /// COBS never grows a raw frame of up to MAX_RAW_LEN bytes past the room left
     /// for it, whatever its zeros: the worst case for each length is no zero at all.
@@ -196,6 +223,19 @@ mod tests {
         }
     }
 
+    /// The frames' own CRC (seed register computed at compile time, byte-wise table)
+    /// is the crc crate's CRC of the fingerprint and the body.
+    #[test]
+    fn frame_crc_is_the_crc_of_fingerprint_and_body() {
+        let data: [u8; 300] = core::array::from_fn(|i| (i * 151 % 256) as u8);
+        for len in 0..data.len() {
+            let mut digest = CRC.digest();
+            digest.update(&SCHEMA_FINGERPRINT.to_le_bytes());
+            digest.update(&data[..len]);
+            assert_eq!(crc_of(&data[..len]), digest.finalize(), "length {len}");
+        }
+    }
+
     #[test]
     fn short_raw_frames_are_rejected_by_version_then_crc() {
         assert_eq!(decode_raw::<u8>(&[]), Err(FrameError::BadCrc));
@@ -207,6 +247,52 @@ mod tests {
             decode_raw::<u8>(&[7, 0, 0]),
             Err(FrameError::WrongVersion { got: 7 })
         );
+    }
+
+    /// encode_frame builds, in place, what postcard, the crc crate and the cobs crate
+    /// give, for short and long messages and buffers of every length around the frame's.
+    #[test]
+    fn encode_frame_is_postcard_crc_and_cobs() {
+        let reference = |seq: u32, m: &[u8]| -> std::vec::Vec<u8> {
+            let mut raw = std::vec![PROTOCOL_VERSION];
+            raw.extend(postcard::to_stdvec(&(seq, m)).unwrap());
+            let mut digest = CRC.digest();
+            digest.update(&SCHEMA_FINGERPRINT.to_le_bytes());
+            digest.update(&raw);
+            raw.extend(digest.finalize().to_le_bytes());
+            let mut out = std::vec![0u8; cobs::max_encoding_length(raw.len())];
+            let n = cobs::try_encode(&raw, &mut out).unwrap();
+            out.truncate(n);
+            out.push(0);
+            out
+        };
+        for len in [0usize, 1, 7, 100, 240, 249, 250, 251, 260, 300, 305] {
+            let m: std::vec::Vec<u8> = (0..len).map(|i| (i % 9) as u8 * 31).collect();
+            let ones = std::vec![0xffu8; len];
+            for msg in [&m, &ones] {
+                for seq in [0u32, 300, u32::MAX] {
+                    let want = reference(seq, msg);
+                    let mut out = [0u8; MAX_FRAME_LEN];
+                    let got = encode_frame(seq, &msg.as_slice(), &mut out);
+                    if want.len() - 1 > cobs::max_encoding_length(MAX_RAW_LEN)
+                        || 1 + postcard::to_stdvec(&(seq, msg.as_slice())).unwrap().len() + CRC_LEN
+                            > MAX_RAW_LEN
+                    {
+                        assert_eq!(got, Err(EncodeError::TooLong), "length {len}");
+                        continue;
+                    }
+                    assert_eq!(&out[..got.unwrap()], &want[..], "length {len}");
+                    for short in want.len().saturating_sub(3)..want.len() {
+                        let mut out = std::vec![0u8; short];
+                        assert_eq!(
+                            encode_frame(seq, &msg.as_slice(), &mut out),
+                            Err(EncodeError::BufferTooSmall),
+                            "length {len} into {short}"
+                        );
+                    }
+                }
+            }
+        }
     }
 
     #[test]

@@ -16,6 +16,7 @@ pub mod decoder;
 pub mod fingerprint;
 pub mod frame;
 pub mod message;
+pub mod stream;
 pub mod sync;
 
 pub use counters::{LinkCounters, SeqTracker};
@@ -25,3 +26,4 @@ pub use frame::{
     decode_raw, encode_frame, EncodeError, FrameError, MAX_FRAME_LEN, PROTOCOL_VERSION,
 };
 pub use message::*;
+pub use stream::{CobsWriter, TelemetryFrame};

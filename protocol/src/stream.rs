@@ -1,0 +1,629 @@
+//! Frames built byte by byte as their content arrives: a streaming COBS encoder, the
+//! frame CRC's register, and [`TelemetryFrame`], a telemetry batch encoded one sample
+//! at a time so that closing the batch costs a few dozen bytes of work, not the
+//! whole frame.
+//!
+//! The bytes are exactly those of [`crate::encode_frame`] (the tests compare them),
+//! so the wire format does not depend on which path built a frame.
+//!
+//! A telemetry frame's raw bytes start with a prefix that is only known when the batch
+//! is sent: the version byte, the sequence number (a varint), the message tag and the
+//! number of samples. The samples are encoded, CRC'd and COBS'd as they come, after a
+//! prefix *assumed* at the first sample (the transmitter's next sequence number then,
+//! a full batch). When the batch closes with another prefix:
+//!
+//! - the CRC is corrected without reading the samples again: the CRC register is
+//!   linear, so the register after `prefix | samples` is that after the assumed prefix
+//!   and the samples, XOR the difference of the two prefixes' registers advanced over
+//!   as many zero bytes as there are sample bytes (one table step per byte);
+//! - the COBS output holds the prefix bytes in place (a COBS code precedes the frame
+//!   and replaces each zero), so a prefix of the same length with its zero in the
+//!   same place (a sequence number of 0) is patched in place; only another layout
+//!   (the sequence number moved to another varint length, or to or from 0, because a
+//!   reply was sent while the batch was open) re-encodes the frame's COBS.
+
+use serde::Serialize;
+
+use crate::fingerprint::SCHEMA_FINGERPRINT;
+use crate::frame::{EncodeError, CRC_LEN, MAX_FRAME_LEN, MAX_RAW_LEN, PROTOCOL_VERSION};
+use crate::message::{Sample, TELEMETRY_BATCH_MAX};
+
+/// CRC-32/ISO-HDLC's polynomial, reflected.
+const POLY_REFLECTED: u32 = 0xEDB8_8320;
+
+const fn crc_table() -> [u32; 256] {
+    let mut table = [0u32; 256];
+    let mut i = 0;
+    while i < 256 {
+        let mut r = i as u32;
+        let mut bit = 0;
+        while bit < 8 {
+            r = if r & 1 != 0 {
+                (r >> 1) ^ POLY_REFLECTED
+            } else {
+                r >> 1
+            };
+            bit += 1;
+        }
+        table[i] = r;
+        i += 1;
+    }
+    table
+}
+
+/// The byte-wise table of [`crate::frame::CRC`] (1 KiB, in flash on the device).
+static CRC_TABLE: [u32; 256] = crc_table();
+
+/// One byte into a CRC-32/ISO-HDLC register (reflected, no final XOR).
+#[inline(always)]
+fn crc_step(reg: u32, byte: u8) -> u32 {
+    (reg >> 8) ^ CRC_TABLE[((reg ^ u32::from(byte)) & 0xff) as usize]
+}
+
+/// `bytes` into a CRC register.
+#[inline]
+pub(crate) fn crc_update(mut reg: u32, bytes: &[u8]) -> u32 {
+    for &b in bytes {
+        reg = crc_step(reg, b);
+    }
+    reg
+}
+
+/// The register advanced over `n` zero bytes.
+fn crc_zeros(mut reg: u32, n: usize) -> u32 {
+    for _ in 0..n {
+        reg = (reg >> 8) ^ CRC_TABLE[(reg & 0xff) as usize];
+    }
+    reg
+}
+
+/// The frame CRC's register after its seed, the fingerprint (computed at compile time).
+pub(crate) const SEEDED: u32 = {
+    let table = crc_table();
+    let fp = SCHEMA_FINGERPRINT.to_le_bytes();
+    let mut reg = 0xFFFF_FFFFu32;
+    let mut i = 0;
+    while i < fp.len() {
+        reg = (reg >> 8) ^ table[((reg ^ fp[i] as u32) & 0xff) as usize];
+        i += 1;
+    }
+    reg
+};
+
+/// The CRC a frame carries, from its register.
+#[inline]
+pub(crate) fn crc_value(reg: u32) -> u32 {
+    !reg
+}
+
+/// A COBS encoder writing into a caller's buffer, byte by byte; it writes exactly what
+/// `cobs::try_encode` writes for the same input (a full run of 254 non-zero bytes
+/// opens the next block only when another byte follows).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct CobsWriter {
+    /// Where the open block's code byte goes.
+    code_at: usize,
+    /// Bytes written, the open block's code byte included.
+    len: usize,
+    /// Non-zero bytes in the open block.
+    run: u8,
+    /// The open block was opened by a full one (not by a zero): if it stays empty, it
+    /// is not written.
+    rolled: bool,
+}
+
+impl Default for CobsWriter {
+    fn default() -> Self {
+        Self::new()
+    }
+}
+
+/// Non-zero bytes in a full COBS block.
+const FULL: u8 = 0xFE;
+
+impl CobsWriter {
+    /// Nothing written yet; the first block's code byte goes at 0.
+    pub const fn new() -> Self {
+        Self {
+            code_at: 0,
+            len: 1,
+            run: 0,
+            rolled: false,
+        }
+    }
+
+    /// Encodes `bytes` into `out`, after what was written before.
+    pub fn write(&mut self, out: &mut [u8], bytes: &[u8]) -> Result<(), EncodeError> {
+        // Each input byte advances the output by one, and each full block by one more.
+        let most = self.len + bytes.len() + (usize::from(self.run) + bytes.len()) / 254;
+        if most <= out.len() {
+            self.write_unchecked(out, bytes);
+            return Ok(());
+        }
+        // Near the end of `out`: byte by byte (a full block's next code slot is only
+        // written if another byte follows).
+        for &b in bytes {
+            let at = if b == 0 { self.code_at } else { self.len };
+            if at >= out.len() {
+                return Err(EncodeError::BufferTooSmall);
+            }
+            self.write_unchecked(out, &[b]);
+        }
+        Ok(())
+    }
+
+    /// [`CobsWriter::write`] where `out` is known to have room.
+    #[inline]
+    fn write_unchecked(&mut self, out: &mut [u8], bytes: &[u8]) {
+        let (mut code_at, mut len, mut run, mut rolled) =
+            (self.code_at, self.len, self.run, self.rolled);
+        for &b in bytes {
+            if b == 0 {
+                out[code_at] = run + 1;
+                code_at = len;
+                len += 1;
+                run = 0;
+                rolled = false;
+            } else {
+                out[len] = b;
+                len += 1;
+                run += 1;
+                if run == FULL {
+                    out[code_at] = 0xFF;
+                    code_at = len;
+                    len += 1;
+                    run = 0;
+                    rolled = true;
+                }
+            }
+        }
+        *self = Self {
+            code_at,
+            len,
+            run,
+            rolled,
+        };
+    }
+
+    /// Closes the last block and returns the encoded length (no delimiter).
+    pub fn finish(&mut self, out: &mut [u8]) -> Result<usize, EncodeError> {
+        if self.run == 0 && self.rolled {
+            // Nothing after a full block: no empty block.
+            return Ok(self.len - 1);
+        }
+        *out.get_mut(self.code_at)
+            .ok_or(EncodeError::BufferTooSmall)? = self.run + 1;
+        Ok(self.len)
+    }
+}
+
+/// COBS-encodes `buf[from..from + n]` into the front of `buf` and returns the encoded
+/// length: the output never overtakes the input, since it runs at most one byte plus
+/// one per full block ahead of it (`from` must cover those: at least 1 + n / 254).
+pub(crate) fn cobs_in_place(buf: &mut [u8], from: usize, n: usize) -> Result<usize, EncodeError> {
+    if from < 1 + n / usize::from(FULL) || from + n > buf.len() {
+        return Err(EncodeError::BufferTooSmall);
+    }
+    let (mut code_at, mut len, mut run, mut rolled) = (0usize, 1usize, 0u8, false);
+    for i in from..from + n {
+        let b = buf[i];
+        if b == 0 {
+            buf[code_at] = run + 1;
+            code_at = len;
+            len += 1;
+            run = 0;
+            rolled = false;
+        } else {
+            buf[len] = b;
+            len += 1;
+            run += 1;
+            if run == FULL {
+                buf[code_at] = 0xFF;
+                code_at = len;
+                len += 1;
+                run = 0;
+                rolled = true;
+            }
+        }
+    }
+    if run == 0 && rolled {
+        return Ok(len - 1);
+    }
+    buf[code_at] = run + 1;
+    Ok(len)
+}
+
+/// Message tag of [`crate::DeviceMessage::Telemetry`] in postcard (its variant index).
+pub const TELEMETRY_TAG: u8 = 4;
+
+/// Longest frame prefix: version, a 5-byte varint sequence number, tag, sample count.
+const PREFIX_MAX: usize = 1 + 5 + 1 + 1;
+
+// The sample count is one varint byte.
+const _: () = assert!(TELEMETRY_BATCH_MAX < 0x80);
+
+/// The prefix of a telemetry frame, right-aligned in `PREFIX_MAX` bytes; returns where
+/// it starts.
+fn prefix(seq: u32, count: u8, into: &mut [u8; PREFIX_MAX]) -> usize {
+    let mut varint = [0u8; 5];
+    let mut n = 0;
+    let mut v = seq;
+    loop {
+        let byte = (v & 0x7f) as u8;
+        v >>= 7;
+        if v == 0 {
+            varint[n] = byte;
+            n += 1;
+            break;
+        }
+        varint[n] = byte | 0x80;
+        n += 1;
+    }
+    let start = PREFIX_MAX - (n + 3);
+    into[start] = PROTOCOL_VERSION;
+    into[start + 1..start + 1 + n].copy_from_slice(&varint[..n]);
+    into[PREFIX_MAX - 2] = TELEMETRY_TAG;
+    into[PREFIX_MAX - 1] = count;
+    start
+}
+
+/// Raw bytes of a telemetry frame: the prefix area, then the samples, then the CRC;
+/// samples end early enough that the frame fits [`MAX_RAW_LEN`] with the longest
+/// prefix.
+const RAW_CAP: usize = MAX_RAW_LEN;
+
+/// A [`crate::DeviceMessage::Telemetry`] frame encoded one sample at a time; see the
+/// module docs. [`TelemetryFrame::finish`] yields exactly the bytes
+/// [`crate::encode_frame`] gives for the same sequence number and batch.
+#[derive(Debug, Clone)]
+pub struct TelemetryFrame {
+    /// `PREFIX_MAX` bytes of prefix area (the prefix right-aligned), then the samples.
+    raw: [u8; RAW_CAP],
+    /// The COBS-encoded frame so far.
+    out: [u8; MAX_FRAME_LEN],
+    /// End of the samples in `raw`.
+    raw_end: usize,
+    samples: u8,
+    first_index: u32,
+    /// Sequence number assumed at the first sample.
+    assumed_seq: u32,
+    /// CRC register after the fingerprint, the assumed prefix and the samples.
+    reg: u32,
+    cobs: CobsWriter,
+}
+
+impl Default for TelemetryFrame {
+    fn default() -> Self {
+        Self::new()
+    }
+}
+
+impl TelemetryFrame {
+    /// No samples.
+    pub const fn new() -> Self {
+        Self {
+            raw: [0; RAW_CAP],
+            out: [0; MAX_FRAME_LEN],
+            raw_end: PREFIX_MAX,
+            samples: 0,
+            first_index: 0,
+            assumed_seq: 0,
+            reg: SEEDED,
+            cobs: CobsWriter::new(),
+        }
+    }
+
+    /// Samples in the batch.
+    pub fn len(&self) -> usize {
+        usize::from(self.samples)
+    }
+
+    /// Whether the batch has no sample.
+    pub fn is_empty(&self) -> bool {
+        self.samples == 0
+    }
+
+    /// Whether the batch holds [`TELEMETRY_BATCH_MAX`] samples.
+    pub fn is_full(&self) -> bool {
+        usize::from(self.samples) >= TELEMETRY_BATCH_MAX
+    }
+
+    /// The `index` of the batch's first sample, if any.
+    pub fn first_index(&self) -> Option<u32> {
+        (self.samples > 0).then_some(self.first_index)
+    }
+
+    /// Forgets the samples.
+    pub fn clear(&mut self) {
+        self.samples = 0;
+        self.raw_end = PREFIX_MAX;
+    }
+
+    /// Appends `sample`: its postcard bytes, their CRC and COBS. `next_seq` is the
+    /// sequence number the frame would carry if it were sent now (used as the assumed
+    /// one at the first sample). [`EncodeError::TooLong`] when the batch is full.
+    pub fn push(&mut self, sample: &Sample, next_seq: u32) -> Result<(), EncodeError> {
+        if self.is_full() {
+            return Err(EncodeError::TooLong);
+        }
+        if self.samples == 0 {
+            self.start(next_seq);
+        }
+        let at = self.raw_end;
+        let room = self
+            .raw
+            .get_mut(at..RAW_CAP - CRC_LEN)
+            .ok_or(EncodeError::TooLong)?;
+        let n = to_slice_len(sample, room)?;
+        let end = at + n;
+        let bytes = self.raw.get(at..end).ok_or(EncodeError::TooLong)?;
+        self.reg = crc_update(self.reg, bytes);
+        self.cobs.write(&mut self.out, bytes)?;
+        if self.samples == 0 {
+            self.first_index = sample.index;
+        }
+        self.raw_end = end;
+        self.samples += 1;
+        Ok(())
+    }
+
+    fn start(&mut self, seq: u32) {
+        let mut p = [0u8; PREFIX_MAX];
+        let start = prefix(seq, TELEMETRY_BATCH_MAX as u8, &mut p);
+        self.raw[..PREFIX_MAX].copy_from_slice(&p);
+        self.raw_end = PREFIX_MAX;
+        self.assumed_seq = seq;
+        self.reg = crc_update(SEEDED, &p[start..]);
+        self.cobs = CobsWriter::new();
+        // The prefix is at most 8 bytes: it always fits.
+        let _ = self.cobs.write(&mut self.out, &p[start..]);
+    }
+
+    /// Closes the frame with sequence number `seq` and returns its wire bytes (COBS and
+    /// the `0x00` delimiter included); the batch is then empty. `None` when it had no
+    /// sample.
+    pub fn finish(&mut self, seq: u32) -> Option<&[u8]> {
+        if self.samples == 0 {
+            return None;
+        }
+        let count = self.samples;
+        self.samples = 0;
+        let body = self.raw_end - PREFIX_MAX;
+        let mut assumed = [0u8; PREFIX_MAX];
+        let a_start = prefix(self.assumed_seq, TELEMETRY_BATCH_MAX as u8, &mut assumed);
+        let mut actual = [0u8; PREFIX_MAX];
+        let start = prefix(seq, count, &mut actual);
+        let mut reg = self.reg;
+        if actual != assumed {
+            let delta =
+                crc_update(SEEDED, &actual[start..]) ^ crc_update(SEEDED, &assumed[a_start..]);
+            reg ^= crc_zeros(delta, body);
+        }
+        // The COBS output holds raw byte i at 1 + i for the first 254 bytes, except
+        // where a zero was (there it holds a code): the same layout is patched.
+        let same_layout = start == a_start && (seq == 0) == (self.assumed_seq == 0);
+        if same_layout {
+            for (i, &b) in actual[start..].iter().enumerate() {
+                if b != 0 {
+                    self.out[1 + i] = b;
+                }
+            }
+        } else {
+            self.raw[..PREFIX_MAX].copy_from_slice(&actual);
+            self.cobs = CobsWriter::new();
+            let raw = &self.raw[start..self.raw_end];
+            self.cobs.write(&mut self.out, raw).ok()?;
+        }
+        let crc = crc_value(reg).to_le_bytes();
+        self.cobs.write(&mut self.out, &crc).ok()?;
+        let n = self.cobs.finish(&mut self.out).ok()?;
+        *self.out.get_mut(n)? = 0;
+        self.raw_end = PREFIX_MAX;
+        self.out.get(..n + 1)
+    }
+}
+
+fn to_slice_len<T: Serialize>(value: &T, room: &mut [u8]) -> Result<usize, EncodeError> {
+    postcard::to_slice(value, room)
+        .map(|b| b.len())
+        .map_err(|_| EncodeError::TooLong)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::{encode_frame, DeviceMessage, Phase, TelemetryBatch};
+    use proptest::prelude::*;
+
+    fn reference_cobs(raw: &[u8]) -> std::vec::Vec<u8> {
+        let mut out = std::vec![0u8; cobs::max_encoding_length(raw.len())];
+        let n = cobs::try_encode(raw, &mut out).unwrap();
+        out.truncate(n);
+        out
+    }
+
+    fn cobs_of(raw: &[u8], chunk: usize) -> std::vec::Vec<u8> {
+        let mut out = std::vec![0u8; cobs::max_encoding_length(raw.len())];
+        let mut w = CobsWriter::new();
+        for part in raw.chunks(chunk.max(1)) {
+            w.write(&mut out, part).unwrap();
+        }
+        let n = w.finish(&mut out).unwrap();
+        out.truncate(n);
+        out
+    }
+
+    /// Every length around the 254-byte block boundaries, with no zero, all zeros and
+    /// zeros in between, written whole and in pieces.
+    #[test]
+    fn cobs_writer_writes_what_the_cobs_crate_writes() {
+        for len in 1..=600 {
+            for pattern in 0..4 {
+                let raw: std::vec::Vec<u8> = (0..len)
+                    .map(|i| match pattern {
+                        0 => 0x55,
+                        1 => 0,
+                        2 => (i % 7 != 3) as u8 * 0x80,
+                        _ => (i == len - 1 || i == 253 || i == 254) as u8 ^ 1,
+                    })
+                    .collect();
+                let want = reference_cobs(&raw);
+                for chunk in [1, 3, 254, len] {
+                    assert_eq!(
+                        cobs_of(&raw, chunk),
+                        want,
+                        "length {len}, pattern {pattern}"
+                    );
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn cobs_in_place_writes_what_the_cobs_crate_writes() {
+        for len in 1..=600 {
+            let raw: std::vec::Vec<u8> = (0..len)
+                .map(|i| ((i * 37 + 11) % 5 != 0) as u8 * (i as u8 | 1))
+                .collect();
+            let from = 1 + len / 254;
+            let mut buf = std::vec![0xAAu8; from + len];
+            buf[from..].copy_from_slice(&raw);
+            let n = cobs_in_place(&mut buf, from, len).unwrap();
+            assert_eq!(&buf[..n], &reference_cobs(&raw)[..], "length {len}");
+            assert_eq!(
+                cobs_in_place(&mut buf, from - 1, len),
+                Err(EncodeError::BufferTooSmall)
+            );
+        }
+    }
+
+    #[test]
+    fn cobs_writer_reports_a_short_buffer() {
+        let mut out = [0u8; 4];
+        let mut w = CobsWriter::new();
+        assert_eq!(
+            w.write(&mut out, &[1, 2, 3, 4, 5]),
+            Err(EncodeError::BufferTooSmall)
+        );
+    }
+
+    #[test]
+    fn the_telemetry_tag_is_postcards() {
+        let empty = DeviceMessage::Telemetry(TelemetryBatch::default());
+        let mut buf = [0u8; 8];
+        let bytes = postcard::to_slice(&empty, &mut buf).unwrap();
+        assert_eq!(bytes, &[TELEMETRY_TAG, 0]);
+    }
+
+    fn sample(i: u32, x: [f32; 4], phase: Phase) -> Sample {
+        Sample {
+            index: i,
+            time_us: u64::from(i) * 500,
+            speed_rad_s: x[0],
+            current_a: x[1],
+            voltage_v: x[2],
+            reference_rad_s: x[3],
+            phase,
+        }
+    }
+
+    fn check(samples: &[Sample], assumed: u32, seq: u32, frame: &mut TelemetryFrame) {
+        for s in samples {
+            frame.push(s, assumed).unwrap();
+        }
+        assert_eq!(frame.len(), samples.len());
+        assert_eq!(frame.first_index(), samples.first().map(|s| s.index));
+        let mut batch = TelemetryBatch::default();
+        for s in samples {
+            batch.samples.push(*s).unwrap();
+        }
+        let mut want = [0u8; MAX_FRAME_LEN];
+        let n = encode_frame(seq, &DeviceMessage::Telemetry(batch), &mut want).unwrap();
+        let got = frame.finish(seq).expect("a frame");
+        assert_eq!(got, &want[..n], "assumed seq {assumed}, sent as {seq}");
+        assert!(frame.is_empty());
+    }
+
+    const SEQS: [u32; 10] = [0, 1, 5, 127, 128, 300, 16_383, 16_384, 2_000_000, u32::MAX];
+
+    /// Full and partial batches, sent with the assumed sequence number and with every
+    /// other one (another varint length, to and from 0), through one reused frame.
+    #[test]
+    fn a_telemetry_frame_is_the_encode_frame_of_its_batch() {
+        let mut frame = TelemetryFrame::new();
+        assert_eq!(frame.finish(3), None);
+        let phases = [Phase::Idle, Phase::SpinUp, Phase::Hold, Phase::Brake];
+        let all: std::vec::Vec<Sample> = (0..TELEMETRY_BATCH_MAX as u32)
+            .map(|k| {
+                let i = 199_990 + k * 3;
+                let v = k as f32;
+                let x = [
+                    150.0 + v,
+                    -0.25 * v,
+                    if k % 3 == 0 { 0.0 } else { 24.0 },
+                    300.0,
+                ];
+                sample(i, x, phases[k as usize % 4])
+            })
+            .collect();
+        for n in 1..=all.len() {
+            for &assumed in &SEQS {
+                for &seq in &SEQS {
+                    check(&all[..n], assumed, seq, &mut frame);
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn a_full_batch_refuses_another_sample() {
+        let mut frame = TelemetryFrame::new();
+        let s = sample(1, [1.0; 4], Phase::Hold);
+        for _ in 0..TELEMETRY_BATCH_MAX {
+            frame.push(&s, 9).unwrap();
+        }
+        assert!(frame.is_full());
+        assert_eq!(frame.push(&s, 9), Err(EncodeError::TooLong));
+        frame.clear();
+        assert!(frame.is_empty() && frame.finish(9).is_none());
+    }
+
+    fn any_sample() -> impl Strategy<Value = Sample> {
+        (
+            any::<u32>(),
+            any::<u64>(),
+            prop::array::uniform4(prop_oneof![any::<f32>(), Just(0.0f32), Just(24.0f32)]),
+            0usize..6,
+        )
+            .prop_map(|(index, time_us, x, p)| Sample {
+                index,
+                time_us,
+                speed_rad_s: x[0],
+                current_a: x[1],
+                voltage_v: x[2],
+                reference_rad_s: x[3],
+                phase: Phase::ALL[p],
+            })
+    }
+
+    proptest! {
+        #[test]
+        fn any_batch_and_sequence_numbers_give_encode_frames_bytes(
+            samples in prop::collection::vec(any_sample(), 1..=TELEMETRY_BATCH_MAX),
+            assumed in prop_oneof![any::<u32>(), 0u32..300],
+            seq in prop_oneof![any::<u32>(), 0u32..300],
+        ) {
+            let mut frame = TelemetryFrame::new();
+            check(&samples, assumed, seq, &mut frame);
+            check(&samples, seq, seq, &mut frame);
+        }
+
+        #[test]
+        fn cobs_writer_matches_on_any_bytes(
+            raw in prop::collection::vec(prop_oneof![Just(0u8), any::<u8>(), 1u8..=255], 1..700),
+            chunk in 1usize..300,
+        ) {
+            prop_assert_eq!(cobs_of(&raw, chunk), reference_cobs(&raw));
+        }
+    }
+}
