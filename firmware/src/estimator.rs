@@ -41,26 +41,36 @@ pub struct SpeedEstimator {
     window_s: f32,
     /// `1 / window_s`, so that the tick multiplies instead of dividing.
     per_window_s: f32,
+    /// 1.5 resolutions: at most one count over the window, rad/s.
+    at_rest_rad_s: f32,
 }
 
 impl SpeedEstimator {
     /// An estimator for `counts_per_rev` counts per revolution and a tick of `ts_s`.
     pub fn new(counts_per_rev: u32, ts_s: f32) -> Self {
         let window_s = WINDOW as f32 * ts_s;
+        let rad_per_count_window = 2.0 * PI / (counts_per_rev.max(1) as f32 * window_s);
         Self {
             counts: [0; WINDOW],
             speeds: [0.0; WINDOW],
             pos: 0,
             primed: false,
-            rad_per_count_window: 2.0 * PI / (counts_per_rev.max(1) as f32 * window_s),
+            rad_per_count_window,
             window_s,
             per_window_s: 1.0 / window_s,
+            at_rest_rad_s: 1.5 * rad_per_count_window,
         }
     }
 
     /// One count over the window, rad/s: the smallest non-zero speed it reports.
     pub fn resolution_rad_s(&self) -> f32 {
         self.rad_per_count_window
+    }
+
+    /// The largest mean speed that counts as at rest, rad/s: 1.5 resolutions (at most
+    /// one count over the window, with room for rounding).
+    pub fn at_rest_rad_s(&self) -> f32 {
+        self.at_rest_rad_s
     }
 
     /// How far the estimate lags the true speed, s (half the window).

@@ -41,6 +41,9 @@ pub struct SafetyInputs {
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct SafetyLimits {
     max_step_counts: f32,
+    /// `max_step_counts` rounded down, when below 2^24 (where every count converts to
+    /// f32 exactly): the encoder check then compares integers, with the same outcome.
+    max_step_whole: Option<u32>,
     supply_ticks: u32,
     stall_ticks: u32,
     stall_speed: f32,
@@ -53,12 +56,14 @@ impl SafetyLimits {
         let counts_per_rad = counts_per_rev.max(1) as f32 / (2.0 * core::f32::consts::PI);
         let max_step = SENSOR_SPEED_FACTOR * limits.max_speed_rad_s * counts_per_rad * ts_s;
         let ticks = |s: f32| libm::ceilf(s / ts_s).clamp(1.0, u32::MAX as f32) as u32;
+        let max_step_counts = if max_step.is_finite() {
+            max_step.max(8.0)
+        } else {
+            8.0
+        };
         Self {
-            max_step_counts: if max_step.is_finite() {
-                max_step.max(8.0)
-            } else {
-                8.0
-            },
+            max_step_counts,
+            max_step_whole: (max_step_counts < 16_777_216.0).then_some(max_step_counts as u32),
             supply_ticks: ticks(SUPPLY_WINDOW_S),
             stall_ticks: ticks(STALL_WINDOW_S),
             stall_speed: STALL_SPEED_RAD_S.max(2.0 * resolution_rad_s),
@@ -86,7 +91,11 @@ impl SafetyMonitor {
         if !input.current_a.is_finite() {
             return Some((FaultCode::Sensor, input.current_a));
         }
-        if (input.step_counts as f32).abs() > fixed.max_step_counts {
+        let jump = match fixed.max_step_whole {
+            Some(whole) => input.step_counts.unsigned_abs() > whole,
+            None => (input.step_counts as f32).abs() > fixed.max_step_counts,
+        };
+        if jump {
             return Some((FaultCode::Sensor, input.step_counts as f32));
         }
         if input.speed_rad_s.abs() > config.max_speed_rad_s {
@@ -95,8 +104,11 @@ impl SafetyMonitor {
         if input.current_a.abs() > config.max_current_a {
             return Some((FaultCode::Overcurrent, input.current_a));
         }
-        let drawing = input.applied_v * input.current_a > 0.0;
-        if drawing && input.current_a.abs() > limits.supply_current_a {
+        // Above the rating and drawing (voltage and current of the same sign); the
+        // product only when the rating is passed.
+        if input.current_a.abs() > limits.supply_current_a
+            && input.applied_v * input.current_a > 0.0
+        {
             self.supply_over = self.supply_over.saturating_add(1);
         } else {
             self.supply_over = 0;
@@ -104,8 +116,10 @@ impl SafetyMonitor {
         if self.supply_over >= fixed.supply_ticks {
             return Some((FaultCode::Supply, input.current_a));
         }
-        let large = input.applied_v.abs() >= STALL_VOLTAGE_FRACTION * limits.supply_voltage_v;
-        if large && input.speed_rad_s.abs() < fixed.stall_speed {
+        // Not moving under a large voltage; the voltage's threshold only when not moving.
+        if input.speed_rad_s.abs() < fixed.stall_speed
+            && input.applied_v.abs() >= STALL_VOLTAGE_FRACTION * limits.supply_voltage_v
+        {
             self.stalled = self.stalled.saturating_add(1);
         } else {
             self.stalled = 0;
@@ -119,5 +133,58 @@ impl SafetyMonitor {
     /// Forgets the windows (after a fault is cleared).
     pub fn reset(&mut self) {
         *self = Self::default();
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::DeviceParams;
+
+    fn quiet(step_counts: i32) -> SafetyInputs {
+        SafetyInputs {
+            speed_rad_s: 10.0,
+            current_a: 0.1,
+            step_counts,
+            applied_v: 1.0,
+        }
+    }
+
+    /// The encoder check compares whole counts when it can, with the outcome of the
+    /// f32 comparison, at and around the threshold and at the extremes.
+    #[test]
+    fn the_encoder_check_trips_exactly_where_the_f32_comparison_does() {
+        let p = DeviceParams::mkr1000_default();
+        let c = p.default_config;
+        for max_speed in [p.limits.max_speed_rad_s, 1234.5, 3.0e9] {
+            let limits = Limits {
+                max_speed_rad_s: max_speed,
+                ..p.limits
+            };
+            let fixed = SafetyLimits::new(&limits, p.counts_per_rev, p.sample_time_s(), 0.77);
+            assert_eq!(fixed.max_step_whole.is_some(), max_speed < 1.0e6);
+            let edge = fixed.max_step_counts.min(2.0e9) as i64;
+            let near = (edge - 3..=edge + 3).chain(-edge - 3..=-edge + 3);
+            let extremes = [
+                0,
+                1,
+                -1,
+                i32::MAX as i64,
+                i32::MIN as i64,
+                16_777_217,
+                -16_777_217,
+            ];
+            for n in near.chain(extremes) {
+                let Ok(n) = i32::try_from(n) else { continue };
+                let want = (n as f32).abs() > fixed.max_step_counts;
+                let got = SafetyMonitor::default().check(&quiet(n), &c, &limits, &fixed);
+                assert_eq!(
+                    got == Some((FaultCode::Sensor, n as f32)),
+                    want,
+                    "{n} counts against {}",
+                    fixed.max_step_counts
+                );
+            }
+        }
     }
 }

@@ -88,7 +88,7 @@ impl Core {
 
     /// Whether the flywheel is at rest: at most one count over the estimator window.
     pub fn stopped(&self) -> bool {
-        self.estimate.mean_rad_s.abs() <= 1.5 * self.estimator.resolution_rad_s()
+        self.estimate.mean_rad_s.abs() <= self.estimator.at_rest_rad_s()
     }
 }
 
@@ -126,8 +126,13 @@ pub fn control(core: &Core, inputs: &Inputs, ctx: &StepContext) -> (Core, Output
         c.profile.stop(est.speed_rad_s, &mut events);
     }
 
-    let lag_s = ctx.ts_s + BRAKE_LEAD_S;
-    let predicted = est.speed_rad_s + est.accel_rad_s2.min(0.0) * lag_s;
+    // The speed extrapolated over the lag with the deceleration, if any (with none, the
+    // speed itself: no soft-float work on the ticks that do not slow down).
+    let predicted = if est.accel_rad_s2 < 0.0 {
+        est.speed_rad_s + est.accel_rad_s2 * (ctx.ts_s + BRAKE_LEAD_S)
+    } else {
+        est.speed_rad_s
+    };
     let stopped = c.stopped();
     let demand = c
         .profile

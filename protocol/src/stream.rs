@@ -101,12 +101,10 @@ pub(crate) fn crc_value(reg: u32) -> u32 {
 /// opens the next block only when another byte follows).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct CobsWriter {
-    /// Where the open block's code byte goes.
+    /// Where the open block's code byte goes; its non-zero bytes follow it.
     code_at: usize,
     /// Bytes written, the open block's code byte included.
     len: usize,
-    /// Non-zero bytes in the open block.
-    run: u8,
     /// The open block was opened by a full one (not by a zero): if it stays empty, it
     /// is not written.
     rolled: bool,
@@ -118,8 +116,8 @@ impl Default for CobsWriter {
     }
 }
 
-/// Non-zero bytes in a full COBS block.
-const FULL: u8 = 0xFE;
+/// A block's code when full: 254 non-zero bytes.
+const FULL_CODE: usize = 0xFF;
 
 impl CobsWriter {
     /// Nothing written yet; the first block's code byte goes at 0.
@@ -127,72 +125,47 @@ impl CobsWriter {
         Self {
             code_at: 0,
             len: 1,
-            run: 0,
             rolled: false,
         }
     }
 
     /// Encodes `bytes` into `out`, after what was written before.
     pub fn write(&mut self, out: &mut [u8], bytes: &[u8]) -> Result<(), EncodeError> {
-        // Each input byte advances the output by one, and each full block by one more.
-        let most = self.len + bytes.len() + (usize::from(self.run) + bytes.len()) / 254;
-        if most <= out.len() {
-            self.write_unchecked(out, bytes);
-            return Ok(());
-        }
-        // Near the end of `out`: byte by byte (a full block's next code slot is only
-        // written if another byte follows).
-        for &b in bytes {
-            let at = if b == 0 { self.code_at } else { self.len };
-            if at >= out.len() {
-                return Err(EncodeError::BufferTooSmall);
-            }
-            self.write_unchecked(out, &[b]);
-        }
-        Ok(())
-    }
-
-    /// [`CobsWriter::write`] where `out` is known to have room.
-    #[inline]
-    fn write_unchecked(&mut self, out: &mut [u8], bytes: &[u8]) {
-        let (mut code_at, mut len, mut run, mut rolled) =
-            (self.code_at, self.len, self.run, self.rolled);
+        let (mut code_at, mut len) = (self.code_at, self.len);
         for &b in bytes {
             if b == 0 {
-                out[code_at] = run + 1;
+                // The code: the block's non-zero bytes plus one.
+                *out.get_mut(code_at).ok_or(EncodeError::BufferTooSmall)? = (len - code_at) as u8;
                 code_at = len;
                 len += 1;
-                run = 0;
-                rolled = false;
             } else {
-                out[len] = b;
+                *out.get_mut(len).ok_or(EncodeError::BufferTooSmall)? = b;
                 len += 1;
-                run += 1;
-                if run == FULL {
-                    out[code_at] = 0xFF;
+                if len - code_at == FULL_CODE {
+                    // The code slot is before `len`: in `out`.
+                    out[code_at] = FULL_CODE as u8;
                     code_at = len;
                     len += 1;
-                    run = 0;
-                    rolled = true;
                 }
             }
         }
-        *self = Self {
-            code_at,
-            len,
-            run,
-            rolled,
-        };
+        if let Some(&last) = bytes.last() {
+            // An empty open block after a non-zero byte was opened by a full one.
+            self.rolled = last != 0 && len == code_at + 1;
+        }
+        self.code_at = code_at;
+        self.len = len;
+        Ok(())
     }
 
     /// Closes the last block and returns the encoded length (no delimiter).
     pub fn finish(&mut self, out: &mut [u8]) -> Result<usize, EncodeError> {
-        if self.run == 0 && self.rolled {
+        if self.rolled && self.len == self.code_at + 1 {
             // Nothing after a full block: no empty block.
             return Ok(self.len - 1);
         }
         *out.get_mut(self.code_at)
-            .ok_or(EncodeError::BufferTooSmall)? = self.run + 1;
+            .ok_or(EncodeError::BufferTooSmall)? = (self.len - self.code_at) as u8;
         Ok(self.len)
     }
 }
@@ -201,36 +174,34 @@ impl CobsWriter {
 /// length: the output never overtakes the input, since it runs at most one byte plus
 /// one per full block ahead of it (`from` must cover those: at least 1 + n / 254).
 pub(crate) fn cobs_in_place(buf: &mut [u8], from: usize, n: usize) -> Result<usize, EncodeError> {
-    if from < 1 + n / usize::from(FULL) || from + n > buf.len() {
+    if from <= n / (FULL_CODE - 1) || from + n > buf.len() {
         return Err(EncodeError::BufferTooSmall);
     }
-    let (mut code_at, mut len, mut run, mut rolled) = (0usize, 1usize, 0u8, false);
+    // Read before the output may overwrite it.
+    let last = if n > 0 { buf[from + n - 1] } else { 0 };
+    let (mut code_at, mut len) = (0usize, 1usize);
     for i in from..from + n {
         let b = buf[i];
         if b == 0 {
-            buf[code_at] = run + 1;
+            buf[code_at] = (len - code_at) as u8;
             code_at = len;
             len += 1;
-            run = 0;
-            rolled = false;
         } else {
             buf[len] = b;
             len += 1;
-            run += 1;
-            if run == FULL {
-                buf[code_at] = 0xFF;
+            if len - code_at == FULL_CODE {
+                buf[code_at] = FULL_CODE as u8;
                 code_at = len;
                 len += 1;
-                run = 0;
-                rolled = true;
             }
         }
     }
-    if run == 0 && rolled {
-        return Ok(len - 1);
-    }
-    buf[code_at] = run + 1;
-    Ok(len)
+    let mut st = CobsWriter {
+        code_at,
+        len,
+        rolled: last != 0 && len == code_at + 1,
+    };
+    st.finish(buf)
 }
 
 /// Message tag of [`crate::DeviceMessage::Telemetry`] in postcard (its variant index).
@@ -481,9 +452,13 @@ mod tests {
 
     #[test]
     fn cobs_in_place_writes_what_the_cobs_crate_writes() {
-        for len in 1..=600 {
+        for (len, pattern) in (1..=600).flat_map(|len| [(len, 0), (len, 1)]) {
             let raw: std::vec::Vec<u8> = (0..len)
-                .map(|i| ((i * 37 + 11) % 5 != 0) as u8 * (i as u8 | 1))
+                .map(|i| match pattern {
+                    0 => ((i * 37 + 11) % 5 != 0) as u8 * (i as u8 | 1),
+                    // No zero, or one only at the end.
+                    _ => (i + 1 != len || len % 3 != 0) as u8 * 0x55,
+                })
                 .collect();
             let from = 1 + len / 254;
             let mut buf = std::vec![0xAAu8; from + len];

@@ -38,20 +38,25 @@ use hopbench_firmware::step::{control, Core, Inputs, StepContext};
 use hopbench_firmware::watchdog::Watchdog;
 use hopbench_firmware::{controller, DeviceParams, Firmware};
 use hopbench_protocol::{
-    encode_frame, Decoder, DeviceMessage, FeedResult, HostMessage, MAX_FRAME_LEN,
+    encode_frame, CobsWriter, Decoder, DeviceMessage, FeedResult, HostMessage, TelemetryFrame,
+    MAX_FRAME_LEN,
 };
 use scenario::{Io, MotorF32, Options, Run, Stepper, TickKind, TxBuf};
 
-/// Cycles per instruction assumed for the board: a Cortex-M0+ (SAMD21G18A) at 48 MHz
-/// with one flash wait state (NVMCTRL RWS = 1, required above 24 MHz). The M0+ takes 1
-/// cycle for ALU and multiply instructions, 2 for loads, stores and taken branches, 3
-/// for BL and 1 + N for PUSH/POP of N registers; its 32-bit fetch brings two Thumb
-/// instructions per 2-cycle flash read, so the wait state costs about one cycle per
-/// taken branch and per literal load. The soft-float routines that dominate the tick
-/// are branchy integer code with many loads; 2.0 is a deliberately high estimate of
-/// that mix (not measured on a board). The report also gives the worst case at 1.0,
-/// the least any mix can take.
-pub const CPI_X100: u32 = 200;
+/// Cycles per instruction for the board: a Cortex-M0+ (SAMD21G18A) at 48 MHz with one
+/// flash wait state (NVMCTRL RWS = 1, required above 24 MHz) and the NVM controller's
+/// cache as reset leaves it (enabled, NO_MISS_PENALTY read mode; the board does not
+/// change it). Derived, not measured on a board: `cycles.sh` replays the instructions
+/// this binary executes through the M0+'s cycle counts (1 for data processing and
+/// MULS, 2 for loads, stores and taken branches, 1 + N for PUSH/POP/LDM/STM of N
+/// registers, 3 + N for a POP into the PC, 3 for BL) and a simulation of the 8 x 64-bit
+/// cache, one wait state per miss. Over the experiment's tick path it gives 1.58 cycles
+/// per instruction without wait states (a quarter of the instructions are loads and
+/// stores, a tenth conditional branches), 1.83 with the cache's misses, 1.92 if every
+/// load through a register (the CRC table among them) also missed; the worst tick 1.84
+/// to 1.93. 1.95 is that upper bound with a small margin for what the model leaves
+/// out (fetches waiting behind data accesses on the one AHB bus).
+pub const CPI_X100: u32 = 195;
 /// Core clock of the board, MHz.
 pub const CLOCK_MHZ: u32 = 48;
 /// Control period, µs.
@@ -285,6 +290,7 @@ impl Stepper for Metered {
 static mut RUN: MaybeUninit<Run<MotorF32>> = MaybeUninit::uninit();
 static mut COSTS: [u16; scenario::EXP_MAX_TICKS as usize] = [0; scenario::EXP_MAX_TICKS as usize];
 static mut BURST: [u8; scenario::BURST_MAX] = [0; scenario::BURST_MAX];
+static mut FRAME: TelemetryFrame = TelemetryFrame::new();
 
 #[inline(never)]
 fn fresh_run() -> &'static mut Run<MotorF32> {
@@ -482,8 +488,39 @@ fn components(cal: &Cal, out: &mut Out) {
     let mut cobs_out = [0u8; MAX_FRAME_LEN];
     line(
         "cobs_of_that_many_bytes",
-        cal.measure(|| _ = black_box(cobs::try_encode(black_box(&raw[..body + 5]), &mut cobs_out))),
+        cal.measure(|| {
+            let mut w = CobsWriter::new();
+            _ = black_box(w.write(&mut cobs_out, black_box(&raw[..body + 5])));
+            _ = black_box(w.finish(&mut cobs_out));
+        }),
     );
+    // The link's path: one sample into the open frame, a full batch's frame closed
+    // (with the sequence number assumed at its first sample, and with one of another
+    // varint length, which re-encodes its COBS).
+    // SAFETY: the only reference to FRAME.
+    let open = unsafe { &mut *addr_of_mut!(FRAME) };
+    let batch = scenario::full_batch(4_000_000_000);
+    let (last, first) = batch
+        .samples
+        .split_last()
+        .unwrap_or((&batch.samples[0], &[]));
+    for close_as in [77, 300] {
+        for s in first {
+            let _ = open.push(s, 77);
+        }
+        line(
+            "telemetry_sample_push",
+            cal.measure(|| _ = black_box(open.push(black_box(last), 77))),
+        );
+        line(
+            if close_as == 77 {
+                "telemetry_batch_close"
+            } else {
+                "telemetry_batch_close_other_seq_length"
+            },
+            cal.measure(|| _ = black_box(open.finish(black_box(close_as)).map_or(0, |f| f.len()))),
+        );
+    }
     line(
         "zero_frame_buffer",
         cal.measure(|| _ = black_box([0u8; MAX_FRAME_LEN])),
