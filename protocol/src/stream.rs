@@ -22,8 +22,6 @@
 //!   (the sequence number moved to another varint length, or to or from 0, because a
 //!   reply was sent while the batch was open) re-encodes the frame's COBS.
 
-use serde::Serialize;
-
 use crate::fingerprint::SCHEMA_FINGERPRINT;
 use crate::frame::{EncodeError, CRC_LEN, MAX_FRAME_LEN, MAX_RAW_LEN, PROTOCOL_VERSION};
 use crate::message::{Sample, TELEMETRY_BATCH_MAX};
@@ -325,7 +323,7 @@ impl TelemetryFrame {
             .raw
             .get_mut(at..RAW_CAP - CRC_LEN)
             .ok_or(EncodeError::TooLong)?;
-        let n = to_slice_len(sample, room)?;
+        let n = sample_postcard(sample, room)?;
         let end = at + n;
         let bytes = self.raw.get(at..end).ok_or(EncodeError::TooLong)?;
         self.reg = crc_update(self.reg, bytes);
@@ -394,10 +392,45 @@ impl TelemetryFrame {
     }
 }
 
-fn to_slice_len<T: Serialize>(value: &T, room: &mut [u8]) -> Result<usize, EncodeError> {
-    postcard::to_slice(value, room)
-        .map(|b| b.len())
-        .map_err(|_| EncodeError::TooLong)
+/// Longest postcard encoding of a [`Sample`]: varints of a u32 (5 bytes) and a u64
+/// (10), four f32 (16) and the phase's variant index (1).
+pub const SAMPLE_MAX_LEN: usize = 5 + 10 + 16 + 1;
+
+// A full batch of the longest samples fits, with the longest prefix and the CRC.
+const _: () = assert!(PREFIX_MAX + TELEMETRY_BATCH_MAX * SAMPLE_MAX_LEN + CRC_LEN <= RAW_CAP);
+
+/// `sample` in postcard, written field by field (what `postcard::to_slice` writes for
+/// it, without serde's generic path: a fifth of the instructions on the M0; the tests
+/// compare the two); returns its length.
+fn sample_postcard(sample: &Sample, out: &mut [u8]) -> Result<usize, EncodeError> {
+    let out = out.get_mut(..SAMPLE_MAX_LEN).ok_or(EncodeError::TooLong)?;
+    let mut n = varint(u64::from(sample.index), out, 0);
+    n = varint(sample.time_us, out, n);
+    for x in [
+        sample.speed_rad_s,
+        sample.current_a,
+        sample.voltage_v,
+        sample.reference_rad_s,
+    ] {
+        out[n..n + 4].copy_from_slice(&x.to_le_bytes());
+        n += 4;
+    }
+    // A unit variant: its index, a one-byte varint (six phases).
+    out[n] = sample.phase as u8;
+    Ok(n + 1)
+}
+
+/// `v` as a postcard varint (7 bits a byte, least significant first) at `out[at..]`;
+/// returns the end. `out` has room for the longest (10 bytes).
+#[inline]
+fn varint(mut v: u64, out: &mut [u8], mut at: usize) -> usize {
+    while v >= 0x80 {
+        out[at] = (v as u8) | 0x80;
+        v >>= 7;
+        at += 1;
+    }
+    out[at] = v as u8;
+    at + 1
 }
 
 #[cfg(test)]
@@ -582,6 +615,15 @@ mod tests {
     }
 
     proptest! {
+        #[test]
+        fn a_sample_is_written_as_postcard_writes_it(s in any_sample()) {
+            let mut want = [0u8; 64];
+            let want = postcard::to_slice(&s, &mut want).unwrap();
+            let mut got = [0u8; SAMPLE_MAX_LEN];
+            let n = sample_postcard(&s, &mut got).unwrap();
+            prop_assert_eq!(&got[..n], &want[..]);
+        }
+
         #[test]
         fn any_batch_and_sequence_numbers_give_encode_frames_bytes(
             samples in prop::collection::vec(any_sample(), 1..=TELEMETRY_BATCH_MAX),
