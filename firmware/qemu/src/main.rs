@@ -50,12 +50,12 @@ use scenario::{Io, MotorF32, Options, Run, Stepper, TickKind, TxBuf};
 /// this binary executes through the M0+'s cycle counts (1 for data processing and
 /// MULS, 2 for loads, stores and taken branches, 1 + N for PUSH/POP/LDM/STM of N
 /// registers, 3 + N for a POP into the PC, 3 for BL) and a simulation of the 8 x 64-bit
-/// cache, one wait state per miss. Over the experiment's tick path it gives 1.58 cycles
+/// cache, one wait state per miss. Over the experiment's tick path it gives 1.57 cycles
 /// per instruction without wait states (a quarter of the instructions are loads and
-/// stores, a tenth conditional branches), 1.83 with the cache's misses, 1.92 if every
-/// load through a register (the CRC table among them) also missed; the worst tick 1.84
-/// to 1.93. 1.95 is that upper bound with a small margin for what the model leaves
-/// out (fetches waiting behind data accesses on the one AHB bus).
+/// stores, a ninth conditional branches), 1.80 with the cache's misses, 1.90 if every
+/// load through a register (the CRC table among them) also missed; the worst tick 1.81
+/// to 1.91. 1.95 is the worst tick's upper bound with a 2 % margin for what the model
+/// leaves out (fetches waiting behind data accesses on the one AHB bus).
 pub const CPI_X100: u32 = 195;
 /// Core clock of the board, MHz.
 pub const CLOCK_MHZ: u32 = 48;
