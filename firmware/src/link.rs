@@ -197,3 +197,87 @@ fn transmit(
     counters.frames_sent = counters.frames_sent.wrapping_add(1);
     Ok(())
 }
+
+#[cfg(test)]
+mod tests {
+    extern crate std;
+    use std::vec::Vec;
+
+    use super::*;
+    use hopbench_protocol::{Decoder, FeedResult, Phase, TELEMETRY_BATCH_MAX};
+
+    struct Wire(Vec<u8>);
+
+    impl Transmit for Wire {
+        fn free(&self) -> usize {
+            usize::MAX
+        }
+        fn send(&mut self, frame: &[u8]) -> bool {
+            self.0.extend_from_slice(frame);
+            true
+        }
+    }
+
+    fn frames(bytes: &[u8]) -> Vec<(u32, DeviceMessage)> {
+        let mut decoder = Decoder::new();
+        let mut input = bytes;
+        let mut out = Vec::new();
+        loop {
+            match decoder.feed::<DeviceMessage>(input) {
+                FeedResult::Consumed => return out,
+                FeedResult::Frame { frame, rest } => {
+                    out.push((frame.seq, frame.message));
+                    input = rest;
+                }
+                FeedResult::Error { error, .. } => panic!("a bad frame: {error:?}"),
+            }
+        }
+    }
+
+    fn sample(index: u32) -> Sample {
+        Sample {
+            index,
+            time_us: u64::from(index) * 500,
+            speed_rad_s: index as f32,
+            phase: Phase::Hold,
+            ..Sample::default()
+        }
+    }
+
+    /// A reply sent while a batch is open moves the batch's sequence number (across a
+    /// varint length, and not): the batch still goes out as a valid frame, after it.
+    #[test]
+    fn a_reply_sent_while_a_batch_is_open_goes_first_and_the_batch_stays_valid() {
+        for before in [0u32, 5, 127, 16_383] {
+            let mut link = Link::new();
+            let mut wire = Wire(Vec::new());
+            for k in 0..before {
+                link.queue(Outgoing::Ack(k));
+                link.flush_pending(&mut wire);
+            }
+            wire.0.clear();
+            for i in 0..3 {
+                link.push_sample(sample(i), 1, &mut wire);
+            }
+            link.on_error(FrameError::Undecodable);
+            link.flush_pending(&mut wire);
+            for i in 3..TELEMETRY_BATCH_MAX as u32 {
+                link.push_sample(sample(i), 1, &mut wire);
+            }
+            let got = frames(&wire.0);
+            let nack = DeviceMessage::Nack {
+                seq: 0,
+                reason: NackReason::Undecodable,
+            };
+            assert_eq!(got.len(), 2, "after {before} frames");
+            assert_eq!(got[0], (before, nack));
+            let DeviceMessage::Telemetry(batch) = &got[1].1 else {
+                panic!("not telemetry: {:?}", got[1]);
+            };
+            assert_eq!(got[1].0, before + 1);
+            let indices: Vec<u32> = batch.samples.iter().map(|s| s.index).collect();
+            assert_eq!(indices, (0..TELEMETRY_BATCH_MAX as u32).collect::<Vec<_>>());
+            assert_eq!(link.counters().telemetry_dropped, 0);
+        }
+    }
+}
