@@ -12,7 +12,7 @@ use crate::link::{Link, Outgoing};
 use crate::params::{validate_config, DeviceParams};
 use crate::profile::{validate_brake, validate_spin_up, Events};
 use crate::safety::SafetyLimits;
-use crate::step::{control, Core, Inputs, StepContext};
+use crate::step::{control_in_place, Core, Inputs, StepContext};
 use crate::watchdog::Watchdog;
 
 /// The flywheel controller; see the crate docs.
@@ -317,8 +317,7 @@ impl Firmware {
             count: encoder.count(),
             current_a: current.current_a(),
         };
-        let (core, out, events) = control(&self.core, &inputs, &self.ctx);
-        self.core = core;
+        let (out, events) = control_in_place(&mut self.core, &inputs, &self.ctx);
         if out.enabled {
             motor.set_enabled(true);
             motor.set_voltage(out.voltage_v);

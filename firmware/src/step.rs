@@ -1,6 +1,7 @@
 //! The control step as a pure function of the state and the inputs:
 //! [`control`]`(core, inputs, ctx) -> (core', outputs, events)`. [`crate::Firmware::tick`]
-//! calls it between reading the hardware and writing it.
+//! runs it between reading the hardware and writing it, as [`control_in_place`] (the
+//! same step, the state updated where it lies instead of copied in and out).
 //!
 //! Order within the step (as in ODrive's control loop): estimate the speed, run the
 //! safety checks (a trip latches the fault and enters Fault), run the watchdog (expiry
@@ -95,6 +96,15 @@ impl Core {
 /// One control step; see the module docs.
 pub fn control(core: &Core, inputs: &Inputs, ctx: &StepContext) -> (Core, Outputs, Events) {
     let mut c = core.clone();
+    let (out, events) = control_in_place(&mut c, inputs, ctx);
+    (c, out, events)
+}
+
+/// [`control`] with the state updated in place: `c` becomes the step's new state, the
+/// outputs and events are returned. The same step without copying the state in and
+/// out (on the M0 those copies cost more than the estimator); [`crate::Firmware::tick`]
+/// uses it.
+pub fn control_in_place(c: &mut Core, inputs: &Inputs, ctx: &StepContext) -> (Outputs, Events) {
     let mut events = Events::new();
     let est = c.estimator.update(inputs.count);
     c.estimate = est;
@@ -159,5 +169,59 @@ pub fn control(core: &Core, inputs: &Inputs, ctx: &StepContext) -> (Core, Output
         }
     };
     c.applied_v = out.voltage_v;
-    (c, out, events)
+    (out, events)
+}
+
+#[cfg(test)]
+mod tests {
+    extern crate std;
+
+    use super::*;
+    use crate::DeviceParams;
+    use hopbench_protocol::SpinUp;
+
+    /// The tick's in-place step and the pure one give the same state, outputs and
+    /// events, tick after tick, through a spin-up, a stop and a fault.
+    #[test]
+    fn the_in_place_step_is_the_pure_step() {
+        let p = DeviceParams::mkr1000_default();
+        let ts = p.sample_time_s();
+        let mut pure = Core::new(p.counts_per_rev, ts, Watchdog::new(50, p.sample_time_us));
+        let ctx = StepContext {
+            config: p.default_config,
+            limits: p.limits,
+            ts_s: ts,
+            safety: SafetyLimits::new(&p.limits, p.counts_per_rev, ts, 0.77),
+        };
+        let spin = SpinUp {
+            target_rad_s: 200.0,
+            ramp_rad_s2: 2000.0,
+            settle_tolerance_rad_s: 2.0,
+            hold_ms: 10,
+        };
+        pure.profile
+            .start_spin_up(&spin, 0.0, ts, &mut Events::new());
+        let mut in_place = pure.clone();
+        let mut count = 0i32;
+        let mut events_seen = 0;
+        for k in 0..400 {
+            count = count.wrapping_add((k / 8).min(20));
+            let current_a = if k == 390 { f32::NAN } else { 0.3 };
+            let inputs = Inputs { count, current_a };
+            let (next, out, events) = control(&pure, &inputs, &ctx);
+            let (out2, events2) = control_in_place(&mut in_place, &inputs, &ctx);
+            // Compared as printed: a NaN current's fault carries a NaN, unequal to itself.
+            assert_eq!(
+                std::format!("{:?}", (&next, out, &events)),
+                std::format!("{:?}", (&in_place, out2, &events2)),
+                "tick {k}"
+            );
+            events_seen += events.len();
+            pure = next;
+        }
+        assert!(
+            events_seen >= 3,
+            "a spin-up, a stop and a fault: {events_seen} events"
+        );
+    }
 }
