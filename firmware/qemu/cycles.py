@@ -59,9 +59,10 @@ def regs(operands):
 class Block:
     """One translated block: its instructions' base cycles and what it reads."""
 
-    __slots__ = ("insns", "n", "base", "taken_extra", "kind", "fallthrough", "fetches", "literals", "unknown")
+    __slots__ = ("symbol", "insns", "n", "base", "taken_extra", "kind", "fallthrough", "fetches", "literals", "unknown")
 
-    def __init__(self, insns):
+    def __init__(self, insns, symbol):
+        self.symbol = symbol
         self.insns = insns
         self.n = len(insns)
         self.base = 0
@@ -120,6 +121,25 @@ class Block:
             self.kind = "cond"
 
 
+def demangled(symbol):
+    """A Rust v0/legacy symbol's last path segments, roughly (enough to name it)."""
+    if symbol.startswith("_ZN"):
+        parts, rest = [], symbol[3:]
+        while rest and rest[0].isdigit():
+            k = 0
+            while rest[k].isdigit():
+                k += 1
+            n = int(rest[:k])
+            parts.append(rest[k : k + n])
+            rest = rest[k + n :]
+        parts = [p for p in parts if not (p.startswith("h") and len(p) == 17)]
+        return "::".join(parts[-2:]) if parts else symbol
+    if symbol.startswith("_R"):
+        names = re.findall(r"\d+([A-Za-z_][A-Za-z0-9_]*)", symbol)
+        return "::".join(names[-2:]) if names else symbol
+    return symbol
+
+
 def main():
     blocks = {}
     execs = {}
@@ -129,6 +149,7 @@ def main():
     pending = None  # (block, stats) of the previous block, to settle its branch
     cur = None  # [instructions, cycles_low, unknown_loads, calls index]
     reading = None
+    symbol = ""
     lines_in = sys.stdin
     for line in lines_in:
         if reading is not None:
@@ -139,10 +160,11 @@ def main():
                 reading.append((addr, size, m.group(4), m.group(5)))
                 continue
             if reading:
-                blocks[reading[0][0]] = Block(reading)
+                blocks[reading[0][0]] = Block(reading, symbol)
             reading = None
         if line.startswith("IN:"):
             reading = []
+            symbol = line[3:].strip()
             continue
         if not line.startswith("Trace "):
             continue
@@ -222,6 +244,13 @@ def main():
             mix[mnem] = mix.get(mnem, 0) + k
     shown = sorted(mix.items(), key=lambda kv: -kv[1])[:16]
     print("CYCLES mix: " + ", ".join(f"{m} {100 * k / total_i:.1f} %" for m, k in shown))
+    funcs = {}
+    for pc, k in execs.items():
+        b = blocks[pc]
+        name = demangled(b.symbol)
+        funcs[name] = funcs.get(name, 0) + k * b.n
+    shown = sorted(funcs.items(), key=lambda kv: -kv[1])[:14]
+    print("CYCLES instructions by function: " + ", ".join(f"{m} {100 * k / total_i:.1f} %" for m, k in shown))
     top = max(cpi(c[0], c[1] + c[2]) for c in calls)
     print(f"CYCLES median {med} instructions, {med_hi} cycles high; highest CPI of any call (high) {top:.3f}")
 

@@ -34,7 +34,7 @@ use cortex_m_rt::entry;
 use cortex_m_semihosting::{debug, hio};
 use hopbench_firmware::estimator::SpeedEstimator;
 use hopbench_firmware::safety::{SafetyInputs, SafetyLimits, SafetyMonitor};
-use hopbench_firmware::step::{control, Core, Inputs, StepContext};
+use hopbench_firmware::step::{control, control_in_place, Core, Inputs, StepContext};
 use hopbench_firmware::watchdog::Watchdog;
 use hopbench_firmware::{controller, DeviceParams, Firmware};
 use hopbench_protocol::{
@@ -50,12 +50,12 @@ use scenario::{Io, MotorF32, Options, Run, Stepper, TickKind, TxBuf};
 /// this binary executes through the M0+'s cycle counts (1 for data processing and
 /// MULS, 2 for loads, stores and taken branches, 1 + N for PUSH/POP/LDM/STM of N
 /// registers, 3 + N for a POP into the PC, 3 for BL) and a simulation of the 8 x 64-bit
-/// cache, one wait state per miss. Over the experiment's tick path it gives 1.57 cycles
-/// per instruction without wait states (a quarter of the instructions are loads and
-/// stores, a ninth conditional branches), 1.80 with the cache's misses, 1.90 if every
+/// cache, one wait state per miss. Over the experiment's tick path it gives 1.53 cycles
+/// per instruction without wait states (a fifth of the instructions are loads and
+/// stores, an eighth conditional branches), 1.79 with the cache's misses, 1.86 if every
 /// load through a register (the CRC table among them) also missed; the worst tick 1.81
-/// to 1.91. 1.95 is the worst tick's upper bound with a 2 % margin for what the model
-/// leaves out (fetches waiting behind data accesses on the one AHB bus).
+/// to 1.89, no tick above 1.92. 1.95 is that with a margin for what the model leaves
+/// out (fetches waiting behind data accesses on the one AHB bus).
 pub const CPI_X100: u32 = 195;
 /// Core clock of the board, MHz.
 pub const CLOCK_MHZ: u32 = 48;
@@ -454,6 +454,17 @@ fn components(cal: &Cal, out: &mut Out) {
     line(
         "control_step",
         cal.measure(|| _ = black_box(control(black_box(&core), black_box(&inputs), &ctx))),
+    );
+    let mut state = core.clone();
+    line(
+        "control_step_in_place",
+        cal.measure(|| {
+            _ = black_box(control_in_place(
+                black_box(&mut state),
+                black_box(&inputs),
+                &ctx,
+            ))
+        }),
     );
     let mut frame = [0u8; MAX_FRAME_LEN];
     let message = DeviceMessage::Telemetry(scenario::full_batch(4_000_000_000));
