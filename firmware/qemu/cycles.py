@@ -146,12 +146,11 @@ def main():
     cache = [None] * 8  # tag (64-bit line number) per line
     calls = []
     inside = False
-    pending = None  # (block, stats) of the previous block, to settle its branch
-    cur = None  # [instructions, cycles_low, unknown_loads, calls index]
+    pending = None  # the previous block, to settle whether its branch was taken
+    cur = None  # [instructions, cycles (low), loads of unknown address, cache misses]
     reading = None
     symbol = ""
-    lines_in = sys.stdin
-    for line in lines_in:
+    for line in sys.stdin:
         if reading is not None:
             m = INSN.match(line)
             if m:
@@ -182,8 +181,6 @@ def main():
         elif pc == RETURN:
             inside = False
             calls.append(tuple(cur))
-            if len(calls) >= CALLS:
-                pass
             continue
         b = blocks.get(pc)
         if b is None:

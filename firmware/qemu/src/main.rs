@@ -52,7 +52,7 @@ use scenario::{Io, MotorF32, Options, Run, Stepper, TickKind, TxBuf};
 /// registers, 3 + N for a POP into the PC, 3 for BL) and a simulation of the 8 x 64-bit
 /// cache, one wait state per miss. Over the experiment's tick path it gives 1.53 cycles
 /// per instruction without wait states (a fifth of the instructions are loads and
-/// stores, an eighth conditional branches), 1.79 with the cache's misses, 1.86 if every
+/// stores, an eighth conditional branches), 1.79 with the cache's misses, 1.85 if every
 /// load through a register (the CRC table among them) also missed; the worst tick 1.81
 /// to 1.89, no tick above 1.92. 1.95 is that with a margin for what the model leaves
 /// out (fetches waiting behind data accesses on the one AHB bus).
