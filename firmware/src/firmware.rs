@@ -12,7 +12,7 @@ use crate::link::{Link, Outgoing};
 use crate::params::{validate_config, DeviceParams};
 use crate::profile::{validate_brake, validate_spin_up, Events};
 use crate::safety::SafetyLimits;
-use crate::step::{control, Core, Inputs, StepContext};
+use crate::step::{control_in_place, Core, Inputs, StepContext};
 use crate::tick_timing::{TickClock, TickMonitor, TickTiming};
 use crate::watchdog::Watchdog;
 
@@ -26,6 +26,9 @@ pub struct Firmware {
     link: Link,
     ticks: u64,
     timing: TickMonitor,
+    /// Ticks until the next telemetry sample (taken on the ticks whose number is a
+    /// multiple of the decimation): a countdown, so the tick needs no 64-bit division.
+    until_sample: u16,
 }
 
 fn truncated(s: &str) -> String<VERSION_STR_MAX> {
@@ -65,6 +68,7 @@ impl Firmware {
             link: Link::new(),
             ticks: 0,
             timing,
+            until_sample: 0,
         }
     }
 
@@ -147,6 +151,13 @@ impl Firmware {
 
     fn index(&self) -> u32 {
         self.ticks as u32
+    }
+
+    /// Ticks from the next tick to the next one whose number is a multiple of the
+    /// decimation in force.
+    fn ticks_to_next_sample(&self) -> u16 {
+        let decimation = u64::from(self.ctx.config.telemetry_decimation.max(1));
+        ((decimation - self.ticks % decimation) % decimation) as u16
     }
 
     fn status(&self, seq: u32) -> Status {
@@ -248,6 +259,7 @@ impl Firmware {
                 }
                 validate_config(&config, &self.params)?;
                 self.ctx.config = config;
+                self.until_sample = self.ticks_to_next_sample();
                 self.configured = true;
                 self.core.watchdog =
                     Watchdog::new(config.watchdog_timeout_ms, self.params.sample_time_us);
@@ -325,8 +337,7 @@ impl Firmware {
             count: encoder.count(),
             current_a: current.current_a(),
         };
-        let (core, out, events) = control(&self.core, &inputs, &self.ctx);
-        self.core = core;
+        let (out, events) = control_in_place(&mut self.core, &inputs, &self.ctx);
         if out.enabled {
             motor.set_enabled(true);
             motor.set_voltage(out.voltage_v);
@@ -337,7 +348,10 @@ impl Firmware {
         self.emit(&events, tx);
         self.link.flush_pending(tx);
         let decimation = self.ctx.config.telemetry_decimation.max(1);
-        if self.ticks % u64::from(decimation) == 0 {
+        if let Some(left) = self.until_sample.checked_sub(1) {
+            self.until_sample = left;
+        } else {
+            self.until_sample = decimation - 1;
             let sample = Sample {
                 index: self.index(),
                 time_us: self.time_us(),
