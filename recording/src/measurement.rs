@@ -14,11 +14,17 @@
 //! - the average braking torque `I_f omega_f / dt` (hop11) and the peak |current|;
 //! - the samples lost in the brake window (brake start to the crossing, including a
 //!   gap just before the first brake sample), from the device tick indices: any loss
-//!   makes the experiment invalid rather than scored on a guess.
+//!   makes the experiment invalid rather than scored on a guess;
+//! - the chunks the reader excluded (a CRC or decompression failure,
+//!   [`ExcludedChunk`]) while the experiment ran: one inside the brake window (from
+//!   the last sample before the brake to the stop crossing) makes the experiment
+//!   invalid, naming the chunk, whether or not its samples show as a tick gap; one
+//!   elsewhere in the experiment is kept as a note (its events may be missing).
 use std::collections::VecDeque;
 
 use serde::Serialize;
 
+use super::reader::ExcludedChunk;
 use super::telemetry_json::ReplaySample;
 use crate::{EventKindRecord, ExperimentEnd, ExperimentStart, Outcome, Phase};
 
@@ -80,6 +86,19 @@ pub struct ExperimentData {
     pub samples_lost_total: u64,
     /// Device faults reported on `/events` during the experiment.
     pub faults: Vec<String>,
+    /// Chunks excluded by the reader during the experiment, outside the brake window
+    /// (one inside it makes `measurement` an error), described.
+    pub excluded_chunks: Vec<String>,
+}
+
+/// One line on an excluded chunk: where, why and what it held.
+pub fn describe_excluded(c: &ExcludedChunk) -> String {
+    let held = match (c.telemetry_samples, c.messages) {
+        (Some(t), _) => format!("{t} telemetry samples not used"),
+        (None, Some(m)) => format!("{m} messages not used"),
+        (None, None) => "its messages could not be counted".to_string(),
+    };
+    format!("chunk at byte {} excluded ({}): {held}", c.offset, c.error)
 }
 
 #[derive(Debug)]
@@ -104,6 +123,9 @@ pub struct ExperimentAccumulator {
     pre: VecDeque<(u64, ReplaySample)>,
     window: Vec<BrakeSample>,
     faults: Vec<String>,
+    excluded_in_brake: Vec<String>,
+    excluded_outside: Vec<String>,
+    excluded_since_sample: usize,
 }
 
 impl ExperimentAccumulator {
@@ -117,6 +139,25 @@ impl ExperimentAccumulator {
             pre: VecDeque::with_capacity(PRE_BRAKE_CAP),
             window: Vec::new(),
             faults: Vec::new(),
+            excluded_in_brake: Vec::new(),
+            excluded_outside: Vec::new(),
+            excluded_since_sample: 0,
+        }
+    }
+
+    /// Takes a chunk the reader excluded at this point of the message stream.
+    pub fn chunk_excluded(&mut self, chunk: &ExcludedChunk) {
+        let line = describe_excluded(chunk);
+        // Before the brake, the chunk may hold the brake's first samples; a gap there
+        // counts as lost in the brake window (see `telemetry`), so it is named when the
+        // brake starts with a loss. After the crossing the measurement is done.
+        match &self.brake {
+            Some(b) if b.crossing_s.is_none() => self.excluded_in_brake.push(line),
+            None => {
+                self.excluded_outside.push(line);
+                self.excluded_since_sample += 1;
+            }
+            Some(_) => self.excluded_outside.push(line),
         }
     }
 
@@ -142,9 +183,19 @@ impl ExperimentAccumulator {
         };
         self.last_index = Some(s.index);
         self.lost_total += lost;
+        let excluded_before = std::mem::take(&mut self.excluded_since_sample);
         let speed = f64::from(s.speed_rad_s);
         match &mut self.brake {
             None if s.phase == Phase::Brake => {
+                if lost > 0 {
+                    // The samples just before the brake are part of its window: a chunk
+                    // excluded since the last sample lost them.
+                    let n = excluded_before.min(self.excluded_outside.len());
+                    let mut moved = self
+                        .excluded_outside
+                        .split_off(self.excluded_outside.len() - n);
+                    self.excluded_in_brake.append(&mut moved);
+                }
                 let omega_f = speed;
                 let threshold = (STOP_FRACTION * omega_f).max(STOP_FLOOR_RAD_S);
                 self.brake = Some(BrakeState {
@@ -213,6 +264,7 @@ impl ExperimentAccumulator {
             pre_brake,
             samples_lost_total: self.lost_total,
             faults: self.faults,
+            excluded_chunks: self.excluded_outside,
         }
     }
 
@@ -230,6 +282,13 @@ impl ExperimentAccumulator {
         };
         if b.omega_f.is_nan() || b.omega_f <= 0.0 {
             return Err(format!("speed at brake start is {} rad/s", b.omega_f));
+        }
+        if !self.excluded_in_brake.is_empty() {
+            return Err(format!(
+                "samples lost in the brake window ({} by the tick count): {}",
+                b.lost,
+                self.excluded_in_brake.join("; ")
+            ));
         }
         if b.lost > 0 {
             return Err(format!("{} samples lost in the brake window", b.lost));
@@ -292,6 +351,14 @@ impl ExperimentSplitter {
         match &mut self.current {
             Some(acc) => acc.telemetry(s),
             None => self.orphan_samples += 1,
+        }
+    }
+
+    /// Takes a chunk the reader excluded; outside any experiment it only shows in the
+    /// file's read statistics.
+    pub fn chunk_excluded(&mut self, chunk: &ExcludedChunk) {
+        if let Some(acc) = &mut self.current {
+            acc.chunk_excluded(chunk);
         }
     }
 

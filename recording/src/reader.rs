@@ -1,22 +1,36 @@
 //! Streaming reader of one recording, in bounded memory.
 //!
 //! The file is read front to back with the sans-io `mcap::sans_io::LinearReader` over a
-//! buffered file, so memory is bounded by the largest chunk, not by the file, and each
-//! message is used where it lies in the decompressed chunk (no copy per message). The summary and
-//! footer are never needed: reading stops at the data end record, so a recording whose
-//! writer was killed (no summary, no footer, a cut last chunk) still yields every
-//! complete chunk, and [`ReadStats::truncation`] says where reading stopped and how many
-//! bytes after the last complete message were skipped. Chunk CRCs are checked.
+//! buffered file, which hands out each file-level record whole; chunks are decompressed
+//! and walked here ([`ChunkBuffer`]), so memory is bounded by the largest chunk, not by
+//! the file, and each message is used where it lies in the decompressed chunk (no copy
+//! per message). The summary and footer are never needed: reading stops at the data end
+//! record, so a recording whose writer was killed (no summary, no footer, a cut last
+//! chunk) still yields every complete chunk, and [`ReadStats::truncation`] says where
+//! reading stopped and how many bytes after the last complete record were skipped.
+//!
+//! # Damaged files
+//! No length read from the file decides an allocation on its own: a file-level record
+//! may not be longer than the file (the mcap reader's record length limit is the file
+//! size), a chunk's decompressed buffer grows only with the bytes its compressed data
+//! actually yields (and stops at the size the chunk declares, at most
+//! [`MAX_CHUNK_BYTES`]), and every record length inside a chunk is checked against the
+//! bytes left in it. A chunk is used only whole: it must decompress to exactly its
+//! declared size, match its CRC and hold well-formed records; otherwise none of its
+//! messages (nor its channel records) are used and it is listed in
+//! [`ReadStats::excluded_chunks`], with the messages it held when they could be counted,
+//! and handed to the visitor in file order as [`RecordItem::ChunkExcluded`], so that a
+//! measurement can tell which samples are missing and why. Reading then goes on with
+//! the next record.
 //!
 //! Telemetry payloads are decoded by [`super::telemetry_json::parse_telemetry`] (a
 //! fast path for the recorder's layout, `serde_json` otherwise) into
 //! [`ReplaySample`](super::telemetry_json::ReplaySample), nothing allocated per sample.
-use std::cell::RefCell;
 use std::fs::File;
 use std::io::{self, BufReader, Read};
 use std::path::{Path, PathBuf};
 
-use mcap::records::{op, Record};
+use mcap::records::op;
 use mcap::sans_io::{LinearReadEvent, LinearReader, LinearReaderOptions};
 
 use crate::{
@@ -59,6 +73,10 @@ const MCAP_MAGIC: &[u8; 8] = b"\x89MCAP0\r\n";
 /// Read buffer size: large enough to pull a chunk in few system calls.
 const READ_BUFFER: usize = 256 * 1024;
 
+/// Largest decompressed chunk the reader accepts, bytes (the recorder writes 1 MiB
+/// chunks). A chunk declaring more is excluded, not allocated.
+pub const MAX_CHUNK_BYTES: u64 = 256 * 1024 * 1024;
+
 /// One decoded message of a recording, in file order; telemetry decoded as `T` (the
 /// full [`TelemetryRecord`] by default, [`ReplaySample`](super::telemetry_json::ReplaySample) for replay).
 #[derive(Debug, Clone, PartialEq)]
@@ -71,6 +89,22 @@ pub enum RecordItem<T = TelemetryRecord> {
     Experiment(ExperimentRecord),
     /// A `/link` counter snapshot.
     Link(LinkRecord),
+    /// A chunk whose messages were not used (see the module documentation), where it
+    /// lay between the messages.
+    ChunkExcluded(ExcludedChunk),
+}
+
+/// A chunk of a recording that could not be used: none of its messages were read.
+#[derive(Debug, Clone, PartialEq, Eq, serde::Serialize)]
+pub struct ExcludedChunk {
+    /// Byte offset of the chunk record in the file.
+    pub offset: u64,
+    /// What was wrong with it (CRC mismatch, decompression error, bad record length).
+    pub error: String,
+    /// Messages it held, when its records could still be walked.
+    pub messages: Option<u64>,
+    /// Telemetry samples among them, when known.
+    pub telemetry_samples: Option<u64>,
 }
 
 /// Where and why reading a recording stopped before its data end.
@@ -104,6 +138,24 @@ pub struct ReadStats {
     pub first_undecodable: Option<String>,
     /// Set when the file ended early or a record was corrupt.
     pub truncation: Option<Truncation>,
+    /// Chunks not used because they failed a check, in file order.
+    pub excluded_chunks: Vec<ExcludedChunk>,
+}
+
+impl ReadStats {
+    /// Telemetry samples in excluded chunks, as far as they could be counted; the
+    /// second value is false when some excluded chunk could not be counted at all.
+    pub fn excluded_telemetry(&self) -> (u64, bool) {
+        let counted = self
+            .excluded_chunks
+            .iter()
+            .filter_map(|c| c.telemetry_samples);
+        let all = self
+            .excluded_chunks
+            .iter()
+            .all(|c| c.telemetry_samples.is_some());
+        (counted.sum(), all)
+    }
 }
 
 /// Which of the schema's channels a channel id is.
@@ -155,80 +207,364 @@ fn open_checked(path: &Path) -> Result<(File, u64), ReadError> {
 /// publish time u64 (little endian), then the payload.
 const MESSAGE_HEADER: usize = 2 + 4 + 8 + 8;
 
-/// Walks the records of `path` with the sans-io linear reader, which hands out each
-/// record borrowed from its (decompressed) chunk buffer: no copy, no allocation per
-/// message. Calls `on_message(channel_id, sequence, payload)` for every message and
-/// `on_channel(id, topic)` for every channel record, and stops at the data end record.
-/// Returns the file size and, if the file ended early or was corrupt, the truncation.
+/// A record's opcode and length prefix.
+const OPCODE_LEN: usize = 1 + 8;
+
+/// The mcap reader's options for `file_bytes`: no record may claim more than the file.
+fn reader_options(file_bytes: u64) -> LinearReaderOptions {
+    LinearReaderOptions::default()
+        .with_skip_start_magic(true)
+        .with_skip_end_magic(true)
+        .with_record_length_limit(usize::try_from(file_bytes).unwrap_or(usize::MAX))
+}
+
+/// Reads into the linear reader what it asked for.
+fn feed(
+    reader: &mut LinearReader,
+    source: &mut impl Read,
+    need: usize,
+    path: &Path,
+) -> Result<usize, ReadError> {
+    let buf = reader.insert(need);
+    let n = loop {
+        match source.read(buf) {
+            Ok(n) => break n,
+            Err(e) if e.kind() == io::ErrorKind::Interrupted => continue,
+            Err(e) => {
+                return Err(ReadError::Io {
+                    path: path.to_path_buf(),
+                    source: e,
+                })
+            }
+        }
+    };
+    reader.notify_read(n);
+    Ok(n)
+}
+
+/// Little-endian readers over a record body that fail instead of panicking.
+struct Cursor<'a> {
+    data: &'a [u8],
+    pos: usize,
+}
+
+impl<'a> Cursor<'a> {
+    fn new(data: &'a [u8]) -> Self {
+        Self { data, pos: 0 }
+    }
+
+    fn take(&mut self, n: u64, what: &str) -> Result<&'a [u8], String> {
+        let left = self.data.len() - self.pos;
+        match usize::try_from(n) {
+            Ok(n) if n <= left => {
+                let out = &self.data[self.pos..self.pos + n];
+                self.pos += n;
+                Ok(out)
+            }
+            _ => Err(format!(
+                "{what} of {n} bytes runs past its record ({left} bytes left)"
+            )),
+        }
+    }
+
+    fn u16(&mut self, what: &str) -> Result<u16, String> {
+        let b = self.take(2, what)?;
+        Ok(u16::from_le_bytes([b[0], b[1]]))
+    }
+
+    fn u32(&mut self, what: &str) -> Result<u32, String> {
+        let b = self.take(4, what)?;
+        Ok(u32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+    }
+
+    fn u64(&mut self, what: &str) -> Result<u64, String> {
+        let b = self.take(8, what)?;
+        let mut a = [0u8; 8];
+        a.copy_from_slice(b);
+        Ok(u64::from_le_bytes(a))
+    }
+
+    fn string(&mut self, what: &str) -> Result<&'a [u8], String> {
+        let n = self.u32(what)?;
+        self.take(u64::from(n), what)
+    }
+}
+
+/// A channel record's id and topic (the rest of the record is not needed).
+fn parse_channel(data: &[u8]) -> Result<(u16, String), String> {
+    let mut c = Cursor::new(data);
+    let id = c.u16("channel id")?;
+    let _schema = c.u16("schema id")?;
+    let topic = c.string("channel topic")?;
+    Ok((id, String::from_utf8_lossy(topic).into_owned()))
+}
+
+/// Walks the records of a decompressed chunk, checking every length against the bytes
+/// left, and hands each to `f`.
+fn chunk_records(records: &[u8], mut f: impl FnMut(u8, &[u8])) -> Result<(), String> {
+    let mut c = Cursor::new(records);
+    while c.pos < records.len() {
+        let at = c.pos;
+        let head = c
+            .take(OPCODE_LEN as u64, "record header")
+            .map_err(|e| format!("at chunk byte {at}: {e}"))?;
+        let opcode = head[0];
+        let mut len = [0u8; 8];
+        len.copy_from_slice(&head[1..]);
+        let body = c
+            .take(u64::from_le_bytes(len), "record")
+            .map_err(|e| format!("at chunk byte {at}: record 0x{opcode:02x}: {e}"))?;
+        if opcode == op::MESSAGE && body.len() < MESSAGE_HEADER {
+            return Err(format!(
+                "at chunk byte {at}: a message record of {} bytes, shorter than its header",
+                body.len()
+            ));
+        }
+        f(opcode, body);
+    }
+    Ok(())
+}
+
+/// The reusable buffer a chunk is decompressed into.
+#[derive(Default)]
+struct ChunkBuffer {
+    buf: Vec<u8>,
+}
+
+/// A chunk that did not check out: why, and its records when they are still
+/// well-formed (a CRC mismatch), so that its messages can be counted.
+struct ChunkFault<'a> {
+    error: String,
+    records: Option<&'a [u8]>,
+}
+
+impl ChunkBuffer {
+    /// Decompresses and checks the chunk record `data`; returns its records.
+    fn open<'a>(&'a mut self, data: &'a [u8]) -> Result<&'a [u8], ChunkFault<'a>> {
+        let fault = |error: String| ChunkFault {
+            error,
+            records: None,
+        };
+        let mut c = Cursor::new(data);
+        let header = (|| {
+            let _start = c.u64("chunk start time")?;
+            let _end = c.u64("chunk end time")?;
+            let size = c.u64("chunk uncompressed size")?;
+            let crc = c.u32("chunk CRC")?;
+            let compression = c.string("chunk compression name")?;
+            let compressed_size = c.u64("chunk compressed size")?;
+            let compressed = c.take(compressed_size, "chunk data")?;
+            Ok::<_, String>((size, crc, compression, compressed))
+        })();
+        let (size, crc, compression, compressed) = header.map_err(fault)?;
+        if size > MAX_CHUNK_BYTES {
+            return Err(fault(format!(
+                "chunk declares {size} bytes uncompressed, more than the reader accepts \
+                 ({MAX_CHUNK_BYTES})"
+            )));
+        }
+        let records: &[u8] = match compression {
+            b"" => compressed,
+            b"zstd" => {
+                self.buf.clear();
+                let decoded = zstd::stream::read::Decoder::with_buffer(compressed)
+                    .and_then(|d| d.take(size + 1).read_to_end(&mut self.buf));
+                if let Err(e) = decoded {
+                    return Err(fault(format!("zstd chunk does not decompress: {e}")));
+                }
+                &self.buf
+            }
+            other => {
+                return Err(fault(format!(
+                    "chunk compression {:?} is not supported (only zstd or none)",
+                    String::from_utf8_lossy(other)
+                )))
+            }
+        };
+        if records.len() as u64 != size {
+            return Err(fault(format!(
+                "chunk holds {} bytes uncompressed{}, its header declares {size}",
+                records.len(),
+                if records.len() as u64 > size {
+                    " or more"
+                } else {
+                    ""
+                }
+            )));
+        }
+        let well_formed = chunk_records(records, |_, _| {});
+        if crc != 0 {
+            let calculated = crc32fast::hash(records);
+            if calculated != crc {
+                return Err(ChunkFault {
+                    error: format!(
+                        "chunk CRC mismatch (recorded {crc:08x}, calculated {calculated:08x})"
+                    ),
+                    records: well_formed.is_ok().then_some(records),
+                });
+            }
+        }
+        well_formed.map_err(fault)?;
+        Ok(records)
+    }
+}
+
+/// The channel table of a walk: ids are small, so a dense table avoids a hash per message.
+#[derive(Default)]
+struct Channels {
+    table: Vec<(Topic, String)>,
+}
+
+impl Channels {
+    fn add(&mut self, data: &[u8]) {
+        if let Ok((id, topic)) = parse_channel(data) {
+            let id = usize::from(id);
+            if id >= self.table.len() {
+                self.table.resize(id + 1, (Topic::Other, String::new()));
+            }
+            self.table[id] = (topic_of(&topic), topic);
+        }
+    }
+
+    fn get(&self, id: u16) -> Option<&(Topic, String)> {
+        self.table
+            .get(usize::from(id))
+            .filter(|(_, n)| !n.is_empty())
+    }
+}
+
+/// What a walk hands out, in file order.
+trait Visit {
+    /// A message on a known or unknown channel (`None`).
+    fn message(&mut self, channel: Option<&(Topic, String)>, sequence: u32, payload: &[u8]);
+    /// A chunk none of whose messages were used.
+    fn excluded(&mut self, chunk: ExcludedChunk);
+}
+
+fn message_fields(data: &[u8]) -> (u16, u32, &[u8]) {
+    let channel = u16::from_le_bytes([data[0], data[1]]);
+    let sequence = u32::from_le_bytes([data[2], data[3], data[4], data[5]]);
+    (channel, sequence, &data[MESSAGE_HEADER..])
+}
+
+/// Walks the records of `path`: chunks are opened and checked ([`ChunkBuffer`]), each
+/// message is handed to `visit` borrowed from its chunk, and reading stops at the data
+/// end record. Returns the file size and, if the file ended early or a file-level
+/// record was corrupt, the truncation.
 fn walk_messages(
     path: &Path,
-    mut on_channel: impl FnMut(u16, &str),
-    mut on_message: impl FnMut(u16, u32, &[u8]),
+    visit: &mut impl Visit,
 ) -> Result<(u64, Option<Truncation>), ReadError> {
     let (file, file_bytes) = open_checked(path)?;
     let mut source = BufReader::with_capacity(READ_BUFFER, file);
-    let options = LinearReaderOptions::default()
-        .with_skip_start_magic(true)
-        .with_skip_end_magic(true)
-        .with_validate_chunk_crcs(true);
-    let mut reader = LinearReader::new_with_options(options);
-    // The magic was consumed by the check.
-    let mut consumed = MCAP_MAGIC.len() as u64;
-    let mut last_good = consumed;
-    let mut in_chunk_messages = false;
+    let mut reader =
+        LinearReader::new_with_options(reader_options(file_bytes).with_emit_chunks(true));
+    let mut channels = Channels::default();
+    let mut chunk = ChunkBuffer::default();
+    // The magic was consumed by the check; `offset` is where the next record starts.
+    let mut offset = MCAP_MAGIC.len() as u64;
     let truncated = |error: String, last_good: u64| Truncation {
         error,
         last_good_offset: last_good,
         skipped_bytes: file_bytes.saturating_sub(last_good),
     };
     loop {
-        let event = match reader.next_event() {
+        let (opcode, data) = match reader.next_event() {
             None => {
                 let t = truncated(
                     "no data end record: the writer did not finish the file".into(),
-                    last_good,
+                    offset,
                 );
                 return Ok((file_bytes, Some(t)));
             }
-            Some(Err(e)) => return Ok((file_bytes, Some(truncated(e.to_string(), last_good)))),
-            Some(Ok(event)) => event,
-        };
-        match event {
-            LinearReadEvent::ReadRequest(need) => {
-                let buf = reader.insert(need);
-                let n = loop {
-                    match source.read(buf) {
-                        Ok(n) => break n,
-                        Err(e) if e.kind() == io::ErrorKind::Interrupted => continue,
-                        Err(e) => {
-                            return Err(ReadError::Io {
-                                path: path.to_path_buf(),
-                                source: e,
-                            })
-                        }
-                    }
-                };
-                reader.notify_read(n);
-                consumed += n as u64;
-                if in_chunk_messages {
-                    // A read after messages: the chunk they came from was complete.
-                    last_good = consumed - n as u64;
-                    in_chunk_messages = false;
-                }
+            Some(Err(e)) => return Ok((file_bytes, Some(truncated(e.to_string(), offset)))),
+            Some(Ok(LinearReadEvent::ReadRequest(need))) => {
+                feed(&mut reader, &mut source, need, path)?;
+                continue;
             }
-            LinearReadEvent::Record { opcode, data } => match opcode {
-                op::MESSAGE if data.len() >= MESSAGE_HEADER => {
-                    let channel = u16::from_le_bytes([data[0], data[1]]);
-                    let sequence = u32::from_le_bytes([data[2], data[3], data[4], data[5]]);
-                    on_message(channel, sequence, &data[MESSAGE_HEADER..]);
-                    in_chunk_messages = true;
+            Some(Ok(LinearReadEvent::Record { opcode, data })) => (opcode, data),
+        };
+        let at = offset;
+        offset += (OPCODE_LEN + data.len()) as u64;
+        match opcode {
+            op::CHUNK => match chunk.open(data) {
+                Ok(records) => {
+                    let walked = chunk_records(records, |opcode, body| match opcode {
+                        op::MESSAGE => {
+                            let (ch, seq, payload) = message_fields(body);
+                            visit.message(channels.get(ch), seq, payload);
+                        }
+                        op::CHANNEL => channels.add(body),
+                        _ => {}
+                    });
+                    debug_assert!(walked.is_ok(), "checked by ChunkBuffer::open");
                 }
-                op::CHANNEL => {
-                    if let Ok(Record::Channel(ch)) = mcap::parse_record(opcode, data) {
-                        on_channel(ch.id, &ch.topic);
-                    }
+                Err(fault) => {
+                    let counts = fault.records.map(|records| {
+                        let (mut messages, mut telemetry, mut unknown) = (0u64, 0u64, false);
+                        let _ = chunk_records(records, |opcode, body| {
+                            if opcode == op::MESSAGE {
+                                messages += 1;
+                                match channels.get(message_fields(body).0) {
+                                    Some((Topic::Telemetry, _)) => telemetry += 1,
+                                    Some(_) => {}
+                                    None => unknown = true,
+                                }
+                            }
+                        });
+                        (messages, (!unknown).then_some(telemetry))
+                    });
+                    visit.excluded(ExcludedChunk {
+                        offset: at,
+                        error: fault.error,
+                        messages: counts.map(|c| c.0),
+                        telemetry_samples: counts.and_then(|c| c.1),
+                    });
                 }
-                op::DATA_END => return Ok((file_bytes, None)),
+            },
+            op::MESSAGE if data.len() >= MESSAGE_HEADER => {
+                let (ch, seq, payload) = message_fields(data);
+                visit.message(channels.get(ch), seq, payload);
+            }
+            op::CHANNEL => channels.add(data),
+            op::DATA_END => return Ok((file_bytes, None)),
+            _ => {}
+        }
+    }
+}
+
+/// The bare walk of the replay benchmark's baseline: the mcap reader opens the chunks
+/// itself (chunk CRCs checked), every message is handed to `on_message` unparsed.
+fn walk_bare(
+    path: &Path,
+    mut on_message: impl FnMut(&[u8]),
+) -> Result<Option<Truncation>, ReadError> {
+    let (file, file_bytes) = open_checked(path)?;
+    let mut source = BufReader::with_capacity(READ_BUFFER, file);
+    let mut reader =
+        LinearReader::new_with_options(reader_options(file_bytes).with_validate_chunk_crcs(true));
+    loop {
+        match reader.next_event() {
+            None => {
+                return Ok(Some(Truncation {
+                    error: "no data end record: the writer did not finish the file".into(),
+                    last_good_offset: 0,
+                    skipped_bytes: 0,
+                }))
+            }
+            Some(Err(e)) => {
+                return Ok(Some(Truncation {
+                    error: e.to_string(),
+                    last_good_offset: 0,
+                    skipped_bytes: 0,
+                }))
+            }
+            Some(Ok(LinearReadEvent::ReadRequest(need))) => {
+                feed(&mut reader, &mut source, need, path)?;
+            }
+            Some(Ok(LinearReadEvent::Record { opcode, data })) => match opcode {
+                op::MESSAGE if data.len() >= MESSAGE_HEADER => on_message(&data[MESSAGE_HEADER..]),
+                op::DATA_END => return Ok(None),
                 _ => {}
             },
         }
@@ -252,29 +588,19 @@ pub fn read_recording_as<T: TelemetryDecode>(
     path: &Path,
     mut visit: impl FnMut(RecordItem<T>),
 ) -> Result<ReadStats, ReadError> {
-    let mut stats = ReadStats {
-        path: path.to_path_buf(),
-        ..ReadStats::default()
-    };
-    // Channel ids are small; a dense table avoids a hash per message.
-    let topics = RefCell::new(Vec::<(Topic, String)>::new());
-    let (file_bytes, truncation) = walk_messages(
-        path,
-        |id, topic| {
-            let mut t = topics.borrow_mut();
-            let id = usize::from(id);
-            if id >= t.len() {
-                t.resize(id + 1, (Topic::Other, String::new()));
-            }
-            t[id] = (topic_of(topic), topic.to_string());
-        },
-        |channel, sequence, data| {
+    struct Decoding<'v, T, V> {
+        stats: ReadStats,
+        visit: &'v mut V,
+        _t: std::marker::PhantomData<T>,
+    }
+    impl<T: TelemetryDecode, V: FnMut(RecordItem<T>)> Visit for Decoding<'_, T, V> {
+        fn message(&mut self, channel: Option<&(Topic, String)>, sequence: u32, data: &[u8]) {
+            let stats = &mut self.stats;
             stats.messages += 1;
-            let t = topics.borrow();
-            let topic = t
-                .get(usize::from(channel))
-                .map(|(k, _)| *k)
-                .unwrap_or(Topic::Other);
+            let (topic, name) = match channel {
+                Some((topic, name)) => (*topic, name.as_str()),
+                None => (Topic::Other, ""),
+            };
             let item = match topic {
                 Topic::Telemetry => T::decode(data).map(|t| {
                     stats.telemetry_samples += 1;
@@ -289,17 +615,31 @@ pub fn read_recording_as<T: TelemetryDecode>(
                 }
             };
             match item {
-                Ok(item) => visit(item),
+                Ok(item) => (self.visit)(item),
                 Err(err) => {
                     stats.undecodable += 1;
                     if stats.first_undecodable.is_none() {
-                        let name = &t[usize::from(channel)].1;
                         stats.first_undecodable = Some(format!("{name} message {sequence}: {err}"));
                     }
                 }
             }
+        }
+
+        fn excluded(&mut self, chunk: ExcludedChunk) {
+            self.stats.excluded_chunks.push(chunk.clone());
+            (self.visit)(RecordItem::ChunkExcluded(chunk));
+        }
+    }
+    let mut decoding = Decoding::<T, _> {
+        stats: ReadStats {
+            path: path.to_path_buf(),
+            ..ReadStats::default()
         },
-    )?;
+        visit: &mut visit,
+        _t: std::marker::PhantomData,
+    };
+    let (file_bytes, truncation) = walk_messages(path, &mut decoding)?;
+    let mut stats = decoding.stats;
     stats.file_bytes = file_bytes;
     stats.truncation = truncation;
     Ok(stats)
@@ -311,11 +651,7 @@ pub fn read_recording_as<T: TelemetryDecode>(
 /// Errors: as [`read_recording`], plus a corrupt or cut file.
 pub fn count_messages(path: &Path) -> Result<u64, ReadError> {
     let mut n = 0u64;
-    let (_, truncation) = walk_messages(
-        path,
-        |_, _| {},
-        |_, _, data| n += u64::from(!data.is_empty()),
-    )?;
+    let truncation = walk_bare(path, |data| n += u64::from(!data.is_empty()))?;
     match truncation {
         Some(t) => Err(ReadError::Corrupt {
             path: path.to_path_buf(),
@@ -331,11 +667,8 @@ pub fn count_messages(path: &Path) -> Result<u64, ReadError> {
 ///
 /// Errors: as [`count_messages`].
 pub fn count_messages_with_message_reader(path: &Path) -> Result<u64, ReadError> {
-    let (file, _) = open_checked(path)?;
-    let options = LinearReaderOptions::default()
-        .with_skip_start_magic(true)
-        .with_skip_end_magic(true)
-        .with_validate_chunk_crcs(true);
+    let (file, file_bytes) = open_checked(path)?;
+    let options = reader_options(file_bytes).with_validate_chunk_crcs(true);
     let reader = mcap::io::MessageReader::new_with_options(
         BufReader::with_capacity(READ_BUFFER, file),
         options,

@@ -1,4 +1,5 @@
 //! End-to-end tests: one binary, a module per topic.
+mod brake_verdict;
 mod campaign;
 mod common;
 mod daemon;
@@ -7,4 +8,5 @@ mod identify;
 mod model;
 mod recording;
 mod replay;
+mod replay_damaged;
 mod traverse;

@@ -42,6 +42,9 @@ pub struct Series {
     /// The supply's current limit, A, when known: at the limit the supply sags and
     /// the recorded voltage is no longer the applied one.
     pub current_limit_a: Option<f64>,
+    /// Damage in the recording the fit spans: a cut end (the rest is not fitted) or
+    /// chunks the reader excluded (the fit runs across their gap), one line each.
+    pub damage: Vec<String>,
 }
 
 /// How a recorded speed relates to the true one: the firmware's encoder estimator
@@ -130,6 +133,7 @@ impl Series {
             step_s,
             speed_estimate: SpeedEstimate::firmware(1),
             current_limit_a: None,
+            damage: Vec::new(),
         })
     }
 
@@ -138,15 +142,17 @@ impl Series {
     /// message is present; the speed is the firmware's estimate.
     pub fn read(path: &Path) -> Result<Series, IdentifyError> {
         let source = path.display().to_string();
-        let (records, start) = read_mcap(path).map_err(|reason| IdentifyError::Recording {
-            path: source.clone(),
-            reason,
-        })?;
+        let (records, start, damage) =
+            read_mcap(path).map_err(|reason| IdentifyError::Recording {
+                path: source.clone(),
+                reason,
+            })?;
         let step = start.map(|(ts, dec)| ts * f64::from(dec));
         let mut s = Series::from_records(&source, records, step)?;
         if let Some((_, dec)) = start {
             s.speed_estimate = SpeedEstimate::firmware(dec);
         }
+        s.damage = damage;
         Ok(s)
     }
 
@@ -210,9 +216,13 @@ type ControlTiming = (f64, u32);
 
 /// Reads telemetry, and the control period and decimation of the `/experiment` start
 /// message, from a recording through the replay's streaming reader. A file cut short
-/// yields its complete part (the missing tail is simply not fitted); a telemetry
-/// message that does not decode refuses the file, naming the message.
-fn read_mcap(path: &Path) -> Result<(Vec<TelemetryRecord>, Option<ControlTiming>), String> {
+/// yields its complete part (the missing tail is not fitted) and a chunk that failed
+/// its checks is left out (the fit runs across the gap), each named in the returned
+/// damage lines; a telemetry message that does not decode refuses the file, naming
+/// the message.
+fn read_mcap(
+    path: &Path,
+) -> Result<(Vec<TelemetryRecord>, Option<ControlTiming>, Vec<String>), String> {
     use hopbench_recording::reader::{read_recording, RecordItem};
     use hopbench_recording::schema::ExperimentRecord;
     let mut records = Vec::new();
@@ -236,7 +246,23 @@ fn read_mcap(path: &Path) -> Result<(Vec<TelemetryRecord>, Option<ControlTiming>
     {
         return Err(format!("a telemetry message does not decode: {first}"));
     }
-    Ok((records, start))
+    let mut damage: Vec<String> = stats
+        .excluded_chunks
+        .iter()
+        .map(|c| {
+            format!(
+                "fitted across a gap: {}",
+                hopbench_recording::measurement::describe_excluded(c)
+            )
+        })
+        .collect();
+    if let Some(t) = &stats.truncation {
+        damage.push(format!(
+            "truncated ({}): fitted up to byte {}, the last {} bytes not read",
+            t.error, t.last_good_offset, t.skipped_bytes
+        ));
+    }
+    Ok((records, start, damage))
 }
 
 /// The series of one or more recordings, fitted together with one set of parameters.

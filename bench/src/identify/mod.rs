@@ -343,6 +343,8 @@ pub fn identify(data: &Dataset, opts: &Options) -> Result<Identification, Identi
 }
 
 #[cfg(test)]
+mod damaged_tests;
+#[cfg(test)]
 pub(crate) mod testdata;
 
 #[cfg(test)]

@@ -85,6 +85,7 @@ pub fn synth(m: &MotorParams, ts: f64, noise: Noise, seed: u64) -> Dataset {
         step_s: ts,
         speed_estimate: super::SpeedEstimate::INSTANT,
         current_limit_a: None,
+        damage: Vec::new(),
     };
     let mut braking_done_at = None;
     let mut k = 0usize;
@@ -175,6 +176,7 @@ pub fn mock_run(
         step_s: ts,
         speed_estimate: super::SpeedEstimate::firmware(1),
         current_limit_a: None,
+        damage: Vec::new(),
     };
     let mut stop_at = None;
     for k in 0..steps(5.0) {

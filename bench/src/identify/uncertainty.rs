@@ -87,6 +87,8 @@ pub struct SeriesSummary {
     pub phases: BTreeMap<String, usize>,
     /// Nominal step, s.
     pub step_s: f64,
+    /// Damage in the recording the fit spans (see [`super::Series::damage`]).
+    pub damage: Vec<String>,
 }
 
 /// The result of an identification.
@@ -276,6 +278,7 @@ pub fn analyse(
                 samples: s.len(),
                 phases: s.phase_counts(),
                 step_s: s.step_s,
+                damage: s.damage.clone(),
             })
             .collect(),
         simulated: fit.simulated.clone(),

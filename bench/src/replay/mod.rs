@@ -195,8 +195,11 @@ pub struct FileResult {
     pub stats: ReadStats,
     /// Telemetry samples outside any experiment.
     pub orphan_samples: u64,
-    /// Its experiments, in file order.
+    /// Its experiments, in file order (moved into [`Report::experiments`] by the report).
     pub experiments: Vec<ExperimentResult>,
+    /// How many experiments the file held (0: not a hopbench recording, or its start
+    /// records were lost).
+    pub experiments_read: usize,
 }
 
 /// Expands `paths` (files or folders, folders searched recursively for `*.mcap`) into
@@ -265,21 +268,35 @@ pub fn score_file(path: &Path, options: &ReplayOptions) -> Result<FileResult, Re
         hopbench_recording::reader::RecordItem::Experiment(ExperimentRecord::End(e)) => {
             done.extend(splitter.end(e).map(|d| evaluate(d, path, options)));
         }
+        hopbench_recording::reader::RecordItem::ChunkExcluded(c) => splitter.chunk_excluded(&c),
         hopbench_recording::reader::RecordItem::Link(_) => {}
     })?;
     done.extend(splitter.finish().map(|d| evaluate(d, path, options)));
     Ok(FileResult {
         stats,
         orphan_samples: splitter.orphan_samples,
+        experiments_read: done.len(),
         experiments: done,
     })
+}
+
+/// A recording that could not be read at all: not scored, listed in the report.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize)]
+pub struct Unreadable {
+    /// The file.
+    pub path: PathBuf,
+    /// Why it could not be read.
+    pub error: String,
 }
 
 /// Replays every recording under `paths` (files or folders) in parallel and builds
 /// the report. This is the entry point for campaigns.
 ///
-/// Errors: see [`collect_paths`] and [`score_file`]; the first failing file ends the
-/// run with an error naming it.
+/// Every readable file is scored; a file that cannot be read at all (not MCAP, an
+/// I/O error) is listed in [`Report::unreadable`] with its error and the others are
+/// scored regardless.
+///
+/// Errors: see [`collect_paths`]; a tolerance out of range; the worker pool.
 pub fn score_paths(paths: &[PathBuf], options: &ReplayOptions) -> Result<Report, ReplayError> {
     if !(0.0..1.0).contains(&options.tolerance) || options.tolerance == 0.0 {
         return Err(ReplayError::BadTolerance(options.tolerance));
@@ -292,9 +309,22 @@ pub fn score_paths(paths: &[PathBuf], options: &ReplayOptions) -> Result<Report,
     let pool = builder
         .build()
         .map_err(|e| ReplayError::Pool(e.to_string()))?;
-    let results: Result<Vec<FileResult>, ReplayError> =
+    let results: Vec<Result<FileResult, ReplayError>> =
         pool.install(|| files.par_iter().map(|f| score_file(f, options)).collect());
-    Ok(Report::new(results?, options))
+    let mut read = Vec::with_capacity(results.len());
+    let mut unreadable = Vec::new();
+    for (path, result) in files.iter().zip(results) {
+        match result {
+            Ok(r) => read.push(r),
+            Err(e) => unreadable.push(Unreadable {
+                path: path.clone(),
+                error: e.to_string(),
+            }),
+        }
+    }
+    let mut report = Report::new(read, options);
+    report.unreadable = unreadable;
+    Ok(report)
 }
 
 /// Measures, models and scores one experiment.
@@ -312,6 +342,11 @@ fn evaluate(
     if data.end.is_none() {
         notes.push("no end record (recording cut?)".to_string());
     }
+    notes.extend(
+        data.excluded_chunks
+            .iter()
+            .map(|c| format!("{c} (events may be missing)")),
+    );
     let trace = options.keep_traces.then(|| thin_trace(&data));
     let mut result = ExperimentResult {
         id: start.id.clone(),
@@ -402,5 +437,7 @@ fn thin_trace(data: &hopbench_recording::measurement::ExperimentData) -> Trace {
     Trace { samples }
 }
 
+#[cfg(test)]
+mod damaged_tests;
 #[cfg(test)]
 mod tests;

@@ -43,6 +43,8 @@ pub struct Report {
     pub experiments: Vec<ExperimentResult>,
     /// Per (slope, target), slopes descending, targets ascending.
     pub summary: Vec<SummaryRow>,
+    /// Recordings that could not be read at all, with why (none scored).
+    pub unreadable: Vec<super::Unreadable>,
 }
 
 /// Group key: slope and target in thousandths, so that equal printed values group.
@@ -67,6 +69,7 @@ impl Report {
             files,
             experiments,
             summary,
+            unreadable: Vec::new(),
         }
     }
 
@@ -102,11 +105,30 @@ impl Report {
         self.files.iter().map(|f| f.stats.telemetry_samples).sum()
     }
 
-    /// One line per file that was cut, had undecodable messages or stray samples.
+    /// One line per file that could not be read, was cut, had excluded chunks,
+    /// undecodable messages or stray samples, or held no experiment.
     pub fn file_notes(&self) -> Vec<String> {
-        let mut notes = Vec::new();
+        let mut notes: Vec<String> = self
+            .unreadable
+            .iter()
+            .map(|u| format!("{}: not read: {}", u.path.display(), u.error))
+            .collect();
         for f in &self.files {
             let p = f.stats.path.display();
+            for c in &f.stats.excluded_chunks {
+                notes.push(format!(
+                    "{p}: {}",
+                    hopbench_recording::measurement::describe_excluded(c)
+                ));
+            }
+            if f.experiments_read == 0 {
+                notes.push(format!(
+                    "{p}: no experiment in this file ({} messages, {} on hopbench's channels): \
+                     not a hopbench recording, or its start records were lost",
+                    f.stats.messages,
+                    f.stats.messages - f.stats.other_messages
+                ));
+            }
             if let Some(t) = &f.stats.truncation {
                 notes.push(format!(
                     "{p}: truncated or corrupt ({}): read up to byte {}, skipped the last {} bytes \
@@ -276,6 +298,7 @@ impl Report {
             },
             "details": details,
             "files": files,
+            "unreadable": self.unreadable,
         })
     }
 

@@ -202,8 +202,14 @@ fn bad_paths_are_refused_with_clear_errors() {
     assert!(e.to_string().contains("holds no .mcap recordings"), "{e}");
     let text = dir.path().join("notes.mcap");
     std::fs::write(&text, "not a recording").unwrap();
-    let e = score_paths(&[text], &ReplayOptions::default()).unwrap_err();
-    assert!(e.to_string().contains("is not an MCAP file"), "{e}");
+    // A file that is not MCAP is not scored, and named with why.
+    let r = score_paths(&[text.clone()], &ReplayOptions::default()).unwrap();
+    assert_eq!(r.unreadable.len(), 1);
+    assert_eq!(r.unreadable[0].path, text);
+    assert!(
+        r.unreadable[0].error.contains("is not an MCAP file"),
+        "{r:?}"
+    );
     let e = score_paths(&[], &ReplayOptions::default()).unwrap_err();
     assert!(matches!(e, ReplayError::NoPaths));
     let bad = ReplayOptions {

@@ -2,7 +2,9 @@
 //!
 //! Spin up to omega, hold, brake in the given time (or at maximum effort), stop;
 //! print the reached omega_f, the measured braking time, the peak current, link
-//! statistics and, with a slope and a distance, where the model says the hop lands.
+//! statistics and the verdict: the finished recording is scored by the replay's own
+//! scoring (`replay::score_file`), so the verdict, its reason and, with a slope and a
+//! distance, the landing are exactly what `hopbench replay` says of the same file.
 //! SIGINT/SIGTERM stop the motor (controlled stop), finish the file and exit with
 //! status 130.
 use std::path::PathBuf;
@@ -17,8 +19,8 @@ use super::Global;
 use hopbench_bench::experiment::{run_experiment, BrakeMode, ExperimentOutcome, ExperimentSpec};
 use hopbench_bench::link::session::{Session, SessionOptions};
 use hopbench_bench::link::transport::DeviceSpec;
+use hopbench_bench::replay::{score_file, ExperimentResult, ModelChoice, ReplayOptions};
 use hopbench_model::experiment::{device_config, spec_for_plan, ControllerSpec, SpinUpProfile};
-use hopbench_model::hop::{forward, BrakeSpec, HopPrediction};
 use hopbench_model::params::Params;
 use hopbench_model::planner::{plan, PlanMode};
 use hopbench_recording::writer::{Recorder, RecordingInfo};
@@ -227,15 +229,19 @@ pub fn run(args: Args, global: &Global) -> anyhow::Result<ExitCode> {
         let finished = recorder.finish();
         let outcome = result?;
         let path = finished?;
-        let hop = match (
-            spec.slope_deg,
-            outcome.omega_f_rad_s,
-            outcome.braking_time_s,
-        ) {
-            (Some(slope), Some(w), Some(dt)) if outcome.outcome == Outcome::Completed => {
-                Some(forward(&params, w, BrakeSpec::Time(dt), slope))
-            }
-            _ => None,
+        // The summary is the replay's: the same file through the same scoring.
+        let replay_options = ReplayOptions {
+            params: params.clone(),
+            model: ModelChoice::ClosedForm,
+            ..ReplayOptions::default()
+        };
+        let scored = match score_file(&path, &replay_options) {
+            Ok(file) => file
+                .experiments
+                .into_iter()
+                .find(|e| e.id == outcome.id)
+                .ok_or_else(|| format!("experiment {} not found in the recording", outcome.id)),
+            Err(e) => Err(e.to_string()),
         };
         report(
             &args,
@@ -244,7 +250,7 @@ pub fn run(args: Args, global: &Global) -> anyhow::Result<ExitCode> {
             &spec,
             &outcome,
             &path,
-            hop,
+            &scored,
         )?;
         Ok(if shutdown.is_cancelled() {
             ExitCode::from(EXIT_INTERRUPTED)
@@ -279,23 +285,37 @@ fn report(
     spec: &ExperimentSpec,
     o: &ExperimentOutcome,
     path: &std::path::Path,
-    hop: Option<Result<HopPrediction, hopbench_model::hop::HopError>>,
+    scored: &Result<ExperimentResult, String>,
 ) -> anyhow::Result<()> {
     let info = session.info();
+    // The landing is the replay's closed form, and only for a scored experiment.
+    let landing = scored
+        .as_ref()
+        .ok()
+        .filter(|r| r.verdict != hopbench_bench::replay::Verdict::Invalid)
+        .and_then(|r| Some((r, r.closed_form?, r.measurement?)));
     if args.json {
-        let hop_json = match &hop {
-            Some(Ok(h)) => serde_json::json!({
-                "slope_deg": h.slope_deg,
-                "omega_f_rad_s": h.omega_f_rad_s,
-                "brake_time_s": h.brake_time_s,
-                "launch_angle_deg": h.launch_angle_deg,
-                "launch_speed_m_s": h.launch_speed_m_s,
-                "distance_m": h.distance_m,
-                "flight_time_s": h.flight_time_s,
-                "target_m": spec.target_m,
+        let hop_json = match landing {
+            Some((r, l, m)) => serde_json::json!({
+                "slope_deg": r.slope_deg,
+                "omega_f_rad_s": m.omega_f_rad_s,
+                "brake_time_s": m.brake_time_s,
+                "launch_angle_deg": l.launch_angle_deg,
+                "launch_speed_m_s": l.launch_speed_m_s,
+                "distance_m": l.distance_m,
+                "flight_time_s": l.flight_time_s,
+                "target_m": r.target_m,
             }),
-            Some(Err(e)) => serde_json::json!({ "error": e.to_string() }),
             None => serde_json::Value::Null,
+        };
+        let replay_json = match scored {
+            Ok(r) => serde_json::json!({
+                "verdict": r.verdict.as_str(),
+                "reason": r.reason,
+                "distance_m": r.distance_m,
+                "rel_error": r.rel_error,
+            }),
+            Err(e) => serde_json::json!({ "verdict": null, "error": e }),
         };
         let v = serde_json::json!({
             "device": device,
@@ -305,6 +325,7 @@ fn report(
             "spec": spec,
             "result": o,
             "hop": hop_json,
+            "replay": replay_json,
             "recording": path,
         });
         println!("{}", serde_json::to_string_pretty(&v)?);
@@ -355,20 +376,29 @@ fn report(
         Some(l) => println!("link (device)   {}", link_line(l)),
         None => println!("link (device)   not read (link lost)"),
     }
-    match hop {
-        Some(Ok(h)) => println!(
-            "hop             on {:.1} deg lands at {:.2} m{} (launch {:.2} deg at {:.4} m/s, flight {:.0} s)",
-            h.slope_deg,
-            h.distance_m,
-            spec.target_m
-                .map(|t| format!(" (target {t} m, error {:+.1} %)", (h.distance_m - t) / t * 100.0))
-                .unwrap_or_default(),
-            h.launch_angle_deg,
-            h.launch_speed_m_s,
-            h.flight_time_s
+    match scored {
+        Ok(r) => println!(
+            "verdict         {}{}",
+            r.verdict.as_str(),
+            r.reason
+                .as_deref()
+                .map(|why| format!(": {why}"))
+                .unwrap_or_default()
         ),
-        Some(Err(e)) => println!("hop             no prediction: {e}"),
-        None => {}
+        Err(e) => println!("verdict         not scored: {e}"),
+    }
+    if let Some((r, l, _)) = landing {
+        println!(
+            "hop             on {:.1} deg lands at {:.2} m{} (launch {:.2} deg at {:.4} m/s, flight {:.0} s)",
+            r.slope_deg.unwrap_or(0.0),
+            l.distance_m,
+            r.target_m
+                .map(|t| format!(" (target {t} m, error {:+.1} %)", (l.distance_m - t) / t * 100.0))
+                .unwrap_or_default(),
+            l.launch_angle_deg,
+            l.launch_speed_m_s,
+            l.flight_time_s
+        );
     }
     println!("recording       {}", path.display());
     Ok(())

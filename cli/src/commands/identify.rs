@@ -101,6 +101,9 @@ fn print_text(data: &Dataset, id: &Identification) {
             s.step_s * 1e3,
             phases.join(", ")
         );
+        for d in &s.damage {
+            println!("{}: {d}", s.source);
+        }
     }
     let mut t = Table::new();
     t.load_preset(UTF8_FULL_CONDENSED).set_header(vec![

@@ -29,8 +29,21 @@ impl From<ModelArg> for ModelChoice {
     }
 }
 
+/// Exit status when some recording could not be read at all (the others are scored
+/// and reported; each unreadable file is named on stderr).
+pub const EXIT_UNREADABLE: u8 = 3;
+
 /// Arguments of `hopbench replay`.
+///
+/// Exit status: 0 when every recording was read (whatever the verdicts), 3 when some
+/// file could not be read at all (the readable ones are still scored), 2 for any other
+/// error (no recordings, a bad tolerance, a plot that cannot be written).
 #[derive(Debug, clap::Args)]
+#[command(
+    after_help = "Exit status: 0 every recording read (whatever the verdicts); \
+    3 some file could not be read (each named on stderr; the readable ones are scored); \
+    2 any other error."
+)]
 pub struct Args {
     /// Recordings (.mcap) or folders of them (searched recursively): a whole campaign.
     #[arg(required = true, value_name = "PATH")]
@@ -90,6 +103,9 @@ pub fn run(args: Args, global: &Global) -> anyhow::Result<ExitCode> {
             eprintln!("hopbench: note: {note}");
         }
     }
+    for u in &report.unreadable {
+        eprintln!("hopbench: error: {}: {}", u.path.display(), u.error);
+    }
     if let Some(dir) = &args.plots {
         let files = plots::write_plots(&report, &options, dir)
             .with_context(|| format!("writing plots into {}", dir.display()))?;
@@ -102,6 +118,14 @@ pub fn run(args: Args, global: &Global) -> anyhow::Result<ExitCode> {
     if args.sidecar {
         let files = sidecar::write_sidecars(&report, &options.params)?;
         eprintln!("hopbench: wrote {} sidecars", files.len());
+    }
+    if !report.unreadable.is_empty() {
+        eprintln!(
+            "hopbench: {} of {} recordings could not be read",
+            report.unreadable.len(),
+            report.unreadable.len() + report.files.len()
+        );
+        return Ok(ExitCode::from(EXIT_UNREADABLE));
     }
     Ok(ExitCode::SUCCESS)
 }

@@ -1,0 +1,62 @@
+//! `hopbench brake` prints the replay's verdict of the file it just wrote: on a clean
+//! and on a lossy link, its verdict and reason are exactly `hopbench replay`'s.
+use serde_json::Value;
+
+use crate::common::{run, scratch_dir, stderr, stdout};
+
+fn brake_then_replay(name: &str, extra: &[&str]) -> (Value, Value) {
+    let dir = scratch_dir(name);
+    let out = dir.join("hop.mcap");
+    let mut args = vec![
+        "brake",
+        "--device",
+        "mock",
+        "--plan",
+        "--distance",
+        "100",
+        "--slope",
+        "15",
+        "--json",
+        "--out",
+    ];
+    args.push(out.to_str().unwrap());
+    args.extend_from_slice(extra);
+    let o = run(&args);
+    assert!(o.status.code().is_some(), "{}", stderr(&o));
+    let brake: Value = serde_json::from_str(&stdout(&o)).expect("brake JSON");
+    let o = run(&["replay", "--json", out.to_str().unwrap()]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let replay: Value = serde_json::from_str(&stdout(&o)).expect("replay JSON");
+    let _ = std::fs::remove_dir_all(&dir);
+    (brake, replay)
+}
+
+fn assert_same_verdict(brake: &Value, replay: &Value) {
+    let row = &replay["experiments"][0];
+    let note = &replay["details"][0]["note"];
+    assert_eq!(brake["replay"]["verdict"], row["verdict"], "{brake}\n{row}");
+    assert_eq!(brake["replay"]["reason"], *note, "{brake}\n{note}");
+    match row["verdict"].as_str() {
+        Some("invalid") => assert!(brake["hop"].is_null(), "{}", brake["hop"]),
+        _ => assert_eq!(brake["hop"]["distance_m"], row["distance_m"]),
+    }
+}
+
+#[test]
+fn brake_on_a_clean_link_prints_the_replay_verdict_and_landing() {
+    let (brake, replay) = brake_then_replay("brake-verdict-clean", &["--seed", "3"]);
+    assert_same_verdict(&brake, &replay);
+    assert_ne!(brake["replay"]["verdict"], "invalid", "{brake}");
+}
+
+#[test]
+fn brake_on_a_lossy_link_prints_the_replay_verdict_and_reason() {
+    let (brake, replay) = brake_then_replay(
+        "brake-verdict-lossy",
+        &["--seed", "3", "--drop-rate", "0.01", "--fault-seed", "7"],
+    );
+    assert_same_verdict(&brake, &replay);
+    assert_eq!(brake["replay"]["verdict"], "invalid", "{brake}");
+    let why = brake["replay"]["reason"].as_str().unwrap();
+    assert!(why.contains("samples lost in the brake window"), "{why}");
+}
