@@ -256,6 +256,22 @@ impl CurrentSensor for CurrentReading {
     }
 }
 
+/// The plant's true state at one tick, before the tick's sensor readings: what the
+/// recording only sees through the encoder and the current sensor.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TruthSample {
+    /// Device time of the tick, µs (the time its telemetry sample carries).
+    pub time_us: u64,
+    /// True flywheel speed, rad/s.
+    pub speed_rad_s: f64,
+    /// True winding current, A.
+    pub current_a: f64,
+}
+
+/// Where a mock logs its plant's true state, tick by tick (see
+/// [`MockDevice::log_truth`]).
+pub type TruthLog = std::sync::Arc<std::sync::Mutex<Vec<TruthSample>>>;
+
 /// The firmware and the plant, stepped together.
 pub struct MockDevice {
     firmware: Firmware,
@@ -267,6 +283,8 @@ pub struct MockDevice {
     options: MockOptions,
     /// The host's frames, decoded a second time to find the sync points.
     host_frames: Decoder,
+    /// The plant's true state per tick, when asked for.
+    truth: Option<TruthLog>,
 }
 
 /// The device parameters the mock's firmware gets: the board's, with the sample
@@ -333,6 +351,7 @@ impl MockDevice {
             sample_time_us,
             options,
             host_frames: Decoder::new(),
+            truth: None,
         })
     }
 
@@ -370,6 +389,15 @@ impl MockDevice {
 
     /// One control period: sample sensors, run the firmware, drive the plant.
     pub fn tick(&mut self) {
+        if let Some(log) = &self.truth {
+            if let Ok(mut log) = log.lock() {
+                log.push(TruthSample {
+                    time_us: self.firmware.time_us(),
+                    speed_rad_s: self.plant.speed_rad_s(),
+                    current_a: self.plant.current_a(),
+                });
+            }
+        }
         let decimation = self.firmware.config().telemetry_decimation;
         if sync::is_checkpoint_tick(self.firmware.ticks(), decimation) {
             self.tx.checkpoint = true;
@@ -397,6 +425,12 @@ impl MockDevice {
     /// Device time, µs.
     pub fn time_us(&self) -> u64 {
         self.firmware.time_us()
+    }
+
+    /// Logs the plant's true state into `log` at every tick from now on (for tests that
+    /// compare what a recording shows with what the plant did).
+    pub fn log_truth(&mut self, log: TruthLog) {
+        self.truth = Some(log);
     }
 
     /// The simulated plant (true speed and current, for checks).

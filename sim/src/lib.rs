@@ -6,7 +6,9 @@ pub mod device;
 pub mod faults;
 pub mod plant;
 
-pub use device::{Advertise, MockDevice, MockError, MockExit, MockOptions, MockSummary};
+pub use device::{
+    Advertise, MockDevice, MockError, MockExit, MockOptions, MockSummary, TruthLog, TruthSample,
+};
 pub use faults::FaultConfig;
 pub use plant::{MockParams, Plant};
 

@@ -214,15 +214,16 @@ impl Series {
 /// Control period (s) and telemetry decimation of an experiment.
 type ControlTiming = (f64, u32);
 
+/// A recording's telemetry, its timing and the damage read across (see [`read_mcap`]).
+type McapSeries = (Vec<TelemetryRecord>, Option<ControlTiming>, Vec<String>);
+
 /// Reads telemetry, and the control period and decimation of the `/experiment` start
 /// message, from a recording through the replay's streaming reader. A file cut short
 /// yields its complete part (the missing tail is not fitted) and a chunk that failed
 /// its checks is left out (the fit runs across the gap), each named in the returned
 /// damage lines; a telemetry message that does not decode refuses the file, naming
 /// the message.
-fn read_mcap(
-    path: &Path,
-) -> Result<(Vec<TelemetryRecord>, Option<ControlTiming>, Vec<String>), String> {
+fn read_mcap(path: &Path) -> Result<McapSeries, String> {
     use hopbench_recording::reader::{read_recording, RecordItem};
     use hopbench_recording::schema::ExperimentRecord;
     let mut records = Vec::new();

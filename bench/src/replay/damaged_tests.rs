@@ -150,7 +150,7 @@ fn an_mcap_file_of_another_tool_is_reported_as_holding_no_experiment() {
     }
     w.finish().unwrap();
     drop(w);
-    let r = score_paths(&[path.clone()], &opts()).unwrap();
+    let r = score_paths(std::slice::from_ref(&path), &opts()).unwrap();
     assert!(r.experiments.is_empty() && r.unreadable.is_empty());
     assert_eq!(r.files[0].experiments_read, 0);
     assert_eq!(r.files[0].stats.other_messages, 10);

@@ -399,9 +399,11 @@ fn evaluate(
     if let Some(lev) = result.leverage {
         if lev.lifted_off_early {
             notes.push(format!(
-                "lift-off {:.3} s after brake start, before the brake ended ({:.3} s): \
-                 the closed form's pivot assumption breaks ({:.0} % of the momentum transferred)",
+                "lift-off {:.3} s (± {:.3} s) after brake start, before the brake ended \
+                 ({:.3} s): the closed form's pivot assumption breaks ({:.0} % of the momentum \
+                 transferred)",
                 lev.lift_off_s,
+                lev.lift_off_sigma_s,
                 m.brake_time_s,
                 lev.transfer_fraction * 100.0
             ));
@@ -439,5 +441,7 @@ fn thin_trace(data: &hopbench_recording::measurement::ExperimentData) -> Trace {
 
 #[cfg(test)]
 mod damaged_tests;
+#[cfg(test)]
+mod leverage_tests;
 #[cfg(test)]
 mod tests;

@@ -203,7 +203,7 @@ fn bad_paths_are_refused_with_clear_errors() {
     let text = dir.path().join("notes.mcap");
     std::fs::write(&text, "not a recording").unwrap();
     // A file that is not MCAP is not scored, and named with why.
-    let r = score_paths(&[text.clone()], &ReplayOptions::default()).unwrap();
+    let r = score_paths(std::slice::from_ref(&text), &ReplayOptions::default()).unwrap();
     assert_eq!(r.unreadable.len(), 1);
     assert_eq!(r.unreadable[0].path, text);
     assert!(
