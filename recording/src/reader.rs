@@ -447,16 +447,29 @@ fn message_fields(data: &[u8]) -> (u16, u32, &[u8]) {
     (channel, sequence, &data[MESSAGE_HEADER..])
 }
 
-/// Walks the records of `path`: chunks are opened and checked ([`ChunkBuffer`]), each
+/// Walks the records of `path` (or of `bytes`, its content, when given): chunks are opened and checked ([`ChunkBuffer`]), each
 /// message is handed to `visit` borrowed from its chunk, and reading stops at the data
 /// end record. Returns the file size and, if the file ended early or a file-level
 /// record was corrupt, the truncation.
 fn walk_messages(
     path: &Path,
+    bytes: Option<&[u8]>,
     visit: &mut impl Visit,
 ) -> Result<(u64, Option<Truncation>), ReadError> {
-    let (file, file_bytes) = open_checked(path)?;
-    let mut source = BufReader::with_capacity(READ_BUFFER, file);
+    let (mut source, file_bytes): (Box<dyn Read + '_>, u64) = match bytes {
+        None => {
+            let (file, len) = open_checked(path)?;
+            (Box::new(BufReader::with_capacity(READ_BUFFER, file)), len)
+        }
+        Some(bytes) => {
+            if !bytes.starts_with(MCAP_MAGIC) {
+                return Err(ReadError::NotMcap {
+                    path: path.to_path_buf(),
+                });
+            }
+            (Box::new(&bytes[MCAP_MAGIC.len()..]), bytes.len() as u64)
+        }
+    };
     let mut reader =
         LinearReader::new_with_options(reader_options(file_bytes).with_emit_chunks(true));
     let mut channels = Channels::default();
@@ -586,6 +599,25 @@ pub fn read_recording(path: &Path, visit: impl FnMut(RecordItem)) -> Result<Read
 /// Errors: as [`read_recording`].
 pub fn read_recording_as<T: TelemetryDecode>(
     path: &Path,
+    visit: impl FnMut(RecordItem<T>),
+) -> Result<ReadStats, ReadError> {
+    read_from(path, None, visit)
+}
+
+/// [`read_recording`] of a recording held in memory (`bytes`, the whole file); the
+/// statistics name it `<memory>`. For fuzzing and tests.
+///
+/// Errors: the bytes do not start with the MCAP magic.
+pub fn read_recording_bytes(
+    bytes: &[u8],
+    visit: impl FnMut(RecordItem),
+) -> Result<ReadStats, ReadError> {
+    read_from::<TelemetryRecord>(Path::new("<memory>"), Some(bytes), visit)
+}
+
+fn read_from<T: TelemetryDecode>(
+    path: &Path,
+    bytes: Option<&[u8]>,
     mut visit: impl FnMut(RecordItem<T>),
 ) -> Result<ReadStats, ReadError> {
     struct Decoding<'v, T, V> {
@@ -638,7 +670,7 @@ pub fn read_recording_as<T: TelemetryDecode>(
         visit: &mut visit,
         _t: std::marker::PhantomData,
     };
-    let (file_bytes, truncation) = walk_messages(path, &mut decoding)?;
+    let (file_bytes, truncation) = walk_messages(path, bytes, &mut decoding)?;
     let mut stats = decoding.stats;
     stats.file_bytes = file_bytes;
     stats.truncation = truncation;

@@ -262,3 +262,25 @@ fn a_huge_length_in_a_chunk_header_allocates_nothing_of_it() {
     let t = o.result.unwrap().truncation.expect("reading stops there");
     assert_eq!(t.last_good_offset, at as u64);
 }
+
+#[test]
+fn reading_from_memory_gives_what_reading_the_file_gives() {
+    let (good, _) = base();
+    let mut bytes = good.clone();
+    let chunks = chunk_offsets(good);
+    let (at, len) = chunks[3];
+    bytes[at + len / 2] ^= 0x40;
+    bytes.truncate(bytes.len() * 4 / 5);
+    let from_file = read_bytes(&bytes).result.unwrap();
+    let from_memory = hopbench_recording::reader::read_recording_bytes(&bytes, |_| {}).unwrap();
+    assert_eq!(from_memory.path, Path::new("<memory>"));
+    assert_eq!(
+        ReadStats {
+            path: from_file.path.clone(),
+            ..from_memory
+        },
+        from_file
+    );
+    let e = hopbench_recording::reader::read_recording_bytes(b"not mcap", |_| {}).unwrap_err();
+    assert!(e.to_string().contains("is not an MCAP file"), "{e}");
+}
