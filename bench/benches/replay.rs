@@ -2,8 +2,9 @@
 //!
 //! Generates a campaign of synthetic recordings (one JSON telemetry sample per
 //! message, zstd chunks, as the recorder writes them), then measures, side by side:
-//! - `bare_iteration`: the records walk replay uses (`mcap::sans_io::LinearReader`,
-//!   chunk CRCs checked), every message visited, no payload decoded;
+//! - `bare_iteration`: the bare MCAP iteration (`mcap::sans_io::LinearReader` opening
+//!   the chunks itself, chunk CRCs checked), every message visited, no payload decoded
+//!   (replay opens and checks each chunk itself before using it);
 //! - `bare_message_reader`: the crate's `mcap::io::MessageReader` (copies each
 //!   message out), no payload decoded;
 //! - `replay_1_core`: `replay::score_paths` with one worker thread;

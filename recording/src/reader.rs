@@ -677,8 +677,10 @@ fn read_from<T: TelemetryDecode>(
     Ok(stats)
 }
 
-/// Iterates the messages of `path` without decoding any payload, the way replay walks
-/// the file: the baseline of the replay benchmark. Returns the number of messages.
+/// Iterates the messages of `path` without decoding any payload, the bare MCAP
+/// iteration: the mcap crate's sans-io linear reader opens the chunks itself (chunk CRCs
+/// checked, record lengths bounded by the file size), every message is visited in its
+/// chunk. The baseline of the replay benchmark. Returns the number of messages.
 ///
 /// Errors: as [`read_recording`], plus a corrupt or cut file.
 pub fn count_messages(path: &Path) -> Result<u64, ReadError> {
