@@ -72,11 +72,13 @@ fn the_committed_sample_replays_to_its_figures() {
     );
     let lev = &d["leverage"];
     assert!(
-        close(&lev["landing"]["distance_m"], 67.84599257433919, 1e-9),
+        close(&lev["landing"]["distance_m"], 88.93752594407587, 1e-9),
         "{lev}"
     );
-    assert!(close(&lev["lift_off_s"], 0.3989409485924853, 1e-9), "{lev}");
-    assert_eq!(lev["lifted_off_early"], true, "{lev}");
+    // The leverage model's torque from a speed fit: the spike lets go as the torque
+    // falls off at the stop (95 % of the momentum handed over), not early.
+    assert!(close(&lev["lift_off_s"], 0.45080433081127497, 1e-9), "{lev}");
+    assert_eq!(lev["lifted_off_early"], false, "{lev}");
 }
 
 #[test]
