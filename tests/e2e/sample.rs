@@ -77,7 +77,10 @@ fn the_committed_sample_replays_to_its_figures() {
     );
     // The leverage model's torque from a speed fit: the spike lets go as the torque
     // falls off at the stop (95 % of the momentum handed over), not early.
-    assert!(close(&lev["lift_off_s"], 0.45080433081127497, 1e-9), "{lev}");
+    assert!(
+        close(&lev["lift_off_s"], 0.45080433081127497, 1e-9),
+        "{lev}"
+    );
     assert_eq!(lev["lifted_off_early"], false, "{lev}");
 }
 
