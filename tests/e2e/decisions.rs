@@ -110,25 +110,25 @@ fn every_path_sends_the_same_config_and_targets_the_same_omega_f() {
     seen.insert("campaign run", asked(&files[0]));
 
     let d = Daemon::start(&dir, "mock");
-    let job = d.json(&["submit", "--slope", SLOPE, "--distance", DISTANCE, "--json"]);
-    let id = job["id"].as_u64().unwrap();
-    let j = d.wait_job(id, "ended", |j| {
-        j["state"] != "queued" && j["state"] != "running"
-    });
-    assert_eq!(j["state"], "done", "{j}");
-    let files = mcaps(&dir.join("data/jobs").join(id.to_string()));
-    assert_eq!(files.len(), 1, "{files:?}");
-    seen.insert("daemon brake", asked(&files[0]));
-
-    let job = d.json(&["submit", file.to_str().unwrap(), "--json"]);
-    let id = job["id"].as_u64().unwrap();
-    let j = d.wait_job(id, "ended", |j| {
-        j["state"] != "queued" && j["state"] != "running"
-    });
-    assert_eq!(j["state"], "done", "{j}");
-    let files = mcaps(&dir.join("data/jobs").join(id.to_string()));
-    assert_eq!(files.len(), 1, "{files:?}");
-    seen.insert("daemon campaign", asked(&files[0]));
+    // Submits a job, waits for it to end done, and reads its one recording.
+    let job = |submit: &[&str]| -> Asked {
+        let id = d.json(submit)["id"].as_u64().unwrap();
+        let j = d.wait_job(id, "ended", |j| {
+            j["state"] != "queued" && j["state"] != "running"
+        });
+        assert_eq!(j["state"], "done", "{j}");
+        let files = mcaps(&dir.join("data/jobs").join(id.to_string()));
+        assert_eq!(files.len(), 1, "{files:?}");
+        asked(&files[0])
+    };
+    seen.insert(
+        "daemon brake",
+        job(&["submit", "--slope", SLOPE, "--distance", DISTANCE, "--json"]),
+    );
+    seen.insert(
+        "daemon campaign",
+        job(&["submit", file.to_str().unwrap(), "--json"]),
+    );
 
     let reference = &seen["campaign run"];
     let target = reference.start["omega_target_rad_s"].as_f64().unwrap();
