@@ -238,12 +238,7 @@ impl LibraryExecutor {
         let id = format!("job{}", job.id);
         let spec = match (omega_rad_s, brake_time_s, slope_deg, distance_m) {
             (Some(w), Some(t), _, _) => {
-                let brake = if *t > 0.0 {
-                    BrakeMode::Ramp { time_s: *t }
-                } else {
-                    BrakeMode::MaxEffort
-                };
-                let mut spec = ExperimentSpec::new(id, *w, brake);
+                let mut spec = ExperimentSpec::new(id, *w, BrakeMode::for_time(*t));
                 spec.slope_deg = *slope_deg;
                 spec.target_m = *distance_m;
                 spec

@@ -57,6 +57,17 @@ pub struct ExperimentSpec {
     pub target_m: Option<f64>,
 }
 
+impl BrakeMode {
+    /// A ramp over `time_s`, or maximum effort for a braking time of zero (or less).
+    pub fn for_time(time_s: f64) -> BrakeMode {
+        if time_s > 0.0 {
+            BrakeMode::Ramp { time_s }
+        } else {
+            BrakeMode::MaxEffort
+        }
+    }
+}
+
 impl ExperimentSpec {
     /// An experiment with the bench's usual profile ([`SpinUpProfile::DEFAULT`]),
     /// every sample recorded, no hop attached.
@@ -75,6 +86,14 @@ impl ExperimentSpec {
             slope_deg: None,
             target_m: None,
         }
+    }
+
+    /// This experiment under the spin-up `profile` (ramp, hold, settle tolerance).
+    pub fn with_profile(mut self, profile: &SpinUpProfile) -> Self {
+        self.ramp_rad_s2 = profile.ramp_rad_s2;
+        self.hold_s = profile.hold_s;
+        self.settle_tolerance_rad_s = profile.settle_tolerance_rad_s;
+        self
     }
 
     /// Checks the numbers before anything moves.
@@ -162,13 +181,7 @@ impl Default for SpinUpProfile {
 /// The brake that flies `plan`: a ramp over its braking time, or maximum effort
 /// where the plan brakes instantly (negative slopes).
 pub fn brake_for_plan(plan: &Plan) -> BrakeMode {
-    if plan.brake_time_s > 0.0 {
-        BrakeMode::Ramp {
-            time_s: plan.brake_time_s,
-        }
-    } else {
-        BrakeMode::MaxEffort
-    }
+    BrakeMode::for_time(plan.brake_time_s)
 }
 
 /// The experiment that flies `plan`: its omega_f, [`brake_for_plan`], the hop's
@@ -179,10 +192,8 @@ pub fn spec_for_plan(
     profile: &SpinUpProfile,
     decimation: u16,
 ) -> ExperimentSpec {
-    let mut spec = ExperimentSpec::new(id, plan.omega_f_rad_s, brake_for_plan(plan));
-    spec.ramp_rad_s2 = profile.ramp_rad_s2;
-    spec.hold_s = profile.hold_s;
-    spec.settle_tolerance_rad_s = profile.settle_tolerance_rad_s;
+    let mut spec =
+        ExperimentSpec::new(id, plan.omega_f_rad_s, brake_for_plan(plan)).with_profile(profile);
     spec.decimation = decimation;
     spec.slope_deg = Some(plan.slope_deg);
     spec.target_m = Some(plan.distance_m);

@@ -431,7 +431,8 @@ mod tests {
     use crate::EventKindRecord;
     use hopbench_protocol::Phase;
 
-    fn info() -> RecordingInfo {
+    /// The recording identity the writer's tests use.
+    pub(super) fn info() -> RecordingInfo {
         RecordingInfo {
             run: RunMetadata {
                 host_version: "0.1.0".into(),
@@ -446,7 +447,8 @@ mod tests {
         }
     }
 
-    fn sample(i: u32) -> Sample {
+    /// Sample `i` of a hold at 2 kHz.
+    pub(super) fn sample(i: u32) -> Sample {
         Sample {
             index: i,
             time_us: i as u64 * 500,

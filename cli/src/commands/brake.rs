@@ -142,10 +142,7 @@ fn spec_of(args: &Args, params: &Params) -> anyhow::Result<ExperimentSpec> {
         if args.slope.is_some() != args.distance.is_some() {
             bail!("--slope and --distance go together (to predict the landing)");
         }
-        let mut spec = ExperimentSpec::new(args.id.clone(), omega, brake);
-        spec.ramp_rad_s2 = profile.ramp_rad_s2;
-        spec.hold_s = profile.hold_s;
-        spec.settle_tolerance_rad_s = profile.settle_tolerance_rad_s;
+        let mut spec = ExperimentSpec::new(args.id.clone(), omega, brake).with_profile(&profile);
         spec.decimation = args.decimation;
         spec.slope_deg = args.slope;
         spec.target_m = args.distance;

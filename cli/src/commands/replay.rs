@@ -8,25 +8,12 @@ use super::Global;
 use hopbench_bench::replay::{plots, score_paths, sidecar, ModelChoice, ReplayOptions};
 use hopbench_model::params::Params;
 
-/// The command line's spelling of [`ModelChoice`] (the library stays free of clap).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
-pub enum ModelArg {
-    /// The paper's closed form.
-    ClosedForm,
-    /// The leverage phase over the measured response, then the flight.
-    Leverage,
-    /// Both; the verdict follows the closed form.
-    Both,
-}
-
-impl From<ModelArg> for ModelChoice {
-    fn from(m: ModelArg) -> Self {
-        match m {
-            ModelArg::ClosedForm => ModelChoice::ClosedForm,
-            ModelArg::Leverage => ModelChoice::Leverage,
-            ModelArg::Both => ModelChoice::Both,
-        }
-    }
+/// Parses `--model` by [`ModelChoice`]'s own names, which `--help` lists (the library
+/// stays free of clap).
+fn model_parser() -> impl clap::builder::TypedValueParser<Value = ModelChoice> {
+    use clap::builder::TypedValueParser;
+    clap::builder::PossibleValuesParser::new(ModelChoice::ALL.map(ModelChoice::as_str))
+        .map(|name| ModelChoice::from_name(&name).expect("one of the possible values"))
 }
 
 /// Exit status when some recording could not be read at all (the others are scored
@@ -50,8 +37,8 @@ pub struct Args {
     pub paths: Vec<PathBuf>,
     /// Model that turns a braking response into a landing; `both` scores with the
     /// closed form and reports the leverage landing beside it.
-    #[arg(long, value_enum, default_value_t = ModelArg::ClosedForm)]
-    pub model: ModelArg,
+    #[arg(long, value_parser = model_parser(), default_value = "closed-form")]
+    pub model: ModelChoice,
     /// Tolerance on the relative distance error (0.10 = 10 %).
     #[arg(long, default_value_t = 0.10)]
     pub tolerance: f64,
@@ -80,7 +67,7 @@ pub fn run(args: Args, global: &Global) -> anyhow::Result<ExitCode> {
     let params = Params::load_or_default(global.robot.as_deref())?;
     let options = ReplayOptions {
         params,
-        model: args.model.into(),
+        model: args.model,
         tolerance: args.tolerance,
         keep_traces: args.plots.is_some(),
         threads: args.threads,

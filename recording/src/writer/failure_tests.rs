@@ -4,37 +4,11 @@
 //! root included: no permission bits are involved.
 use std::path::Path;
 
+use super::tests::{info, sample};
 use super::*;
 use crate::reader::{read_recording, RecordItem};
 use crate::EventKindRecord;
 use hopbench_protocol::Phase;
-
-fn info() -> RecordingInfo {
-    RecordingInfo {
-        run: RunMetadata {
-            host_version: "0.1.0".into(),
-            firmware_version: "0.1.0".into(),
-            build_id: "dev".into(),
-            device_id: "00".into(),
-            protocol_version: "1".into(),
-            schema_fingerprint: "0x00000000".into(),
-            controller: "{}".into(),
-        },
-        robot_toml: "[robot]\n".into(),
-    }
-}
-
-fn sample(i: u32) -> Sample {
-    Sample {
-        index: i,
-        time_us: i as u64 * 500,
-        speed_rad_s: i as f32,
-        current_a: 0.5,
-        voltage_v: 3.0,
-        reference_rad_s: 10.0,
-        phase: Phase::Hold,
-    }
-}
 
 /// A recorder at `path` holding samples `0..n`.
 fn recorder_with(path: &Path, n: u32) -> Recorder {
