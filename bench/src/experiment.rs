@@ -21,6 +21,7 @@ use tokio_util::sync::CancellationToken;
 pub use hopbench_model::experiment::{BrakeMode, ExperimentSpec, SpecError};
 
 use crate::link::session::{SampleGaps, Session, SessionError};
+use hopbench_firmware::profile::{validate_brake, validate_spin_up, TARGET_TRIP_MARGIN};
 use hopbench_recording::measurement::ExperimentAccumulator;
 use hopbench_recording::telemetry_json::ReplaySample;
 use hopbench_recording::writer::{Recorder, RecorderError};
@@ -216,6 +217,73 @@ fn drain_pending(session: &mut Session, run: &mut Run<'_>) -> Result<(), Recorde
     Ok(())
 }
 
+/// The SpinUp command an experiment sends.
+pub fn spin_up_command(spec: &ExperimentSpec) -> SpinUp {
+    SpinUp {
+        target_rad_s: spec.omega_rad_s as f32,
+        ramp_rad_s2: spec.ramp_rad_s2 as f32,
+        settle_tolerance_rad_s: spec.settle_tolerance_rad_s as f32,
+        hold_ms: (spec.hold_s * 1000.0).round() as u32,
+    }
+}
+
+/// The Brake command an experiment sends.
+pub fn brake_command(spec: &ExperimentSpec) -> Brake {
+    match spec.brake {
+        BrakeMode::Ramp { time_s } => Brake::Ramp {
+            duration_us: (time_s * 1e6).round() as u32,
+        },
+        BrakeMode::MaxEffort => Brake::MaxEffort,
+    }
+}
+
+/// An experiment the device would refuse, found before anything is sent.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum LimitError {
+    /// A number of the spec cannot be flown at all.
+    #[error(transparent)]
+    Spec(#[from] SpecError),
+    /// The device would refuse the SpinUp.
+    #[error(
+        "the device would refuse spin_up ({reason}): omega {omega_rad_s} rad/s must be \
+         positive, at most its maximum speed {max_rad_s} rad/s and below \
+         {TARGET_TRIP_MARGIN} x that"
+    )]
+    SpinUp {
+        /// The Nack reason the device would give.
+        reason: &'static str,
+        /// The target asked for, rad/s.
+        omega_rad_s: f64,
+        /// The device's maximum speed (its overspeed trip), rad/s.
+        max_rad_s: f32,
+    },
+    /// The device would refuse the Brake.
+    #[error("the device would refuse brake ({reason}): a ramp must last at least 1 µs")]
+    Brake {
+        /// The Nack reason the device would give.
+        reason: &'static str,
+    },
+}
+
+/// Checks an experiment against the device's `limits` with the rules the firmware
+/// applies to the commands it would receive (the spec's own checks first), so that
+/// an experiment the device would refuse is refused before anything moves. The
+/// trip speed is the device's maximum, as [`hopbench_model::experiment::device_config`]
+/// configures it.
+pub fn check_device_limits(
+    spec: &ExperimentSpec,
+    limits: &hopbench_protocol::Limits,
+) -> Result<(), LimitError> {
+    spec.validate()?;
+    let max = limits.max_speed_rad_s;
+    validate_spin_up(&spin_up_command(spec), max, max).map_err(|r| LimitError::SpinUp {
+        reason: r.name(),
+        omega_rad_s: spec.omega_rad_s,
+        max_rad_s: max,
+    })?;
+    validate_brake(&brake_command(spec)).map_err(|r| LimitError::Brake { reason: r.name() })
+}
+
 /// Runs one experiment on a configured session, recording into `recorder`, and
 /// returns its outcome. `shutdown` asks for a controlled stop: the motor is
 /// stopped, the experiment ends as aborted and the file stays complete.
@@ -301,12 +369,7 @@ async fn drive(
         }
         session.discard_pending();
     }
-    let spin = HostMessage::SpinUp(SpinUp {
-        target_rad_s: spec.omega_rad_s as f32,
-        ramp_rad_s2: spec.ramp_rad_s2 as f32,
-        settle_tolerance_rad_s: spec.settle_tolerance_rad_s as f32,
-        hold_ms: (spec.hold_s * 1000.0).round() as u32,
-    });
+    let spin = HostMessage::SpinUp(spin_up_command(spec));
     let t_spin = session.device_time_us();
     if let Err(a) = command(session, run, spin).await? {
         return Ok(Err(a));
@@ -339,12 +402,7 @@ async fn drive(
                 // flat out brakes on the same tick every time.
                 let timed_out = session.device_waiting() && run.last_us >= settle_deadline;
                 if run.settled || (in_hold && timed_out) {
-                    let brake = match spec.brake {
-                        BrakeMode::Ramp { time_s } => Brake::Ramp {
-                            duration_us: us(time_s) as u32,
-                        },
-                        BrakeMode::MaxEffort => Brake::MaxEffort,
-                    };
+                    let brake = brake_command(spec);
                     if let Err(a) = command(session, run, HostMessage::Brake(brake)).await? {
                         return Ok(Err(a));
                     }
@@ -461,6 +519,49 @@ mod tests {
     use hopbench_recording::{TelemetryRecord, TOPIC_EXPERIMENT, TOPIC_TELEMETRY};
     use hopbench_sim::{spawn_in_process, Advertise, FaultConfig, MockOptions, MockSummary};
     use tokio::task::JoinHandle;
+
+    #[test]
+    fn experiments_the_device_would_refuse_are_found_before_sending() {
+        let limits = hopbench_firmware::DeviceParams::mkr1000_default().limits;
+        let ok = ExperimentSpec::new("a", 300.0, BrakeMode::for_time(0.2));
+        check_device_limits(&ok, &limits).unwrap();
+        let fast = ExperimentSpec::new("a", 1e9, BrakeMode::for_time(0.2));
+        let e = check_device_limits(&fast, &limits).unwrap_err();
+        assert!(
+            matches!(
+                e,
+                LimitError::SpinUp {
+                    reason: "out_of_limits",
+                    ..
+                }
+            ),
+            "{e}"
+        );
+        assert!(e.to_string().contains("1000000000 rad/s"), "{e}");
+        // Just below the margin flies, at it the device refuses.
+        let edge = TARGET_TRIP_MARGIN * limits.max_speed_rad_s;
+        let below = ExperimentSpec::new("a", f64::from(edge) * 0.999, BrakeMode::MaxEffort);
+        check_device_limits(&below, &limits).unwrap();
+        let at = ExperimentSpec::new("a", f64::from(edge), BrakeMode::MaxEffort);
+        assert!(check_device_limits(&at, &limits).is_err());
+        // A brake time the wire cannot carry is the spec's own refusal.
+        let long = ExperimentSpec::new("a", 300.0, BrakeMode::for_time(1e9));
+        let e = check_device_limits(&long, &limits).unwrap_err();
+        assert!(matches!(e, LimitError::Spec(_)), "{e}");
+        assert!(e.to_string().contains("brake time"), "{e}");
+        // A ramp that rounds to 0 µs is a Nack on the device.
+        let short = ExperimentSpec::new("a", 300.0, BrakeMode::for_time(1e-7));
+        let e = check_device_limits(&short, &limits).unwrap_err();
+        assert!(
+            matches!(
+                e,
+                LimitError::Brake {
+                    reason: "bad_parameter"
+                }
+            ),
+            "{e}"
+        );
+    }
 
     async fn connect(
         options: MockOptions,

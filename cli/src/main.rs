@@ -2,14 +2,18 @@
 //!
 //! Parsing and dispatch live in [`commands`]; the one shutdown signal of every
 //! command in [`shutdown`]; this file only turns an error into a message and an exit
-//! code.
+//! code. Standard output goes through [`output`], which a closed pipe cannot
+//! crash.
 use std::process::ExitCode;
 
+#[macro_use]
+mod output;
 mod commands;
 mod shutdown;
 
 fn main() -> ExitCode {
     match commands::main() {
+        Ok(_) if output::failed() => ExitCode::from(2),
         Ok(code) => code,
         Err(err) => {
             eprintln!("hopbench: error: {err:#}");

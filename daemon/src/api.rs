@@ -375,14 +375,65 @@ pub enum ApiError {
     /// The line was longer than [`MAX_LINE`].
     #[error("request line longer than {MAX_LINE} bytes")]
     TooLong,
+    /// The line is not UTF-8.
+    #[error("request line is not UTF-8 (invalid byte at offset {})", .0.valid_up_to())]
+    NotUtf8(#[from] std::str::Utf8Error),
+    /// A field the request does not have.
+    #[error("not a valid request: unknown field `{field}` for op `{op}` (it takes none)")]
+    UnknownField {
+        /// The request.
+        op: String,
+        /// The field.
+        field: String,
+    },
 }
 
-/// Parses one request line (without its newline).
+/// Requests without fields. Serde's `deny_unknown_fields` does not reach the unit
+/// variants of an internally tagged enum, so their fields are refused here.
+const OPS_WITHOUT_FIELDS: [&str; 6] = [
+    "status",
+    "jobs",
+    "pause",
+    "resume",
+    "emergency_stop",
+    "subscribe",
+];
+
+/// Parses one request line (without its newline); an unknown field is refused,
+/// named in the error.
 pub fn parse_request(line: &str) -> Result<Request, ApiError> {
     if line.len() > MAX_LINE {
         return Err(ApiError::TooLong);
     }
-    Ok(serde_json::from_str(line.trim())?)
+    let line = line.trim();
+    let request: Request = serde_json::from_str(line)?;
+    if OPS_WITHOUT_FIELDS.contains(&request.op_name()) {
+        let map: serde_json::Map<String, serde_json::Value> = serde_json::from_str(line)?;
+        if let Some(field) = map.keys().find(|k| *k != "op") {
+            return Err(ApiError::UnknownField {
+                op: request.op_name().into(),
+                field: field.clone(),
+            });
+        }
+    }
+    Ok(request)
+}
+
+impl Request {
+    /// The request's `op`, as the API names it.
+    pub fn op_name(&self) -> &'static str {
+        match self {
+            Request::Auth { .. } => "auth",
+            Request::Status => "status",
+            Request::Submit { .. } => "submit",
+            Request::Jobs => "jobs",
+            Request::Cancel { .. } => "cancel",
+            Request::Pause => "pause",
+            Request::Resume => "resume",
+            Request::EmergencyStop => "emergency_stop",
+            Request::Subscribe => "subscribe",
+        }
+    }
 }
 
 /// One JSON line (with its newline) for a serialisable value.
@@ -434,6 +485,15 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(e.contains("force"), "{e}");
+        // Requests without fields refuse any, named.
+        for op in OPS_WITHOUT_FIELDS {
+            let e = parse_request(&format!(r#"{{"op":"{op}","x":1}}"#))
+                .unwrap_err()
+                .to_string();
+            assert!(e.contains("unknown field `x`") && e.contains(op), "{e}");
+            let back = parse_request(&format!(r#"{{"op":"{op}"}}"#)).unwrap();
+            assert_eq!(back.op_name(), op);
+        }
         let e = parse_request("not json").unwrap_err().to_string();
         assert!(e.starts_with("not a valid request"), "{e}");
         let long = "x".repeat(MAX_LINE + 1);

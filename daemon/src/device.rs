@@ -220,6 +220,11 @@ impl DeviceManager {
         &self.spec
     }
 
+    /// The device's limits from its last handshake, if it ever connected.
+    pub fn limits(&self) -> Option<hopbench_protocol::Limits> {
+        self.shared.device_limits()
+    }
+
     /// Opens the device without a session: the tapped stream (its bytes feed the live
     /// view and link health, and it carries the emergency stop), its tap and its port.
     pub fn open_tapped(&mut self) -> Result<(TappedStream, Arc<Tap>, String), DeviceError> {
@@ -246,6 +251,7 @@ impl DeviceManager {
         let session = Session::connect(Box::new(tap.wrap(stream)), self.options.clone()).await?;
         tap.set_epoch(session.epoch_ns());
         let info = session.info().clone();
+        self.shared.set_device_limits(info.limits);
         let reconnect = std::mem::take(&mut self.lost);
         let serial = self.identity.as_ref().map(|i| i.serial.clone());
         self.shared.with_device(|d| {

@@ -29,24 +29,24 @@ use tokio_util::sync::CancellationToken;
 
 use super::api::{JobInfo, JobSpec, Progress};
 use super::device::DeviceManager;
+use super::jobs::{self, Checked};
 use super::worker::{Executor, JobError, JobFailure, JobFuture, ProgressFn};
 use hopbench_bench::campaign::file::{DEFAULT_CONTROLLER, DEFAULT_SPIN_UP};
 use hopbench_bench::campaign::flight::{OpenDevice, Target};
 use hopbench_bench::campaign::journal::JOURNAL_FILE;
-use hopbench_bench::campaign::plan::campaign_params;
-use hopbench_bench::campaign::runner::{self, Prepared, RunError, RunOptions};
+use hopbench_bench::campaign::runner::{self, RunError, RunOptions};
 use hopbench_bench::campaign::traverse::{run_traverse, TraverseError, TraverseOptions};
-use hopbench_bench::campaign::{Campaign, ResolvedPlan};
-use hopbench_bench::experiment::{run_experiment, BrakeMode, ExperimentSpec};
+use hopbench_bench::experiment::{run_experiment, ExperimentOutcome};
 use hopbench_bench::link::session::{Session, SessionError, SessionOptions};
 use hopbench_bench::link::transport::{BoxStream, DeviceSpec, OpenError};
-use hopbench_model::experiment::{device_config, spec_for_plan, ControllerSpec, SpinUpProfile};
+use hopbench_model::experiment::{device_config, ControllerSpec};
 use hopbench_model::params::Params;
 use hopbench_model::planner::PlanMode;
+use hopbench_protocol::Limits;
 use hopbench_recording::writer::{Recorder, RecordingInfo};
+use hopbench_recording::Outcome;
 
-/// Longest hop of a traverse that names none, m (as `hopbench traverse`).
-pub const TRAVERSE_MAX_HOP_M: f64 = 100.0;
+pub use super::jobs::TRAVERSE_MAX_HOP_M;
 /// Most hops of a traverse (as `hopbench traverse`).
 pub const TRAVERSE_MAX_HOPS: u32 = 10;
 
@@ -57,16 +57,35 @@ pub struct LibraryExecutor {
     pub robot: Option<PathBuf>,
 }
 
-fn prepare(path: &Path, toml: &str, robot: Option<&Path>) -> Result<Prepared, JobError> {
-    let campaign = Campaign::parse(toml, path).map_err(JobError::failed)?;
-    let params = campaign_params(&campaign, robot).map_err(JobError::failed)?;
-    let plan = ResolvedPlan::resolve(&campaign, &params).map_err(JobError::failed)?;
-    Ok(Prepared {
-        text: toml.to_string(),
-        campaign,
-        params,
-        plan,
-    })
+/// The job's checks ([`jobs::check`], the ones it passed at submission), run again
+/// with the device's limits as they are now: what the job flies.
+fn checked(
+    job: &JobInfo,
+    robot: Option<&Path>,
+    limits: Option<&Limits>,
+) -> Result<Checked, JobError> {
+    jobs::check(&job.spec, robot, limits).map_err(|why| JobError::failed(JobFailure::Refused(why)))
+}
+
+/// A brake's outcome as the job's result: an experiment that was refused or
+/// aborted makes the job fail with the device's (or the experiment's) reason.
+pub fn brake_result(
+    outcome: &ExperimentOutcome,
+    recording: &Path,
+) -> Result<serde_json::Value, JobError> {
+    if outcome.outcome == Outcome::Aborted {
+        let why = outcome
+            .reason
+            .clone()
+            .unwrap_or_else(|| "the experiment was aborted".into());
+        return Err(JobError::failed(JobFailure::Aborted(format!(
+            "{why} (recording {})",
+            recording.display()
+        ))));
+    }
+    let mut v = serde_json::to_value(outcome).map_err(JobError::failed)?;
+    v["recording"] = serde_json::Value::String(recording.display().to_string());
+    Ok(v)
 }
 
 /// The daemon's open device, lent to a campaign or traverse: its stream for the
@@ -110,18 +129,20 @@ fn target(device: &mut DeviceManager) -> Result<Target, JobError> {
 }
 
 impl LibraryExecutor {
-    #[allow(clippy::too_many_arguments)] // each is one part of the job's context
     async fn campaign(
         &self,
         device: &mut DeviceManager,
         job: &JobInfo,
-        path: &Path,
-        toml: &str,
         resume: bool,
         stop: &CancellationToken,
         progress: ProgressFn,
     ) -> Result<serde_json::Value, JobError> {
-        let prepared = prepare(path, toml, self.robot.as_deref())?;
+        let Checked::Campaign(prepared) =
+            checked(job, self.robot.as_deref(), device.limits().as_ref())?
+        else {
+            return Err(JobError::failed(JobFailure::Spec("not a campaign job")));
+        };
+        let prepared = *prepared;
         let out = job.out_dir.clone();
         let resume = resume || out.join(JOURNAL_FILE).exists();
         let mock = matches!(device.spec(), DeviceSpec::Mock);
@@ -171,8 +192,13 @@ impl LibraryExecutor {
             distance_m,
             tolerance_m,
             slope_deg,
-            max_hop_m,
+            ..
         } = &job.spec
+        else {
+            return Err(JobError::failed(JobFailure::Spec("not a traverse job")));
+        };
+        let Checked::Traverse { max_hop_m, .. } =
+            checked(job, self.robot.as_deref(), device.limits().as_ref())?
         else {
             return Err(JobError::failed(JobFailure::Spec("not a traverse job")));
         };
@@ -184,7 +210,7 @@ impl LibraryExecutor {
             distance_m: *distance_m,
             tolerance_m: *tolerance_m,
             slope_deg: *slope_deg,
-            max_hop_m: max_hop_m.unwrap_or(TRAVERSE_MAX_HOP_M),
+            max_hop_m,
             max_hops: TRAVERSE_MAX_HOPS,
             attempts: 2,
             mode: PlanMode::Paper,
@@ -225,35 +251,9 @@ impl LibraryExecutor {
         stop: &CancellationToken,
         progress: ProgressFn,
     ) -> Result<serde_json::Value, JobError> {
-        let JobSpec::Brake {
-            omega_rad_s,
-            brake_time_s,
-            slope_deg,
-            distance_m,
-        } = &job.spec
-        else {
-            return Err(JobError::failed(JobFailure::Spec("not a brake job")));
-        };
+        // Refused before the device is opened when the last known limits refuse it.
+        checked(job, self.robot.as_deref(), device.limits().as_ref())?;
         let params = Params::load_or_default(self.robot.as_deref()).map_err(JobError::failed)?;
-        let id = format!("job{}", job.id);
-        let spec = match (omega_rad_s, brake_time_s, slope_deg, distance_m) {
-            (Some(w), Some(t), _, _) => {
-                let mut spec = ExperimentSpec::new(id, *w, BrakeMode::for_time(*t));
-                spec.slope_deg = *slope_deg;
-                spec.target_m = *distance_m;
-                spec
-            }
-            (_, _, Some(s), Some(d)) => {
-                let p = hopbench_model::planner::plan(&params, *d, *s, PlanMode::default())
-                    .map_err(JobError::failed)?;
-                spec_for_plan(&id, &p, &SpinUpProfile::DEFAULT, 1)
-            }
-            _ => {
-                return Err(JobError::failed(JobFailure::Spec(
-                    "a brake needs omega and time, or slope and distance",
-                )))
-            }
-        };
         progress(Progress { done: 0, total: 1 });
         // The device not answering as it should means it went away: reconnected.
         let (stream, tap, _port) = device.open_tapped().map_err(JobError::device_lost)?;
@@ -265,6 +265,14 @@ impl LibraryExecutor {
             .ensure_idle(Duration::from_secs(10))
             .await
             .map_err(JobError::device_lost)?;
+        // Checked against the limits of the device it is about to fly on.
+        let Checked::Brake(spec) =
+            checked(job, self.robot.as_deref(), Some(&session.info().limits))?
+        else {
+            return Err(JobError::failed(JobFailure::Spec("not a brake job")));
+        };
+        let mut spec = *spec;
+        spec.id = format!("job{}", job.id);
         let cfg = device_config(
             &params,
             &ControllerSpec::DEFAULT,
@@ -301,9 +309,7 @@ impl LibraryExecutor {
             return Err(JobError::Stopped);
         }
         progress(Progress { done: 1, total: 1 });
-        let mut v = serde_json::to_value(&outcome).map_err(JobError::failed)?;
-        v["recording"] = serde_json::Value::String(path.display().to_string());
-        Ok(v)
+        brake_result(&outcome, &path)
     }
 }
 
@@ -318,9 +324,8 @@ impl Executor for LibraryExecutor {
     ) -> JobFuture<'a> {
         Box::pin(async move {
             match &job.spec {
-                JobSpec::Campaign { path, toml } => {
-                    self.campaign(device, job, path, toml, resume, stop, progress)
-                        .await
+                JobSpec::Campaign { .. } => {
+                    self.campaign(device, job, resume, stop, progress).await
                 }
                 JobSpec::Brake { .. } => self.brake(device, job, stop, progress).await,
                 JobSpec::Traverse { .. } => {

@@ -3,9 +3,14 @@
 //! The server advertises the recording channels (`/telemetry`, `/events`,
 //! `/experiment`, `/link`) with the same JSON Schemas the recordings carry, so the
 //! Foxglove app shows live what it shows from a file. Only the subset of the protocol
-//! a viewer needs is served: `serverInfo`, `advertise`, `subscribe`, `unsubscribe` and
-//! binary `messageData`. Each client reads its own lossy [`Subscriber`], so a slow
-//! viewer loses messages rather than delaying the bench.
+//! a viewer needs is served: `serverInfo`, `advertise`, `subscribe`, `unsubscribe`,
+//! `status` and binary `messageData`. Each client reads its own lossy
+//! [`Subscriber`], so a slow viewer loses messages rather than delaying the bench,
+//! and is told so with a `status` warning naming how many it lost (the API's
+//! `/lagged`). A subscription to a channel that is not advertised, a subscription id
+//! already in use and a second subscription to one channel are refused with an
+//! error `status`, as is a message the server does not understand. A client's close
+//! frame is answered with a close frame.
 //!
 //! A message's timestamp is its log time in the recording of the same experiment
 //! (device time on the session's epoch, [`crate::live::Stamped`]), not the moment of
@@ -33,6 +38,16 @@ use super::live::{LiveFeed, Subscriber};
 pub const SUBPROTOCOL: &str = "foxglove.websocket.v1";
 /// Opcode of a binary `messageData` frame.
 pub const OP_MESSAGE_DATA: u8 = 0x01;
+
+/// Level of a `status` message: warning.
+pub const STATUS_WARNING: u8 = 1;
+/// Level of a `status` message: error.
+pub const STATUS_ERROR: u8 = 2;
+
+/// A `status` message of `level` for the viewer.
+pub fn status(level: u8, message: &str) -> String {
+    json!({"op": "status", "level": level, "message": message}).to_string()
+}
 
 /// Errors of the live view.
 #[derive(Debug, thiserror::Error)]
@@ -142,6 +157,78 @@ struct Subscription {
     channel_id: u32,
 }
 
+/// One viewer's subscriptions: subscription id to channel id and topic.
+#[derive(Debug, Default)]
+struct Subscriptions {
+    by_id: HashMap<u32, (u32, String)>,
+}
+
+impl Subscriptions {
+    /// Applies one text message of the client; returns what was refused and why.
+    fn apply(&mut self, text: &str, channels: &[Channel]) -> Vec<String> {
+        let op = match serde_json::from_str::<ClientOp>(text) {
+            Ok(op) => op,
+            Err(e) => return vec![format!("message not understood: {e}")],
+        };
+        let mut refused = Vec::new();
+        match op {
+            ClientOp::Subscribe { subscriptions } => {
+                for s in subscriptions {
+                    let Some(c) = channels.iter().find(|c| c.id == s.channel_id) else {
+                        refused.push(format!(
+                            "subscription {}: channel {} is not advertised",
+                            s.id, s.channel_id
+                        ));
+                        continue;
+                    };
+                    if let Some((channel, _)) = self.by_id.get(&s.id) {
+                        refused.push(format!(
+                            "subscription id {} is already in use (channel {channel})",
+                            s.id
+                        ));
+                        continue;
+                    }
+                    if let Some((id, _)) = self.by_id.iter().find(|(_, (ch, _))| *ch == c.id) {
+                        refused.push(format!(
+                            "channel {} ({}) is already subscribed as subscription {id}",
+                            c.id, c.topic
+                        ));
+                        continue;
+                    }
+                    self.by_id.insert(s.id, (c.id, c.topic.clone()));
+                }
+            }
+            ClientOp::Unsubscribe { subscription_ids } => {
+                for id in subscription_ids {
+                    if self.by_id.remove(&id).is_none() {
+                        refused.push(format!("unsubscribe: no subscription {id}"));
+                    }
+                }
+            }
+            ClientOp::Other => {
+                let op = serde_json::from_str::<serde_json::Value>(text)
+                    .ok()
+                    .and_then(|v| v.get("op").and_then(|o| o.as_str()).map(str::to_string))
+                    .unwrap_or_default();
+                refused.push(format!("op {op:?} is not supported by this server"));
+            }
+        }
+        refused
+    }
+
+    /// The subscription ids of `topic`, in increasing order.
+    fn of(&self, topic: &str) -> Vec<u32> {
+        let mut ids: Vec<u32> = self
+            .by_id
+            .iter()
+            .filter(|(_, (_, t))| t == topic)
+            .map(|(id, _)| *id)
+            .collect();
+        ids.sort_unstable();
+        ids
+    }
+}
+
 fn now_ns() -> u64 {
     SystemTime::now()
         .duration_since(UNIX_EPOCH)
@@ -198,42 +285,41 @@ async fn client(
         json!({"op": "advertise", "channels": adv}).to_string(),
     ))
     .await?;
-    // topic -> subscription ids
-    let mut subs: HashMap<String, Vec<u32>> = HashMap::new();
+    let mut subs = Subscriptions::default();
     loop {
         tokio::select! {
             incoming = ws.next() => {
                 let Some(msg) = incoming else { return Ok(()) };
                 match msg? {
-                    Message::Text(t) => match serde_json::from_str::<ClientOp>(&t) {
-                        Ok(ClientOp::Subscribe { subscriptions }) => {
-                            for s in subscriptions {
-                                if let Some(c) = channels.iter().find(|c| c.id == s.channel_id) {
-                                    subs.entry(c.topic.clone()).or_default().push(s.id);
-                                }
-                            }
+                    Message::Text(t) => {
+                        for problem in subs.apply(&t, &channels) {
+                            ws.send(Message::text(status(STATUS_ERROR, &problem))).await?;
                         }
-                        Ok(ClientOp::Unsubscribe { subscription_ids }) => {
-                            for ids in subs.values_mut() {
-                                ids.retain(|i| !subscription_ids.contains(i));
-                            }
-                        }
-                        Ok(ClientOp::Other) | Err(_) => {}
-                    },
-                    Message::Close(_) => return Ok(()),
+                    }
+                    Message::Close(_) => {
+                        // The reply close frame is queued by the library: sent here,
+                        // so the client sees a normal close.
+                        let _ = ws.flush().await;
+                        return Ok(());
+                    }
                     _ => {}
                 }
             }
             live = sub.next_stamped() => {
                 let Some(live) = live else { return Ok(()) };
+                if let LiveMessage::Lagged { missed } = live.message {
+                    let text = format!(
+                        "this viewer fell behind the live feed and lost {missed} message(s)"
+                    );
+                    ws.send(Message::text(status(STATUS_WARNING, &text))).await?;
+                    continue;
+                }
                 if let Some((topic, bytes)) = payload(&live.message) {
-                    if let Some(ids) = subs.get(topic) {
-                        // The recording's log time; the moment of sending only for a
-                        // message without device time.
-                        let t = live.log_time_ns.unwrap_or_else(now_ns);
-                        for &id in ids {
-                            ws.send(Message::binary(message_data(id, t, &bytes))).await?;
-                        }
+                    // The recording's log time; the moment of sending only for a
+                    // message without device time.
+                    let t = live.log_time_ns.unwrap_or_else(now_ns);
+                    for id in subs.of(topic) {
+                        ws.send(Message::binary(message_data(id, t, &bytes))).await?;
                     }
                 }
             }
@@ -432,6 +518,129 @@ mod tests {
             seen.push(got);
         }
         assert_eq!(seen[0], seen[1], "the same timestamps for every viewer");
+        stop.cancel();
+        server.await.unwrap();
+    }
+
+    /// The next text message of `ws` as JSON.
+    async fn next_json(
+        ws: &mut tokio_tungstenite::WebSocketStream<
+            tokio_tungstenite::MaybeTlsStream<tokio::net::TcpStream>,
+        >,
+    ) -> serde_json::Value {
+        match ws.next().await {
+            Some(Ok(Message::Text(t))) => serde_json::from_str(&t).unwrap(),
+            other => panic!("expected a text message, got {other:?}"),
+        }
+    }
+
+    fn two_channels() -> Arc<Vec<Channel>> {
+        Arc::new(
+            ["/telemetry", "/link"]
+                .iter()
+                .enumerate()
+                .map(|(i, t)| Channel {
+                    id: i as u32 + 1,
+                    topic: (*t).into(),
+                    schema_name: "x".into(),
+                    schema: "{}".into(),
+                })
+                .collect(),
+        )
+    }
+
+    #[tokio::test]
+    async fn bad_subscriptions_get_an_error_status_and_a_lost_message_a_warning() {
+        let listener = bind("127.0.0.1:0".parse().unwrap()).await.unwrap();
+        let addr = listener.local_addr().unwrap();
+        let feed = LiveFeed::new(4);
+        let stop = CancellationToken::new();
+        let server = tokio::spawn(serve(listener, two_channels(), feed.clone(), stop.clone()));
+        // Subscribed to channel 1 as subscription 1.
+        let mut ws = viewer(addr).await;
+        for (request, expect) in [
+            (
+                r#"{"op":"subscribe","subscriptions":[{"id":7,"channelId":99}]}"#,
+                "channel 99 is not advertised",
+            ),
+            (
+                r#"{"op":"subscribe","subscriptions":[{"id":1,"channelId":2}]}"#,
+                "subscription id 1 is already in use",
+            ),
+            (
+                r#"{"op":"subscribe","subscriptions":[{"id":2,"channelId":1}]}"#,
+                "channel 1 (/telemetry) is already subscribed as subscription 1",
+            ),
+            (
+                r#"{"op":"unsubscribe","subscriptionIds":[5]}"#,
+                "no subscription 5",
+            ),
+            (r#"{"op":"fly"}"#, "op \"fly\" is not supported"),
+            ("not json", "message not understood"),
+        ] {
+            ws.send(Message::text(request)).await.unwrap();
+            let v = next_json(&mut ws).await;
+            assert_eq!(v["op"], "status", "{request}: {v}");
+            assert_eq!(v["level"], STATUS_ERROR, "{request}: {v}");
+            let msg = v["message"].as_str().unwrap();
+            assert!(msg.contains(expect), "{request}: {msg}");
+        }
+        // The refused subscriptions changed nothing: the first one still holds, and
+        // a valid one on channel 2 is taken.
+        ws.send(Message::text(
+            r#"{"op":"subscribe","subscriptions":[{"id":2,"channelId":2}]}"#,
+        ))
+        .await
+        .unwrap();
+        // Round trip: the server has applied everything sent before this.
+        ws.send(Message::text(r#"{"op":"fly"}"#)).await.unwrap();
+        assert_eq!(next_json(&mut ws).await["level"], STATUS_ERROR);
+        // 100 messages at once into a ring of 4 (nothing else runs on this
+        // runtime meanwhile): the viewer loses 96 and is told.
+        for t in 0..100u64 {
+            feed.publish(LiveMessage::Link(LinkRecord {
+                time_us: t,
+                ..LinkRecord::default()
+            }));
+        }
+        let v = next_json(&mut ws).await;
+        assert_eq!(v["op"], "status", "{v}");
+        assert_eq!(v["level"], STATUS_WARNING, "{v}");
+        assert!(
+            v["message"]
+                .as_str()
+                .unwrap()
+                .contains("lost 96 message(s)"),
+            "{v}"
+        );
+        // Then the newest four, on subscription 2 (/link) only.
+        for t in 96..100u64 {
+            let Some(Ok(Message::Binary(b))) = ws.next().await else {
+                panic!("a messageData frame")
+            };
+            assert_eq!(&b[1..5], &2u32.to_le_bytes());
+            let l: LinkRecord = serde_json::from_slice(&b[13..]).unwrap();
+            assert_eq!(l.time_us, t);
+        }
+        stop.cancel();
+        server.await.unwrap();
+    }
+
+    #[tokio::test]
+    async fn a_close_frame_is_answered_with_a_close_frame() {
+        let listener = bind("127.0.0.1:0".parse().unwrap()).await.unwrap();
+        let addr = listener.local_addr().unwrap();
+        let feed = LiveFeed::new(4);
+        let stop = CancellationToken::new();
+        let server = tokio::spawn(serve(listener, two_channels(), feed, stop.clone()));
+        let mut ws = viewer(addr).await;
+        ws.close(None).await.unwrap();
+        // A normal close: the server's close frame, not a reset (1006).
+        match ws.next().await {
+            Some(Ok(Message::Close(_))) => {}
+            other => panic!("expected the server's close frame, got {other:?}"),
+        }
+        assert!(ws.next().await.is_none(), "then the connection ends");
         stop.cancel();
         server.await.unwrap();
     }

@@ -268,6 +268,30 @@ impl Queue {
         Ok(job)
     }
 
+    /// Ends as failed every job that has not ended and that `refuse` finds a reason
+    /// against (the daemon's start-up runs the job checks on a stored queue), with
+    /// that reason, and saves; returns their ids. A job that could no longer run is
+    /// so settled once, never started into a crash loop.
+    pub fn fail_refused(
+        &mut self,
+        refuse: impl Fn(&JobSpec) -> Option<String>,
+    ) -> Result<Vec<u64>, QueueError> {
+        let now = unix_now();
+        let mut failed = Vec::new();
+        for job in self.stored.jobs.iter_mut().filter(|j| !j.state.is_final()) {
+            if let Some(why) = refuse(&job.spec) {
+                job.state = JobState::Failed;
+                job.error = Some(format!("refused at start-up: {why}"));
+                job.finished_unix_s = Some(now);
+                failed.push(job.id);
+            }
+        }
+        if !failed.is_empty() {
+            self.save()?;
+        }
+        Ok(failed)
+    }
+
     /// Marks a job cancelled, if it has not ended, and saves. The caller stops the
     /// device first when the job was running.
     pub fn cancel(&mut self, id: u64) -> Result<JobInfo, QueueError> {
@@ -393,6 +417,40 @@ mod tests {
         fs::write(dir.path().join("queue.json.tmp"), "{torn").unwrap();
         let q = Queue::open(dir.path()).unwrap();
         assert_eq!(q.jobs().len(), 2);
+    }
+
+    #[test]
+    fn jobs_refused_at_start_up_fail_once_and_are_never_started() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut q = Queue::open(dir.path()).unwrap();
+        let bad = JobSpec::Brake {
+            omega_rad_s: Some(1e9),
+            brake_time_s: Some(0.1),
+            slope_deg: None,
+            distance_m: None,
+        };
+        let a = q.submit(bad.clone()).unwrap();
+        let b = q.submit(brake()).unwrap();
+        let c = q.submit(bad.clone()).unwrap();
+        q.finish(c.id, JobState::Done, None, None).unwrap();
+        q.start_next().unwrap(); // a is running when the daemon dies
+        drop(q);
+        let mut q = Queue::open(dir.path()).unwrap();
+        let refuse = |s: &JobSpec| (*s == bad).then(|| "omega too high".to_string());
+        assert_eq!(q.fail_refused(refuse).unwrap(), vec![a.id]);
+        let failed = q.get(a.id).unwrap();
+        assert_eq!(failed.state, JobState::Failed);
+        assert_eq!(
+            failed.error.as_deref(),
+            Some("refused at start-up: omega too high")
+        );
+        // Finished jobs are left alone; the next job to start is the good one.
+        assert_eq!(q.get(c.id).unwrap().state, JobState::Done);
+        let (next, resumed) = q.start_next().unwrap().unwrap();
+        assert_eq!((next.id, resumed), (b.id, false));
+        // Stored: a reopened queue has it failed too.
+        let q = Queue::open(dir.path()).unwrap();
+        assert_eq!(q.get(a.id).unwrap().state, JobState::Failed);
     }
 
     #[test]

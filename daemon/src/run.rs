@@ -45,6 +45,8 @@ pub struct DaemonConfig {
     pub foxglove: Option<SocketAddr>,
     /// Messages kept per live subscriber.
     pub live_capacity: usize,
+    /// Robot file jobs are checked with (`--robot`; `None`: the compiled-in one).
+    pub robot: Option<PathBuf>,
 }
 
 impl DaemonConfig {
@@ -58,6 +60,7 @@ impl DaemonConfig {
             token: None,
             foxglove: None,
             live_capacity: DEFAULT_CAPACITY,
+            robot: None,
         }
     }
 }
@@ -139,8 +142,13 @@ pub async fn run(
     let data_dir = paths::data_dir(config.data_dir.as_deref())?;
     paths::ensure_private_dir(&data_dir)?;
     let socket = paths::socket_path(config.socket.as_deref(), &data_dir);
-    if let Some(parent) = socket.parent() {
-        paths::ensure_private_dir(parent)?;
+    if let Some(parent) = socket.parent().filter(|p| !p.as_os_str().is_empty()) {
+        if let Some(mode) = paths::ensure_socket_dir(parent)? {
+            eprintln!(
+                "hopbench daemon: socket folder {} was mode {mode:o}; tightened to 700",
+                parent.display()
+            );
+        }
     }
     let lock_path = PathBuf::from(format!("{}.lock", socket.display()));
     let _socket_lock =
@@ -149,7 +157,14 @@ pub async fn run(
         &data_dir.join("daemon.lock"),
         &format!("the data folder {}", data_dir.display()),
     )?;
-    let queue = Queue::open(&data_dir)?;
+    let mut queue = Queue::open(&data_dir)?;
+    // A stored job that fails its checks now (device limits are not known yet: the
+    // host's checks) ends failed with the reason instead of being started.
+    for id in
+        queue.fail_refused(|spec| super::jobs::check(spec, config.robot.as_deref(), None).err())?
+    {
+        eprintln!("hopbench daemon: job {id} refused at start-up (see `hopbench jobs`)");
+    }
     let live = LiveFeed::new(config.live_capacity);
     let shared = Arc::new(
         Shared::new(
@@ -158,7 +173,8 @@ pub async fn run(
             config.device.to_string(),
             live.clone(),
         )
-        .with_shutdown(shutdown.clone()),
+        .with_shutdown(shutdown.clone())
+        .with_robot(config.robot.clone()),
     );
     let device = DeviceManager::new(
         config.device.clone(),

@@ -14,7 +14,9 @@ use std::sync::Arc;
 use futures_util::{SinkExt, StreamExt};
 use tokio::io::{AsyncRead, AsyncWrite};
 use tokio::net::{TcpListener, UnixListener};
-use tokio_util::codec::{FramedRead, FramedWrite, LinesCodec, LinesCodecError};
+use tokio_util::codec::{
+    AnyDelimiterCodec, AnyDelimiterCodecError, FramedRead, FramedWrite, LinesCodec,
+};
 use tokio_util::sync::CancellationToken;
 
 use super::api::{self, ErrorCode, LiveMessage, Reply, Request, MAX_LINE};
@@ -151,6 +153,12 @@ pub async fn serve_tcp(
     }
 }
 
+/// Request lines as bytes (at most [`MAX_LINE`] each), so that one that is not
+/// UTF-8 can be answered rather than ending the connection.
+fn request_codec() -> AnyDelimiterCodec {
+    AnyDelimiterCodec::new_with_max_length(b"\n".to_vec(), Vec::new(), MAX_LINE)
+}
+
 async fn refuse<W: AsyncWrite + Unpin>(w: W, message: String) {
     let mut out = FramedWrite::new(w, LinesCodec::new());
     let line = api::to_line(&Reply::error(ErrorCode::Unauthorized, message));
@@ -169,7 +177,7 @@ async fn connection<R, W>(
     R: AsyncRead + Unpin + Send,
     W: AsyncWrite + Unpin + Send,
 {
-    let mut lines = FramedRead::new(r, LinesCodec::new_with_max_length(MAX_LINE));
+    let mut lines = FramedRead::new(r, request_codec());
     let mut out = FramedWrite::new(w, LinesCodec::new());
     let mut authed = token.is_none();
     loop {
@@ -177,10 +185,10 @@ async fn connection<R, W>(
             l = lines.next() => l,
             _ = stop.cancelled() => return,
         };
-        let line = match line {
+        let bytes = match line {
             None => return,
             Some(Ok(l)) => l,
-            Some(Err(LinesCodecError::MaxLineLengthExceeded)) => {
+            Some(Err(AnyDelimiterCodecError::MaxChunkLengthExceeded)) => {
                 let reply = Reply::error(
                     ErrorCode::BadRequest,
                     format!("request line longer than {MAX_LINE} bytes"),
@@ -190,28 +198,38 @@ async fn connection<R, W>(
             }
             Some(Err(_)) => return,
         };
-        if line.trim().is_empty() {
-            continue;
-        }
-        let reply = match api::parse_request(&line) {
-            Err(e) => Reply::error(ErrorCode::BadRequest, e.to_string()),
-            Ok(Request::Auth { token: given }) => match &token {
-                Some(t) if *t == given => {
-                    authed = true;
-                    Reply::Authenticated
+        // A line that is not UTF-8 is answered and skipped; the connection goes on.
+        let parsed = std::str::from_utf8(&bytes)
+            .map_err(api::ApiError::from)
+            .and_then(|line| {
+                if line.trim().is_empty() {
+                    Ok(None)
+                } else {
+                    api::parse_request(line).map(Some)
                 }
-                Some(_) => Reply::error(ErrorCode::Unauthorized, "wrong token"),
-                None => Reply::Authenticated,
+            });
+        let reply = match parsed {
+            Ok(None) => continue,
+            Err(e) => Reply::error(ErrorCode::BadRequest, e.to_string()),
+            Ok(Some(req)) => match req {
+                Request::Auth { token: given } => match &token {
+                    Some(t) if *t == given => {
+                        authed = true;
+                        Reply::Authenticated
+                    }
+                    Some(_) => Reply::error(ErrorCode::Unauthorized, "wrong token"),
+                    None => Reply::Authenticated,
+                },
+                _ if !authed => Reply::error(
+                    ErrorCode::Unauthorized,
+                    "this listener needs a token: send {\"op\":\"auth\",\"token\":...} first",
+                ),
+                Request::Subscribe => {
+                    subscribe(&mut lines, out, &shared, stop).await;
+                    return;
+                }
+                req => shared.handle(req).await,
             },
-            Ok(_) if !authed => Reply::error(
-                ErrorCode::Unauthorized,
-                "this listener needs a token: send {\"op\":\"auth\",\"token\":...} first",
-            ),
-            Ok(Request::Subscribe) => {
-                subscribe(&mut lines, out, &shared, stop).await;
-                return;
-            }
-            Ok(req) => shared.handle(req).await,
         };
         if out.send(api::to_line(&reply).trim_end()).await.is_err() {
             return;
@@ -222,7 +240,7 @@ async fn connection<R, W>(
 /// Forwards the live feed to one client. Writing may block on a client that does not
 /// read; only this task waits then, and the feed drops that client's oldest messages.
 async fn subscribe<R, W>(
-    lines: &mut FramedRead<R, LinesCodec>,
+    lines: &mut FramedRead<R, AnyDelimiterCodec>,
     mut out: FramedWrite<W, LinesCodec>,
     shared: &Shared,
     stop: CancellationToken,

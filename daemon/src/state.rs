@@ -19,6 +19,7 @@ use super::api::{
 };
 use super::live::LiveFeed;
 use super::queue::{Queue, QueueError};
+use hopbench_protocol::Limits;
 
 /// Longest wait for a running job to stop the motor after a cancel.
 pub const CANCEL_TIMEOUT: Duration = Duration::from_secs(60);
@@ -71,6 +72,8 @@ pub struct Shared {
     current: Mutex<Option<RunningJob>>,
     emergency: Mutex<Option<Arc<dyn EmergencyLine>>>,
     shutdown: CancellationToken,
+    robot: Option<PathBuf>,
+    limits: Mutex<Option<Limits>>,
 }
 
 impl std::fmt::Debug for Shared {
@@ -119,7 +122,32 @@ impl Shared {
             current: Mutex::new(None),
             emergency: Mutex::new(None),
             shutdown: CancellationToken::new(),
+            robot: None,
+            limits: Mutex::new(None),
         }
+    }
+
+    /// The same state checking jobs with the robot file `robot` (the daemon's
+    /// `--robot`; `None`: the compiled-in parameters).
+    pub fn with_robot(mut self, robot: Option<PathBuf>) -> Self {
+        self.robot = robot;
+        self
+    }
+
+    /// The robot file jobs are checked and flown with.
+    pub fn robot(&self) -> Option<&std::path::Path> {
+        self.robot.as_deref()
+    }
+
+    /// Records the limits the device gave at its last handshake; submitted jobs are
+    /// checked against them from then on.
+    pub fn set_device_limits(&self, limits: Limits) {
+        *lock(&self.limits) = Some(limits);
+    }
+
+    /// The device's limits from its last handshake, if it ever connected.
+    pub fn device_limits(&self) -> Option<Limits> {
+        *lock(&self.limits)
     }
 
     /// The same state stopped by `shutdown` (the process's shutdown token) instead of
@@ -246,7 +274,8 @@ impl Shared {
     }
 
     fn submit(&self, spec: JobSpec) -> Reply {
-        if let Err(msg) = super::jobs::validate(&spec) {
+        let limits = self.device_limits();
+        if let Err(msg) = super::jobs::check(&spec, self.robot(), limits.as_ref()) {
             return Reply::error(ErrorCode::InvalidJob, msg);
         }
         match self.with_queue(|q| q.submit(spec)) {

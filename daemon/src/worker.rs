@@ -120,6 +120,12 @@ pub enum JobFailure {
     /// The job's spec cannot be run (jobs are checked when submitted).
     #[error("{0}")]
     Spec(&'static str),
+    /// The job's checks refused it ([`crate::jobs::check`]): the reason.
+    #[error("refused: {0}")]
+    Refused(String),
+    /// The experiment was refused by the device or aborted: its reason.
+    #[error("experiment aborted: {0}")]
+    Aborted(String),
 }
 
 /// Reports progress of the running job (from any thread).

@@ -374,6 +374,28 @@ pub fn replan_from(
     )
 }
 
+/// Most hops one traverse plan may hold: a plan is refused above it, counted before
+/// any hop is planned, so that no distance or hop length can make the planner (or a
+/// traverse flown from it) allocate without bound. 385 m in hops of 100 m needs 4.
+pub const MAX_TRAVERSE_HOPS: usize = 1000;
+
+/// Hops a traverse of `left_m` needs in hops of at most `max_hop_m` to come within
+/// `tolerance_m` (counted, not planned; can be far above any `usize`).
+pub fn traverse_hops_needed(left_m: f64, max_hop_m: f64, tolerance_m: f64) -> f64 {
+    if left_m <= tolerance_m {
+        0.0
+    } else {
+        ((left_m - tolerance_m) / max_hop_m).ceil()
+    }
+}
+
+fn too_many_hops(left_m: f64, max_hop_m: f64, needed: f64) -> PlanError {
+    PlanError::BadTraverse(format!(
+        "{left_m} m in hops of at most {max_hop_m} m needs {needed:.0} hops, more than the \
+         {MAX_TRAVERSE_HOPS} a traverse may plan; give a longer max hop or a shorter distance"
+    ))
+}
+
 fn traverse_from(
     params: &Params,
     start_m: f64,
@@ -402,9 +424,17 @@ fn traverse_from(
     let sign = if backwards { -1.0 } else { 1.0 };
     let hop_slope = sign * slope_deg;
     let mut left = (target_m - start_m).abs();
+    let needed = traverse_hops_needed(left, max_hop_m, tolerance_m);
+    if needed > MAX_TRAVERSE_HOPS as f64 {
+        return Err(too_many_hops(left, max_hop_m, needed));
+    }
     let mut at = start_m;
     let mut hops = Vec::new();
     while left > tolerance_m {
+        if hops.len() >= MAX_TRAVERSE_HOPS {
+            // Rounding put the count one over the estimate's limit.
+            return Err(too_many_hops(left, max_hop_m, needed));
+        }
         let d = left.min(max_hop_m);
         let plan = plan(params, d, hop_slope, mode)?;
         hops.push(TraverseHop {
@@ -669,5 +699,22 @@ mod tests {
         assert!(replan_from(&params, &t, 382.0).unwrap().hops.is_empty());
         assert!(replan_from(&params, &t, f64::NAN).is_err());
         assert!(plan_traverse(&params, 385.0, 0.0, 100.0, 100.0, PlanMode::Paper).is_err());
+    }
+
+    #[test]
+    fn traverses_needing_too_many_hops_are_refused_before_planning() {
+        let params = p();
+        for (distance, max_hop) in [(1e12, 100.0), (385.0, 1e-9), (f64::MAX, 100.0)] {
+            let e = plan_traverse(&params, distance, 0.0, max_hop, 0.0, PlanMode::Paper)
+                .unwrap_err()
+                .to_string();
+            assert!(e.contains("more than the 1000"), "{e}");
+        }
+        // At the limit the plan is made: 1000 hops of 10 m.
+        let t = plan_traverse(&params, 10_000.0, 0.0, 10.0, 0.0, PlanMode::Paper).unwrap();
+        assert_eq!(t.hops.len(), MAX_TRAVERSE_HOPS);
+        assert!(plan_traverse(&params, 10_010.0, 0.0, 10.0, 0.0, PlanMode::Paper).is_err());
+        assert_eq!(traverse_hops_needed(385.0, 100.0, 5.0), 4.0);
+        assert_eq!(traverse_hops_needed(4.0, 100.0, 5.0), 0.0);
     }
 }

@@ -496,3 +496,67 @@ fn sigterm_stops_the_motor_and_resume_finishes_the_campaign() {
     let rows = v["report"]["experiments"].as_array().unwrap();
     assert!(rows.len() >= 16);
 }
+
+#[test]
+fn a_huge_grid_is_refused_by_count_and_a_name_cannot_leave_campaign_runs() {
+    let dir = scratch_dir("campaign-bounds");
+    // 60001 slopes x 10000 distances x 10000 repetitions.
+    let slopes: Vec<String> = (0..=60_000)
+        .map(|i| format!("{}", i as f64 / 1000.0 - 30.0))
+        .collect();
+    let distances: Vec<String> = (1..=10_000).map(|d| d.to_string()).collect();
+    let huge = dir.join("huge.toml");
+    std::fs::write(
+        &huge,
+        format!(
+            "name = \"huge\"\nslopes_deg = [{}]\ndistances_m = [{}]\nrepetitions = 10000\n",
+            slopes.join(", "),
+            distances.join(", ")
+        ),
+    )
+    .unwrap();
+    for action in ["check", "run"] {
+        let mut args = vec!["campaign", action, huge.to_str().unwrap()];
+        if action == "run" {
+            args.extend(["--device", "mock"]);
+        }
+        let o = hopbench().args(&args).current_dir(&dir).output().unwrap();
+        assert_eq!(o.status.code(), Some(2), "{action}: {}", stderr(&o));
+        let e = stderr(&o);
+        assert!(
+            e.contains("huge.toml:2:")
+                && e.contains("60001 slopes x 10000 distances x 10000 repetitions")
+                && e.contains("more than the 10000 experiments"),
+            "{action}: {e}"
+        );
+    }
+    // A name that would climb out of campaign-runs/ is refused with its rule and
+    // line, and nothing is written anywhere.
+    let work = dir.join("a").join("b");
+    std::fs::create_dir_all(&work).unwrap();
+    let evil = work.join("evil.toml");
+    std::fs::write(
+        &evil,
+        "slopes_deg = [0]\ndistances_m = [10]\nname = \"../../evil\"\n",
+    )
+    .unwrap();
+    let o = hopbench()
+        .args(["campaign", "run", "evil.toml", "--device", "mock"])
+        .current_dir(&work)
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+    let e = stderr(&o);
+    assert!(
+        e.contains("evil.toml:3:") && e.contains("path separator"),
+        "{e}"
+    );
+    assert!(!work.join("campaign-runs").exists());
+    // campaign-runs/../../ from a/b is a/.
+    let leaked: Vec<_> = std::fs::read_dir(dir.join("a"))
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .filter(|n| n.starts_with("evil"))
+        .collect();
+    assert!(leaked.is_empty(), "{leaked:?}");
+}

@@ -700,3 +700,131 @@ fn a_campaign_on_the_mock_sends_its_telemetry_to_the_live_feed() {
     assert_eq!(job["state"], "done", "{job}");
     assert!(d.terminate().success());
 }
+
+/// Sends raw request lines on one connection to the daemon's socket; each reply as
+/// JSON.
+fn ask_raw(socket: &Path, lines: &[&[u8]]) -> Vec<Value> {
+    let stream = std::os::unix::net::UnixStream::connect(socket).unwrap();
+    let mut reader = BufReader::new(stream.try_clone().unwrap());
+    let mut w = stream;
+    lines
+        .iter()
+        .map(|line| {
+            w.write_all(line).unwrap();
+            w.write_all(b"\n").unwrap();
+            let mut reply = String::new();
+            reader.read_line(&mut reply).unwrap();
+            serde_json::from_str(&reply).unwrap_or_else(|e| panic!("{e}: {reply:?}"))
+        })
+        .collect()
+}
+
+#[test]
+fn jobs_are_checked_at_submission_and_a_stored_one_failing_them_fails_at_start_up() {
+    let dir = scratch_dir("daemon-checks");
+    let data = dir.join("data");
+    std::fs::create_dir_all(&data).unwrap();
+    // The queue of an earlier daemon, killed while running a brake no device can fly
+    // (accepted by an older version): it must not be run again.
+    let queue = serde_json::json!({
+        "next_id": 2,
+        "paused": false,
+        "jobs": [{
+            "id": 1,
+            "spec": {"kind": "brake", "omega_rad_s": 1e9, "brake_time_s": 0.2,
+                     "slope_deg": null, "distance_m": null},
+            "state": "running",
+            "progress": {"done": 0, "total": 1},
+            "submitted_unix_s": 1, "started_unix_s": 1, "finished_unix_s": null,
+            "resumes": 0, "out_dir": data.join("jobs/1"), "error": null, "result": null
+        }]
+    });
+    std::fs::write(data.join("queue.json"), queue.to_string()).unwrap();
+    // The socket's folder is open to everyone: the daemon tightens it.
+    std::fs::set_permissions(&dir, std::fs::Permissions::from_mode(0o777)).unwrap();
+    let d = Daemon::start(&dir, "mock");
+    let mode = std::fs::metadata(&dir).unwrap().permissions().mode() & 0o7777;
+    assert_eq!(mode, 0o700, "socket folder mode {mode:o}");
+    let j = d.wait_job(1, "failed", |j| j["state"] == "failed");
+    let e = j["error"].as_str().unwrap();
+    assert!(
+        e.starts_with("refused at start-up: ") && e.contains("above what the motor reaches"),
+        "{e}"
+    );
+    assert!(!data.join("jobs/1/brake.mcap").exists(), "never flown");
+
+    let distances: Vec<String> = (1..=10_000).map(|d| d.to_string()).collect();
+    let huge = format!(
+        "name = \"huge\"\nslopes_deg = [{}]\ndistances_m = [{}]\nrepetitions = 10000\n",
+        (0..=60_000)
+            .map(|i| format!("{}", i as f64 / 1000.0 - 30.0))
+            .collect::<Vec<_>>()
+            .join(","),
+        distances.join(",")
+    );
+    let campaign = serde_json::json!({"op": "submit", "job": {
+        "kind": "campaign", "path": "/lab/huge.toml", "toml": huge}})
+    .to_string();
+    let brake = |w: f64, t: f64| {
+        format!(
+            r#"{{"op":"submit","job":{{"kind":"brake","omega_rad_s":{w:e},"brake_time_s":{t:e},"slope_deg":null,"distance_m":null}}}}"#
+        )
+    };
+    let traverse = |d: &str, hop: &str| {
+        format!(
+            r#"{{"op":"submit","job":{{"kind":"traverse","distance_m":{d},"tolerance_m":5.0,"slope_deg":0.0,"max_hop_m":{hop}}}}}"#
+        )
+    };
+    let cases: Vec<(String, &str)> = vec![
+        (traverse("1e12", "null"), "more than the 1000"),
+        (traverse("385.0", "1e-9"), "traverse"),
+        (brake(1e9, 0.2), "above what the motor reaches"),
+        (brake(300.0, 1e9), "brake time"),
+        (
+            campaign,
+            "60001 slopes x 10000 distances x 10000 repetitions",
+        ),
+    ];
+    let lines: Vec<&[u8]> = cases.iter().map(|(l, _)| l.as_bytes()).collect();
+    for (reply, (_, expect)) in ask_raw(&d.socket, &lines).iter().zip(&cases) {
+        assert_eq!(reply["code"], "invalid_job", "{reply}");
+        let msg = reply["message"].as_str().unwrap();
+        assert!(msg.contains(expect), "{expect}: {msg}");
+    }
+    // Nothing was queued: only the job failed at start-up.
+    let jobs = d.json(&["jobs", "--json"]);
+    assert_eq!(jobs["jobs"].as_array().unwrap().len(), 1, "{jobs}");
+
+    // Unknown fields and a line that is not UTF-8 are answered on a connection that
+    // goes on serving.
+    let replies = ask_raw(
+        &d.socket,
+        &[
+            br#"{"op":"status","x":1}"#,
+            b"{\"op\":\"jobs\xfe\"}",
+            br#"{"op":"status"}"#,
+        ],
+    );
+    assert_eq!(replies[0]["code"], "bad_request", "{}", replies[0]);
+    assert!(
+        replies[0]["message"].as_str().unwrap().contains("`x`"),
+        "{}",
+        replies[0]
+    );
+    assert_eq!(replies[1]["code"], "bad_request", "{}", replies[1]);
+    assert!(
+        replies[1]["message"]
+            .as_str()
+            .unwrap()
+            .contains("not UTF-8"),
+        "{}",
+        replies[1]
+    );
+    assert_eq!(replies[2]["reply"], "status", "{}", replies[2]);
+
+    // `hopbench status | head -1` once head has gone: a quiet end.
+    let o =
+        crate::model::with_closed_stdout(hopbench().args(["status", "--socket"]).arg(&d.socket));
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    assert!(stderr(&o).is_empty(), "{}", stderr(&o));
+}

@@ -377,3 +377,83 @@ fn plan_traverse_385() {
     let t = stdout(&run(&["plan", "--traverse", "385", "--slope", "0"]));
     assert!(t.contains("4 hop(s)"), "{t}");
 }
+
+#[test]
+fn plan_refuses_a_traverse_of_too_many_hops_before_planning_it() {
+    for args in [
+        [
+            "plan",
+            "--traverse",
+            "1e12",
+            "--slope",
+            "0",
+            "--max-hop",
+            "100",
+        ],
+        [
+            "plan",
+            "--traverse",
+            "385",
+            "--slope",
+            "0",
+            "--max-hop",
+            "1e-9",
+        ],
+    ] {
+        let o = run(&args);
+        assert_eq!(o.status.code(), Some(2), "{args:?}: {}", stderr(&o));
+        let e = stderr(&o);
+        assert!(e.contains("more than the 1000"), "{args:?}: {e}");
+    }
+}
+
+/// A `hopbench` whose stdout is a pipe nobody reads any more (`... | head -1` after
+/// head has exited).
+pub(crate) fn with_closed_stdout(cmd: &mut std::process::Command) -> std::process::Output {
+    use std::os::fd::{FromRawFd, OwnedFd};
+    let mut fds = [0; 2];
+    // SAFETY: pipe writes two new descriptors into the array it is given.
+    assert_eq!(unsafe { libc::pipe(fds.as_mut_ptr()) }, 0);
+    // SAFETY: both descriptors were just created and are owned here alone.
+    let (read, write) = unsafe { (OwnedFd::from_raw_fd(fds[0]), OwnedFd::from_raw_fd(fds[1])) };
+    drop(read);
+    cmd.stdout(std::process::Stdio::from(write))
+        .output()
+        .expect("hopbench runs")
+}
+
+#[test]
+fn output_into_a_closed_pipe_ends_quietly() {
+    for args in [
+        &["design"][..],
+        &["plan", "--table", "--slope", "20"],
+        &["info"],
+    ] {
+        let o = with_closed_stdout(crate::common::hopbench().args(args));
+        let e = stderr(&o);
+        assert_eq!(o.status.code(), Some(0), "{args:?}: {e}");
+        assert!(!e.contains("panicked") && e.is_empty(), "{args:?}: {e}");
+    }
+}
+
+#[test]
+fn info_and_devices_use_the_robot_file_or_refuse_it() {
+    let weak = robot_file(
+        "info-weak",
+        "supply_voltage_v = 24.0",
+        "supply_voltage_v = 12.0",
+    );
+    let v = json(&["--robot", &weak, "info", "--json"]);
+    assert_eq!(v["robot"], weak.as_str());
+    assert_eq!(f(&v, "supply_voltage_v"), 12.0);
+    let default = json(&["info", "--json"]);
+    assert_eq!(default["robot"], Value::Null);
+    assert!(f(&default, "max_motor_speed_rad_s") > f(&v, "max_motor_speed_rad_s"));
+    let unknown = robot_file("info-unknown", "[bench]\n", "[bench]\nsupply_amps = 3\n");
+    for cmd in ["info", "devices"] {
+        let e = refused(&["--robot", "/nonexistent/robot.toml", cmd]);
+        assert!(e.contains("/nonexistent/robot.toml"), "{cmd}: {e}");
+        let e = refused(&["--robot", &unknown, cmd]);
+        assert!(e.contains("supply_amps"), "{cmd}: {e}");
+    }
+}

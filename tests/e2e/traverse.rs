@@ -165,3 +165,27 @@ fn a_resume_with_other_parameters_is_refused_and_flies_nothing() {
     assert!(stderr(&out).contains("--resume"), "{}", stderr(&out));
     assert_eq!(journaled(&dir), before, "nothing was flown");
 }
+
+#[test]
+fn a_traverse_of_too_many_hops_is_refused_before_anything_moves() {
+    let dir = scratch_dir("traverse-bounded");
+    let out = dir.join("out");
+    let o = run(&[
+        "traverse",
+        "--distance",
+        "1e12",
+        "--slope",
+        "0",
+        "--device",
+        "mock",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+    let e = stderr(&o);
+    assert!(
+        e.contains("needs 10000000000 hops, more than the 1000"),
+        "{e}"
+    );
+    assert!(!out.exists(), "nothing written, nothing flown");
+}

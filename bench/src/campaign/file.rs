@@ -14,6 +14,13 @@ use toml::Spanned;
 /// Steepest slope a campaign may ask for, deg (either sign); the paper's range.
 pub const MAX_SLOPE_DEG: f64 = 30.0;
 
+/// Experiments a campaign may hold unless its file sets `max_experiments`: ten
+/// times the paper's 1092, a day and a half on a bench at 12 s an experiment.
+pub const DEFAULT_MAX_EXPERIMENTS: u64 = 10_000;
+/// Highest `max_experiments` a campaign file may set: the plan, journal and report
+/// of a campaign are held in memory, so no file may ask for more than this.
+pub const MAX_EXPERIMENTS_CEILING: u64 = 1_000_000;
+
 /// Why a campaign file was refused.
 #[derive(Debug, thiserror::Error)]
 pub enum CampaignFileError {
@@ -132,6 +139,7 @@ struct RawCampaign {
     distances_m: Option<Spanned<Vec<Spanned<f64>>>>,
     repetitions: Option<Spanned<i64>>,
     experiment: Option<Spanned<Vec<Spanned<RawExperiment>>>>,
+    max_experiments: Option<Spanned<i64>>,
     #[serde(default)]
     order: Order,
     seed: Option<Spanned<i64>>,
@@ -269,9 +277,10 @@ impl Campaign {
         })?;
 
         let name = raw.name.get_ref().trim().to_string();
-        if name.is_empty() {
-            return Err(cx.err(raw.name.span(), "name must not be empty"));
+        if let Err(rule) = check_name(&name) {
+            return Err(cx.err(raw.name.span(), format!("name {name:?} {rule}")));
         }
+        let limit = experiment_limit(&cx, raw.max_experiments.as_ref())?;
 
         let points = match (&raw.experiment, &raw.slopes_deg, &raw.distances_m) {
             (Some(list), None, None) => {
@@ -281,10 +290,10 @@ impl Campaign {
                         "top-level repetitions belongs to a grid; give each [[experiment]] its own",
                     ));
                 }
-                explicit_points(&cx, list)?
+                explicit_points(&cx, list, limit)?
             }
             (None, Some(slopes), Some(distances)) => {
-                grid_points(&cx, slopes, distances, raw.repetitions.as_ref())?
+                grid_points(&cx, slopes, distances, raw.repetitions.as_ref(), limit)?
             }
             (Some(list), _, _) => {
                 return Err(cx.err(
@@ -447,11 +456,97 @@ fn non_negative(
     }
 }
 
+/// Checks a campaign name before it names a folder (`campaign-runs/NAME-TIME`):
+/// one plain file name. The error is the rule it breaks.
+pub fn check_name(name: &str) -> Result<(), &'static str> {
+    if name.is_empty() {
+        Err("must not be empty")
+    } else if name.contains(['/', '\\']) {
+        Err("must not contain a path separator ('/' or '\\')")
+    } else if name.contains("..") {
+        Err("must not contain '..'")
+    } else if name == "." {
+        Err("must not be '.'")
+    } else if name.chars().any(char::is_control) {
+        Err("must not contain control characters")
+    } else if name.len() > 200 {
+        Err("must be at most 200 bytes long (it names a folder)")
+    } else {
+        Ok(())
+    }
+}
+
+/// The campaign's cap on experiments: `max_experiments` when the file sets it (at
+/// most [`MAX_EXPERIMENTS_CEILING`]), else [`DEFAULT_MAX_EXPERIMENTS`].
+fn experiment_limit(cx: &Ctx, v: Option<&Spanned<i64>>) -> Result<u64, CampaignFileError> {
+    match v {
+        None => Ok(DEFAULT_MAX_EXPERIMENTS),
+        Some(m) => {
+            let n = *m.get_ref();
+            if n < 1 || n as u64 > MAX_EXPERIMENTS_CEILING {
+                return Err(cx.err(
+                    m.span(),
+                    format!("max_experiments {n} must be in 1..={MAX_EXPERIMENTS_CEILING}"),
+                ));
+            }
+            Ok(n as u64)
+        }
+    }
+}
+
+/// Refuses a campaign of `count` experiments (`None`: more than a `u64` holds) above
+/// `limit`, pointing at `span`; counted before any point is made.
+fn within_limit(
+    cx: &Ctx,
+    span: Range<usize>,
+    what: String,
+    count: Option<u64>,
+    limit: u64,
+) -> Result<(), CampaignFileError> {
+    match count {
+        Some(n) if n <= limit => Ok(()),
+        _ => Err(cx.err(
+            span,
+            format!(
+                "{what}: more than the {limit} experiments this campaign may hold; \
+                 split it, or set max_experiments (at most {MAX_EXPERIMENTS_CEILING}) \
+                 if the lab needs more"
+            ),
+        )),
+    }
+}
+
+/// Checks that no value is listed twice, in O(n log n): the error points at the
+/// second occurrence in the file.
+fn no_duplicates(
+    cx: &Ctx,
+    values: &[f64],
+    items: &[Spanned<f64>],
+    what: &str,
+    unit: &str,
+) -> Result<(), CampaignFileError> {
+    let mut order: Vec<usize> = (0..values.len()).collect();
+    order.sort_by(|&a, &b| values[a].total_cmp(&values[b]).then(a.cmp(&b)));
+    let twice = order
+        .windows(2)
+        .filter(|w| values[w[0]] == values[w[1]])
+        .map(|w| w[1])
+        .min();
+    match twice {
+        Some(i) => Err(cx.err(
+            items[i].span(),
+            format!("{what} {} {unit} is listed twice", values[i]),
+        )),
+        None => Ok(()),
+    }
+}
+
 fn grid_points(
     cx: &Ctx,
     slopes: &Spanned<Vec<Spanned<f64>>>,
     distances: &Spanned<Vec<Spanned<f64>>>,
     repetitions: Option<&Spanned<i64>>,
+    limit: u64,
 ) -> Result<Vec<Point>, CampaignFileError> {
     if slopes.get_ref().is_empty() {
         return Err(cx.err(slopes.span(), "slopes_deg is an empty list"));
@@ -463,22 +558,30 @@ fn grid_points(
         Some(r) => count(cx, r, "repetitions", 1, 10_000)?,
         None => 1,
     };
-    let mut ss = Vec::new();
-    for s in slopes.get_ref() {
-        let v = slope(cx, s)?;
-        if ss.contains(&v) {
-            return Err(cx.err(s.span(), format!("slope {v} deg is listed twice")));
-        }
-        ss.push(v);
-    }
-    let mut ds = Vec::new();
-    for d in distances.get_ref() {
-        let v = distance(cx, d)?;
-        if ds.contains(&v) {
-            return Err(cx.err(d.span(), format!("distance {v} m is listed twice")));
-        }
-        ds.push(v);
-    }
+    let (n_s, n_d) = (
+        slopes.get_ref().len() as u64,
+        distances.get_ref().len() as u64,
+    );
+    within_limit(
+        cx,
+        slopes.span(),
+        format!("a grid of {n_s} slopes x {n_d} distances x {reps} repetitions"),
+        n_s.checked_mul(n_d)
+            .and_then(|n| n.checked_mul(u64::from(reps))),
+        limit,
+    )?;
+    let ss = slopes
+        .get_ref()
+        .iter()
+        .map(|s| slope(cx, s))
+        .collect::<Result<Vec<_>, _>>()?;
+    no_duplicates(cx, &ss, slopes.get_ref(), "slope", "deg")?;
+    let ds = distances
+        .get_ref()
+        .iter()
+        .map(|d| distance(cx, d))
+        .collect::<Result<Vec<_>, _>>()?;
+    no_duplicates(cx, &ds, distances.get_ref(), "distance", "m")?;
     Ok(ss
         .iter()
         .flat_map(|&s| {
@@ -494,9 +597,23 @@ fn grid_points(
 fn explicit_points(
     cx: &Ctx,
     list: &Spanned<Vec<Spanned<RawExperiment>>>,
+    limit: u64,
 ) -> Result<Vec<Point>, CampaignFileError> {
     if list.get_ref().is_empty() {
         return Err(cx.err(list.span(), "the experiment list is empty"));
+    }
+    let mut total = 0u64;
+    for e in list.get_ref() {
+        let reps = e.get_ref().repetitions.as_ref().map_or(1, |r| *r.get_ref());
+        // A negative count is refused with its line below; here it only adds 0.
+        total = total.saturating_add(u64::try_from(reps).unwrap_or(0));
+        within_limit(
+            cx,
+            e.span(),
+            format!("the [[experiment]] tables up to this one hold {total} experiments"),
+            Some(total),
+            limit,
+        )?;
     }
     list.get_ref()
         .iter()
@@ -738,6 +855,102 @@ max_attempts = 3
             line_of("name = \"x\"\nslopes_deg = [0]\ndistances_m = [5]\n[controller]\nk1 = 1\nsettling_time_s = 0.1\n"),
             4
         );
+    }
+
+    #[test]
+    fn huge_grids_are_refused_by_count_before_any_point_is_made() {
+        // 60001 distinct slopes in -30..30, 10000 distances, 10000 repetitions:
+        // 6e12 experiments, refused by arithmetic (materialised, the points alone
+        // would need 144 TB).
+        let slopes: Vec<String> = (0..=60_000)
+            .map(|i| format!("{}", i as f64 / 1000.0 - 30.0))
+            .collect();
+        let distances: Vec<String> = (1..=10_000).map(|d| d.to_string()).collect();
+        let text = format!(
+            "name = \"huge\"\nslopes_deg = [{}]\ndistances_m = [{}]\nrepetitions = 10000\n",
+            slopes.join(", "),
+            distances.join(", ")
+        );
+        let err = parse(&text).unwrap_err();
+        let msg = err.to_string();
+        assert_eq!(err.line(), Some(2), "{msg}");
+        assert!(
+            msg.contains("60001 slopes x 10000 distances x 10000 repetitions")
+                && msg.contains("more than the 10000 experiments")
+                && msg.contains("max_experiments"),
+            "{msg}"
+        );
+        // A grid at the default cap passes; one above it needs max_experiments.
+        let grid = |n: usize, extra: &str| {
+            let d: Vec<String> = (1..=n).map(|d| d.to_string()).collect();
+            format!(
+                "name = \"g\"\n{extra}slopes_deg = [0, 10]\ndistances_m = [{}]\nrepetitions = 5\n",
+                d.join(",")
+            )
+        };
+        assert_eq!(parse(&grid(1000, "")).unwrap().experiment_count(), 10_000);
+        let over = parse(&grid(1001, "")).unwrap_err().to_string();
+        assert!(
+            over.contains("10010 experiments") || over.contains("x 5 repetitions"),
+            "{over}"
+        );
+        assert_eq!(
+            parse(&grid(1001, "max_experiments = 20000\n"))
+                .unwrap()
+                .experiment_count(),
+            10_010
+        );
+        // The override has a hard ceiling, refused with its line.
+        let e = parse(&grid(1, "max_experiments = 1000001\n")).unwrap_err();
+        assert_eq!(e.line(), Some(2));
+        assert!(e.to_string().contains("1..=1000000"), "{e}");
+        // Explicit lists are counted table by table.
+        let mut list = String::from("name = \"l\"\nmax_experiments = 3\n");
+        for d in [5, 6] {
+            list.push_str(&format!(
+                "[[experiment]]\nslope_deg = 0\ndistance_m = {d}\nrepetitions = 2\n"
+            ));
+        }
+        let e = parse(&list).unwrap_err();
+        assert_eq!(e.line(), Some(7), "{e}");
+        assert!(e.to_string().contains("hold 4 experiments"), "{e}");
+    }
+
+    #[test]
+    fn duplicates_in_long_lists_are_found_with_their_line() {
+        let slopes: Vec<String> = (0..5000)
+            .map(|i| format!("{}", i as f64 / 1000.0))
+            .collect();
+        let text = format!(
+            "name = \"d\"\nmax_experiments = 100000\ndistances_m = [5]\nslopes_deg = [\n{},\n2.5]\n",
+            slopes.join(",\n")
+        );
+        let e = parse(&text).unwrap_err();
+        assert!(
+            e.to_string().contains("slope 2.5 deg is listed twice"),
+            "{e}"
+        );
+        assert_eq!(e.line(), Some(5005));
+    }
+
+    #[test]
+    fn names_are_plain_file_names() {
+        for (name, rule) in [
+            ("../../evil", "path separator"),
+            ("a/b", "path separator"),
+            ("a\\\\b", "path separator"),
+            ("..", "'..'"),
+            ("x..y", "'..'"),
+            (".", "'.'"),
+            ("  ", "empty"),
+            ("tab\there", "control"),
+        ] {
+            let text = format!("slopes_deg = [0]\ndistances_m = [5]\nname = \"{name}\"\n");
+            let e = parse(&text).unwrap_err();
+            assert_eq!(e.line(), Some(3), "{name}: {e}");
+            assert!(e.to_string().contains(rule), "{name}: {e}");
+        }
+        assert!(check_name("quick-2 (new bearing)").is_ok());
     }
 
     #[test]

@@ -97,6 +97,17 @@ pub enum RunFolderError {
         /// What the system said.
         source: std::io::Error,
     },
+    /// A stored input could not be written (full disk, read-only folder); nothing
+    /// is left under its name.
+    #[error("{op} {path}: {source}")]
+    Write {
+        /// What was being done: creating, writing, syncing or renaming into place.
+        op: &'static str,
+        /// The file.
+        path: PathBuf,
+        /// What the system said.
+        source: std::io::Error,
+    },
     /// A new run in a folder that already holds recordings.
     #[error("{0}: already holds recordings; choose an empty --out folder")]
     Occupied(PathBuf),
@@ -150,12 +161,37 @@ fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> RunFolderError + '_ {
     }
 }
 
-/// Writes `bytes` to `path` and syncs them to disk before returning.
+/// Writes `bytes` to `path` atomically and syncs them to disk before returning:
+/// into `path.tmp` first, renamed over `path` once complete, so a full disk or a
+/// crash never leaves a short or empty file under the real name (the temporary file
+/// is removed when the write fails).
 pub fn write_synced(path: &Path, bytes: &[u8]) -> Result<(), RunFolderError> {
-    let mut f = std::fs::File::create(path).map_err(io_err(path))?;
-    f.write_all(bytes)
-        .and_then(|()| f.sync_all())
-        .map_err(io_err(path))
+    write_synced_with(path, bytes, |f, b| f.write_all(b))
+}
+
+/// [`write_synced`] with the write of the contents given (tests inject a failing
+/// one, as a full disk would be).
+fn write_synced_with(
+    path: &Path,
+    bytes: &[u8],
+    write: impl FnOnce(&mut std::fs::File, &[u8]) -> std::io::Result<()>,
+) -> Result<(), RunFolderError> {
+    let mut tmp = path.as_os_str().to_owned();
+    tmp.push(".tmp");
+    let tmp = PathBuf::from(tmp);
+    let failed = |op: &'static str, source: std::io::Error| {
+        let _ = std::fs::remove_file(&tmp);
+        RunFolderError::Write {
+            op,
+            path: path.to_path_buf(),
+            source,
+        }
+    };
+    let mut f = std::fs::File::create(&tmp).map_err(|e| failed("creating", e))?;
+    write(&mut f, bytes).map_err(|e| failed("writing", e))?;
+    f.sync_all().map_err(|e| failed("syncing", e))?;
+    drop(f);
+    std::fs::rename(&tmp, path).map_err(|e| failed("renaming into place", e))
 }
 
 /// Opens `dir` for a new run, or with `resume` for continuing the journaled one.
@@ -267,6 +303,38 @@ mod tests {
 
     const KEY: &str = "key.json";
     const OTHER: &str = "other.toml";
+
+    #[test]
+    fn a_full_disk_names_the_file_and_leaves_nothing_under_its_name() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("campaign.toml");
+        // The disk fills after the first bytes, as a real write would fail.
+        let e = write_synced_with(&path, b"name = \"x\"\n", |f, b| {
+            f.write_all(&b[..4])?;
+            Err(std::io::Error::from_raw_os_error(libc::ENOSPC))
+        })
+        .unwrap_err();
+        assert_eq!(
+            e.to_string(),
+            format!(
+                "writing {}: No space left on device (os error 28)",
+                path.display()
+            )
+        );
+        assert!(!path.exists(), "no short file under the real name");
+        assert_eq!(
+            std::fs::read_dir(dir.path()).unwrap().count(),
+            0,
+            "temp removed"
+        );
+        // An earlier complete file stays whole.
+        write_synced(&path, b"old").unwrap();
+        assert!(
+            write_synced_with(&path, b"new", |_, _| Err(std::io::ErrorKind::Other.into())).is_err()
+        );
+        assert_eq!(std::fs::read(&path).unwrap(), b"old");
+        assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 1);
+    }
 
     fn inputs<'a>(kind: RunKind, key: &'a [u8], others: &'a [StoredInput<'a>]) -> RunInputs<'a> {
         RunInputs {

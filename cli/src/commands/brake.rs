@@ -304,7 +304,7 @@ fn report(
             "replay": replay_json,
             "recording": path,
         });
-        println!("{}", serde_json::to_string_pretty(&v)?);
+        outln!("{}", serde_json::to_string_pretty(&v)?);
         return Ok(());
     }
     let commanded = match spec.brake {
@@ -315,53 +315,56 @@ fn report(
         x.map(|v| format!("{v:.prec$} {unit}"))
             .unwrap_or_else(|| "not measured".into())
     };
-    println!(
+    outln!(
         "device          {device}: firmware {} ({}), id {}",
         info.firmware_version,
         info.build_id,
         info.device_id_hex()
     );
     match (&o.outcome, &o.reason) {
-        (Outcome::Completed, _) => println!("experiment      {}: completed", o.id),
-        (_, r) => println!(
+        (Outcome::Completed, _) => outln!("experiment      {}: completed", o.id),
+        (_, r) => outln!(
             "experiment      {}: ABORTED: {}",
             o.id,
             r.as_deref().unwrap_or("no reason given")
         ),
     }
-    println!(
+    outln!(
         "omega_f         {} (target {:.2} rad/s{})",
         opt(o.omega_f_rad_s, "rad/s", 2),
         spec.omega_rad_s,
         if o.settled { "" } else { ", did not settle" }
     );
-    println!(
+    outln!(
         "braking time    {} ({commanded})",
         opt(o.braking_time_s, "s", 4)
     );
     if let Some(why) = &o.not_measured {
-        println!("not measured    {why}");
+        outln!("not measured    {why}");
     }
-    println!("peak current    {:.3} A", o.peak_current_a);
-    println!(
+    outln!("peak current    {:.3} A", o.peak_current_a);
+    outln!(
         "samples         {} recorded, {} lost (decimation {}), {:.3} s of device time",
-        o.samples, o.samples_lost, spec.decimation, o.duration_s
+        o.samples,
+        o.samples_lost,
+        spec.decimation,
+        o.duration_s
     );
-    println!("link (host)     {}", link_line(&o.host_link));
+    outln!("link (host)     {}", link_line(&o.host_link));
     match &o.device_link {
         Some(l) => {
-            println!("link (device)   {}", link_line(l));
-            println!(
+            outln!("link (device)   {}", link_line(l));
+            outln!(
                 "ticks (device)  {} overruns, longest {} µs of the {} µs period",
                 l.tick_overruns,
                 l.longest_tick_us,
                 session.info().sample_time_us
             );
         }
-        None => println!("link (device)   not read (link lost)"),
+        None => outln!("link (device)   not read (link lost)"),
     }
     match scored {
-        Ok(r) => println!(
+        Ok(r) => outln!(
             "verdict         {}{}",
             r.verdict.as_str(),
             r.reason
@@ -369,10 +372,10 @@ fn report(
                 .map(|why| format!(": {why}"))
                 .unwrap_or_default()
         ),
-        Err(e) => println!("verdict         not scored: {e}"),
+        Err(e) => outln!("verdict         not scored: {e}"),
     }
     if let Some((r, l, _)) = landing {
-        println!(
+        outln!(
             "hop             on {:.1} deg lands at {:.2} m{} (launch {:.2} deg at {:.4} m/s, flight {:.0} s)",
             r.slope_deg.unwrap_or(0.0),
             l.distance_m,
@@ -384,6 +387,6 @@ fn report(
             l.flight_time_s
         );
     }
-    println!("recording       {}", path.display());
+    outln!("recording       {}", path.display());
     Ok(())
 }

@@ -127,9 +127,9 @@ pub fn run(args: Args, global: &Global) -> anyhow::Result<ExitCode> {
 fn check(args: CheckArgs, global: &Global) -> anyhow::Result<ExitCode> {
     let prepared = Prepared::load(&args.file, global.robot.as_deref())?;
     if args.json {
-        println!("{}", prepared.plan.to_json());
+        outln!("{}", prepared.plan.to_json());
     } else {
-        print!("{}", prepared.plan.render());
+        out!("{}", prepared.plan.render());
     }
     Ok(ExitCode::SUCCESS)
 }
@@ -147,8 +147,8 @@ fn run_campaign(args: RunArgs, global: &Global) -> anyhow::Result<ExitCode> {
         (None, true) => latest_run(&prepared.campaign.name)?,
     };
     if !args.json {
-        print!("{}", prepared.plan.render());
-        println!("output folder: {}", out.display());
+        out!("{}", prepared.plan.render());
+        outln!("output folder: {}", out.display());
     }
     let options = RunOptions {
         target: Target::from_spec(&args.device)?,
@@ -215,19 +215,19 @@ fn show_progress(bar: &ProgressBar, p: Progress<'_>) {
 
 fn print_text(prepared: &Prepared, s: &RunSummary) {
     if let Some(report) = &s.report {
-        print!("{}", report.render_table());
+        out!("{}", report.render_table());
     }
     if s.resumed_attempts > 0 {
-        println!(
+        outln!(
             "resumed: {} attempt(s) were already journaled",
             s.resumed_attempts
         );
     }
     let retried = s.retried();
     if !retried.is_empty() {
-        println!("retried ({}):", retried.len());
+        outln!("retried ({}):", retried.len());
         for e in retried {
-            println!(
+            outln!(
                 "  {} attempt {}: {}",
                 e.id,
                 e.attempt,
@@ -237,19 +237,19 @@ fn print_text(prepared: &Prepared, s: &RunSummary) {
     }
     let invalid = s.still_invalid();
     if !invalid.is_empty() {
-        println!(
+        outln!(
             "still invalid after {} attempt(s) ({}):",
             prepared.campaign.max_attempts,
             invalid.len()
         );
         for e in invalid {
-            println!("  {}: {}", e.id, e.reason.as_deref().unwrap_or("invalid"));
+            outln!("  {}: {}", e.id, e.reason.as_deref().unwrap_or("invalid"));
         }
     }
     if !prepared.plan.skipped.is_empty() {
-        println!("skipped (the planner cannot fly them):");
+        outln!("skipped (the planner cannot fly them):");
         for p in &prepared.plan.skipped {
-            println!("  {p}");
+            outln!("  {p}");
         }
     }
     let ratio = if s.wall_s > 0.0 {
@@ -257,7 +257,7 @@ fn print_text(prepared: &Prepared, s: &RunSummary) {
     } else {
         0.0
     };
-    println!(
+    outln!(
         "flew {} attempt(s) on {} worker(s): {:.1} s of device time in {:.2} s wall ({:.0}x); \
          recordings in {}",
         s.flown.len(),
@@ -285,7 +285,7 @@ fn print_json(prepared: &Prepared, s: &RunSummary) -> anyhow::Result<()> {
         "wall_s": s.wall_s,
         "report": s.report.as_ref().map(|r| r.to_json()),
     });
-    println!("{}", serde_json::to_string_pretty(&v)?);
+    outln!("{}", serde_json::to_string_pretty(&v)?);
     Ok(())
 }
 

@@ -20,7 +20,7 @@ pub fn run(args: Args, _global: &Global) -> anyhow::Result<ExitCode> {
     runtime()?.block_on(async {
         let mut c = args.connect.connect().await?;
         if let Reply::Cancelled { job } = c.request(&Request::Cancel { id: args.id }).await? {
-            println!("job {} cancelled ({})", job.id, job.spec.describe());
+            outln!("job {} cancelled ({})", job.id, job.spec.describe());
         }
         Ok(ExitCode::SUCCESS)
     })

@@ -89,6 +89,7 @@ pub fn run(args: Args, global: &Global) -> anyhow::Result<ExitCode> {
     config.listen = args.listen;
     config.token = args.token;
     config.foxglove = args.foxglove;
+    config.robot = global.robot.clone();
     let rt = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(2)
         .enable_all()

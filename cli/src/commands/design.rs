@@ -146,7 +146,7 @@ pub fn run(args: Args, global: &Global) -> anyhow::Result<ExitCode> {
     };
     let d = design(&plant, &poles, &sim)?;
     if args.json {
-        println!("{}", serde_json::to_string_pretty(&to_json(&d))?);
+        outln!("{}", serde_json::to_string_pretty(&to_json(&d))?);
     } else {
         print_text(&d, &sim);
     }
@@ -171,45 +171,53 @@ pub fn to_json(d: &Design) -> serde_json::Value {
 }
 
 fn print_text(d: &Design, sim: &SimSpec) {
-    println!("sample time  Ts = {} s", d.ts);
-    println!(
+    outln!("sample time  Ts = {} s", d.ts);
+    outln!(
         "Phi   = [[{:.4}, {:.4}], [{:.4}, {:.4}]]",
         d.phi[(0, 0)],
         d.phi[(0, 1)],
         d.phi[(1, 0)],
         d.phi[(1, 1)]
     );
-    println!("Gamma = [{:.4}, {:.4}]", d.gamma[0], d.gamma[1]);
-    println!(
+    outln!("Gamma = [{:.4}, {:.4}]", d.gamma[0], d.gamma[1]);
+    outln!(
         "K     = [{:.4}, {:.4}]   (discrete, Ackermann)",
-        d.k[0], d.k[1]
+        d.k[0],
+        d.k[1]
     );
-    println!("G     = {:.4}   (dC21)", d.g);
+    outln!("G     = {:.4}   (dC21)", d.g);
     if let (Some(k), Some(g)) = (d.k_continuous, d.g_continuous) {
-        println!(
+        outln!(
             "Kc    = [{:.4}, {:.4}]   (continuous, Ackermann)",
-            k[0], k[1]
+            k[0],
+            k[1]
         );
-        println!("Gc    = {g:.4}   (dC20)");
+        outln!("Gc    = {g:.4}   (dC20)");
     }
-    println!(
+    outln!(
         "poles z = {}, {}",
         c_text(&d.poles_z[0]),
         c_text(&d.poles_z[1])
     );
-    println!(
+    outln!(
         "poles s = {}, {}",
         c_text(&d.poles_s[0]),
         c_text(&d.poles_s[1])
     );
     match d.settling_time_s {
-        Some(t) => println!(
+        Some(t) => outln!(
             "step to {} rad/s at +/-{} V: settling (2 %) {:.4} s, overshoot {:.2} %",
-            sim.step_rad_s, sim.supply_v, t, d.overshoot_pct
+            sim.step_rad_s,
+            sim.supply_v,
+            t,
+            d.overshoot_pct
         ),
-        None => println!(
+        None => outln!(
             "step to {} rad/s at +/-{} V: not settled within {} s, overshoot {:.2} %",
-            sim.step_rad_s, sim.supply_v, sim.duration_s, d.overshoot_pct
+            sim.step_rad_s,
+            sim.supply_v,
+            sim.duration_s,
+            d.overshoot_pct
         ),
     }
 }

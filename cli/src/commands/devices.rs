@@ -12,24 +12,29 @@ pub struct Args {
     pub json: bool,
 }
 
-/// Lists the ports.
-pub fn run(args: Args, _global: &Global) -> anyhow::Result<ExitCode> {
+/// Lists the ports. A `--robot FILE` is checked (refused when it cannot be read or
+/// parsed), as for the commands that fly: the listing itself does not depend on it.
+pub fn run(args: Args, global: &Global) -> anyhow::Result<ExitCode> {
+    hopbench_model::params::Params::load_or_default(global.robot.as_deref())?;
     let ports = list_ports()?;
     if args.json {
-        println!("{}", serde_json::to_string_pretty(&ports)?);
+        outln!("{}", serde_json::to_string_pretty(&ports)?);
         return Ok(ExitCode::SUCCESS);
     }
     if ports.is_empty() {
-        println!("no serial ports found");
+        outln!("no serial ports found");
         return Ok(ExitCode::SUCCESS);
     }
     let hex = |v: Option<u16>| v.map(|v| format!("{v:04x}")).unwrap_or_else(|| "-".into());
-    println!(
+    outln!(
         "{:<24} {:>4} {:>4}  {:<20} PRODUCT",
-        "PORT", "VID", "PID", "SERIAL"
+        "PORT",
+        "VID",
+        "PID",
+        "SERIAL"
     );
     for p in &ports {
-        println!(
+        outln!(
             "{:<24} {:>4} {:>4}  {:<20} {}{}",
             p.path,
             hex(p.vid),

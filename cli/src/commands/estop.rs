@@ -23,7 +23,7 @@ pub fn run(args: Args, _global: &Global) -> anyhow::Result<ExitCode> {
             aborted_job,
         } = c.request(&Request::EmergencyStop).await?
         {
-            println!(
+            outln!(
                 "emergency stop {}; {}; queue paused (resume with `hopbench jobs --resume`)",
                 if device_reached {
                     "sent to the device"

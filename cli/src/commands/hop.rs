@@ -96,21 +96,22 @@ pub fn run(args: Args, global: &Global) -> anyhow::Result<ExitCode> {
     };
     let h = forward(&params, args.omega, brake, args.slope)?;
     if args.json {
-        println!("{}", serde_json::to_string_pretty(&prediction_json(&h))?);
+        outln!("{}", serde_json::to_string_pretty(&prediction_json(&h))?);
     } else {
-        println!(
+        outln!(
             "omega_f        {:.2} rad/s on {:.2} deg",
-            h.omega_f_rad_s, h.slope_deg
+            h.omega_f_rad_s,
+            h.slope_deg
         );
         match h.brake_torque_nm {
-            Some(t) => println!("brake          {:.4} s at {:.4} N m", h.brake_time_s, t),
-            None => println!("brake          instant"),
+            Some(t) => outln!("brake          {:.4} s at {:.4} N m", h.brake_time_s, t),
+            None => outln!("brake          instant"),
         }
-        println!("deflection     {:.2} deg", h.deflection_deg);
-        println!("launch angle   {:.2} deg", h.launch_angle_deg);
-        println!("launch speed   {:.2} cm/s", h.launch_speed_m_s * 100.0);
-        println!("distance       {:.2} m", h.distance_m);
-        println!("flight time    {:.1} s", h.flight_time_s);
+        outln!("deflection     {:.2} deg", h.deflection_deg);
+        outln!("launch angle   {:.2} deg", h.launch_angle_deg);
+        outln!("launch speed   {:.2} cm/s", h.launch_speed_m_s * 100.0);
+        outln!("distance       {:.2} m", h.distance_m);
+        outln!("flight time    {:.1} s", h.flight_time_s);
     }
     Ok(ExitCode::SUCCESS)
 }
@@ -136,26 +137,32 @@ fn sweep(params: &Params, args: &Args, range: &str) -> anyhow::Result<ExitCode> 
                 Err(e) => json!({ "brake_torque_nm": tau, "error": e.to_string() }),
             })
             .collect();
-        println!("{}", serde_json::to_string_pretty(&v)?);
+        outln!("{}", serde_json::to_string_pretty(&v)?);
     } else {
-        println!(
+        outln!(
             "{:>12}  {:>10}  {:>12}  {:>10}",
-            "torque [Nm]", "dt [s]", "angle [deg]", "d_h [m]"
+            "torque [Nm]",
+            "dt [s]",
+            "angle [deg]",
+            "d_h [m]"
         );
         for (tau, r) in &points {
             match r {
-                Ok(h) => println!(
+                Ok(h) => outln!(
                     "{:>12.4}  {:>10.4}  {:>12.2}  {:>10.2}",
-                    tau, h.brake_time_s, h.launch_angle_deg, h.distance_m
+                    tau,
+                    h.brake_time_s,
+                    h.launch_angle_deg,
+                    h.distance_m
                 ),
-                Err(_) => println!("{tau:>12.4}  no hop: the launch angle would be <= 0"),
+                Err(_) => outln!("{tau:>12.4}  no hop: the launch angle would be <= 0"),
             }
         }
     }
     if let Some(path) = &args.plot {
         plot(path, args, &points)?;
         if !args.json {
-            println!("plot written to {}", path.display());
+            outln!("plot written to {}", path.display());
         }
     }
     Ok(ExitCode::SUCCESS)

@@ -78,14 +78,14 @@ pub fn run(args: Args, global: &Global) -> anyhow::Result<ExitCode> {
         plot::write_plot(path, &data, &id)?;
     }
     if args.json {
-        println!("{}", serde_json::to_string_pretty(&id)?);
+        outln!("{}", serde_json::to_string_pretty(&id)?);
     } else {
         print_text(&data, &id);
         if let Some(out) = &args.out {
-            println!("robot file written: {}", out.display());
+            outln!("robot file written: {}", out.display());
         }
         if let Some(p) = &args.plot {
-            println!("plot written: {}", p.display());
+            outln!("plot written: {}", p.display());
         }
     }
     Ok(ExitCode::SUCCESS)
@@ -94,7 +94,7 @@ pub fn run(args: Args, global: &Global) -> anyhow::Result<ExitCode> {
 fn print_text(data: &Dataset, id: &Identification) {
     for s in &id.series {
         let phases: Vec<String> = s.phases.iter().map(|(k, v)| format!("{k} {v}")).collect();
-        println!(
+        outln!(
             "{}: {} samples every {} ms ({})",
             s.source,
             s.samples,
@@ -102,7 +102,7 @@ fn print_text(data: &Dataset, id: &Identification) {
             phases.join(", ")
         );
         for d in &s.damage {
-            println!("{}: {d}", s.source);
+            outln!("{}: {d}", s.source);
         }
     }
     let mut t = Table::new();
@@ -140,14 +140,17 @@ fn print_text(data: &Dataset, id: &Identification) {
             note.to_string(),
         ]);
     }
-    println!("{t}");
+    outln!("{t}");
     for e in &id.effects {
-        println!(
+        outln!(
             "{}: {:.4e} {} (std error {:.2e})",
-            e.name, e.value, e.unit, e.std_error
+            e.name,
+            e.value,
+            e.unit,
+            e.std_error
         );
     }
-    println!(
+    outln!(
         "RMS residual: speed {:.4} rad/s, current {:.5} A ({} samples, {} residuals, {} evaluations)",
         id.rms_speed_rad_s,
         id.rms_current_a,
@@ -156,7 +159,7 @@ fn print_text(data: &Dataset, id: &Identification) {
         id.evaluations
     );
     if id.poorly_determined.is_empty() {
-        println!(
+        outln!(
             "every free parameter is determined to within {:.0} %",
             identify::uncertainty::POORLY_DETERMINED * 100.0
         );
@@ -167,7 +170,7 @@ fn print_text(data: &Dataset, id: &Identification) {
             .iter()
             .map(|(p, c)| format!("{c:+.2} ln {p}"))
             .collect();
-        println!(
+        outln!(
             "the data cannot distinguish: {} (standard error {:.1} %)",
             combo.join(" "),
             w.std_error * 100.0

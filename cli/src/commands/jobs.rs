@@ -38,7 +38,7 @@ pub fn run(args: Args, _global: &Global) -> anyhow::Result<ExitCode> {
             anyhow::bail!("the daemon answered jobs with something else");
         };
         if args.json {
-            println!("{}", serde_json::json!({"paused": paused, "jobs": jobs}));
+            outln!("{}", serde_json::json!({"paused": paused, "jobs": jobs}));
             return Ok(ExitCode::SUCCESS);
         }
         let mut t = Table::new();
@@ -57,8 +57,8 @@ pub fn run(args: Args, _global: &Global) -> anyhow::Result<ExitCode> {
                 j.error.clone().unwrap_or_default(),
             ]);
         }
-        println!("queue {}", if paused { "paused" } else { "running" });
-        println!("{t}");
+        outln!("queue {}", if paused { "paused" } else { "running" });
+        outln!("{t}");
         Ok(ExitCode::SUCCESS)
     })
 }

@@ -70,7 +70,7 @@ pub fn run(args: Args, global: &Global) -> anyhow::Result<ExitCode> {
             mode,
         )?;
         if args.json {
-            println!("{}", serde_json::to_string_pretty(&t)?);
+            outln!("{}", serde_json::to_string_pretty(&t)?);
         } else {
             print_traverse(&t);
         }
@@ -81,7 +81,7 @@ pub fn run(args: Args, global: &Global) -> anyhow::Result<ExitCode> {
     };
     let p = plan(&params, distance, args.slope, mode)?;
     if args.json {
-        println!("{}", serde_json::to_string_pretty(&p)?);
+        outln!("{}", serde_json::to_string_pretty(&p)?);
     } else {
         print_plan(&params, &p);
     }
@@ -93,26 +93,26 @@ fn print_plan(params: &Params, p: &Plan) {
         PlanMode::Paper => "paper planner (ideal brake)",
         PlanMode::Compensated => "compensated planner (supply-limited brake)",
     };
-    println!("{} m on {} deg, {mode}", p.distance_m, p.slope_deg);
-    println!("omega_f        {:.2} rad/s", p.omega_f_rad_s);
+    outln!("{} m on {} deg, {mode}", p.distance_m, p.slope_deg);
+    outln!("omega_f        {:.2} rad/s", p.omega_f_rad_s);
     match p.brake_torque_nm {
-        Some(t) => println!("brake time     {:.4} s ({:.4} N m)", p.brake_time_s, t),
-        None => println!(
+        Some(t) => outln!("brake time     {:.4} s ({:.4} N m)", p.brake_time_s, t),
+        None => outln!(
             "brake time     0 s (instant; the supply needs at least {:.4} s)",
             min_brake_time(params, p.omega_f_rad_s)
         ),
     }
-    println!("launch angle   {:.2} deg", p.launch_angle_deg);
-    println!("launch speed   {:.2} cm/s", p.launch_speed_m_s * 100.0);
-    println!("spin-up T_min  {:.0} s", p.spinup_time_min_s);
-    println!("flight time    {:.0} s", p.flight_time_s);
+    outln!("launch angle   {:.2} deg", p.launch_angle_deg);
+    outln!("launch speed   {:.2} cm/s", p.launch_speed_m_s * 100.0);
+    outln!("spin-up T_min  {:.0} s", p.spinup_time_min_s);
+    outln!("flight time    {:.0} s", p.flight_time_s);
     for w in &p.warnings {
         eprintln!("warning: {w}");
     }
 }
 
 fn print_traverse(t: &TraversePlan) {
-    println!(
+    outln!(
         "traverse to {} m on {} deg from {} m: {} hop(s), max {} m, tolerance {} m",
         t.target_m,
         t.slope_deg,
@@ -149,7 +149,7 @@ fn print_traverse(t: &TraversePlan) {
             format!("{:.0}", p.flight_time_s),
         ]);
     }
-    println!("{table}");
+    outln!("{table}");
     for (i, h) in t.hops.iter().enumerate() {
         for w in &h.plan.warnings {
             eprintln!("warning: hop {}: {w}", i + 1);
@@ -185,7 +185,7 @@ fn table(params: &Params, args: &Args, mode: PlanMode) -> anyhow::Result<ExitCod
                 }
             })
             .collect::<anyhow::Result<_>>()?;
-        println!("{}", serde_json::to_string_pretty(&v)?);
+        outln!("{}", serde_json::to_string_pretty(&v)?);
     } else {
         for (m, rows) in &results {
             print_table(params, args, &distances, *m, rows);
@@ -210,7 +210,7 @@ fn print_table(
         PlanMode::Paper => "paper planner (ideal brake)",
         PlanMode::Compensated => "compensated planner (supply-limited brake)",
     };
-    println!("Surface slope beta = {} deg, {title}", args.slope);
+    outln!("Surface slope beta = {} deg, {title}", args.slope);
     let mut table = Table::new();
     table.load_preset(UTF8_FULL_CONDENSED);
     let mut header = vec![Cell::new("Distance"), Cell::new("d_h [m]")];
@@ -257,7 +257,7 @@ fn print_table(
         }));
         table.add_row(row);
     }
-    println!("{table}");
+    outln!("{table}");
     for (r, d) in rows.iter().zip(distances) {
         match r {
             Err(e) => eprintln!("error: {d} m: {e}"),

@@ -74,15 +74,15 @@ pub fn run(args: Args, global: &Global) -> anyhow::Result<ExitCode> {
     };
     let report = score_paths(&args.paths, &options)?;
     if args.json {
-        println!("{}", serde_json::to_string_pretty(&report.to_json())?);
+        outln!("{}", serde_json::to_string_pretty(&report.to_json())?);
     } else if args.csv {
         if args.summary {
-            print!("{}", report.summary_csv());
+            out!("{}", report.summary_csv());
         } else {
-            print!("{}", report.to_csv());
+            out!("{}", report.to_csv());
         }
     } else {
-        print!("{}", report.render_table());
+        out!("{}", report.render_table());
     }
     if args.json || args.csv {
         // The table carries the notes itself; machine formats get them on stderr.

@@ -24,13 +24,13 @@ pub fn run(args: Args, _global: &Global) -> anyhow::Result<ExitCode> {
             anyhow::bail!("the daemon answered status with something else");
         };
         if args.json {
-            println!("{}", serde_json::to_string(&s)?);
+            outln!("{}", serde_json::to_string(&s)?);
             return Ok(ExitCode::SUCCESS);
         }
         let d = &s.device;
-        println!("hopbench daemon {} (pid {}, up {} s), data {}", s.version, s.pid, s.uptime_s, s.data_dir.display());
+        outln!("hopbench daemon {} (pid {}, up {} s), data {}", s.version, s.pid, s.uptime_s, s.data_dir.display());
         match d.state {
-            DeviceState::Connected => println!(
+            DeviceState::Connected => outln!(
                 "device {}: connected on {}, firmware {} ({}), id {}, protocol {}, {} reconnection(s)",
                 d.requested,
                 d.port.as_deref().unwrap_or("?"),
@@ -40,14 +40,14 @@ pub fn run(args: Args, _global: &Global) -> anyhow::Result<ExitCode> {
                 d.protocol_version.map(|v| v.to_string()).unwrap_or_else(|| "?".into()),
                 d.reconnects
             ),
-            DeviceState::Disconnected => println!(
+            DeviceState::Disconnected => outln!(
                 "device {}: DISCONNECTED{}",
                 d.requested,
                 d.last_error.as_deref().map(|e| format!(" ({e})")).unwrap_or_default()
             ),
         }
         let h = &s.link.host;
-        println!(
+        outln!(
             "link: {} frames, {} rejected (crc {}, cobs {}, undecodable {}), {} gaps; {} samples, {} lost",
             h.frames_received,
             h.bad_crc + h.bad_cobs + h.undecodable + h.oversize + h.wrong_version,
@@ -58,12 +58,12 @@ pub fn run(args: Args, _global: &Global) -> anyhow::Result<ExitCode> {
             s.link.samples,
             s.link.samples_lost
         );
-        println!("queue {}, {} waiting", if s.paused { "paused" } else { "running" }, s.queued);
+        outln!("queue {}, {} waiting", if s.paused { "paused" } else { "running" }, s.queued);
         match &s.current {
-            Some(j) => println!("current: job {} {} ({}/{})", j.id, j.spec.describe(), j.progress.done, j.progress.total),
-            None => println!("current: none"),
+            Some(j) => outln!("current: job {} {} ({}/{})", j.id, j.spec.describe(), j.progress.done, j.progress.total),
+            None => outln!("current: none"),
         }
-        println!("live: {} subscriber(s), {} message(s) dropped for slow ones", s.live.subscribers, s.live.dropped);
+        outln!("live: {} subscriber(s), {} message(s) dropped for slow ones", s.live.subscribers, s.live.dropped);
         Ok(ExitCode::SUCCESS)
     })
 }

@@ -72,9 +72,9 @@ pub fn run(args: Args, _global: &Global) -> anyhow::Result<ExitCode> {
         let reply = c.request(&Request::Submit { job }).await?;
         if let Reply::Submitted { job } = &reply {
             if args.json {
-                println!("{}", serde_json::to_string(job)?);
+                outln!("{}", serde_json::to_string(job)?);
             } else {
-                println!("job {} queued: {}", job.id, job.spec.describe());
+                outln!("job {} queued: {}", job.id, job.spec.describe());
             }
         }
         Ok(ExitCode::SUCCESS)

@@ -81,7 +81,7 @@ pub fn run(args: Args, global: &Global) -> anyhow::Result<ExitCode> {
     let target = Target::from_spec(&args.device)?;
     let json = args.json;
     if !json {
-        println!(
+        outln!(
             "{} {} m on {:+} deg, tolerance {} m, hops of at most {} m; recordings in {}",
             if args.resume {
                 "resuming traverse"
@@ -98,7 +98,7 @@ pub fn run(args: Args, global: &Global) -> anyhow::Result<ExitCode> {
     let shutdown = shutdown::token()?;
     let result = run_traverse(&params, &options, target, &shutdown, |p| {
         if let (false, Some(Step::Hop(h))) = (json, p.step) {
-            println!(
+            outln!(
                 "hop {:>2}: target {:>7.2} m {} (omega_f {:.2} rad/s, dt {:.3} s) -> landed {:>7.2} m ({}) | total {:>8.2} m, {:>+8.2} m to go  [{}{}]",
                 h.hop,
                 h.target_m,
@@ -117,12 +117,12 @@ pub fn run(args: Args, global: &Global) -> anyhow::Result<ExitCode> {
         }
     })?;
     if json {
-        println!("{}", serde_json::to_string_pretty(&result)?);
+        outln!("{}", serde_json::to_string_pretty(&result)?);
     } else {
         for name in &result.discarded {
-            println!("discarded the unfinished recording {name}; its hop was flown again");
+            outln!("discarded the unfinished recording {name}; its hop was flown again");
         }
-        println!(
+        outln!(
             "{} after {} hop(s): at {:.2} m of {} m ({:+.2} m){}",
             if result.reached {
                 "reached"

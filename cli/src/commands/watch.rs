@@ -119,7 +119,7 @@ pub fn run(args: Args, _global: &Global) -> anyhow::Result<ExitCode> {
         if args.plain {
             while let Some(reply) = c.next().await? {
                 if let Reply::Live(m) = reply {
-                    println!("{}", serde_json::to_string(&m)?);
+                    outln!("{}", serde_json::to_string(&m)?);
                 }
             }
             return Ok(ExitCode::SUCCESS);

@@ -223,3 +223,26 @@ async fn a_tcp_listener_off_loopback_needs_a_token() {
     );
     assert!(e.to_string().contains("--token"), "{e}");
 }
+
+#[tokio::test]
+async fn a_line_that_is_not_utf8_is_answered_and_the_connection_goes_on() {
+    let dir = tempfile::tempdir().unwrap();
+    let (sock, _stop) = unix_daemon_as(dir.path(), my_uid()).await;
+    let mut c = Lines::new(UnixStream::connect(&sock).await.unwrap());
+    c.w.write_all(b"{\"op\":\"st\xffatus\"}\n").await.unwrap();
+    let mut reply = String::new();
+    c.r.read_line(&mut reply).await.unwrap();
+    let v: serde_json::Value = serde_json::from_str(&reply).unwrap();
+    assert_eq!(v["code"], "bad_request", "{v}");
+    let msg = v["message"].as_str().unwrap();
+    assert!(
+        msg.contains("not UTF-8") && msg.contains("offset 9"),
+        "{msg}"
+    );
+    // Unknown fields are refused by name, and the same connection still serves.
+    let v = c.ask(r#"{"op":"status","x":1}"#).await.unwrap();
+    assert_eq!(v["code"], "bad_request", "{v}");
+    assert!(v["message"].as_str().unwrap().contains("`x`"), "{v}");
+    let v = c.ask(r#"{"op":"status"}"#).await.unwrap();
+    assert_eq!(v["reply"], "status", "{v}");
+}
