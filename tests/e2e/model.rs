@@ -389,6 +389,8 @@ fn plan_refuses_a_traverse_of_too_many_hops_before_planning_it() {
             "0",
             "--max-hop",
             "100",
+            "--tolerance",
+            "5",
         ],
         [
             "plan",
@@ -398,6 +400,8 @@ fn plan_refuses_a_traverse_of_too_many_hops_before_planning_it() {
             "0",
             "--max-hop",
             "1e-9",
+            "--tolerance",
+            "0",
         ],
     ] {
         let o = run(&args);
