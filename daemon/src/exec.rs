@@ -352,6 +352,50 @@ mod tests {
     use super::*;
     use tokio::io::{AsyncReadExt, AsyncWriteExt};
 
+    fn outcome(outcome: Outcome, reason: Option<&str>) -> ExperimentOutcome {
+        ExperimentOutcome {
+            id: "job3".into(),
+            outcome,
+            reason: reason.map(str::to_string),
+            settled: false,
+            omega_f_rad_s: None,
+            braking_time_s: None,
+            not_measured: None,
+            peak_current_a: 0.0,
+            samples: 12,
+            samples_lost: 0,
+            duration_s: 0.006,
+            host_link: Default::default(),
+            device_link: None,
+        }
+    }
+
+    #[test]
+    fn a_refused_or_aborted_brake_fails_its_job_with_the_reason() {
+        let rec = Path::new("/data/jobs/3/brake.mcap");
+        let refused = outcome(
+            Outcome::Aborted,
+            Some("device refused spin_up: out_of_limits"),
+        );
+        let e = brake_result(&refused, rec).unwrap_err();
+        assert!(
+            matches!(e, JobError::Failed(JobFailure::Aborted(_))),
+            "{e:?}"
+        );
+        assert_eq!(
+            e.to_string(),
+            "experiment aborted: device refused spin_up: out_of_limits \
+             (recording /data/jobs/3/brake.mcap)"
+        );
+        // Aborted without a reason still says so.
+        let e = brake_result(&outcome(Outcome::Aborted, None), rec).unwrap_err();
+        assert!(e.to_string().contains("the experiment was aborted"), "{e}");
+        // A completed brake is the job's result, with its recording.
+        let v = brake_result(&outcome(Outcome::Completed, None), rec).unwrap();
+        assert_eq!(v["outcome"], "completed");
+        assert_eq!(v["recording"], "/data/jobs/3/brake.mcap");
+    }
+
     #[tokio::test]
     async fn a_lent_device_gives_its_stream_once_then_says_its_link_ended() {
         let (mut device, host) = tokio::io::duplex(64);

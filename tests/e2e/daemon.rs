@@ -581,6 +581,11 @@ fn another_user_is_refused_by_the_socket_and_by_the_daemon() {
     let dir = scratch_dir("daemon-users");
     std::fs::set_permissions(&dir, std::fs::Permissions::from_mode(0o755)).unwrap();
     let d = Daemon::start(&dir, "mock");
+    // The daemon tightened its socket's folder; opened again behind its back, the
+    // socket's own mode and then the daemon's peer check are what refuse.
+    let mode = std::fs::metadata(&dir).unwrap().permissions().mode() & 0o777;
+    assert_eq!(mode, 0o700, "socket folder mode {mode:o}");
+    std::fs::set_permissions(&dir, std::fs::Permissions::from_mode(0o755)).unwrap();
     let as_nobody = || {
         hopbench()
             .args(["status", "--socket"])
