@@ -5,6 +5,13 @@
 //! telemetry, retries, what to do with points the planner cannot fly) has defaults.
 //! A file is checked completely before anything moves: an unknown key, a value out
 //! of range or a malformed list is refused with its line, column and the reason.
+//!
+//! Two checks bound what a file can ask for, both before any point is made: the
+//! experiments are counted (checked multiplication of the grid, or a running sum
+//! of the tables' repetitions) against [`DEFAULT_MAX_EXPERIMENTS`], which a file
+//! may raise with `max_experiments = N` up to [`MAX_EXPERIMENTS_CEILING`]; and the
+//! `name`, which names the run folder, must be one plain file name
+//! ([`check_name`]).
 use std::ops::Range;
 use std::path::{Path, PathBuf};
 
