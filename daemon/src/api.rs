@@ -494,6 +494,19 @@ mod tests {
             let back = parse_request(&format!(r#"{{"op":"{op}"}}"#)).unwrap();
             assert_eq!(back.op_name(), op);
         }
+        // Inside a job too, and beside it.
+        let e = parse_request(
+            r#"{"op":"submit","job":{"kind":"traverse","distance_m":1,"tolerance_m":1,"slope_deg":0,"max_hop_m":null,"hops":99}}"#,
+        )
+        .unwrap_err()
+        .to_string();
+        assert!(e.contains("hops"), "{e}");
+        let e = parse_request(
+            r#"{"op":"submit","priority":1,"job":{"kind":"brake","omega_rad_s":1,"brake_time_s":1,"slope_deg":null,"distance_m":null}}"#,
+        )
+        .unwrap_err()
+        .to_string();
+        assert!(e.contains("priority"), "{e}");
         let e = parse_request("not json").unwrap_err().to_string();
         assert!(e.starts_with("not a valid request"), "{e}");
         let long = "x".repeat(MAX_LINE + 1);
