@@ -22,11 +22,12 @@ use toml::Spanned;
 pub const MAX_SLOPE_DEG: f64 = 30.0;
 
 /// Experiments a campaign may hold unless its file sets `max_experiments`: ten
-/// times the paper's 1092, a day and a half on a bench at 12 s an experiment.
+/// times the paper's 1092.
 pub const DEFAULT_MAX_EXPERIMENTS: u64 = 10_000;
-/// Highest `max_experiments` a campaign file may set: the plan, journal and report
-/// of a campaign are held in memory, so no file may ask for more than this.
-pub const MAX_EXPERIMENTS_CEILING: u64 = 1_000_000;
+/// Highest `max_experiments` a campaign file may set. A campaign's plan, journal
+/// and report are held in memory and its plan is stored as `plan.json` (665 bytes
+/// an experiment for `paper.toml`), so 100000 experiments keep that near 70 MB.
+pub const MAX_EXPERIMENTS_CEILING: u64 = 100_000;
 
 /// Why a campaign file was refused.
 #[derive(Debug, thiserror::Error)]
@@ -908,9 +909,9 @@ max_attempts = 3
             10_010
         );
         // The override has a hard ceiling, refused with its line.
-        let e = parse(&grid(1, "max_experiments = 1000001\n")).unwrap_err();
+        let e = parse(&grid(1, "max_experiments = 100001\n")).unwrap_err();
         assert_eq!(e.line(), Some(2));
-        assert!(e.to_string().contains("1..=1000000"), "{e}");
+        assert!(e.to_string().contains("1..=100000"), "{e}");
         // Explicit lists are counted table by table.
         let mut list = String::from("name = \"l\"\nmax_experiments = 3\n");
         for d in [5, 6] {
