@@ -18,8 +18,8 @@ pub fn write(args: std::fmt::Arguments<'_>, newline: bool) {
     write_to(&mut std::io::stdout().lock(), args, newline);
 }
 
-/// [`write`] on any writer (tests give it a closed pipe).
-pub fn write_to(out: &mut impl Write, args: std::fmt::Arguments<'_>, newline: bool) {
+/// [`write`] on any writer (tests give it one that fails as a closed pipe does).
+fn write_to(out: &mut impl Write, args: std::fmt::Arguments<'_>, newline: bool) {
     if CLOSED.load(Ordering::Relaxed) {
         return;
     }
@@ -59,4 +59,33 @@ macro_rules! outln {
     ($($arg:tt)*) => {
         $crate::output::write(format_args!($($arg)*), true)
     };
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A writer whose reader has gone.
+    struct ClosedPipe;
+
+    impl Write for ClosedPipe {
+        fn write(&mut self, _: &[u8]) -> std::io::Result<usize> {
+            Err(ErrorKind::BrokenPipe.into())
+        }
+        fn flush(&mut self) -> std::io::Result<()> {
+            Ok(())
+        }
+    }
+
+    #[test]
+    fn a_closed_pipe_drops_the_rest_of_the_output_without_failing() {
+        let mut seen = Vec::new();
+        write_to(&mut seen, format_args!("first {}", 1), true);
+        assert_eq!(seen, b"first 1\n");
+        write_to(&mut ClosedPipe, format_args!("lost"), true);
+        assert!(!failed(), "a closed pipe is not a failure");
+        // Nothing more is written, wherever stdout would go.
+        write_to(&mut seen, format_args!("after"), true);
+        assert_eq!(seen, b"first 1\n");
+    }
 }
