@@ -5,10 +5,12 @@
 //! - [`writer`]: the MCAP writer of one experiment;
 //! - [`reader`]: the streaming reader, with [`telemetry_json`] its fast sample parser;
 //! - [`measurement`]: the one measurement of omega_f and braking time from samples;
+//! - [`metadata`]: the metadata records a recording says about itself;
 //! - [`synthetic`]: recordings made from formulas, for tests and benchmarks.
 #![warn(missing_docs)]
 
 pub mod measurement;
+pub mod metadata;
 pub mod reader;
 pub mod schema;
 pub mod synthetic;

@@ -19,7 +19,15 @@
 //!   [`ExcludedChunk`]) while the experiment ran: one inside the brake window (from
 //!   the last sample before the brake to the stop crossing) makes the experiment
 //!   invalid, naming the chunk, whether or not its samples show as a tick gap; one
-//!   elsewhere in the experiment is kept as a note (its events may be missing).
+//!   elsewhere in the experiment is kept as a note (its events may be missing);
+//! - the brake's tracking ([`Tracking`], ramp brakes only): the RMS and peak of
+//!   reference minus speed over the samples from brake start to the stop crossing
+//!   (the first sample below the threshold, included), and the measured braking time
+//!   against the planned one ([`ExperimentStart::planned_brake_time`]);
+//! - how the spin-up ended ([`Settle`]): settled (the device's `settled` event: the
+//!   speed within the tolerance for the hold time) or braked on the host's settle
+//!   timeout (its `settle_timeout` event; in recordings from before that event, a
+//!   brake without a `settled` event before it, which could only be the timeout).
 use std::collections::VecDeque;
 
 use serde::Serialize;
@@ -67,6 +75,61 @@ pub struct BrakeMeasurement {
     pub samples_lost: u64,
     /// Samples received in the brake window.
     pub window_samples: u64,
+    /// How the speed followed the brake's reference ramp; `None` for a
+    /// maximum-effort brake, whose reference does not ramp.
+    pub tracking: Option<Tracking>,
+    /// The braking time planned, s ([`ExperimentStart::planned_brake_time`]); `None`
+    /// when not available (a maximum-effort brake without a planned figure).
+    pub planned_brake_time_s: Option<f64>,
+    /// Measured over planned braking time, minus one (0.5: the brake took 50 %
+    /// longer than planned); `None` without a planned time.
+    pub brake_time_vs_plan: Option<f64>,
+}
+
+/// Tracking of the brake's reference: reference minus measured speed over the samples
+/// from brake start to the stop crossing, included.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct Tracking {
+    /// Root mean square of the error, rad/s.
+    pub rms_error_rad_s: f64,
+    /// Largest |error|, rad/s.
+    pub peak_error_rad_s: f64,
+    /// Samples the figures are taken over.
+    pub samples: u64,
+}
+
+/// How the spin-up ended before the brake.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Settle {
+    /// The device reported the speed settled (within the tolerance for the hold
+    /// time) before the brake.
+    Settled,
+    /// The brake fired on the host's settle timeout (its `settle_timeout` event).
+    Timeout,
+    /// No `settled` and no `settle_timeout` event before the brake: a recording from
+    /// before the `settle_timeout` event, whose host braked on nothing but a
+    /// `settled` event or the timeout, so the timeout.
+    TimeoutInferred,
+    /// No brake in the recording: the question does not arise.
+    NoBrake,
+}
+
+impl Settle {
+    /// Whether the brake fired on the settle timeout (recorded or inferred).
+    pub fn is_timeout(self) -> bool {
+        matches!(self, Settle::Timeout | Settle::TimeoutInferred)
+    }
+
+    /// The name reports use (`settled`, `timeout`, `timeout_inferred`, `no_brake`).
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Settle::Settled => "settled",
+            Settle::Timeout => "timeout",
+            Settle::TimeoutInferred => "timeout_inferred",
+            Settle::NoBrake => "no_brake",
+        }
+    }
 }
 
 /// Everything kept of one experiment once it ended.
@@ -84,6 +147,8 @@ pub struct ExperimentData {
     pub pre_brake: Vec<BrakeSample>,
     /// Telemetry samples lost anywhere in the experiment.
     pub samples_lost_total: u64,
+    /// How the spin-up ended before the brake.
+    pub settle: Settle,
     /// Device faults reported on `/events` during the experiment.
     pub faults: Vec<String>,
     /// Chunks excluded by the reader during the experiment, outside the brake window
@@ -111,6 +176,18 @@ struct BrakeState {
     peak_current: f32,
     prev: (f64, f64),
     crossing_s: Option<f64>,
+    error_sq_sum: f64,
+    error_peak: f64,
+}
+
+impl BrakeState {
+    /// Takes one sample of the tracking window.
+    #[inline]
+    fn track(&mut self, s: &ReplaySample) {
+        let e = f64::from(s.reference_rad_s) - f64::from(s.speed_rad_s);
+        self.error_sq_sum += e * e;
+        self.error_peak = self.error_peak.max(e.abs());
+    }
 }
 
 /// Follows one experiment sample by sample.
@@ -126,6 +203,8 @@ pub struct ExperimentAccumulator {
     excluded_in_brake: Vec<String>,
     excluded_outside: Vec<String>,
     excluded_since_sample: usize,
+    settled_event: bool,
+    timeout_event: bool,
 }
 
 impl ExperimentAccumulator {
@@ -142,6 +221,8 @@ impl ExperimentAccumulator {
             excluded_in_brake: Vec::new(),
             excluded_outside: Vec::new(),
             excluded_since_sample: 0,
+            settled_event: false,
+            timeout_event: false,
         }
     }
 
@@ -198,7 +279,7 @@ impl ExperimentAccumulator {
                 }
                 let omega_f = speed;
                 let threshold = (STOP_FRACTION * omega_f).max(STOP_FLOOR_RAD_S);
-                self.brake = Some(BrakeState {
+                let mut b = BrakeState {
                     t0_us: s.time_us,
                     omega_f,
                     threshold,
@@ -207,7 +288,11 @@ impl ExperimentAccumulator {
                     peak_current: s.current_a.abs(),
                     prev: (0.0, speed),
                     crossing_s: (speed < threshold).then_some(0.0),
-                });
+                    error_sq_sum: 0.0,
+                    error_peak: 0.0,
+                };
+                b.track(s);
+                self.brake = Some(b);
                 self.window.push(sample_at(s, 0.0));
             }
             None => {
@@ -222,6 +307,7 @@ impl ExperimentAccumulator {
                     b.lost += lost;
                     b.samples += 1;
                     b.peak_current = b.peak_current.max(s.current_a.abs());
+                    b.track(s);
                     if speed < b.threshold {
                         let (tp, vp) = b.prev;
                         let frac = if vp > speed {
@@ -245,9 +331,38 @@ impl ExperimentAccumulator {
         self.faults.push(format!("{code} ({value})"));
     }
 
+    /// Takes an `/events` message: faults, and before the brake the `settled` and
+    /// `settle_timeout` events that say how the spin-up ended.
+    pub fn event(&mut self, kind: &EventKindRecord) {
+        match kind {
+            EventKindRecord::Fault { code, value } => self.fault(code, *value),
+            EventKindRecord::Settled { .. } if self.brake.is_none() => {
+                self.settled_event = true
+            }
+            EventKindRecord::SettleTimeout { .. } if self.brake.is_none() => {
+                self.timeout_event = true
+            }
+            _ => {}
+        }
+    }
+
+    /// How the spin-up ended, from the events seen so far.
+    pub fn settle(&self) -> Settle {
+        if self.timeout_event {
+            Settle::Timeout
+        } else if self.settled_event {
+            Settle::Settled
+        } else if self.brake.is_some() {
+            Settle::TimeoutInferred
+        } else {
+            Settle::NoBrake
+        }
+    }
+
     /// Ends the experiment with its end record, or `None` when the recording had none.
     pub fn finish(self, end: Option<ExperimentEnd>) -> ExperimentData {
         let measurement = self.measure(end.as_ref());
+        let settle = self.settle();
         let pre_brake = match &self.brake {
             Some(b) => self
                 .pre
@@ -263,6 +378,7 @@ impl ExperimentAccumulator {
             window: self.window,
             pre_brake,
             samples_lost_total: self.lost_total,
+            settle,
             faults: self.faults,
             excluded_chunks: self.excluded_outside,
         }
@@ -305,6 +421,13 @@ impl ExperimentAccumulator {
             ));
         };
         let brake_time_s = t_cross / (1.0 - b.threshold / b.omega_f);
+        // The window's samples: those up to the crossing, which is among them.
+        let tracking = self.start.brake_time_s.map(|_| Tracking {
+            rms_error_rad_s: (b.error_sq_sum / b.samples as f64).sqrt(),
+            peak_error_rad_s: b.error_peak,
+            samples: b.samples,
+        });
+        let planned = self.start.planned_brake_time().filter(|p| *p > 0.0);
         Ok(BrakeMeasurement {
             omega_f_rad_s: b.omega_f,
             brake_time_s,
@@ -313,6 +436,9 @@ impl ExperimentAccumulator {
             peak_current_a: f64::from(b.peak_current),
             samples_lost: b.lost,
             window_samples: b.samples,
+            tracking,
+            planned_brake_time_s: planned,
+            brake_time_vs_plan: planned.map(|p| brake_time_s / p - 1.0),
         })
     }
 }
@@ -364,8 +490,8 @@ impl ExperimentSplitter {
 
     /// Takes an `/events` message.
     pub fn event(&mut self, kind: &EventKindRecord) {
-        if let (Some(acc), EventKindRecord::Fault { code, value }) = (&mut self.current, kind) {
-            acc.fault(code, *value);
+        if let Some(acc) = &mut self.current {
+            acc.event(kind);
         }
     }
 
@@ -393,5 +519,195 @@ impl ExperimentSplitter {
     /// Ends the recording; returns the experiment still open, if any.
     pub fn finish(&mut self) -> Option<ExperimentData> {
         self.current.take().map(|acc| acc.finish(None))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::reader::{read_recording_as, RecordItem};
+    use crate::synthetic::{write_recording, SyntheticExperiment};
+    use crate::ExperimentRecord;
+
+    fn start(brake_time_s: Option<f64>, planned: Option<f64>) -> ExperimentStart {
+        ExperimentStart {
+            id: "x".into(),
+            epoch_ns: 0,
+            omega_target_rad_s: 100.0,
+            brake_time_s,
+            planned_brake_time_s: planned,
+            ramp_rad_s2: 1000.0,
+            settle_tolerance_rad_s: 2.0,
+            hold_s: 0.2,
+            decimation: 1,
+            sample_time_s: 0.001,
+            slope_deg: Some(0.0),
+            target_m: Some(5.0),
+        }
+    }
+
+    fn sample(k: u32, phase: Phase, speed: f32, reference: f32) -> ReplaySample {
+        ReplaySample {
+            index: k,
+            time_us: u64::from(k) * 1000,
+            speed_rad_s: speed,
+            current_a: -1.0,
+            reference_rad_s: reference,
+            phase,
+        }
+    }
+
+    /// Hold at 100 rad/s, then a 0.1 s reference ramp the speed follows `lag` ticks
+    /// late (the reference leads by `lag` ms of the 1000 rad/s^2 ramp), then rest.
+    fn lagging_brake(acc: &mut ExperimentAccumulator, lag: u32) {
+        for k in 0..10 {
+            acc.telemetry(&sample(k, Phase::Hold, 100.0, 100.0));
+        }
+        let ramp = |k: i64| (100.0 - 1000.0 * k as f64 * 1e-3).clamp(0.0, 100.0) as f32;
+        for k in 10..140u32 {
+            let t = i64::from(k) - 10;
+            let (reference, speed) = (ramp(t), ramp(t - i64::from(lag)));
+            acc.telemetry(&sample(k, Phase::Brake, speed, reference));
+        }
+    }
+
+    #[test]
+    fn tracking_is_the_rms_and_peak_error_up_to_the_stop_crossing() {
+        let mut acc = ExperimentAccumulator::new(start(Some(0.1), None));
+        lagging_brake(&mut acc, 5);
+        let m = acc.finish(None).measurement.unwrap();
+        let t = m.tracking.unwrap();
+        // Reference minus speed: 0 for the first tick, then -5 rad/s per tick of lag
+        // while both ramp; the reference reaches 0 at tick 100 and the speed crosses
+        // the 1 rad/s threshold at tick 105 (below it: 0). Each sample, by hand:
+        let errors: Vec<f64> = (0..=105)
+            .map(|t: i64| {
+                let r = (100.0 - t as f64).clamp(0.0, 100.0);
+                let s = (100.0 - (t - 5) as f64).clamp(0.0, 100.0);
+                r - s
+            })
+            .collect();
+        let rms = (errors.iter().map(|e| e * e).sum::<f64>() / errors.len() as f64).sqrt();
+        assert_eq!(t.samples, errors.len() as u64);
+        assert!((t.rms_error_rad_s - rms).abs() < 1e-9, "{t:?} vs {rms}");
+        assert!((t.peak_error_rad_s - 5.0).abs() < 1e-9, "{t:?}");
+        // Planned: the commanded ramp (no planned figure recorded); measured longer.
+        assert_eq!(m.planned_brake_time_s, Some(0.1));
+        let vs = m.brake_time_vs_plan.unwrap();
+        assert!((vs - (m.brake_time_s / 0.1 - 1.0)).abs() < 1e-12);
+        assert!(vs > 0.04 && vs < 0.06, "{vs} for a 5 ms lag on 0.1 s");
+    }
+
+    #[test]
+    fn a_brake_that_follows_its_reference_tracks_with_zero_error() {
+        let mut acc = ExperimentAccumulator::new(start(Some(0.1), Some(0.12)));
+        lagging_brake(&mut acc, 0);
+        let m = acc.finish(None).measurement.unwrap();
+        let t = m.tracking.unwrap();
+        assert_eq!((t.rms_error_rad_s, t.peak_error_rad_s), (0.0, 0.0));
+        // A recorded plan figure wins over the commanded ramp.
+        assert_eq!(m.planned_brake_time_s, Some(0.12));
+    }
+
+    #[test]
+    fn a_maximum_effort_brake_has_no_tracking_nor_planned_time() {
+        let mut acc = ExperimentAccumulator::new(start(None, None));
+        lagging_brake(&mut acc, 3);
+        let m = acc.finish(None).measurement.unwrap();
+        assert_eq!(m.tracking, None);
+        assert_eq!((m.planned_brake_time_s, m.brake_time_vs_plan), (None, None));
+    }
+
+    #[test]
+    fn settle_follows_the_events_before_the_brake() {
+        let settled = EventKindRecord::Settled { speed_rad_s: 99.0 };
+        let timeout = EventKindRecord::SettleTimeout {
+            speed_rad_s: 93.5,
+            waited_s: 1.3,
+        };
+        let cases: [(&[&EventKindRecord], Settle); 4] = [
+            (&[&settled], Settle::Settled),
+            (&[&timeout], Settle::Timeout),
+            (&[], Settle::TimeoutInferred),
+            // A timeout event outranks a settled one (the host decided on the timeout).
+            (&[&settled, &timeout], Settle::Timeout),
+        ];
+        for (events, want) in cases {
+            let mut acc = ExperimentAccumulator::new(start(Some(0.1), None));
+            for e in events {
+                acc.event(e);
+            }
+            lagging_brake(&mut acc, 0);
+            // Events after the brake started do not change how the spin-up ended.
+            acc.event(&timeout);
+            assert_eq!(acc.finish(None).settle, want, "{events:?}");
+        }
+        let acc = ExperimentAccumulator::new(start(Some(0.1), None));
+        assert_eq!(acc.finish(None).settle, Settle::NoBrake);
+        assert!(Settle::TimeoutInferred.is_timeout() && !Settle::Settled.is_timeout());
+    }
+
+    fn read(path: &std::path::Path) -> Vec<ExperimentData> {
+        let mut split = ExperimentSplitter::default();
+        let mut done = Vec::new();
+        read_recording_as::<ReplaySample>(path, |item| match item {
+            RecordItem::Telemetry(t) => split.telemetry(&t),
+            RecordItem::Event(e) => split.event(&e.kind),
+            RecordItem::Experiment(ExperimentRecord::Start(s)) => done.extend(split.start(s)),
+            RecordItem::Experiment(ExperimentRecord::End(e)) => done.extend(split.end(e)),
+            _ => {}
+        })
+        .unwrap();
+        done.extend(split.finish());
+        done
+    }
+
+    #[test]
+    fn settle_timeouts_are_read_from_recordings_new_and_old() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("a.mcap");
+        let exps: Vec<SyntheticExperiment> = [
+            Settle::Settled,
+            Settle::Timeout,
+            Settle::TimeoutInferred,
+            Settle::Timeout,
+        ]
+        .iter()
+        .enumerate()
+        .map(|(i, &settle)| SyntheticExperiment {
+            settle,
+            ..SyntheticExperiment::new(&format!("e{i}"), 0.0, 5.0, 60.0, 0.05)
+        })
+        .collect();
+        write_recording(&path, &exps, 64 * 1024).unwrap();
+        let got: Vec<Settle> = read(&path).iter().map(|d| d.settle).collect();
+        assert_eq!(
+            got,
+            [
+                Settle::Settled,
+                Settle::Timeout,
+                Settle::TimeoutInferred,
+                Settle::Timeout
+            ]
+        );
+    }
+
+    #[test]
+    fn the_old_sample_recording_reads_with_its_settle_and_planned_time() {
+        // Written before the settle_timeout event and the planned_brake_time_s field.
+        let path = std::path::Path::new(concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/../recordings/brake-s+15-d100.mcap"
+        ));
+        let data = read(path);
+        assert_eq!(data.len(), 1);
+        let d = &data[0];
+        assert_eq!(d.start.planned_brake_time_s, None);
+        let commanded = d.start.brake_time_s.expect("a ramp brake");
+        let m = d.measurement.as_ref().unwrap();
+        assert_eq!(m.planned_brake_time_s, Some(commanded));
+        assert!(m.tracking.is_some());
+        // The sample settled or timed out; whichever, it was decided from its events.
+        assert!(matches!(d.settle, Settle::Settled | Settle::TimeoutInferred));
     }
 }

@@ -129,10 +129,21 @@ pub enum EventKindRecord {
         /// Offending measurement.
         value: f32,
     },
-    /// The speed settled at the target.
+    /// The speed settled at the target: it stayed within the settle tolerance for the
+    /// hold time (the device's decision).
     Settled {
         /// Speed when settled, rad/s.
         speed_rad_s: f32,
+    },
+    /// The host started the brake on its settle timeout: the speed had not stayed
+    /// within the settle tolerance for the hold time (host-side, `index` 0). Absent
+    /// from recordings made before it existed: there a brake with no `settled` event
+    /// before it fired on the timeout too (the host brakes on nothing else).
+    SettleTimeout {
+        /// Last speed measured before the brake, rad/s.
+        speed_rad_s: f32,
+        /// Device time from the spin-up command to the brake, s.
+        waited_s: f64,
     },
     /// The device's host watchdog expired.
     WatchdogExpired,
@@ -190,6 +201,12 @@ pub struct ExperimentStart {
     pub omega_target_rad_s: f64,
     /// Commanded braking time dt, s; `null` for maximum effort.
     pub brake_time_s: Option<f64>,
+    /// Braking time the plan expects, s, when it is not the commanded ramp's (a
+    /// planner that allows for the loop's lag); `null` otherwise. Absent from
+    /// recordings made before it existed. Read through
+    /// [`ExperimentStart::planned_brake_time`].
+    #[serde(default)]
+    pub planned_brake_time_s: Option<f64>,
     /// Spin-up ramp rate, rad/s^2.
     pub ramp_rad_s2: f64,
     /// Settle tolerance, rad/s.
@@ -204,6 +221,15 @@ pub struct ExperimentStart {
     pub slope_deg: Option<f64>,
     /// Target distance of the planned hop, m, if the experiment is a hop.
     pub target_m: Option<f64>,
+}
+
+impl ExperimentStart {
+    /// The braking time the experiment was planned to take, s: the plan's own figure
+    /// when recorded, else the commanded ramp's (every planner commands the braking
+    /// time it plans); `None` for a maximum-effort brake without one (not available).
+    pub fn planned_brake_time(&self) -> Option<f64> {
+        self.planned_brake_time_s.or(self.brake_time_s)
+    }
 }
 
 /// How the experiment ended.

@@ -11,6 +11,7 @@ use std::path::Path;
 use mcap::records::MessageHeader;
 use mcap::{Compression, WriteOptions};
 
+use crate::measurement::Settle;
 use crate::{
     EventKindRecord, EventRecord, ExperimentEnd, ExperimentRecord, ExperimentStart, LinkRecord,
     Outcome, Phase, TelemetryRecord, SCHEMA_EVENT, SCHEMA_EXPERIMENT, SCHEMA_TELEMETRY,
@@ -40,6 +41,12 @@ pub struct SyntheticExperiment {
     pub dropped: Vec<Range<u32>>,
     /// Motor current during the brake, A.
     pub brake_current_a: f32,
+    /// How the hold ends: `Settled` writes a `settled` event at its end, `Timeout` a
+    /// `settle_timeout` event, anything else neither (as recordings from before the
+    /// `settle_timeout` event of a brake on the timeout).
+    pub settle: Settle,
+    /// The start record's `planned_brake_time_s`.
+    pub planned_brake_time_s: Option<f64>,
 }
 
 impl SyntheticExperiment {
@@ -56,6 +63,8 @@ impl SyntheticExperiment {
             sample_time_s: 0.0005,
             dropped: Vec::new(),
             brake_current_a: -1.5,
+            settle: Settle::Settled,
+            planned_brake_time_s: None,
         }
     }
 
@@ -76,12 +85,31 @@ pub fn write_recording(
     experiments: &[SyntheticExperiment],
     chunk_bytes: u64,
 ) -> Result<u64, mcap::McapError> {
+    write_recording_with_run(path, experiments, chunk_bytes, None)
+}
+
+/// [`write_recording`] with a [`crate::METADATA_RUN`] metadata record holding `run`
+/// (the keys a recorder writes, or any others a test needs).
+///
+/// Errors: as [`write_recording`].
+pub fn write_recording_with_run(
+    path: &Path,
+    experiments: &[SyntheticExperiment],
+    chunk_bytes: u64,
+    run: Option<&BTreeMap<String, String>>,
+) -> Result<u64, mcap::McapError> {
     let file = BufWriter::new(File::create(path)?);
     let mut w = WriteOptions::new()
         .compression(Some(Compression::Zstd))
         .compression_threads(0)
         .chunk_size(Some(chunk_bytes))
         .create(file)?;
+    if let Some(run) = run {
+        w.write_metadata(&mcap::records::Metadata {
+            name: crate::METADATA_RUN.into(),
+            metadata: run.clone(),
+        })?;
+    }
     let no_meta = BTreeMap::new();
     let channel = |w: &mut mcap::Writer<BufWriter<File>>, schema: &str, topic: &str| {
         let id = w.add_schema(schema, "jsonschema", br#"{"type":"object"}"#)?;
@@ -112,6 +140,7 @@ pub fn write_recording(
             epoch_ns: 0,
             omega_target_rad_s: e.omega_f_rad_s,
             brake_time_s: (e.brake_time_s > 0.0).then_some(e.brake_time_s),
+            planned_brake_time_s: e.planned_brake_time_s,
             ramp_rad_s2: 100.0,
             settle_tolerance_rad_s: 1.0,
             hold_s: e.hold_s,
@@ -141,6 +170,25 @@ pub fn write_recording(
                 (Phase::Stopping, 0.0, 0.0)
             };
             if k == hold_ticks {
+                let settle = match e.settle {
+                    Settle::Settled => Some(EventKindRecord::Settled {
+                        speed_rad_s: e.omega_f_rad_s as f32,
+                    }),
+                    Settle::Timeout => Some(EventKindRecord::SettleTimeout {
+                        speed_rad_s: e.omega_f_rad_s as f32,
+                        waited_s: e.hold_s,
+                    }),
+                    Settle::TimeoutInferred | Settle::NoBrake => None,
+                };
+                if let Some(kind) = settle {
+                    let index = if e.settle == Settle::Timeout { 0 } else { index };
+                    let ev = EventRecord {
+                        index,
+                        time_us,
+                        kind,
+                    };
+                    put(&mut w, evt, time_us, &json(&ev))?;
+                }
                 let ev = EventRecord {
                     index,
                     time_us,

@@ -49,17 +49,18 @@ pub const JSON_SCHEMA_TELEMETRY: &str = r#"{
 pub const JSON_SCHEMA_EVENT: &str = r#"{
   "$schema": "https://json-schema.org/draft/2020-12/schema",
   "title": "hopbench.Event",
-  "description": "A phase change, a fault, a settle, a watchdog expiry, a cleared fault or a refused request; the fields present depend on kind.",
+  "description": "A phase change, a fault, a settle, a brake on the settle timeout, a watchdog expiry, a cleared fault or a refused request; the fields present depend on kind.",
   "type": "object",
   "properties": {
     "index": {"type": "integer", "minimum": 0, "description": "device tick index (0 for host-side events)"},
     "time_us": {"type": "integer", "minimum": 0, "description": "device time, microseconds since boot"},
-    "kind": {"type": "string", "enum": ["phase_change", "fault", "settled", "watchdog_expired", "fault_cleared", "nack"]},
+    "kind": {"type": "string", "enum": ["phase_change", "fault", "settled", "settle_timeout", "watchdog_expired", "fault_cleared", "nack"]},
     "from": {"type": "string", "description": "phase_change: phase left"},
     "to": {"type": "string", "description": "phase_change: phase entered"},
     "code": {"type": "string", "enum": ["overspeed", "overcurrent", "stall", "supply", "sensor", "emergency_stop"], "description": "fault: which check tripped"},
     "value": {"type": "number", "description": "fault: the offending measurement (rad/s, A or V per code)"},
-    "speed_rad_s": {"type": "number", "description": "settled: speed when settled, rad/s"},
+    "speed_rad_s": {"type": "number", "description": "settled: speed when settled; settle_timeout: last speed before the brake; rad/s"},
+    "waited_s": {"type": "number", "description": "settle_timeout: device time from the spin-up command to the brake, s"},
     "request": {"type": "string", "description": "nack: the refused request"},
     "reason": {"type": "string", "description": "nack: why it was refused"}
   },
@@ -110,6 +111,7 @@ pub fn json_schema_experiment() -> String {
     "epoch_ns": {{"type": "integer", "description": "start: host wall clock (ns since the Unix epoch) at device time 0; log_time_ns = epoch_ns + time_us * 1000"}},
     "omega_target_rad_s": {{"type": "number", "description": "start: commanded flywheel speed omega_f, rad/s"}},
     "brake_time_s": {{"type": ["number", "null"], "description": "start: commanded braking time dt, s; null for maximum effort"}},
+    "planned_brake_time_s": {{"type": ["number", "null"], "description": "start: braking time the plan expects when it is not the commanded ramp's, s; null otherwise (absent from older recordings)"}},
     "ramp_rad_s2": {{"type": "number", "description": "start: spin-up ramp rate, rad/s^2"}},
     "settle_tolerance_rad_s": {{"type": "number", "description": "start: settle tolerance, rad/s"}},
     "hold_s": {{"type": "number", "description": "start: hold time, s"}},
@@ -603,6 +605,10 @@ mod tests {
                 value: 1.0,
             },
             EventKindRecord::Settled { speed_rad_s: 1.0 },
+            EventKindRecord::SettleTimeout {
+                speed_rad_s: 1.0,
+                waited_s: 2.0,
+            },
             EventKindRecord::Nack {
                 request: "brake".into(),
                 reason: "faulted".into(),
@@ -634,6 +640,24 @@ mod tests {
         check(
             &json_schema_experiment(),
             serde_json::to_value(end).unwrap(),
+        );
+        let start = ExperimentRecord::Start(crate::ExperimentStart {
+            id: "a".into(),
+            epoch_ns: 0,
+            omega_target_rad_s: 100.0,
+            brake_time_s: Some(0.1),
+            planned_brake_time_s: Some(0.12),
+            ramp_rad_s2: 1000.0,
+            settle_tolerance_rad_s: 2.0,
+            hold_s: 0.2,
+            decimation: 1,
+            sample_time_s: 0.0005,
+            slope_deg: Some(0.0),
+            target_m: Some(5.0),
+        });
+        check(
+            &json_schema_experiment(),
+            serde_json::to_value(start).unwrap(),
         );
     }
 }
