@@ -21,7 +21,7 @@ use tokio_util::sync::CancellationToken;
 pub use hopbench_model::experiment::{BrakeMode, ExperimentSpec, SpecError};
 
 use crate::link::session::{SampleGaps, Session, SessionError};
-use hopbench_recording::measurement::ExperimentAccumulator;
+use hopbench_recording::measurement::{ExperimentAccumulator, Tracking};
 use hopbench_recording::telemetry_json::ReplaySample;
 use hopbench_recording::writer::{Recorder, RecorderError};
 use hopbench_recording::{
@@ -43,11 +43,22 @@ pub struct ExperimentOutcome {
     pub reason: Option<String>,
     /// Whether the device reported the speed settled before the brake.
     pub settled: bool,
+    /// Whether the brake fired on the settle timeout (recorded as a
+    /// `settle_timeout` event): the speed had not stayed within the tolerance for
+    /// the hold time.
+    pub settle_timeout: bool,
     /// Speed reached before braking (the speed of the first Brake sample, as
     /// [`hopbench_recording::measurement`] measures it), rad/s.
     pub omega_f_rad_s: Option<f64>,
     /// Measured braking time, s ([`hopbench_recording::measurement`]).
     pub braking_time_s: Option<f64>,
+    /// How the speed followed the brake's reference ramp (none for maximum effort
+    /// or when not measured).
+    pub tracking: Option<Tracking>,
+    /// The braking time planned, s, when there is one.
+    pub planned_brake_time_s: Option<f64>,
+    /// Measured over planned braking time, minus one.
+    pub brake_time_vs_plan: Option<f64>,
     /// Why omega_f and the braking time could not be measured, when they could not
     /// (the measurement's own reason: samples lost in the brake window, no stop, ...).
     pub not_measured: Option<String>,
@@ -104,6 +115,8 @@ struct Run<'a> {
     phase: Phase,
     left_idle: bool,
     settled: bool,
+    settle_timeout: bool,
+    last_speed: f32,
     fault: Option<String>,
     watchdog: bool,
     start_us: u64,
@@ -117,6 +130,7 @@ impl Run<'_> {
         self.gaps.observe(s.index);
         self.last_us = self.last_us.max(s.time_us);
         self.peak_current = self.peak_current.max(s.current_a.abs() as f64);
+        self.last_speed = s.speed_rad_s;
         self.phase = s.phase;
         if s.phase != Phase::Idle {
             self.left_idle = true;
@@ -141,7 +155,9 @@ impl Run<'_> {
                 }
             }
             DeviceMessage::Event(e) => {
-                self.recorder.event(&EventRecord::from(&e))?;
+                let record = EventRecord::from(&e);
+                self.recorder.event(&record)?;
+                self.measure.event(&record.kind);
                 self.last_us = self.last_us.max(e.time_us);
                 match e.kind {
                     EventKind::Settled { .. } => self.settled = true,
@@ -235,6 +251,7 @@ pub async fn run_experiment(
         epoch_ns: session.epoch_ns(),
         omega_target_rad_s: spec.omega_rad_s,
         brake_time_s: spec.brake_time_s(),
+        planned_brake_time_s: spec.planned_brake_time_s,
         ramp_rad_s2: spec.ramp_rad_s2,
         settle_tolerance_rad_s: spec.settle_tolerance_rad_s,
         hold_s: spec.hold_s,
@@ -254,6 +271,8 @@ pub async fn run_experiment(
         phase: Phase::Idle,
         left_idle: false,
         settled: false,
+        settle_timeout: false,
+        last_speed: 0.0,
         fault: None,
         watchdog: false,
         start_us,
@@ -339,6 +358,21 @@ async fn drive(
                 // flat out brakes on the same tick every time.
                 let timed_out = session.device_waiting() && run.last_us >= settle_deadline;
                 if run.settled || (in_hold && timed_out) {
+                    if !run.settled {
+                        // Braking on the timeout: an event of the recording, so replay
+                        // counts it without guessing.
+                        run.settle_timeout = true;
+                        let event = EventRecord {
+                            index: 0,
+                            time_us: run.last_us,
+                            kind: EventKindRecord::SettleTimeout {
+                                speed_rad_s: run.last_speed,
+                                waited_s: run.last_us.saturating_sub(t_spin) as f64 * 1e-6,
+                            },
+                        };
+                        run.recorder.event(&event)?;
+                        run.measure.event(&event.kind);
+                    }
                     let brake = match spec.brake {
                         BrakeMode::Ramp { time_s } => Brake::Ramp {
                             duration_us: us(time_s) as u32,
@@ -440,8 +474,12 @@ async fn finish(
         outcome,
         reason,
         settled: run.settled,
+        settle_timeout: run.settle_timeout,
         omega_f_rad_s: measured.as_ref().ok().map(|m| m.omega_f_rad_s),
         braking_time_s: measured.as_ref().ok().map(|m| m.brake_time_s),
+        tracking: measured.as_ref().ok().and_then(|m| m.tracking),
+        planned_brake_time_s: measured.as_ref().ok().and_then(|m| m.planned_brake_time_s),
+        brake_time_vs_plan: measured.as_ref().ok().and_then(|m| m.brake_time_vs_plan),
         not_measured: measured.err(),
         peak_current_a: run.peak_current,
         samples: run.gaps.received,

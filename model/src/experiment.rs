@@ -37,6 +37,11 @@ pub struct ExperimentSpec {
     pub omega_rad_s: f64,
     /// How to brake.
     pub brake: BrakeMode,
+    /// Braking time the plan expects, s, when it is not the commanded ramp's (a
+    /// planner that allows for the closed loop's lag commands a different ramp);
+    /// `None`: the commanded ramp's, or none for maximum effort. Recorded in the
+    /// `/experiment` start so replay reports the measured time against it.
+    pub planned_brake_time_s: Option<f64>,
     /// Spin-up ramp, rad/s^2.
     pub ramp_rad_s2: f64,
     /// Settle tolerance, rad/s.
@@ -77,6 +82,7 @@ impl ExperimentSpec {
             id: id.into(),
             omega_rad_s,
             brake,
+            planned_brake_time_s: None,
             ramp_rad_s2: profile.ramp_rad_s2,
             settle_tolerance_rad_s: profile.settle_tolerance_rad_s,
             hold_s: profile.hold_s,

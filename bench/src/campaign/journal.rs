@@ -174,6 +174,11 @@ pub struct JournalEntry {
     pub verdict: AttemptVerdict,
     /// Why the attempt is invalid or was aborted, if it is.
     pub reason: Option<String>,
+    /// Whether the brake fired on the settle timeout, as the replay read it from the
+    /// recording; `None` when no brake was recorded, and in journals written before
+    /// this field.
+    #[serde(default)]
+    pub settle_timeout: Option<bool>,
 }
 
 #[derive(Debug, Serialize, Deserialize)]
@@ -401,6 +406,7 @@ mod tests {
             outcome: Outcome::Completed,
             verdict,
             reason: None,
+            settle_timeout: None,
         }
     }
 

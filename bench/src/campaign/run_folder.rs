@@ -297,6 +297,7 @@ mod tests {
                 outcome: Outcome::Completed,
                 verdict: AttemptVerdict::Pass,
                 reason: None,
+                settle_timeout: None,
             })
             .unwrap();
     }

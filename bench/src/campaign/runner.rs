@@ -369,7 +369,9 @@ async fn fly(ctx: &Ctx<'_>, task: Task, flyer: &mut Flyer) -> WorkerReport {
             })
         }
     };
-    let (mut verdict, mut reason) = match scored.experiments.iter().find(|r| r.id == e.id) {
+    let scored_experiment = scored.experiments.iter().find(|r| r.id == e.id);
+    let settle_timeout = scored_experiment.and_then(|r| r.settle_timeout());
+    let (mut verdict, mut reason) = match scored_experiment {
         Some(r) => (attempt_verdict(r.verdict), r.reason.clone()),
         None => (
             AttemptVerdict::Invalid,
@@ -398,6 +400,7 @@ async fn fly(ctx: &Ctx<'_>, task: Task, flyer: &mut Flyer) -> WorkerReport {
             } else {
                 None
             },
+            settle_timeout,
         },
         device_time_s: outcome.duration_s,
         samples: outcome.samples,
@@ -797,6 +800,7 @@ mod tests {
             outcome: Outcome::Completed,
             verdict,
             reason: Some("gap".into()),
+            settle_timeout: None,
         };
         let s = RunSummary {
             out: PathBuf::new(),

@@ -92,6 +92,7 @@ mod tests {
             outcome: Outcome::Completed,
             verdict,
             reason: None,
+            settle_timeout: None,
         }
     }
 

@@ -329,6 +329,7 @@ pub fn run_traverse(
                     } else {
                         None
                     },
+                    settle_timeout: r.as_ref().and_then(|r| r.settle_timeout()),
                 })?;
             }
             match r {

@@ -16,6 +16,7 @@ use hopbench_model::params::Params;
 use hopbench_recording::ExperimentRecord;
 
 pub mod closed_form;
+pub mod compare;
 pub mod leverage;
 pub mod plots;
 pub mod report;
@@ -23,7 +24,7 @@ pub mod score;
 pub mod sidecar;
 
 pub use closed_form::Landing;
-pub use hopbench_recording::measurement::{BrakeMeasurement, BrakeSample};
+pub use hopbench_recording::measurement::{BrakeMeasurement, BrakeSample, Settle, Tracking};
 pub use hopbench_recording::reader::{ReadStats, Truncation};
 pub use leverage::LeverageOutcome;
 pub use report::{Report, SummaryRow};
@@ -176,6 +177,8 @@ pub struct ExperimentResult {
     pub omega_target_rad_s: f64,
     /// Commanded braking time, s (`None`: maximum effort).
     pub brake_time_target_s: Option<f64>,
+    /// How the spin-up ended: settled, or braked on the settle timeout.
+    pub settle: Settle,
     /// The measured response, when it could be measured.
     pub measurement: Option<BrakeMeasurement>,
     /// The closed form's landing.
@@ -196,6 +199,12 @@ pub struct ExperimentResult {
 }
 
 impl ExperimentResult {
+    /// Whether the brake fired on the settle timeout; `None` without a brake (the
+    /// journal's `settle_timeout`).
+    pub fn settle_timeout(&self) -> Option<bool> {
+        (self.settle != Settle::NoBrake).then(|| self.settle.is_timeout())
+    }
+
     /// Leverage landing minus closed-form landing, m, when both were computed.
     pub fn models_apart_m(&self) -> Option<f64> {
         Some(self.leverage?.landing.distance_m - self.closed_form?.distance_m)
@@ -367,6 +376,7 @@ fn evaluate(
         target_m: start.target_m,
         omega_target_rad_s: start.omega_target_rad_s,
         brake_time_target_s: start.brake_time_s,
+        settle: data.settle,
         measurement: None,
         closed_form: None,
         leverage: None,

@@ -373,3 +373,99 @@ fn heat_map<DB: DrawingBackend>(root: &DrawingArea<DB, Shift>, report: &Report) 
     }
     Ok(())
 }
+
+/// Colours of the compared columns, in order (then repeated).
+const COLUMN_COLOURS: [RGBColor; 6] = [
+    RGBColor(31, 119, 180),
+    RGBColor(255, 127, 14),
+    RGBColor(44, 160, 44),
+    RGBColor(214, 39, 40),
+    RGBColor(148, 103, 189),
+    RGBColor(140, 86, 75),
+];
+
+/// Writes the comparison's figure into `dir` (created if needed) as
+/// `compare.png` and `compare.svg`: per (slope, target) one bar per folder for the
+/// pass rate, the relative error of the mean distance and the RMS tracking error.
+///
+/// Errors: the folder or the figure cannot be written.
+pub fn write_compare_plot(
+    cmp: &super::compare::Comparison,
+    dir: &Path,
+) -> Result<Vec<PathBuf>, ReplayError> {
+    register_font();
+    std::fs::create_dir_all(dir).map_err(|e| ReplayError::Write {
+        path: dir.to_path_buf(),
+        source: e.into(),
+    })?;
+    both!(dir, "compare".to_string(), |a| compare_figure(&a, cmp))
+}
+
+fn compare_figure<DB: DrawingBackend>(
+    root: &DrawingArea<DB, Shift>,
+    cmp: &super::compare::Comparison,
+) -> DrawResult<DB> {
+    root.fill(&WHITE)?;
+    let panels = root.split_evenly((3, 1));
+    let metrics: [(&str, fn(&super::report::SummaryRow) -> Option<f64>); 3] = [
+        ("pass rate [%]", |r| r.pass_rate.map(|p| p * 100.0)),
+        ("relative error of the mean [%]", |r| {
+            r.rel_error.map(|e| e * 100.0)
+        }),
+        ("RMS tracking error [rad/s]", |r| r.tracking_rms_rad_s),
+    ];
+    let n = cmp.cells.len();
+    let k = cmp.columns.len().max(1);
+    let names: Vec<String> = cmp
+        .cells
+        .iter()
+        .map(|c| format!("{}°/{}m", fmt_num(c.cell.slope_deg), fmt_num(c.cell.target_m)))
+        .collect();
+    for (p, (title, value)) in panels.iter().zip(metrics) {
+        let top = cmp
+            .cells
+            .iter()
+            .flat_map(|c| c.rows.iter().filter_map(value))
+            .filter(|v| v.is_finite())
+            .fold(0.0f64, f64::max);
+        // Headroom for the cell names and the legend above the bars.
+        let top = if top > 0.0 { top * 1.4 } else { 1.0 };
+        let mut c = ChartBuilder::on(p)
+            .caption(title, (FONT, 16))
+            .margin(8)
+            .x_label_area_size(24)
+            .y_label_area_size(50)
+            .build_cartesian_2d(0.0..n as f64, 0.0..top)?;
+        c.configure_mesh()
+            .disable_x_mesh()
+            .x_labels(0)
+            .draw()?;
+        // Each cell's name above its group of bars.
+        c.draw_series(names.iter().enumerate().map(|(i, name)| {
+            Text::new(
+                name.clone(),
+                (i as f64 + 0.1, top * 0.97),
+                (FONT, 13).into_font().color(&BLACK),
+            )
+        }))?;
+        for (j, col) in cmp.columns.iter().enumerate() {
+            let colour = COLUMN_COLOURS[j % COLUMN_COLOURS.len()];
+            let w = 0.8 / k as f64;
+            let bars = cmp.cells.iter().enumerate().filter_map(|(i, cell)| {
+                let v = value(&cell.rows[j]).filter(|v| v.is_finite())?;
+                let x0 = i as f64 + 0.1 + j as f64 * w;
+                Some(Rectangle::new([(x0, 0.0), (x0 + w, v)], colour.filled()))
+            });
+            c.draw_series(bars)?
+                .label(col.title())
+                .legend(move |(x, y)| Rectangle::new([(x, y - 5), (x + 10, y + 5)], colour.filled()));
+        }
+        c.configure_series_labels()
+            .position(SeriesLabelPosition::UpperRight)
+            .background_style(WHITE.mix(0.8))
+            .border_style(BLACK)
+            .label_font((FONT, 12))
+            .draw()?;
+    }
+    Ok(())
+}

@@ -7,7 +7,10 @@ use comfy_table::{presets::UTF8_FULL_CONDENSED, Table};
 use serde::Serialize;
 use serde_json::{json, Value};
 
-use super::{ExperimentResult, FileResult, ModelChoice, ReplayOptions, Verdict};
+use super::{
+    BrakeMeasurement, ExperimentResult, FileResult, ModelChoice, ReplayOptions, Settle, Tracking,
+    Verdict,
+};
 
 /// One (slope, target) group of the summary.
 #[derive(Debug, Clone, PartialEq, Serialize)]
@@ -28,6 +31,16 @@ pub struct SummaryRow {
     pub pass_rate: Option<f64>,
     /// Experiments not scored.
     pub invalid: usize,
+    /// Experiments whose brake fired on the settle timeout (recorded or inferred,
+    /// scored or not).
+    pub settle_timeouts: usize,
+    /// Mean over the scored ramp brakes of their RMS tracking error, rad/s.
+    pub tracking_rms_rad_s: Option<f64>,
+    /// Largest peak tracking error of the scored ramp brakes, rad/s.
+    pub tracking_peak_rad_s: Option<f64>,
+    /// Mean over the scored experiments with a planned braking time of measured over
+    /// planned, minus one.
+    pub brake_time_vs_plan: Option<f64>,
 }
 
 /// The replay of a set of recordings.
@@ -100,6 +113,14 @@ impl Report {
             .count()
     }
 
+    /// Experiments whose brake fired on the settle timeout (recorded or inferred).
+    pub fn settle_timeouts(&self) -> usize {
+        self.experiments
+            .iter()
+            .filter(|e| e.settle.is_timeout())
+            .count()
+    }
+
     /// Telemetry samples decoded over all files.
     pub fn telemetry_samples(&self) -> u64 {
         self.files.iter().map(|f| f.stats.telemetry_samples).sum()
@@ -165,6 +186,9 @@ impl Report {
             "target [m]",
             "omega_f [rad/s]",
             "dt [s]",
+            "dt plan [s]",
+            "tracking rms/peak [rad/s]",
+            "settle",
             "torque [N m]",
             "peak I [A]",
             "distance [m]",
@@ -184,6 +208,11 @@ impl Report {
                 opt(e.target_m, 1),
                 opt(m.map(|m| m.omega_f_rad_s), 2),
                 opt(m.map(|m| m.brake_time_s), 3),
+                opt(m.and_then(|m| m.planned_brake_time_s), 3),
+                m.and_then(|m| m.tracking)
+                    .map(|t| format!("{:.2} / {:.2}", t.rms_error_rad_s, t.peak_error_rad_s))
+                    .unwrap_or_else(|| "-".into()),
+                settle_label(e.settle).to_string(),
                 opt(m.map(|m| m.avg_torque_nm), 4),
                 opt(m.map(|m| m.peak_current_a), 2),
                 opt(e.distance_m, 2),
@@ -213,6 +242,9 @@ impl Report {
                 "n",
                 "pass rate",
                 "invalid",
+                "settle timeouts",
+                "tracking rms [rad/s]",
+                "dt vs plan",
             ]);
             for r in rows {
                 t.add_row([
@@ -223,6 +255,9 @@ impl Report {
                     r.n.to_string(),
                     pct(r.pass_rate),
                     r.invalid.to_string(),
+                    r.settle_timeouts.to_string(),
+                    opt(r.tracking_rms_rad_s, 2),
+                    signed_pct(r.brake_time_vs_plan),
                 ]);
             }
             let _ = writeln!(
@@ -235,7 +270,7 @@ impl Report {
         let _ = writeln!(
             out,
             "\nmodel {}, tolerance {:.1} %: {} experiments, {} scored: {} pass, {} marginal, \
-             {} fail, {} invalid; overall pass rate {}",
+             {} fail, {} invalid; overall pass rate {}; {} settle timeouts",
             self.model.as_str(),
             self.tolerance * 100.0,
             self.experiments.len(),
@@ -244,8 +279,16 @@ impl Report {
             self.count(Verdict::Marginal),
             self.count(Verdict::Fail),
             self.count(Verdict::Invalid),
-            pct(self.overall_pass_rate())
+            pct(self.overall_pass_rate()),
+            self.settle_timeouts()
         );
+        if self.experiments.iter().any(|e| e.settle == Settle::TimeoutInferred) {
+            let _ = writeln!(
+                out,
+                "note: \"timeout*\": no settle_timeout event in the recording (an older \
+                 host) and no settled event before the brake: it fired on the timeout"
+            );
+        }
         for n in self.file_notes() {
             let _ = writeln!(out, "note: {n}");
         }
@@ -295,6 +338,7 @@ impl Report {
                 "fail": self.count(Verdict::Fail),
                 "invalid": self.count(Verdict::Invalid),
                 "pass_rate": self.overall_pass_rate(),
+                "settle_timeouts": self.settle_timeouts(),
             },
             "details": details,
             "files": files,
@@ -327,12 +371,14 @@ impl Report {
 
     /// The summary rows as CSV, same columns as the JSON `summary`.
     pub fn summary_csv(&self) -> String {
-        let mut out =
-            String::from("slope_deg,target_m,n,mean_m,std_m,rel_error,pass_rate,invalid\n");
+        let mut out = String::from(
+            "slope_deg,target_m,n,mean_m,std_m,rel_error,pass_rate,invalid,settle_timeouts,\
+             tracking_rms_rad_s,tracking_peak_rad_s,brake_time_vs_plan\n",
+        );
         for r in &self.summary {
             let _ = writeln!(
                 out,
-                "{},{},{},{},{},{},{},{}",
+                "{},{},{},{},{},{},{},{},{},{},{},{}",
                 r.slope_deg,
                 r.target_m,
                 r.n,
@@ -340,7 +386,11 @@ impl Report {
                 num(r.std_m),
                 num(r.rel_error),
                 num(r.pass_rate),
-                r.invalid
+                r.invalid,
+                r.settle_timeouts,
+                num(r.tracking_rms_rad_s),
+                num(r.tracking_peak_rad_s),
+                num(r.brake_time_vs_plan)
             );
         }
         out
@@ -355,6 +405,12 @@ fn experiment_row(e: &ExperimentResult) -> Value {
         "target_m": e.target_m,
         "omega_f_rad_s": m.map(|m| m.omega_f_rad_s),
         "brake_time_s": m.map(|m| m.brake_time_s),
+        "planned_brake_time_s": m.and_then(|m| m.planned_brake_time_s),
+        "brake_time_vs_plan": m.and_then(|m| m.brake_time_vs_plan),
+        "tracking_rms_rad_s": m.and_then(|m| m.tracking).map(|t| t.rms_error_rad_s),
+        "tracking_peak_rad_s": m.and_then(|m| m.tracking).map(|t| t.peak_error_rad_s),
+        "settle": e.settle,
+        "settle_timeout": e.settle.is_timeout(),
         "distance_m": e.distance_m,
         "rel_error": e.rel_error,
         "verdict": e.verdict,
@@ -391,6 +447,13 @@ pub fn summarize(experiments: &[ExperimentResult]) -> Vec<SummaryRow> {
                 }
             });
             let passed = es.iter().filter(|e| e.verdict.is_pass()).count();
+            let scored: Vec<&BrakeMeasurement> = es
+                .iter()
+                .filter(|e| e.verdict != Verdict::Invalid)
+                .filter_map(|e| e.measurement.as_ref())
+                .collect();
+            let tracking: Vec<Tracking> = scored.iter().filter_map(|m| m.tracking).collect();
+            let vs_plan: Vec<f64> = scored.iter().filter_map(|m| m.brake_time_vs_plan).collect();
             SummaryRow {
                 slope_deg: slope,
                 target_m: target,
@@ -400,6 +463,13 @@ pub fn summarize(experiments: &[ExperimentResult]) -> Vec<SummaryRow> {
                 rel_error: mean.map(|m| super::score::relative_error(m, target)),
                 pass_rate: (n > 0).then(|| passed as f64 / n as f64),
                 invalid: es.len() - n,
+                settle_timeouts: es.iter().filter(|e| e.settle.is_timeout()).count(),
+                tracking_rms_rad_s: mean_of(tracking.iter().map(|t| t.rms_error_rad_s)),
+                tracking_peak_rad_s: tracking
+                    .iter()
+                    .map(|t| t.peak_error_rad_s)
+                    .reduce(f64::max),
+                brake_time_vs_plan: mean_of(vs_plan.iter().copied()),
             }
         })
         .collect();
@@ -411,17 +481,38 @@ pub fn summarize(experiments: &[ExperimentResult]) -> Vec<SummaryRow> {
     rows
 }
 
-fn opt(v: Option<f64>, digits: usize) -> String {
+/// The mean of `values`, `None` when there are none.
+fn mean_of(values: impl Iterator<Item = f64>) -> Option<f64> {
+    let (sum, n) = values.fold((0.0, 0usize), |(s, n), v| (s + v, n + 1));
+    (n > 0).then(|| sum / n as f64)
+}
+
+/// How a report names a [`Settle`] (`timeout*`: inferred, see [`Settle::TimeoutInferred`]).
+pub fn settle_label(s: Settle) -> &'static str {
+    match s {
+        Settle::Settled => "settled",
+        Settle::Timeout => "timeout",
+        Settle::TimeoutInferred => "timeout*",
+        Settle::NoBrake => "-",
+    }
+}
+
+pub(super) fn signed_pct(v: Option<f64>) -> String {
+    v.map(|v| format!("{:+.1} %", v * 100.0))
+        .unwrap_or_else(|| "-".into())
+}
+
+pub(super) fn opt(v: Option<f64>, digits: usize) -> String {
     v.map(|v| format!("{v:.digits$}"))
         .unwrap_or_else(|| "-".into())
 }
 
-fn pct(v: Option<f64>) -> String {
+pub(super) fn pct(v: Option<f64>) -> String {
     v.map(|v| format!("{:.1} %", v * 100.0))
         .unwrap_or_else(|| "-".into())
 }
 
-fn trim(v: f64) -> String {
+pub(super) fn trim(v: f64) -> String {
     let s = format!("{v:.3}");
     s.trim_end_matches('0').trim_end_matches('.').to_string()
 }

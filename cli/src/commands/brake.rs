@@ -333,12 +333,28 @@ fn report(
         "omega_f         {} (target {:.2} rad/s{})",
         opt(o.omega_f_rad_s, "rad/s", 2),
         spec.omega_rad_s,
-        if o.settled { "" } else { ", did not settle" }
+        if o.settle_timeout {
+            ", braked on the settle timeout"
+        } else if o.settled {
+            ""
+        } else {
+            ", did not settle"
+        }
     );
+    let planned = match (o.planned_brake_time_s, o.brake_time_vs_plan) {
+        (Some(p), Some(vs)) => format!(", planned {p:.4} s, {:+.1} %", vs * 100.0),
+        _ => String::new(),
+    };
     println!(
-        "braking time    {} ({commanded})",
+        "braking time    {} ({commanded}{planned})",
         opt(o.braking_time_s, "s", 4)
     );
+    if let Some(t) = &o.tracking {
+        println!(
+            "tracking        {:.3} rad/s RMS, {:.3} rad/s peak error over {} brake samples",
+            t.rms_error_rad_s, t.peak_error_rad_s, t.samples
+        );
+    }
     if let Some(why) = &o.not_measured {
         println!("not measured    {why}");
     }

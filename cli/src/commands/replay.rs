@@ -5,7 +5,7 @@ use std::process::ExitCode;
 use anyhow::Context;
 
 use super::Global;
-use hopbench_bench::replay::{plots, score_paths, sidecar, ModelChoice, ReplayOptions};
+use hopbench_bench::replay::{compare, plots, score_paths, sidecar, ModelChoice, ReplayOptions};
 use hopbench_model::params::Params;
 
 /// Parses `--model` by [`ModelChoice`]'s own names, which `--help` lists (the library
@@ -60,6 +60,12 @@ pub struct Args {
     /// Worker threads (default: one per core).
     #[arg(long)]
     pub threads: Option<usize>,
+    /// Compare the folders given (two or more, each a campaign, e.g. one per
+    /// controller) side by side per slope and target: mean, spread, relative error,
+    /// pass rate, settle timeouts, tracking error and braking time against the plan.
+    /// With --json the comparison as JSON; with --plots its figure (compare.png/.svg).
+    #[arg(long, conflicts_with_all = ["csv", "sidecar"])]
+    pub compare: bool,
 }
 
 /// Replays the recordings and prints the report.
@@ -69,9 +75,12 @@ pub fn run(args: Args, global: &Global) -> anyhow::Result<ExitCode> {
         params,
         model: args.model,
         tolerance: args.tolerance,
-        keep_traces: args.plots.is_some(),
+        keep_traces: args.plots.is_some() && !args.compare,
         threads: args.threads,
     };
+    if args.compare {
+        return run_compare(&args, &options);
+    }
     let report = score_paths(&args.paths, &options)?;
     if args.json {
         println!("{}", serde_json::to_string_pretty(&report.to_json())?);
@@ -115,4 +124,36 @@ pub fn run(args: Args, global: &Global) -> anyhow::Result<ExitCode> {
         return Ok(ExitCode::from(EXIT_UNREADABLE));
     }
     Ok(ExitCode::SUCCESS)
+}
+
+/// `replay --compare`: the folders side by side.
+fn run_compare(args: &Args, options: &ReplayOptions) -> anyhow::Result<ExitCode> {
+    let cmp = compare::compare(&args.paths, options)?;
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&cmp.to_json())?);
+        for note in cmp.notes() {
+            eprintln!("hopbench: note: {note}");
+        }
+    } else {
+        print!("{}", cmp.render_table());
+    }
+    if let Some(dir) = &args.plots {
+        let files = plots::write_compare_plot(&cmp, dir)
+            .with_context(|| format!("writing the comparison's figure into {}", dir.display()))?;
+        eprintln!(
+            "hopbench: wrote {} figures into {}",
+            files.len(),
+            dir.display()
+        );
+    }
+    for c in &cmp.columns {
+        for u in &c.report.unreadable {
+            eprintln!("hopbench: error: {}: {}", u.path.display(), u.error);
+        }
+    }
+    Ok(if cmp.has_unreadable() {
+        ExitCode::from(EXIT_UNREADABLE)
+    } else {
+        ExitCode::SUCCESS
+    })
 }
