@@ -571,6 +571,13 @@ mod tests {
         let path = rec.finish().unwrap();
         assert_eq!(out.outcome, Outcome::Completed, "{:?}", out.reason);
         assert!(out.settled);
+        assert!(!out.settle_timeout);
+        assert_eq!(out.planned_brake_time_s, Some(0.3));
+        let t = out.tracking.unwrap();
+        assert!(
+            t.rms_error_rad_s > 0.0 && t.peak_error_rad_s >= t.rms_error_rad_s,
+            "{t:?}"
+        );
         let w = out.omega_f_rad_s.unwrap();
         assert!((w - 300.0).abs() < 0.03 * 300.0, "omega_f {w}");
         let dt = out.braking_time_s.unwrap();
@@ -604,11 +611,31 @@ mod tests {
         let out = run_experiment(&mut s, &sp, &mut rec, &CancellationToken::new())
             .await
             .unwrap();
-        rec.finish().unwrap();
+        let path = rec.finish().unwrap();
         assert_eq!(out.outcome, Outcome::Completed, "{:?}", out.reason);
         let w = out.omega_f_rad_s.unwrap();
         assert!(w < 0.95 * 60.0, "Coulomb friction leaves a deficit: {w}");
         assert!(!out.settled);
+        assert!(out.settle_timeout);
+        // The timeout is an event of the recording, and replay reads it, with the
+        // tracking figures the live measurement printed.
+        let mut timeouts = Vec::new();
+        hopbench_recording::reader::read_recording(&path, |item| {
+            if let hopbench_recording::reader::RecordItem::Event(e) = item {
+                if let EventKindRecord::SettleTimeout { speed_rad_s, waited_s } = e.kind {
+                    timeouts.push((speed_rad_s, waited_s));
+                }
+            }
+        })
+        .unwrap();
+        assert_eq!(timeouts.len(), 1, "{timeouts:?}");
+        let (speed, waited) = timeouts[0];
+        assert!(speed < 59.0 && waited > 0.3, "{speed} rad/s after {waited} s");
+        let scored = crate::replay::score_file(&path, &Default::default()).unwrap();
+        let r = &scored.experiments[0];
+        assert_eq!(r.settle, crate::replay::Settle::Timeout);
+        assert_eq!(r.settle_timeout(), Some(true));
+        assert_eq!(r.measurement.unwrap().tracking, out.tracking);
     }
 
     #[tokio::test(start_paused = true)]

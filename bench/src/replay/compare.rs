@@ -286,6 +286,43 @@ fn controllers(report: &Report) -> Vec<(RunLabels, usize)> {
     seen
 }
 
+/// Keys of the older `controller` metadata that are limits and settings, not gains.
+const NOT_GAINS: [&str; 6] = [
+    "max_current_a",
+    "max_speed_rad_s",
+    "max_voltage_v",
+    "sample_time_s",
+    "telemetry_decimation",
+    "watchdog_timeout_ms",
+];
+
+/// Gains for a line of text: a JSON object's numeric entries other than limits and
+/// settings, to 4 significant digits (`g 0.01223, k1 -0.03611`); anything else as is.
+pub fn short_gains(raw: &str) -> String {
+    let Ok(Value::Object(map)) = serde_json::from_str::<Value>(raw) else {
+        return raw.to_string();
+    };
+    let parts: Vec<String> = map
+        .iter()
+        .filter(|(k, _)| !NOT_GAINS.contains(&k.as_str()))
+        .filter_map(|(k, v)| Some(format!("{k} {}", significant(v.as_f64()?))))
+        .collect();
+    if parts.is_empty() {
+        raw.to_string()
+    } else {
+        parts.join(", ")
+    }
+}
+
+/// `v` to 4 significant digits.
+fn significant(v: f64) -> String {
+    if v == 0.0 || !v.is_finite() {
+        return v.to_string();
+    }
+    let digits = (3 - v.abs().log10().floor() as i32).max(0) as usize;
+    format!("{v:.digits$}")
+}
+
 /// `A lacks 0 deg / 10 m; B lacks 15 deg / 50 m, ...` for the columns that lack any.
 fn missing_text(columns: &[Column], missing: &[Vec<Cell>]) -> String {
     columns
@@ -339,7 +376,7 @@ impl Comparison {
             let r = &c.report;
             let gains = c
                 .controller_gains()
-                .map(|g| format!(", gains {g}"))
+                .map(|g| format!(", gains {}", short_gains(&g)))
                 .unwrap_or_default();
             let _ = writeln!(
                 out,
@@ -473,5 +510,162 @@ impl Comparison {
             "cells": cells,
             "missing": missing,
         })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use hopbench_recording::measurement::Settle;
+    use hopbench_recording::synthetic::{write_recording_with_run, SyntheticExperiment};
+
+    /// A folder `name` holding one recording per cell of `cells` (slope, target),
+    /// flown by a controller of `kind` (none: metadata without the kind key).
+    fn folder(root: &Path, name: &str, cells: &[(f64, f64)], kind: Option<&str>) -> PathBuf {
+        let dir = root.join(name);
+        std::fs::create_dir_all(&dir).unwrap();
+        let mut run = BTreeMap::from([(
+            "controller".to_string(),
+            r#"{"k1":-0.0246,"k2":-9.4392,"g":0.0229,"sample_time_s":0.0005}"#.to_string(),
+        )]);
+        if let Some(k) = kind {
+            run.insert("controller_kind".into(), k.into());
+        }
+        for (i, &(slope, target)) in cells.iter().enumerate() {
+            let mut e = SyntheticExperiment::new(&format!("e{i}"), slope, target, 150.0, 0.3);
+            e.settle = if i % 2 == 0 {
+                Settle::Timeout
+            } else {
+                Settle::Settled
+            };
+            write_recording_with_run(&dir.join(format!("e{i}.mcap")), &[e], 64 * 1024, Some(&run))
+                .unwrap();
+        }
+        dir
+    }
+
+    fn opts() -> ReplayOptions {
+        ReplayOptions {
+            threads: Some(1),
+            ..ReplayOptions::default()
+        }
+    }
+
+    #[test]
+    fn common_cells_side_by_side_and_the_rest_named_missing() {
+        let root = tempfile::tempdir().unwrap();
+        let a = folder(root.path(), "a", &[(0.0, 10.0), (15.0, 50.0)], Some("paper"));
+        let b = folder(
+            root.path(),
+            "b",
+            &[(15.0, 50.0), (0.0, 10.0), (0.0, 30.0)],
+            None,
+        );
+        let cmp = compare(&[a.clone(), b.clone()], &opts()).unwrap();
+        assert_eq!(cmp.columns.len(), 2);
+        assert_eq!(cmp.columns[0].title(), "a (paper)");
+        assert_eq!(cmp.columns[1].title(), "b");
+        assert_eq!(
+            cmp.columns[1].controller_gains().map(|g| short_gains(&g)),
+            Some("g 0.02290, k1 -0.02460, k2 -9.439".into())
+        );
+        let cells: Vec<(f64, f64)> = cmp
+            .cells
+            .iter()
+            .map(|c| (c.cell.slope_deg, c.cell.target_m))
+            .collect();
+        assert_eq!(cells, [(15.0, 50.0), (0.0, 10.0)]);
+        // Each column's own row: a flew 0/10 first (a timeout), b second (settled).
+        let ten = &cmp.cells[1];
+        assert_eq!(ten.rows[0].settle_timeouts, 1);
+        assert_eq!(ten.rows[1].settle_timeouts, 0);
+        assert_eq!(cmp.missing[0].len(), 1);
+        assert!(cmp.missing[1].is_empty());
+        let notes = cmp.notes().join("\n");
+        assert!(notes.contains("a lacks 0 deg / 30 m"), "{notes}");
+        let v = cmp.to_json();
+        assert_eq!(v["columns"][0]["controller_kind"], "paper");
+        assert_eq!(v["columns"][1]["controller_kind"], Value::Null);
+        assert_eq!(v["cells"][1]["columns"][1]["label"], "b");
+        assert_eq!(v["cells"][1]["columns"][0]["settle_timeouts"], 1);
+        assert_eq!(v["missing"][0]["cells"][0]["target_m"], 30.0);
+        let table = cmp.render_table();
+        assert!(table.contains("a (paper)") && table.contains("settle timeouts"));
+    }
+
+    #[test]
+    fn a_folder_flown_with_two_kinds_says_so() {
+        let root = tempfile::tempdir().unwrap();
+        let a = folder(root.path(), "a", &[(0.0, 10.0)], Some("paper"));
+        let extra = folder(root.path(), "x", &[(0.0, 10.0)], Some("integral"));
+        std::fs::rename(extra.join("e0.mcap"), a.join("e9.mcap")).unwrap();
+        let b = folder(root.path(), "b", &[(0.0, 10.0)], Some("integral"));
+        let cmp = compare(&[a, b], &opts()).unwrap();
+        assert_eq!(
+            cmp.columns[0].controller_kind().as_deref(),
+            Some("mixed: integral, paper")
+        );
+        assert_eq!(cmp.columns[1].controller_kind().as_deref(), Some("integral"));
+    }
+
+    #[test]
+    fn folders_without_a_common_cell_are_refused_naming_what_each_lacks() {
+        let root = tempfile::tempdir().unwrap();
+        let a = folder(root.path(), "a", &[(0.0, 10.0)], None);
+        let b = folder(root.path(), "b", &[(15.0, 50.0)], None);
+        let e = compare(&[a, b], &opts()).unwrap_err();
+        let text = e.to_string();
+        assert!(matches!(e, CompareError::NoCommonCell(_)), "{e}");
+        assert!(
+            text.contains("a lacks 15 deg / 50 m") && text.contains("b lacks 0 deg / 10 m"),
+            "{text}"
+        );
+    }
+
+    #[test]
+    fn bad_folder_sets_are_refused_clearly() {
+        let root = tempfile::tempdir().unwrap();
+        let a = folder(root.path(), "a", &[(0.0, 10.0)], None);
+        assert!(matches!(
+            compare(std::slice::from_ref(&a), &opts()),
+            Err(CompareError::TooFew(1))
+        ));
+        let file = a.join("e0.mcap");
+        assert!(matches!(
+            compare(&[a.clone(), file], &opts()),
+            Err(CompareError::NotAFolder(_))
+        ));
+        assert!(matches!(
+            compare(&[a.clone(), a.clone()], &opts()),
+            Err(CompareError::Repeated(_))
+        ));
+        let empty = root.path().join("empty");
+        std::fs::create_dir(&empty).unwrap();
+        let e = compare(&[a.clone(), empty], &opts()).unwrap_err();
+        assert!(e.to_string().contains("holds no .mcap recordings"), "{e}");
+        let missing = root.path().join("nowhere");
+        let e = compare(&[a.clone(), missing], &opts()).unwrap_err();
+        assert!(e.to_string().contains("no such file or folder"), "{e}");
+        // Recordings, but no hop among them.
+        let not_hops = root.path().join("not-hops");
+        std::fs::create_dir(&not_hops).unwrap();
+        let mut e = SyntheticExperiment::new("x", 0.0, 10.0, 100.0, 0.2);
+        e.slope_deg = None;
+        e.target_m = None;
+        write_recording_with_run(&not_hops.join("x.mcap"), &[e], 64 * 1024, None).unwrap();
+        assert!(matches!(
+            compare(&[a, not_hops], &opts()),
+            Err(CompareError::NoHops(_))
+        ));
+    }
+
+    #[test]
+    fn gains_print_short_and_unknown_text_as_is() {
+        assert_eq!(
+            short_gains(r#"{"k1":-0.036110870,"g":0.0122325,"max_voltage_v":24.0}"#),
+            "g 0.01223, k1 -0.03611"
+        );
+        assert_eq!(short_gains("K = [1, 2]"), "K = [1, 2]");
+        assert_eq!(short_gains(r#"{"max_voltage_v":24.0}"#), r#"{"max_voltage_v":24.0}"#);
     }
 }

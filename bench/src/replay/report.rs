@@ -349,13 +349,16 @@ impl Report {
     /// The experiment rows as CSV, same columns as the JSON `experiments`.
     pub fn to_csv(&self) -> String {
         let mut out = String::from(
-            "id,slope_deg,target_m,omega_f_rad_s,brake_time_s,distance_m,rel_error,verdict\n",
+            "id,slope_deg,target_m,omega_f_rad_s,brake_time_s,distance_m,rel_error,verdict,\
+             planned_brake_time_s,brake_time_vs_plan,tracking_rms_rad_s,tracking_peak_rad_s,\
+             settle,settle_timeout\n",
         );
         for e in &self.experiments {
             let m = e.measurement.as_ref();
+            let t = m.and_then(|m| m.tracking);
             let _ = writeln!(
                 out,
-                "{},{},{},{},{},{},{},{}",
+                "{},{},{},{},{},{},{},{},{},{},{},{},{},{}",
                 csv_field(&e.id),
                 num(e.slope_deg),
                 num(e.target_m),
@@ -363,7 +366,13 @@ impl Report {
                 num(m.map(|m| m.brake_time_s)),
                 num(e.distance_m),
                 num(e.rel_error),
-                e.verdict.as_str()
+                e.verdict.as_str(),
+                num(m.and_then(|m| m.planned_brake_time_s)),
+                num(m.and_then(|m| m.brake_time_vs_plan)),
+                num(t.map(|t| t.rms_error_rad_s)),
+                num(t.map(|t| t.peak_error_rad_s)),
+                e.settle.as_str(),
+                e.settle.is_timeout()
             );
         }
         out

@@ -270,32 +270,44 @@ fn summary_json_and_csv_of_a_campaign_folder() {
         keys(&j["experiments"][0]),
         [
             "brake_time_s",
+            "brake_time_vs_plan",
             "distance_m",
             "id",
             "omega_f_rad_s",
+            "planned_brake_time_s",
             "rel_error",
+            "settle",
+            "settle_timeout",
             "slope_deg",
             "target_m",
+            "tracking_peak_rad_s",
+            "tracking_rms_rad_s",
             "verdict"
         ]
     );
     assert_eq!(
         keys(&j["summary"][0]),
         [
+            "brake_time_vs_plan",
             "invalid",
             "mean_m",
             "n",
             "pass_rate",
             "rel_error",
+            "settle_timeouts",
             "slope_deg",
             "std_m",
-            "target_m"
+            "target_m",
+            "tracking_peak_rad_s",
+            "tracking_rms_rad_s"
         ]
     );
     let csv = r.to_csv();
     assert_eq!(csv.lines().count(), 7);
     assert!(csv.starts_with(
-        "id,slope_deg,target_m,omega_f_rad_s,brake_time_s,distance_m,rel_error,verdict\n"
+        "id,slope_deg,target_m,omega_f_rad_s,brake_time_s,distance_m,rel_error,verdict,\
+         planned_brake_time_s,brake_time_vs_plan,tracking_rms_rad_s,tracking_peak_rad_s,settle,\
+         settle_timeout\n"
     ));
     let table = r.render_table();
     assert!(table.contains("Surface slope beta = 0 deg"), "{table}");
@@ -384,4 +396,55 @@ fn an_unwritable_figure_names_its_file_and_keeps_the_cause() {
         }
         other => panic!("expected a drawing error, got {other:?}"),
     }
+}
+
+#[test]
+fn settle_timeouts_and_tracking_are_counted_per_slope_and_target() {
+    use hopbench_recording::measurement::Settle;
+    let dir = tempfile::tempdir().unwrap();
+    let exps: Vec<SyntheticExperiment> = [
+        Settle::Timeout,
+        Settle::Settled,
+        Settle::TimeoutInferred,
+    ]
+    .into_iter()
+    .enumerate()
+    .map(|(i, settle)| SyntheticExperiment {
+        settle,
+        planned_brake_time_s: (i == 0).then_some(0.4),
+        ..SyntheticExperiment::new(&format!("e{i}"), 20.0, 50.0, 256.67, 0.80)
+    })
+    .collect();
+    let p = write(dir.path(), "a.mcap", &exps);
+    let r = score_paths(&[p], &opts(ModelChoice::ClosedForm)).unwrap();
+    let settles: Vec<Settle> = r.experiments.iter().map(|e| e.settle).collect();
+    assert_eq!(
+        settles,
+        [Settle::Timeout, Settle::Settled, Settle::TimeoutInferred]
+    );
+    assert_eq!(r.settle_timeouts(), 2);
+    let row = &r.summary[0];
+    assert_eq!(row.settle_timeouts, 2);
+    // The synthetic brake follows its reference exactly.
+    assert_eq!(row.tracking_rms_rad_s, Some(0.0));
+    assert_eq!(row.tracking_peak_rad_s, Some(0.0));
+    // e0 planned 0.4 s and took 0.8 s (+100 %); the others planned their 0.8 s ramp.
+    let vs = row.brake_time_vs_plan.unwrap();
+    assert!((vs - 1.0 / 3.0).abs() < 1e-6, "{vs}");
+    let v = r.to_json();
+    assert_eq!(v["summary"][0]["settle_timeouts"], 2);
+    assert_eq!(v["overall"]["settle_timeouts"], 2);
+    assert_eq!(v["experiments"][0]["settle"], "timeout");
+    assert_eq!(v["experiments"][2]["settle"], "timeout_inferred");
+    assert_eq!(v["experiments"][2]["settle_timeout"], true);
+    assert_eq!(v["experiments"][1]["settle_timeout"], false);
+    assert_eq!(v["experiments"][0]["planned_brake_time_s"], 0.4);
+    let table = r.render_table();
+    assert!(table.contains("timeout*"), "{table}");
+    assert!(table.contains("2 settle timeouts"), "{table}");
+    let csv = r.summary_csv();
+    assert!(csv.lines().next().unwrap().ends_with(
+        "settle_timeouts,tracking_rms_rad_s,tracking_peak_rad_s,brake_time_vs_plan"
+    ));
+    assert!(csv.lines().nth(1).unwrap().contains(",2,0,0,"), "{csv}");
 }
