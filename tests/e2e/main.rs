@@ -8,6 +8,7 @@ mod identify;
 mod model;
 mod recording;
 mod replay;
+mod replay_compare;
 mod replay_damaged;
 mod sample;
 mod traverse;
