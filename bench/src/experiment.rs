@@ -622,7 +622,11 @@ mod tests {
         let mut timeouts = Vec::new();
         hopbench_recording::reader::read_recording(&path, |item| {
             if let hopbench_recording::reader::RecordItem::Event(e) = item {
-                if let EventKindRecord::SettleTimeout { speed_rad_s, waited_s } = e.kind {
+                if let EventKindRecord::SettleTimeout {
+                    speed_rad_s,
+                    waited_s,
+                } = e.kind
+                {
                     timeouts.push((speed_rad_s, waited_s));
                 }
             }
@@ -630,7 +634,10 @@ mod tests {
         .unwrap();
         assert_eq!(timeouts.len(), 1, "{timeouts:?}");
         let (speed, waited) = timeouts[0];
-        assert!(speed < 59.0 && waited > 0.3, "{speed} rad/s after {waited} s");
+        assert!(
+            speed < 59.0 && waited > 0.3,
+            "{speed} rad/s after {waited} s"
+        );
         let scored = crate::replay::score_file(&path, &Default::default()).unwrap();
         let r = &scored.experiments[0];
         assert_eq!(r.settle, crate::replay::Settle::Timeout);

@@ -336,9 +336,7 @@ impl ExperimentAccumulator {
     pub fn event(&mut self, kind: &EventKindRecord) {
         match kind {
             EventKindRecord::Fault { code, value } => self.fault(code, *value),
-            EventKindRecord::Settled { .. } if self.brake.is_none() => {
-                self.settled_event = true
-            }
+            EventKindRecord::Settled { .. } if self.brake.is_none() => self.settled_event = true,
             EventKindRecord::SettleTimeout { .. } if self.brake.is_none() => {
                 self.timeout_event = true
             }
@@ -708,6 +706,9 @@ mod tests {
         assert_eq!(m.planned_brake_time_s, Some(commanded));
         assert!(m.tracking.is_some());
         // The sample settled or timed out; whichever, it was decided from its events.
-        assert!(matches!(d.settle, Settle::Settled | Settle::TimeoutInferred));
+        assert!(matches!(
+            d.settle,
+            Settle::Settled | Settle::TimeoutInferred
+        ));
     }
 }

@@ -181,7 +181,11 @@ pub fn write_recording_with_run(
                     Settle::TimeoutInferred | Settle::NoBrake => None,
                 };
                 if let Some(kind) = settle {
-                    let index = if e.settle == Settle::Timeout { 0 } else { index };
+                    let index = if e.settle == Settle::Timeout {
+                        0
+                    } else {
+                        index
+                    };
                     let ev = EventRecord {
                         index,
                         time_us,

@@ -89,8 +89,14 @@ fn two_campaigns_side_by_side_as_table_json_and_figure() {
         assert!(table.contains(want), "{want} missing from\n{table}");
     }
     // Each column is labelled by its folder, with its controller's gains.
-    assert!(table.contains(&format!("slow: {}, gains ", slow.display())), "{table}");
-    assert!(table.contains(&format!("fast: {}, gains ", fast.display())), "{table}");
+    assert!(
+        table.contains(&format!("slow: {}, gains ", slow.display())),
+        "{table}"
+    );
+    assert!(
+        table.contains(&format!("fast: {}, gains ", fast.display())),
+        "{table}"
+    );
 
     let figs = slow.parent().unwrap().join("figs");
     let out = run(&[
@@ -105,15 +111,26 @@ fn two_campaigns_side_by_side_as_table_json_and_figure() {
     assert!(out.status.success(), "{}", stderr(&out));
     let v: serde_json::Value = serde_json::from_str(&stdout(&out)).expect("JSON comparison");
     let columns = v["columns"].as_array().unwrap();
-    let labels: Vec<&str> = columns.iter().map(|c| c["label"].as_str().unwrap()).collect();
+    let labels: Vec<&str> = columns
+        .iter()
+        .map(|c| c["label"].as_str().unwrap())
+        .collect();
     assert_eq!(labels, ["slow", "fast"]);
     // Different designs fly with different gains, and the metadata says which.
     assert!(columns[0]["controller_gains"].is_string());
-    assert_ne!(columns[0]["controller_gains"], columns[1]["controller_gains"]);
+    assert_ne!(
+        columns[0]["controller_gains"],
+        columns[1]["controller_gains"]
+    );
     let cells = v["cells"].as_array().unwrap();
     let grid: Vec<(f64, f64)> = cells
         .iter()
-        .map(|c| (c["slope_deg"].as_f64().unwrap(), c["target_m"].as_f64().unwrap()))
+        .map(|c| {
+            (
+                c["slope_deg"].as_f64().unwrap(),
+                c["target_m"].as_f64().unwrap(),
+            )
+        })
         .collect();
     assert_eq!(grid, [(15.0, 10.0), (15.0, 50.0)]);
     for cell in cells {
@@ -121,7 +138,10 @@ fn two_campaigns_side_by_side_as_table_json_and_figure() {
         assert_eq!(rows.len(), 2);
         for (row, label) in rows.iter().zip(["slow", "fast"]) {
             assert_eq!(row["label"], label);
-            assert_eq!(row["n"].as_u64().unwrap() + row["invalid"].as_u64().unwrap(), 1);
+            assert_eq!(
+                row["n"].as_u64().unwrap() + row["invalid"].as_u64().unwrap(),
+                1
+            );
             assert!(row["settle_timeouts"].as_u64().unwrap() <= 1);
             // Ramp brakes: tracking and braking time against the plan are reported.
             assert!(row["tracking_rms_rad_s"].as_f64().unwrap() > 0.0, "{row}");
@@ -193,7 +213,8 @@ fn compare_refuses_what_it_cannot_compare() {
     let out = run(&["replay", s(slow), s(&fifty), "--compare"]);
     assert!(out.status.success(), "{}", stderr(&out));
     assert!(
-        stdout(&out).contains("note: cells not in every folder are left out: fifty lacks 15 deg / 10 m"),
+        stdout(&out)
+            .contains("note: cells not in every folder are left out: fifty lacks 15 deg / 10 m"),
         "{}",
         stdout(&out)
     );

@@ -554,7 +554,12 @@ mod tests {
     #[test]
     fn common_cells_side_by_side_and_the_rest_named_missing() {
         let root = tempfile::tempdir().unwrap();
-        let a = folder(root.path(), "a", &[(0.0, 10.0), (15.0, 50.0)], Some("paper"));
+        let a = folder(
+            root.path(),
+            "a",
+            &[(0.0, 10.0), (15.0, 50.0)],
+            Some("paper"),
+        );
         let b = folder(
             root.path(),
             "b",
@@ -605,7 +610,10 @@ mod tests {
             cmp.columns[0].controller_kind().as_deref(),
             Some("mixed: integral, paper")
         );
-        assert_eq!(cmp.columns[1].controller_kind().as_deref(), Some("integral"));
+        assert_eq!(
+            cmp.columns[1].controller_kind().as_deref(),
+            Some("integral")
+        );
     }
 
     #[test]
@@ -666,6 +674,9 @@ mod tests {
             "g 0.01223, k1 -0.03611"
         );
         assert_eq!(short_gains("K = [1, 2]"), "K = [1, 2]");
-        assert_eq!(short_gains(r#"{"max_voltage_v":24.0}"#), r#"{"max_voltage_v":24.0}"#);
+        assert_eq!(
+            short_gains(r#"{"max_voltage_v":24.0}"#),
+            r#"{"max_voltage_v":24.0}"#
+        );
     }
 }

@@ -401,13 +401,16 @@ pub fn write_compare_plot(
     both!(dir, "compare".to_string(), |a| compare_figure(&a, cmp))
 }
 
+/// One figure of a summary row, for a panel of the comparison.
+type RowFigure = fn(&super::report::SummaryRow) -> Option<f64>;
+
 fn compare_figure<DB: DrawingBackend>(
     root: &DrawingArea<DB, Shift>,
     cmp: &super::compare::Comparison,
 ) -> DrawResult<DB> {
     root.fill(&WHITE)?;
     let panels = root.split_evenly((3, 1));
-    let metrics: [(&str, fn(&super::report::SummaryRow) -> Option<f64>); 3] = [
+    let metrics: [(&str, RowFigure); 3] = [
         ("pass rate [%]", |r| r.pass_rate.map(|p| p * 100.0)),
         ("relative error of the mean [%]", |r| {
             r.rel_error.map(|e| e * 100.0)
@@ -419,7 +422,13 @@ fn compare_figure<DB: DrawingBackend>(
     let names: Vec<String> = cmp
         .cells
         .iter()
-        .map(|c| format!("{}°/{}m", fmt_num(c.cell.slope_deg), fmt_num(c.cell.target_m)))
+        .map(|c| {
+            format!(
+                "{}°/{}m",
+                fmt_num(c.cell.slope_deg),
+                fmt_num(c.cell.target_m)
+            )
+        })
         .collect();
     for (p, (title, value)) in panels.iter().zip(metrics) {
         let top = cmp
@@ -436,10 +445,7 @@ fn compare_figure<DB: DrawingBackend>(
             .x_label_area_size(24)
             .y_label_area_size(50)
             .build_cartesian_2d(0.0..n as f64, 0.0..top)?;
-        c.configure_mesh()
-            .disable_x_mesh()
-            .x_labels(0)
-            .draw()?;
+        c.configure_mesh().disable_x_mesh().x_labels(0).draw()?;
         // Each cell's name above its group of bars.
         c.draw_series(names.iter().enumerate().map(|(i, name)| {
             Text::new(
@@ -458,7 +464,9 @@ fn compare_figure<DB: DrawingBackend>(
             });
             c.draw_series(bars)?
                 .label(col.title())
-                .legend(move |(x, y)| Rectangle::new([(x, y - 5), (x + 10, y + 5)], colour.filled()));
+                .legend(move |(x, y)| {
+                    Rectangle::new([(x, y - 5), (x + 10, y + 5)], colour.filled())
+                });
         }
         c.configure_series_labels()
             .position(SeriesLabelPosition::UpperRight)

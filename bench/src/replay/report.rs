@@ -282,7 +282,11 @@ impl Report {
             pct(self.overall_pass_rate()),
             self.settle_timeouts()
         );
-        if self.experiments.iter().any(|e| e.settle == Settle::TimeoutInferred) {
+        if self
+            .experiments
+            .iter()
+            .any(|e| e.settle == Settle::TimeoutInferred)
+        {
             let _ = writeln!(
                 out,
                 "note: \"timeout*\": no settle_timeout event in the recording (an older \
@@ -474,10 +478,7 @@ pub fn summarize(experiments: &[ExperimentResult]) -> Vec<SummaryRow> {
                 invalid: es.len() - n,
                 settle_timeouts: es.iter().filter(|e| e.settle.is_timeout()).count(),
                 tracking_rms_rad_s: mean_of(tracking.iter().map(|t| t.rms_error_rad_s)),
-                tracking_peak_rad_s: tracking
-                    .iter()
-                    .map(|t| t.peak_error_rad_s)
-                    .reduce(f64::max),
+                tracking_peak_rad_s: tracking.iter().map(|t| t.peak_error_rad_s).reduce(f64::max),
                 brake_time_vs_plan: mean_of(vs_plan.iter().copied()),
             }
         })

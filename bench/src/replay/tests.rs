@@ -402,19 +402,16 @@ fn an_unwritable_figure_names_its_file_and_keeps_the_cause() {
 fn settle_timeouts_and_tracking_are_counted_per_slope_and_target() {
     use hopbench_recording::measurement::Settle;
     let dir = tempfile::tempdir().unwrap();
-    let exps: Vec<SyntheticExperiment> = [
-        Settle::Timeout,
-        Settle::Settled,
-        Settle::TimeoutInferred,
-    ]
-    .into_iter()
-    .enumerate()
-    .map(|(i, settle)| SyntheticExperiment {
-        settle,
-        planned_brake_time_s: (i == 0).then_some(0.4),
-        ..SyntheticExperiment::new(&format!("e{i}"), 20.0, 50.0, 256.67, 0.80)
-    })
-    .collect();
+    let exps: Vec<SyntheticExperiment> =
+        [Settle::Timeout, Settle::Settled, Settle::TimeoutInferred]
+            .into_iter()
+            .enumerate()
+            .map(|(i, settle)| SyntheticExperiment {
+                settle,
+                planned_brake_time_s: (i == 0).then_some(0.4),
+                ..SyntheticExperiment::new(&format!("e{i}"), 20.0, 50.0, 256.67, 0.80)
+            })
+            .collect();
     let p = write(dir.path(), "a.mcap", &exps);
     let r = score_paths(&[p], &opts(ModelChoice::ClosedForm)).unwrap();
     let settles: Vec<Settle> = r.experiments.iter().map(|e| e.settle).collect();
@@ -443,8 +440,10 @@ fn settle_timeouts_and_tracking_are_counted_per_slope_and_target() {
     assert!(table.contains("timeout*"), "{table}");
     assert!(table.contains("2 settle timeouts"), "{table}");
     let csv = r.summary_csv();
-    assert!(csv.lines().next().unwrap().ends_with(
-        "settle_timeouts,tracking_rms_rad_s,tracking_peak_rad_s,brake_time_vs_plan"
-    ));
+    assert!(csv
+        .lines()
+        .next()
+        .unwrap()
+        .ends_with("settle_timeouts,tracking_rms_rad_s,tracking_peak_rad_s,brake_time_vs_plan"));
     assert!(csv.lines().nth(1).unwrap().contains(",2,0,0,"), "{csv}");
 }
