@@ -47,6 +47,17 @@ fn brake_on_a_clean_link_prints_the_replay_verdict_and_landing() {
     let (brake, replay) = brake_then_replay("brake-verdict-clean", &["--seed", "3"]);
     assert_same_verdict(&brake, &replay);
     assert_ne!(brake["replay"]["verdict"], "invalid", "{brake}");
+    // The live tracking, planned braking time and settle outcome are replay's.
+    let (live, row) = (&brake["result"], &replay["experiments"][0]);
+    assert_eq!(
+        live["tracking"]["rms_error_rad_s"], row["tracking_rms_rad_s"],
+        "{live}\n{row}"
+    );
+    assert_eq!(live["tracking"]["peak_error_rad_s"], row["tracking_peak_rad_s"]);
+    assert_eq!(live["planned_brake_time_s"], row["planned_brake_time_s"]);
+    assert_eq!(live["brake_time_vs_plan"], row["brake_time_vs_plan"]);
+    assert_eq!(live["settle_timeout"], row["settle_timeout"]);
+    assert!(row["tracking_rms_rad_s"].as_f64().unwrap() > 0.0, "{row}");
 }
 
 #[test]

@@ -342,7 +342,11 @@ fn report(
         }
     );
     let planned = match (o.planned_brake_time_s, o.brake_time_vs_plan) {
-        (Some(p), Some(vs)) => format!(", planned {p:.4} s, {:+.1} %", vs * 100.0),
+        // A plan's own figure, other than the ramp commanded.
+        (Some(p), Some(vs)) if spec.planned_brake_time_s.is_some() => {
+            format!("; planned {p:.4} s, {:+.1} % against it", vs * 100.0)
+        }
+        (Some(_), Some(vs)) => format!("; {:+.1} % against it", vs * 100.0),
         _ => String::new(),
     };
     println!(
