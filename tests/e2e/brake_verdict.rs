@@ -53,7 +53,10 @@ fn brake_on_a_clean_link_prints_the_replay_verdict_and_landing() {
         live["tracking"]["rms_error_rad_s"], row["tracking_rms_rad_s"],
         "{live}\n{row}"
     );
-    assert_eq!(live["tracking"]["peak_error_rad_s"], row["tracking_peak_rad_s"]);
+    assert_eq!(
+        live["tracking"]["peak_error_rad_s"],
+        row["tracking_peak_rad_s"]
+    );
     assert_eq!(live["planned_brake_time_s"], row["planned_brake_time_s"]);
     assert_eq!(live["brake_time_vs_plan"], row["brake_time_vs_plan"]);
     assert_eq!(live["settle_timeout"], row["settle_timeout"]);

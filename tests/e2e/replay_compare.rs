@@ -218,6 +218,19 @@ fn compare_refuses_what_it_cannot_compare() {
         "{}",
         stdout(&out)
     );
+    // A recording that cannot be read is named, the rest compared, exit status 3.
+    let bad = dir.join("with-bad");
+    pick(slow, &bad, "10");
+    pick(slow, &bad, "50");
+    std::fs::write(bad.join("bad.mcap"), "not a recording").unwrap();
+    let out = run(&["replay", s(&bad), s(fast), "--compare"]);
+    assert_eq!(out.status.code(), Some(3), "{}", stderr(&out));
+    assert!(stdout(&out).contains("50 m"), "{}", stdout(&out));
+    assert!(
+        stderr(&out).contains("bad.mcap") && stderr(&out).contains("is not an MCAP file"),
+        "{}",
+        stderr(&out)
+    );
     refused(
         &["replay", s(slow), s(fast), "--compare", "--csv"],
         "cannot be used with",
