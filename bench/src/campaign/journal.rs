@@ -4,7 +4,7 @@
 //! The first line says which kind of run the folder holds, names the campaign, and
 //! keeps the checksum of the run's key input (a campaign's resolved plan, a
 //! traverse's parameters); every further line is one finished experiment attempt (id, attempt number, recording,
-//! its SHA-256, outcome, verdict, reason). Each line is written whole and synced to
+//! its SHA-256, outcome, verdict, reason, whether the brake fired on the settle timeout). Each line is written whole and synced to
 //! disk before the next experiment starts, so a crash loses at most the experiment in
 //! progress. A torn last line (a crash in the middle of a write) is tolerated: it is
 //! cut off when the journal is reopened. A damaged line anywhere else is refused,
