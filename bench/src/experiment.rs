@@ -22,7 +22,7 @@ pub use hopbench_model::experiment::{BrakeMode, ExperimentSpec, SpecError};
 
 use crate::link::session::{SampleGaps, Session, SessionError};
 use hopbench_firmware::profile::{validate_brake, validate_spin_up, TARGET_TRIP_MARGIN};
-use hopbench_recording::measurement::ExperimentAccumulator;
+use hopbench_recording::measurement::{ExperimentAccumulator, Tracking};
 use hopbench_recording::telemetry_json::ReplaySample;
 use hopbench_recording::writer::{Recorder, RecorderError};
 use hopbench_recording::{
@@ -44,11 +44,22 @@ pub struct ExperimentOutcome {
     pub reason: Option<String>,
     /// Whether the device reported the speed settled before the brake.
     pub settled: bool,
+    /// Whether the brake fired on the settle timeout (recorded as a
+    /// `settle_timeout` event): the speed had not stayed within the tolerance for
+    /// the hold time.
+    pub settle_timeout: bool,
     /// Speed reached before braking (the speed of the first Brake sample, as
     /// [`hopbench_recording::measurement`] measures it), rad/s.
     pub omega_f_rad_s: Option<f64>,
     /// Measured braking time, s ([`hopbench_recording::measurement`]).
     pub braking_time_s: Option<f64>,
+    /// How the speed followed the brake's reference ramp (none for maximum effort
+    /// or when not measured).
+    pub tracking: Option<Tracking>,
+    /// The braking time planned, s, when there is one.
+    pub planned_brake_time_s: Option<f64>,
+    /// Measured over planned braking time, minus one.
+    pub brake_time_vs_plan: Option<f64>,
     /// Why omega_f and the braking time could not be measured, when they could not
     /// (the measurement's own reason: samples lost in the brake window, no stop, ...).
     pub not_measured: Option<String>,
@@ -105,6 +116,8 @@ struct Run<'a> {
     phase: Phase,
     left_idle: bool,
     settled: bool,
+    settle_timeout: bool,
+    last_speed: f32,
     fault: Option<String>,
     watchdog: bool,
     start_us: u64,
@@ -118,6 +131,7 @@ impl Run<'_> {
         self.gaps.observe(s.index);
         self.last_us = self.last_us.max(s.time_us);
         self.peak_current = self.peak_current.max(s.current_a.abs() as f64);
+        self.last_speed = s.speed_rad_s;
         self.phase = s.phase;
         if s.phase != Phase::Idle {
             self.left_idle = true;
@@ -142,7 +156,9 @@ impl Run<'_> {
                 }
             }
             DeviceMessage::Event(e) => {
-                self.recorder.event(&EventRecord::from(&e))?;
+                let record = EventRecord::from(&e);
+                self.recorder.event(&record)?;
+                self.measure.event(&record.kind);
                 self.last_us = self.last_us.max(e.time_us);
                 match e.kind {
                     EventKind::Settled { .. } => self.settled = true,
@@ -303,6 +319,7 @@ pub async fn run_experiment(
         epoch_ns: session.epoch_ns(),
         omega_target_rad_s: spec.omega_rad_s,
         brake_time_s: spec.brake_time_s(),
+        planned_brake_time_s: spec.planned_brake_time_s,
         ramp_rad_s2: spec.ramp_rad_s2,
         settle_tolerance_rad_s: spec.settle_tolerance_rad_s,
         hold_s: spec.hold_s,
@@ -322,6 +339,8 @@ pub async fn run_experiment(
         phase: Phase::Idle,
         left_idle: false,
         settled: false,
+        settle_timeout: false,
+        last_speed: 0.0,
         fault: None,
         watchdog: false,
         start_us,
@@ -402,6 +421,21 @@ async fn drive(
                 // flat out brakes on the same tick every time.
                 let timed_out = session.device_waiting() && run.last_us >= settle_deadline;
                 if run.settled || (in_hold && timed_out) {
+                    if !run.settled {
+                        // Braking on the timeout: an event of the recording, so replay
+                        // counts it without guessing.
+                        run.settle_timeout = true;
+                        let event = EventRecord {
+                            index: 0,
+                            time_us: run.last_us,
+                            kind: EventKindRecord::SettleTimeout {
+                                speed_rad_s: run.last_speed,
+                                waited_s: run.last_us.saturating_sub(t_spin) as f64 * 1e-6,
+                            },
+                        };
+                        run.recorder.event(&event)?;
+                        run.measure.event(&event.kind);
+                    }
                     let brake = brake_command(spec);
                     if let Err(a) = command(session, run, HostMessage::Brake(brake)).await? {
                         return Ok(Err(a));
@@ -498,8 +532,12 @@ async fn finish(
         outcome,
         reason,
         settled: run.settled,
+        settle_timeout: run.settle_timeout,
         omega_f_rad_s: measured.as_ref().ok().map(|m| m.omega_f_rad_s),
         braking_time_s: measured.as_ref().ok().map(|m| m.brake_time_s),
+        tracking: measured.as_ref().ok().and_then(|m| m.tracking),
+        planned_brake_time_s: measured.as_ref().ok().and_then(|m| m.planned_brake_time_s),
+        brake_time_vs_plan: measured.as_ref().ok().and_then(|m| m.brake_time_vs_plan),
         not_measured: measured.err(),
         peak_current_a: run.peak_current,
         samples: run.gaps.received,
@@ -634,6 +672,13 @@ mod tests {
         let path = rec.finish().unwrap();
         assert_eq!(out.outcome, Outcome::Completed, "{:?}", out.reason);
         assert!(out.settled);
+        assert!(!out.settle_timeout);
+        assert_eq!(out.planned_brake_time_s, Some(0.3));
+        let t = out.tracking.unwrap();
+        assert!(
+            t.rms_error_rad_s > 0.0 && t.peak_error_rad_s >= t.rms_error_rad_s,
+            "{t:?}"
+        );
         let w = out.omega_f_rad_s.unwrap();
         assert!((w - 300.0).abs() < 0.03 * 300.0, "omega_f {w}");
         let dt = out.braking_time_s.unwrap();
@@ -667,11 +712,38 @@ mod tests {
         let out = run_experiment(&mut s, &sp, &mut rec, &CancellationToken::new())
             .await
             .unwrap();
-        rec.finish().unwrap();
+        let path = rec.finish().unwrap();
         assert_eq!(out.outcome, Outcome::Completed, "{:?}", out.reason);
         let w = out.omega_f_rad_s.unwrap();
         assert!(w < 0.95 * 60.0, "Coulomb friction leaves a deficit: {w}");
         assert!(!out.settled);
+        assert!(out.settle_timeout);
+        // The timeout is an event of the recording, and replay reads it, with the
+        // tracking figures the live measurement printed.
+        let mut timeouts = Vec::new();
+        hopbench_recording::reader::read_recording(&path, |item| {
+            if let hopbench_recording::reader::RecordItem::Event(e) = item {
+                if let EventKindRecord::SettleTimeout {
+                    speed_rad_s,
+                    waited_s,
+                } = e.kind
+                {
+                    timeouts.push((speed_rad_s, waited_s));
+                }
+            }
+        })
+        .unwrap();
+        assert_eq!(timeouts.len(), 1, "{timeouts:?}");
+        let (speed, waited) = timeouts[0];
+        assert!(
+            speed < 59.0 && waited > 0.3,
+            "{speed} rad/s after {waited} s"
+        );
+        let scored = crate::replay::score_file(&path, &Default::default()).unwrap();
+        let r = &scored.experiments[0];
+        assert_eq!(r.settle, crate::replay::Settle::Timeout);
+        assert_eq!(r.settle_timeout(), Some(true));
+        assert_eq!(r.measurement.unwrap().tracking, out.tracking);
     }
 
     #[tokio::test(start_paused = true)]

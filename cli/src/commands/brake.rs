@@ -333,12 +333,34 @@ fn report(
         "omega_f         {} (target {:.2} rad/s{})",
         opt(o.omega_f_rad_s, "rad/s", 2),
         spec.omega_rad_s,
-        if o.settled { "" } else { ", did not settle" }
+        if o.settle_timeout {
+            ", braked on the settle timeout"
+        } else if o.settled {
+            ""
+        } else {
+            ", did not settle"
+        }
     );
+    let planned = match (o.planned_brake_time_s, o.brake_time_vs_plan) {
+        // A plan's own figure, other than the ramp commanded.
+        (Some(p), Some(vs)) if spec.planned_brake_time_s.is_some() => {
+            format!("; planned {p:.4} s, {:+.1} % against it", vs * 100.0)
+        }
+        (Some(_), Some(vs)) => format!("; {:+.1} % against it", vs * 100.0),
+        _ => String::new(),
+    };
     outln!(
-        "braking time    {} ({commanded})",
+        "braking time    {} ({commanded}{planned})",
         opt(o.braking_time_s, "s", 4)
     );
+    if let Some(t) = &o.tracking {
+        outln!(
+            "tracking        {:.3} rad/s RMS, {:.3} rad/s peak error over {} brake samples",
+            t.rms_error_rad_s,
+            t.peak_error_rad_s,
+            t.samples
+        );
+    }
     if let Some(why) = &o.not_measured {
         outln!("not measured    {why}");
     }
