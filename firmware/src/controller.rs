@@ -3,29 +3,36 @@
 
 use hopbench_protocol::Config;
 
+use crate::soft_f32::{add, is_nan, le, lt, mul};
+
 /// The voltage the state feedback asks for, saturated to `±config.max_voltage_v`.
 /// A non-finite result (which validated gains and checked sensors cannot produce)
 /// gives 0 V rather than an undefined PWM.
 pub fn state_feedback(config: &Config, speed_rad_s: f32, current_a: f32, reference: f32) -> f32 {
-    let u = -(config.k1 * speed_rad_s + config.k2 * current_a) + config.g * reference;
+    let x = add(mul(config.k1, speed_rad_s), mul(config.k2, current_a));
+    let u = add(-x, mul(config.g, reference));
     saturate(u, config.max_voltage_v)
 }
 
 /// Clamps `volts` to `±limit`; NaN (in either) becomes 0 V.
 pub fn saturate(volts: f32, limit: f32) -> f32 {
     // A NaN limit fails `limit > 0.0` too; clamp then has ordered bounds.
-    let limit_ok = limit > 0.0;
-    if volts.is_nan() || !limit_ok {
+    let limit_ok = lt(0.0, limit);
+    if is_nan(volts) || !limit_ok {
         return 0.0;
     }
-    volts.clamp(-limit, limit)
+    if lt(limit, volts.abs()) {
+        limit.copysign(volts)
+    } else {
+        volts
+    }
 }
 
 /// Voltage allowed when the flywheel must not turn backwards: a braking (negative)
 /// voltage only while the predicted speed is still above zero; otherwise 0 V, which
 /// with the bridge enabled shorts the winding and brakes without reversing.
 pub fn no_reverse(volts: f32, predicted_speed_rad_s: f32) -> f32 {
-    if volts < 0.0 && predicted_speed_rad_s <= 0.0 {
+    if lt(volts, 0.0) && le(predicted_speed_rad_s, 0.0) {
         0.0
     } else {
         volts

@@ -8,6 +8,7 @@
 //! - [`profile`]: Idle -> SpinUp -> Hold -> Brake -> Idle, Stopping, Fault.
 //! - [`safety`]: overspeed, overcurrent, stall, supply and sensor checks.
 //! - [`watchdog`]: host silence, in ticks.
+//! - [`soft_f32`]: exact f32 multiply and add, fast on a core without an FPU.
 //! - [`step`]: the pure control step `control(core, inputs, ctx)`.
 //! - [`link`]: counters, replies, events and telemetry batching.
 //! - [`firmware`]: [`Firmware`], which ties them together behind `tick()`/`receive()`.
@@ -35,6 +36,7 @@ pub mod quadrature;
 pub mod queues;
 pub mod safe_state;
 pub mod safety;
+pub mod soft_f32;
 pub mod step;
 pub mod tick_timing;
 pub mod watchdog;

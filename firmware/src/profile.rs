@@ -18,6 +18,8 @@
 
 use hopbench_protocol::{Brake, EventKind, NackReason, Phase, SpinUp};
 
+use crate::soft_f32::{add, le, lt, sub};
+
 /// Most events one tick or one command can produce.
 pub const EVENTS_MAX: usize = 8;
 /// Events produced by one tick or command, in order.
@@ -182,15 +184,16 @@ impl Profile {
         match self.phase {
             Phase::Idle | Phase::Fault => Demand::Off,
             Phase::SpinUp => {
-                self.reference = (self.reference + self.ramp_per_tick).min(self.target);
-                if self.reference >= self.target {
+                let up = add(self.reference, self.ramp_per_tick);
+                self.reference = if lt(self.target, up) { self.target } else { up };
+                if le(self.target, self.reference) {
                     self.go(Phase::Hold, events);
                 }
                 Demand::Track(self.reference)
             }
             Phase::Hold => {
                 self.reference = self.target;
-                if (speed - self.target).abs() <= self.tolerance {
+                if le(sub(speed, self.target).abs(), self.tolerance) {
                     self.settled_ticks = self.settled_ticks.saturating_add(1);
                 } else {
                     self.settled_ticks = 0;
@@ -203,17 +206,18 @@ impl Profile {
             }
             Phase::Brake | Phase::Stopping => {
                 if !self.max_effort {
-                    self.reference = (self.reference - self.down_per_tick).max(0.0);
+                    let down = sub(self.reference, self.down_per_tick);
+                    self.reference = if lt(down, 0.0) { 0.0 } else { down };
                 }
                 let too_slow_to_invert = self.phase == Phase::Brake
                     && self.brake_starting
                     && self.max_effort
-                    && predicted < MAX_EFFORT_MIN_SPEED_RAD_S;
+                    && lt(predicted, MAX_EFFORT_MIN_SPEED_RAD_S);
                 self.brake_starting = false;
-                if predicted <= 0.0 || too_slow_to_invert {
+                if le(predicted, 0.0) || too_slow_to_invert {
                     self.ending = true;
                 }
-                let at_zero = self.ending || self.max_effort || self.reference <= 0.0;
+                let at_zero = self.ending || self.max_effort || le(self.reference, 0.0);
                 if at_zero && stopped {
                     self.reference = 0.0;
                     self.go(Phase::Idle, events);

@@ -13,6 +13,8 @@
 
 use hopbench_protocol::{Config, FaultCode, Limits};
 
+use crate::soft_f32::{le, lt, mul};
+
 /// An encoder step above this multiple of the maximum speed is a sensor fault.
 pub const SENSOR_SPEED_FACTOR: f32 = 4.0;
 /// Sustained over-rating time before a supply fault, s.
@@ -98,16 +100,16 @@ impl SafetyMonitor {
         if jump {
             return Some((FaultCode::Sensor, input.step_counts as f32));
         }
-        if input.speed_rad_s.abs() > config.max_speed_rad_s {
+        if lt(config.max_speed_rad_s, input.speed_rad_s.abs()) {
             return Some((FaultCode::Overspeed, input.speed_rad_s));
         }
-        if input.current_a.abs() > config.max_current_a {
+        if lt(config.max_current_a, input.current_a.abs()) {
             return Some((FaultCode::Overcurrent, input.current_a));
         }
         // Above the rating and drawing (voltage and current of the same sign); the
         // product only when the rating is passed.
-        if input.current_a.abs() > limits.supply_current_a
-            && input.applied_v * input.current_a > 0.0
+        if lt(limits.supply_current_a, input.current_a.abs())
+            && lt(0.0, mul(input.applied_v, input.current_a))
         {
             self.supply_over = self.supply_over.saturating_add(1);
         } else {
@@ -117,8 +119,11 @@ impl SafetyMonitor {
             return Some((FaultCode::Supply, input.current_a));
         }
         // Not moving under a large voltage; the voltage's threshold only when not moving.
-        if input.speed_rad_s.abs() < fixed.stall_speed
-            && input.applied_v.abs() >= STALL_VOLTAGE_FRACTION * limits.supply_voltage_v
+        if lt(input.speed_rad_s.abs(), fixed.stall_speed)
+            && le(
+                mul(STALL_VOLTAGE_FRACTION, limits.supply_voltage_v),
+                input.applied_v.abs(),
+            )
         {
             self.stalled = self.stalled.saturating_add(1);
         } else {

@@ -14,6 +14,7 @@ use crate::controller::{no_reverse, state_feedback};
 use crate::estimator::{Estimate, SpeedEstimator};
 use crate::profile::{Demand, Events, Profile};
 use crate::safety::{SafetyInputs, SafetyLimits, SafetyMonitor};
+use crate::soft_f32::{add, le, lt, mul};
 use crate::watchdog::Watchdog;
 
 /// Extra lead, beyond one period (the estimate is already compensated for its
@@ -89,7 +90,10 @@ impl Core {
 
     /// Whether the flywheel is at rest: at most one count over the estimator window.
     pub fn stopped(&self) -> bool {
-        self.estimate.mean_rad_s.abs() <= self.estimator.at_rest_rad_s()
+        le(
+            self.estimate.mean_rad_s.abs(),
+            self.estimator.at_rest_rad_s(),
+        )
     }
 }
 
@@ -138,8 +142,9 @@ pub fn control_in_place(c: &mut Core, inputs: &Inputs, ctx: &StepContext) -> (Ou
 
     // The speed extrapolated over the lag with the deceleration, if any (with none, the
     // speed itself: no soft-float work on the ticks that do not slow down).
-    let predicted = if est.accel_rad_s2 < 0.0 {
-        est.speed_rad_s + est.accel_rad_s2 * (ctx.ts_s + BRAKE_LEAD_S)
+    let predicted = if lt(est.accel_rad_s2, 0.0) {
+        let lead = add(ctx.ts_s, BRAKE_LEAD_S);
+        add(est.speed_rad_s, mul(est.accel_rad_s2, lead))
     } else {
         est.speed_rad_s
     };

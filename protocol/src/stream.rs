@@ -129,6 +129,13 @@ impl CobsWriter {
 
     /// Encodes `bytes` into `out`, after what was written before.
     pub fn write(&mut self, out: &mut [u8], bytes: &[u8]) -> Result<(), EncodeError> {
+        let n = bytes.len();
+        if self.len - self.code_at + n < FULL_CODE {
+            if let Some(window) = out.get_mut(..self.len + n) {
+                self.write_in_block(window, bytes);
+                return Ok(());
+            }
+        }
         let (mut code_at, mut len) = (self.code_at, self.len);
         for &b in bytes {
             if b == 0 {
@@ -154,6 +161,34 @@ impl CobsWriter {
         self.code_at = code_at;
         self.len = len;
         Ok(())
+    }
+
+    /// [`CobsWriter::write`] when no block fills up on the way (the open block and
+    /// `bytes` stay under 254 non-zero bytes) and `out` ends where the bytes will: then
+    /// raw byte i lands at `len + i`, a zero as the code slot of the block it opens,
+    /// so each byte is one store and a zero one more (its block's code). Most frames
+    /// are written this way.
+    fn write_in_block(&mut self, out: &mut [u8], bytes: &[u8]) {
+        let start = self.len;
+        let mut code_at = self.code_at;
+        for (i, &b) in bytes.iter().enumerate() {
+            let at = start + i;
+            if b == 0 {
+                // The block so far ends here: its code, and this slot opens the next.
+                if let Some(code) = out.get_mut(code_at) {
+                    *code = (at - code_at) as u8;
+                }
+                code_at = at;
+            } else if let Some(slot) = out.get_mut(at) {
+                *slot = b;
+            }
+        }
+        self.code_at = code_at;
+        self.len = start + bytes.len();
+        if !bytes.is_empty() {
+            // Its last byte is a zero, or follows the open block's code: not rolled.
+            self.rolled = false;
+        }
     }
 
     /// Closes the last block and returns the encoded length (no delimiter).
@@ -404,7 +439,7 @@ const _: () = assert!(PREFIX_MAX + TELEMETRY_BATCH_MAX * SAMPLE_MAX_LEN + CRC_LE
 /// compare the two); returns its length.
 fn sample_postcard(sample: &Sample, out: &mut [u8]) -> Result<usize, EncodeError> {
     let out = out.get_mut(..SAMPLE_MAX_LEN).ok_or(EncodeError::TooLong)?;
-    let mut n = varint(u64::from(sample.index), out, 0);
+    let mut n = varint32(sample.index, out, 0);
     n = varint(sample.time_us, out, n);
     for x in [
         sample.speed_rad_s,
@@ -424,6 +459,22 @@ fn sample_postcard(sample: &Sample, out: &mut [u8]) -> Result<usize, EncodeError
 /// returns the end. `out` has room for the longest (10 bytes).
 #[inline]
 fn varint(mut v: u64, out: &mut [u8], mut at: usize) -> usize {
+    if let Ok(v) = u32::try_from(v) {
+        // In 32 bits (a u64 shift is several instructions on a 32-bit core).
+        return varint32(v, out, at);
+    }
+    while v >= 0x80 {
+        out[at] = (v as u8) | 0x80;
+        v >>= 7;
+        at += 1;
+    }
+    out[at] = v as u8;
+    at + 1
+}
+
+/// [`varint`] of a `u32`.
+#[inline]
+fn varint32(mut v: u32, out: &mut [u8], mut at: usize) -> usize {
     while v >= 0x80 {
         out[at] = (v as u8) | 0x80;
         v >>= 7;

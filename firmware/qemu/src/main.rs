@@ -36,7 +36,7 @@ use hopbench_firmware::estimator::SpeedEstimator;
 use hopbench_firmware::safety::{SafetyInputs, SafetyLimits, SafetyMonitor};
 use hopbench_firmware::step::{control, control_in_place, Core, Inputs, StepContext};
 use hopbench_firmware::watchdog::Watchdog;
-use hopbench_firmware::{controller, DeviceParams, Firmware};
+use hopbench_firmware::{controller, soft_f32, DeviceParams, Firmware};
 use hopbench_protocol::{
     encode_frame, CobsWriter, Decoder, DeviceMessage, FeedResult, HostMessage, TelemetryFrame,
     MAX_FRAME_LEN,
@@ -385,6 +385,18 @@ fn components(cal: &Cal, out: &mut Out) {
         cal.measure(|| _ = black_box(black_box(123_456_789u64) % black_box(7u64))),
     );
     line("empty", cal.measure(|| _ = black_box(black_box(a))));
+    line(
+        "soft_f32_add",
+        cal.measure(|| _ = black_box(soft_f32::add(black_box(a), black_box(b)))),
+    );
+    line(
+        "soft_f32_mul",
+        cal.measure(|| _ = black_box(soft_f32::mul(black_box(a), black_box(b)))),
+    );
+    line(
+        "soft_f32_compare",
+        cal.measure(|| _ = black_box(soft_f32::lt(black_box(a), black_box(b)))),
+    );
     let mut est = SpeedEstimator::new(p.counts_per_rev, ts);
     for k in 0..40 {
         est.update(k * 25);

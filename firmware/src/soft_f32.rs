@@ -1,0 +1,455 @@
+//! f32 multiply, add and subtract for a core without an FPU, about twice as fast as
+//! compiler-builtins' on thumbv6m and exactly IEEE 754 (round to nearest, ties to
+//! even): the common case, normal operands (or a zero) with a normal result, is done
+//! here in 32-bit integer arithmetic; every other case (subnormals, infinities, NaN,
+//! overflow and underflow of the result, two zeros) goes to the compiler's own
+//! operation, so the result is the operator's bit for bit.
+//!
+//! compiler-builtins' versions are generic over the float width: the multiply forms its
+//! 48-bit product through a 64-bit multiply (`__aeabi_lmul`, four 32-bit multiplies
+//! and the carries), and both handle the special cases before the common one. Here the
+//! 24-bit significands are split into 12-bit halves, whose four products the M0's
+//! 32-bit `MULS` gives exactly, and the special cases are one range check of the
+//! exponents.
+//!
+//! [`mul`], [`add`] and [`sub`] use these on a core without an FPU and the operators
+//! elsewhere (the host, where the hardware is faster); the tick path calls them where
+//! it has an f32 product or sum. The tests compare [`mul_soft`], [`add_soft`] and
+//! [`sub_soft`] with the host's hardware operations.
+
+const SIGN: u32 = 0x8000_0000;
+const ABS: u32 = 0x7fff_ffff;
+const FRAC: u32 = 0x007f_ffff;
+const HIDDEN: u32 = 0x0080_0000;
+
+/// Whether this target has no floating-point unit (the operations are soft-float).
+const SOFT: bool = cfg!(all(
+    target_arch = "arm",
+    not(any(target_feature = "vfp2", target_feature = "fp-armv8"))
+));
+
+/// `a * b`, exactly; see the module docs.
+#[inline(always)]
+pub fn mul(a: f32, b: f32) -> f32 {
+    if SOFT {
+        mul_soft(a, b)
+    } else {
+        a * b
+    }
+}
+
+/// `a + b`, exactly; see the module docs.
+#[inline(always)]
+pub fn add(a: f32, b: f32) -> f32 {
+    if SOFT {
+        add_soft(a, b)
+    } else {
+        a + b
+    }
+}
+
+/// `a - b`, exactly; see the module docs.
+#[inline(always)]
+pub fn sub(a: f32, b: f32) -> f32 {
+    if SOFT {
+        sub_soft(a, b)
+    } else {
+        a - b
+    }
+}
+
+/// `a < b`, exactly (false when either is NaN; -0 equals +0), in integer compares:
+/// compiler-builtins' comparison is a call of about 40 instructions on thumbv6m.
+#[inline(always)]
+pub fn lt(a: f32, b: f32) -> bool {
+    !unordered(a, b) && order_key(a) < order_key(b)
+}
+
+/// `a <= b`, exactly (false when either is NaN); see [`lt`].
+#[inline(always)]
+pub fn le(a: f32, b: f32) -> bool {
+    !unordered(a, b) && order_key(a) <= order_key(b)
+}
+
+/// Whether `x` is NaN, in integer compares (`f32::is_nan` is a call on this core).
+#[inline(always)]
+pub fn is_nan(x: f32) -> bool {
+    bits(x) << 1 > INF << 1
+}
+
+/// Whether `a` or `b` is NaN.
+#[inline(always)]
+fn unordered(a: f32, b: f32) -> bool {
+    bits(a) << 1 > INF << 1 || bits(b) << 1 > INF << 1
+}
+
+const INF: u32 = 0x7f80_0000;
+
+/// Whether `bits` are those of a zero of either sign.
+#[inline(always)]
+fn zero(bits: u32) -> bool {
+    bits << 1 == 0
+}
+
+/// The bits of `x`, opaque to the optimizer on the target: it would otherwise turn
+/// integer tests of a float's bits back into float comparisons, each a call of about
+/// 40 instructions on this core. An empty `asm!` block: no instruction.
+#[inline(always)]
+fn bits(x: f32) -> u32 {
+    #[allow(unused_mut)]
+    let mut b = x.to_bits();
+    #[cfg(target_arch = "arm")]
+    // SAFETY: an empty block that only claims to change a register.
+    unsafe {
+        core::arch::asm!("/* {0} */", inout(reg) b, options(pure, nomem, nostack, preserves_flags));
+    }
+    b
+}
+
+/// The operators, out of line and cold: kept off the common path (the optimizer
+/// would otherwise compute them alongside, a float operation being a plain
+/// instruction to it).
+#[cold]
+#[inline(never)]
+fn mul_operator(a: f32, b: f32) -> f32 {
+    a * b
+}
+
+#[cold]
+#[inline(never)]
+fn add_operator(a: f32, b: f32) -> f32 {
+    a + b
+}
+
+#[cold]
+#[inline(never)]
+fn sub_operator(a: f32, b: f32) -> f32 {
+    a - b
+}
+
+/// An integer in the order of the floats (for non-NaN values): the bits of a positive
+/// float, and for a negative one the bits reflected below zero, so that -0 and +0 are
+/// both 0.
+#[inline(always)]
+fn order_key(x: f32) -> i32 {
+    let i = bits(x) as i32;
+    if i < 0 {
+        i32::MIN.wrapping_sub(i)
+    } else {
+        i
+    }
+}
+
+/// The biased exponent field of `bits`.
+#[inline(always)]
+fn exponent(bits: u32) -> u32 {
+    (bits >> 23) & 0xff
+}
+
+/// Whether the biased exponent is that of a normal number (1..=254).
+#[inline(always)]
+fn normal(e: u32) -> bool {
+    e.wrapping_sub(1) < 254
+}
+
+/// `a * b` in integer arithmetic (on any target); the operator for the cases of the
+/// module docs.
+#[inline(never)]
+pub fn mul_soft(a: f32, b: f32) -> f32 {
+    match mul_bits(bits(a), bits(b)) {
+        Some(bits) => f32::from_bits(bits),
+        None => mul_operator(a, b),
+    }
+}
+
+fn mul_bits(x: u32, y: u32) -> Option<u32> {
+    let (ex, ey) = (exponent(x), exponent(y));
+    let sign = (x ^ y) & SIGN;
+    if !normal(ex) || !normal(ey) {
+        // A zero times a normal number is a zero of the product's sign.
+        let zero_normal = (zero(x) && normal(ey)) || (zero(y) && normal(ex));
+        return zero_normal.then_some(sign);
+    }
+    let mx = (x & FRAC) | HIDDEN;
+    let my = (y & FRAC) | HIDDEN;
+    // 24 x 24 bits as 12-bit halves: every partial product fits 24 bits.
+    let (xh, xl) = (mx >> 12, mx & 0xfff);
+    let (yh, yl) = (my >> 12, my & 0xfff);
+    let mid = xh * yl + xl * yh;
+    let lo = xl * yl + ((mid & 0xfff) << 12);
+    // The product is hi * 2^24 + (lo mod 2^24), in [2^46, 2^48).
+    let hi = xh * yh + (mid >> 12) + (lo >> 24);
+    let lo = lo & 0x00ff_ffff;
+    // Significand (24 bits, its leading bit included), the half-ulp bit and the rest.
+    let (m, half, rest, e) = if hi & HIDDEN != 0 {
+        (hi, lo & HIDDEN, lo & FRAC, (ex + ey) as i32 - 126)
+    } else {
+        let m = (hi << 1) | (lo >> 23);
+        (
+            m,
+            lo & 0x0040_0000,
+            lo & 0x003f_ffff,
+            (ex + ey) as i32 - 127,
+        )
+    };
+    if !(1..=254).contains(&e) {
+        return None;
+    }
+    // The leading bit adds one to the exponent field: hence e - 1.
+    let mut r = ((e as u32 - 1) << 23) + m;
+    if half != 0 && (rest != 0 || m & 1 != 0) {
+        // A carry out of the significand raises the exponent, to infinity past 254,
+        // as rounding to nearest requires.
+        r += 1;
+    }
+    Some(sign | r)
+}
+
+/// `a + b` in integer arithmetic (on any target); the operator for the cases of the
+/// module docs.
+#[inline(never)]
+pub fn add_soft(a: f32, b: f32) -> f32 {
+    match add_bits(bits(a), bits(b)) {
+        Some(bits) => f32::from_bits(bits),
+        None => add_operator(a, b),
+    }
+}
+
+/// `a - b` in integer arithmetic (on any target); the operator for the cases of the
+/// module docs.
+#[inline(never)]
+pub fn sub_soft(a: f32, b: f32) -> f32 {
+    match add_bits(bits(a), bits(b) ^ SIGN) {
+        Some(bits) => f32::from_bits(bits),
+        None => sub_operator(a, b),
+    }
+}
+
+fn add_bits(x: u32, y: u32) -> Option<u32> {
+    // The larger magnitude first: its sign is the result's.
+    let (big, small) = if x & ABS >= y & ABS { (x, y) } else { (y, x) };
+    let (eb, es) = (exponent(big), exponent(small));
+    if !normal(eb) {
+        return None;
+    }
+    if !normal(es) {
+        // A normal number plus a zero is itself; a subnormal goes to the operator.
+        return zero(small).then_some(big);
+    }
+    let d = eb - es;
+    if d > 25 {
+        // The smaller is under a quarter of the larger's ulp (of the ulp below it when
+        // the larger is a power of two): the sum rounds to the larger.
+        return Some(big);
+    }
+    // Significands with three bits below them: guard, round and sticky.
+    let mb = ((big & FRAC) | HIDDEN) << 3;
+    let ms = ((small & FRAC) | HIDDEN) << 3;
+    let ms = if d == 0 {
+        ms
+    } else {
+        (ms >> d) | u32::from(ms << (32 - d) != 0)
+    };
+    let mut e = eb;
+    let mut m;
+    if (x ^ y) & SIGN == 0 {
+        m = mb + ms;
+        if m & (HIDDEN << 4) != 0 {
+            m = (m >> 1) | (m & 1);
+            e += 1;
+        }
+    } else {
+        m = mb - ms;
+        if m == 0 {
+            // Exact cancellation: +0 when rounding to nearest.
+            return Some(0);
+        }
+        while m & (HIDDEN << 3) == 0 {
+            m <<= 1;
+            // Past the smallest normal it wraps, which the check below refuses.
+            e = e.wrapping_sub(1);
+        }
+    }
+    if !normal(e) {
+        return None;
+    }
+    let low = m & 7;
+    let m = m >> 3;
+    let mut r = ((e - 1) << 23) + m;
+    if low > 4 || (low == 4 && m & 1 != 0) {
+        r += 1;
+    }
+    Some((big & SIGN) | r)
+}
+
+#[cfg(test)]
+mod tests {
+    extern crate std;
+    use super::*;
+    use proptest::prelude::*;
+
+    /// Same bits as the hardware, or both NaN (whose payloads the operator's fallback
+    /// gives anyway).
+    fn same(got: f32, want: f32) -> bool {
+        got.to_bits() == want.to_bits() || (got.is_nan() && want.is_nan())
+    }
+
+    fn check(a: f32, b: f32) {
+        assert!(
+            same(mul_soft(a, b), a * b),
+            "{a:e} * {b:e} ({:#x} * {:#x}): {:e}, want {:e}",
+            a.to_bits(),
+            b.to_bits(),
+            mul_soft(a, b),
+            a * b
+        );
+        assert!(
+            same(add_soft(a, b), a + b),
+            "{a:e} + {b:e} ({:#x} + {:#x}): {:e}, want {:e}",
+            a.to_bits(),
+            b.to_bits(),
+            add_soft(a, b),
+            a + b
+        );
+        assert_eq!(lt(a, b), a < b, "{a:e} < {b:e}");
+        assert_eq!(is_nan(a), a.is_nan(), "{a:e} is NaN");
+        assert_eq!(le(a, b), a <= b, "{a:e} <= {b:e}");
+        assert!(
+            same(sub_soft(a, b), a - b),
+            "{a:e} - {b:e} ({:#x} - {:#x}): {:e}, want {:e}",
+            a.to_bits(),
+            b.to_bits(),
+            sub_soft(a, b),
+            a - b
+        );
+    }
+
+    /// A small deterministic generator (xorshift32), so that the millions of cases are
+    /// the same on every run.
+    struct Xorshift(u32);
+
+    impl Xorshift {
+        fn next(&mut self) -> u32 {
+            let mut x = self.0;
+            x ^= x << 13;
+            x ^= x >> 17;
+            x ^= x << 5;
+            self.0 = x;
+            x
+        }
+    }
+
+    /// Values at the edges: zeros, subnormals, the smallest and largest normals,
+    /// infinities, NaNs, powers of two and their neighbours, and the firmware's own.
+    fn edges() -> std::vec::Vec<f32> {
+        let mut v = std::vec![
+            0.0,
+            f32::MIN_POSITIVE,
+            f32::MIN_POSITIVE * 2.0,
+            f32::from_bits(1),
+            f32::from_bits(FRAC),
+            f32::MAX,
+            f32::INFINITY,
+            f32::NAN,
+            f32::EPSILON,
+            0.5,
+            1.0,
+            1.5,
+            2.0,
+            3.0,
+            0.1,
+            24.0,
+            300.0,
+            0.0005,
+            -0.036_110_87,
+            -10.524_213,
+            0.012_232_52,
+            1.0e19,
+            1.0e-19,
+            1.8446744e19,
+            5.421011e-20,
+        ];
+        for e in [1u32, 2, 25, 26, 27, 100, 126, 127, 128, 200, 252, 253, 254] {
+            for frac in [0, 1, 2, FRAC - 1, FRAC, 0x40_0000, 0x40_0001, 0x3f_ffff] {
+                v.push(f32::from_bits((e << 23) | frac));
+            }
+        }
+        let neg: std::vec::Vec<f32> = v.iter().map(|x| -x).collect();
+        v.extend(neg);
+        v
+    }
+
+    #[test]
+    fn every_pair_of_edge_values_is_exact() {
+        let v = edges();
+        for &a in &v {
+            for &b in &v {
+                check(a, b);
+            }
+        }
+    }
+
+    /// Random bit patterns (every class), and random normals of nearby exponents
+    /// (where additions cancel and round), millions of each.
+    #[test]
+    fn millions_of_random_operands_are_exact() {
+        let mut rng = Xorshift(0x1234_5678);
+        for _ in 0..2_000_000 {
+            check(f32::from_bits(rng.next()), f32::from_bits(rng.next()));
+        }
+        for _ in 0..2_000_000 {
+            let x = rng.next();
+            let shift = rng.next() % 28;
+            let y = (x & 0xff80_0000).wrapping_sub(shift << 23) ^ (rng.next() & 0x807f_ffff);
+            check(f32::from_bits(x), f32::from_bits(y));
+        }
+        for _ in 0..2_000_000 {
+            // Significands with few bits set: exact products and sums, ties.
+            let x = (rng.next() & 0xffc0_0000) | (rng.next() & 0x7);
+            let y = (rng.next() & 0xffc0_0000) | ((rng.next() & 0x3) << 20);
+            check(f32::from_bits(x), f32::from_bits(y));
+        }
+    }
+
+    /// Results at the edges of the normal range: products and sums that overflow,
+    /// round up to infinity, fall to the smallest normal or just under it.
+    #[test]
+    fn results_at_the_edges_of_the_range_are_exact() {
+        let mut rng = Xorshift(0x9e37_79b9);
+        for _ in 0..1_000_000 {
+            let ex = rng.next() % 256;
+            // Exponents summing near the limits of the result's (1 and 254).
+            let ey = (if rng.next() & 1 == 0 {
+                127u32 + 1
+            } else {
+                127 + 254
+            })
+            .wrapping_sub(ex)
+            .wrapping_add(rng.next() % 5)
+            .wrapping_sub(2)
+                & 0xff;
+            let x = (rng.next() & (SIGN | FRAC)) | (ex << 23);
+            let y = (rng.next() & (SIGN | FRAC)) | (ey << 23);
+            check(f32::from_bits(x), f32::from_bits(y));
+        }
+        check(f32::MAX, 1.0 + f32::EPSILON);
+        check(f32::MAX, f32::MAX);
+        check(f32::MIN_POSITIVE, 1.0 - f32::EPSILON / 2.0);
+        check(f32::MIN_POSITIVE, -f32::MIN_POSITIVE);
+        check(f32::from_bits(0x0080_0001), -f32::MIN_POSITIVE);
+    }
+
+    proptest! {
+        #[test]
+        fn any_operands_are_exact(a in any::<f32>(), b in any::<f32>()) {
+            check(a, b);
+        }
+
+        #[test]
+        fn the_dispatching_operations_are_the_operators(a in any::<f32>(), b in any::<f32>()) {
+            prop_assert!(same(mul(a, b), a * b));
+            prop_assert!(same(add(a, b), a + b));
+            prop_assert!(same(sub(a, b), a - b));
+        }
+    }
+}
