@@ -14,7 +14,7 @@
 
 use core::f32::consts::PI;
 
-use crate::soft_f32::{add, mul, sub};
+use crate::soft_f32::{add, from_i32, half, mul, sub};
 
 /// Ticks in the counting window (N).
 pub const WINDOW: usize = 16;
@@ -91,7 +91,7 @@ impl SpeedEstimator {
         let step_counts = count.wrapping_sub(self.counts[last]);
         // counts[pos] is the oldest entry: exactly WINDOW ticks ago.
         let diff = count.wrapping_sub(self.counts[self.pos]);
-        let speed = mul(diff as f32, self.rad_per_count_window);
+        let speed = mul(from_i32(diff), self.rad_per_count_window);
         let change = sub(speed, self.speeds[self.pos]);
         let accel = mul(change, self.per_window_s);
         self.counts[self.pos] = count;
@@ -99,7 +99,7 @@ impl SpeedEstimator {
         self.pos = (self.pos + 1) % WINDOW;
         Estimate {
             // accel * delay_s() with the delay half the window: half the change.
-            speed_rad_s: add(speed, mul(0.5, change)),
+            speed_rad_s: add(speed, half(change)),
             mean_rad_s: speed,
             accel_rad_s2: accel,
             step_counts,

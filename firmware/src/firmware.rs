@@ -25,6 +25,9 @@ pub struct Firmware {
     core: Core,
     link: Link,
     ticks: u64,
+    /// `ticks` times the sample time, µs, kept as a sum so that the tick needs no
+    /// 64-bit multiply.
+    time_us: u64,
     timing: TickMonitor,
     /// Ticks until the next telemetry sample (taken on the ticks whose number is a
     /// multiple of the decimation): a countdown, so the tick needs no 64-bit division.
@@ -67,6 +70,7 @@ impl Firmware {
             core,
             link: Link::new(),
             ticks: 0,
+            time_us: 0,
             timing,
             until_sample: 0,
         }
@@ -94,8 +98,7 @@ impl Firmware {
 
     /// Device time, microseconds: ticks run times the sample time.
     pub fn time_us(&self) -> u64 {
-        self.ticks
-            .wrapping_mul(u64::from(self.params.sample_time_us))
+        self.time_us
     }
 
     /// Ticks run since start.
@@ -364,5 +367,8 @@ impl Firmware {
             self.link.push_sample(sample, decimation, tx);
         }
         self.ticks = self.ticks.wrapping_add(1);
+        self.time_us = self
+            .time_us
+            .wrapping_add(u64::from(self.params.sample_time_us));
     }
 }

@@ -21,6 +21,8 @@ use hopbench_protocol::{
     SeqTracker, Status, TelemetryFrame, MAX_FRAME_LEN,
 };
 
+use serde::ser::{Serialize, SerializeStructVariant, Serializer};
+
 use crate::hardware::Transmit;
 
 /// Replies and events that may wait for the transmitter.
@@ -45,7 +47,44 @@ pub enum Outgoing {
     Event(Event),
 }
 
+/// An [`Outgoing`] serialized as the [`DeviceMessage`] it stands for, without building
+/// that: a `DeviceMessage` has room for a telemetry batch, and making one per reply
+/// copied hundreds of bytes on the M0. The bytes are those of the `DeviceMessage`
+/// (postcard writes a variant as its index, then its fields; the tests compare).
+struct AsMessage<'a>(&'a Outgoing);
+
+/// `DeviceMessage`'s name for serde.
+const DEVICE_MESSAGE: &str = "DeviceMessage";
+
+impl Serialize for AsMessage<'_> {
+    fn serialize<S: Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
+        match self.0 {
+            Outgoing::HelloAck(h) => s.serialize_newtype_variant(DEVICE_MESSAGE, 0, "HelloAck", h),
+            Outgoing::Pong(seq, nonce) => {
+                let mut v = s.serialize_struct_variant(DEVICE_MESSAGE, 1, "Pong", 2)?;
+                v.serialize_field("seq", seq)?;
+                v.serialize_field("nonce", nonce)?;
+                v.end()
+            }
+            Outgoing::Ack(seq) => {
+                let mut v = s.serialize_struct_variant(DEVICE_MESSAGE, 2, "Ack", 1)?;
+                v.serialize_field("seq", seq)?;
+                v.end()
+            }
+            Outgoing::Nack(seq, reason) => {
+                let mut v = s.serialize_struct_variant(DEVICE_MESSAGE, 3, "Nack", 2)?;
+                v.serialize_field("seq", seq)?;
+                v.serialize_field("reason", reason)?;
+                v.end()
+            }
+            Outgoing::Event(e) => s.serialize_newtype_variant(DEVICE_MESSAGE, 5, "Event", e),
+            Outgoing::Status(st) => s.serialize_newtype_variant(DEVICE_MESSAGE, 6, "Status", st),
+        }
+    }
+}
+
 impl Outgoing {
+    #[cfg(test)]
     fn into_message(self) -> DeviceMessage {
         match self {
             Outgoing::Ack(seq) => DeviceMessage::Ack { seq },
@@ -139,17 +178,16 @@ impl Link {
         }
     }
 
-    fn send(&mut self, message: &DeviceMessage, tx: &mut impl Transmit) -> Result<(), ()> {
-        let n = encode_frame(self.tx_seq, message, &mut self.scratch).map_err(|_| ())?;
-        let frame = self.scratch.get(..n).ok_or(())?;
-        transmit(frame, tx, &mut self.tx_seq, &mut self.counters)
-    }
-
     /// Sends waiting replies and events, oldest first, while they fit.
     pub fn flush_pending(&mut self, tx: &mut impl Transmit) {
         while let Some(next) = self.pending.front() {
-            let message = next.clone().into_message();
-            if self.send(&message, tx).is_err() {
+            let Ok(n) = encode_frame(self.tx_seq, &AsMessage(next), &mut self.scratch) else {
+                return;
+            };
+            let Some(frame) = self.scratch.get(..n) else {
+                return;
+            };
+            if transmit(frame, tx, &mut self.tx_seq, &mut self.counters).is_err() {
                 return;
             }
             self.pending.pop_front();
@@ -248,6 +286,71 @@ mod tests {
             speed_rad_s: index as f32,
             phase: Phase::Hold,
             ..Sample::default()
+        }
+    }
+
+    /// Every kind of reply and event goes out as the bytes of the `DeviceMessage` it
+    /// stands for.
+    #[test]
+    fn outgoing_messages_are_encoded_as_their_device_messages() {
+        use hopbench_protocol::{
+            frame::encode_frame_vec, EventKind, FaultCode, HelloAck, Limits, LinkCounters, Status,
+        };
+        let hello = HelloAck {
+            seq: 3,
+            protocol_version: 2,
+            schema_fingerprint: 0xdead_beef,
+            firmware_version: heapless::String::try_from("1.2.3").unwrap(),
+            build_id: heapless::String::try_from("b").unwrap(),
+            device_id: [7; 16],
+            sample_time_us: 500,
+            limits: Limits {
+                supply_voltage_v: 24.0,
+                supply_current_a: 2.0,
+                max_speed_rad_s: 500.0,
+                max_current_a: 5.0,
+            },
+        };
+        let all = [
+            Outgoing::Ack(0),
+            Outgoing::Ack(u32::MAX),
+            Outgoing::Nack(300, NackReason::Undecodable),
+            Outgoing::Nack(1, NackReason::OutOfLimits),
+            Outgoing::Pong(9, 0xffff_ffff),
+            Outgoing::HelloAck(hello),
+            Outgoing::Status(Status {
+                seq: 17,
+                phase: Phase::Brake,
+                latched_faults: 0x21,
+                configured: true,
+                time_us: 1 << 40,
+                link: LinkCounters {
+                    frames_received: 12,
+                    ..LinkCounters::default()
+                },
+            }),
+            Outgoing::Event(Event {
+                time_us: 123_456_789,
+                index: 4321,
+                kind: EventKind::Fault {
+                    code: FaultCode::Overspeed,
+                    value: 512.5,
+                },
+            }),
+            Outgoing::Event(Event {
+                time_us: 0,
+                index: 0,
+                kind: EventKind::PhaseChange {
+                    from: Phase::Idle,
+                    to: Phase::SpinUp,
+                },
+            }),
+        ];
+        for (k, o) in all.iter().enumerate() {
+            let seq = 1000 * k as u32;
+            let want = encode_frame_vec(seq, &o.clone().into_message()).unwrap();
+            let got = encode_frame_vec(seq, &AsMessage(o)).unwrap();
+            assert_eq!(got, want, "{o:?}");
         }
     }
 

@@ -21,6 +21,8 @@ const SIGN: u32 = 0x8000_0000;
 const ABS: u32 = 0x7fff_ffff;
 const FRAC: u32 = 0x007f_ffff;
 const HIDDEN: u32 = 0x0080_0000;
+/// What the integer paths return for "use the operator": a NaN, which they never give.
+const OPERATOR: u32 = u32::MAX;
 
 /// Whether this target has no floating-point unit (the operations are soft-float).
 const SOFT: bool = cfg!(all(
@@ -56,6 +58,83 @@ pub fn sub(a: f32, b: f32) -> f32 {
     } else {
         a - b
     }
+}
+
+/// `x / 2`, exactly: one less in the exponent field for a normal `x` whose half is
+/// normal too, `x` itself for a zero, the operator otherwise.
+#[inline(always)]
+pub fn half(x: f32) -> f32 {
+    if !SOFT {
+        return x * 0.5;
+    }
+    half_soft(x)
+}
+
+/// [`half`] in integer arithmetic (on any target).
+#[inline(never)]
+pub fn half_soft(x: f32) -> f32 {
+    let b = bits(x);
+    let e = exponent(b);
+    if e > 1 && e < 255 {
+        f32::from_bits(b - HIDDEN)
+    } else if zero(b) {
+        x
+    } else {
+        mul_operator(x, 0.5)
+    }
+}
+
+/// `v as f32`, exactly as the cast rounds: for `|v| < 2^24`, which every such `v`
+/// is exactly, the leading bit is found by halving steps (the M0 has no count of
+/// leading zeros) instead of compiler-builtins' generic conversion; larger values go
+/// to the cast.
+#[inline(always)]
+pub fn from_i32(v: i32) -> f32 {
+    if !SOFT {
+        return v as f32;
+    }
+    from_i32_soft(v)
+}
+
+/// [`from_i32`] in integer arithmetic (on any target).
+#[inline(never)]
+pub fn from_i32_soft(v: i32) -> f32 {
+    let mag = v.unsigned_abs();
+    if mag == 0 {
+        return 0.0;
+    }
+    if mag >= 1 << 24 {
+        return cast_operator(v);
+    }
+    // Shift the leading bit up to bit 23, counting the steps.
+    let mut m = mag;
+    let mut shift = 0u32;
+    if m < 1 << 12 {
+        m <<= 12;
+        shift += 12;
+    }
+    if m < 1 << 18 {
+        m <<= 6;
+        shift += 6;
+    }
+    if m < 1 << 21 {
+        m <<= 3;
+        shift += 3;
+    }
+    while m < HIDDEN {
+        m <<= 1;
+        shift += 1;
+    }
+    // 2^23 * 2^(e - 150) with e - 150 = -shift: e = 150 - shift; the leading bit
+    // adds one to the field.
+    let sign = (v as u32) & SIGN;
+    f32::from_bits(sign | (((149 - shift) << 23) + m))
+}
+
+#[cold]
+#[inline(never)]
+fn cast_operator(v: i32) -> f32 {
+    v as f32
 }
 
 /// `a < b`, exactly (false when either is NaN; -0 equals +0), in integer compares:
@@ -156,19 +235,23 @@ fn normal(e: u32) -> bool {
 /// module docs.
 #[inline(never)]
 pub fn mul_soft(a: f32, b: f32) -> f32 {
-    match mul_bits(bits(a), bits(b)) {
-        Some(bits) => f32::from_bits(bits),
-        None => mul_operator(a, b),
+    let r = mul_bits(bits(a), bits(b));
+    if r == OPERATOR {
+        mul_operator(a, b)
+    } else {
+        f32::from_bits(r)
     }
 }
 
-fn mul_bits(x: u32, y: u32) -> Option<u32> {
+/// The bits of `x * y` for the common case, [`OPERATOR`] for the others.
+#[inline(always)]
+fn mul_bits(x: u32, y: u32) -> u32 {
     let (ex, ey) = (exponent(x), exponent(y));
     let sign = (x ^ y) & SIGN;
     if !normal(ex) || !normal(ey) {
         // A zero times a normal number is a zero of the product's sign.
         let zero_normal = (zero(x) && normal(ey)) || (zero(y) && normal(ex));
-        return zero_normal.then_some(sign);
+        return if zero_normal { sign } else { OPERATOR };
     }
     let mx = (x & FRAC) | HIDDEN;
     let my = (y & FRAC) | HIDDEN;
@@ -193,7 +276,7 @@ fn mul_bits(x: u32, y: u32) -> Option<u32> {
         )
     };
     if !(1..=254).contains(&e) {
-        return None;
+        return OPERATOR;
     }
     // The leading bit adds one to the exponent field: hence e - 1.
     let mut r = ((e as u32 - 1) << 23) + m;
@@ -202,16 +285,18 @@ fn mul_bits(x: u32, y: u32) -> Option<u32> {
         // as rounding to nearest requires.
         r += 1;
     }
-    Some(sign | r)
+    sign | r
 }
 
 /// `a + b` in integer arithmetic (on any target); the operator for the cases of the
 /// module docs.
 #[inline(never)]
 pub fn add_soft(a: f32, b: f32) -> f32 {
-    match add_bits(bits(a), bits(b)) {
-        Some(bits) => f32::from_bits(bits),
-        None => add_operator(a, b),
+    let r = add_bits(bits(a), bits(b));
+    if r == OPERATOR {
+        add_operator(a, b)
+    } else {
+        f32::from_bits(r)
     }
 }
 
@@ -219,28 +304,32 @@ pub fn add_soft(a: f32, b: f32) -> f32 {
 /// module docs.
 #[inline(never)]
 pub fn sub_soft(a: f32, b: f32) -> f32 {
-    match add_bits(bits(a), bits(b) ^ SIGN) {
-        Some(bits) => f32::from_bits(bits),
-        None => sub_operator(a, b),
+    let r = add_bits(bits(a), bits(b) ^ SIGN);
+    if r == OPERATOR {
+        sub_operator(a, b)
+    } else {
+        f32::from_bits(r)
     }
 }
 
-fn add_bits(x: u32, y: u32) -> Option<u32> {
+/// The bits of `x + y` for the common case, [`OPERATOR`] for the others.
+#[inline(always)]
+fn add_bits(x: u32, y: u32) -> u32 {
     // The larger magnitude first: its sign is the result's.
     let (big, small) = if x & ABS >= y & ABS { (x, y) } else { (y, x) };
     let (eb, es) = (exponent(big), exponent(small));
     if !normal(eb) {
-        return None;
+        return OPERATOR;
     }
     if !normal(es) {
         // A normal number plus a zero is itself; a subnormal goes to the operator.
-        return zero(small).then_some(big);
+        return if zero(small) { big } else { OPERATOR };
     }
     let d = eb - es;
     if d > 25 {
         // The smaller is under a quarter of the larger's ulp (of the ulp below it when
         // the larger is a power of two): the sum rounds to the larger.
-        return Some(big);
+        return big;
     }
     // Significands with three bits below them: guard, round and sticky.
     let mb = ((big & FRAC) | HIDDEN) << 3;
@@ -262,7 +351,7 @@ fn add_bits(x: u32, y: u32) -> Option<u32> {
         m = mb - ms;
         if m == 0 {
             // Exact cancellation: +0 when rounding to nearest.
-            return Some(0);
+            return 0;
         }
         while m & (HIDDEN << 3) == 0 {
             m <<= 1;
@@ -271,7 +360,7 @@ fn add_bits(x: u32, y: u32) -> Option<u32> {
         }
     }
     if !normal(e) {
-        return None;
+        return OPERATOR;
     }
     let low = m & 7;
     let m = m >> 3;
@@ -279,7 +368,7 @@ fn add_bits(x: u32, y: u32) -> Option<u32> {
     if low > 4 || (low == 4 && m & 1 != 0) {
         r += 1;
     }
-    Some((big & SIGN) | r)
+    (big & SIGN) | r
 }
 
 #[cfg(test)]
@@ -437,6 +526,38 @@ mod tests {
         check(f32::MIN_POSITIVE, 1.0 - f32::EPSILON / 2.0);
         check(f32::MIN_POSITIVE, -f32::MIN_POSITIVE);
         check(f32::from_bits(0x0080_0001), -f32::MIN_POSITIVE);
+    }
+
+    /// Halving and the conversion from i32 against the operator and the cast, on every
+    /// exponent and the edges of both.
+    #[test]
+    fn halves_and_conversions_are_exact() {
+        let mut rng = Xorshift(0x0bad_cafe);
+        for x in edges() {
+            assert!(same(half_soft(x), x * 0.5), "{x:e} / 2");
+        }
+        for _ in 0..1_000_000 {
+            let x = f32::from_bits(rng.next());
+            assert!(same(half_soft(x), x * 0.5), "{x:e} / 2");
+        }
+        let mut ints: std::vec::Vec<i32> =
+            std::vec![0, 1, -1, i32::MAX, i32::MIN, 1 << 24, -(1 << 24)];
+        for k in 0..31 {
+            for d in -2i64..=2 {
+                let v = (1i64 << k) + d;
+                ints.extend([v, -v].iter().filter_map(|&v| i32::try_from(v).ok()));
+            }
+        }
+        for v in ints {
+            assert_eq!(from_i32_soft(v).to_bits(), (v as f32).to_bits(), "{v}");
+        }
+        for _ in 0..1_000_000 {
+            let v = rng.next() as i32;
+            let small = v >> (rng.next() % 32);
+            for v in [v, small] {
+                assert_eq!(from_i32_soft(v).to_bits(), (v as f32).to_bits(), "{v}");
+            }
+        }
     }
 
     proptest! {
