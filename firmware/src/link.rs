@@ -16,9 +16,12 @@
 //! closes its frame: the control tick's cost stays bounded whatever the batch size.
 
 use heapless::Deque;
+// Built by the tests only; named in the docs.
+#[cfg_attr(not(test), allow(unused_imports))]
+use hopbench_protocol::DeviceMessage;
 use hopbench_protocol::{
-    encode_frame, DeviceMessage, Event, FrameError, HelloAck, LinkCounters, NackReason, Sample,
-    SeqTracker, Status, TelemetryFrame, MAX_FRAME_LEN,
+    encode_frame, Event, FrameError, HelloAck, LinkCounters, NackReason, Sample, SeqTracker,
+    Status, TelemetryFrame, MAX_FRAME_LEN,
 };
 
 use serde::ser::{Serialize, SerializeStructVariant, Serializer};

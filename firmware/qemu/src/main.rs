@@ -577,6 +577,58 @@ fn other_scenarios(stepper: &mut Metered, tally: &mut Tally, out: &mut Out) {
     tally.report(out, "link_burst", &outcome);
     let outcome = telemetry_encode();
     tally.report(out, "telemetry_encode", &outcome);
+    let outcome = soft_f32_exact();
+    tally.report(out, "soft_f32_exact", &outcome);
+}
+
+/// Operand pairs [`soft_f32_exact`] compares (random bit patterns, normals of nearby
+/// exponents, where sums cancel and round, and significands of few bits, where
+/// results are exact or ties).
+const SOFT_F32_PAIRS: u32 = 100_000;
+
+/// The tick's integer f32 arithmetic (`soft_f32`) against compiler-builtins' on this
+/// core, bit for bit: the host tests compare it with the hardware on millions of
+/// operands; this checks the code as compiled for thumbv6m.
+#[inline(never)]
+fn soft_f32_exact() -> scenario::Outcome {
+    let mut state = 0x2545_f491u32;
+    let mut next = move || {
+        state ^= state << 13;
+        state ^= state >> 17;
+        state ^= state << 5;
+        state
+    };
+    let same = |x: f32, y: f32| x.to_bits() == y.to_bits() || (x.is_nan() && y.is_nan());
+    for k in 0..SOFT_F32_PAIRS {
+        let (x, y) = match k % 3 {
+            0 => (next(), next()),
+            1 => {
+                let x = next();
+                let y = (x & 0xff80_0000).wrapping_sub((next() % 28) << 23);
+                (x, y ^ (next() & 0x807f_ffff))
+            }
+            // Significands with few bits set: exact results and ties.
+            _ => (
+                (next() & 0xffc0_0000) | (next() & 7),
+                (next() & 0xffc0_0000) | ((next() & 3) << 20),
+            ),
+        };
+        let (a, b) = (black_box(f32::from_bits(x)), black_box(f32::from_bits(y)));
+        let ok = same(soft_f32::mul(a, b), black_box(a) * black_box(b))
+            && same(soft_f32::add(a, b), black_box(a) + black_box(b))
+            && same(soft_f32::sub(a, b), black_box(a) - black_box(b))
+            && same(soft_f32::half(a), black_box(a) * black_box(0.5))
+            && soft_f32::lt(a, b) == (black_box(a) < black_box(b))
+            && soft_f32::le(a, b) == (black_box(a) <= black_box(b))
+            && soft_f32::is_nan(a) == black_box(a).is_nan();
+        let v = (x as i32) >> (y % 32);
+        if !ok || soft_f32::from_i32(v).to_bits() != (black_box(v) as f32).to_bits() {
+            let mut d = scenario::Detail::new();
+            let _ = write!(d, "{x:#010x} and {y:#010x} differ from compiler-builtins");
+            return Err(d);
+        }
+    }
+    Ok(())
 }
 
 #[inline(never)]
