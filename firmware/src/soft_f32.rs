@@ -1,21 +1,26 @@
-//! f32 multiply, add and subtract for a core without an FPU, about twice as fast as
-//! compiler-builtins' on thumbv6m and exactly IEEE 754 (round to nearest, ties to
-//! even): the common case, normal operands (or a zero) with a normal result, is done
-//! here in 32-bit integer arithmetic; every other case (subnormals, infinities, NaN,
-//! overflow and underflow of the result, two zeros) goes to the compiler's own
-//! operation, so the result is the operator's bit for bit.
+//! f32 arithmetic for the tick on a core without an FPU, exactly IEEE 754 (round to
+//! nearest, ties to even): multiply, add, subtract, halve and convert from i32 with
+//! the common case (normal operands or a zero, a normal result) in 32-bit integer
+//! arithmetic, and every other case (subnormals, infinities, NaN, overflow and
+//! underflow of the result, two zeros) through the compiler's own operation, so the
+//! result is the operator's bit for bit; and comparisons ([`lt`], [`le`], [`is_nan`])
+//! as integer compares of the bits, exact for every input.
 //!
-//! compiler-builtins' versions are generic over the float width: the multiply forms its
-//! 48-bit product through a 64-bit multiply (`__aeabi_lmul`, four 32-bit multiplies
-//! and the carries), and both handle the special cases before the common one. Here the
-//! 24-bit significands are split into 12-bit halves, whose four products the M0's
-//! 32-bit `MULS` gives exactly, and the special cases are one range check of the
-//! exponents.
+//! compiler-builtins' multiply is generic over the float width and forms its 48-bit
+//! product through a 64-bit multiply (`__aeabi_lmul`, four 32-bit multiplies and the
+//! carries). Here the 24-bit significands are split into 12-bit halves, whose four
+//! products the M0's 32-bit `MULS` gives exactly, and the special cases are one range
+//! check of the exponents. Measured alone on the emulated M0 (the target tests'
+//! `COMPONENT` lines) a multiply is 101 instructions against compiler-builtins' 128 and
+//! an add 113 against 121; halving, the i32 conversion and the comparisons save more,
+//! being a few integer instructions where compiler-builtins makes a call.
 //!
-//! [`mul`], [`add`] and [`sub`] use these on a core without an FPU and the operators
-//! elsewhere (the host, where the hardware is faster); the tick path calls them where
-//! it has an f32 product or sum. The tests compare [`mul_soft`], [`add_soft`] and
-//! [`sub_soft`] with the host's hardware operations.
+//! [`mul`], [`add`], [`sub`], [`half`] and [`from_i32`] use these on a core without an
+//! FPU and the operators elsewhere (the host, where the hardware is faster); the tick
+//! path calls them where it has an f32 product or sum. The tests compare the integer
+//! versions ([`mul_soft`], [`add_soft`], [`sub_soft`], [`half_soft`],
+//! [`from_i32_soft`]) and the comparisons with the host's hardware on millions of
+//! operands; the target tests compare them with compiler-builtins on the emulated core.
 
 const SIGN: u32 = 0x8000_0000;
 const ABS: u32 = 0x7fff_ffff;
@@ -138,7 +143,7 @@ fn cast_operator(v: i32) -> f32 {
 }
 
 /// `a < b`, exactly (false when either is NaN; -0 equals +0), in integer compares:
-/// compiler-builtins' comparison is a call of about 40 instructions on thumbv6m.
+/// compiler-builtins' comparison is a call on thumbv6m.
 #[inline(always)]
 pub fn lt(a: f32, b: f32) -> bool {
     !unordered(a, b) && order_key(a) < order_key(b)
@@ -171,8 +176,8 @@ fn zero(bits: u32) -> bool {
 }
 
 /// The bits of `x`, opaque to the optimizer on the target: it would otherwise turn
-/// integer tests of a float's bits back into float comparisons, each a call of about
-/// 40 instructions on this core. An empty `asm!` block: no instruction.
+/// integer tests of a float's bits back into float comparisons, each a call on this
+/// core. An empty `asm!` block: no instruction.
 #[inline(always)]
 fn bits(x: f32) -> u32 {
     #[allow(unused_mut)]
