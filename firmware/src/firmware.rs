@@ -129,6 +129,12 @@ impl Firmware {
         self.link.messages_dropped()
     }
 
+    /// Requests refused with `Nack(Busy)` because too many replies were waiting for
+    /// the transmitter (see [`crate::link::REPLIES_WAITING_MAX`]).
+    pub fn requests_refused(&self) -> u32 {
+        self.link.requests_refused()
+    }
+
     /// Latched faults, one `FaultCode::bit` each.
     pub fn latched_faults(&self) -> u16 {
         self.core.latched_faults
@@ -199,6 +205,15 @@ impl Firmware {
                 FeedResult::Frame { frame, rest } => {
                     self.link.on_frame(frame.seq);
                     self.core.watchdog.feed();
+                    // Earlier replies go first, making room; an EmergencyStop is
+                    // carried out however many wait.
+                    self.link.flush_pending(tx);
+                    if matches!(frame.message, HostMessage::EmergencyStop) {
+                        self.link.carried_out_while_busy(frame.seq);
+                    } else if self.link.refuse_if_busy(frame.seq) {
+                        input = rest;
+                        continue;
+                    }
                     let mut events = Events::new();
                     let reply = self.dispatch(frame.seq, frame.message, &mut events);
                     self.link.flush_telemetry(tx);

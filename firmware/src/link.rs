@@ -3,7 +3,11 @@
 //!
 //! Replies and events wait in a queue of [`PENDING_MAX`] messages and are retried
 //! every tick until the transmitter has room; they are never dropped unless that
-//! queue overflows (counted by [`Link::messages_dropped`]). Telemetry samples are
+//! queue overflows (counted by [`Link::messages_dropped`]). At most
+//! [`REPLIES_WAITING_MAX`] of them are replies (the rest is kept for events): a
+//! request that arrives while that many replies wait is not carried out but counted
+//! ([`Link::requests_refused`]) and answered `Nack(Busy)` once the replies before it
+//! are out ([`Link::refuse_if_busy`]), so every request gets exactly one answer. Telemetry samples are
 //! batched, up to [`TELEMETRY_BATCH_MAX`] per frame; a batch is sent when it is full,
 //! when the next sample would make it span more than [`TELEMETRY_FLUSH_TICKS`] ticks,
 //! and before every event (so a phase change and the samples stay in order). A batch
@@ -22,11 +26,31 @@ use hopbench_protocol::{
 };
 
 use crate::hardware::Transmit;
+use crate::profile::EVENTS_MAX;
 
-/// Replies and events that may wait for the transmitter.
-pub const PENDING_MAX: usize = 16;
+/// Replies that may wait for the transmitter; a request arriving while this many wait
+/// is refused with `Nack(Busy)`.
+pub const REPLIES_WAITING_MAX: usize = 16;
+/// Replies and events that may wait for the transmitter: the replies' bound plus room
+/// for the events of one tick or command.
+pub const PENDING_MAX: usize = REPLIES_WAITING_MAX + EVENTS_MAX;
+/// Largest jump in the host's sequence numbers that one run of refused requests
+/// spans (the requests lost in between get their `Nack(Busy)` too: none was carried
+/// out); a refused request further away is counted in [`Link::messages_dropped`].
+pub const REFUSED_SPAN_MAX: u32 = 256;
 /// Longest span of one telemetry batch, ticks (20 ms at 0.5 ms).
 pub const TELEMETRY_FLUSH_TICKS: u32 = 40;
+
+/// A run of refused requests waiting for their `Nack(Busy)`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+struct Refused {
+    /// The next sequence number to answer.
+    next: u32,
+    /// One past the last.
+    end: u32,
+    /// A request inside the run that was carried out (an EmergencyStop): no Nack.
+    hole: Option<u32>,
+}
 
 /// A reply or event waiting to be sent.
 #[derive(Debug, Clone, PartialEq)]
@@ -71,6 +95,11 @@ pub struct Link {
     /// Where replies and events are encoded (kept, so no frame buffer is cleared per send).
     scratch: [u8; MAX_FRAME_LEN],
     messages_dropped: u32,
+    /// Replies (not events) in `pending`.
+    replies_waiting: usize,
+    /// Refused requests still to be answered, each with a `Nack(Busy)`.
+    refused: Option<Refused>,
+    requests_refused: u32,
 }
 
 impl Default for Link {
@@ -91,6 +120,9 @@ impl Link {
             batch: TelemetryFrame::new(),
             scratch: [0; MAX_FRAME_LEN],
             messages_dropped: 0,
+            replies_waiting: 0,
+            refused: None,
+            requests_refused: 0,
         }
     }
 
@@ -116,6 +148,46 @@ impl Link {
         self.pending.len()
     }
 
+    /// Requests refused with `Nack(Busy)` because [`REPLIES_WAITING_MAX`] replies
+    /// were waiting.
+    pub fn requests_refused(&self) -> u32 {
+        self.requests_refused
+    }
+
+    /// Refuses the request `seq` if [`REPLIES_WAITING_MAX`] replies wait (or refused
+    /// ones are still to be answered, so answers keep their order): it is counted and
+    /// its `Nack(Busy)` is sent after the replies before it. True if refused.
+    pub fn refuse_if_busy(&mut self, seq: u32) -> bool {
+        if self.refused.is_none() && self.replies_waiting < REPLIES_WAITING_MAX {
+            return false;
+        }
+        self.requests_refused = self.requests_refused.wrapping_add(1);
+        let next = seq.wrapping_add(1);
+        match &mut self.refused {
+            None => {
+                self.refused = Some(Refused {
+                    next: seq,
+                    end: next,
+                    hole: None,
+                })
+            }
+            Some(run) if seq.wrapping_sub(run.end) < REFUSED_SPAN_MAX => run.end = next,
+            Some(_) => self.messages_dropped = self.messages_dropped.wrapping_add(1),
+        }
+        true
+    }
+
+    /// Notes that the request `seq` was carried out while refused requests wait (an
+    /// EmergencyStop): it gets its own reply and no `Nack(Busy)`.
+    pub fn carried_out_while_busy(&mut self, seq: u32) {
+        if let Some(run) = &mut self.refused {
+            if seq.wrapping_sub(run.end) < REFUSED_SPAN_MAX {
+                run.end = seq.wrapping_add(1);
+                run.hole = Some(seq);
+            }
+        }
+    }
+
     /// Counts a good frame and any gap in the host's sequence numbers.
     pub fn on_frame(&mut self, seq: u32) {
         self.counters.frames_received = self.counters.frames_received.wrapping_add(1);
@@ -134,8 +206,11 @@ impl Link {
 
     /// Queues a reply or event.
     pub fn queue(&mut self, message: Outgoing) {
+        let reply = !matches!(message, Outgoing::Event(_));
         if self.pending.push_back(message).is_err() {
             self.messages_dropped = self.messages_dropped.wrapping_add(1);
+        } else if reply {
+            self.replies_waiting += 1;
         }
     }
 
@@ -145,14 +220,30 @@ impl Link {
         transmit(frame, tx, &mut self.tx_seq, &mut self.counters)
     }
 
-    /// Sends waiting replies and events, oldest first, while they fit.
+    /// Sends waiting replies and events, oldest first, then the Nacks of refused
+    /// requests, while they fit.
     pub fn flush_pending(&mut self, tx: &mut impl Transmit) {
         while let Some(next) = self.pending.front() {
             let message = next.clone().into_message();
             if self.send(&message, tx).is_err() {
                 return;
             }
-            self.pending.pop_front();
+            if !matches!(self.pending.pop_front(), Some(Outgoing::Event(_))) {
+                self.replies_waiting -= 1;
+            }
+        }
+        while let Some(run) = self.refused {
+            if run.hole != Some(run.next) {
+                let nack = DeviceMessage::Nack {
+                    seq: run.next,
+                    reason: NackReason::Busy,
+                };
+                if self.send(&nack, tx).is_err() {
+                    return;
+                }
+            }
+            let next = run.next.wrapping_add(1);
+            self.refused = (next != run.end).then_some(Refused { next, ..run });
         }
     }
 
@@ -163,6 +254,7 @@ impl Link {
         }
         let n = self.batch.len() as u32;
         let sent = self.pending.is_empty()
+            && self.refused.is_none()
             && match self.batch.finish(self.tx_seq) {
                 Some(frame) => transmit(frame, tx, &mut self.tx_seq, &mut self.counters).is_ok(),
                 None => false,

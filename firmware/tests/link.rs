@@ -738,3 +738,121 @@ fn the_sessions_reach_every_phase_and_every_command() {
     assert!(braked >= 16, "{braked} of 48 sessions braked");
     assert!(dropping >= 8, "{dropping} of 48 sessions dropped telemetry");
 }
+
+/// Answers to the requests `from..from + n` in `received`, by the request's seq.
+fn answers(received: &[(u32, DeviceMessage)], from: u32, n: u32) -> Vec<Vec<DeviceMessage>> {
+    (from..from + n)
+        .map(|seq| {
+            received
+                .iter()
+                .map(|(_, m)| m)
+                .filter(|m| reply_seq(m) == Some(seq))
+                .cloned()
+                .collect()
+        })
+        .collect()
+}
+
+/// More requests in flight than replies may wait: with the transmitter full, the
+/// first `REPLIES_WAITING_MAX` are carried out and answered once it drains, the rest
+/// are refused with `Nack(Busy)`, counted, and every request gets exactly one answer.
+#[test]
+fn requests_beyond_the_waiting_bound_are_refused_busy_and_each_is_answered_once() {
+    use hopbench_firmware::link::REPLIES_WAITING_MAX;
+    let mut b = Bench::new();
+    let extra = 7u32;
+    let n = REPLIES_WAITING_MAX as u32 + extra;
+    let from = b.host_seq;
+    let mut burst = Vec::new();
+    for k in 0..n {
+        burst.extend(encode_frame_vec(from + k, &HostMessage::Ping { nonce: k }).unwrap());
+    }
+    // Nothing fits the transmitter while the burst arrives.
+    b.wire.capacity = 0;
+    b.fw.receive(&burst, &mut b.wire);
+    assert_eq!(b.fw.requests_refused(), extra);
+    assert_eq!(b.fw.messages_dropped(), 0);
+    assert_eq!(b.fw.counters().frames_received, n);
+    b.wire.capacity = 1 << 20;
+    b.tick();
+    let got = answers(&b.wire.received, from, n);
+    for (k, a) in got.iter().enumerate() {
+        let seq = from + k as u32;
+        let want = if (k as u32) < REPLIES_WAITING_MAX as u32 {
+            DeviceMessage::Pong {
+                seq,
+                nonce: k as u32,
+            }
+        } else {
+            DeviceMessage::Nack {
+                seq,
+                reason: NackReason::Busy,
+            }
+        };
+        assert_eq!(a, &vec![want], "request {k}");
+    }
+    // Room again: the next request is carried out.
+    assert_eq!(
+        b.send(HostMessage::Ping { nonce: 99 }),
+        DeviceMessage::Pong {
+            seq: b.host_seq - 1,
+            nonce: 99
+        }
+    );
+}
+
+/// A refused request is not carried out (a SpinUp stays Idle), an EmergencyStop in
+/// the same burst is (and is answered with its Ack, not a Nack), and with room in the
+/// transmitter a burst of any length is answered in full.
+#[test]
+fn a_refused_request_is_not_carried_out_but_an_emergency_stop_always_is() {
+    use hopbench_firmware::link::REPLIES_WAITING_MAX;
+    let mut b = Bench::new();
+    b.configure(b.default_config());
+    let from = b.host_seq;
+    let mut burst = Vec::new();
+    for k in 0..REPLIES_WAITING_MAX as u32 {
+        burst.extend(encode_frame_vec(from + k, &HostMessage::Heartbeat).unwrap());
+    }
+    let spin_seq = from + REPLIES_WAITING_MAX as u32;
+    burst.extend(encode_frame_vec(spin_seq, &spin(100.0, 1000.0)).unwrap());
+    burst.extend(encode_frame_vec(spin_seq + 1, &HostMessage::EmergencyStop).unwrap());
+    burst.extend(encode_frame_vec(spin_seq + 2, &HostMessage::GetStatus).unwrap());
+    b.wire.capacity = 0;
+    b.fw.receive(&burst, &mut b.wire);
+    assert_eq!(
+        b.fw.phase(),
+        Phase::Fault,
+        "the emergency stop acted at once"
+    );
+    b.wire.capacity = 1 << 20;
+    b.tick();
+    let got = answers(&b.wire.received, spin_seq, 3);
+    let busy = |seq| DeviceMessage::Nack {
+        seq,
+        reason: NackReason::Busy,
+    };
+    assert_eq!(got[0], vec![busy(spin_seq)]);
+    assert_eq!(got[1], vec![DeviceMessage::Ack { seq: spin_seq + 1 }]);
+    assert_eq!(got[2], vec![busy(spin_seq + 2)]);
+    assert_eq!(b.fw.requests_refused(), 2);
+
+    // A transmitter with room answers a burst four times the bound, every one.
+    let mut b = Bench::new();
+    let n = 4 * REPLIES_WAITING_MAX as u32;
+    let from = b.host_seq;
+    let mut burst = Vec::new();
+    for k in 0..n {
+        burst.extend(encode_frame_vec(from + k, &HostMessage::Ping { nonce: k }).unwrap());
+    }
+    b.fw.receive(&burst, &mut b.wire);
+    b.wire.drain();
+    let got = answers(&b.wire.received, from, n);
+    assert!(
+        got.iter()
+            .enumerate()
+            .all(|(k, a)| matches!(a.as_slice(), [DeviceMessage::Pong { nonce, .. }] if *nonce == k as u32)),
+        "{got:?}"
+    );
+    assert_eq!(b.fw.requests_refused(), 0);
+}

@@ -202,6 +202,10 @@ pub enum NackReason {
     VersionMismatch,
     /// The request frame could not be decoded.
     Undecodable,
+    /// The request was not carried out: as many replies as the device keeps
+    /// (`REPLIES_WAITING_MAX` in the firmware's link) were already waiting for its
+    /// transmitter. Send it again once earlier replies have arrived.
+    Busy,
 }
 
 impl NackReason {
@@ -215,6 +219,7 @@ impl NackReason {
             NackReason::NotConfigured => "not_configured",
             NackReason::VersionMismatch => "version_mismatch",
             NackReason::Undecodable => "undecodable",
+            NackReason::Busy => "busy",
         }
     }
 }

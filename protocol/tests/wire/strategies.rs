@@ -53,6 +53,7 @@ pub fn nack_reason() -> impl Strategy<Value = NackReason> {
         NackReason::NotConfigured,
         NackReason::VersionMismatch,
         NackReason::Undecodable,
+        NackReason::Busy,
     ])
 }
 
