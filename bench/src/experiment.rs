@@ -109,6 +109,9 @@ struct Run<'a> {
     start_us: u64,
     last_us: u64,
     last_link_us: u64,
+    /// A command whose reply never came (the command or its reply was lost), named in
+    /// the reason if the experiment then fails.
+    unanswered: Option<SessionError>,
 }
 
 impl Run<'_> {
@@ -136,8 +139,7 @@ impl Run<'_> {
                 }
                 if self.last_us >= self.last_link_us + LINK_PERIOD_US {
                     self.last_link_us = self.last_us;
-                    self.recorder
-                        .link(&LinkRecord::from_counters(self.last_us, session.counters()))?;
+                    self.recorder.link(&session.link_record(self.last_us))?;
                 }
             }
             DeviceMessage::Event(e) => {
@@ -199,13 +201,78 @@ async fn command(
                 reason.name()
             )))
         }
-        Err(SessionError::NoReply { .. }) => {
+        Err(e @ SessionError::NoReply { .. }) => {
             // The reply may have been lost while the command took effect; the phase
-            // in the telemetry decides.
+            // in the telemetry decides, and a failure then names the lost command.
+            run.unanswered = Some(e);
             Ok(())
         }
         Err(e) => Err(Abort::Link(e)),
     })
+}
+
+/// Sends the Brake. One whose Ack never came is sent again while the device's status
+/// still shows Hold (the command was lost, not only its reply), up to the session's
+/// attempts; then the experiment ends naming the lost command, every sequence
+/// number it was sent with and the reply that never came.
+async fn send_brake(
+    session: &mut Session,
+    run: &mut Run<'_>,
+    brake: Brake,
+) -> Result<Result<(), Abort>, RecorderError> {
+    let msg = HostMessage::Brake(brake);
+    let attempts = session.options().attempts.max(1);
+    let mut seqs = Vec::new();
+    let mut timeout = session.options().reply_timeout;
+    for _ in 0..attempts {
+        let r = session.command_attempts(msg.clone(), 1).await;
+        drain_pending(session, run)?;
+        match r {
+            Ok(()) => return Ok(Ok(())),
+            Err(SessionError::Nack { reason, .. }) => {
+                run.nack(&msg, reason)?;
+                return Ok(Err(Abort::Reason(format!(
+                    "device refused brake: {}",
+                    reason.name()
+                ))));
+            }
+            Err(SessionError::NoReply {
+                seqs: sent,
+                timeout: t,
+                ..
+            }) => {
+                seqs.extend(sent);
+                timeout = t;
+            }
+            Err(e) => return Ok(Err(Abort::Link(e))),
+        }
+        match session.status().await {
+            Ok(st) if st.phase == Phase::Hold => {}
+            // It took effect; only its Ack was lost.
+            Ok(_) => return Ok(Ok(())),
+            Err(e) => return Ok(Err(Abort::Link(e))),
+        }
+        drain_pending(session, run)?;
+    }
+    let lost = SessionError::NoReply {
+        request: msg.name(),
+        attempts: seqs.len() as u32,
+        timeout,
+        seqs,
+        awaited: "ack",
+        detail: String::new(),
+    };
+    Ok(Err(Abort::Reason(format!(
+        "the brake command was lost: {lost}; the device's status still showed hold"
+    ))))
+}
+
+/// `reason`, followed by the command whose reply never came, if one did not.
+fn with_unanswered(reason: String, run: &Run<'_>) -> String {
+    match &run.unanswered {
+        Some(e) => format!("{reason}; a command may have been lost: {e}"),
+        None => reason,
+    }
 }
 
 /// Records the messages that arrived while a request waited for its reply.
@@ -259,6 +326,7 @@ pub async fn run_experiment(
         start_us,
         last_us: start_us,
         last_link_us: start_us,
+        unanswered: None,
     };
     let result = drive(session, &mut run, base, shutdown).await?;
     finish(session, run, result).await
@@ -345,18 +413,19 @@ async fn drive(
                         },
                         BrakeMode::MaxEffort => Brake::MaxEffort,
                     };
-                    if let Err(a) = command(session, run, HostMessage::Brake(brake)).await? {
+                    if let Err(a) = send_brake(session, run, brake).await? {
                         return Ok(Err(a));
                     }
                     stage = Stage::Braking;
                     stop_deadline =
                         run.last_us + us(spec.brake_time_s().unwrap_or(0.0) + spec.stop_timeout_s);
                 } else if timed_out && run.last_us >= settle_deadline + us(spec.stop_timeout_s) {
-                    return Ok(Err(Abort::Reason(format!(
+                    let reason = format!(
                         "spin-up did not reach Hold within {:.3} s of device time (phase {})",
                         (run.last_us - t_spin) as f64 * 1e-6,
                         run.phase.name()
-                    ))));
+                    );
+                    return Ok(Err(Abort::Reason(with_unanswered(reason, run))));
                 } else if run.left_idle && run.phase == Phase::Idle {
                     return Ok(Err(Abort::Reason(
                         "the device returned to idle during spin-up".into(),
@@ -374,11 +443,12 @@ async fn drive(
                     });
                 }
                 if run.last_us > stop_deadline && session.device_waiting() {
-                    return Ok(Err(Abort::Reason(format!(
+                    let reason = format!(
                         "the flywheel did not stop in time (phase {} at {:.3} s of device time)",
                         run.phase.name(),
                         (run.last_us - run.start_us) as f64 * 1e-6
-                    ))));
+                    );
+                    return Ok(Err(Abort::Reason(with_unanswered(reason, run))));
                 }
             }
         }
@@ -402,6 +472,10 @@ async fn finish(
     let (outcome, reason) = match result {
         Ok(()) => (Outcome::Completed, None),
         Err(Abort::Reason(r)) => (Outcome::Aborted, Some(r)),
+        Err(Abort::Link(e @ SessionError::DeviceReset { .. })) => (
+            Outcome::Aborted,
+            Some(format!("{e}: the experiment is lost")),
+        ),
         Err(Abort::Link(e)) => (Outcome::Aborted, Some(format!("link lost: {e}"))),
     };
     let mut run = run;
@@ -420,7 +494,7 @@ async fn finish(
     };
     drain_pending(session, &mut run)?;
     session.discard_pending();
-    let host_link = LinkRecord::from_counters(run.last_us, session.counters());
+    let host_link = session.link_record(run.last_us);
     run.recorder.link(&host_link)?;
     let end = ExperimentEnd {
         id: run.spec.id.clone(),
@@ -553,6 +627,161 @@ mod tests {
         assert_eq!(span_us / 500 + 1, out.samples, "one sample per tick");
         assert_eq!(e.len(), 2);
         assert_eq!(e[1]["outcome"], "completed");
+    }
+
+    async fn fly(options: MockOptions) -> (ExperimentOutcome, Session, MockSummary) {
+        let (mut s, task, stop) = connect(options).await;
+        let dir = tempfile::tempdir().unwrap();
+        let mut rec = recorder(&dir, &s);
+        let out = run_experiment(
+            &mut s,
+            &spec(300.0, 0.3),
+            &mut rec,
+            &CancellationToken::new(),
+        )
+        .await
+        .unwrap();
+        rec.finish().unwrap();
+        stop.cancel();
+        let summary = task.await.unwrap();
+        (out, s, summary)
+    }
+
+    fn faults(faults: FaultConfig) -> MockOptions {
+        MockOptions {
+            faults,
+            ..MockOptions::default()
+        }
+    }
+
+    /// Every frame of the Brake lost on its way to the device: the brake is sent
+    /// again while the device still holds, and the experiment ends naming the
+    /// request, each of its sequence numbers and the Ack that never came (not "the
+    /// flywheel did not stop in time").
+    #[tokio::test(start_paused = true)]
+    async fn a_lost_brake_command_is_retried_and_then_named() {
+        let (out, s, summary) = fly(faults(FaultConfig {
+            drop_request: Some("brake"),
+            ..FaultConfig::default()
+        }))
+        .await;
+        let attempts = s.options().attempts;
+        assert_eq!(out.outcome, Outcome::Aborted);
+        let why = out.reason.unwrap();
+        assert!(
+            why.starts_with(&format!(
+                "the brake command was lost: no reply to brake: sent {attempts} time(s) \
+                 (sequence numbers "
+            )),
+            "{why}"
+        );
+        assert!(
+            why.ends_with(&format!(
+                "waiting {:?} each, and its ack never came; the device's status still \
+                 showed hold",
+                s.options().reply_timeout
+            )),
+            "{why}"
+        );
+        assert_eq!(summary.faults.requests_dropped, attempts as u64);
+        assert!(!why.contains("did not stop in time"), "{why}");
+    }
+
+    /// Frames sent twice: the host drops each copy by its sequence number and counts
+    /// it, so the experiment records exactly what a clean link gives.
+    #[tokio::test(start_paused = true)]
+    async fn duplicated_frames_are_dropped_and_counted() {
+        let (clean, _, _) = fly(MockOptions::default()).await;
+        let (dup, s, summary) = fly(faults(FaultConfig {
+            seed: 5,
+            duplicate_rate: 0.05,
+            ..FaultConfig::default()
+        }))
+        .await;
+        assert_eq!(dup.outcome, Outcome::Completed, "{:?}", dup.reason);
+        assert!(dup.host_link.duplicates > 0, "{:?}", dup.host_link);
+        assert_eq!(dup.host_link.duplicates, s.duplicates());
+        assert!(dup.host_link.duplicates as u64 <= summary.faults.frames_duplicated);
+        assert_eq!(dup.host_link.sequence_gaps, 0);
+        assert_eq!(
+            (dup.samples, dup.omega_f_rad_s, dup.braking_time_s),
+            (clean.samples, clean.omega_f_rad_s, clean.braking_time_s)
+        );
+        assert_eq!(clean.host_link.duplicates, 0);
+    }
+
+    /// The board reboots during the spin-up: the experiment ends aborted, and says the
+    /// device reset (its recording's end record carries the reason, replay calls it
+    /// invalid).
+    #[tokio::test(start_paused = true)]
+    async fn a_reset_mid_experiment_aborts_it_and_says_so() {
+        let (out, mut s, summary) = fly(faults(FaultConfig {
+            reset_at_ms: Some(300),
+            ..FaultConfig::default()
+        }))
+        .await;
+        assert_eq!(summary.faults.resets, 1);
+        assert_eq!(out.outcome, Outcome::Aborted);
+        let why = out.reason.unwrap();
+        assert!(
+            why.starts_with("device reset: its frame sequence numbers restarted"),
+            "{why}"
+        );
+        assert!(why.ends_with("the experiment is lost"), "{why}");
+        assert!(out.not_measured.is_some());
+        // The mock was stopped after the flight: nothing more to ask.
+        assert!(s.status().await.is_err());
+    }
+
+    /// The board reboots while the host idles between two experiments: the next one
+    /// runs the handshake and the configuration again and completes.
+    #[tokio::test(start_paused = true)]
+    async fn a_reset_between_experiments_is_recovered_before_the_next() {
+        let between_ms = {
+            let (mut s, _task, _stop) = connect(MockOptions::default()).await;
+            let dir = tempfile::tempdir().unwrap();
+            let mut rec = recorder(&dir, &s);
+            let sp = spec(300.0, 0.3);
+            run_experiment(&mut s, &sp, &mut rec, &CancellationToken::new())
+                .await
+                .unwrap();
+            s.device_time_us() / 1000 + 30
+        };
+        let (mut s, task, stop) = connect(faults(FaultConfig {
+            reset_at_ms: Some(between_ms),
+            ..FaultConfig::default()
+        }))
+        .await;
+        let config = *s.config().unwrap();
+        let dir = tempfile::tempdir().unwrap();
+        let mut rec = recorder(&dir, &s);
+        let sp = spec(300.0, 0.3);
+        let first = run_experiment(&mut s, &sp, &mut rec, &CancellationToken::new())
+            .await
+            .unwrap();
+        assert_eq!(first.outcome, Outcome::Completed, "{:?}", first.reason);
+        // Idle between experiments: telemetry until the reset shows.
+        let mut seen = 0;
+        let reset = loop {
+            match s.next_message().await {
+                Ok(_) => seen += 1,
+                Err(e) => break e,
+            }
+            assert!(seen < 10_000, "no reset seen");
+        };
+        assert!(
+            matches!(reset, SessionError::DeviceReset { .. }),
+            "{reset:?}"
+        );
+        let second = run_experiment(&mut s, &sp, &mut rec, &CancellationToken::new())
+            .await
+            .unwrap();
+        assert_eq!(second.outcome, Outcome::Completed, "{:?}", second.reason);
+        let status = s.status().await.unwrap();
+        assert!(status.configured, "configured again");
+        assert_eq!(s.config(), Some(&config));
+        stop.cancel();
+        assert_eq!(task.await.unwrap().faults.resets, 1);
     }
 
     #[tokio::test(start_paused = true)]

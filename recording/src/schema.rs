@@ -266,6 +266,11 @@ pub struct LinkRecord {
     /// boot, µs. Absent from recordings made before protocol version 2, read as 0.
     #[serde(default)]
     pub longest_tick_us: u32,
+    /// Host only (0 on the device): frames received twice and dropped (the copy had
+    /// the sequence number of the frame before it). Absent from recordings made before
+    /// protocol version 3, read as 0.
+    #[serde(default)]
+    pub duplicates: u32,
 }
 
 impl LinkRecord {
@@ -284,6 +289,7 @@ impl LinkRecord {
             telemetry_dropped: c.telemetry_dropped,
             tick_overruns: c.tick_overruns,
             longest_tick_us: c.longest_tick_us,
+            duplicates: 0,
         }
     }
 }

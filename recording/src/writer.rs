@@ -79,7 +79,8 @@ const LINK_PROPERTIES: &str = r#"{
     "frames_sent": {"type": "integer", "minimum": 0, "description": "frames sent"},
     "telemetry_dropped": {"type": "integer", "minimum": 0, "description": "telemetry samples dropped by a full transmit buffer"},
     "tick_overruns": {"type": "integer", "minimum": 0, "description": "device only (0 on the host): control ticks that ran into the next period"},
-    "longest_tick_us": {"type": "integer", "minimum": 0, "description": "device only (0 on the host and the mock): longest control tick since boot, microseconds"}
+    "longest_tick_us": {"type": "integer", "minimum": 0, "description": "device only (0 on the host and the mock): longest control tick since boot, microseconds"},
+    "duplicates": {"type": "integer", "minimum": 0, "description": "host only (0 on the device): frames received twice and dropped"}
   }"#;
 
 /// The JSON Schema of `/link` ([`LinkRecord`]).

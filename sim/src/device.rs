@@ -280,6 +280,13 @@ pub type TruthLog = std::sync::Arc<std::sync::Mutex<Vec<TruthSample>>>;
 /// The firmware and the plant, stepped together.
 pub struct MockDevice {
     firmware: Firmware,
+    /// What the firmware boots with (again, at an injected reset).
+    device_params: DeviceParams,
+    /// The tick at which the injected reset happens, if one is due.
+    reset_at_tick: Option<u64>,
+    /// Host bytes after the last delimiter, held back while requests are being
+    /// dropped ([`FaultConfig::drop_request`]).
+    host_partial: Vec<u8>,
     plant: Plant,
     bridge: Bridge,
     tx: TxQueue,
@@ -322,6 +329,13 @@ impl MockDevice {
         mock.validate().map_err(PlantError::from)?;
         let dp = mock_device_params(params, &mock)?;
         let sample_time_us = dp.sample_time_us;
+        let reset_at_tick = options
+            .faults
+            .reset_at_ms
+            .map(|ms| ms.saturating_mul(1000) / sample_time_us as u64);
+        if let Some(name) = options.faults.drop_request {
+            FaultConfig::request_name(name)?;
+        }
         let plant = Plant::new(
             params.motor,
             params.bench,
@@ -337,7 +351,10 @@ impl MockDevice {
             FLUSH_BYTES + 64 * MAX_FRAME_LEN
         };
         Ok(Self {
-            firmware: Firmware::new(dp),
+            firmware: Firmware::new(dp.clone()),
+            device_params: dp,
+            reset_at_tick,
+            host_partial: Vec::new(),
             plant,
             bridge: Bridge {
                 volts: 0.0,
@@ -392,12 +409,54 @@ impl MockDevice {
         if request {
             self.tx.urgent = true;
         }
-        self.firmware.receive(bytes, &mut self.tx);
+        match self.options.faults.drop_request {
+            None => self.firmware.receive(bytes, &mut self.tx),
+            Some(name) => self.receive_dropping(bytes, name),
+        }
         answer
+    }
+
+    /// Hands the host's frames to the firmware except those of the request `name`,
+    /// which are lost (counted); bytes after the last delimiter wait for the rest.
+    fn receive_dropping(&mut self, bytes: &[u8], name: &str) {
+        self.host_partial.extend_from_slice(bytes);
+        let Some(last) = self.host_partial.iter().rposition(|&b| b == 0) else {
+            return;
+        };
+        let rest = self.host_partial.split_off(last + 1);
+        let whole = std::mem::replace(&mut self.host_partial, rest);
+        for piece in whole.split_inclusive(|&b| b == 0) {
+            let lost = matches!(
+                Decoder::new().feed::<HostMessage>(piece),
+                FeedResult::Frame { frame, .. } if frame.message.name() == name
+            );
+            if lost {
+                self.tx.faults.count_request_dropped();
+            } else {
+                self.firmware.receive(piece, &mut self.tx);
+            }
+        }
+    }
+
+    /// The board reboots: a fresh firmware (sequence numbers and clock from 0, no
+    /// handshake, the default configuration), the bridge off so the motor coasts.
+    /// Bytes already handed to the link still go out.
+    pub fn reset(&mut self) {
+        self.firmware = Firmware::new(self.device_params.clone());
+        self.bridge.enabled = false;
+        self.bridge.volts = 0.0;
+        self.plant.set_enabled(false);
+        self.plant.set_voltage(0.0);
+        self.tx.checkpoint = false;
+        self.tx.faults.count_reset();
     }
 
     /// One control period: sample sensors, run the firmware, drive the plant.
     pub fn tick(&mut self) {
+        if self.reset_at_tick == Some(self.ticks) {
+            self.reset_at_tick = None;
+            self.reset();
+        }
         if let Some(log) = &self.truth {
             if let Ok(mut log) = log.lock() {
                 log.push(TruthSample {
@@ -761,6 +820,215 @@ mod tests {
             let f = hopbench_protocol::frame::encode_frame_vec(seq, &msg).unwrap();
             assert_eq!(frame_head(&f), Some((seq, tag)), "{msg:?} seq {seq}");
         }
+    }
+
+    fn frames_of(bytes: &[u8]) -> Vec<(u32, DeviceMessage)> {
+        let mut out = Vec::new();
+        Decoder::new().feed_all::<DeviceMessage>(bytes, |f| {
+            if let Ok(f) = f {
+                out.push((f.seq, f.message));
+            }
+        });
+        out
+    }
+
+    fn pings(from: u32, n: u32) -> Vec<u8> {
+        let mut burst = Vec::new();
+        for k in 0..n {
+            let ping = HostMessage::Ping { nonce: k };
+            burst.extend(hopbench_protocol::frame::encode_frame_vec(from + k, &ping).unwrap());
+        }
+        burst
+    }
+
+    /// The answer to each request `from..from + n`, by the request's seq.
+    fn answers(got: &[(u32, DeviceMessage)], from: u32, n: u32) -> Vec<Vec<DeviceMessage>> {
+        (from..from + n)
+            .map(|seq| {
+                got.iter()
+                    .map(|(_, m)| m.clone())
+                    .filter(|m| match m {
+                        DeviceMessage::Pong { seq: s, .. } | DeviceMessage::Nack { seq: s, .. } => {
+                            *s == seq
+                        }
+                        _ => false,
+                    })
+                    .collect()
+            })
+            .collect()
+    }
+
+    /// Many requests in one read: flat out every one is answered; on the board's
+    /// transmit buffer the ones beyond the bound are refused with `Nack(Busy)`, and
+    /// each request gets exactly one answer.
+    #[test]
+    fn requests_in_flight_are_each_answered_once() {
+        use hopbench_firmware::link::REPLIES_WAITING_MAX;
+        let params = Params::default_paper();
+        let n = 3 * REPLIES_WAITING_MAX as u32;
+        let mut m = MockDevice::new(&params, MockOptions::default()).unwrap();
+        m.receive(&pings(10, n));
+        let got = frames_of(&std::mem::take(m.output()));
+        let a = answers(&got, 10, n);
+        assert!(
+            a.iter().enumerate().all(|(k, a)| a.as_slice()
+                == [DeviceMessage::Pong {
+                    seq: 10 + k as u32,
+                    nonce: k as u32
+                }]),
+            "{a:?}"
+        );
+
+        // Real time on a transmit buffer of one frame: it holds one Pong, so the
+        // rest waits or is refused.
+        let mut m = MockDevice::new(
+            &params,
+            MockOptions {
+                realtime: true,
+                tx_buffer: Some(1),
+                ..MockOptions::default()
+            },
+        )
+        .unwrap();
+        m.receive(&pings(10, n));
+        let refused = m.firmware.requests_refused() as usize;
+        assert!(refused > 0, "the buffer of one frame held them all");
+        let mut got = Vec::new();
+        for _ in 0..4 * n {
+            got.extend(frames_of(&std::mem::take(m.output())));
+            m.tick();
+        }
+        let a = answers(&got, 10, n);
+        // The first requests are carried out (those the buffer held, then the
+        // waiting bound's worth), the rest refused; one answer each.
+        let pongs = n as usize - refused;
+        assert!(pongs > REPLIES_WAITING_MAX, "{pongs}");
+        for (k, a) in a.iter().enumerate() {
+            let seq = 10 + k as u32;
+            let want = if k < pongs {
+                DeviceMessage::Pong {
+                    seq,
+                    nonce: k as u32,
+                }
+            } else {
+                DeviceMessage::Nack {
+                    seq,
+                    reason: hopbench_protocol::NackReason::Busy,
+                }
+            };
+            assert_eq!(a.as_slice(), [want], "request {k}");
+        }
+    }
+
+    /// An injected reset boots the firmware again: its frames number from 0, it is
+    /// not configured, and the motor coasts (the bridge is off, the wheel still turns).
+    #[test]
+    fn a_reset_restarts_the_firmware_and_the_motor_coasts() {
+        let params = Params::default_paper();
+        let mut m = MockDevice::new(
+            &params,
+            MockOptions {
+                faults: FaultConfig {
+                    reset_at_ms: Some(400),
+                    ..FaultConfig::default()
+                },
+                ..MockOptions::default()
+            },
+        )
+        .unwrap();
+        let config = m.firmware.params().default_config;
+        let spin = HostMessage::SpinUp(hopbench_protocol::SpinUp {
+            target_rad_s: 100.0,
+            ramp_rad_s2: 1000.0,
+            settle_tolerance_rad_s: 5.0,
+            hold_ms: 10,
+        });
+        for (seq, msg) in [(1, HostMessage::Configure(config)), (2, spin)] {
+            m.receive(&hopbench_protocol::frame::encode_frame_vec(seq, &msg).unwrap());
+        }
+        for _ in 0..800 {
+            m.tick();
+            if m.ticks % 100 == 0 {
+                let hb = HostMessage::Heartbeat;
+                let f = hopbench_protocol::frame::encode_frame_vec(3, &hb).unwrap();
+                m.receive(&f);
+            }
+        }
+        m.output().clear();
+        assert_eq!(m.phase(), Phase::Hold);
+        assert!(m.firmware.configured());
+        let speed = m.plant().speed_rad_s();
+        m.tick();
+        assert_eq!(m.summary(MockExit::Shutdown).faults.resets, 1);
+        assert_eq!(m.phase(), Phase::Idle);
+        assert!(!m.firmware.configured());
+        assert_eq!(m.time_us(), m.sample_time_us as u64, "the clock restarted");
+        for _ in 0..40 {
+            m.tick();
+        }
+        let got = frames_of(&std::mem::take(m.output()));
+        assert_eq!(got.first().map(|f| f.0), Some(0), "{got:?}");
+        let coasting = m.plant().speed_rad_s();
+        assert!(
+            coasting > 0.5 * speed && coasting < speed,
+            "{speed} -> {coasting}"
+        );
+    }
+
+    /// `drop_request` loses every frame of the named request, split anywhere, and
+    /// passes the others.
+    #[test]
+    fn a_dropped_request_never_reaches_the_firmware() {
+        let params = Params::default_paper();
+        let mut m = MockDevice::new(
+            &params,
+            MockOptions {
+                faults: FaultConfig {
+                    drop_request: Some("get_status"),
+                    ..FaultConfig::default()
+                },
+                ..MockOptions::default()
+            },
+        )
+        .unwrap();
+        let mut bytes = Vec::new();
+        for (seq, msg) in [
+            (1, HostMessage::Ping { nonce: 5 }),
+            (2, HostMessage::GetStatus),
+            (3, HostMessage::Ping { nonce: 6 }),
+        ] {
+            bytes.extend(hopbench_protocol::frame::encode_frame_vec(seq, &msg).unwrap());
+        }
+        for chunk in bytes.chunks(3) {
+            m.receive(chunk);
+        }
+        let got = frames_of(&std::mem::take(m.output()));
+        let replies: Vec<DeviceMessage> = got.into_iter().map(|f| f.1).collect();
+        assert_eq!(
+            replies,
+            [
+                DeviceMessage::Pong { seq: 1, nonce: 5 },
+                DeviceMessage::Pong { seq: 3, nonce: 6 }
+            ]
+        );
+        assert_eq!(m.summary(MockExit::Shutdown).faults.requests_dropped, 1);
+        assert_eq!(m.firmware.counters().frames_received, 2);
+        let e = MockDevice::new(
+            &params,
+            MockOptions {
+                faults: FaultConfig {
+                    drop_request: Some("nope"),
+                    ..FaultConfig::default()
+                },
+                ..MockOptions::default()
+            },
+        )
+        .err()
+        .expect("an unknown request is refused");
+        assert!(
+            e.to_string().contains("no host request is named \"nope\""),
+            "{e}"
+        );
     }
 
     #[test]

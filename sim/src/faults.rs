@@ -3,13 +3,30 @@
 //!
 //! Faults act on the device-to-host byte stream, frame by frame, with a seeded
 //! generator of their own, so a run is reproducible bit for bit and independent of
-//! the plant's noise.
+//! the plant's noise. Two act elsewhere: a device reset ([`FaultConfig::reset_at_ms`],
+//! the board rebooting) and the loss of every frame of one host request
+//! ([`FaultConfig::drop_request`], on the host-to-device side).
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use serde::{Deserialize, Serialize};
+use serde::Serialize;
+
+/// The names of the host requests ([`hopbench_protocol::HostMessage::name`]) that
+/// [`FaultConfig::drop_request`] accepts.
+pub const REQUEST_NAMES: [&str; 10] = [
+    "hello",
+    "ping",
+    "configure",
+    "spin_up",
+    "brake",
+    "stop",
+    "emergency_stop",
+    "heartbeat",
+    "get_status",
+    "clear_fault",
+];
 
 /// What to inject (all off by default).
-#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize)]
 pub struct FaultConfig {
     /// Seed of the fault generator.
     pub seed: u64,
@@ -27,11 +44,23 @@ pub struct FaultConfig {
     pub stall_ms: u64,
     /// After this many frames the device disconnects (the cable is pulled).
     pub disconnect_after_frames: Option<u64>,
+    /// Probability that a frame is sent twice (the copy right after it).
+    pub duplicate_rate: f64,
+    /// The device resets at this device time, ms since the mock's clock started: the
+    /// firmware boots again (sequence numbers and the clock from 0, no handshake, the
+    /// default configuration) and the bridge is off, so the motor coasts. Once.
+    pub reset_at_ms: Option<u64>,
+    /// Every frame of the host request of this name ([`REQUEST_NAMES`]) is lost on
+    /// its way to the device: the firmware never sees it.
+    pub drop_request: Option<&'static str>,
 }
 
 /// Why a fault configuration was refused.
 #[derive(Debug, thiserror::Error, PartialEq)]
 pub enum FaultError {
+    /// A request name that is not one of [`REQUEST_NAMES`].
+    #[error("no host request is named {0:?}; the names are {names}", names = REQUEST_NAMES.join(", "))]
+    UnknownRequest(String),
     /// A rate outside [0, 1].
     #[error("{name} = {value} must be a probability between 0 and 1")]
     Rate {
@@ -49,12 +78,21 @@ impl FaultConfig {
             ("drop rate", self.drop_rate),
             ("corrupt rate", self.corrupt_rate),
             ("delay rate", self.delay_rate),
+            ("duplicate rate", self.duplicate_rate),
         ] {
             if !(0.0..=1.0).contains(&value) {
                 return Err(FaultError::Rate { name, value });
             }
         }
         Ok(())
+    }
+
+    /// The request name `name` as [`FaultConfig::drop_request`] takes it.
+    pub fn request_name(name: &str) -> Result<&'static str, FaultError> {
+        REQUEST_NAMES
+            .into_iter()
+            .find(|n| *n == name)
+            .ok_or_else(|| FaultError::UnknownRequest(name.to_string()))
     }
 
     /// Whether any byte-level fault is on (the fast path skips the generator).
@@ -89,6 +127,12 @@ pub struct FaultCounts {
     pub frames_delayed: u64,
     /// Stalls performed.
     pub stalls: u64,
+    /// Frames sent twice.
+    pub frames_duplicated: u64,
+    /// Device resets.
+    pub resets: u64,
+    /// Host frames lost by [`FaultConfig::drop_request`].
+    pub requests_dropped: u64,
 }
 
 /// Applies a [`FaultConfig`] to outgoing frames.
@@ -117,6 +161,16 @@ impl FaultInjector {
         self.counts
     }
 
+    /// Counts a device reset.
+    pub fn count_reset(&mut self) {
+        self.counts.resets += 1;
+    }
+
+    /// Counts a host frame lost by [`FaultConfig::drop_request`].
+    pub fn count_request_dropped(&mut self) {
+        self.counts.requests_dropped += 1;
+    }
+
     /// Passes one whole frame: appends what survives to `out` and says what else
     /// to do with it.
     pub fn apply(&mut self, frame: &[u8], out: &mut Vec<u8>) -> FrameFate {
@@ -140,6 +194,10 @@ impl FaultInjector {
                 out.push(b);
             }
         } else {
+            out.extend_from_slice(frame);
+        }
+        if self.config.duplicate_rate > 0.0 && self.rng.gen_bool(self.config.duplicate_rate) {
+            self.counts.frames_duplicated += 1;
             out.extend_from_slice(frame);
         }
         if let Some(n) = self.config.stall_after_frames {
@@ -214,6 +272,71 @@ mod tests {
     }
 
     #[test]
+    fn a_duplicated_frame_is_sent_twice_at_its_rate() {
+        let cfg = FaultConfig {
+            seed: 9,
+            duplicate_rate: 0.1,
+            ..FaultConfig::default()
+        };
+        let mut f = FaultInjector::new(cfg).unwrap();
+        let mut out = Vec::new();
+        for k in 0..1000u32 {
+            let frame = [1 + (k % 200) as u8, 0];
+            let before = out.len();
+            f.apply(&frame, &mut out);
+            let sent = &out[before..];
+            assert!(sent == frame || sent == [frame, frame].concat(), "{sent:?}");
+        }
+        let c = f.counts();
+        assert!((60..140).contains(&c.frames_duplicated), "{c:?}");
+        assert_eq!(out.len() as u64, 2 * (1000 + c.frames_duplicated));
+        let every = FaultInjector::new(FaultConfig {
+            duplicate_rate: 1.0,
+            ..FaultConfig::default()
+        });
+        let mut out = Vec::new();
+        every.unwrap().apply(b"ab\0", &mut out);
+        assert_eq!(out, b"ab\0ab\0");
+    }
+
+    #[test]
+    fn requests_are_named_as_the_protocol_names_them() {
+        use hopbench_protocol::{Brake, HostMessage, SpinUp};
+        assert_eq!(FaultConfig::request_name("brake"), Ok("brake"));
+        let config = hopbench_firmware::DeviceParams::mkr1000_default().default_config;
+        let spin = SpinUp {
+            target_rad_s: 1.0,
+            ramp_rad_s2: 1.0,
+            settle_tolerance_rad_s: 1.0,
+            hold_ms: 1,
+        };
+        let every = [
+            HostMessage::Hello {
+                protocol_version: 0,
+            },
+            HostMessage::Ping { nonce: 0 },
+            HostMessage::Configure(config),
+            HostMessage::SpinUp(spin),
+            HostMessage::Brake(Brake::MaxEffort),
+            HostMessage::Stop,
+            HostMessage::EmergencyStop,
+            HostMessage::Heartbeat,
+            HostMessage::GetStatus,
+            HostMessage::ClearFault,
+        ];
+        let names: Vec<&str> = every.iter().map(|m| m.name()).collect();
+        assert_eq!(names, REQUEST_NAMES);
+        let e = FaultConfig::request_name("brakes").unwrap_err();
+        assert_eq!(
+            e.to_string(),
+            format!(
+                "no host request is named \"brakes\"; the names are {}",
+                REQUEST_NAMES.join(", ")
+            )
+        );
+    }
+
+    #[test]
     fn rates_must_be_probabilities() {
         let e = FaultInjector::new(FaultConfig {
             corrupt_rate: 1.5,
@@ -223,6 +346,16 @@ mod tests {
         assert_eq!(
             e.to_string(),
             "corrupt rate = 1.5 must be a probability between 0 and 1"
+        );
+        let e = FaultConfig {
+            duplicate_rate: -0.1,
+            ..FaultConfig::default()
+        }
+        .validate()
+        .unwrap_err();
+        assert_eq!(
+            e.to_string(),
+            "duplicate rate = -0.1 must be a probability between 0 and 1"
         );
     }
 }

@@ -341,6 +341,8 @@ mod tests {
                 request: "status",
                 attempts: 3,
                 timeout: Duration::from_millis(200),
+                seqs: vec![4, 5, 6],
+                awaited: "status",
                 detail: String::new(),
             }),
         ];

@@ -79,8 +79,12 @@ pub enum SessionError {
     /// No byte arrived for the link-silence timeout.
     #[error("no data from the device for {0:?}")]
     LinkSilent(Duration),
-    /// A request got no reply after every attempt.
-    #[error("no reply to {request} after {attempts} attempts of {timeout:?}{detail}")]
+    /// A request got no reply after every attempt: the request or its reply was lost.
+    #[error(
+        "no reply to {request}: sent {attempts} time(s) (sequence numbers {}), waiting \
+         {timeout:?} each, and its {awaited} never came{detail}",
+        join_seqs(seqs)
+    )]
     NoReply {
         /// The request.
         request: &'static str,
@@ -88,6 +92,10 @@ pub enum SessionError {
         attempts: u32,
         /// Wait per attempt.
         timeout: Duration,
+        /// The sequence number of each attempt, in order.
+        seqs: Vec<u32>,
+        /// The reply that never came (`ack`, `pong`, `status`, `hello_ack`).
+        awaited: &'static str,
         /// What was received meanwhile, if it explains the silence.
         detail: String,
     },
@@ -107,9 +115,37 @@ pub enum SessionError {
         /// What came.
         got: String,
     },
+    /// The device rebooted: its sequence numbers started again, its handshake and
+    /// configuration are gone and the motor coasts. [`Session::ensure_idle`] (the start
+    /// of every experiment) re-runs both; an experiment it interrupted is lost.
+    #[error(
+        "device reset: its frame sequence numbers restarted (frame {seq} after {last_seq}); \
+         the handshake and configuration are gone and the motor coasts"
+    )]
+    DeviceReset {
+        /// The device's last sequence number before the reset.
+        last_seq: u32,
+        /// The first one after it.
+        seq: u32,
+    },
     /// A message could not be framed (a bug).
     #[error("cannot send a message: {0}")]
     Encode(#[source] EncodeError),
+}
+
+fn join_seqs(seqs: &[u32]) -> String {
+    let s: Vec<String> = seqs.iter().map(|s| s.to_string()).collect();
+    s.join(", ")
+}
+
+/// The reply a request waits for, by name.
+fn awaited_reply(msg: &HostMessage) -> &'static str {
+    match msg {
+        HostMessage::Hello { .. } => "hello_ack",
+        HostMessage::Ping { .. } => "pong",
+        HostMessage::GetStatus => "status",
+        _ => "ack",
+    }
 }
 
 /// Why the link to the device ended; kept by the session and reported by every
@@ -267,8 +303,10 @@ pub struct Session {
     /// An event or a reply was handed out and nothing has been sent since: the
     /// device (a mock running flat out) waits for our next bytes.
     owe_answer: bool,
-    /// Sequence number of the last valid device frame.
-    last_device_seq: u32,
+    /// Sequence number of the last valid device frame, once one arrived.
+    last_device_seq: Option<u32>,
+    /// Device frames received twice (same sequence number as the one before), dropped.
+    duplicates: u32,
 }
 
 fn wall_ns() -> u64 {
@@ -343,7 +381,8 @@ impl Session {
             stray_replies: 0,
             last_wrong_version: None,
             owe_answer: false,
-            last_device_seq: 0,
+            last_device_seq: None,
+            duplicates: 0,
         };
         s.handshake().await?;
         Ok(s)
@@ -410,6 +449,11 @@ impl Session {
         Ok(())
     }
 
+    /// The timing this session runs with.
+    pub fn options(&self) -> &SessionOptions {
+        &self.options
+    }
+
     /// The device's identity from the handshake.
     pub fn info(&self) -> &DeviceInfo {
         &self.info
@@ -433,6 +477,33 @@ impl Session {
     /// Host-side link counters (frames received, rejected by cause, gaps, sent).
     pub fn counters(&self) -> &LinkCounters {
         self.codec.counters()
+    }
+
+    /// Device frames that arrived twice and were dropped (the copy carries the
+    /// sequence number of the frame just before it).
+    pub fn duplicates(&self) -> u32 {
+        self.duplicates
+    }
+
+    /// The host-side link record at device time `time_us`: the codec's counters and
+    /// the duplicates dropped.
+    pub fn link_record(&self, time_us: u64) -> hopbench_recording::LinkRecord {
+        hopbench_recording::LinkRecord {
+            duplicates: self.duplicates,
+            ..hopbench_recording::LinkRecord::from_counters(time_us, self.codec.counters())
+        }
+    }
+
+    /// Re-runs the handshake and sends the configuration last accepted again, after a
+    /// [`SessionError::DeviceReset`].
+    pub async fn recover(&mut self) -> Result<(), SessionError> {
+        self.pending.clear();
+        self.owe_answer = false;
+        self.handshake().await?;
+        if let Some(config) = self.config {
+            self.configure(config).await?;
+        }
+        Ok(())
     }
 
     /// Replies that matched no outstanding request (late answers to retried
@@ -552,7 +623,27 @@ impl Session {
         loop {
             match self.codec.decode(&mut self.rbuf) {
                 Ok(Some(Ok(frame))) => {
-                    self.last_device_seq = frame.seq;
+                    if let Some(last) = self.last_device_seq {
+                        let back = last.wrapping_sub(frame.seq);
+                        if back == 0 {
+                            // The same frame again: drop the copy.
+                            self.duplicates = self.duplicates.wrapping_add(1);
+                            continue;
+                        }
+                        if back < 1 << 30 {
+                            // Numbers start again only when the device rebooted.
+                            self.last_device_seq = Some(frame.seq);
+                            self.device_time_us = message_time_us(&frame.message).unwrap_or(0);
+                            self.last_heartbeat_device_us = 0;
+                            self.pending.clear();
+                            self.owe_answer = true;
+                            return Err(SessionError::DeviceReset {
+                                last_seq: last,
+                                seq: frame.seq,
+                            });
+                        }
+                    }
+                    self.last_device_seq = Some(frame.seq);
                     if let Some(t) = message_time_us(&frame.message) {
                         self.device_time_us = self.device_time_us.max(t);
                     }
@@ -614,7 +705,7 @@ impl Session {
         if self.owe_answer {
             // A device waiting at a sync point goes on at this frame; the nonce
             // says up to which device frame this host has read.
-            let nonce = self.last_device_seq;
+            let nonce = self.last_device_seq.unwrap_or(0);
             self.send(&HostMessage::Ping { nonce }).await?;
         }
         loop {
@@ -655,8 +746,10 @@ impl Session {
         attempts: u32,
     ) -> Result<DeviceMessage, SessionError> {
         let name = msg.name();
+        let mut seqs = Vec::with_capacity(attempts.max(1) as usize);
         for _ in 0..attempts.max(1) {
             let seq = self.send(&msg).await?;
+            seqs.push(seq);
             let deadline = Instant::now() + self.options.reply_timeout;
             while let Some(frame) = self.read_frame(Some(deadline)).await? {
                 match reply_seq(&frame.message) {
@@ -694,6 +787,8 @@ impl Session {
             request: name,
             attempts: attempts.max(1),
             timeout: self.options.reply_timeout,
+            seqs,
+            awaited: awaited_reply(&msg),
             detail,
         })
     }
@@ -749,8 +844,22 @@ impl Session {
     /// Brings the device to Idle: clears a latched fault once the flywheel is
     /// still, stops a profile left running by an earlier client. Waits at most
     /// `within` of device time.
+    ///
+    /// A device that rebooted since ([`SessionError::DeviceReset`]) gets the handshake
+    /// and the configuration again first ([`Session::recover`]).
     pub async fn ensure_idle(&mut self, within: Duration) -> Result<Status, SessionError> {
-        let start = self.status().await?;
+        let start = match self.status().await {
+            Err(SessionError::DeviceReset { .. }) => {
+                self.recover().await?;
+                self.status().await?
+            }
+            Ok(s) if !s.configured && self.config.is_some() => {
+                // Rebooted before this session saw a frame of the new boot.
+                self.recover().await?;
+                self.status().await?
+            }
+            r => r?,
+        };
         let limit = start.time_us + within.as_micros() as u64;
         let mut status = start;
         let mut stop_sent = false;

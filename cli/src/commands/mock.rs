@@ -56,6 +56,33 @@ pub struct MockArgs {
     /// Claim this schema fingerprint in the HelloAck, hex (to test a mismatch).
     #[arg(long, value_name = "HEX", value_parser = parse_hex_u32)]
     pub advertise_fingerprint: Option<u32>,
+    /// Duplicated frames, device resets and lost requests.
+    #[command(flatten)]
+    pub device_faults: DeviceFaultArgs,
+}
+
+/// Faults of the mock beyond damaged bytes: frames sent twice, the board rebooting,
+/// one request's frames lost on their way to the device.
+#[derive(Debug, Clone, clap::Args)]
+#[command(next_help_heading = "Mock device faults")]
+pub struct DeviceFaultArgs {
+    /// Probability that a sent frame is sent twice (the host drops the copy by its
+    /// sequence number and counts it in the recording's `duplicates`).
+    #[arg(long, value_name = "P", default_value_t = 0.0)]
+    pub duplicate_rate: f64,
+    /// The device resets at this device time, ms since its clock started: sequence
+    /// numbers restart, the handshake and configuration are gone, the motor coasts.
+    #[arg(long, value_name = "MS")]
+    pub reset_at_ms: Option<u64>,
+    /// Lose every frame of this host request on its way to the device (e.g.
+    /// `brake`; the names are the protocol's: hello, ping, configure, spin_up, brake,
+    /// stop, emergency_stop, heartbeat, get_status, clear_fault).
+    #[arg(long, value_name = "REQUEST", value_parser = parse_request_name)]
+    pub drop_request: Option<&'static str>,
+}
+
+fn parse_request_name(s: &str) -> Result<&'static str, String> {
+    FaultConfig::request_name(s).map_err(|e| e.to_string())
 }
 
 fn parse_hex_u32(s: &str) -> Result<u32, String> {
@@ -75,6 +102,9 @@ impl MockArgs {
             stall_after_frames: self.stall_after_frames,
             stall_ms: self.stall_ms,
             disconnect_after_frames: self.disconnect_after_frames,
+            duplicate_rate: self.device_faults.duplicate_rate,
+            reset_at_ms: self.device_faults.reset_at_ms,
+            drop_request: self.device_faults.drop_request,
         };
         faults.validate()?;
         Ok(MockOptions {
@@ -144,7 +174,8 @@ pub fn run(args: Args, global: &Global) -> anyhow::Result<ExitCode> {
         } else {
             eprintln!(
                 "hopbench mock: {:?} after {} ticks ({:.3} s of device time); \
-                 {} frames sent, {} received, {} rejected; injected {} corrupted and {} dropped bytes",
+                 {} frames sent, {} received, {} rejected; injected {} corrupted and {} dropped bytes, \
+                 {} duplicated frames, {} resets, {} lost requests",
                 summary.exit,
                 summary.ticks,
                 summary.time_us as f64 * 1e-6,
@@ -152,7 +183,10 @@ pub fn run(args: Args, global: &Global) -> anyhow::Result<ExitCode> {
                 summary.link.frames_received,
                 summary.link.rejected(),
                 summary.faults.bytes_corrupted,
-                summary.faults.bytes_dropped
+                summary.faults.bytes_dropped,
+                summary.faults.frames_duplicated,
+                summary.faults.resets,
+                summary.faults.requests_dropped
             );
         }
         Ok(ExitCode::SUCCESS)

@@ -248,8 +248,19 @@ async fn a_request_without_reply_is_sent_attempts_times_then_fails() {
             request: "stop",
             attempts: options.attempts,
             timeout: options.reply_timeout,
+            seqs: log.seqs("stop"),
+            awaited: "ack",
             detail: String::new(),
         }
+    );
+    let seqs = log.seqs("stop");
+    assert_eq!(
+        e.to_string(),
+        format!(
+            "no reply to stop: sent 3 time(s) (sequence numbers {}, {}, {}), waiting 1s each, \
+             and its ack never came",
+            seqs[0], seqs[1], seqs[2]
+        )
     );
     let waited = start.elapsed();
     let expected = options.reply_timeout * options.attempts;
