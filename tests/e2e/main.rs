@@ -5,6 +5,7 @@ mod common;
 mod daemon;
 mod decisions;
 mod identify;
+mod link_faults;
 mod model;
 mod recording;
 mod replay;
