@@ -49,7 +49,7 @@ const FLUSH_BYTES: usize = 8 * 1024;
 const TICKS_PER_BATCH: u32 = 64;
 /// Longest wall-clock wait at a sync point (the host answers within microseconds
 /// unless the event was lost).
-const SYNC_TIMEOUT: Duration = Duration::from_millis(100);
+pub const SYNC_TIMEOUT: Duration = Duration::from_millis(100);
 
 /// Identity the mock claims in its HelloAck instead of the real one, to test how a
 /// host handles a device of another protocol.
