@@ -149,6 +149,13 @@ struct TxQueue {
     checkpoint: bool,
     /// Sequence number of the last frame queued.
     last_seq: u32,
+    /// Sequence number of the last frame queued that makes a sync point (an event,
+    /// the checkpoint's telemetry, the reply to a request that makes one) since the
+    /// device last waited: what a Ping must have seen to end the wait. Frames queued
+    /// after it (a Heartbeat's Ack) need not have been read.
+    trigger_seq: Option<u32>,
+    /// Host requests that make sync points whose replies are not sent yet.
+    sync_requests: Vec<u32>,
     /// Sequence number of the last frame before the current sync point: a Ping
     /// answers the sync point only if its nonce is at least this (the host has
     /// seen everything up to here), so a late Ping cannot end a later one.
@@ -204,11 +211,26 @@ impl Transmit for TxQueue {
         if let Some((seq, _)) = head {
             self.last_seq = seq;
         }
-        match head.map(|h| h.1) {
-            Some(EVENT_TAG) => self.urgent = true,
-            Some(TELEMETRY_TAG) if self.checkpoint => {
+        match head {
+            Some((seq, EVENT_TAG)) => {
+                self.urgent = true;
+                self.trigger_seq = Some(seq);
+            }
+            Some((seq, TELEMETRY_TAG)) if self.checkpoint => {
                 self.checkpoint = false;
                 self.urgent = true;
+                self.trigger_seq = Some(seq);
+            }
+            Some((seq, _)) if !self.sync_requests.is_empty() => {
+                if let FeedResult::Frame { frame: reply, .. } =
+                    Decoder::new().feed::<DeviceMessage>(frame)
+                {
+                    let answered = reply_seq(&reply.message);
+                    if let Some(i) = self.sync_requests.iter().position(|&r| Some(r) == answered) {
+                        self.sync_requests.swap_remove(i);
+                        self.trigger_seq = Some(seq);
+                    }
+                }
             }
             _ => {}
         }
@@ -371,6 +393,8 @@ impl MockDevice {
                 urgent: false,
                 checkpoint: false,
                 last_seq: 0,
+                trigger_seq: None,
+                sync_requests: Vec::new(),
                 sync_seq: None,
             },
             ticks: 0,
@@ -401,7 +425,16 @@ impl MockDevice {
                         answer = true;
                     }
                 }
-                _ => {
+                Ok(Decoded { seq, .. }) => {
+                    answer = true;
+                    request = true;
+                    if self.tx.sync_requests.len() >= SYNC_REQUESTS_MAX {
+                        // Requests never answered (lost on the way): forget the oldest.
+                        self.tx.sync_requests.remove(0);
+                    }
+                    self.tx.sync_requests.push(seq);
+                }
+                Err(_) => {
                     answer = true;
                     request = true;
                 }
@@ -567,6 +600,13 @@ impl MockDevice {
         self.summary(exit)
     }
 
+    /// The clock starts to wait for the host (flat out); at a sync point (`sync`) a
+    /// Ping ends the wait once its nonce shows the host read the frame that made it.
+    fn begin_wait(&mut self, sync: bool) {
+        let seen = self.tx.trigger_seq.take().unwrap_or(self.tx.last_seq);
+        self.tx.sync_seq = sync.then_some(seen);
+    }
+
     /// Takes the pending output as one chunk.
     fn take_chunk(&mut self) -> Vec<u8> {
         std::mem::replace(&mut self.tx.buf, Vec::with_capacity(self.tx.capacity))
@@ -655,7 +695,7 @@ impl MockDevice {
                 // A sync point gives up after SYNC_TIMEOUT of wall time: the event it
                 // waits to be answered may have been lost on a faulty link.
                 let give_up = tokio::time::Instant::now() + SYNC_TIMEOUT;
-                self.tx.sync_seq = sync.then_some(self.tx.last_seq);
+                self.begin_wait(sync);
                 loop {
                     tokio::select! {
                         biased;
@@ -735,6 +775,22 @@ impl MockDevice {
             let chunk = self.take_chunk();
             permit.send(chunk);
         }
+    }
+}
+
+/// Most host requests whose replies the mock watches for at once (flat out every
+/// reply is sent within the receive that decoded its request).
+const SYNC_REQUESTS_MAX: usize = 64;
+
+/// The request sequence number a reply carries, if the message is a reply.
+fn reply_seq(m: &DeviceMessage) -> Option<u32> {
+    match m {
+        DeviceMessage::HelloAck(h) => Some(h.seq),
+        DeviceMessage::Pong { seq, .. }
+        | DeviceMessage::Ack { seq }
+        | DeviceMessage::Nack { seq, .. } => Some(*seq),
+        DeviceMessage::Status(s) => Some(s.seq),
+        DeviceMessage::Telemetry(_) | DeviceMessage::Event(_) => None,
     }
 }
 
@@ -918,6 +974,50 @@ mod tests {
             };
             assert_eq!(a.as_slice(), [want], "request {k}");
         }
+    }
+
+    /// A checkpoint's telemetry frame makes a sync point; a Heartbeat's Ack queued
+    /// after it does not move it: a Ping whose nonce is the checkpoint frame's seq ends
+    /// the wait (it once had to show the Ack as well, and the wait ran out instead).
+    #[test]
+    fn a_ping_ends_a_checkpoint_wait_whatever_was_queued_after_the_checkpoint() {
+        let params = Params::default_paper();
+        let mut m = MockDevice::new(&params, MockOptions::default()).unwrap();
+        let hb =
+            |seq| hopbench_protocol::frame::encode_frame_vec(seq, &HostMessage::Heartbeat).unwrap();
+        m.receive(&hb(1));
+        m.output().clear();
+        let mut checkpoint = None;
+        while checkpoint.is_none() {
+            m.tick();
+            if std::mem::take(&mut m.tx.urgent) {
+                let got = frames_of(&std::mem::take(m.output()));
+                checkpoint = got
+                    .iter()
+                    .rev()
+                    .find(|(_, msg)| matches!(msg, DeviceMessage::Telemetry(_)))
+                    .map(|f| f.0);
+            }
+        }
+        let checkpoint = checkpoint.unwrap();
+        // The host's Heartbeat arrives before the device waits: its Ack follows.
+        m.receive(&hb(2));
+        assert!(m.tx.last_seq > checkpoint, "the Ack came after");
+        m.begin_wait(true);
+        let early = HostMessage::Ping {
+            nonce: checkpoint - 1,
+        };
+        let early = hopbench_protocol::frame::encode_frame_vec(3, &early).unwrap();
+        assert!(
+            !m.receive(&early),
+            "a Ping that has not seen the checkpoint"
+        );
+        let ping = HostMessage::Ping { nonce: checkpoint };
+        let ping = hopbench_protocol::frame::encode_frame_vec(4, &ping).unwrap();
+        assert!(
+            m.receive(&ping),
+            "the Ping that read the checkpoint ends the wait"
+        );
     }
 
     /// An injected reset boots the firmware again: its frames number from 0, it is
