@@ -259,7 +259,6 @@ async fn send_brake(
         attempts: seqs.len() as u32,
         timeout,
         seqs,
-        awaited: "ack",
         detail: String::new(),
     };
     Ok(Err(Abort::Reason(format!(

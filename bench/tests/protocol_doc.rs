@@ -7,6 +7,7 @@ use hopbench_bench::link::session::SessionOptions;
 use hopbench_firmware::link::{REFUSED_SPAN_MAX, REPLIES_WAITING_MAX};
 use hopbench_firmware::params::{
     DeviceParams, DEFAULT_SAMPLE_TIME_US, MKR1000_SENSOR_RANGE_A, MKR1000_SUPPLY_V,
+    MOTOR_BACK_EMF_V_PER_RAD_S,
 };
 use hopbench_firmware::profile::{MAX_EFFORT_MIN_SPEED_RAD_S, TARGET_TRIP_MARGIN};
 use hopbench_protocol::frame::{encode_frame_vec, MAX_RAW_LEN};
@@ -15,7 +16,7 @@ use hopbench_protocol::{
     Brake, DeviceMessage, HostMessage, NackReason, MAX_FRAME_LEN, PROTOCOL_VERSION,
     SCHEMA_FINGERPRINT, TELEMETRY_BATCH_MAX, VERSION_STR_MAX,
 };
-use hopbench_sim::device::SYNC_TIMEOUT;
+use hopbench_sim::device::{BOARD_TX_BUFFER, SYNC_TIMEOUT};
 use hopbench_sim::MockOptions;
 
 fn doc() -> String {
@@ -114,11 +115,20 @@ fn the_constants_in_the_protocol_document_are_the_code_s() {
         format!("**Version {v}**"),
         format!("At most `REPLIES_WAITING_MAX` ({REPLIES_WAITING_MAX})"),
         format!("`TARGET_TRIP_MARGIN` ({TARGET_TRIP_MARGIN})"),
-        format!("(24 V on the bench,\n  `MKR1000_SUPPLY_V`)"),
+        format!("({MKR1000_SUPPLY_V} V on the bench,\n  `MKR1000_SUPPLY_V`)"),
+        format!("({MKR1000_SENSOR_RANGE_A} A, the current\n  sensor's range"),
+        format!(
+            "{MKR1000_SUPPLY_V} V /\n  {MOTOR_BACK_EMF_V_PER_RAD_S} V/(rad/s) = {:.1} rad/s on the bench",
+            DeviceParams::mkr1000_default().limits.max_speed_rad_s
+        ),
+        format!(
+            "tick, {} samples a second",
+            1_000_000 / DEFAULT_SAMPLE_TIME_US
+        ),
+        format!("USB transmit buffer ({BOARD_TX_BUFFER} bytes)"),
     ] {
         assert!(doc.contains(&text), "PROTOCOL.md lacks {text:?}");
     }
-    assert_eq!(MKR1000_SUPPLY_V, 24.0, "the prose says 24 V");
 }
 
 #[test]

@@ -342,7 +342,6 @@ mod tests {
                 attempts: 3,
                 timeout: Duration::from_millis(200),
                 seqs: vec![4, 5, 6],
-                awaited: "status",
                 detail: String::new(),
             }),
         ];

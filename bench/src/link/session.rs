@@ -82,8 +82,9 @@ pub enum SessionError {
     /// A request got no reply after every attempt: the request or its reply was lost.
     #[error(
         "no reply to {request}: sent {attempts} time(s) (sequence numbers {}), waiting \
-         {timeout:?} each, and its {awaited} never came{detail}",
-        join_seqs(seqs)
+         {timeout:?} each, and its {} never came{detail}",
+        join_seqs(seqs),
+        awaited_reply(request)
     )]
     NoReply {
         /// The request.
@@ -94,8 +95,6 @@ pub enum SessionError {
         timeout: Duration,
         /// The sequence number of each attempt, in order.
         seqs: Vec<u32>,
-        /// The reply that never came (`ack`, `pong`, `status`, `hello_ack`).
-        awaited: &'static str,
         /// What was received meanwhile, if it explains the silence.
         detail: String,
     },
@@ -138,12 +137,12 @@ fn join_seqs(seqs: &[u32]) -> String {
     s.join(", ")
 }
 
-/// The reply a request waits for, by name.
-fn awaited_reply(msg: &HostMessage) -> &'static str {
-    match msg {
-        HostMessage::Hello { .. } => "hello_ack",
-        HostMessage::Ping { .. } => "pong",
-        HostMessage::GetStatus => "status",
+/// The reply the request named `request` waits for.
+fn awaited_reply(request: &str) -> &'static str {
+    match request {
+        "hello" => "hello_ack",
+        "ping" => "pong",
+        "get_status" => "status",
         _ => "ack",
     }
 }
@@ -788,7 +787,6 @@ impl Session {
             attempts: attempts.max(1),
             timeout: self.options.reply_timeout,
             seqs,
-            awaited: awaited_reply(&msg),
             detail,
         })
     }

@@ -249,7 +249,6 @@ async fn a_request_without_reply_is_sent_attempts_times_then_fails() {
             attempts: options.attempts,
             timeout: options.reply_timeout,
             seqs: log.seqs("stop"),
-            awaited: "ack",
             detail: String::new(),
         }
     );
