@@ -10,8 +10,10 @@
 //! - the telemetry batch holding a checkpoint sample ([`is_checkpoint_tick`]).
 //!
 //! A sync point ends at the host's next frame other than a Heartbeat; a Ping ends
-//! it only if its nonce is at least the sequence number of the device's last frame
-//! before it ([`ping_ends_sync_point`]), so a late Ping cannot end a later one. The
+//! it only if its nonce is at least the sequence number of the device's frame that
+//! made it (the event, the reply, the checkpoint's telemetry; the latest, if several
+//! went out together) ([`ping_ends_sync_point`]), so a late Ping cannot end a later
+//! one, and frames queued after that one (a Heartbeat's Ack) need not be read. The
 //! host answers each sync point with its next command or, if it has none, a Ping.
 use crate::{DeviceMessage, HostMessage, TelemetryBatch};
 
@@ -55,8 +57,8 @@ pub fn unsolicited_is_sync_point(msg: &DeviceMessage, decimation: u16) -> bool {
     }
 }
 
-/// Whether a Ping with `nonce` ends the sync point that began after the device's
-/// frame `sync_seq` (`None`: no sync point is open, so any Ping counts).
+/// Whether a Ping with `nonce` ends the sync point made by the device's frame
+/// `sync_seq` (`None`: no sync point is open, so any Ping counts).
 pub fn ping_ends_sync_point(nonce: u32, sync_seq: Option<u32>) -> bool {
     sync_seq.is_none_or(|s| nonce.wrapping_sub(s) < 1 << 31)
 }

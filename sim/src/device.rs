@@ -156,9 +156,9 @@ struct TxQueue {
     trigger_seq: Option<u32>,
     /// Host requests that make sync points whose replies are not sent yet.
     sync_requests: Vec<u32>,
-    /// Sequence number of the last frame before the current sync point: a Ping
+    /// Sequence number of the frame that made the current sync point: a Ping
     /// answers the sync point only if its nonce is at least this (the host has
-    /// seen everything up to here), so a late Ping cannot end a later one.
+    /// read that frame), so a late Ping cannot end a later one.
     sync_seq: Option<u32>,
 }
 

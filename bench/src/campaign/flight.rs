@@ -331,6 +331,64 @@ mod tests {
     use hopbench_protocol::NackReason;
     use std::time::Duration;
 
+    /// One in-process mock, lent once like the daemon lends its board.
+    struct OneMock(std::sync::Mutex<Option<BoxStream>>);
+
+    impl OpenDevice for OneMock {
+        fn open(&self) -> Result<BoxStream, OpenError> {
+            self.0.lock().unwrap().take().ok_or(OpenError::Ended)
+        }
+    }
+
+    /// The board reboots during the first experiment of a run on a kept session:
+    /// that one is lost and says why, and the next runs the handshake and the
+    /// configuration again and completes (the campaign goes on).
+    #[tokio::test(start_paused = true)]
+    async fn a_run_goes_on_after_the_device_resets() {
+        let params = Params::default_paper();
+        let stop = CancellationToken::new();
+        let options = MockOptions {
+            faults: FaultConfig {
+                reset_at_ms: Some(300),
+                ..FaultConfig::default()
+            },
+            ..MockOptions::default()
+        };
+        let (stream, task) =
+            hopbench_sim::spawn_in_process(&params, options, stop.clone()).unwrap();
+        let device = OneMock(std::sync::Mutex::new(Some(Box::new(stream))));
+        let target = Target::open(Arc::new(device));
+        let mut flyer = Flyer::new(target, params, &ControllerSpec::DEFAULT).unwrap();
+        let mut spec = ExperimentSpec::new(
+            "a",
+            300.0,
+            crate::experiment::BrakeMode::Ramp { time_s: 0.3 },
+        );
+        spec.settle_tolerance_rad_s = 9.0;
+        let dir = tempfile::tempdir().unwrap();
+        let none = CancellationToken::new();
+        let first = flyer
+            .fly(&spec, 1, &dir.path().join("a.mcap"), &none)
+            .await
+            .unwrap();
+        assert_eq!(first.outcome, hopbench_recording::Outcome::Aborted);
+        let why = first.reason.unwrap_or_default();
+        assert!(why.starts_with("device reset:"), "{why}");
+        spec.id = "b".into();
+        let second = flyer
+            .fly(&spec, 2, &dir.path().join("b.mcap"), &none)
+            .await
+            .unwrap();
+        assert_eq!(
+            second.outcome,
+            hopbench_recording::Outcome::Completed,
+            "{:?}",
+            second.reason
+        );
+        stop.cancel();
+        assert_eq!(task.await.unwrap().faults.resets, 1);
+    }
+
     #[test]
     fn a_lost_device_is_told_apart_by_the_kind_of_error() {
         let lost = [
