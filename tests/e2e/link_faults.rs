@@ -56,7 +56,13 @@ fn duplicated_frames_are_dropped_counted_and_change_nothing() {
     for field in ["samples", "omega_f_rad_s", "braking_time_s"] {
         assert_eq!(r[field], clean["result"][field], "{field}");
     }
-    assert_eq!(verdict(&replay).0, clean["replay"]["verdict"]);
+    let (v, note) = verdict(&replay);
+    assert_eq!(v, clean["replay"]["verdict"]);
+    let n = r["host_link"]["duplicates"].as_u64().unwrap();
+    assert!(
+        note.contains(&format!("{n} frames received twice, the copies dropped")),
+        "{note}"
+    );
 }
 
 #[test]

@@ -354,6 +354,11 @@ fn evaluate(
     if data.end.is_none() {
         notes.push("no end record (recording cut?)".to_string());
     }
+    if let Some(n) = data.end.as_ref().map(|e| e.host_link.duplicates) {
+        if n > 0 {
+            notes.push(format!("{n} frames received twice, the copies dropped"));
+        }
+    }
     notes.extend(
         data.excluded_chunks
             .iter()
