@@ -299,6 +299,12 @@ pub struct Session {
     options: SessionOptions,
     stray_replies: u64,
     last_wrong_version: Option<u8>,
+    /// A piece (a frame or a rejected one) was read: the first may be the tail of a
+    /// frame the device sent before the link opened.
+    piece_seen: bool,
+    /// The first piece was rejected as of another version: a cut frame, not a
+    /// device of another protocol.
+    first_piece_wrong_version: bool,
     /// An event or a reply was handed out and nothing has been sent since: the
     /// device (a mock running flat out) waits for our next bytes.
     owe_answer: bool,
@@ -379,6 +385,8 @@ impl Session {
             options,
             stray_replies: 0,
             last_wrong_version: None,
+            piece_seen: false,
+            first_piece_wrong_version: false,
             owe_answer: false,
             last_device_seq: None,
             duplicates: 0,
@@ -399,7 +407,10 @@ impl Session {
         };
         let reply = match self.request(hello).await {
             Ok(r) => r,
-            Err(SessionError::NoReply { .. }) if self.codec.counters().wrong_version > 0 => {
+            Err(SessionError::NoReply { .. })
+                if self.codec.counters().wrong_version
+                    > u32::from(self.first_piece_wrong_version) =>
+            {
                 return Err(mismatch(self.last_wrong_version.unwrap_or(0) as u16, 0));
             }
             Err(e) => return Err(e),
@@ -643,6 +654,7 @@ impl Session {
                         }
                     }
                     self.last_device_seq = Some(frame.seq);
+                    self.piece_seen = true;
                     if let Some(t) = message_time_us(&frame.message) {
                         self.device_time_us = self.device_time_us.max(t);
                     }
@@ -652,8 +664,15 @@ impl Session {
                     return Ok(Some(frame));
                 }
                 Ok(Some(Err(e))) => {
+                    let first = !std::mem::replace(&mut self.piece_seen, true);
                     if let FrameError::WrongVersion { got } = e {
-                        self.last_wrong_version = Some(got);
+                        if first {
+                            // Most likely the tail of a frame sent before the link
+                            // opened, cut anywhere: not the device's version.
+                            self.first_piece_wrong_version = true;
+                        } else {
+                            self.last_wrong_version = Some(got);
+                        }
                     }
                     // The lost frame may have been one the device waits to see
                     // answered.

@@ -814,3 +814,34 @@ fn repeated_or_older_samples_are_not_gaps() {
     g.observe(0);
     assert_eq!(g.observe(u32::MAX), 0, "one behind across the wrap");
 }
+
+/// A link opened while the device streams starts with the tail of a frame, which may
+/// look like a frame of another version: that alone is not a version mismatch (a
+/// mute device is still a missing HelloAck).
+#[tokio::test(start_paused = true)]
+async fn a_cut_first_piece_is_not_a_version_mismatch() {
+    use tokio::io::AsyncWriteExt;
+    // The tail of a frame: COBS-valid, its first raw byte not this version.
+    let tail = [0x04u8, 0x09, 0x11, 0x22, 0x00];
+    let (host, mut dev) = tokio::io::duplex(4096);
+    dev.write_all(&tail).await.unwrap();
+    let options = SessionOptions {
+        link_silence: Duration::from_secs(60),
+        ..SessionOptions::default()
+    };
+    let e = bounded(Session::connect(host, options))
+        .await
+        .err()
+        .expect("nothing answers");
+    assert!(
+        matches!(
+            e,
+            SessionError::NoReply {
+                request: "hello",
+                ..
+            }
+        ),
+        "{e:?}"
+    );
+    drop(dev);
+}
