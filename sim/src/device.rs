@@ -49,7 +49,7 @@ const FLUSH_BYTES: usize = 8 * 1024;
 const TICKS_PER_BATCH: u32 = 64;
 /// Longest wall-clock wait at a sync point (the host answers within microseconds
 /// unless the event was lost).
-const SYNC_TIMEOUT: Duration = Duration::from_millis(100);
+pub const SYNC_TIMEOUT: Duration = Duration::from_millis(100);
 
 /// Identity the mock claims in its HelloAck instead of the real one, to test how a
 /// host handles a device of another protocol.
@@ -149,9 +149,16 @@ struct TxQueue {
     checkpoint: bool,
     /// Sequence number of the last frame queued.
     last_seq: u32,
-    /// Sequence number of the last frame before the current sync point: a Ping
+    /// Sequence number of the last frame queued that makes a sync point (an event,
+    /// the checkpoint's telemetry, the reply to a request that makes one) since the
+    /// device last waited: what a Ping must have seen to end the wait. Frames queued
+    /// after it (a Heartbeat's Ack) need not have been read.
+    trigger_seq: Option<u32>,
+    /// Host requests that make sync points whose replies are not sent yet.
+    sync_requests: Vec<u32>,
+    /// Sequence number of the frame that made the current sync point: a Ping
     /// answers the sync point only if its nonce is at least this (the host has
-    /// seen everything up to here), so a late Ping cannot end a later one.
+    /// read that frame), so a late Ping cannot end a later one.
     sync_seq: Option<u32>,
 }
 
@@ -204,11 +211,26 @@ impl Transmit for TxQueue {
         if let Some((seq, _)) = head {
             self.last_seq = seq;
         }
-        match head.map(|h| h.1) {
-            Some(EVENT_TAG) => self.urgent = true,
-            Some(TELEMETRY_TAG) if self.checkpoint => {
+        match head {
+            Some((seq, EVENT_TAG)) => {
+                self.urgent = true;
+                self.trigger_seq = Some(seq);
+            }
+            Some((seq, TELEMETRY_TAG)) if self.checkpoint => {
                 self.checkpoint = false;
                 self.urgent = true;
+                self.trigger_seq = Some(seq);
+            }
+            Some((seq, _)) if !self.sync_requests.is_empty() => {
+                if let FeedResult::Frame { frame: reply, .. } =
+                    Decoder::new().feed::<DeviceMessage>(frame)
+                {
+                    let answered = reply_seq(&reply.message);
+                    if let Some(i) = self.sync_requests.iter().position(|&r| Some(r) == answered) {
+                        self.sync_requests.swap_remove(i);
+                        self.trigger_seq = Some(seq);
+                    }
+                }
             }
             _ => {}
         }
@@ -280,6 +302,13 @@ pub type TruthLog = std::sync::Arc<std::sync::Mutex<Vec<TruthSample>>>;
 /// The firmware and the plant, stepped together.
 pub struct MockDevice {
     firmware: Firmware,
+    /// What the firmware boots with (again, at an injected reset).
+    device_params: DeviceParams,
+    /// The tick at which the injected reset happens, if one is due.
+    reset_at_tick: Option<u64>,
+    /// Host bytes after the last delimiter, held back while requests are being
+    /// dropped ([`FaultConfig::drop_request`]).
+    host_partial: Vec<u8>,
     plant: Plant,
     bridge: Bridge,
     tx: TxQueue,
@@ -322,6 +351,13 @@ impl MockDevice {
         mock.validate().map_err(PlantError::from)?;
         let dp = mock_device_params(params, &mock)?;
         let sample_time_us = dp.sample_time_us;
+        let reset_at_tick = options
+            .faults
+            .reset_at_ms
+            .map(|ms| ms.saturating_mul(1000) / sample_time_us as u64);
+        if let Some(name) = options.faults.drop_request {
+            FaultConfig::request_name(name)?;
+        }
         let plant = Plant::new(
             params.motor,
             params.bench,
@@ -337,7 +373,10 @@ impl MockDevice {
             FLUSH_BYTES + 64 * MAX_FRAME_LEN
         };
         Ok(Self {
-            firmware: Firmware::new(dp),
+            firmware: Firmware::new(dp.clone()),
+            device_params: dp,
+            reset_at_tick,
+            host_partial: Vec::new(),
             plant,
             bridge: Bridge {
                 volts: 0.0,
@@ -354,6 +393,8 @@ impl MockDevice {
                 urgent: false,
                 checkpoint: false,
                 last_seq: 0,
+                trigger_seq: None,
+                sync_requests: Vec::new(),
                 sync_seq: None,
             },
             ticks: 0,
@@ -384,7 +425,16 @@ impl MockDevice {
                         answer = true;
                     }
                 }
-                _ => {
+                Ok(Decoded { seq, .. }) => {
+                    answer = true;
+                    request = true;
+                    if self.tx.sync_requests.len() >= SYNC_REQUESTS_MAX {
+                        // Requests never answered (lost on the way): forget the oldest.
+                        self.tx.sync_requests.remove(0);
+                    }
+                    self.tx.sync_requests.push(seq);
+                }
+                Err(_) => {
                     answer = true;
                     request = true;
                 }
@@ -392,12 +442,54 @@ impl MockDevice {
         if request {
             self.tx.urgent = true;
         }
-        self.firmware.receive(bytes, &mut self.tx);
+        match self.options.faults.drop_request {
+            None => self.firmware.receive(bytes, &mut self.tx),
+            Some(name) => self.receive_dropping(bytes, name),
+        }
         answer
+    }
+
+    /// Hands the host's frames to the firmware except those of the request `name`,
+    /// which are lost (counted); bytes after the last delimiter wait for the rest.
+    fn receive_dropping(&mut self, bytes: &[u8], name: &str) {
+        self.host_partial.extend_from_slice(bytes);
+        let Some(last) = self.host_partial.iter().rposition(|&b| b == 0) else {
+            return;
+        };
+        let rest = self.host_partial.split_off(last + 1);
+        let whole = std::mem::replace(&mut self.host_partial, rest);
+        for piece in whole.split_inclusive(|&b| b == 0) {
+            let lost = matches!(
+                Decoder::new().feed::<HostMessage>(piece),
+                FeedResult::Frame { frame, .. } if frame.message.name() == name
+            );
+            if lost {
+                self.tx.faults.count_request_dropped();
+            } else {
+                self.firmware.receive(piece, &mut self.tx);
+            }
+        }
+    }
+
+    /// The board reboots: a fresh firmware (sequence numbers and clock from 0, no
+    /// handshake, the default configuration), the bridge off so the motor coasts.
+    /// Bytes already handed to the link still go out.
+    pub fn reset(&mut self) {
+        self.firmware = Firmware::new(self.device_params.clone());
+        self.bridge.enabled = false;
+        self.bridge.volts = 0.0;
+        self.plant.set_enabled(false);
+        self.plant.set_voltage(0.0);
+        self.tx.checkpoint = false;
+        self.tx.faults.count_reset();
     }
 
     /// One control period: sample sensors, run the firmware, drive the plant.
     pub fn tick(&mut self) {
+        if self.reset_at_tick == Some(self.ticks) {
+            self.reset_at_tick = None;
+            self.reset();
+        }
         if let Some(log) = &self.truth {
             if let Ok(mut log) = log.lock() {
                 log.push(TruthSample {
@@ -508,6 +600,13 @@ impl MockDevice {
         self.summary(exit)
     }
 
+    /// The clock starts to wait for the host (flat out); at a sync point (`sync`) a
+    /// Ping ends the wait once its nonce shows the host read the frame that made it.
+    fn begin_wait(&mut self, sync: bool) {
+        let seen = self.tx.trigger_seq.take().unwrap_or(self.tx.last_seq);
+        self.tx.sync_seq = sync.then_some(seen);
+    }
+
     /// Takes the pending output as one chunk.
     fn take_chunk(&mut self) -> Vec<u8> {
         std::mem::replace(&mut self.tx.buf, Vec::with_capacity(self.tx.capacity))
@@ -596,7 +695,7 @@ impl MockDevice {
                 // A sync point gives up after SYNC_TIMEOUT of wall time: the event it
                 // waits to be answered may have been lost on a faulty link.
                 let give_up = tokio::time::Instant::now() + SYNC_TIMEOUT;
-                self.tx.sync_seq = sync.then_some(self.tx.last_seq);
+                self.begin_wait(sync);
                 loop {
                     tokio::select! {
                         biased;
@@ -676,6 +775,22 @@ impl MockDevice {
             let chunk = self.take_chunk();
             permit.send(chunk);
         }
+    }
+}
+
+/// Most host requests whose replies the mock watches for at once (flat out every
+/// reply is sent within the receive that decoded its request).
+const SYNC_REQUESTS_MAX: usize = 64;
+
+/// The request sequence number a reply carries, if the message is a reply.
+fn reply_seq(m: &DeviceMessage) -> Option<u32> {
+    match m {
+        DeviceMessage::HelloAck(h) => Some(h.seq),
+        DeviceMessage::Pong { seq, .. }
+        | DeviceMessage::Ack { seq }
+        | DeviceMessage::Nack { seq, .. } => Some(*seq),
+        DeviceMessage::Status(s) => Some(s.seq),
+        DeviceMessage::Telemetry(_) | DeviceMessage::Event(_) => None,
     }
 }
 
@@ -761,6 +876,259 @@ mod tests {
             let f = hopbench_protocol::frame::encode_frame_vec(seq, &msg).unwrap();
             assert_eq!(frame_head(&f), Some((seq, tag)), "{msg:?} seq {seq}");
         }
+    }
+
+    fn frames_of(bytes: &[u8]) -> Vec<(u32, DeviceMessage)> {
+        let mut out = Vec::new();
+        Decoder::new().feed_all::<DeviceMessage>(bytes, |f| {
+            if let Ok(f) = f {
+                out.push((f.seq, f.message));
+            }
+        });
+        out
+    }
+
+    fn pings(from: u32, n: u32) -> Vec<u8> {
+        let mut burst = Vec::new();
+        for k in 0..n {
+            let ping = HostMessage::Ping { nonce: k };
+            burst.extend(hopbench_protocol::frame::encode_frame_vec(from + k, &ping).unwrap());
+        }
+        burst
+    }
+
+    /// The answer to each request `from..from + n`, by the request's seq.
+    fn answers(got: &[(u32, DeviceMessage)], from: u32, n: u32) -> Vec<Vec<DeviceMessage>> {
+        (from..from + n)
+            .map(|seq| {
+                got.iter()
+                    .map(|(_, m)| m.clone())
+                    .filter(|m| match m {
+                        DeviceMessage::Pong { seq: s, .. } | DeviceMessage::Nack { seq: s, .. } => {
+                            *s == seq
+                        }
+                        _ => false,
+                    })
+                    .collect()
+            })
+            .collect()
+    }
+
+    /// Many requests in one read: flat out every one is answered; on the board's
+    /// transmit buffer the ones beyond the bound are refused with `Nack(Busy)`, and
+    /// each request gets exactly one answer.
+    #[test]
+    fn requests_in_flight_are_each_answered_once() {
+        use hopbench_firmware::link::REPLIES_WAITING_MAX;
+        let params = Params::default_paper();
+        let n = 3 * REPLIES_WAITING_MAX as u32;
+        let mut m = MockDevice::new(&params, MockOptions::default()).unwrap();
+        m.receive(&pings(10, n));
+        let got = frames_of(&std::mem::take(m.output()));
+        let a = answers(&got, 10, n);
+        assert!(
+            a.iter().enumerate().all(|(k, a)| a.as_slice()
+                == [DeviceMessage::Pong {
+                    seq: 10 + k as u32,
+                    nonce: k as u32
+                }]),
+            "{a:?}"
+        );
+
+        // Real time on a transmit buffer of one frame: it holds one Pong, so the
+        // rest waits or is refused.
+        let mut m = MockDevice::new(
+            &params,
+            MockOptions {
+                realtime: true,
+                tx_buffer: Some(1),
+                ..MockOptions::default()
+            },
+        )
+        .unwrap();
+        m.receive(&pings(10, n));
+        let refused = m.firmware.requests_refused() as usize;
+        assert!(refused > 0, "the buffer of one frame held them all");
+        let mut got = Vec::new();
+        for _ in 0..4 * n {
+            got.extend(frames_of(&std::mem::take(m.output())));
+            m.tick();
+        }
+        let a = answers(&got, 10, n);
+        // The first requests are carried out (those the buffer held, then the
+        // waiting bound's worth), the rest refused; one answer each.
+        let pongs = n as usize - refused;
+        assert!(pongs > REPLIES_WAITING_MAX, "{pongs}");
+        for (k, a) in a.iter().enumerate() {
+            let seq = 10 + k as u32;
+            let want = if k < pongs {
+                DeviceMessage::Pong {
+                    seq,
+                    nonce: k as u32,
+                }
+            } else {
+                DeviceMessage::Nack {
+                    seq,
+                    reason: hopbench_protocol::NackReason::Busy,
+                }
+            };
+            assert_eq!(a.as_slice(), [want], "request {k}");
+        }
+    }
+
+    /// A checkpoint's telemetry frame makes a sync point; a Heartbeat's Ack queued
+    /// after it does not move it: a Ping whose nonce is the checkpoint frame's seq ends
+    /// the wait (it once had to show the Ack as well, and the wait ran out instead).
+    #[test]
+    fn a_ping_ends_a_checkpoint_wait_whatever_was_queued_after_the_checkpoint() {
+        let params = Params::default_paper();
+        let mut m = MockDevice::new(&params, MockOptions::default()).unwrap();
+        let hb =
+            |seq| hopbench_protocol::frame::encode_frame_vec(seq, &HostMessage::Heartbeat).unwrap();
+        m.receive(&hb(1));
+        m.output().clear();
+        let mut checkpoint = None;
+        while checkpoint.is_none() {
+            m.tick();
+            if std::mem::take(&mut m.tx.urgent) {
+                let got = frames_of(&std::mem::take(m.output()));
+                checkpoint = got
+                    .iter()
+                    .rev()
+                    .find(|(_, msg)| matches!(msg, DeviceMessage::Telemetry(_)))
+                    .map(|f| f.0);
+            }
+        }
+        let checkpoint = checkpoint.unwrap();
+        // The host's Heartbeat arrives before the device waits: its Ack follows.
+        m.receive(&hb(2));
+        assert!(m.tx.last_seq > checkpoint, "the Ack came after");
+        m.begin_wait(true);
+        let early = HostMessage::Ping {
+            nonce: checkpoint - 1,
+        };
+        let early = hopbench_protocol::frame::encode_frame_vec(3, &early).unwrap();
+        assert!(
+            !m.receive(&early),
+            "a Ping that has not seen the checkpoint"
+        );
+        let ping = HostMessage::Ping { nonce: checkpoint };
+        let ping = hopbench_protocol::frame::encode_frame_vec(4, &ping).unwrap();
+        assert!(
+            m.receive(&ping),
+            "the Ping that read the checkpoint ends the wait"
+        );
+    }
+
+    /// An injected reset boots the firmware again: its frames number from 0, it is
+    /// not configured, and the motor coasts (the bridge is off, the wheel still turns).
+    #[test]
+    fn a_reset_restarts_the_firmware_and_the_motor_coasts() {
+        let params = Params::default_paper();
+        let mut m = MockDevice::new(
+            &params,
+            MockOptions {
+                faults: FaultConfig {
+                    reset_at_ms: Some(400),
+                    ..FaultConfig::default()
+                },
+                ..MockOptions::default()
+            },
+        )
+        .unwrap();
+        let config = m.firmware.params().default_config;
+        let spin = HostMessage::SpinUp(hopbench_protocol::SpinUp {
+            target_rad_s: 100.0,
+            ramp_rad_s2: 1000.0,
+            settle_tolerance_rad_s: 5.0,
+            hold_ms: 10,
+        });
+        for (seq, msg) in [(1, HostMessage::Configure(config)), (2, spin)] {
+            m.receive(&hopbench_protocol::frame::encode_frame_vec(seq, &msg).unwrap());
+        }
+        for _ in 0..800 {
+            m.tick();
+            if m.ticks % 100 == 0 {
+                let hb = HostMessage::Heartbeat;
+                let f = hopbench_protocol::frame::encode_frame_vec(3, &hb).unwrap();
+                m.receive(&f);
+            }
+        }
+        m.output().clear();
+        assert_eq!(m.phase(), Phase::Hold);
+        assert!(m.firmware.configured());
+        let speed = m.plant().speed_rad_s();
+        m.tick();
+        assert_eq!(m.summary(MockExit::Shutdown).faults.resets, 1);
+        assert_eq!(m.phase(), Phase::Idle);
+        assert!(!m.firmware.configured());
+        assert_eq!(m.time_us(), m.sample_time_us as u64, "the clock restarted");
+        for _ in 0..40 {
+            m.tick();
+        }
+        let got = frames_of(&std::mem::take(m.output()));
+        assert_eq!(got.first().map(|f| f.0), Some(0), "{got:?}");
+        let coasting = m.plant().speed_rad_s();
+        assert!(
+            coasting > 0.5 * speed && coasting < speed,
+            "{speed} -> {coasting}"
+        );
+    }
+
+    /// `drop_request` loses every frame of the named request, split anywhere, and
+    /// passes the others.
+    #[test]
+    fn a_dropped_request_never_reaches_the_firmware() {
+        let params = Params::default_paper();
+        let mut m = MockDevice::new(
+            &params,
+            MockOptions {
+                faults: FaultConfig {
+                    drop_request: Some("get_status"),
+                    ..FaultConfig::default()
+                },
+                ..MockOptions::default()
+            },
+        )
+        .unwrap();
+        let mut bytes = Vec::new();
+        for (seq, msg) in [
+            (1, HostMessage::Ping { nonce: 5 }),
+            (2, HostMessage::GetStatus),
+            (3, HostMessage::Ping { nonce: 6 }),
+        ] {
+            bytes.extend(hopbench_protocol::frame::encode_frame_vec(seq, &msg).unwrap());
+        }
+        for chunk in bytes.chunks(3) {
+            m.receive(chunk);
+        }
+        let got = frames_of(&std::mem::take(m.output()));
+        let replies: Vec<DeviceMessage> = got.into_iter().map(|f| f.1).collect();
+        assert_eq!(
+            replies,
+            [
+                DeviceMessage::Pong { seq: 1, nonce: 5 },
+                DeviceMessage::Pong { seq: 3, nonce: 6 }
+            ]
+        );
+        assert_eq!(m.summary(MockExit::Shutdown).faults.requests_dropped, 1);
+        assert_eq!(m.firmware.counters().frames_received, 2);
+        let e = MockDevice::new(
+            &params,
+            MockOptions {
+                faults: FaultConfig {
+                    drop_request: Some("nope"),
+                    ..FaultConfig::default()
+                },
+                ..MockOptions::default()
+            },
+        )
+        .err()
+        .expect("an unknown request is refused");
+        assert!(
+            e.to_string().contains("no host request is named \"nope\""),
+            "{e}"
+        );
     }
 
     #[test]
