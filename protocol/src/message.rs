@@ -49,6 +49,27 @@ pub enum HostMessage {
     GetStatus,
     /// Clears latched faults and returns Fault to Idle, if the speed is zero.
     ClearFault,
+    /// A bounded open-loop voltage pulse, for commissioning checks (direction,
+    /// current sign, back-emf). Only in Idle, configured. Refused with
+    /// `NackReason::OutOfLimits` above [`OPEN_LOOP_MAX_V`] or [`OPEN_LOOP_MAX_MS`];
+    /// ends by itself (back to Idle), and every safety trip and the watchdog watch it.
+    OpenLoop(OpenLoop),
+}
+
+/// The largest voltage an [`OpenLoop`] pulse may apply, V: small enough that the
+/// paper's motor (11.36 ohm) draws at most 0.27 A from rest.
+pub const OPEN_LOOP_MAX_V: f32 = 3.0;
+/// The longest [`OpenLoop`] pulse, ms.
+pub const OPEN_LOOP_MAX_MS: u32 = 1000;
+
+/// An open-loop voltage pulse ([`HostMessage::OpenLoop`]).
+#[derive(Serialize, Deserialize, Schema, Debug, Clone, Copy, PartialEq)]
+pub struct OpenLoop {
+    /// Voltage to apply, V: finite, positive and at most [`OPEN_LOOP_MAX_V`] (and
+    /// the configured maximum voltage).
+    pub voltage_v: f32,
+    /// How long, ms: 1 to [`OPEN_LOOP_MAX_MS`].
+    pub duration_ms: u32,
 }
 
 impl HostMessage {
@@ -65,6 +86,7 @@ impl HostMessage {
             HostMessage::Heartbeat => "heartbeat",
             HostMessage::GetStatus => "get_status",
             HostMessage::ClearFault => "clear_fault",
+            HostMessage::OpenLoop(_) => "open_loop",
         }
     }
 }
@@ -235,17 +257,20 @@ pub enum Phase {
     Stopping,
     /// Outputs off, a fault latched.
     Fault,
+    /// An open-loop voltage pulse ([`HostMessage::OpenLoop`]) in progress.
+    OpenLoop,
 }
 
 impl Phase {
     /// Every phase, in wire order.
-    pub const ALL: [Phase; 6] = [
+    pub const ALL: [Phase; 7] = [
         Phase::Idle,
         Phase::SpinUp,
         Phase::Hold,
         Phase::Brake,
         Phase::Stopping,
         Phase::Fault,
+        Phase::OpenLoop,
     ];
 
     /// The phase named `name` (as [`Phase::name`] writes it), if any.
@@ -262,6 +287,7 @@ impl Phase {
             Phase::Brake => "brake",
             Phase::Stopping => "stopping",
             Phase::Fault => "fault",
+            Phase::OpenLoop => "open_loop",
         }
     }
 }
@@ -346,17 +372,21 @@ pub enum FaultCode {
     Sensor,
     /// The host sent EmergencyStop.
     EmergencyStop,
+    /// The measured speed moved against a large applied voltage for the reverse
+    /// window: a reversed encoder or motor, which closed loop would run away with.
+    ReverseMotion,
 }
 
 impl FaultCode {
     /// Every code, in wire order.
-    pub const ALL: [FaultCode; 6] = [
+    pub const ALL: [FaultCode; 7] = [
         FaultCode::Overspeed,
         FaultCode::Overcurrent,
         FaultCode::Stall,
         FaultCode::Supply,
         FaultCode::Sensor,
         FaultCode::EmergencyStop,
+        FaultCode::ReverseMotion,
     ];
 
     /// The snake-case name used in recordings, logs and the daemon's API.
@@ -368,6 +398,7 @@ impl FaultCode {
             FaultCode::Supply => "supply",
             FaultCode::Sensor => "sensor",
             FaultCode::EmergencyStop => "emergency_stop",
+            FaultCode::ReverseMotion => "reverse_motion",
         }
     }
 

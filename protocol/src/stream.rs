@@ -601,7 +601,7 @@ mod tests {
             any::<u32>(),
             any::<u64>(),
             prop::array::uniform4(prop_oneof![any::<f32>(), Just(0.0f32), Just(24.0f32)]),
-            0usize..6,
+            0usize..Phase::ALL.len(),
         )
             .prop_map(|(index, time_us, x, p)| Sample {
                 index,

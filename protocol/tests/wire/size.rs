@@ -19,6 +19,7 @@ fn host_variant(m: &HostMessage) -> usize {
         HostMessage::Heartbeat => 7,
         HostMessage::GetStatus => 8,
         HostMessage::ClearFault => 9,
+        HostMessage::OpenLoop(_) => 10,
     }
 }
 
@@ -43,7 +44,7 @@ fn payload<M: serde::Serialize>(seq: u32, m: &M) -> Vec<u8> {
 #[test]
 fn every_largest_host_message_fits() {
     let messages = largest_host_messages();
-    let mut seen = [false; 10];
+    let mut seen = [false; 11];
     for m in &messages {
         let i = host_variant(m);
         seen[i] = true;
@@ -155,12 +156,12 @@ fn a_batch_of_its_capacity_decodes_and_one_more_is_undecodable() {
 /// lists them.
 #[test]
 fn largest_payloads_per_variant_are_as_documented() {
-    let mut host = [0usize; 10];
+    let mut host = [0usize; 11];
     for m in largest_host_messages() {
         let i = host_variant(&m);
         host[i] = host[i].max(payload(u32::MAX, &m).len());
     }
-    assert_eq!(host, [9, 11, 43, 23, 12, 6, 6, 6, 6, 6]);
+    assert_eq!(host, [9, 11, 43, 23, 12, 6, 6, 6, 6, 6, 15]);
     let mut device = [0usize; 7];
     for m in largest_device_messages() {
         let i = device_variant(&m);

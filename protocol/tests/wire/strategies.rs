@@ -311,6 +311,10 @@ pub fn largest_host_messages() -> std::vec::Vec<HostMessage> {
         HostMessage::Heartbeat,
         HostMessage::GetStatus,
         HostMessage::ClearFault,
+        HostMessage::OpenLoop(OpenLoop {
+            voltage_v: f32::MAX,
+            duration_ms: u32::MAX,
+        }),
     ]
 }
 
