@@ -10,7 +10,7 @@ use hopbench_protocol::{
 use crate::hardware::{CurrentSensor, Encoder, MotorDriver, Transmit};
 use crate::link::{Link, Outgoing};
 use crate::params::{validate_config, DeviceParams};
-use crate::profile::{validate_brake, validate_spin_up, Events};
+use crate::profile::{validate_brake, validate_open_loop, validate_spin_up, Events};
 use crate::safety::SafetyLimits;
 use crate::step::{control_in_place, Core, Inputs, StepContext};
 use crate::tick_timing::{TickClock, TickMonitor, TickTiming};
@@ -297,6 +297,22 @@ impl Firmware {
                 if matches!(phase, Phase::SpinUp | Phase::Hold | Phase::Brake) {
                     self.core.profile.stop(speed, events);
                 }
+                self.core.profile.end_open_loop(events);
+                Ok(Outgoing::Ack(seq))
+            }
+            HostMessage::OpenLoop(pulse) => {
+                if faulted {
+                    return Err(NackReason::Faulted);
+                }
+                if phase != Phase::Idle {
+                    return Err(NackReason::InvalidInState);
+                }
+                if !self.configured {
+                    return Err(NackReason::NotConfigured);
+                }
+                validate_open_loop(&pulse, self.ctx.config.max_voltage_v)?;
+                let ts_us = self.params.sample_time_us;
+                self.core.profile.start_open_loop(&pulse, ts_us, events);
                 Ok(Outgoing::Ack(seq))
             }
             HostMessage::EmergencyStop => {

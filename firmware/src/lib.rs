@@ -5,8 +5,10 @@
 //! - [`params`]: device facts and the compiled-in default gains.
 //! - [`estimator`]: speed from encoder counts over a sliding window.
 //! - [`controller`]: `u = -K x + G r`, saturation, no reverse spin.
-//! - [`profile`]: Idle -> SpinUp -> Hold -> Brake -> Idle, Stopping, Fault.
-//! - [`safety`]: overspeed, overcurrent, stall, supply and sensor checks.
+//! - [`profile`]: Idle -> SpinUp -> Hold -> Brake -> Idle, Stopping, Fault, and the
+//!   open-loop pulse.
+//! - [`safety`]: overspeed, overcurrent, stall, supply, sensor and reverse-motion
+//!   checks.
 //! - [`watchdog`]: host silence, in ticks.
 //! - [`step`]: the pure control step `control(core, inputs, ctx)`.
 //! - [`link`]: counters, replies, events and telemetry batching.

@@ -10,13 +10,17 @@
 //!   (`Ramp`), or applies full inversion (`MaxEffort`; from below
 //!   [`MAX_EFFORT_MIN_SPEED_RAD_S`], short braking).
 //! - Stopping ramps the reference from the present speed to 0 at the spin-up rate.
+//! - OpenLoop applies a fixed voltage (an [`OpenLoop`] pulse) for its duration, then
+//!   returns to Idle by itself; a Stop or the watchdog ends it early.
 //!
 //! Braking never drives the flywheel past zero: once the speed, extrapolated over the
 //! estimator delay with the measured deceleration, reaches zero, the demand becomes
 //! [`Demand::ShortBrake`] (0 V with the bridge enabled: the shorted winding brakes
 //! without reversing) until the flywheel is stopped; then the phase returns to Idle.
 
-use hopbench_protocol::{Brake, EventKind, NackReason, Phase, SpinUp};
+use hopbench_protocol::{
+    Brake, EventKind, NackReason, OpenLoop, Phase, SpinUp, OPEN_LOOP_MAX_MS, OPEN_LOOP_MAX_V,
+};
 
 /// Most events one tick or one command can produce.
 pub const EVENTS_MAX: usize = 8;
@@ -45,6 +49,8 @@ pub enum Demand {
     FullInversion,
     /// 0 V with the bridge enabled: dynamic braking to rest.
     ShortBrake,
+    /// This voltage, open loop (an [`OpenLoop`] pulse), V.
+    Open(f32),
 }
 
 /// The state machine's variables; see the module docs.
@@ -63,6 +69,10 @@ pub struct Profile {
     ending: bool,
     /// A brake that has not run a tick yet.
     brake_starting: bool,
+    /// Voltage of the open-loop pulse, V.
+    open_v: f32,
+    /// Ticks of the open-loop pulse left.
+    open_ticks: u32,
 }
 
 fn finite_positive(x: f32) -> bool {
@@ -93,6 +103,23 @@ pub fn validate_brake(b: &Brake) -> Result<(), NackReason> {
     }
 }
 
+/// Checks an open-loop pulse: `BadParameter` for a non-finite or non-positive
+/// voltage or a zero duration; `OutOfLimits` for a voltage above [`OPEN_LOOP_MAX_V`]
+/// or `max_voltage_v` (the configured maximum) or a duration above
+/// [`OPEN_LOOP_MAX_MS`].
+pub fn validate_open_loop(o: &OpenLoop, max_voltage_v: f32) -> Result<(), NackReason> {
+    if !finite_positive(o.voltage_v) || o.duration_ms == 0 {
+        return Err(NackReason::BadParameter);
+    }
+    if o.voltage_v > OPEN_LOOP_MAX_V
+        || o.voltage_v > max_voltage_v
+        || o.duration_ms > OPEN_LOOP_MAX_MS
+    {
+        return Err(NackReason::OutOfLimits);
+    }
+    Ok(())
+}
+
 impl Profile {
     /// The current phase.
     pub fn phase(&self) -> Phase {
@@ -102,7 +129,7 @@ impl Profile {
     /// The speed reference, rad/s (0 when not tracking).
     pub fn reference(&self) -> f32 {
         match self.phase {
-            Phase::Idle | Phase::Fault => 0.0,
+            Phase::Idle | Phase::Fault | Phase::OpenLoop => 0.0,
             _ => self.reference,
         }
     }
@@ -160,6 +187,27 @@ impl Profile {
         self.go(Phase::Stopping, events);
     }
 
+    /// Idle -> OpenLoop for `o.duration_ms` (the caller checked phase and
+    /// parameters).
+    pub fn start_open_loop(&mut self, o: &OpenLoop, sample_time_us: u32, events: &mut Events) {
+        self.open_v = o.voltage_v;
+        self.open_ticks = o
+            .duration_ms
+            .saturating_mul(1000)
+            .div_ceil(sample_time_us.max(1))
+            .max(1);
+        self.reference = 0.0;
+        self.go(Phase::OpenLoop, events);
+    }
+
+    /// OpenLoop -> Idle before the pulse's end (a Stop, the watchdog).
+    pub fn end_open_loop(&mut self, events: &mut Events) {
+        if self.phase == Phase::OpenLoop {
+            self.open_ticks = 0;
+            self.go(Phase::Idle, events);
+        }
+    }
+
     /// Any phase -> Fault.
     pub fn fault(&mut self, events: &mut Events) {
         self.go(Phase::Fault, events);
@@ -181,6 +229,16 @@ impl Profile {
     ) -> Demand {
         match self.phase {
             Phase::Idle | Phase::Fault => Demand::Off,
+            Phase::OpenLoop => match self.open_ticks.checked_sub(1) {
+                Some(left) => {
+                    self.open_ticks = left;
+                    Demand::Open(self.open_v)
+                }
+                None => {
+                    self.go(Phase::Idle, events);
+                    Demand::Off
+                }
+            },
             Phase::SpinUp => {
                 self.reference = (self.reference + self.ramp_per_tick).min(self.target);
                 if self.reference >= self.target {

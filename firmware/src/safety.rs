@@ -10,6 +10,12 @@
 //! - Stall: at least [`STALL_VOLTAGE_FRACTION`] of the supply applied while the speed
 //!   stays below [`STALL_SPEED_RAD_S`] (or two estimator resolutions) for
 //!   [`STALL_WINDOW_S`].
+//! - Reverse motion: more than [`REVERSE_VOLTAGE_V`] applied forward while the speed
+//!   is backwards, below minus the stall check's speed, for [`REVERSE_WINDOW_S`]. The
+//!   firmware never drives the flywheel backwards (braking inverts the voltage on a
+//!   wheel that still turns forward, which this check leaves alone), so a wheel that
+//!   turns against a forward voltage is a reversed encoder or motor: closed loop
+//!   would answer it with more voltage and run away.
 
 use hopbench_protocol::{Config, FaultCode, Limits};
 
@@ -23,6 +29,13 @@ pub const STALL_VOLTAGE_FRACTION: f32 = 0.5;
 pub const STALL_SPEED_RAD_S: f32 = 2.0;
 /// How long a large voltage may produce no motion, s.
 pub const STALL_WINDOW_S: f32 = 0.2;
+/// A forward voltage above this counts for the reverse-motion check, V (a third of
+/// the open-loop pulse's limit, well above the estimator's noise at rest).
+pub const REVERSE_VOLTAGE_V: f32 = 1.0;
+/// How long the speed may move against a forward voltage before the reverse-motion
+/// trip, s (100 ticks at 2 kHz: long enough for a noisy estimate at rest, short
+/// enough that full voltage on the paper's motor reaches about 150 rad/s).
+pub const REVERSE_WINDOW_S: f32 = 0.05;
 
 /// What the checks look at in one tick.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -47,6 +60,9 @@ pub struct SafetyLimits {
     supply_ticks: u32,
     stall_ticks: u32,
     stall_speed: f32,
+    /// `-stall_speed`: the reverse-motion check compares with it directly.
+    reverse_speed: f32,
+    reverse_ticks: u32,
 }
 
 impl SafetyLimits {
@@ -61,12 +77,15 @@ impl SafetyLimits {
         } else {
             8.0
         };
+        let stall_speed = STALL_SPEED_RAD_S.max(2.0 * resolution_rad_s);
         Self {
             max_step_counts,
             max_step_whole: (max_step_counts < 16_777_216.0).then_some(max_step_counts as u32),
             supply_ticks: ticks(SUPPLY_WINDOW_S),
             stall_ticks: ticks(STALL_WINDOW_S),
-            stall_speed: STALL_SPEED_RAD_S.max(2.0 * resolution_rad_s),
+            stall_speed,
+            reverse_speed: -stall_speed,
+            reverse_ticks: ticks(REVERSE_WINDOW_S),
         }
     }
 }
@@ -76,6 +95,7 @@ impl SafetyLimits {
 pub struct SafetyMonitor {
     supply_over: u32,
     stalled: u32,
+    reversed: u32,
 }
 
 impl SafetyMonitor {
@@ -126,6 +146,15 @@ impl SafetyMonitor {
         }
         if self.stalled >= fixed.stall_ticks {
             return Some((FaultCode::Stall, input.applied_v));
+        }
+        // Turning backwards under a forward voltage: two compares per tick.
+        if input.applied_v > REVERSE_VOLTAGE_V && input.speed_rad_s < fixed.reverse_speed {
+            self.reversed = self.reversed.saturating_add(1);
+        } else {
+            self.reversed = 0;
+        }
+        if self.reversed >= fixed.reverse_ticks {
+            return Some((FaultCode::ReverseMotion, input.speed_rad_s));
         }
         None
     }

@@ -5,7 +5,7 @@
 //!
 //! Order within the step (as in ODrive's control loop): estimate the speed, run the
 //! safety checks (a trip latches the fault and enters Fault), run the watchdog (expiry
-//! in a moving phase starts a controlled stop), disarm when in Idle or Fault, then the
+//! in a moving phase starts a controlled stop, and ends an open-loop pulse), disarm when in Idle or Fault, then the
 //! profile and the controller produce the outputs.
 
 use hopbench_protocol::{Config, EventKind, Limits, Phase};
@@ -126,14 +126,18 @@ pub fn control_in_place(c: &mut Core, inputs: &Inputs, ctx: &StepContext) -> (Ou
         }
     }
 
-    if c.watchdog.tick()
-        && matches!(
-            c.profile.phase(),
-            Phase::SpinUp | Phase::Hold | Phase::Brake
-        )
-    {
-        let _ = events.push(EventKind::WatchdogExpired);
-        c.profile.stop(est.speed_rad_s, &mut events);
+    if c.watchdog.tick() {
+        match c.profile.phase() {
+            Phase::SpinUp | Phase::Hold | Phase::Brake => {
+                let _ = events.push(EventKind::WatchdogExpired);
+                c.profile.stop(est.speed_rad_s, &mut events);
+            }
+            Phase::OpenLoop => {
+                let _ = events.push(EventKind::WatchdogExpired);
+                c.profile.end_open_loop(&mut events);
+            }
+            Phase::Idle | Phase::Stopping | Phase::Fault => {}
+        }
     }
 
     // The speed extrapolated over the lag with the deceleration, if any (with none, the
@@ -155,6 +159,10 @@ pub fn control_in_place(c: &mut Core, inputs: &Inputs, ctx: &StepContext) -> (Ou
         Demand::ShortBrake => Outputs {
             enabled: true,
             voltage_v: 0.0,
+        },
+        Demand::Open(v) => Outputs {
+            enabled: true,
+            voltage_v: v,
         },
         Demand::FullInversion => Outputs {
             enabled: true,

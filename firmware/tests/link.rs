@@ -308,6 +308,15 @@ fn plausible_spin_up() -> impl Strategy<Value = hopbench_protocol::SpinUp> {
         )
 }
 
+fn plausible_open_loop() -> impl Strategy<Value = hopbench_protocol::OpenLoop> {
+    (between(0.5, 3.0), 1u32..400).prop_map(|(voltage_v, duration_ms)| {
+        hopbench_protocol::OpenLoop {
+            voltage_v,
+            duration_ms,
+        }
+    })
+}
+
 fn plausible_brake() -> impl Strategy<Value = hopbench_protocol::Brake> {
     prop_oneof![
         (10_000u32..1_000_000)
@@ -324,6 +333,7 @@ fn command() -> impl Strategy<Value = HostMessage> {
         2 => Just(HostMessage::Stop),
         1 => Just(HostMessage::EmergencyStop),
         1 => Just(HostMessage::ClearFault),
+        2 => plausible_open_loop().prop_map(HostMessage::OpenLoop),
         3 => Just(HostMessage::Heartbeat),
         2 => Just(HostMessage::GetStatus),
         1 => any::<u32>().prop_map(|nonce| HostMessage::Ping { nonce }),
@@ -543,6 +553,7 @@ fn name(m: &HostMessage) -> &'static str {
         HostMessage::Heartbeat => "Heartbeat",
         HostMessage::GetStatus => "GetStatus",
         HostMessage::ClearFault => "ClearFault",
+        HostMessage::OpenLoop(_) => "OpenLoop",
     }
 }
 
@@ -731,6 +742,7 @@ fn the_sessions_reach_every_phase_and_every_command() {
         "Heartbeat",
         "GetStatus",
         "ClearFault",
+        "OpenLoop",
     ] {
         assert!(all.accepted.contains(m), "{m} never accepted: {all:?}");
     }

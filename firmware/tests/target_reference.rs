@@ -69,6 +69,8 @@ fn every_target_scenario_passes_on_the_host() {
         assert_eq!(r, Ok(()), "{}", scenario::TRIPS[which]);
     }
     assert_eq!(scenario::watchdog(&mut f32_run(), &mut Unmetered), Ok(()));
+    let r = scenario::reverse_motion(&mut f32_run(), &mut Unmetered);
+    assert_eq!(r, Ok(()), "reverse_motion");
     let mut bytes = Box::new([0u8; scenario::BURST_MAX]);
     let r = scenario::link_burst(&mut f32_run(), &mut Unmetered, &mut bytes);
     assert_eq!(r, Ok(()));

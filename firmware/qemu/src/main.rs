@@ -561,6 +561,7 @@ fn other_scenarios(stepper: &mut Metered, tally: &mut Tally, out: &mut Out) {
     }
     let outcome = watchdog(stepper);
     tally.report(out, "watchdog", &outcome);
+    tally.report(out, "reverse_motion", &reverse_motion(stepper));
     let outcome = link_burst(stepper);
     tally.report(out, "link_burst", &outcome);
     let outcome = telemetry_encode();
@@ -575,6 +576,11 @@ fn trip(which: usize, stepper: &mut Metered) -> scenario::Outcome {
 #[inline(never)]
 fn watchdog(stepper: &mut Metered) -> scenario::Outcome {
     scenario::watchdog(fresh_run(), stepper)
+}
+
+#[inline(never)]
+fn reverse_motion(stepper: &mut Metered) -> scenario::Outcome {
+    scenario::reverse_motion(fresh_run(), stepper)
 }
 
 #[inline(never)]

@@ -667,6 +667,7 @@ fn fault_name(code: FaultCode) -> &'static str {
         FaultCode::Supply => "supply",
         FaultCode::Sensor => "sensor",
         FaultCode::EmergencyStop => "emergency_stop",
+        FaultCode::ReverseMotion => "reverse_motion",
     }
 }
 
@@ -1068,6 +1069,38 @@ pub fn trip<P: Plant>(run: &mut Run<P>, which: usize, stepper: &mut impl Stepper
             Ok(())
         }
     }
+}
+
+/// The reverse-motion trip: the encoder's reading negated (channels swapped, through
+/// the count injection: the offset is minus twice the count on every tick) under a
+/// spin-up to 300 rad/s. Closed loop sees the wheel turn backwards as it speeds up and
+/// applies more voltage; the trip latches within its 50 ms window, with the wheel well
+/// below the target, where without it the wheel would run up to the overspeed trip.
+pub fn reverse_motion<P: Plant>(run: &mut Run<P>, stepper: &mut impl Stepper) -> Outcome {
+    let c = run.default_config();
+    let r = run.command(&HostMessage::Configure(c), stepper);
+    ensure!(r == Some(Reply::Ack), "Configure: {:?}", r);
+    run.count_offset = run.plant.count().wrapping_mul(-2);
+    let r = run.command(&spin(300.0, 1000.0), stepper);
+    ensure!(r == Some(Reply::Ack), "SpinUp: {:?}", r);
+    let mut ticks = 0u32;
+    while run.fw.phase() != Phase::Fault && ticks < 2000 {
+        run.count_offset = run.plant.count().wrapping_mul(-2);
+        run.step(&[], stepper);
+        ticks += 1;
+    }
+    ensure!(
+        ticks > 100,
+        "tripped after {} ticks, inside its 100-tick window",
+        ticks
+    );
+    ensure!(
+        run.max_omega < 200.0,
+        "the wheel reached {} rad/s before the trip",
+        run.max_omega
+    );
+    run.count_offset = 0;
+    run.tripped(FaultCode::ReverseMotion, stepper)
 }
 
 /// The watchdog: heartbeats every 40 ms keep a 50 ms watchdog fed for a second;

@@ -115,6 +115,12 @@ pub fn host_message() -> impl Strategy<Value = HostMessage> {
         Just(HostMessage::Heartbeat),
         Just(HostMessage::GetStatus),
         Just(HostMessage::ClearFault),
+        (float(), any::<u32>()).prop_map(|(voltage_v, duration_ms)| {
+            HostMessage::OpenLoop(OpenLoop {
+                voltage_v,
+                duration_ms,
+            })
+        }),
     ]
 }
 
