@@ -39,6 +39,22 @@ pub struct MockParams {
     pub current_lsb_a: f64,
     /// Integration substeps per control period.
     pub substeps: u32,
+    // Wiring faults: what a bench wired wrong does, for `hopbench selftest` to find.
+    // All off by default. A wrong encoder figure is not one of them: it is the robot
+    // file's `[bench] encoder_counts_per_rev` differing from `counts_per_rev`.
+    /// Encoder channels A and B swapped: the count runs backwards.
+    pub encoder_swapped: bool,
+    /// The motor's two leads swapped at the bridge, the current sensor (in series on
+    /// a motor lead) moving with them: the motor turns backwards under a forward
+    /// voltage and the sensor reads its (negative) current.
+    pub motor_leads_swapped: bool,
+    /// The current sensor fitted the wrong way round: its reading has the wrong sign.
+    pub current_sensor_reversed: bool,
+    /// The simulated motor's back-emf constant K is the robot file's times this (a
+    /// motor that differs from its file).
+    pub emf_constant_factor: f64,
+    /// The simulated motor's winding resistance R is the robot file's times this.
+    pub resistance_factor: f64,
 }
 
 impl Default for MockParams {
@@ -54,6 +70,11 @@ impl Default for MockParams {
             current_noise_a: 0.015,
             current_lsb_a: 3.3 / 4096.0 * 1.5 / 0.185,
             substeps: 10,
+            encoder_swapped: false,
+            motor_leads_swapped: false,
+            current_sensor_reversed: false,
+            emf_constant_factor: 1.0,
+            resistance_factor: 1.0,
         }
     }
 }
@@ -115,6 +136,14 @@ impl MockParams {
         if !self.current_offset_a.is_finite() {
             return bad("current_offset_a", self.current_offset_a, "must be finite");
         }
+        for (field, v) in [
+            ("emf_constant_factor", self.emf_constant_factor),
+            ("resistance_factor", self.resistance_factor),
+        ] {
+            if !(v.is_finite() && (0.1..=10.0).contains(&v)) {
+                return bad(field, v, "must be between 0.1 and 10");
+            }
+        }
         Ok(())
     }
 }
@@ -170,6 +199,20 @@ mod tests {
                     ..d
                 },
                 "current_offset_a",
+            ),
+            (
+                MockParams {
+                    emf_constant_factor: 0.0,
+                    ..d
+                },
+                "emf_constant_factor",
+            ),
+            (
+                MockParams {
+                    resistance_factor: f64::NAN,
+                    ..d
+                },
+                "resistance_factor",
             ),
         ] {
             match bad.validate() {

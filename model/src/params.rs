@@ -62,6 +62,15 @@ pub struct BenchParams {
     pub supply_current_limit_a: f64,
     /// Control period of the discrete controller, s.
     pub sample_time_s: f64,
+    /// Encoder counts per flywheel revolution, x4 quadrature, that the device's speed
+    /// estimate is built on (on the board `MKR1000_COUNTS_PER_REV`, which must equal
+    /// it). Optional: without it, `[mock] counts_per_rev`; see
+    /// [`Params::encoder_counts_per_rev`]. The mock's firmware is given this figure
+    /// while its simulated encoder has `[mock] counts_per_rev`, so a figure that
+    /// differs from the encoder's shows on the mock as on the bench: every speed
+    /// scaled by their ratio (what `hopbench selftest` finds).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub encoder_counts_per_rev: Option<u32>,
 }
 
 /// All parameters of one robot file.
@@ -187,6 +196,8 @@ struct RawBench {
     supply_voltage_v: Spanned<f64>,
     supply_current_limit_a: Spanned<f64>,
     sample_time_s: Spanned<f64>,
+    #[serde(default)]
+    encoder_counts_per_rev: Option<Spanned<u32>>,
 }
 
 /// Which values a field accepts.
@@ -325,6 +336,18 @@ impl Params {
                 Positive,
             )?,
             sample_time_s: c.get("bench", "sample_time_s", &b.sample_time_s, Positive)?,
+            encoder_counts_per_rev: match &b.encoder_counts_per_rev {
+                Some(v) if *v.get_ref() == 0 => {
+                    return Err(ParamsError::Invalid {
+                        source_name: source_name.to_string(),
+                        line: c.line_of(v.span()),
+                        field: "bench.encoder_counts_per_rev".into(),
+                        value: 0.0,
+                        reason: "must be at least 1",
+                    })
+                }
+                v => v.as_ref().map(|v| *v.get_ref()),
+            },
         };
         if let Some(mock) = &raw.mock {
             mock.validate().map_err(|source| {
@@ -342,6 +365,15 @@ impl Params {
             bench,
             mock: raw.mock,
         })
+    }
+
+    /// Encoder counts per revolution the device's speed estimate is built on:
+    /// `[bench] encoder_counts_per_rev`, or without it the mock's encoder
+    /// (`[mock] counts_per_rev`, 1024 by default).
+    pub fn encoder_counts_per_rev(&self) -> u32 {
+        self.bench
+            .encoder_counts_per_rev
+            .unwrap_or(self.mock_params().counts_per_rev)
     }
 
     /// The mock device's parameters: the `[mock]` table, or the defaults without one.
@@ -419,6 +451,32 @@ mod tests {
             assert_eq!(back.mock_params().seed, seed);
             assert_eq!(back, p);
         }
+    }
+
+    #[test]
+    fn the_encoder_figure_is_the_bench_s_or_else_the_mock_encoder_s() {
+        let p = Params::default_paper();
+        assert_eq!(p.encoder_counts_per_rev(), 1024);
+        let text = format!("{DEFAULT_TOML}\n[mock]\ncounts_per_rev = 4096\n");
+        let p = Params::from_toml_str(&text, "r.toml").unwrap();
+        assert_eq!(p.encoder_counts_per_rev(), 4096);
+        let text = DEFAULT_TOML.replace(
+            "sample_time_s = 0.0005",
+            "sample_time_s = 0.0005\nencoder_counts_per_rev = 2048",
+        );
+        let p = Params::from_toml_str(&text, "r.toml").unwrap();
+        assert_eq!(p.bench.encoder_counts_per_rev, Some(2048));
+        assert_eq!(p.encoder_counts_per_rev(), 2048);
+        assert_eq!(Params::from_toml_str(&p.to_toml_string(), "x").unwrap(), p);
+        let zero = DEFAULT_TOML.replace(
+            "sample_time_s = 0.0005",
+            "sample_time_s = 0.0005\nencoder_counts_per_rev = 0",
+        );
+        let e = Params::from_toml_str(&zero, "r.toml").unwrap_err().to_string();
+        assert!(
+            e.contains("bench.encoder_counts_per_rev") && e.contains("at least 1"),
+            "{e}"
+        );
     }
 
     #[test]

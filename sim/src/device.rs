@@ -277,10 +277,20 @@ pub struct TruthSample {
 /// [`MockDevice::log_truth`]).
 pub type TruthLog = std::sync::Arc<std::sync::Mutex<Vec<TruthSample>>>;
 
+/// The wiring faults of the `[mock]` table, applied between the plant and the
+/// firmware (at the sensors' and the bridge's edge, outside the plant's step).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+struct Wiring {
+    encoder_swapped: bool,
+    motor_leads_swapped: bool,
+    current_sensor_reversed: bool,
+}
+
 /// The firmware and the plant, stepped together.
 pub struct MockDevice {
     firmware: Firmware,
     plant: Plant,
+    wiring: Wiring,
     bridge: Bridge,
     tx: TxQueue,
     ticks: u64,
@@ -293,7 +303,8 @@ pub struct MockDevice {
 }
 
 /// The device parameters the mock's firmware gets: the board's, with the sample
-/// time and encoder of the robot file and a device id marking it as a mock.
+/// time and encoder figure of the robot file ([`Params::encoder_counts_per_rev`]) and a
+/// device id marking it as a mock.
 pub fn mock_device_params(params: &Params, mock: &MockParams) -> Result<DeviceParams, MockError> {
     let mut dp = DeviceParams::mkr1000_default();
     let ts_us = (params.bench.sample_time_s * 1e6).round();
@@ -305,7 +316,7 @@ pub fn mock_device_params(params: &Params, mock: &MockParams) -> Result<DevicePa
     }
     dp.sample_time_us = ts_us as u32;
     dp.default_config.sample_time_us = dp.sample_time_us;
-    dp.counts_per_rev = mock.counts_per_rev;
+    dp.counts_per_rev = params.encoder_counts_per_rev();
     dp.limits.supply_voltage_v = params.bench.supply_voltage_v as f32;
     dp.limits.supply_current_a = params.bench.supply_current_limit_a as f32;
     let mut id = [0u8; 16];
@@ -322,12 +333,11 @@ impl MockDevice {
         mock.validate().map_err(PlantError::from)?;
         let dp = mock_device_params(params, &mock)?;
         let sample_time_us = dp.sample_time_us;
-        let plant = Plant::new(
-            params.motor,
-            params.bench,
-            mock,
-            sample_time_us as f64 * 1e-6,
-        )?;
+        // A motor that differs from its robot file.
+        let mut motor = params.motor;
+        motor.emf_constant_v_s_rad *= mock.emf_constant_factor;
+        motor.resistance_ohm *= mock.resistance_factor;
+        let plant = Plant::new(motor, params.bench, mock, sample_time_us as f64 * 1e-6)?;
         let capacity = if options.realtime {
             options
                 .tx_buffer
@@ -339,6 +349,11 @@ impl MockDevice {
         Ok(Self {
             firmware: Firmware::new(dp),
             plant,
+            wiring: Wiring {
+                encoder_swapped: mock.encoder_swapped,
+                motor_leads_swapped: mock.motor_leads_swapped,
+                current_sensor_reversed: mock.current_sensor_reversed,
+            },
             bridge: Bridge {
                 volts: 0.0,
                 enabled: false,
@@ -411,12 +426,21 @@ impl MockDevice {
         if sync::is_checkpoint_tick(self.firmware.ticks(), decimation) {
             self.tx.checkpoint = true;
         }
-        let mut enc = EncoderReading(self.plant.encoder_count());
-        let mut cur = CurrentReading(self.plant.sense_current_a() as f32);
+        // The wiring between the plant and the firmware, as the `[mock]` table says.
+        let Wiring {
+            encoder_swapped: swapped,
+            motor_leads_swapped: leads,
+            current_sensor_reversed: reversed,
+        } = self.wiring;
+        let count = self.plant.encoder_count();
+        let mut enc = EncoderReading(if swapped { count.wrapping_neg() } else { count });
+        let sensed = self.plant.sense_current_a() as f32;
+        let mut cur = CurrentReading(if reversed { -sensed } else { sensed });
         self.firmware
             .tick(&mut self.bridge, &mut enc, &mut cur, &mut self.tx);
         self.plant.set_enabled(self.bridge.enabled);
-        self.plant.set_voltage(self.bridge.volts as f64);
+        let volts = self.bridge.volts as f64;
+        self.plant.set_voltage(if leads { -volts } else { volts });
         self.plant.step();
         self.ticks += 1;
     }
@@ -772,5 +796,98 @@ mod tests {
         );
         let (a, b) = split_last_frame(b"ef\0".to_vec());
         assert_eq!((a.as_slice(), b.as_slice()), (&b""[..], &b"ef\0"[..]));
+    }
+
+    /// Mean measured speed and current over the last 50 samples of a 2.5 V open-loop
+    /// pulse of 300 ms (or of what ran of it before a trip), on a mock with the `[mock]` table `mock`.
+    fn pulse_response(mock: MockParams) -> (f32, f32) {
+        use hopbench_protocol::frame::encode_frame_vec;
+        let mut params = Params::default_paper();
+        params.mock = Some(mock);
+        let mut dev = MockDevice::new(&params, MockOptions::default()).unwrap();
+        let config = dev.firmware.params().default_config;
+        let mut frames = encode_frame_vec(1, &HostMessage::Configure(config)).unwrap();
+        let pulse = hopbench_protocol::OpenLoop {
+            voltage_v: 2.5,
+            duration_ms: 300,
+        };
+        frames.extend(encode_frame_vec(2, &HostMessage::OpenLoop(pulse)).unwrap());
+        dev.receive(&frames);
+        for _ in 0..600 {
+            dev.tick();
+        }
+        let mut decoder = Decoder::new();
+        let mut samples = Vec::new();
+        decoder.feed_all::<DeviceMessage>(dev.output(), |f| {
+            if let Ok(Decoded {
+                message: DeviceMessage::Telemetry(b),
+                ..
+            }) = f
+            {
+                samples.extend(
+                    b.samples
+                        .iter()
+                        .filter(|s| s.phase == Phase::OpenLoop)
+                        .copied(),
+                );
+            }
+        });
+        assert!(
+            samples.len() >= 100,
+            "{} samples of the pulse",
+            samples.len()
+        );
+        let tail = &samples[samples.len() - 50..];
+        let mean = |f: fn(&Sample) -> f32| tail.iter().map(f).sum::<f32>() / tail.len() as f32;
+        (mean(|s| s.speed_rad_s), mean(|s| s.current_a))
+    }
+
+    #[test]
+    fn each_wiring_fault_changes_the_signs_the_firmware_sees_as_documented() {
+        let d = MockParams::default();
+        let (w, i) = pulse_response(d);
+        assert!(w > 10.0 && i > 0.05, "healthy: {w} rad/s, {i} A");
+        for (mock, want_w, want_i) in [
+            (
+                MockParams {
+                    encoder_swapped: true,
+                    ..d
+                },
+                -1.0,
+                1.0,
+            ),
+            (
+                MockParams {
+                    motor_leads_swapped: true,
+                    ..d
+                },
+                -1.0,
+                -1.0,
+            ),
+            (
+                MockParams {
+                    current_sensor_reversed: true,
+                    ..d
+                },
+                1.0,
+                -1.0,
+            ),
+        ] {
+            let (w2, i2) = pulse_response(mock);
+            // Before the reverse-motion trip ends a backwards pulse, the magnitudes
+            // are the healthy ones within the noise.
+            assert_eq!(
+                (w2.signum(), i2.signum()),
+                (want_w, want_i),
+                "{mock:?}: {w2}, {i2}"
+            );
+        }
+        // A motor with 1.2 times the file's K speeds up faster (the mechanical time
+        // constant J R / K^2 shrinks by 1.44): 300 ms in, it turns faster.
+        let (w_k, _) = pulse_response(MockParams {
+            emf_constant_factor: 1.2,
+            ..d
+        });
+        assert!(w_k > 1.05 * w, "{w_k} vs {w}");
     }
 }
