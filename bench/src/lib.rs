@@ -6,7 +6,8 @@
 //! - [`experiment`]: one spin-up, hold and brake on an open session, recorded;
 //! - [`campaign`]: campaign files, plans, the journal and the runner; traverses;
 //! - [`replay`]: scoring recordings through the ballistic and leverage models;
-//! - [`identify`]: fitting the motor's parameters to recordings.
+//! - [`identify`]: fitting the motor's parameters to recordings;
+//! - [`selftest`]: commissioning checks of a bench, open loop first.
 //!
 //! It depends on the model, the recording format and the mock device, never on the
 //! daemon or the command line.
@@ -17,3 +18,4 @@ pub mod experiment;
 pub mod identify;
 pub mod link;
 pub mod replay;
+pub mod selftest;

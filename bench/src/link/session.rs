@@ -269,6 +269,9 @@ pub struct Session {
     owe_answer: bool,
     /// Sequence number of the last valid device frame.
     last_device_seq: u32,
+    /// Sends nothing unasked (no heartbeats, no answers at sync points): the host
+    /// goes quiet, to watch the device's watchdog ([`Session::set_quiet`]).
+    quiet: bool,
 }
 
 fn wall_ns() -> u64 {
@@ -344,6 +347,7 @@ impl Session {
             last_wrong_version: None,
             owe_answer: false,
             last_device_seq: 0,
+            quiet: false,
         };
         s.handshake().await?;
         Ok(s)
@@ -458,6 +462,14 @@ impl Session {
         self.pending.clear();
     }
 
+    /// Goes quiet (true): from now on the session sends nothing it is not asked to,
+    /// neither heartbeats nor answers at sync points, so the device's watchdog sees
+    /// a silent host (a mock running flat out goes on after each sync point's
+    /// timeout, up to its lead). False resumes both.
+    pub fn set_quiet(&mut self, quiet: bool) {
+        self.quiet = quiet;
+    }
+
     /// Whether the device (a mock running flat out) is waiting for this host's
     /// next frame: the last message handed out was an event, a checkpoint sample or
     /// a reply, and nothing was sent since. Decisions taken now (a deadline that
@@ -533,6 +545,9 @@ impl Session {
     }
 
     async fn heartbeat_if_due(&mut self) -> Result<(), SessionError> {
+        if self.quiet {
+            return Ok(());
+        }
         let device_due = self
             .device_time_us
             .saturating_sub(self.last_heartbeat_device_us)
@@ -611,7 +626,7 @@ impl Session {
             // Received while a request was out: the request itself answered it.
             return Ok(m);
         }
-        if self.owe_answer {
+        if self.owe_answer && !self.quiet {
             // A device waiting at a sync point goes on at this frame; the nonce
             // says up to which device frame this host has read.
             let nonce = self.last_device_seq;
@@ -761,7 +776,7 @@ impl Session {
                     Ok(()) | Err(SessionError::Nack { .. }) => {}
                     Err(e) => return Err(e),
                 },
-                Phase::SpinUp | Phase::Hold | Phase::Brake => {
+                Phase::SpinUp | Phase::Hold | Phase::Brake | Phase::OpenLoop => {
                     if !stop_sent {
                         match self.command(HostMessage::Stop).await {
                             Ok(()) | Err(SessionError::Nack { .. }) => stop_sent = true,
