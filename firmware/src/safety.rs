@@ -147,8 +147,9 @@ impl SafetyMonitor {
         if self.stalled >= fixed.stall_ticks {
             return Some((FaultCode::Stall, input.applied_v));
         }
-        // Turning backwards under a forward voltage: two compares per tick.
-        if input.applied_v > REVERSE_VOLTAGE_V && input.speed_rad_s < fixed.reverse_speed {
+        // Turning backwards under a forward voltage: the speed first, which is not
+        // backwards on a sound bench, so most ticks pay one compare.
+        if input.speed_rad_s < fixed.reverse_speed && input.applied_v > REVERSE_VOLTAGE_V {
             self.reversed = self.reversed.saturating_add(1);
         } else {
             self.reversed = 0;

@@ -75,10 +75,7 @@ fn a_pulse_outside_its_limits_or_out_of_turn_is_refused_with_the_reason() {
         Some(NackReason::InvalidInState)
     );
     rig.accept(HostMessage::EmergencyStop);
-    assert_eq!(
-        nack_of(rig.send(pulse(1.0, 10))),
-        Some(NackReason::Faulted)
-    );
+    assert_eq!(nack_of(rig.send(pulse(1.0, 10))), Some(NackReason::Faulted));
 }
 
 #[test]
@@ -113,7 +110,10 @@ fn the_pulse_applies_its_voltage_for_its_duration_then_turns_the_outputs_off() {
         .collect();
     assert_eq!(
         changes,
-        vec![(Phase::Idle, Phase::OpenLoop), (Phase::OpenLoop, Phase::Idle)]
+        vec![
+            (Phase::Idle, Phase::OpenLoop),
+            (Phase::OpenLoop, Phase::Idle)
+        ]
     );
 }
 

@@ -472,7 +472,9 @@ mod tests {
             "sample_time_s = 0.0005",
             "sample_time_s = 0.0005\nencoder_counts_per_rev = 0",
         );
-        let e = Params::from_toml_str(&zero, "r.toml").unwrap_err().to_string();
+        let e = Params::from_toml_str(&zero, "r.toml")
+            .unwrap_err()
+            .to_string();
         assert!(
             e.contains("bench.encoder_counts_per_rev") && e.contains("at least 1"),
             "{e}"

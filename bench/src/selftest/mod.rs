@@ -7,7 +7,8 @@
 //!
 //! 1. link: the handshake and the schema fingerprint (the session passed both), a
 //!    burst at the full telemetry rate (decimation 1) with no sample lost, and the
-//!    round-trip time of [`PINGS`] pings;
+//!    round-trip time of [`ROUND_TRIPS`] status requests (a request the device
+//!    answers at once in any phase; a flat-out mock too, as it ends its sync points);
 //! 2. current sensor: its offset with the bridge off (at most [`OFFSET_LIMIT_A`]),
 //!    and the sign of the current in the first [`CURRENT_SIGN_WINDOW_S`] of an
 //!    open-loop pulse of [`PULSE_V`] for [`PULSE_MS`];
@@ -20,14 +21,18 @@
 //!    speed `(u - R i) / K` of the robot file's R and K over the pulse's last
 //!    [`EMF_WINDOW_S`]; a ratio further than [`CPR_TOLERANCE`] from 1 is a wrong
 //!    figure (line count or quadrature factor), its likely value named;
-//! 5. motor parameters: `identify` on the self-test's own samples so far (bridge
-//!    off, pulse, coast), with Coulomb friction and a sensor offset fitted, compared
+//! 5. motor parameters: `identify` on the self-test's own samples (bridge off,
+//!    pulse, coast, and the closed-loop steps and stops, run after it and fitted at
+//!    the end), with Coulomb friction and a sensor offset fitted, compared
 //!    with the robot file: each well-determined parameter whose value, put in the
 //!    robot file's motor, moves a controller gain by more than [`GAIN_CHANGE_LIMIT`]
 //!    is named;
 //! 6. closed loop: a step to [`CLOSED_LOOP_SPEED_RAD_S`] with the configured
-//!    controller must stay within the spin-up profile's settle tolerance after the
-//!    design's settling time times [`SETTLE_ALLOWANCE`];
+//!    controller must come within the spin-up profile's settle tolerance of its final
+//!    speed by the design's settling time times [`SETTLE_ALLOWANCE`], stay within
+//!    [`STAY_BAND`] times it, and end
+//!    within [`STEADY_ERROR_LIMIT`] of the target (state feedback without integral
+//!    action holds the wheel below it by the friction the design leaves out);
 //! 7. watchdog: with a [`SELFTEST_WATCHDOG_MS`] watchdog configured, the host goes
 //!    quiet after a spin-up; the device must report the expiry within
 //!    [`WATCHDOG_SLACK_MS`] of the timeout and stop;
@@ -84,8 +89,8 @@ pub const OFFSET_WINDOW_S: f64 = 0.25;
 /// Largest current-sensor offset with the bridge off, A (eight of the board's
 /// 6.53 mA counts; the paper's motor draws 0.26 A from rest under [`PULSE_V`]).
 pub const OFFSET_LIMIT_A: f64 = 0.05;
-/// Pings whose round trip is timed.
-pub const PINGS: usize = 10;
+/// Status requests whose round trip is timed.
+pub const ROUND_TRIPS: usize = 10;
 /// Largest median round trip, ms of wall time (a USB CDC link answers within a few).
 pub const ROUND_TRIP_LIMIT_MS: f64 = 50.0;
 /// The open-loop pulse's voltage, V: the largest the device allows.
@@ -115,6 +120,13 @@ pub const CLOSED_LOOP_SPEED_RAD_S: f64 = 100.0;
 /// The design's settling time times this is the most the step may take to settle:
 /// the design's model leaves out the speed estimator's lag and the friction.
 pub const SETTLE_ALLOWANCE: f64 = 1.5;
+/// Once settled, the speed (averaged over [`SMOOTH_S`]) stays within this many
+/// times the tolerance of its final value.
+pub const STAY_BAND: f64 = 2.0;
+/// The closed-loop check judges the speed averaged over this long, s.
+pub const SMOOTH_S: f64 = 0.01;
+/// Largest steady-state error of the closed-loop step, as a fraction of its target.
+pub const STEADY_ERROR_LIMIT: f64 = 0.1;
 /// How long after the settling time the speed must stay in the tolerance, s.
 pub const SETTLE_HOLD_S: f64 = 0.1;
 /// The watchdog timeout configured for the watchdog check, ms (the rest of the
@@ -179,9 +191,7 @@ pub fn handshake_failed(error: &SessionError) -> Report {
             ));
             checks.push(Check::fail(
                 "fingerprint",
-                format!(
-                    "device {device_fingerprint:#010x}, host {host_fingerprint:#010x}"
-                ),
+                format!("device {device_fingerprint:#010x}, host {host_fingerprint:#010x}"),
                 "firmware and host built from different message definitions",
                 "flash the firmware built from this host's release",
             ));
@@ -252,7 +262,11 @@ impl Bench<'_> {
 
     /// Receives until the device enters one of `phases` (by its phase events) or `s`
     /// seconds of device time passed; the phase entered, if any.
-    async fn run_until(&mut self, phases: &[Phase], s: f64) -> Result<Option<Phase>, SelftestError> {
+    async fn run_until(
+        &mut self,
+        phases: &[Phase],
+        s: f64,
+    ) -> Result<Option<Phase>, SelftestError> {
         let until = self.session.device_time_us() + (s * 1e6) as u64;
         let mut seen = self.events.len();
         loop {
@@ -349,22 +363,46 @@ pub async fn run(
         ),
         Check::pass("fingerprint", format!("{SCHEMA_FINGERPRINT:#010x}")),
     ];
-    let stopped_by = sequence(&mut b, params, options, &base, ts, &mut checks).await?;
+    let stopped = sequence(&mut b, params, options, &base, ts, &mut checks).await?;
     // Leave the device at rest in Idle, with the experiments' configuration.
     b.session.set_quiet(false);
     let _ = b.session.command(HostMessage::Stop).await;
     b.session.ensure_idle(Duration::from_secs(10)).await?;
     b.session
-        .configure(device_config(params, &options.controller, &info.facts(), 1)?)
+        .configure(device_config(
+            params,
+            &options.controller,
+            &info.facts(),
+            1,
+        )?)
         .await?;
-    Ok(Report::new(checks, stopped_by.unwrap_or("")))
+    // The identification last, the device at rest: the link is not read meanwhile.
+    match stopped {
+        Stopped::Early(why) => Ok(Report::new(checks, why)),
+        Stopped::Never { motor_at } => {
+            let motor = check_motor(&b.samples, ts, params, &options.controller);
+            checks.insert(motor_at, motor);
+            Ok(Report::new(checks, ""))
+        }
+    }
 }
 
 /// A spin-up ramp fast enough to be a step (the reference reaches the closed-loop
 /// speed within one tick).
 const STEP_RAMP_RAD_S2: f64 = 1e6;
 
-/// The steps; returns why the sequence stopped early, if it did.
+/// How the sequence ended.
+enum Stopped {
+    /// Early, for this reason.
+    Early(&'static str),
+    /// After every step; the motor-parameter check goes in at this index.
+    Never {
+        /// Where the motor-parameter check goes in the report.
+        motor_at: usize,
+    },
+}
+
+/// The steps, up to the identification.
 async fn sequence(
     b: &mut Bench<'_>,
     params: &Params,
@@ -372,26 +410,32 @@ async fn sequence(
     base: &Config,
     ts: f64,
     checks: &mut Vec<Check>,
-) -> Result<Option<&'static str>, SelftestError> {
+) -> Result<Stopped, SelftestError> {
     // 1. The link: a burst at the full rate (also the offset's window) and pings.
     let n0 = b.samples.len();
     b.gaps = SampleGaps::new(1);
     b.run_for(OFFSET_WINDOW_S).await?;
     let rest: Vec<Sample> = b.samples[n0..].to_vec();
-    let burst = check_burst(&b.gaps, rest.len(), u64::from(b.session.counters().rejected()));
+    let burst = check_burst(
+        &b.gaps,
+        rest.len(),
+        u64::from(b.session.counters().rejected()),
+    );
     let burst_failed = burst.status == Status::Fail;
     checks.push(burst);
-    let mut trips = Vec::with_capacity(PINGS);
-    for nonce in 0..PINGS as u32 {
+    let mut trips = Vec::with_capacity(ROUND_TRIPS);
+    for _ in 0..ROUND_TRIPS {
         let t = Instant::now();
-        b.session.request(HostMessage::Ping { nonce }).await?;
+        b.session.status().await?;
         trips.push(t.elapsed().as_secs_f64() * 1e3);
     }
     let rtt = check_round_trip(&mut trips);
     let rtt_failed = rtt.status == Status::Fail;
     checks.push(rtt);
     if burst_failed || rtt_failed {
-        return Ok(Some("the link is not sound: every later check reads its telemetry"));
+        return Ok(Stopped::Early(
+            "the link is not sound: every later check reads its telemetry",
+        ));
     }
 
     // 2. The current sensor at rest.
@@ -400,7 +444,7 @@ async fn sequence(
     let offset_failed = offset.status == Status::Fail;
     checks.push(offset);
     if offset_failed {
-        return Ok(Some(
+        return Ok(Stopped::Early(
             "the current sensor's zero is off: the current's sign and every later check read it",
         ));
     }
@@ -429,7 +473,7 @@ async fn sequence(
     checks.push(sign);
     checks.push(direction);
     if signs_failed {
-        return Ok(Some(
+        return Ok(Stopped::Early(
             "a sensor or the motor is reversed: closed loop would run away",
         ));
     }
@@ -437,7 +481,7 @@ async fn sequence(
     let cpr_failed = cpr.status == Status::Fail;
     checks.push(cpr);
     if cpr_failed {
-        return Ok(Some(
+        return Ok(Stopped::Early(
             "the speed scale is wrong: closed loop would run at another speed than commanded",
         ));
     }
@@ -445,8 +489,9 @@ async fn sequence(
     // loop starts from rest.
     b.run_for(0.3).await?;
 
-    // 4. The motor's parameters from what was recorded so far.
-    checks.push(check_motor(&b.samples, ts, params, &options.controller));
+    // 4. The motor's parameters: identified at the end, on every sample (the pulse
+    // alone leaves L and b loose), reported here.
+    let motor_at = checks.len();
 
     // 5. Closed loop: a step to the closed-loop speed.
     let design_settle = design_settling_s(params, &options.controller, ts, base)?;
@@ -460,7 +505,8 @@ async fn sequence(
     });
     b.command(spin.clone()).await?;
     let limit_s = design_settle.map_or(1.0, |d| d * SETTLE_ALLOWANCE);
-    b.run_for(limit_s + SETTLE_HOLD_S).await?;
+    // The samples of the lead a mock runs ahead, the limit and the hold after it.
+    b.run_for(0.1 + limit_s + SETTLE_HOLD_S).await?;
     let step: Vec<Sample> = b.samples[n2..].to_vec();
     checks.push(check_closed_loop(&step, tol, design_settle, ts));
     b.command(HostMessage::Stop).await?;
@@ -496,7 +542,7 @@ async fn sequence(
             .any(|s| s.phase == Phase::Fault && (s.speed_rad_s as f64).abs() < REST_SPEED_RAD_S);
     }
     checks.push(check_estop(&b.samples[n4..]));
-    Ok(None)
+    Ok(Stopped::Never { motor_at })
 }
 
 fn check_burst(gaps: &SampleGaps, samples: usize, rejected: u64) -> Check {
@@ -523,7 +569,7 @@ fn check_round_trip(trips_ms: &mut [f64]) -> Check {
     let median = trips_ms[trips_ms.len() / 2];
     let worst = trips_ms[trips_ms.len() - 1];
     let detail = format!(
-        "median {median:.2} ms, worst {worst:.2} ms over {} pings",
+        "median {median:.2} ms, worst {worst:.2} ms over {} status requests",
         trips_ms.len()
     );
     if median <= ROUND_TRIP_LIMIT_MS {
@@ -777,7 +823,8 @@ fn check_motor(samples: &[Sample], ts: f64, params: &Params, controller: &Contro
     let fit = Series::from_records("selftest", records, Some(ts)).and_then(|series| {
         let data = Dataset {
             series: vec![series],
-        };
+        }
+        .with_current_limit(params.bench.supply_current_limit_a);
         identify::identify(
             &data,
             &identify::Options {
@@ -814,6 +861,13 @@ fn check_motor(samples: &[Sample], ts: f64, params: &Params, controller: &Contro
             undetermined.push(p.symbol());
             continue;
         }
+        if p == Param::L {
+            // Reported, not judged: with L/R near the sample time the current
+            // settles within a sample or two and the fit biases L (the healthy
+            // mock's comes out 15 to 25 % high).
+            parts.push(format!("L {:.3}x (not judged)", est.value / file));
+            continue;
+        }
         let rel = est.value / file;
         parts.push(format!("{} {:.3}x", p.symbol(), rel));
         let mut m = params.motor;
@@ -824,7 +878,8 @@ fn check_motor(samples: &[Sample], ts: f64, params: &Params, controller: &Contro
                 .map(|(a, b)| ((a - b) / b).abs())
                 .fold(0.0, f64::max)
         });
-        if let Some(moved) = moved.filter(|m| *m > GAIN_CHANGE_LIMIT) {
+        let differs = est.ci95.is_none_or(|[lo, hi]| file < lo || file > hi);
+        if let Some(moved) = moved.filter(|m| *m > GAIN_CHANGE_LIMIT && differs) {
             named.push(format!(
                 "{} = {:.4e} {} is {:.2}x the robot file's {:.4e} (moves a gain by {:.0} %)",
                 p.symbol(),
@@ -907,23 +962,53 @@ fn design_settling_s(
 
 /// The closed-loop check: when the step's speed last left the tolerance.
 fn check_closed_loop(step: &[Sample], tol: f64, design_s: Option<f64>, ts: f64) -> Check {
-    let Some(first) = step.first() else {
+    // The step starts at the first sample out of Idle (a mock running ahead of the
+    // host sends samples from before the command took effect).
+    let Some(start) = step.iter().position(|s| s.phase != Phase::Idle) else {
         return Check::fail(
             "closed_loop",
-            "no telemetry during the step",
-            "the device sent nothing while spinning up",
-            "check the link",
+            "no telemetry of the step",
+            "the device did not start the spin-up",
+            "check the device's status (`hopbench status`)",
         );
     };
-    let t0 = first.time_us;
+    let step = &step[start..];
+    let t0 = step[0].time_us;
     let target = CLOSED_LOOP_SPEED_RAD_S;
-    let last_out = step
+    // The speed averaged over SMOOTH_S: the estimator's counts and the current
+    // noise's effect on the voltage filtered, the step's dynamics kept.
+    let n = ((SMOOTH_S / ts).round() as usize).max(1);
+    let smooth: Vec<(u64, f64)> = step
+        .windows(n.min(step.len()))
+        .map(|w| {
+            let m = mean(w.iter().map(|s| s.speed_rad_s as f64)).unwrap_or(0.0);
+            (w[w.len() - 1].time_us, m)
+        })
+        .collect();
+    let t_end = step[step.len() - 1].time_us;
+    let hold_us = (SETTLE_HOLD_S * 1e6) as u64;
+    let final_speed = mean(
+        step.iter()
+            .filter(|s| s.time_us + hold_us >= t_end)
+            .map(|s| s.speed_rad_s as f64),
+    )
+    .unwrap_or(0.0);
+    // Settled: the first time within the tolerance of the final speed; from then on
+    // within STAY_BAND times the tolerance (the friction the design leaves out makes
+    // the speed drift by about the tolerance).
+    let entered = smooth
         .iter()
-        .rev()
-        .find(|s| ((s.speed_rad_s as f64) - target).abs() > tol);
-    let settled_s = last_out.map_or(0.0, |s| (s.time_us - t0) as f64 * 1e-6 + ts);
-    let span_s = (step[step.len() - 1].time_us - t0) as f64 * 1e-6;
-    let final_speed = step[step.len() - 1].speed_rad_s;
+        .position(|(_, w)| (w - final_speed).abs() <= tol);
+    let settled_s = entered.map_or(f64::INFINITY, |k| (smooth[k].0 - t0) as f64 * 1e-6);
+    let worst_after = entered.map_or(f64::INFINITY, |k| {
+        smooth[k..]
+            .iter()
+            .map(|(_, w)| (w - final_speed).abs())
+            .fold(0.0, f64::max)
+    });
+    let stays = worst_after <= STAY_BAND * tol;
+    let span_s = (t_end - t0) as f64 * 1e-6;
+    let error = (final_speed - target) / target;
     let Some(design_s) = design_s else {
         return Check::skipped(
             "closed_loop",
@@ -932,13 +1017,20 @@ fn check_closed_loop(step: &[Sample], tol: f64, design_s: Option<f64>, ts: f64) 
     };
     let limit = design_s * SETTLE_ALLOWANCE;
     let detail = format!(
-        "step to {target:.0} rad/s: within ±{tol} rad/s after {:.0} ms (design {:.0} ms, \
-         limit {:.0} ms), {final_speed:.1} rad/s at the end",
+        "step to {target:.0} rad/s: within ±{tol} rad/s of its final {final_speed:.1} rad/s \
+         ({:+.1} %) after {:.0} ms (design {:.0} ms, limit {:.0} ms), then at most {:.1} \
+         rad/s off it",
+        error * 100.0,
         settled_s * 1e3,
         design_s * 1e3,
-        limit * 1e3
+        limit * 1e3,
+        worst_after
     );
-    if settled_s <= limit && span_s - settled_s >= SETTLE_HOLD_S * 0.9 {
+    if settled_s <= limit
+        && stays
+        && span_s - settled_s >= SETTLE_HOLD_S
+        && error.abs() <= STEADY_ERROR_LIMIT
+    {
         Check::pass("closed_loop", detail)
     } else {
         Check::fail(

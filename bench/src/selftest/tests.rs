@@ -16,13 +16,35 @@ fn pulse(first_current_a: f64, peak_speed_rad_s: f64) -> PulseView {
 fn the_signs_of_current_and_speed_name_the_reversed_part() {
     let cases = [
         (0.2, 30.0, Status::Pass, Status::Pass, None),
-        (0.2, -30.0, Status::Pass, Status::Fail, Some("encoder channels")),
-        (-0.2, 30.0, Status::Fail, Status::Pass, Some("current sensor reversed")),
-        (-0.2, -30.0, Status::Fail, Status::Fail, Some("motor leads swapped")),
+        (
+            0.2,
+            -30.0,
+            Status::Pass,
+            Status::Fail,
+            Some("encoder channels"),
+        ),
+        (
+            -0.2,
+            30.0,
+            Status::Fail,
+            Status::Pass,
+            Some("current sensor reversed"),
+        ),
+        (
+            -0.2,
+            -30.0,
+            Status::Fail,
+            Status::Fail,
+            Some("motor leads swapped"),
+        ),
     ];
     for (i, w, want_sign, want_dir, cause) in cases {
         let (sign, dir) = check_signs(&pulse(i, w), &[], true);
-        assert_eq!((sign.status, dir.status), (want_sign, want_dir), "{i} A, {w} rad/s");
+        assert_eq!(
+            (sign.status, dir.status),
+            (want_sign, want_dir),
+            "{i} A, {w} rad/s"
+        );
         if let Some(cause) = cause {
             let named = [&sign, &dir]
                 .iter()
@@ -42,7 +64,11 @@ fn the_signs_of_current_and_speed_name_the_reversed_part() {
     let (sign, _) = check_signs(&pulse(0.2, 30.0), &[(FaultCode::Overcurrent, 9.0)], true);
     assert!(sign.cause.unwrap().contains("overcurrent"));
     // The reverse-motion trip is noted, the cause still the wiring's.
-    let (_, dir) = check_signs(&pulse(0.2, -12.0), &[(FaultCode::ReverseMotion, -12.0)], true);
+    let (_, dir) = check_signs(
+        &pulse(0.2, -12.0),
+        &[(FaultCode::ReverseMotion, -12.0)],
+        true,
+    );
     assert!(dir.detail.contains("reverse-motion trip"), "{}", dir.detail);
     assert!(dir.cause.unwrap().contains("encoder channels"));
     // A pulse that never ended is the firmware's fault.
@@ -64,7 +90,10 @@ fn the_counts_per_revolution_follow_the_back_emf_speed() {
         last_current_a: i,
         last_voltage_v: u,
     };
-    assert_eq!(check_counts_per_rev(&view(emf), &motor, 1024).status, Status::Pass);
+    assert_eq!(
+        check_counts_per_rev(&view(emf), &motor, 1024).status,
+        Status::Pass
+    );
     assert_eq!(
         check_counts_per_rev(&view(emf / 1.2), &motor, 1024).status,
         Status::Pass,
@@ -82,7 +111,10 @@ fn the_offset_and_the_round_trip_have_their_limits() {
     assert_eq!(check_offset(0.01).status, Status::Pass);
     assert_eq!(check_offset(-OFFSET_LIMIT_A * 1.01).status, Status::Fail);
     assert_eq!(check_round_trip(&mut [0.1, 0.2, 80.0]).status, Status::Pass);
-    assert_eq!(check_round_trip(&mut [60.0, 70.0, 0.1]).status, Status::Fail);
+    assert_eq!(
+        check_round_trip(&mut [60.0, 70.0, 0.1]).status,
+        Status::Fail
+    );
 }
 
 fn event(time_us: u64, kind: EventKind) -> Event {
@@ -113,12 +145,20 @@ fn the_watchdog_must_expire_on_time_and_stop() {
         )
     };
     let on_time = 1_000 + u64::from(SELFTEST_WATCHDOG_MS) * 1000;
-    let ok = [spin, event(on_time, EventKind::WatchdogExpired), stop(on_time)];
+    let ok = [
+        spin,
+        event(on_time, EventKind::WatchdogExpired),
+        stop(on_time),
+    ];
     assert_eq!(check_watchdog(&ok, ts).status, Status::Pass);
     let late = on_time + (WATCHDOG_SLACK_MS + 1) * 1000;
     let slow = [spin, event(late, EventKind::WatchdogExpired), stop(late)];
     assert_eq!(check_watchdog(&slow, ts).status, Status::Fail);
-    let early = [spin, event(on_time - 2000, EventKind::WatchdogExpired), stop(on_time)];
+    let early = [
+        spin,
+        event(on_time - 2000, EventKind::WatchdogExpired),
+        stop(on_time),
+    ];
     assert_eq!(check_watchdog(&early, ts).status, Status::Fail);
     let never = check_watchdog(&[spin], ts);
     assert!(never.detail.contains("no expiry"));

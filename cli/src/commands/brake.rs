@@ -155,7 +155,7 @@ fn spec_of(args: &Args, params: &Params) -> anyhow::Result<ExperimentSpec> {
 /// Runs the command.
 pub fn run(args: Args, global: &Global) -> anyhow::Result<ExitCode> {
     let mut params = Params::load_or_default(global.robot.as_deref())?;
-    args.mock.apply_seed(&mut params);
+    args.mock.apply(&mut params)?;
     let spec = spec_of(&args, &params)?;
     if !(args.link_timeout.is_finite() && args.link_timeout > 0.0) {
         bail!("--link-timeout must be a positive number of seconds");

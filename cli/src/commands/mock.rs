@@ -56,6 +56,59 @@ pub struct MockArgs {
     /// Claim this schema fingerprint in the HelloAck, hex (to test a mismatch).
     #[arg(long, value_name = "HEX", value_parser = parse_hex_u32)]
     pub advertise_fingerprint: Option<u32>,
+    /// Wiring faults of the simulated bench.
+    #[command(flatten)]
+    pub wiring: WiringArgs,
+}
+
+/// Wiring and sensor faults of the simulated bench: the `[mock]` table's fields of
+/// the same names, which they replace (what `hopbench selftest` must find). A wrong
+/// encoder figure is the robot file's `[bench] encoder_counts_per_rev` instead.
+#[derive(Debug, Clone, Default, clap::Args)]
+#[command(next_help_heading = "Mock wiring faults")]
+pub struct WiringArgs {
+    /// Encoder channels A and B swapped: the count runs backwards.
+    #[arg(long)]
+    pub encoder_swapped: bool,
+    /// The motor's leads swapped at the bridge (the current sensor on its lead with
+    /// them): the wheel turns backwards under a forward voltage.
+    #[arg(long)]
+    pub motor_leads_swapped: bool,
+    /// The current sensor fitted the wrong way round.
+    #[arg(long)]
+    pub current_sensor_reversed: bool,
+    /// Residual offset of the current sensor, A (`[mock] current_offset_a`).
+    #[arg(long, value_name = "A", allow_negative_numbers = true)]
+    pub current_offset: Option<f64>,
+    /// The simulated motor's K is the robot file's times this.
+    #[arg(long, value_name = "F")]
+    pub emf_constant_factor: Option<f64>,
+    /// The simulated motor's R is the robot file's times this.
+    #[arg(long, value_name = "F")]
+    pub resistance_factor: Option<f64>,
+}
+
+impl WiringArgs {
+    /// Sets the faults given in the robot parameters' `[mock]` table (creating it
+    /// with the defaults if there is none) and checks the result.
+    pub fn apply(&self, params: &mut Params) -> anyhow::Result<()> {
+        let mock = params.mock.get_or_insert_with(Default::default);
+        mock.encoder_swapped |= self.encoder_swapped;
+        mock.motor_leads_swapped |= self.motor_leads_swapped;
+        mock.current_sensor_reversed |= self.current_sensor_reversed;
+        if let Some(a) = self.current_offset {
+            mock.current_offset_a = a;
+        }
+        if let Some(f) = self.emf_constant_factor {
+            mock.emf_constant_factor = f;
+        }
+        if let Some(f) = self.resistance_factor {
+            mock.resistance_factor = f;
+        }
+        mock.validate()
+            .context("a mock wiring option is out of range")?;
+        Ok(())
+    }
 }
 
 fn parse_hex_u32(s: &str) -> Result<u32, String> {
@@ -95,6 +148,12 @@ impl MockArgs {
             params.set_mock_seed(seed);
         }
     }
+
+    /// Sets `--seed` and the wiring faults in the robot parameters' `[mock]` table.
+    pub fn apply(&self, params: &mut Params) -> anyhow::Result<()> {
+        self.apply_seed(params);
+        self.wiring.apply(params)
+    }
 }
 
 /// Arguments of `hopbench mock`.
@@ -121,7 +180,7 @@ pub fn run(args: Args, global: &Global) -> anyhow::Result<ExitCode> {
         );
     }
     let mut params = Params::load_or_default(global.robot.as_deref())?;
-    args.mock.apply_seed(&mut params);
+    args.mock.apply(&mut params)?;
     let options = args.mock.options()?;
     let device = MockDevice::new(&params, options)?;
     let rt = tokio::runtime::Builder::new_current_thread()

@@ -21,6 +21,7 @@ pub mod jobs;
 pub mod mock;
 pub mod plan;
 pub mod replay;
+pub mod selftest;
 pub mod status;
 pub mod submit;
 pub mod traverse;
@@ -60,6 +61,8 @@ pub enum Command {
     Devices(devices::Args),
     /// Identify the motor parameters J, b, K, L, R from recordings.
     Identify(identify::Args),
+    /// Check a bench's wiring and sensors, open loop first, before the first brake.
+    Selftest(selftest::Args),
     /// Design the speed controller: discrete model, K, G, poles, simulated step.
     Design(design::Args),
     /// Predict a hop from a braking response (or sweep the braking torque).
@@ -97,6 +100,7 @@ pub fn main() -> anyhow::Result<ExitCode> {
         Command::Mock(args) => mock::run(args, &cli.global),
         Command::Devices(args) => devices::run(args, &cli.global),
         Command::Identify(args) => identify::run(args, &cli.global),
+        Command::Selftest(args) => selftest::run(args, &cli.global),
         Command::Design(args) => design::run(args, &cli.global),
         Command::Hop(args) => hop::run(args, &cli.global),
         Command::Plan(args) => plan::run(args, &cli.global),
