@@ -10,4 +10,5 @@ mod recording;
 mod replay;
 mod replay_damaged;
 mod sample;
+mod selftest;
 mod traverse;
