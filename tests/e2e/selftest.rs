@@ -77,8 +77,7 @@ fn the_healthy_mock_passes_every_check_and_is_recorded() {
     }
     // The report is written beside the recording, as printed.
     let written: Value =
-        serde_json::from_str(&std::fs::read_to_string(out.join("selftest.json")).unwrap())
-            .unwrap();
+        serde_json::from_str(&std::fs::read_to_string(out.join("selftest.json")).unwrap()).unwrap();
     assert_eq!(written, report);
     // The recording is an experiment recording: identify reads it.
     let mcap = out.join("selftest.mcap");
@@ -104,7 +103,10 @@ fn swapped_motor_leads_are_named() {
     assert_eq!(code, 1);
     for name in ["current_sign", "direction"] {
         assert_eq!(status(&report, name), "fail", "{name}");
-        assert!(cause(&report, name).contains("motor leads swapped"), "{name}");
+        assert!(
+            cause(&report, name).contains("motor leads swapped"),
+            "{name}"
+        );
     }
     skipped_after(&report, "direction");
 }
@@ -141,7 +143,15 @@ fn a_wrong_counts_per_revolution_figure_in_the_robot_file_is_found_with_the_righ
     assert_eq!(status(&report, "direction"), "pass");
     assert_eq!(status(&report, "counts_per_rev"), "fail");
     let c = cause(&report, "counts_per_rev");
-    assert!(c.contains("about 1024") && c.contains("2048"), "{c}");
+    assert!(c.contains("not the 2048"), "{c}");
+    // The encoder's figure, measured through the back-emf: the mock's 1024 within 5 %.
+    let about: f64 = c
+        .split("about ")
+        .nth(1)
+        .and_then(|rest| rest.split_whitespace().next())
+        .and_then(|n| n.parse().ok())
+        .unwrap_or_else(|| panic!("no figure in {c}"));
+    assert!((about - 1024.0).abs() < 0.05 * 1024.0, "{c}");
     skipped_after(&report, "counts_per_rev");
 }
 
@@ -181,7 +191,13 @@ fn wiring_faults_are_read_from_the_mock_table_and_unknown_keys_refused() {
         &dir,
         &format!("{}\n[mock]\nencoder_swaped = true\n", default_robot()),
     );
-    let o = run(&["selftest", "--device", "mock", "--robot", bad.to_str().unwrap()]);
+    let o = run(&[
+        "selftest",
+        "--device",
+        "mock",
+        "--robot",
+        bad.to_str().unwrap(),
+    ]);
     assert_eq!(o.status.code(), Some(2));
     assert!(stderr(&o).contains("encoder_swaped"), "{}", stderr(&o));
 

@@ -102,7 +102,13 @@ fn the_counts_per_revolution_follow_the_back_emf_speed() {
     // A figure twice the encoder's halves every speed.
     let c = check_counts_per_rev(&view(emf / 2.0), &motor, 2048);
     assert_eq!(c.status, Status::Fail);
-    assert!(c.cause.unwrap().contains("about 1024"), "{:?}", c.detail);
+    assert!(
+        c.cause
+            .unwrap()
+            .contains("about 1024 per revolution, not the 2048"),
+        "{:?}",
+        c.detail
+    );
     assert!(c.fix.unwrap().contains("encoder_counts_per_rev"));
 }
 
