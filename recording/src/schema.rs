@@ -51,7 +51,7 @@ pub struct TelemetryRecord {
     pub voltage_v: f32,
     /// Speed reference, rad/s.
     pub reference_rad_s: f32,
-    /// Phase name: idle, spin_up, hold, brake, stopping, fault.
+    /// Phase name: idle, spin_up, hold, brake, stopping, fault, open_loop.
     #[serde(with = "phase_name")]
     pub phase: Phase,
 }
@@ -76,7 +76,7 @@ pub mod phase_name {
         Phase::from_name(&name).ok_or_else(|| {
             serde::de::Error::unknown_variant(
                 &name,
-                &["idle", "spin_up", "hold", "brake", "stopping", "fault"],
+                &["idle", "spin_up", "hold", "brake", "stopping", "fault", "open_loop"],
             )
         })
     }
@@ -124,7 +124,7 @@ pub enum EventKindRecord {
     /// A device safety trip.
     Fault {
         /// Fault code in snake case (overspeed, overcurrent, stall, supply, sensor,
-        /// emergency_stop).
+        /// emergency_stop, reverse_motion).
         code: String,
         /// Offending measurement.
         value: f32,

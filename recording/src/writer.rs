@@ -40,7 +40,7 @@ pub const JSON_SCHEMA_TELEMETRY: &str = r#"{
     "current_a": {"type": "number", "description": "measured motor current, A"},
     "voltage_v": {"type": "number", "description": "voltage applied to the motor, V (negative when braking by inversion)"},
     "reference_rad_s": {"type": "number", "description": "speed reference, rad/s"},
-    "phase": {"type": "string", "enum": ["idle", "spin_up", "hold", "brake", "stopping", "fault"], "description": "phase at the tick"}
+    "phase": {"type": "string", "enum": ["idle", "spin_up", "hold", "brake", "stopping", "fault", "open_loop"], "description": "phase at the tick"}
   },
   "required": ["index", "time_us", "speed_rad_s", "current_a", "voltage_v", "reference_rad_s", "phase"]
 }"#;
@@ -57,7 +57,7 @@ pub const JSON_SCHEMA_EVENT: &str = r#"{
     "kind": {"type": "string", "enum": ["phase_change", "fault", "settled", "watchdog_expired", "fault_cleared", "nack"]},
     "from": {"type": "string", "description": "phase_change: phase left"},
     "to": {"type": "string", "description": "phase_change: phase entered"},
-    "code": {"type": "string", "enum": ["overspeed", "overcurrent", "stall", "supply", "sensor", "emergency_stop"], "description": "fault: which check tripped"},
+    "code": {"type": "string", "enum": ["overspeed", "overcurrent", "stall", "supply", "sensor", "emergency_stop", "reverse_motion"], "description": "fault: which check tripped"},
     "value": {"type": "number", "description": "fault: the offending measurement (rad/s, A or V per code)"},
     "speed_rad_s": {"type": "number", "description": "settled: speed when settled, rad/s"},
     "request": {"type": "string", "description": "nack: the refused request"},
