@@ -482,6 +482,32 @@ mod tests {
     }
 
     #[test]
+    fn the_wiring_faults_are_mock_fields_and_checked() {
+        let text = format!(
+            "{DEFAULT_TOML}\n[mock]\nencoder_swapped = true\nmotor_leads_swapped = true\n\
+             current_sensor_reversed = true\nemf_constant_factor = 1.2\nresistance_factor = 0.8\n"
+        );
+        let m = Params::from_toml_str(&text, "r.toml")
+            .unwrap()
+            .mock_params();
+        assert!(m.encoder_swapped && m.motor_leads_swapped && m.current_sensor_reversed);
+        assert_eq!((m.emf_constant_factor, m.resistance_factor), (1.2, 0.8));
+        let bad = format!("{DEFAULT_TOML}\n[mock]\nresistance_factor = 20.0\n");
+        let e = Params::from_toml_str(&bad, "r.toml")
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("resistance_factor") && e.contains("0.1 and 10"),
+            "{e}"
+        );
+        let typo = format!("{DEFAULT_TOML}\n[mock]\nencoder_swaped = true\n");
+        let e = Params::from_toml_str(&typo, "r.toml")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("encoder_swaped"), "{e}");
+    }
+
+    #[test]
     fn the_mock_table_is_typed_with_defaults_for_what_it_omits() {
         let text = format!("{DEFAULT_TOML}\n[mock]\nseed = 9\ncounts_per_rev = 4096\n");
         let p = Params::from_toml_str(&text, "r.toml").unwrap();

@@ -76,7 +76,15 @@ pub mod phase_name {
         Phase::from_name(&name).ok_or_else(|| {
             serde::de::Error::unknown_variant(
                 &name,
-                &["idle", "spin_up", "hold", "brake", "stopping", "fault", "open_loop"],
+                &[
+                    "idle",
+                    "spin_up",
+                    "hold",
+                    "brake",
+                    "stopping",
+                    "fault",
+                    "open_loop",
+                ],
             )
         })
     }

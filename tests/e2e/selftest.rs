@@ -224,3 +224,22 @@ fn brake_takes_the_wiring_flags_too() {
     let text = format!("{}{}", stdout(&o), stderr(&o));
     assert!(text.contains("reverse_motion"), "{text}");
 }
+
+#[test]
+fn a_campaign_on_a_mock_with_a_swapped_encoder_trips_instead_of_running_away() {
+    let dir = scratch_dir("selftest-campaign-flag");
+    let file = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../bench/campaigns/quick.toml");
+    let out = dir.join("run");
+    let o = run(&[
+        "campaign",
+        "run",
+        file.to_str().unwrap(),
+        "--device",
+        "mock",
+        "--encoder-swapped",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    let text = format!("{}{}", stdout(&o), stderr(&o));
+    assert!(text.contains("device fault: reverse_motion"), "{text}");
+}

@@ -67,6 +67,9 @@ pub struct RunArgs {
     /// device always flies one at a time.
     #[arg(long, value_name = "N")]
     pub workers: Option<usize>,
+    /// Wiring faults of `--device mock`.
+    #[command(flatten)]
+    pub wiring: super::mock::WiringArgs,
 }
 
 /// Folder under the current one that holds campaign runs without `--out`.
@@ -136,7 +139,8 @@ fn check(args: CheckArgs, global: &Global) -> anyhow::Result<ExitCode> {
 
 fn run_campaign(args: RunArgs, global: &Global) -> anyhow::Result<ExitCode> {
     // Everything is checked before anything moves.
-    let prepared = Prepared::load(&args.file, global.robot.as_deref())?;
+    let mut prepared = Prepared::load(&args.file, global.robot.as_deref())?;
+    args.wiring.apply(&mut prepared.params)?;
     let out = match (&args.out, args.resume) {
         (Some(out), _) => out.clone(),
         (None, false) => PathBuf::from(RUNS_DIR).join(format!(

@@ -32,6 +32,9 @@ pub struct Args {
     /// Serve the Foxglove live view on this loopback address (e.g. 127.0.0.1:8765).
     #[arg(long, value_name = "ADDR")]
     pub foxglove: Option<SocketAddr>,
+    /// Wiring faults of `--device mock`.
+    #[command(flatten)]
+    pub wiring: super::mock::WiringArgs,
 }
 
 /// How clients find the daemon.
@@ -96,7 +99,9 @@ pub fn run(args: Args, global: &Global) -> anyhow::Result<ExitCode> {
         .context("cannot start the async runtime")?;
     let mock: Option<hopbench_daemon::device::MockOpener> = match args.device {
         DeviceSpec::Mock => {
-            let params = hopbench_model::params::Params::load_or_default(global.robot.as_deref())?;
+            let mut params =
+                hopbench_model::params::Params::load_or_default(global.robot.as_deref())?;
+            args.wiring.apply(&mut params)?;
             Some(Box::new(move || {
                 hopbench_sim::spawn_in_process(
                     &params,

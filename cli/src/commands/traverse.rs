@@ -51,11 +51,15 @@ pub struct Args {
     /// Print the traverse as JSON.
     #[arg(long)]
     pub json: bool,
+    /// Wiring faults of `--device mock`.
+    #[command(flatten)]
+    pub wiring: super::mock::WiringArgs,
 }
 
 /// Flies the traverse and prints each hop.
 pub fn run(args: Args, global: &Global) -> anyhow::Result<ExitCode> {
-    let params = Params::load_or_default(global.robot.as_deref())?;
+    let mut params = Params::load_or_default(global.robot.as_deref())?;
+    args.wiring.apply(&mut params)?;
     let out = args.out.clone().unwrap_or_else(|| {
         PathBuf::from("traverses").join(format!("{}m_{:+}deg", args.distance, args.slope))
     });
