@@ -43,7 +43,7 @@
 //! check stops the sequence: closed loop on a reversed sensor or a wrong speed scale
 //! is the runaway the self-test is there to prevent. A motor that differs from its
 //! robot file does not: its closed loop is still safe, only its gains are off.
-//! In device time the whole sequence takes about three seconds.
+//! In device time the whole sequence takes about 2.6 s (5108 samples on the mock).
 
 pub mod report;
 
