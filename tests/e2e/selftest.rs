@@ -243,3 +243,18 @@ fn a_campaign_on_a_mock_with_a_swapped_encoder_trips_instead_of_running_away() {
     let text = format!("{}{}", stdout(&o), stderr(&o));
     assert!(text.contains("device fault: reverse_motion"), "{text}");
 }
+
+#[test]
+fn a_device_of_another_build_fails_the_fingerprint_and_nothing_moves() {
+    let (code, report, out) = selftest(
+        "selftest-fingerprint",
+        &["--advertise-fingerprint", "12345678"],
+    );
+    assert_eq!(code, 1);
+    assert_eq!(status(&report, "fingerprint"), "fail", "{report:#}");
+    skipped_after(&report, "fingerprint");
+    assert!(
+        !out.join("selftest.mcap").exists(),
+        "no session, no recording"
+    );
+}

@@ -198,3 +198,32 @@ fn the_emergency_stop_must_bring_the_wheel_to_rest_in_time() {
     let ignored = check_estop(&[sample(0, 100.0, Phase::Hold)]);
     assert!(ignored.detail.contains("did not enter Fault"));
 }
+
+#[test]
+fn a_failed_handshake_names_the_version_or_the_fingerprint_and_skips_the_rest() {
+    let mismatch = |device_version, device_fingerprint| SessionError::VersionMismatch {
+        device_version,
+        device_fingerprint,
+        host_version: 3,
+        host_fingerprint: 0x1111_2222,
+    };
+    let r = handshake_failed(&mismatch(3, 0x3333_4444));
+    assert_eq!(r.check("handshake").unwrap().status, Status::Pass);
+    let f = r.check("fingerprint").unwrap();
+    assert_eq!(f.status, Status::Fail);
+    assert!(f.detail.contains("0x33334444"), "{}", f.detail);
+    assert_eq!(r.check("direction").unwrap().status, Status::Skipped);
+    let r = handshake_failed(&mismatch(2, 0));
+    let h = r.check("handshake").unwrap();
+    assert_eq!(h.status, Status::Fail);
+    assert!(h.detail.contains("version 2"), "{}", h.detail);
+    let r = handshake_failed(&SessionError::LinkSilent(Duration::from_secs(5)));
+    assert!(r
+        .check("handshake")
+        .unwrap()
+        .cause
+        .as_deref()
+        .unwrap()
+        .contains("Hello"));
+    assert!(!r.passed);
+}

@@ -90,8 +90,19 @@ pub struct WiringArgs {
 
 impl WiringArgs {
     /// Sets the faults given in the robot parameters' `[mock]` table (creating it
-    /// with the defaults if there is none) and checks the result.
+    /// with the defaults if there is none) and checks the result; without any, leaves
+    /// the parameters untouched.
     pub fn apply(&self, params: &mut Params) -> anyhow::Result<()> {
+        let given = self.encoder_swapped
+            || self.motor_leads_swapped
+            || self.current_sensor_reversed
+            || self.current_offset.is_some()
+            || self.emf_constant_factor.is_some()
+            || self.resistance_factor.is_some();
+        if !given {
+            // The robot parameters stay as they were (a stored robot file too).
+            return Ok(());
+        }
         let mock = params.mock.get_or_insert_with(Default::default);
         mock.encoder_swapped |= self.encoder_swapped;
         mock.motor_leads_swapped |= self.motor_leads_swapped;
