@@ -12,7 +12,7 @@ use serde::Serialize;
 
 /// The names of the host requests ([`hopbench_protocol::HostMessage::name`]) that
 /// [`FaultConfig::drop_request`] accepts.
-pub const REQUEST_NAMES: [&str; 10] = [
+pub const REQUEST_NAMES: [&str; 11] = [
     "hello",
     "ping",
     "configure",
@@ -23,6 +23,7 @@ pub const REQUEST_NAMES: [&str; 10] = [
     "heartbeat",
     "get_status",
     "clear_fault",
+    "open_loop",
 ];
 
 /// What to inject (all off by default).
@@ -323,6 +324,10 @@ mod tests {
             HostMessage::Heartbeat,
             HostMessage::GetStatus,
             HostMessage::ClearFault,
+            HostMessage::OpenLoop(hopbench_protocol::OpenLoop {
+                voltage_v: 1.0,
+                duration_ms: 1,
+            }),
         ];
         let names: Vec<&str> = every.iter().map(|m| m.name()).collect();
         assert_eq!(names, REQUEST_NAMES);

@@ -12,4 +12,5 @@ mod replay;
 mod replay_compare;
 mod replay_damaged;
 mod sample;
+mod selftest;
 mod traverse;

@@ -59,6 +59,9 @@ pub struct MockArgs {
     /// Duplicated frames, device resets and lost requests.
     #[command(flatten)]
     pub device_faults: DeviceFaultArgs,
+    /// Wiring faults of the simulated bench.
+    #[command(flatten)]
+    pub wiring: WiringArgs,
 }
 
 /// Faults of the mock beyond damaged bytes: frames sent twice, the board rebooting,
@@ -76,13 +79,74 @@ pub struct DeviceFaultArgs {
     pub reset_at_ms: Option<u64>,
     /// Lose every frame of this host request on its way to the device (e.g.
     /// `brake`; the names are the protocol's: hello, ping, configure, spin_up, brake,
-    /// stop, emergency_stop, heartbeat, get_status, clear_fault).
+    /// stop, emergency_stop, heartbeat, get_status, clear_fault, open_loop).
     #[arg(long, value_name = "REQUEST", value_parser = parse_request_name)]
     pub drop_request: Option<&'static str>,
 }
 
 fn parse_request_name(s: &str) -> Result<&'static str, String> {
     FaultConfig::request_name(s).map_err(|e| e.to_string())
+}
+
+/// Wiring and sensor faults of the simulated bench: the `[mock]` table's fields of
+/// the same names, which they replace (what `hopbench selftest` must find). A wrong
+/// encoder figure is the robot file's `[bench] encoder_counts_per_rev` instead.
+#[derive(Debug, Clone, Default, clap::Args)]
+#[command(next_help_heading = "Mock wiring faults")]
+pub struct WiringArgs {
+    /// Encoder channels A and B swapped: the count runs backwards.
+    #[arg(long)]
+    pub encoder_swapped: bool,
+    /// The motor's leads swapped at the bridge (the current sensor on its lead with
+    /// them): the wheel turns backwards under a forward voltage.
+    #[arg(long)]
+    pub motor_leads_swapped: bool,
+    /// The current sensor fitted the wrong way round.
+    #[arg(long)]
+    pub current_sensor_reversed: bool,
+    /// Residual offset of the current sensor, A (`[mock] current_offset_a`).
+    #[arg(long, value_name = "A", allow_negative_numbers = true)]
+    pub current_offset: Option<f64>,
+    /// The simulated motor's K is the robot file's times this.
+    #[arg(long, value_name = "F")]
+    pub emf_constant_factor: Option<f64>,
+    /// The simulated motor's R is the robot file's times this.
+    #[arg(long, value_name = "F")]
+    pub resistance_factor: Option<f64>,
+}
+
+impl WiringArgs {
+    /// Sets the faults given in the robot parameters' `[mock]` table (creating it
+    /// with the defaults if there is none) and checks the result; without any, leaves
+    /// the parameters untouched.
+    pub fn apply(&self, params: &mut Params) -> anyhow::Result<()> {
+        let given = self.encoder_swapped
+            || self.motor_leads_swapped
+            || self.current_sensor_reversed
+            || self.current_offset.is_some()
+            || self.emf_constant_factor.is_some()
+            || self.resistance_factor.is_some();
+        if !given {
+            // The robot parameters stay as they were (a stored robot file too).
+            return Ok(());
+        }
+        let mock = params.mock.get_or_insert_with(Default::default);
+        mock.encoder_swapped |= self.encoder_swapped;
+        mock.motor_leads_swapped |= self.motor_leads_swapped;
+        mock.current_sensor_reversed |= self.current_sensor_reversed;
+        if let Some(a) = self.current_offset {
+            mock.current_offset_a = a;
+        }
+        if let Some(f) = self.emf_constant_factor {
+            mock.emf_constant_factor = f;
+        }
+        if let Some(f) = self.resistance_factor {
+            mock.resistance_factor = f;
+        }
+        mock.validate()
+            .context("a mock wiring option is out of range")?;
+        Ok(())
+    }
 }
 
 fn parse_hex_u32(s: &str) -> Result<u32, String> {
@@ -125,6 +189,12 @@ impl MockArgs {
             params.set_mock_seed(seed);
         }
     }
+
+    /// Sets `--seed` and the wiring faults in the robot parameters' `[mock]` table.
+    pub fn apply(&self, params: &mut Params) -> anyhow::Result<()> {
+        self.apply_seed(params);
+        self.wiring.apply(params)
+    }
 }
 
 /// Arguments of `hopbench mock`.
@@ -151,7 +221,7 @@ pub fn run(args: Args, global: &Global) -> anyhow::Result<ExitCode> {
         );
     }
     let mut params = Params::load_or_default(global.robot.as_deref())?;
-    args.mock.apply_seed(&mut params);
+    args.mock.apply(&mut params)?;
     let options = args.mock.options()?;
     let device = MockDevice::new(&params, options)?;
     let rt = tokio::runtime::Builder::new_current_thread()

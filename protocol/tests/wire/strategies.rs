@@ -116,6 +116,12 @@ pub fn host_message() -> impl Strategy<Value = HostMessage> {
         Just(HostMessage::Heartbeat),
         Just(HostMessage::GetStatus),
         Just(HostMessage::ClearFault),
+        (float(), any::<u32>()).prop_map(|(voltage_v, duration_ms)| {
+            HostMessage::OpenLoop(OpenLoop {
+                voltage_v,
+                duration_ms,
+            })
+        }),
     ]
 }
 
@@ -312,6 +318,10 @@ pub fn largest_host_messages() -> std::vec::Vec<HostMessage> {
         HostMessage::Heartbeat,
         HostMessage::GetStatus,
         HostMessage::ClearFault,
+        HostMessage::OpenLoop(OpenLoop {
+            voltage_v: f32::MAX,
+            duration_ms: u32::MAX,
+        }),
     ]
 }
 
