@@ -273,7 +273,7 @@ impl LibraryExecutor {
         )
         .map_err(JobError::failed)?;
         session
-            .configure(cfg)
+            .configure_controller(cfg, ControllerSpec::DEFAULT.kind_name())
             .await
             .map_err(JobError::device_lost)?;
         std::fs::create_dir_all(&job.out_dir).map_err(|source| {

@@ -1,5 +1,16 @@
 //! The discrete state feedback `u = -K x + G r` (paper dC19) with x = [omega, i],
-//! saturated at the configured maximum voltage.
+//! saturated at the configured maximum voltage, and its integral action: the
+//! integrator state `z` (in volts) adds `ki` times the integral of the speed error,
+//! `u = -K x + G r + z`, `z' = z + ki Ts (r - omega)` ([`integrate`]).
+//!
+//! Anti-windup is conditional integration (clamping): the integrator holds its value
+//! on a tick where the voltage actually applied differs from the law's (the
+//! saturation at the configured maximum voltage, or the no-reverse rule) or where the
+//! measured current is at the supply's current limit, and the error would push it
+//! further the same way. It was chosen over back-calculation because it needs no
+//! tuning gain of its own, stops the windup on the first clipped tick (the supply
+//! limit is a hard wall here: beyond it more voltage gives no more torque), and costs
+//! one multiply-add and a few comparisons, no division, on the Cortex-M0.
 
 use hopbench_protocol::Config;
 
@@ -9,6 +20,46 @@ use hopbench_protocol::Config;
 pub fn state_feedback(config: &Config, speed_rad_s: f32, current_a: f32, reference: f32) -> f32 {
     let u = -(config.k1 * speed_rad_s + config.k2 * current_a) + config.g * reference;
     saturate(u, config.max_voltage_v)
+}
+
+/// The law's voltage with integral action before any limit: `-(k1 omega + k2 i) +
+/// g r + integral_v`.
+pub fn integral_law(
+    config: &Config,
+    integral_v: f32,
+    speed_rad_s: f32,
+    current_a: f32,
+    reference: f32,
+) -> f32 {
+    -(config.k1 * speed_rad_s + config.k2 * current_a) + config.g * reference + integral_v
+}
+
+/// The integrator after one tick: `integral_v + per_tick (reference - speed)`, where
+/// `per_tick` is `ki` times the control period, unless the actuator is at a limit in
+/// the direction of the step (see the module docs): the `applied_v` differs from the
+/// law's `wanted_v`, or the current is at `current_limit_a`. A non-finite step (no
+/// finite sensor gives one) leaves the integrator as it was.
+pub fn integrate(
+    integral_v: f32,
+    step: f32,
+    wanted_v: f32,
+    applied_v: f32,
+    current_a: f32,
+    current_limit_a: f32,
+) -> f32 {
+    let held = if step > 0.0 {
+        applied_v < wanted_v || current_a >= current_limit_a
+    } else if step < 0.0 {
+        applied_v > wanted_v || current_a <= -current_limit_a
+    } else {
+        // Zero or NaN: nothing to add.
+        true
+    };
+    if held {
+        integral_v
+    } else {
+        integral_v + step
+    }
 }
 
 /// Clamps `volts` to `±limit`; NaN (in either) becomes 0 V.
@@ -59,6 +110,37 @@ mod tests {
         assert_eq!(state_feedback(&c, f32::NAN, 0.0, 1.0), 0.0);
         assert_eq!(saturate(f32::INFINITY, 24.0), 24.0);
         assert_eq!(saturate(1.0, f32::NAN), 0.0);
+    }
+
+    #[test]
+    fn integral_law_adds_the_integrator() {
+        let c = Config {
+            k1: 0.5,
+            k2: 2.0,
+            g: 1.0,
+            ..cfg()
+        };
+        assert!((integral_law(&c, 1.5, 2.0, 0.5, 5.0) - 4.5).abs() < 1e-6);
+    }
+
+    #[test]
+    fn integrator_holds_at_a_limit_in_the_direction_of_the_step() {
+        // Free: the step is added either way.
+        assert_eq!(integrate(1.0, 0.25, 5.0, 5.0, 0.5, 2.0), 1.25);
+        assert_eq!(integrate(1.0, -0.25, 5.0, 5.0, 0.5, 2.0), 0.75);
+        // Voltage clipped high: rising is held, falling is not.
+        assert_eq!(integrate(1.0, 0.25, 30.0, 24.0, 0.5, 2.0), 1.0);
+        assert_eq!(integrate(1.0, -0.25, 30.0, 24.0, 0.5, 2.0), 0.75);
+        // Voltage clipped low (or by the no-reverse rule): falling is held.
+        assert_eq!(integrate(1.0, -0.25, -30.0, -24.0, -0.5, 2.0), 1.0);
+        assert_eq!(integrate(1.0, -0.25, -3.0, 0.0, 0.0, 2.0), 1.0);
+        assert_eq!(integrate(1.0, 0.25, -30.0, -24.0, -0.5, 2.0), 1.25);
+        // Current at the supply's limit.
+        assert_eq!(integrate(1.0, 0.25, 5.0, 5.0, 2.0, 2.0), 1.0);
+        assert_eq!(integrate(1.0, -0.25, -5.0, -5.0, -2.1, 2.0), 1.0);
+        assert_eq!(integrate(1.0, -0.25, 5.0, 5.0, 2.1, 2.0), 0.75);
+        // NaN adds nothing.
+        assert_eq!(integrate(1.0, f32::NAN, 5.0, 5.0, 0.5, 2.0), 1.0);
     }
 
     #[test]

@@ -53,12 +53,8 @@ impl Firmware {
             Watchdog::new(config.watchdog_timeout_ms, params.sample_time_us),
         );
         let resolution = core.estimator.resolution_rad_s();
-        let ctx = StepContext {
-            config,
-            limits: params.limits,
-            ts_s,
-            safety: SafetyLimits::new(&params.limits, params.counts_per_rev, ts_s, resolution),
-        };
+        let safety = SafetyLimits::new(&params.limits, params.counts_per_rev, ts_s, resolution);
+        let ctx = StepContext::new(config, params.limits, ts_s, safety);
         let timing = TickMonitor::new(params.sample_time_us);
         Self {
             params,
@@ -258,7 +254,9 @@ impl Firmware {
                     return Err(NackReason::InvalidInState);
                 }
                 validate_config(&config, &self.params)?;
-                self.ctx.config = config;
+                self.ctx =
+                    StepContext::new(config, self.ctx.limits, self.ctx.ts_s, self.ctx.safety);
+                self.core.integral_v = 0.0;
                 self.until_sample = self.ticks_to_next_sample();
                 self.configured = true;
                 self.core.watchdog =

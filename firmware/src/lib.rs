@@ -4,7 +4,8 @@
 //! - [`hardware`]: the traits the board and the mock implement.
 //! - [`params`]: device facts and the compiled-in default gains.
 //! - [`estimator`]: speed from encoder counts over a sliding window.
-//! - [`controller`]: `u = -K x + G r`, saturation, no reverse spin.
+//! - [`controller`]: `u = -K x + G r` with integral action and anti-windup,
+//!   saturation, no reverse spin.
 //! - [`profile`]: Idle -> SpinUp -> Hold -> Brake -> Idle, Stopping, Fault.
 //! - [`safety`]: overspeed, overcurrent, stall, supply and sensor checks.
 //! - [`watchdog`]: host silence, in ticks.

@@ -86,6 +86,7 @@ impl DeviceParams {
                 k1: DEFAULT_K1,
                 k2: DEFAULT_K2,
                 g: DEFAULT_G,
+                ki: 0.0,
                 sample_time_us: DEFAULT_SAMPLE_TIME_US,
                 max_speed_rad_s: max_speed,
                 max_voltage_v: MKR1000_SUPPLY_V,
@@ -116,7 +117,10 @@ pub fn validate_config(
     params: &DeviceParams,
 ) -> Result<(), hopbench_protocol::NackReason> {
     use hopbench_protocol::NackReason::{BadParameter, OutOfLimits};
-    let gains_ok = config.k1.is_finite() && config.k2.is_finite() && config.g.is_finite();
+    let gains_ok = config.k1.is_finite()
+        && config.k2.is_finite()
+        && config.g.is_finite()
+        && config.ki.is_finite();
     if !gains_ok
         || config.sample_time_us != params.sample_time_us
         || !finite_positive(config.max_speed_rad_s)

@@ -7,10 +7,21 @@
 //! safety checks (a trip latches the fault and enters Fault), run the watchdog (expiry
 //! in a moving phase starts a controlled stop), disarm when in Idle or Fault, then the
 //! profile and the controller produce the outputs.
+//!
+//! The integrator of the speed controller ([`Core::integral_v`]) follows the phases:
+//! - Idle and Fault (outputs off) reset it to 0, so every spin-up starts from 0;
+//! - SpinUp -> Hold, Hold -> Brake (ramp) and every move to Stopping hand it over
+//!   unchanged: the reference is continuous across those changes, so the voltage is
+//!   too, and the brake starts from the voltage that held omega_f (no kick);
+//! - a maximum-effort brake and the short-brake tail freeze it (the output is not the
+//!   controller's then), so a Stop during them resumes from the held value;
+//! - it integrates only while tracking, with the anti-windup of
+//!   [`crate::controller::integrate`]. The voltage-inversion brake and its no-reverse
+//!   rule are unchanged.
 
 use hopbench_protocol::{Config, EventKind, Limits, Phase};
 
-use crate::controller::{no_reverse, state_feedback};
+use crate::controller::{integral_law, integrate, no_reverse, saturate};
 use crate::estimator::{Estimate, SpeedEstimator};
 use crate::profile::{Demand, Events, Profile};
 use crate::safety::{SafetyInputs, SafetyLimits, SafetyMonitor};
@@ -52,6 +63,22 @@ pub struct StepContext {
     pub ts_s: f32,
     /// Safety thresholds derived from the device.
     pub safety: SafetyLimits,
+    /// The integral gain times the control period (`config.ki * ts_s`), V per rad/s
+    /// per tick: computed once per Configure so the tick multiplies once.
+    pub integral_per_tick: f32,
+}
+
+impl StepContext {
+    /// The context of `config` on a device with these limits, period and thresholds.
+    pub fn new(config: Config, limits: Limits, ts_s: f32, safety: SafetyLimits) -> Self {
+        Self {
+            config,
+            limits,
+            ts_s,
+            safety,
+            integral_per_tick: config.ki * ts_s,
+        }
+    }
 }
 
 /// The controller's state between ticks.
@@ -71,6 +98,8 @@ pub struct Core {
     pub estimate: Estimate,
     /// Voltage applied since the last tick, V.
     pub applied_v: f32,
+    /// The speed controller's integrator, V (see the module docs for its resets).
+    pub integral_v: f32,
 }
 
 impl Core {
@@ -84,6 +113,7 @@ impl Core {
             latched_faults: 0,
             estimate: Estimate::default(),
             applied_v: 0.0,
+            integral_v: 0.0,
         }
     }
 
@@ -148,10 +178,13 @@ pub fn control_in_place(c: &mut Core, inputs: &Inputs, ctx: &StepContext) -> (Ou
         .profile
         .advance(est.speed_rad_s, predicted, stopped, &mut events);
     let out = match demand {
-        Demand::Off => Outputs {
-            enabled: false,
-            voltage_v: 0.0,
-        },
+        Demand::Off => {
+            c.integral_v = 0.0;
+            Outputs {
+                enabled: false,
+                voltage_v: 0.0,
+            }
+        }
         Demand::ShortBrake => Outputs {
             enabled: true,
             voltage_v: 0.0,
@@ -161,10 +194,17 @@ pub fn control_in_place(c: &mut Core, inputs: &Inputs, ctx: &StepContext) -> (Ou
             voltage_v: no_reverse(-ctx.config.max_voltage_v, predicted),
         },
         Demand::Track(r) => {
-            let u = state_feedback(&ctx.config, est.speed_rad_s, inputs.current_a, r);
+            let (w, i) = (est.speed_rad_s, inputs.current_a);
+            let wanted = integral_law(&ctx.config, c.integral_v, w, i, r);
+            let u = no_reverse(saturate(wanted, ctx.config.max_voltage_v), predicted);
+            if ctx.integral_per_tick != 0.0 {
+                let step = ctx.integral_per_tick * (r - w);
+                let limit = ctx.limits.supply_current_a;
+                c.integral_v = integrate(c.integral_v, step, wanted, u, i, limit);
+            }
             Outputs {
                 enabled: true,
-                voltage_v: no_reverse(u, predicted),
+                voltage_v: u,
             }
         }
     };
@@ -187,12 +227,16 @@ mod tests {
         let p = DeviceParams::mkr1000_default();
         let ts = p.sample_time_s();
         let mut pure = Core::new(p.counts_per_rev, ts, Watchdog::new(50, p.sample_time_us));
-        let ctx = StepContext {
-            config: p.default_config,
-            limits: p.limits,
-            ts_s: ts,
-            safety: SafetyLimits::new(&p.limits, p.counts_per_rev, ts, 0.77),
+        let config = Config {
+            ki: 2.0,
+            ..p.default_config
         };
+        let ctx = StepContext::new(
+            config,
+            p.limits,
+            ts,
+            SafetyLimits::new(&p.limits, p.counts_per_rev, ts, 0.77),
+        );
         let spin = SpinUp {
             target_rad_s: 200.0,
             ramp_rad_s2: 2000.0,

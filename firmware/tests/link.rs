@@ -278,6 +278,7 @@ fn plausible_config() -> impl Strategy<Value = hopbench_protocol::Config> {
                     k1: c.k1 * f1,
                     k2: c.k2 * f2,
                     g: c.g * fg,
+                    ki: c.ki,
                     sample_time_us,
                     max_speed_rad_s: speed,
                     max_voltage_v: volts,

@@ -6,7 +6,20 @@
 //! (s- or z-plane) or derived from a 2 % settling time and an overshoot with the standard
 //! second-order mapping zeta = -ln(OS)/sqrt(pi^2 + ln^2 OS), omega_n = 4/(zeta T_s);
 //! an overshoot of 0 means critically damped (zeta = 1, a double pole at -4/T_s).
-use nalgebra::{Complex, Matrix2, RowVector2, Vector2};
+//!
+//! With integral action ([`design_integral`]) the state is augmented with the
+//! integral of the speed error, x_a = [omega, i, z], z[k+1] = z[k] + Ts (omega[k] -
+//! r[k]), and the law is u = -K x - k_z z + G r. The two dominant poles are placed as
+//! above; the third (the integrator's) on the real axis at the real part of the slower
+//! dominant pole (s3 = -zeta omega_n = -4/T_s for a settling-time target): the
+//! integral mode then decays with the same envelope as the dominant pair, so the
+//! settling time stays the target's and the added pole brings no oscillation of its
+//! own. K_a = [k1, k2, k_z] comes from Ackermann's formula on the augmented (3x3)
+//! model; G is the reference gain of dC21 for [k1, k2], which makes the nominal
+//! steady state hold z = 0: the integrator only supplies what the model leaves out
+//! (Coulomb friction, sensor offsets, a sagging supply). The device's integral gain is
+//! `ki = k_z` (V per rad), its integrator `-k_z z` in volts.
+use nalgebra::{Complex, Matrix2, Matrix3, RowVector2, RowVector3, Vector2, Vector3};
 
 /// A complex number (a pole).
 pub type C64 = Complex<f64>;
@@ -76,6 +89,10 @@ pub struct Design {
     pub settling_time_s: Option<f64>,
     /// Simulated overshoot, percent of the reference (0 when none).
     pub overshoot_pct: f64,
+    /// Integral gain k_z, V per rad (0 without integral action).
+    pub ki: f64,
+    /// The integrator's pole in the z- and s-planes (None without integral action).
+    pub integral_pole: Option<(C64, C64)>,
 }
 
 /// A simulated closed-loop step response.
@@ -212,17 +229,7 @@ pub fn design(plant: &Plant, poles: &PoleSpec, sim: &SimSpec) -> Result<Design, 
     if !(ts.is_finite() && ts > 0.0) {
         return Err(DesignError::BadSim("sample time", ts));
     }
-    let (s_poles, z_poles) = match *poles {
-        PoleSpec::Response {
-            settling_s,
-            overshoot_pct,
-        } => {
-            let s = poles_from_response(settling_s, overshoot_pct)?;
-            (s, s.map(|p| (p * ts).exp()))
-        }
-        PoleSpec::S(s) => (s, s.map(|p| (p * ts).exp())),
-        PoleSpec::Z(z) => (z.map(|p| p.ln() / ts), z),
-    };
+    let (s_poles, z_poles) = pole_pair(poles, ts)?;
     let k = ackermann(&plant.phi, &plant.gamma, z_poles)?;
     let g = reference_gain_discrete(&plant.phi, &plant.gamma, &k)?;
     let (k_continuous, g_continuous) = match plant.continuous {
@@ -249,16 +256,145 @@ pub fn design(plant: &Plant, poles: &PoleSpec, sim: &SimSpec) -> Result<Design, 
         poles_s,
         settling_time_s: resp.settling_time_s,
         overshoot_pct: resp.overshoot_pct,
+        ki: 0.0,
+        integral_pole: None,
     })
 }
 
-/// Simulates the discrete closed loop u = sat(-K x + G r) from rest with a constant
-/// reference, the voltage clamped at +/- the supply.
-pub fn simulate_step(
+/// The closed-loop s- and z-plane poles a [`PoleSpec`] asks for.
+fn pole_pair(poles: &PoleSpec, ts: f64) -> Result<([C64; 2], [C64; 2]), DesignError> {
+    Ok(match *poles {
+        PoleSpec::Response {
+            settling_s,
+            overshoot_pct,
+        } => {
+            let s = poles_from_response(settling_s, overshoot_pct)?;
+            (s, s.map(|p| (p * ts).exp()))
+        }
+        PoleSpec::S(s) => (s, s.map(|p| (p * ts).exp())),
+        PoleSpec::Z(z) => (z.map(|p| p.ln() / ts), z),
+    })
+}
+
+/// The integrator's s-plane pole for a dominant pair (see the module docs): real, at
+/// the real part of the slower dominant pole.
+pub fn integral_pole_s(dominant_s: [C64; 2]) -> f64 {
+    dominant_s[0].re.max(dominant_s[1].re)
+}
+
+/// The augmented discrete model of [`design_integral`]: Phi_a = [[Phi, 0], [Ts H, 1]],
+/// Gamma_a = [Gamma; 0], H = [1 0].
+pub fn augmented(plant: &Plant) -> (Matrix3<f64>, Vector3<f64>) {
+    let p = &plant.phi;
+    let phi = Matrix3::new(
+        p[(0, 0)],
+        p[(0, 1)],
+        0.0,
+        p[(1, 0)],
+        p[(1, 1)],
+        0.0,
+        plant.ts,
+        0.0,
+        1.0,
+    );
+    (phi, Vector3::new(plant.gamma[0], plant.gamma[1], 0.0))
+}
+
+/// Ackermann's formula for three states: K = [0 0 1] [B, M B, M^2 B]^-1 phi_d(M),
+/// placing the eigenvalues of M - B K at the dominant pair and a real pole.
+pub fn ackermann3(
+    m: &Matrix3<f64>,
+    b: &Vector3<f64>,
+    pair: [C64; 2],
+    real: f64,
+) -> Result<RowVector3<f64>, DesignError> {
+    let (a1, a0) = char_poly(pair)?;
+    // (x^2 + a1 x + a0)(x - real) = x^3 + c2 x^2 + c1 x + c0.
+    let (c2, c1, c0) = (a1 - real, a0 - a1 * real, -a0 * real);
+    let wc = Matrix3::from_columns(&[*b, m * b, m * m * b]);
+    let wc_inv = wc.try_inverse().ok_or(DesignError::Uncontrollable)?;
+    let i = Matrix3::identity();
+    let phi_d = m * m * m + m * m * c2 + m * c1 + i * c0;
+    Ok(RowVector3::new(0.0, 0.0, 1.0) * wc_inv * phi_d)
+}
+
+/// Designs the integral state feedback (see the module docs) for the plant and the
+/// dominant poles, and simulates its saturated step with the device's anti-windup.
+pub fn design_integral(
+    plant: &Plant,
+    poles: &PoleSpec,
+    sim: &SimSpec,
+) -> Result<Design, DesignError> {
+    let ts = plant.ts;
+    if !(ts.is_finite() && ts > 0.0) {
+        return Err(DesignError::BadSim("sample time", ts));
+    }
+    let (s_poles, z_poles) = pole_pair(poles, ts)?;
+    let s3 = integral_pole_s(s_poles);
+    let z3 = (s3 * ts).exp();
+    let (phi_a, gamma_a) = augmented(plant);
+    let ka = ackermann3(&phi_a, &gamma_a, z_poles, z3)?;
+    let k = RowVector2::new(ka[0], ka[1]);
+    let g = reference_gain_discrete(&plant.phi, &plant.gamma, &k)?;
+    let cl = phi_a - gamma_a * ka;
+    let ev = cl.complex_eigenvalues();
+    // The two eigenvalues nearest the placed pair, conjugate-first as `eigenvalues`.
+    let mut found: Vec<C64> = ev.iter().copied().collect();
+    found.sort_by(|a, b| {
+        let da = (a - z_poles[0]).norm().min((a - z_poles[1]).norm());
+        let db = (b - z_poles[0]).norm().min((b - z_poles[1]).norm());
+        da.total_cmp(&db)
+    });
+    let mut pair = [found[0], found[1]];
+    if pair[0].im < pair[1].im {
+        pair.swap(0, 1);
+    }
+    let third = found[2];
+    let resp = simulate_step_integral(plant, &k, g, ka[2], sim)?;
+    Ok(Design {
+        phi: plant.phi,
+        gamma: plant.gamma,
+        ts,
+        k,
+        g,
+        k_continuous: None,
+        g_continuous: None,
+        poles_z: pair,
+        poles_s: pair.map(|z| z.ln() / ts),
+        settling_time_s: resp.settling_time_s,
+        overshoot_pct: resp.overshoot_pct,
+        ki: ka[2],
+        integral_pole: Some((third, third.ln() / ts)),
+    })
+}
+
+/// [`simulate_step`] with the integrator: u = sat(-K x + G r + v_z), v_z += k_z Ts
+/// (r - omega) unless the voltage is clipped in the direction of the step (the
+/// device's conditional integration).
+pub fn simulate_step_integral(
     plant: &Plant,
     k: &RowVector2<f64>,
     g: f64,
+    ki: f64,
     sim: &SimSpec,
+) -> Result<StepResponse, DesignError> {
+    run_step(plant, sim, |x, vz, r| {
+        let wanted = -(k * x)[0] + g * r + *vz;
+        let u = wanted.clamp(-sim.supply_v, sim.supply_v);
+        let step = ki * plant.ts * (r - x[0]);
+        let held = (step > 0.0 && u < wanted) || (step < 0.0 && u > wanted);
+        if !held {
+            *vz += step;
+        }
+        u
+    })
+}
+
+/// Runs the discrete loop from rest with a constant reference and scores the step.
+fn run_step(
+    plant: &Plant,
+    sim: &SimSpec,
+    mut law: impl FnMut(&Vector2<f64>, &mut f64, f64) -> f64,
 ) -> Result<StepResponse, DesignError> {
     for (name, v) in [
         ("step", sim.step_rad_s),
@@ -272,6 +408,7 @@ pub fn simulate_step(
     let n = (sim.duration_s / plant.ts).ceil() as usize + 1;
     let r = sim.step_rad_s;
     let mut x = Vector2::zeros();
+    let mut vz = 0.0;
     let mut out = StepResponse {
         t: Vec::with_capacity(n),
         omega: Vec::with_capacity(n),
@@ -281,7 +418,7 @@ pub fn simulate_step(
         overshoot_pct: 0.0,
     };
     for i in 0..n {
-        let u = (-(k * x)[0] + g * r).clamp(-sim.supply_v, sim.supply_v);
+        let u = law(&x, &mut vz, r);
         out.t.push(i as f64 * plant.ts);
         out.omega.push(x[0]);
         out.current.push(x[1]);
@@ -298,6 +435,19 @@ pub fn simulate_step(
     let peak = out.omega.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
     out.overshoot_pct = ((peak - r) / r * 100.0).max(0.0);
     Ok(out)
+}
+
+/// Simulates the discrete closed loop u = sat(-K x + G r) from rest with a constant
+/// reference, the voltage clamped at +/- the supply.
+pub fn simulate_step(
+    plant: &Plant,
+    k: &RowVector2<f64>,
+    g: f64,
+    sim: &SimSpec,
+) -> Result<StepResponse, DesignError> {
+    run_step(plant, sim, |x, _, r| {
+        (-(k * x)[0] + g * r).clamp(-sim.supply_v, sim.supply_v)
+    })
 }
 
 #[cfg(test)]
@@ -438,6 +588,128 @@ mod tests {
         assert!(sat.voltage.iter().all(|v| v.abs() <= 24.0));
         assert!(fast.voltage.iter().any(|v| v.abs() > 24.0));
         assert!(sat.settling_time_s.unwrap() > fast.settling_time_s.unwrap());
+    }
+
+    fn paper_plant() -> Plant {
+        let p = Params::default_paper();
+        let m = MotorModel::new(p.motor);
+        let dz = m.discretize(5e-4).unwrap();
+        Plant {
+            phi: dz.phi,
+            gamma: dz.gamma,
+            ts: dz.ts,
+            continuous: Some(m.continuous()),
+        }
+    }
+
+    #[test]
+    fn integral_design_places_three_poles_and_holds_z_at_zero_nominally() {
+        let plant = paper_plant();
+        let poles = PoleSpec::Response {
+            settling_s: 0.1,
+            overshoot_pct: 5.0,
+        };
+        let d = design_integral(&plant, &poles, &sim()).unwrap();
+        let s = poles_from_response(0.1, 5.0).unwrap();
+        let (phi_a, gamma_a) = augmented(&plant);
+        let ka = RowVector3::new(d.k[0], d.k[1], d.ki);
+        let ev = (phi_a - gamma_a * ka).complex_eigenvalues();
+        let want = [s[0], s[1], C64::new(s[0].re, 0.0)].map(|p| (p * plant.ts).exp());
+        for w in want {
+            assert!(
+                ev.iter().any(|e| (e - w).norm() < 1e-9),
+                "{w} not among {ev:?}"
+            );
+        }
+        let (z3, s3) = d.integral_pole.unwrap();
+        assert!((s3.re - s[0].re).abs() < 1e-6 && s3.im.abs() < 1e-9, "{s3}");
+        assert!((z3 - want[2]).norm() < 1e-9);
+        // G of dC21 for [k1, k2]: the nominal steady state needs no integrator.
+        let g2 = reference_gain_discrete(&plant.phi, &plant.gamma, &d.k).unwrap();
+        assert_eq!(d.g, g2);
+        let r = 100.0;
+        let u = g2 * r / (1.0 + 0.0);
+        let x = (Matrix2::identity() - plant.phi + plant.gamma * d.k)
+            .try_inverse()
+            .unwrap()
+            * plant.gamma
+            * u;
+        assert!((x[0] - r).abs() < 1e-9, "{x}");
+    }
+
+    #[test]
+    fn integral_design_step_settles_and_reaches_the_reference() {
+        let plant = paper_plant();
+        for (ts, os) in [(0.1, 0.0), (0.1, 5.0), (0.2, 0.0)] {
+            let poles = PoleSpec::Response {
+                settling_s: ts,
+                overshoot_pct: os,
+            };
+            let small = SimSpec {
+                step_rad_s: 50.0,
+                ..sim()
+            };
+            let d = design_integral(&plant, &poles, &small).unwrap();
+            // The integrator's zero (G holds z = 0 nominally) overshoots a step: the
+            // figure is reported, and the step still settles within a few targets.
+            let st = d.settling_time_s.expect("settles");
+            assert!(st < 2.5 * ts, "{ts} s {os} %: {st} s");
+            assert!(
+                d.overshoot_pct > os && d.overshoot_pct < 40.0,
+                "{}",
+                d.overshoot_pct
+            );
+            let r = simulate_step_integral(&plant, &d.k, d.g, d.ki, &small).unwrap();
+            let last = r.omega.last().unwrap();
+            assert!((last - 50.0).abs() < 1e-3, "{last}");
+        }
+    }
+
+    #[test]
+    fn integrator_does_not_wind_up_in_a_saturated_step() {
+        let plant = paper_plant();
+        let poles = PoleSpec::Response {
+            settling_s: 0.1,
+            overshoot_pct: 0.0,
+        };
+        let d = design_integral(
+            &plant,
+            &poles,
+            &SimSpec {
+                step_rad_s: 50.0,
+                ..sim()
+            },
+        )
+        .unwrap();
+        // 400 rad/s from rest saturates the 24 V supply for most of the rise.
+        let big = SimSpec {
+            step_rad_s: 400.0,
+            ..sim()
+        };
+        let r = simulate_step_integral(&plant, &d.k, d.g, d.ki, &big).unwrap();
+        assert!(r.voltage.iter().filter(|v| **v >= 24.0).count() > 100);
+        assert!(
+            r.overshoot_pct <= d.overshoot_pct,
+            "{} vs {}",
+            r.overshoot_pct,
+            d.overshoot_pct
+        );
+        // Without the anti-windup the same step overshoots far more.
+        let mut x = Vector2::zeros();
+        let mut vz = 0.0;
+        let mut peak = 0.0f64;
+        for _ in 0..2000 {
+            let u = (-(d.k * x)[0] + d.g * 400.0 + vz).clamp(-24.0, 24.0);
+            vz += d.ki * plant.ts * (400.0 - x[0]);
+            x = plant.phi * x + plant.gamma * u;
+            peak = peak.max(x[0]);
+        }
+        let unprotected_pct = (peak / 400.0 - 1.0) * 100.0;
+        assert!(
+            unprotected_pct > 5.0 * r.overshoot_pct,
+            "{unprotected_pct} % vs {} %",
+            r.overshoot_pct
+        );
     }
 
     #[test]

@@ -6,7 +6,7 @@
 use hopbench_protocol::{Config, Limits};
 use serde::{Deserialize, Serialize};
 
-use crate::design::{design, Plant, PoleSpec, SimSpec};
+use crate::design::{design, design_integral, Plant, PoleSpec, SimSpec};
 use crate::motor::MotorModel;
 use crate::params::Params;
 use crate::planner::Plan;
@@ -200,10 +200,13 @@ pub fn spec_for_plan(
     spec
 }
 
-/// The controller to configure on the device: a design target or explicit gains.
+/// The controller to configure on the device: the paper's gains, a design target
+/// (plain or integral state feedback) or explicit gains.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(tag = "kind", rename_all = "snake_case")]
 pub enum ControllerSpec {
+    /// The gains the paper printed and ran ([`PAPER_GAINS`]), as they are.
+    Paper,
     /// Design the state feedback for this settling time and overshoot.
     Design {
         /// 2 % settling time, s.
@@ -211,7 +214,15 @@ pub enum ControllerSpec {
         /// Overshoot, percent.
         overshoot_pct: f64,
     },
-    /// Use these gains as they are: u = -(k1 omega + k2 i) + g r.
+    /// Design the integral state feedback ([`crate::design::design_integral`]) for
+    /// this settling time and overshoot.
+    Integral {
+        /// 2 % settling time, s.
+        settling_time_s: f64,
+        /// Overshoot, percent.
+        overshoot_pct: f64,
+    },
+    /// Use these gains as they are: u = -(k1 omega + k2 i) + g r + ki ∫(r - omega) dt.
     Gains {
         /// Speed gain.
         k1: f64,
@@ -219,8 +230,22 @@ pub enum ControllerSpec {
         k2: f64,
         /// Reference gain.
         g: f64,
+        /// Integral gain (0: none).
+        #[serde(default)]
+        ki: f64,
     },
 }
+
+/// The paper's printed gains, section "State Feedback by Pole Placement": K =
+/// [-0.0246, -9.4392], G = 0.0229, for its 0.5 ms control period and no integral
+/// action. They are the paper's numbers on purpose (a lab reproduces the paper's
+/// bench with them); every other controller is designed from the robot file.
+pub const PAPER_GAINS: Gains = Gains {
+    k1: -0.0246,
+    k2: -9.4392,
+    g: 0.0229,
+    ki: 0.0,
+};
 
 impl ControllerSpec {
     /// The bench's controller: the paper's targets, 0.1 s settling, no overshoot.
@@ -228,6 +253,17 @@ impl ControllerSpec {
         settling_time_s: 0.1,
         overshoot_pct: 0.0,
     };
+
+    /// The kind as campaign files and recordings name it: `paper`, `state-feedback`,
+    /// `integral`, or `gains` for explicit gains.
+    pub fn kind_name(&self) -> &'static str {
+        match self {
+            ControllerSpec::Paper => "paper",
+            ControllerSpec::Design { .. } => "state-feedback",
+            ControllerSpec::Integral { .. } => "integral",
+            ControllerSpec::Gains { .. } => "gains",
+        }
+    }
 }
 
 impl Default for ControllerSpec {
@@ -236,15 +272,17 @@ impl Default for ControllerSpec {
     }
 }
 
-/// State-feedback gains u = -(k1 omega + k2 i) + g r.
+/// State-feedback gains u = -(k1 omega + k2 i) + g r + ki ∫(r - omega) dt.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
 pub struct Gains {
-    /// Speed gain.
+    /// Speed gain, V per rad/s.
     pub k1: f64,
-    /// Current gain.
+    /// Current gain, V per A.
     pub k2: f64,
-    /// Reference gain.
+    /// Reference gain, V per rad/s.
     pub g: f64,
+    /// Integral gain, V per rad (0: no integral action).
+    pub ki: f64,
 }
 
 /// Why no device configuration could be made.
@@ -259,43 +297,53 @@ pub enum ConfigError {
 }
 
 /// The gains of `controller` for a device ticking every `sample_time_s`: designed
-/// on the robot file's motor for the settling time and overshoot, or as given.
+/// on the robot file's motor for the settling time and overshoot (with or without
+/// integral action), the paper's, or as given.
 pub fn controller_gains(
     params: &Params,
     controller: &ControllerSpec,
     sample_time_s: f64,
 ) -> Result<Gains, ConfigError> {
-    match *controller {
-        ControllerSpec::Gains { k1, k2, g } => Ok(Gains { k1, k2, g }),
+    let (settling_time_s, overshoot_pct, integral) = match *controller {
+        ControllerSpec::Paper => return Ok(PAPER_GAINS),
+        ControllerSpec::Gains { k1, k2, g, ki } => return Ok(Gains { k1, k2, g, ki }),
         ControllerSpec::Design {
             settling_time_s,
             overshoot_pct,
-        } => {
-            let motor = MotorModel::new(params.motor);
-            let d = motor.discretize(sample_time_s)?;
-            let plant = Plant {
-                phi: d.phi,
-                gamma: d.gamma,
-                ts: sample_time_s,
-                continuous: Some(motor.continuous()),
-            };
-            let sim = SimSpec {
-                step_rad_s: 100.0,
-                supply_v: params.bench.supply_voltage_v,
-                duration_s: (settling_time_s * 5.0).max(0.1),
-            };
-            let poles = PoleSpec::Response {
-                settling_s: settling_time_s,
-                overshoot_pct,
-            };
-            let dz = design(&plant, &poles, &sim)?;
-            Ok(Gains {
-                k1: dz.k[0],
-                k2: dz.k[1],
-                g: dz.g,
-            })
-        }
-    }
+        } => (settling_time_s, overshoot_pct, false),
+        ControllerSpec::Integral {
+            settling_time_s,
+            overshoot_pct,
+        } => (settling_time_s, overshoot_pct, true),
+    };
+    let motor = MotorModel::new(params.motor);
+    let d = motor.discretize(sample_time_s)?;
+    let plant = Plant {
+        phi: d.phi,
+        gamma: d.gamma,
+        ts: sample_time_s,
+        continuous: Some(motor.continuous()),
+    };
+    let sim = SimSpec {
+        step_rad_s: 100.0,
+        supply_v: params.bench.supply_voltage_v,
+        duration_s: (settling_time_s * 5.0).max(0.1),
+    };
+    let poles = PoleSpec::Response {
+        settling_s: settling_time_s,
+        overshoot_pct,
+    };
+    let dz = if integral {
+        design_integral(&plant, &poles, &sim)?
+    } else {
+        design(&plant, &poles, &sim)?
+    };
+    Ok(Gains {
+        k1: dz.k[0],
+        k2: dz.k[1],
+        g: dz.g,
+        ki: dz.ki,
+    })
 }
 
 /// What the device said about itself that the configuration depends on.
@@ -334,6 +382,7 @@ pub fn config_with_gains(
         k1: gains.k1 as f32,
         k2: gains.k2 as f32,
         g: gains.g as f32,
+        ki: gains.ki as f32,
         sample_time_us: device.sample_time_us,
         max_speed_rad_s: device.limits.max_speed_rad_s,
         max_voltage_v: (params.bench.supply_voltage_v as f32).min(device.limits.supply_voltage_v),

@@ -17,7 +17,7 @@ use crate::message::{DeviceMessage, HostMessage, TELEMETRY_BATCH_MAX, VERSION_ST
 
 /// Fingerprint of the current message definitions; seeds every frame's CRC and is
 /// reported in [`crate::HelloAck::schema_fingerprint`].
-pub const SCHEMA_FINGERPRINT: u32 = 0x7460_414e;
+pub const SCHEMA_FINGERPRINT: u32 = 0x4f97_9200;
 
 /// Recomputes the fingerprint from the message types (no allocation).
 pub fn compute() -> u32 {

@@ -16,7 +16,7 @@ use serde::{de::DeserializeOwned, Serialize};
 use crate::stream::{cobs_in_place, crc_update, crc_value, SEEDED};
 
 /// Version of the frame layout and message set; bumped on every incompatible change.
-pub const PROTOCOL_VERSION: u8 = 2;
+pub const PROTOCOL_VERSION: u8 = 3;
 
 /// Longest frame on the wire, COBS overhead and the `0x00` delimiter included.
 pub const MAX_FRAME_LEN: usize = 320;

@@ -78,6 +78,10 @@ pub struct Config {
     pub k2: f32,
     /// Reference gain, V per rad/s.
     pub g: f32,
+    /// Integral gain, V per rad: the controller adds `ki` times the integral of the
+    /// speed error (reference minus speed) over time, u = -K x + G r + ki ∫(r - omega) dt.
+    /// 0 is plain state feedback (no integral action).
+    pub ki: f32,
     /// Control period the gains were designed for, in microseconds.
     pub sample_time_us: u32,
     /// Overspeed trip threshold, rad/s.

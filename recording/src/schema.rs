@@ -305,4 +305,12 @@ pub struct RunMetadata {
     pub schema_fingerprint: String,
     /// Controller gains as JSON `{"k1":..,"k2":..,"g":..,"sample_time_s":..}`.
     pub controller: String,
+    /// The kind of controller configured: `paper`, `state-feedback`, `integral`, or
+    /// `gains` for explicit gains (empty when the recording did not say).
+    #[serde(default)]
+    pub controller_kind: String,
+    /// Its gains as JSON `{"k1":..,"k2":..,"g":..,"ki":..}` (`null` before a
+    /// Configure; empty when the recording did not say).
+    #[serde(default)]
+    pub controller_gains: String,
 }

@@ -255,6 +255,8 @@ impl Recorder {
             ("protocol_version", &r.protocol_version),
             ("schema_fingerprint", &r.schema_fingerprint),
             ("controller", &r.controller),
+            ("controller_kind", &r.controller_kind),
+            ("controller_gains", &r.controller_gains),
         ]
         .into_iter()
         .map(|(k, v)| (k.to_string(), v.clone()))
@@ -442,6 +444,8 @@ mod tests {
                 protocol_version: "1".into(),
                 schema_fingerprint: "0x00000000".into(),
                 controller: "{}".into(),
+                controller_kind: "integral".into(),
+                controller_gains: "{}".into(),
             },
             robot_toml: "[robot]\n".into(),
         }

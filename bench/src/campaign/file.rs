@@ -157,11 +157,13 @@ struct RawExperiment {
 #[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields)]
 struct RawController {
+    kind: Option<Spanned<String>>,
     settling_time_s: Option<Spanned<f64>>,
     overshoot_pct: Option<Spanned<f64>>,
     k1: Option<f64>,
     k2: Option<f64>,
     g: Option<f64>,
+    ki: Option<f64>,
 }
 
 #[derive(Debug, Deserialize)]
@@ -514,21 +516,57 @@ fn explicit_points(
         .collect()
 }
 
+/// The controller kinds a campaign file may name, as `[controller] kind` writes them.
+pub const CONTROLLER_KINDS: [&str; 3] = ["paper", "state-feedback", "integral"];
+
 fn controller_spec(
     cx: &Ctx,
     c: &Spanned<RawController>,
 ) -> Result<ControllerSpec, CampaignFileError> {
     let r = c.get_ref();
     let design = r.settling_time_s.is_some() || r.overshoot_pct.is_some();
+    let gains = r.k1.is_some() || r.k2.is_some() || r.g.is_some() || r.ki.is_some();
+    let kind = match &r.kind {
+        None => None,
+        Some(k) if CONTROLLER_KINDS.contains(&k.get_ref().as_str()) => Some(k),
+        Some(k) => {
+            return Err(cx.err(
+                k.span(),
+                format!(
+                    "unknown controller kind \"{}\": give \"paper\", \"state-feedback\" or \"integral\"",
+                    k.get_ref()
+                ),
+            ))
+        }
+    };
+    if let Some(k) = kind {
+        if gains {
+            return Err(cx.err(
+                k.span(),
+                "a controller kind is designed (or the paper's): give explicit k1, k2, g (and ki) without a kind",
+            ));
+        }
+        if k.get_ref() == "paper" {
+            if design {
+                return Err(cx.err(
+                    k.span(),
+                    "kind = \"paper\" flies the paper's printed gains: it takes no settling_time_s or overshoot_pct",
+                ));
+            }
+            return Ok(ControllerSpec::Paper);
+        }
+    }
+    let integral = kind.is_some_and(|k| k.get_ref() == "integral");
     match (design, r.k1, r.k2, r.g) {
         (false, Some(k1), Some(k2), Some(g)) => {
-            if [k1, k2, g].iter().all(|v| v.is_finite()) {
-                Ok(ControllerSpec::Gains { k1, k2, g })
+            let ki = r.ki.unwrap_or(0.0);
+            if [k1, k2, g, ki].iter().all(|v| v.is_finite()) {
+                Ok(ControllerSpec::Gains { k1, k2, g, ki })
             } else {
                 Err(cx.err(c.span(), "controller gains must be finite numbers"))
             }
         }
-        (true, None, None, None) => {
+        (true, None, None, None) if r.ki.is_none() => {
             let (ts, os) = match (&r.settling_time_s, &r.overshoot_pct) {
                 (Some(t), Some(o)) => (t, o),
                 _ => {
@@ -546,15 +584,31 @@ fn controller_spec(
                     format!("overshoot_pct {overshoot_pct} must be in 0..100"),
                 ));
             }
-            Ok(ControllerSpec::Design {
-                settling_time_s,
-                overshoot_pct,
+            Ok(if integral {
+                ControllerSpec::Integral {
+                    settling_time_s,
+                    overshoot_pct,
+                }
+            } else {
+                ControllerSpec::Design {
+                    settling_time_s,
+                    overshoot_pct,
+                }
             })
         }
-        (false, None, None, None) => Ok(DEFAULT_CONTROLLER),
+        (false, None, None, None) if r.ki.is_none() => Ok(match DEFAULT_CONTROLLER {
+            ControllerSpec::Design {
+                settling_time_s,
+                overshoot_pct,
+            } if integral => ControllerSpec::Integral {
+                settling_time_s,
+                overshoot_pct,
+            },
+            other => other,
+        }),
         _ => Err(cx.err(
             c.span(),
-            "give the controller either settling_time_s and overshoot_pct, or all of k1, k2 and g",
+            "give the controller either settling_time_s and overshoot_pct, or all of k1, k2 and g (ki optional)",
         )),
     }
 }
@@ -643,7 +697,8 @@ max_attempts = 3
             ControllerSpec::Gains {
                 k1: -0.02,
                 k2: -9.4,
-                g: 0.02
+                g: 0.02,
+                ki: 0.0
             }
         );
         assert_eq!(c.spin_up.ramp_rad_s2, 500.0);
@@ -738,6 +793,60 @@ max_attempts = 3
             line_of("name = \"x\"\nslopes_deg = [0]\ndistances_m = [5]\n[controller]\nk1 = 1\nsettling_time_s = 0.1\n"),
             4
         );
+    }
+
+    #[test]
+    fn controller_kinds() {
+        let head = "name = \"x\"\nslopes_deg = [0]\ndistances_m = [5]\n[controller]\n";
+        let kind = |body: &str| parse(&format!("{head}{body}"));
+        assert_eq!(
+            kind("kind = \"paper\"\n").unwrap().controller,
+            ControllerSpec::Paper
+        );
+        assert_eq!(
+            kind("kind = \"state-feedback\"\n").unwrap().controller,
+            DEFAULT_CONTROLLER
+        );
+        assert_eq!(
+            kind("kind = \"integral\"\nsettling_time_s = 0.2\novershoot_pct = 5\n")
+                .unwrap()
+                .controller,
+            ControllerSpec::Integral {
+                settling_time_s: 0.2,
+                overshoot_pct: 5.0
+            }
+        );
+        let ControllerSpec::Integral {
+            settling_time_s, ..
+        } = kind("kind = \"integral\"\n").unwrap().controller
+        else {
+            panic!("integral by default targets");
+        };
+        assert_eq!(settling_time_s, 0.1);
+        assert_eq!(
+            kind("k1 = -0.02\nk2 = -9\ng = 0.02\nki = 0.5\n")
+                .unwrap()
+                .controller,
+            ControllerSpec::Gains {
+                k1: -0.02,
+                k2: -9.0,
+                g: 0.02,
+                ki: 0.5
+            }
+        );
+        // Unknown kinds, and kinds with what they do not take, are refused with the line.
+        let err = kind("settling_time_s = 0.1\novershoot_pct = 0\nkind = \"pid\"\n").unwrap_err();
+        assert_eq!(err.line(), Some(7), "{err}");
+        assert!(
+            err.to_string().contains("unknown controller kind \"pid\""),
+            "{err}"
+        );
+        let err = kind("kind = \"paper\"\nsettling_time_s = 0.1\novershoot_pct = 0\n").unwrap_err();
+        assert_eq!(err.line(), Some(5), "{err}");
+        assert!(err.to_string().contains("printed gains"), "{err}");
+        let err = kind("kind = \"integral\"\nk1 = 1\nk2 = 1\ng = 1\n").unwrap_err();
+        assert_eq!(err.line(), Some(5), "{err}");
+        assert!(kind("ki = 0.5\n").is_err());
     }
 
     #[test]

@@ -202,7 +202,7 @@ async fn configured(
         f(s.epoch_ns());
     }
     let cfg = device_config(params, controller, &s.info().facts(), decimation)?;
-    s.configure(cfg).await?;
+    s.configure_controller(cfg, controller.kind_name()).await?;
     Ok(s)
 }
 

@@ -254,6 +254,7 @@ pub struct Session {
     next_seq: u32,
     info: DeviceInfo,
     config: Option<Config>,
+    controller_kind: &'static str,
     pending: VecDeque<DeviceMessage>,
     device_time_us: u64,
     last_heartbeat_device_us: u64,
@@ -332,6 +333,7 @@ impl Session {
                 },
             },
             config: None,
+            controller_kind: "",
             pending: VecDeque::new(),
             device_time_us: 0,
             last_heartbeat_device_us: 0,
@@ -475,6 +477,7 @@ impl Session {
                     "k1": c.k1,
                     "k2": c.k2,
                     "g": c.g,
+                    "ki": c.ki,
                     "sample_time_s": c.sample_time_us as f64 * 1e-6,
                     "max_speed_rad_s": c.max_speed_rad_s,
                     "max_voltage_v": c.max_voltage_v,
@@ -485,6 +488,10 @@ impl Session {
                 .to_string()
             })
             .unwrap_or_else(|| "null".into());
+        let controller_gains = self
+            .config
+            .map(|c| serde_json::json!({"k1": c.k1, "k2": c.k2, "g": c.g, "ki": c.ki}).to_string())
+            .unwrap_or_else(|| "null".into());
         RunMetadata {
             host_version: env!("CARGO_PKG_VERSION").to_string(),
             firmware_version: self.info.firmware_version.clone(),
@@ -493,6 +500,8 @@ impl Session {
             protocol_version: self.info.protocol_version.to_string(),
             schema_fingerprint: format!("{:#010x}", self.info.schema_fingerprint),
             controller,
+            controller_kind: self.controller_kind.to_string(),
+            controller_gains,
         }
     }
 
@@ -743,6 +752,18 @@ impl Session {
     pub async fn configure(&mut self, config: Config) -> Result<(), SessionError> {
         self.command(HostMessage::Configure(config)).await?;
         self.config = Some(config);
+        Ok(())
+    }
+
+    /// Sends a configuration made for a controller of `kind` (as
+    /// `ControllerSpec::kind_name` names it); recordings name the kind.
+    pub async fn configure_controller(
+        &mut self,
+        config: Config,
+        kind: &'static str,
+    ) -> Result<(), SessionError> {
+        self.configure(config).await?;
+        self.controller_kind = kind;
         Ok(())
     }
 

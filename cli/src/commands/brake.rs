@@ -192,7 +192,7 @@ pub fn run(args: Args, global: &Global) -> anyhow::Result<ExitCode> {
             spec.decimation,
         )?;
         session
-            .configure(config)
+            .configure_controller(config, ControllerSpec::DEFAULT.kind_name())
             .await
             .context("the device refused the controller configuration")?;
         let info = RecordingInfo {

@@ -1,5 +1,7 @@
 //! `hopbench design`: the motor's discrete model, the pole-placement gains K and G, the
-//! closed-loop poles and the simulated step response's settling time and overshoot.
+//! closed-loop poles and the simulated step response's settling time and overshoot;
+//! `--integral` designs the integral state feedback (the state augmented with the
+//! integral of the speed error, the third pole from the same targets).
 use std::process::ExitCode;
 
 use anyhow::{bail, Context};
@@ -7,7 +9,7 @@ use nalgebra::{Matrix2, Vector2};
 use serde_json::json;
 
 use super::Global;
-use hopbench_model::design::{design, Design, PoleSpec, SimSpec, C64};
+use hopbench_model::design::{design, design_integral, Design, PoleSpec, SimSpec, C64};
 use hopbench_model::motor::MotorModel;
 use hopbench_model::params::Params;
 
@@ -52,6 +54,11 @@ pub struct Args {
     /// Simulated duration, s.
     #[arg(long, value_name = "S", default_value_t = 1.0)]
     pub duration: f64,
+    /// Integral state feedback: pole placement on [omega, i, z], z the integral of
+    /// the speed error, the integrator's pole at the real part of the slower dominant
+    /// pole; prints the integral gain ki beside K and G.
+    #[arg(long)]
+    pub integral: bool,
     /// Print JSON (unrounded) instead of text.
     #[arg(long)]
     pub json: bool,
@@ -144,7 +151,11 @@ pub fn run(args: Args, global: &Global) -> anyhow::Result<ExitCode> {
         supply_v: params.bench.supply_voltage_v,
         duration_s: args.duration,
     };
-    let d = design(&plant, &poles, &sim)?;
+    let d = if args.integral {
+        design_integral(&plant, &poles, &sim)?
+    } else {
+        design(&plant, &poles, &sim)?
+    };
     if args.json {
         println!("{}", serde_json::to_string_pretty(&to_json(&d))?);
     } else {
@@ -167,6 +178,10 @@ pub fn to_json(d: &Design) -> serde_json::Value {
         "poles_s": d.poles_s.iter().map(c_json).collect::<Vec<_>>(),
         "settling_time_s": d.settling_time_s,
         "overshoot_pct": d.overshoot_pct,
+        "integral": d.integral_pole.is_some(),
+        "ki": d.ki,
+        "integral_pole_z": d.integral_pole.map(|(z, _)| c_json(&z)),
+        "integral_pole_s": d.integral_pole.map(|(_, s)| c_json(&s)),
     })
 }
 
@@ -185,6 +200,13 @@ fn print_text(d: &Design, sim: &SimSpec) {
         d.k[0], d.k[1]
     );
     println!("G     = {:.4}   (dC21)", d.g);
+    if let Some((z, s)) = d.integral_pole {
+        println!(
+            "ki    = {:.4}   (integral gain, V per rad; Ackermann on [omega, i, z])",
+            d.ki
+        );
+        println!("integral pole z = {}, s = {}", c_text(&z), c_text(&s));
+    }
     if let (Some(k), Some(g)) = (d.k_continuous, d.g_continuous) {
         println!(
             "Kc    = [{:.4}, {:.4}]   (continuous, Ackermann)",

@@ -418,12 +418,7 @@ fn components(cal: &Cal, out: &mut Out) {
         }),
     );
     let mut core = Core::new(p.counts_per_rev, ts, Watchdog::new(500, p.sample_time_us));
-    let ctx = StepContext {
-        config: c,
-        limits: p.limits,
-        ts_s: ts,
-        safety: limits,
-    };
+    let ctx = StepContext::new(c, p.limits, ts, limits);
     let mut events = hopbench_firmware::profile::Events::new();
     core.profile.start_spin_up(
         &hopbench_protocol::SpinUp {

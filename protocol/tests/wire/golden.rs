@@ -37,9 +37,9 @@ fn hello() {
     check(
         0,
         HostMessage::Hello {
-            protocol_version: 2,
+            protocol_version: 3,
         },
-        "02 02 01 06 02 89 91 e8 fb 00",
+        "02 03 01 06 03 4b af 09 4c 00",
     );
 }
 
@@ -48,7 +48,7 @@ fn heartbeat() {
     check(
         1234,
         HostMessage::Heartbeat,
-        "09 02 d2 09 07 11 3f 4d d4 00",
+        "09 03 d2 09 07 45 31 ab 14 00",
     );
 }
 
@@ -67,8 +67,8 @@ fn telemetry_with_one_sample() {
     check(
         7,
         DeviceMessage::Telemetry(TelemetryBatch { samples }),
-        "0a 02 07 04 01 c8 01 a0 8d 06 01 03 16 43 01 01 02 bf 01 03 c0 40 09 40 17 43 02 80 \
-         0e 39 ce 00",
+        "0a 03 07 04 01 c8 01 a0 8d 06 01 03 16 43 01 01 02 bf 01 03 c0 40 09 40 17 43 02 2a \
+         e1 21 35 00",
     );
 }
 
@@ -80,7 +80,7 @@ fn nack() {
             seq: 1234,
             reason: NackReason::NotConfigured,
         },
-        "0c 02 ac 02 03 d2 09 04 69 53 2e 23 00",
+        "0c 03 ac 02 03 d2 09 04 06 bf 71 9f 00",
     );
 }
 
@@ -91,6 +91,6 @@ fn brake_ramp() {
         HostMessage::Brake(Brake::Ramp {
             duration_us: 250_000,
         }),
-        "08 02 ff ff ff ff 0f 04 08 90 a1 0f 29 04 2d 9f 00",
+        "08 03 ff ff ff ff 0f 04 08 90 a1 0f 84 74 64 a3 00",
     );
 }

@@ -160,7 +160,7 @@ fn largest_payloads_per_variant_are_as_documented() {
         let i = host_variant(&m);
         host[i] = host[i].max(payload(u32::MAX, &m).len());
     }
-    assert_eq!(host, [9, 11, 43, 23, 12, 6, 6, 6, 6, 6]);
+    assert_eq!(host, [9, 11, 47, 23, 12, 6, 6, 6, 6, 6]);
     let mut device = [0usize; 7];
     for m in largest_device_messages() {
         let i = device_variant(&m);

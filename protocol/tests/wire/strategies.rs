@@ -58,12 +58,12 @@ pub fn nack_reason() -> impl Strategy<Value = NackReason> {
 
 pub fn config() -> impl Strategy<Value = Config> {
     (
-        (float(), float(), float(), any::<u32>()),
+        (float(), float(), float(), float(), any::<u32>()),
         (float(), float(), float(), any::<u16>(), any::<u32>()),
     )
         .prop_map(
             |(
-                (k1, k2, g, sample_time_us),
+                (k1, k2, g, ki, sample_time_us),
                 (
                     max_speed_rad_s,
                     max_voltage_v,
@@ -75,6 +75,7 @@ pub fn config() -> impl Strategy<Value = Config> {
                 k1,
                 k2,
                 g,
+                ki,
                 sample_time_us,
                 max_speed_rad_s,
                 max_voltage_v,
@@ -289,6 +290,7 @@ pub fn largest_host_messages() -> std::vec::Vec<HostMessage> {
             k1: f32::MAX,
             k2: f32::MAX,
             g: f32::MAX,
+            ki: f32::MAX,
             sample_time_us: u32::MAX,
             max_speed_rad_s: f32::MAX,
             max_voltage_v: f32::MAX,
