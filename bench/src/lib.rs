@@ -13,6 +13,7 @@
 #![warn(missing_docs)]
 
 pub mod campaign;
+pub mod closed_loop;
 pub mod experiment;
 pub mod identify;
 pub mod link;

@@ -53,6 +53,31 @@ pub struct Plan {
     pub flight_time_s: f64,
     /// Things that make the plan doubtful but not refused (too short a brake).
     pub warnings: Vec<String>,
+    /// What the simulated closed loop did with this plan, when it was planned with
+    /// the loop in it (the bench's compensated planner); `None` otherwise.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub closed_loop: Option<ClosedLoopFigures>,
+}
+
+/// The closed loop's part of a plan made by simulating it: the commanded reference
+/// (the plan's `omega_f_rad_s` and `brake_time_s`) and what the simulated device did
+/// with it, measured as replay measures a recording.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct ClosedLoopFigures {
+    /// The controller simulated (`paper`, `state-feedback`, `integral`, `gains`).
+    pub controller_kind: String,
+    /// Braking time of the ideal supply-limited plan for the same hop, s.
+    pub ideal_brake_time_s: f64,
+    /// Flywheel speed of that ideal plan, rad/s.
+    pub ideal_omega_f_rad_s: f64,
+    /// Simulated speed at brake start, rad/s.
+    pub simulated_omega_f_rad_s: f64,
+    /// Simulated braking time, s.
+    pub simulated_brake_time_s: f64,
+    /// Landing of the simulated brake (closed-form model), m.
+    pub simulated_distance_m: f64,
+    /// Whether the simulated spin-up reported Settled before its brake.
+    pub settled: bool,
 }
 
 /// Why a plan is refused.
@@ -256,6 +281,7 @@ pub fn plan(
         spinup_time_min_s: spinup_time_min(params, omega, slope_deg),
         flight_time_s: hop.flight_time_s,
         warnings,
+        closed_loop: None,
     })
 }
 
