@@ -1,5 +1,7 @@
 //! The resolved plan of a campaign: the ordered experiment list with ids, each point
-//! planned by the model's planner, and the points the planner refused with its reason.
+//! planned by the model's planner (`planner = "compensated"`: by the closed-loop
+//! planner of [`crate::closed_loop`], with the campaign's controller and spin-up), and
+//! the points the planner refused with its reason.
 use std::path::Path;
 
 use rand::seq::SliceRandom;
@@ -10,6 +12,9 @@ use serde::{Deserialize, Serialize};
 use super::file::{Campaign, Infeasible, Order, PlannerChoice};
 use hopbench_model::params::Params;
 use hopbench_model::planner::{self, Plan};
+use rayon::prelude::*;
+
+use crate::closed_loop::ClosedLoop;
 
 /// Why a campaign cannot be planned.
 #[derive(Debug, thiserror::Error)]
@@ -22,6 +27,9 @@ pub enum PlanningError {
     #[error("every grid point was skipped, nothing to run:\n{}",
         .0.iter().map(|s| format!("  {s}")).collect::<Vec<_>>().join("\n"))]
     Empty(Vec<SkippedPoint>),
+    /// The compensated planner cannot simulate the campaign's controller.
+    #[error("the compensated planner cannot simulate the campaign's controller: {0}")]
+    ClosedLoop(#[source] crate::closed_loop::ClosedLoopError),
 }
 
 /// One experiment to fly.
@@ -101,17 +109,34 @@ impl ResolvedPlan {
     /// the planner cannot fly, as the campaign says.
     pub fn resolve(campaign: &Campaign, params: &Params) -> Result<Self, PlanningError> {
         let mode = campaign.planner;
+        let closed = match mode {
+            PlannerChoice::Compensated => Some(
+                ClosedLoop::new(params, &campaign.controller).map_err(PlanningError::ClosedLoop)?,
+            ),
+            PlannerChoice::Paper => None,
+        };
+        let planned: Vec<Result<Plan, String>> = campaign
+            .points
+            .par_iter()
+            .map(|p| match &closed {
+                Some(l) => l
+                    .plan(p.distance_m, p.slope_deg, &campaign.spin_up)
+                    .map_err(|e| e.to_string()),
+                None => planner::plan(params, p.distance_m, p.slope_deg, mode)
+                    .map_err(|e| e.to_string()),
+            })
+            .collect();
         let mut point_plans = Vec::with_capacity(campaign.points.len());
         let mut skipped = Vec::new();
-        for p in &campaign.points {
-            match planner::plan(params, p.distance_m, p.slope_deg, mode) {
+        for (p, planned) in campaign.points.iter().zip(planned) {
+            match planned {
                 Ok(plan) => point_plans.push(Some(plan)),
                 Err(e) => {
                     skipped.push(SkippedPoint {
                         slope_deg: p.slope_deg,
                         distance_m: p.distance_m,
                         repetitions: p.repetitions,
-                        reason: e.to_string(),
+                        reason: e,
                     });
                     point_plans.push(None);
                 }

@@ -6,11 +6,12 @@ use comfy_table::{presets::UTF8_FULL_CONDENSED, Cell, CellAlignment, Table};
 use serde_json::json;
 
 use super::Global;
+use hopbench_bench::closed_loop::ClosedLoop;
+use hopbench_model::experiment::{ControllerSpec, SpinUpProfile};
 use hopbench_model::hop::{forward, BrakeSpec};
 use hopbench_model::params::Params;
 use hopbench_model::planner::{
-    min_brake_time, plan, plan_table, plan_traverse, Plan, PlanError, PlanMode, TraversePlan,
-    TABLE_DISTANCES_M,
+    min_brake_time, plan, plan_traverse, Plan, PlanMode, TraversePlan, TABLE_DISTANCES_M,
 };
 
 /// Arguments of `hopbench plan`.
@@ -22,10 +23,16 @@ pub struct Args {
     /// Surface slope, degrees (positive uphill in the hop's direction).
     #[arg(long, value_name = "DEG", allow_hyphen_values = true)]
     pub slope: f64,
-    /// Plan with the supply-limited (shortest achievable) brake instead of the paper's
-    /// ideal one, so that the predicted landing hits the target.
+    /// Plan with the closed loop in it: simulate the controller (the firmware's
+    /// control step) on the robot file's motor and supply to choose omega_f and the
+    /// brake reference so that the simulated landing hits the target (--traverse:
+    /// the supply-limited brake without the loop).
     #[arg(long)]
     pub compensate: bool,
+    /// Controller simulated by --compensate: paper, state-feedback or integral (the
+    /// paper's design targets, 0.1 s and 0 %).
+    #[arg(long, value_name = "KIND", default_value = "state-feedback", value_parser = parse_kind)]
+    pub controller: ControllerSpec,
     /// Print the paper's table layout over --distances.
     #[arg(long, conflicts_with = "traverse")]
     pub table: bool,
@@ -49,6 +56,44 @@ pub struct Args {
     pub json: bool,
 }
 
+/// A controller kind as campaign files name it, with the default design targets.
+fn parse_kind(text: &str) -> Result<ControllerSpec, String> {
+    let ControllerSpec::Design {
+        settling_time_s,
+        overshoot_pct,
+    } = ControllerSpec::DEFAULT
+    else {
+        unreachable!("the default controller is a design")
+    };
+    match text {
+        "paper" => Ok(ControllerSpec::Paper),
+        "state-feedback" => Ok(ControllerSpec::DEFAULT),
+        "integral" => Ok(ControllerSpec::Integral {
+            settling_time_s,
+            overshoot_pct,
+        }),
+        other => Err(format!(
+            "unknown controller kind `{other}`: give paper, state-feedback or integral"
+        )),
+    }
+}
+
+/// The plan of one hop: the paper's, or the compensated one with the closed loop.
+fn plan_one(
+    params: &Params,
+    closed: Option<&ClosedLoop>,
+    distance: f64,
+    slope: f64,
+    mode: PlanMode,
+) -> Result<Plan, String> {
+    match (mode, closed) {
+        (PlanMode::Compensated, Some(l)) => l
+            .plan(distance, slope, &SpinUpProfile::DEFAULT)
+            .map_err(|e| e.to_string()),
+        _ => plan(params, distance, slope, mode).map_err(|e| e.to_string()),
+    }
+}
+
 /// Runs the planner and prints the plan(s).
 pub fn run(args: Args, global: &Global) -> anyhow::Result<ExitCode> {
     let params = Params::load_or_default(global.robot.as_deref())?;
@@ -57,8 +102,13 @@ pub fn run(args: Args, global: &Global) -> anyhow::Result<ExitCode> {
     } else {
         PlanMode::Paper
     };
+    let closed = if args.compensate || args.compare {
+        Some(ClosedLoop::new(&params, &args.controller)?)
+    } else {
+        None
+    };
     if args.table {
-        return table(&params, &args, mode);
+        return table(&params, &args, mode, closed.as_ref());
     }
     if let Some(total) = args.traverse {
         let t = plan_traverse(
@@ -79,7 +129,8 @@ pub fn run(args: Args, global: &Global) -> anyhow::Result<ExitCode> {
     let Some(distance) = args.distance else {
         bail!("give --distance M, --table or --traverse M");
     };
-    let p = plan(&params, distance, args.slope, mode)?;
+    let p = plan_one(&params, closed.as_ref(), distance, args.slope, mode)
+        .map_err(anyhow::Error::msg)?;
     if args.json {
         println!("{}", serde_json::to_string_pretty(&p)?);
     } else {
@@ -94,6 +145,9 @@ fn print_plan(params: &Params, p: &Plan) {
         PlanMode::Compensated => "compensated planner (supply-limited brake)",
     };
     println!("{} m on {} deg, {mode}", p.distance_m, p.slope_deg);
+    if let Some(c) = &p.closed_loop {
+        println!("closed loop    {} controller, simulated", c.controller_kind);
+    }
     println!("omega_f        {:.2} rad/s", p.omega_f_rad_s);
     match p.brake_torque_nm {
         Some(t) => println!("brake time     {:.4} s ({:.4} N m)", p.brake_time_s, t),
@@ -101,6 +155,16 @@ fn print_plan(params: &Params, p: &Plan) {
             "brake time     0 s (instant; the supply needs at least {:.4} s)",
             min_brake_time(params, p.omega_f_rad_s)
         ),
+    }
+    if let Some(c) = &p.closed_loop {
+        println!(
+            "simulated      omega_f {:.2} rad/s, brake {:.4} s (ideal {:.4} s from {:.2} rad/s), landing {:.3} m",
+            c.simulated_omega_f_rad_s,
+            c.simulated_brake_time_s,
+            c.ideal_brake_time_s,
+            c.ideal_omega_f_rad_s,
+            c.simulated_distance_m
+        );
     }
     println!("launch angle   {:.2} deg", p.launch_angle_deg);
     println!("launch speed   {:.2} cm/s", p.launch_speed_m_s * 100.0);
@@ -157,7 +221,12 @@ fn print_traverse(t: &TraversePlan) {
     }
 }
 
-fn table(params: &Params, args: &Args, mode: PlanMode) -> anyhow::Result<ExitCode> {
+fn table(
+    params: &Params,
+    args: &Args,
+    mode: PlanMode,
+    closed: Option<&ClosedLoop>,
+) -> anyhow::Result<ExitCode> {
     let distances = args
         .distances
         .clone()
@@ -170,9 +239,15 @@ fn table(params: &Params, args: &Args, mode: PlanMode) -> anyhow::Result<ExitCod
     } else {
         vec![mode]
     };
-    let results: Vec<(PlanMode, Vec<Result<Plan, PlanError>>)> = modes
+    let results: Vec<(PlanMode, Vec<Result<Plan, String>>)> = modes
         .iter()
-        .map(|&m| (m, plan_table(params, args.slope, &distances, m)))
+        .map(|&m| {
+            let rows = distances
+                .iter()
+                .map(|&d| plan_one(params, closed, d, args.slope, m))
+                .collect();
+            (m, rows)
+        })
         .collect();
     if args.json {
         let v: Vec<_> = results
@@ -204,7 +279,7 @@ fn print_table(
     args: &Args,
     distances: &[f64],
     mode: PlanMode,
-    rows: &[Result<Plan, PlanError>],
+    rows: &[Result<Plan, String>],
 ) {
     let title = match mode {
         PlanMode::Paper => "paper planner (ideal brake)",
