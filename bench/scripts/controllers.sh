@@ -13,6 +13,7 @@ out=${1:-campaign-runs/controllers}
 
 cargo build --release -p hopbench >&2
 bin=${CARGO_TARGET_DIR:-target}/release/hopbench
+mkdir -p "$out"
 dirs=()
 for kind in paper state-feedback integral; do
     dir="$out/$kind"

@@ -866,5 +866,22 @@ max_attempts = 3
         let quick = Campaign::load(&dir.join("quick.toml")).unwrap();
         assert!(quick.experiment_count() <= 8);
         assert_eq!(quick.decimation, 1);
+        let integral = Campaign::load(&dir.join("paper-integral.toml")).unwrap();
+        assert_eq!(integral.points, paper.points);
+        assert_eq!(integral.planner, PlannerChoice::Compensated);
+        assert_eq!(integral.controller.kind_name(), "integral");
+        for kind in CONTROLLER_KINDS {
+            let path = dir.join("controllers").join(format!("{kind}.toml"));
+            let c = Campaign::load(&path).unwrap();
+            assert_eq!(c.controller.kind_name(), kind, "{}", path.display());
+            let grid = |c: &Campaign| -> Vec<(f64, f64)> {
+                c.points
+                    .iter()
+                    .map(|p| (p.slope_deg, p.distance_m))
+                    .collect()
+            };
+            assert_eq!(grid(&c), grid(&paper));
+            assert_eq!(c.planner, PlannerChoice::Compensated);
+        }
     }
 }
