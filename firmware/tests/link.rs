@@ -53,6 +53,103 @@ fn every_request_is_answered_with_its_seq() {
     assert!(seqs.windows(2).all(|w| w[1] == w[0] + 1), "{seqs:?}");
 }
 
+/// The schema fingerprint of protocol version 2, the version before this one
+/// (`protocol/src/fingerprint.rs` at version 2): what an old host seeds its CRCs with.
+const PREVIOUS_FINGERPRINT: u32 = 0x7460_414e;
+
+/// The wire frame of `Hello { protocol_version: claimed }` with seq 0 as a host of
+/// `version` with `fingerprint` writes it (PROTOCOL.md: version, the postcard body
+/// `00` (seq 0) `00` (variant Hello) and the u16 varint, the CRC seeded with the
+/// fingerprint, COBS, the delimiter).
+fn hello_of_version(version: u8, fingerprint: u32, claimed: u8) -> Vec<u8> {
+    assert!(claimed < 0x80, "a one-byte varint");
+    let mut raw = vec![version, 0x00, 0x00, claimed];
+    let mut digest = hopbench_protocol::frame::CRC.digest();
+    digest.update(&fingerprint.to_le_bytes());
+    digest.update(&raw);
+    raw.extend_from_slice(&digest.finalize().to_le_bytes());
+    // COBS, then the delimiter.
+    let mut wire = vec![0u8];
+    let mut code_at = 0;
+    for &b in &raw {
+        if b == 0 || wire.len() - code_at == 255 {
+            wire[code_at] = (wire.len() - code_at) as u8;
+            code_at = wire.len();
+            wire.push(0);
+            if b == 0 {
+                continue;
+            }
+        }
+        wire.push(b);
+    }
+    wire[code_at] = (wire.len() - code_at) as u8;
+    wire.push(0);
+    wire
+}
+
+#[test]
+fn an_old_host_meeting_this_board_is_refused_naming_both_versions() {
+    let old = PROTOCOL_VERSION - 1;
+    // The helper writes this version's frames exactly as the protocol does.
+    let hello = HostMessage::Hello {
+        protocol_version: u16::from(PROTOCOL_VERSION),
+    };
+    assert_eq!(
+        hello_of_version(
+            PROTOCOL_VERSION,
+            hopbench_protocol::SCHEMA_FINGERPRINT,
+            PROTOCOL_VERSION
+        ),
+        encode_frame_vec(0, &hello).unwrap()
+    );
+    let mut b = Bench::new();
+    let frame = hello_of_version(old, PREVIOUS_FINGERPRINT, old);
+    b.fw.receive(&frame, &mut b.wire);
+    b.ticks(20);
+    // No HelloAck: the board does not open a session with it.
+    assert!(
+        !b.wire
+            .received
+            .iter()
+            .any(|(_, m)| matches!(m, DeviceMessage::HelloAck(_))),
+        "{:?}",
+        b.wire.received
+    );
+    assert_eq!(b.fw.counters().wrong_version, 1);
+    assert_eq!(b.fw.counters().frames_received, 0);
+    // What the board does send names its version in every frame's first byte: the
+    // old host sees frames of version PROTOCOL_VERSION only, and its session refuses
+    // with both versions (`SessionError::VersionMismatch`, tested in the bench).
+    let frames = b.wire.received.len();
+    assert!(frames > 0, "the board's telemetry reaches the host");
+    let mut bytes = Vec::new();
+    let mut tx = Wire::new(1 << 16);
+    for _ in 0..2 * TELEMETRY_BATCH_MAX {
+        b.fw.tick(
+            &mut b.plant,
+            &mut EncoderView(0),
+            &mut CurrentView(0.0),
+            &mut tx,
+        );
+    }
+    bytes.extend_from_slice(&tx.bytes);
+    let first_frame: Vec<u8> = bytes
+        .split(|&x| x == 0)
+        .find(|piece| !piece.is_empty())
+        .expect("a frame")
+        .to_vec();
+    // COBS-decode the first frame: its first byte is the version.
+    let code = first_frame[0] as usize;
+    assert!(code > 1, "{first_frame:?}");
+    assert_eq!(first_frame[1], PROTOCOL_VERSION);
+    assert_ne!(first_frame[1], old);
+    // And an old-version Hello that claims this version is refused the same way: the
+    // frame's version byte and CRC seed decide, not the field.
+    let frame = hello_of_version(old, PREVIOUS_FINGERPRINT, PROTOCOL_VERSION);
+    b.fw.receive(&frame, &mut b.wire);
+    assert_eq!(b.fw.counters().wrong_version, 2);
+}
+
 #[test]
 fn bad_frames_are_counted_by_cause() {
     let mut b = Bench::new();
