@@ -496,3 +496,79 @@ fn sigterm_stops_the_motor_and_resume_finishes_the_campaign() {
     let rows = v["report"]["experiments"].as_array().unwrap();
     assert!(rows.len() >= 16);
 }
+
+/// Every `.mcap` under `dir`, sorted.
+fn recordings_under(dir: &Path) -> Vec<PathBuf> {
+    let mut out = Vec::new();
+    for e in std::fs::read_dir(dir).unwrap() {
+        let p = e.unwrap().path();
+        if p.is_dir() {
+            out.extend(recordings_under(&p));
+        } else if p.extension().is_some_and(|x| x == "mcap") {
+            out.push(p);
+        }
+    }
+    out.sort();
+    out
+}
+
+#[test]
+fn the_campaign_file_chooses_the_controller_and_recordings_name_it() {
+    let dir = scratch_dir("campaign-controller-kind");
+    for (kind, extra, planner) in [
+        ("paper", "", "paper"),
+        ("integral", "settling_time_s = 0.1\novershoot_pct = 0\n", "compensated"),
+    ] {
+        let file = dir.join(format!("{kind}.toml"));
+        std::fs::write(
+            &file,
+            format!(
+                "name = \"{kind}\"\nslopes_deg = [-15]\ndistances_m = [30]\nrepetitions = 1\n\
+                 planner = \"{planner}\"\n[controller]\nkind = \"{kind}\"\n{extra}"
+            ),
+        )
+        .unwrap();
+        let out_dir = dir.join(kind);
+        let out = run(&[
+            "campaign",
+            "run",
+            file.to_str().unwrap(),
+            "--device",
+            "mock",
+            "--out",
+            out_dir.to_str().unwrap(),
+        ]);
+        assert!(out.status.success(), "{kind}: {}", stderr(&out));
+        let files = recordings_under(&out_dir);
+        assert_eq!(files.len(), 1, "{files:?}");
+        let rec = crate::recording::read_recording(&files[0]);
+        let run_meta = &rec
+            .metadata
+            .iter()
+            .find(|m| m.name == "hopbench.run")
+            .expect("run metadata")
+            .metadata;
+        assert_eq!(run_meta["controller_kind"], kind);
+        let gains: Value = serde_json::from_str(&run_meta["controller_gains"]).unwrap();
+        if kind == "paper" {
+            // The paper's printed gains, as f32 on the wire.
+            assert!((gains["k1"].as_f64().unwrap() + 0.0246).abs() < 1e-6, "{gains}");
+            assert!((gains["k2"].as_f64().unwrap() + 9.4392).abs() < 1e-5, "{gains}");
+            assert!((gains["g"].as_f64().unwrap() - 0.0229).abs() < 1e-6, "{gains}");
+            assert_eq!(gains["ki"], 0.0);
+        } else {
+            assert!(gains["ki"].as_f64().unwrap() > 0.0, "{gains}");
+        }
+    }
+    // An unknown kind is refused with its line before anything flies.
+    let bad = dir.join("bad.toml");
+    std::fs::write(
+        &bad,
+        "name = \"bad\"\nslopes_deg = [0]\ndistances_m = [5]\n[controller]\nkind = \"pid\"\n",
+    )
+    .unwrap();
+    let out = run(&["campaign", "check", bad.to_str().unwrap()]);
+    assert!(!out.status.success());
+    let e = stderr(&out);
+    assert!(e.contains(":5:") && e.contains("unknown controller kind \"pid\""), "{e}");
+}

@@ -254,21 +254,48 @@ fn plan_compensated_lands_on_target_through_the_hop_command() {
         "--slope",
         "-15",
         "--compensate",
+        "--controller",
+        "integral",
         "--json",
     ]);
     assert!(v["warnings"].as_array().unwrap().is_empty(), "{v}");
-    let (w, dt) = (f(&v, "omega_f_rad_s"), f(&v, "brake_time_s"));
-    let h = json(&[
-        "hop",
-        "--omega",
-        &w.to_string(),
-        "--brake-time",
-        &dt.to_string(),
+    let c = &v["closed_loop"];
+    assert_eq!(c["controller_kind"], "integral", "{v}");
+    let hop = |w: f64, dt: f64| {
+        let h = json(&[
+            "hop",
+            "--omega",
+            &w.to_string(),
+            "--brake-time",
+            &dt.to_string(),
+            "--slope",
+            "-15",
+            "--json",
+        ]);
+        f(&h, "distance_m")
+    };
+    // The ideal supply-limited brake lands on the target in the hop model...
+    let ideal = hop(f(c, "ideal_omega_f_rad_s"), f(c, "ideal_brake_time_s"));
+    assert!((ideal - 100.0).abs() < 1e-7, "{ideal}");
+    // ...and so does the simulated loop's brake, which is slower: the loop's lag is
+    // in the plan.
+    let (w, dt) = (f(c, "simulated_omega_f_rad_s"), f(c, "simulated_brake_time_s"));
+    let simulated = hop(w, dt);
+    assert!((simulated - 100.0).abs() < 0.3, "{simulated}");
+    assert!((simulated - f(c, "simulated_distance_m")).abs() < 1e-6);
+    assert!(dt > f(c, "ideal_brake_time_s"), "{v}");
+    // An unknown controller kind is refused by name.
+    let e = refused(&[
+        "plan",
+        "--distance",
+        "100",
         "--slope",
         "-15",
-        "--json",
+        "--compensate",
+        "--controller",
+        "pid",
     ]);
-    assert!((f(&h, "distance_m") - 100.0).abs() < 1e-7, "{h}");
+    assert!(e.contains("unknown controller kind `pid`"), "{e}");
 }
 
 #[test]

@@ -198,11 +198,20 @@ fn a_brake_over_a_pty_records_every_sample_with_metadata_and_schemas() {
         "protocol_version",
         "schema_fingerprint",
         "controller",
+        "controller_kind",
+        "controller_gains",
     ] {
         assert!(run.metadata.contains_key(key), "hopbench.run lacks {key}");
     }
     let fp = format!("{:#010x}", hopbench_protocol::SCHEMA_FINGERPRINT);
     assert_eq!(run.metadata["schema_fingerprint"], fp);
+    // `brake` flies the bench's default controller, named with its gains.
+    assert_eq!(run.metadata["controller_kind"], "state-feedback");
+    let gains: Value = serde_json::from_str(&run.metadata["controller_gains"]).unwrap();
+    for key in ["k1", "k2", "g", "ki"] {
+        assert!(gains[key].is_number(), "{gains}");
+    }
+    assert_eq!(gains["ki"], 0.0);
     let robot = rec
         .metadata
         .iter()
