@@ -470,7 +470,7 @@ impl ClosedLoop {
         // Secant on the commanded speed; the distance grows about as omega^2.
         let mut w0 = ideal.omega_f_rad_s;
         let mut a0 = attempt(w0)?;
-        let mut best = (w0, a0.clone());
+        let mut best = (w0, a0);
         let mut w1 = w0 * (distance_m / a0.2).sqrt();
         for _ in 0..MAX_OMEGA_STEPS {
             if ((best.1 .2 - distance_m) / distance_m).abs() < DISTANCE_TOLERANCE {
@@ -478,7 +478,7 @@ impl ClosedLoop {
             }
             let a1 = attempt(w1)?;
             if (a1.2 - distance_m).abs() < (best.1 .2 - distance_m).abs() {
-                best = (w1, a1.clone());
+                best = (w1, a1);
             }
             let slope = (a1.2 - a0.2) / (w1 - w0);
             let next = if slope > 0.0 && slope.is_finite() {

@@ -517,7 +517,11 @@ fn the_campaign_file_chooses_the_controller_and_recordings_name_it() {
     let dir = scratch_dir("campaign-controller-kind");
     for (kind, extra, planner) in [
         ("paper", "", "paper"),
-        ("integral", "settling_time_s = 0.1\novershoot_pct = 0\n", "compensated"),
+        (
+            "integral",
+            "settling_time_s = 0.1\novershoot_pct = 0\n",
+            "compensated",
+        ),
     ] {
         let file = dir.join(format!("{kind}.toml"));
         std::fs::write(
@@ -552,9 +556,18 @@ fn the_campaign_file_chooses_the_controller_and_recordings_name_it() {
         let gains: Value = serde_json::from_str(&run_meta["controller_gains"]).unwrap();
         if kind == "paper" {
             // The paper's printed gains, as f32 on the wire.
-            assert!((gains["k1"].as_f64().unwrap() + 0.0246).abs() < 1e-6, "{gains}");
-            assert!((gains["k2"].as_f64().unwrap() + 9.4392).abs() < 1e-5, "{gains}");
-            assert!((gains["g"].as_f64().unwrap() - 0.0229).abs() < 1e-6, "{gains}");
+            assert!(
+                (gains["k1"].as_f64().unwrap() + 0.0246).abs() < 1e-6,
+                "{gains}"
+            );
+            assert!(
+                (gains["k2"].as_f64().unwrap() + 9.4392).abs() < 1e-5,
+                "{gains}"
+            );
+            assert!(
+                (gains["g"].as_f64().unwrap() - 0.0229).abs() < 1e-6,
+                "{gains}"
+            );
             assert_eq!(gains["ki"], 0.0);
         } else {
             assert!(gains["ki"].as_f64().unwrap() > 0.0, "{gains}");
@@ -570,5 +583,8 @@ fn the_campaign_file_chooses_the_controller_and_recordings_name_it() {
     let out = run(&["campaign", "check", bad.to_str().unwrap()]);
     assert!(!out.status.success());
     let e = stderr(&out);
-    assert!(e.contains(":5:") && e.contains("unknown controller kind \"pid\""), "{e}");
+    assert!(
+        e.contains(":5:") && e.contains("unknown controller kind \"pid\""),
+        "{e}"
+    );
 }

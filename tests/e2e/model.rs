@@ -279,7 +279,10 @@ fn plan_compensated_lands_on_target_through_the_hop_command() {
     assert!((ideal - 100.0).abs() < 1e-7, "{ideal}");
     // ...and so does the simulated loop's brake, which is slower: the loop's lag is
     // in the plan.
-    let (w, dt) = (f(c, "simulated_omega_f_rad_s"), f(c, "simulated_brake_time_s"));
+    let (w, dt) = (
+        f(c, "simulated_omega_f_rad_s"),
+        f(c, "simulated_brake_time_s"),
+    );
     let simulated = hop(w, dt);
     assert!((simulated - 100.0).abs() < 0.3, "{simulated}");
     assert!((simulated - f(c, "simulated_distance_m")).abs() < 1e-6);
