@@ -21,7 +21,7 @@
 //! controller removes its steady error on the bench).
 use hopbench_firmware::controller::saturate;
 use hopbench_firmware::params::validate_config;
-use hopbench_firmware::profile::{validate_brake, validate_spin_up, Events};
+use hopbench_firmware::profile::{validate_brake, validate_spin_up, Events, TARGET_TRIP_MARGIN};
 use hopbench_firmware::safety::SafetyLimits;
 use hopbench_firmware::step::{control_in_place, Core, Inputs, StepContext};
 use hopbench_firmware::watchdog::Watchdog;
@@ -80,6 +80,16 @@ pub enum ClosedLoopError {
     Refused {
         /// Which command.
         what: &'static str,
+        /// Its Nack reason.
+        reason: NackReason,
+    },
+    /// The simulated device refused the spin-up the plan needs.
+    #[error("the simulated device refused the spin-up to {omega_rad_s:.2} rad/s ({}): targets must stay below {limit_rad_s:.2} rad/s", reason.name())]
+    SpinUpRefused {
+        /// Commanded speed, rad/s.
+        omega_rad_s: f64,
+        /// Highest target the device accepts, rad/s.
+        limit_rad_s: f64,
         /// Its Nack reason.
         reason: NackReason,
     },
@@ -323,8 +333,13 @@ impl ClosedLoop {
             limits.max_speed_rad_s,
             self.ctx.config.max_speed_rad_s,
         )
-        .map_err(|reason| ClosedLoopError::Refused {
-            what: "spin-up",
+        .map_err(|reason| ClosedLoopError::SpinUpRefused {
+            omega_rad_s,
+            limit_rad_s: f64::from(
+                limits
+                    .max_speed_rad_s
+                    .min(TARGET_TRIP_MARGIN * self.ctx.config.max_speed_rad_s),
+            ),
             reason,
         })?;
         run.core

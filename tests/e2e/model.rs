@@ -287,6 +287,22 @@ fn plan_compensated_lands_on_target_through_the_hop_command() {
     assert!((simulated - 100.0).abs() < 0.3, "{simulated}");
     assert!((simulated - f(c, "simulated_distance_m")).abs() < 1e-6);
     assert!(dt > f(c, "ideal_brake_time_s"), "{v}");
+    // The plain state feedback's loop lags more: 100 m at -15 deg needs a spin-up
+    // beyond what the device accepts, and the plan says so.
+    let e = refused(&[
+        "plan",
+        "--distance",
+        "100",
+        "--slope",
+        "-15",
+        "--compensate",
+        "--controller",
+        "state-feedback",
+    ]);
+    assert!(
+        e.contains("refused the spin-up to") && e.contains("must stay below"),
+        "{e}"
+    );
     // An unknown controller kind is refused by name.
     let e = refused(&[
         "plan",
@@ -377,7 +393,16 @@ fn plan_table_and_compare() {
     let rows = v.as_array().unwrap();
     assert_eq!(rows.len(), 2);
     assert!((f(&rows[1], "omega_f_rad_s") - 363.0).abs() / 363.0 < 0.005);
-    let o = run(&["plan", "--slope", "-15", "--table", "--compare"]);
+    // The compensated rows simulate the integral controller's loop.
+    let o = run(&[
+        "plan",
+        "--slope",
+        "-15",
+        "--table",
+        "--compare",
+        "--controller",
+        "integral",
+    ]);
     assert!(o.status.success(), "{}", stderr(&o));
     let t = stdout(&o);
     assert!(
