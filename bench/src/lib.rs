@@ -14,6 +14,7 @@
 #![warn(missing_docs)]
 
 pub mod campaign;
+pub mod closed_loop;
 pub mod experiment;
 pub mod identify;
 pub mod link;

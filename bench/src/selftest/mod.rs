@@ -49,9 +49,12 @@ pub mod report;
 
 use std::time::{Duration, Instant};
 
-use hopbench_model::design::{design, simulate_step, Plant as DesignPlant, PoleSpec, SimSpec};
+use hopbench_model::design::{
+    design, design_integral, simulate_step, simulate_step_integral, Plant as DesignPlant, PoleSpec,
+    SimSpec,
+};
 use hopbench_model::experiment::{
-    controller_gains, device_config, ConfigError, ControllerSpec, SpinUpProfile,
+    controller_gains, device_config, ConfigError, ControllerSpec, SpinUpProfile, PAPER_GAINS,
 };
 use hopbench_model::motor::MotorModel;
 use hopbench_model::params::{MotorParams, Params};
@@ -951,9 +954,28 @@ fn design_settling_s(
                 .map_err(|e| SelftestError::Config(ConfigError::Design(e)))?
                 .settling_time_s
         }
-        ControllerSpec::Gains { k1, k2, g } => {
+        ControllerSpec::Integral {
+            settling_time_s,
+            overshoot_pct,
+        } => {
+            let poles = PoleSpec::Response {
+                settling_s: settling_time_s,
+                overshoot_pct,
+            };
+            design_integral(&plant, &poles, &sim)
+                .map_err(|e| SelftestError::Config(ConfigError::Design(e)))?
+                .settling_time_s
+        }
+        ControllerSpec::Paper => {
+            let g = PAPER_GAINS;
+            let k = nalgebra::RowVector2::new(g.k1, g.k2);
+            simulate_step(&plant, &k, g.g, &sim)
+                .map_err(|e| SelftestError::Config(ConfigError::Design(e)))?
+                .settling_time_s
+        }
+        ControllerSpec::Gains { k1, k2, g, ki } => {
             let k = nalgebra::RowVector2::new(k1, k2);
-            simulate_step(&plant, &k, g, &sim)
+            simulate_step_integral(&plant, &k, g, ki, &sim)
                 .map_err(|e| SelftestError::Config(ConfigError::Design(e)))?
                 .settling_time_s
         }
