@@ -88,13 +88,20 @@ fn two_campaigns_side_by_side_as_table_json_and_figure() {
     ] {
         assert!(table.contains(want), "{want} missing from\n{table}");
     }
-    // Each column is labelled by its folder, with its controller's gains.
+    // Each column is labelled by its folder and its controller kind (from the
+    // recordings' metadata), with its gains.
     assert!(
-        table.contains(&format!("slow: {}, gains ", slow.display())),
+        table.contains(&format!(
+            "slow (state-feedback): {}, gains ",
+            slow.display()
+        )),
         "{table}"
     );
     assert!(
-        table.contains(&format!("fast: {}, gains ", fast.display())),
+        table.contains(&format!(
+            "fast (state-feedback): {}, gains ",
+            fast.display()
+        )),
         "{table}"
     );
 
