@@ -9,8 +9,11 @@
 //!
 //! Throughput is in telemetry samples (one per 0.5 ms tick, decimation 1), so
 //! samples/s divided by 2000 is the ratio of simulated device time to wall time.
+//! Before the criterion groups, interleaved rounds of the three print their medians
+//! and each one's ratio against the ceiling (`mock_ticks`, one core), less disturbed
+//! by other jobs on a shared machine than separate groups.
 //! Run: `cargo bench -p hopbench-bench --bench experiment`.
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 use criterion::{criterion_group, criterion_main, Criterion, Throughput};
 use hopbench_bench::experiment::{run_experiment, BrakeMode, ExperimentSpec};
@@ -57,6 +60,74 @@ async fn one(params: &Params, dir: &std::path::Path, n: usize) -> u64 {
     out.samples
 }
 
+/// The firmware and the plant alone for `samples` ticks: the ceiling.
+fn ticks(params: &Params, samples: u64) -> u64 {
+    let mut m = MockDevice::new(params, MockOptions::default()).unwrap();
+    for _ in 0..samples {
+        m.tick();
+        m.output().clear();
+    }
+    m.time_us()
+}
+
+/// Two experiments at once on the runtime's two threads.
+fn two(rt: &tokio::runtime::Runtime, params: &Params, dir: &std::path::Path) -> u64 {
+    rt.block_on(async {
+        let (a, b) = tokio::join!(
+            tokio::spawn({
+                let (p, d) = (params.clone(), dir.to_path_buf());
+                async move { one(&p, &d, 2).await }
+            }),
+            tokio::spawn({
+                let (p, d) = (params.clone(), dir.to_path_buf());
+                async move { one(&p, &d, 3).await }
+            })
+        );
+        a.unwrap() + b.unwrap()
+    })
+}
+
+/// Medians of interleaved rounds of the three, with their ratios to the ceiling.
+fn interleaved(params: &Params, dir: &std::path::Path, rt: &tokio::runtime::Runtime, samples: u64) {
+    const ROUNDS: usize = 15;
+    let mut t = [Vec::new(), Vec::new(), Vec::new()];
+    for _ in 0..ROUNDS {
+        let s = Instant::now();
+        std::hint::black_box(ticks(params, samples));
+        t[0].push(s.elapsed().as_secs_f64());
+        let s = Instant::now();
+        assert_eq!(rt.block_on(one(params, dir, 1)), samples);
+        t[1].push(s.elapsed().as_secs_f64());
+        let s = Instant::now();
+        assert_eq!(two(rt, params, dir), 2 * samples);
+        t[2].push(s.elapsed().as_secs_f64());
+    }
+    let med = |v: &mut Vec<f64>| {
+        v.sort_by(f64::total_cmp);
+        v[v.len() / 2]
+    };
+    let [a, b, c] = &mut t;
+    let (ceiling, session, pair) = (
+        samples as f64 / med(a),
+        samples as f64 / med(b),
+        2.0 * samples as f64 / med(c),
+    );
+    println!(
+        "interleaved median of {ROUNDS}, {samples} samples: mock_ticks {:.2} M/s ({:.0}x real \
+         time); mock_session {:.2} M/s ({:.0}x, {:.2} of the ceiling); \
+         mock_session_2_parallel {:.2} M/s ({:.0}x, {:.2} of the ceiling, {:.2}x one session)",
+        ceiling / 1e6,
+        ceiling / 2000.0,
+        session / 1e6,
+        session / 2000.0,
+        session / ceiling,
+        pair / 1e6,
+        pair / 2000.0,
+        pair / ceiling,
+        pair / session,
+    );
+}
+
 fn benches(c: &mut Criterion) {
     let params = Params::default_paper();
     let dir = scratch();
@@ -71,39 +142,18 @@ fn benches(c: &mut Criterion) {
         samples as f64 / 2000.0
     );
 
+    interleaved(&params, dir.path(), &rt, samples);
+
     let mut g = c.benchmark_group("experiment");
     g.sample_size(20).measurement_time(Duration::from_secs(8));
     g.throughput(Throughput::Elements(samples));
-    g.bench_function("mock_ticks", |b| {
-        b.iter(|| {
-            let mut m = MockDevice::new(&params, MockOptions::default()).unwrap();
-            for _ in 0..samples {
-                m.tick();
-                m.output().clear();
-            }
-            m.time_us()
-        })
-    });
+    g.bench_function("mock_ticks", |b| b.iter(|| ticks(&params, samples)));
     g.bench_function("mock_session", |b| {
         b.iter(|| rt.block_on(one(&params, dir.path(), 1)))
     });
     g.throughput(Throughput::Elements(2 * samples));
     g.bench_function("mock_session_2_parallel", |b| {
-        b.iter(|| {
-            rt.block_on(async {
-                let (a, b) = tokio::join!(
-                    tokio::spawn({
-                        let (p, d) = (params.clone(), dir.path().to_path_buf());
-                        async move { one(&p, &d, 2).await }
-                    }),
-                    tokio::spawn({
-                        let (p, d) = (params.clone(), dir.path().to_path_buf());
-                        async move { one(&p, &d, 3).await }
-                    })
-                );
-                a.unwrap() + b.unwrap()
-            })
-        })
+        b.iter(|| two(&rt, &params, dir.path()))
     });
     g.finish();
 }

@@ -1,73 +1,107 @@
 #!/usr/bin/env bash
 # Campaign benchmark against the mock device: wall time of whole `hopbench campaign
 # run` processes (plan, fly, record, journal, final replay) next to the simulated
-# device time they flew, as a ratio, with one worker (the baseline: a real board
-# flies one experiment at a time) and with one worker per core.
+# device time they flew, with one worker (a real board flies one experiment at a
+# time) and with one worker per core, for this tree's build and, side by side, for a
+# baseline build of another version.
 #
-# Usage: bench/scripts/campaign-bench.sh [QUICK_RUNS] [PAPER_RUNS]
-#   QUICK_RUNS  repetitions of bench/campaigns/quick.toml (default 10)
-#   PAPER_RUNS  repetitions of bench/campaigns/paper.toml (default 1; 0 skips it)
-# Prints one line per configuration: median process wall time, device time, and
-# device time / wall time. Builds hopbench in release first.
+# Usage: bench/scripts/campaign-bench.sh [--baseline BIN] [QUICK_RUNS] [PAPER_RUNS]
+#   --baseline BIN  a `hopbench` binary to compare with (or HOPBENCH_BASELINE=BIN);
+#                   e.g. an older commit built apart:
+#                     git archive fd3d0b6 | tar -x -C /tmp/base &&
+#                     (cd /tmp/base && cargo build --release -p hopbench)
+#                   and then --baseline /tmp/base/target/release/hopbench
+#   QUICK_RUNS      runs of bench/campaigns/quick.toml per binary (default 10)
+#   PAPER_RUNS      runs of bench/campaigns/paper.toml per binary (default 3; 0 skips)
+# The two binaries run alternately (new, baseline, new, ...), so that other jobs on a
+# shared machine slow both alike; each line gives the median process wall time, the
+# device time it flew and device time / wall time ("x real time"), and, with a
+# baseline, the baseline's median and the ratio baseline / new (above 1: faster).
+# Every run checks that every sample was recorded (no experiment lost a sample) and
+# that the final replay scored every experiment. Builds hopbench in release first.
 set -euo pipefail
 cd "$(dirname "$0")/../.."
+baseline=${HOPBENCH_BASELINE:-}
+if [[ ${1:-} == --baseline ]]; then
+    baseline=${2:?--baseline needs a binary}
+    shift 2
+fi
 quick_runs=${1:-10}
-paper_runs=${2:-1}
+paper_runs=${2:-3}
+if [[ -n $baseline && ! -x $baseline ]]; then
+    echo "campaign-bench: baseline $baseline is not an executable" >&2
+    exit 2
+fi
 
 cargo build --release -p hopbench >&2
-bin=target/release/hopbench
+bin=$PWD/target/release/hopbench
 work=$(mktemp -d)
 trap 'rm -rf "$work"' EXIT
 
-# bench_one NAME FILE RUNS [EXTRA ARGS...]: prints one result line and appends
-# "NAME median_process_wall" to $work/medians.
+# run_one BIN FILE OUT [EXTRA ARGS...]: one campaign; prints
+# "process_wall flying_wall device_time experiments samples".
+run_one() {
+    local b=$1 file=$2 out=$3
+    shift 3
+    local t0 t1
+    t0=$(date +%s.%N)
+    "$b" campaign run "$file" --device mock --out "$out" --json "$@" >"$out.json"
+    t1=$(date +%s.%N)
+    python3 - "$out.json" "$t0" "$t1" <<'PY'
+import json, sys
+v = json.load(open(sys.argv[1]))
+report = v["report"]
+rows, files = report["experiments"], report["files"]
+# The final replay read every recording whole and has a row for each experiment.
+assert len(rows) == len(v["attempts"]), (len(rows), len(v["attempts"]))
+for f in files:
+    assert not f["truncation"] and not f["excluded_chunks"] and f["undecodable"] == 0, f
+samples = sum(f["telemetry_samples"] for f in files)
+print(float(sys.argv[3]) - float(sys.argv[2]), v["wall_s"], v["device_time_s"], v["flown"], samples)
+PY
+    rm -rf "$out" "$out.json"
+}
+
+# bench_one NAME FILE RUNS [EXTRA ARGS...]: alternates this build and the baseline.
 bench_one() {
     local name=$1 file=$2 runs=$3
     shift 3
     local i
-    : >"$work/$name.runs"
+    : >"$work/$name.new"
+    : >"$work/$name.base"
     for ((i = 0; i < runs; i++)); do
-        local out="$work/$name-$i"
-        local t0 t1
-        t0=$(date +%s.%N)
-        "$bin" campaign run "$file" --device mock --out "$out" --json "$@" >"$out.json"
-        t1=$(date +%s.%N)
-        python3 - "$out.json" "$t0" "$t1" >>"$work/$name.runs" <<'PY'
-import json, sys
-v = json.load(open(sys.argv[1]))
-print(float(sys.argv[3]) - float(sys.argv[2]), v["wall_s"], v["device_time_s"], v["flown"])
-PY
-        rm -rf "$out" "$out.json"
+        run_one "$bin" "$file" "$work/$name-new-$i" "$@" >>"$work/$name.new"
+        if [[ -n $baseline ]]; then
+            run_one "$baseline" "$file" "$work/$name-base-$i" "$@" >>"$work/$name.base"
+        fi
     done
-    python3 - "$name" "$work/$name.runs" "$work/medians" <<'PY'
+    python3 - "$name" "$work/$name.new" "$work/$name.base" <<'PY'
 import statistics, sys
-name, runs, medians = sys.argv[1], sys.argv[2], sys.argv[3]
-rows = [tuple(float(x) for x in l.split()) for l in open(runs)]
-proc = sorted(r[0] for r in rows)
-fly = statistics.median(r[1] for r in rows)
-device, flown = rows[0][2], int(rows[0][3])
-med = statistics.median(proc)
-print(f"{name:<16} runs {len(rows):>2}  process wall median {med:7.3f} s (min {proc[0]:.3f}, max {proc[-1]:.3f}),"
-      f" flying {fly:7.3f} s, {flown} experiments, device time {device:8.1f} s,"
-      f" device/process-wall {device / med:6.1f}x")
-open(medians, "a").write(f"{name} {med}\n")
+name, new, base = sys.argv[1:4]
+def load(path):
+    rows = [tuple(float(x) for x in l.split()) for l in open(path)]
+    return rows
+n, b = load(new), load(base)
+med = lambda rows: statistics.median(r[0] for r in rows)
+device, flown, samples = n[0][2], int(n[0][3]), int(n[0][4])
+# Same campaign, same seeds: both versions record the same samples.
+assert all(int(r[4]) == samples for r in n + b), "sample counts differ between runs"
+line = (f"{name:<16} {len(n)} runs: median {med(n):7.3f} s (min {min(r[0] for r in n):.3f},"
+        f" max {max(r[0] for r in n):.3f}), {flown} experiments, {samples} samples,"
+        f" device time {device:7.1f} s: {device / med(n):6.1f}x real time")
+if b:
+    line += (f"; baseline median {med(b):7.3f} s ({b[0][2] / med(b):6.1f}x),"
+             f" baseline/new {med(b) / med(n):5.2f}x")
+print(line, flush=True)
 PY
 }
 
 cores=$(nproc)
-echo "machine: $cores cores, load average $(cut -d' ' -f1-3 /proc/loadavg); $("$bin" --version)"
+echo "machine: $cores cores, load average $(cut -d' ' -f1-3 /proc/loadavg); new: $("$bin" --version)${baseline:+; baseline: $baseline}"
 bench_one quick-1-worker bench/campaigns/quick.toml "$quick_runs" --workers 1
 bench_one "quick-$cores-workers" bench/campaigns/quick.toml "$quick_runs"
 if ((paper_runs > 0)); then
     bench_one paper-1-worker bench/campaigns/paper.toml "$paper_runs" --workers 1
     bench_one "paper-$cores-workers" bench/campaigns/paper.toml "$paper_runs"
 fi
-python3 - "$work/medians" <<'PY'
-import sys
-m = dict(l.split() for l in open(sys.argv[1]))
-for c in ("quick", "paper"):
-    one = [k for k in m if k.startswith(c + "-1-")]
-    many = [k for k in m if k.startswith(c + "-") and not k.startswith(c + "-1-")]
-    if one and many:
-        print(f"{c}: {many[0]} vs {one[0]} (baseline): {float(m[one[0]]) / float(m[many[0]]):.2f}x faster")
-PY
+echo "load average at the end: $(cut -d' ' -f1-3 /proc/loadavg)"

@@ -39,6 +39,10 @@ use hopbench_recording::writer::RecorderError;
 pub const IDLE_WITHIN: Duration = Duration::from_secs(10);
 /// How often an idle daemon checks that the device is still there.
 pub const IDLE_PROBE: Duration = Duration::from_secs(1);
+/// An idle daemon reads the device at most once per this (about 40 samples at
+/// 2 kHz, 1 KiB: far from filling the system's buffer or the board's), so that
+/// reading costs little CPU.
+pub const IDLE_READ_PAUSE: Duration = Duration::from_millis(20);
 
 /// How a job ended, as the executor saw it.
 #[derive(Debug, thiserror::Error)]
@@ -177,17 +181,29 @@ pub async fn run(shared: Arc<Shared>, mut device: DeviceManager, executor: Arc<d
                 continue;
             }
             Ok(None) => {
+                // Idle: the device is read all the time (its telemetry dropped here;
+                // the tap has fed the live view), so a board streaming at full rate
+                // never overflows its buffer, until a job is submitted, the daemon
+                // stops or IDLE_PROBE passes, when a status request checks that it
+                // is still there (an unplug while idle is noticed here, not at the
+                // next job).
                 let notified = shared.wake.notified();
-                tokio::select! {
-                    _ = notified => {}
-                    _ = tokio::time::sleep(IDLE_PROBE) => {
-                        // An unplug while idle is noticed here, not at the next job.
-                        if let Err(e) = c.session.status().await {
-                            device.mark_disconnected(Some(e.to_string()));
-                            conn = None;
-                        }
+                let wake = async {
+                    tokio::select! {
+                        _ = notified => {}
+                        _ = shutdown.cancelled() => {}
                     }
-                    _ = shutdown.cancelled() => return,
+                };
+                let until = tokio::time::Instant::now() + IDLE_PROBE;
+                let drained = c.session.drain_until(until, IDLE_READ_PAUSE, wake).await;
+                let probe = match drained {
+                    Ok(d) if d.interrupted => Ok(()),
+                    Ok(_) => c.session.status().await.map(|_| ()),
+                    Err(e) => Err(e),
+                };
+                if let Err(e) = probe {
+                    device.mark_disconnected(Some(e.to_string()));
+                    conn = None;
                 }
                 continue;
             }

@@ -73,8 +73,8 @@ const MCAP_MAGIC: &[u8; 8] = b"\x89MCAP0\r\n";
 /// Read buffer size: large enough to pull a chunk in few system calls.
 const READ_BUFFER: usize = 256 * 1024;
 
-/// Largest decompressed chunk the reader accepts, bytes (the recorder writes 1 MiB
-/// chunks). A chunk declaring more is excluded, not allocated.
+/// Largest decompressed chunk the reader accepts, bytes (the recorder writes 4 MiB
+/// chunks, earlier versions 1 MiB). A chunk declaring more is excluded, not allocated.
 pub const MAX_CHUNK_BYTES: u64 = 256 * 1024 * 1024;
 
 /// One decoded message of a recording, in file order; telemetry decoded as `T` (the
@@ -374,9 +374,18 @@ impl ChunkBuffer {
                 }
                 &self.buf
             }
+            b"lz4" => {
+                self.buf.clear();
+                let decoded = lz4::Decoder::new(compressed)
+                    .and_then(|d| d.take(size + 1).read_to_end(&mut self.buf));
+                if let Err(e) = decoded {
+                    return Err(fault(format!("lz4 chunk does not decompress: {e}")));
+                }
+                &self.buf
+            }
             other => {
                 return Err(fault(format!(
-                    "chunk compression {:?} is not supported (only zstd or none)",
+                    "chunk compression {:?} is not supported (only lz4, zstd or none)",
                     String::from_utf8_lossy(other)
                 )))
             }

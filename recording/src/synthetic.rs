@@ -9,7 +9,9 @@ use std::ops::Range;
 use std::path::Path;
 
 use mcap::records::MessageHeader;
-use mcap::{Compression, WriteOptions};
+use mcap::WriteOptions;
+
+use crate::writer::ChunkCompression;
 
 use crate::{
     EventKindRecord, EventRecord, ExperimentEnd, ExperimentRecord, ExperimentStart, LinkRecord,
@@ -67,8 +69,8 @@ impl SyntheticExperiment {
 }
 
 /// Writes `experiments` one after the other into a recording at `path`, with zstd
-/// chunks of `chunk_bytes` and a flush after each experiment (as the recorder does).
-/// Returns the telemetry samples written.
+/// chunks of `chunk_bytes` (as recorders before lz4 wrote them) and a flush after
+/// each experiment (as the recorder does). Returns the telemetry samples written.
 ///
 /// Errors: the file or the MCAP writer failed.
 pub fn write_recording(
@@ -76,9 +78,28 @@ pub fn write_recording(
     experiments: &[SyntheticExperiment],
     chunk_bytes: u64,
 ) -> Result<u64, mcap::McapError> {
+    write_recording_with(
+        path,
+        experiments,
+        chunk_bytes,
+        ChunkCompression::Zstd { level: 0 },
+    )
+}
+
+/// [`write_recording`] with chunks compressed by `compression`.
+///
+/// Errors: the file or the MCAP writer failed.
+pub fn write_recording_with(
+    path: &Path,
+    experiments: &[SyntheticExperiment],
+    chunk_bytes: u64,
+    compression: ChunkCompression,
+) -> Result<u64, mcap::McapError> {
+    let (compression, level) = compression.mcap();
     let file = BufWriter::new(File::create(path)?);
     let mut w = WriteOptions::new()
-        .compression(Some(Compression::Zstd))
+        .compression(compression)
+        .compression_level(level)
         .compression_threads(0)
         .chunk_size(Some(chunk_bytes))
         .create(file)?;

@@ -12,6 +12,11 @@
 //! project's machine: `serde_json::from_slice` took 620-770 ns per sample and
 //! `sonic-rs` 790-880 ns, too slow for a million samples per second with the reading
 //! itself on top.
+//!
+//! The writing side is [`write_telemetry`]: the same bytes as `serde_json::to_writer`
+//! of a [`TelemetryRecord`] (the same `zmij` shortest float and `itoa` integer
+//! formatting, `null` for a non-finite float), without serde's per-field dispatch, on
+//! the recorder's hot path (one call per control sample).
 use serde::Deserialize;
 
 use crate::{Phase, TelemetryRecord};
@@ -48,6 +53,38 @@ impl From<&hopbench_protocol::Sample> for ReplaySample {
             phase: s.phase,
         }
     }
+}
+
+/// Appends the `/telemetry` payload of `r` to `out`: byte for byte what
+/// `serde_json::to_writer(out, r)` writes (checked by this module's tests), faster.
+#[inline]
+pub fn write_telemetry(out: &mut Vec<u8>, r: &TelemetryRecord) {
+    let mut ints = itoa::Buffer::new();
+    let mut floats = zmij::Buffer::new();
+    let mut float = |out: &mut Vec<u8>, v: f32| {
+        if v.is_finite() {
+            out.extend_from_slice(floats.format_finite(v).as_bytes());
+        } else {
+            // serde_json's rendering of NaN and infinities.
+            out.extend_from_slice(b"null");
+        }
+    };
+    out.extend_from_slice(b"{\"index\":");
+    out.extend_from_slice(ints.format(r.index).as_bytes());
+    out.extend_from_slice(b",\"time_us\":");
+    out.extend_from_slice(ints.format(r.time_us).as_bytes());
+    out.extend_from_slice(b",\"speed_rad_s\":");
+    float(out, r.speed_rad_s);
+    out.extend_from_slice(b",\"current_a\":");
+    float(out, r.current_a);
+    out.extend_from_slice(b",\"voltage_v\":");
+    float(out, r.voltage_v);
+    out.extend_from_slice(b",\"reference_rad_s\":");
+    float(out, r.reference_rad_s);
+    out.extend_from_slice(b",\"phase\":\"");
+    // Phase names are snake-case ASCII: nothing to escape.
+    out.extend_from_slice(r.phase.name().as_bytes());
+    out.extend_from_slice(b"\"}");
 }
 
 /// Decodes one `/telemetry` payload: the fast path, else `serde_json`.
@@ -103,22 +140,108 @@ impl Cursor<'_> {
         (self.i > start).then_some(())
     }
 
+    /// A JSON number as the nearest f32 (correctly rounded, as `str::parse`), or
+    /// `None` for what JSON does not allow (a leading `+` or `.`, a trailing `.`, a
+    /// leading zero before a digit) and for a non-finite result.
+    ///
+    /// The digits are read into an integer mantissa and a decimal exponent; when the
+    /// mantissa is below 2^53 and the exponent within ±22 (everything the recorder
+    /// writes: at most 9 significant digits), one exact multiplication or division
+    /// by a power of ten gives the nearest f64 (Clinger's fast path), which rounds to
+    /// the nearest f32 unless it lies exactly halfway between two f32 values; that
+    /// case, and every other number, goes through `str::parse::<f32>`.
     #[inline]
     fn float(&mut self) -> Option<f32> {
+        let b = self.b;
         let start = self.i;
-        while let Some(&c) = self.b.get(self.i) {
-            if !matches!(c, b'0'..=b'9' | b'-' | b'+' | b'.' | b'e' | b'E') {
-                break;
-            }
-            self.i += 1;
+        let mut i = start;
+        let neg = b.get(i) == Some(&b'-');
+        i += usize::from(neg);
+        let mut m: u64 = 0;
+        let mut sig = 0u32; // significant digits in m
+        let mut exp: i32 = 0;
+        let int_start = i;
+        while let Some(&c) = b.get(i).filter(|c| c.is_ascii_digit()) {
+            m = m.wrapping_mul(10).wrapping_add(u64::from(c - b'0'));
+            sig += u32::from(m != 0);
+            i += 1;
         }
-        // The bytes are ASCII, so this never fails; `parse` rejects bad forms.
-        let text = std::str::from_utf8(&self.b[start..self.i]).ok()?;
-        if text.starts_with('+') || text.starts_with('.') || text.ends_with('.') {
+        let int_len = i - int_start;
+        if int_len == 0 || (int_len > 1 && b[int_start] == b'0') {
             return None;
         }
+        if b.get(i) == Some(&b'.') {
+            i += 1;
+            let frac_start = i;
+            while let Some(&c) = b.get(i).filter(|c| c.is_ascii_digit()) {
+                m = m.wrapping_mul(10).wrapping_add(u64::from(c - b'0'));
+                sig += u32::from(m != 0);
+                exp -= 1;
+                i += 1;
+            }
+            if i == frac_start {
+                return None;
+            }
+        }
+        if matches!(b.get(i), Some(b'e' | b'E')) {
+            i += 1;
+            let eneg = b.get(i) == Some(&b'-');
+            i += usize::from(matches!(b.get(i), Some(b'-' | b'+')));
+            let exp_start = i;
+            let mut e: i32 = 0;
+            while let Some(&c) = b.get(i).filter(|c| c.is_ascii_digit()) {
+                e = e.saturating_mul(10).saturating_add(i32::from(c - b'0'));
+                i += 1;
+            }
+            if i == exp_start {
+                return None;
+            }
+            exp = exp.saturating_add(if eneg { -e } else { e });
+        }
+        self.i = i;
+        if sig <= 15 {
+            if m == 0 {
+                return Some(if neg { -0.0 } else { 0.0 });
+            }
+            if let Some(v) = clinger(m, exp) {
+                return Some(if neg { -v } else { v });
+            }
+        }
+        // The bytes are ASCII digits, signs, points and exponents: valid UTF-8.
+        let text = std::str::from_utf8(&b[start..i]).ok()?;
         text.parse::<f32>().ok().filter(|v| v.is_finite())
     }
+}
+
+/// Powers of ten exactly representable in f64.
+const POW10: [f64; 23] = [
+    1e0, 1e1, 1e2, 1e3, 1e4, 1e5, 1e6, 1e7, 1e8, 1e9, 1e10, 1e11, 1e12, 1e13, 1e14, 1e15,
+    1e16, 1e17, 1e18, 1e19, 1e20, 1e21, 1e22,
+];
+
+/// The f32 nearest `m * 10^exp` (`m` > 0, below 10^15), when the fast path decides
+/// it; `None` when `str::parse` must (exponent out of range, a tie, out of range).
+#[inline]
+fn clinger(m: u64, exp: i32) -> Option<f32> {
+    let p = *POW10.get(exp.unsigned_abs() as usize)?;
+    // m < 2^53 and p exact: one correctly rounded operation gives the f64 nearest
+    // the decimal.
+    let v = if exp >= 0 { m as f64 * p } else { m as f64 / p };
+    let f = v as f32;
+    let fd = f64::from(f);
+    if fd != v {
+        // Rounding v to f32 is the decimal's rounding unless v is the midpoint of
+        // the two f32 values around it (then the decimal may lie on either side).
+        let other = if v > fd {
+            f32::from_bits(f.to_bits() + 1)
+        } else {
+            f32::from_bits(f.to_bits() - 1)
+        };
+        if (fd + f64::from(other)) * 0.5 == v {
+            return None;
+        }
+    }
+    f.is_finite().then_some(f)
 }
 
 #[inline]
@@ -244,6 +367,122 @@ mod tests {
             prop_assert_eq!(fast(&bytes), Some(want));
             prop_assert_eq!(serde_json::from_slice::<ReplaySample>(&bytes).unwrap(), want);
             prop_assert_eq!(parse_telemetry_record(&bytes).unwrap(), rec);
+        }
+    }
+
+    fn any_f32() -> impl Strategy<Value = f32> {
+        prop_oneof![
+            any::<f32>(),
+            Just(f32::NAN),
+            Just(f32::INFINITY),
+            Just(f32::NEG_INFINITY),
+            Just(-0.0f32),
+            Just(f32::MIN_POSITIVE),
+            -1e3f32..1e3,
+        ]
+    }
+
+    proptest! {
+        #[test]
+        fn the_writer_writes_what_serde_json_writes(
+            index in any::<u32>(), time_us in any::<u64>(),
+            s in any_f32(), i in any_f32(), v in any_f32(), r in any_f32(),
+            phase in phase(),
+        ) {
+            let rec = TelemetryRecord { index, time_us, speed_rad_s: s, current_a: i,
+                voltage_v: v, reference_rad_s: r, phase };
+            let mut ours = b"kept".to_vec();
+            write_telemetry(&mut ours, &rec);
+            let mut theirs = b"kept".to_vec();
+            serde_json::to_writer(&mut theirs, &rec).unwrap();
+            prop_assert_eq!(String::from_utf8(ours).unwrap(), String::from_utf8(theirs).unwrap());
+        }
+    }
+
+    #[test]
+    fn the_writer_names_every_phase_and_writes_null_for_a_non_finite_float() {
+        for phase in Phase::ALL {
+            let rec = TelemetryRecord { index: 1, time_us: 2, speed_rad_s: f32::NAN,
+                current_a: 0.5, voltage_v: -3.0, reference_rad_s: 1e-7, phase };
+            let mut out = Vec::new();
+            write_telemetry(&mut out, &rec);
+            let want = format!(
+                "{{\"index\":1,\"time_us\":2,\"speed_rad_s\":null,\"current_a\":0.5,\
+                 \"voltage_v\":-3.0,\"reference_rad_s\":1e-7,\"phase\":\"{}\"}}",
+                phase.name()
+            );
+            assert_eq!(String::from_utf8(out).unwrap(), want);
+        }
+    }
+
+    fn parse_float(text: &str) -> Option<f32> {
+        let mut c = Cursor {
+            b: text.as_bytes(),
+            i: 0,
+        };
+        let v = c.float();
+        assert_eq!(c.i, text.len(), "{text}: stopped at {}", c.i);
+        v
+    }
+
+    proptest! {
+        #[test]
+        fn the_float_parser_rounds_as_the_standard_library(
+            bits in any::<u32>(), digits in 1usize..12, wide in any::<f64>(),
+        ) {
+            let x = f32::from_bits(bits);
+            prop_assume!(x.is_finite());
+            let mut texts = vec![
+                zmij::Buffer::new().format_finite(x).to_string(),
+                format!("{:.*e}", digits - 1, x),
+                format!("{x:?}"),
+            ];
+            // The decimal closest to the midpoint between x and its neighbour: where
+            // rounding to f64 first could round twice.
+            let up = f32::from_bits(bits.wrapping_add(1));
+            if up.is_finite() && x.is_sign_positive() {
+                texts.push(format!("{}", (f64::from(x) + f64::from(up)) / 2.0));
+            }
+            if wide.is_finite() {
+                texts.push(format!("{wide:e}"));
+                texts.push(format!("{:.*}", digits, wide / 1e300));
+            }
+            for t in texts {
+                let want = t.parse::<f32>().ok().filter(|v| v.is_finite());
+                let got = parse_float(&t);
+                prop_assert_eq!(got.map(f32::to_bits), want.map(f32::to_bits), "{}", t);
+            }
+        }
+    }
+
+    #[test]
+    fn the_float_parser_takes_json_numbers_only() {
+        for (text, want) in [
+            ("0", Some(0.0)),
+            ("-0", Some(-0.0)),
+            ("0.5", Some(0.5)),
+            ("-12.25e1", Some(-122.5)),
+            ("1E+2", Some(100.0)),
+            ("0.000001", Some(1e-6)),
+            ("123456789012345678901234567890", Some(1.2345679e29)),
+            ("1e39", None),
+            ("+1", None),
+            (".5", None),
+            ("1.", None),
+            ("01", None),
+            ("1e", None),
+            ("-", None),
+        ] {
+            let mut c = Cursor {
+                b: text.as_bytes(),
+                i: 0,
+            };
+            let got = c.float();
+            assert_eq!(
+                got.map(f32::to_bits),
+                want.map(f32::to_bits),
+                "{text}: {got:?}"
+            );
         }
     }
 

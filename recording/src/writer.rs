@@ -5,8 +5,10 @@
 //! [`Recorder::finish`]: the MCAP summary is written (its error checked, not left to
 //! `Drop`), the buffer flushed, the file synced and then renamed. An interrupted run
 //! leaves at most the experiment in progress as a `.partial` file, readable up to its
-//! last flushed chunk. Chunks are zstd-compressed on the writing thread
-//! (`compression_threads(0)`: a worker pool only slowed small chunks down).
+//! last flushed chunk. Chunks are compressed on the writing thread
+//! ([`RecorderOptions`]; lz4 by default, which every MCAP reader handles: the Python
+//! `mcap` package installs its decoder, and Foxglove reads it). Recordings of earlier
+//! versions were zstd-compressed; the reader takes both.
 //!
 //! Every channel carries JSON messages with a JSON Schema (the constants below), so
 //! Foxglove plots them and the Python `mcap` package reads them unaided. Log and
@@ -21,6 +23,7 @@ use hopbench_protocol::Sample;
 use mcap::records::{MessageHeader, Metadata};
 use serde::Serialize;
 
+use crate::telemetry_json::write_telemetry;
 use crate::{
     EventRecord, ExperimentRecord, LinkRecord, RunMetadata, TelemetryRecord, METADATA_ROBOT,
     METADATA_RUN, SCHEMA_EVENT, SCHEMA_EXPERIMENT, SCHEMA_LINK, SCHEMA_TELEMETRY, TOPIC_EVENTS,
@@ -173,6 +176,67 @@ pub struct RecordingInfo {
     pub robot_toml: String,
 }
 
+/// How chunks are compressed. Both kinds are read by the Python `mcap` package and
+/// Foxglove with nothing else installed.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ChunkCompression {
+    /// No compression.
+    None,
+    /// LZ4 frames at this level (0: the library's fast default).
+    Lz4 {
+        /// Compression level.
+        level: u32,
+    },
+    /// Zstandard at this level (0: the library's default, 3).
+    Zstd {
+        /// Compression level.
+        level: u32,
+    },
+}
+
+impl ChunkCompression {
+    /// The mcap writer's compression and level.
+    pub(crate) fn mcap(self) -> (Option<mcap::Compression>, u32) {
+        match self {
+            ChunkCompression::None => (None, 0),
+            ChunkCompression::Lz4 { level } => (Some(mcap::Compression::Lz4), level),
+            ChunkCompression::Zstd { level } => (Some(mcap::Compression::Zstd), level),
+        }
+    }
+
+    /// The name the chunks carry (`compression` field).
+    pub fn name(self) -> &'static str {
+        match self {
+            ChunkCompression::None => "",
+            ChunkCompression::Lz4 { .. } => "lz4",
+            ChunkCompression::Zstd { .. } => "zstd",
+        }
+    }
+}
+
+/// How a recording is written: chunk compression and size.
+///
+/// The default is what the recorder uses: lz4 at its fast level in 4 MiB chunks
+/// (chosen by `cargo bench -p hopbench-recording --bench recorder`, which compares
+/// lz4, zstd levels and chunk sizes: zstd's smaller files cost more time per sample
+/// to write and to read than the whole rest of the recorder).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct RecorderOptions {
+    /// Chunk compression.
+    pub compression: ChunkCompression,
+    /// Uncompressed bytes after which a chunk is closed.
+    pub chunk_bytes: u64,
+}
+
+impl Default for RecorderOptions {
+    fn default() -> Self {
+        Self {
+            compression: ChunkCompression::Lz4 { level: 0 },
+            chunk_bytes: 4 * 1024 * 1024,
+        }
+    }
+}
+
 /// Channel ids and per-channel sequence counters.
 #[derive(Debug, Clone, Copy)]
 struct Channel {
@@ -203,8 +267,17 @@ pub fn partial_path(path: &Path) -> PathBuf {
 
 impl Recorder {
     /// Creates `path` (as `path.partial` until finished) with schemas, channels and
-    /// the metadata records.
+    /// the metadata records, with the default [`RecorderOptions`].
     pub fn create(path: &Path, info: &RecordingInfo) -> Result<Self, RecorderError> {
+        Self::create_with(path, info, RecorderOptions::default())
+    }
+
+    /// [`Recorder::create`] with the given chunk compression and size.
+    pub fn create_with(
+        path: &Path,
+        info: &RecordingInfo,
+        options: RecorderOptions,
+    ) -> Result<Self, RecorderError> {
         if path.extension().and_then(|e| e.to_str()) != Some("mcap") {
             return Err(RecorderError::BadName(path.to_path_buf()));
         }
@@ -221,10 +294,13 @@ impl Recorder {
             path: partial.clone(),
             source,
         };
+        let (compression, level) = options.compression.mcap();
         let mut w = mcap::WriteOptions::new()
-            .compression(Some(mcap::Compression::Zstd))
+            .compression(compression)
+            .compression_level(level)
+            // On the writing thread: a worker pool only slowed small chunks down.
             .compression_threads(0)
-            .chunk_size(Some(1024 * 1024))
+            .chunk_size(Some(options.chunk_bytes))
             .profile("")
             .library(concat!("hopbench ", env!("CARGO_PKG_VERSION")))
             .create(BufWriter::with_capacity(256 * 1024, file))
@@ -317,6 +393,15 @@ impl Recorder {
             channel: name,
             source,
         })?;
+        self.write_buf(which, time_us)
+    }
+
+    /// Writes the message in `self.buf` on the channel `which` at device time `time_us`.
+    fn write_buf(
+        &mut self,
+        which: fn(&mut Self) -> &mut Channel,
+        time_us: u64,
+    ) -> Result<(), RecorderError> {
         let t = self.epoch_ns.saturating_add(time_us.saturating_mul(1000));
         let ch = which(self);
         let header = MessageHeader {
@@ -333,15 +418,13 @@ impl Recorder {
         r.map_err(|e| self.mcap_err(e))
     }
 
-    /// Writes one telemetry sample.
+    /// Writes one telemetry sample (its JSON by [`write_telemetry`], the same bytes
+    /// as `serde_json`'s, without serde).
     pub fn telemetry(&mut self, sample: &Sample) -> Result<(), RecorderError> {
         self.samples += 1;
-        self.write(
-            |s| &mut s.telemetry,
-            "telemetry",
-            sample.time_us,
-            &TelemetryRecord::from(sample),
-        )
+        self.buf.clear();
+        write_telemetry(&mut self.buf, &TelemetryRecord::from(sample));
+        self.write_buf(|s| &mut s.telemetry, sample.time_us)
     }
 
     /// Writes one event.
@@ -499,6 +582,83 @@ mod tests {
         assert_eq!(n, 1000);
         let summary = mcap::Summary::read(&bytes).unwrap().unwrap();
         assert_eq!(summary.metadata_indexes.len(), 2);
+    }
+
+    #[test]
+    fn every_chunk_compression_reads_back_the_samples_it_was_given() {
+        use crate::reader::{read_recording, RecordItem};
+        let samples: Vec<Sample> = (0..5000)
+            .map(|i| Sample {
+                index: i,
+                time_us: 1_000 + u64::from(i) * 500,
+                speed_rad_s: (i as f32 * 0.37).sin() * 300.0,
+                current_a: if i % 7 == 0 { -0.0 } else { i as f32 * -1e-4 },
+                voltage_v: 24.0 - i as f32 * 1e-3,
+                reference_rad_s: 1.0 / (1.0 + i as f32),
+                phase: Phase::ALL[i as usize % Phase::ALL.len()],
+            })
+            .collect();
+        let dir = tempfile::tempdir().unwrap();
+        for compression in [
+            ChunkCompression::Lz4 { level: 0 },
+            ChunkCompression::Lz4 { level: 9 },
+            ChunkCompression::Zstd { level: 0 },
+            ChunkCompression::Zstd { level: 19 },
+            ChunkCompression::None,
+        ] {
+            let path = dir.path().join(format!("{compression:?}.mcap").replace(' ', ""));
+            // Small chunks, so that several are written and read.
+            let options = RecorderOptions {
+                compression,
+                chunk_bytes: 64 * 1024,
+            };
+            let mut r = Recorder::create_with(&path, &info(), options).unwrap();
+            for s in &samples {
+                r.telemetry(s).unwrap();
+            }
+            r.finish().unwrap();
+            // This crate's reader: every record as written, bit for bit.
+            let mut back = Vec::new();
+            let stats = read_recording(&path, |item| {
+                if let RecordItem::Telemetry(t) = item {
+                    back.push(t);
+                }
+            })
+            .unwrap();
+            assert!(stats.excluded_chunks.is_empty() && stats.truncation.is_none());
+            assert_eq!(back.len(), samples.len(), "{compression:?}");
+            for (b, s) in back.iter().zip(&samples) {
+                let want = TelemetryRecord::from(s);
+                let same = |a: f32, b: f32| a.to_bits() == b.to_bits();
+                assert!(
+                    b.index == want.index
+                        && b.time_us == want.time_us
+                        && same(b.speed_rad_s, want.speed_rad_s)
+                        && same(b.current_a, want.current_a)
+                        && same(b.voltage_v, want.voltage_v)
+                        && same(b.reference_rad_s, want.reference_rad_s)
+                        && b.phase == want.phase,
+                    "{compression:?}: {b:?} vs {want:?}"
+                );
+            }
+            // The mcap crate's own reader: the chunks carry the compression's name
+            // and every payload is the bytes serde_json writes.
+            let bytes = std::fs::read(&path).unwrap();
+            let summary = mcap::Summary::read(&bytes).unwrap().unwrap();
+            assert!(summary.chunk_indexes.len() > 3, "{compression:?}");
+            assert!(summary
+                .chunk_indexes
+                .iter()
+                .all(|c| c.compression == compression.name()));
+            let mut k = 0;
+            for m in mcap::MessageStream::new(&bytes).unwrap() {
+                let m = m.unwrap();
+                let want = serde_json::to_vec(&TelemetryRecord::from(&samples[k])).unwrap();
+                assert_eq!(&m.data[..], &want[..]);
+                k += 1;
+            }
+            assert_eq!(k, samples.len());
+        }
     }
 
     #[test]

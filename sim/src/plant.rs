@@ -60,6 +60,9 @@ pub struct Plant {
     gamma: M32,
     /// Speed decay over one substep when the current is held at the limit.
     hold_decay: f64,
+    /// Speed beyond which the Stribeck term no longer changes the friction torque in
+    /// f64 ([`stribeck_cutoff`]): above it [`Plant::friction`] skips its `exp`.
+    stribeck_cutoff_rad_s: f64,
     substep_s: f64,
     x: V3,
     stuck: bool,
@@ -114,6 +117,7 @@ impl Plant {
             phi,
             gamma,
             hold_decay: (-b / j * h).exp(),
+            stribeck_cutoff_rad_s: stribeck_cutoff(&mock),
             substep_s: h,
             x: V3::zeros(),
             stuck: true,
@@ -146,13 +150,14 @@ impl Plant {
         q * self.supply_v * self.voltage_cmd.signum()
     }
 
-    /// Friction torque opposing the motion (or the breakaway check when stuck).
+    /// Friction torque opposing the motion (or the breakaway check when stuck): the
+    /// Stribeck curve [`stribeck_friction`], whose `exp` is skipped where it cannot
+    /// change the result (beyond the precomputed cutoff speed: the same bits).
     fn friction(&self, omega: f64) -> f64 {
-        let m = &self.mock;
-        let s = (omega / m.stribeck_speed_rad_s).powi(2);
-        let mag =
-            m.coulomb_friction_n_m + (m.static_friction_n_m - m.coulomb_friction_n_m) * (-s).exp();
-        mag * omega.signum()
+        if omega.abs() > self.stribeck_cutoff_rad_s {
+            return self.mock.coulomb_friction_n_m * omega.signum();
+        }
+        stribeck_friction(&self.mock, omega)
     }
 
     /// Advances one control period.
@@ -272,10 +277,123 @@ impl Plant {
     }
 }
 
+/// The Stribeck friction torque at speed `omega`, computed directly:
+/// `(tau_c + (tau_s - tau_c) exp(-(omega / omega_s)^2)) sign(omega)`.
+fn stribeck_friction(m: &MockParams, omega: f64) -> f64 {
+    let s = (omega / m.stribeck_speed_rad_s).powi(2);
+    let mag =
+        m.coulomb_friction_n_m + (m.static_friction_n_m - m.coulomb_friction_n_m) * (-s).exp();
+    mag * omega.signum()
+}
+
+/// The speed beyond which the Stribeck term `(tau_s - tau_c) exp(-s)` is below a
+/// quarter of the last bit of `tau_c`, so that adding it rounds back to `tau_c`
+/// exactly: [`stribeck_friction`] there equals the Coulomb torque bit for bit
+/// (checked by the tests). Infinite (never skip) without Coulomb friction, where no
+/// term is negligible; zero when static and Coulomb friction are equal.
+fn stribeck_cutoff(m: &MockParams) -> f64 {
+    let (c, d) = (
+        m.coulomb_friction_n_m,
+        m.static_friction_n_m - m.coulomb_friction_n_m,
+    );
+    if d <= 0.0 {
+        return 0.0;
+    }
+    if !(c > 0.0 && c.is_finite()) {
+        return f64::INFINITY;
+    }
+    let ulp = f64::from_bits(c.to_bits() + 1) - c;
+    // exp(-s) <= ulp / (4 d), with one unit of margin on s for exp's own rounding.
+    let s = (4.0 * d / ulp).ln().max(0.0) + 1.0;
+    m.stribeck_speed_rad_s * s.sqrt()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
     use hopbench_model::params::Params;
+
+    #[test]
+    fn the_friction_with_its_cutoff_is_the_direct_stribeck_curve_bit_for_bit() {
+        let d = MockParams::default();
+        let cases = [
+            d,
+            MockParams {
+                static_friction_n_m: 0.5,
+                coulomb_friction_n_m: 1e-9,
+                stribeck_speed_rad_s: 3.0,
+                ..d
+            },
+            MockParams {
+                static_friction_n_m: 7.0e-3,
+                coulomb_friction_n_m: 7.0e-3,
+                ..d
+            },
+            MockParams {
+                coulomb_friction_n_m: 0.0,
+                ..d
+            },
+        ];
+        for mock in cases {
+            let pl = plant(mock);
+            let cutoff = pl.stribeck_cutoff_rad_s;
+            // Every speed from standstill to well past the cutoff, densely around it.
+            let top = if cutoff.is_finite() { 3.0 * cutoff + 10.0 } else { 1000.0 };
+            let mut speeds: Vec<f64> = (0..200_000).map(|k| top * k as f64 / 200_000.0).collect();
+            if cutoff.is_finite() {
+                speeds.extend((-1000..1000).map(|k| cutoff * (1.0 + k as f64 * 1e-6)));
+            }
+            for w in speeds {
+                for w in [w, -w] {
+                    let (a, b) = (pl.friction(w), stribeck_friction(&mock, w));
+                    assert_eq!(a.to_bits(), b.to_bits(), "{mock:?} at {w} rad/s: {a} vs {b}");
+                }
+            }
+        }
+        // The default plant's cutoff is well inside the campaigns' speeds.
+        let cutoff = plant(MockParams::default()).stribeck_cutoff_rad_s;
+        assert!((100.0..150.0).contains(&cutoff), "{cutoff}");
+    }
+
+    #[test]
+    fn a_spin_up_and_brake_with_the_cutoff_is_the_direct_computation_bit_for_bit() {
+        let mut fast = plant(MockParams::default());
+        let mut direct = fast.clone();
+        direct.stribeck_cutoff_rad_s = f64::INFINITY; // exp at every substep
+        let mut peak: f64 = 0.0;
+        for (volts, ticks) in [(24.0, 3000), (9.0, 2000), (-24.0, 600), (0.0, 2000)] {
+            for p in [&mut fast, &mut direct] {
+                p.set_enabled(true);
+                p.set_voltage(volts);
+            }
+            for _ in 0..ticks {
+                fast.step();
+                direct.step();
+                assert_eq!(fast.x, direct.x);
+                assert_eq!(fast.stuck, direct.stuck);
+                peak = peak.max(fast.speed_rad_s());
+            }
+        }
+        assert!(
+            peak > 2.0 * fast.stribeck_cutoff_rad_s,
+            "the run crosses the cutoff: {peak}"
+        );
+    }
+
+    #[test]
+    fn the_cutoff_skips_nothing_without_coulomb_friction_and_everything_without_stribeck() {
+        let d = MockParams::default();
+        let none = MockParams {
+            coulomb_friction_n_m: 0.0,
+            ..d
+        };
+        assert_eq!(stribeck_cutoff(&none), f64::INFINITY);
+        let flat = MockParams {
+            static_friction_n_m: d.coulomb_friction_n_m,
+            ..d
+        };
+        assert_eq!(stribeck_cutoff(&flat), 0.0);
+    }
 
     fn plant(mock: MockParams) -> Plant {
         let p = Params::default_paper();

@@ -312,7 +312,8 @@ fn open_journal(
 
 /// What a worker reports for one attempt.
 enum WorkerReport {
-    Flown(Box<Flown>),
+    /// Journaled, with the replay of its recording (reused by the closing report).
+    Flown(Box<(Flown, replay::Scored)>),
     /// Cut short by the shutdown request: not journaled, flown again on resume.
     Interrupted,
     /// The device or the recorder failed: the campaign stops.
@@ -360,7 +361,7 @@ async fn fly(ctx: &Ctx<'_>, task: Task, flyer: &mut Flyer) -> WorkerReport {
     if ctx.shutdown.is_cancelled() && outcome.outcome == Outcome::Aborted {
         return WorkerReport::Interrupted;
     }
-    let scored = match replay::score_file(&path, &ctx.replay) {
+    let kept = match replay::score_file_kept(&path, &ctx.replay) {
         Ok(f) => f,
         Err(source) => {
             return failed(AttemptError::Score {
@@ -369,6 +370,7 @@ async fn fly(ctx: &Ctx<'_>, task: Task, flyer: &mut Flyer) -> WorkerReport {
             })
         }
     };
+    let scored = kept.result();
     let (mut verdict, mut reason) = match scored.experiments.iter().find(|r| r.id == e.id) {
         Some(r) => (attempt_verdict(r.verdict), r.reason.clone()),
         None => (
@@ -385,7 +387,7 @@ async fn fly(ctx: &Ctx<'_>, task: Task, flyer: &mut Flyer) -> WorkerReport {
         Ok(s) => s,
         Err(err) => return failed(err.into()),
     };
-    WorkerReport::Flown(Box::new(Flown {
+    let flown = Flown {
         entry: JournalEntry {
             id: e.id.clone(),
             attempt: task.attempt,
@@ -401,7 +403,8 @@ async fn fly(ctx: &Ctx<'_>, task: Task, flyer: &mut Flyer) -> WorkerReport {
         },
         device_time_s: outcome.duration_s,
         samples: outcome.samples,
-    }))
+    };
+    WorkerReport::Flown(Box::new((flown, kept)))
 }
 
 fn worker(
@@ -530,6 +533,8 @@ pub fn run(
 
     let started = Instant::now();
     let mut flown = Vec::new();
+    // The replay of each recording flown here, for the closing report.
+    let mut known = std::collections::HashMap::new();
     let mut device_time_s = 0.0;
     let mut failure = None;
     let stop = CancellationToken::new();
@@ -551,11 +556,13 @@ pub fn run(
             drop(tx);
             for r in rx {
                 match r {
-                    WorkerReport::Flown(f) => {
+                    WorkerReport::Flown(report) => {
+                        let (f, scored) = *report;
+                        known.insert(out.join(&f.entry.file), scored);
                         journal.append(&f.entry)?;
                         device_time_s += f.device_time_s;
                         entries.push(f.entry.clone());
-                        flown.push(*f);
+                        flown.push(f);
                         on_progress(Progress {
                             done: entries.len() as u64,
                             total,
@@ -587,9 +594,12 @@ pub fn run(
     let report = if interrupted {
         None
     } else {
-        Some(replay::score_paths(
+        // The same report as `hopbench replay` of the folder: each recording flown
+        // here was scored as it was journaled and is not read again while unchanged.
+        Some(replay::score_paths_known(
             &[out.to_path_buf()],
             &prepared.replay_options(None),
+            known,
         )?)
     };
     Ok(RunSummary {

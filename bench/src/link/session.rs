@@ -8,6 +8,7 @@
 //! [`SessionOptions::heartbeat_wall`] of wall time. Wall-clock limits are only for a
 //! reply to arrive and for a link that falls silent; both are generous.
 use std::collections::VecDeque;
+use std::future::Future;
 use std::sync::Arc;
 use std::time::{Duration, SystemTime, UNIX_EPOCH};
 
@@ -201,6 +202,26 @@ impl DeviceInfo {
     /// The device id as lower-case hex.
     pub fn device_id_hex(&self) -> String {
         self.device_id.iter().map(|b| format!("{b:02x}")).collect()
+    }
+}
+
+/// What [`Session::drain_until`] read and dropped.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct Drained {
+    /// Telemetry samples.
+    pub samples: u64,
+    /// Frames of every kind.
+    pub frames: u64,
+    /// Whether the interrupt ended it (else the deadline did).
+    pub interrupted: bool,
+}
+
+impl Drained {
+    fn count(&mut self, m: &DeviceMessage) {
+        self.frames += 1;
+        if let DeviceMessage::Telemetry(b) = m {
+            self.samples += b.samples.len() as u64;
+        }
     }
 }
 
@@ -549,6 +570,20 @@ impl Session {
         &mut self,
         deadline: Option<Instant>,
     ) -> Result<Option<Decoded<DeviceMessage>>, SessionError> {
+        self.read_frame_or(deadline, None, &mut std::future::pending::<()>())
+            .await
+    }
+
+    /// [`Session::read_frame`] that also returns `None` as soon as `interrupt`
+    /// completes (only while waiting for bytes, never inside a write, so the stream
+    /// stays whole) and, with `pause`, waits that long after each read so that bytes
+    /// gather in the system's buffer and are taken in few reads.
+    async fn read_frame_or<F: Future<Output = ()> + Unpin>(
+        &mut self,
+        deadline: Option<Instant>,
+        pause: Option<Duration>,
+        interrupt: &mut F,
+    ) -> Result<Option<Decoded<DeviceMessage>>, SessionError> {
         loop {
             match self.codec.decode(&mut self.rbuf) {
                 Ok(Some(Ok(frame))) => {
@@ -585,9 +620,19 @@ impl Session {
             tokio::select! {
                 r = self.reader.read_buf(&mut self.rbuf) => match r {
                     Ok(0) => return Err(self.close(Disconnect::EndOfStream)),
-                    Ok(_) => self.last_receive = Instant::now(),
+                    Ok(_) => {
+                        self.last_receive = Instant::now();
+                        if let Some(pause) = pause {
+                            let until = (self.last_receive + pause).min(wake);
+                            tokio::select! {
+                                _ = tokio::time::sleep_until(until) => {}
+                                _ = &mut *interrupt => return Ok(None),
+                            }
+                        }
+                    }
                     Err(e) => return Err(self.close(Disconnect::Read(e.into()))),
                 },
+                _ = &mut *interrupt => return Ok(None),
                 _ = tokio::time::sleep_until(wake) => {
                     let now = Instant::now();
                     if now >= silent_at {
@@ -627,6 +672,48 @@ impl Session {
                 continue;
             }
             return Ok(self.handed_out(frame.message));
+        }
+    }
+
+    /// Reads and drops everything the device sends (telemetry, events, stray
+    /// replies) until `deadline` or until `interrupt` completes, whichever comes
+    /// first; heartbeats go out as due. For a holder of the device with nothing to
+    /// do: a board's transmit buffer never fills, so none of its telemetry is lost,
+    /// and messages kept while a request waited are dropped, so memory stays flat.
+    ///
+    /// `pause` is waited after each read, so that a device streaming at 2 kHz is
+    /// read in a few large reads per second rather than one per frame (it must stay
+    /// well below the time the device's buffer and the system's fill in). Sync
+    /// points are not answered: a mock running flat out waits at each one (up to its
+    /// own timeout) instead of running idle time flat out.
+    ///
+    /// Errors: the link ended or fell silent.
+    pub async fn drain_until(
+        &mut self,
+        deadline: Instant,
+        pause: Duration,
+        interrupt: impl Future<Output = ()>,
+    ) -> Result<Drained, SessionError> {
+        let fired = std::sync::atomic::AtomicBool::new(false);
+        let mut interrupt = std::pin::pin!(async {
+            interrupt.await;
+            fired.store(true, std::sync::atomic::Ordering::Relaxed);
+        });
+        let mut drained = Drained::default();
+        for m in self.pending.drain(..) {
+            drained.count(&m);
+        }
+        loop {
+            match self
+                .read_frame_or(Some(deadline), Some(pause), &mut interrupt)
+                .await?
+            {
+                Some(frame) => drained.count(&frame.message),
+                None => {
+                    drained.interrupted = fired.load(std::sync::atomic::Ordering::Relaxed);
+                    return Ok(drained);
+                }
+            }
         }
     }
 

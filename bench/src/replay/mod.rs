@@ -303,6 +303,54 @@ pub struct Unreadable {
     pub error: String,
 }
 
+/// A file's replay with the size and modification time the file had when it was
+/// read: [`score_paths_known`] uses it instead of reading the file again only while
+/// the file still has both.
+#[derive(Debug, Clone)]
+pub struct Scored {
+    result: FileResult,
+    stamp: Option<(u64, std::time::SystemTime)>,
+}
+
+fn stamp_of(path: &Path) -> Option<(u64, std::time::SystemTime)> {
+    let m = std::fs::metadata(path).ok()?;
+    Some((m.len(), m.modified().ok()?))
+}
+
+/// [`score_file`], keeping the result for a later [`score_paths_known`] of a folder
+/// that holds the file.
+///
+/// Errors: as [`score_file`].
+pub fn score_file_kept(path: &Path, options: &ReplayOptions) -> Result<Scored, ReplayError> {
+    let stamp = stamp_of(path);
+    let result = score_file(path, options)?;
+    Ok(Scored { result, stamp })
+}
+
+impl Scored {
+    /// The replay of the file.
+    pub fn result(&self) -> &FileResult {
+        &self.result
+    }
+}
+
+/// [`score_paths`] that takes each file's replay from `known` (by path) when the file
+/// is unchanged since (same size and modification time), and reads every other file:
+/// a campaign scores each recording as it is flown and its closing report is then
+/// the same as a fresh replay of the folder without reading every file twice.
+///
+/// Errors: as [`score_paths`].
+pub fn score_paths_known(
+    paths: &[PathBuf],
+    options: &ReplayOptions,
+    mut known: std::collections::HashMap<PathBuf, Scored>,
+) -> Result<Report, ReplayError> {
+    score_paths_with(paths, options, |path| {
+        let k = known.remove(path)?;
+        (k.stamp.is_some() && k.stamp == stamp_of(path)).then_some(k.result)
+    })
+}
+
 /// Replays every recording under `paths` (files or folders) in parallel and builds
 /// the report. This is the entry point for campaigns.
 ///
@@ -312,6 +360,14 @@ pub struct Unreadable {
 ///
 /// Errors: see [`collect_paths`]; a tolerance out of range; the worker pool.
 pub fn score_paths(paths: &[PathBuf], options: &ReplayOptions) -> Result<Report, ReplayError> {
+    score_paths_with(paths, options, |_| None)
+}
+
+fn score_paths_with(
+    paths: &[PathBuf],
+    options: &ReplayOptions,
+    mut known: impl FnMut(&Path) -> Option<FileResult>,
+) -> Result<Report, ReplayError> {
     if !(0.0..1.0).contains(&options.tolerance) || options.tolerance == 0.0 {
         return Err(ReplayError::BadTolerance(options.tolerance));
     }
@@ -321,8 +377,17 @@ pub fn score_paths(paths: &[PathBuf], options: &ReplayOptions) -> Result<Report,
         builder = builder.num_threads(n);
     }
     let pool = builder.build().map_err(ReplayError::Pool)?;
-    let results: Vec<Result<FileResult, ReplayError>> =
-        pool.install(|| files.par_iter().map(|f| score_file(f, options)).collect());
+    let kept: Vec<Option<FileResult>> = files.iter().map(|f| known(f)).collect();
+    let results: Vec<Result<FileResult, ReplayError>> = pool.install(|| {
+        files
+            .par_iter()
+            .zip(kept.into_par_iter())
+            .map(|(f, kept)| match kept {
+                Some(r) => Ok(r),
+                None => score_file(f, options),
+            })
+            .collect()
+    });
     let mut read = Vec::with_capacity(results.len());
     let mut unreadable = Vec::new();
     for (path, result) in files.iter().zip(results) {

@@ -385,3 +385,43 @@ fn an_unwritable_figure_names_its_file_and_keeps_the_cause() {
         other => panic!("expected a drawing error, got {other:?}"),
     }
 }
+
+#[test]
+fn a_known_replay_stands_for_its_file_only_while_the_file_is_unchanged() {
+    let dir = tempfile::tempdir().unwrap();
+    let a = write(
+        dir.path(),
+        "a.mcap",
+        &[SyntheticExperiment::new("a", 20.0, 50.0, 256.67, 0.80)],
+    );
+    write(
+        dir.path(),
+        "b.mcap",
+        &[SyntheticExperiment::new("b", 10.0, 30.0, 200.0, 0.50)],
+    );
+    let o = opts(ModelChoice::ClosedForm);
+    let fresh = score_paths(&[dir.path().to_path_buf()], &o).unwrap();
+    // With a's replay known, the report is the same as the fresh replay.
+    let known = |path: &Path| {
+        std::collections::HashMap::from([(path.to_path_buf(), score_file_kept(path, &o).unwrap())])
+    };
+    let reused = score_paths_known(&[dir.path().to_path_buf()], &o, known(&a)).unwrap();
+    assert_eq!(reused.experiments, fresh.experiments);
+    assert_eq!(reused.files, fresh.files);
+    // The known replay is what is used: the file is not read again.
+    let mut kept = known(&a);
+    let k = kept.get_mut(&a).unwrap();
+    k.result.experiments[0].id = "from the known replay".into();
+    let used = score_paths_known(&[dir.path().to_path_buf()], &o, kept.clone()).unwrap();
+    assert_eq!(used.experiments[0].id, "from the known replay");
+    assert_eq!(used.experiments[1].id, "b", "b is read");
+    // Once the file changed, it is read again.
+    write(
+        dir.path(),
+        "a.mcap",
+        &[SyntheticExperiment::new("a2", 20.0, 50.0, 256.67, 0.80), SyntheticExperiment::new("a3", 20.0, 50.0, 250.0, 0.80)],
+    );
+    let reread = score_paths_known(&[dir.path().to_path_buf()], &o, kept).unwrap();
+    let ids: Vec<&str> = reread.experiments.iter().map(|e| e.id.as_str()).collect();
+    assert_eq!(ids, ["a2", "a3", "b"]);
+}

@@ -804,3 +804,100 @@ fn repeated_or_older_samples_are_not_gaps() {
     g.observe(0);
     assert_eq!(g.observe(u32::MAX), 0, "one behind across the wrap");
 }
+
+/// A device streaming at 2 kHz as far as the host lets it see: every host frame is
+/// answered (a Heartbeat with an Ack), and each is preceded by the next full batch of
+/// telemetry, 4 ms of device time.
+fn streaming(dev: &mut Dev, seq: u32, msg: &HostMessage) -> Vec<Out> {
+    let mut batch = TelemetryBatch::default();
+    for _ in 0..8 {
+        dev.time_us += 500;
+        batch
+            .samples
+            .push(Sample {
+                index: (dev.time_us / 500) as u32,
+                time_us: dev.time_us,
+                phase: dev.phase,
+                ..Sample::default()
+            })
+            .unwrap();
+    }
+    let mut out = vec![Out::Msg(DeviceMessage::Telemetry(batch))];
+    out.extend(answer(dev, seq, msg));
+    out
+}
+
+#[tokio::test(start_paused = true)]
+async fn a_drain_reads_and_drops_everything_until_its_deadline_and_heartbeats_meanwhile() {
+    let (stream, log) = device(Phase::Idle, Box::new(streaming));
+    let mut s = connect(stream).await;
+    // A request leaves the telemetry that came before its reply pending.
+    bounded(s.status()).await.unwrap();
+    let start = Instant::now();
+    let until = start + Duration::from_secs(2);
+    let pause = Duration::from_millis(20);
+    let d = bounded(s.drain_until(until, pause, std::future::pending::<()>()))
+        .await
+        .unwrap();
+    assert_eq!(Instant::now(), until, "ends at its deadline");
+    assert!(!d.interrupted);
+    // Every frame after the handshake's was read: the pending batch of the status
+    // request, then one batch and one Ack per heartbeat.
+    let heartbeats = log.count("heartbeat") as u64;
+    assert!(heartbeats >= 20, "one per 100 ms at least: {heartbeats}");
+    assert_eq!(d.samples, 8 * (1 + heartbeats));
+    assert_eq!(d.frames, 1 + 2 * heartbeats);
+    assert!(s.take_pending().is_none(), "nothing is kept");
+    assert_eq!(s.counters().sequence_gaps, 0);
+    // The device's sync points are not answered: no Ping went out.
+    assert_eq!(log.count("ping"), 0);
+}
+
+#[tokio::test(start_paused = true)]
+async fn a_drain_ends_at_its_interrupt_and_leaves_the_link_whole() {
+    let (stream, log) = device(Phase::Idle, Box::new(streaming));
+    let mut s = connect(stream).await;
+    let start = Instant::now();
+    let wake = tokio::time::sleep(Duration::from_millis(350));
+    let d = bounded(s.drain_until(
+        start + Duration::from_secs(3600),
+        Duration::from_millis(20),
+        wake,
+    ))
+    .await
+    .unwrap();
+    assert!(d.interrupted);
+    assert_eq!(start.elapsed(), Duration::from_millis(350));
+    assert!(d.samples > 0);
+    // The session goes on: a request after it is answered.
+    let status = bounded(s.status()).await.unwrap();
+    assert_eq!(status.phase, Phase::Idle);
+    assert_eq!(log.count("get_status"), 2);
+    assert_eq!(s.counters().bad_crc + s.counters().bad_cobs, 0);
+}
+
+#[tokio::test(start_paused = true)]
+async fn a_drain_reports_a_device_that_hangs_up() {
+    let mut heartbeats = 0;
+    let (stream, _log) = device(
+        Phase::Idle,
+        Box::new(move |dev, seq, msg| {
+            if matches!(msg, HostMessage::Heartbeat) {
+                heartbeats += 1;
+                if heartbeats == 3 {
+                    return vec![Out::Hangup];
+                }
+            }
+            streaming(dev, seq, msg)
+        }),
+    );
+    let mut s = connect(stream).await;
+    let e = bounded(s.drain_until(
+        Instant::now() + Duration::from_secs(60),
+        Duration::from_millis(20),
+        std::future::pending::<()>(),
+    ))
+    .await
+    .unwrap_err();
+    assert_eq!(e, SessionError::Disconnected(Disconnect::EndOfStream));
+}
