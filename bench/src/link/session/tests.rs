@@ -842,11 +842,14 @@ async fn a_drain_reads_and_drops_everything_until_its_deadline_and_heartbeats_me
     assert_eq!(Instant::now(), until, "ends at its deadline");
     assert!(!d.interrupted);
     // Every frame after the handshake's was read: the pending batch of the status
-    // request, then one batch and one Ack per heartbeat.
+    // request, then one batch and one Ack per heartbeat, but for the answer to a
+    // heartbeat sent at the deadline itself.
     let heartbeats = log.count("heartbeat") as u64;
     assert!(heartbeats >= 20, "one per 100 ms at least: {heartbeats}");
-    assert_eq!(d.samples, 8 * (1 + heartbeats));
-    assert_eq!(d.frames, 1 + 2 * heartbeats);
+    let answered = d.samples / 8 - 1;
+    assert!(answered == heartbeats || answered + 1 == heartbeats, "{d:?}, {heartbeats}");
+    assert_eq!(d.samples % 8, 0);
+    assert_eq!(d.frames, 1 + 2 * answered);
     assert!(s.take_pending().is_none(), "nothing is kept");
     assert_eq!(s.counters().sequence_gaps, 0);
     // The device's sync points are not answered: no Ping went out.
