@@ -48,8 +48,13 @@ fn campaign(dir: &std::path::Path, compression: ChunkCompression) -> (Vec<PathBu
             })
             .collect();
         let path = dir.join(format!("run{f:02}-{}.mcap", compression.name()));
-        samples += write_recording_with(&path, &exps, RecorderOptions::default().chunk_bytes, compression)
-            .expect("write synthetic recording");
+        samples += write_recording_with(
+            &path,
+            &exps,
+            RecorderOptions::default().chunk_bytes,
+            compression,
+        )
+        .expect("write synthetic recording");
         paths.push(path);
     }
     (paths, samples)

@@ -144,19 +144,42 @@ fn main() {
         tempfile::tempdir().unwrap()
     };
     let mib = 1024 * 1024;
-    let opts = |compression, chunk_bytes| Some(RecorderOptions {
-        compression,
-        chunk_bytes,
-    });
+    let opts = |compression, chunk_bytes| {
+        Some(RecorderOptions {
+            compression,
+            chunk_bytes,
+        })
+    };
     let configs: Vec<(&str, Option<RecorderOptions>)> = vec![
         ("before: serde_json, zstd 3, 1 MiB", None),
-        ("zstd 1, 1 MiB", opts(ChunkCompression::Zstd { level: 1 }, mib)),
-        ("zstd 3, 1 MiB", opts(ChunkCompression::Zstd { level: 3 }, mib)),
-        ("zstd 1, 4 MiB", opts(ChunkCompression::Zstd { level: 1 }, 4 * mib)),
-        ("lz4 0, 256 KiB", opts(ChunkCompression::Lz4 { level: 0 }, mib / 4)),
-        ("lz4 0, 1 MiB", opts(ChunkCompression::Lz4 { level: 0 }, mib)),
-        ("lz4 0, 4 MiB", opts(ChunkCompression::Lz4 { level: 0 }, 4 * mib)),
-        ("lz4 4, 1 MiB", opts(ChunkCompression::Lz4 { level: 4 }, mib)),
+        (
+            "zstd 1, 1 MiB",
+            opts(ChunkCompression::Zstd { level: 1 }, mib),
+        ),
+        (
+            "zstd 3, 1 MiB",
+            opts(ChunkCompression::Zstd { level: 3 }, mib),
+        ),
+        (
+            "zstd 1, 4 MiB",
+            opts(ChunkCompression::Zstd { level: 1 }, 4 * mib),
+        ),
+        (
+            "lz4 0, 256 KiB",
+            opts(ChunkCompression::Lz4 { level: 0 }, mib / 4),
+        ),
+        (
+            "lz4 0, 1 MiB",
+            opts(ChunkCompression::Lz4 { level: 0 }, mib),
+        ),
+        (
+            "lz4 0, 4 MiB",
+            opts(ChunkCompression::Lz4 { level: 0 }, 4 * mib),
+        ),
+        (
+            "lz4 4, 1 MiB",
+            opts(ChunkCompression::Lz4 { level: 4 }, mib),
+        ),
         ("none, 1 MiB", opts(ChunkCompression::None, mib)),
         ("default", Some(RecorderOptions::default())),
     ];

@@ -215,8 +215,8 @@ impl Cursor<'_> {
 
 /// Powers of ten exactly representable in f64.
 const POW10: [f64; 23] = [
-    1e0, 1e1, 1e2, 1e3, 1e4, 1e5, 1e6, 1e7, 1e8, 1e9, 1e10, 1e11, 1e12, 1e13, 1e14, 1e15,
-    1e16, 1e17, 1e18, 1e19, 1e20, 1e21, 1e22,
+    1e0, 1e1, 1e2, 1e3, 1e4, 1e5, 1e6, 1e7, 1e8, 1e9, 1e10, 1e11, 1e12, 1e13, 1e14, 1e15, 1e16,
+    1e17, 1e18, 1e19, 1e20, 1e21, 1e22,
 ];
 
 /// The f32 nearest `m * 10^exp` (`m` > 0, below 10^15), when the fast path decides
@@ -402,8 +402,15 @@ mod tests {
     #[test]
     fn the_writer_names_every_phase_and_writes_null_for_a_non_finite_float() {
         for phase in Phase::ALL {
-            let rec = TelemetryRecord { index: 1, time_us: 2, speed_rad_s: f32::NAN,
-                current_a: 0.5, voltage_v: -3.0, reference_rad_s: 1e-7, phase };
+            let rec = TelemetryRecord {
+                index: 1,
+                time_us: 2,
+                speed_rad_s: f32::NAN,
+                current_a: 0.5,
+                voltage_v: -3.0,
+                reference_rad_s: 1e-7,
+                phase,
+            };
             let mut out = Vec::new();
             write_telemetry(&mut out, &rec);
             let want = format!(

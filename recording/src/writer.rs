@@ -606,7 +606,9 @@ mod tests {
             ChunkCompression::Zstd { level: 19 },
             ChunkCompression::None,
         ] {
-            let path = dir.path().join(format!("{compression:?}.mcap").replace(' ', ""));
+            let path = dir
+                .path()
+                .join(format!("{compression:?}.mcap").replace(' ', ""));
             // Small chunks, so that several are written and read.
             let options = RecorderOptions {
                 compression,

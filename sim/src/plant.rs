@@ -338,7 +338,11 @@ mod tests {
             let pl = plant(mock);
             let cutoff = pl.stribeck_cutoff_rad_s;
             // Every speed from standstill to well past the cutoff, densely around it.
-            let top = if cutoff.is_finite() { 3.0 * cutoff + 10.0 } else { 1000.0 };
+            let top = if cutoff.is_finite() {
+                3.0 * cutoff + 10.0
+            } else {
+                1000.0
+            };
             let mut speeds: Vec<f64> = (0..200_000).map(|k| top * k as f64 / 200_000.0).collect();
             if cutoff.is_finite() {
                 speeds.extend((-1000..1000).map(|k| cutoff * (1.0 + k as f64 * 1e-6)));
@@ -346,7 +350,11 @@ mod tests {
             for w in speeds {
                 for w in [w, -w] {
                     let (a, b) = (pl.friction(w), stribeck_friction(&mock, w));
-                    assert_eq!(a.to_bits(), b.to_bits(), "{mock:?} at {w} rad/s: {a} vs {b}");
+                    assert_eq!(
+                        a.to_bits(),
+                        b.to_bits(),
+                        "{mock:?} at {w} rad/s: {a} vs {b}"
+                    );
                 }
             }
         }

@@ -317,10 +317,7 @@ enum WorkerReport {
     /// Cut short by the shutdown request: not journaled, flown again on resume.
     Interrupted,
     /// The device or the recorder failed: the campaign stops.
-    Failed {
-        id: String,
-        source: AttemptError,
-    },
+    Failed { id: String, source: AttemptError },
 }
 
 struct Ctx<'a> {

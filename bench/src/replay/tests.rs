@@ -419,7 +419,10 @@ fn a_known_replay_stands_for_its_file_only_while_the_file_is_unchanged() {
     write(
         dir.path(),
         "a.mcap",
-        &[SyntheticExperiment::new("a2", 20.0, 50.0, 256.67, 0.80), SyntheticExperiment::new("a3", 20.0, 50.0, 250.0, 0.80)],
+        &[
+            SyntheticExperiment::new("a2", 20.0, 50.0, 256.67, 0.80),
+            SyntheticExperiment::new("a3", 20.0, 50.0, 250.0, 0.80),
+        ],
     );
     let reread = score_paths_known(&[dir.path().to_path_buf()], &o, kept).unwrap();
     let ids: Vec<&str> = reread.experiments.iter().map(|e| e.id.as_str()).collect();

@@ -847,7 +847,10 @@ async fn a_drain_reads_and_drops_everything_until_its_deadline_and_heartbeats_me
     let heartbeats = log.count("heartbeat") as u64;
     assert!(heartbeats >= 20, "one per 100 ms at least: {heartbeats}");
     let answered = d.samples / 8 - 1;
-    assert!(answered == heartbeats || answered + 1 == heartbeats, "{d:?}, {heartbeats}");
+    assert!(
+        answered == heartbeats || answered + 1 == heartbeats,
+        "{d:?}, {heartbeats}"
+    );
     assert_eq!(d.samples % 8, 0);
     assert_eq!(d.frames, 1 + 2 * answered);
     assert!(s.take_pending().is_none(), "nothing is kept");
