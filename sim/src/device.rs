@@ -20,7 +20,10 @@
 //!   session answers each of them with its next command or, if it has none, a
 //!   Ping, and takes its time-based decisions only there, so commands take effect
 //!   at ticks fixed by the device's own history: with the same seed a run is the
-//!   same bit for bit however fast or slow the host is.
+//!   same bit for bit however fast or slow the host is. What the host's Heartbeats
+//!   and Pings ask for goes out during the wait (the clock still stopped): a Pong
+//!   there tells a host whose reply was lost that it will not come, so it asks again
+//!   at once rather than at its wall-clock timeout.
 //! - **Real time** (`--realtime`): ticks are paced by the wall clock; the transmit
 //!   buffer has the board's size and a full buffer drops telemetry (counted by the
 //!   firmware) exactly as the board does.
@@ -641,6 +644,16 @@ impl MockDevice {
         }
     }
 
+    /// Flat out, at a sync point: hands what the firmware queued to the link without
+    /// running the clock.
+    async fn flush_while_waiting(&mut self, out: &mpsc::Sender<Vec<u8>>) -> Result<(), MockExit> {
+        self.handle_fate(out).await?;
+        if !self.tx.buf.is_empty() && out.send(self.take_chunk()).await.is_err() {
+            return Err(MockExit::HostClosed);
+        }
+        Ok(())
+    }
+
     async fn run_flat_out(
         &mut self,
         input: &mut mpsc::UnboundedReceiver<Vec<u8>>,
@@ -707,6 +720,12 @@ impl MockDevice {
                                 last_rx_tick = self.ticks;
                                 if answer || !sync {
                                     break;
+                                }
+                                // A Heartbeat's Ack or a Pong goes out while the clock
+                                // still waits: the host may need that Pong to learn
+                                // that the reply it waits for was lost.
+                                if let Err(exit) = self.flush_while_waiting(out).await {
+                                    return exit;
                                 }
                             }
                             None => return MockExit::HostClosed,
@@ -1129,6 +1148,68 @@ mod tests {
             e.to_string().contains("no host request is named \"nope\""),
             "{e}"
         );
+    }
+
+    /// At a sync point the clock waits, but what a Ping asks for goes out at once: a
+    /// host whose reply was lost learns from that Pong that the reply is not coming.
+    /// (The Pong once waited with the clock, until the sync point gave up after
+    /// [`SYNC_TIMEOUT`] of wall time.)
+    #[tokio::test(start_paused = true)]
+    async fn a_ping_that_does_not_end_a_sync_point_is_answered_during_the_wait() {
+        let params = Params::default_paper();
+        let m = MockDevice::new(&params, MockOptions::default()).unwrap();
+        let (host, dev) = tokio::io::duplex(crate::IN_PROCESS_PIPE);
+        let (mut rd, mut host) = tokio::io::split(host);
+        let shutdown = CancellationToken::new();
+        let served = tokio::spawn(m.serve(dev, shutdown.clone()));
+        let mut decoder = Decoder::new();
+        let mut read_until = async |want: fn(&DeviceMessage) -> bool| {
+            let mut buf = vec![0u8; 4096];
+            loop {
+                let n = rd.read(&mut buf).await.unwrap();
+                let mut got = None;
+                decoder.feed_all::<DeviceMessage>(&buf[..n], |f| {
+                    if let Ok(f) = f {
+                        if got.is_none() && want(&f.message) {
+                            got = Some((f.seq, f.message));
+                        }
+                    }
+                });
+                if let Some(g) = got {
+                    return g;
+                }
+            }
+        };
+        let frame =
+            |seq, msg: &HostMessage| hopbench_protocol::frame::encode_frame_vec(seq, msg).unwrap();
+        // The Status makes a sync point; the host "lost" it and pings with the
+        // nonce of the frame before it, which does not end the wait.
+        let hello = HostMessage::Hello {
+            protocol_version: u16::from(hopbench_protocol::PROTOCOL_VERSION),
+        };
+        host.write_all(&frame(1, &hello)).await.unwrap();
+        let (ack_seq, _) = read_until(|m| matches!(m, DeviceMessage::HelloAck(_))).await;
+        host.write_all(&frame(2, &HostMessage::GetStatus))
+            .await
+            .unwrap();
+        let (status_seq, _) = read_until(|m| matches!(m, DeviceMessage::Status(_))).await;
+        assert!(status_seq > ack_seq);
+        let start = tokio::time::Instant::now();
+        let ping = HostMessage::Ping { nonce: ack_seq };
+        host.write_all(&frame(3, &ping)).await.unwrap();
+        let (pong_seq, pong) = read_until(|m| matches!(m, DeviceMessage::Pong { .. })).await;
+        assert_eq!(
+            pong,
+            DeviceMessage::Pong {
+                seq: 3,
+                nonce: ack_seq
+            }
+        );
+        assert_eq!(pong_seq, status_seq + 1, "nothing ran in between");
+        assert_eq!(start.elapsed(), Duration::ZERO, "answered during the wait");
+        shutdown.cancel();
+        let summary = served.await.unwrap();
+        assert_eq!(summary.ticks, 0, "the clock never ran");
     }
 
     #[test]

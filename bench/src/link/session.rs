@@ -314,6 +314,22 @@ pub struct Session {
     duplicates: u32,
 }
 
+/// Pings a request sends at most per attempt, each after a frame the host could not
+/// read, to learn from the order of the device's answers whether the reply was lost.
+const PROBES_PER_ATTEMPT: usize = 3;
+
+/// One piece of the device's byte stream, as [`Session::read_piece`] returns it
+/// (moved out at once, so the frame is not boxed).
+#[allow(clippy::large_enum_variant)]
+enum Piece {
+    /// A frame that passed every check.
+    Frame(Decoded<DeviceMessage>),
+    /// A frame that was rejected (counted in the codec's counters).
+    Rejected,
+    /// The deadline passed first.
+    Deadline,
+}
+
 fn wall_ns() -> u64 {
     SystemTime::now()
         .duration_since(UNIX_EPOCH)
@@ -631,6 +647,18 @@ impl Session {
         deadline: Option<Instant>,
     ) -> Result<Option<Decoded<DeviceMessage>>, SessionError> {
         loop {
+            match self.read_piece(deadline).await? {
+                Piece::Frame(frame) => return Ok(Some(frame)),
+                Piece::Rejected => {}
+                Piece::Deadline => return Ok(None),
+            }
+        }
+    }
+
+    /// Reads the next piece of the device's stream: a valid frame, a rejected one
+    /// (counted), or `deadline`. Heartbeats go out as due.
+    async fn read_piece(&mut self, deadline: Option<Instant>) -> Result<Piece, SessionError> {
+        loop {
             match self.codec.decode(&mut self.rbuf) {
                 Ok(Some(Ok(frame))) => {
                     if let Some(last) = self.last_device_seq {
@@ -661,7 +689,7 @@ impl Session {
                     if matches!(frame.message, DeviceMessage::Telemetry(_)) {
                         self.heartbeat_if_due().await?;
                     }
-                    return Ok(Some(frame));
+                    return Ok(Piece::Frame(frame));
                 }
                 Ok(Some(Err(e))) => {
                     let first = !std::mem::replace(&mut self.piece_seen, true);
@@ -677,7 +705,7 @@ impl Session {
                     // The lost frame may have been one the device waits to see
                     // answered.
                     self.owe_answer = true;
-                    continue;
+                    return Ok(Piece::Rejected);
                 }
                 Ok(None) => {}
                 Err(e) => return Err(self.close(Disconnect::Read(e.into()))),
@@ -705,7 +733,7 @@ impl Session {
                         return Err(SessionError::LinkSilent(d));
                     }
                     if deadline.is_some_and(|d| now >= d) {
-                        return Ok(None);
+                        return Ok(Piece::Deadline);
                     }
                     self.heartbeat_if_due().await?;
                 }
@@ -752,7 +780,9 @@ impl Session {
 
     /// Sends `msg` and waits for the reply carrying its sequence number, sending it
     /// again (with a new sequence number) after each reply timeout, up to the
-    /// configured attempts. Telemetry and events received meanwhile are kept for
+    /// configured attempts. After a frame it could not read it sends a Ping; the
+    /// device answers in order, so that Ping's answer arriving first shows the reply
+    /// was lost, and the attempt ends at once. Telemetry and events received meanwhile are kept for
     /// [`Session::next_message`]. A Nack is returned as a reply, not an error.
     pub async fn request(&mut self, msg: HostMessage) -> Result<DeviceMessage, SessionError> {
         self.request_attempts(msg, self.options.attempts).await
@@ -765,17 +795,44 @@ impl Session {
     ) -> Result<DeviceMessage, SessionError> {
         let name = msg.name();
         let mut seqs = Vec::with_capacity(attempts.max(1) as usize);
+        let mut lost = 0u32;
         for _ in 0..attempts.max(1) {
             let seq = self.send(&msg).await?;
             seqs.push(seq);
             let deadline = Instant::now() + self.options.reply_timeout;
-            while let Some(frame) = self.read_frame(Some(deadline)).await? {
+            // Pings sent after frames this host could not read: the device answers
+            // in order, so the answer to one of them, with no reply before it, shows
+            // the reply was lost.
+            let mut probes: Vec<u32> = Vec::new();
+            loop {
+                let frame = match self.read_piece(Some(deadline)).await? {
+                    Piece::Frame(frame) => frame,
+                    Piece::Rejected => {
+                        if probes.len() < PROBES_PER_ATTEMPT {
+                            let nonce = self.last_device_seq.unwrap_or(0);
+                            probes.push(self.send(&HostMessage::Ping { nonce }).await?);
+                        }
+                        continue;
+                    }
+                    Piece::Deadline => break,
+                };
                 match reply_seq(&frame.message) {
                     Some(s) if s == seq => {
-                        if !matches!(msg, HostMessage::Heartbeat | HostMessage::Ping { .. }) {
+                        // A frame lost before a probe may have been one the device
+                        // waits to see answered, as the reply to a request is.
+                        if sync::request_is_sync_point(&msg) || !probes.is_empty() {
                             self.owe_answer = true;
                         }
                         return Ok(frame.message);
+                    }
+                    Some(s) if probes.contains(&s) => {
+                        // The reply went out before this answer and was lost: ask again
+                        // now, not at the timeout. A device running flat out waits after
+                        // the lost reply; the next frame of this host (the request again,
+                        // or what the caller sends) answers it.
+                        lost += 1;
+                        self.owe_answer = true;
+                        break;
                     }
                     Some(_) => {
                         if !matches!(
@@ -800,6 +857,14 @@ impl Session {
             )
         } else {
             String::new()
+        };
+        let detail = if lost > 0 {
+            format!(
+                "{detail}; {lost} attempt(s) ended early: a ping sent after the request was \
+                 answered, so the reply had been lost on the way"
+            )
+        } else {
+            detail
         };
         Err(SessionError::NoReply {
             request: name,

@@ -845,3 +845,74 @@ async fn a_cut_first_piece_is_not_a_version_mismatch() {
     );
     drop(dev);
 }
+
+/// A device frame `msg` with one byte of it lost on the way: the host rejects it.
+fn cut_frame(seq: u32, msg: &DeviceMessage) -> Vec<u8> {
+    let mut buf = [0u8; MAX_FRAME_LEN];
+    let n = encode_frame(seq, msg, &mut buf).unwrap();
+    let mut b = buf[..n].to_vec();
+    b.remove(n / 2);
+    b
+}
+
+#[tokio::test(start_paused = true)]
+async fn a_lost_reply_is_asked_for_again_once_a_later_ping_is_answered() {
+    // The first Status is cut on the way. The device answers in order, so the Pong of
+    // the Ping the host sends after the frame it could not read shows the Status is
+    // not coming: the host asks again at once, not after its reply timeout (it once
+    // waited a whole second per lost reply, while a mock running flat out waited at
+    // that reply's sync point for it, so the wall clock decided the rest of the run).
+    let mut statuses = 0;
+    let (stream, log) = device(
+        Phase::Idle,
+        Box::new(move |dev, seq, msg| match msg {
+            HostMessage::GetStatus => {
+                statuses += 1;
+                if statuses == 1 {
+                    dev.seq += 1;
+                    vec![Out::Raw(cut_frame(dev.seq, &dev.status(seq)))]
+                } else {
+                    answer(dev, seq, msg)
+                }
+            }
+            _ => answer(dev, seq, msg),
+        }),
+    );
+    let start = Instant::now();
+    let s = connect(stream).await;
+    assert_eq!(start.elapsed(), Duration::ZERO, "asked again at once");
+    let names: Vec<&str> = log.frames().iter().map(|(_, m)| m.name()).collect();
+    assert_eq!(names, ["hello", "get_status", "ping", "get_status"]);
+    let ping = log.frames()[2].1.clone();
+    // The Ping has seen the HelloAck (device frame 1), not the lost Status.
+    assert_eq!(ping, HostMessage::Ping { nonce: 1 });
+    assert_eq!(s.counters().rejected(), 1);
+    assert_eq!(s.device_time_us(), 1_000_000);
+
+    // Lost every time: the request fails after its attempts without waiting for
+    // any timeout, and says the replies were lost.
+    let (stream, log) = device(
+        Phase::Idle,
+        Box::new(move |dev, seq, msg| match msg {
+            HostMessage::Stop => {
+                dev.seq += 1;
+                vec![Out::Raw(cut_frame(dev.seq, &DeviceMessage::Ack { seq }))]
+            }
+            _ => answer(dev, seq, msg),
+        }),
+    );
+    let mut s = connect(stream).await;
+    let start = Instant::now();
+    let e = bounded(s.command(HostMessage::Stop)).await.unwrap_err();
+    assert_eq!(start.elapsed(), Duration::ZERO);
+    assert_eq!(log.count("stop"), 3);
+    assert_eq!(log.count("ping"), 3, "one Ping after each lost Ack");
+    assert!(
+        e.to_string().contains(
+            "; 3 attempt(s) ended early: a ping sent after the request was answered, so the \
+             reply had been lost on the way"
+        ),
+        "{e}"
+    );
+    assert!(s.device_waiting(), "the device waits after the lost Ack");
+}
