@@ -20,13 +20,13 @@ use crate::soft_f32::{add, is_nan, le, lt, mul};
 /// A non-finite result (which validated gains and checked sensors cannot produce)
 /// gives 0 V rather than an undefined PWM.
 pub fn state_feedback(config: &Config, speed_rad_s: f32, current_a: f32, reference: f32) -> f32 {
-    let x = add(mul(config.k1, speed_rad_s), mul(config.k2, current_a));
-    let u = add(-x, mul(config.g, reference));
+    let u = integral_law(config, 0.0, speed_rad_s, current_a, reference);
     saturate(u, config.max_voltage_v)
 }
 
 /// The law's voltage with integral action before any limit: `-(k1 omega + k2 i) +
-/// g r + integral_v`.
+/// g r + integral_v` (the tick's arithmetic, [`crate::soft_f32`]; [`state_feedback`]
+/// is this law without integrator, saturated).
 pub fn integral_law(
     config: &Config,
     integral_v: f32,
@@ -34,7 +34,8 @@ pub fn integral_law(
     current_a: f32,
     reference: f32,
 ) -> f32 {
-    -(config.k1 * speed_rad_s + config.k2 * current_a) + config.g * reference + integral_v
+    let x = add(mul(config.k1, speed_rad_s), mul(config.k2, current_a));
+    add(add(-x, mul(config.g, reference)), integral_v)
 }
 
 /// The integrator after one tick: `integral_v + per_tick (reference - speed)`, where
@@ -50,10 +51,10 @@ pub fn integrate(
     current_a: f32,
     current_limit_a: f32,
 ) -> f32 {
-    let held = if step > 0.0 {
-        applied_v < wanted_v || current_a >= current_limit_a
-    } else if step < 0.0 {
-        applied_v > wanted_v || current_a <= -current_limit_a
+    let held = if lt(0.0, step) {
+        lt(applied_v, wanted_v) || le(current_limit_a, current_a)
+    } else if lt(step, 0.0) {
+        lt(wanted_v, applied_v) || le(current_a, -current_limit_a)
     } else {
         // Zero or NaN: nothing to add.
         true
@@ -61,7 +62,7 @@ pub fn integrate(
     if held {
         integral_v
     } else {
-        integral_v + step
+        add(integral_v, step)
     }
 }
 

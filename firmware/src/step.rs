@@ -25,7 +25,7 @@ use crate::controller::{integral_law, integrate, no_reverse, saturate};
 use crate::estimator::{Estimate, SpeedEstimator};
 use crate::profile::{Demand, Events, Profile};
 use crate::safety::{SafetyInputs, SafetyLimits, SafetyMonitor};
-use crate::soft_f32::{add, le, lt, mul};
+use crate::soft_f32::{add, le, lt, mul, sub};
 use crate::watchdog::Watchdog;
 
 /// Extra lead, beyond one period (the estimate is already compensated for its
@@ -210,8 +210,8 @@ pub fn control_in_place(c: &mut Core, inputs: &Inputs, ctx: &StepContext) -> (Ou
             let (w, i) = (est.speed_rad_s, inputs.current_a);
             let wanted = integral_law(&ctx.config, c.integral_v, w, i, r);
             let u = no_reverse(saturate(wanted, ctx.config.max_voltage_v), predicted);
-            if ctx.integral_per_tick != 0.0 {
-                let step = ctx.integral_per_tick * (r - w);
+            if lt(0.0, ctx.integral_per_tick.abs()) {
+                let step = mul(ctx.integral_per_tick, sub(r, w));
                 let limit = ctx.limits.supply_current_a;
                 c.integral_v = integrate(c.integral_v, step, wanted, u, i, limit);
             }

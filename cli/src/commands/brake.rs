@@ -9,7 +9,6 @@
 //! status 130 ([`crate::shutdown`]); a second SIGINT exits at once.
 use std::path::PathBuf;
 use std::process::ExitCode;
-use std::time::{SystemTime, UNIX_EPOCH};
 
 use anyhow::{bail, Context};
 use tokio_util::sync::CancellationToken;
@@ -105,11 +104,7 @@ pub struct Args {
 }
 
 fn default_out() -> PathBuf {
-    let secs = SystemTime::now()
-        .duration_since(UNIX_EPOCH)
-        .map(|d| d.as_secs())
-        .unwrap_or(0);
-    PathBuf::from(format!("brake-{secs}.mcap"))
+    super::stamped_path("brake-", ".mcap")
 }
 
 /// The experiment the arguments ask for: with `--plan`, the one

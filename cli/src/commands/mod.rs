@@ -92,6 +92,16 @@ pub enum Command {
 }
 
 /// Parses the process arguments and runs the chosen command.
+/// A default output path named after the unix time, `{prefix}{seconds}{suffix}` (a
+/// run without `--out` never overwrites an earlier one started a second before).
+pub fn stamped_path(prefix: &str, suffix: &str) -> PathBuf {
+    let secs = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.as_secs())
+        .unwrap_or(0);
+    PathBuf::from(format!("{prefix}{secs}{suffix}"))
+}
+
 pub fn main() -> anyhow::Result<ExitCode> {
     let cli = Cli::parse();
     match cli.command {

@@ -2,7 +2,6 @@
 //! to MCAP; prints each check as pass, fail (cause and fix) or skipped (why).
 use std::path::PathBuf;
 use std::process::ExitCode;
-use std::time::{SystemTime, UNIX_EPOCH};
 
 use anyhow::Context;
 use tokio_util::sync::CancellationToken;
@@ -37,11 +36,7 @@ pub struct Args {
 }
 
 fn default_out() -> PathBuf {
-    let secs = SystemTime::now()
-        .duration_since(UNIX_EPOCH)
-        .map(|d| d.as_secs())
-        .unwrap_or(0);
-    PathBuf::from(format!("selftest-{secs}"))
+    super::stamped_path("selftest-", "")
 }
 
 /// Runs the self-test and prints its report.
