@@ -2,34 +2,7 @@
 //! and on a lossy link, its verdict and reason are exactly `hopbench replay`'s.
 use serde_json::Value;
 
-use crate::common::{run, scratch_dir, stderr, stdout};
-
-fn brake_then_replay(name: &str, extra: &[&str]) -> (Value, Value) {
-    let dir = scratch_dir(name);
-    let out = dir.join("hop.mcap");
-    let mut args = vec![
-        "brake",
-        "--device",
-        "mock",
-        "--plan",
-        "--distance",
-        "100",
-        "--slope",
-        "15",
-        "--json",
-        "--out",
-    ];
-    args.push(out.to_str().unwrap());
-    args.extend_from_slice(extra);
-    let o = run(&args);
-    assert!(o.status.code().is_some(), "{}", stderr(&o));
-    let brake: Value = serde_json::from_str(&stdout(&o)).expect("brake JSON");
-    let o = run(&["replay", "--json", out.to_str().unwrap()]);
-    assert!(o.status.success(), "{}", stderr(&o));
-    let replay: Value = serde_json::from_str(&stdout(&o)).expect("replay JSON");
-    let _ = std::fs::remove_dir_all(&dir);
-    (brake, replay)
-}
+use crate::common::brake_then_replay;
 
 fn assert_same_verdict(brake: &Value, replay: &Value) {
     let row = &replay["experiments"][0];

@@ -3,6 +3,8 @@
 use std::path::PathBuf;
 use std::process::{Command, Output};
 
+use serde_json::Value;
+
 /// Path of the command line under test: the `hopbench` package's own binary (these
 /// tests are that package's `e2e` test target), so cargo rebuilds it before every run.
 pub fn hopbench_path() -> PathBuf {
@@ -43,4 +45,33 @@ pub fn scratch_dir(name: &str) -> PathBuf {
     let _ = std::fs::remove_dir_all(&dir);
     std::fs::create_dir_all(&dir).expect("create scratch directory");
     dir
+}
+
+/// `brake --device mock --plan --distance 100 --slope 15 --json` with `extra` flags,
+/// then `replay --json` of the file it wrote: (brake's JSON, replay's JSON).
+pub fn brake_then_replay(name: &str, extra: &[&str]) -> (Value, Value) {
+    let dir = scratch_dir(name);
+    let out = dir.join("hop.mcap");
+    let mut args = vec![
+        "brake",
+        "--device",
+        "mock",
+        "--plan",
+        "--distance",
+        "100",
+        "--slope",
+        "15",
+        "--json",
+        "--out",
+    ];
+    args.push(out.to_str().unwrap());
+    args.extend_from_slice(extra);
+    let o = run(&args);
+    assert!(o.status.code().is_some(), "{}", stderr(&o));
+    let brake: Value = serde_json::from_str(&stdout(&o)).expect("brake JSON");
+    let o = run(&["replay", "--json", out.to_str().unwrap()]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let replay: Value = serde_json::from_str(&stdout(&o)).expect("replay JSON");
+    let _ = std::fs::remove_dir_all(&dir);
+    (brake, replay)
 }

@@ -3,36 +3,13 @@
 //! with what happened in the recording and replay's verdict saying so.
 use serde_json::Value;
 
-use crate::common::{run, scratch_dir, stderr, stdout};
+use crate::common::{run, stderr};
 
-/// `brake --plan` on the mock with `extra` flags, then `replay` of its file.
+/// [`crate::common::brake_then_replay`] with seed 3 and `extra` flags.
 fn brake_then_replay(name: &str, extra: &[&str]) -> (Value, Value) {
-    let dir = scratch_dir(name);
-    let out = dir.join("hop.mcap");
-    let mut args = vec![
-        "brake",
-        "--device",
-        "mock",
-        "--plan",
-        "--distance",
-        "100",
-        "--slope",
-        "15",
-        "--seed",
-        "3",
-        "--json",
-        "--out",
-    ];
-    args.push(out.to_str().unwrap());
+    let mut args = vec!["--seed", "3"];
     args.extend_from_slice(extra);
-    let o = run(&args);
-    assert!(o.status.code().is_some(), "{}", stderr(&o));
-    let brake: Value = serde_json::from_str(&stdout(&o)).expect("brake JSON");
-    let o = run(&["replay", "--json", out.to_str().unwrap()]);
-    assert!(o.status.success(), "{}", stderr(&o));
-    let replay: Value = serde_json::from_str(&stdout(&o)).expect("replay JSON");
-    let _ = std::fs::remove_dir_all(&dir);
-    (brake, replay)
+    crate::common::brake_then_replay(name, &args)
 }
 
 fn verdict(replay: &Value) -> (&str, &str) {
