@@ -69,6 +69,10 @@ pub enum JobSpec {
         slope_deg: Option<f64>,
         /// Target distance, m (plans omega and dt when those are absent).
         distance_m: Option<f64>,
+        /// Controller kind: `paper`, `state-feedback` (when absent) or `integral`
+        /// (`hopbench_model::experiment::CONTROLLER_KINDS`), checked at submission.
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        controller: Option<String>,
     },
     /// Hops until within tolerance of a target distance.
     Traverse {
@@ -80,6 +84,9 @@ pub enum JobSpec {
         slope_deg: f64,
         /// Longest single hop, m.
         max_hop_m: Option<f64>,
+        /// Controller kind for every hop, as for a brake job.
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        controller: Option<String>,
     },
 }
 
@@ -98,18 +105,34 @@ impl JobSpec {
                 brake_time_s,
                 slope_deg,
                 distance_m,
-            } => match (omega_rad_s, brake_time_s, slope_deg, distance_m) {
-                (Some(w), Some(t), _, _) => format!("brake {w} rad/s {t} s"),
-                (_, _, Some(s), Some(d)) => format!("brake planned {d} m at {s} deg"),
-                _ => "brake".to_string(),
-            },
+                controller,
+            } => {
+                let what = match (omega_rad_s, brake_time_s, slope_deg, distance_m) {
+                    (Some(w), Some(t), _, _) => format!("brake {w} rad/s {t} s"),
+                    (_, _, Some(s), Some(d)) => format!("brake planned {d} m at {s} deg"),
+                    _ => "brake".to_string(),
+                };
+                with_controller(what, controller)
+            }
             JobSpec::Traverse {
                 distance_m,
                 tolerance_m,
                 slope_deg,
+                controller,
                 ..
-            } => format!("traverse {distance_m} m ±{tolerance_m} m at {slope_deg} deg"),
+            } => with_controller(
+                format!("traverse {distance_m} m ±{tolerance_m} m at {slope_deg} deg"),
+                controller,
+            ),
         }
+    }
+}
+
+/// `what`, followed by the controller kind a job names, if it names one.
+fn with_controller(what: String, controller: &Option<String>) -> String {
+    match controller {
+        Some(kind) => format!("{what}, {kind} controller"),
+        None => what,
     }
 }
 
@@ -469,7 +492,8 @@ mod tests {
                     omega_rad_s: Some(300.0),
                     brake_time_s: Some(0.2),
                     slope_deg: None,
-                    distance_m: None
+                    distance_m: None,
+                    controller: None,
                 }
             }
         );
@@ -542,6 +566,7 @@ mod tests {
             tolerance_m: 5.0,
             slope_deg: 0.0,
             max_hop_m: None,
+            controller: None,
         };
         assert!(t.describe().contains("385"));
     }

@@ -31,7 +31,7 @@ use super::api::{JobInfo, JobSpec, Progress};
 use super::device::DeviceManager;
 use super::jobs::{self, Checked};
 use super::worker::{Executor, JobError, JobFailure, JobFuture, ProgressFn};
-use hopbench_bench::campaign::file::{DEFAULT_CONTROLLER, DEFAULT_SPIN_UP};
+use hopbench_bench::campaign::file::DEFAULT_SPIN_UP;
 use hopbench_bench::campaign::flight::{OpenDevice, Target};
 use hopbench_bench::campaign::journal::JOURNAL_FILE;
 use hopbench_bench::campaign::runner::{self, RunError, RunOptions};
@@ -39,7 +39,7 @@ use hopbench_bench::campaign::traverse::{run_traverse, TraverseError, TraverseOp
 use hopbench_bench::experiment::{run_experiment, ExperimentOutcome};
 use hopbench_bench::link::session::{Session, SessionError, SessionOptions};
 use hopbench_bench::link::transport::{BoxStream, DeviceSpec, OpenError};
-use hopbench_model::experiment::{device_config, ControllerSpec};
+use hopbench_model::experiment::device_config;
 use hopbench_model::params::Params;
 use hopbench_model::planner::PlanMode;
 use hopbench_protocol::Limits;
@@ -197,8 +197,11 @@ impl LibraryExecutor {
         else {
             return Err(JobError::failed(JobFailure::Spec("not a traverse job")));
         };
-        let Checked::Traverse { max_hop_m, .. } =
-            checked(job, self.robot.as_deref(), device.limits().as_ref())?
+        let Checked::Traverse {
+            max_hop_m,
+            controller,
+            ..
+        } = checked(job, self.robot.as_deref(), device.limits().as_ref())?
         else {
             return Err(JobError::failed(JobFailure::Spec("not a traverse job")));
         };
@@ -214,7 +217,7 @@ impl LibraryExecutor {
             max_hops: TRAVERSE_MAX_HOPS,
             attempts: 2,
             mode: PlanMode::Paper,
-            controller: DEFAULT_CONTROLLER,
+            controller,
             spin_up: DEFAULT_SPIN_UP,
             decimation: 1,
             seed: 1,
@@ -266,7 +269,7 @@ impl LibraryExecutor {
             .await
             .map_err(JobError::device_lost)?;
         // Checked against the limits of the device it is about to fly on.
-        let Checked::Brake(spec) =
+        let Checked::Brake { spec, controller } =
             checked(job, self.robot.as_deref(), Some(&session.info().limits))?
         else {
             return Err(JobError::failed(JobFailure::Spec("not a brake job")));
@@ -275,13 +278,13 @@ impl LibraryExecutor {
         spec.id = format!("job{}", job.id);
         let cfg = device_config(
             &params,
-            &ControllerSpec::DEFAULT,
+            &controller,
             &session.info().facts(),
             spec.decimation,
         )
         .map_err(JobError::failed)?;
         session
-            .configure_controller(cfg, ControllerSpec::DEFAULT.kind_name())
+            .configure_controller(cfg, controller.kind_name())
             .await
             .map_err(JobError::device_lost)?;
         std::fs::create_dir_all(&job.out_dir).map_err(|source| {

@@ -20,7 +20,7 @@ use hopbench_bench::campaign::plan::campaign_params;
 use hopbench_bench::campaign::runner::Prepared;
 use hopbench_bench::campaign::{Campaign, ResolvedPlan};
 use hopbench_bench::experiment::{check_device_limits, BrakeMode, ExperimentSpec};
-use hopbench_model::experiment::spec_for_plan;
+use hopbench_model::experiment::{spec_for_plan, ControllerSpec};
 use hopbench_model::params::Params;
 use hopbench_model::planner::{plan, plan_traverse, PlanError, PlanMode, TraversePlan};
 use hopbench_protocol::Limits;
@@ -36,13 +36,20 @@ pub enum Checked {
     /// A campaign, parsed and planned.
     Campaign(Box<Prepared>),
     /// One experiment (its id is the executor's to set).
-    Brake(Box<ExperimentSpec>),
+    Brake {
+        /// What to fly.
+        spec: Box<ExperimentSpec>,
+        /// The controller to configure (the job's kind, state feedback by default).
+        controller: ControllerSpec,
+    },
     /// A traverse's parameters, with its initial plan.
     Traverse {
         /// Longest hop, m (the job's or [`TRAVERSE_MAX_HOP_M`]).
         max_hop_m: f64,
         /// The plan before the first hop.
         plan: Box<TraversePlan>,
+        /// The controller every hop configures.
+        controller: ControllerSpec,
     },
 }
 
@@ -61,6 +68,15 @@ fn slope(v: f64) -> Result<(), String> {
         Err(format!(
             "slope {v} deg is out of the range -{MAX_SLOPE_DEG}..{MAX_SLOPE_DEG} deg"
         ))
+    }
+}
+
+/// The controller a brake or traverse job names (`None`: the default state feedback);
+/// an unknown kind is refused naming it and the kinds there are.
+fn controller_of(kind: &Option<String>) -> Result<ControllerSpec, String> {
+    match kind {
+        None => Ok(ControllerSpec::DEFAULT),
+        Some(k) => ControllerSpec::from_kind_name(k).map_err(|e| format!("controller: {e}")),
     }
 }
 
@@ -95,7 +111,9 @@ pub fn check(
             brake_time_s,
             slope_deg,
             distance_m,
+            controller,
         } => {
+            let controller = controller_of(controller)?;
             let params = Params::load_or_default(robot).map_err(|e| e.to_string())?;
             let spec = match (omega_rad_s, brake_time_s, slope_deg, distance_m) {
                 (Some(w), Some(t), None, None) => {
@@ -127,14 +145,19 @@ pub fn check(
                 }
             };
             fits(&spec, limits)?;
-            Ok(Checked::Brake(Box::new(spec)))
+            Ok(Checked::Brake {
+                spec: Box::new(spec),
+                controller,
+            })
         }
         JobSpec::Traverse {
             distance_m,
             tolerance_m,
             slope_deg,
             max_hop_m,
+            controller,
         } => {
+            let controller = controller_of(controller)?;
             positive("distance_m", *distance_m)?;
             positive("tolerance_m", *tolerance_m)?;
             slope(*slope_deg)?;
@@ -159,6 +182,7 @@ pub fn check(
             Ok(Checked::Traverse {
                 max_hop_m,
                 plan: Box::new(plan),
+                controller,
             })
         }
     }
@@ -197,6 +221,7 @@ mod tests {
             brake_time_s: t,
             slope_deg: None,
             distance_m: None,
+            controller: None,
         }
     }
 
@@ -206,6 +231,7 @@ mod tests {
             tolerance_m: 5.0,
             slope_deg: 0.0,
             max_hop_m,
+            controller: None,
         }
     }
 
@@ -218,11 +244,13 @@ mod tests {
 
     #[test]
     fn brakes_need_a_full_pair_of_parameters() {
-        let Checked::Brake(spec) = check(&brake(Some(300.0), Some(0.2)), None, None).unwrap()
+        let Checked::Brake { spec, controller } =
+            check(&brake(Some(300.0), Some(0.2)), None, None).unwrap()
         else {
             panic!("not a brake")
         };
         assert_eq!(spec.omega_rad_s, 300.0);
+        assert_eq!(controller, ControllerSpec::DEFAULT);
         assert!(refused(&brake(Some(300.0), None), None).contains("brake_time_s"));
         assert!(refused(&brake(Some(-1.0), Some(0.2)), None).contains("omega_rad_s"));
     }
@@ -253,6 +281,7 @@ mod tests {
             brake_time_s: None,
             slope_deg: Some(0.0),
             distance_m: Some(100.0),
+            controller: None,
         };
         assert!(refused(&planned, Some(&limits)).contains("out_of_limits"));
         let e = refused(&traverse(385.0, None), Some(&limits));
@@ -261,8 +290,9 @@ mod tests {
 
     #[test]
     fn traverses_are_planned_with_their_hop_cap_at_submission() {
-        let Checked::Traverse { plan, max_hop_m } =
-            check(&traverse(385.0, None), None, None).unwrap()
+        let Checked::Traverse {
+            plan, max_hop_m, ..
+        } = check(&traverse(385.0, None), None, None).unwrap()
         else {
             panic!("not a traverse")
         };
@@ -276,8 +306,47 @@ mod tests {
             tolerance_m: 5.0,
             slope_deg: 31.0,
             max_hop_m: None,
+            controller: None,
         };
         assert!(refused(&slope, None).contains("slope 31"));
+    }
+
+    #[test]
+    fn brake_and_traverse_jobs_name_their_controller_and_unknown_kinds_are_refused() {
+        let named = |kind: &str| JobSpec::Brake {
+            omega_rad_s: Some(300.0),
+            brake_time_s: Some(0.2),
+            slope_deg: None,
+            distance_m: None,
+            controller: Some(kind.into()),
+        };
+        let hops = |kind: &str| JobSpec::Traverse {
+            distance_m: 385.0,
+            tolerance_m: 5.0,
+            slope_deg: 0.0,
+            max_hop_m: None,
+            controller: Some(kind.into()),
+        };
+        let Checked::Brake { controller, .. } = check(&named("integral"), None, None).unwrap()
+        else {
+            panic!("not a brake")
+        };
+        assert_eq!(controller.kind_name(), "integral");
+        let Checked::Brake { controller, .. } = check(&named("paper"), None, None).unwrap() else {
+            panic!("not a brake")
+        };
+        assert_eq!(controller, ControllerSpec::Paper);
+        let e = refused(&named("pid"), None);
+        assert!(
+            e.contains("`pid`") && e.contains("paper, state-feedback or integral"),
+            "{e}"
+        );
+        let Checked::Traverse { controller, .. } = check(&hops("integral"), None, None).unwrap()
+        else {
+            panic!("not a traverse")
+        };
+        assert_eq!(controller.kind_name(), "integral");
+        assert!(refused(&hops("Integral"), None).contains("`Integral`"));
     }
 
     #[test]

@@ -326,6 +326,7 @@ mod tests {
             brake_time_s: Some(0.1),
             slope_deg: None,
             distance_m: None,
+            controller: None,
         }
     }
 
@@ -428,6 +429,7 @@ mod tests {
             brake_time_s: Some(0.1),
             slope_deg: None,
             distance_m: None,
+            controller: None,
         };
         let a = q.submit(bad.clone()).unwrap();
         let b = q.submit(brake()).unwrap();

@@ -312,6 +312,7 @@ mod tests {
             brake_time_s: Some(0.2),
             slope_deg: None,
             distance_m: None,
+            controller: None,
         };
         match shared.with_queue(|q| q.submit(job)) {
             Ok(j) => {

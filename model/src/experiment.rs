@@ -272,6 +272,40 @@ impl ControllerSpec {
     }
 }
 
+/// The controller kinds a flying command may name (`--controller`, a daemon job's
+/// `controller`, a campaign file's `[controller] kind`), as [`ControllerSpec::kind_name`]
+/// writes them.
+pub const CONTROLLER_KINDS: [&str; 3] = ["paper", "state-feedback", "integral"];
+
+/// A controller kind that is none of [`CONTROLLER_KINDS`].
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("unknown controller kind `{0}`: give paper, state-feedback or integral")]
+pub struct UnknownControllerKind(pub String);
+
+impl ControllerSpec {
+    /// The controller of kind `name` ([`CONTROLLER_KINDS`]) with the default design
+    /// targets of [`ControllerSpec::DEFAULT`] (0.1 s settling, 0 % overshoot) for the
+    /// designed kinds: what `--controller KIND` and a job's `controller` fly.
+    pub fn from_kind_name(name: &str) -> Result<ControllerSpec, UnknownControllerKind> {
+        let ControllerSpec::Design {
+            settling_time_s,
+            overshoot_pct,
+        } = ControllerSpec::DEFAULT
+        else {
+            unreachable!("the default controller is a design")
+        };
+        match name {
+            "paper" => Ok(ControllerSpec::Paper),
+            "state-feedback" => Ok(ControllerSpec::DEFAULT),
+            "integral" => Ok(ControllerSpec::Integral {
+                settling_time_s,
+                overshoot_pct,
+            }),
+            other => Err(UnknownControllerKind(other.to_string())),
+        }
+    }
+}
+
 impl Default for ControllerSpec {
     fn default() -> Self {
         Self::DEFAULT
@@ -395,5 +429,42 @@ pub fn config_with_gains(
         max_current_a: device.limits.max_current_a,
         telemetry_decimation: decimation.max(1),
         watchdog_timeout_ms: WATCHDOG_TIMEOUT_MS,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn every_kind_name_parses_back_to_its_kind() {
+        for name in CONTROLLER_KINDS {
+            let spec = ControllerSpec::from_kind_name(name).unwrap();
+            assert_eq!(spec.kind_name(), name);
+        }
+        assert_eq!(
+            ControllerSpec::from_kind_name("state-feedback").unwrap(),
+            ControllerSpec::DEFAULT
+        );
+        assert_eq!(
+            ControllerSpec::from_kind_name("integral").unwrap(),
+            ControllerSpec::Integral {
+                settling_time_s: 0.1,
+                overshoot_pct: 0.0
+            }
+        );
+    }
+
+    #[test]
+    fn an_unknown_kind_is_refused_naming_it_and_the_kinds() {
+        let e = ControllerSpec::from_kind_name("pid").unwrap_err();
+        assert_eq!(e, UnknownControllerKind("pid".into()));
+        let text = e.to_string();
+        assert!(text.contains("`pid`"), "{text}");
+        for name in CONTROLLER_KINDS {
+            assert!(text.contains(name), "{text}");
+        }
+        // `gains` is what a recording names for explicit gains, not a kind to ask for.
+        assert!(ControllerSpec::from_kind_name("gains").is_err());
     }
 }

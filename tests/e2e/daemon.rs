@@ -102,7 +102,7 @@ impl Daemon {
         Daemon { child, socket }
     }
 
-    fn client(&self, args: &[&str]) -> std::process::Output {
+    pub(crate) fn client(&self, args: &[&str]) -> std::process::Output {
         hopbench()
             .args(args)
             .arg("--socket")

@@ -2,6 +2,7 @@
 mod brake_verdict;
 mod campaign;
 mod common;
+mod controller_choice;
 mod daemon;
 mod decisions;
 mod identify;

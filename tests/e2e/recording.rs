@@ -482,3 +482,103 @@ fn the_same_seed_over_a_pty_records_the_same_samples_bit_for_bit() {
     assert_eq!(ea, eb);
     assert!(a == b, "{} and {} samples", a.len(), b.len());
 }
+
+/// Protocol version 2 and its schema fingerprint, as the hosts of that release framed
+/// their messages (`protocol/src/frame.rs` and `fingerprint.rs` before protocol 3).
+const OLD_PROTOCOL_VERSION: u8 = 2;
+const OLD_SCHEMA_FINGERPRINT: u32 = 0x7460_414e;
+
+/// `message` framed as a host of protocol 2 frames it: version byte 2, postcard of
+/// `(seq, message)`, CRC-32/ISO-HDLC over its fingerprint and the body, COBS, 0x00.
+fn old_host_frame(seq: u32, message: &hopbench_protocol::HostMessage) -> Vec<u8> {
+    let mut body = vec![OLD_PROTOCOL_VERSION];
+    let mut buf = [0u8; 64];
+    body.extend_from_slice(postcard::to_slice(&(seq, message), &mut buf).unwrap());
+    let crc = crc::Crc::<u32>::new(&crc::CRC_32_ISO_HDLC);
+    let mut digest = crc.digest();
+    digest.update(&OLD_SCHEMA_FINGERPRINT.to_le_bytes());
+    digest.update(&body);
+    body.extend_from_slice(&digest.finalize().to_le_bytes());
+    let mut framed = vec![0u8; cobs::max_encoding_length(body.len())];
+    let n = cobs::encode(&body, &mut framed);
+    framed.truncate(n);
+    framed.push(0);
+    framed
+}
+
+/// The PTY opened as a serial port is (raw: no echo, no line editing).
+fn open_raw(path: &str) -> std::fs::File {
+    use std::os::fd::AsRawFd;
+    let port = std::fs::OpenOptions::new()
+        .read(true)
+        .write(true)
+        .open(path)
+        .expect("open the PTY");
+    // SAFETY: termios calls on the descriptor of the file just opened.
+    unsafe {
+        let mut t: libc::termios = std::mem::zeroed();
+        assert_eq!(libc::tcgetattr(port.as_raw_fd(), &mut t), 0);
+        libc::cfmakeraw(&mut t);
+        t.c_cc[libc::VMIN] = 0;
+        t.c_cc[libc::VTIME] = 1;
+        assert_eq!(libc::tcsetattr(port.as_raw_fd(), libc::TCSANOW, &t), 0);
+    }
+    port
+}
+
+#[test]
+fn a_host_of_protocol_2_meeting_the_board_sees_only_frames_of_version_3() {
+    use std::io::{Read, Write};
+    let mock = Mock::start(&[]);
+    let mut port = open_raw(&mock.path);
+    let hello = hopbench_protocol::HostMessage::Hello {
+        protocol_version: u16::from(OLD_PROTOCOL_VERSION),
+    };
+    port.write_all(&old_host_frame(1, &hello)).unwrap();
+    // Read what the board sends back (its idle telemetry, and whatever it answers).
+    let mut bytes = Vec::new();
+    let mut frames: Vec<Vec<u8>> = Vec::new();
+    let deadline = Instant::now() + Duration::from_secs(20);
+    while frames.len() < 16 {
+        assert!(
+            Instant::now() < deadline,
+            "the board sent {} frames",
+            frames.len()
+        );
+        let mut buf = [0u8; 4096];
+        let n = port.read(&mut buf).unwrap_or(0);
+        bytes.extend_from_slice(&buf[..n]);
+        while let Some(end) = bytes.iter().position(|&b| b == 0) {
+            let frame: Vec<u8> = bytes.drain(..=end).collect();
+            if frame.len() > 1 {
+                frames.push(frame[..frame.len() - 1].to_vec());
+            }
+        }
+    }
+    for framed in &frames {
+        let mut raw = vec![0u8; framed.len()];
+        let n = cobs::decode(framed, &mut raw).expect("COBS").frame_size();
+        let raw = &raw[..n];
+        // What the old host's decoder reads first: the version byte, 3 and not its 2.
+        // That host's handshake turns such frames into its version-mismatch refusal
+        // (`SessionError::VersionMismatch`, both versions named).
+        assert_eq!(raw[0], hopbench_protocol::PROTOCOL_VERSION);
+        assert_ne!(raw[0], OLD_PROTOCOL_VERSION);
+        let (_, m): (u32, hopbench_protocol::DeviceMessage) =
+            hopbench_protocol::decode_raw(raw).expect("a frame of the board's version");
+        assert!(
+            !matches!(m, hopbench_protocol::DeviceMessage::HelloAck(_)),
+            "the board answered an old host's Hello: {m:?}"
+        );
+    }
+    drop(port);
+    // The board counted the old host's frame as one of another version, and a host of
+    // this version is still served by it.
+    let dir = scratch_dir("recording-old-host");
+    let out = dir.join("after.mcap");
+    let o = brake(&mock.path, &out, &["--omega", "200", "--brake-time", "0.2"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let v: Value = serde_json::from_str(&stdout(&o)).unwrap();
+    let device = &v["result"]["device_link"];
+    assert!(device["wrong_version"].as_u64().unwrap() >= 1, "{v}");
+}

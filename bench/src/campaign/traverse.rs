@@ -108,8 +108,8 @@ pub struct TraverseOptions {
 }
 
 /// What a traverse is flown with, stored in its folder so that a resume can refuse
-/// other parameters (a changed goal, slope, tolerance, hop limit, planner, seed or
-/// robot would give other hops).
+/// other parameters (a changed goal, slope, tolerance, hop limit, planner,
+/// controller, seed or robot would give other hops).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct TraverseParameters {
     /// Goal, m.
@@ -122,6 +122,8 @@ pub struct TraverseParameters {
     pub max_hop_m: f64,
     /// Planner.
     pub mode: PlanMode,
+    /// Controller configured for every hop (its kind and design targets).
+    pub controller: ControllerSpec,
     /// Seed of the simulated devices.
     pub seed: u64,
     /// SHA-256 of the robot parameters (as TOML).
@@ -137,6 +139,7 @@ impl TraverseParameters {
             tolerance_m: options.tolerance_m,
             max_hop_m: options.max_hop_m,
             mode: options.mode,
+            controller: options.controller,
             seed: options.seed,
             robot_sha256: sha256_bytes(params.to_toml_string().as_bytes()),
         }

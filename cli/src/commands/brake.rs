@@ -71,6 +71,11 @@ pub struct Args {
     /// Target hop distance, m.
     #[arg(long, value_name = "M")]
     pub distance: Option<f64>,
+    /// Controller configured on the device: paper, state-feedback or integral (the
+    /// designed kinds for the paper's targets, 0.1 s and 0 %; as a campaign file's
+    /// `[controller] kind`).
+    #[arg(long, value_name = "KIND", default_value = "state-feedback", value_parser = super::plan::parse_kind)]
+    pub controller: ControllerSpec,
     /// The device: auto (the single attached MKR1000), mock (in process) or a path.
     #[arg(long, value_name = "DEV", default_value = "auto")]
     pub device: DeviceSpec,
@@ -182,12 +187,12 @@ pub fn run(args: Args, global: &Global) -> anyhow::Result<ExitCode> {
         };
         let config = device_config(
             &params,
-            &ControllerSpec::DEFAULT,
+            &args.controller,
             &session.info().facts(),
             spec.decimation,
         )?;
         session
-            .configure_controller(config, ControllerSpec::DEFAULT.kind_name())
+            .configure_controller(config, args.controller.kind_name())
             .await
             .context("the device refused the controller configuration")?;
         let info = RecordingInfo {
@@ -293,6 +298,7 @@ fn report(
             "firmware_version": info.firmware_version,
             "build_id": info.build_id,
             "device_id": info.device_id_hex(),
+            "controller": args.controller.kind_name(),
             "spec": spec,
             "result": o,
             "hop": hop_json,
@@ -316,6 +322,7 @@ fn report(
         info.build_id,
         info.device_id_hex()
     );
+    outln!("controller      {}", args.controller.kind_name());
     match (&o.outcome, &o.reason) {
         (Outcome::Completed, _) => outln!("experiment      {}: completed", o.id),
         (_, r) => outln!(

@@ -56,26 +56,10 @@ pub struct Args {
     pub json: bool,
 }
 
-/// A controller kind as campaign files name it, with the default design targets.
-fn parse_kind(text: &str) -> Result<ControllerSpec, String> {
-    let ControllerSpec::Design {
-        settling_time_s,
-        overshoot_pct,
-    } = ControllerSpec::DEFAULT
-    else {
-        unreachable!("the default controller is a design")
-    };
-    match text {
-        "paper" => Ok(ControllerSpec::Paper),
-        "state-feedback" => Ok(ControllerSpec::DEFAULT),
-        "integral" => Ok(ControllerSpec::Integral {
-            settling_time_s,
-            overshoot_pct,
-        }),
-        other => Err(format!(
-            "unknown controller kind `{other}`: give paper, state-feedback or integral"
-        )),
-    }
+/// A controller kind as campaign files name it, with the default design targets
+/// (the one parser of `--controller`, [`ControllerSpec::from_kind_name`]).
+pub(crate) fn parse_kind(text: &str) -> Result<ControllerSpec, String> {
+    ControllerSpec::from_kind_name(text).map_err(|e| e.to_string())
 }
 
 /// The plan of one hop: the paper's, or the compensated one with the closed loop.

@@ -34,6 +34,10 @@ pub struct Args {
     /// Single brake planned for a distance, m.
     #[arg(long)]
     pub distance: Option<f64>,
+    /// Brake or traverse: controller kind (paper, state-feedback or integral; the
+    /// daemon checks it at submission). A campaign file names its own.
+    #[arg(long, value_name = "KIND", conflicts_with = "file")]
+    pub controller: Option<String>,
     /// Print the reply as JSON.
     #[arg(long)]
     pub json: bool,
@@ -50,6 +54,7 @@ pub fn run(args: Args, _global: &Global) -> anyhow::Result<ExitCode> {
             tolerance_m: args.tolerance,
             slope_deg: args.slope.unwrap_or(0.0),
             max_hop_m: args.max_hop,
+            controller: args.controller.clone(),
         },
         _ => match &args.file {
             Some(file) => {
@@ -64,6 +69,7 @@ pub fn run(args: Args, _global: &Global) -> anyhow::Result<ExitCode> {
                 brake_time_s: args.brake_time,
                 slope_deg: args.slope,
                 distance_m: args.distance,
+                controller: args.controller.clone(),
             },
         },
     };

@@ -5,7 +5,7 @@ use std::process::ExitCode;
 
 use super::Global;
 use crate::shutdown::{self, EXIT_INTERRUPTED};
-use hopbench_bench::campaign::file::{DEFAULT_CONTROLLER, DEFAULT_SPIN_UP};
+use hopbench_bench::campaign::file::DEFAULT_SPIN_UP;
 use hopbench_bench::campaign::flight::Target;
 use hopbench_bench::campaign::traverse::{run_traverse, TraverseOptions};
 use hopbench_bench::campaign::Step;
@@ -34,6 +34,11 @@ pub struct Args {
     /// Plan each hop for the supply-limited brake instead of the paper's ideal one.
     #[arg(long)]
     pub compensate: bool,
+    /// Controller configured on the device for every hop: paper, state-feedback or
+    /// integral (the designed kinds for the paper's targets, 0.1 s and 0 %; as a
+    /// campaign file's `[controller] kind`). A resumed traverse must name the same.
+    #[arg(long, value_name = "KIND", default_value = "state-feedback", value_parser = super::plan::parse_kind)]
+    pub controller: hopbench_model::experiment::ControllerSpec,
     /// Device: `auto`, `mock` or a serial device path.
     #[arg(long, default_value = "auto")]
     pub device: DeviceSpec,
@@ -75,7 +80,7 @@ pub fn run(args: Args, global: &Global) -> anyhow::Result<ExitCode> {
         } else {
             PlanMode::Paper
         },
-        controller: DEFAULT_CONTROLLER,
+        controller: args.controller,
         spin_up: DEFAULT_SPIN_UP,
         decimation: 1,
         seed: args.seed,
@@ -86,7 +91,7 @@ pub fn run(args: Args, global: &Global) -> anyhow::Result<ExitCode> {
     let json = args.json;
     if !json {
         outln!(
-            "{} {} m on {:+} deg, tolerance {} m, hops of at most {} m; recordings in {}",
+            "{} {} m on {:+} deg, tolerance {} m, hops of at most {} m, {} controller; recordings in {}",
             if args.resume {
                 "resuming traverse"
             } else {
@@ -96,6 +101,7 @@ pub fn run(args: Args, global: &Global) -> anyhow::Result<ExitCode> {
             args.slope,
             args.tolerance,
             args.max_hop,
+            args.controller.kind_name(),
             out.display()
         );
     }
