@@ -594,6 +594,43 @@ mod tests {
         assert!(!held.settled());
     }
 
+    /// On the mock's default bench (friction, the current sensor's noise and offset),
+    /// the integral controller settles at every speed of the paper's grid within the
+    /// settle timeout even when asked to hold for a full second: the settle check
+    /// judges the estimator's window mean, not its extrapolation (whose quantization
+    /// alone spans 1.53 rad/s and restarted the hold every few hundred ticks).
+    #[test]
+    fn the_integral_controller_settles_on_the_noisy_bench_at_every_speed() {
+        let params = Params::default_paper();
+        let profile = SpinUpProfile {
+            hold_s: 1.0,
+            ..SpinUpProfile::DEFAULT
+        };
+        for omega in [84.0, 160.0, 305.0, 366.0, 420.0] {
+            for seed in 1..=3 {
+                let mock = MockParams {
+                    seed,
+                    ..MockParams::default()
+                };
+                assert!(mock.current_noise_a > 0.0);
+                let l = ClosedLoop::with_mock(&params, &INTEGRAL, mock).unwrap();
+                let mut true_error = 0.0f64;
+                let held = l
+                    .spin_up(omega, &profile, |s| {
+                        if s.phase == Phase::Hold {
+                            true_error = s.speed_rad_s - omega;
+                        }
+                    })
+                    .unwrap();
+                assert!(held.settled(), "{omega} rad/s, seed {seed}: not settled");
+                assert!(
+                    true_error.abs() < profile.settle_tolerance_rad_s,
+                    "{omega} rad/s, seed {seed}: {true_error} rad/s off when settled"
+                );
+            }
+        }
+    }
+
     #[test]
     fn integral_action_tracks_a_ramp_under_unmodelled_friction() {
         let ramp_error = |controller: &ControllerSpec| {

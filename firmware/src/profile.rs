@@ -220,8 +220,10 @@ impl Profile {
         self.go(Phase::Idle, events);
     }
 
-    /// Advances one tick. `predicted` is the speed extrapolated over the estimator
-    /// delay, `stopped` says the flywheel is at rest.
+    /// Advances one tick. `speed` is the speed Hold's settle check judges (the
+    /// control step gives the estimator's window mean, whose quantization is one
+    /// resolution), `predicted` is the speed extrapolated over the estimator delay,
+    /// `stopped` says the flywheel is at rest.
     pub fn advance(
         &mut self,
         speed: f32,

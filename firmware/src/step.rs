@@ -183,9 +183,13 @@ pub fn control_in_place(c: &mut Core, inputs: &Inputs, ctx: &StepContext) -> (Ou
         est.speed_rad_s
     };
     let stopped = c.stopped();
+    // Settling is judged on the window mean, not on the extrapolated speed: in Hold
+    // the reference is constant, so the extrapolation adds only its quantization
+    // (two resolutions, 1.53 rad/s, against the mean's one), which at a 2 rad/s
+    // tolerance restarted the hold time on a flywheel within 1.3 rad/s of its target.
     let demand = c
         .profile
-        .advance(est.speed_rad_s, predicted, stopped, &mut events);
+        .advance(est.mean_rad_s, predicted, stopped, &mut events);
     let out = match demand {
         Demand::Off => {
             c.integral_v = 0.0;
