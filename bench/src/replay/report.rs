@@ -43,6 +43,26 @@ pub struct SummaryRow {
     pub brake_time_vs_plan: Option<f64>,
 }
 
+/// How close the speed at brake start must be to its target to count in
+/// [`SpeedRow::within`]: 1 %.
+pub const SPEED_TOLERANCE: f64 = 0.01;
+
+/// The speed at brake start (the measured omega_f, [`BrakeMeasurement`]) against the
+/// speed commanded, over the measured experiments of one target distance.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct SpeedRow {
+    /// Target distance, m.
+    pub target_m: f64,
+    /// Measured experiments.
+    pub n: usize,
+    /// Share of them within [`SPEED_TOLERANCE`] of the commanded speed.
+    pub within: f64,
+    /// The deviation of largest magnitude, signed: reached over commanded, minus one.
+    pub worst_deviation: f64,
+    /// Mean deviation, reached over commanded, minus one.
+    pub mean_deviation: f64,
+}
+
 /// The replay of a set of recordings.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Report {
@@ -119,6 +139,45 @@ impl Report {
             .iter()
             .filter(|e| e.settle.is_timeout())
             .count()
+    }
+
+    /// The speed at brake start against the commanded speed per target distance
+    /// (targets ascending; experiments without a target or a measurement left out):
+    /// whether single experiments, not only their mean, reach their speed.
+    pub fn speed_at_brake_start(&self) -> Vec<SpeedRow> {
+        let mut groups: BTreeMap<i64, (f64, Vec<f64>)> = BTreeMap::new();
+        for e in &self.experiments {
+            let (Some(t), Some(m)) = (e.target_m, e.measurement.as_ref()) else {
+                continue;
+            };
+            if e.omega_target_rad_s.is_nan() || e.omega_target_rad_s <= 0.0 {
+                continue;
+            }
+            let dev = m.omega_f_rad_s / e.omega_target_rad_s - 1.0;
+            groups
+                .entry(key(0.0, t).1)
+                .or_insert_with(|| (t, Vec::new()))
+                .1
+                .push(dev);
+        }
+        groups
+            .into_values()
+            .map(|(target_m, devs)| {
+                let n = devs.len();
+                let within = devs.iter().filter(|d| d.abs() <= SPEED_TOLERANCE).count();
+                let worst =
+                    devs.iter()
+                        .copied()
+                        .fold(0.0f64, |w, d| if d.abs() > w.abs() { d } else { w });
+                SpeedRow {
+                    target_m,
+                    n,
+                    within: within as f64 / n as f64,
+                    worst_deviation: worst,
+                    mean_deviation: devs.iter().sum::<f64>() / n as f64,
+                }
+            })
+            .collect()
     }
 
     /// Telemetry samples decoded over all files.
@@ -282,6 +341,26 @@ impl Report {
             pct(self.overall_pass_rate()),
             self.settle_timeouts()
         );
+        let speeds = self.speed_at_brake_start();
+        if !speeds.is_empty() {
+            let _ = writeln!(
+                out,
+                "speed at brake start within {:.0} % of its target:",
+                SPEED_TOLERANCE * 100.0
+            );
+            for r in &speeds {
+                let _ = writeln!(
+                    out,
+                    "  {} m: {} of {} ({:.1} %), worst {:+.2} %, mean {:+.3} %",
+                    trim(r.target_m),
+                    (r.within * r.n as f64).round(),
+                    r.n,
+                    r.within * 100.0,
+                    r.worst_deviation * 100.0,
+                    r.mean_deviation * 100.0
+                );
+            }
+        }
         if self
             .experiments
             .iter()
@@ -344,6 +423,7 @@ impl Report {
                 "pass_rate": self.overall_pass_rate(),
                 "settle_timeouts": self.settle_timeouts(),
             },
+            "speed_at_brake_start": self.speed_at_brake_start(),
             "details": details,
             "files": files,
             "unreadable": self.unreadable,

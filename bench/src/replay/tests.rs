@@ -490,3 +490,54 @@ fn a_known_replay_stands_for_its_file_only_while_the_file_is_unchanged() {
     let ids: Vec<&str> = reread.experiments.iter().map(|e| e.id.as_str()).collect();
     assert_eq!(ids, ["a2", "a3", "b"]);
 }
+
+#[test]
+fn the_speed_at_brake_start_is_reported_against_its_target_per_distance() {
+    let dir = tempfile::tempdir().unwrap();
+    let exps: Vec<SyntheticExperiment> = (0..4)
+        .map(|i| {
+            let target = if i < 3 { 10.0 } else { 50.0 };
+            SyntheticExperiment::new(&format!("e{i}"), 0.0, target, 200.0, 0.3)
+        })
+        .collect();
+    let p = write(dir.path(), "a.mcap", &exps);
+    let mut r = score_paths(&[p], &opts(ModelChoice::ClosedForm)).unwrap();
+    let reached: Vec<f64> = r
+        .experiments
+        .iter()
+        .map(|e| e.measurement.unwrap().omega_f_rad_s)
+        .collect();
+    // Commanded speeds around what was reached: +0.5 %, -2 % and exactly, at 10 m;
+    // +1.5 % at 50 m.
+    for (e, f) in r.experiments.iter_mut().zip([1.005, 0.98, 1.0, 1.015]) {
+        let w = e.measurement.unwrap().omega_f_rad_s;
+        e.omega_target_rad_s = w / f;
+    }
+    let rows = r.speed_at_brake_start();
+    assert_eq!(rows.len(), 2, "{rows:?}");
+    assert_eq!((rows[0].target_m, rows[0].n), (10.0, 3));
+    assert!((rows[0].within - 2.0 / 3.0).abs() < 1e-12, "{rows:?}");
+    assert!((rows[0].worst_deviation + 0.02).abs() < 1e-9, "{rows:?}");
+    assert!(
+        (rows[0].mean_deviation - (0.005 - 0.02) / 3.0).abs() < 1e-9,
+        "{rows:?}"
+    );
+    assert_eq!(
+        (rows[1].target_m, rows[1].n, rows[1].within),
+        (50.0, 1, 0.0)
+    );
+    assert!((rows[1].worst_deviation - 0.015).abs() < 1e-9);
+    assert!(reached.iter().all(|w| *w > 0.0));
+    let v = r.to_json();
+    assert_eq!(v["speed_at_brake_start"][0]["n"], 3);
+    assert_eq!(v["speed_at_brake_start"][1]["target_m"], 50.0);
+    let table = r.render_table();
+    assert!(
+        table.contains("speed at brake start within 1 % of its target"),
+        "{table}"
+    );
+    assert!(
+        table.contains("10 m: 2 of 3 (66.7 %), worst -2.00 %"),
+        "{table}"
+    );
+}
