@@ -631,6 +631,44 @@ mod tests {
         }
     }
 
+    /// The speed at brake start as replay measures it (the first brake sample's
+    /// estimate) against the plant's true speed at that tick, on the noisy mock bench:
+    /// the measurement is within the estimate's quantization (two resolutions) of the
+    /// truth, and the true speed itself is what scatters around the target (the
+    /// figures the README gives: about 1.3 rad/s, 1.6 % at 84 rad/s).
+    #[test]
+    fn the_measured_speed_at_brake_start_is_the_true_one_within_the_estimate_s_quantization() {
+        let params = Params::default_paper();
+        let mut worst_true = 0.0f64;
+        for omega in [84.0, 250.0, 366.0] {
+            for seed in 1..=4 {
+                let mock = MockParams {
+                    seed,
+                    ..MockParams::default()
+                };
+                let l = ClosedLoop::with_mock(&params, &INTEGRAL, mock).unwrap();
+                let resolution = 2.0 * std::f64::consts::PI / (1024.0 * 16.0 * 0.0005);
+                let held = l.spin_up(omega, &SpinUpProfile::DEFAULT, |_| {}).unwrap();
+                assert!(held.settled(), "{omega} rad/s, seed {seed}");
+                let mut true_at_start = None;
+                let b = l
+                    .brake(&held, BrakeMode::Ramp { time_s: 0.3 }, |s| {
+                        true_at_start.get_or_insert(s.speed_rad_s);
+                    })
+                    .unwrap();
+                let truth = true_at_start.unwrap();
+                let measured = b.measurement.omega_f_rad_s;
+                assert!(
+                    (measured - truth).abs() <= 2.0 * resolution + 0.1,
+                    "{omega} rad/s, seed {seed}: measured {measured}, true {truth}"
+                );
+                worst_true = worst_true.max((truth - omega).abs());
+            }
+        }
+        // Settled within the 2 rad/s tolerance, and not closer than the loop holds it.
+        assert!(worst_true < 2.0, "{worst_true}");
+    }
+
     #[test]
     fn integral_action_tracks_a_ramp_under_unmodelled_friction() {
         let ramp_error = |controller: &ControllerSpec| {
