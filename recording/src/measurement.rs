@@ -30,7 +30,7 @@
 //!   brake without a `settled` event before it, which could only be the timeout).
 use std::collections::VecDeque;
 
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 use super::reader::ExcludedChunk;
 use super::telemetry_json::ReplaySample;
@@ -59,7 +59,7 @@ pub struct BrakeSample {
 }
 
 /// What was measured of one braking response.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct BrakeMeasurement {
     /// Speed at brake start, rad/s.
     pub omega_f_rad_s: f64,
@@ -88,7 +88,7 @@ pub struct BrakeMeasurement {
 
 /// Tracking of the brake's reference: reference minus measured speed over the samples
 /// from brake start to the stop crossing, included.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct Tracking {
     /// Root mean square of the error, rad/s.
     pub rms_error_rad_s: f64,
@@ -99,7 +99,7 @@ pub struct Tracking {
 }
 
 /// How the spin-up ended before the brake.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum Settle {
     /// The device reported the speed settled (within the tolerance for the hold

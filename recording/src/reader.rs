@@ -95,7 +95,7 @@ pub enum RecordItem<T = TelemetryRecord> {
 }
 
 /// A chunk of a recording that could not be used: none of its messages were read.
-#[derive(Debug, Clone, PartialEq, Eq, serde::Serialize)]
+#[derive(Debug, Clone, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 pub struct ExcludedChunk {
     /// Byte offset of the chunk record in the file.
     pub offset: u64,
@@ -108,7 +108,7 @@ pub struct ExcludedChunk {
 }
 
 /// Where and why reading a recording stopped before its data end.
-#[derive(Debug, Clone, PartialEq, Eq, serde::Serialize)]
+#[derive(Debug, Clone, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 pub struct Truncation {
     /// What the MCAP reader reported (e.g. unexpected end of file).
     pub error: String,
@@ -120,7 +120,7 @@ pub struct Truncation {
 }
 
 /// What reading one recording found, besides the messages.
-#[derive(Debug, Clone, Default, PartialEq, Eq, serde::Serialize)]
+#[derive(Debug, Clone, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 pub struct ReadStats {
     /// The recording.
     pub path: PathBuf,

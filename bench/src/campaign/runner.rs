@@ -533,8 +533,9 @@ pub fn run(
 
     let started = Instant::now();
     let mut flown = Vec::new();
-    // The replay of each recording flown here, for the closing report.
-    let mut known = std::collections::HashMap::new();
+    // The replay of each recording flown here, for the closing report, kept in a
+    // temporary file so that memory does not grow with the experiments flown.
+    let mut kept = replay::KeptReplays::new();
     let mut device_time_s = 0.0;
     let mut failure = None;
     let stop = CancellationToken::new();
@@ -558,7 +559,7 @@ pub fn run(
                 match r {
                     WorkerReport::Flown(report) => {
                         let (f, scored) = *report;
-                        known.insert(out.join(&f.entry.file), scored);
+                        kept.keep(&out.join(&f.entry.file), &scored);
                         journal.append(&f.entry)?;
                         device_time_s += f.device_time_s;
                         entries.push(f.entry.clone());
@@ -599,7 +600,7 @@ pub fn run(
         Some(replay::score_paths_known(
             &[out.to_path_buf()],
             &prepared.replay_options(None),
-            known,
+            kept.into_known(),
         )?)
     };
     Ok(RunSummary {
@@ -704,6 +705,37 @@ mod tests {
         ));
     }
 
+    /// The closing report is the replay of the folder afresh, to the byte of its
+    /// JSON and table.
+    fn assert_same_as_a_fresh_replay(p: &Prepared, out: &Path, report: &Report) {
+        let fresh = replay::score_paths(&[out.to_path_buf()], &p.replay_options(None)).unwrap();
+        assert_eq!(report, &fresh);
+        assert_eq!(report.to_json(), fresh.to_json());
+        assert_eq!(report.render_table(), fresh.render_table());
+        assert_eq!(report.to_csv(), fresh.to_csv());
+    }
+
+    #[test]
+    fn the_closing_report_is_the_replay_of_the_folder() {
+        let dir = tempfile::tempdir().unwrap();
+        let out = dir.path().join("out");
+        let p = prepared(
+            dir.path(),
+            &TINY.replace(
+                "distances_m = [30]",
+                "distances_m = [30, 50]\nrepetitions = 2",
+            ),
+        );
+        let mut o = options(&out, false);
+        o.workers = Some(2);
+        let s = run(&p, &o, &CancellationToken::new(), |_| {}).unwrap();
+        assert_eq!(s.flown.len(), 4);
+        let report = s.report.as_ref().unwrap();
+        assert_eq!(report.experiments.len(), 4);
+        assert!(report.scored() > 0, "{}", report.render_table());
+        assert_same_as_a_fresh_replay(&p, &out, report);
+    }
+
     #[test]
     fn invalid_experiments_are_retried_at_the_end_with_their_reason() {
         let dir = tempfile::tempdir().unwrap();
@@ -762,6 +794,7 @@ mod tests {
         let report = s.report.unwrap();
         assert_eq!(report.experiments.len(), 4);
         assert_eq!(report.count(Verdict::Invalid), 4);
+        assert_same_as_a_fresh_replay(&p, &out, &report);
         // Resuming does not retry beyond the limit.
         let again = run(&p, &options(&out, true), &CancellationToken::new(), |_| {}).unwrap();
         assert!(again.flown.is_empty());

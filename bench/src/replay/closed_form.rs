@@ -3,13 +3,13 @@
 //! A response (omega_f, dt) on slope beta goes through [`hopbench_model::hop::forward`]:
 //! launch angle with deflection (hop13 with hop11), launch speed (hop7), distance
 //! (hop9) and flight time.
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 use hopbench_model::hop::{forward, BrakeSpec, HopError};
 use hopbench_model::params::Params;
 
 /// Where a launch lands, by either model.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct Landing {
     /// Launch angle above the horizontal, deg.
     pub launch_angle_deg: f64,

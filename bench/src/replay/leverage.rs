@@ -74,7 +74,7 @@
 //! After lift-off the internal torque only spins the body about its centre of mass, so
 //! the launch is the centre of mass's velocity at lift-off, `l phi'`, at
 //! `alpha + beta - phi` above the horizontal; the flight is ballistic (hop9).
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 use super::closed_form::Landing;
 use hopbench_model::params::Params;
@@ -101,7 +101,7 @@ pub const TAIL_FRACTION: f64 = 0.25;
 pub const EARLY_TRANSFER: f64 = 0.95;
 
 /// The leverage model's result for one braking response.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct LeverageOutcome {
     /// Where the robot lands.
     pub landing: Landing,

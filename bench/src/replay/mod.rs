@@ -10,7 +10,7 @@
 use std::path::{Path, PathBuf};
 
 use rayon::prelude::*;
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 use hopbench_model::params::Params;
 use hopbench_recording::ExperimentRecord;
@@ -163,7 +163,7 @@ pub struct Trace {
 pub const TRACE_POINTS: usize = 1500;
 
 /// The replay of one experiment.
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct ExperimentResult {
     /// Experiment id.
     pub id: String,
@@ -212,7 +212,7 @@ impl ExperimentResult {
 }
 
 /// The replay of one file.
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct FileResult {
     /// What reading found (messages, truncation, undecodable payloads).
     pub stats: ReadStats,
@@ -315,7 +315,7 @@ pub struct Unreadable {
 /// A file's replay with the size and modification time the file had when it was
 /// read: [`score_paths_known`] uses it instead of reading the file again only while
 /// the file still has both.
-#[derive(Debug, Clone)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Scored {
     result: FileResult,
     stamp: Option<(u64, std::time::SystemTime)>,
@@ -340,6 +340,102 @@ impl Scored {
     /// The replay of the file.
     pub fn result(&self) -> &FileResult {
         &self.result
+    }
+}
+
+/// Replays kept for a later [`score_paths_known`] outside memory: each
+/// [`Scored`] is appended to an anonymous temporary file (postcard, length-prefixed,
+/// exact to the bit), so that a campaign's memory does not grow with the experiments
+/// it flies; [`KeptReplays::into_known`] reads them back for the closing report.
+///
+/// Keeping is an optimisation only: a replay that cannot be kept (the temporary
+/// file cannot be written, a path that is not UTF-8) is not, and the closing report
+/// reads that file again, so the report is the same either way. Traces
+/// ([`ReplayOptions::keep_traces`]) are not kept.
+#[derive(Debug, Default)]
+pub struct KeptReplays {
+    file: Option<std::io::BufWriter<std::fs::File>>,
+    kept: usize,
+    broken: bool,
+}
+
+impl KeptReplays {
+    /// No replay kept yet; the temporary file is created with the first.
+    pub fn new() -> Self {
+        Self::default()
+    }
+
+    /// Replays kept so far.
+    pub fn len(&self) -> usize {
+        self.kept
+    }
+
+    /// Whether no replay was kept.
+    pub fn is_empty(&self) -> bool {
+        self.kept == 0
+    }
+
+    /// Keeps the replay `scored` of the file at `path`. Returns false when it could
+    /// not be kept (then no replay kept before or after is used either, see
+    /// [`KeptReplays::into_known`]).
+    pub fn keep(&mut self, path: &Path, scored: &Scored) -> bool {
+        if self.broken {
+            return false;
+        }
+        let ok = self.append(path, scored).is_ok();
+        if ok {
+            self.kept += 1;
+        } else {
+            self.broken = true;
+        }
+        ok
+    }
+
+    fn append(&mut self, path: &Path, scored: &Scored) -> std::io::Result<()> {
+        use std::io::Write;
+        let bytes = postcard::to_allocvec(&(path, scored)).map_err(std::io::Error::other)?;
+        if self.file.is_none() {
+            self.file = Some(std::io::BufWriter::new(tempfile::tempfile()?));
+        }
+        let file = self.file.as_mut().expect("just created");
+        let len = u32::try_from(bytes.len()).map_err(std::io::Error::other)?;
+        file.write_all(&len.to_le_bytes())?;
+        file.write_all(&bytes)
+    }
+
+    /// Every replay kept, by path, for [`score_paths_known`]. Empty when any could
+    /// not be kept or the temporary file cannot be read back: every file is then
+    /// read again.
+    pub fn into_known(self) -> std::collections::HashMap<PathBuf, Scored> {
+        if self.broken {
+            return Default::default();
+        }
+        let Some(file) = self.file else {
+            return Default::default();
+        };
+        Self::read_back(file, self.kept).unwrap_or_default()
+    }
+
+    fn read_back(
+        file: std::io::BufWriter<std::fs::File>,
+        kept: usize,
+    ) -> std::io::Result<std::collections::HashMap<PathBuf, Scored>> {
+        use std::io::{Read, Seek};
+        let mut file = file.into_inner().map_err(|e| e.into_error())?;
+        file.rewind()?;
+        let mut file = std::io::BufReader::new(file);
+        let mut known = std::collections::HashMap::with_capacity(kept);
+        let mut buf = Vec::new();
+        for _ in 0..kept {
+            let mut len = [0u8; 4];
+            file.read_exact(&mut len)?;
+            buf.resize(u32::from_le_bytes(len) as usize, 0);
+            file.read_exact(&mut buf)?;
+            let (path, scored): (PathBuf, Scored) =
+                postcard::from_bytes(&buf).map_err(std::io::Error::other)?;
+            known.insert(path, scored);
+        }
+        Ok(known)
     }
 }
 

@@ -1,12 +1,12 @@
 //! Scoring a landing against its target.
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 /// Width of the marginal band, as a fraction of the target: a landing within the
 /// tolerance but by less than this is `marginal`.
 pub const MARGIN: f64 = 0.01;
 
 /// An experiment's verdict.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum Verdict {
     /// Within the tolerance by at least [`MARGIN`] of the target.

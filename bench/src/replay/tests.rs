@@ -490,3 +490,46 @@ fn a_known_replay_stands_for_its_file_only_while_the_file_is_unchanged() {
     let ids: Vec<&str> = reread.experiments.iter().map(|e| e.id.as_str()).collect();
     assert_eq!(ids, ["a2", "a3", "b"]);
 }
+
+#[test]
+fn kept_replays_read_back_exactly_and_a_replay_that_cannot_be_kept_drops_them_all() {
+    let dir = tempfile::tempdir().unwrap();
+    let a = write(
+        dir.path(),
+        "a.mcap",
+        &[
+            SyntheticExperiment::new("a1", 20.0, 50.0, 256.67, 0.80),
+            SyntheticExperiment::new("a2", 10.0, 30.0, 200.0, 0.50),
+        ],
+    );
+    let b = write(
+        dir.path(),
+        "b.mcap",
+        &[SyntheticExperiment::new("b", -10.0, 70.0, 300.0, 0.60)],
+    );
+    let o = opts(ModelChoice::Both);
+    let scored_a = score_file_kept(&a, &o).unwrap();
+    let scored_b = score_file_kept(&b, &o).unwrap();
+    assert!(scored_a.result().experiments[0].leverage.is_some());
+    let mut kept = KeptReplays::new();
+    assert!(kept.is_empty());
+    assert!(kept.keep(&a, &scored_a));
+    assert!(kept.keep(&b, &scored_b));
+    assert_eq!(kept.len(), 2);
+    let known = kept.into_known();
+    assert_eq!(known.len(), 2);
+    assert_eq!(known[&a], scored_a);
+    assert_eq!(known[&b], scored_b);
+    // Nothing kept: nothing known, and every file is read.
+    assert!(KeptReplays::new().into_known().is_empty());
+
+    // A path serde cannot write (not UTF-8) is not kept, and nothing else is used.
+    use std::os::unix::ffi::OsStrExt;
+    let odd = dir.path().join(std::ffi::OsStr::from_bytes(b"\xff.mcap"));
+    let mut kept = KeptReplays::new();
+    assert!(kept.keep(&a, &scored_a));
+    assert!(!kept.keep(&odd, &scored_b));
+    assert!(!kept.keep(&b, &scored_b), "none kept after a failure");
+    assert_eq!(kept.len(), 1);
+    assert!(kept.into_known().is_empty());
+}
