@@ -13,7 +13,7 @@
 //! and each one's ratio against the ceiling (`mock_ticks`, one core), less disturbed
 //! by other jobs on a shared machine than separate groups.
 //! Run: `cargo bench -p hopbench-bench --bench experiment`.
-use std::time::{Duration, Instant};
+use std::time::Instant;
 
 use criterion::{criterion_group, criterion_main, Criterion, Throughput};
 use hopbench_bench::experiment::{run_experiment, BrakeMode, ExperimentSpec};
@@ -145,7 +145,8 @@ fn benches(c: &mut Criterion) {
     interleaved(&params, dir.path(), &rt, samples);
 
     let mut g = c.benchmark_group("experiment");
-    g.sample_size(20).measurement_time(Duration::from_secs(8));
+    // Few samples: the measurement time is criterion's (`--measurement-time`).
+    g.sample_size(10);
     g.throughput(Throughput::Elements(samples));
     g.bench_function("mock_ticks", |b| b.iter(|| ticks(&params, samples)));
     g.bench_function("mock_session", |b| {

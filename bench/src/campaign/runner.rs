@@ -260,6 +260,77 @@ impl RunSummary {
     }
 }
 
+impl RunSummary {
+    /// The result of `hopbench campaign run --json`: the campaign's name, plan,
+    /// attempts, counts, times and report, streamed ([`RunJson`]).
+    pub fn json<'a>(&'a self, prepared: &'a Prepared) -> RunJson<'a> {
+        RunJson {
+            prepared,
+            summary: self,
+        }
+    }
+}
+
+/// [`RunSummary::json`]: an object with the keys `attempts`, `campaign`,
+/// `device_time_s`, `flown`, `interrupted`, `out`, `plan`, `report`,
+/// `resumed_attempts`, `retried`, `still_invalid`, `wall_s` and `workers`, in that
+/// (a `serde_json::Value`'s) order, with each value as its `Value` writes it. The
+/// plan's experiments, the attempts and the report are written one element at a
+/// time, so that printing a long campaign's result does not build its whole JSON.
+pub struct RunJson<'a> {
+    prepared: &'a Prepared,
+    summary: &'a RunSummary,
+}
+
+fn value_of<T: Serialize + ?Sized, E: serde::ser::Error>(v: &T) -> Result<serde_json::Value, E> {
+    serde_json::to_value(v).map_err(E::custom)
+}
+
+fn to_value<T: Serialize>(v: &T) -> serde_json::Value {
+    serde_json::to_value(v).unwrap_or(serde_json::Value::Null)
+}
+
+impl Serialize for RunJson<'_> {
+    fn serialize<S: serde::Serializer>(&self, ser: S) -> Result<S::Ok, S::Error> {
+        use crate::replay::report::Each;
+        use serde::ser::SerializeMap;
+        let (p, s) = (self.prepared, self.summary);
+        let mut m = ser.serialize_map(Some(13))?;
+        m.serialize_entry("attempts", &Each(&s.entries, to_value))?;
+        m.serialize_entry("campaign", &p.campaign.name)?;
+        m.serialize_entry("device_time_s", &value_of::<_, S::Error>(&s.device_time_s)?)?;
+        m.serialize_entry("flown", &s.flown.len())?;
+        m.serialize_entry("interrupted", &s.interrupted)?;
+        m.serialize_entry("out", &value_of::<_, S::Error>(&s.out)?)?;
+        m.serialize_entry("plan", &PlanJson(&p.plan))?;
+        m.serialize_entry("report", &s.report.as_ref().map(|r| r.json()))?;
+        m.serialize_entry("resumed_attempts", &s.resumed_attempts)?;
+        m.serialize_entry("retried", &value_of::<_, S::Error>(&s.retried())?)?;
+        m.serialize_entry(
+            "still_invalid",
+            &value_of::<_, S::Error>(&s.still_invalid())?,
+        )?;
+        m.serialize_entry("wall_s", &value_of::<_, S::Error>(&s.wall_s)?)?;
+        m.serialize_entry("workers", &s.workers)?;
+        m.end()
+    }
+}
+
+/// A plan as its `serde_json::Value` writes it, the experiments one at a time.
+struct PlanJson<'a>(&'a ResolvedPlan);
+
+impl Serialize for PlanJson<'_> {
+    fn serialize<S: serde::Serializer>(&self, ser: S) -> Result<S::Ok, S::Error> {
+        use crate::replay::report::Each;
+        use serde::ser::SerializeMap;
+        let mut m = ser.serialize_map(Some(3))?;
+        m.serialize_entry("campaign", &value_of::<_, S::Error>(&self.0.campaign)?)?;
+        m.serialize_entry("experiments", &Each(&self.0.experiments, to_value))?;
+        m.serialize_entry("skipped", &value_of::<_, S::Error>(&self.0.skipped)?)?;
+        m.end()
+    }
+}
+
 /// The experiment spec of one planned experiment under the campaign's profile.
 pub fn experiment_spec(campaign: &Campaign, e: &PlannedExperiment) -> ExperimentSpec {
     spec_for_plan(
@@ -734,6 +805,28 @@ mod tests {
         assert_eq!(report.experiments.len(), 4);
         assert!(report.scored() > 0, "{}", report.render_table());
         assert_same_as_a_fresh_replay(&p, &out, report);
+        assert_json_is_the_whole_value(&p, &s);
+    }
+
+    /// `--json`'s streamed result is the bytes of the whole value printed at once.
+    fn assert_json_is_the_whole_value(p: &Prepared, s: &RunSummary) {
+        let whole = serde_json::json!({
+            "campaign": p.campaign.name,
+            "out": s.out,
+            "plan": p.plan,
+            "interrupted": s.interrupted,
+            "resumed_attempts": s.resumed_attempts,
+            "attempts": s.entries,
+            "retried": s.retried(),
+            "still_invalid": s.still_invalid(),
+            "flown": s.flown.len(),
+            "workers": s.workers,
+            "device_time_s": s.device_time_s,
+            "wall_s": s.wall_s,
+            "report": s.report.as_ref().map(|r| r.to_json()),
+        });
+        let streamed = crate::replay::report::PrettyJson(s.json(p)).to_string();
+        assert_eq!(streamed, serde_json::to_string_pretty(&whole).unwrap());
     }
 
     #[test]
@@ -791,10 +884,11 @@ mod tests {
         assert_eq!(s.still_invalid().len(), 2);
         assert_eq!(s.retried().len(), 2);
         // Every attempt's recording is in the report, invalid.
-        let report = s.report.unwrap();
+        let report = s.report.clone().unwrap();
         assert_eq!(report.experiments.len(), 4);
         assert_eq!(report.count(Verdict::Invalid), 4);
         assert_same_as_a_fresh_replay(&p, &out, &report);
+        assert_json_is_the_whole_value(&p, &s);
         // Resuming does not retry beyond the limit.
         let again = run(&p, &options(&out, true), &CancellationToken::new(), |_| {}).unwrap();
         assert!(again.flown.is_empty());

@@ -303,50 +303,27 @@ impl Report {
     /// `details` adds per experiment the file, torque, current, losses, both models'
     /// landings and notes; `files` the reading results.
     pub fn to_json(&self) -> Value {
-        let experiments: Vec<Value> = self.experiments.iter().map(experiment_row).collect();
-        let details: Vec<Value> = self
-            .experiments
-            .iter()
-            .map(|e| {
-                json!({
-                    "id": e.id,
-                    "file": e.file,
-                    "measurement": e.measurement,
-                    "closed_form": e.closed_form,
-                    "leverage": e.leverage,
-                    "models_apart_m": e.models_apart_m(),
-                    "note": e.reason,
-                })
-            })
-            .collect();
-        let files: Vec<Value> = self
-            .files
-            .iter()
-            .map(|f| {
-                let mut v = serde_json::to_value(&f.stats).unwrap_or(Value::Null);
-                v["orphan_samples"] = json!(f.orphan_samples);
-                v
-            })
-            .collect();
+        serde_json::to_value(self.json()).expect("a report serializes")
+    }
+
+    /// [`Report::to_json`] streamed: serializing it writes the same bytes as
+    /// serializing that value (keys in the same order), one experiment's value at a
+    /// time, so that printing the report of a long campaign does not hold its whole
+    /// JSON in memory.
+    pub fn json(&self) -> ReportJson<'_> {
+        ReportJson(self)
+    }
+
+    fn overall_json(&self) -> Value {
         json!({
-            "model": self.model.as_str(),
-            "tolerance": self.tolerance,
-            "hopbench_version": env!("CARGO_PKG_VERSION"),
-            "experiments": experiments,
-            "summary": self.summary,
-            "overall": {
-                "experiments": self.experiments.len(),
-                "scored": self.scored(),
-                "pass": self.count(Verdict::Pass),
-                "marginal": self.count(Verdict::Marginal),
-                "fail": self.count(Verdict::Fail),
-                "invalid": self.count(Verdict::Invalid),
-                "pass_rate": self.overall_pass_rate(),
-                "settle_timeouts": self.settle_timeouts(),
-            },
-            "details": details,
-            "files": files,
-            "unreadable": self.unreadable,
+            "experiments": self.experiments.len(),
+            "scored": self.scored(),
+            "pass": self.count(Verdict::Pass),
+            "marginal": self.count(Verdict::Marginal),
+            "fail": self.count(Verdict::Fail),
+            "invalid": self.count(Verdict::Invalid),
+            "pass_rate": self.overall_pass_rate(),
+            "settle_timeouts": self.settle_timeouts(),
         })
     }
 
@@ -538,5 +515,114 @@ fn csv_field(s: &str) -> String {
         format!("\"{}\"", s.replace('"', "\"\""))
     } else {
         s.to_string()
+    }
+}
+
+/// A JSON array streamed: each element is turned into its [`Value`] by the function
+/// and written, one at a time (the value orders an object's keys as
+/// [`serde_json::Value`] does, so the bytes are those of the whole array's value).
+pub struct Each<'a, T, F>(pub &'a [T], pub F);
+
+impl<T, F: Fn(&T) -> Value> Serialize for Each<'_, T, F> {
+    fn serialize<S: serde::Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
+        use serde::ser::SerializeSeq;
+        let mut seq = s.serialize_seq(Some(self.0.len()))?;
+        for x in self.0 {
+            seq.serialize_element(&(self.1)(x))?;
+        }
+        seq.end()
+    }
+}
+
+/// The value of anything serializable, as `json!` makes it.
+fn value_of<T: Serialize + ?Sized, E: serde::ser::Error>(v: &T) -> Result<Value, E> {
+    serde_json::to_value(v).map_err(E::custom)
+}
+
+/// [`Report::json`]: the report's JSON, streamed.
+pub struct ReportJson<'a>(&'a Report);
+
+impl Serialize for ReportJson<'_> {
+    fn serialize<S: serde::Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
+        use serde::ser::SerializeMap;
+        let r = self.0;
+        // Keys in the order of a `serde_json::Value` object (sorted).
+        let mut m = s.serialize_map(Some(9))?;
+        m.serialize_entry("details", &Each(&r.experiments, detail_json))?;
+        m.serialize_entry("experiments", &Each(&r.experiments, experiment_row))?;
+        m.serialize_entry("files", &Each(&r.files, file_json))?;
+        m.serialize_entry("hopbench_version", env!("CARGO_PKG_VERSION"))?;
+        m.serialize_entry("model", r.model.as_str())?;
+        m.serialize_entry("overall", &r.overall_json())?;
+        m.serialize_entry("summary", &value_of::<_, S::Error>(&r.summary)?)?;
+        m.serialize_entry("tolerance", &value_of::<_, S::Error>(&r.tolerance)?)?;
+        m.serialize_entry("unreadable", &value_of::<_, S::Error>(&r.unreadable)?)?;
+        m.end()
+    }
+}
+
+fn detail_json(e: &ExperimentResult) -> Value {
+    json!({
+        "id": e.id,
+        "file": e.file,
+        "measurement": e.measurement,
+        "closed_form": e.closed_form,
+        "leverage": e.leverage,
+        "models_apart_m": e.models_apart_m(),
+        "note": e.reason,
+    })
+}
+
+fn file_json(f: &FileResult) -> Value {
+    let mut v = serde_json::to_value(&f.stats).unwrap_or(Value::Null);
+    v["orphan_samples"] = json!(f.orphan_samples);
+    v
+}
+
+/// Displays a value as pretty JSON (the bytes of `serde_json::to_string_pretty`),
+/// written to the formatter as it is serialized, 64 KiB at a time, instead of built
+/// as one string first.
+pub struct PrettyJson<T>(pub T);
+
+impl<T: Serialize> std::fmt::Display for PrettyJson<T> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let mut w = FmtWriter {
+            f,
+            buf: String::with_capacity(FMT_BUFFER),
+        };
+        serde_json::to_writer_pretty(&mut w, &self.0).map_err(|_| std::fmt::Error)?;
+        w.flush_buf()
+    }
+}
+
+const FMT_BUFFER: usize = 64 * 1024;
+
+/// `io::Write` into a formatter. serde_json hands each write whole UTF-8 (a token,
+/// or a string's text between escapes), so each write is text on its own.
+struct FmtWriter<'a, 'b> {
+    f: &'a mut std::fmt::Formatter<'b>,
+    buf: String,
+}
+
+impl FmtWriter<'_, '_> {
+    fn flush_buf(&mut self) -> std::fmt::Result {
+        let r = self.f.write_str(&self.buf);
+        self.buf.clear();
+        r
+    }
+}
+
+impl std::io::Write for FmtWriter<'_, '_> {
+    fn write(&mut self, bytes: &[u8]) -> std::io::Result<usize> {
+        let text = std::str::from_utf8(bytes).map_err(std::io::Error::other)?;
+        self.buf.push_str(text);
+        if self.buf.len() >= FMT_BUFFER {
+            self.flush_buf().map_err(std::io::Error::other)?;
+        }
+        Ok(bytes.len())
+    }
+
+    fn flush(&mut self) -> std::io::Result<()> {
+        Ok(())
     }
 }

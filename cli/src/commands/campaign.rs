@@ -274,22 +274,11 @@ fn print_text(prepared: &Prepared, s: &RunSummary) {
 }
 
 fn print_json(prepared: &Prepared, s: &RunSummary) -> anyhow::Result<()> {
-    let v = serde_json::json!({
-        "campaign": prepared.campaign.name,
-        "out": s.out,
-        "plan": prepared.plan,
-        "interrupted": s.interrupted,
-        "resumed_attempts": s.resumed_attempts,
-        "attempts": s.entries,
-        "retried": s.retried(),
-        "still_invalid": s.still_invalid(),
-        "flown": s.flown.len(),
-        "workers": s.workers,
-        "device_time_s": s.device_time_s,
-        "wall_s": s.wall_s,
-        "report": s.report.as_ref().map(|r| r.to_json()),
-    });
-    outln!("{}", serde_json::to_string_pretty(&v)?);
+    // Streamed: a long campaign's result is never held whole as JSON.
+    outln!(
+        "{}",
+        hopbench_bench::replay::report::PrettyJson(s.json(prepared))
+    );
     Ok(())
 }
 
