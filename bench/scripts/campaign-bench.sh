@@ -16,7 +16,8 @@
 # The two binaries run alternately (new, baseline, new, ...), so that other jobs on a
 # shared machine slow both alike; each line gives the median process wall time, the
 # device time it flew and device time / wall time ("x real time"), and, with a
-# baseline, the baseline's median and the ratio baseline / new (above 1: faster).
+# baseline, the baseline's median and the ratio baseline / new (above 1: faster),
+# and the load average when the line's runs ended.
 # Every run checks that every sample was recorded (no experiment lost a sample) and
 # that the final replay scored every experiment. Builds hopbench in release first.
 set -euo pipefail
@@ -75,9 +76,9 @@ bench_one() {
             run_one "$baseline" "$file" "$work/$name-base-$i" "$@" >>"$work/$name.base"
         fi
     done
-    python3 - "$name" "$work/$name.new" "$work/$name.base" <<'PY'
+    python3 - "$name" "$work/$name.new" "$work/$name.base" "$(cut -d' ' -f1-3 /proc/loadavg)" <<'PY'
 import statistics, sys
-name, new, base = sys.argv[1:4]
+name, new, base, load = sys.argv[1:5]
 def load(path):
     rows = [tuple(float(x) for x in l.split()) for l in open(path)]
     return rows
@@ -92,7 +93,7 @@ line = (f"{name:<16} {len(n)} runs: median {med(n):7.3f} s (min {min(r[0] for r 
 if b:
     line += (f"; baseline median {med(b):7.3f} s ({b[0][2] / med(b):6.1f}x),"
              f" baseline/new {med(b) / med(n):5.2f}x")
-print(line, flush=True)
+print(line + f"; load average {load}", flush=True)
 PY
 }
 

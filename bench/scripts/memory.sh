@@ -56,16 +56,16 @@ sample() {
         local rss hwm n
         rss=$(awk '/^VmRSS/ {print $2}' "/proc/$pid/status" 2>/dev/null || echo 0)
         hwm=$(awk '/^VmHWM/ {print $2}' "/proc/$pid/status" 2>/dev/null || echo 0)
-        n=$(find "$dir" -name '*.mcap' 2>/dev/null | wc -l)
+        n=$( (find "$dir" -name '*.mcap' 2>/dev/null || true) | wc -l)
         echo "$n $rss $hwm" >>"$out"
         sleep 0.2
     done
 }
 
 summarize() {
-    python3 - "$1" "$2" "$experiments" <<'PY'
+    python3 - "$1" "$2" "$experiments" "$(cut -d' ' -f1-3 /proc/loadavg)" <<'PY'
 import sys
-name, path, total = sys.argv[1], sys.argv[2], int(sys.argv[3])
+name, path, total, load = sys.argv[1], sys.argv[2], int(sys.argv[3]), sys.argv[4]
 rows = [tuple(int(x) for x in l.split()) for l in open(path) if len(l.split()) == 3]
 rows = [r for r in rows if r[1] > 0]
 marks = []
@@ -73,7 +73,8 @@ for k in range(1, 11):
     at = [r for r in rows if r[0] >= total * k // 10]
     marks.append(f"{at[0][1] / 1024:.0f}" if at else "-")
 peak = max(r[2] for r in rows) / 1024
-print(f"{name:<24} RSS MiB after each tenth of the experiments: {' '.join(marks)}; peak {peak:.0f} MiB", flush=True)
+print(f"{name:<24} RSS MiB after each tenth of the experiments: {' '.join(marks)}; peak {peak:.0f} MiB"
+      f" (load average at the end {load})", flush=True)
 PY
 }
 
