@@ -78,7 +78,7 @@ bench_one() {
     done
     python3 - "$name" "$work/$name.new" "$work/$name.base" "$(cut -d' ' -f1-3 /proc/loadavg)" <<'PY'
 import statistics, sys
-name, new, base, load = sys.argv[1:5]
+name, new, base, loadavg = sys.argv[1:5]
 def load(path):
     rows = [tuple(float(x) for x in l.split()) for l in open(path)]
     return rows
@@ -93,7 +93,7 @@ line = (f"{name:<16} {len(n)} runs: median {med(n):7.3f} s (min {min(r[0] for r 
 if b:
     line += (f"; baseline median {med(b):7.3f} s ({b[0][2] / med(b):6.1f}x),"
              f" baseline/new {med(b) / med(n):5.2f}x")
-print(line + f"; load average {load}", flush=True)
+print(line + f"; load average {loadavg}", flush=True)
 PY
 }
 
