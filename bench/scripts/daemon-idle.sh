@@ -9,10 +9,13 @@
 # Each run serves `hopbench mock --pty --realtime` (2 kHz telemetry, the board's
 # 1024-byte transmit buffer, which drops telemetry when nobody reads), starts
 # `hopbench daemon --device <the PTY>` on it, waits 5 s, then measures for SECONDS:
-# the daemon's CPU from /proc/PID/stat (utime + stime, in clock ticks), and at the
-# end the samples the daemon's tap saw and missed (`hopbench status --json`) and the
-# samples the mock dropped for a full buffer (its summary at exit). Builds hopbench
-# in release first.
+# the daemon's CPU from /proc/PID/stat (utime + stime, in clock ticks); the samples
+# the daemon's tap saw and missed over the window (`hopbench status --json` at its
+# start and end); the samples the board dropped for a full transmit buffer over the
+# window (the device's counters in that status, from its last Status reply; "-" for
+# a daemon that does not report them); and the mock's own count at exit, which also
+# holds what it dropped before the daemon opened the port. Builds hopbench in
+# release first.
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 baseline=${HOPBENCH_BASELINE:-}
@@ -53,6 +56,7 @@ run_one() {
     done
     sleep 5
     local t0 c0 t1 c1
+    "$b" status --socket "$dir/sock" --json >"$dir/status0.json"
     t0=$(date +%s.%N)
     c0=$(cpu_ticks "$daemon")
     sleep "$seconds"
@@ -63,17 +67,22 @@ run_one() {
     wait "$daemon" || true
     kill -TERM "$mock"
     wait "$mock" || true
-    python3 - "$name" "$dir/status.json" "$dir/mock.json" "$t0" "$t1" "$c0" "$c1" "$(getconf CLK_TCK)" <<'PY'
+    python3 - "$name" "$dir/status0.json" "$dir/status.json" "$dir/mock.json" "$t0" "$t1" "$c0" "$c1" "$(getconf CLK_TCK)" <<'PY'
 import json, sys
-name, status, mock, t0, t1, c0, c1, hz = sys.argv[1:9]
-s = json.load(open(status))
-link = s["link"]
+name, status0, status, mock, t0, t1, c0, c1, hz = sys.argv[1:10]
+a = json.load(open(status0))["link"]
+b = json.load(open(status))["link"]
 m = json.loads(open(mock).read().strip().splitlines()[-1])
 cpu = (float(c1) - float(c0)) / float(hz) / (float(t1) - float(t0)) * 100
+if a.get("device") and b.get("device"):
+    board = str(b["device"]["telemetry_dropped"] - a["device"]["telemetry_dropped"])
+else:
+    board = "-"
 print(f"{name:<9} idle {float(t1) - float(t0):5.1f} s: daemon CPU {cpu:5.2f} % of a core;"
-      f" tap saw {link['samples']} samples, missed {link['samples_lost']};"
-      f" mock ran {m['ticks']} ticks, dropped {m['link']['telemetry_dropped']} samples"
-      f" for a full transmit buffer", flush=True)
+      f" over the window the tap saw {b['samples'] - a['samples']} samples and missed"
+      f" {b['samples_lost'] - a['samples_lost']}, the board dropped {board};"
+      f" since the mock started: {m['ticks']} ticks, {m['link']['telemetry_dropped']} samples"
+      f" dropped for a full transmit buffer", flush=True)
 PY
 }
 

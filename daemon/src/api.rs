@@ -215,6 +215,11 @@ pub struct DeviceStatus {
 pub struct LinkHealth {
     /// Host-side counters of the link, from the daemon's tap on the device stream.
     pub host: LinkRecord,
+    /// The device's own counters (frames sent, telemetry it dropped for a full
+    /// transmit buffer, tick overruns, since it started), from the last Status it
+    /// sent (an idle daemon asks for one every second); `None` before the first.
+    #[serde(default)]
+    pub device: Option<LinkRecord>,
     /// Telemetry samples missing according to the sample indices, since the start.
     pub samples_lost: u64,
     /// Telemetry samples seen since the start.

@@ -21,6 +21,7 @@
 //! reconnected. Progress comes from the runner's and the traverse's one progress
 //! call ([`hopbench_bench::campaign::progress`]).
 
+use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
@@ -33,8 +34,8 @@ use super::jobs::{self, Checked};
 use super::worker::{Executor, JobError, JobFailure, JobFuture, ProgressFn};
 use hopbench_bench::campaign::file::{DEFAULT_CONTROLLER, DEFAULT_SPIN_UP};
 use hopbench_bench::campaign::flight::{OpenDevice, Target};
-use hopbench_bench::campaign::journal::JOURNAL_FILE;
-use hopbench_bench::campaign::runner::{self, RunError, RunOptions};
+use hopbench_bench::campaign::journal::{AttemptVerdict, JournalEntry, JOURNAL_FILE};
+use hopbench_bench::campaign::runner::{self, RunError, RunOptions, RunSummary};
 use hopbench_bench::campaign::traverse::{run_traverse, TraverseError, TraverseOptions};
 use hopbench_bench::experiment::{run_experiment, ExperimentOutcome};
 use hopbench_bench::link::session::{Session, SessionError, SessionOptions};
@@ -86,6 +87,46 @@ pub fn brake_result(
     let mut v = serde_json::to_value(outcome).map_err(JobError::failed)?;
     v["recording"] = serde_json::Value::String(recording.display().to_string());
     Ok(v)
+}
+
+/// A finished campaign as its job's result: counts, times and where its journal is,
+/// not every attempt. The attempts stay in the journal of the job's folder (which
+/// `hopbench replay` reads); the queue keeps every job in memory and rewrites its
+/// file at every change, so a finished job costs it the same few hundred bytes
+/// whether it flew ten experiments or ten thousand.
+///
+/// `verdicts` counts each experiment's latest attempt; `retried` counts the attempts
+/// beyond each experiment's first.
+pub fn campaign_result(summary: &RunSummary) -> serde_json::Value {
+    let mut latest: HashMap<&str, &JournalEntry> = HashMap::new();
+    for e in &summary.entries {
+        let l = latest.entry(e.id.as_str()).or_insert(e);
+        if l.attempt < e.attempt {
+            *l = e;
+        }
+    }
+    let count = |v: AttemptVerdict| latest.values().filter(|e| e.verdict == v).count();
+    serde_json::json!({
+        "out": summary.out,
+        "journal": summary.out.join(JOURNAL_FILE),
+        "experiments": latest.len(),
+        "attempts": summary.entries.len(),
+        "resumed_attempts": summary.resumed_attempts,
+        "flown": summary.flown.len(),
+        "samples": summary.flown.iter().map(|f| f.samples).sum::<u64>(),
+        "retried": summary.entries.len() - latest.len(),
+        "verdicts": {
+            "pass": count(AttemptVerdict::Pass),
+            "marginal": count(AttemptVerdict::Marginal),
+            "fail": count(AttemptVerdict::Fail),
+            "invalid": count(AttemptVerdict::Invalid),
+        },
+        "still_invalid": count(AttemptVerdict::Invalid),
+        "device_time_s": summary.device_time_s,
+        "wall_s": summary.wall_s,
+        "workers": summary.workers,
+        "interrupted": summary.interrupted,
+    })
 }
 
 /// The daemon's open device, lent to a campaign or traverse: its stream for the
@@ -175,9 +216,7 @@ impl LibraryExecutor {
         if summary.interrupted {
             return Err(JobError::Stopped);
         }
-        let mut value = serde_json::to_value(&summary).map_err(JobError::failed)?;
-        value["still_invalid"] = serde_json::json!(summary.still_invalid().len());
-        Ok(value)
+        Ok(campaign_result(&summary))
     }
 
     async fn traverse(
@@ -398,6 +437,82 @@ mod tests {
         let v = brake_result(&outcome(Outcome::Completed, None), rec).unwrap();
         assert_eq!(v["outcome"], "completed");
         assert_eq!(v["recording"], "/data/jobs/3/brake.mcap");
+    }
+
+    fn summary(experiments: usize, retried_invalid: usize) -> RunSummary {
+        let entry = |i: usize, attempt: u32, verdict: AttemptVerdict| JournalEntry {
+            id: format!("e{i}"),
+            attempt,
+            file: format!("e{i}-{attempt}.mcap"),
+            sha256: "0".repeat(64),
+            outcome: Outcome::Completed,
+            verdict,
+            reason: None,
+            settle_timeout: Some(false),
+        };
+        let mut entries = Vec::new();
+        for i in 0..experiments {
+            if i < retried_invalid {
+                // Invalid, retried, and invalid again at the last attempt for e0.
+                entries.push(entry(i, 1, AttemptVerdict::Invalid));
+                let last = if i == 0 {
+                    AttemptVerdict::Invalid
+                } else {
+                    AttemptVerdict::Marginal
+                };
+                entries.push(entry(i, 2, last));
+            } else if i % 2 == 0 {
+                entries.push(entry(i, 1, AttemptVerdict::Pass));
+            } else {
+                entries.push(entry(i, 1, AttemptVerdict::Fail));
+            }
+        }
+        let flown = entries
+            .iter()
+            .map(|e| runner::Flown {
+                entry: e.clone(),
+                device_time_s: 2.0,
+                samples: 4000,
+            })
+            .collect();
+        RunSummary {
+            out: "/data/jobs/4".into(),
+            resumed_attempts: 0,
+            flown,
+            entries,
+            interrupted: false,
+            device_time_s: 2.0 * experiments as f64,
+            wall_s: 1.0,
+            workers: 1,
+            report: None,
+        }
+    }
+
+    #[test]
+    fn a_campaign_result_counts_the_attempts_and_stays_small_however_many() {
+        let v = campaign_result(&summary(10, 3));
+        assert_eq!(v["experiments"], 10);
+        assert_eq!(v["attempts"], 13);
+        assert_eq!(v["flown"], 13);
+        assert_eq!(v["samples"], 13 * 4000);
+        assert_eq!(v["retried"], 3);
+        // The latest attempt of each: e0 invalid twice, e1 and e2 marginal at the
+        // second, then e3..e9 alternately fail and pass.
+        assert_eq!(v["verdicts"]["invalid"], 1);
+        assert_eq!(v["still_invalid"], 1);
+        assert_eq!(v["verdicts"]["marginal"], 2);
+        assert_eq!(v["verdicts"]["pass"], 3);
+        assert_eq!(v["verdicts"]["fail"], 4);
+        assert_eq!(v["journal"], "/data/jobs/4/journal.jsonl");
+        // What the queue keeps of a campaign does not grow with its experiments.
+        let small = serde_json::to_string(&v).unwrap().len();
+        let large = serde_json::to_string(&campaign_result(&summary(10_000, 3)))
+            .unwrap()
+            .len();
+        assert!(
+            large < small + 40,
+            "{small} bytes for 10, {large} for 10 000"
+        );
     }
 
     #[tokio::test]

@@ -72,6 +72,12 @@ impl LiveFeed {
         }
     }
 
+    /// Whether anyone subscribes now: a publisher with nothing to send to skips
+    /// building its messages.
+    pub fn has_subscribers(&self) -> bool {
+        self.tx.receiver_count() > 0
+    }
+
     /// A new subscriber, seeing messages published from now on.
     pub fn subscribe(&self) -> Subscriber {
         Subscriber {

@@ -7,7 +7,7 @@
 //! restarted daemon runs it first, resuming it through its campaign journal.
 
 use std::fs::{self, File, OpenOptions};
-use std::io::Write;
+use std::io::BufWriter;
 use std::path::{Path, PathBuf};
 use std::time::{SystemTime, UNIX_EPOCH};
 
@@ -114,10 +114,16 @@ impl Queue {
             let path = p.to_path_buf();
             move |source| QueueError::Io { path, source }
         };
-        let text = serde_json::to_vec_pretty(&self.stored).expect("queue serialises");
         {
-            let mut f = File::create(&tmp).map_err(io(&tmp))?;
-            f.write_all(&text).map_err(io(&tmp))?;
+            // Streamed to the file, so that saving a long queue needs no copy of it
+            // in memory.
+            let f = File::create(&tmp).map_err(io(&tmp))?;
+            let mut w = BufWriter::new(f);
+            serde_json::to_writer_pretty(&mut w, &self.stored).map_err(|e| QueueError::Io {
+                path: tmp.clone(),
+                source: e.into(),
+            })?;
+            let f = w.into_inner().map_err(|e| io(&tmp)(e.into_error()))?;
             f.sync_all().map_err(io(&tmp))?;
         }
         fs::rename(&tmp, &self.path).map_err(io(&self.path))?;

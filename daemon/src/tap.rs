@@ -120,11 +120,16 @@ impl Tap {
         w.epoch_ns = Some(epoch_ns);
     }
 
+    /// Counts the frames and samples in `bytes` and, when anyone watches the live
+    /// feed, publishes them; with no subscriber (an idle daemon nobody watches)
+    /// nothing is built or allocated per sample.
     fn observe(&self, bytes: &[u8]) {
+        let publish = self.live.has_subscribers();
         let mut w = self.watch.lock().unwrap_or_else(|p| p.into_inner());
         let w = &mut *w;
         let mut samples = 0u64;
         let mut lost = 0u64;
+        let mut device: Option<LinkRecord> = None;
         let mut out: Vec<(u64, LiveMessage)> = Vec::new();
         let mut decoder = std::mem::take(&mut w.decoder);
         decoder.feed_all::<DeviceMessage>(bytes, |frame| match frame {
@@ -145,7 +150,12 @@ impl Tap {
                             }
                             w.last_index = Some(s.index);
                             w.last_time_us = s.time_us;
-                            out.push((s.time_us, LiveMessage::Telemetry(TelemetryRecord::from(s))));
+                            if publish {
+                                out.push((
+                                    s.time_us,
+                                    LiveMessage::Telemetry(TelemetryRecord::from(s)),
+                                ));
+                            }
                         }
                     }
                     DeviceMessage::Event(e) => {
@@ -157,29 +167,33 @@ impl Tap {
                             // Telemetry pauses between experiments: not a loss.
                             w.last_index = None;
                         }
-                        out.push((e.time_us, LiveMessage::Event(EventRecord::from(&e))));
+                        if publish {
+                            out.push((e.time_us, LiveMessage::Event(EventRecord::from(&e))));
+                        }
                     }
                     DeviceMessage::Status(s) => {
-                        out.push((
-                            s.time_us,
-                            LiveMessage::Link(LinkRecord::from_counters(s.time_us, &s.link)),
-                        ));
+                        let record = LinkRecord::from_counters(s.time_us, &s.link);
+                        device = Some(record);
+                        if publish {
+                            out.push((s.time_us, LiveMessage::Link(record)));
+                        }
                     }
                     _ => {}
                 }
             }
         });
         w.decoder = decoder;
-        let stamped: Vec<(u64, LiveMessage)> =
-            out.into_iter().map(|(t, m)| (w.log_time(t), m)).collect();
         let host = LinkRecord::from_counters(w.last_time_us, &w.counters);
         self.shared.with_link(|l| {
             l.host = host;
+            if device.is_some() {
+                l.device = device;
+            }
             l.samples += samples;
             l.samples_lost += lost;
         });
-        for (t, m) in stamped {
-            self.live.publish_at(Some(t), m);
+        for (t, m) in out {
+            self.live.publish_at(Some(w.log_time(t)), m);
         }
     }
 }

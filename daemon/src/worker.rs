@@ -192,7 +192,8 @@ pub async fn run(shared: Arc<Shared>, mut device: DeviceManager, executor: Arc<d
                 // never overflows its buffer, until a job is submitted, the daemon
                 // stops or IDLE_PROBE passes, when a status request checks that it
                 // is still there (an unplug while idle is noticed here, not at the
-                // next job).
+                // next job). Reading every IDLE_READ_PAUSE with nothing sent between
+                // probes, the idle daemon wakes about 50 times a second.
                 let notified = shared.wake.notified();
                 let wake = async {
                     tokio::select! {
@@ -201,7 +202,12 @@ pub async fn run(shared: Arc<Shared>, mut device: DeviceManager, executor: Arc<d
                     }
                 };
                 let until = tokio::time::Instant::now() + IDLE_PROBE;
+                // No heartbeats while idle: the firmware's watchdog acts only while
+                // the motor runs (it then stops a profile a killed host left
+                // running, as it should), and the reads alone watch the link.
+                c.session.set_quiet(true);
                 let drained = c.session.drain_until(until, IDLE_READ_PAUSE, wake).await;
+                c.session.set_quiet(false);
                 let probe = match drained {
                     Ok(d) if d.interrupted => Ok(()),
                     Ok(_) => c.session.status().await.map(|_| ()),
@@ -324,6 +330,81 @@ mod tests {
 
     fn state(shared: &Shared, id: u64) -> JobState {
         shared.with_queue(|q| q.get(id).map(|j| j.state)).unwrap()
+    }
+
+    /// Host-side buffer of the idle test's link, bytes: what a tty keeps for a
+    /// reader (its 4 KiB line buffer) before a USB CDC host stops taking bytes from
+    /// the board, far less than a PTY's.
+    const HOST_BUFFER: usize = 4096;
+
+    /// An idle daemon holding a real-time mock (paced by tokio's paused clock, so
+    /// the run is the same however loaded the machine is) reads it often enough
+    /// that the board's 1024-byte transmit buffer never overflows: every sample of
+    /// `DEVICE_S` seconds at 2 kHz reaches the tap, across the periodic status
+    /// probes, with nothing dropped by the mock and no gap in the indices.
+    #[tokio::test(start_paused = true)]
+    async fn an_idle_daemon_loses_no_telemetry_from_a_real_time_board() {
+        const DEVICE_S: u64 = 30;
+        let dir = tempfile::tempdir().unwrap();
+        let shutdown = CancellationToken::new();
+        let shared = Arc::new(
+            Shared::new(
+                dir.path().to_path_buf(),
+                Queue::open(dir.path()).unwrap(),
+                "mock".into(),
+                LiveFeed::new(16),
+            )
+            .with_shutdown(shutdown.clone()),
+        );
+        let mocks: Arc<Mutex<Vec<tokio::task::JoinHandle<hopbench_sim::MockSummary>>>> =
+            Arc::default();
+        let mock_stop = CancellationToken::new();
+        let opener: MockOpener = {
+            let mocks = mocks.clone();
+            let stop = mock_stop.clone();
+            let params = hopbench_model::params::Params::default_paper();
+            Box::new(move || {
+                let options = hopbench_sim::MockOptions {
+                    realtime: true,
+                    ..hopbench_sim::MockOptions::default()
+                };
+                let device =
+                    hopbench_sim::MockDevice::new(&params, options).map_err(OpenError::from)?;
+                let (host, dev) = tokio::io::duplex(HOST_BUFFER);
+                let task = tokio::spawn(device.serve(dev, stop.clone()));
+                mocks.lock().unwrap().push(task);
+                Ok(Box::new(host) as BoxStream)
+            })
+        };
+        let device = DeviceManager::new(
+            DeviceSpec::Mock,
+            shared.clone(),
+            SessionOptions::default(),
+            Some(opener),
+        )
+        .unwrap();
+        let (tx, mut started) = mpsc::unbounded_channel();
+        let worker = tokio::spawn(run(shared.clone(), device, Arc::new(UntilStopped(tx))));
+        tokio::time::sleep(Duration::from_secs(DEVICE_S)).await;
+        shutdown.cancel();
+        worker.await.unwrap();
+        mock_stop.cancel();
+        let tasks = std::mem::take(&mut *mocks.lock().unwrap());
+        assert_eq!(tasks.len(), 1, "one connection, never lost");
+        let summary = tasks.into_iter().next().unwrap().await.unwrap();
+        assert!(started.try_recv().is_err(), "no job ran");
+        let ticks = 2000 * DEVICE_S;
+        assert!(
+            summary.ticks >= ticks - 10 && summary.ticks <= ticks + 10,
+            "{} ticks",
+            summary.ticks
+        );
+        assert_eq!(summary.link.telemetry_dropped, 0, "{summary:?}");
+        let link = shared.with_link(|l| *l);
+        assert_eq!(link.samples_lost, 0, "{link:?}");
+        // Every sample but the last few (still in flight at the stop) was read.
+        assert!(link.samples + 100 >= ticks, "{} samples read", link.samples);
+        assert_eq!(shared.with_device(|d| d.reconnects), 0);
     }
 
     #[tokio::test]

@@ -795,6 +795,14 @@ impl MockDevice {
                     while self.ticks < due {
                         self.tick();
                         self.drain_nonblocking(out);
+                        // Ticks caught up after this process was not scheduled: the
+                        // board's USB would have moved its bytes meanwhile, so the
+                        // link's writer gets to run before the buffer fills (it still
+                        // fills, and drops, when the host does not read).
+                        if self.tx.buf.len() * 2 >= self.tx.capacity && out.capacity() == 0 {
+                            tokio::task::yield_now().await;
+                            self.drain_nonblocking(out);
+                        }
                     }
                 }
             }
@@ -1234,6 +1242,52 @@ mod tests {
         shutdown.cancel();
         let summary = served.await.unwrap();
         assert_eq!(summary.ticks, 0, "the clock never ran");
+    }
+
+    /// Real time, ticks caught up at once after the process went unscheduled (the
+    /// clock jumps 100 ms at a time: 200 ticks, about 5 KB of telemetry, five times
+    /// the board's buffer) reach a host that reads, as the board's USB moves bytes
+    /// while it ticks; a host that does not read still loses telemetry to the full
+    /// buffer.
+    #[tokio::test(start_paused = true)]
+    async fn ticks_caught_up_after_a_stall_reach_a_host_that_reads() {
+        async fn stalled(read: bool) -> MockSummary {
+            let params = Params::default_paper();
+            let options = MockOptions {
+                realtime: true,
+                ..MockOptions::default()
+            };
+            let m = MockDevice::new(&params, options).unwrap();
+            let pipe = if read { crate::IN_PROCESS_PIPE } else { 4096 };
+            let (mut host, dev) = tokio::io::duplex(pipe);
+            let shutdown = CancellationToken::new();
+            let served = tokio::spawn(m.serve(dev, shutdown.clone()));
+            let reader = tokio::spawn(async move {
+                let mut buf = vec![0u8; 1 << 16];
+                if read {
+                    while let Ok(1..) = host.read(&mut buf).await {}
+                }
+                // A host that does not read keeps the link open.
+                std::future::pending::<()>().await;
+            });
+            // The mock's clock starts.
+            tokio::time::sleep(Duration::from_millis(1)).await;
+            for _ in 0..10 {
+                tokio::time::advance(Duration::from_millis(100)).await;
+                // Everything runs until only timers are left.
+                tokio::time::sleep(Duration::from_millis(1)).await;
+            }
+            shutdown.cancel();
+            let summary = served.await.unwrap();
+            reader.abort();
+            summary
+        }
+        let read = stalled(true).await;
+        assert!(read.ticks >= 2000, "{} ticks", read.ticks);
+        assert_eq!(read.link.telemetry_dropped, 0, "{read:?}");
+        let unread = stalled(false).await;
+        assert!(unread.ticks >= 2000, "{} ticks", unread.ticks);
+        assert!(unread.link.telemetry_dropped > 1000, "{unread:?}");
     }
 
     #[test]

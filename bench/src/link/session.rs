@@ -784,9 +784,14 @@ impl Session {
             if let Some(reason) = &self.closed {
                 return Err(SessionError::Disconnected(reason.clone()));
             }
-            let hb_at = self.last_send + self.options.heartbeat_wall;
+            // A quiet session sends no heartbeat, so none is a reason to wake (the
+            // last send stays in the past, and waking for it would spin).
+            let hb_at = (!self.quiet).then(|| self.last_send + self.options.heartbeat_wall);
             let silent_at = self.last_receive + self.options.link_silence;
-            let wake = deadline.map_or(hb_at.min(silent_at), |d| d.min(hb_at).min(silent_at));
+            let wake = [deadline, hb_at]
+                .into_iter()
+                .flatten()
+                .fold(silent_at, Instant::min);
             if self.rbuf.capacity() - self.rbuf.len() < 4096 {
                 self.rbuf.reserve(64 * 1024);
             }

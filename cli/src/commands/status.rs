@@ -58,6 +58,14 @@ pub fn run(args: Args, _global: &Global) -> anyhow::Result<ExitCode> {
             s.link.samples,
             s.link.samples_lost
         );
+        if let Some(dev) = &s.link.device {
+            outln!(
+                "device link: {} frames sent, {} samples dropped for a full transmit buffer, {} tick overruns",
+                dev.frames_sent,
+                dev.telemetry_dropped,
+                dev.tick_overruns
+            );
+        }
         outln!("queue {}, {} waiting", if s.paused { "paused" } else { "running" }, s.queued);
         match &s.current {
             Some(j) => outln!("current: job {} {} ({}/{})", j.id, j.spec.describe(), j.progress.done, j.progress.total),
