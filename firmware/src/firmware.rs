@@ -12,7 +12,7 @@ use crate::link::{Link, Outgoing};
 use crate::params::{validate_config, DeviceParams};
 use crate::profile::{validate_brake, validate_open_loop, validate_spin_up, Events};
 use crate::safety::SafetyLimits;
-use crate::step::{control_in_place, Core, Inputs, StepContext};
+use crate::step::{control_into, Core, Inputs, StepContext};
 use crate::tick_timing::{TickClock, TickMonitor, TickTiming};
 use crate::watchdog::Watchdog;
 
@@ -369,7 +369,8 @@ impl Firmware {
             count: encoder.count(),
             current_a: current.current_a(),
         };
-        let (out, events) = control_in_place(&mut self.core, &inputs, &self.ctx);
+        let mut events = Events::new();
+        let out = control_into(&mut self.core, &inputs, &self.ctx, &mut events);
         if out.enabled {
             motor.set_enabled(true);
             motor.set_voltage(out.voltage_v);

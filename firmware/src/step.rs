@@ -140,6 +140,20 @@ pub fn control(core: &Core, inputs: &Inputs, ctx: &StepContext) -> (Core, Output
 /// uses it.
 pub fn control_in_place(c: &mut Core, inputs: &Inputs, ctx: &StepContext) -> (Outputs, Events) {
     let mut events = Events::new();
+    let out = control_into(c, inputs, ctx, &mut events);
+    (out, events)
+}
+
+/// [`control_in_place`] with the events appended to the caller's `events` (which
+/// should start empty: a step adds at most [`crate::profile::EVENTS_MAX`]) instead of
+/// returned: on the M0 returning the events' vector by value copies it, a hundred
+/// bytes, every tick. [`crate::Firmware::tick`] uses it.
+pub fn control_into(
+    c: &mut Core,
+    inputs: &Inputs,
+    ctx: &StepContext,
+    events: &mut Events,
+) -> Outputs {
     let est = c.estimator.update(inputs.count);
     c.estimate = est;
 
@@ -156,7 +170,7 @@ pub fn control_in_place(c: &mut Core, inputs: &Inputs, ctx: &StepContext) -> (Ou
         {
             c.latched_faults |= code.bit();
             let _ = events.push(EventKind::Fault { code, value });
-            c.profile.fault(&mut events);
+            c.profile.fault(events);
         }
     }
 
@@ -164,11 +178,11 @@ pub fn control_in_place(c: &mut Core, inputs: &Inputs, ctx: &StepContext) -> (Ou
         match c.profile.phase() {
             Phase::SpinUp | Phase::Hold | Phase::Brake => {
                 let _ = events.push(EventKind::WatchdogExpired);
-                c.profile.stop(est.speed_rad_s, &mut events);
+                c.profile.stop(est.speed_rad_s, events);
             }
             Phase::OpenLoop => {
                 let _ = events.push(EventKind::WatchdogExpired);
-                c.profile.end_open_loop(&mut events);
+                c.profile.end_open_loop(events);
             }
             Phase::Idle | Phase::Stopping | Phase::Fault => {}
         }
@@ -185,7 +199,7 @@ pub fn control_in_place(c: &mut Core, inputs: &Inputs, ctx: &StepContext) -> (Ou
     let stopped = c.stopped();
     let demand = c
         .profile
-        .advance(est.speed_rad_s, predicted, stopped, &mut events);
+        .advance(est.speed_rad_s, predicted, stopped, events);
     let out = match demand {
         Demand::Off => {
             c.integral_v = 0.0;
@@ -222,7 +236,7 @@ pub fn control_in_place(c: &mut Core, inputs: &Inputs, ctx: &StepContext) -> (Ou
         }
     };
     c.applied_v = out.voltage_v;
-    (out, events)
+    out
 }
 
 #[cfg(test)]
