@@ -100,9 +100,9 @@ impl Decoder {
             }
             let len = self.len;
             self.len = 0;
-            let outcome = match cobs::decode_in_place(&mut self.buf[..len]) {
-                Ok(n) => decode_raw::<M>(&self.buf[..n]),
-                Err(_) => Err(FrameError::BadCobs),
+            let outcome = match cobs_decode_in_place(&mut self.buf[..len]) {
+                Some(n) => decode_raw::<M>(&self.buf[..n]),
+                None => Err(FrameError::BadCobs),
             };
             return match outcome {
                 Ok((seq, message)) => FeedResult::Frame {
@@ -147,5 +147,92 @@ impl Decoder {
         }
         self.buf[self.len..self.len + bytes.len()].copy_from_slice(bytes);
         self.len += bytes.len();
+    }
+}
+
+/// COBS-decodes `buf` in place and returns the decoded length, `None` where
+/// `cobs::decode_in_place` fails: what that gives for a frame without its delimiter
+/// (`buf` holds no zero: the decoder splits the input at them), without its search
+/// for a terminator and its per-byte bounds checks (a block's bytes move as one
+/// copy; the output never overtakes the input, being one byte behind it per block).
+fn cobs_decode_in_place(buf: &mut [u8]) -> Option<usize> {
+    let end = buf.len();
+    if end == 0 {
+        return None;
+    }
+    let (mut src, mut dst) = (0usize, 0usize);
+    while src < end {
+        let code = usize::from(buf[src]);
+        if src + code > end && code != 1 {
+            return None;
+        }
+        src += 1;
+        let run = code.saturating_sub(1);
+        buf.copy_within(src..src + run, dst);
+        src += run;
+        dst += run;
+        if code != 0xFF && src < end {
+            buf[dst] = 0;
+            dst += 1;
+        }
+    }
+    Some(dst)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use proptest::prelude::*;
+
+    fn check(encoded: &[u8]) {
+        let mut want = encoded.to_vec();
+        let want_n = cobs::decode_in_place(&mut want).ok();
+        let mut got = encoded.to_vec();
+        let got_n = cobs_decode_in_place(&mut got);
+        assert_eq!(got_n, want_n, "{encoded:?}");
+        if let Some(n) = got_n {
+            assert_eq!(got[..n], want[..n], "{encoded:?}");
+        }
+    }
+
+    /// Valid encodings of every length around the block boundaries.
+    #[test]
+    fn decodes_what_the_cobs_crate_decodes() {
+        for len in 0..=600usize {
+            for pattern in 0..3 {
+                let raw: std::vec::Vec<u8> = (0..len)
+                    .map(|i| match pattern {
+                        0 => 0x55,
+                        1 => (i % 5 != 2) as u8 * (i as u8 | 1),
+                        _ => 0,
+                    })
+                    .collect();
+                let mut enc = std::vec![0u8; cobs::max_encoding_length(len)];
+                let n = cobs::encode(&raw, &mut enc);
+                check(&enc[..n]);
+                let mut got = enc[..n].to_vec();
+                let m = cobs_decode_in_place(&mut got).unwrap();
+                assert_eq!(&got[..m], &raw[..], "length {len}, pattern {pattern}");
+            }
+        }
+    }
+
+    /// Empty input and codes that run past the end fail as the cobs crate fails.
+    #[test]
+    fn rejects_what_the_cobs_crate_rejects() {
+        for bad in [&[][..], &[5, 1, 2], &[0xFF, 1], &[2, 7, 9, 3]] {
+            check(bad);
+            assert_eq!(cobs_decode_in_place(&mut bad.to_vec()), None, "{bad:?}");
+        }
+    }
+
+    proptest! {
+        /// Any input without a zero (what the decoder hands it): the same result.
+        #[test]
+        fn any_zero_free_input_decodes_as_the_cobs_crate_decodes(
+            bytes in proptest::collection::vec(1u8..=255, 0..700)
+        ) {
+            check(&bytes);
+        }
     }
 }
