@@ -153,8 +153,8 @@ impl Decoder {
 /// COBS-decodes `buf` in place and returns the decoded length, `None` where
 /// `cobs::decode_in_place` fails: what that gives for a frame without its delimiter
 /// (`buf` holds no zero: the decoder splits the input at them), without its search
-/// for a terminator and its per-byte bounds checks (a block's bytes move as one
-/// copy; the output never overtakes the input, being one byte behind it per block).
+/// for a terminator and its per-byte bounds checks (the output never overtakes
+/// the input, being one byte behind it per block).
 fn cobs_decode_in_place(buf: &mut [u8]) -> Option<usize> {
     let end = buf.len();
     if end == 0 {
@@ -168,7 +168,15 @@ fn cobs_decode_in_place(buf: &mut [u8]) -> Option<usize> {
         }
         src += 1;
         let run = code.saturating_sub(1);
-        buf.copy_within(src..src + run, dst);
+        // A byte loop: runs are short, and a call to memmove costs more than it.
+        // Forwards: the output is behind the input.
+        let window = &mut buf[dst..src + run];
+        let ahead = src - dst;
+        let mut k = 0;
+        while k < run {
+            window[k] = window[k + ahead];
+            k += 1;
+        }
         src += run;
         dst += run;
         if code != 0xFF && src < end {
