@@ -181,7 +181,7 @@ impl Firmware {
             return;
         }
         // Samples taken before the events go first.
-        self.link.flush_telemetry(tx);
+        self.link.close_batch(tx);
         let (time_us, index) = (self.time_us(), self.index());
         for &kind in events {
             self.link.queue(Outgoing::Event(Event {
@@ -192,11 +192,23 @@ impl Firmware {
         }
     }
 
+    /// Spreads the link's work over ticks (see [`Link::spread_work`]), for a device
+    /// whose tick has a time budget (the board): requests are still carried out as
+    /// they arrive, but their replies and the events go out one frame per tick, from
+    /// the tick after, in the same order. Off by default: every reply goes out from
+    /// [`Firmware::receive`] itself.
+    pub fn spread_link_work(&mut self, on: bool) {
+        self.link.spread_work(on);
+    }
+
     /// Feed bytes received from the host (any chunking). Decodes frames, dispatches
-    /// commands, answers each request (Ack/Nack/HelloAck/Pong/Status) through `tx`.
-    /// Every valid frame feeds the watchdog. EmergencyStop takes effect (outputs off)
-    /// at the next tick, at most one period later.
+    /// commands, answers each request (Ack/Nack/HelloAck/Pong/Status) through `tx`:
+    /// at once, or from the next tick on when the link's work is spread
+    /// ([`Firmware::spread_link_work`]). Every valid frame feeds the watchdog.
+    /// EmergencyStop takes effect (outputs off) at the next tick, at most one period
+    /// later.
     pub fn receive(&mut self, bytes: &[u8], tx: &mut impl Transmit) {
+        let spread = self.link.spreads_work();
         let mut input = bytes;
         loop {
             match self.link.decoder.feed::<HostMessage>(input) {
@@ -204,9 +216,12 @@ impl Firmware {
                 FeedResult::Frame { frame, rest } => {
                     self.link.on_frame(frame.seq);
                     self.core.watchdog.feed();
+                    self.link.note_request();
                     // Earlier replies go first, making room; an EmergencyStop is
                     // carried out however many wait.
-                    self.link.flush_pending(tx);
+                    if !spread {
+                        self.link.flush_pending(tx);
+                    }
                     if matches!(frame.message, HostMessage::EmergencyStop) {
                         self.link.carried_out_while_busy(frame.seq);
                     } else if self.link.refuse_if_busy(frame.seq) {
@@ -215,7 +230,17 @@ impl Firmware {
                     }
                     let mut events = Events::new();
                     let reply = self.dispatch(frame.seq, frame.message, &mut events);
-                    self.link.flush_telemetry(tx);
+                    if spread {
+                        // The samples before the events go first; before a reply
+                        // alone the batch may stay open.
+                        if events.is_empty() {
+                            self.link.flush_telemetry_when_clear(tx);
+                        } else {
+                            self.link.close_batch(tx);
+                        }
+                    } else {
+                        self.link.flush_telemetry(tx);
+                    }
                     self.link.queue(reply);
                     self.emit(&events, tx);
                     input = rest;
@@ -226,7 +251,9 @@ impl Firmware {
                 }
             }
         }
-        self.link.flush_pending(tx);
+        if !spread {
+            self.link.flush_pending(tx);
+        }
     }
 
     fn dispatch(&mut self, seq: u32, message: HostMessage, events: &mut Events) -> Outgoing {
@@ -379,7 +406,11 @@ impl Firmware {
             motor.set_enabled(false);
         }
         self.emit(&events, tx);
-        self.link.flush_pending(tx);
+        if self.link.spreads_work() {
+            self.link.flush_one(tx);
+        } else {
+            self.link.flush_pending(tx);
+        }
         let decimation = self.ctx.config.telemetry_decimation.max(1);
         if let Some(left) = self.until_sample.checked_sub(1) {
             self.until_sample = left;
@@ -396,6 +427,7 @@ impl Firmware {
             };
             self.link.push_sample(sample, decimation, tx);
         }
+        self.link.end_tick();
         self.ticks = self.ticks.wrapping_add(1);
         self.time_us = self
             .time_us

@@ -139,6 +139,10 @@ pub struct Link {
     /// Refused requests still to be answered, each with a `Nack(Busy)`.
     refused: Option<Refused>,
     requests_refused: u32,
+    /// Link work spread over ticks (see [`Link::spread_work`]).
+    spread: bool,
+    /// A frame was sent, or a request carried out, since [`Link::end_tick`].
+    busy_this_tick: bool,
 }
 
 impl Default for Link {
@@ -162,7 +166,35 @@ impl Link {
             replies_waiting: 0,
             refused: None,
             requests_refused: 0,
+            spread: false,
+            busy_this_tick: false,
         }
+    }
+
+    /// Spreads the link's work over ticks, for a device whose tick has a time budget:
+    /// at most one reply or event frame per tick ([`Link::flush_one`]) and none on a
+    /// tick that carried out a request or sent another frame; a telemetry batch that
+    /// comes due while replies or events wait, or after a frame this tick, stays open
+    /// (until it is full) instead of going out or being dropped. Off by default: every
+    /// frame goes out as soon as it can (the simulated device, host tests).
+    pub fn spread_work(&mut self, on: bool) {
+        self.spread = on;
+    }
+
+    /// Whether link work is spread over ticks ([`Link::spread_work`]).
+    pub fn spreads_work(&self) -> bool {
+        self.spread
+    }
+
+    /// Notes that this tick carried out a request (its reply waits for a later tick
+    /// when the work is spread).
+    pub fn note_request(&mut self) {
+        self.busy_this_tick = true;
+    }
+
+    /// Ends the tick's link work: the next tick may send a frame again.
+    pub fn end_tick(&mut self) {
+        self.busy_this_tick = false;
     }
 
     /// The receive and transmit counters.
@@ -262,33 +294,80 @@ impl Link {
     /// Sends waiting replies and events, oldest first, then the Nacks of refused
     /// requests, while they fit.
     pub fn flush_pending(&mut self, tx: &mut impl Transmit) {
-        while let Some(next) = self.pending.front() {
+        while self.send_next(tx) {}
+    }
+
+    /// Sends the oldest waiting reply or event, or else the next refused request's
+    /// Nack, if any and if it fits; when the work is spread ([`Link::spread_work`]),
+    /// only on a tick that has not yet sent a frame or carried out a request.
+    pub fn flush_one(&mut self, tx: &mut impl Transmit) {
+        if !(self.spread && self.busy_this_tick) {
+            self.send_next(tx);
+        }
+    }
+
+    /// Sends one waiting frame (see [`Link::flush_pending`]); true if one went out.
+    fn send_next(&mut self, tx: &mut impl Transmit) -> bool {
+        if let Some(next) = self.pending.front() {
             let Ok(n) = encode_frame(self.tx_seq, &AsMessage(next), &mut self.scratch) else {
-                return;
+                return false;
             };
             let Some(frame) = self.scratch.get(..n) else {
-                return;
+                return false;
             };
             if transmit(frame, tx, &mut self.tx_seq, &mut self.counters).is_err() {
-                return;
+                return false;
             }
+            self.busy_this_tick = true;
             if !matches!(self.pending.pop_front(), Some(Outgoing::Event(_))) {
                 self.replies_waiting -= 1;
             }
+            return true;
         }
-        while let Some(run) = self.refused {
-            if run.hole != Some(run.next) {
-                let nack = DeviceMessage::Nack {
-                    seq: run.next,
-                    reason: NackReason::Busy,
-                };
-                if self.send(&nack, tx).is_err() {
-                    return;
-                }
+        let Some(run) = self.refused else {
+            return false;
+        };
+        let mut sent = false;
+        if run.hole != Some(run.next) {
+            let nack = DeviceMessage::Nack {
+                seq: run.next,
+                reason: NackReason::Busy,
+            };
+            if self.send(&nack, tx).is_err() {
+                return false;
             }
-            let next = run.next.wrapping_add(1);
-            self.refused = (next != run.end).then_some(Refused { next, ..run });
+            self.busy_this_tick = true;
+            sent = true;
         }
+        let next = run.next.wrapping_add(1);
+        self.refused = (next != run.end).then_some(Refused { next, ..run });
+        // A hole (no Nack) moves on without a frame: try the next one.
+        sent || self.refused.is_some()
+    }
+
+    /// Sends the telemetry batch unless replies or events wait (or, when the work is
+    /// spread, a frame went out this tick) and it is not full: then it stays open, to
+    /// go out on a later tick. For a batch due that no event follows (the samples'
+    /// order against replies does not matter).
+    pub fn flush_telemetry_when_clear(&mut self, tx: &mut impl Transmit) {
+        let blocked = !self.pending.is_empty()
+            || self.refused.is_some()
+            || (self.spread && self.busy_this_tick);
+        if blocked && !self.batch.is_full() {
+            return;
+        }
+        self.close_batch(tx);
+    }
+
+    /// Sends the telemetry batch now, as [`Link::flush_telemetry`]; when the work is
+    /// spread, the replies and events waiting go first (they may wait for a few
+    /// ticks there, and a batch that overtook them would be dropped): a full batch or
+    /// one that an event must follow does not wait.
+    pub fn close_batch(&mut self, tx: &mut impl Transmit) {
+        if self.spread && !self.batch.is_empty() && !self.pending.is_empty() {
+            self.flush_pending(tx);
+        }
+        self.flush_telemetry(tx);
     }
 
     /// Sends the telemetry batch now (or drops and counts it; see the module docs).
@@ -303,6 +382,7 @@ impl Link {
                 Some(frame) => transmit(frame, tx, &mut self.tx_seq, &mut self.counters).is_ok(),
                 None => false,
             };
+        self.busy_this_tick |= sent;
         self.batch.clear();
         if !sent {
             self.counters.telemetry_dropped = self.counters.telemetry_dropped.wrapping_add(n);
@@ -312,7 +392,10 @@ impl Link {
     /// Adds one sample to the batch, sending the batch when due. `decimation` is the
     /// tick distance to the next sample.
     pub fn push_sample(&mut self, sample: Sample, decimation: u16, tx: &mut impl Transmit) {
-        if self.batch.push(&sample, self.tx_seq).is_err() {
+        // The sequence number the batch will most likely carry: the waiting replies
+        // and events go first (a batch sent with another one costs more to close).
+        let next_seq = self.tx_seq.wrapping_add(self.pending.len() as u32);
+        if self.batch.push(&sample, next_seq).is_err() {
             // Cannot happen (the batch is sent when full); keep the sample anyway.
             self.flush_telemetry(tx);
             let _ = self.batch.push(&sample, self.tx_seq);
@@ -321,7 +404,11 @@ impl Link {
         let span = sample.index.wrapping_sub(first);
         let full = self.batch.is_full();
         if full || span.saturating_add(u32::from(decimation)) > TELEMETRY_FLUSH_TICKS {
-            self.flush_telemetry(tx);
+            if self.spread {
+                self.flush_telemetry_when_clear(tx);
+            } else {
+                self.flush_telemetry(tx);
+            }
         }
     }
 }

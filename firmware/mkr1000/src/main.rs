@@ -521,7 +521,12 @@ fn main() -> ! {
             chunk_len: 0,
         });
         (*addr_of_mut!(TICK)).write(TickState {
-            fw: Firmware::new(params),
+            fw: {
+                // The tick has a budget: replies and events go out one per tick.
+                let mut fw = Firmware::new(params);
+                fw.spread_link_work(true);
+                fw
+            },
             bridge: Bridge {
                 r_en,
                 l_en,

@@ -455,11 +455,22 @@ pub struct Run<P: Plant> {
     pub max_omega: f32,
 }
 
+/// Ticks [`Run::command`] waits for a reply after the tick that received the request.
+pub const REPLY_TICKS_MAX: u32 = 8;
+
+/// The firmware as the board runs it: default parameters, the link's work spread
+/// over ticks.
+pub fn board_firmware() -> Firmware {
+    let mut fw = Firmware::new(DeviceParams::mkr1000_default());
+    fw.spread_link_work(true);
+    fw
+}
+
 impl<P: Plant> Run<P> {
     /// A fresh device (default parameters) on `plant`.
     pub fn new(plant: P) -> Self {
         Self {
-            fw: Firmware::new(DeviceParams::mkr1000_default()),
+            fw: board_firmware(),
             plant,
             io: Io::default(),
             tx: TxBuf::new(),
@@ -483,7 +494,7 @@ impl<P: Plant> Run<P> {
         use core::ptr::addr_of_mut;
         // SAFETY: the caller's guarantee, for each field.
         unsafe {
-            addr_of_mut!((*dst).fw).write(Firmware::new(DeviceParams::mkr1000_default()));
+            addr_of_mut!((*dst).fw).write(board_firmware());
             addr_of_mut!((*dst).plant).write(plant);
             addr_of_mut!((*dst).io).write(Io::default());
             addr_of_mut!((*dst).tx).write(TxBuf::new());
@@ -537,11 +548,19 @@ impl<P: Plant> Run<P> {
         }
     }
 
-    /// One tick that first receives `message`; returns the device's reply to it.
+    /// One tick that first receives `message`, then ticks until its reply is in (it
+    /// goes out from the next tick: the board spreads the link's work, see
+    /// [`board_firmware`]), at most [`REPLY_TICKS_MAX`]; returns the device's reply.
     pub fn command(&mut self, message: &HostMessage, stepper: &mut impl Stepper) -> Option<Reply> {
         let mut buf = [0u8; MAX_FRAME_LEN];
         let (n, seq) = self.frame(message, &mut buf);
         self.step(&buf[..n], stepper);
+        for _ in 0..REPLY_TICKS_MAX {
+            if self.log.reply(seq).is_some() {
+                break;
+            }
+            self.step(&[], stepper);
+        }
         self.log.reply(seq)
     }
 
@@ -606,6 +625,12 @@ pub fn experiment_config(base: Config, opts: &Options) -> Config {
 
 /// Target speed of the experiment, rad/s.
 pub const EXP_TARGET: f32 = 300.0;
+/// Tick at which the experiment's Configure arrives: a host sends it once the
+/// HelloAck of tick 0 is in, which the board sends at the end of tick 1 (it spreads
+/// its link's work over ticks, see [`board_firmware`]).
+pub const EXP_CONFIGURE_TICK: u32 = 2;
+/// Tick at which the experiment's SpinUp arrives, after the Configure's Ack.
+pub const EXP_SPIN_TICK: u32 = 4;
 /// Tick at which the experiment's brake command arrives.
 pub const EXP_BRAKE_TICK: u32 = 800;
 /// Ticks of the experiment at most (it ends a few ticks after Idle).
@@ -692,8 +717,8 @@ pub fn experiment<P: Plant>(
             0 => HostMessage::Hello {
                 protocol_version: u16::from(PROTOCOL_VERSION),
             },
-            1 => HostMessage::Configure(config),
-            2 => spin(EXP_TARGET, 3000.0),
+            EXP_CONFIGURE_TICK => HostMessage::Configure(config),
+            EXP_SPIN_TICK => spin(EXP_TARGET, 3000.0),
             EXP_BRAKE_TICK => HostMessage::Brake(Brake::MaxEffort),
             t if t % EXP_COMMAND_EVERY == 0 => match (t / EXP_COMMAND_EVERY) % 3 {
                 0 => HostMessage::Ping { nonce: t },
@@ -716,7 +741,9 @@ pub fn experiment<P: Plant>(
             Some(m) => {
                 let (n, seq) = run.frame(&m, &mut buf);
                 if let Some(slot) = seqs.get_mut(match tick {
-                    0..=2 => tick as usize,
+                    0 => 0,
+                    EXP_CONFIGURE_TICK => 1,
+                    EXP_SPIN_TICK => 2,
                     EXP_BRAKE_TICK => 3,
                     _ => 4,
                 }) {
@@ -961,13 +988,15 @@ impl<P: Plant> Run<P> {
             "latched {:#x}",
             self.fw.latched_faults()
         );
-        ensure!(self.log.faulted(code), "no Fault event for {:?}", code);
         self.ticks(1, stepper);
         ensure!(
             !self.io.driver.enabled && self.io.driver.volts == 0.0,
             "outputs on in Fault: {} V",
             self.io.driver.volts
         );
+        // The event goes out at most a tick after the fault (the link's work is
+        // spread over ticks).
+        ensure!(self.log.faulted(code), "no Fault event for {:?}", code);
         let r = self.command(&spin(10.0, 10.0), stepper);
         ensure!(
             r == Some(Reply::Nack(NackReason::Faulted)),
@@ -1065,6 +1094,8 @@ pub fn trip<P: Plant>(run: &mut Run<P>, which: usize, stepper: &mut impl Stepper
                 run.fw.phase(),
                 run.fw.latched_faults()
             );
+            // The event follows the Ack, a tick later.
+            run.ticks(1, stepper);
             ensure!(run.log.has(EventKind::FaultCleared), "no FaultCleared");
             Ok(())
         }
@@ -1115,8 +1146,10 @@ pub fn watchdog<P: Plant>(run: &mut Run<P>, stepper: &mut impl Stepper) -> Outco
     ensure!(r == Some(Reply::Ack), "Configure: {:?}", r);
     let r = run.command(&spin(120.0, 2000.0), stepper);
     ensure!(r == Some(Reply::Ack), "SpinUp: {:?}", r);
+    let mut fed_at = 0;
     for _ in 0..25 {
         run.ticks(79, stepper);
+        fed_at = run.tick;
         let r = run.command(&HostMessage::Heartbeat, stepper);
         ensure!(r == Some(Reply::Ack), "Heartbeat: {:?}", r);
     }
@@ -1129,8 +1162,8 @@ pub fn watchdog<P: Plant>(run: &mut Run<P>, stepper: &mut impl Stepper) -> Outco
         !run.log.has(EventKind::WatchdogExpired),
         "expired while fed"
     );
-    // The heartbeat's own tick was the first silent one.
-    run.ticks(98, stepper);
+    // The heartbeat's own tick was the first silent one (its Ack came a tick later).
+    run.ticks((fed_at + 99).saturating_sub(run.tick), stepper);
     ensure!(
         run.fw.phase() == Phase::Hold,
         "stopped early: {:?}",
@@ -1138,15 +1171,22 @@ pub fn watchdog<P: Plant>(run: &mut Run<P>, stepper: &mut impl Stepper) -> Outco
     );
     run.ticks(1, stepper);
     ensure!(
-        run.fw.phase() == Phase::Stopping && run.log.has(EventKind::WatchdogExpired),
-        "100th silent tick: {:?}, expired {}",
-        run.fw.phase(),
-        run.log.has(EventKind::WatchdogExpired)
+        run.fw.phase() == Phase::Stopping,
+        "100th silent tick: {:?}",
+        run.fw.phase()
+    );
+    // Its event goes out from the next tick (the link's work is spread).
+    run.ticks(1, stepper);
+    ensure!(
+        run.log.has(EventKind::WatchdogExpired),
+        "no WatchdogExpired event"
     );
     ensure!(
         run.run_until(Phase::Idle, 4000, stepper),
         "no Idle after the stop"
     );
+    // The last phase change goes out a tick later.
+    run.ticks(1, stepper);
     ensure!(run.min_omega > -0.5, "reversed to {}", run.min_omega);
     let changes = run.log.phase_changes();
     ensure!(
@@ -1263,6 +1303,8 @@ pub fn link_burst<P: Plant>(
     for chunk in bytes[..len.min(BURST_MAX)].chunks(64) {
         run.step(chunk, stepper);
     }
+    // The replies go out one a tick.
+    run.ticks(2 * BURST_FRAMES, stepper);
     let c = *run.fw.counters();
     ensure!(
         c.frames_received == BURST_FRAMES,
