@@ -67,12 +67,71 @@ pub(crate) fn crc_update(mut reg: u32, bytes: &[u8]) -> u32 {
     reg
 }
 
-/// The register advanced over `n` zero bytes.
-fn crc_zeros(mut reg: u32, n: usize) -> u32 {
+/// The register advanced over `n` zero bytes, one table step a byte (the reference
+/// [`crc_zeros`] is tested against).
+#[cfg(test)]
+fn crc_zeros_bytewise(mut reg: u32, n: usize) -> u32 {
     for _ in 0..n {
         reg = (reg >> 8) ^ CRC_TABLE[(reg & 0xff) as usize];
     }
     reg
+}
+
+/// `a * b` modulo the CRC polynomial, both in the register's reflected bit order
+/// (bit 31 is x^0), as zlib's `multmodp` computes it.
+const fn mul_mod_poly(a: u32, mut b: u32) -> u32 {
+    let mut m = 1u32 << 31;
+    let mut p = 0u32;
+    loop {
+        if a & m != 0 {
+            p ^= b;
+            if a & (m - 1) == 0 {
+                return p;
+            }
+        }
+        m >>= 1;
+        if m == 0 {
+            return p;
+        }
+        b = if b & 1 != 0 {
+            (b >> 1) ^ POLY_REFLECTED
+        } else {
+            b >> 1
+        };
+    }
+}
+
+/// `x^(8n)` modulo the CRC polynomial for every `n` up to a raw frame's length: a
+/// register advanced over `n` zero bytes is the register times `X8N[n]` (1.2 KiB of
+/// flash on the device).
+static X8N: [u32; RAW_CAP + 1] = {
+    let mut t = [0u32; RAW_CAP + 1];
+    t[0] = 1 << 31;
+    let mut n = 1;
+    while n <= RAW_CAP {
+        // x^8 is bit 31 - 8.
+        t[n] = mul_mod_poly(t[n - 1], 1 << 23);
+        n += 1;
+    }
+    t
+};
+
+/// The register advanced over `n` zero bytes: one multiplication modulo the
+/// polynomial (at most 32 shift-and-add steps) instead of `n` table steps, so that
+/// closing a batch under another prefix than the one assumed costs the same whatever
+/// the batch's length.
+fn crc_zeros(reg: u32, n: usize) -> u32 {
+    match X8N.get(n) {
+        Some(&x) => mul_mod_poly(x, reg),
+        None => {
+            // Longer than any frame: not reached; the long way.
+            let mut reg = reg;
+            for _ in 0..n {
+                reg = (reg >> 8) ^ CRC_TABLE[(reg & 0xff) as usize];
+            }
+            reg
+        }
+    }
 }
 
 /// The frame CRC's register after its seed, the fingerprint (computed at compile time).
@@ -553,6 +612,38 @@ mod tests {
                 cobs_in_place(&mut buf, from - 1, len),
                 Err(EncodeError::BufferTooSmall)
             );
+        }
+    }
+
+    /// The multiplication by `x^(8n)` is the register advanced byte by byte, for every
+    /// length a frame can have and registers of every kind.
+    #[test]
+    fn crc_zeros_is_the_bytewise_advance() {
+        let regs = [
+            0u32,
+            1,
+            0x8000_0000,
+            0xFFFF_FFFF,
+            0x1234_5678,
+            SEEDED,
+            0xEDB8_8320,
+        ];
+        for n in 0..=RAW_CAP + 3 {
+            for (k, &r) in regs.iter().enumerate() {
+                let r = r.rotate_left((n + k) as u32);
+                assert_eq!(
+                    crc_zeros(r, n),
+                    crc_zeros_bytewise(r, n),
+                    "n {n}, reg {r:#x}"
+                );
+            }
+        }
+    }
+
+    proptest! {
+        #[test]
+        fn crc_zeros_is_the_bytewise_advance_for_any_register(reg: u32, n in 0usize..400) {
+            prop_assert_eq!(crc_zeros(reg, n), crc_zeros_bytewise(reg, n));
         }
     }
 
