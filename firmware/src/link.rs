@@ -143,6 +143,10 @@ pub struct Link {
     spread: bool,
     /// A frame was sent, or a request carried out, since [`Link::end_tick`].
     busy_this_tick: bool,
+    /// Replies and events at the front of `pending` that were waiting when the open
+    /// batch took its first sample: they go before it (it may overtake the later
+    /// ones, queued after its samples were taken).
+    ahead: usize,
 }
 
 impl Default for Link {
@@ -168,6 +172,7 @@ impl Link {
             requests_refused: 0,
             spread: false,
             busy_this_tick: false,
+            ahead: 0,
         }
     }
 
@@ -319,6 +324,7 @@ impl Link {
                 return false;
             }
             self.busy_this_tick = true;
+            self.ahead = self.ahead.saturating_sub(1);
             if !matches!(self.pending.pop_front(), Some(Outgoing::Event(_))) {
                 self.replies_waiting -= 1;
             }
@@ -350,9 +356,11 @@ impl Link {
     /// go out on a later tick. For a batch due that no event follows (the samples'
     /// order against replies does not matter).
     pub fn flush_telemetry_when_clear(&mut self, tx: &mut impl Transmit) {
-        let blocked = !self.pending.is_empty()
-            || self.refused.is_some()
-            || (self.spread && self.busy_this_tick);
+        let blocked = if self.spread {
+            self.ahead > 0 || self.busy_this_tick
+        } else {
+            !self.pending.is_empty() || self.refused.is_some()
+        };
         if blocked && !self.batch.is_full() {
             return;
         }
@@ -360,12 +368,12 @@ impl Link {
     }
 
     /// Sends the telemetry batch now, as [`Link::flush_telemetry`]; when the work is
-    /// spread, the replies and events waiting go first (they may wait for a few
-    /// ticks there, and a batch that overtook them would be dropped): a full batch or
-    /// one that an event must follow does not wait.
+    /// spread, the replies and events that were waiting before its first sample go
+    /// first (they may wait a few ticks there), the later ones after it: a full batch
+    /// or one that an event must follow does not wait.
     pub fn close_batch(&mut self, tx: &mut impl Transmit) {
-        if self.spread && !self.batch.is_empty() && !self.pending.is_empty() {
-            self.flush_pending(tx);
+        if self.spread && !self.batch.is_empty() {
+            while self.ahead > 0 && self.send_next(tx) {}
         }
         self.flush_telemetry(tx);
     }
@@ -376,8 +384,14 @@ impl Link {
             return;
         }
         let n = self.batch.len() as u32;
-        let sent = self.pending.is_empty()
-            && self.refused.is_none()
+        // When the work is spread, the batch may overtake what was queued after its
+        // first sample (see `ahead`); otherwise nothing waiting.
+        let clear = if self.spread {
+            self.ahead == 0
+        } else {
+            self.pending.is_empty() && self.refused.is_none()
+        };
+        let sent = clear
             && match self.batch.finish(self.tx_seq) {
                 Some(frame) => transmit(frame, tx, &mut self.tx_seq, &mut self.counters).is_ok(),
                 None => false,
@@ -395,6 +409,9 @@ impl Link {
         // The sequence number the batch will most likely carry: the waiting replies
         // and events go first (a batch sent with another one costs more to close).
         let next_seq = self.tx_seq.wrapping_add(self.pending.len() as u32);
+        if self.batch.is_empty() {
+            self.ahead = self.pending.len();
+        }
         if self.batch.push(&sample, next_seq).is_err() {
             // Cannot happen (the batch is sent when full); keep the sample anyway.
             self.flush_telemetry(tx);

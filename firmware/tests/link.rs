@@ -226,8 +226,17 @@ fn telemetry_is_decimated_batched_and_contiguous() {
 
 #[test]
 fn events_and_samples_stay_ordered() {
+    events_and_samples_stay_ordered_on(Bench::new());
+}
+
+/// The same order when the link's work is spread over ticks (the board's way).
+#[test]
+fn events_and_samples_stay_ordered_with_the_links_work_spread() {
+    events_and_samples_stay_ordered_on(Bench::spread());
+}
+
+fn events_and_samples_stay_ordered_on(mut b: Bench) {
     // A whole profile: Idle, SpinUp, Hold, Brake, Idle, every tick sampled.
-    let mut b = Bench::new();
     let c = b.default_config();
     b.ticks(30);
     b.configure(c);
@@ -658,10 +667,12 @@ fn name(m: &HostMessage) -> &'static str {
 /// Flies `session`, checking the invariants on every tick and, at the end, that
 /// every request got exactly one reply of its kind, matched by its seq, that no
 /// telemetry went missing uncounted and that the flywheel never turned backwards.
-fn fly(session: &Session) -> Result<Reached, TestCaseError> {
+fn fly(session: &Session, spread: bool) -> Result<Reached, TestCaseError> {
     let params = DeviceParams::mkr1000_default();
+    let mut fw = Firmware::new(params.clone());
+    fw.spread_link_work(spread);
     let mut f = Flight {
-        fw: Firmware::new(params.clone()),
+        fw,
         plant: Plant::new(&params),
         wire: Wire::new(session.capacity),
         read_every: session.read_every,
@@ -787,7 +798,15 @@ proptest! {
     /// on every tick, every request answered once, and nothing panics.
     #[test]
     fn sessions_of_valid_frames_keep_the_firmware_invariants(session in session()) {
-        fly(&session)?;
+        fly(&session, false)?;
+    }
+
+    /// The same invariants (every request answered once, by its seq; no sample lost
+    /// uncounted; consecutive device sequence numbers) with the link's work spread
+    /// over ticks, as the board runs it.
+    #[test]
+    fn sessions_keep_the_invariants_with_the_links_work_spread(session in session()) {
+        fly(&session, true)?;
     }
 }
 
@@ -804,7 +823,7 @@ fn the_sessions_reach_every_phase_and_every_command() {
     let mut dropping = 0;
     for _ in 0..48 {
         let s = strategy.new_tree(&mut runner).unwrap().current();
-        let r = fly(&s).unwrap_or_else(|e| panic!("{e}: {s:?}"));
+        let r = fly(&s, false).unwrap_or_else(|e| panic!("{e}: {s:?}"));
         if r.accepted.iter().any(|a| a.starts_with("Brake")) {
             braked += 1;
         }
@@ -965,4 +984,158 @@ fn a_refused_request_is_not_carried_out_but_an_emergency_stop_always_is() {
         "{got:?}"
     );
     assert_eq!(b.fw.requests_refused(), 0);
+}
+
+/// Frames other than telemetry in `received`.
+fn non_telemetry(received: &[(u32, DeviceMessage)]) -> Vec<DeviceMessage> {
+    received
+        .iter()
+        .map(|(_, m)| m.clone())
+        .filter(|m| !matches!(m, DeviceMessage::Telemetry(_)))
+        .collect()
+}
+
+/// With the link's work spread, a burst of requests is carried out as it arrives but
+/// answered from the next tick on, one reply a tick, in the requests' order, each
+/// once; no frame goes out from `receive` itself.
+#[test]
+fn spread_link_work_answers_one_request_a_tick_in_order() {
+    let mut b = Bench::spread();
+    b.ticks(3);
+    let from = b.host_seq;
+    let n = 5u32;
+    let mut burst = Vec::new();
+    for k in 0..n {
+        burst.extend(encode_frame_vec(from + k, &HostMessage::Ping { nonce: k }).unwrap());
+    }
+    let before = b.wire.received.len();
+    b.fw.receive(&burst, &mut b.wire);
+    b.wire.drain();
+    assert_eq!(b.wire.received.len(), before, "sent from receive");
+    assert_eq!(b.fw.counters().frames_received, n);
+    // The tick that received them sends none of their replies.
+    b.tick();
+    assert!(non_telemetry(&b.wire.received[before..]).is_empty());
+    for k in 0..n {
+        let seen = b.wire.received.len();
+        b.tick();
+        let replies = non_telemetry(&b.wire.received[seen..]);
+        assert_eq!(
+            replies,
+            vec![DeviceMessage::Pong {
+                seq: from + k,
+                nonce: k
+            }],
+            "tick {k} after the burst"
+        );
+    }
+    b.ticks(20);
+    let got = answers(&b.wire.received, from, n);
+    assert!(got.iter().all(|a| a.len() == 1), "{got:?}");
+    // Device frames still carry consecutive sequence numbers.
+    let seqs: Vec<u32> = b.wire.received.iter().map(|(s, _)| *s).collect();
+    assert!(seqs.windows(2).all(|w| w[1] == w[0] + 1), "{seqs:?}");
+    assert_eq!(b.fw.counters().telemetry_dropped, 0);
+}
+
+/// With the link's work spread, replies wait longer, so the `Nack(Busy)` bound is
+/// reached by a burst alone: the requests beyond it are refused, not carried out,
+/// and every request still gets exactly one answer, in order.
+#[test]
+fn spread_link_work_refuses_beyond_the_waiting_bound_and_answers_each_once() {
+    use hopbench_firmware::link::REPLIES_WAITING_MAX;
+    let mut b = Bench::spread();
+    b.configure(b.default_config());
+    let from = b.host_seq;
+    let mut burst = Vec::new();
+    for k in 0..REPLIES_WAITING_MAX as u32 {
+        burst.extend(encode_frame_vec(from + k, &HostMessage::Ping { nonce: k }).unwrap());
+    }
+    let spin_seq = from + REPLIES_WAITING_MAX as u32;
+    burst.extend(encode_frame_vec(spin_seq, &spin(100.0, 1000.0)).unwrap());
+    burst.extend(encode_frame_vec(spin_seq + 1, &HostMessage::GetStatus).unwrap());
+    b.fw.receive(&burst, &mut b.wire);
+    assert_eq!(b.fw.requests_refused(), 2);
+    assert_eq!(
+        b.fw.phase(),
+        Phase::Idle,
+        "a refused SpinUp was carried out"
+    );
+    b.ticks(2 * REPLIES_WAITING_MAX + 10);
+    let n = REPLIES_WAITING_MAX as u32 + 2;
+    let got = answers(&b.wire.received, from, n);
+    for (k, a) in got.iter().enumerate() {
+        let seq = from + k as u32;
+        let want = if (k as u32) < REPLIES_WAITING_MAX as u32 {
+            DeviceMessage::Pong {
+                seq,
+                nonce: k as u32,
+            }
+        } else {
+            DeviceMessage::Nack {
+                seq,
+                reason: NackReason::Busy,
+            }
+        };
+        assert_eq!(a, &vec![want], "request {k}");
+    }
+    // In the requests' order.
+    let order: Vec<u32> = b
+        .wire
+        .received
+        .iter()
+        .filter_map(|(_, m)| reply_seq(m))
+        .filter(|s| (from..from + n).contains(s))
+        .collect();
+    assert_eq!(order, (from..from + n).collect::<Vec<_>>());
+    assert_eq!(b.fw.messages_dropped(), 0);
+}
+
+/// With the link's work spread, an EmergencyStop still takes the outputs off at the
+/// next tick (the tick that runs after the bytes arrived), whatever waits; its Ack
+/// and Fault event follow on later ticks, in that order.
+#[test]
+fn spread_link_work_keeps_the_emergency_stop_at_the_next_tick() {
+    let mut b = Bench::spread();
+    b.configure(b.default_config());
+    b.send(spin(100.0, 2000.0));
+    b.run_until(Phase::Hold, 400);
+    assert!(b.plant.enabled);
+    let from = b.host_seq;
+    let mut burst = Vec::new();
+    for k in 0..4u32 {
+        burst.extend(encode_frame_vec(from + k, &HostMessage::Ping { nonce: k }).unwrap());
+    }
+    let stop_seq = from + 4;
+    burst.extend(encode_frame_vec(stop_seq, &HostMessage::EmergencyStop).unwrap());
+    b.host_seq = stop_seq + 1;
+    let before = b.wire.received.len();
+    b.fw.receive(&burst, &mut b.wire);
+    assert_eq!(b.fw.phase(), Phase::Fault);
+    b.tick();
+    assert!(
+        !b.plant.enabled && b.plant.volts == 0.0,
+        "outputs on after the tick: {} V",
+        b.plant.volts
+    );
+    b.ticks(20);
+    let after: Vec<DeviceMessage> = non_telemetry(&b.wire.received[before..]);
+    let ack = after
+        .iter()
+        .position(|m| *m == DeviceMessage::Ack { seq: stop_seq })
+        .expect("the EmergencyStop's Ack");
+    let fault = after
+        .iter()
+        .position(|m| {
+            matches!(m, DeviceMessage::Event(e) if matches!(e.kind, hopbench_protocol::EventKind::Fault { code: FaultCode::EmergencyStop, .. }))
+        })
+        .expect("its Fault event");
+    assert!(ack < fault, "{after:?}");
+    assert_eq!(
+        answers(&b.wire.received, from, 5)
+            .iter()
+            .filter(|a| a.len() == 1)
+            .count(),
+        5
+    );
 }

@@ -169,6 +169,9 @@ impl Transmit for Wire {
     }
 }
 
+/// Ticks [`Bench::send`] waits for a reply when the link's work is spread.
+pub const REPLY_TICKS_MAX: usize = 8;
+
 /// Firmware, plant and wire together; the host side sends frames with its own seq.
 pub struct Bench {
     pub fw: Firmware,
@@ -211,7 +214,16 @@ impl Bench {
         }
     }
 
-    /// Sends one host message and returns the device's reply to it.
+    /// A bench whose firmware spreads its link's work over ticks, as the board's does
+    /// (`Firmware::spread_link_work`).
+    pub fn spread() -> Self {
+        let mut b = Self::new();
+        b.fw.spread_link_work(true);
+        b
+    }
+
+    /// Sends one host message and returns the device's reply to it (ticking until it
+    /// is in, at most [`REPLY_TICKS_MAX`] ticks, when the link's work is spread).
     pub fn send(&mut self, msg: HostMessage) -> DeviceMessage {
         let seq = self.host_seq;
         self.host_seq += 1;
@@ -219,11 +231,17 @@ impl Bench {
         let before = self.wire.received.len();
         self.fw.receive(&frame, &mut self.wire);
         self.wire.drain();
-        self.wire.received[before..]
-            .iter()
-            .map(|(_, m)| m.clone())
-            .find(|m| reply_seq(m) == Some(seq))
-            .unwrap_or_else(|| panic!("no reply to {msg:?}"))
+        for _ in 0..=REPLY_TICKS_MAX {
+            if let Some(m) = self.wire.received[before..]
+                .iter()
+                .map(|(_, m)| m)
+                .find(|m| reply_seq(m) == Some(seq))
+            {
+                return m.clone();
+            }
+            self.tick();
+        }
+        panic!("no reply to {msg:?}")
     }
 
     pub fn configure(&mut self, config: Config) {
