@@ -22,7 +22,7 @@ use hopbench_protocol::{
     Brake, EventKind, NackReason, OpenLoop, Phase, SpinUp, OPEN_LOOP_MAX_MS, OPEN_LOOP_MAX_V,
 };
 
-use crate::soft_f32::{add, le, lt, sub};
+use crate::soft_f32::{add, le, lt, mul, sub};
 
 /// Most events one tick or one command can produce.
 pub const EVENTS_MAX: usize = 8;
@@ -78,7 +78,9 @@ pub struct Profile {
 }
 
 fn finite_positive(x: f32) -> bool {
-    x.is_finite() && x > 0.0
+    // In integer compares (each float comparison is a call on the M0): positive and
+    // below infinity, which also excludes NaN.
+    lt(0.0, x) && lt(x, f32::INFINITY)
 }
 
 /// Checks a spin-up request: `BadParameter` for a non-finite or non-positive target,
@@ -91,7 +93,7 @@ pub fn validate_spin_up(s: &SpinUp, max_speed: f32, trip_speed: f32) -> Result<(
     {
         return Err(NackReason::BadParameter);
     }
-    if s.target_rad_s > max_speed || s.target_rad_s >= TARGET_TRIP_MARGIN * trip_speed {
+    if lt(max_speed, s.target_rad_s) || le(mul(TARGET_TRIP_MARGIN, trip_speed), s.target_rad_s) {
         return Err(NackReason::OutOfLimits);
     }
     Ok(())
@@ -155,8 +157,16 @@ impl Profile {
     /// Idle -> SpinUp (the caller checked phase and parameters).
     pub fn start_spin_up(&mut self, s: &SpinUp, speed: f32, ts_s: f32, events: &mut Events) {
         self.target = s.target_rad_s;
-        self.reference = speed.clamp(0.0, s.target_rad_s);
-        self.ramp_per_tick = s.ramp_rad_s2 * ts_s;
+        // `speed.clamp(0.0, target)` (the target is positive: validated) in integer
+        // compares; a NaN speed stays NaN, as with clamp.
+        self.reference = if lt(speed, 0.0) {
+            0.0
+        } else if lt(s.target_rad_s, speed) {
+            s.target_rad_s
+        } else {
+            speed
+        };
+        self.ramp_per_tick = mul(s.ramp_rad_s2, ts_s);
         self.tolerance = s.settle_tolerance_rad_s;
         let ticks = libm::ceilf(s.hold_ms as f32 * 1e-3 / ts_s);
         self.hold_ticks = ticks.clamp(0.0, u32::MAX as f32) as u32;
