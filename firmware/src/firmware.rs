@@ -182,6 +182,11 @@ impl Firmware {
         }
         // Samples taken before the events go first.
         self.link.close_batch(tx);
+        self.queue_events(events);
+    }
+
+    /// Queues `events`, stamped with this tick.
+    fn queue_events(&mut self, events: &Events) {
         let (time_us, index) = (self.time_us(), self.index());
         for &kind in events {
             self.link.queue(Outgoing::Event(Event {
@@ -231,18 +236,22 @@ impl Firmware {
                     let mut events = Events::new();
                     let reply = self.dispatch(frame.seq, frame.message, &mut events);
                     if spread {
-                        // The samples before the events go first; before a reply
-                        // alone the batch may stay open.
+                        // The samples before the events go first (the batch closes
+                        // at the next tick, before anything queued now is sent);
+                        // before a reply alone the batch may stay open.
                         if events.is_empty() {
+                            self.link.settle_deferred(tx);
                             self.link.flush_telemetry_when_clear(tx);
                         } else {
-                            self.link.close_batch(tx);
+                            self.link.defer_close(tx);
                         }
+                        self.link.queue(reply);
+                        self.queue_events(&events);
                     } else {
                         self.link.flush_telemetry(tx);
+                        self.link.queue(reply);
+                        self.emit(&events, tx);
                     }
-                    self.link.queue(reply);
-                    self.emit(&events, tx);
                     input = rest;
                 }
                 FeedResult::Error { error, rest } => {
@@ -405,6 +414,8 @@ impl Firmware {
             motor.set_voltage(0.0);
             motor.set_enabled(false);
         }
+        // The outputs are written: the link's work follows.
+        self.link.begin_tick(tx);
         self.emit(&events, tx);
         if self.link.spreads_work() {
             self.link.flush_one(tx);

@@ -147,6 +147,13 @@ pub struct Link {
     /// batch took its first sample: they go before it (it may overtake the later
     /// ones, queued after its samples were taken).
     ahead: usize,
+    /// The open batch is to be closed before the next tick's link work: a request
+    /// carried out this tick had events, which must follow the batch's samples
+    /// ([`Link::defer_close`]).
+    close_due: bool,
+    /// The sample taken on the tick whose batch close was deferred: it follows the
+    /// request's events, so it waits for the batch before them to close.
+    held: Option<(Sample, u16)>,
 }
 
 impl Default for Link {
@@ -173,6 +180,8 @@ impl Link {
             spread: false,
             busy_this_tick: false,
             ahead: 0,
+            close_due: false,
+            held: None,
         }
     }
 
@@ -195,6 +204,38 @@ impl Link {
     /// when the work is spread).
     pub fn note_request(&mut self) {
         self.busy_this_tick = true;
+    }
+
+    /// Defers closing the open batch to the next tick (when the work is spread): a
+    /// request carried out now had events, and the samples before them go first;
+    /// this tick's sample waits for that close. Closes it now otherwise, or when a
+    /// close is already deferred.
+    pub fn defer_close(&mut self, tx: &mut impl Transmit) {
+        self.settle_deferred(tx);
+        if self.spread && !self.batch.is_empty() {
+            self.close_due = true;
+        } else {
+            self.close_batch(tx);
+        }
+    }
+
+    /// Carries out a deferred close ([`Link::defer_close`]) and pushes the sample
+    /// that waited for it; nothing when none is due.
+    pub fn settle_deferred(&mut self, tx: &mut impl Transmit) {
+        if !self.close_due {
+            return;
+        }
+        self.close_batch(tx);
+        if let Some((sample, decimation)) = self.held.take() {
+            self.push_sample(sample, decimation, tx);
+        }
+    }
+
+    /// Starts the tick's link work: a close deferred by an earlier tick happens now.
+    pub fn begin_tick(&mut self, tx: &mut impl Transmit) {
+        if self.close_due && !self.busy_this_tick {
+            self.settle_deferred(tx);
+        }
     }
 
     /// Ends the tick's link work: the next tick may send a frame again.
@@ -376,6 +417,7 @@ impl Link {
             while self.ahead > 0 && self.send_next(tx) {}
         }
         self.flush_telemetry(tx);
+        self.close_due = false;
     }
 
     /// Sends the telemetry batch now (or drops and counts it; see the module docs).
@@ -406,6 +448,14 @@ impl Link {
     /// Adds one sample to the batch, sending the batch when due. `decimation` is the
     /// tick distance to the next sample.
     pub fn push_sample(&mut self, sample: Sample, decimation: u16, tx: &mut impl Transmit) {
+        if self.close_due {
+            if self.held.is_none() {
+                // After the deferred close (see `defer_close`).
+                self.held = Some((sample, decimation));
+                return;
+            }
+            self.settle_deferred(tx);
+        }
         // The sequence number the batch will most likely carry: the waiting replies
         // and events go first (a batch sent with another one costs more to close).
         let next_seq = self.tx_seq.wrapping_add(self.pending.len() as u32);
