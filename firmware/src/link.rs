@@ -15,6 +15,11 @@
 //! is dropped and its samples are counted in `telemetry_dropped`: the control loop
 //! never waits for the link. Every frame sent carries the next device sequence number.
 //!
+//! A device whose tick has a time budget spreads this work over ticks
+//! ([`Link::spread_work`]): replies and events then go out one frame a tick, from the
+//! tick after the request, and a batch due behind them waits (until full) instead of
+//! being dropped; it goes after what waited before its first sample.
+//!
 //! The batch is encoded as its samples are taken ([`TelemetryFrame`]: postcard, CRC
 //! and COBS of each sample when it is pushed), so the tick that sends a batch only
 //! closes its frame: the control tick's cost stays bounded whatever the batch size.
