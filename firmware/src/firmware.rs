@@ -34,6 +34,19 @@ pub struct Firmware {
     until_sample: u16,
 }
 
+/// Ticks from the tick after `ticks` to the next one whose number is a multiple of
+/// `decimation` (0 taken as 1). In 32 bits while the tick count fits them (24 days at
+/// 2 kHz): a 64-bit remainder costs the M0 about 300 instructions, a 32-bit one a
+/// fraction of that.
+fn ticks_to_multiple(ticks: u64, decimation: u16) -> u16 {
+    let d = u32::from(decimation.max(1));
+    let r = match u32::try_from(ticks) {
+        Ok(t) => t % d,
+        Err(_) => (ticks % u64::from(d)) as u32,
+    };
+    ((d - r) % d) as u16
+}
+
 fn truncated(s: &str) -> String<VERSION_STR_MAX> {
     let mut out = String::new();
     for ch in s.chars() {
@@ -161,8 +174,7 @@ impl Firmware {
     /// Ticks from the next tick to the next one whose number is a multiple of the
     /// decimation in force.
     fn ticks_to_next_sample(&self) -> u16 {
-        let decimation = u64::from(self.ctx.config.telemetry_decimation.max(1));
-        ((decimation - self.ticks % decimation) % decimation) as u16
+        ticks_to_multiple(self.ticks, self.ctx.config.telemetry_decimation)
     }
 
     fn status(&self, seq: u32) -> Status {
@@ -443,5 +455,37 @@ impl Firmware {
         self.time_us = self
             .time_us
             .wrapping_add(u64::from(self.params.sample_time_us));
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::ticks_to_multiple;
+
+    /// The 32-bit path and the 64-bit one give the 64-bit formula's countdown, on both
+    /// sides of 2^32 ticks and for every kind of decimation.
+    #[test]
+    fn ticks_to_the_next_multiple_match_the_64_bit_remainder() {
+        let edge = 1u64 << 32;
+        let ticks = [
+            0,
+            1,
+            2,
+            99,
+            1000,
+            edge - 3,
+            edge - 1,
+            edge,
+            edge + 1,
+            edge + 7,
+            u64::MAX,
+        ];
+        for t in ticks {
+            for d in [0u16, 1, 2, 3, 10, 7919, u16::MAX] {
+                let dd = u64::from(d.max(1));
+                let want = ((dd - t % dd) % dd) as u16;
+                assert_eq!(ticks_to_multiple(t, d), want, "tick {t}, decimation {d}");
+            }
+        }
     }
 }

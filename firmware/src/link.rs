@@ -26,11 +26,13 @@
 
 use heapless::Deque;
 use hopbench_protocol::{
-    encode_frame, DeviceMessage, Event, FrameError, HelloAck, LinkCounters, NackReason, Sample,
+    encode_frame_with, Event, EventKind, FrameError, HelloAck, LinkCounters, NackReason, Sample,
     SeqTracker, Status, TelemetryFrame, MAX_FRAME_LEN,
 };
 
-use serde::ser::{Serialize, SerializeStructVariant, Serializer};
+// The messages the replies stand for (docs and tests; nothing builds one).
+#[cfg(any(test, doc))]
+use hopbench_protocol::DeviceMessage;
 
 use crate::hardware::Transmit;
 use crate::profile::EVENTS_MAX;
@@ -76,40 +78,160 @@ pub enum Outgoing {
     Event(Event),
 }
 
-/// An [`Outgoing`] serialized as the [`DeviceMessage`] it stands for, without building
-/// that: a `DeviceMessage` has room for a telemetry batch, and making one per reply
-/// copied hundreds of bytes on the M0. The bytes are those of the `DeviceMessage`
-/// (postcard writes a variant as its index, then its fields; the tests compare).
-struct AsMessage<'a>(&'a Outgoing);
+/// Postcard's bytes written field by field into a buffer, without serde's generic
+/// path (a reply's encode through it cost the M0 about a thousand instructions more).
+struct Postcard<'a> {
+    out: &'a mut [u8],
+    n: usize,
+}
 
-/// `DeviceMessage`'s name for serde.
-const DEVICE_MESSAGE: &str = "DeviceMessage";
+impl Postcard<'_> {
+    fn byte(&mut self, b: u8) -> Option<()> {
+        *self.out.get_mut(self.n)? = b;
+        self.n += 1;
+        Some(())
+    }
 
-impl Serialize for AsMessage<'_> {
-    fn serialize<S: Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
-        match self.0 {
-            Outgoing::HelloAck(h) => s.serialize_newtype_variant(DEVICE_MESSAGE, 0, "HelloAck", h),
-            Outgoing::Pong(seq, nonce) => {
-                let mut v = s.serialize_struct_variant(DEVICE_MESSAGE, 1, "Pong", 2)?;
-                v.serialize_field("seq", seq)?;
-                v.serialize_field("nonce", nonce)?;
-                v.end()
+    fn bytes(&mut self, b: &[u8]) -> Option<()> {
+        self.out
+            .get_mut(self.n..self.n + b.len())?
+            .copy_from_slice(b);
+        self.n += b.len();
+        Some(())
+    }
+
+    /// An unsigned integer as postcard's varint: 7 bits a byte, least significant first.
+    fn varint(&mut self, v: u32) -> Option<()> {
+        let mut v = v;
+        while v >= 0x80 {
+            self.byte((v as u8) | 0x80)?;
+            v >>= 7;
+        }
+        self.byte(v as u8)
+    }
+
+    fn varint64(&mut self, v: u64) -> Option<()> {
+        match u32::try_from(v) {
+            // In 32 bits (a u64 shift is several instructions on a 32-bit core).
+            Ok(v) => self.varint(v),
+            Err(_) => {
+                let mut v = v;
+                while v >= 0x80 {
+                    self.byte((v as u8) | 0x80)?;
+                    v >>= 7;
+                }
+                self.byte(v as u8)
             }
-            Outgoing::Ack(seq) => {
-                let mut v = s.serialize_struct_variant(DEVICE_MESSAGE, 2, "Ack", 1)?;
-                v.serialize_field("seq", seq)?;
-                v.end()
-            }
-            Outgoing::Nack(seq, reason) => {
-                let mut v = s.serialize_struct_variant(DEVICE_MESSAGE, 3, "Nack", 2)?;
-                v.serialize_field("seq", seq)?;
-                v.serialize_field("reason", reason)?;
-                v.end()
-            }
-            Outgoing::Event(e) => s.serialize_newtype_variant(DEVICE_MESSAGE, 5, "Event", e),
-            Outgoing::Status(st) => s.serialize_newtype_variant(DEVICE_MESSAGE, 6, "Status", st),
         }
     }
+
+    fn f32(&mut self, x: f32) -> Option<()> {
+        self.bytes(&x.to_le_bytes())
+    }
+
+    /// A string: its length as a varint, then its bytes.
+    fn str(&mut self, s: &str) -> Option<()> {
+        self.varint(s.len() as u32)?;
+        self.bytes(s.as_bytes())
+    }
+}
+
+/// Variant indices of [`DeviceMessage`] in postcard (declaration order).
+const HELLO_ACK_TAG: u8 = 0;
+const PONG_TAG: u8 = 1;
+const ACK_TAG: u8 = 2;
+const NACK_TAG: u8 = 3;
+const EVENT_TAG: u8 = 5;
+const STATUS_TAG: u8 = 6;
+
+/// Writes `message` as the postcard bytes of the [`DeviceMessage`] it stands for (a
+/// variant's index, then its fields in order; the tests compare with postcard's), into
+/// `out`; returns the length, or `None` if it does not fit.
+fn outgoing_postcard(message: &Outgoing, out: &mut [u8]) -> Option<usize> {
+    let mut w = Postcard { out, n: 0 };
+    match message {
+        Outgoing::HelloAck(h) => {
+            w.byte(HELLO_ACK_TAG)?;
+            w.varint(h.seq)?;
+            w.varint(u32::from(h.protocol_version))?;
+            w.varint(h.schema_fingerprint)?;
+            w.str(&h.firmware_version)?;
+            w.str(&h.build_id)?;
+            w.bytes(&h.device_id)?;
+            w.varint(h.sample_time_us)?;
+            let l = &h.limits;
+            for x in [
+                l.supply_voltage_v,
+                l.supply_current_a,
+                l.max_speed_rad_s,
+                l.max_current_a,
+            ] {
+                w.f32(x)?;
+            }
+        }
+        Outgoing::Pong(seq, nonce) => {
+            w.byte(PONG_TAG)?;
+            w.varint(*seq)?;
+            w.varint(*nonce)?;
+        }
+        Outgoing::Ack(seq) => {
+            w.byte(ACK_TAG)?;
+            w.varint(*seq)?;
+        }
+        Outgoing::Nack(seq, reason) => {
+            w.byte(NACK_TAG)?;
+            w.varint(*seq)?;
+            w.byte(*reason as u8)?;
+        }
+        Outgoing::Event(e) => {
+            w.byte(EVENT_TAG)?;
+            w.varint64(e.time_us)?;
+            w.varint(e.index)?;
+            match e.kind {
+                EventKind::PhaseChange { from, to } => {
+                    w.byte(0)?;
+                    w.byte(from as u8)?;
+                    w.byte(to as u8)?;
+                }
+                EventKind::Fault { code, value } => {
+                    w.byte(1)?;
+                    w.byte(code as u8)?;
+                    w.f32(value)?;
+                }
+                EventKind::Settled { speed_rad_s } => {
+                    w.byte(2)?;
+                    w.f32(speed_rad_s)?;
+                }
+                EventKind::WatchdogExpired => w.byte(3)?,
+                EventKind::FaultCleared => w.byte(4)?,
+            }
+        }
+        Outgoing::Status(st) => {
+            w.byte(STATUS_TAG)?;
+            w.varint(st.seq)?;
+            w.byte(st.phase as u8)?;
+            w.varint(u32::from(st.latched_faults))?;
+            w.byte(u8::from(st.configured))?;
+            w.varint64(st.time_us)?;
+            let c = &st.link;
+            for v in [
+                c.frames_received,
+                c.bad_crc,
+                c.bad_cobs,
+                c.undecodable,
+                c.oversize,
+                c.wrong_version,
+                c.sequence_gaps,
+                c.frames_sent,
+                c.telemetry_dropped,
+                c.tick_overruns,
+                c.longest_tick_us,
+            ] {
+                w.varint(v)?;
+            }
+        }
+    }
+    Some(w.n)
 }
 
 impl Outgoing {
@@ -336,8 +458,11 @@ impl Link {
         }
     }
 
-    fn send(&mut self, message: &DeviceMessage, tx: &mut impl Transmit) -> Result<(), ()> {
-        let n = encode_frame(self.tx_seq, message, &mut self.scratch).map_err(|_| ())?;
+    fn send(&mut self, message: &Outgoing, tx: &mut impl Transmit) -> Result<(), ()> {
+        let n = encode_frame_with(self.tx_seq, &mut self.scratch, |room| {
+            outgoing_postcard(message, room)
+        })
+        .map_err(|_| ())?;
         let frame = self.scratch.get(..n).ok_or(())?;
         transmit(frame, tx, &mut self.tx_seq, &mut self.counters)
     }
@@ -360,7 +485,9 @@ impl Link {
     /// Sends one waiting frame (see [`Link::flush_pending`]); true if one went out.
     fn send_next(&mut self, tx: &mut impl Transmit) -> bool {
         if let Some(next) = self.pending.front() {
-            let Ok(n) = encode_frame(self.tx_seq, &AsMessage(next), &mut self.scratch) else {
+            let Ok(n) = encode_frame_with(self.tx_seq, &mut self.scratch, |room| {
+                outgoing_postcard(next, room)
+            }) else {
                 return false;
             };
             let Some(frame) = self.scratch.get(..n) else {
@@ -381,10 +508,7 @@ impl Link {
         };
         let mut sent = false;
         if run.hole != Some(run.next) {
-            let nack = DeviceMessage::Nack {
-                seq: run.next,
-                reason: NackReason::Busy,
-            };
+            let nack = Outgoing::Nack(run.next, NackReason::Busy);
             if self.send(&nack, tx).is_err() {
                 return false;
             }
@@ -603,11 +727,80 @@ mod tests {
                 },
             }),
         ];
+        let mut all = all.to_vec();
+        let reasons = [
+            NackReason::InvalidInState,
+            NackReason::OutOfLimits,
+            NackReason::BadParameter,
+            NackReason::Faulted,
+            NackReason::NotConfigured,
+            NackReason::VersionMismatch,
+            NackReason::Undecodable,
+            NackReason::Busy,
+        ];
+        all.extend(reasons.iter().map(|&r| Outgoing::Nack(u32::MAX - 1, r)));
+        let event = |kind| {
+            Outgoing::Event(Event {
+                time_us: u64::MAX,
+                index: 1 << 31,
+                kind,
+            })
+        };
+        for &from in &Phase::ALL {
+            for &to in &Phase::ALL {
+                all.push(event(EventKind::PhaseChange { from, to }));
+            }
+            all.push(Outgoing::Status(Status {
+                seq: u32::MAX,
+                phase: from,
+                latched_faults: u16::MAX,
+                configured: false,
+                time_us: u64::MAX,
+                link: LinkCounters {
+                    frames_received: u32::MAX,
+                    bad_crc: 1,
+                    bad_cobs: 127,
+                    undecodable: 128,
+                    oversize: 16_383,
+                    wrong_version: 16_384,
+                    sequence_gaps: 1 << 21,
+                    frames_sent: 1 << 28,
+                    telemetry_dropped: 3,
+                    tick_overruns: 4,
+                    longest_tick_us: 501,
+                },
+            }));
+        }
+        for &code in &FaultCode::ALL {
+            all.push(event(EventKind::Fault { code, value: -0.0 }));
+        }
+        all.push(event(EventKind::Settled {
+            speed_rad_s: f32::NAN,
+        }));
+        all.push(event(EventKind::WatchdogExpired));
+        all.push(event(EventKind::FaultCleared));
+        let long = "v".repeat(hopbench_protocol::VERSION_STR_MAX);
+        all.push(Outgoing::HelloAck(HelloAck {
+            seq: u32::MAX,
+            protocol_version: u16::MAX,
+            schema_fingerprint: 0,
+            firmware_version: heapless::String::try_from(long.as_str()).unwrap(),
+            build_id: heapless::String::new(),
+            device_id: [0; 16],
+            sample_time_us: u32::MAX,
+            limits: Limits {
+                supply_voltage_v: f32::INFINITY,
+                supply_current_a: -1.5,
+                max_speed_rad_s: 0.0,
+                max_current_a: 1e-30,
+            },
+        }));
         for (k, o) in all.iter().enumerate() {
             let seq = 1000 * k as u32;
             let want = encode_frame_vec(seq, &o.clone().into_message()).unwrap();
-            let got = encode_frame_vec(seq, &AsMessage(o)).unwrap();
-            assert_eq!(got, want, "{o:?}");
+            let mut out = [0u8; MAX_FRAME_LEN];
+            let n = encode_frame_with(seq, &mut out, |room| outgoing_postcard(o, room)).unwrap();
+            assert_eq!(&out[..n], &want[..], "{o:?}");
         }
     }
 

@@ -134,6 +134,45 @@ pub fn encode_frame<M: Serialize>(
     Ok(n + 1)
 }
 
+/// Encodes a frame whose message's postcard bytes `body` writes, with sequence number
+/// `seq`, into `out` (as [`encode_frame`]: COBS and the trailing `0x00` included) and
+/// returns its length. `body` gets the room left for the message and returns the
+/// length it wrote, or `None` if it did not fit; the frame is then
+/// [`EncodeError::TooLong`] when `out` held a frame of the longest size, else
+/// [`EncodeError::BufferTooSmall`]. For a device that writes its few messages field by
+/// field instead of through serde's generic path (the same bytes, its tests compare).
+pub fn encode_frame_with(
+    seq: u32,
+    out: &mut [u8],
+    body: impl FnOnce(&mut [u8]) -> Option<usize>,
+) -> Result<usize, EncodeError> {
+    let end = out.len().min(IN_PLACE_AT + MAX_RAW_LEN);
+    let too_short = if end == IN_PLACE_AT + MAX_RAW_LEN {
+        EncodeError::TooLong
+    } else {
+        EncodeError::BufferTooSmall
+    };
+    let room = out
+        .get_mut(IN_PLACE_AT + 1..end.saturating_sub(CRC_LEN))
+        .ok_or(too_short)?;
+    let seq_len = crate::stream::varint32_into(seq, room).ok_or(too_short)?;
+    let msg_len = room
+        .get_mut(seq_len..)
+        .and_then(body)
+        .filter(|&n| seq_len + n <= room.len())
+        .ok_or(too_short)?;
+    let body_len = seq_len + msg_len;
+    out[IN_PLACE_AT] = PROTOCOL_VERSION;
+    let crc_at = IN_PLACE_AT + 1 + body_len;
+    let crc = crc_of(&out[IN_PLACE_AT..crc_at]);
+    out[crc_at..crc_at + CRC_LEN].copy_from_slice(&crc.to_le_bytes());
+    let raw_len = 1 + body_len + CRC_LEN;
+    let n = cobs_in_place(out, IN_PLACE_AT, raw_len)?;
+    let delim = out.get_mut(n).ok_or(EncodeError::BufferTooSmall)?;
+    *delim = 0;
+    Ok(n + 1)
+}
+
 /// Whether `(seq, message)` fits a raw frame (only asked when `out` was too short to
 /// tell).
 fn fits_raw<M: Serialize>(seq: u32, message: &M) -> bool {
@@ -246,6 +285,48 @@ mod tests {
         assert_eq!(
             decode_raw::<u8>(&[7, 0, 0]),
             Err(FrameError::WrongVersion { got: 7 })
+        );
+    }
+
+    /// A body written by hand gives encode_frame's frame of the same bytes, and a body
+    /// that does not fit is TooLong into a full-size buffer, BufferTooSmall into a
+    /// shorter one.
+    #[test]
+    fn encode_frame_with_is_encode_frame_of_the_same_bytes() {
+        for len in [0usize, 1, 7, 100, 250, 251, 260, 300] {
+            let m: std::vec::Vec<u8> = (0..len).map(|i| (i % 7) as u8 * 40).collect();
+            // postcard writes a byte slice as its varint length and its bytes.
+            let mut pc = std::vec::Vec::new();
+            pc.extend(postcard::to_stdvec(&m.as_slice()).unwrap());
+            for seq in [0u32, 127, 128, 300, u32::MAX] {
+                let mut want = [0u8; MAX_FRAME_LEN];
+                let expected = encode_frame(seq, &m.as_slice(), &mut want);
+                let mut got = [0u8; MAX_FRAME_LEN];
+                let n = encode_frame_with(seq, &mut got, |room| {
+                    let dst = room.get_mut(..pc.len())?;
+                    dst.copy_from_slice(&pc);
+                    Some(pc.len())
+                });
+                match expected {
+                    Ok(k) => assert_eq!(&got[..n.unwrap()], &want[..k], "length {len}"),
+                    Err(e) => assert_eq!(n, Err(e), "length {len}"),
+                }
+            }
+        }
+        let mut out = [0u8; MAX_FRAME_LEN];
+        assert_eq!(
+            encode_frame_with(1, &mut out, |_| None),
+            Err(EncodeError::TooLong)
+        );
+        let mut short = [0u8; 10];
+        assert_eq!(
+            encode_frame_with(1, &mut short, |_| None),
+            Err(EncodeError::BufferTooSmall)
+        );
+        // A body claiming more than its room is refused, not sliced past it.
+        assert_eq!(
+            encode_frame_with(1, &mut short, |room| Some(room.len() + 1)),
+            Err(EncodeError::BufferTooSmall)
         );
     }
 

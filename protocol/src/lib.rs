@@ -23,7 +23,8 @@ pub use counters::{LinkCounters, SeqTracker};
 pub use decoder::{Decoded, Decoder, FeedResult};
 pub use fingerprint::SCHEMA_FINGERPRINT;
 pub use frame::{
-    decode_raw, encode_frame, EncodeError, FrameError, MAX_FRAME_LEN, PROTOCOL_VERSION,
+    decode_raw, encode_frame, encode_frame_with, EncodeError, FrameError, MAX_FRAME_LEN,
+    PROTOCOL_VERSION,
 };
 pub use message::*;
 pub use stream::{CobsWriter, TelemetryFrame};

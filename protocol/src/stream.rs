@@ -543,6 +543,14 @@ fn varint32(mut v: u32, out: &mut [u8], mut at: usize) -> usize {
     at + 1
 }
 
+/// `v` as a postcard varint at the front of `out`, if it fits; returns its length.
+pub(crate) fn varint32_into(v: u32, out: &mut [u8]) -> Option<usize> {
+    let mut tmp = [0u8; 5];
+    let n = varint32(v, &mut tmp, 0);
+    out.get_mut(..n)?.copy_from_slice(&tmp[..n]);
+    Some(n)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
