@@ -44,7 +44,11 @@ fn ticks_to_multiple(ticks: u64, decimation: u16) -> u16 {
         Ok(t) => t % d,
         Err(_) => (ticks % u64::from(d)) as u32,
     };
-    ((d - r) % d) as u16
+    if r == 0 {
+        0
+    } else {
+        (d - r) as u16
+    }
 }
 
 fn truncated(s: &str) -> String<VERSION_STR_MAX> {
