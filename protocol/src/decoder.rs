@@ -162,23 +162,21 @@ fn cobs_decode_in_place(buf: &mut [u8]) -> Option<usize> {
     }
     let (mut src, mut dst) = (0usize, 0usize);
     while src < end {
+        // `buf` holds no zero: every code is at least 1.
         let code = usize::from(buf[src]);
-        if src + code > end && code != 1 {
+        let next = src + code;
+        if next > end {
             return None;
         }
         src += 1;
-        let run = code.saturating_sub(1);
         // A byte loop: runs are short, and a call to memmove costs more than it.
-        // Forwards: the output is behind the input.
-        let window = &mut buf[dst..src + run];
-        let ahead = src - dst;
-        let mut k = 0;
-        while k < run {
-            window[k] = window[k + ahead];
-            k += 1;
+        // Forwards: the output is behind the input; `src < next <= end` needs no
+        // check, `dst < src` one.
+        while src < next {
+            buf[dst] = buf[src];
+            dst += 1;
+            src += 1;
         }
-        src += run;
-        dst += run;
         if code != 0xFF && src < end {
             buf[dst] = 0;
             dst += 1;
