@@ -62,6 +62,10 @@ pub struct SafetyLimits {
     supply_ticks: u32,
     stall_ticks: u32,
     stall_speed: f32,
+    /// The stall check's voltage threshold, [`STALL_VOLTAGE_FRACTION`] of the supply
+    /// (the limits' `supply_voltage_v`): a product taken once, not on every tick at
+    /// rest.
+    stall_voltage_v: f32,
     /// `-stall_speed`: the reverse-motion check compares with it directly.
     reverse_speed: f32,
     reverse_ticks: u32,
@@ -86,6 +90,7 @@ impl SafetyLimits {
             supply_ticks: ticks(SUPPLY_WINDOW_S),
             stall_ticks: ticks(STALL_WINDOW_S),
             stall_speed,
+            stall_voltage_v: mul(STALL_VOLTAGE_FRACTION, limits.supply_voltage_v),
             reverse_speed: -stall_speed,
             reverse_ticks: ticks(REVERSE_WINDOW_S),
         }
@@ -102,7 +107,9 @@ pub struct SafetyMonitor {
 
 impl SafetyMonitor {
     /// Runs every check in the order of the module docs; the first that trips is
-    /// returned with the offending value (rad/s, A, counts or V).
+    /// returned with the offending value (rad/s, A, counts or V). The supply check
+    /// reads `limits`; the stall's voltage threshold is `fixed`'s, taken from the
+    /// limits it was made with (the same ones on the device).
     pub fn check(
         &mut self,
         input: &SafetyInputs,
@@ -140,10 +147,7 @@ impl SafetyMonitor {
         }
         // Not moving under a large voltage; the voltage's threshold only when not moving.
         if lt(input.speed_rad_s.abs(), fixed.stall_speed)
-            && le(
-                mul(STALL_VOLTAGE_FRACTION, limits.supply_voltage_v),
-                input.applied_v.abs(),
-            )
+            && le(fixed.stall_voltage_v, input.applied_v.abs())
         {
             self.stalled = self.stalled.saturating_add(1);
         } else {
