@@ -350,6 +350,11 @@ pub struct TelemetryFrame {
     first_index: u32,
     /// Sequence number assumed at the first sample.
     assumed_seq: u32,
+    /// The prefix written for it (right-aligned), where it starts, and the CRC
+    /// register over it alone: the close compares and corrects against them.
+    assumed: [u8; PREFIX_MAX],
+    assumed_start: usize,
+    assumed_reg: u32,
     /// CRC register after the fingerprint, the assumed prefix and the samples.
     reg: u32,
     cobs: CobsWriter,
@@ -371,6 +376,9 @@ impl TelemetryFrame {
             samples: 0,
             first_index: 0,
             assumed_seq: 0,
+            assumed: [0; PREFIX_MAX],
+            assumed_start: PREFIX_MAX,
+            assumed_reg: SEEDED,
             reg: SEEDED,
             cobs: CobsWriter::new(),
         }
@@ -437,6 +445,9 @@ impl TelemetryFrame {
         self.raw_end = PREFIX_MAX;
         self.assumed_seq = seq;
         self.reg = crc_update(SEEDED, &p[start..]);
+        self.assumed = p;
+        self.assumed_start = start;
+        self.assumed_reg = self.reg;
         self.cobs = CobsWriter::new();
         // The prefix is at most 8 bytes: it always fits.
         let _ = self.cobs.write(&mut self.out, &p[start..]);
@@ -452,14 +463,12 @@ impl TelemetryFrame {
         let count = self.samples;
         self.samples = 0;
         let body = self.raw_end - PREFIX_MAX;
-        let mut assumed = [0u8; PREFIX_MAX];
-        let a_start = prefix(self.assumed_seq, TELEMETRY_BATCH_MAX as u8, &mut assumed);
+        let a_start = self.assumed_start;
         let mut actual = [0u8; PREFIX_MAX];
         let start = prefix(seq, count, &mut actual);
         let mut reg = self.reg;
-        if actual != assumed {
-            let delta =
-                crc_update(SEEDED, &actual[start..]) ^ crc_update(SEEDED, &assumed[a_start..]);
+        if actual != self.assumed {
+            let delta = crc_update(SEEDED, &actual[start..]) ^ self.assumed_reg;
             reg ^= crc_zeros(delta, body);
         }
         // The COBS output holds raw byte i at 1 + i for the first 254 bytes, except
