@@ -12,7 +12,7 @@ use crate::link::{Link, Outgoing};
 use crate::params::{validate_config, DeviceParams};
 use crate::profile::{validate_brake, validate_open_loop, validate_spin_up, Events};
 use crate::safety::SafetyLimits;
-use crate::step::{control_in_place, Core, Inputs, StepContext};
+use crate::step::{control_into, Core, Inputs, StepContext};
 use crate::tick_timing::{TickClock, TickMonitor, TickTiming};
 use crate::watchdog::Watchdog;
 
@@ -32,6 +32,23 @@ pub struct Firmware {
     /// Ticks until the next telemetry sample (taken on the ticks whose number is a
     /// multiple of the decimation): a countdown, so the tick needs no 64-bit division.
     until_sample: u16,
+}
+
+/// Ticks from the tick after `ticks` to the next one whose number is a multiple of
+/// `decimation` (0 taken as 1). In 32 bits while the tick count fits them (24 days at
+/// 2 kHz): a 64-bit remainder costs the M0 about 300 instructions, a 32-bit one a
+/// fraction of that.
+fn ticks_to_multiple(ticks: u64, decimation: u16) -> u16 {
+    let d = u32::from(decimation.max(1));
+    let r = match u32::try_from(ticks) {
+        Ok(t) => t % d,
+        Err(_) => (ticks % u64::from(d)) as u32,
+    };
+    if r == 0 {
+        0
+    } else {
+        (d - r) as u16
+    }
 }
 
 fn truncated(s: &str) -> String<VERSION_STR_MAX> {
@@ -161,8 +178,7 @@ impl Firmware {
     /// Ticks from the next tick to the next one whose number is a multiple of the
     /// decimation in force.
     fn ticks_to_next_sample(&self) -> u16 {
-        let decimation = u64::from(self.ctx.config.telemetry_decimation.max(1));
-        ((decimation - self.ticks % decimation) % decimation) as u16
+        ticks_to_multiple(self.ticks, self.ctx.config.telemetry_decimation)
     }
 
     fn status(&self, seq: u32) -> Status {
@@ -181,7 +197,12 @@ impl Firmware {
             return;
         }
         // Samples taken before the events go first.
-        self.link.flush_telemetry(tx);
+        self.link.close_batch(tx);
+        self.queue_events(events);
+    }
+
+    /// Queues `events`, stamped with this tick.
+    fn queue_events(&mut self, events: &Events) {
         let (time_us, index) = (self.time_us(), self.index());
         for &kind in events {
             self.link.queue(Outgoing::Event(Event {
@@ -192,11 +213,23 @@ impl Firmware {
         }
     }
 
+    /// Spreads the link's work over ticks (see [`Link::spread_work`]), for a device
+    /// whose tick has a time budget (the board): requests are still carried out as
+    /// they arrive, but their replies and the events go out one frame per tick, from
+    /// the tick after, in the same order. Off by default: every reply goes out from
+    /// [`Firmware::receive`] itself.
+    pub fn spread_link_work(&mut self, on: bool) {
+        self.link.spread_work(on);
+    }
+
     /// Feed bytes received from the host (any chunking). Decodes frames, dispatches
-    /// commands, answers each request (Ack/Nack/HelloAck/Pong/Status) through `tx`.
-    /// Every valid frame feeds the watchdog. EmergencyStop takes effect (outputs off)
-    /// at the next tick, at most one period later.
+    /// commands, answers each request (Ack/Nack/HelloAck/Pong/Status) through `tx`:
+    /// at once, or from the next tick on when the link's work is spread
+    /// ([`Firmware::spread_link_work`]). Every valid frame feeds the watchdog.
+    /// EmergencyStop takes effect (outputs off) at the next tick, at most one period
+    /// later.
     pub fn receive(&mut self, bytes: &[u8], tx: &mut impl Transmit) {
+        let spread = self.link.spreads_work();
         let mut input = bytes;
         loop {
             match self.link.decoder.feed::<HostMessage>(input) {
@@ -204,9 +237,12 @@ impl Firmware {
                 FeedResult::Frame { frame, rest } => {
                     self.link.on_frame(frame.seq);
                     self.core.watchdog.feed();
+                    self.link.note_request();
                     // Earlier replies go first, making room; an EmergencyStop is
                     // carried out however many wait.
-                    self.link.flush_pending(tx);
+                    if !spread {
+                        self.link.flush_pending(tx);
+                    }
                     if matches!(frame.message, HostMessage::EmergencyStop) {
                         self.link.carried_out_while_busy(frame.seq);
                     } else if self.link.refuse_if_busy(frame.seq) {
@@ -215,9 +251,23 @@ impl Firmware {
                     }
                     let mut events = Events::new();
                     let reply = self.dispatch(frame.seq, frame.message, &mut events);
-                    self.link.flush_telemetry(tx);
-                    self.link.queue(reply);
-                    self.emit(&events, tx);
+                    if spread {
+                        // The samples before the events go first (the batch closes
+                        // at the next tick, before anything queued now is sent);
+                        // before a reply alone the batch may stay open.
+                        if events.is_empty() {
+                            self.link.settle_deferred(tx);
+                            self.link.flush_telemetry_when_clear(tx);
+                        } else {
+                            self.link.defer_close(tx);
+                        }
+                        self.link.queue(reply);
+                        self.queue_events(&events);
+                    } else {
+                        self.link.flush_telemetry(tx);
+                        self.link.queue(reply);
+                        self.emit(&events, tx);
+                    }
                     input = rest;
                 }
                 FeedResult::Error { error, rest } => {
@@ -226,7 +276,9 @@ impl Firmware {
                 }
             }
         }
-        self.link.flush_pending(tx);
+        if !spread {
+            self.link.flush_pending(tx);
+        }
     }
 
     fn dispatch(&mut self, seq: u32, message: HostMessage, events: &mut Events) -> Outgoing {
@@ -369,7 +421,8 @@ impl Firmware {
             count: encoder.count(),
             current_a: current.current_a(),
         };
-        let (out, events) = control_in_place(&mut self.core, &inputs, &self.ctx);
+        let mut events = Events::new();
+        let out = control_into(&mut self.core, &inputs, &self.ctx, &mut events);
         if out.enabled {
             motor.set_enabled(true);
             motor.set_voltage(out.voltage_v);
@@ -377,8 +430,14 @@ impl Firmware {
             motor.set_voltage(0.0);
             motor.set_enabled(false);
         }
+        // The outputs are written: the link's work follows.
+        self.link.begin_tick(tx);
         self.emit(&events, tx);
-        self.link.flush_pending(tx);
+        if self.link.spreads_work() {
+            self.link.flush_one(tx);
+        } else {
+            self.link.flush_pending(tx);
+        }
         let decimation = self.ctx.config.telemetry_decimation.max(1);
         if let Some(left) = self.until_sample.checked_sub(1) {
             self.until_sample = left;
@@ -395,9 +454,42 @@ impl Firmware {
             };
             self.link.push_sample(sample, decimation, tx);
         }
+        self.link.end_tick();
         self.ticks = self.ticks.wrapping_add(1);
         self.time_us = self
             .time_us
             .wrapping_add(u64::from(self.params.sample_time_us));
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::ticks_to_multiple;
+
+    /// The 32-bit path and the 64-bit one give the 64-bit formula's countdown, on both
+    /// sides of 2^32 ticks and for every kind of decimation.
+    #[test]
+    fn ticks_to_the_next_multiple_match_the_64_bit_remainder() {
+        let edge = 1u64 << 32;
+        let ticks = [
+            0,
+            1,
+            2,
+            99,
+            1000,
+            edge - 3,
+            edge - 1,
+            edge,
+            edge + 1,
+            edge + 7,
+            u64::MAX,
+        ];
+        for t in ticks {
+            for d in [0u16, 1, 2, 3, 10, 7919, u16::MAX] {
+                let dd = u64::from(d.max(1));
+                let want = ((dd - t % dd) % dd) as u16;
+                assert_eq!(ticks_to_multiple(t, d), want, "tick {t}, decimation {d}");
+            }
+        }
     }
 }

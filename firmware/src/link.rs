@@ -15,17 +15,24 @@
 //! is dropped and its samples are counted in `telemetry_dropped`: the control loop
 //! never waits for the link. Every frame sent carries the next device sequence number.
 //!
+//! A device whose tick has a time budget spreads this work over ticks
+//! ([`Link::spread_work`]): replies and events then go out one frame a tick, from the
+//! tick after the request, and a batch due behind them waits (until full) instead of
+//! being dropped; it goes after what waited before its first sample.
+//!
 //! The batch is encoded as its samples are taken ([`TelemetryFrame`]: postcard, CRC
 //! and COBS of each sample when it is pushed), so the tick that sends a batch only
 //! closes its frame: the control tick's cost stays bounded whatever the batch size.
 
 use heapless::Deque;
 use hopbench_protocol::{
-    encode_frame, DeviceMessage, Event, FrameError, HelloAck, LinkCounters, NackReason, Sample,
+    encode_frame_with, Event, EventKind, FrameError, HelloAck, LinkCounters, NackReason, Sample,
     SeqTracker, Status, TelemetryFrame, MAX_FRAME_LEN,
 };
 
-use serde::ser::{Serialize, SerializeStructVariant, Serializer};
+// The messages the replies stand for (docs and tests; nothing builds one).
+#[cfg(any(test, doc))]
+use hopbench_protocol::DeviceMessage;
 
 use crate::hardware::Transmit;
 use crate::profile::EVENTS_MAX;
@@ -71,40 +78,160 @@ pub enum Outgoing {
     Event(Event),
 }
 
-/// An [`Outgoing`] serialized as the [`DeviceMessage`] it stands for, without building
-/// that: a `DeviceMessage` has room for a telemetry batch, and making one per reply
-/// copied hundreds of bytes on the M0. The bytes are those of the `DeviceMessage`
-/// (postcard writes a variant as its index, then its fields; the tests compare).
-struct AsMessage<'a>(&'a Outgoing);
+/// Postcard's bytes written field by field into a buffer, without serde's generic
+/// path (a reply's encode through it cost the M0 about a thousand instructions more).
+struct Postcard<'a> {
+    out: &'a mut [u8],
+    n: usize,
+}
 
-/// `DeviceMessage`'s name for serde.
-const DEVICE_MESSAGE: &str = "DeviceMessage";
+impl Postcard<'_> {
+    fn byte(&mut self, b: u8) -> Option<()> {
+        *self.out.get_mut(self.n)? = b;
+        self.n += 1;
+        Some(())
+    }
 
-impl Serialize for AsMessage<'_> {
-    fn serialize<S: Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
-        match self.0 {
-            Outgoing::HelloAck(h) => s.serialize_newtype_variant(DEVICE_MESSAGE, 0, "HelloAck", h),
-            Outgoing::Pong(seq, nonce) => {
-                let mut v = s.serialize_struct_variant(DEVICE_MESSAGE, 1, "Pong", 2)?;
-                v.serialize_field("seq", seq)?;
-                v.serialize_field("nonce", nonce)?;
-                v.end()
+    fn bytes(&mut self, b: &[u8]) -> Option<()> {
+        self.out
+            .get_mut(self.n..self.n + b.len())?
+            .copy_from_slice(b);
+        self.n += b.len();
+        Some(())
+    }
+
+    /// An unsigned integer as postcard's varint: 7 bits a byte, least significant first.
+    fn varint(&mut self, v: u32) -> Option<()> {
+        let mut v = v;
+        while v >= 0x80 {
+            self.byte((v as u8) | 0x80)?;
+            v >>= 7;
+        }
+        self.byte(v as u8)
+    }
+
+    fn varint64(&mut self, v: u64) -> Option<()> {
+        match u32::try_from(v) {
+            // In 32 bits (a u64 shift is several instructions on a 32-bit core).
+            Ok(v) => self.varint(v),
+            Err(_) => {
+                let mut v = v;
+                while v >= 0x80 {
+                    self.byte((v as u8) | 0x80)?;
+                    v >>= 7;
+                }
+                self.byte(v as u8)
             }
-            Outgoing::Ack(seq) => {
-                let mut v = s.serialize_struct_variant(DEVICE_MESSAGE, 2, "Ack", 1)?;
-                v.serialize_field("seq", seq)?;
-                v.end()
-            }
-            Outgoing::Nack(seq, reason) => {
-                let mut v = s.serialize_struct_variant(DEVICE_MESSAGE, 3, "Nack", 2)?;
-                v.serialize_field("seq", seq)?;
-                v.serialize_field("reason", reason)?;
-                v.end()
-            }
-            Outgoing::Event(e) => s.serialize_newtype_variant(DEVICE_MESSAGE, 5, "Event", e),
-            Outgoing::Status(st) => s.serialize_newtype_variant(DEVICE_MESSAGE, 6, "Status", st),
         }
     }
+
+    fn f32(&mut self, x: f32) -> Option<()> {
+        self.bytes(&x.to_le_bytes())
+    }
+
+    /// A string: its length as a varint, then its bytes.
+    fn str(&mut self, s: &str) -> Option<()> {
+        self.varint(s.len() as u32)?;
+        self.bytes(s.as_bytes())
+    }
+}
+
+/// Variant indices of [`DeviceMessage`] in postcard (declaration order).
+const HELLO_ACK_TAG: u8 = 0;
+const PONG_TAG: u8 = 1;
+const ACK_TAG: u8 = 2;
+const NACK_TAG: u8 = 3;
+const EVENT_TAG: u8 = 5;
+const STATUS_TAG: u8 = 6;
+
+/// Writes `message` as the postcard bytes of the [`DeviceMessage`] it stands for (a
+/// variant's index, then its fields in order; the tests compare with postcard's), into
+/// `out`; returns the length, or `None` if it does not fit.
+fn outgoing_postcard(message: &Outgoing, out: &mut [u8]) -> Option<usize> {
+    let mut w = Postcard { out, n: 0 };
+    match message {
+        Outgoing::HelloAck(h) => {
+            w.byte(HELLO_ACK_TAG)?;
+            w.varint(h.seq)?;
+            w.varint(u32::from(h.protocol_version))?;
+            w.varint(h.schema_fingerprint)?;
+            w.str(&h.firmware_version)?;
+            w.str(&h.build_id)?;
+            w.bytes(&h.device_id)?;
+            w.varint(h.sample_time_us)?;
+            let l = &h.limits;
+            for x in [
+                l.supply_voltage_v,
+                l.supply_current_a,
+                l.max_speed_rad_s,
+                l.max_current_a,
+            ] {
+                w.f32(x)?;
+            }
+        }
+        Outgoing::Pong(seq, nonce) => {
+            w.byte(PONG_TAG)?;
+            w.varint(*seq)?;
+            w.varint(*nonce)?;
+        }
+        Outgoing::Ack(seq) => {
+            w.byte(ACK_TAG)?;
+            w.varint(*seq)?;
+        }
+        Outgoing::Nack(seq, reason) => {
+            w.byte(NACK_TAG)?;
+            w.varint(*seq)?;
+            w.byte(*reason as u8)?;
+        }
+        Outgoing::Event(e) => {
+            w.byte(EVENT_TAG)?;
+            w.varint64(e.time_us)?;
+            w.varint(e.index)?;
+            match e.kind {
+                EventKind::PhaseChange { from, to } => {
+                    w.byte(0)?;
+                    w.byte(from as u8)?;
+                    w.byte(to as u8)?;
+                }
+                EventKind::Fault { code, value } => {
+                    w.byte(1)?;
+                    w.byte(code as u8)?;
+                    w.f32(value)?;
+                }
+                EventKind::Settled { speed_rad_s } => {
+                    w.byte(2)?;
+                    w.f32(speed_rad_s)?;
+                }
+                EventKind::WatchdogExpired => w.byte(3)?,
+                EventKind::FaultCleared => w.byte(4)?,
+            }
+        }
+        Outgoing::Status(st) => {
+            w.byte(STATUS_TAG)?;
+            w.varint(st.seq)?;
+            w.byte(st.phase as u8)?;
+            w.varint(u32::from(st.latched_faults))?;
+            w.byte(u8::from(st.configured))?;
+            w.varint64(st.time_us)?;
+            let c = &st.link;
+            for v in [
+                c.frames_received,
+                c.bad_crc,
+                c.bad_cobs,
+                c.undecodable,
+                c.oversize,
+                c.wrong_version,
+                c.sequence_gaps,
+                c.frames_sent,
+                c.telemetry_dropped,
+                c.tick_overruns,
+                c.longest_tick_us,
+            ] {
+                w.varint(v)?;
+            }
+        }
+    }
+    Some(w.n)
 }
 
 impl Outgoing {
@@ -139,6 +266,21 @@ pub struct Link {
     /// Refused requests still to be answered, each with a `Nack(Busy)`.
     refused: Option<Refused>,
     requests_refused: u32,
+    /// Link work spread over ticks (see [`Link::spread_work`]).
+    spread: bool,
+    /// A frame was sent, or a request carried out, since [`Link::end_tick`].
+    busy_this_tick: bool,
+    /// Replies and events at the front of `pending` that were waiting when the open
+    /// batch took its first sample: they go before it (it may overtake the later
+    /// ones, queued after its samples were taken).
+    ahead: usize,
+    /// The open batch is to be closed before the next tick's link work: a request
+    /// carried out this tick had events, which must follow the batch's samples
+    /// ([`Link::defer_close`]).
+    close_due: bool,
+    /// The sample taken on the tick whose batch close was deferred: it follows the
+    /// request's events, so it waits for the batch before them to close.
+    held: Option<(Sample, u16)>,
 }
 
 impl Default for Link {
@@ -162,7 +304,70 @@ impl Link {
             replies_waiting: 0,
             refused: None,
             requests_refused: 0,
+            spread: false,
+            busy_this_tick: false,
+            ahead: 0,
+            close_due: false,
+            held: None,
         }
+    }
+
+    /// Spreads the link's work over ticks, for a device whose tick has a time budget:
+    /// at most one reply or event frame per tick ([`Link::flush_one`]) and none on a
+    /// tick that carried out a request or sent another frame; a telemetry batch that
+    /// comes due while replies or events wait, or after a frame this tick, stays open
+    /// (until it is full) instead of going out or being dropped. Off by default: every
+    /// frame goes out as soon as it can (the simulated device, host tests).
+    pub fn spread_work(&mut self, on: bool) {
+        self.spread = on;
+    }
+
+    /// Whether link work is spread over ticks ([`Link::spread_work`]).
+    pub fn spreads_work(&self) -> bool {
+        self.spread
+    }
+
+    /// Notes that this tick carried out a request (its reply waits for a later tick
+    /// when the work is spread).
+    pub fn note_request(&mut self) {
+        self.busy_this_tick = true;
+    }
+
+    /// Defers closing the open batch to the next tick (when the work is spread): a
+    /// request carried out now had events, and the samples before them go first;
+    /// this tick's sample waits for that close. Closes it now otherwise, or when a
+    /// close is already deferred.
+    pub fn defer_close(&mut self, tx: &mut impl Transmit) {
+        self.settle_deferred(tx);
+        if self.spread && !self.batch.is_empty() {
+            self.close_due = true;
+        } else {
+            self.close_batch(tx);
+        }
+    }
+
+    /// Carries out a deferred close ([`Link::defer_close`]) and pushes the sample
+    /// that waited for it; nothing when none is due.
+    pub fn settle_deferred(&mut self, tx: &mut impl Transmit) {
+        if !self.close_due {
+            return;
+        }
+        self.close_batch(tx);
+        if let Some((sample, decimation)) = self.held.take() {
+            self.push_sample(sample, decimation, tx);
+        }
+    }
+
+    /// Starts the tick's link work: a close deferred by an earlier tick happens now.
+    pub fn begin_tick(&mut self, tx: &mut impl Transmit) {
+        if self.close_due && !self.busy_this_tick {
+            self.settle_deferred(tx);
+        }
+    }
+
+    /// Ends the tick's link work: the next tick may send a frame again.
+    pub fn end_tick(&mut self) {
+        self.busy_this_tick = false;
     }
 
     /// The receive and transmit counters.
@@ -253,8 +458,11 @@ impl Link {
         }
     }
 
-    fn send(&mut self, message: &DeviceMessage, tx: &mut impl Transmit) -> Result<(), ()> {
-        let n = encode_frame(self.tx_seq, message, &mut self.scratch).map_err(|_| ())?;
+    fn send(&mut self, message: &Outgoing, tx: &mut impl Transmit) -> Result<(), ()> {
+        let n = encode_frame_with(self.tx_seq, &mut self.scratch, |room| {
+            outgoing_postcard(message, room)
+        })
+        .map_err(|_| ())?;
         let frame = self.scratch.get(..n).ok_or(())?;
         transmit(frame, tx, &mut self.tx_seq, &mut self.counters)
     }
@@ -262,33 +470,83 @@ impl Link {
     /// Sends waiting replies and events, oldest first, then the Nacks of refused
     /// requests, while they fit.
     pub fn flush_pending(&mut self, tx: &mut impl Transmit) {
-        while let Some(next) = self.pending.front() {
-            let Ok(n) = encode_frame(self.tx_seq, &AsMessage(next), &mut self.scratch) else {
-                return;
+        while self.send_next(tx) {}
+    }
+
+    /// Sends the oldest waiting reply or event, or else the next refused request's
+    /// Nack, if any and if it fits; when the work is spread ([`Link::spread_work`]),
+    /// only on a tick that has not yet sent a frame or carried out a request.
+    pub fn flush_one(&mut self, tx: &mut impl Transmit) {
+        if !(self.spread && self.busy_this_tick) {
+            self.send_next(tx);
+        }
+    }
+
+    /// Sends one waiting frame (see [`Link::flush_pending`]); true if one went out.
+    fn send_next(&mut self, tx: &mut impl Transmit) -> bool {
+        if let Some(next) = self.pending.front() {
+            let Ok(n) = encode_frame_with(self.tx_seq, &mut self.scratch, |room| {
+                outgoing_postcard(next, room)
+            }) else {
+                return false;
             };
             let Some(frame) = self.scratch.get(..n) else {
-                return;
+                return false;
             };
             if transmit(frame, tx, &mut self.tx_seq, &mut self.counters).is_err() {
-                return;
+                return false;
             }
+            self.busy_this_tick = true;
+            self.ahead = self.ahead.saturating_sub(1);
             if !matches!(self.pending.pop_front(), Some(Outgoing::Event(_))) {
                 self.replies_waiting -= 1;
             }
+            return true;
         }
-        while let Some(run) = self.refused {
-            if run.hole != Some(run.next) {
-                let nack = DeviceMessage::Nack {
-                    seq: run.next,
-                    reason: NackReason::Busy,
-                };
-                if self.send(&nack, tx).is_err() {
-                    return;
-                }
+        let Some(run) = self.refused else {
+            return false;
+        };
+        let mut sent = false;
+        if run.hole != Some(run.next) {
+            let nack = Outgoing::Nack(run.next, NackReason::Busy);
+            if self.send(&nack, tx).is_err() {
+                return false;
             }
-            let next = run.next.wrapping_add(1);
-            self.refused = (next != run.end).then_some(Refused { next, ..run });
+            self.busy_this_tick = true;
+            sent = true;
         }
+        let next = run.next.wrapping_add(1);
+        self.refused = (next != run.end).then_some(Refused { next, ..run });
+        // A hole (no Nack) moves on without a frame: try the next one.
+        sent || self.refused.is_some()
+    }
+
+    /// Sends the telemetry batch unless replies or events wait (or, when the work is
+    /// spread, a frame went out this tick) and it is not full: then it stays open, to
+    /// go out on a later tick. For a batch due that no event follows (the samples'
+    /// order against replies does not matter).
+    pub fn flush_telemetry_when_clear(&mut self, tx: &mut impl Transmit) {
+        let blocked = if self.spread {
+            self.ahead > 0 || self.busy_this_tick
+        } else {
+            !self.pending.is_empty() || self.refused.is_some()
+        };
+        if blocked && !self.batch.is_full() {
+            return;
+        }
+        self.close_batch(tx);
+    }
+
+    /// Sends the telemetry batch now, as [`Link::flush_telemetry`]; when the work is
+    /// spread, the replies and events that were waiting before its first sample go
+    /// first (they may wait a few ticks there), the later ones after it: a full batch
+    /// or one that an event must follow does not wait.
+    pub fn close_batch(&mut self, tx: &mut impl Transmit) {
+        if self.spread && !self.batch.is_empty() {
+            while self.ahead > 0 && self.send_next(tx) {}
+        }
+        self.flush_telemetry(tx);
+        self.close_due = false;
     }
 
     /// Sends the telemetry batch now (or drops and counts it; see the module docs).
@@ -297,12 +555,19 @@ impl Link {
             return;
         }
         let n = self.batch.len() as u32;
-        let sent = self.pending.is_empty()
-            && self.refused.is_none()
+        // When the work is spread, the batch may overtake what was queued after its
+        // first sample (see `ahead`); otherwise nothing waiting.
+        let clear = if self.spread {
+            self.ahead == 0
+        } else {
+            self.pending.is_empty() && self.refused.is_none()
+        };
+        let sent = clear
             && match self.batch.finish(self.tx_seq) {
                 Some(frame) => transmit(frame, tx, &mut self.tx_seq, &mut self.counters).is_ok(),
                 None => false,
             };
+        self.busy_this_tick |= sent;
         self.batch.clear();
         if !sent {
             self.counters.telemetry_dropped = self.counters.telemetry_dropped.wrapping_add(n);
@@ -312,7 +577,21 @@ impl Link {
     /// Adds one sample to the batch, sending the batch when due. `decimation` is the
     /// tick distance to the next sample.
     pub fn push_sample(&mut self, sample: Sample, decimation: u16, tx: &mut impl Transmit) {
-        if self.batch.push(&sample, self.tx_seq).is_err() {
+        if self.close_due {
+            if self.held.is_none() {
+                // After the deferred close (see `defer_close`).
+                self.held = Some((sample, decimation));
+                return;
+            }
+            self.settle_deferred(tx);
+        }
+        // The sequence number the batch will most likely carry: the waiting replies
+        // and events go first (a batch sent with another one costs more to close).
+        let next_seq = self.tx_seq.wrapping_add(self.pending.len() as u32);
+        if self.batch.is_empty() {
+            self.ahead = self.pending.len();
+        }
+        if self.batch.push(&sample, next_seq).is_err() {
             // Cannot happen (the batch is sent when full); keep the sample anyway.
             self.flush_telemetry(tx);
             let _ = self.batch.push(&sample, self.tx_seq);
@@ -321,7 +600,11 @@ impl Link {
         let span = sample.index.wrapping_sub(first);
         let full = self.batch.is_full();
         if full || span.saturating_add(u32::from(decimation)) > TELEMETRY_FLUSH_TICKS {
-            self.flush_telemetry(tx);
+            if self.spread {
+                self.flush_telemetry_when_clear(tx);
+            } else {
+                self.flush_telemetry(tx);
+            }
         }
     }
 }
@@ -444,11 +727,80 @@ mod tests {
                 },
             }),
         ];
+        let mut all = all.to_vec();
+        let reasons = [
+            NackReason::InvalidInState,
+            NackReason::OutOfLimits,
+            NackReason::BadParameter,
+            NackReason::Faulted,
+            NackReason::NotConfigured,
+            NackReason::VersionMismatch,
+            NackReason::Undecodable,
+            NackReason::Busy,
+        ];
+        all.extend(reasons.iter().map(|&r| Outgoing::Nack(u32::MAX - 1, r)));
+        let event = |kind| {
+            Outgoing::Event(Event {
+                time_us: u64::MAX,
+                index: 1 << 31,
+                kind,
+            })
+        };
+        for &from in &Phase::ALL {
+            for &to in &Phase::ALL {
+                all.push(event(EventKind::PhaseChange { from, to }));
+            }
+            all.push(Outgoing::Status(Status {
+                seq: u32::MAX,
+                phase: from,
+                latched_faults: u16::MAX,
+                configured: false,
+                time_us: u64::MAX,
+                link: LinkCounters {
+                    frames_received: u32::MAX,
+                    bad_crc: 1,
+                    bad_cobs: 127,
+                    undecodable: 128,
+                    oversize: 16_383,
+                    wrong_version: 16_384,
+                    sequence_gaps: 1 << 21,
+                    frames_sent: 1 << 28,
+                    telemetry_dropped: 3,
+                    tick_overruns: 4,
+                    longest_tick_us: 501,
+                },
+            }));
+        }
+        for &code in &FaultCode::ALL {
+            all.push(event(EventKind::Fault { code, value: -0.0 }));
+        }
+        all.push(event(EventKind::Settled {
+            speed_rad_s: f32::NAN,
+        }));
+        all.push(event(EventKind::WatchdogExpired));
+        all.push(event(EventKind::FaultCleared));
+        let long = "v".repeat(hopbench_protocol::VERSION_STR_MAX);
+        all.push(Outgoing::HelloAck(HelloAck {
+            seq: u32::MAX,
+            protocol_version: u16::MAX,
+            schema_fingerprint: 0,
+            firmware_version: heapless::String::try_from(long.as_str()).unwrap(),
+            build_id: heapless::String::new(),
+            device_id: [0; 16],
+            sample_time_us: u32::MAX,
+            limits: Limits {
+                supply_voltage_v: f32::INFINITY,
+                supply_current_a: -1.5,
+                max_speed_rad_s: 0.0,
+                max_current_a: 1e-30,
+            },
+        }));
         for (k, o) in all.iter().enumerate() {
             let seq = 1000 * k as u32;
             let want = encode_frame_vec(seq, &o.clone().into_message()).unwrap();
-            let got = encode_frame_vec(seq, &AsMessage(o)).unwrap();
-            assert_eq!(got, want, "{o:?}");
+            let mut out = [0u8; MAX_FRAME_LEN];
+            let n = encode_frame_with(seq, &mut out, |room| outgoing_postcard(o, room)).unwrap();
+            assert_eq!(&out[..n], &want[..], "{o:?}");
         }
     }
 

@@ -67,12 +67,71 @@ pub(crate) fn crc_update(mut reg: u32, bytes: &[u8]) -> u32 {
     reg
 }
 
-/// The register advanced over `n` zero bytes.
-fn crc_zeros(mut reg: u32, n: usize) -> u32 {
+/// The register advanced over `n` zero bytes, one table step a byte (the reference
+/// [`crc_zeros`] is tested against).
+#[cfg(test)]
+fn crc_zeros_bytewise(mut reg: u32, n: usize) -> u32 {
     for _ in 0..n {
         reg = (reg >> 8) ^ CRC_TABLE[(reg & 0xff) as usize];
     }
     reg
+}
+
+/// `a * b` modulo the CRC polynomial, both in the register's reflected bit order
+/// (bit 31 is x^0), as zlib's `multmodp` computes it.
+const fn mul_mod_poly(a: u32, mut b: u32) -> u32 {
+    let mut m = 1u32 << 31;
+    let mut p = 0u32;
+    loop {
+        if a & m != 0 {
+            p ^= b;
+            if a & (m - 1) == 0 {
+                return p;
+            }
+        }
+        m >>= 1;
+        if m == 0 {
+            return p;
+        }
+        b = if b & 1 != 0 {
+            (b >> 1) ^ POLY_REFLECTED
+        } else {
+            b >> 1
+        };
+    }
+}
+
+/// `x^(8n)` modulo the CRC polynomial for every `n` up to a raw frame's length: a
+/// register advanced over `n` zero bytes is the register times `X8N[n]` (1.2 KiB of
+/// flash on the device).
+static X8N: [u32; RAW_CAP + 1] = {
+    let mut t = [0u32; RAW_CAP + 1];
+    t[0] = 1 << 31;
+    let mut n = 1;
+    while n <= RAW_CAP {
+        // x^8 is bit 31 - 8.
+        t[n] = mul_mod_poly(t[n - 1], 1 << 23);
+        n += 1;
+    }
+    t
+};
+
+/// The register advanced over `n` zero bytes: one multiplication modulo the
+/// polynomial (at most 32 shift-and-add steps) instead of `n` table steps, so that
+/// closing a batch under another prefix than the one assumed costs the same whatever
+/// the batch's length.
+fn crc_zeros(reg: u32, n: usize) -> u32 {
+    match X8N.get(n) {
+        Some(&x) => mul_mod_poly(x, reg),
+        None => {
+            // Longer than any frame: not reached; the long way.
+            let mut reg = reg;
+            for _ in 0..n {
+                reg = (reg >> 8) ^ CRC_TABLE[(reg & 0xff) as usize];
+            }
+            reg
+        }
+    }
 }
 
 /// The frame CRC's register after its seed, the fingerprint (computed at compile time).
@@ -291,6 +350,11 @@ pub struct TelemetryFrame {
     first_index: u32,
     /// Sequence number assumed at the first sample.
     assumed_seq: u32,
+    /// The prefix written for it (right-aligned), where it starts, and the CRC
+    /// register over it alone: the close compares and corrects against them.
+    assumed: [u8; PREFIX_MAX],
+    assumed_start: usize,
+    assumed_reg: u32,
     /// CRC register after the fingerprint, the assumed prefix and the samples.
     reg: u32,
     cobs: CobsWriter,
@@ -312,6 +376,9 @@ impl TelemetryFrame {
             samples: 0,
             first_index: 0,
             assumed_seq: 0,
+            assumed: [0; PREFIX_MAX],
+            assumed_start: PREFIX_MAX,
+            assumed_reg: SEEDED,
             reg: SEEDED,
             cobs: CobsWriter::new(),
         }
@@ -378,6 +445,9 @@ impl TelemetryFrame {
         self.raw_end = PREFIX_MAX;
         self.assumed_seq = seq;
         self.reg = crc_update(SEEDED, &p[start..]);
+        self.assumed = p;
+        self.assumed_start = start;
+        self.assumed_reg = self.reg;
         self.cobs = CobsWriter::new();
         // The prefix is at most 8 bytes: it always fits.
         let _ = self.cobs.write(&mut self.out, &p[start..]);
@@ -393,14 +463,12 @@ impl TelemetryFrame {
         let count = self.samples;
         self.samples = 0;
         let body = self.raw_end - PREFIX_MAX;
-        let mut assumed = [0u8; PREFIX_MAX];
-        let a_start = prefix(self.assumed_seq, TELEMETRY_BATCH_MAX as u8, &mut assumed);
+        let a_start = self.assumed_start;
         let mut actual = [0u8; PREFIX_MAX];
         let start = prefix(seq, count, &mut actual);
         let mut reg = self.reg;
-        if actual != assumed {
-            let delta =
-                crc_update(SEEDED, &actual[start..]) ^ crc_update(SEEDED, &assumed[a_start..]);
+        if actual != self.assumed {
+            let delta = crc_update(SEEDED, &actual[start..]) ^ self.assumed_reg;
             reg ^= crc_zeros(delta, body);
         }
         // The COBS output holds raw byte i at 1 + i for the first 254 bytes, except
@@ -484,6 +552,14 @@ fn varint32(mut v: u32, out: &mut [u8], mut at: usize) -> usize {
     at + 1
 }
 
+/// `v` as a postcard varint at the front of `out`, if it fits; returns its length.
+pub(crate) fn varint32_into(v: u32, out: &mut [u8]) -> Option<usize> {
+    let mut tmp = [0u8; 5];
+    let n = varint32(v, &mut tmp, 0);
+    out.get_mut(..n)?.copy_from_slice(&tmp[..n]);
+    Some(n)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -553,6 +629,38 @@ mod tests {
                 cobs_in_place(&mut buf, from - 1, len),
                 Err(EncodeError::BufferTooSmall)
             );
+        }
+    }
+
+    /// The multiplication by `x^(8n)` is the register advanced byte by byte, for every
+    /// length a frame can have and registers of every kind.
+    #[test]
+    fn crc_zeros_is_the_bytewise_advance() {
+        let regs = [
+            0u32,
+            1,
+            0x8000_0000,
+            0xFFFF_FFFF,
+            0x1234_5678,
+            SEEDED,
+            0xEDB8_8320,
+        ];
+        for n in 0..=RAW_CAP + 3 {
+            for (k, &r) in regs.iter().enumerate() {
+                let r = r.rotate_left((n + k) as u32);
+                assert_eq!(
+                    crc_zeros(r, n),
+                    crc_zeros_bytewise(r, n),
+                    "n {n}, reg {r:#x}"
+                );
+            }
+        }
+    }
+
+    proptest! {
+        #[test]
+        fn crc_zeros_is_the_bytewise_advance_for_any_register(reg: u32, n in 0usize..400) {
+            prop_assert_eq!(crc_zeros(reg, n), crc_zeros_bytewise(reg, n));
         }
     }
 
