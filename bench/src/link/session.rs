@@ -55,20 +55,40 @@ impl Default for SessionOptions {
     }
 }
 
+/// The text of [`SessionError::VersionMismatch`]: only what is known about the
+/// device (a refused Hello tells neither its version nor its fingerprint, frames of
+/// another version tell no fingerprint).
+fn mismatch_message(
+    device_version: Option<u16>,
+    device_fingerprint: Option<u32>,
+    host_version: u16,
+    host_fingerprint: u32,
+) -> String {
+    let device = match (device_version, device_fingerprint) {
+        (Some(v), Some(f)) => {
+            format!("the device speaks protocol version {v} with schema fingerprint {f:#010x}")
+        }
+        (Some(v), None) => {
+            format!("the device speaks protocol version {v} (its schema fingerprint is unknown)")
+        }
+        (None, _) => format!("the device refused protocol version {host_version}"),
+    };
+    format!(
+        "protocol mismatch: {device}, this host speaks version {host_version} with \
+         fingerprint {host_fingerprint:#010x}; flash firmware and host from the same release"
+    )
+}
+
 /// Why a session operation failed.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum SessionError {
-    /// The device speaks another protocol.
-    #[error(
-        "protocol mismatch: the device speaks protocol version {device_version} with schema \
-         fingerprint {device_fingerprint:#010x}, this host speaks version {host_version} with \
-         fingerprint {host_fingerprint:#010x}; flash firmware and host from the same release"
-    )]
+    /// The device speaks another protocol (or refused this host's).
+    #[error("{}", mismatch_message(*device_version, *device_fingerprint, *host_version, *host_fingerprint))]
     VersionMismatch {
-        /// The device's version.
-        device_version: u16,
-        /// The device's fingerprint (0 when it only sent frames of another version).
-        device_fingerprint: u32,
+        /// The device's version (None when it refused the Hello without saying its own).
+        device_version: Option<u16>,
+        /// The device's fingerprint (None when it sent no HelloAck of its own).
+        device_fingerprint: Option<u32>,
         /// This host's version.
         host_version: u16,
         /// This host's fingerprint.
@@ -454,7 +474,7 @@ impl Session {
                 if self.codec.counters().wrong_version
                     > u32::from(self.first_piece_wrong_version) =>
             {
-                return Err(mismatch(self.last_wrong_version.unwrap_or(0) as u16, 0));
+                return Err(mismatch(self.last_wrong_version.map(|v| v as u16), None));
             }
             Err(e) => return Err(e),
         };
@@ -463,7 +483,10 @@ impl Session {
                 if h.protocol_version != PROTOCOL_VERSION as u16
                     || h.schema_fingerprint != SCHEMA_FINGERPRINT
                 {
-                    return Err(mismatch(h.protocol_version, h.schema_fingerprint));
+                    return Err(mismatch(
+                        Some(h.protocol_version),
+                        Some(h.schema_fingerprint),
+                    ));
                 }
                 self.info = DeviceInfo {
                     protocol_version: h.protocol_version,
@@ -478,7 +501,7 @@ impl Session {
             DeviceMessage::Nack {
                 reason: NackReason::VersionMismatch,
                 ..
-            } => return Err(mismatch(0, 0)),
+            } => return Err(mismatch(None, None)),
             DeviceMessage::Nack { reason, .. } => {
                 return Err(SessionError::Nack {
                     request: "hello",

@@ -187,14 +187,16 @@ pub fn handshake_failed(error: &SessionError) -> Report {
             device_fingerprint,
             host_version,
             host_fingerprint,
-        } if device_version == host_version => {
+        } if *device_version == Some(*host_version) => {
             checks.push(Check::pass(
                 "handshake",
-                format!("protocol version {device_version}"),
+                format!("protocol version {host_version}"),
             ));
+            let device =
+                device_fingerprint.map_or_else(|| "unknown".to_string(), |f| format!("{f:#010x}"));
             checks.push(Check::fail(
                 "fingerprint",
-                format!("device {device_fingerprint:#010x}, host {host_fingerprint:#010x}"),
+                format!("device {device}, host {host_fingerprint:#010x}"),
                 "firmware and host built from different message definitions",
                 "flash the firmware built from this host's release",
             ));
@@ -205,7 +207,10 @@ pub fn handshake_failed(error: &SessionError) -> Report {
             ..
         } => checks.push(Check::fail(
             "handshake",
-            format!("device speaks protocol version {device_version}, host {host_version}"),
+            match device_version {
+                Some(v) => format!("device speaks protocol version {v}, host {host_version}"),
+                None => format!("the device refused protocol version {host_version}"),
+            },
             "firmware and host from different releases",
             "flash the firmware built from this host's release",
         )),

@@ -207,16 +207,21 @@ fn a_failed_handshake_names_the_version_or_the_fingerprint_and_skips_the_rest() 
         host_version: 3,
         host_fingerprint: 0x1111_2222,
     };
-    let r = handshake_failed(&mismatch(3, 0x3333_4444));
+    let r = handshake_failed(&mismatch(Some(3), Some(0x3333_4444)));
     assert_eq!(r.check("handshake").unwrap().status, Status::Pass);
     let f = r.check("fingerprint").unwrap();
     assert_eq!(f.status, Status::Fail);
     assert!(f.detail.contains("0x33334444"), "{}", f.detail);
     assert_eq!(r.check("direction").unwrap().status, Status::Skipped);
-    let r = handshake_failed(&mismatch(2, 0));
+    let r = handshake_failed(&mismatch(Some(2), None));
     let h = r.check("handshake").unwrap();
     assert_eq!(h.status, Status::Fail);
     assert!(h.detail.contains("version 2"), "{}", h.detail);
+    // A refused Hello tells only that the host's version was refused.
+    let r = handshake_failed(&mismatch(None, None));
+    let h = r.check("handshake").unwrap();
+    assert_eq!(h.status, Status::Fail);
+    assert_eq!(h.detail, "the device refused protocol version 3");
     let r = handshake_failed(&SessionError::LinkSilent(Duration::from_secs(5)));
     assert!(r
         .check("handshake")

@@ -521,8 +521,8 @@ async fn a_handshake_seeing_only_frames_of_another_version_is_a_version_mismatch
     assert_eq!(
         e,
         SessionError::VersionMismatch {
-            device_version: OTHER_VERSION as u16,
-            device_fingerprint: 0,
+            device_version: Some(OTHER_VERSION as u16),
+            device_fingerprint: None,
             host_version: PROTOCOL_VERSION as u16,
             host_fingerprint: SCHEMA_FINGERPRINT,
         }
@@ -531,6 +531,11 @@ async fn a_handshake_seeing_only_frames_of_another_version_is_a_version_mismatch
         e.to_string().contains(&format!("version {OTHER_VERSION}")),
         "{e}"
     );
+    assert!(
+        e.to_string().contains("its schema fingerprint is unknown"),
+        "{e}"
+    );
+    assert!(!e.to_string().contains("0x00000000"), "{e}");
     assert_eq!(
         log.count("hello"),
         SessionOptions::default().attempts as usize
@@ -580,11 +585,22 @@ async fn a_nack_version_mismatch_to_hello_is_a_version_mismatch() {
     assert_eq!(
         e,
         SessionError::VersionMismatch {
-            device_version: 0,
-            device_fingerprint: 0,
+            device_version: None,
+            device_fingerprint: None,
             host_version: PROTOCOL_VERSION as u16,
             host_fingerprint: SCHEMA_FINGERPRINT,
         }
+    );
+    let text = e.to_string();
+    assert!(
+        text.contains(&format!(
+            "the device refused protocol version {PROTOCOL_VERSION}"
+        )),
+        "{text}"
+    );
+    assert!(
+        !text.contains("version 0") && !text.contains("0x00000000"),
+        "{text}"
     );
     assert_eq!(log.count("hello"), 1, "a refusal is not retried");
 }
@@ -606,8 +622,8 @@ async fn a_hello_ack_of_another_schema_or_another_nack_fails_the_handshake() {
     assert_eq!(
         e,
         SessionError::VersionMismatch {
-            device_version: PROTOCOL_VERSION as u16,
-            device_fingerprint: SCHEMA_FINGERPRINT ^ 1,
+            device_version: Some(PROTOCOL_VERSION as u16),
+            device_fingerprint: Some(SCHEMA_FINGERPRINT ^ 1),
             host_version: PROTOCOL_VERSION as u16,
             host_fingerprint: SCHEMA_FINGERPRINT,
         }
