@@ -13,8 +13,9 @@
 //! No length read from the file decides an allocation on its own: a file-level record
 //! may not be longer than the file (the mcap reader's record length limit is the file
 //! size), a chunk's decompressed buffer grows only with the bytes its compressed data
-//! actually yields (and stops at the size the chunk declares, at most
-//! [`MAX_CHUNK_BYTES`]), and every record length inside a chunk is checked against the
+//! actually yields (for lz4, one block ahead, no more than that block's compressed
+//! bytes can yield) and stops at the size the chunk declares, at most
+//! [`MAX_CHUNK_BYTES`], and every record length inside a chunk is checked against the
 //! bytes left in it. A chunk is used only whole: it must decompress to exactly its
 //! declared size, match its CRC and hold well-formed records; otherwise none of its
 //! messages (nor its channel records) are used and it is listed in
@@ -267,6 +268,10 @@ impl<'a> Cursor<'a> {
         }
     }
 
+    fn u8(&mut self, what: &str) -> Result<u8, String> {
+        Ok(self.take(1, what)?[0])
+    }
+
     fn u16(&mut self, what: &str) -> Result<u16, String> {
         let b = self.take(2, what)?;
         Ok(u16::from_le_bytes([b[0], b[1]]))
@@ -375,13 +380,13 @@ impl ChunkBuffer {
                 &self.buf
             }
             b"lz4" => {
-                self.buf.clear();
-                let decoded = lz4::Decoder::new(compressed)
-                    .and_then(|d| d.take(size + 1).read_to_end(&mut self.buf));
-                if let Err(e) = decoded {
-                    return Err(fault(format!("lz4 chunk does not decompress: {e}")));
+                // The chunk CRC covers the same bytes as the frame's xxHash checksums:
+                // when the chunk has one (checked below), the frame's are redundant.
+                let checksums = crc == 0;
+                match lz4_frame_into(compressed, size as usize, checksums, &mut self.buf) {
+                    Ok(()) => &self.buf,
+                    Err(e) => return Err(fault(format!("lz4 chunk does not decompress: {e}"))),
                 }
-                &self.buf
             }
             other => {
                 return Err(fault(format!(
@@ -416,6 +421,140 @@ impl ChunkBuffer {
         well_formed.map_err(fault)?;
         Ok(records)
     }
+}
+
+/// Decodes the LZ4 frame `frame` (the format the `mcap` crate's `lz4` encoder writes:
+/// linked or independent blocks, optional checksums and content size) into `out`, which
+/// ends up holding exactly the frame's content. `size` is the chunk's declared
+/// uncompressed size: every block is decompressed in place behind the previous ones in
+/// `out` (the earlier output is a linked block's dictionary), so nothing is copied
+/// twice, and `out` keeps its capacity from chunk to chunk. It grows one block at a
+/// time, never past what the block's compressed bytes can yield nor past `size`: more
+/// content than `size` is an error.
+///
+/// The frame's header checksum is always checked; its block and content checksums
+/// (xxHash32) only when `checksums` is set: the reader leaves them out when the chunk's
+/// CRC-32, which covers the same decompressed bytes, is checked instead.
+fn lz4_frame_into(
+    frame: &[u8],
+    size: usize,
+    checksums: bool,
+    out: &mut Vec<u8>,
+) -> Result<(), String> {
+    use twox_hash::XxHash32;
+    const MAGIC: u32 = 0x184D_2204;
+    let mut c = Cursor::new(frame);
+    let magic = c.u32("lz4 frame magic")?;
+    if magic != MAGIC {
+        return Err(format!("not an lz4 frame (magic {magic:08x})"));
+    }
+    let descriptor_start = c.pos;
+    let flags = c.u8("lz4 frame flags")?;
+    let block_descriptor = c.u8("lz4 block descriptor")?;
+    if flags >> 6 != 0b01 {
+        return Err(format!("lz4 frame version {} is not 1", flags >> 6));
+    }
+    if flags & 0b11 != 0 || block_descriptor & 0x8F != 0 {
+        return Err("lz4 frame sets reserved bits or a dictionary id".into());
+    }
+    let linked = flags & 0x20 == 0;
+    let block_checksums = flags & 0x10 != 0;
+    let content_size = if flags & 0x08 != 0 {
+        Some(c.u64("lz4 content size")?)
+    } else {
+        None
+    };
+    let content_checksum = flags & 0x04 != 0;
+    let max_block = match (block_descriptor >> 4) & 0x7 {
+        4 => 64 << 10,
+        5 => 256 << 10,
+        6 => 1 << 20,
+        7 => 4 << 20,
+        other => return Err(format!("lz4 block size code {other} is not 4 to 7")),
+    };
+    let descriptor_end = c.pos;
+    let header_checksum = c.u8("lz4 header checksum")?;
+    let expected = (XxHash32::oneshot(0, &frame[descriptor_start..descriptor_end]) >> 8) as u8;
+    if header_checksum != expected {
+        return Err("lz4 frame header checksum mismatch".into());
+    }
+    if content_size.is_some_and(|n| n != size as u64) {
+        return Err(format!(
+            "lz4 frame declares {} bytes, the chunk {size}",
+            content_size.unwrap_or(0)
+        ));
+    }
+    out.clear();
+    let mut len = 0usize;
+    loop {
+        let word = c.u32("lz4 block size")?;
+        if word == 0 {
+            break;
+        }
+        let stored = word & 0x8000_0000 != 0;
+        let block_len = (word & 0x7FFF_FFFF) as usize;
+        if block_len > max_block {
+            return Err(format!(
+                "lz4 block of {block_len} bytes, more than the frame's {max_block}"
+            ));
+        }
+        let block = c.take(block_len as u64, "lz4 block")?;
+        if block_checksums {
+            let recorded = c.u32("lz4 block checksum")?;
+            if checksums && XxHash32::oneshot(0, block) != recorded {
+                return Err("lz4 block checksum mismatch".into());
+            }
+        }
+        // Room for this block only, and no more than its bytes can yield (an LZ4
+        // sequence encodes at most 255 bytes per input byte), so that a declared size
+        // the data cannot fill is never allocated.
+        let bound = if stored {
+            block_len
+        } else {
+            block_len.saturating_mul(255).saturating_add(64)
+        };
+        let room = (size - len).min(max_block).min(bound);
+        out.resize(len + room, 0);
+        let (before, rest) = out.split_at_mut(len);
+        let written = if stored {
+            if block_len > rest.len() {
+                return Err(format!("lz4 frame holds more than {size} bytes"));
+            }
+            rest[..block_len].copy_from_slice(block);
+            block_len
+        } else {
+            let result = if linked && !before.is_empty() {
+                let dict = &before[before.len().saturating_sub(64 << 10)..];
+                lz4_flex::block::decompress_into_with_dict(block, rest, dict)
+            } else {
+                lz4_flex::block::decompress_into(block, rest)
+            };
+            result.map_err(|e| {
+                if room == size - len {
+                    format!("lz4 block does not decompress within the chunk's {size} bytes: {e}")
+                } else {
+                    format!("lz4 block does not decompress: {e}")
+                }
+            })?
+        };
+        out.truncate(len + written);
+        len += written;
+    }
+    if content_checksum {
+        let recorded = c.u32("lz4 content checksum")?;
+        if checksums && XxHash32::oneshot(0, &out[..len]) != recorded {
+            return Err("lz4 content checksum mismatch".into());
+        }
+    }
+    if (frame.len() - c.pos) != 0 {
+        return Err(format!(
+            "{} bytes after the lz4 frame",
+            (frame.len() - c.pos)
+        ));
+    }
+    // Fewer bytes than declared are reported by the caller, as for every compression.
+    out.truncate(len);
+    Ok(())
 }
 
 /// The channel table of a walk: ids are small, so a dense table avoids a hash per message.
