@@ -1,45 +1,13 @@
 //! Damaged recordings: flipped bits, cuts and splices. The reader must return an
 //! outcome for every input (never panic or abort), allocate no more than the file
 //! could hold, and never use a message from a chunk that failed its checks.
-use std::alloc::{GlobalAlloc, Layout, System};
-use std::cell::Cell;
 use std::path::Path;
 
 use hopbench_recording::reader::{read_recording, ReadStats, RecordItem};
 use hopbench_recording::synthetic::{write_recording, SyntheticExperiment};
 use proptest::prelude::*;
 
-/// The system allocator, recording the largest single allocation of each thread.
-struct Tracking;
-
-thread_local! {
-    static LARGEST: Cell<usize> = const { Cell::new(0) };
-}
-
-fn note(size: usize) {
-    let _ = LARGEST.try_with(|m| m.set(m.get().max(size)));
-}
-
-unsafe impl GlobalAlloc for Tracking {
-    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        note(layout.size());
-        System.alloc(layout)
-    }
-    unsafe fn alloc_zeroed(&self, layout: Layout) -> *mut u8 {
-        note(layout.size());
-        System.alloc_zeroed(layout)
-    }
-    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
-        note(new_size);
-        System.realloc(ptr, layout, new_size)
-    }
-    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
-        System.dealloc(ptr, layout)
-    }
-}
-
-#[global_allocator]
-static ALLOCATOR: Tracking = Tracking;
+mod common;
 
 /// Uncompressed chunk size of the base recording: small, so it has many chunks.
 const CHUNK: u64 = 8 * 1024;
@@ -73,7 +41,7 @@ fn read_bytes(bytes: &[u8]) -> Outcome {
 }
 
 fn read_path(path: &Path) -> Outcome {
-    LARGEST.with(|m| m.set(0));
+    common::reset_largest();
     let mut telemetry_seen = 0u64;
     let result = read_recording(path, |item| {
         if let RecordItem::Telemetry(_) = item {
@@ -84,7 +52,7 @@ fn read_path(path: &Path) -> Outcome {
     Outcome {
         result,
         telemetry_seen,
-        largest_alloc: LARGEST.with(|m| m.get()),
+        largest_alloc: common::largest(),
     }
 }
 

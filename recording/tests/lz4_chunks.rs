@@ -1,44 +1,12 @@
 //! Chunks compressed as LZ4 frames (the recorder's default): the reader parses the
 //! frame itself and decompresses its blocks in place, so a damaged frame, with or
 //! without a chunk CRC, must still be reported and its chunk excluded.
-use std::alloc::{GlobalAlloc, Layout, System};
-use std::cell::Cell;
 
 use hopbench_recording::reader::{read_recording, ReadStats};
 use hopbench_recording::synthetic::{write_recording_with, SyntheticExperiment};
 use hopbench_recording::writer::ChunkCompression;
 
-/// The system allocator, recording the largest single allocation of each thread.
-struct Tracking;
-
-thread_local! {
-    static LARGEST: Cell<usize> = const { Cell::new(0) };
-}
-
-fn note(size: usize) {
-    let _ = LARGEST.try_with(|m| m.set(m.get().max(size)));
-}
-
-unsafe impl GlobalAlloc for Tracking {
-    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        note(layout.size());
-        System.alloc(layout)
-    }
-    unsafe fn alloc_zeroed(&self, layout: Layout) -> *mut u8 {
-        note(layout.size());
-        System.alloc_zeroed(layout)
-    }
-    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
-        note(new_size);
-        System.realloc(ptr, layout, new_size)
-    }
-    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
-        System.dealloc(ptr, layout)
-    }
-}
-
-#[global_allocator]
-static ALLOCATOR: Tracking = Tracking;
+mod common;
 
 /// An lz4 recording in small chunks and its telemetry sample count.
 fn lz4_recording() -> (Vec<u8>, u64) {
@@ -196,9 +164,9 @@ fn a_huge_declared_size_of_an_lz4_chunk_allocates_nothing_of_it() {
     let mut bytes = good.clone();
     bytes[at + 25..at + 33].copy_from_slice(&(200u64 << 20).to_le_bytes());
     std::fs::write(&path, &bytes).unwrap();
-    LARGEST.with(|m| m.set(0));
+    common::reset_largest();
     let stats = read_recording(&path, |_| {}).unwrap();
-    let largest = LARGEST.with(|m| m.get());
+    let largest = common::largest();
     assert_eq!(stats.excluded_chunks.len(), 1, "{stats:?}");
     assert_eq!(stats.excluded_chunks[0].offset, at as u64);
     assert!(
