@@ -165,17 +165,7 @@ fn the_golden_frames_in_the_protocol_document_are_what_the_code_sends() {
 #[test]
 fn every_nack_reason_is_documented_with_its_index() {
     let doc = doc();
-    let reasons = [
-        NackReason::InvalidInState,
-        NackReason::OutOfLimits,
-        NackReason::BadParameter,
-        NackReason::Faulted,
-        NackReason::NotConfigured,
-        NackReason::VersionMismatch,
-        NackReason::Undecodable,
-        NackReason::Busy,
-    ];
-    for r in reasons {
+    for r in NackReason::ALL {
         let text = format!("{} `{r:?}`", r as u8);
         assert!(doc.contains(&text), "PROTOCOL.md lacks {text:?}");
     }

@@ -312,6 +312,19 @@ mod tests {
         })
     }
 
+    /// The daemon's shared state over a queue in `dir`, stopped by `shutdown`.
+    fn shared_in(dir: &std::path::Path, shutdown: &CancellationToken) -> Arc<Shared> {
+        Arc::new(
+            Shared::new(
+                dir.to_path_buf(),
+                Queue::open(dir).unwrap(),
+                "mock".into(),
+                LiveFeed::new(16),
+            )
+            .with_shutdown(shutdown.clone()),
+        )
+    }
+
     fn submit(shared: &Shared) -> u64 {
         let job = JobSpec::Brake {
             omega_rad_s: Some(300.0),
@@ -348,15 +361,7 @@ mod tests {
         const DEVICE_S: u64 = 30;
         let dir = tempfile::tempdir().unwrap();
         let shutdown = CancellationToken::new();
-        let shared = Arc::new(
-            Shared::new(
-                dir.path().to_path_buf(),
-                Queue::open(dir.path()).unwrap(),
-                "mock".into(),
-                LiveFeed::new(16),
-            )
-            .with_shutdown(shutdown.clone()),
-        );
+        let shared = shared_in(dir.path(), &shutdown);
         let mocks: Arc<Mutex<Vec<tokio::task::JoinHandle<hopbench_sim::MockSummary>>>> =
             Arc::default();
         let mock_stop = CancellationToken::new();
@@ -412,15 +417,7 @@ mod tests {
     async fn a_cancel_ends_the_job_and_the_shutdown_token_stops_the_next_for_a_resume() {
         let dir = tempfile::tempdir().unwrap();
         let shutdown = CancellationToken::new();
-        let shared = Arc::new(
-            Shared::new(
-                dir.path().to_path_buf(),
-                Queue::open(dir.path()).unwrap(),
-                "mock".into(),
-                LiveFeed::new(16),
-            )
-            .with_shutdown(shutdown.clone()),
-        );
+        let shared = shared_in(dir.path(), &shutdown);
         let device = DeviceManager::new(
             DeviceSpec::Mock,
             shared.clone(),

@@ -110,19 +110,16 @@ impl Postcard<'_> {
         self.byte(v as u8)
     }
 
+    /// A u64 as postcard's varint: the bytes above 32 bits in 64-bit arithmetic, the
+    /// rest by [`Postcard::varint`] (a u64 shift is several instructions on a 32-bit
+    /// core, and a tick's values fit 32 bits for 24 days).
     fn varint64(&mut self, v: u64) -> Option<()> {
-        match u32::try_from(v) {
-            // In 32 bits (a u64 shift is several instructions on a 32-bit core).
-            Ok(v) => self.varint(v),
-            Err(_) => {
-                let mut v = v;
-                while v >= 0x80 {
-                    self.byte((v as u8) | 0x80)?;
-                    v >>= 7;
-                }
-                self.byte(v as u8)
-            }
+        let mut v = v;
+        while v > u64::from(u32::MAX) {
+            self.byte((v as u8) | 0x80)?;
+            v >>= 7;
         }
+        self.varint(v as u32)
     }
 
     fn f32(&mut self, x: f32) -> Option<()> {
@@ -458,15 +455,6 @@ impl Link {
         }
     }
 
-    fn send(&mut self, message: &Outgoing, tx: &mut impl Transmit) -> Result<(), ()> {
-        let n = encode_frame_with(self.tx_seq, &mut self.scratch, |room| {
-            outgoing_postcard(message, room)
-        })
-        .map_err(|_| ())?;
-        let frame = self.scratch.get(..n).ok_or(())?;
-        transmit(frame, tx, &mut self.tx_seq, &mut self.counters)
-    }
-
     /// Sends waiting replies and events, oldest first, then the Nacks of refused
     /// requests, while they fit.
     pub fn flush_pending(&mut self, tx: &mut impl Transmit) {
@@ -485,15 +473,14 @@ impl Link {
     /// Sends one waiting frame (see [`Link::flush_pending`]); true if one went out.
     fn send_next(&mut self, tx: &mut impl Transmit) -> bool {
         if let Some(next) = self.pending.front() {
-            let Ok(n) = encode_frame_with(self.tx_seq, &mut self.scratch, |room| {
-                outgoing_postcard(next, room)
-            }) else {
-                return false;
-            };
-            let Some(frame) = self.scratch.get(..n) else {
-                return false;
-            };
-            if transmit(frame, tx, &mut self.tx_seq, &mut self.counters).is_err() {
+            let sent = send(
+                next,
+                &mut self.scratch,
+                tx,
+                &mut self.tx_seq,
+                &mut self.counters,
+            );
+            if sent.is_err() {
                 return false;
             }
             self.busy_this_tick = true;
@@ -509,7 +496,14 @@ impl Link {
         let mut sent = false;
         if run.hole != Some(run.next) {
             let nack = Outgoing::Nack(run.next, NackReason::Busy);
-            if self.send(&nack, tx).is_err() {
+            let sent_nack = send(
+                &nack,
+                &mut self.scratch,
+                tx,
+                &mut self.tx_seq,
+                &mut self.counters,
+            );
+            if sent_nack.is_err() {
                 return false;
             }
             self.busy_this_tick = true;
@@ -610,6 +604,23 @@ impl Link {
 }
 
 /// Hands one encoded frame, carrying `tx_seq`, to the transmitter, and counts it.
+/// Encodes `message` as a frame in `scratch` and transmits it (see [`transmit`]); the
+/// link's fields are passed apart so that a message still in its queue can be sent.
+/// Inlined: as a call it cost the M0's worst tick 35 instructions (`firmware/qemu/run.sh`).
+#[inline(always)]
+fn send(
+    message: &Outgoing,
+    scratch: &mut [u8],
+    tx: &mut impl Transmit,
+    tx_seq: &mut u32,
+    counters: &mut LinkCounters,
+) -> Result<(), ()> {
+    let n = encode_frame_with(*tx_seq, scratch, |room| outgoing_postcard(message, room))
+        .map_err(|_| ())?;
+    let frame = scratch.get(..n).ok_or(())?;
+    transmit(frame, tx, tx_seq, counters)
+}
+
 fn transmit(
     frame: &[u8],
     tx: &mut impl Transmit,

@@ -235,6 +235,18 @@ pub enum NackReason {
 }
 
 impl NackReason {
+    /// Every reason, in wire order.
+    pub const ALL: [NackReason; 8] = [
+        NackReason::InvalidInState,
+        NackReason::OutOfLimits,
+        NackReason::BadParameter,
+        NackReason::Faulted,
+        NackReason::NotConfigured,
+        NackReason::VersionMismatch,
+        NackReason::Undecodable,
+        NackReason::Busy,
+    ];
+
     /// The snake-case name used in recordings, logs and error messages.
     pub const fn name(self) -> &'static str {
         match self {

@@ -61,3 +61,14 @@ fn decode_raw_reads_what_encode_frame_wrote() {
     assert_eq!(wire[0], PROTOCOL_VERSION);
     assert_eq!(decode_raw::<HostMessage>(&wire[..n]), Ok((42, message)));
 }
+
+/// `NackReason::ALL` is every reason in wire order: entry i is postcard's index i, and
+/// index ALL.len() is no reason.
+#[test]
+fn every_nack_reason_is_listed_in_wire_order() {
+    for (i, r) in NackReason::ALL.into_iter().enumerate() {
+        assert_eq!(r as usize, i, "{r:?}");
+        assert_eq!(postcard::from_bytes::<NackReason>(&[i as u8]), Ok(r));
+    }
+    assert!(postcard::from_bytes::<NackReason>(&[NackReason::ALL.len() as u8]).is_err());
+}
