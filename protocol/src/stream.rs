@@ -269,6 +269,25 @@ pub(crate) fn cobs_in_place(buf: &mut [u8], from: usize, n: usize) -> Result<usi
     if from <= n / (FULL_CODE - 1) || from + n > buf.len() {
         return Err(EncodeError::BufferTooSmall);
     }
+    if n < FULL_CODE - 1 {
+        // No block fills up: raw byte k lands at 1 + k (a zero as the code slot of
+        // the block it opens), so the output is the input moved to 1 with its zeros'
+        // codes filled in: one load, one store and one test a byte.
+        let mut w = CobsWriter::new();
+        let buf = &mut buf[..from + n];
+        let mut code = 0usize;
+        for k in 0..n {
+            let b = buf[from + k];
+            buf[1 + k] = b;
+            if b == 0 {
+                buf[code] = (1 + k - code) as u8;
+                code = 1 + k;
+            }
+        }
+        w.code_at = code;
+        w.len = 1 + n;
+        return w.finish(buf);
+    }
     // Read before the output may overwrite it.
     let last = if n > 0 { buf[from + n - 1] } else { 0 };
     let (mut code_at, mut len) = (0usize, 1usize);
@@ -620,13 +639,21 @@ mod tests {
                     _ => (i + 1 != len || len % 3 != 0) as u8 * 0x55,
                 })
                 .collect();
-            let from = 1 + len / 254;
-            let mut buf = std::vec![0xAAu8; from + len];
-            buf[from..].copy_from_slice(&raw);
-            let n = cobs_in_place(&mut buf, from, len).unwrap();
-            assert_eq!(&buf[..n], &reference_cobs(&raw)[..], "length {len}");
+            let least = 1 + len / 254;
+            // The least room ahead of the input, and more (the frame encoders' 2).
+            for from in [least, least + 1, least + 6] {
+                let mut buf = std::vec![0xAAu8; from + len];
+                buf[from..].copy_from_slice(&raw);
+                let n = cobs_in_place(&mut buf, from, len).unwrap();
+                assert_eq!(
+                    &buf[..n],
+                    &reference_cobs(&raw)[..],
+                    "length {len}, at {from}"
+                );
+            }
+            let mut buf = std::vec![0xAAu8; least + len];
             assert_eq!(
-                cobs_in_place(&mut buf, from - 1, len),
+                cobs_in_place(&mut buf, least - 1, len),
                 Err(EncodeError::BufferTooSmall)
             );
         }
