@@ -3,12 +3,13 @@
 
 use heapless::String;
 use hopbench_protocol::{
-    Config, Event, EventKind, FaultCode, FeedResult, HelloAck, HostMessage, LinkCounters,
-    NackReason, Phase, Sample, Status, PROTOCOL_VERSION, SCHEMA_FINGERPRINT, VERSION_STR_MAX,
+    Config, Decoded, Event, EventKind, FaultCode, FeedResult, HelloAck, HostMessage, LinkCounters,
+    NackReason, Phase, Sample, Stage, Status, PROTOCOL_VERSION, SCHEMA_FINGERPRINT,
+    VERSION_STR_MAX,
 };
 
 use crate::hardware::{CurrentSensor, Encoder, MotorDriver, Transmit};
-use crate::link::{Link, Outgoing};
+use crate::link::{Link, Outgoing, RX_WORK_PER_TICK};
 use crate::params::{validate_config, DeviceParams};
 use crate::profile::{validate_brake, validate_open_loop, validate_spin_up, Events};
 use crate::safety::SafetyLimits;
@@ -214,60 +215,41 @@ impl Firmware {
     }
 
     /// Spreads the link's work over ticks (see [`Link::spread_work`]), for a device
-    /// whose tick has a time budget (the board): requests are still carried out as
-    /// they arrive, but their replies and the events go out one frame per tick, from
-    /// the tick after, in the same order. Off by default: every reply goes out from
-    /// [`Firmware::receive`] itself.
+    /// whose tick has a time budget (the board): the received bytes are decoded by
+    /// the ticks, a bounded share each ([`Firmware::receive`]), each request carried
+    /// out as it is decoded, and the replies and events go out one frame per tick,
+    /// from the tick after, in the same order. Off by default: every request is
+    /// decoded, carried out and answered in [`Firmware::receive`] itself.
     pub fn spread_link_work(&mut self, on: bool) {
         self.link.spread_work(on);
     }
 
     /// Feed bytes received from the host (any chunking). Decodes frames, dispatches
-    /// commands, answers each request (Ack/Nack/HelloAck/Pong/Status) through `tx`:
-    /// at once, or from the next tick on when the link's work is spread
-    /// ([`Firmware::spread_link_work`]). Every valid frame feeds the watchdog.
-    /// EmergencyStop takes effect (outputs off) at the next tick, at most one period
-    /// later.
+    /// commands, answers each request (Ack/Nack/HelloAck/Pong/Status) through `tx`.
+    /// Every valid frame feeds the watchdog.
+    ///
+    /// By default all of it happens here, every reply going out at once. When the
+    /// link's work is spread ([`Firmware::spread_link_work`], the board) the bytes
+    /// are only kept (at most [`Firmware::receive_room`]; the rest is dropped and
+    /// counted) and the ticks decode them, [`RX_WORK_PER_TICK`] bytes of decoding
+    /// work a tick at the start of each tick, before its inputs are read: a short
+    /// request (an EmergencyStop, a Ping) is carried out in the tick after its bytes
+    /// arrive, a long one (a Configure) in about the third, and one behind others
+    /// after them, in order; replies go out one a tick from the tick after. So an
+    /// EmergencyStop's outputs are off at the next tick unless other requests' bytes
+    /// wait before it (then a tick per [`RX_WORK_PER_TICK`] bytes of their decoding
+    /// later).
     pub fn receive(&mut self, bytes: &[u8], tx: &mut impl Transmit) {
-        let spread = self.link.spreads_work();
+        if self.link.spreads_work() {
+            self.link.buffer_received(bytes);
+            return;
+        }
         let mut input = bytes;
         loop {
             match self.link.decoder.feed::<HostMessage>(input) {
                 FeedResult::Consumed => break,
                 FeedResult::Frame { frame, rest } => {
-                    self.link.on_frame(frame.seq);
-                    self.core.watchdog.feed();
-                    self.link.note_request();
-                    // Earlier replies go first, making room; an EmergencyStop is
-                    // carried out however many wait.
-                    if !spread {
-                        self.link.flush_pending(tx);
-                    }
-                    if matches!(frame.message, HostMessage::EmergencyStop) {
-                        self.link.carried_out_while_busy(frame.seq);
-                    } else if self.link.refuse_if_busy(frame.seq) {
-                        input = rest;
-                        continue;
-                    }
-                    let mut events = Events::new();
-                    let reply = self.dispatch(frame.seq, frame.message, &mut events);
-                    if spread {
-                        // The samples before the events go first (the batch closes
-                        // at the next tick, before anything queued now is sent);
-                        // before a reply alone the batch may stay open.
-                        if events.is_empty() {
-                            self.link.settle_deferred(tx);
-                            self.link.flush_telemetry_when_clear(tx);
-                        } else {
-                            self.link.defer_close(tx);
-                        }
-                        self.link.queue(reply);
-                        self.queue_events(&events);
-                    } else {
-                        self.link.flush_telemetry(tx);
-                        self.link.queue(reply);
-                        self.emit(&events, tx);
-                    }
+                    self.on_request(frame, tx);
                     input = rest;
                 }
                 FeedResult::Error { error, rest } => {
@@ -276,8 +258,105 @@ impl Firmware {
                 }
             }
         }
+        self.link.flush_pending(tx);
+    }
+
+    /// Received bytes [`Firmware::receive`] can still keep when the link's work is
+    /// spread (the board hands it no more: the rest waits in its own queue);
+    /// unbounded otherwise.
+    pub fn receive_room(&self) -> usize {
+        if self.link.spreads_work() {
+            self.link.rx_room()
+        } else {
+            usize::MAX
+        }
+    }
+
+    /// Received bytes dropped because they exceeded [`Firmware::receive_room`].
+    pub fn received_bytes_dropped(&self) -> u32 {
+        self.link.rx_dropped()
+    }
+
+    /// Whether no complete frame waits for its decoding stages (the link's work spread: see
+    /// [`hopbench_protocol::Stage`]); with no byte waiting either
+    /// ([`Firmware::received_bytes_waiting`]), everything received was decoded.
+    pub fn link_decoder_idle(&self) -> bool {
+        self.link.decoder.stage() == Stage::Collecting
+    }
+
+    /// Received bytes still waiting for the ticks' decoding (the link's work spread).
+    pub fn received_bytes_waiting(&self) -> usize {
+        self.link.rx_waiting()
+    }
+
+    /// The tick's share of decoding the kept bytes (the link's work spread): stages
+    /// of [`Link::decode_step`] while [`RX_WORK_PER_TICK`] allows, each request
+    /// carried out as it is decoded.
+    #[inline(never)]
+    fn decode_received(&mut self, tx: &mut impl Transmit) {
+        if self.link.rx_waiting() == 0 && self.link.decoder.stage() == Stage::Collecting {
+            return;
+        }
+        let mut left = RX_WORK_PER_TICK;
+        let mut first = true;
+        while left > 0 {
+            let cost = match self.link.decoder.stage() {
+                Stage::Checked { len } => {
+                    if !first && len > left {
+                        break;
+                    }
+                    match self.link.decoder.parse::<HostMessage>() {
+                        Some(Ok(frame)) => self.on_request(frame, tx),
+                        Some(Err(error)) => self.link.on_error(error),
+                        None => {}
+                    }
+                    len.max(1)
+                }
+                _ => self.link.decode_step(left, first),
+            };
+            if cost == 0 {
+                break;
+            }
+            first = false;
+            left = left.saturating_sub(cost);
+        }
+    }
+
+    /// Carries out one decoded request and queues its answer (see
+    /// [`Firmware::receive`]).
+    fn on_request(&mut self, frame: Decoded<HostMessage>, tx: &mut impl Transmit) {
+        let spread = self.link.spreads_work();
+        self.link.on_frame(frame.seq);
+        self.core.watchdog.feed();
+        self.link.note_request();
+        // Earlier replies go first, making room; an EmergencyStop is carried out
+        // however many wait.
         if !spread {
             self.link.flush_pending(tx);
+        }
+        if matches!(frame.message, HostMessage::EmergencyStop) {
+            self.link.carried_out_while_busy(frame.seq);
+        } else if self.link.refuse_if_busy(frame.seq) {
+            return;
+        }
+        let mut events = Events::new();
+        let reply = self.dispatch(frame.seq, frame.message, &mut events);
+        if spread {
+            // The samples before the events go first (the batch closes at the next
+            // tick, before anything queued now is sent); before a reply alone the
+            // batch may stay open.
+            if events.is_empty() {
+                self.link.settle_deferred(tx);
+                self.link.flush_telemetry_when_clear(tx);
+            } else {
+                self.link.defer_close(tx);
+            }
+            self.link.queue(reply);
+            self.queue_events(&events);
+        } else {
+            self.link.flush_telemetry(tx);
+            self.link.queue(reply);
+            self.emit(&events, tx);
         }
     }
 
@@ -417,6 +496,10 @@ impl Firmware {
         current: &mut impl CurrentSensor,
         tx: &mut impl Transmit,
     ) {
+        if self.link.spreads_work() {
+            // The bytes received since: their decoding's share, requests carried out.
+            self.decode_received(tx);
+        }
         let inputs = Inputs {
             count: encoder.count(),
             current_a: current.current_a(),

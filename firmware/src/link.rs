@@ -16,9 +16,12 @@
 //! never waits for the link. Every frame sent carries the next device sequence number.
 //!
 //! A device whose tick has a time budget spreads this work over ticks
-//! ([`Link::spread_work`]): replies and events then go out one frame a tick, from the
-//! tick after the request, and a batch due behind them waits (until full) instead of
-//! being dropped; it goes after what waited before its first sample.
+//! ([`Link::spread_work`]): the received bytes wait in a buffer and the ticks decode
+//! them in stages, a bounded share each ([`RX_WORK_PER_TICK`]: a long command's decode
+//! takes about three ticks, a short one's one); replies and events then go out one
+//! frame a tick, from the tick after the request, and a batch due behind them waits
+//! (until full) instead of being dropped; it goes after what waited before its first
+//! sample.
 //!
 //! The batch is encoded as its samples are taken ([`TelemetryFrame`]: postcard, CRC
 //! and COBS of each sample when it is pushed), so the tick that sends a batch only
@@ -47,6 +50,16 @@ pub const PENDING_MAX: usize = REPLIES_WAITING_MAX + EVENTS_MAX;
 /// spans (the requests lost in between get their `Nack(Busy)` too: none was carried
 /// out); a refused request further away is counted in [`Link::messages_dropped`].
 pub const REFUSED_SPAN_MAX: u32 = 256;
+/// Received bytes that may wait for the ticks' decoding when the link's work is spread
+/// ([`Link::spread_work`]): three longest frames.
+pub const RX_BUFFER_LEN: usize = 3 * MAX_FRAME_LEN;
+/// Decoding work one tick may do when the link's work is spread, in bytes of its
+/// stages: collecting the bytes up to a delimiter, the COBS step and checks of a
+/// collected frame, the message of a checked one (each about its length in bytes).
+/// A stage that does not fit what is left waits for the next tick, unless it is the
+/// tick's first (so a long frame's decode takes about three ticks, a short one's
+/// one; see [`crate::Firmware::receive`]).
+pub const RX_WORK_PER_TICK: usize = 64;
 /// Longest span of one telemetry batch, ticks (20 ms at 0.5 ms).
 pub const TELEMETRY_FLUSH_TICKS: u32 = 40;
 
@@ -245,11 +258,78 @@ impl Outgoing {
     }
 }
 
+/// The received bytes waiting for the ticks' decoding (when the link's work is
+/// spread): a FIFO in one array, moved to its front when the free room is behind.
+#[derive(Debug, Clone)]
+pub struct RxBuffer {
+    buf: [u8; RX_BUFFER_LEN],
+    start: usize,
+    end: usize,
+}
+
+impl RxBuffer {
+    const fn new() -> Self {
+        Self {
+            buf: [0; RX_BUFFER_LEN],
+            start: 0,
+            end: 0,
+        }
+    }
+
+    /// Bytes waiting.
+    pub fn len(&self) -> usize {
+        self.end - self.start
+    }
+
+    /// Whether no byte waits.
+    pub fn is_empty(&self) -> bool {
+        self.start == self.end
+    }
+
+    /// Bytes it can still take.
+    pub fn room(&self) -> usize {
+        RX_BUFFER_LEN - self.len()
+    }
+
+    /// Appends as much of `bytes` as fits; returns how much.
+    fn push(&mut self, bytes: &[u8]) -> usize {
+        let n = bytes.len().min(self.room());
+        if self.end + n > RX_BUFFER_LEN {
+            self.buf.copy_within(self.start..self.end, 0);
+            self.end -= self.start;
+            self.start = 0;
+        }
+        if let (Some(dst), Some(src)) = (self.buf.get_mut(self.end..self.end + n), bytes.get(..n)) {
+            dst.copy_from_slice(src);
+            self.end += n;
+        }
+        n
+    }
+
+    /// The waiting bytes, oldest first.
+    fn waiting(&self) -> &[u8] {
+        &self.buf[self.start..self.end]
+    }
+
+    /// Drops the oldest `n` waiting bytes.
+    fn consume(&mut self, n: usize) {
+        self.start = (self.start + n).min(self.end);
+        if self.start == self.end {
+            self.start = 0;
+            self.end = 0;
+        }
+    }
+}
+
 /// Link state; see the module docs.
 #[derive(Debug, Clone)]
 pub struct Link {
     /// Frame decoder for the host's bytes.
     pub decoder: hopbench_protocol::Decoder,
+    /// Received bytes waiting for the ticks' decoding (when the work is spread).
+    rx: RxBuffer,
+    /// Received bytes dropped for lack of room in `rx`.
+    rx_dropped: u32,
     rx_seq: SeqTracker,
     tx_seq: u32,
     counters: LinkCounters,
@@ -291,6 +371,8 @@ impl Link {
     pub fn new() -> Self {
         Self {
             decoder: hopbench_protocol::Decoder::new(),
+            rx: RxBuffer::new(),
+            rx_dropped: 0,
             rx_seq: SeqTracker::default(),
             tx_seq: 0,
             counters: LinkCounters::default(),
@@ -310,6 +392,8 @@ impl Link {
     }
 
     /// Spreads the link's work over ticks, for a device whose tick has a time budget:
+    /// the received bytes wait in a buffer ([`Link::buffer_received`]) for the ticks'
+    /// decoding, [`RX_WORK_PER_TICK`] bytes of its stages a tick ([`Link::decode_step`]);
     /// at most one reply or event frame per tick ([`Link::flush_one`]) and none on a
     /// tick that carried out a request or sent another frame; a telemetry batch that
     /// comes due while replies or events wait, or after a frame this tick, stays open
@@ -322,6 +406,65 @@ impl Link {
     /// Whether link work is spread over ticks ([`Link::spread_work`]).
     pub fn spreads_work(&self) -> bool {
         self.spread
+    }
+
+    /// Keeps received bytes for the ticks' decoding ([`Link::decode_step`]); those
+    /// beyond [`Link::rx_room`] are dropped and counted ([`Link::rx_dropped`]).
+    pub fn buffer_received(&mut self, bytes: &[u8]) {
+        let kept = self.rx.push(bytes);
+        let lost = (bytes.len() - kept) as u32;
+        self.rx_dropped = self.rx_dropped.wrapping_add(lost);
+    }
+
+    /// Received bytes the link can still keep for decoding.
+    pub fn rx_room(&self) -> usize {
+        self.rx.room()
+    }
+
+    /// Received bytes waiting for decoding.
+    pub fn rx_waiting(&self) -> usize {
+        self.rx.len()
+    }
+
+    /// Received bytes dropped because [`Link::rx_room`] was exceeded.
+    pub fn rx_dropped(&self) -> u32 {
+        self.rx_dropped
+    }
+
+    /// One stage of decoding the kept bytes before a checked frame's message, if its
+    /// cost (about its length in bytes) fits `budget` or `first` is set: collecting
+    /// up to the next delimiter (at most `budget` bytes), or the COBS step and checks
+    /// of a collected frame. Returns the cost: 0 when there is nothing to do, it does
+    /// not fit, or a checked frame waits (its message is the caller's to read:
+    /// [`hopbench_protocol::Decoder::parse`]). Rejected frames are counted.
+    #[inline(always)]
+    pub fn decode_step(&mut self, budget: usize, first: bool) -> usize {
+        use hopbench_protocol::{Collect, Stage};
+        match self.decoder.stage() {
+            Stage::Collecting => {
+                let waiting = self.rx.waiting();
+                let n = waiting.len().min(budget);
+                let Some(chunk) = waiting.get(..n).filter(|c| !c.is_empty()) else {
+                    return 0;
+                };
+                let (what, used) = self.decoder.collect(chunk);
+                self.rx.consume(used);
+                if what == Collect::Oversize {
+                    self.on_error(FrameError::Oversize);
+                }
+                used
+            }
+            Stage::Collected { len } => {
+                if !first && len > budget {
+                    return 0;
+                }
+                if let Err(error) = self.decoder.check() {
+                    self.on_error(error);
+                }
+                len.max(1)
+            }
+            Stage::Checked { .. } => 0,
+        }
     }
 
     /// Notes that this tick carried out a request (its reply waits for a later tick

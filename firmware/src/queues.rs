@@ -35,14 +35,16 @@ impl<const N: usize> Transmit for QueueTx<'_, '_, N> {
 }
 
 /// Hands at most `max` bytes waiting in `rx` to `fw.receive` (in chunks of
-/// [`RECEIVE_CHUNK`]), answering through `tx`; returns the bytes handed. The bound
-/// keeps one tick's work bounded: the rest waits for the next tick.
+/// [`RECEIVE_CHUNK`]), and never more than it can keep ([`Firmware::receive_room`]),
+/// answering through `tx`; returns the bytes handed. The bound keeps one tick's work
+/// bounded: the rest waits in the queue for the next tick.
 pub fn receive_queued<const N: usize>(
     fw: &mut Firmware,
     rx: &mut Consumer<'_, u8, N>,
     max: usize,
     tx: &mut impl Transmit,
 ) -> usize {
+    let max = max.min(fw.receive_room());
     let mut handed = 0;
     let mut buf = [0u8; RECEIVE_CHUNK];
     while handed < max {

@@ -557,6 +557,9 @@ struct Flight {
     reached: Reached,
     /// Tick indices at which the decimation in force called for a sample.
     sampled: Vec<u32>,
+    /// Bytes the host sent that the firmware could not keep yet (the board's receive
+    /// queue: handed over as [`Firmware::receive_room`] allows, before each tick).
+    queued: std::collections::VecDeque<u8>,
 }
 
 impl Flight {
@@ -570,8 +573,25 @@ impl Flight {
 
     fn receive(&mut self, bytes: &[u8]) {
         self.wire.drain();
-        self.fw.receive(bytes, &mut self.wire);
+        self.queued.extend(bytes);
+        self.hand_over();
         self.wire.drain();
+    }
+
+    /// Hands the queued bytes to the firmware as far as it can keep them.
+    fn hand_over(&mut self) {
+        let n = self.queued.len().min(self.fw.receive_room());
+        let bytes: Vec<u8> = self.queued.drain(..n).collect();
+        if !bytes.is_empty() {
+            self.fw.receive(&bytes, &mut self.wire);
+        }
+    }
+
+    /// Whether every byte sent has been decoded.
+    fn received_all(&self) -> bool {
+        self.queued.is_empty()
+            && self.fw.received_bytes_waiting() == 0
+            && self.fw.link_decoder_idle()
     }
 
     /// One tick, then the invariants that hold on every tick.
@@ -586,12 +606,16 @@ impl Flight {
         let count = hopbench_firmware::Encoder::count(&mut self.plant);
         let mut enc = EncoderView(count.wrapping_add(jitter));
         let mut cur = CurrentView(self.plant.current as f32 + unit * self.noise_a);
-        let decimation = u64::from(self.fw.config().telemetry_decimation.max(1));
-        if self.fw.ticks() % decimation == 0 {
-            self.sampled.push(self.fw.ticks() as u32);
-        }
+        self.hand_over();
+        let tick = self.fw.ticks();
         self.fw
             .tick(&mut self.plant, &mut enc, &mut cur, &mut self.wire);
+        // The decimation in force for this tick's sample: a Configure decoded at the
+        // tick's start (the link's work spread) set it.
+        let decimation = u64::from(self.fw.config().telemetry_decimation.max(1));
+        if tick % decimation == 0 {
+            self.sampled.push(tick as u32);
+        }
         let phase = self.fw.phase();
         let volts = self.plant.volts;
         let limit = self.fw.config().max_voltage_v as f64;
@@ -680,6 +704,7 @@ fn fly(session: &Session, spread: bool) -> Result<Reached, TestCaseError> {
         noise_a: session.current_noise_a,
         reached: Reached::default(),
         sampled: Vec::new(),
+        queued: Default::default(),
     };
     let mut seq = session.first_seq;
     let mut sent: Vec<(u32, HostMessage)> = Vec::new();
@@ -708,7 +733,11 @@ fn fly(session: &Session, spread: bool) -> Result<Reached, TestCaseError> {
     }
     f.tick()?;
     f.receive(&rest);
-    // Long enough for anything still queued to go out.
+    // Until every byte is decoded (the link's work spread: a share a tick), then long
+    // enough for anything still queued to go out.
+    while !f.received_all() {
+        f.tick()?;
+    }
     for _ in 0..100 {
         f.tick()?;
     }
@@ -995,9 +1024,10 @@ fn non_telemetry(received: &[(u32, DeviceMessage)]) -> Vec<DeviceMessage> {
         .collect()
 }
 
-/// With the link's work spread, a burst of requests is carried out as it arrives but
-/// answered from the next tick on, one reply a tick, in the requests' order, each
-/// once; no frame goes out from `receive` itself.
+/// With the link's work spread, `receive` only keeps a burst of requests: the ticks
+/// decode it, [`RX_WORK_PER_TICK`] bytes of work each, carry each request out as it
+/// is decoded and answer from the tick after, one reply a tick, in the requests'
+/// order, each once; no frame goes out from `receive` itself.
 #[test]
 fn spread_link_work_answers_one_request_a_tick_in_order() {
     let mut b = Bench::spread();
@@ -1009,38 +1039,100 @@ fn spread_link_work_answers_one_request_a_tick_in_order() {
         burst.extend(encode_frame_vec(from + k, &HostMessage::Ping { nonce: k }).unwrap());
     }
     let before = b.wire.received.len();
+    let decoded_before = b.fw.counters().frames_received;
     b.fw.receive(&burst, &mut b.wire);
     b.wire.drain();
     assert_eq!(b.wire.received.len(), before, "sent from receive");
-    assert_eq!(b.fw.counters().frames_received, n);
-    // The tick that received them sends none of their replies.
+    assert_eq!(
+        b.fw.counters().frames_received,
+        decoded_before,
+        "decoded in receive"
+    );
+    assert_eq!(b.fw.received_bytes_waiting(), burst.len());
+    // The tick that decodes the first request sends none of the replies.
     b.tick();
+    assert!(b.fw.counters().frames_received > decoded_before);
     assert!(non_telemetry(&b.wire.received[before..]).is_empty());
-    for k in 0..n {
+    let mut replies = Vec::new();
+    for _ in 0..40 {
         let seen = b.wire.received.len();
         b.tick();
-        let replies = non_telemetry(&b.wire.received[seen..]);
-        assert_eq!(
-            replies,
-            vec![DeviceMessage::Pong {
-                seq: from + k,
-                nonce: k
-            }],
-            "tick {k} after the burst"
-        );
+        let sent = non_telemetry(&b.wire.received[seen..]);
+        assert!(sent.len() <= 1, "two frames in a tick: {sent:?}");
+        replies.extend(sent);
     }
-    b.ticks(20);
-    let got = answers(&b.wire.received, from, n);
-    assert!(got.iter().all(|a| a.len() == 1), "{got:?}");
+    let want: Vec<DeviceMessage> = (0..n)
+        .map(|k| DeviceMessage::Pong {
+            seq: from + k,
+            nonce: k,
+        })
+        .collect();
+    assert_eq!(replies, want);
+    assert_eq!(b.fw.received_bytes_waiting(), 0);
     // Device frames still carry consecutive sequence numbers.
     let seqs: Vec<u32> = b.wire.received.iter().map(|(s, _)| *s).collect();
     assert!(seqs.windows(2).all(|w| w[1] == w[0] + 1), "{seqs:?}");
     assert_eq!(b.fw.counters().telemetry_dropped, 0);
 }
 
-/// With the link's work spread, replies wait longer, so the `Nack(Busy)` bound is
-/// reached by a burst alone: the requests beyond it are refused, not carried out,
-/// and every request still gets exactly one answer, in order.
+/// A long request's decoding takes several ticks (its bytes, its COBS step and
+/// checks, its message: each a stage of about its length), a short one's one; bytes
+/// beyond what the firmware can keep are refused by `receive_room` and, handed anyway,
+/// dropped and counted.
+#[test]
+fn spread_link_work_decodes_a_long_request_over_ticks_and_bounds_what_it_keeps() {
+    use hopbench_firmware::link::{RX_BUFFER_LEN, RX_WORK_PER_TICK};
+    let mut b = Bench::spread();
+    b.ticks(2);
+    let config = encode_frame_vec(b.host_seq, &HostMessage::Configure(b.default_config()));
+    let config = config.unwrap();
+    assert!(2 * config.len() > RX_WORK_PER_TICK, "a short Configure");
+    b.host_seq += 1;
+    b.fw.receive(&config, &mut b.wire);
+    let mut ticks = 0;
+    while !b.fw.configured() {
+        b.tick();
+        ticks += 1;
+        assert!(ticks < 10, "not decoded");
+    }
+    assert!(
+        ticks >= 2,
+        "a {} B Configure decoded in {ticks} tick",
+        config.len()
+    );
+    let ping = encode_frame_vec(b.host_seq, &HostMessage::Ping { nonce: 7 }).unwrap();
+    b.host_seq += 1;
+    let decoded = b.fw.counters().frames_received;
+    b.fw.receive(&ping, &mut b.wire);
+    b.tick();
+    assert_eq!(
+        b.fw.counters().frames_received,
+        decoded + 1,
+        "a Ping over ticks"
+    );
+
+    assert_eq!(b.fw.receive_room(), RX_BUFFER_LEN);
+    let noise = vec![0x55u8; RX_BUFFER_LEN + 10];
+    b.fw.receive(&noise, &mut b.wire);
+    assert_eq!(b.fw.receive_room(), 0);
+    assert_eq!(b.fw.received_bytes_dropped(), 10);
+    assert_eq!(b.fw.received_bytes_waiting(), RX_BUFFER_LEN);
+    // The oversize run is decoded away, a share a tick, and counted once ended.
+    for _ in 0..RX_BUFFER_LEN / RX_WORK_PER_TICK {
+        b.tick();
+    }
+    assert_eq!(b.fw.received_bytes_waiting(), 0);
+    assert_eq!(b.fw.receive_room(), RX_BUFFER_LEN);
+    b.fw.receive(&[0], &mut b.wire);
+    b.tick();
+    assert_eq!(b.fw.counters().oversize, 1);
+    let r = b.send(HostMessage::Ping { nonce: 9 });
+    assert!(matches!(r, DeviceMessage::Pong { nonce: 9, .. }), "{r:?}");
+}
+
+/// With the link's work spread, replies that cannot go out pile up, so the
+/// `Nack(Busy)` bound is reached: the requests beyond it are refused, not carried
+/// out, and every request still gets exactly one answer, in order.
 #[test]
 fn spread_link_work_refuses_beyond_the_waiting_bound_and_answers_each_once() {
     use hopbench_firmware::link::REPLIES_WAITING_MAX;
@@ -1054,13 +1146,23 @@ fn spread_link_work_refuses_beyond_the_waiting_bound_and_answers_each_once() {
     let spin_seq = from + REPLIES_WAITING_MAX as u32;
     burst.extend(encode_frame_vec(spin_seq, &spin(100.0, 1000.0)).unwrap());
     burst.extend(encode_frame_vec(spin_seq + 1, &HostMessage::GetStatus).unwrap());
+    // The transmitter takes nothing while the burst is decoded.
+    b.wire.capacity = 0;
     b.fw.receive(&burst, &mut b.wire);
+    for _ in 0..200 {
+        if b.fw.received_bytes_waiting() == 0 && b.fw.link_decoder_idle() {
+            break;
+        }
+        b.tick();
+    }
+    assert_eq!(b.fw.received_bytes_waiting(), 0);
     assert_eq!(b.fw.requests_refused(), 2);
     assert_eq!(
         b.fw.phase(),
         Phase::Idle,
         "a refused SpinUp was carried out"
     );
+    b.wire.capacity = 1 << 20;
     b.ticks(2 * REPLIES_WAITING_MAX + 10);
     let n = REPLIES_WAITING_MAX as u32 + 2;
     let got = answers(&b.wire.received, from, n);
@@ -1091,33 +1193,57 @@ fn spread_link_work_refuses_beyond_the_waiting_bound_and_answers_each_once() {
     assert_eq!(b.fw.messages_dropped(), 0);
 }
 
-/// With the link's work spread, an EmergencyStop still takes the outputs off at the
-/// next tick (the tick that runs after the bytes arrived), whatever waits; its Ack
-/// and Fault event follow on later ticks, in that order.
+/// With the link's work spread, an EmergencyStop takes the outputs off at the next
+/// tick (the tick that runs after its bytes arrived) when no other request's bytes
+/// wait before it, and behind a burst as soon as the ticks' decoding reaches it (a
+/// tick per [`RX_WORK_PER_TICK`] bytes of the stages before it); its Ack and Fault
+/// event follow on later ticks, in that order.
 #[test]
 fn spread_link_work_keeps_the_emergency_stop_at_the_next_tick() {
+    use hopbench_firmware::link::RX_WORK_PER_TICK;
     let mut b = Bench::spread();
     b.configure(b.default_config());
     b.send(spin(100.0, 2000.0));
     b.run_until(Phase::Hold, 400);
     assert!(b.plant.enabled);
+    let stop = encode_frame_vec(b.host_seq, &HostMessage::EmergencyStop).unwrap();
+    b.host_seq += 1;
+    b.fw.receive(&stop, &mut b.wire);
+    b.tick();
+    assert_eq!(b.fw.phase(), Phase::Fault);
+    assert!(
+        !b.plant.enabled && b.plant.volts == 0.0,
+        "{} V",
+        b.plant.volts
+    );
+
+    let mut b = Bench::spread();
+    b.configure(b.default_config());
+    b.send(spin(100.0, 2000.0));
+    b.run_until(Phase::Hold, 400);
     let from = b.host_seq;
     let mut burst = Vec::new();
     for k in 0..4u32 {
         burst.extend(encode_frame_vec(from + k, &HostMessage::Ping { nonce: k }).unwrap());
     }
+    let ahead = burst.len();
     let stop_seq = from + 4;
     burst.extend(encode_frame_vec(stop_seq, &HostMessage::EmergencyStop).unwrap());
     b.host_seq = stop_seq + 1;
+    // Three stages of about a frame's length each, for the frames ahead and its own.
+    let bound = (3 * burst.len()).div_ceil(RX_WORK_PER_TICK) + 1;
+    assert!(3 * ahead > RX_WORK_PER_TICK, "nothing waits");
     let before = b.wire.received.len();
     b.fw.receive(&burst, &mut b.wire);
+    let mut ticks = 0;
+    while b.plant.enabled {
+        b.tick();
+        ticks += 1;
+        assert!(ticks <= bound, "outputs on {ticks} ticks after the burst");
+    }
+    assert!(ticks > 1, "the requests ahead were decoded in one tick");
     assert_eq!(b.fw.phase(), Phase::Fault);
-    b.tick();
-    assert!(
-        !b.plant.enabled && b.plant.volts == 0.0,
-        "outputs on after the tick: {} V",
-        b.plant.volts
-    );
+    assert_eq!(b.plant.volts, 0.0);
     b.ticks(20);
     let after: Vec<DeviceMessage> = non_telemetry(&b.wire.received[before..]);
     let ack = after

@@ -8,7 +8,7 @@
 
 use serde::de::DeserializeOwned;
 
-use crate::frame::{decode_raw, FrameError, MAX_FRAME_LEN};
+use crate::frame::{check_raw, parse_checked, FrameError, MAX_FRAME_LEN};
 
 /// A frame that passed every check.
 #[derive(Debug, Clone, PartialEq)]
@@ -40,12 +40,45 @@ pub enum FeedResult<'a, M> {
     },
 }
 
+/// What [`Decoder::collect`] did with its input.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Collect {
+    /// Every byte was buffered; no frame is complete yet.
+    More,
+    /// A frame is complete and held for [`Decoder::check`] (the bytes after its
+    /// delimiter were not read).
+    Frame,
+    /// An oversize run ended (the bytes after its delimiter were not read); the
+    /// decoder is empty again.
+    Oversize,
+}
+
+/// Where the frame a [`Decoder`] holds stands, for a device that decodes it in
+/// stages over several calls ([`Decoder::collect`], [`Decoder::check`],
+/// [`Decoder::parse`]), each stage costing about its length in bytes.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Stage {
+    /// Collecting bytes up to the next delimiter.
+    Collecting,
+    /// A complete frame of `len` COBS bytes waits for [`Decoder::check`].
+    Collected {
+        /// Its COBS length (no delimiter).
+        len: usize,
+    },
+    /// A frame of `len` raw bytes passed its checks and waits for [`Decoder::parse`].
+    Checked {
+        /// Its raw length (version byte to CRC).
+        len: usize,
+    },
+}
+
 /// Accumulates bytes up to each `0x00` delimiter and decodes the frame before it.
 #[derive(Debug, Clone)]
 pub struct Decoder {
     buf: [u8; MAX_FRAME_LEN],
     len: usize,
     overflowed: bool,
+    stage: Stage,
 }
 
 impl Default for Decoder {
@@ -61,13 +94,15 @@ impl Decoder {
             buf: [0; MAX_FRAME_LEN],
             len: 0,
             overflowed: false,
+            stage: Stage::Collecting,
         }
     }
 
-    /// Drops any partial frame (after a reconnect).
+    /// Drops any partial or held frame (after a reconnect).
     pub fn reset(&mut self) {
         self.len = 0;
         self.overflowed = false;
+        self.stage = Stage::Collecting;
     }
 
     /// Bytes of an unfinished frame currently buffered.
@@ -75,43 +110,88 @@ impl Decoder {
         self.len
     }
 
+    /// Where the held frame stands (see [`Stage`]).
+    pub fn stage(&self) -> Stage {
+        self.stage
+    }
+
     /// Reads `input` up to and including the first delimiter that ends a non-empty
     /// frame and returns the outcome with the unread rest. Empty frames (repeated
     /// delimiters) are skipped silently: senders may use `0x00` as a sync filler.
-    pub fn feed<'a, M: DeserializeOwned>(&mut self, mut input: &'a [u8]) -> FeedResult<'a, M> {
+    pub fn feed<'a, M: DeserializeOwned>(&mut self, input: &'a [u8]) -> FeedResult<'a, M> {
+        let (collected, used) = self.collect(input);
+        let rest = &input[used.min(input.len())..];
+        let error = match collected {
+            Collect::More => return FeedResult::Consumed,
+            Collect::Oversize => FrameError::Oversize,
+            Collect::Frame => match self.check() {
+                Ok(()) => match self.parse::<M>() {
+                    Some(Ok(frame)) => return FeedResult::Frame { frame, rest },
+                    Some(Err(error)) => error,
+                    None => FrameError::Undecodable,
+                },
+                Err(error) => error,
+            },
+        };
+        FeedResult::Error { error, rest }
+    }
+
+    /// The first stage of [`Decoder::feed`]: buffers `input` up to and including the
+    /// first delimiter that ends a non-empty frame (empty frames are skipped) and
+    /// returns what happened and how many bytes it read. While a frame is held
+    /// ([`Decoder::stage`] not `Collecting`) it reads nothing and returns
+    /// [`Collect::Frame`].
+    pub fn collect(&mut self, input: &[u8]) -> (Collect, usize) {
+        if self.stage != Stage::Collecting {
+            return (Collect::Frame, 0);
+        }
+        let mut used = 0;
         loop {
-            let Some(pos) = input.iter().position(|&b| b == 0) else {
-                self.push(input);
-                return FeedResult::Consumed;
+            let rest = &input[used.min(input.len())..];
+            let Some(pos) = rest.iter().position(|&b| b == 0) else {
+                self.push(rest);
+                return (Collect::More, input.len());
             };
-            let (chunk, after) = input.split_at(pos);
-            let rest = &after[1..];
-            self.push(chunk);
+            self.push(&rest[..pos]);
+            used += pos + 1;
             if self.overflowed {
                 self.reset();
-                return FeedResult::Error {
-                    error: FrameError::Oversize,
-                    rest,
-                };
+                return (Collect::Oversize, used);
             }
             if self.len == 0 {
-                input = rest;
                 continue;
             }
-            let len = self.len;
+            self.stage = Stage::Collected { len: self.len };
             self.len = 0;
-            let outcome = match cobs_decode_in_place(&mut self.buf[..len]) {
-                Some(n) => decode_raw::<M>(&self.buf[..n]),
-                None => Err(FrameError::BadCobs),
-            };
-            return match outcome {
-                Ok((seq, message)) => FeedResult::Frame {
-                    frame: Decoded { seq, message },
-                    rest,
-                },
-                Err(error) => FeedResult::Error { error, rest },
-            };
+            return (Collect::Frame, used);
         }
+    }
+
+    /// The second stage: COBS-decodes the collected frame in place and checks its
+    /// length, CRC and version ([`crate::decode_raw`]'s checks, in its order). On an
+    /// error the frame is dropped; nothing happens unless a frame was collected.
+    pub fn check(&mut self) -> Result<(), FrameError> {
+        let Stage::Collected { len } = self.stage else {
+            return Ok(());
+        };
+        self.stage = Stage::Collecting;
+        let buf = self.buf.get_mut(..len).ok_or(FrameError::Oversize)?;
+        let n = cobs_decode_in_place(buf).ok_or(FrameError::BadCobs)?;
+        let raw = buf.get(..n).ok_or(FrameError::BadCobs)?;
+        check_raw(raw)?;
+        self.stage = Stage::Checked { len: n };
+        Ok(())
+    }
+
+    /// The last stage: reads the checked frame's message (postcard) and empties the
+    /// decoder; `None` unless a frame passed [`Decoder::check`].
+    pub fn parse<M: DeserializeOwned>(&mut self) -> Option<Result<Decoded<M>, FrameError>> {
+        let Stage::Checked { len } = self.stage else {
+            return None;
+        };
+        self.stage = Stage::Collecting;
+        let raw = self.buf.get(..len)?;
+        Some(parse_checked(raw).map(|(seq, message)| Decoded { seq, message }))
     }
 
     /// Feeds all of `input`, calling `on_frame` once per outcome in order.
@@ -239,6 +319,95 @@ mod tests {
             bytes in proptest::collection::vec(1u8..=255, 0..700)
         ) {
             check(&bytes);
+        }
+    }
+
+    /// Decodes `input` in stages, handed over in pieces of `chunk` bytes, the way a
+    /// device does over ticks: the outcomes in order.
+    fn staged(
+        input: &[u8],
+        chunk: usize,
+    ) -> std::vec::Vec<Result<Decoded<crate::HostMessage>, FrameError>> {
+        let mut d = Decoder::new();
+        let mut out = std::vec::Vec::new();
+        let mut at = 0;
+        loop {
+            match d.stage() {
+                Stage::Collecting => {
+                    let end = (at + chunk).min(input.len());
+                    if at == end {
+                        return out;
+                    }
+                    let (what, used) = d.collect(&input[at..end]);
+                    assert!(used > 0 && at + used <= end);
+                    at += used;
+                    match what {
+                        Collect::More => assert_eq!(at, end),
+                        Collect::Frame => assert_ne!(d.stage(), Stage::Collecting),
+                        Collect::Oversize => out.push(Err(FrameError::Oversize)),
+                    }
+                }
+                Stage::Collected { .. } => {
+                    // Nothing is read while a frame is held.
+                    assert_eq!(d.collect(&[1, 0]), (Collect::Frame, 0));
+                    if let Err(e) = d.check() {
+                        out.push(Err(e));
+                    }
+                }
+                Stage::Checked { .. } => {
+                    assert_eq!(d.collect(&[1, 0]), (Collect::Frame, 0));
+                    out.push(d.parse().expect("a checked frame"));
+                }
+            }
+        }
+    }
+
+    fn fed(input: &[u8]) -> std::vec::Vec<Result<Decoded<crate::HostMessage>, FrameError>> {
+        let mut out = std::vec::Vec::new();
+        Decoder::new().feed_all(input, |r| out.push(r));
+        out
+    }
+
+    proptest! {
+        /// Frames, garbage, extra delimiters, oversize runs and corrupted frames, in any
+        /// order: decoding them in stages, in pieces of any size, gives what `feed`
+        /// gives.
+        #[test]
+        fn staged_decoding_gives_what_feed_gives(
+            parts in proptest::collection::vec((0u8..6, any::<u32>(), 1usize..400), 0..12),
+            chunk in 1usize..80,
+        ) {
+            let mut input = std::vec::Vec::new();
+            for (kind, x, n) in parts {
+                let ping = crate::HostMessage::Ping { nonce: x };
+                match kind {
+                    0 | 1 => input.extend(crate::frame::encode_frame_vec(x, &ping).unwrap()),
+                    2 => input.extend(crate::frame::encode_frame_vec(
+                        x,
+                        &crate::HostMessage::Configure(crate::Config {
+                            k1: 0.05,
+                            k2: 0.0,
+                            g: x as f32,
+                            ki: 0.0,
+                            sample_time_us: 500,
+                            max_speed_rad_s: 400.0,
+                            max_voltage_v: 12.0,
+                            max_current_a: 2.0,
+                            telemetry_decimation: 1,
+                            watchdog_timeout_ms: n as u32,
+                        }),
+                    ).unwrap()),
+                    3 => {
+                        let mut f = crate::frame::encode_frame_vec(x, &ping).unwrap();
+                        let i = (x as usize) % (f.len() - 1);
+                        f[i] = f[i].wrapping_add(1).max(1);
+                        input.extend(f);
+                    }
+                    4 => input.extend(std::iter::repeat_n((x as u8) | 1, n)),
+                    _ => input.push(0),
+                }
+            }
+            prop_assert_eq!(staged(&input, chunk), fed(&input));
         }
     }
 }

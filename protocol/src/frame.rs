@@ -202,6 +202,13 @@ pub fn encode_frame_vec<M: Serialize>(
 /// version byte is [`FrameError::WrongVersion`]; a payload that is not exactly one
 /// `(u32, M)` in postcard, with no byte left over, is [`FrameError::Undecodable`].
 pub fn decode_raw<M: DeserializeOwned>(raw: &[u8]) -> Result<(u32, M), FrameError> {
+    check_raw(raw)?;
+    parse_checked(raw)
+}
+
+/// The checks of [`decode_raw`] before its postcard step (length, CRC, version), in
+/// its order and with its errors.
+pub(crate) fn check_raw(raw: &[u8]) -> Result<(), FrameError> {
     // Too short to hold a version byte and a CRC: nothing to check.
     if raw.len() <= CRC_LEN {
         return Err(match raw.first() {
@@ -224,7 +231,15 @@ pub fn decode_raw<M: DeserializeOwned>(raw: &[u8]) -> Result<(u32, M), FrameErro
     if body[0] != PROTOCOL_VERSION {
         return Err(FrameError::WrongVersion { got: body[0] });
     }
-    match postcard::take_from_bytes::<(u32, M)>(&body[1..]) {
+    Ok(())
+}
+
+/// The postcard step of [`decode_raw`], for a frame [`check_raw`] passed.
+pub(crate) fn parse_checked<M: DeserializeOwned>(raw: &[u8]) -> Result<(u32, M), FrameError> {
+    let payload = raw
+        .get(1..raw.len().saturating_sub(CRC_LEN))
+        .ok_or(FrameError::Undecodable)?;
+    match postcard::take_from_bytes::<(u32, M)>(payload) {
         Ok((decoded, [])) => Ok(decoded),
         _ => Err(FrameError::Undecodable),
     }

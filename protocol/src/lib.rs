@@ -20,7 +20,7 @@ pub mod stream;
 pub mod sync;
 
 pub use counters::{LinkCounters, SeqTracker};
-pub use decoder::{Decoded, Decoder, FeedResult};
+pub use decoder::{Collect, Decoded, Decoder, FeedResult, Stage};
 pub use fingerprint::SCHEMA_FINGERPRINT;
 pub use frame::{
     decode_raw, encode_frame, encode_frame_with, EncodeError, FrameError, MAX_FRAME_LEN,

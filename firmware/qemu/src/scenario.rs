@@ -1300,9 +1300,24 @@ pub fn link_burst<P: Plant>(
 ) -> Outcome {
     let (len, expect) = burst(bytes);
     ensure!(len <= BURST_MAX, "burst of {} B", len);
-    for chunk in bytes[..len.min(BURST_MAX)].chunks(64) {
-        run.step(chunk, stepper);
+    // 64 bytes a tick, as far as the firmware can keep them (the board's receive
+    // queue holds the rest), until all are decoded.
+    let mut rest = &bytes[..len.min(BURST_MAX)];
+    for _ in 0..4 * BURST_MAX {
+        let n = rest.len().min(64).min(run.fw.receive_room());
+        let (now, later) = rest.split_at(n);
+        run.step(now, stepper);
+        rest = later;
+        if rest.is_empty() && run.fw.received_bytes_waiting() == 0 && run.fw.link_decoder_idle() {
+            break;
+        }
     }
+    ensure!(rest.is_empty(), "{} bytes never handed over", rest.len());
+    ensure!(
+        run.fw.received_bytes_dropped() == 0,
+        "{} bytes dropped",
+        run.fw.received_bytes_dropped()
+    );
     // The replies go out one a tick.
     run.ticks(2 * BURST_FRAMES, stepper);
     let c = *run.fw.counters();
