@@ -67,6 +67,9 @@ pub struct StepContext {
     /// The integral gain times the control period (`config.ki * ts_s`), V per rad/s
     /// per tick: computed once per Configure so the tick multiplies once.
     pub integral_per_tick: f32,
+    /// How far ahead the speed is extrapolated when it falls (`ts_s + BRAKE_LEAD_S`),
+    /// s: the same sum, taken once here instead of on every decelerating tick.
+    pub lead_s: f32,
 }
 
 impl StepContext {
@@ -78,6 +81,7 @@ impl StepContext {
             ts_s,
             safety,
             integral_per_tick: config.ki * ts_s,
+            lead_s: add(ts_s, BRAKE_LEAD_S),
         }
     }
 }
@@ -191,8 +195,7 @@ pub fn control_into(
     // The speed extrapolated over the lag with the deceleration, if any (with none, the
     // speed itself: no soft-float work on the ticks that do not slow down).
     let predicted = if lt(est.accel_rad_s2, 0.0) {
-        let lead = add(ctx.ts_s, BRAKE_LEAD_S);
-        add(est.speed_rad_s, mul(est.accel_rad_s2, lead))
+        add(est.speed_rad_s, mul(est.accel_rad_s2, ctx.lead_s))
     } else {
         est.speed_rad_s
     };
