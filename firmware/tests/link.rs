@@ -1199,7 +1199,7 @@ fn spread_link_work_refuses_beyond_the_waiting_bound_and_answers_each_once() {
 /// tick per [`RX_WORK_PER_TICK`] bytes of the stages before it); its Ack and Fault
 /// event follow on later ticks, in that order.
 #[test]
-fn spread_link_work_keeps_the_emergency_stop_at_the_next_tick() {
+fn spread_link_work_stops_at_the_next_tick_alone_and_within_the_decode_bound_behind_a_burst() {
     use hopbench_firmware::link::RX_WORK_PER_TICK;
     let mut b = Bench::spread();
     b.configure(b.default_config());
