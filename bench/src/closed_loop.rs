@@ -14,11 +14,18 @@
 //!   time gives the aimed deflection;
 //! - omega_f: the commanded speed is corrected (secant iteration) until the simulated
 //!   landing (closed-form model, from the simulated speed at brake start and braking
-//!   time) is the target within [`DISTANCE_TOLERANCE`].
+//!   time) is the target within [`DISTANCE_TOLERANCE`]. No speed above the device's
+//!   spin-up limit ([`ClosedLoop::spin_up_limit_rad_s`]) is tried: a hop that still
+//!   lands short from the limit is refused ([`ClosedLoopError::BeyondSpinUpLimit`]),
+//!   as is one whose simulated spin-up does not settle before its brake
+//!   ([`ClosedLoopError::NotSettled`], a speed near the motor's reach), which the
+//!   device would brake on the settle timeout.
 //!
 //! The loop's lag, the saturation of the voltage and the supply's current limit are
 //! thus in the plan; the friction the robot file does not model is not (the integral
 //! controller removes its steady error on the bench).
+use std::collections::VecDeque;
+
 use hopbench_firmware::controller::saturate;
 use hopbench_firmware::params::validate_config;
 use hopbench_firmware::profile::{validate_brake, validate_spin_up, Events, TARGET_TRIP_MARGIN};
@@ -36,7 +43,9 @@ use hopbench_model::planner::{
     PlanMode,
 };
 use hopbench_protocol::{Brake, Config, EventKind, NackReason, Phase, SpinUp};
-use hopbench_recording::measurement::{BrakeMeasurement, ExperimentAccumulator};
+use hopbench_recording::measurement::{
+    BrakeMeasurement, ExperimentAccumulator, BRAKE_START_WINDOW_S,
+};
 use hopbench_recording::telemetry_json::ReplaySample;
 use hopbench_recording::ExperimentStart;
 use hopbench_sim::device::mock_device_params;
@@ -93,6 +102,35 @@ pub enum ClosedLoopError {
         /// Its Nack reason.
         reason: NackReason,
     },
+    /// The hop needs a spin-up faster than the device accepts: up to the highest speed
+    /// it accepts the simulated brake lands short.
+    #[error("{distance_m} m on {slope_deg} deg needs a flywheel speed above the device's spin-up limit {limit_rad_s:.2} rad/s: spun up to at most the limit, the simulated brake lands at {landed_m:.3} m at best")]
+    BeyondSpinUpLimit {
+        /// Target, m.
+        distance_m: f64,
+        /// Slope, deg.
+        slope_deg: f64,
+        /// Highest target the device accepts, rad/s.
+        limit_rad_s: f64,
+        /// Closest simulated landing, m.
+        landed_m: f64,
+    },
+    /// The simulated spin-up the hop needs does not settle before its brake (a speed
+    /// near what the motor reaches on the supply): the device would brake on the
+    /// settle timeout.
+    #[error("{distance_m} m on {slope_deg} deg needs {omega_rad_s:.2} rad/s, and the simulated spin-up to it does not settle within {tolerance_rad_s} rad/s (the motor reaches {reach_rad_s:.2} rad/s on the supply): it would brake on the settle timeout")]
+    NotSettled {
+        /// Target, m.
+        distance_m: f64,
+        /// Slope, deg.
+        slope_deg: f64,
+        /// Commanded speed of the closest landing, rad/s.
+        omega_rad_s: f64,
+        /// Settle tolerance, rad/s.
+        tolerance_rad_s: f64,
+        /// The motor's steady speed at the supply voltage, rad/s.
+        reach_rad_s: f64,
+    },
     /// A safety check tripped in the simulation.
     #[error("the simulated device tripped {code} ({value}) at {speed_rad_s:.1} rad/s")]
     Fault {
@@ -133,6 +171,10 @@ struct Run {
     plant: Plant,
     tick: u32,
     settled: bool,
+    /// The latest samples as the device sends them (the span replay averages for the
+    /// speed at brake start, [`BRAKE_START_WINDOW_S`]), for the brake's measurement.
+    recent: VecDeque<ReplaySample>,
+    recent_cap: usize,
 }
 
 /// What one simulated brake gave.
@@ -155,6 +197,11 @@ impl Held {
     /// Whether the spin-up reported Settled (otherwise the settle timeout ended it).
     pub fn settled(&self) -> bool {
         self.run.settled
+    }
+
+    /// The plant's true speed at the end of the hold (at brake start), rad/s.
+    pub fn true_speed_rad_s(&self) -> f64 {
+        self.run.plant.speed_rad_s()
     }
 
     /// Speed estimate at the end of the hold, rad/s.
@@ -244,6 +291,20 @@ impl ClosedLoop {
         })
     }
 
+    /// The highest spin-up target the device accepts, rad/s: its speed limit, and
+    /// below [`TARGET_TRIP_MARGIN`] of the configured overspeed threshold (the
+    /// device's `validate_spin_up`, in its own f32 arithmetic).
+    pub fn spin_up_limit_rad_s(&self) -> f64 {
+        let trip = TARGET_TRIP_MARGIN * self.ctx.config.max_speed_rad_s;
+        // The largest f32 strictly below the trip margin.
+        let below_trip = if trip > 0.0 {
+            f32::from_bits(trip.to_bits() - 1)
+        } else {
+            0.0
+        };
+        f64::from(self.ctx.limits.max_speed_rad_s.min(below_trip))
+    }
+
     /// The configuration simulated (what the bench sends the device).
     pub fn config(&self) -> &Config {
         &self.ctx.config
@@ -258,11 +319,14 @@ impl ClosedLoop {
             .map_err(MockError::from)?;
         // The host's heartbeats keep the watchdog fed: fed every tick here.
         let watchdog = Watchdog::new(u32::MAX / 2, self.sample_time_us);
+        let recent_cap = (BRAKE_START_WINDOW_S / self.ts()).ceil() as usize + 2;
         Ok(Run {
             core: Core::new(self.counts_per_rev, self.ctx.ts_s, watchdog),
             plant,
             tick: 0,
             settled: false,
+            recent: VecDeque::with_capacity(recent_cap),
+            recent_cap,
         })
     }
 
@@ -309,6 +373,10 @@ impl ClosedLoop {
             phase: replay.phase,
         };
         run.tick = run.tick.wrapping_add(1);
+        if run.recent.len() == run.recent_cap {
+            run.recent.pop_front();
+        }
+        run.recent.push_back(replay);
         Ok((sample, replay))
     }
 
@@ -335,11 +403,7 @@ impl ClosedLoop {
         )
         .map_err(|reason| ClosedLoopError::SpinUpRefused {
             omega_rad_s,
-            limit_rad_s: f64::from(
-                limits
-                    .max_speed_rad_s
-                    .min(TARGET_TRIP_MARGIN * self.ctx.config.max_speed_rad_s),
-            ),
+            limit_rad_s: self.spin_up_limit_rad_s(),
             reason,
         })?;
         run.core
@@ -402,6 +466,10 @@ impl ClosedLoop {
             slope_deg: None,
             target_m: None,
         });
+        // The hold's last samples, from which replay measures the speed at brake start.
+        for r in &run.recent {
+            acc.telemetry(r);
+        }
         let ticks = ((planned_s + STOP_TIMEOUT_S) / self.ts()).ceil() as u64;
         for _ in 0..ticks {
             let (s, r) = self.step(&mut run)?;
@@ -483,17 +551,32 @@ impl ClosedLoop {
             let landed = closed_form(&self.params, m.omega_f_rad_s, m.brake_time_s, slope_deg)?;
             Ok((ramp, b, landed.distance_m))
         };
-        // Secant on the commanded speed; the distance grows about as omega^2.
-        let mut w0 = ideal.omega_f_rad_s;
+        // Secant on the commanded speed; the distance grows about as omega^2. No
+        // speed above the device's spin-up limit is tried or planned.
+        let limit = self.spin_up_limit_rad_s();
+        let mut w0 = ideal.omega_f_rad_s.min(limit);
         let mut a0 = attempt(w0)?;
+        // The closest landing, preferring a spin-up that settled (one that did not
+        // would brake on the settle timeout).
+        let better = |a: &(f64, SimulatedBrake, f64), b: &(f64, SimulatedBrake, f64)| {
+            (a.1.settled, -(a.2 - distance_m).abs()) > (b.1.settled, -(b.2 - distance_m).abs())
+        };
         let mut best = (w0, a0);
-        let mut w1 = w0 * (distance_m / a0.2).sqrt();
+        let mut hit_limit = w0 == limit;
+        // The slowest spin-up tried that did not settle.
+        let mut unsettled = (!a0.1.settled).then_some(w0);
+        let mut w1 = (w0 * (distance_m / a0.2).sqrt()).min(limit);
         for _ in 0..MAX_OMEGA_STEPS {
-            if ((best.1 .2 - distance_m) / distance_m).abs() < DISTANCE_TOLERANCE {
+            let close = ((best.1 .2 - distance_m) / distance_m).abs() < DISTANCE_TOLERANCE;
+            if (close && best.1 .1.settled) || w1 == w0 {
                 break;
             }
             let a1 = attempt(w1)?;
-            if (a1.2 - distance_m).abs() < (best.1 .2 - distance_m).abs() {
+            hit_limit |= w1 == limit;
+            if !a1.1.settled {
+                unsettled = Some(unsettled.map_or(w1, |u: f64| u.min(w1)));
+            }
+            if better(&a1, &best.1) {
                 best = (w1, a1);
             }
             let slope = (a1.2 - a0.2) / (w1 - w0);
@@ -502,10 +585,32 @@ impl ClosedLoop {
             } else {
                 w1 * (distance_m / a1.2).sqrt()
             };
-            (w0, a0, w1) = (w1, a1, next.clamp(0.5 * w1, 1.5 * w1));
+            (w0, a0, w1) = (w1, a1, next.clamp(0.5 * w1, 1.5 * w1).min(limit));
         }
         let (omega, (ramp, b, landed_m)) = best;
-        if ((landed_m - distance_m) / distance_m).abs() >= DISTANCE_REFUSAL {
+        let off = ((landed_m - distance_m) / distance_m).abs() >= DISTANCE_REFUSAL;
+        let not_settled = |omega_rad_s: f64| ClosedLoopError::NotSettled {
+            distance_m,
+            slope_deg,
+            omega_rad_s,
+            tolerance_rad_s: profile.settle_tolerance_rad_s,
+            reach_rad_s: self.params.max_motor_speed_rad_s(),
+        };
+        if !b.settled {
+            return Err(not_settled(omega));
+        }
+        if off {
+            if let (Some(w), true) = (unsettled, landed_m < distance_m) {
+                return Err(not_settled(w));
+            }
+            if hit_limit && landed_m < distance_m {
+                return Err(ClosedLoopError::BeyondSpinUpLimit {
+                    distance_m,
+                    slope_deg,
+                    limit_rad_s: limit,
+                    landed_m,
+                });
+            }
             return Err(ClosedLoopError::NoConvergence {
                 distance_m,
                 slope_deg,
@@ -514,13 +619,6 @@ impl ClosedLoop {
         }
         let m = b.measurement;
         let landing = closed_form(&self.params, m.omega_f_rad_s, m.brake_time_s, slope_deg)?;
-        let mut warnings = Vec::new();
-        if !b.settled {
-            warnings.push(format!(
-                "the simulated spin-up to {omega:.2} rad/s did not settle within {} rad/s before its brake",
-                profile.settle_tolerance_rad_s
-            ));
-        }
         Ok(Plan {
             mode: PlanMode::Compensated,
             distance_m,
@@ -532,7 +630,7 @@ impl ClosedLoop {
             launch_speed_m_s: landing.launch_speed_m_s,
             spinup_time_min_s: spinup_time_min(&self.params, omega, slope_deg),
             flight_time_s: landing.flight_time_s,
-            warnings,
+            warnings: Vec::new(),
             closed_loop: Some(ClosedLoopFigures {
                 controller_kind: self.kind.to_string(),
                 ideal_brake_time_s: ideal.brake_time_s,
@@ -549,8 +647,12 @@ impl ClosedLoop {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use hopbench_model::design::{design_integral, Plant as DesignPlant, PoleSpec, SimSpec};
+    use hopbench_model::design::{
+        ackermann3, augmented, design_integral, poles_from_response, reference_gain_discrete,
+        Plant as DesignPlant, PoleSpec, SimSpec,
+    };
     use hopbench_model::motor::MotorModel;
+    use hopbench_recording::measurement::OmegaFSource;
 
     const INTEGRAL: ControllerSpec = ControllerSpec::Integral {
         settling_time_s: 0.1,
@@ -631,72 +733,186 @@ mod tests {
         }
     }
 
-    /// The speed at brake start as replay measures it (the first brake sample's
-    /// estimate) against the plant's true speed at that tick, on the noisy mock bench:
-    /// the measurement is within the estimate's quantization (two resolutions) of the
-    /// truth, and the true speed itself is what scatters around the target (the
-    /// figures the README gives: about 1.3 rad/s, 1.6 % at 84 rad/s).
-    #[test]
-    fn the_measured_speed_at_brake_start_is_the_true_one_within_the_estimate_s_quantization() {
+    /// The gains of the integral design as it placed its poles before: the third
+    /// pole at the pair's real part (the electrical pole pulled in to -40/s), G of
+    /// dC21. Kept to show what the electrical-pole rule changed.
+    fn pulled_in_third_pole() -> ControllerSpec {
         let params = Params::default_paper();
-        let mut worst_true = 0.0f64;
-        for omega in [84.0, 250.0, 366.0] {
+        let motor = MotorModel::new(params.motor);
+        let d = motor.discretize(params.bench.sample_time_s).unwrap();
+        let plant = DesignPlant {
+            phi: d.phi,
+            gamma: d.gamma,
+            ts: params.bench.sample_time_s,
+            continuous: None,
+        };
+        let s = poles_from_response(0.1, 0.0).unwrap();
+        let z = s.map(|p| (p * plant.ts).exp());
+        let (phi_a, gamma_a) = augmented(&plant);
+        let ka = ackermann3(&phi_a, &gamma_a, z, z[0].re).unwrap();
+        let k = nalgebra::RowVector2::new(ka[0], ka[1]);
+        let g = reference_gain_discrete(&plant.phi, &plant.gamma, &k).unwrap();
+        ControllerSpec::Gains {
+            k1: ka[0],
+            k2: ka[1],
+            g,
+            ki: ka[2],
+        }
+    }
+
+    /// The largest |true speed - target| over a second of settled hold on the mock's
+    /// default bench (friction, the current sensor's noise and offset).
+    fn hold_wander(controller: &ControllerSpec, omega: f64, seed: u64) -> f64 {
+        let params = Params::default_paper();
+        let mock = MockParams {
+            seed,
+            ..MockParams::default()
+        };
+        assert!(mock.current_noise_a > 0.0);
+        let l = ClosedLoop::with_mock(&params, controller, mock).unwrap();
+        let held = l.spin_up(omega, &SpinUpProfile::DEFAULT, |_| {}).unwrap();
+        assert!(held.settled(), "{omega} rad/s, seed {seed}");
+        let mut run = held.run.clone();
+        let mut worst = 0.0f64;
+        for _ in 0..2000 {
+            let (s, _) = l.step(&mut run).unwrap();
+            assert_eq!(s.phase, Phase::Hold);
+            worst = worst.max((s.speed_rad_s - omega).abs());
+        }
+        worst
+    }
+
+    /// The 5 m hop's speed, 84 rad/s, held within 1 % by the flywheel itself: the
+    /// electrical pole left where it is keeps the current sensor's noise out of the
+    /// speed (about 0.07 rad/s of wander), where the pulled-in third pole (k2 = -10.1
+    /// V/A against the 11.36 ohm winding) let it wander past 1 %.
+    #[test]
+    fn the_true_speed_stays_within_one_percent_in_a_steady_hold_at_84_rad_s() {
+        let omega = 84.0;
+        let (mut new, mut old) = (0.0f64, 0.0f64);
+        for seed in 1..=3 {
+            new = new.max(hold_wander(&INTEGRAL, omega, seed));
+            old = old.max(hold_wander(&pulled_in_third_pole(), omega, seed));
+        }
+        assert!(new < 0.01 * omega, "integral: {new} rad/s off 84 rad/s");
+        assert!(new < 0.2, "{new} rad/s");
+        assert!(old > 0.01 * omega, "pulled-in third pole: {old} rad/s");
+    }
+
+    /// The speed at brake start as replay measures it (the mean of the hold's last
+    /// 25 ms, `hopbench_recording::measurement`) against the plant's true speed when
+    /// the brake starts, on the noisy mock bench: within 0.2 rad/s at every speed,
+    /// where the first brake sample's estimate (the earlier measurement) is off by up
+    /// to about 0.8 rad/s, 1 % at the 5 m hop's speed.
+    #[test]
+    fn the_speed_at_brake_start_is_the_hold_s_mean_within_0_2_rad_s_of_the_truth() {
+        let params = Params::default_paper();
+        let (mut worst_mean, mut worst_first) = (0.0f64, 0.0f64);
+        for omega in [84.0, 160.0, 250.0, 366.0] {
             for seed in 1..=4 {
                 let mock = MockParams {
                     seed,
                     ..MockParams::default()
                 };
                 let l = ClosedLoop::with_mock(&params, &INTEGRAL, mock).unwrap();
-                let resolution = 2.0 * std::f64::consts::PI / (1024.0 * 16.0 * 0.0005);
                 let held = l.spin_up(omega, &SpinUpProfile::DEFAULT, |_| {}).unwrap();
                 assert!(held.settled(), "{omega} rad/s, seed {seed}");
-                let mut true_at_start = None;
+                let truth = held.true_speed_rad_s();
+                let mut first = None;
                 let b = l
                     .brake(&held, BrakeMode::Ramp { time_s: 0.3 }, |s| {
-                        true_at_start.get_or_insert(s.speed_rad_s);
+                        first.get_or_insert(s.estimate_rad_s);
                     })
                     .unwrap();
-                let truth = true_at_start.unwrap();
+                assert_eq!(b.measurement.omega_f_source, OmegaFSource::HoldMean);
                 let measured = b.measurement.omega_f_rad_s;
-                assert!(
-                    (measured - truth).abs() <= 2.0 * resolution + 0.1,
-                    "{omega} rad/s, seed {seed}: measured {measured}, true {truth}"
-                );
-                worst_true = worst_true.max((truth - omega).abs());
+                worst_mean = worst_mean.max((measured - truth).abs());
+                worst_first = worst_first.max((f64::from(first.unwrap()) - truth).abs());
             }
         }
-        // Settled within the 2 rad/s tolerance, and not closer than the loop holds it.
-        assert!(worst_true < 2.0, "{worst_true}");
+        assert!(worst_mean <= 0.2, "hold mean: {worst_mean} rad/s off");
+        // The first brake sample would not meet that tolerance.
+        assert!(
+            worst_first > 0.4,
+            "first brake sample: {worst_first} rad/s off"
+        );
     }
 
+    /// The mean of speed - reference over the second half of a 1 s brake ramp from
+    /// 200 rad/s (100 rad/s down to 20 rad/s).
+    fn ramp_error(l: &ClosedLoop) -> f64 {
+        let held = l.spin_up(200.0, &SpinUpProfile::DEFAULT, |_| {}).unwrap();
+        let mut errors = Vec::new();
+        let t0 = held.run.tick as f64 * 5e-4;
+        l.brake(&held, BrakeMode::Ramp { time_s: 1.0 }, |s| {
+            let t = s.t_s - t0;
+            if (0.5..0.9).contains(&t) {
+                errors.push(s.speed_rad_s - f64::from(s.reference_rad_s));
+            }
+        })
+        .unwrap();
+        errors.iter().sum::<f64>() / errors.len() as f64
+    }
+
+    /// The design's own steady lag behind a ramp of `rate` rad/s^2 (speed minus
+    /// reference), from its discrete linear loop.
+    fn designed_ramp_lag(rate: f64) -> f64 {
+        let params = Params::default_paper();
+        let motor = MotorModel::new(params.motor);
+        let d = motor.discretize(params.bench.sample_time_s).unwrap();
+        let plant = DesignPlant {
+            phi: d.phi,
+            gamma: d.gamma,
+            ts: params.bench.sample_time_s,
+            continuous: None,
+        };
+        let poles = PoleSpec::Response {
+            settling_s: 0.1,
+            overshoot_pct: 0.0,
+        };
+        let sim = SimSpec {
+            step_rad_s: 1.0,
+            supply_v: 24.0,
+            duration_s: 1.0,
+        };
+        let des = design_integral(&plant, &poles, &sim).unwrap();
+        let (mut x, mut vz) = (nalgebra::Vector2::zeros(), 0.0);
+        let mut e = 0.0;
+        for k in 0..4000 {
+            let r = rate * k as f64 * plant.ts;
+            let u = -(des.k * x)[0] + des.g * r + vz;
+            vz += des.ki * plant.ts * (r - x[0]);
+            x = plant.phi * x + plant.gamma * u;
+            e = x[0] - rate * (k + 1) as f64 * plant.ts;
+        }
+        e
+    }
+
+    /// The unmodelled friction leaves no steady error on a ramp under integral
+    /// action: the loop lags the ramp by the design's own lag (about 15 ms of the
+    /// ramp's rate, `hopbench_model::design`), with friction as without. The
+    /// plain state feedback falls short by the friction's share instead.
     #[test]
     fn integral_action_tracks_a_ramp_under_unmodelled_friction() {
-        let ramp_error = |controller: &ControllerSpec| {
-            let l = with_friction(controller);
-            let held = l.spin_up(200.0, &SpinUpProfile::DEFAULT, |_| {}).unwrap();
-            let mut errors = Vec::new();
-            let t0 = held.run.tick as f64 * 5e-4;
-            l.brake(&held, BrakeMode::Ramp { time_s: 1.0 }, |s| {
-                let t = s.t_s - t0;
-                // The second half of the ramp, from 100 rad/s down to 20 rad/s.
-                if (0.5..0.9).contains(&t) {
-                    errors.push(s.speed_rad_s - f64::from(s.reference_rad_s));
-                }
-            })
-            .unwrap();
-            errors
-        };
-        let errors = ramp_error(&INTEGRAL);
-        let mean = errors.iter().sum::<f64>() / errors.len() as f64;
+        let params = Params::default_paper();
+        let nominal = ramp_error(&ClosedLoop::new(&params, &INTEGRAL).unwrap());
+        let loaded = ramp_error(&with_friction(&INTEGRAL));
+        // The brake ramp falls at 200 rad/s^2: the speed stays above it.
+        let lag = designed_ramp_lag(-200.0);
+        assert!(lag > 2.0 && lag < 4.0, "designed lag {lag} rad/s");
         assert!(
-            mean.abs() < 0.3,
-            "integral: mean error {mean} rad/s on the ramp"
+            (nominal - lag).abs() < 0.3,
+            "nominal {nominal} vs {lag} rad/s"
         );
-        let errors = ramp_error(&ControllerSpec::DEFAULT);
-        let mean = errors.iter().sum::<f64>() / errors.len() as f64;
         assert!(
-            mean.abs() > 3.0,
-            "state feedback: mean error {mean} rad/s on the ramp"
+            (loaded - nominal).abs() < 0.3,
+            "integral: {loaded} rad/s with friction, {nominal} without"
+        );
+        let nominal = ramp_error(&ClosedLoop::new(&params, &ControllerSpec::DEFAULT).unwrap());
+        let loaded = ramp_error(&with_friction(&ControllerSpec::DEFAULT));
+        assert!(
+            (loaded - nominal).abs() > 3.0,
+            "state feedback: {loaded} rad/s with friction, {nominal} without"
         );
     }
 
@@ -836,5 +1052,63 @@ mod tests {
             l.plan(200.0, 0.0, &SpinUpProfile::DEFAULT),
             Err(ClosedLoopError::Plan(PlanError::EscapeSpeed { .. }))
         ));
+    }
+
+    /// No plan asks the device for a spin-up above its limit: on a 30 V supply (the
+    /// motor then reaches beyond the device's limit) a hop that needs more is refused
+    /// naming the limit, one just within it is planned below it.
+    #[test]
+    fn the_planner_never_plans_above_the_device_s_spin_up_limit() {
+        let mut params = Params::default_paper();
+        params.bench.supply_voltage_v = 30.0;
+        assert!(params.max_motor_speed_rad_s() > 500.0);
+        let l = ClosedLoop::new(&params, &INTEGRAL).unwrap();
+        let limit = l.spin_up_limit_rad_s();
+        // The device's own check accepts the limit and nothing above it.
+        let c = l.config();
+        let at = |w: f64| SpinUp {
+            target_rad_s: w as f32,
+            ramp_rad_s2: 1000.0,
+            settle_tolerance_rad_s: 2.0,
+            hold_ms: 200,
+        };
+        let max = l.ctx.limits.max_speed_rad_s;
+        assert!(validate_spin_up(&at(limit), max, c.max_speed_rad_s).is_ok());
+        let above = f64::from(f32::from_bits((limit as f32).to_bits() + 1));
+        assert!(validate_spin_up(&at(above), max, c.max_speed_rad_s).is_err());
+        let p = l.plan(80.0, -20.0, &SpinUpProfile::DEFAULT).unwrap();
+        assert!(p.omega_f_rad_s <= limit, "{} > {limit}", p.omega_f_rad_s);
+        assert!(p.closed_loop.unwrap().settled);
+        let e = l.plan(90.0, -20.0, &SpinUpProfile::DEFAULT).unwrap_err();
+        assert!(
+            matches!(e, ClosedLoopError::BeyondSpinUpLimit { limit_rad_s, landed_m, .. }
+                if limit_rad_s == limit && landed_m < 90.0),
+            "{e}"
+        );
+        let text = e.to_string();
+        assert!(text.contains(&format!("{limit:.2} rad/s")), "{text}");
+        // Past the distance's peak too: the limit, not a failure to converge.
+        let e = l.plan(65.0, -25.0, &SpinUpProfile::DEFAULT).unwrap_err();
+        assert!(
+            matches!(e, ClosedLoopError::BeyondSpinUpLimit { .. }),
+            "{e}"
+        );
+    }
+
+    /// On the robot file's 24 V the motor reaches less than the device accepts: a hop
+    /// that needs more than the motor's reach is refused, since its spin-up would not
+    /// settle and the device would brake on the settle timeout.
+    #[test]
+    fn a_hop_whose_spin_up_would_not_settle_is_refused() {
+        let mut params = Params::default_paper();
+        params.bench.supply_voltage_v = 22.0;
+        let l = ClosedLoop::new(&params, &INTEGRAL).unwrap();
+        assert!(params.max_motor_speed_rad_s() < l.spin_up_limit_rad_s());
+        // The ideal plan is within the motor's reach, the loop's lag needs more.
+        let ideal = ideal_plan(&params, 95.0, -15.0, PlanMode::Compensated).unwrap();
+        assert!(ideal.omega_f_rad_s < params.max_motor_speed_rad_s());
+        let e = l.plan(95.0, -15.0, &SpinUpProfile::DEFAULT).unwrap_err();
+        assert!(matches!(e, ClosedLoopError::NotSettled { .. }), "{e}");
+        assert!(e.to_string().contains("settle timeout"), "{e}");
     }
 }

@@ -9,16 +9,40 @@
 //!
 //! With integral action ([`design_integral`]) the state is augmented with the
 //! integral of the speed error, x_a = [omega, i, z], z[k+1] = z[k] + Ts (omega[k] -
-//! r[k]), and the law is u = -K x - k_z z + G r. The two dominant poles are placed as
-//! above; the third (the integrator's) on the real axis at the real part of the slower
-//! dominant pole (s3 = -zeta omega_n = -4/T_s for a settling-time target): the
-//! integral mode then decays with the same envelope as the dominant pair, so the
-//! settling time stays the target's and the added pole brings no oscillation of its
-//! own. K_a = [k1, k2, k_z] comes from Ackermann's formula on the augmented (3x3)
-//! model; G is the reference gain of dC21 for [k1, k2], which makes the nominal
-//! steady state hold z = 0: the integrator only supplies what the model leaves out
-//! (Coulomb friction, sensor offsets, a sagging supply). The device's integral gain is
-//! `ki = k_z` (V per rad), its integrator `-k_z z` in volts.
+//! r[k]), and the law is u = -K x - k_z z + G r. Three poles are placed:
+//! - the dominant pair from the settling and overshoot targets, as above: the modes
+//!   of the speed and the integrator;
+//! - the third at the open-loop electrical pole, the eigenvalue of Phi with the
+//!   smaller modulus ([`electrical_pole_z`]: z = 0.4819, s = -1460/s for the robot
+//!   file's winding at 2 kHz), or at the pair's real part if a settling target
+//!   faster than the winding puts that further in. Leaving the winding's mode where it
+//!   is keeps the current gain small (k2 = +0.56 V/A for 0.1 s, 0 %, against the
+//!   11.36 ohm winding): a third pole pulled in to the pair's real part needs
+//!   k2 = -10.1 V/A, which nearly cancels the winding's resistance and multiplies the
+//!   current sensor's noise about nine times in the held speed.
+//!
+//! K_a = [k1, k2, k_z] comes from Ackermann's formula on the augmented (3x3) model.
+//! The reference enters through G and through the integrator, which puts a zero at
+//! z = 1 - k_z Ts / G in the reference's response. The G of dC21 for [k1, k2]
+//! ([`reference_gain_discrete`]: the nominal steady state then holds z = 0 and a ramp
+//! is tracked without steady error) puts that zero near half the pair's rate, and the
+//! step overshoots (4.4 % on the bench's 100 rad/s step, 14.5 % on one too small to
+//! clip, for 0.1 s, 0 %): a linear loop that follows a ramp without lag must
+//! overshoot a step, since the integral of its step error is zero. A G that puts the
+//! zero on the pair's slower pole (k_z Ts / (1 - z_p) = 0.320) overshoots no step but
+//! lags a ramp by its rate times 24 ms, which lengthens the bench's supply-limited
+//! brakes by 0.06 s. G is therefore the largest in [0, G_dc21] whose step to
+//! [`INTEGRAL_RULE_STEP_RAD_S`] from rest at the simulation's supply (with the
+//! device's anti-windup) stays within the overshoot target
+//! ([`integral_reference_gain`], a bisection on the design's own step simulation):
+//! G = 0.4556 for 0.1 s, 0 %, whose step settles in 0.094 s without overshoot and
+//! whose ramp lag is about 15 ms of the rate (a supply-limited brake 0.03 s longer
+//! than with dC21's G, which the compensated planner's simulation of the loop plans
+//! for). A step too small to clip overshoots by 1.5 % ([`Design::linear_step`]).
+//! Where the rule's step does not clip (slower targets) that is the G whose zero
+//! sits about on the pair. The rule's step is fixed: `design --step` changes the
+//! figures printed, never the gains. The device's integral gain is `ki = k_z` (V per
+//! rad), its integrator `-k_z z` in volts.
 use nalgebra::{Complex, Matrix2, Matrix3, RowVector2, RowVector3, Vector2, Vector3};
 
 /// A complex number (a pole).
@@ -91,8 +115,24 @@ pub struct Design {
     pub overshoot_pct: f64,
     /// Integral gain k_z, V per rad (0 without integral action).
     pub ki: f64,
-    /// The integrator's pole in the z- and s-planes (None without integral action).
+    /// The third placed pole of an integral design in the z- and s-planes (the
+    /// open-loop electrical pole, see the module docs; None without integral action).
     pub integral_pole: Option<(C64, C64)>,
+    /// The dC21 reference gain of [k1, k2], the upper end of the integral design's
+    /// search for G (None without integral action).
+    pub g_dc21: Option<f64>,
+    /// The integral design's linear (unsaturated) step with its G: how a step too
+    /// small to clip responds (None without integral action).
+    pub linear_step: Option<StepFigures>,
+}
+
+/// Settling time and overshoot of a simulated step.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct StepFigures {
+    /// 2 % settling time, s (None: never settles).
+    pub settling_time_s: Option<f64>,
+    /// Overshoot, percent of the reference (0 when none).
+    pub overshoot_pct: f64,
 }
 
 /// A simulated closed-loop step response.
@@ -258,6 +298,8 @@ pub fn design(plant: &Plant, poles: &PoleSpec, sim: &SimSpec) -> Result<Design, 
         overshoot_pct: resp.overshoot_pct,
         ki: 0.0,
         integral_pole: None,
+        g_dc21: None,
+        linear_step: None,
     })
 }
 
@@ -276,10 +318,95 @@ fn pole_pair(poles: &PoleSpec, ts: f64) -> Result<([C64; 2], [C64; 2]), DesignEr
     })
 }
 
-/// The integrator's s-plane pole for a dominant pair (see the module docs): real, at
-/// the real part of the slower dominant pole.
-pub fn integral_pole_s(dominant_s: [C64; 2]) -> f64 {
-    dominant_s[0].re.max(dominant_s[1].re)
+/// The open-loop electrical pole of a discrete motor model: the eigenvalue of Phi
+/// with the smaller modulus, when both are real (the winding's mode, much faster than
+/// the mechanical one); `None` for a complex pair (no separate electrical mode).
+pub fn electrical_pole_z(phi: &Matrix2<f64>) -> Option<f64> {
+    let ev = eigenvalues(phi);
+    if ev.iter().any(|z| z.im.abs() > 1e-12) {
+        return None;
+    }
+    Some(if ev[0].re.abs() <= ev[1].re.abs() {
+        ev[0].re
+    } else {
+        ev[1].re
+    })
+}
+
+/// The third pole of the integral design, in the z-plane (see the module docs): the
+/// open-loop electrical pole, or the dominant pair's real part (the slower pole's)
+/// when that is faster or the plant has no real electrical mode.
+pub fn integral_third_pole_z(plant: &Plant, dominant_s: [C64; 2]) -> f64 {
+    let pair_re = (dominant_s[0].re.max(dominant_s[1].re) * plant.ts).exp();
+    match electrical_pole_z(&plant.phi) {
+        Some(z) if z.abs() < pair_re => z,
+        _ => pair_re,
+    }
+}
+
+/// The overshoot, percent, of a second-order step response with these two s-plane
+/// poles and no zero: 0 for real poles, exp(-pi zeta / sqrt(1 - zeta^2)) for a
+/// complex pair. The overshoot target of an integral design given explicit poles.
+pub fn pair_overshoot_pct(pair_s: [C64; 2]) -> f64 {
+    let p = pair_s[0];
+    if p.im.abs() < 1e-12 || p.norm() == 0.0 {
+        return 0.0;
+    }
+    let zeta = (-p.re / p.norm()).clamp(0.0, 1.0);
+    if zeta >= 1.0 {
+        return 0.0;
+    }
+    100.0 * (-std::f64::consts::PI * zeta / (1.0 - zeta * zeta).sqrt()).exp()
+}
+
+/// Overshoot, percentage points, by which the rule's step may exceed its target in
+/// [`integral_reference_gain`]: room for the simulation's rounding, far below what a
+/// plot or a recording shows.
+pub const OVERSHOOT_SLACK_PCT: f64 = 1e-6;
+
+/// The step the integral design's rule for G holds to the targets, rad/s from rest
+/// (at the simulation's supply): the bench's own design step (the gains the bench
+/// configures, `experiment::controller_gains`, and the selftest's closed-loop step).
+/// Fixed, so that `design --step` changes the figures printed, never the gains.
+pub const INTEGRAL_RULE_STEP_RAD_S: f64 = 100.0;
+
+/// The integral design's reference gain (see the module docs): the largest G in
+/// [0, `g_dc`] whose `step` with the law [k1, k2, ki] (the device's anti-windup)
+/// overshoots by at most `overshoot_pct` (+ [`OVERSHOOT_SLACK_PCT`]), found by
+/// bisection on [`simulate_step_integral`]. `g_dc` itself when its step already
+/// meets the target; 0 when none does.
+pub fn integral_reference_gain(
+    plant: &Plant,
+    k: &RowVector2<f64>,
+    ki: f64,
+    g_dc: f64,
+    overshoot_pct: f64,
+    step: &SimSpec,
+) -> Result<f64, DesignError> {
+    let meets = |g: f64| -> Result<bool, DesignError> {
+        let r = simulate_step_integral(plant, k, g, ki, step)?;
+        Ok(r.overshoot_pct <= overshoot_pct + OVERSHOOT_SLACK_PCT)
+    };
+    if g_dc <= 0.0 || meets(g_dc)? {
+        return Ok(g_dc);
+    }
+    let (mut lo, mut hi) = (0.0, g_dc);
+    if !meets(lo)? {
+        return Ok(0.0);
+    }
+    // The overshoot grows with G (the reference's zero moves towards z = 1).
+    for _ in 0..60 {
+        let mid = 0.5 * (lo + hi);
+        if mid <= lo || mid >= hi {
+            break;
+        }
+        if meets(mid)? {
+            lo = mid;
+        } else {
+            hi = mid;
+        }
+    }
+    Ok(lo)
 }
 
 /// The augmented discrete model of [`design_integral`]: Phi_a = [[Phi, 0], [Ts H, 1]],
@@ -330,12 +457,24 @@ pub fn design_integral(
         return Err(DesignError::BadSim("sample time", ts));
     }
     let (s_poles, z_poles) = pole_pair(poles, ts)?;
-    let s3 = integral_pole_s(s_poles);
-    let z3 = (s3 * ts).exp();
+    let z3 = integral_third_pole_z(plant, s_poles);
     let (phi_a, gamma_a) = augmented(plant);
     let ka = ackermann3(&phi_a, &gamma_a, z_poles, z3)?;
     let k = RowVector2::new(ka[0], ka[1]);
-    let g = reference_gain_discrete(&plant.phi, &plant.gamma, &k)?;
+    let g_dc = reference_gain_discrete(&plant.phi, &plant.gamma, &k)?;
+    let target_pct = match *poles {
+        PoleSpec::Response { overshoot_pct, .. } => overshoot_pct,
+        _ => pair_overshoot_pct(s_poles),
+    };
+    // Long enough for the slower dominant mode to die out (e^-20).
+    let slow = -s_poles[0].re.max(s_poles[1].re);
+    let horizon = if slow > 0.0 { 20.0 / slow } else { 1.0 };
+    let rule_step = SimSpec {
+        step_rad_s: INTEGRAL_RULE_STEP_RAD_S,
+        supply_v: sim.supply_v,
+        duration_s: horizon.min(60.0),
+    };
+    let g = integral_reference_gain(plant, &k, ka[2], g_dc, target_pct, &rule_step)?;
     let cl = phi_a - gamma_a * ka;
     let ev = cl.complex_eigenvalues();
     // The two eigenvalues nearest the placed pair, conjugate-first as `eigenvalues`.
@@ -351,6 +490,17 @@ pub fn design_integral(
     }
     let third = found[2];
     let resp = simulate_step_integral(plant, &k, g, ka[2], sim)?;
+    let linear = simulate_step_integral(
+        plant,
+        &k,
+        g,
+        ka[2],
+        &SimSpec {
+            step_rad_s: 1.0,
+            supply_v: f64::MAX,
+            duration_s: horizon.min(60.0),
+        },
+    )?;
     Ok(Design {
         phi: plant.phi,
         gamma: plant.gamma,
@@ -365,6 +515,11 @@ pub fn design_integral(
         overshoot_pct: resp.overshoot_pct,
         ki: ka[2],
         integral_pole: Some((third, third.ln() / ts)),
+        g_dc21: Some(g_dc),
+        linear_step: Some(StepFigures {
+            settling_time_s: linear.settling_time_s,
+            overshoot_pct: linear.overshoot_pct,
+        }),
     })
 }
 
@@ -603,66 +758,181 @@ mod tests {
     }
 
     #[test]
-    fn integral_design_places_three_poles_and_holds_z_at_zero_nominally() {
+    fn integral_design_places_the_pair_and_leaves_the_electrical_pole() {
         let plant = paper_plant();
-        let poles = PoleSpec::Response {
-            settling_s: 0.1,
-            overshoot_pct: 5.0,
-        };
-        let d = design_integral(&plant, &poles, &sim()).unwrap();
-        let s = poles_from_response(0.1, 5.0).unwrap();
-        let (phi_a, gamma_a) = augmented(&plant);
-        let ka = RowVector3::new(d.k[0], d.k[1], d.ki);
-        let ev = (phi_a - gamma_a * ka).complex_eigenvalues();
-        let want = [s[0], s[1], C64::new(s[0].re, 0.0)].map(|p| (p * plant.ts).exp());
-        for w in want {
-            assert!(
-                ev.iter().any(|e| (e - w).norm() < 1e-9),
-                "{w} not among {ev:?}"
-            );
-        }
-        let (z3, s3) = d.integral_pole.unwrap();
-        assert!((s3.re - s[0].re).abs() < 1e-6 && s3.im.abs() < 1e-9, "{s3}");
-        assert!((z3 - want[2]).norm() < 1e-9);
-        // G of dC21 for [k1, k2]: the nominal steady state needs no integrator.
-        let g2 = reference_gain_discrete(&plant.phi, &plant.gamma, &d.k).unwrap();
-        assert_eq!(d.g, g2);
-        let r = 100.0;
-        let u = g2 * r / (1.0 + 0.0);
-        let x = (Matrix2::identity() - plant.phi + plant.gamma * d.k)
-            .try_inverse()
-            .unwrap()
-            * plant.gamma
-            * u;
-        assert!((x[0] - r).abs() < 1e-9, "{x}");
-    }
-
-    #[test]
-    fn integral_design_step_settles_and_reaches_the_reference() {
-        let plant = paper_plant();
+        let el = electrical_pole_z(&plant.phi).unwrap();
+        // The winding's open-loop mode: about -R / L = -1466/s at 2 kHz.
+        assert!((el - 0.4819).abs() < 1e-4, "{el}");
         for (ts, os) in [(0.1, 0.0), (0.1, 5.0), (0.2, 0.0)] {
             let poles = PoleSpec::Response {
                 settling_s: ts,
                 overshoot_pct: os,
             };
+            let d = design_integral(&plant, &poles, &sim()).unwrap();
+            let s = poles_from_response(ts, os).unwrap();
+            let (phi_a, gamma_a) = augmented(&plant);
+            let ka = RowVector3::new(d.k[0], d.k[1], d.ki);
+            let ev = (phi_a - gamma_a * ka).complex_eigenvalues();
+            let want = [
+                (s[0] * plant.ts).exp(),
+                (s[1] * plant.ts).exp(),
+                C64::new(el, 0.0),
+            ];
+            for w in want {
+                assert!(
+                    ev.iter().any(|e| (e - w).norm() < 1e-7),
+                    "{w} not among {ev:?}"
+                );
+            }
+            let (z3, s3) = d.integral_pole.unwrap();
+            assert!((z3 - want[2]).norm() < 1e-7, "{z3}");
+            assert!(
+                (s3.re - (-1459.86)).abs() < 0.1 && s3.im.abs() < 1e-9,
+                "{s3}"
+            );
+            // The current gain stays far from cancelling the winding's 11.36 ohm.
+            let r = Params::default_paper().motor.resistance_ohm;
+            assert!(d.k[1].abs() < 0.1 * r, "{ts} s {os} %: k2 = {}", d.k[1]);
+        }
+        // The figures the module docs give for the bench's targets.
+        let d = design_integral(
+            &plant,
+            &PoleSpec::Response {
+                settling_s: 0.1,
+                overshoot_pct: 0.0,
+            },
+            &sim(),
+        )
+        .unwrap();
+        assert!((d.k[0] - 0.595).abs() < 1e-3, "{}", d.k);
+        assert!((d.k[1] - 0.560).abs() < 1e-3, "{}", d.k);
+        assert!((d.ki - 12.67).abs() < 1e-2, "{}", d.ki);
+        assert!((d.g - 0.4556).abs() < 1e-3, "{}", d.g);
+        assert!((d.g_dc21.unwrap() - 0.6488).abs() < 1e-3, "{:?}", d.g_dc21);
+        // A step too small to clip overshoots a little: the rule holds the bench's
+        // 100 rad/s step, which clips at 24 V, to the target.
+        let l = d.linear_step.unwrap();
+        assert!((l.overshoot_pct - 1.52).abs() < 0.01, "{l:?}");
+        let st = l.settling_time_s.unwrap();
+        assert!(st < 0.1, "{l:?}");
+        // The plain design has no linear step of its own to report.
+        assert_eq!(
+            design(&plant, &PoleSpec::S([C64::new(-40.0, 0.0); 2]), &sim())
+                .unwrap()
+                .linear_step,
+            None
+        );
+    }
+
+    #[test]
+    fn the_old_third_pole_rule_cancels_the_winding_resistance() {
+        // The integrator's pole at the pair's real part, as the design placed it
+        // before: the current gain then nearly cancels R, which is what amplified the
+        // current sensor's noise.
+        let plant = paper_plant();
+        let s = poles_from_response(0.1, 0.0).unwrap();
+        let (phi_a, gamma_a) = augmented(&plant);
+        let z = s.map(|p| (p * plant.ts).exp());
+        let ka = ackermann3(&phi_a, &gamma_a, z, z[0].re).unwrap();
+        assert!(ka[1] < -9.0, "{ka}");
+        assert!((integral_third_pole_z(&plant, s) - 0.4819).abs() < 1e-4);
+        // A settling target faster than the winding: the pair's real part instead.
+        let fast = poles_from_response(0.001, 0.0).unwrap();
+        let z3 = integral_third_pole_z(&plant, fast);
+        assert!((z3 - (fast[0].re * plant.ts).exp()).abs() < 1e-12, "{z3}");
+    }
+
+    #[test]
+    fn integral_reference_gain_is_the_largest_whose_rule_step_meets_the_target() {
+        let plant = paper_plant();
+        let rule = SimSpec {
+            step_rad_s: INTEGRAL_RULE_STEP_RAD_S,
+            supply_v: 24.0,
+            duration_s: 1.0,
+        };
+        for (ts, os) in [(0.1, 0.0), (0.1, 5.0), (0.2, 0.0)] {
+            let poles = PoleSpec::Response {
+                settling_s: ts,
+                overshoot_pct: os,
+            };
+            // The printed simulation's step does not change the gains.
+            let d = design_integral(&plant, &poles, &sim()).unwrap();
             let small = SimSpec {
-                step_rad_s: 50.0,
+                step_rad_s: 20.0,
+                duration_s: 0.5,
                 ..sim()
             };
-            let d = design_integral(&plant, &poles, &small).unwrap();
-            // The integrator's zero (G holds z = 0 nominally) overshoots a step: the
-            // figure is reported, and the step still settles within a few targets.
-            let st = d.settling_time_s.expect("settles");
-            assert!(st < 2.5 * ts, "{ts} s {os} %: {st} s");
-            assert!(
-                d.overshoot_pct > os && d.overshoot_pct < 40.0,
-                "{}",
-                d.overshoot_pct
+            let d2 = design_integral(&plant, &poles, &small).unwrap();
+            assert_eq!((d.k, d.g, d.ki), (d2.k, d2.g, d2.ki));
+            let g_dc = d.g_dc21.unwrap();
+            assert_eq!(
+                g_dc,
+                reference_gain_discrete(&plant.phi, &plant.gamma, &d.k).unwrap()
             );
-            let r = simulate_step_integral(&plant, &d.k, d.g, d.ki, &small).unwrap();
-            let last = r.omega.last().unwrap();
-            assert!((last - 50.0).abs() < 1e-3, "{last}");
+            assert!(
+                d.g > 0.0 && d.g < g_dc,
+                "{ts} s {os} %: G {} of {g_dc}",
+                d.g
+            );
+            let at = |g: f64| simulate_step_integral(&plant, &d.k, g, d.ki, &rule).unwrap();
+            let step = at(d.g);
+            assert!(
+                step.overshoot_pct <= os + OVERSHOOT_SLACK_PCT,
+                "{ts} s {os} %: {} %",
+                step.overshoot_pct
+            );
+            // The settling target within the second-order mapping's approximation.
+            let st = step.settling_time_s.expect("settles");
+            assert!(st <= 1.05 * ts, "{ts} s {os} %: {st} s");
+            // One percent more G overshoots the target; the dC21 gain far more.
+            assert!(at(1.01 * d.g).overshoot_pct > os + OVERSHOOT_SLACK_PCT);
+            assert!(
+                at(g_dc).overshoot_pct > os + 1.0,
+                "{}",
+                at(g_dc).overshoot_pct
+            );
+            // Zero steady error on the step.
+            let last = step.omega.last().unwrap();
+            assert!((last - 100.0).abs() < 1e-4, "{last}");
         }
+        // The bench's targets: G between the one that puts the reference's zero on
+        // the pair (k_z Ts / (1 - z_p), where a step too small to clip would just not
+        // overshoot) and dC21's.
+        let d = design_integral(
+            &plant,
+            &PoleSpec::Response {
+                settling_s: 0.1,
+                overshoot_pct: 0.0,
+            },
+            &sim(),
+        )
+        .unwrap();
+        let zp = (-40.0 * plant.ts).exp();
+        let g_zero = d.ki * plant.ts / (1.0 - zp);
+        assert!(
+            d.g > 1.3 * g_zero && d.g < 0.8 * d.g_dc21.unwrap(),
+            "{} vs {g_zero}",
+            d.g
+        );
+    }
+
+    #[test]
+    fn explicit_poles_take_the_pair_s_own_overshoot_as_the_target() {
+        assert_eq!(pair_overshoot_pct([C64::new(-40.0, 0.0); 2]), 0.0);
+        let s = poles_from_response(0.1, 10.0).unwrap();
+        assert!((pair_overshoot_pct(s) - 10.0).abs() < 1e-9);
+        let plant = paper_plant();
+        let a = design_integral(&plant, &PoleSpec::S(s), &sim()).unwrap();
+        let b = design_integral(
+            &plant,
+            &PoleSpec::Response {
+                settling_s: 0.1,
+                overshoot_pct: 10.0,
+            },
+            &sim(),
+        )
+        .unwrap();
+        assert!((a.g - b.g).abs() < 1e-9 && (a.ki - b.ki).abs() < 1e-9);
     }
 
     #[test]
@@ -706,7 +976,7 @@ mod tests {
         }
         let unprotected_pct = (peak / 400.0 - 1.0) * 100.0;
         assert!(
-            unprotected_pct > 5.0 * r.overshoot_pct,
+            unprotected_pct > 5.0 * r.overshoot_pct && unprotected_pct > 5.0,
             "{unprotected_pct} % vs {} %",
             r.overshoot_pct
         );

@@ -2,8 +2,22 @@
 //!
 //! Fed the messages of a recording in file order, [`ExperimentAccumulator`] follows one
 //! experiment from its `/experiment` start to its end and measures:
-//! - the brake start: the first telemetry sample in the `brake` phase; its speed is
-//!   the omega_f actually reached;
+//! - the brake start: the first telemetry sample in the `brake` phase;
+//! - the speed at brake start, omega_f, the speed actually reached: the mean of the
+//!   speed samples of the hold's last [`BRAKE_START_WINDOW_S`] (25 ms) before the
+//!   brake ([`OmegaFSource::HoldMean`]). One sample is the estimator's count
+//!   difference over its 8 ms window, quantized to 0.77 rad/s, extrapolated over its
+//!   lag as the loop feeds it back: on the mock it is up to 0.8 rad/s off the
+//!   plant's true speed at brake start (1 % of the 5 m hop's 81 rad/s). The mean over
+//!   25 ms averages 16 staggered count differences of about that span, each quantized
+//!   to 0.25 rad/s (one count over 25 ms), and is within 0.15 rad/s of the true speed
+//!   (`bench::closed_loop`'s tests; 10 ms leave up to 0.38 rad/s, 20 ms 0.22). A
+//!   longer window would average more of the held speed's own wander (the speed
+//!   loop's time constant is 25 ms) into a figure meant for one instant; 25 ms is an
+//!   eighth of the bench's 0.2 s hold, which a settled hold holds several times over.
+//!   A brake without hold samples just before it (a recording that starts at the
+//!   brake, a brake from another phase) falls back to the first brake sample's
+//!   estimate ([`OmegaFSource::FirstBrakeSample`]);
 //! - the braking time: from brake start until the speed falls below the stop threshold
 //!   `max(STOP_FRACTION * omega_f, STOP_FLOOR_RAD_S)`, the crossing interpolated
 //!   linearly between the two samples around it, then extrapolated to zero speed along
@@ -42,8 +56,61 @@ pub const STOP_FRACTION: f64 = 0.01;
 pub const STOP_FLOOR_RAD_S: f64 = 0.5;
 /// Samples kept from brake start on (16 s at 2 kHz): bounds memory per experiment.
 pub const WINDOW_CAP: usize = 32 * 1024;
-/// Samples kept before the brake start, for plots.
+/// Samples kept before the brake start, for plots and the speed at brake start.
 pub const PRE_BRAKE_CAP: usize = 400;
+/// Span of the hold before the brake whose mean speed is the speed at brake start,
+/// s (see the module docs).
+pub const BRAKE_START_WINDOW_S: f64 = 0.025;
+
+/// Where a measurement's speed at brake start came from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum OmegaFSource {
+    /// The mean of the hold's speed samples over the last [`BRAKE_START_WINDOW_S`].
+    #[default]
+    HoldMean,
+    /// The first brake sample's estimate: no hold samples just before the brake.
+    FirstBrakeSample,
+}
+
+impl OmegaFSource {
+    /// The name reports use (`hold_mean`, `first_brake_sample`).
+    pub fn as_str(self) -> &'static str {
+        match self {
+            OmegaFSource::HoldMean => "hold_mean",
+            OmegaFSource::FirstBrakeSample => "first_brake_sample",
+        }
+    }
+}
+
+/// The speed at brake start from the samples before the brake (oldest first, with
+/// their device times, µs) and the first brake sample: the mean speed of the hold
+/// samples within [`BRAKE_START_WINDOW_S`] before `t0_us`, taken back from the brake
+/// while the phase is `hold`; the first brake sample's speed when there is none.
+pub fn speed_at_brake_start<'a>(
+    before: impl DoubleEndedIterator<Item = &'a (u64, ReplaySample)>,
+    first_brake: &ReplaySample,
+) -> (f64, OmegaFSource) {
+    let t0 = first_brake.time_us;
+    let span_us = (BRAKE_START_WINDOW_S * 1e6).round() as u64;
+    let (mut sum, mut n) = (0.0f64, 0u32);
+    for (t, s) in before.rev() {
+        let age = t0.wrapping_sub(*t);
+        if s.phase != Phase::Hold || age == 0 || age > span_us {
+            break;
+        }
+        sum += f64::from(s.speed_rad_s);
+        n += 1;
+    }
+    if n == 0 {
+        (
+            f64::from(first_brake.speed_rad_s),
+            OmegaFSource::FirstBrakeSample,
+        )
+    } else {
+        (sum / f64::from(n), OmegaFSource::HoldMean)
+    }
+}
 
 /// One telemetry sample of the braking window, time relative to brake start.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
@@ -61,8 +128,11 @@ pub struct BrakeSample {
 /// What was measured of one braking response.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct BrakeMeasurement {
-    /// Speed at brake start, rad/s.
+    /// Speed at brake start, rad/s (see the module docs and `omega_f_source`).
     pub omega_f_rad_s: f64,
+    /// How `omega_f_rad_s` was measured.
+    #[serde(default)]
+    pub omega_f_source: OmegaFSource,
     /// Measured braking time, s (see the module documentation).
     pub brake_time_s: f64,
     /// Stop threshold used, rad/s.
@@ -170,6 +240,7 @@ pub fn describe_excluded(c: &ExcludedChunk) -> String {
 struct BrakeState {
     t0_us: u64,
     omega_f: f64,
+    omega_f_source: OmegaFSource,
     threshold: f64,
     lost: u64,
     samples: u64,
@@ -277,11 +348,14 @@ impl ExperimentAccumulator {
                         .split_off(self.excluded_outside.len() - n);
                     self.excluded_in_brake.append(&mut moved);
                 }
-                let omega_f = speed;
+                // Lost samples just before the brake leave a gap in its time span,
+                // which the window's age bound accounts for.
+                let (omega_f, omega_f_source) = speed_at_brake_start(self.pre.iter(), s);
                 let threshold = (STOP_FRACTION * omega_f).max(STOP_FLOOR_RAD_S);
                 let mut b = BrakeState {
                     t0_us: s.time_us,
                     omega_f,
+                    omega_f_source,
                     threshold,
                     lost,
                     samples: 1,
@@ -428,6 +502,7 @@ impl ExperimentAccumulator {
         let planned = self.start.planned_brake_time().filter(|p| *p > 0.0);
         Ok(BrakeMeasurement {
             omega_f_rad_s: b.omega_f,
+            omega_f_source: b.omega_f_source,
             brake_time_s,
             threshold_rad_s: b.threshold,
             avg_torque_nm: f64::NAN,
@@ -614,6 +689,71 @@ mod tests {
         let m = acc.finish(None).measurement.unwrap();
         assert_eq!(m.tracking, None);
         assert_eq!((m.planned_brake_time_s, m.brake_time_vs_plan), (None, None));
+    }
+
+    #[test]
+    fn the_speed_at_brake_start_is_the_hold_s_mean_over_its_last_window() {
+        let mut acc = ExperimentAccumulator::new(start(Some(0.1), None));
+        // Spin-up, then a hold whose estimate alternates between two quantization
+        // steps around 100 rad/s after an early 90 rad/s stretch; the mean is of the
+        // last 25 ms only (25 samples at 1 ms: 13 at 100.75, 12 at 99.75).
+        for k in 0..10 {
+            acc.telemetry(&sample(k, Phase::SpinUp, 50.0, 100.0));
+        }
+        let held = |k: u32| match k {
+            _ if k < 35 => 90.0,
+            _ if k % 2 == 0 => 99.75,
+            _ => 100.75,
+        };
+        for k in 10..60 {
+            acc.telemetry(&sample(k, Phase::Hold, held(k), 100.0));
+        }
+        let want = (35..60).map(|k| f64::from(held(k))).sum::<f64>() / 25.0;
+        assert!((want - (13.0 * 100.75 + 12.0 * 99.75) / 25.0).abs() < 1e-9);
+        // The first brake sample's estimate is off by two steps.
+        acc.telemetry(&sample(60, Phase::Brake, 98.0, 100.0));
+        for k in 61..200u32 {
+            acc.telemetry(&sample(k, Phase::Brake, 0.0, 0.0));
+        }
+        let m = acc.finish(None).measurement.unwrap();
+        assert_eq!(m.omega_f_source, OmegaFSource::HoldMean);
+        assert!((m.omega_f_rad_s - want).abs() < 1e-9, "{}", m.omega_f_rad_s);
+        assert_eq!(m.threshold_rad_s, STOP_FRACTION * m.omega_f_rad_s);
+    }
+
+    #[test]
+    fn a_short_hold_or_none_gives_what_there_is() {
+        let first = sample(60, Phase::Brake, 98.0, 100.0);
+        // Only the hold samples count: the window stops at the spin-up.
+        let before: Vec<(u64, ReplaySample)> = (50..60u32)
+            .map(|k| {
+                let phase = if k < 55 { Phase::SpinUp } else { Phase::Hold };
+                let s = sample(k, phase, if k < 55 { 0.0 } else { 101.0 }, 100.0);
+                (s.time_us, s)
+            })
+            .collect();
+        let (w, src) = speed_at_brake_start(before.iter(), &first);
+        assert_eq!((w, src), (101.0, OmegaFSource::HoldMean));
+        // No hold before the brake: the first brake sample's estimate.
+        let (w, src) = speed_at_brake_start(before[..5].iter(), &first);
+        assert_eq!((w, src), (98.0, OmegaFSource::FirstBrakeSample));
+        let (w, src) = speed_at_brake_start([].iter(), &first);
+        assert_eq!((w, src), (98.0, OmegaFSource::FirstBrakeSample));
+        // Hold samples older than the window do not count.
+        let old: Vec<(u64, ReplaySample)> = [(30u32, 90.0f32), (45, 100.0)]
+            .iter()
+            .map(|&(k, v)| {
+                let s = sample(k, Phase::Hold, v, 100.0);
+                (s.time_us, s)
+            })
+            .collect();
+        let (w, _) = speed_at_brake_start(old.iter(), &first);
+        assert_eq!(w, 100.0);
+        assert_eq!(OmegaFSource::HoldMean.as_str(), "hold_mean");
+        assert_eq!(
+            OmegaFSource::FirstBrakeSample.as_str(),
+            "first_brake_sample"
+        );
     }
 
     #[test]

@@ -7,6 +7,8 @@ use comfy_table::{presets::UTF8_FULL_CONDENSED, Table};
 use serde::Serialize;
 use serde_json::{json, Value};
 
+use hopbench_recording::measurement::{OmegaFSource, BRAKE_START_WINDOW_S};
+
 use super::{
     BrakeMeasurement, ExperimentResult, FileResult, ModelChoice, ReplayOptions, Settle, Tracking,
     Verdict,
@@ -47,8 +49,10 @@ pub struct SummaryRow {
 /// [`SpeedRow::within`]: 1 %.
 pub const SPEED_TOLERANCE: f64 = 0.01;
 
-/// The speed at brake start (the measured omega_f, [`BrakeMeasurement`]) against the
-/// speed commanded, over the measured experiments of one target distance.
+/// The speed at brake start (the measured omega_f, [`BrakeMeasurement`]: the mean
+/// speed over the hold's last [`BRAKE_START_WINDOW_S`], or the first brake sample's
+/// estimate where the recording has no hold just before the brake) against the speed
+/// commanded, over the measured experiments of one target distance.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct SpeedRow {
     /// Target distance, m.
@@ -61,6 +65,11 @@ pub struct SpeedRow {
     pub worst_deviation: f64,
     /// Mean deviation, reached over commanded, minus one.
     pub mean_deviation: f64,
+    /// The span of hold averaged for the speed at brake start, s.
+    pub hold_window_s: f64,
+    /// Experiments measured from their first brake sample instead (no hold samples
+    /// just before the brake).
+    pub first_brake_sample: usize,
 }
 
 /// The replay of a set of recordings.
@@ -145,7 +154,7 @@ impl Report {
     /// (targets ascending; experiments without a target or a measurement left out):
     /// whether single experiments, not only their mean, reach their speed.
     pub fn speed_at_brake_start(&self) -> Vec<SpeedRow> {
-        let mut groups: BTreeMap<i64, (f64, Vec<f64>)> = BTreeMap::new();
+        let mut groups: BTreeMap<i64, (f64, Vec<f64>, usize)> = BTreeMap::new();
         for e in &self.experiments {
             let (Some(t), Some(m)) = (e.target_m, e.measurement.as_ref()) else {
                 continue;
@@ -154,15 +163,15 @@ impl Report {
                 continue;
             }
             let dev = m.omega_f_rad_s / e.omega_target_rad_s - 1.0;
-            groups
+            let g = groups
                 .entry(key(0.0, t).1)
-                .or_insert_with(|| (t, Vec::new()))
-                .1
-                .push(dev);
+                .or_insert_with(|| (t, Vec::new(), 0));
+            g.1.push(dev);
+            g.2 += usize::from(m.omega_f_source == OmegaFSource::FirstBrakeSample);
         }
         groups
             .into_values()
-            .map(|(target_m, devs)| {
+            .map(|(target_m, devs, first_brake_sample)| {
                 let n = devs.len();
                 let within = devs.iter().filter(|d| d.abs() <= SPEED_TOLERANCE).count();
                 let worst =
@@ -175,6 +184,8 @@ impl Report {
                     within: within as f64 / n as f64,
                     worst_deviation: worst,
                     mean_deviation: devs.iter().sum::<f64>() / n as f64,
+                    hold_window_s: BRAKE_START_WINDOW_S,
+                    first_brake_sample,
                 }
             })
             .collect()
@@ -345,13 +356,22 @@ impl Report {
         if !speeds.is_empty() {
             let _ = writeln!(
                 out,
-                "speed at brake start within {:.0} % of its target:",
+                "speed at brake start (mean over the last {:.0} ms of hold) within {:.0} % of its target:",
+                BRAKE_START_WINDOW_S * 1e3,
                 SPEED_TOLERANCE * 100.0
             );
             for r in &speeds {
+                let fallback = if r.first_brake_sample > 0 {
+                    format!(
+                        " ({} from the first brake sample: no hold before the brake)",
+                        r.first_brake_sample
+                    )
+                } else {
+                    String::new()
+                };
                 let _ = writeln!(
                     out,
-                    "  {} m: {} of {} ({:.1} %), worst {:+.2} %, mean {:+.3} %",
+                    "  {} m: {} of {} ({:.1} %), worst {:+.2} %, mean {:+.3} %{fallback}",
                     trim(r.target_m),
                     (r.within * r.n as f64).round(),
                     r.n,
@@ -473,6 +493,7 @@ fn experiment_row(e: &ExperimentResult) -> Value {
         "slope_deg": e.slope_deg,
         "target_m": e.target_m,
         "omega_f_rad_s": m.map(|m| m.omega_f_rad_s),
+        "omega_f_source": m.map(|m| m.omega_f_source.as_str()),
         "brake_time_s": m.map(|m| m.brake_time_s),
         "planned_brake_time_s": m.and_then(|m| m.planned_brake_time_s),
         "brake_time_vs_plan": m.and_then(|m| m.brake_time_vs_plan),

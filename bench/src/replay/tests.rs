@@ -274,6 +274,7 @@ fn summary_json_and_csv_of_a_campaign_folder() {
             "distance_m",
             "id",
             "omega_f_rad_s",
+            "omega_f_source",
             "planned_brake_time_s",
             "rel_error",
             "settle",
@@ -531,9 +532,15 @@ fn the_speed_at_brake_start_is_reported_against_its_target_per_distance() {
     let v = r.to_json();
     assert_eq!(v["speed_at_brake_start"][0]["n"], 3);
     assert_eq!(v["speed_at_brake_start"][1]["target_m"], 50.0);
+    // What is measured is named: the hold's mean over its last 25 ms.
+    assert_eq!(v["speed_at_brake_start"][0]["hold_window_s"], 0.025);
+    assert_eq!(v["speed_at_brake_start"][0]["first_brake_sample"], 0);
+    assert_eq!(v["experiments"][0]["omega_f_source"], "hold_mean");
     let table = r.render_table();
     assert!(
-        table.contains("speed at brake start within 1 % of its target"),
+        table.contains(
+            "speed at brake start (mean over the last 25 ms of hold) within 1 % of its target"
+        ),
         "{table}"
     );
     assert!(

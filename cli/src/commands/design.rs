@@ -1,7 +1,8 @@
 //! `hopbench design`: the motor's discrete model, the pole-placement gains K and G, the
 //! closed-loop poles and the simulated step response's settling time and overshoot;
 //! `--integral` designs the integral state feedback (the state augmented with the
-//! integral of the speed error, the third pole from the same targets).
+//! integral of the speed error, the dominant pair from the same targets, the third pole
+//! at the open-loop electrical pole and G from its step, `hopbench_model::design`).
 use std::process::ExitCode;
 
 use anyhow::{bail, Context};
@@ -9,7 +10,9 @@ use nalgebra::{Matrix2, Vector2};
 use serde_json::json;
 
 use super::Global;
-use hopbench_model::design::{design, design_integral, Design, PoleSpec, SimSpec, C64};
+use hopbench_model::design::{
+    design, design_integral, Design, PoleSpec, SimSpec, C64, INTEGRAL_RULE_STEP_RAD_S,
+};
 use hopbench_model::motor::MotorModel;
 use hopbench_model::params::Params;
 
@@ -55,8 +58,9 @@ pub struct Args {
     #[arg(long, value_name = "S", default_value_t = 1.0)]
     pub duration: f64,
     /// Integral state feedback: pole placement on [omega, i, z], z the integral of
-    /// the speed error, the integrator's pole at the real part of the slower dominant
-    /// pole; prints the integral gain ki beside K and G.
+    /// the speed error, the third pole at the open-loop electrical pole, G the largest
+    /// whose 100 rad/s step meets the overshoot target; prints the integral gain ki
+    /// beside K and G.
     #[arg(long)]
     pub integral: bool,
     /// Print JSON (unrounded) instead of text.
@@ -182,6 +186,11 @@ pub fn to_json(d: &Design) -> serde_json::Value {
         "ki": d.ki,
         "integral_pole_z": d.integral_pole.map(|(z, _)| c_json(&z)),
         "integral_pole_s": d.integral_pole.map(|(_, s)| c_json(&s)),
+        "g_dc21": d.g_dc21,
+        "linear_step": d.linear_step.map(|l| json!({
+            "settling_time_s": l.settling_time_s,
+            "overshoot_pct": l.overshoot_pct,
+        })),
     })
 }
 
@@ -200,13 +209,24 @@ fn print_text(d: &Design, sim: &SimSpec) {
         d.k[0],
         d.k[1]
     );
-    outln!("G     = {:.4}   (dC21)", d.g);
+    match d.g_dc21 {
+        Some(g_dc) => outln!(
+            "G     = {:.4}   (largest in [0, {g_dc:.4} (dC21)] whose {} rad/s step meets the overshoot target)",
+            d.g,
+            INTEGRAL_RULE_STEP_RAD_S
+        ),
+        None => outln!("G     = {:.4}   (dC21)", d.g),
+    }
     if let Some((z, s)) = d.integral_pole {
         outln!(
             "ki    = {:.4}   (integral gain, V per rad; Ackermann on [omega, i, z])",
             d.ki
         );
-        outln!("integral pole z = {}, s = {}", c_text(&z), c_text(&s));
+        outln!(
+            "third pole z = {}, s = {}   (the open-loop electrical pole, or the pair's real part if faster)",
+            c_text(&z),
+            c_text(&s)
+        );
     }
     if let (Some(k), Some(g)) = (d.k_continuous, d.g_continuous) {
         outln!(
@@ -241,6 +261,18 @@ fn print_text(d: &Design, sim: &SimSpec) {
             sim.duration_s,
             d.overshoot_pct
         ),
+    }
+    if let Some(l) = d.linear_step {
+        match l.settling_time_s {
+            Some(t) => outln!(
+                "step too small to clip: settling (2 %) {t:.4} s, overshoot {:.2} %",
+                l.overshoot_pct
+            ),
+            None => outln!(
+                "step too small to clip: not settled, overshoot {:.2} %",
+                l.overshoot_pct
+            ),
+        }
     }
 }
 
