@@ -17,9 +17,11 @@
 //!   time) is the target within [`DISTANCE_TOLERANCE`]. No speed above the device's
 //!   spin-up limit ([`ClosedLoop::spin_up_limit_rad_s`]) is tried: a hop that still
 //!   lands short from the limit is refused ([`ClosedLoopError::BeyondSpinUpLimit`]),
-//!   as is one whose simulated spin-up does not settle before its brake
-//!   ([`ClosedLoopError::NotSettled`], a speed near the motor's reach), which the
-//!   device would brake on the settle timeout.
+//!   as is one whose simulated spin-up under a controller with integral action does
+//!   not settle before its brake ([`ClosedLoopError::NotSettled`], a speed near the
+//!   motor's reach), which the device would brake on the settle timeout. (Without
+//!   integral action the nominal loop keeps a steady error and never settles: its
+//!   plans only warn, as before.)
 //!
 //! The loop's lag, the saturation of the voltage and the supply's current limit are
 //! thus in the plan; the friction the robot file does not model is not (the integral
@@ -115,9 +117,9 @@ pub enum ClosedLoopError {
         /// Closest simulated landing, m.
         landed_m: f64,
     },
-    /// The simulated spin-up the hop needs does not settle before its brake (a speed
-    /// near what the motor reaches on the supply): the device would brake on the
-    /// settle timeout.
+    /// The simulated spin-up the hop needs does not settle before its brake under a
+    /// controller with integral action (a speed near what the motor reaches on the
+    /// supply): the device would brake on the settle timeout.
     #[error("{distance_m} m on {slope_deg} deg needs {omega_rad_s:.2} rad/s, and the simulated spin-up to it does not settle within {tolerance_rad_s} rad/s (the motor reaches {reach_rad_s:.2} rad/s on the supply): it would brake on the settle timeout")]
     NotSettled {
         /// Target, m.
@@ -596,11 +598,16 @@ impl ClosedLoop {
             tolerance_rad_s: profile.settle_tolerance_rad_s,
             reach_rad_s: self.params.max_motor_speed_rad_s(),
         };
-        if !b.settled {
+        // A loop with integral action settles wherever the motor can hold the speed:
+        // not settling is out of its reach. One without (the paper's gains, plain
+        // state feedback) keeps a steady error and brakes on the timeout anyway,
+        // which the plan's warning says.
+        let integral = self.ctx.config.ki != 0.0;
+        if integral && !b.settled {
             return Err(not_settled(omega));
         }
         if off {
-            if let (Some(w), true) = (unsettled, landed_m < distance_m) {
+            if let (true, Some(w), true) = (integral, unsettled, landed_m < distance_m) {
                 return Err(not_settled(w));
             }
             if hit_limit && landed_m < distance_m {
@@ -619,6 +626,13 @@ impl ClosedLoop {
         }
         let m = b.measurement;
         let landing = closed_form(&self.params, m.omega_f_rad_s, m.brake_time_s, slope_deg)?;
+        let mut warnings = Vec::new();
+        if !b.settled {
+            warnings.push(format!(
+                "the simulated spin-up to {omega:.2} rad/s did not settle within {} rad/s before its brake",
+                profile.settle_tolerance_rad_s
+            ));
+        }
         Ok(Plan {
             mode: PlanMode::Compensated,
             distance_m,
@@ -630,7 +644,7 @@ impl ClosedLoop {
             launch_speed_m_s: landing.launch_speed_m_s,
             spinup_time_min_s: spinup_time_min(&self.params, omega, slope_deg),
             flight_time_s: landing.flight_time_s,
-            warnings: Vec::new(),
+            warnings,
             closed_loop: Some(ClosedLoopFigures {
                 controller_kind: self.kind.to_string(),
                 ideal_brake_time_s: ideal.brake_time_s,
@@ -1110,5 +1124,11 @@ mod tests {
         let e = l.plan(95.0, -15.0, &SpinUpProfile::DEFAULT).unwrap_err();
         assert!(matches!(e, ClosedLoopError::NotSettled { .. }), "{e}");
         assert!(e.to_string().contains("settle timeout"), "{e}");
+        // Without integral action the nominal loop never settles (its steady error):
+        // the plan is made, with a warning, as the comparison's columns need.
+        let l = ClosedLoop::new(&Params::default_paper(), &ControllerSpec::Paper).unwrap();
+        let p = l.plan(30.0, 0.0, &SpinUpProfile::DEFAULT).unwrap();
+        assert!(!p.closed_loop.as_ref().unwrap().settled);
+        assert!(p.warnings[0].contains("did not settle"), "{:?}", p.warnings);
     }
 }

@@ -288,7 +288,7 @@ fn plan_compensated_lands_on_target_through_the_hop_command() {
     assert!((simulated - f(c, "simulated_distance_m")).abs() < 1e-6);
     assert!(dt > f(c, "ideal_brake_time_s"), "{v}");
     // The plain state feedback's loop lags more: 100 m at -15 deg needs a spin-up
-    // beyond what the device accepts, and the plan says so.
+    // beyond what the device accepts; the planner tries none above it and says so.
     let e = refused(&[
         "plan",
         "--distance",
@@ -300,7 +300,7 @@ fn plan_compensated_lands_on_target_through_the_hop_command() {
         "state-feedback",
     ]);
     assert!(
-        e.contains("refused the spin-up to") && e.contains("must stay below"),
+        e.contains("needs a flywheel speed above the device's spin-up limit 475.40 rad/s"),
         "{e}"
     );
     // An unknown controller kind is refused by name.

@@ -28,8 +28,11 @@ fn the_committed_sample_replays_to_its_figures() {
     let path = sample();
     // Expected figures from
     //   hopbench replay recordings/brake-s+15-d100.mcap --json --model both
-    // when the sample was committed; replay is closed-form arithmetic on the
-    // recorded samples, so they are pinned to 1e-9 relative.
+    // when the sample was committed, and again when omega_f became the hold's mean
+    // over its last 25 ms (it was the first brake sample's estimate, 358.568 rad/s;
+    // the braking time, distance, error and launch angle follow from it); replay is
+    // closed-form arithmetic on the recorded samples, so they are pinned to 1e-9
+    // relative.
     let v = json(&[
         "replay",
         path.to_str().unwrap(),
@@ -50,10 +53,10 @@ fn the_committed_sample_replays_to_its_figures() {
     assert_eq!(e["target_m"], 100.0);
     assert_eq!(e["verdict"], "pass");
     for (field, expected) in [
-        ("omega_f_rad_s", 358.5679931640625),
-        ("brake_time_s", 0.4760353535479131),
-        ("distance_m", 97.09566385217082),
-        ("rel_error", 0.029043361478291844),
+        ("omega_f_rad_s", 357.8777001953125),
+        ("brake_time_s", 0.4760383838594839),
+        ("distance_m", 96.72821930062965),
+        ("rel_error", 0.03271780699370353),
     ] {
         assert!(close(&e[field], expected, 1e-9), "{field}: {e}");
     }
@@ -65,7 +68,7 @@ fn the_committed_sample_replays_to_its_figures() {
     assert!(
         close(
             &d["closed_form"]["launch_angle_deg"],
-            43.378632980798734,
+            43.41052580726502,
             1e-9
         ),
         "{d}"
