@@ -66,6 +66,38 @@ fn design_reproduces_the_printed_k_from_the_printed_matrices() {
 }
 
 #[test]
+fn design_integral_leaves_the_electrical_pole_and_prints_its_rule_for_g() {
+    let v = json(&["design", "--integral", "--json"]);
+    // The third pole at the winding's open-loop mode, the current gain far from
+    // cancelling its 11.36 ohm.
+    let s3 = v["integral_pole_s"][0].as_f64().unwrap();
+    assert!((s3 + 1459.86).abs() < 0.1, "{v}");
+    assert!(v["k"][1].as_f64().unwrap().abs() < 1.0, "{v}");
+    // G below dC21's, chosen on the 100 rad/s step: the printed step's size does not
+    // change the gains, only the figures.
+    let (g, g_dc) = (f(&v, "g"), f(&v, "g_dc21"));
+    assert!(g > 0.0 && g < g_dc, "{v}");
+    let w = json(&["design", "--integral", "--step", "100", "--json"]);
+    assert_eq!(
+        (w["k"].clone(), w["g"].clone(), w["ki"].clone()),
+        (v["k"].clone(), v["g"].clone(), v["ki"].clone())
+    );
+    assert!(f(&w, "overshoot_pct") < 1e-5, "{w}");
+    assert!(f(&w, "settling_time_s") <= 0.1, "{w}");
+    assert!(
+        v["linear_step"]["overshoot_pct"].as_f64().unwrap() > 0.0,
+        "{v}"
+    );
+    let text = stdout(&run(&["design", "--integral"]));
+    assert!(
+        text.contains("100 rad/s step meets the overshoot target"),
+        "{text}"
+    );
+    assert!(text.contains("the open-loop electrical pole"), "{text}");
+    assert!(text.contains("step too small to clip"), "{text}");
+}
+
+#[test]
 fn design_from_the_motor_table_settles() {
     let v = json(&["design", "--settling", "0.1", "--overshoot", "0", "--json"]);
     // Computed from the motor table, not copied from the paper's printed canonD1
