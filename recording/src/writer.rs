@@ -5,8 +5,9 @@
 //! [`Recorder::finish`]: the MCAP summary is written (its error checked, not left to
 //! `Drop`), the buffer flushed, the file synced and then renamed. An interrupted run
 //! leaves at most the experiment in progress as a `.partial` file, readable up to its
-//! last flushed chunk. Chunks are compressed on the writing thread
-//! ([`RecorderOptions`]; lz4 by default, which every MCAP reader handles: the Python
+//! last flushed chunk. Chunks are compressed on the writing thread, each once, whole,
+//! when it closes (`writer/mcap_file.rs`, the file written record by record;
+//! [`RecorderOptions`]; lz4 by default, which every MCAP reader handles: the Python
 //! `mcap` package installs its decoder, and Foxglove reads it). Recordings of earlier
 //! versions were zstd-compressed; the reader takes both.
 //!
@@ -16,12 +17,12 @@
 //! `log_time_ns = epoch_ns + time_us * 1000`.
 use std::collections::BTreeMap;
 use std::fs::File;
-use std::io::{BufWriter, Write};
 use std::path::{Path, PathBuf};
 
 use hopbench_protocol::Sample;
-use mcap::records::{MessageHeader, Metadata};
 use serde::Serialize;
+
+use mcap_file::McapFile;
 
 use crate::telemetry_json::write_telemetry;
 use crate::{
@@ -147,15 +148,6 @@ pub enum RecorderError {
         #[source]
         source: std::io::Error,
     },
-    /// The MCAP writer failed.
-    #[error("recording {path}: MCAP: {source}")]
-    Mcap {
-        /// The file.
-        path: PathBuf,
-        /// The cause.
-        #[source]
-        source: mcap::McapError,
-    },
     /// The output name does not end in `.mcap`.
     #[error("recording path {0} must end in .mcap")]
     BadName(PathBuf),
@@ -249,7 +241,7 @@ struct Channel {
 
 /// Writes one experiment's MCAP file.
 pub struct Recorder {
-    writer: Option<mcap::Writer<BufWriter<File>>>,
+    writer: Option<McapFile>,
     path: PathBuf,
     partial: PathBuf,
     telemetry: Channel,
@@ -257,7 +249,6 @@ pub struct Recorder {
     experiment: Channel,
     link: Channel,
     epoch_ns: u64,
-    buf: Vec<u8>,
     samples: u64,
 }
 
@@ -293,28 +284,19 @@ impl Recorder {
             std::fs::create_dir_all(dir).map_err(io)?;
         }
         let file = File::create(&partial).map_err(io)?;
-        let mc = |source| RecorderError::Mcap {
-            path: partial.clone(),
-            source,
-        };
-        let (compression, level) = options.compression.mcap();
-        let mut w = mcap::WriteOptions::new()
-            .compression(compression)
-            .compression_level(level)
-            // On the writing thread: a worker pool only slowed small chunks down.
-            .compression_threads(0)
-            .chunk_size(Some(options.chunk_bytes))
-            .profile("")
-            .library(concat!("hopbench ", env!("CARGO_PKG_VERSION")))
-            .create(BufWriter::with_capacity(256 * 1024, file))
-            .map_err(mc)?;
-        let none = BTreeMap::new();
+        let mut w = McapFile::create(
+            file,
+            concat!("hopbench ", env!("CARGO_PKG_VERSION")),
+            options.compression,
+            options.chunk_bytes,
+        )
+        .map_err(io)?;
         let mut channel =
             |schema: &str, json: &str, topic: &str| -> Result<Channel, RecorderError> {
                 let sid = w
                     .add_schema(schema, "jsonschema", json.as_bytes())
-                    .map_err(mc)?;
-                let id = w.add_channel(sid, topic, "json", &none).map_err(mc)?;
+                    .map_err(io)?;
+                let id = w.add_channel(sid, topic, "json").map_err(io)?;
                 Ok(Channel { id, sequence: 0 })
             };
         let telemetry = channel(SCHEMA_TELEMETRY, JSON_SCHEMA_TELEMETRY, TOPIC_TELEMETRY)?;
@@ -326,8 +308,9 @@ impl Recorder {
         )?;
         let link = channel(SCHEMA_LINK, &json_schema_link(), TOPIC_LINK)?;
         let r = &info.run;
-        let run: BTreeMap<String, String> = [
-            ("host_version", &r.host_version),
+        // Sorted by key, as the `mcap` crate wrote metadata maps.
+        let run: BTreeMap<&str, &str> = BTreeMap::from([
+            ("host_version", r.host_version.as_str()),
             ("firmware_version", &r.firmware_version),
             ("build_id", &r.build_id),
             ("device_id", &r.device_id),
@@ -336,20 +319,11 @@ impl Recorder {
             ("controller", &r.controller),
             ("controller_kind", &r.controller_kind),
             ("controller_gains", &r.controller_gains),
-        ]
-        .into_iter()
-        .map(|(k, v)| (k.to_string(), v.clone()))
-        .collect();
-        w.write_metadata(&Metadata {
-            name: METADATA_RUN.into(),
-            metadata: run,
-        })
-        .map_err(mc)?;
-        w.write_metadata(&Metadata {
-            name: METADATA_ROBOT.into(),
-            metadata: BTreeMap::from([("toml".to_string(), info.robot_toml.clone())]),
-        })
-        .map_err(mc)?;
+        ]);
+        let run: Vec<(&str, &str)> = run.into_iter().collect();
+        w.metadata(METADATA_RUN, &run).map_err(io)?;
+        w.metadata(METADATA_ROBOT, &[("toml", &info.robot_toml)])
+            .map_err(io)?;
         Ok(Self {
             writer: Some(w),
             path: path.to_path_buf(),
@@ -359,7 +333,6 @@ impl Recorder {
             experiment,
             link,
             epoch_ns: 0,
-            buf: Vec::with_capacity(512),
             samples: 0,
         })
     }
@@ -379,8 +352,8 @@ impl Recorder {
         self.samples
     }
 
-    fn mcap_err(&self, source: mcap::McapError) -> RecorderError {
-        RecorderError::Mcap {
+    fn io_err(&self, source: std::io::Error) -> RecorderError {
+        RecorderError::Io {
             path: self.partial.clone(),
             source,
         }
@@ -393,43 +366,46 @@ impl Recorder {
         time_us: u64,
         value: &T,
     ) -> Result<(), RecorderError> {
-        self.buf.clear();
-        serde_json::to_writer(&mut self.buf, value).map_err(|source| RecorderError::Json {
-            channel: name,
-            source,
-        })?;
-        self.write_buf(which, time_us)
+        self.write_with(which, time_us, |out| {
+            serde_json::to_writer(out, value).map_err(|source| RecorderError::Json {
+                channel: name,
+                source,
+            })
+        })
     }
 
-    /// Writes the message in `self.buf` on the channel `which` at device time `time_us`.
-    fn write_buf(
+    /// Writes a message on the channel `which` at device time `time_us`, its JSON
+    /// appended by `payload` straight into the open chunk.
+    #[inline]
+    fn write_with(
         &mut self,
         which: fn(&mut Self) -> &mut Channel,
         time_us: u64,
+        payload: impl FnOnce(&mut Vec<u8>) -> Result<(), RecorderError>,
     ) -> Result<(), RecorderError> {
         let t = self.epoch_ns.saturating_add(time_us.saturating_mul(1000));
         let ch = which(self);
-        let header = MessageHeader {
-            channel_id: ch.id,
-            sequence: ch.sequence,
-            log_time: t,
-            publish_time: t,
-        };
+        let (id, sequence) = (ch.id, ch.sequence);
         ch.sequence = ch.sequence.wrapping_add(1);
         let Some(w) = self.writer.as_mut() else {
             unreachable!("the writer lives until finish() consumes the recorder")
         };
-        let r = w.write_to_known_channel(&header, &self.buf);
-        r.map_err(|e| self.mcap_err(e))
+        let r = w.message(id, sequence, t, payload)?;
+        r.map_err(|e| self.io_err(e))
     }
 
     /// Writes one telemetry sample (its JSON by [`write_telemetry`], the same bytes
     /// as `serde_json`'s, without serde).
     pub fn telemetry(&mut self, sample: &Sample) -> Result<(), RecorderError> {
         self.samples += 1;
-        self.buf.clear();
-        write_telemetry(&mut self.buf, &TelemetryRecord::from(sample));
-        self.write_buf(|s| &mut s.telemetry, sample.time_us)
+        self.write_with(
+            |s| &mut s.telemetry,
+            sample.time_us,
+            |out| {
+                write_telemetry(out, &TelemetryRecord::from(sample));
+                Ok(())
+            },
+        )
     }
 
     /// Writes one event.
@@ -458,7 +434,7 @@ impl Recorder {
             return Ok(());
         };
         let r = w.flush();
-        r.map_err(|e| self.mcap_err(e))
+        r.map_err(|e| self.io_err(e))
     }
 
     /// Finishes the file: summary, flush, fsync, rename to the final name.
@@ -471,17 +447,15 @@ impl Recorder {
         mut self,
         sync: impl FnOnce(&File) -> std::io::Result<()>,
     ) -> Result<PathBuf, RecorderError> {
-        let mut w = self
+        let w = self
             .writer
             .take()
             .expect("the writer lives until finish() consumes the recorder");
-        w.finish().map_err(|e| self.mcap_err(e))?;
-        let buf = w.into_inner();
         let io = |source| RecorderError::Io {
             path: self.partial.clone(),
             source,
         };
-        let file = buf.into_inner().map_err(|e| io(e.into_error()))?;
+        let file = w.finish().map_err(io)?;
         sync(&file).map_err(io)?;
         drop(file);
         std::fs::rename(&self.partial, &self.path).map_err(|source| RecorderError::Io {
@@ -503,12 +477,12 @@ impl Drop for Recorder {
         // Not finished (an error unwound past it): close the current chunk so the
         // .partial file is readable up to here; the summary is left out.
         if let Some(mut w) = self.writer.take() {
-            let _ = w.flush();
-            let mut inner = w.into_inner();
-            let _ = inner.flush();
+            w.abandon();
         }
     }
 }
+
+mod mcap_file;
 
 #[cfg(test)]
 mod failure_tests;
@@ -667,6 +641,151 @@ mod tests {
                 k += 1;
             }
             assert_eq!(k, samples.len());
+        }
+    }
+
+    /// Every record of `bytes` through the `mcap` crate's linear reader with every
+    /// CRC checked (chunks, data section, summary) and nothing allowed after the end
+    /// magic: (opcode, record) in file order, chunks opened.
+    fn every_record_checked(bytes: &[u8]) -> Vec<(u8, Vec<u8>)> {
+        use mcap::sans_io::{LinearReadEvent, LinearReader, LinearReaderOptions};
+        let mut reader = LinearReader::new_with_options(
+            LinearReaderOptions::default()
+                .with_prevalidate_chunk_crcs(true)
+                .with_validate_data_section_crc(true)
+                .with_validate_summary_section_crc(true)
+                .with_check_finishes_after_end_magic(true),
+        );
+        let mut rest = bytes;
+        let mut out = Vec::new();
+        while let Some(event) = reader.next_event() {
+            match event.unwrap() {
+                LinearReadEvent::ReadRequest(need) => {
+                    let n = need.min(rest.len());
+                    reader.insert(n).copy_from_slice(&rest[..n]);
+                    reader.notify_read(n);
+                    rest = &rest[n..];
+                }
+                LinearReadEvent::Record { opcode, data } => out.push((opcode, data.to_vec())),
+            }
+        }
+        out
+    }
+
+    #[test]
+    fn every_crc_index_and_count_of_a_file_checks_with_the_mcap_crate() {
+        use mcap::records::{op, Record};
+        let dir = tempfile::tempdir().unwrap();
+        for compression in [
+            ChunkCompression::Lz4 { level: 0 },
+            ChunkCompression::Zstd { level: 0 },
+            ChunkCompression::None,
+        ] {
+            let path = dir.path().join(format!("c{}.mcap", compression.name()));
+            let options = RecorderOptions {
+                compression,
+                chunk_bytes: 32 * 1024,
+            };
+            let mut r = Recorder::create_with(&path, &info(), options).unwrap();
+            r.set_epoch(7_000);
+            let mut events = 0u64;
+            for i in 0..3000 {
+                r.telemetry(&sample(i)).unwrap();
+                if i % 250 == 0 {
+                    r.event(&EventRecord {
+                        index: i,
+                        time_us: u64::from(i) * 500,
+                        kind: EventKindRecord::Settled { speed_rad_s: 1.5 },
+                    })
+                    .unwrap();
+                    events += 1;
+                }
+                if i == 1234 {
+                    // A chunk closed early, as after a flush.
+                    r.flush().unwrap();
+                }
+            }
+            r.link(&LinkRecord {
+                time_us: 3000 * 500,
+                ..Default::default()
+            })
+            .unwrap();
+            r.finish().unwrap();
+            let bytes = std::fs::read(&path).unwrap();
+            let records = every_record_checked(&bytes);
+            let opcodes: Vec<u8> = records.iter().map(|(o, _)| *o).collect();
+            // Data section: header, 4 schemas and channels, 2 metadata, then chunks.
+            assert_eq!(opcodes[0], op::HEADER);
+            assert_eq!(
+                &opcodes[1..9],
+                &[op::SCHEMA, op::CHANNEL].repeat(4)[..],
+                "{compression:?}"
+            );
+            assert_eq!(&opcodes[9..11], &[op::METADATA, op::METADATA]);
+            let messages = opcodes.iter().filter(|&&o| o == op::MESSAGE).count();
+            assert_eq!(messages as u64, 3000 + events + 1);
+            assert!(opcodes.contains(&op::DATA_END) && opcodes.ends_with(&[op::FOOTER]));
+
+            let summary = mcap::Summary::read(&bytes).unwrap().unwrap();
+            let stats = summary.stats.as_ref().unwrap();
+            assert_eq!(stats.message_count, 3000 + events + 1);
+            assert_eq!((stats.schema_count, stats.channel_count), (4, 4));
+            assert_eq!(stats.metadata_count, 2);
+            assert_eq!(stats.chunk_count as usize, summary.chunk_indexes.len());
+            assert!(summary.chunk_indexes.len() > 4, "{compression:?}");
+            assert_eq!(stats.message_start_time, 7_000);
+            assert_eq!(
+                stats.message_end_time,
+                7_000 + 3000 * 500_000,
+                "the link record"
+            );
+            assert_eq!(stats.channel_message_counts.get(&1), Some(&3000));
+            assert_eq!(stats.channel_message_counts.get(&2), Some(&events));
+            assert_eq!(stats.channel_message_counts.get(&3), None);
+            assert_eq!(stats.channel_message_counts.get(&4), Some(&1));
+            assert_eq!(summary.channels.len(), 4);
+            assert_eq!(summary.channels[&1].topic, TOPIC_TELEMETRY);
+            assert_eq!(
+                summary.channels[&1].schema.as_ref().unwrap().name,
+                SCHEMA_TELEMETRY
+            );
+            // Each chunk's message indexes point at its messages, in time order.
+            let mut indexed = 0;
+            for chunk in &summary.chunk_indexes {
+                assert_eq!(chunk.compression, compression.name());
+                let indexes = summary.read_message_indexes(&bytes, chunk).unwrap();
+                for (channel, entries) in &indexes {
+                    for e in entries {
+                        let m = summary.seek_message(&bytes, chunk, e).unwrap();
+                        assert_eq!((m.channel.id, m.log_time), (channel.id, e.log_time));
+                        indexed += 1;
+                    }
+                }
+                let streamed = summary.stream_chunk(&bytes, chunk).unwrap().count();
+                let listed: usize = indexes.values().map(Vec::len).sum();
+                assert_eq!(streamed, listed);
+            }
+            assert_eq!(indexed as u64, stats.message_count);
+            // The metadata, by its index.
+            for index in &summary.metadata_indexes {
+                let m = mcap::read::metadata(&bytes, index).unwrap();
+                match m.name.as_str() {
+                    METADATA_RUN => assert_eq!(m.metadata["controller_kind"], "integral"),
+                    METADATA_ROBOT => assert_eq!(m.metadata["toml"], "[robot]\n"),
+                    other => panic!("{other}"),
+                }
+            }
+            // lz4 chunks are frames without a content checksum (the chunk CRC covers
+            // them).
+            if let ChunkCompression::Lz4 { .. } = compression {
+                let c = &summary.chunk_indexes[0];
+                let at = c.chunk_start_offset as usize + 9 + 8 + 8 + 8 + 4 + 4 + 3 + 8;
+                assert_eq!(&bytes[at..at + 4], &[0x04, 0x22, 0x4d, 0x18]);
+                assert_eq!(bytes[at + 4] & 0x04, 0, "no content checksum");
+                assert_eq!(bytes[at + 4] & 0x10, 0, "no block checksums");
+            }
+            assert!(records.iter().any(|(o, d)| *o == op::MESSAGE_INDEX
+                && matches!(mcap::parse_record(*o, d), Ok(Record::MessageIndex(_)))));
         }
     }
 
