@@ -291,22 +291,6 @@ impl Recorder {
             options.chunk_bytes,
         )
         .map_err(io)?;
-        let mut channel =
-            |schema: &str, json: &str, topic: &str| -> Result<Channel, RecorderError> {
-                let sid = w
-                    .add_schema(schema, "jsonschema", json.as_bytes())
-                    .map_err(io)?;
-                let id = w.add_channel(sid, topic, "json").map_err(io)?;
-                Ok(Channel { id, sequence: 0 })
-            };
-        let telemetry = channel(SCHEMA_TELEMETRY, JSON_SCHEMA_TELEMETRY, TOPIC_TELEMETRY)?;
-        let events = channel(SCHEMA_EVENT, JSON_SCHEMA_EVENT, TOPIC_EVENTS)?;
-        let experiment = channel(
-            SCHEMA_EXPERIMENT,
-            &json_schema_experiment(),
-            TOPIC_EXPERIMENT,
-        )?;
-        let link = channel(SCHEMA_LINK, &json_schema_link(), TOPIC_LINK)?;
         let r = &info.run;
         // Sorted by key, as the `mcap` crate wrote metadata maps.
         let run: BTreeMap<&str, &str> = BTreeMap::from([
@@ -324,6 +308,19 @@ impl Recorder {
         w.metadata(METADATA_RUN, &run).map_err(io)?;
         w.metadata(METADATA_ROBOT, &[("toml", &info.robot_toml)])
             .map_err(io)?;
+        let mut channel = |schema: &str, json: &str, topic: &str| -> Channel {
+            let sid = w.add_schema(schema, "jsonschema", json.as_bytes());
+            let id = w.add_channel(sid, topic, "json");
+            Channel { id, sequence: 0 }
+        };
+        let telemetry = channel(SCHEMA_TELEMETRY, JSON_SCHEMA_TELEMETRY, TOPIC_TELEMETRY);
+        let events = channel(SCHEMA_EVENT, JSON_SCHEMA_EVENT, TOPIC_EVENTS);
+        let experiment = channel(
+            SCHEMA_EXPERIMENT,
+            &json_schema_experiment(),
+            TOPIC_EXPERIMENT,
+        );
+        let link = channel(SCHEMA_LINK, &json_schema_link(), TOPIC_LINK);
         Ok(Self {
             writer: Some(w),
             path: path.to_path_buf(),
@@ -714,14 +711,16 @@ mod tests {
             let bytes = std::fs::read(&path).unwrap();
             let records = every_record_checked(&bytes);
             let opcodes: Vec<u8> = records.iter().map(|(o, _)| *o).collect();
-            // Data section: header, 4 schemas and channels, 2 metadata, then chunks.
+            // Data section: header, 2 metadata, then chunks, the first opening with
+            // the 4 schemas and channels.
             assert_eq!(opcodes[0], op::HEADER);
+            assert_eq!(&opcodes[1..3], &[op::METADATA, op::METADATA]);
             assert_eq!(
-                &opcodes[1..9],
+                &opcodes[3..11],
                 &[op::SCHEMA, op::CHANNEL].repeat(4)[..],
                 "{compression:?}"
             );
-            assert_eq!(&opcodes[9..11], &[op::METADATA, op::METADATA]);
+            assert_eq!(opcodes[11], op::MESSAGE);
             let messages = opcodes.iter().filter(|&&o| o == op::MESSAGE).count();
             assert_eq!(messages as u64, 3000 + events + 1);
             assert!(opcodes.contains(&op::DATA_END) && opcodes.ends_with(&[op::FOOTER]));

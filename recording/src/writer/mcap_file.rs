@@ -8,8 +8,8 @@
 //! chunk is compressed once, whole, when it closes: an lz4 frame of linked 64 KiB
 //! blocks without content or block checksums (`lz4`, the same liblz4 the `mcap` crate
 //! uses), or a zstd frame. The layout is the one the `mcap` crate writes: magic,
-//! header, schemas, channels and metadata in the data section, then chunks each
-//! followed by its message indexes, data end with the data section's CRC-32, and a
+//! header and metadata in the data section, then chunks (the first opening with the
+//! schemas and channels) each followed by its message indexes, data end with the data section's CRC-32, and a
 //! summary (schemas, channels, statistics, chunk and metadata indexes, summary
 //! offsets) with its CRC-32 in the footer. The writer's tests read every file back
 //! with the `mcap` crate's readers, which check each CRC.
@@ -202,13 +202,10 @@ impl McapFile {
         result
     }
 
-    /// Adds a schema (id `1..`, in order of addition) and returns its id.
-    pub(super) fn add_schema(
-        &mut self,
-        name: &str,
-        encoding: &str,
-        data: &[u8],
-    ) -> io::Result<u16> {
+    /// Adds a schema (id `1..`, in order of addition) and returns its id. Schemas
+    /// and channels go into the open chunk (compressed with the messages, as the
+    /// `mcap` crate writes them) and again into the summary.
+    pub(super) fn add_schema(&mut self, name: &str, encoding: &str, data: &[u8]) -> u16 {
         self.schema_count += 1;
         let id = self.schema_count;
         let mut r = std::mem::take(&mut self.record);
@@ -220,8 +217,10 @@ impl McapFile {
         r.extend_from_slice(data);
         r.end_record(at);
         self.schemas.extend_from_slice(&r);
-        self.emit_record(r)?;
-        Ok(id)
+        self.chunk.extend_from_slice(&r);
+        r.clear();
+        self.record = r;
+        id
     }
 
     /// Adds a channel without metadata (id `1..`, in order of addition) and returns
@@ -231,7 +230,7 @@ impl McapFile {
         schema_id: u16,
         topic: &str,
         message_encoding: &str,
-    ) -> io::Result<u16> {
+    ) -> u16 {
         self.channel_count += 1;
         let id = self.channel_count;
         let mut r = std::mem::take(&mut self.record);
@@ -243,10 +242,12 @@ impl McapFile {
         r.u32(0); // no metadata
         r.end_record(at);
         self.channels.extend_from_slice(&r);
+        self.chunk.extend_from_slice(&r);
+        r.clear();
+        self.record = r;
         self.message_counts.push(0);
         self.chunk_messages.push(Vec::new());
-        self.emit_record(r)?;
-        Ok(id)
+        id
     }
 
     /// Writes a metadata record (outside chunks: the open chunk is closed first),
@@ -318,9 +319,10 @@ impl McapFile {
     /// Compresses and writes the open chunk, if it holds anything, and its message
     /// indexes.
     pub(super) fn close_chunk(&mut self) -> io::Result<()> {
-        let Some((start, end)) = self.chunk_bounds.take() else {
+        if self.chunk.is_empty() {
             return Ok(());
-        };
+        }
+        let (start, end) = self.chunk_bounds.take().unwrap_or((0, 0));
         let chunk = std::mem::take(&mut self.chunk);
         let result = self.write_chunk(&chunk, start, end);
         self.chunk = chunk;
@@ -543,8 +545,8 @@ mod tests {
         };
         let mut f = McapFile::create(full, "test", ChunkCompression::Lz4 { level: 0 }, 1024)
             .expect("the header is still buffered");
-        f.add_schema("s", "jsonschema", b"{}").unwrap();
-        let ch = f.add_channel(1, "/t", "json").unwrap();
+        f.add_schema("s", "jsonschema", b"{}");
+        let ch = f.add_channel(1, "/t", "json");
         // The first chunk closes after 1 KiB, but its bytes are still buffered.
         let put = |f: &mut McapFile, i: u32| {
             f.message(ch, i, u64::from(i), |out| {
@@ -568,7 +570,7 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let file = File::create(dir.path().join("x.mcap")).unwrap();
         let mut f = McapFile::create(file, "test", ChunkCompression::None, 1 << 20).unwrap();
-        let ch = f.add_channel(0, "/t", "json").unwrap();
+        let ch = f.add_channel(0, "/t", "json");
         f.message(ch, 0, 5, |out| {
             out.extend_from_slice(b"{}");
             Ok::<(), ()>(())
@@ -582,7 +584,8 @@ mod tests {
         });
         assert_eq!(r.unwrap_err(), "no");
         assert_eq!(f.chunk, before);
-        assert_eq!(f.chunk_messages[0], vec![(5, 0)]);
+        let channel_record = f.channels.len() as u64;
+        assert_eq!(f.chunk_messages[0], vec![(5, channel_record)]);
         assert_eq!(f.message_counts[0], 1);
     }
 }
