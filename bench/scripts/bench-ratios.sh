@@ -6,7 +6,8 @@
 #   - one experiment on the mock (firmware + plant + session + recorder) against the
 #     firmware and the plant alone, samples/s per core, 1 and 2 experiments at once
 #   - the recorder alone: samples/s on one core and bytes per sample on disk, against
-#     the recorder of earlier versions (serde_json, zstd 3, 1 MiB chunks)
+#     the recorder of earlier versions (serde_json, zstd 3, 1 MiB chunks) and against
+#     the `mcap` crate's writer fed each message (lz4, 4 MiB chunks)
 #
 # Usage: bench/scripts/bench-ratios.sh
 # Runs `cargo bench` for the replay and experiment benches (criterion, short: 1 s
@@ -77,6 +78,10 @@ before = rec_row("before: serde_json, zstd 3, 1 MiB")
 default = rec_row("default")
 rows.append(("recorder, default options (M samples/s, 1 core)", default[0],
              "recorder before (serde_json, zstd 3)", before[0], default[0] / before[0], ""))
+crate = rec_row("mcap crate writer, lz4 0, 4 MiB")
+rows.append(("recorder, default options (M samples/s, 1 core)", default[0],
+             "the mcap crate's writer, lz4 (the recorder until it wrote its own chunks)",
+             crate[0], default[0] / crate[0], ""))
 rows.append(("recorder, bytes per sample on disk", default[2],
              "recorder before (serde_json, zstd 3)", before[2], default[2] / before[2], ""))
 

@@ -9,9 +9,12 @@
 //! (`/dev/shm`), flushed once per experiment's worth of samples as the experiment
 //! does, then reads it back with replay's reader.
 //!
-//! - `before`: what the recorder did until now, reproduced call for call: every
-//!   sample through `serde_json::to_writer`, zstd at its default level in 1 MiB
+//! - `before`: what the recorder of earlier versions did, reproduced call for call:
+//!   every sample through `serde_json::to_writer`, zstd at its default level in 1 MiB
 //!   chunks;
+//! - `mcap crate writer`: the recorder before it wrote its MCAP records itself, call
+//!   for call: its JSON writer, the `mcap` crate's writer fed each message, lz4 in
+//!   4 MiB chunks;
 //! - the others: [`Recorder`] with its own JSON writer and the options named.
 //!
 //! Rounds interleave the configurations; each figure is the median of the rounds
@@ -25,7 +28,7 @@ use std::time::Instant;
 
 use hopbench_protocol::Sample;
 use hopbench_recording::reader::{read_recording, read_recording_as, RecordItem};
-use hopbench_recording::telemetry_json::ReplaySample;
+use hopbench_recording::telemetry_json::{write_telemetry, ReplaySample};
 use hopbench_recording::writer::{ChunkCompression, Recorder, RecorderOptions, RecordingInfo};
 use hopbench_recording::{RunMetadata, TelemetryRecord, TOPIC_TELEMETRY};
 
@@ -86,13 +89,33 @@ fn info() -> RecordingInfo {
     }
 }
 
-/// The recorder of earlier versions: serde_json per sample, zstd default, 1 MiB.
-fn write_before(path: &Path, samples: &[Sample]) {
+/// How a configuration writes.
+#[derive(Clone, Copy)]
+enum How {
+    /// Through the `mcap` crate's writer: serde_json or this crate's JSON writer,
+    /// the compression and the chunk size given.
+    McapCrate {
+        serde: bool,
+        compression: mcap::Compression,
+        chunk_bytes: u64,
+    },
+    /// [`Recorder`] with these options.
+    Recorder(RecorderOptions),
+}
+
+/// A recorder of earlier versions: every message through the `mcap` crate's writer.
+fn write_mcap_crate(
+    path: &Path,
+    samples: &[Sample],
+    serde: bool,
+    compression: mcap::Compression,
+    chunk_bytes: u64,
+) {
     let file = BufWriter::with_capacity(256 * 1024, File::create(path).unwrap());
     let mut w = mcap::WriteOptions::new()
-        .compression(Some(mcap::Compression::Zstd))
+        .compression(Some(compression))
         .compression_threads(0)
-        .chunk_size(Some(1024 * 1024))
+        .chunk_size(Some(chunk_bytes))
         .profile("")
         .create(file)
         .unwrap();
@@ -105,7 +128,11 @@ fn write_before(path: &Path, samples: &[Sample]) {
     let mut buf = Vec::with_capacity(512);
     for (k, s) in samples.iter().enumerate() {
         buf.clear();
-        serde_json::to_writer(&mut buf, &TelemetryRecord::from(s)).unwrap();
+        if serde {
+            serde_json::to_writer(&mut buf, &TelemetryRecord::from(s)).unwrap();
+        } else {
+            write_telemetry(&mut buf, &TelemetryRecord::from(s));
+        }
         let t = s.time_us * 1000;
         let header = mcap::records::MessageHeader {
             channel_id: ch,
@@ -147,13 +174,28 @@ fn main() {
     };
     let mib = 1024 * 1024;
     let opts = |compression, chunk_bytes| {
-        Some(RecorderOptions {
+        How::Recorder(RecorderOptions {
             compression,
             chunk_bytes,
         })
     };
-    let configs: Vec<(&str, Option<RecorderOptions>)> = vec![
-        ("before: serde_json, zstd 3, 1 MiB", None),
+    let configs: Vec<(&str, How)> = vec![
+        (
+            "before: serde_json, zstd 3, 1 MiB",
+            How::McapCrate {
+                serde: true,
+                compression: mcap::Compression::Zstd,
+                chunk_bytes: mib,
+            },
+        ),
+        (
+            "mcap crate writer, lz4 0, 4 MiB",
+            How::McapCrate {
+                serde: false,
+                compression: mcap::Compression::Lz4,
+                chunk_bytes: 4 * mib,
+            },
+        ),
         (
             "zstd 1, 1 MiB",
             opts(ChunkCompression::Zstd { level: 1 }, mib),
@@ -183,7 +225,7 @@ fn main() {
             opts(ChunkCompression::Lz4 { level: 4 }, mib),
         ),
         ("none, 1 MiB", opts(ChunkCompression::None, mib)),
-        ("default", Some(RecorderOptions::default())),
+        ("default", How::Recorder(RecorderOptions::default())),
     ];
     let n = configs.len();
     let (mut write_s, mut read_s) = (vec![Vec::new(); n], vec![Vec::new(); n]);
@@ -192,9 +234,13 @@ fn main() {
         for (k, (_, options)) in configs.iter().enumerate() {
             let path: PathBuf = dir.path().join(format!("c{k}.mcap"));
             let t = Instant::now();
-            match options {
-                None => write_before(&path, &samples),
-                Some(o) => write_with(&path, &samples, *o),
+            match *options {
+                How::McapCrate {
+                    serde,
+                    compression,
+                    chunk_bytes,
+                } => write_mcap_crate(&path, &samples, serde, compression, chunk_bytes),
+                How::Recorder(o) => write_with(&path, &samples, o),
             }
             write_s[k].push(t.elapsed().as_secs_f64());
             bytes[k] = std::fs::metadata(&path).unwrap().len();
