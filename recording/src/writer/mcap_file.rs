@@ -325,6 +325,9 @@ impl McapFile {
         let (start, end) = self.chunk_bounds.take().unwrap_or((0, 0));
         let chunk = std::mem::take(&mut self.chunk);
         let result = self.write_chunk(&chunk, start, end);
+        // A chunk that failed to compress or to be written leaves the file short of
+        // its messages: nothing more goes into it.
+        self.failed |= result.is_err();
         self.chunk = chunk;
         self.chunk.clear();
         for m in &mut self.chunk_messages {
