@@ -21,7 +21,6 @@
 //! reconnected. Progress comes from the runner's and the traverse's one progress
 //! call ([`hopbench_bench::campaign::progress`]).
 
-use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
@@ -34,7 +33,7 @@ use super::jobs::{self, Checked};
 use super::worker::{Executor, JobError, JobFailure, JobFuture, ProgressFn};
 use hopbench_bench::campaign::file::DEFAULT_SPIN_UP;
 use hopbench_bench::campaign::flight::{OpenDevice, Target};
-use hopbench_bench::campaign::journal::{AttemptVerdict, JournalEntry, JOURNAL_FILE};
+use hopbench_bench::campaign::journal::{AttemptVerdict, JOURNAL_FILE};
 use hopbench_bench::campaign::runner::{self, RunError, RunOptions, RunSummary};
 use hopbench_bench::campaign::traverse::{run_traverse, TraverseError, TraverseOptions};
 use hopbench_bench::experiment::{run_experiment, ExperimentOutcome};
@@ -98,30 +97,23 @@ pub fn brake_result(
 /// `verdicts` counts each experiment's latest attempt; `retried` counts the attempts
 /// beyond each experiment's first.
 pub fn campaign_result(summary: &RunSummary) -> serde_json::Value {
-    let mut latest: HashMap<&str, &JournalEntry> = HashMap::new();
-    for e in &summary.entries {
-        let l = latest.entry(e.id.as_str()).or_insert(e);
-        if l.attempt < e.attempt {
-            *l = e;
-        }
-    }
-    let count = |v: AttemptVerdict| latest.values().filter(|e| e.verdict == v).count();
+    let t = &summary.tally;
     serde_json::json!({
         "out": summary.out,
         "journal": summary.out.join(JOURNAL_FILE),
-        "experiments": latest.len(),
-        "attempts": summary.entries.len(),
+        "experiments": t.experiments(),
+        "attempts": t.attempts(),
         "resumed_attempts": summary.resumed_attempts,
-        "flown": summary.flown.len(),
-        "samples": summary.flown.iter().map(|f| f.samples).sum::<u64>(),
-        "retried": summary.entries.len() - latest.len(),
+        "flown": summary.flown,
+        "samples": summary.samples,
+        "retried": t.attempts() - t.experiments(),
         "verdicts": {
-            "pass": count(AttemptVerdict::Pass),
-            "marginal": count(AttemptVerdict::Marginal),
-            "fail": count(AttemptVerdict::Fail),
-            "invalid": count(AttemptVerdict::Invalid),
+            "pass": t.count(AttemptVerdict::Pass),
+            "marginal": t.count(AttemptVerdict::Marginal),
+            "fail": t.count(AttemptVerdict::Fail),
+            "invalid": t.count(AttemptVerdict::Invalid),
         },
-        "still_invalid": count(AttemptVerdict::Invalid),
+        "still_invalid": t.count(AttemptVerdict::Invalid),
         "device_time_s": summary.device_time_s,
         "wall_s": summary.wall_s,
         "workers": summary.workers,
@@ -392,6 +384,8 @@ pub fn library(robot: Option<PathBuf>) -> Arc<dyn Executor> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use hopbench_bench::campaign::journal::JournalEntry;
+    use hopbench_bench::campaign::tally::Tally;
     use tokio::io::{AsyncReadExt, AsyncWriteExt};
 
     fn outcome(outcome: Outcome, reason: Option<&str>) -> ExperimentOutcome {
@@ -470,19 +464,17 @@ mod tests {
                 entries.push(entry(i, 1, AttemptVerdict::Fail));
             }
         }
-        let flown = entries
-            .iter()
-            .map(|e| runner::Flown {
-                entry: e.clone(),
-                device_time_s: 2.0,
-                samples: 4000,
-            })
-            .collect();
+        let mut tally = Tally::new(experiments);
+        for e in &entries {
+            let index = e.id[1..].parse().ok();
+            tally.record(index, e.attempt, e.verdict);
+        }
         RunSummary {
             out: "/data/jobs/4".into(),
             resumed_attempts: 0,
-            flown,
-            entries,
+            flown: entries.len(),
+            samples: 4000 * entries.len() as u64,
+            tally,
             interrupted: false,
             device_time_s: 2.0 * experiments as f64,
             wall_s: 1.0,

@@ -11,7 +11,7 @@
 //! since dropping it would lose a finished experiment.
 use std::collections::BTreeMap;
 use std::fs::{File, OpenOptions};
-use std::io::{BufRead, BufReader, Read, Write};
+use std::io::{BufRead, BufReader, Write};
 use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
@@ -258,19 +258,37 @@ impl Journal {
 
     /// Reopens the journal in `dir` for appending, cutting off a torn last line.
     pub fn reopen(dir: &Path) -> Result<(Self, JournalContents), JournalError> {
+        let mut entries = Vec::new();
+        let (journal, header, torn_bytes) = Self::reopen_with(dir, |e| entries.push(e))?;
+        Ok((
+            journal,
+            JournalContents {
+                header,
+                entries,
+                torn_bytes,
+            },
+        ))
+    }
+
+    /// [`Journal::reopen`] streaming its entries to `visit` ([`Journal::read_with`])
+    /// instead of collecting them. Returns the journal, its header and the bytes of
+    /// the torn last line that were cut off (0 if none).
+    pub fn reopen_with(
+        dir: &Path,
+        visit: impl FnMut(JournalEntry),
+    ) -> Result<(Self, JournalHeader, usize), JournalError> {
         let path = dir.join(JOURNAL_FILE);
         if !path.exists() {
             return Err(JournalError::Missing(dir.to_path_buf()));
         }
-        let contents = Self::read(&path)?;
+        let (header, torn_bytes) = Self::read_with(&path, visit)?;
         let file = OpenOptions::new()
             .write(true)
             .open(&path)
             .map_err(io(&path))?;
-        if contents.torn_bytes > 0 {
+        if torn_bytes > 0 {
             let len = file.metadata().map_err(io(&path))?.len();
-            file.set_len(len - contents.torn_bytes as u64)
-                .map_err(io(&path))?;
+            file.set_len(len - torn_bytes as u64).map_err(io(&path))?;
             file.sync_all().map_err(io(&path))?;
         }
         drop(file);
@@ -278,29 +296,47 @@ impl Journal {
             .append(true)
             .open(&path)
             .map_err(io(&path))?;
-        Ok((Journal { path, file }, contents))
+        Ok((Journal { path, file }, header, torn_bytes))
     }
 
     /// Reads a journal without opening it for writing.
     pub fn read(path: &Path) -> Result<JournalContents, JournalError> {
-        let mut bytes = Vec::new();
-        File::open(path)
-            .and_then(|mut f| f.read_to_end(&mut bytes))
-            .map_err(io(path))?;
-        let mut header = None;
         let mut entries = Vec::new();
+        let (header, torn_bytes) = Self::read_with(path, |e| entries.push(e))?;
+        Ok(JournalContents {
+            header,
+            entries,
+            torn_bytes,
+        })
+    }
+
+    /// Reads a journal streaming, line by line: `visit` gets every complete entry in
+    /// the order written, and only one line is held at a time, so reading a long
+    /// campaign's journal does not hold it whole. Returns the header and the bytes of
+    /// a torn last line (0 if none); the same rules as [`Journal::read`].
+    pub fn read_with(
+        path: &Path,
+        mut visit: impl FnMut(JournalEntry),
+    ) -> Result<(JournalHeader, usize), JournalError> {
+        let mut reader = BufReader::with_capacity(1 << 16, File::open(path).map_err(io(path))?);
+        let mut header = None;
         let mut torn_bytes = 0;
-        let mut offset = 0;
         let mut line_no = 0;
-        while offset < bytes.len() {
+        let mut buf = Vec::new();
+        loop {
+            buf.clear();
+            let consumed = reader.read_until(b'\n', &mut buf).map_err(io(path))?;
+            if consumed == 0 {
+                break;
+            }
             line_no += 1;
-            let rest = &bytes[offset..];
-            let (line, complete) = match rest.iter().position(|&b| b == b'\n') {
-                Some(nl) => (&rest[..nl], true),
-                None => (rest, false),
+            let complete = buf.last() == Some(&b'\n');
+            let line = if complete {
+                &buf[..buf.len() - 1]
+            } else {
+                &buf[..]
             };
-            let consumed = line.len() + usize::from(complete);
-            let is_last = offset + consumed >= bytes.len();
+            let is_last = !complete || reader.fill_buf().map_err(io(path))?.is_empty();
             let parsed = std::str::from_utf8(line)
                 .map_err(DamagedLine::from)
                 .and_then(|s| serde_json::from_str::<Line>(s).map_err(DamagedLine::from));
@@ -318,7 +354,12 @@ impl Journal {
                         reason: DamagedLine::SecondHeader,
                     })
                 }
-                Ok(Line::Experiment(e)) => entries.push(e),
+                Ok(Line::Experiment(e)) => {
+                    if header.is_none() {
+                        return Err(JournalError::NoHeader(path.to_path_buf()));
+                    }
+                    visit(e)
+                }
                 Err(_) if is_last => torn_bytes = consumed,
                 Err(reason) => {
                     return Err(JournalError::Damaged {
@@ -328,14 +369,9 @@ impl Journal {
                     })
                 }
             }
-            offset += consumed;
         }
         let header = header.ok_or_else(|| JournalError::NoHeader(path.to_path_buf()))?;
-        Ok(JournalContents {
-            header,
-            entries,
-            torn_bytes,
-        })
+        Ok((header, torn_bytes))
     }
 
     /// Appends one finished attempt and syncs it to disk before returning.

@@ -9,6 +9,7 @@ pub mod progress;
 pub mod run_folder;
 pub mod runner;
 pub mod schedule;
+pub mod tally;
 pub mod traverse;
 
 pub use file::{Campaign, CampaignFileError};

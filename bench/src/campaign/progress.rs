@@ -3,6 +3,7 @@
 //! or hop, on the thread that called them. The command line draws its progress bar
 //! and prints its hop lines from it; the daemon updates the job's progress from it.
 use super::journal::JournalEntry;
+use super::tally::Tally;
 use super::traverse::HopResult;
 
 /// How far a campaign or a traverse is.
@@ -22,13 +23,14 @@ pub struct Progress<'a> {
 /// What finished.
 #[derive(Debug, Clone, Copy)]
 pub enum Step<'a> {
-    /// A campaign attempt was journaled; `journal` is every attempt so far, this
-    /// one last.
+    /// A campaign attempt was journaled; `tally` counts every attempt so far, this
+    /// one included.
     Attempt {
         /// The attempt just journaled.
         entry: &'a JournalEntry,
-        /// Every journaled attempt, earlier runs included.
-        journal: &'a [JournalEntry],
+        /// The latest attempt of each experiment and the counts, earlier runs
+        /// included.
+        tally: &'a Tally,
     },
     /// A traverse hop landed (or was recovered from the journal on a resume).
     Hop(&'a HopResult),

@@ -229,8 +229,37 @@ pub fn create(dir: &Path, inputs: &RunInputs<'_>) -> Result<Journal, RunFolderEr
 /// Reopens the run journaled in `dir` after checking it against `inputs` (see the
 /// module documentation), and deletes what the interrupted run left unfinished.
 pub fn reopen(dir: &Path, inputs: &RunInputs<'_>) -> Result<OpenedRun, RunFolderError> {
-    let (journal, contents) = Journal::reopen(dir)?;
-    let header = contents.header;
+    let mut entries = Vec::new();
+    let (journal, discarded) = reopen_with(dir, inputs, |e| entries.push(e.clone()))?;
+    Ok(OpenedRun {
+        journal,
+        entries,
+        discarded,
+    })
+}
+
+/// [`reopen`] streaming the journaled attempts to `visit`, one at a time, instead of
+/// collecting them (a campaign keeps only its tally of them). `visit` sees the
+/// entries while the journal is read, before the checks: on an error, drop what it
+/// gathered. Returns the journal and the unfinished recordings that were deleted.
+pub fn reopen_with(
+    dir: &Path,
+    inputs: &RunInputs<'_>,
+    mut visit: impl FnMut(&JournalEntry),
+) -> Result<(Journal, Vec<String>), RunFolderError> {
+    let mut kept = BTreeSet::new();
+    let mut changed = None;
+    let (journal, header, _) = Journal::reopen_with(dir, |e| {
+        if changed.is_none() {
+            let path = dir.join(&e.file);
+            match sha256_file(&path) {
+                Ok(sum) if sum == e.sha256 => {}
+                _ => changed = Some(path),
+            }
+        }
+        visit(&e);
+        kept.insert(e.file);
+    })?;
     if header.run != inputs.kind {
         return Err(RunFolderError::WrongKind {
             dir: dir.to_path_buf(),
@@ -256,19 +285,11 @@ pub fn reopen(dir: &Path, inputs: &RunInputs<'_>) -> Result<OpenedRun, RunFolder
             campaign: header.campaign,
         });
     }
-    for e in &contents.entries {
-        let path = dir.join(&e.file);
-        match sha256_file(&path) {
-            Ok(sum) if sum == e.sha256 => {}
-            _ => return Err(RunFolderError::RecordingChanged(path)),
-        }
+    if let Some(path) = changed {
+        return Err(RunFolderError::RecordingChanged(path));
     }
-    let discarded = clear_unfinished(dir, &contents.entries)?;
-    Ok(OpenedRun {
-        journal,
-        entries: contents.entries,
-        discarded,
-    })
+    let discarded = clear_unfinished_except(dir, &kept)?;
+    Ok((journal, discarded))
 }
 
 /// Deletes what an interrupted run left of attempts that are not journaled:
@@ -278,13 +299,21 @@ pub fn clear_unfinished(
     dir: &Path,
     journaled: &[JournalEntry],
 ) -> Result<Vec<String>, RunFolderError> {
-    let kept: BTreeSet<&str> = journaled.iter().map(|e| e.file.as_str()).collect();
+    let kept: BTreeSet<String> = journaled.iter().map(|e| e.file.clone()).collect();
+    clear_unfinished_except(dir, &kept)
+}
+
+/// [`clear_unfinished`] keeping the recordings named in `kept`.
+fn clear_unfinished_except(
+    dir: &Path,
+    kept: &BTreeSet<String>,
+) -> Result<Vec<String>, RunFolderError> {
     let mut discarded = Vec::new();
     for entry in std::fs::read_dir(dir).map_err(io_err(dir))? {
         let entry = entry.map_err(io_err(dir))?;
         let name = entry.file_name().to_string_lossy().into_owned();
         let unfinished =
-            name.ends_with(PARTIAL) || (name.ends_with(RECORDING) && !kept.contains(name.as_str()));
+            name.ends_with(PARTIAL) || (name.ends_with(RECORDING) && !kept.contains(&name));
         if unfinished {
             let path = entry.path();
             std::fs::remove_file(&path).map_err(io_err(&path))?;

@@ -28,11 +28,14 @@ use tokio_util::sync::CancellationToken;
 
 use super::file::{Campaign, CampaignFileError};
 use super::flight::{spec_for_plan, FlightError, Flyer, Target};
-use super::journal::{sha256_file, AttemptVerdict, Journal, JournalEntry, JournalError, RunKind};
+use super::journal::{
+    sha256_file, AttemptVerdict, Journal, JournalEntry, JournalError, RunKind, JOURNAL_FILE,
+};
 use super::plan::{campaign_params, device_seed, PlannedExperiment, PlanningError, ResolvedPlan};
 use super::progress::{Progress, Step};
 use super::run_folder::{self, RunFolderError, RunInputs, StoredInput};
 use super::schedule::{next_round, recording_name, Task};
+use super::tally::{retried_and_still_invalid, PlanIndex, Tally};
 use crate::experiment::ExperimentSpec;
 use crate::replay::{self, ModelChoice, ReplayOptions, Report, Verdict};
 use hopbench_model::params::{Params, ParamsError};
@@ -196,6 +199,8 @@ pub struct RunOptions {
 /// One attempt flown in this run.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct Flown {
+    /// Index of its experiment in the plan.
+    pub experiment: usize,
     /// Its journal entry.
     pub entry: JournalEntry,
     /// Device time it took, s.
@@ -204,17 +209,21 @@ pub struct Flown {
     pub samples: u64,
 }
 
-/// What a run did.
-#[derive(Debug, Serialize)]
+/// What a run did. The attempts are not held: they are in the journal of the output
+/// folder ([`RunSummary::journal_path`]), read back streaming for what lists them.
+#[derive(Debug)]
 pub struct RunSummary {
     /// Output folder.
     pub out: PathBuf,
     /// Attempts found in the journal when the run started.
     pub resumed_attempts: usize,
-    /// Attempts flown by this run, in the order they finished.
-    pub flown: Vec<Flown>,
-    /// Every journal entry at the end (earlier runs included).
-    pub entries: Vec<JournalEntry>,
+    /// Attempts flown by this run.
+    pub flown: usize,
+    /// Telemetry samples recorded by the attempts flown by this run.
+    pub samples: u64,
+    /// The latest attempt of each experiment and the counts at the end (earlier runs
+    /// included).
+    pub tally: Tally,
     /// Set when a shutdown request cut the run short.
     pub interrupted: bool,
     /// Device time of the attempts flown by this run, s.
@@ -224,39 +233,37 @@ pub struct RunSummary {
     /// Concurrent workers used.
     pub workers: usize,
     /// The replay of the output folder (absent when interrupted).
-    #[serde(skip)]
     pub report: Option<Report>,
 }
 
 impl RunSummary {
-    /// Experiments whose latest attempt is still invalid, with the reason.
-    pub fn still_invalid(&self) -> Vec<&JournalEntry> {
-        let mut latest: Vec<&JournalEntry> = Vec::new();
-        for e in &self.entries {
-            match latest.iter_mut().find(|l| l.id == e.id) {
-                Some(l) if l.attempt < e.attempt => *l = e,
-                Some(_) => {}
-                None => latest.push(e),
-            }
-        }
-        latest
-            .into_iter()
-            .filter(|e| e.verdict == AttemptVerdict::Invalid)
-            .collect()
+    /// The journal holding every attempt (earlier runs included).
+    pub fn journal_path(&self) -> PathBuf {
+        self.out.join(JOURNAL_FILE)
     }
 
-    /// Attempts that were retried (an invalid attempt followed by another).
-    pub fn retried(&self) -> Vec<&JournalEntry> {
-        self.entries
-            .iter()
-            .filter(|e| {
-                e.verdict == AttemptVerdict::Invalid
-                    && self
-                        .entries
-                        .iter()
-                        .any(|n| n.id == e.id && n.attempt == e.attempt + 1)
-            })
-            .collect()
+    /// Every journaled attempt in the order written, read from the journal one at a
+    /// time.
+    ///
+    /// Errors: the journal cannot be read.
+    pub fn for_each_attempt(&self, visit: impl FnMut(JournalEntry)) -> Result<(), JournalError> {
+        Journal::read_with(&self.journal_path(), visit).map(|_| ())
+    }
+
+    /// Experiments whose latest attempt is still invalid (that attempt, with its
+    /// reason), in the order the experiments were first journaled.
+    ///
+    /// Errors: the journal cannot be read.
+    pub fn still_invalid(&self) -> Result<Vec<JournalEntry>, JournalError> {
+        Ok(retried_and_still_invalid(&self.journal_path())?.1)
+    }
+
+    /// Attempts that were retried (an invalid attempt followed by another), in
+    /// journal order.
+    ///
+    /// Errors: the journal cannot be read.
+    pub fn retried(&self) -> Result<Vec<JournalEntry>, JournalError> {
+        Ok(retried_and_still_invalid(&self.journal_path())?.0)
     }
 }
 
@@ -292,27 +299,50 @@ fn to_value<T: Serialize>(v: &T) -> serde_json::Value {
 
 impl Serialize for RunJson<'_> {
     fn serialize<S: serde::Serializer>(&self, ser: S) -> Result<S::Ok, S::Error> {
-        use crate::replay::report::Each;
-        use serde::ser::SerializeMap;
+        use serde::ser::{Error, SerializeMap};
         let (p, s) = (self.prepared, self.summary);
+        let (retried, still_invalid) =
+            retried_and_still_invalid(&s.journal_path()).map_err(S::Error::custom)?;
         let mut m = ser.serialize_map(Some(13))?;
-        m.serialize_entry("attempts", &Each(&s.entries, to_value))?;
+        m.serialize_entry("attempts", &Attempts(s))?;
         m.serialize_entry("campaign", &p.campaign.name)?;
         m.serialize_entry("device_time_s", &value_of::<_, S::Error>(&s.device_time_s)?)?;
-        m.serialize_entry("flown", &s.flown.len())?;
+        m.serialize_entry("flown", &s.flown)?;
         m.serialize_entry("interrupted", &s.interrupted)?;
         m.serialize_entry("out", &value_of::<_, S::Error>(&s.out)?)?;
         m.serialize_entry("plan", &PlanJson(&p.plan))?;
         m.serialize_entry("report", &s.report.as_ref().map(|r| r.json()))?;
         m.serialize_entry("resumed_attempts", &s.resumed_attempts)?;
-        m.serialize_entry("retried", &value_of::<_, S::Error>(&s.retried())?)?;
-        m.serialize_entry(
-            "still_invalid",
-            &value_of::<_, S::Error>(&s.still_invalid())?,
-        )?;
+        m.serialize_entry("retried", &value_of::<_, S::Error>(&retried)?)?;
+        m.serialize_entry("still_invalid", &value_of::<_, S::Error>(&still_invalid)?)?;
         m.serialize_entry("wall_s", &value_of::<_, S::Error>(&s.wall_s)?)?;
         m.serialize_entry("workers", &s.workers)?;
         m.end()
+    }
+}
+
+/// Every journaled attempt as its `serde_json::Value` writes it, read from the
+/// journal and written one at a time.
+struct Attempts<'a>(&'a RunSummary);
+
+impl Serialize for Attempts<'_> {
+    fn serialize<S: serde::Serializer>(&self, ser: S) -> Result<S::Ok, S::Error> {
+        use serde::ser::{Error, SerializeSeq};
+        let mut seq = ser.serialize_seq(None)?;
+        let mut failed = None;
+        self.0
+            .for_each_attempt(|e| {
+                if failed.is_none() {
+                    if let Err(err) = seq.serialize_element(&to_value(&e)) {
+                        failed = Some(err);
+                    }
+                }
+            })
+            .map_err(S::Error::custom)?;
+        if let Some(err) = failed {
+            return Err(err);
+        }
+        seq.end()
     }
 }
 
@@ -349,7 +379,7 @@ fn open_journal(
     prepared: &Prepared,
     out: &Path,
     resume: bool,
-) -> Result<(Journal, Vec<JournalEntry>), RunError> {
+) -> Result<(Journal, Tally), RunError> {
     let plan_json = prepared.plan.to_json();
     let robot = prepared.params.to_toml_string();
     let others = [
@@ -371,8 +401,19 @@ fn open_journal(
         },
         others: &others,
     };
-    match run_folder::open(out, &inputs, resume) {
-        Ok(opened) => Ok((opened.journal, opened.entries)),
+    let opened = if resume {
+        let index = PlanIndex::new(&prepared.plan);
+        let mut tally = Tally::new(prepared.plan.experiments.len());
+        run_folder::reopen_with(out, &inputs, |e| {
+            tally.record(index.get(&e.id), e.attempt, e.verdict)
+        })
+        .map(|(journal, _)| (journal, tally))
+    } else {
+        run_folder::create(out, &inputs)
+            .map(|journal| (journal, Tally::new(prepared.plan.experiments.len())))
+    };
+    match opened {
+        Ok(opened) => Ok(opened),
         Err(RunFolderError::InputChanged { campaign, .. }) => Err(RunError::PlanChanged {
             out: out.to_path_buf(),
             journaled: campaign.unwrap_or_default(),
@@ -458,6 +499,7 @@ async fn fly(ctx: &Ctx<'_>, task: Task, flyer: &mut Flyer) -> WorkerReport {
         Err(err) => return failed(err.into()),
     };
     let flown = Flown {
+        experiment: task.experiment,
         entry: JournalEntry {
             id: e.id.clone(),
             attempt: task.attempt,
@@ -528,30 +570,12 @@ fn worker(
     });
 }
 
-fn latest_verdicts(entries: &[JournalEntry]) -> (usize, usize, usize) {
-    let mut latest: std::collections::BTreeMap<&str, &JournalEntry> = Default::default();
-    for e in entries {
-        let slot = latest.entry(e.id.as_str()).or_insert(e);
-        if e.attempt > slot.attempt {
-            *slot = e;
-        }
-    }
-    let pass = latest
-        .values()
-        .filter(|e| matches!(e.verdict, AttemptVerdict::Pass | AttemptVerdict::Marginal))
-        .count();
-    let invalid = latest
-        .values()
-        .filter(|e| e.verdict == AttemptVerdict::Invalid)
-        .count();
-    (latest.len(), pass, invalid)
-}
-
 /// The pass rate over the latest attempt of each experiment and the count still
 /// invalid, as the progress bar shows them.
-pub fn progress_message(entries: &[JournalEntry]) -> String {
-    let (n, pass, invalid) = latest_verdicts(entries);
-    let scored = n - invalid;
+pub fn progress_message(tally: &Tally) -> String {
+    let invalid = tally.count(AttemptVerdict::Invalid);
+    let pass = tally.count(AttemptVerdict::Pass) + tally.count(AttemptVerdict::Marginal);
+    let scored = tally.experiments() - invalid;
     if scored == 0 {
         format!("pass rate -, {invalid} invalid")
     } else {
@@ -580,8 +604,8 @@ pub fn run(
         (false, _) => 1,
     };
     let out = options.out.as_path();
-    let (mut journal, mut entries) = open_journal(prepared, out, options.resume)?;
-    let resumed_attempts = entries.len();
+    let (mut journal, mut tally) = open_journal(prepared, out, options.resume)?;
+    let resumed_attempts = tally.attempts() as usize;
     let max_attempts = prepared.campaign.max_attempts;
     let ctx = Ctx {
         prepared,
@@ -594,16 +618,16 @@ pub fn run(
     };
 
     // Every planned experiment once, and every retry journaled or scheduled.
-    let mut total = prepared.plan.experiments.len() as u64
-        + entries.iter().filter(|e| e.attempt > 1).count() as u64;
+    // The attempts beyond each experiment's first are the retries journaled.
+    let mut total = prepared.plan.experiments.len() as u64 + tally.attempts() - tally.experiments();
     on_progress(Progress {
-        done: entries.len() as u64,
+        done: tally.attempts(),
         total,
         step: None,
     });
 
     let started = Instant::now();
-    let mut flown = Vec::new();
+    let (mut flown, mut samples) = (0, 0);
     // The replay of each recording flown here, for the closing report, kept in a
     // temporary file so that memory does not grow with the experiments flown.
     let mut kept = replay::KeptReplays::new();
@@ -611,7 +635,7 @@ pub fn run(
     let mut failure = None;
     let stop = CancellationToken::new();
     loop {
-        let tasks = next_round(&prepared.plan, &entries, max_attempts);
+        let tasks = next_round(&prepared.plan, &tally, max_attempts);
         if tasks.is_empty() || shutdown.is_cancelled() {
             break;
         }
@@ -633,14 +657,15 @@ pub fn run(
                         kept.keep(&out.join(&f.entry.file), &scored);
                         journal.append(&f.entry)?;
                         device_time_s += f.device_time_s;
-                        entries.push(f.entry.clone());
-                        flown.push(f);
+                        tally.record(Some(f.experiment), f.entry.attempt, f.entry.verdict);
+                        flown += 1;
+                        samples += f.samples;
                         on_progress(Progress {
-                            done: entries.len() as u64,
+                            done: tally.attempts(),
                             total,
                             step: Some(Step::Attempt {
-                                entry: entries.last().expect("just pushed"),
-                                journal: &entries,
+                                entry: &f.entry,
+                                tally: &tally,
                             }),
                         });
                     }
@@ -662,7 +687,7 @@ pub fn run(
         return Err(f);
     }
     let interrupted =
-        shutdown.is_cancelled() && !next_round(&prepared.plan, &entries, max_attempts).is_empty();
+        shutdown.is_cancelled() && !next_round(&prepared.plan, &tally, max_attempts).is_empty();
     let report = if interrupted {
         None
     } else {
@@ -678,7 +703,8 @@ pub fn run(
         out: out.to_path_buf(),
         resumed_attempts,
         flown,
-        entries,
+        samples,
+        tally,
         interrupted,
         device_time_s,
         wall_s,
@@ -700,6 +726,13 @@ mod tests {
         Prepared::load(&file, None).unwrap()
     }
 
+    /// Every attempt of the run's journal.
+    fn journaled(s: &RunSummary) -> Vec<JournalEntry> {
+        let mut all = Vec::new();
+        s.for_each_attempt(|e| all.push(e)).unwrap();
+        all
+    }
+
     fn options(out: &Path, resume: bool) -> RunOptions {
         RunOptions {
             target: Target::mock(),
@@ -718,8 +751,8 @@ mod tests {
         let none = CancellationToken::new();
         let s = run(&p, &options(&out, false), &none, |_| {}).unwrap();
         assert!(!s.interrupted);
-        assert_eq!(s.flown.len(), 1);
-        assert!(s.device_time_s > 0.0);
+        assert_eq!(s.flown, 1);
+        assert!(s.device_time_s > 0.0 && s.samples > 0);
         let report = s.report.as_ref().unwrap();
         assert_eq!(report.experiments.len(), 1);
         assert_eq!(report.experiments[0].id, p.plan.experiments[0].id);
@@ -740,7 +773,7 @@ mod tests {
         ));
         // Resuming a finished campaign flies nothing and reports the same.
         let again = run(&p, &options(&out, true), &none, |_| {}).unwrap();
-        assert!(again.flown.is_empty());
+        assert_eq!(again.flown, 0);
         assert_eq!(again.resumed_attempts, 1);
         assert_eq!(
             again.report.unwrap().experiments,
@@ -756,7 +789,7 @@ mod tests {
         header["kind"] = "campaign".into();
         std::fs::write(&journal, format!("{header}\n{rest}")).unwrap();
         let old = run(&p, &options(&out, true), &none, |_| {}).unwrap();
-        assert!(old.flown.is_empty());
+        assert_eq!(old.flown, 0);
         assert_eq!(old.resumed_attempts, 1);
         // Resuming with another plan is refused.
         let changed = prepared(dir.path(), &format!("tolerance = 0.2\n{TINY}"));
@@ -765,7 +798,7 @@ mod tests {
             Err(RunError::PlanChanged { .. })
         ));
         // So is resuming over a journaled recording that changed.
-        let rec = out.join(&s.entries[0].file);
+        let rec = out.join(&journaled(&s)[0].file);
         let mut bytes = std::fs::read(&rec).unwrap();
         let last = bytes.len() - 1;
         bytes[last] ^= 0xff;
@@ -800,7 +833,7 @@ mod tests {
         let mut o = options(&out, false);
         o.workers = Some(2);
         let s = run(&p, &o, &CancellationToken::new(), |_| {}).unwrap();
-        assert_eq!(s.flown.len(), 4);
+        assert_eq!(s.flown, 4);
         let report = s.report.as_ref().unwrap();
         assert_eq!(report.experiments.len(), 4);
         assert!(report.scored() > 0, "{}", report.render_table());
@@ -816,10 +849,10 @@ mod tests {
             "plan": p.plan,
             "interrupted": s.interrupted,
             "resumed_attempts": s.resumed_attempts,
-            "attempts": s.entries,
-            "retried": s.retried(),
-            "still_invalid": s.still_invalid(),
-            "flown": s.flown.len(),
+            "attempts": journaled(s),
+            "retried": s.retried().unwrap(),
+            "still_invalid": s.still_invalid().unwrap(),
+            "flown": s.flown,
             "workers": s.workers,
             "device_time_s": s.device_time_s,
             "wall_s": s.wall_s,
@@ -849,8 +882,8 @@ mod tests {
         let mut reports = Vec::new();
         let s = run(&p, &o, &CancellationToken::new(), |p| {
             let step = p.step.map(|s| match s {
-                Step::Attempt { entry, journal } => {
-                    assert_eq!(journal.last(), Some(entry));
+                Step::Attempt { entry, tally } => {
+                    assert_eq!(tally.attempts(), p.done, "the tally counts this one");
                     (entry.id.clone(), entry.attempt)
                 }
                 Step::Hop(_) => panic!("a campaign has no hops"),
@@ -863,10 +896,9 @@ mod tests {
         let counts: Vec<(u64, u64)> = reports.iter().map(|r| (r.0, r.1)).collect();
         assert_eq!(counts, [(0, 2), (1, 2), (2, 2), (3, 4), (4, 4)]);
         assert!(reports[0].2.is_none());
-        let order: Vec<(String, u32)> = s
-            .flown
+        let order: Vec<(String, u32)> = journaled(&s)
             .iter()
-            .map(|f| (f.entry.id.clone(), f.entry.attempt))
+            .map(|e| (e.id.clone(), e.attempt))
             .collect();
         assert_eq!(order.len(), 4, "{order:?}");
         let reported: Vec<(String, u32)> = reports.into_iter().filter_map(|r| r.2).collect();
@@ -876,13 +908,14 @@ mod tests {
             "first attempts first"
         );
         assert!(order[2..].iter().all(|(_, a)| *a == 2), "then the retries");
-        for f in &s.flown {
-            assert_eq!(f.entry.verdict, AttemptVerdict::Invalid);
-            assert!(f.entry.reason.as_deref().is_some_and(|r| !r.is_empty()));
-            assert!(out.join(&f.entry.file).is_file());
+        for e in journaled(&s) {
+            assert_eq!(e.verdict, AttemptVerdict::Invalid);
+            assert!(e.reason.as_deref().is_some_and(|r| !r.is_empty()));
+            assert!(out.join(&e.file).is_file());
         }
-        assert_eq!(s.still_invalid().len(), 2);
-        assert_eq!(s.retried().len(), 2);
+        assert_eq!(s.still_invalid().unwrap().len(), 2);
+        assert_eq!(s.retried().unwrap().len(), 2);
+        assert_eq!(s.tally.count(AttemptVerdict::Invalid), 2);
         // Every attempt's recording is in the report, invalid.
         let report = s.report.clone().unwrap();
         assert_eq!(report.experiments.len(), 4);
@@ -891,7 +924,7 @@ mod tests {
         assert_json_is_the_whole_value(&p, &s);
         // Resuming does not retry beyond the limit.
         let again = run(&p, &options(&out, true), &CancellationToken::new(), |_| {}).unwrap();
-        assert!(again.flown.is_empty());
+        assert_eq!(again.flown, 0);
     }
 
     #[test]
@@ -903,11 +936,73 @@ mod tests {
         stop.cancel();
         let s = run(&p, &options(&out, false), &stop, |_| {}).unwrap();
         assert!(s.interrupted);
-        assert!(s.flown.is_empty() && s.report.is_none());
+        assert!(s.flown == 0 && s.report.is_none());
         // The campaign resumes from its first experiment.
         let s = run(&p, &options(&out, true), &CancellationToken::new(), |_| {}).unwrap();
-        assert_eq!(s.flown.len(), 1);
-        assert_eq!(s.flown[0].entry.attempt, 1);
+        assert_eq!(s.flown, 1);
+        assert_eq!(journaled(&s)[0].attempt, 1);
+    }
+
+    #[test]
+    fn an_interrupted_campaign_resumes_to_the_report_of_an_uninterrupted_one() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = prepared(
+            dir.path(),
+            &TINY.replace(
+                "distances_m = [30]",
+                "distances_m = [30, 50]\nrepetitions = 2",
+            ),
+        );
+        let whole = dir.path().join("whole");
+        let w = run(
+            &p,
+            &options(&whole, false),
+            &CancellationToken::new(),
+            |_| {},
+        )
+        .unwrap();
+        assert_eq!(w.flown, 4);
+
+        // Stopped after the second journaled attempt (one worker: one at a time).
+        let cut = dir.path().join("cut");
+        let stop = CancellationToken::new();
+        let first = run(&p, &options(&cut, false), &stop, |progress| {
+            if progress.done == 2 {
+                stop.cancel();
+            }
+        })
+        .unwrap();
+        assert!(first.interrupted && first.report.is_none());
+        assert_eq!((first.flown, first.tally.attempts()), (2, 2));
+        let mut starts = Vec::new();
+        let resumed = run(
+            &p,
+            &options(&cut, true),
+            &CancellationToken::new(),
+            |progress| starts.push((progress.done, progress.total)),
+        )
+        .unwrap();
+        assert_eq!(starts.first(), Some(&(2, 4)), "the resume starts at 2 of 4");
+        assert_eq!((resumed.resumed_attempts, resumed.flown), (2, 2));
+        assert_eq!(resumed.tally, w.tally);
+        let (a, b) = (resumed.report.as_ref().unwrap(), w.report.as_ref().unwrap());
+        assert_eq!(a.summary, b.summary);
+        assert_eq!(a.render_table().replace("cut", "whole"), b.render_table());
+        let strip = |mut v: Vec<JournalEntry>| {
+            for e in &mut v {
+                e.sha256.clear();
+            }
+            v
+        };
+        let cut_entries = strip(journaled(&resumed));
+        assert_eq!(cut_entries.len(), 4);
+        assert_eq!(
+            cut_entries.iter().map(|e| &e.id).collect::<Vec<_>>(),
+            strip(journaled(&w))
+                .iter()
+                .map(|e| &e.id)
+                .collect::<Vec<_>>()
+        );
     }
 
     #[test]
@@ -926,45 +1021,93 @@ mod tests {
 
     #[test]
     fn summaries_name_retries_and_what_stayed_invalid() {
+        use crate::campaign::journal::{JournalHeader, RunKind};
         let e = |id: &str, attempt, verdict| JournalEntry {
             id: id.into(),
             attempt,
-            file: String::new(),
+            file: format!("{id}.{attempt}.mcap"),
             sha256: String::new(),
             outcome: Outcome::Completed,
             verdict,
-            reason: Some("gap".into()),
+            reason: Some(format!("gap {id} {attempt}")),
             settle_timeout: None,
         };
+        use AttemptVerdict::{Fail, Invalid, Pass};
+        let entries = [
+            e("a", 1, Invalid),
+            e("b", 1, Invalid),
+            e("c", 1, Fail),
+            e("d", 1, Invalid),
+            e("a", 2, Pass),
+            e("d", 2, Invalid),
+            e("b", 2, Invalid),
+            e("d", 3, Invalid),
+        ];
+        let dir = tempfile::tempdir().unwrap();
+        let header = JournalHeader {
+            run: RunKind::Campaign,
+            campaign: Some("t".into()),
+            plan_sha256: "0".into(),
+            host_version: "0".into(),
+        };
+        let mut journal = Journal::create(dir.path(), &header).unwrap();
+        let mut tally = Tally::new(4);
+        for x in &entries {
+            journal.append(x).unwrap();
+            let index = ["a", "b", "c", "d"].iter().position(|i| *i == x.id);
+            tally.record(index, x.attempt, x.verdict);
+        }
         let s = RunSummary {
-            out: PathBuf::new(),
+            out: dir.path().to_path_buf(),
             resumed_attempts: 0,
-            flown: Vec::new(),
-            entries: vec![
-                e("a", 1, AttemptVerdict::Invalid),
-                e("b", 1, AttemptVerdict::Invalid),
-                e("a", 2, AttemptVerdict::Pass),
-                e("b", 2, AttemptVerdict::Invalid),
-                e("c", 1, AttemptVerdict::Fail),
-            ],
+            flown: 0,
+            samples: 0,
+            tally,
             interrupted: false,
             device_time_s: 0.0,
             wall_s: 0.0,
             workers: 1,
             report: None,
         };
-        let retried: Vec<_> = s
-            .retried()
-            .iter()
-            .map(|e| (e.id.clone(), e.attempt))
+        let ids = |v: Vec<JournalEntry>| -> Vec<(String, u32)> {
+            v.into_iter().map(|e| (e.id, e.attempt)).collect()
+        };
+        let owned = |v: &[(&str, u32)]| -> Vec<(String, u32)> {
+            v.iter().map(|(i, a)| (i.to_string(), *a)).collect()
+        };
+        assert_eq!(
+            ids(s.retried().unwrap()),
+            owned(&[("a", 1), ("b", 1), ("d", 1), ("d", 2)])
+        );
+        let still = s.still_invalid().unwrap();
+        assert_eq!(still[0].reason.as_deref(), Some("gap b 2"));
+        assert_eq!(ids(still), owned(&[("b", 2), ("d", 3)]));
+        // The same as the lists over every entry held in memory.
+        let mut latest: Vec<&JournalEntry> = Vec::new();
+        for x in &entries {
+            match latest.iter_mut().find(|l| l.id == x.id) {
+                Some(l) if l.attempt < x.attempt => *l = x,
+                Some(_) => {}
+                None => latest.push(x),
+            }
+        }
+        let want: Vec<JournalEntry> = latest
+            .into_iter()
+            .filter(|x| x.verdict == Invalid)
+            .cloned()
             .collect();
-        assert_eq!(retried, [("a".to_string(), 1), ("b".to_string(), 1)]);
-        let invalid: Vec<_> = s
-            .still_invalid()
-            .iter()
-            .map(|e| (e.id.clone(), e.attempt))
-            .collect();
-        assert_eq!(invalid, [("b".to_string(), 2)]);
-        assert_eq!(progress_message(&s.entries), "pass rate 50.0 %, 1 invalid");
+        assert_eq!(s.still_invalid().unwrap(), want);
+        let mut all = Vec::new();
+        s.for_each_attempt(|x| all.push(x)).unwrap();
+        assert_eq!(all, entries);
+        assert_eq!(s.tally.attempts(), 8);
+        assert_eq!(s.tally.experiments(), 4);
+        assert_eq!(s.tally.latest(3), Some((3, Invalid)));
+        // a passed, c failed, b and d still invalid.
+        assert_eq!(progress_message(&s.tally), "pass rate 50.0 %, 2 invalid");
+        // A summary whose journal is gone says so.
+        drop(journal);
+        std::fs::remove_file(s.journal_path()).unwrap();
+        assert!(matches!(s.retried(), Err(JournalError::Io { .. })));
     }
 }

@@ -1,7 +1,8 @@
 //! What is left to fly: the first attempts not yet journaled, in plan order, then
 //! the retries of invalid experiments, which come only after every first attempt.
-use super::journal::{AttemptVerdict, JournalEntry};
+use super::journal::AttemptVerdict;
 use super::plan::ResolvedPlan;
+use super::tally::Tally;
 
 /// One attempt to fly.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -14,20 +15,11 @@ pub struct Task {
 
 pub use super::run_folder::recording_name;
 
-fn last_attempt<'a>(entries: &'a [JournalEntry], id: &str) -> Option<&'a JournalEntry> {
-    entries
-        .iter()
-        .filter(|e| e.id == id)
-        .max_by_key(|e| e.attempt)
-}
-
 /// Experiments of the plan that have no journaled attempt, in flying order.
-pub fn first_attempts(plan: &ResolvedPlan, entries: &[JournalEntry]) -> Vec<Task> {
-    plan.experiments
-        .iter()
-        .enumerate()
-        .filter(|(_, e)| last_attempt(entries, &e.id).is_none())
-        .map(|(experiment, _)| Task {
+pub fn first_attempts(plan: &ResolvedPlan, tally: &Tally) -> Vec<Task> {
+    (0..plan.experiments.len())
+        .filter(|&experiment| tally.latest(experiment).is_none())
+        .map(|experiment| Task {
             experiment,
             attempt: 1,
         })
@@ -37,30 +29,26 @@ pub fn first_attempts(plan: &ResolvedPlan, entries: &[JournalEntry]) -> Vec<Task
 /// Retries due: experiments whose latest attempt is invalid and that have attempts
 /// left under `max_attempts`, in flying order. Empty while any first attempt is
 /// still missing (retries run at the end of the campaign).
-pub fn retries(plan: &ResolvedPlan, entries: &[JournalEntry], max_attempts: u32) -> Vec<Task> {
-    if !first_attempts(plan, entries).is_empty() {
+pub fn retries(plan: &ResolvedPlan, tally: &Tally, max_attempts: u32) -> Vec<Task> {
+    if !first_attempts(plan, tally).is_empty() {
         return Vec::new();
     }
-    plan.experiments
-        .iter()
-        .enumerate()
-        .filter_map(|(experiment, e)| {
-            let last = last_attempt(entries, &e.id)?;
-            (last.verdict == AttemptVerdict::Invalid && last.attempt < max_attempts).then_some(
-                Task {
-                    experiment,
-                    attempt: last.attempt + 1,
-                },
-            )
+    (0..plan.experiments.len())
+        .filter_map(|experiment| {
+            let (attempt, verdict) = tally.latest(experiment)?;
+            (verdict == AttemptVerdict::Invalid && attempt < max_attempts).then_some(Task {
+                experiment,
+                attempt: attempt + 1,
+            })
         })
         .collect()
 }
 
 /// Everything left: first attempts if any are missing, else the retries due.
-pub fn next_round(plan: &ResolvedPlan, entries: &[JournalEntry], max_attempts: u32) -> Vec<Task> {
-    let first = first_attempts(plan, entries);
+pub fn next_round(plan: &ResolvedPlan, tally: &Tally, max_attempts: u32) -> Vec<Task> {
+    let first = first_attempts(plan, tally);
     if first.is_empty() {
-        retries(plan, entries, max_attempts)
+        retries(plan, tally, max_attempts)
     } else {
         first
     }
@@ -70,6 +58,7 @@ pub fn next_round(plan: &ResolvedPlan, entries: &[JournalEntry], max_attempts: u
 mod tests {
     use super::*;
     use crate::campaign::file::Campaign;
+    use crate::campaign::journal::JournalEntry;
     use hopbench_model::params::Params;
     use hopbench_recording::Outcome;
     use std::path::Path;
@@ -106,12 +95,12 @@ mod tests {
     fn resume_starts_at_the_first_unfinished_and_retries_come_last() {
         let p = plan();
         let ids: Vec<&str> = p.experiments.iter().map(|e| e.id.as_str()).collect();
-        assert_eq!(next_round(&p, &[], 2).len(), 4);
+        assert_eq!(next_round(&p, &Tally::new(4), 2).len(), 4);
         let done = vec![
             entry(ids[0], 1, AttemptVerdict::Invalid),
             entry(ids[2], 1, AttemptVerdict::Pass),
         ];
-        let round = next_round(&p, &done, 2);
+        let round = next_round(&p, &Tally::from_entries(&p, &done), 2);
         assert_eq!(
             round,
             [
@@ -125,11 +114,14 @@ mod tests {
                 }
             ]
         );
-        assert!(retries(&p, &done, 2).is_empty(), "retries wait for the end");
+        assert!(
+            retries(&p, &Tally::from_entries(&p, &done), 2).is_empty(),
+            "retries wait for the end"
+        );
         let mut all = done.clone();
         all.push(entry(ids[1], 1, AttemptVerdict::Fail));
         all.push(entry(ids[3], 1, AttemptVerdict::Invalid));
-        let round = next_round(&p, &all, 3);
+        let round = next_round(&p, &Tally::from_entries(&p, &all), 3);
         assert_eq!(
             round,
             [
@@ -147,16 +139,16 @@ mod tests {
         all.push(entry(ids[0], 2, AttemptVerdict::Invalid));
         all.push(entry(ids[3], 2, AttemptVerdict::Marginal));
         assert_eq!(
-            next_round(&p, &all, 3),
+            next_round(&p, &Tally::from_entries(&p, &all), 3),
             [Task {
                 experiment: 0,
                 attempt: 3
             }]
         );
         all.push(entry(ids[0], 3, AttemptVerdict::Invalid));
-        assert!(next_round(&p, &all, 3).is_empty());
+        assert!(next_round(&p, &Tally::from_entries(&p, &all), 3).is_empty());
         assert!(
-            next_round(&p, &all[..4], 1).is_empty(),
+            next_round(&p, &Tally::from_entries(&p, &all[..4]), 1).is_empty(),
             "max_attempts 1 never retries"
         );
     }

@@ -169,18 +169,13 @@ fn run_campaign(args: RunArgs, global: &Global) -> anyhow::Result<ExitCode> {
     if args.json {
         print_json(&prepared, &summary)?;
     } else {
-        print_text(&prepared, &summary);
+        print_text(&prepared, &summary)?;
     }
     if summary.interrupted {
         eprintln!(
             "hopbench: campaign interrupted (motor stopped); {} of {} experiments done; \
              continue with: hopbench campaign run {} --out {} --resume",
-            summary
-                .entries
-                .iter()
-                .map(|e| &e.id)
-                .collect::<std::collections::BTreeSet<_>>()
-                .len(),
+            summary.tally.experiments(),
             prepared.plan.experiments.len(),
             args.file.display(),
             summary.out.display()
@@ -212,12 +207,12 @@ fn show_progress(bar: &ProgressBar, p: Progress<'_>) {
     bar.set_position(p.done);
     match p.step {
         None => bar.reset_eta(),
-        Some(Step::Attempt { journal, .. }) => bar.set_message(runner::progress_message(journal)),
+        Some(Step::Attempt { tally, .. }) => bar.set_message(runner::progress_message(tally)),
         Some(Step::Hop(_)) => {}
     }
 }
 
-fn print_text(prepared: &Prepared, s: &RunSummary) {
+fn print_text(prepared: &Prepared, s: &RunSummary) -> anyhow::Result<()> {
     if let Some(report) = &s.report {
         out!("{}", report.render_table());
     }
@@ -227,7 +222,7 @@ fn print_text(prepared: &Prepared, s: &RunSummary) {
             s.resumed_attempts
         );
     }
-    let retried = s.retried();
+    let retried = s.retried()?;
     if !retried.is_empty() {
         outln!("retried ({}):", retried.len());
         for e in retried {
@@ -239,7 +234,7 @@ fn print_text(prepared: &Prepared, s: &RunSummary) {
             );
         }
     }
-    let invalid = s.still_invalid();
+    let invalid = s.still_invalid()?;
     if !invalid.is_empty() {
         outln!(
             "still invalid after {} attempt(s) ({}):",
@@ -264,13 +259,14 @@ fn print_text(prepared: &Prepared, s: &RunSummary) {
     outln!(
         "flew {} attempt(s) on {} worker(s): {:.1} s of device time in {:.2} s wall ({:.0}x); \
          recordings in {}",
-        s.flown.len(),
+        s.flown,
         s.workers,
         s.device_time_s,
         s.wall_s,
         ratio,
         s.out.display()
     );
+    Ok(())
 }
 
 fn print_json(prepared: &Prepared, s: &RunSummary) -> anyhow::Result<()> {
