@@ -90,9 +90,9 @@ pub fn brake_result(
 
 /// A finished campaign as its job's result: counts, times and where its journal is,
 /// not every attempt. The attempts stay in the journal of the job's folder (which
-/// `hopbench replay` reads); the queue keeps every job in memory and rewrites its
-/// file at every change, so a finished job costs it the same few hundred bytes
-/// whether it flew ten experiments or ten thousand.
+/// `hopbench replay` reads); the queue keeps every job in memory and in its log, so
+/// a finished job costs it the same few hundred bytes whether it flew ten
+/// experiments or ten thousand.
 ///
 /// `verdicts` counts each experiment's latest attempt; `retried` counts the attempts
 /// beyond each experiment's first.

@@ -1,13 +1,25 @@
 //! The persistent job queue: every job the daemon was given, stored in the data folder.
 //!
-//! The whole queue is one JSON file, `queue.json`, rewritten atomically on every change
-//! (written to `queue.json.tmp`, fsynced, renamed over the old file, folder fsynced),
-//! so a crash at any moment leaves either the old or the new queue, never a torn one.
-//! A job that was running when the daemon died is still `running` in the file; the
+//! The queue is an append-only log, `queue.jsonl`: one JSON record a line, each
+//! either a job as it now stands (the job with that id replaced) or the paused flag.
+//! A change appends one record and syncs it to disk before it is acknowledged, so a
+//! submit costs the same whatever the queue's length. When the log holds more
+//! records than the queue has jobs (and at least [`COMPACT_AFTER`]) it is compacted:
+//! the queue as it stands written to `queue.jsonl.tmp`, fsynced, renamed over the log
+//! and the folder fsynced, so a crash at any moment leaves the old log or the new
+//! one, never a torn one.
+//!
+//! A crash in the middle of an append can leave a torn last line: it is detected
+//! when the log is opened, cut off and reported ([`Queue::torn_bytes`]): it was
+//! never acknowledged. A damaged line anywhere else is refused, since skipping it
+//! would lose a change. A queue stored whole as `queue.json` by earlier versions is
+//! read once and carried into the log.
+//!
+//! A job that was running when the daemon died is still `running` in the log; the
 //! restarted daemon runs it first, resuming it through its campaign journal.
 
 use std::fs::{self, File, OpenOptions};
-use std::io::BufWriter;
+use std::io::{BufRead, BufReader, BufWriter, Write};
 use std::path::{Path, PathBuf};
 use std::time::{SystemTime, UNIX_EPOCH};
 
@@ -15,10 +27,15 @@ use serde::{Deserialize, Serialize};
 
 use super::api::{JobInfo, JobSpec, JobState, Progress};
 
-/// File name of the queue inside the data folder.
+/// File name of the queue's log inside the data folder.
+pub const QUEUE_LOG: &str = "queue.jsonl";
+/// File name of the whole-file queue of earlier versions, carried into the log.
 pub const QUEUE_FILE: &str = "queue.json";
 /// Folder (inside the data folder) holding one sub-folder per job.
 pub const JOBS_DIR: &str = "jobs";
+/// The log is compacted once it holds more records than this and than the queue
+/// has jobs: at most twice the records the queue needs, so opening it stays cheap.
+pub const COMPACT_AFTER: usize = 256;
 
 /// Errors of the queue.
 #[derive(Debug, thiserror::Error)]
@@ -39,6 +56,16 @@ pub enum QueueError {
         /// What did not parse, with line and column.
         source: serde_json::Error,
     },
+    /// A line of the log other than the last is damaged.
+    #[error("queue log {path}:{line}: damaged record ({source}); refusing to guess what it held")]
+    Damaged {
+        /// The log.
+        path: PathBuf,
+        /// The line, from 1.
+        line: usize,
+        /// What did not parse.
+        source: serde_json::Error,
+    },
     /// No job has that id.
     #[error("no job {0} in the queue")]
     NoSuchJob(u64),
@@ -52,7 +79,7 @@ pub enum QueueError {
     },
 }
 
-/// What is stored in `queue.json`.
+/// What `queue.json` held (earlier versions), and the queue in memory.
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 struct Stored {
     /// Id of the next job.
@@ -63,12 +90,30 @@ struct Stored {
     jobs: Vec<JobInfo>,
 }
 
-/// The job queue, backed by its file.
+/// One line of the log.
+#[derive(Debug, Serialize, Deserialize)]
+#[serde(tag = "op", rename_all = "snake_case")]
+enum Record<J> {
+    /// A job as it now stands: replaces the job with its id, or adds it.
+    Job { job: J },
+    /// The paused flag.
+    Paused { paused: bool },
+    /// The id of the next job (written by a compaction).
+    NextId { next_id: u64 },
+}
+
+/// The job queue, backed by its log.
 #[derive(Debug)]
 pub struct Queue {
     path: PathBuf,
     jobs_dir: PathBuf,
     stored: Stored,
+    /// The log, appending.
+    log: File,
+    /// Records in the log.
+    records: usize,
+    /// Bytes of a torn last record cut off when the log was opened.
+    torn_bytes: usize,
 }
 
 /// Seconds since the Unix epoch, now.
@@ -79,63 +124,209 @@ pub fn unix_now() -> u64 {
         .unwrap_or(0)
 }
 
+fn io(path: &Path) -> impl FnOnce(std::io::Error) -> QueueError {
+    let path = path.to_path_buf();
+    move |source| QueueError::Io { path, source }
+}
+
+/// Reads the log at `path` into `stored`: returns the records read and the bytes of
+/// a torn last line (0 if none).
+fn read_log(path: &Path, stored: &mut Stored) -> Result<(usize, usize), QueueError> {
+    let mut reader = BufReader::new(File::open(path).map_err(io(path))?);
+    let (mut records, mut torn, mut line_no) = (0, 0, 0);
+    let mut buf = Vec::new();
+    loop {
+        buf.clear();
+        let n = reader.read_until(b'\n', &mut buf).map_err(io(path))?;
+        if n == 0 {
+            break;
+        }
+        line_no += 1;
+        let complete = buf.last() == Some(&b'\n');
+        let last = !complete || reader.fill_buf().map_err(io(path))?.is_empty();
+        let line = if complete { &buf[..n - 1] } else { &buf[..] };
+        match serde_json::from_slice::<Record<JobInfo>>(line) {
+            // A whole record whose newline never reached the disk was not
+            // acknowledged either: cut off with the torn ones.
+            Ok(_) if !complete => torn = n,
+            Ok(r) => {
+                records += 1;
+                apply(stored, r);
+            }
+            Err(_) if last => torn = n,
+            Err(source) => {
+                return Err(QueueError::Damaged {
+                    path: path.to_path_buf(),
+                    line: line_no,
+                    source,
+                })
+            }
+        }
+    }
+    Ok((records, torn))
+}
+
+fn apply(stored: &mut Stored, r: Record<JobInfo>) {
+    match r {
+        Record::Job { job } => {
+            stored.next_id = stored.next_id.max(job.id + 1);
+            // Jobs are kept in id order, so the latest ones are found from the end.
+            match stored.jobs.iter().rposition(|j| j.id <= job.id) {
+                Some(i) if stored.jobs[i].id == job.id => stored.jobs[i] = job,
+                Some(i) => stored.jobs.insert(i + 1, job),
+                None => stored.jobs.insert(0, job),
+            }
+        }
+        Record::Paused { paused } => stored.paused = paused,
+        Record::NextId { next_id } => stored.next_id = stored.next_id.max(next_id),
+    }
+}
+
+/// Writes `stored` whole as a log atomically: `path.tmp`, fsync, rename, fsync of the
+/// folder. Returns the records written.
+fn write_snapshot(path: &Path, stored: &Stored) -> Result<usize, QueueError> {
+    let mut tmp = path.as_os_str().to_owned();
+    tmp.push(".tmp");
+    let tmp = PathBuf::from(tmp);
+    {
+        let f = File::create(&tmp).map_err(io(&tmp))?;
+        let mut w = BufWriter::new(f);
+        let mut line = |r: &Record<&JobInfo>| -> std::io::Result<()> {
+            serde_json::to_writer(&mut w, r)?;
+            w.write_all(b"\n")
+        };
+        line(&Record::NextId {
+            next_id: stored.next_id,
+        })
+        .map_err(io(&tmp))?;
+        line(&Record::Paused {
+            paused: stored.paused,
+        })
+        .map_err(io(&tmp))?;
+        for job in &stored.jobs {
+            line(&Record::Job { job }).map_err(io(&tmp))?;
+        }
+        let f = w.into_inner().map_err(|e| io(&tmp)(e.into_error()))?;
+        f.sync_all().map_err(io(&tmp))?;
+    }
+    fs::rename(&tmp, path).map_err(io(path))?;
+    sync_dir(path)?;
+    Ok(2 + stored.jobs.len())
+}
+
+/// Makes a rename or a new file in `path`'s folder durable.
+fn sync_dir(path: &Path) -> Result<(), QueueError> {
+    if let Some(dir) = path.parent() {
+        OpenOptions::new()
+            .read(true)
+            .open(dir)
+            .and_then(|d| d.sync_all())
+            .map_err(io(dir))?;
+    }
+    Ok(())
+}
+
 impl Queue {
-    /// Opens the queue in `data_dir`, creating an empty one if there is none.
+    /// Opens the queue in `data_dir`, creating an empty one if there is none; a torn
+    /// last record is cut off ([`Queue::torn_bytes`]).
     pub fn open(data_dir: &Path) -> Result<Self, QueueError> {
-        let path = data_dir.join(QUEUE_FILE);
+        let path = data_dir.join(QUEUE_LOG);
         let jobs_dir = data_dir.join(JOBS_DIR);
-        let io = |path: &Path| {
-            let path = path.to_path_buf();
-            move |source| QueueError::Io { path, source }
-        };
         fs::create_dir_all(&jobs_dir).map_err(io(&jobs_dir))?;
-        let stored = match fs::read_to_string(&path) {
-            Ok(text) => serde_json::from_str(&text).map_err(|source| QueueError::Corrupt {
-                path: path.clone(),
-                source,
-            })?,
-            Err(e) if e.kind() == std::io::ErrorKind::NotFound => Stored {
-                next_id: 1,
-                ..Stored::default()
-            },
-            Err(e) => return Err(io(&path)(e)),
+        let mut stored = Stored {
+            next_id: 1,
+            ..Stored::default()
         };
+        let (records, torn_bytes) = if path.exists() {
+            read_log(&path, &mut stored)?
+        } else {
+            // A new queue, or one stored whole by an earlier version: carried into a
+            // new log, then the old file is removed.
+            let old = data_dir.join(QUEUE_FILE);
+            match fs::read_to_string(&old) {
+                Ok(text) => {
+                    stored = serde_json::from_str(&text).map_err(|source| QueueError::Corrupt {
+                        path: old.clone(),
+                        source,
+                    })?;
+                }
+                Err(e) if e.kind() == std::io::ErrorKind::NotFound => {}
+                Err(e) => return Err(io(&old)(e)),
+            }
+            let n = write_snapshot(&path, &stored)?;
+            if old.exists() {
+                fs::remove_file(&old).map_err(io(&old))?;
+                sync_dir(&old)?;
+            }
+            (n, 0)
+        };
+        let log = OpenOptions::new()
+            .write(true)
+            .open(&path)
+            .map_err(io(&path))?;
+        if torn_bytes > 0 {
+            let len = log.metadata().map_err(io(&path))?.len();
+            log.set_len(len - torn_bytes as u64).map_err(io(&path))?;
+            log.sync_all().map_err(io(&path))?;
+        }
+        drop(log);
+        let log = OpenOptions::new()
+            .append(true)
+            .open(&path)
+            .map_err(io(&path))?;
         Ok(Self {
             path,
             jobs_dir,
             stored,
+            log,
+            records,
+            torn_bytes,
         })
     }
 
-    /// Writes the queue atomically: tmp file, fsync, rename, fsync of the folder.
-    pub fn save(&self) -> Result<(), QueueError> {
-        let tmp = self.path.with_extension("json.tmp");
-        let io = |p: &Path| {
-            let path = p.to_path_buf();
-            move |source| QueueError::Io { path, source }
-        };
-        {
-            // Streamed to the file, so that saving a long queue needs no copy of it
-            // in memory.
-            let f = File::create(&tmp).map_err(io(&tmp))?;
-            let mut w = BufWriter::new(f);
-            serde_json::to_writer_pretty(&mut w, &self.stored).map_err(|e| QueueError::Io {
-                path: tmp.clone(),
-                source: e.into(),
-            })?;
-            let f = w.into_inner().map_err(|e| io(&tmp)(e.into_error()))?;
-            f.sync_all().map_err(io(&tmp))?;
-        }
-        fs::rename(&tmp, &self.path).map_err(io(&self.path))?;
-        if let Some(dir) = self.path.parent() {
-            // Makes the rename itself durable.
-            OpenOptions::new()
-                .read(true)
-                .open(dir)
-                .and_then(|d| d.sync_all())
-                .map_err(io(dir))?;
+    /// Bytes of a torn last record cut off when the log was opened (a crash in the
+    /// middle of an append; 0 if none): the daemon warns about it.
+    pub fn torn_bytes(&self) -> usize {
+        self.torn_bytes
+    }
+
+    /// Path of the log.
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+
+    /// Appends one record and syncs it to disk; compacts the log when it has grown
+    /// to more records than [`COMPACT_AFTER`] and than twice the jobs.
+    fn append(&mut self, record: &Record<&JobInfo>) -> Result<(), QueueError> {
+        let mut line = serde_json::to_vec(record).map_err(|e| io(&self.path)(e.into()))?;
+        line.push(b'\n');
+        self.log
+            .write_all(&line)
+            .and_then(|()| self.log.sync_data())
+            .map_err(io(&self.path))?;
+        self.records += 1;
+        if self.records > COMPACT_AFTER.max(2 * self.stored.jobs.len()) {
+            self.compact()?;
         }
         Ok(())
+    }
+
+    /// Rewrites the log as the queue now stands (atomically) and appends to the new
+    /// one.
+    pub fn compact(&mut self) -> Result<(), QueueError> {
+        self.records = write_snapshot(&self.path, &self.stored)?;
+        self.log = OpenOptions::new()
+            .append(true)
+            .open(&self.path)
+            .map_err(io(&self.path))?;
+        Ok(())
+    }
+
+    /// Appends the job with this id as it now stands.
+    fn save_job(&mut self, id: u64) -> Result<JobInfo, QueueError> {
+        let job = self.get(id).ok_or(QueueError::NoSuchJob(id))?.clone();
+        self.append(&Record::Job { job: &job })?;
+        Ok(job)
     }
 
     /// Every job, oldest first.
@@ -145,7 +336,9 @@ impl Queue {
 
     /// The job with this id.
     pub fn get(&self, id: u64) -> Option<&JobInfo> {
-        self.stored.jobs.iter().find(|j| j.id == id)
+        // Jobs are kept in id order.
+        let i = self.stored.jobs.binary_search_by_key(&id, |j| j.id).ok()?;
+        self.stored.jobs.get(i)
     }
 
     /// Whether the queue is paused.
@@ -156,7 +349,7 @@ impl Queue {
     /// Pauses or resumes the queue and saves it.
     pub fn set_paused(&mut self, paused: bool) -> Result<(), QueueError> {
         self.stored.paused = paused;
-        self.save()
+        self.append(&Record::Paused { paused })
     }
 
     /// Jobs waiting to start.
@@ -203,9 +396,8 @@ impl Queue {
             error: None,
             result: None,
         };
-        self.stored.jobs.push(job.clone());
-        self.save()?;
-        Ok(job)
+        self.stored.jobs.push(job);
+        self.save_job(id)
     }
 
     /// The job to run next unless paused: the one interrupted while running (resumed
@@ -238,9 +430,8 @@ impl Queue {
             job.resumes += 1;
         }
         job.started_unix_s.get_or_insert_with(unix_now);
-        let job = job.clone();
-        self.save()?;
-        Ok(Some((job, resume)))
+        let id = job.id;
+        Ok(Some((self.save_job(id)?, resume)))
     }
 
     /// Records a running job's progress (kept in memory; saved with the next change,
@@ -269,9 +460,7 @@ impl Queue {
         job.error = error;
         job.result = result;
         job.finished_unix_s = Some(unix_now());
-        let job = job.clone();
-        self.save()?;
-        Ok(job)
+        self.save_job(id)
     }
 
     /// Ends as failed every job that has not ended and that `refuse` finds a reason
@@ -292,8 +481,8 @@ impl Queue {
                 failed.push(job.id);
             }
         }
-        if !failed.is_empty() {
-            self.save()?;
+        for &id in &failed {
+            self.save_job(id)?;
         }
         Ok(failed)
     }
@@ -392,38 +581,165 @@ mod tests {
         assert!(q.start_next().unwrap().is_none());
     }
 
+    fn lines(dir: &Path) -> Vec<String> {
+        fs::read_to_string(dir.join(QUEUE_LOG))
+            .unwrap()
+            .lines()
+            .map(str::to_string)
+            .collect()
+    }
+
     #[test]
-    fn the_save_is_atomic_and_leaves_no_temporary_file() {
-        use std::io::Read;
+    fn each_change_appends_one_record_and_the_log_is_the_queue() {
         let dir = tempfile::tempdir().unwrap();
-        let path = dir.path().join(QUEUE_FILE);
+        let mut q = Queue::open(dir.path()).unwrap();
+        let start = lines(dir.path()).len();
+        q.submit(brake()).unwrap();
+        q.submit(brake()).unwrap();
+        q.start_next().unwrap();
+        q.set_progress(1, Progress { done: 1, total: 4 });
+        q.set_paused(true).unwrap();
+        q.finish(1, JobState::Done, None, Some(serde_json::json!({"x": 1})))
+            .unwrap();
+        let all = lines(dir.path());
+        assert_eq!(all.len(), start + 5, "{all:?}");
+        let last: serde_json::Value = serde_json::from_str(all.last().unwrap()).unwrap();
+        assert_eq!(last["op"], "job");
+        assert_eq!(last["job"]["state"], "done");
+        // The progress went with the next change of its job.
+        assert_eq!(last["job"]["progress"]["done"], 1);
+        let again = Queue::open(dir.path()).unwrap();
+        assert_eq!(again.jobs(), q.jobs());
+        assert!(again.paused());
+        assert_eq!(again.torn_bytes(), 0);
+        assert!(!dir.path().join("queue.jsonl.tmp").exists());
+    }
+
+    #[test]
+    fn a_torn_last_record_is_cut_off_and_the_queue_goes_on() {
+        let dir = tempfile::tempdir().unwrap();
         let mut q = Queue::open(dir.path()).unwrap();
         q.submit(brake()).unwrap();
-        let before = fs::read_to_string(&path).unwrap();
-        // A reader that opened the file before a save reads the old queue whole:
-        // the save replaces the file, it never rewrites it in place.
-        let mut reader = File::open(&path).unwrap();
         q.submit(brake()).unwrap();
-        let mut seen = String::new();
-        reader.read_to_string(&mut seen).unwrap();
-        assert_eq!(seen, before);
-        let after: serde_json::Value =
-            serde_json::from_str(&fs::read_to_string(&path).unwrap()).unwrap();
-        assert_eq!(after["jobs"].as_array().unwrap().len(), 2);
-        assert!(!dir.path().join("queue.json.tmp").exists());
-
-        // A save that cannot write its temporary file fails and leaves the last
-        // complete queue in place (a folder squats the temporary name).
-        fs::create_dir(dir.path().join("queue.json.tmp")).unwrap();
-        let saved = fs::read_to_string(&path).unwrap();
-        assert!(q.submit(brake()).is_err());
-        assert_eq!(fs::read_to_string(&path).unwrap(), saved);
-        fs::remove_dir(dir.path().join("queue.json.tmp")).unwrap();
-
-        // A stale temporary file from a crash mid-write does not matter.
-        fs::write(dir.path().join("queue.json.tmp"), "{torn").unwrap();
+        q.start_next().unwrap();
+        drop(q);
+        let path = dir.path().join(QUEUE_LOG);
+        let whole = fs::read(&path).unwrap();
+        // A crash in the middle of appending job 2's start.
+        let mut f = OpenOptions::new().append(true).open(&path).unwrap();
+        f.write_all(br#"{"op":"job","job":{"id":2,"spec""#).unwrap();
+        drop(f);
+        let mut q = Queue::open(dir.path()).unwrap();
+        assert_eq!(q.torn_bytes(), 32);
+        assert_eq!(
+            fs::read(&path).unwrap(),
+            whole,
+            "cut back to the last record"
+        );
+        assert_eq!(q.running().unwrap().id, 1);
+        assert_eq!(q.get(2).unwrap().state, JobState::Queued);
+        // Appending goes on line-aligned and the next open is clean.
+        assert_eq!(q.submit(brake()).unwrap().id, 3);
         let q = Queue::open(dir.path()).unwrap();
-        assert_eq!(q.jobs().len(), 2);
+        assert_eq!(q.torn_bytes(), 0);
+        assert_eq!(q.jobs().len(), 3);
+    }
+
+    #[test]
+    fn a_whole_record_without_its_newline_was_not_acknowledged_and_is_cut() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut q = Queue::open(dir.path()).unwrap();
+        q.submit(brake()).unwrap();
+        q.submit(brake()).unwrap();
+        drop(q);
+        let path = dir.path().join(QUEUE_LOG);
+        let len = fs::metadata(&path).unwrap().len();
+        OpenOptions::new()
+            .write(true)
+            .open(&path)
+            .unwrap()
+            .set_len(len - 1)
+            .unwrap();
+        let q = Queue::open(dir.path()).unwrap();
+        assert!(q.torn_bytes() > 0);
+        assert_eq!(q.jobs().len(), 1);
+        assert_eq!(q.jobs()[0].id, 1);
+    }
+
+    #[test]
+    fn a_damaged_record_before_the_last_is_refused_with_its_line() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut q = Queue::open(dir.path()).unwrap();
+        q.submit(brake()).unwrap();
+        q.submit(brake()).unwrap();
+        drop(q);
+        let path = dir.path().join(QUEUE_LOG);
+        let text = fs::read_to_string(&path).unwrap();
+        fs::write(&path, text.replacen("\"id\":1", "\"id\":", 1)).unwrap();
+        let e = Queue::open(dir.path()).unwrap_err();
+        assert!(matches!(e, QueueError::Damaged { line: 3, .. }), "{e:?}");
+        assert!(e.to_string().contains("queue.jsonl:3"), "{e}");
+    }
+
+    #[test]
+    fn the_log_is_compacted_when_it_grows_and_keeps_every_job() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut q = Queue::open(dir.path()).unwrap();
+        q.submit(brake()).unwrap();
+        // Pausing back and forth: records that change nothing in the end.
+        for k in 0..COMPACT_AFTER {
+            q.set_paused(k % 2 == 0).unwrap();
+        }
+        let n = lines(dir.path()).len();
+        assert!(n <= COMPACT_AFTER, "compacted: {n} lines");
+        q.finish(1, JobState::Failed, Some("x".into()), None)
+            .unwrap();
+        let again = Queue::open(dir.path()).unwrap();
+        assert_eq!(again.jobs(), q.jobs());
+        assert_eq!(again.paused(), q.paused());
+        // A long queue is compacted only past twice its jobs.
+        for _ in 0..COMPACT_AFTER {
+            q.submit(brake()).unwrap();
+        }
+        let jobs = q.jobs().len();
+        assert!(lines(dir.path()).len() <= 2 * jobs + 2);
+        // A stale temporary file from a crash mid-compaction does not matter.
+        fs::write(dir.path().join("queue.jsonl.tmp"), "{torn").unwrap();
+        let mut again = Queue::open(dir.path()).unwrap();
+        assert_eq!(again.jobs(), q.jobs());
+        assert_eq!(again.submit(brake()).unwrap().id, jobs as u64 + 1);
+        // A compaction that cannot write leaves the log whole (a folder squats the
+        // temporary name).
+        fs::remove_file(dir.path().join("queue.jsonl.tmp")).unwrap();
+        fs::create_dir(dir.path().join("queue.jsonl.tmp")).unwrap();
+        let before = fs::read_to_string(dir.path().join(QUEUE_LOG)).unwrap();
+        assert!(again.compact().is_err());
+        assert_eq!(
+            fs::read_to_string(dir.path().join(QUEUE_LOG)).unwrap(),
+            before
+        );
+    }
+
+    #[test]
+    fn a_queue_stored_whole_by_an_earlier_version_is_carried_into_the_log() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut q = Queue::open(dir.path()).unwrap();
+        q.submit(brake()).unwrap();
+        q.submit(brake()).unwrap();
+        q.start_next().unwrap();
+        let jobs = q.jobs().to_vec();
+        drop(q);
+        fs::remove_file(dir.path().join(QUEUE_LOG)).unwrap();
+        let old = serde_json::json!({"next_id": 7, "paused": true, "jobs": jobs});
+        fs::write(dir.path().join(QUEUE_FILE), old.to_string()).unwrap();
+        let mut q = Queue::open(dir.path()).unwrap();
+        assert_eq!(q.jobs(), jobs.as_slice());
+        assert!(q.paused());
+        assert!(!dir.path().join(QUEUE_FILE).exists(), "carried over once");
+        assert_eq!(q.submit(brake()).unwrap().id, 7, "ids go on from next_id");
+        let q = Queue::open(dir.path()).unwrap();
+        assert_eq!(q.jobs().len(), 3);
+        assert_eq!(q.running().unwrap().id, 1);
     }
 
     #[test]

@@ -158,6 +158,14 @@ pub async fn run(
         &format!("the data folder {}", data_dir.display()),
     )?;
     let mut queue = Queue::open(&data_dir)?;
+    if queue.torn_bytes() > 0 {
+        eprintln!(
+            "hopbench daemon: warning: {} ended in a torn record ({} bytes, a crash while \
+             it was written, never acknowledged): cut off",
+            queue.path().display(),
+            queue.torn_bytes()
+        );
+    }
     // A stored job that fails its checks now (device limits are not known yet: the
     // host's checks) ends failed with the reason instead of being started.
     for id in
@@ -234,7 +242,8 @@ pub async fn run(
     for t in tasks {
         let _ = t.await;
     }
-    shared.with_queue(|q| q.save())?;
+    // The queue as it stands (running jobs' progress included), its log compacted.
+    shared.with_queue(|q| q.compact())?;
     let _ = std::fs::remove_file(&socket);
     Ok(())
 }

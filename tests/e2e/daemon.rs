@@ -381,9 +381,7 @@ fn a_campaign_through_the_daemon_gives_the_results_of_campaign_run() {
         "SIGTERM ends the daemon with status 0"
     );
     // The queue survived the stop.
-    let q: Value =
-        serde_json::from_str(&std::fs::read_to_string(dir.join("data/queue.json")).unwrap())
-            .unwrap();
+    let q = stored_queue(&dir);
     assert_eq!(q["jobs"][0]["state"], "done");
 }
 
@@ -449,12 +447,15 @@ fn a_daemon_killed_mid_campaign_resumes_it_after_a_restart() {
     drop(d);
     let before = journal_lines(&out);
     assert!(before.len() >= 2, "a header and at least one experiment");
-    let q: Value =
-        serde_json::from_str(&std::fs::read_to_string(dir.join("data/queue.json")).unwrap())
-            .unwrap();
+    let q = stored_queue(&dir);
     assert_eq!(q["jobs"][0]["state"], "running", "killed while running");
+    // As if the kill came in the middle of appending a record to the queue's log.
+    let log = dir.join("data/queue.jsonl");
+    let mut text = std::fs::read_to_string(&log).unwrap();
+    text.push_str(r#"{"op":"job","job":{"id":1,"sta"#);
+    std::fs::write(&log, text).unwrap();
 
-    let d = Daemon::start(&dir, link.to_str().unwrap());
+    let mut d = Daemon::start(&dir, link.to_str().unwrap());
     let job = d.wait_job(id, "ended", |j| {
         j["state"] != "running" && j["state"] != "queued"
     });
@@ -464,7 +465,15 @@ fn a_daemon_killed_mid_campaign_resumes_it_after_a_restart() {
     // Nothing finished before the kill was flown again or lost.
     assert_eq!(&after[..before.len()], &before[..]);
     assert_eq!(ids(&journal(&out)), ids(&direct_quick(&dir)));
+    let mut err = d.child.stderr.take().unwrap();
     assert!(d.terminate().success());
+    let mut warned = String::new();
+    std::io::Read::read_to_string(&mut err, &mut warned).unwrap();
+    assert!(
+        warned.contains("queue.jsonl ended in a torn record (30 bytes"),
+        "{warned}"
+    );
+    assert_eq!(stored_queue(&dir)["jobs"][0]["state"], "done");
 }
 
 #[test]
@@ -495,9 +504,7 @@ fn a_daemon_killed_mid_traverse_resumes_it_in_the_same_folder() {
     drop(d);
     let before = journal_lines(&out);
     let first = std::fs::read(out.join("hop01.mcap")).unwrap();
-    let q: Value =
-        serde_json::from_str(&std::fs::read_to_string(dir.join("data/queue.json")).unwrap())
-            .unwrap();
+    let q = stored_queue(&dir);
     assert_eq!(q["jobs"][0]["state"], "running", "killed while running");
 
     let d = Daemon::start(&dir, link.to_str().unwrap());
@@ -832,4 +839,18 @@ fn jobs_are_checked_at_submission_and_a_stored_one_failing_them_fails_at_start_u
         crate::model::with_closed_stdout(hopbench().args(["status", "--socket"]).arg(&d.socket));
     assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
     assert!(stderr(&o).is_empty(), "{}", stderr(&o));
+}
+
+/// The queue as its log in the data folder stores it: `{"jobs": [...]}`, each job as
+/// its latest record says, in id order.
+fn stored_queue(dir: &std::path::Path) -> Value {
+    let text = std::fs::read_to_string(dir.join("data/queue.jsonl")).unwrap();
+    let mut jobs = std::collections::BTreeMap::new();
+    for line in text.lines() {
+        let r: Value = serde_json::from_str(line).unwrap();
+        if r["op"] == "job" {
+            jobs.insert(r["job"]["id"].as_u64().unwrap(), r["job"].clone());
+        }
+    }
+    serde_json::json!({ "jobs": jobs.into_values().collect::<Vec<_>>() })
 }
