@@ -403,55 +403,114 @@ impl KeptReplays {
         file.write_all(&bytes)
     }
 
-    /// Every replay kept, by path, for [`score_paths_known`]. Empty when any could
-    /// not be kept or the temporary file cannot be read back: every file is then
-    /// read again.
-    pub fn into_known(self) -> std::collections::HashMap<PathBuf, Scored> {
+    /// Every replay kept, by path, for [`score_paths_known`]: an index of the
+    /// temporary file (each path and where its replay is), each replay read back only
+    /// when the closing report asks for it. Empty when any could not be kept or the
+    /// temporary file cannot be read back: every file is then read again.
+    pub fn into_known(self) -> KnownReplays {
         if self.broken {
-            return Default::default();
+            return KnownReplays::default();
         }
         let Some(file) = self.file else {
-            return Default::default();
+            return KnownReplays::default();
         };
-        Self::read_back(file, self.kept).unwrap_or_default()
+        Self::index(file, self.kept).unwrap_or_default()
     }
 
-    fn read_back(
+    fn index(
         file: std::io::BufWriter<std::fs::File>,
         kept: usize,
-    ) -> std::io::Result<std::collections::HashMap<PathBuf, Scored>> {
+    ) -> std::io::Result<KnownReplays> {
         use std::io::{Read, Seek};
         let mut file = file.into_inner().map_err(|e| e.into_error())?;
         file.rewind()?;
-        let mut file = std::io::BufReader::new(file);
-        let mut known = std::collections::HashMap::with_capacity(kept);
+        let mut reader = std::io::BufReader::new(&file);
+        let mut index = std::collections::HashMap::with_capacity(kept);
         let mut buf = Vec::new();
+        let mut offset = 0u64;
         for _ in 0..kept {
             let mut len = [0u8; 4];
-            file.read_exact(&mut len)?;
-            buf.resize(u32::from_le_bytes(len) as usize, 0);
-            file.read_exact(&mut buf)?;
-            let (path, scored): (PathBuf, Scored) =
-                postcard::from_bytes(&buf).map_err(std::io::Error::other)?;
-            known.insert(path, scored);
+            reader.read_exact(&mut len)?;
+            let len = u32::from_le_bytes(len);
+            buf.resize(len as usize, 0);
+            reader.read_exact(&mut buf)?;
+            // The path comes first: the replay itself is not decoded here.
+            let (path, _): (PathBuf, _) =
+                postcard::take_from_bytes(&buf).map_err(std::io::Error::other)?;
+            index.insert(path, (offset + 4, len));
+            offset += 4 + u64::from(len);
         }
-        Ok(known)
+        drop(reader);
+        Ok(KnownReplays {
+            index,
+            file: Some(file),
+            memory: Default::default(),
+        })
+    }
+}
+
+/// Replays known for [`score_paths_known`], by path: those a [`KeptReplays`] kept in
+/// its temporary file (read back one at a time, when asked for), or a map of them in
+/// memory.
+#[derive(Debug, Default)]
+pub struct KnownReplays {
+    /// Where each kept replay is in `file`: offset and length.
+    index: std::collections::HashMap<PathBuf, (u64, u32)>,
+    file: Option<std::fs::File>,
+    memory: std::collections::HashMap<PathBuf, Scored>,
+}
+
+impl KnownReplays {
+    /// Replays known.
+    pub fn len(&self) -> usize {
+        self.index.len() + self.memory.len()
+    }
+
+    /// Whether none is known.
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    /// The replay known for `path`, if any (`None` as well when it cannot be read
+    /// back: the file is then read again).
+    pub fn get(&self, path: &Path) -> Option<Scored> {
+        if let Some(s) = self.memory.get(path) {
+            return Some(s.clone());
+        }
+        use std::os::unix::fs::FileExt;
+        let &(offset, len) = self.index.get(path)?;
+        let mut buf = vec![0u8; len as usize];
+        self.file.as_ref()?.read_exact_at(&mut buf, offset).ok()?;
+        let (_, scored): (PathBuf, Scored) = postcard::from_bytes(&buf).ok()?;
+        Some(scored)
+    }
+}
+
+impl From<std::collections::HashMap<PathBuf, Scored>> for KnownReplays {
+    fn from(memory: std::collections::HashMap<PathBuf, Scored>) -> Self {
+        KnownReplays {
+            memory,
+            ..KnownReplays::default()
+        }
     }
 }
 
 /// [`score_paths`] that takes each file's replay from `known` (by path) when the file
 /// is unchanged since (same size and modification time), and reads every other file:
 /// a campaign scores each recording as it is flown and its closing report is then
-/// the same as a fresh replay of the folder without reading every file twice.
+/// the same as a fresh replay of the folder without reading every file twice. Each
+/// known replay is read back by the worker that needs it, so they are never all in
+/// memory besides the report.
 ///
 /// Errors: as [`score_paths`].
 pub fn score_paths_known(
     paths: &[PathBuf],
     options: &ReplayOptions,
-    mut known: std::collections::HashMap<PathBuf, Scored>,
+    known: impl Into<KnownReplays>,
 ) -> Result<Report, ReplayError> {
+    let known = known.into();
     score_paths_with(paths, options, |path| {
-        let k = known.remove(path)?;
+        let k = known.get(path)?;
         (k.stamp.is_some() && k.stamp == stamp_of(path)).then_some(k.result)
     })
 }
@@ -471,7 +530,7 @@ pub fn score_paths(paths: &[PathBuf], options: &ReplayOptions) -> Result<Report,
 fn score_paths_with(
     paths: &[PathBuf],
     options: &ReplayOptions,
-    mut known: impl FnMut(&Path) -> Option<FileResult>,
+    known: impl Fn(&Path) -> Option<FileResult> + Sync,
 ) -> Result<Report, ReplayError> {
     if !(0.0..1.0).contains(&options.tolerance) || options.tolerance == 0.0 {
         return Err(ReplayError::BadTolerance(options.tolerance));
@@ -482,12 +541,10 @@ fn score_paths_with(
         builder = builder.num_threads(n);
     }
     let pool = builder.build().map_err(ReplayError::Pool)?;
-    let kept: Vec<Option<FileResult>> = files.iter().map(|f| known(f)).collect();
     let results: Vec<Result<FileResult, ReplayError>> = pool.install(|| {
         files
             .par_iter()
-            .zip(kept.into_par_iter())
-            .map(|(f, kept)| match kept {
+            .map(|f| match known(f) {
                 Some(r) => Ok(r),
                 None => score_file(f, options),
             })

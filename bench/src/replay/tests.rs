@@ -569,8 +569,9 @@ fn kept_replays_read_back_exactly_and_a_replay_that_cannot_be_kept_drops_them_al
     assert_eq!(kept.len(), 2);
     let known = kept.into_known();
     assert_eq!(known.len(), 2);
-    assert_eq!(known[&a], scored_a);
-    assert_eq!(known[&b], scored_b);
+    assert_eq!(known.get(&a).unwrap(), scored_a);
+    assert_eq!(known.get(&b).unwrap(), scored_b);
+    assert_eq!(known.get(&dir.path().join("c.mcap")), None);
     // Nothing kept: nothing known, and every file is read.
     assert!(KeptReplays::new().into_known().is_empty());
 
