@@ -336,6 +336,49 @@ struct ChunkBuffer {
     buf: Vec<u8>,
 }
 
+/// Largest chunk buffer a thread keeps for its next file: bigger ones (a file with
+/// unusually large chunks) are freed with the file.
+const KEPT_CHUNK_BUFFER: usize = 8 << 20;
+
+thread_local! {
+    /// Each thread's chunk buffer between files, so that a replay reading file after
+    /// file on a worker thread grows it once, not once per file.
+    static CHUNK_BUFFER: std::cell::RefCell<ChunkBuffer> = Default::default();
+}
+
+/// The thread's chunk buffer, lent to one walk and given back when it ends.
+struct ReusedChunkBuffer(ChunkBuffer);
+
+impl ReusedChunkBuffer {
+    fn take() -> Self {
+        ReusedChunkBuffer(CHUNK_BUFFER.with(|b| std::mem::take(&mut *b.borrow_mut())))
+    }
+}
+
+impl std::ops::Deref for ReusedChunkBuffer {
+    type Target = ChunkBuffer;
+    fn deref(&self) -> &ChunkBuffer {
+        &self.0
+    }
+}
+
+impl std::ops::DerefMut for ReusedChunkBuffer {
+    fn deref_mut(&mut self) -> &mut ChunkBuffer {
+        &mut self.0
+    }
+}
+
+impl Drop for ReusedChunkBuffer {
+    fn drop(&mut self) {
+        let mut buf = std::mem::take(&mut self.0);
+        if buf.buf.capacity() <= KEPT_CHUNK_BUFFER {
+            buf.buf.clear();
+            // Ignored when the thread is ending: the buffer is then freed.
+            let _ = CHUNK_BUFFER.try_with(|b| *b.borrow_mut() = buf);
+        }
+    }
+}
+
 /// A chunk that did not check out: why, and its records when they are still
 /// well-formed (a CRC mismatch), so that its messages can be counted.
 struct ChunkFault<'a> {
@@ -621,7 +664,7 @@ fn walk_messages(
     let mut reader =
         LinearReader::new_with_options(reader_options(file_bytes).with_emit_chunks(true));
     let mut channels = Channels::default();
-    let mut chunk = ChunkBuffer::default();
+    let mut chunk = ReusedChunkBuffer::take();
     // The magic was consumed by the check; `offset` is where the next record starts.
     let mut offset = MCAP_MAGIC.len() as u64;
     let truncated = |error: String, last_good: u64| Truncation {

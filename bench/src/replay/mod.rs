@@ -5,11 +5,11 @@
 //! ([`closed_form`], the paper's method) or the leverage phase integrated over the
 //! measured response ([`leverage`]) turns it into a landing, scored against the
 //! experiment's target ([`score`]) and summarised ([`report`]). Files are read
-//! streaming ([`reader`]) and in parallel, one file per worker, so memory stays
-//! bounded whatever the campaign's size.
+//! streaming ([`reader`]) and in parallel, each worker taking the next file (largest
+//! first) when it is done with one, so memory stays bounded whatever the campaign's
+//! size and the workers finish together.
 use std::path::{Path, PathBuf};
 
-use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use hopbench_model::params::Params;
@@ -541,14 +541,9 @@ fn score_paths_with(
         builder = builder.num_threads(n);
     }
     let pool = builder.build().map_err(ReplayError::Pool)?;
-    let results: Vec<Result<FileResult, ReplayError>> = pool.install(|| {
-        files
-            .par_iter()
-            .map(|f| match known(f) {
-                Some(r) => Ok(r),
-                None => score_file(f, options),
-            })
-            .collect()
+    let results = score_in_pool(&pool, &files, |f| match known(f) {
+        Some(r) => Ok(r),
+        None => score_file(f, options),
     });
     let mut read = Vec::with_capacity(results.len());
     let mut unreadable = Vec::new();
@@ -564,6 +559,46 @@ fn score_paths_with(
     let mut report = Report::new(read, options);
     report.unreadable = unreadable;
     Ok(report)
+}
+
+/// Runs `score` on every file on the pool's threads and returns the results in the
+/// order of `files`. The work is handed out one file at a time, largest first, from
+/// one shared counter: a thread that finishes takes the next file, so the threads
+/// end within about one file of each other (the smallest ones come last) whatever
+/// the files' sizes, and no thread waits on a batch of files another one holds.
+fn score_in_pool(
+    pool: &rayon::ThreadPool,
+    files: &[PathBuf],
+    score: impl Fn(&Path) -> Result<FileResult, ReplayError> + Sync,
+) -> Vec<Result<FileResult, ReplayError>> {
+    use std::sync::atomic::{AtomicUsize, Ordering};
+    let mut order: Vec<(u64, usize)> = files
+        .iter()
+        .enumerate()
+        .map(|(i, f)| (std::fs::metadata(f).map_or(0, |m| m.len()), i))
+        .collect();
+    order.sort_by_key(|&(bytes, i)| (std::cmp::Reverse(bytes), i));
+    let next = AtomicUsize::new(0);
+    let done = pool.broadcast(|_| {
+        let mut mine = Vec::new();
+        loop {
+            let k = next.fetch_add(1, Ordering::Relaxed);
+            let Some(&(_, i)) = order.get(k) else {
+                break;
+            };
+            mine.push((i, score(&files[i])));
+        }
+        mine
+    });
+    let mut results: Vec<Option<Result<FileResult, ReplayError>>> =
+        (0..files.len()).map(|_| None).collect();
+    for (i, r) in done.into_iter().flatten() {
+        results[i] = Some(r);
+    }
+    results
+        .into_iter()
+        .map(|r| r.expect("every file is taken once"))
+        .collect()
 }
 
 /// Measures, models and scores one experiment.

@@ -585,3 +585,46 @@ fn kept_replays_read_back_exactly_and_a_replay_that_cannot_be_kept_drops_them_al
     assert_eq!(kept.len(), 1);
     assert!(kept.into_known().is_empty());
 }
+
+#[test]
+fn files_handed_out_largest_first_are_reported_in_path_order_on_any_thread_count() {
+    let dir = tempfile::tempdir().unwrap();
+    // Sizes that do not follow the names: the largest file is in the middle.
+    for (name, n) in [("a.mcap", 1), ("b.mcap", 4), ("c.mcap", 2), ("d.mcap", 6)] {
+        let exps: Vec<SyntheticExperiment> = (0..n)
+            .map(|k| SyntheticExperiment::new(&format!("{name}-{k}"), 10.0, 30.0, 200.0, 0.5))
+            .collect();
+        let path = dir.path().join(name);
+        // Small chunks for the small files, 1 MiB ones for the others: each thread's
+        // chunk buffer, kept from file to file, serves both.
+        let chunk = if n < 3 { 16 * 1024 } else { 1 << 20 };
+        write_recording(&path, &exps, chunk).unwrap();
+    }
+    let with = |threads| {
+        let o = ReplayOptions {
+            threads: Some(threads),
+            ..ReplayOptions::default()
+        };
+        score_paths(&[dir.path().to_path_buf()], &o).unwrap()
+    };
+    let one = with(1);
+    let ids: Vec<&str> = one.experiments.iter().map(|e| e.id.as_str()).collect();
+    let mut sorted = ids.clone();
+    sorted.sort();
+    assert_eq!(ids, sorted, "path order, then file order");
+    assert_eq!(ids.len(), 13);
+    for threads in [2, 3, 8] {
+        let r = with(threads);
+        assert_eq!(r, one, "{threads} threads");
+        assert_eq!(r.render_table(), one.render_table());
+    }
+    // Each file read alone on a fresh thread gives what the shared pass gave.
+    for f in &one.files {
+        let path = f.stats.path.clone();
+        let alone =
+            std::thread::spawn(move || score_file(&path, &ReplayOptions::default()).unwrap().stats)
+                .join()
+                .unwrap();
+        assert_eq!(&alone, &f.stats);
+    }
+}
