@@ -91,9 +91,11 @@ fn key(slope: f64, target: f64) -> (i64, i64) {
 impl Report {
     /// Builds the report from per-file results.
     pub fn new(mut files: Vec<FileResult>, options: &ReplayOptions) -> Report {
-        let mut experiments = Vec::new();
+        // Sized once, and each file's own list freed as it is moved: a long
+        // campaign's report holds its experiments once, without a doubling's slack.
+        let mut experiments = Vec::with_capacity(files.iter().map(|f| f.experiments.len()).sum());
         for f in &mut files {
-            experiments.append(&mut f.experiments);
+            experiments.append(&mut std::mem::take(&mut f.experiments));
         }
         let summary = summarize(&experiments);
         Report {

@@ -613,6 +613,10 @@ fn files_handed_out_largest_first_are_reported_in_path_order_on_any_thread_count
     sorted.sort();
     assert_eq!(ids, sorted, "path order, then file order");
     assert_eq!(ids.len(), 13);
+    // The report holds each experiment once, without slack: the files' own lists
+    // were freed as they were moved.
+    assert_eq!(one.experiments.capacity(), 13);
+    assert!(one.files.iter().all(|f| f.experiments.capacity() == 0));
     for threads in [2, 3, 8] {
         let r = with(threads);
         assert_eq!(r, one, "{threads} threads");
