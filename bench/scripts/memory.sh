@@ -4,8 +4,11 @@
 #
 # Usage: bench/scripts/memory.sh [--baseline BIN] [EXPERIMENTS] [QUEUED_JOBS]
 #   --baseline BIN  a `hopbench` binary to compare with (or HOPBENCH_BASELINE=BIN)
+#   MEMORY_PARTS    (environment) which parts to run, of "campaign daemon queued"
 #   EXPERIMENTS     repetitions of the one-point campaign (default 10000)
-#   QUEUED_JOBS     brake jobs queued (paused) for the per-job figure (default 2000)
+#   QUEUED_JOBS     brake jobs queued (paused) on a fresh daemon for the per-job
+#                   figure (default 2000): a daemon that ran the campaign first reuses
+#                   the memory its closing report freed
 # The campaign is one grid point (slope 0, 5 m) repeated EXPERIMENTS times with a
 # 20 ms hold: short brakes, so the run is about the per-experiment bookkeeping. RSS is
 # sampled from /proc/PID/status every 0.2 s; each line gives RSS after each tenth of
@@ -118,7 +121,20 @@ daemon() {
     done
     kill "$sampler" 2>/dev/null || true
     summarize "daemon $name" "$dir/rss"
-    # Memory per queued job: the queue paused, QUEUED_JOBS brakes submitted.
+    kill -TERM "$pid"
+    wait "$pid" || true
+    rm -rf "$dir"
+}
+
+queued() { # queued NAME BIN: RSS per job queued on a fresh daemon, its queue paused
+    local name=$1 b=$2 dir="$work/$1-queued"
+    mkdir -p "$dir"
+    "$b" daemon --device mock --data "$dir/data" --socket "$dir/sock" >"$dir/log" 2>&1 &
+    local pid=$!
+    pids+=("$pid")
+    local i
+    for ((i = 0; i < 200; i++)); do [[ -S $dir/sock ]] && break; sleep 0.05; done
+    sleep 1
     api "$dir/sock" '{"op":"pause"}' >/dev/null
     local before after
     before=$(awk '/^VmRSS/ {print $2}' "/proc/$pid/status")
@@ -133,14 +149,14 @@ for _ in range(int(sys.argv[2])):
     assert b"submitted" in f.readline()
 PY
     after=$(awk '/^VmRSS/ {print $2}' "/proc/$pid/status")
-    python3 -c "import sys; b, a, n = map(int, sys.argv[1:4]); print(f'daemon $name: {n} queued jobs: RSS {b/1024:.1f} -> {a/1024:.1f} MiB, {(a-b)*1024/n:.0f} bytes per queued job')" "$before" "$after" "$queued"
+    python3 -c "import sys; b, a, n = map(int, sys.argv[1:4]); print(f'daemon $name: {n} queued jobs on a fresh daemon: RSS {b/1024:.1f} -> {a/1024:.1f} MiB, {(a-b)*1024/n:.0f} bytes per queued job')" "$before" "$after" "$queued"
     kill -TERM "$pid"
     wait "$pid" || true
     rm -rf "$dir"
 }
 
 echo "machine: $(nproc) cores, load average $(cut -d' ' -f1-3 /proc/loadavg)"
-campaign new "$bin"
-if [[ -n $baseline ]]; then campaign baseline "$baseline"; fi
-daemon new "$bin"
-if [[ -n $baseline ]]; then daemon baseline "$baseline"; fi
+for part in ${MEMORY_PARTS:-campaign daemon queued}; do
+    "$part" new "$bin"
+    if [[ -n $baseline ]]; then "$part" baseline "$baseline"; fi
+done
