@@ -58,9 +58,8 @@ verdict() { # name status detail
 
 echo "== board binary's static RAM (firmware/mkr1000)"
 BOARD=../mkr1000/target/thumbv6m-none-eabi/release/hopbench-mkr1000
-if [ ! -f "$BOARD" ]; then
-    (cd ../mkr1000 && cargo build --release -q) || fail "the board binary does not build"
-fi
+# Built every time (a no-op when it is up to date), so the figure is never a stale build's.
+(cd ../mkr1000 && cargo build --release -q) || fail "the board binary does not build"
 set -- $("$SIZE" -B "$BOARD" | tail -n 1)
 BOARD_STATIC=$(($2 + $3))
 echo "hopbench-mkr1000: data + bss $BOARD_STATIC B"
