@@ -747,10 +747,9 @@ mod tests {
         }
     }
 
-    /// The gains of the integral design as it placed its poles before: the third
-    /// pole at the pair's real part (the electrical pole pulled in to -40/s), G of
-    /// dC21. Kept to show what the electrical-pole rule changed.
-    fn pulled_in_third_pole() -> ControllerSpec {
+    /// The paper's parameters and their motor discretized at the bench's period, as
+    /// the designs of these tests take them.
+    fn paper_design_plant() -> (Params, DesignPlant) {
         let params = Params::default_paper();
         let motor = MotorModel::new(params.motor);
         let d = motor.discretize(params.bench.sample_time_s).unwrap();
@@ -760,6 +759,20 @@ mod tests {
             ts: params.bench.sample_time_s,
             continuous: None,
         };
+        (params, plant)
+    }
+
+    /// The design targets the integral kind is flown with: 0.1 s, 0 %.
+    const PAPER_TARGETS: PoleSpec = PoleSpec::Response {
+        settling_s: 0.1,
+        overshoot_pct: 0.0,
+    };
+
+    /// The gains of the integral design as it placed its poles before: the third
+    /// pole at the pair's real part (the electrical pole pulled in to -40/s), G of
+    /// dC21. Kept to show what the electrical-pole rule changed.
+    fn pulled_in_third_pole() -> ControllerSpec {
+        let (_, plant) = paper_design_plant();
         let s = poles_from_response(0.1, 0.0).unwrap();
         let z = s.map(|p| (p * plant.ts).exp());
         let (phi_a, gamma_a) = augmented(&plant);
@@ -871,19 +884,8 @@ mod tests {
     /// The design's own steady lag behind a ramp of `rate` rad/s^2 (speed minus
     /// reference), from its discrete linear loop.
     fn designed_ramp_lag(rate: f64) -> f64 {
-        let params = Params::default_paper();
-        let motor = MotorModel::new(params.motor);
-        let d = motor.discretize(params.bench.sample_time_s).unwrap();
-        let plant = DesignPlant {
-            phi: d.phi,
-            gamma: d.gamma,
-            ts: params.bench.sample_time_s,
-            continuous: None,
-        };
-        let poles = PoleSpec::Response {
-            settling_s: 0.1,
-            overshoot_pct: 0.0,
-        };
+        let (_, plant) = paper_design_plant();
+        let poles = PAPER_TARGETS;
         let sim = SimSpec {
             step_rad_s: 1.0,
             supply_v: 24.0,
@@ -932,19 +934,8 @@ mod tests {
 
     #[test]
     fn a_step_into_the_voltage_limit_recovers_without_overshoot_beyond_the_design() {
-        let params = Params::default_paper();
-        let motor = MotorModel::new(params.motor);
-        let d = motor.discretize(params.bench.sample_time_s).unwrap();
-        let plant = DesignPlant {
-            phi: d.phi,
-            gamma: d.gamma,
-            ts: params.bench.sample_time_s,
-            continuous: None,
-        };
-        let poles = PoleSpec::Response {
-            settling_s: 0.1,
-            overshoot_pct: 0.0,
-        };
+        let (params, plant) = paper_design_plant();
+        let poles = PAPER_TARGETS;
         let sim = SimSpec {
             step_rad_s: 50.0,
             supply_v: params.bench.supply_voltage_v,

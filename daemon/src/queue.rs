@@ -260,19 +260,7 @@ impl Queue {
             }
             (n, 0)
         };
-        let log = OpenOptions::new()
-            .write(true)
-            .open(&path)
-            .map_err(io(&path))?;
-        if torn_bytes > 0 {
-            let len = log.metadata().map_err(io(&path))?.len();
-            log.set_len(len - torn_bytes as u64).map_err(io(&path))?;
-            log.sync_all().map_err(io(&path))?;
-        }
-        drop(log);
-        let log = OpenOptions::new()
-            .append(true)
-            .open(&path)
+        let log = hopbench_bench::campaign::journal::open_append_cutting(&path, torn_bytes as u64)
             .map_err(io(&path))?;
         Ok(Self {
             path,

@@ -222,6 +222,19 @@ impl JournalContents {
     }
 }
 
+/// Opens a line log for appending after cutting its last `torn_bytes` (a record a
+/// crash left unterminated) and syncing the cut, so that the next record starts on a
+/// line of its own. Shared by the campaign journal and the daemon's queue log.
+pub fn open_append_cutting(path: &Path, torn_bytes: u64) -> std::io::Result<File> {
+    if torn_bytes > 0 {
+        let file = OpenOptions::new().write(true).open(path)?;
+        let len = file.metadata()?.len();
+        file.set_len(len - torn_bytes)?;
+        file.sync_all()?;
+    }
+    OpenOptions::new().append(true).open(path)
+}
+
 fn io(path: &Path) -> impl FnOnce(std::io::Error) -> JournalError + '_ {
     move |source| JournalError::Io {
         path: path.to_path_buf(),
@@ -282,20 +295,7 @@ impl Journal {
             return Err(JournalError::Missing(dir.to_path_buf()));
         }
         let (header, torn_bytes) = Self::read_with(&path, visit)?;
-        let file = OpenOptions::new()
-            .write(true)
-            .open(&path)
-            .map_err(io(&path))?;
-        if torn_bytes > 0 {
-            let len = file.metadata().map_err(io(&path))?.len();
-            file.set_len(len - torn_bytes as u64).map_err(io(&path))?;
-            file.sync_all().map_err(io(&path))?;
-        }
-        drop(file);
-        let file = OpenOptions::new()
-            .append(true)
-            .open(&path)
-            .map_err(io(&path))?;
+        let file = open_append_cutting(&path, torn_bytes as u64).map_err(io(&path))?;
         Ok((Journal { path, file }, header, torn_bytes))
     }
 
