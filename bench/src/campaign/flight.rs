@@ -238,6 +238,21 @@ impl Flyer {
         path: &Path,
         shutdown: &CancellationToken,
     ) -> Result<ExperimentOutcome, FlightError> {
+        let (outcome, recorder) = self.fly_unfinished(spec, mock_seed, path, shutdown).await?;
+        recorder.finish()?;
+        Ok(outcome)
+    }
+
+    /// [`Flyer::fly`] that hands back the recording unfinished: every message is
+    /// written, and [`Recorder::finish`] (the file's sync and rename) is the caller's,
+    /// so that a campaign can sync one recording while the device flies the next.
+    pub async fn fly_unfinished(
+        &mut self,
+        spec: &ExperimentSpec,
+        mock_seed: u64,
+        path: &Path,
+        shutdown: &CancellationToken,
+    ) -> Result<(ExperimentOutcome, Recorder), FlightError> {
         let watch = self.target.watch.clone();
         if self.session.is_some() && !self.target.is_mock() {
             return self.fly_kept(spec, path, shutdown).await;
@@ -296,7 +311,7 @@ impl Flyer {
         spec: &ExperimentSpec,
         path: &Path,
         shutdown: &CancellationToken,
-    ) -> Result<ExperimentOutcome, FlightError> {
+    ) -> Result<(ExperimentOutcome, Recorder), FlightError> {
         let session = self.session.as_mut().expect("connected before");
         let result = record(session, &self.params, spec, path, shutdown).await;
         if session.closed().is_some() {
@@ -313,15 +328,14 @@ async fn record(
     spec: &ExperimentSpec,
     path: &Path,
     shutdown: &CancellationToken,
-) -> Result<ExperimentOutcome, FlightError> {
+) -> Result<(ExperimentOutcome, Recorder), FlightError> {
     let info = RecordingInfo {
         run: session.run_metadata(),
         robot_toml: params.to_toml_string(),
     };
     let mut recorder = Recorder::create(path, &info)?;
     let outcome = run_experiment(session, spec, &mut recorder, shutdown).await?;
-    recorder.finish()?;
-    Ok(outcome)
+    Ok((outcome, recorder))
 }
 
 #[cfg(test)]

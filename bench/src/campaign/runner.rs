@@ -36,9 +36,10 @@ use super::progress::{Progress, Step};
 use super::run_folder::{self, RunFolderError, RunInputs, StoredInput};
 use super::schedule::{next_round, recording_name, Task};
 use super::tally::{retried_and_still_invalid, PlanIndex, Tally};
-use crate::experiment::ExperimentSpec;
+use crate::experiment::{ExperimentOutcome, ExperimentSpec};
 use crate::replay::{self, ModelChoice, ReplayOptions, Report, Verdict};
 use hopbench_model::params::{Params, ParamsError};
+use hopbench_recording::writer::Recorder;
 use hopbench_recording::Outcome;
 use hopbench_sim::FaultConfig;
 
@@ -452,7 +453,42 @@ pub fn attempt_verdict(v: Verdict) -> AttemptVerdict {
 }
 
 /// Flies one attempt and scores its recording.
-async fn fly(ctx: &Ctx<'_>, task: Task, flyer: &mut Flyer) -> WorkerReport {
+/// An attempt flown whose recording is not finished yet: [`settle`] finishes it.
+struct Landed {
+    task: Task,
+    outcome: ExperimentOutcome,
+    recorder: Recorder,
+}
+
+/// Flies one attempt; its recording is left for [`settle`] (its sync waits on the
+/// disk while the device can fly the next attempt).
+async fn fly(ctx: &Ctx<'_>, task: Task, flyer: &mut Flyer) -> Result<Landed, WorkerReport> {
+    let prepared = ctx.prepared;
+    let e = &prepared.plan.experiments[task.experiment];
+    let path = ctx.out.join(recording_name(&e.id, task.attempt));
+    let spec = experiment_spec(&prepared.campaign, e);
+    let seed = device_seed(prepared.campaign.seed, &e.id, task.attempt);
+    match flyer.fly_unfinished(&spec, seed, &path, ctx.shutdown).await {
+        Ok((outcome, recorder)) => Ok(Landed {
+            task,
+            outcome,
+            recorder,
+        }),
+        Err(err) => Err(WorkerReport::Failed {
+            id: e.id.clone(),
+            source: err.into(),
+        }),
+    }
+}
+
+/// Finishes a flown attempt's recording (sync, rename), scores it and makes its
+/// journal entry: what the worker reports.
+fn settle(ctx: &Ctx<'_>, landed: Landed) -> WorkerReport {
+    let Landed {
+        task,
+        outcome,
+        recorder,
+    } = landed;
     let prepared = ctx.prepared;
     let e = &prepared.plan.experiments[task.experiment];
     let failed = |source: AttemptError| WorkerReport::Failed {
@@ -461,12 +497,9 @@ async fn fly(ctx: &Ctx<'_>, task: Task, flyer: &mut Flyer) -> WorkerReport {
     };
     let name = recording_name(&e.id, task.attempt);
     let path = ctx.out.join(&name);
-    let spec = experiment_spec(&prepared.campaign, e);
-    let seed = device_seed(prepared.campaign.seed, &e.id, task.attempt);
-    let outcome = match flyer.fly(&spec, seed, &path, ctx.shutdown).await {
-        Ok(o) => o,
-        Err(err) => return failed(err.into()),
-    };
+    if let Err(err) = recorder.finish() {
+        return failed(FlightError::from(err).into());
+    }
     if ctx.shutdown.is_cancelled() && outcome.outcome == Outcome::Aborted {
         return WorkerReport::Interrupted;
     }
@@ -553,20 +586,44 @@ fn worker(
             return;
         }
     };
-    rt.block_on(async {
-        loop {
-            if stop.is_cancelled() || ctx.shutdown.is_cancelled() {
-                break;
+    // The attempt flown last is settled (its recording synced, scored, hashed) on a
+    // thread of its own while the device flies the next one; at most one waits.
+    std::thread::scope(|scope| {
+        let (landed_tx, landed_rx) = mpsc::sync_channel::<Landed>(1);
+        let reports = tx.clone();
+        scope.spawn(move || {
+            for landed in landed_rx {
+                let r = settle(ctx, landed);
+                if matches!(r, WorkerReport::Failed { .. }) {
+                    stop.cancel();
+                }
+                if reports.send(r).is_err() {
+                    break;
+                }
             }
-            let Some(task) = queue.lock().expect("queue lock").pop_front() else {
-                break;
-            };
-            let r = fly(ctx, task, &mut flyer).await;
-            let fatal = matches!(r, WorkerReport::Failed { .. });
-            if tx.send(r).is_err() || fatal {
-                break;
+        });
+        rt.block_on(async {
+            loop {
+                if stop.is_cancelled() || ctx.shutdown.is_cancelled() {
+                    break;
+                }
+                let Some(task) = queue.lock().expect("queue lock").pop_front() else {
+                    break;
+                };
+                match fly(ctx, task, &mut flyer).await {
+                    Ok(landed) => {
+                        if landed_tx.send(landed).is_err() {
+                            break;
+                        }
+                    }
+                    Err(failed) => {
+                        let _ = tx.send(failed);
+                        break;
+                    }
+                }
             }
-        }
+        });
+        drop(landed_tx);
     });
 }
 
