@@ -19,13 +19,14 @@
 //! restarted daemon runs it first, resuming it through its campaign journal.
 
 use std::fs::{self, File, OpenOptions};
-use std::io::{BufRead, BufReader, BufWriter, Write};
+use std::io::{BufWriter, Write};
 use std::path::{Path, PathBuf};
 use std::time::{SystemTime, UNIX_EPOCH};
 
 use serde::{Deserialize, Serialize};
 
 use super::api::{JobInfo, JobSpec, JobState, Progress};
+use hopbench_bench::campaign::line_log::read_lines;
 
 /// File name of the queue's log inside the data folder.
 pub const QUEUE_LOG: &str = "queue.jsonl";
@@ -132,37 +133,31 @@ fn io(path: &Path) -> impl FnOnce(std::io::Error) -> QueueError {
 /// Reads the log at `path` into `stored`: returns the records read and the bytes of
 /// a torn last line (0 if none).
 fn read_log(path: &Path, stored: &mut Stored) -> Result<(usize, usize), QueueError> {
-    let mut reader = BufReader::new(File::open(path).map_err(io(path))?);
-    let (mut records, mut torn, mut line_no) = (0, 0, 0);
-    let mut buf = Vec::new();
-    loop {
-        buf.clear();
-        let n = reader.read_until(b'\n', &mut buf).map_err(io(path))?;
-        if n == 0 {
-            break;
-        }
-        line_no += 1;
-        let complete = buf.last() == Some(&b'\n');
-        let last = !complete || reader.fill_buf().map_err(io(path))?.is_empty();
-        let line = if complete { &buf[..n - 1] } else { &buf[..] };
-        match serde_json::from_slice::<Record<JobInfo>>(line) {
-            // A whole record whose newline never reached the disk was not
-            // acknowledged either: cut off with the torn ones.
-            Ok(_) if !complete => torn = n,
-            Ok(r) => {
-                records += 1;
-                apply(stored, r);
+    let (mut records, mut torn) = (0, 0);
+    read_lines(
+        path,
+        |e| io(path)(e),
+        |l| {
+            match serde_json::from_slice::<Record<JobInfo>>(l.text) {
+                // A whole record whose newline never reached the disk was not
+                // acknowledged either: cut off with the torn ones.
+                Ok(_) if !l.complete => torn = l.bytes,
+                Ok(r) => {
+                    records += 1;
+                    apply(stored, r);
+                }
+                Err(_) if l.last => torn = l.bytes,
+                Err(source) => {
+                    return Err(QueueError::Damaged {
+                        path: path.to_path_buf(),
+                        line: l.number,
+                        source,
+                    })
+                }
             }
-            Err(_) if last => torn = n,
-            Err(source) => {
-                return Err(QueueError::Damaged {
-                    path: path.to_path_buf(),
-                    line: line_no,
-                    source,
-                })
-            }
-        }
-    }
+            Ok(())
+        },
+    )?;
     Ok((records, torn))
 }
 
@@ -260,7 +255,7 @@ impl Queue {
             }
             (n, 0)
         };
-        let log = hopbench_bench::campaign::journal::open_append_cutting(&path, torn_bytes as u64)
+        let log = hopbench_bench::campaign::line_log::open_append_cutting(&path, torn_bytes as u64)
             .map_err(io(&path))?;
         Ok(Self {
             path,

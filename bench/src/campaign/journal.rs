@@ -15,6 +15,8 @@ use std::io::{BufRead, BufReader, Write};
 use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
+
+use super::line_log;
 use sha2::{Digest, Sha256};
 
 /// File name of the journal inside the output folder.
@@ -222,19 +224,6 @@ impl JournalContents {
     }
 }
 
-/// Opens a line log for appending after cutting its last `torn_bytes` (a record a
-/// crash left unterminated) and syncing the cut, so that the next record starts on a
-/// line of its own. Shared by the campaign journal and the daemon's queue log.
-pub fn open_append_cutting(path: &Path, torn_bytes: u64) -> std::io::Result<File> {
-    if torn_bytes > 0 {
-        let file = OpenOptions::new().write(true).open(path)?;
-        let len = file.metadata()?.len();
-        file.set_len(len - torn_bytes)?;
-        file.sync_all()?;
-    }
-    OpenOptions::new().append(true).open(path)
-}
-
 fn io(path: &Path) -> impl FnOnce(std::io::Error) -> JournalError + '_ {
     move |source| JournalError::Io {
         path: path.to_path_buf(),
@@ -295,7 +284,7 @@ impl Journal {
             return Err(JournalError::Missing(dir.to_path_buf()));
         }
         let (header, torn_bytes) = Self::read_with(&path, visit)?;
-        let file = open_append_cutting(&path, torn_bytes as u64).map_err(io(&path))?;
+        let file = line_log::open_append_cutting(&path, torn_bytes as u64).map_err(io(&path))?;
         Ok((Journal { path, file }, header, torn_bytes))
     }
 
@@ -318,58 +307,45 @@ impl Journal {
         path: &Path,
         mut visit: impl FnMut(JournalEntry),
     ) -> Result<(JournalHeader, usize), JournalError> {
-        let mut reader = BufReader::with_capacity(1 << 16, File::open(path).map_err(io(path))?);
         let mut header = None;
         let mut torn_bytes = 0;
-        let mut line_no = 0;
-        let mut buf = Vec::new();
-        loop {
-            buf.clear();
-            let consumed = reader.read_until(b'\n', &mut buf).map_err(io(path))?;
-            if consumed == 0 {
-                break;
-            }
-            line_no += 1;
-            let complete = buf.last() == Some(&b'\n');
-            let line = if complete {
-                &buf[..buf.len() - 1]
-            } else {
-                &buf[..]
-            };
-            let is_last = !complete || reader.fill_buf().map_err(io(path))?.is_empty();
-            let parsed = std::str::from_utf8(line)
-                .map_err(DamagedLine::from)
-                .and_then(|s| serde_json::from_str::<Line>(s).map_err(DamagedLine::from));
-            match parsed {
-                Ok(_) if !complete => {
-                    // A whole record whose newline never reached the disk: keep it
-                    // out so that appending stays line-aligned; it is rewritten.
-                    torn_bytes = consumed;
-                }
-                Ok(Line::Header(h)) if header.is_none() && line_no == 1 => header = Some(h),
-                Ok(Line::Header(_)) => {
-                    return Err(JournalError::Damaged {
-                        path: path.to_path_buf(),
-                        line: line_no,
-                        reason: DamagedLine::SecondHeader,
-                    })
-                }
-                Ok(Line::Experiment(e)) => {
-                    if header.is_none() {
-                        return Err(JournalError::NoHeader(path.to_path_buf()));
+        line_log::read_lines(
+            path,
+            |e| io(path)(e),
+            |l| {
+                let parsed = std::str::from_utf8(l.text)
+                    .map_err(DamagedLine::from)
+                    .and_then(|s| serde_json::from_str::<Line>(s).map_err(DamagedLine::from));
+                match parsed {
+                    // A whole record whose newline never reached the disk: keep it out
+                    // so that appending stays line-aligned; it is rewritten.
+                    Ok(_) if !l.complete => torn_bytes = l.bytes,
+                    Ok(Line::Header(h)) if header.is_none() && l.number == 1 => header = Some(h),
+                    Ok(Line::Header(_)) => {
+                        return Err(JournalError::Damaged {
+                            path: path.to_path_buf(),
+                            line: l.number,
+                            reason: DamagedLine::SecondHeader,
+                        })
                     }
-                    visit(e)
+                    Ok(Line::Experiment(e)) => {
+                        if header.is_none() {
+                            return Err(JournalError::NoHeader(path.to_path_buf()));
+                        }
+                        visit(e)
+                    }
+                    Err(_) if l.last => torn_bytes = l.bytes,
+                    Err(reason) => {
+                        return Err(JournalError::Damaged {
+                            path: path.to_path_buf(),
+                            line: l.number,
+                            reason,
+                        })
+                    }
                 }
-                Err(_) if is_last => torn_bytes = consumed,
-                Err(reason) => {
-                    return Err(JournalError::Damaged {
-                        path: path.to_path_buf(),
-                        line: line_no,
-                        reason,
-                    })
-                }
-            }
-        }
+                Ok(())
+            },
+        )?;
         let header = header.ok_or_else(|| JournalError::NoHeader(path.to_path_buf()))?;
         Ok((header, torn_bytes))
     }

@@ -4,6 +4,7 @@
 pub mod file;
 pub mod flight;
 pub mod journal;
+pub mod line_log;
 pub mod plan;
 pub mod progress;
 pub mod run_folder;
