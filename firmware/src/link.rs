@@ -882,17 +882,11 @@ mod tests {
             }),
         ];
         let mut all = all.to_vec();
-        let reasons = [
-            NackReason::InvalidInState,
-            NackReason::OutOfLimits,
-            NackReason::BadParameter,
-            NackReason::Faulted,
-            NackReason::NotConfigured,
-            NackReason::VersionMismatch,
-            NackReason::Undecodable,
-            NackReason::Busy,
-        ];
-        all.extend(reasons.iter().map(|&r| Outgoing::Nack(u32::MAX - 1, r)));
+        all.extend(
+            NackReason::ALL
+                .iter()
+                .map(|&r| Outgoing::Nack(u32::MAX - 1, r)),
+        );
         let event = |kind| {
             Outgoing::Event(Event {
                 time_us: u64::MAX,

@@ -456,6 +456,8 @@ pub fn attempt_verdict(v: Verdict) -> AttemptVerdict {
 /// An attempt flown whose recording is not finished yet: [`settle`] finishes it.
 struct Landed {
     task: Task,
+    /// The recording's file name in the run folder.
+    name: String,
     outcome: ExperimentOutcome,
     recorder: Recorder,
 }
@@ -465,12 +467,14 @@ struct Landed {
 async fn fly(ctx: &Ctx<'_>, task: Task, flyer: &mut Flyer) -> Result<Landed, WorkerReport> {
     let prepared = ctx.prepared;
     let e = &prepared.plan.experiments[task.experiment];
-    let path = ctx.out.join(recording_name(&e.id, task.attempt));
+    let name = recording_name(&e.id, task.attempt);
+    let path = ctx.out.join(&name);
     let spec = experiment_spec(&prepared.campaign, e);
     let seed = device_seed(prepared.campaign.seed, &e.id, task.attempt);
     match flyer.fly_unfinished(&spec, seed, &path, ctx.shutdown).await {
         Ok((outcome, recorder)) => Ok(Landed {
             task,
+            name,
             outcome,
             recorder,
         }),
@@ -486,6 +490,7 @@ async fn fly(ctx: &Ctx<'_>, task: Task, flyer: &mut Flyer) -> Result<Landed, Wor
 fn settle(ctx: &Ctx<'_>, landed: Landed) -> WorkerReport {
     let Landed {
         task,
+        name,
         outcome,
         recorder,
     } = landed;
@@ -495,11 +500,10 @@ fn settle(ctx: &Ctx<'_>, landed: Landed) -> WorkerReport {
         id: e.id.clone(),
         source,
     };
-    let name = recording_name(&e.id, task.attempt);
-    let path = ctx.out.join(&name);
-    if let Err(err) = recorder.finish() {
-        return failed(FlightError::from(err).into());
-    }
+    let path = match recorder.finish() {
+        Ok(path) => path,
+        Err(err) => return failed(FlightError::from(err).into()),
+    };
     if ctx.shutdown.is_cancelled() && outcome.outcome == Outcome::Aborted {
         return WorkerReport::Interrupted;
     }

@@ -45,16 +45,7 @@ pub fn fault_code() -> impl Strategy<Value = FaultCode> {
 }
 
 pub fn nack_reason() -> impl Strategy<Value = NackReason> {
-    proptest::sample::select(vec![
-        NackReason::InvalidInState,
-        NackReason::OutOfLimits,
-        NackReason::BadParameter,
-        NackReason::Faulted,
-        NackReason::NotConfigured,
-        NackReason::VersionMismatch,
-        NackReason::Undecodable,
-        NackReason::Busy,
-    ])
+    proptest::sample::select(NackReason::ALL.to_vec())
 }
 
 pub fn config() -> impl Strategy<Value = Config> {
