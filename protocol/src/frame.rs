@@ -97,6 +97,22 @@ fn crc_of(body: &[u8]) -> u32 {
 const IN_PLACE_AT: usize = 2;
 const _: () = assert!(IN_PLACE_AT > MAX_RAW_LEN / 254);
 
+/// Completes a frame whose body (sequence number and message, `body_len` bytes)
+/// stands at `out[IN_PLACE_AT + 1..]`: the version byte before it, the CRC after it,
+/// COBS in place and the trailing `0x00`; returns the frame's length.
+#[inline(always)]
+fn close_in_place(out: &mut [u8], body_len: usize) -> Result<usize, EncodeError> {
+    out[IN_PLACE_AT] = PROTOCOL_VERSION;
+    let crc_at = IN_PLACE_AT + 1 + body_len;
+    let crc = crc_of(&out[IN_PLACE_AT..crc_at]);
+    out[crc_at..crc_at + CRC_LEN].copy_from_slice(&crc.to_le_bytes());
+    let raw_len = 1 + body_len + CRC_LEN;
+    let n = cobs_in_place(out, IN_PLACE_AT, raw_len)?;
+    let delim = out.get_mut(n).ok_or(EncodeError::BufferTooSmall)?;
+    *delim = 0;
+    Ok(n + 1)
+}
+
 /// Encodes `message` with sequence number `seq` into `out` as a complete wire frame
 /// (COBS and the trailing `0x00` included) and returns its length. `out` of
 /// [`MAX_FRAME_LEN`] bytes always suffices.
@@ -123,15 +139,7 @@ pub fn encode_frame<M: Serialize>(
             },
         );
     };
-    out[IN_PLACE_AT] = PROTOCOL_VERSION;
-    let crc_at = IN_PLACE_AT + 1 + body_len;
-    let crc = crc_of(&out[IN_PLACE_AT..crc_at]);
-    out[crc_at..crc_at + CRC_LEN].copy_from_slice(&crc.to_le_bytes());
-    let raw_len = 1 + body_len + CRC_LEN;
-    let n = cobs_in_place(out, IN_PLACE_AT, raw_len)?;
-    let delim = out.get_mut(n).ok_or(EncodeError::BufferTooSmall)?;
-    *delim = 0;
-    Ok(n + 1)
+    close_in_place(out, body_len)
 }
 
 /// Encodes a frame whose message's postcard bytes `body` writes, with sequence number
@@ -162,15 +170,7 @@ pub fn encode_frame_with(
         .filter(|&n| seq_len + n <= room.len())
         .ok_or(too_short)?;
     let body_len = seq_len + msg_len;
-    out[IN_PLACE_AT] = PROTOCOL_VERSION;
-    let crc_at = IN_PLACE_AT + 1 + body_len;
-    let crc = crc_of(&out[IN_PLACE_AT..crc_at]);
-    out[crc_at..crc_at + CRC_LEN].copy_from_slice(&crc.to_le_bytes());
-    let raw_len = 1 + body_len + CRC_LEN;
-    let n = cobs_in_place(out, IN_PLACE_AT, raw_len)?;
-    let delim = out.get_mut(n).ok_or(EncodeError::BufferTooSmall)?;
-    *delim = 0;
-    Ok(n + 1)
+    close_in_place(out, body_len)
 }
 
 /// Whether `(seq, message)` fits a raw frame (only asked when `out` was too short to
