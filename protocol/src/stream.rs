@@ -230,21 +230,35 @@ impl CobsWriter {
     fn write_in_block(&mut self, out: &mut [u8], bytes: &[u8]) {
         let start = self.len;
         let mut code_at = self.code_at;
-        for (i, &b) in bytes.iter().enumerate() {
-            let at = start + i;
+        // The open block's code slot is before the bytes' window; the codes of the
+        // blocks the bytes open are inside it. Every byte is stored (a zero too: its
+        // slot gets its code when its block closes), so the loop is one load, one
+        // store and one test a byte; a zero also writes the closed block's code.
+        let n = bytes.len();
+        let (head, window) = out.split_at_mut(start.min(out.len()));
+        let Some(window) = window.get_mut(..n) else {
+            // `out` ends where the bytes will (the caller's window): not reached.
+            return;
+        };
+        for i in 0..n {
+            let b = bytes[i];
+            window[i] = b;
             if b == 0 {
-                // The block so far ends here: its code, and this slot opens the next.
-                if let Some(code) = out.get_mut(code_at) {
-                    *code = (at - code_at) as u8;
+                let at = start + i;
+                let code = (at - code_at) as u8;
+                if code_at < start {
+                    if let Some(c) = head.get_mut(code_at) {
+                        *c = code;
+                    }
+                } else if let Some(c) = window.get_mut(code_at - start) {
+                    *c = code;
                 }
                 code_at = at;
-            } else if let Some(slot) = out.get_mut(at) {
-                *slot = b;
             }
         }
         self.code_at = code_at;
-        self.len = start + bytes.len();
-        if !bytes.is_empty() {
+        self.len = start + n;
+        if n > 0 {
             // Its last byte is a zero, or follows the open block's code: not rolled.
             self.rolled = false;
         }
