@@ -52,6 +52,10 @@ fn ticks_to_multiple(ticks: u64, decimation: u16) -> u16 {
     }
 }
 
+/// [`HostMessage::EmergencyStop`]'s variant index in postcard (the first byte of its
+/// message; the tests compare with postcard's).
+pub const EMERGENCY_STOP_TAG: u8 = 6;
+
 fn truncated(s: &str) -> String<VERSION_STR_MAX> {
     let mut out = String::new();
     for ch in s.chars() {
@@ -232,13 +236,15 @@ impl Firmware {
     /// link's work is spread ([`Firmware::spread_link_work`], the board) the bytes
     /// are only kept (at most [`Firmware::receive_room`]; the rest is dropped and
     /// counted) and the ticks decode them, [`RX_WORK_PER_TICK`] bytes of decoding
-    /// work a tick at the start of each tick, before its inputs are read: a short
-    /// request (an EmergencyStop, a Ping) is carried out in the tick after its bytes
-    /// arrive, a long one (a Configure) in about the third, and one behind others
-    /// after them, in order; replies go out one a tick from the tick after. So an
+    /// work a tick at the start of each tick, before its inputs are read, a request
+    /// carried out only as its tick's first stage: a short request (a Ping) is
+    /// collected and checked in the tick after its bytes arrive and carried out in
+    /// the next, an EmergencyStop at once (in the tick after its bytes arrive), a
+    /// long one (a Configure) in about the third, and one behind others after them,
+    /// in order; replies go out one a tick from the tick after. So an
     /// EmergencyStop's outputs are off at the next tick unless other requests' bytes
-    /// wait before it (then a tick per [`RX_WORK_PER_TICK`] bytes of their decoding
-    /// later).
+    /// wait before it (then a tick per [`RX_WORK_PER_TICK`] bytes of their decoding,
+    /// or per request before it, later).
     pub fn receive(&mut self, bytes: &[u8], tx: &mut impl Transmit) {
         if self.link.spreads_work() {
             self.link.buffer_received(bytes);
@@ -290,8 +296,9 @@ impl Firmware {
     }
 
     /// The tick's share of decoding the kept bytes (the link's work spread): stages
-    /// of [`Link::decode_step`] while [`RX_WORK_PER_TICK`] allows, each request
-    /// carried out as it is decoded.
+    /// of [`Link::decode_step`] while [`RX_WORK_PER_TICK`] allows; a checked request
+    /// is carried out only as the tick's first stage (the next tick's, when this
+    /// tick's stages checked it), an EmergencyStop at once.
     #[inline(never)]
     fn decode_received(&mut self, tx: &mut impl Transmit) {
         if self.link.rx_waiting() == 0 && self.link.decoder.stage() == Stage::Collecting {
@@ -302,7 +309,11 @@ impl Firmware {
         while left > 0 {
             let cost = match self.link.decoder.stage() {
                 Stage::Checked { len } => {
-                    if !first && len > left {
+                    // A request is carried out as its tick's first stage, so that the
+                    // stages before it and its dispatch never share a tick; an
+                    // EmergencyStop does not wait for the next tick.
+                    let urgent = self.link.decoder.checked_tag() == Some(EMERGENCY_STOP_TAG);
+                    if !first && (len > left || !urgent) {
                         break;
                     }
                     match self.link.decoder.parse::<HostMessage>() {
@@ -547,7 +558,32 @@ impl Firmware {
 
 #[cfg(test)]
 mod tests {
-    use super::ticks_to_multiple;
+    use super::{ticks_to_multiple, EMERGENCY_STOP_TAG};
+    use hopbench_protocol::{encode_frame, Decoder, HostMessage, MAX_FRAME_LEN};
+
+    /// The tag the tick's decode treats as urgent is the EmergencyStop's, and no other
+    /// request's.
+    #[test]
+    fn the_emergency_stop_tag_is_its_variant_index() {
+        let tag = |m: &HostMessage| {
+            let mut frame = [0u8; MAX_FRAME_LEN];
+            let n = encode_frame(300, m, &mut frame).unwrap();
+            let mut d = Decoder::new();
+            d.collect(&frame[..n]);
+            d.check().unwrap();
+            d.checked_tag()
+        };
+        assert_eq!(tag(&HostMessage::EmergencyStop), Some(EMERGENCY_STOP_TAG));
+        for other in [
+            HostMessage::Stop,
+            HostMessage::Heartbeat,
+            HostMessage::GetStatus,
+            HostMessage::ClearFault,
+            HostMessage::Ping { nonce: 6 },
+        ] {
+            assert_ne!(tag(&other), Some(EMERGENCY_STOP_TAG), "{other:?}");
+        }
+    }
 
     /// The 32-bit path and the 64-bit one give the 64-bit formula's countdown, on both
     /// sides of 2^32 ticks and for every kind of decimation.

@@ -723,8 +723,14 @@ impl Link {
             self.settle_deferred(tx);
         }
         // The sequence number the batch will most likely carry: the waiting replies
-        // and events go first (a batch sent with another one costs more to close).
-        let next_seq = self.tx_seq.wrapping_add(self.pending.len() as u32);
+        // and events go first, and so does the reply to a request checked but not yet
+        // carried out (a batch sent with another one costs more to close, and much
+        // more when the number moves to or from 0 or to another varint length).
+        let decoding = self.decoder.stage() != hopbench_protocol::Stage::Collecting;
+        let next_seq = self
+            .tx_seq
+            .wrapping_add(self.pending.len() as u32)
+            .wrapping_add(u32::from(decoding));
         if self.batch.is_empty() {
             self.ahead = self.pending.len();
         }

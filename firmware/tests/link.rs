@@ -1025,9 +1025,10 @@ fn non_telemetry(received: &[(u32, DeviceMessage)]) -> Vec<DeviceMessage> {
 }
 
 /// With the link's work spread, `receive` only keeps a burst of requests: the ticks
-/// decode it, [`RX_WORK_PER_TICK`] bytes of work each, carry each request out as it
-/// is decoded and answer from the tick after, one reply a tick, in the requests'
-/// order, each once; no frame goes out from `receive` itself.
+/// decode it, [`RX_WORK_PER_TICK`] bytes of work each, carry each request out as the
+/// first stage of the tick after the one that checked it, and answer from the tick
+/// after that, one reply a tick, in the requests' order, each once; no frame goes out
+/// from `receive` itself.
 #[test]
 fn spread_link_work_answers_one_request_a_tick_in_order() {
     let mut b = Bench::spread();
@@ -1049,9 +1050,17 @@ fn spread_link_work_answers_one_request_a_tick_in_order() {
         "decoded in receive"
     );
     assert_eq!(b.fw.received_bytes_waiting(), burst.len());
-    // The tick that decodes the first request sends none of the replies.
+    // The tick that checks the first request does not carry it out (it is the next
+    // tick's first stage), and the tick that carries it out sends none of the replies.
     b.tick();
-    assert!(b.fw.counters().frames_received > decoded_before);
+    assert_eq!(
+        b.fw.counters().frames_received,
+        decoded_before,
+        "carried out in the tick that checked it"
+    );
+    assert!(!b.fw.link_decoder_idle(), "no checked request waits");
+    b.tick();
+    assert_eq!(b.fw.counters().frames_received, decoded_before + 1);
     assert!(non_telemetry(&b.wire.received[before..]).is_empty());
     let mut replies = Vec::new();
     for _ in 0..40 {
@@ -1104,11 +1113,18 @@ fn spread_link_work_decodes_a_long_request_over_ticks_and_bounds_what_it_keeps()
     b.host_seq += 1;
     let decoded = b.fw.counters().frames_received;
     b.fw.receive(&ping, &mut b.wire);
+    // Collected and checked in one tick, carried out as the next one's first stage.
+    b.tick();
+    assert_eq!(
+        b.fw.counters().frames_received,
+        decoded,
+        "a Ping carried out in the tick that checked it"
+    );
     b.tick();
     assert_eq!(
         b.fw.counters().frames_received,
         decoded + 1,
-        "a Ping over ticks"
+        "a Ping over two ticks"
     );
 
     assert_eq!(b.fw.receive_room(), RX_BUFFER_LEN);
@@ -1195,9 +1211,10 @@ fn spread_link_work_refuses_beyond_the_waiting_bound_and_answers_each_once() {
 
 /// With the link's work spread, an EmergencyStop takes the outputs off at the next
 /// tick (the tick that runs after its bytes arrived) when no other request's bytes
-/// wait before it, and behind a burst as soon as the ticks' decoding reaches it (a
-/// tick per [`RX_WORK_PER_TICK`] bytes of the stages before it); its Ack and Fault
-/// event follow on later ticks, in that order.
+/// wait before it (unlike other requests, it does not wait for the next tick once
+/// checked), and behind a burst as soon as the ticks' decoding reaches it (a tick per
+/// [`RX_WORK_PER_TICK`] bytes of the stages before it, or per request before it,
+/// whichever is more); its Ack and Fault event follow on later ticks, in that order.
 #[test]
 fn spread_link_work_stops_at_the_next_tick_alone_and_within_the_decode_bound_behind_a_burst() {
     use hopbench_firmware::link::RX_WORK_PER_TICK;
@@ -1230,8 +1247,10 @@ fn spread_link_work_stops_at_the_next_tick_alone_and_within_the_decode_bound_beh
     let stop_seq = from + 4;
     burst.extend(encode_frame_vec(stop_seq, &HostMessage::EmergencyStop).unwrap());
     b.host_seq = stop_seq + 1;
-    // Three stages of about a frame's length each, for the frames ahead and its own.
-    let bound = (3 * burst.len()).div_ceil(RX_WORK_PER_TICK) + 1;
+    // Three stages of about a frame's length each, for the frames ahead and its own,
+    // and a tick for each request ahead (a request is carried out only as its
+    // tick's first stage; the EmergencyStop as soon as it is checked).
+    let bound = ((3 * burst.len()).div_ceil(RX_WORK_PER_TICK) + 1).max(4 + 1);
     assert!(3 * ahead > RX_WORK_PER_TICK, "nothing waits");
     let before = b.wire.received.len();
     b.fw.receive(&burst, &mut b.wire);

@@ -8,7 +8,7 @@
 
 use serde::de::DeserializeOwned;
 
-use crate::frame::{check_raw, parse_checked, FrameError, MAX_FRAME_LEN};
+use crate::frame::{check_raw, parse_checked, FrameError, CRC_LEN, MAX_FRAME_LEN};
 
 /// A frame that passed every check.
 #[derive(Debug, Clone, PartialEq)]
@@ -183,6 +183,22 @@ impl Decoder {
         Ok(())
     }
 
+    /// The first byte of the checked frame's message: its variant's index in postcard
+    /// (one varint byte for an enum of fewer than 128 variants), read after the
+    /// version byte and the sequence number without parsing the message, so a device
+    /// can tell an urgent request from one that may wait for its next tick. `None`
+    /// unless a frame passed [`Decoder::check`] (or it holds no message byte).
+    pub fn checked_tag(&self) -> Option<u8> {
+        let Stage::Checked { len } = self.stage else {
+            return None;
+        };
+        let payload = self.buf.get(1..len.saturating_sub(CRC_LEN))?;
+        // The sequence number: a varint of at most 5 bytes, each but the last with
+        // its top bit set.
+        let seq_len = payload.iter().take(5).position(|&b| b & 0x80 == 0)? + 1;
+        payload.get(seq_len).copied()
+    }
+
     /// The last stage: reads the checked frame's message (postcard) and empties the
     /// decoder; `None` unless a frame passed [`Decoder::check`].
     pub fn parse<M: DeserializeOwned>(&mut self) -> Option<Result<Decoded<M>, FrameError>> {
@@ -269,6 +285,40 @@ fn cobs_decode_in_place(buf: &mut [u8]) -> Option<usize> {
 mod tests {
     use super::*;
     use proptest::prelude::*;
+
+    /// The tag read from a checked frame is the first postcard byte of its message,
+    /// whatever the sequence number's length; nothing before a frame is checked.
+    #[test]
+    fn the_checked_tag_is_the_messages_variant_index() {
+        use crate::{encode_frame, HostMessage};
+        let messages = [
+            HostMessage::Hello {
+                protocol_version: 3,
+            },
+            HostMessage::Ping { nonce: 0 },
+            HostMessage::Stop,
+            HostMessage::EmergencyStop,
+            HostMessage::Heartbeat,
+            HostMessage::GetStatus,
+            HostMessage::ClearFault,
+        ];
+        for message in &messages {
+            let mut body = [0u8; 16];
+            let want = postcard::to_slice(message, &mut body).unwrap()[0];
+            for seq in [0u32, 1, 127, 128, 16_384, u32::MAX] {
+                let mut frame = [0u8; MAX_FRAME_LEN];
+                let n = encode_frame(seq, message, &mut frame).unwrap();
+                let mut d = Decoder::new();
+                assert_eq!(d.checked_tag(), None);
+                assert_eq!(d.collect(&frame[..n]), (Collect::Frame, n));
+                assert_eq!(d.checked_tag(), None, "collected, not checked");
+                d.check().unwrap();
+                assert_eq!(d.checked_tag(), Some(want), "{message:?} seq {seq}");
+                assert!(matches!(d.parse::<HostMessage>(), Some(Ok(_))));
+                assert_eq!(d.checked_tag(), None, "parsed");
+            }
+        }
+    }
 
     fn check(encoded: &[u8]) {
         let mut want = encoded.to_vec();

@@ -626,11 +626,13 @@ pub fn experiment_config(base: Config, opts: &Options) -> Config {
 /// Target speed of the experiment, rad/s.
 pub const EXP_TARGET: f32 = 300.0;
 /// Tick at which the experiment's Configure arrives: a host sends it once the
-/// HelloAck of tick 0 is in, which the board sends at the end of tick 1 (it spreads
-/// its link's work over ticks, see [`board_firmware`]).
-pub const EXP_CONFIGURE_TICK: u32 = 2;
-/// Tick at which the experiment's SpinUp arrives, after the Configure's Ack.
-pub const EXP_SPIN_TICK: u32 = 4;
+/// HelloAck of tick 0 is in, which the board sends at the end of tick 2 (it checks
+/// the Hello in tick 0 and carries it out in tick 1: it spreads its link's work over
+/// ticks, see [`board_firmware`]).
+pub const EXP_CONFIGURE_TICK: u32 = 3;
+/// Tick at which the experiment's SpinUp arrives, while the Configure is being
+/// decoded (the board takes requests in order).
+pub const EXP_SPIN_TICK: u32 = 5;
 /// Tick at which the experiment's brake command arrives.
 pub const EXP_BRAKE_TICK: u32 = 800;
 /// Ticks of the experiment at most (it ends a few ticks after Idle).
@@ -733,6 +735,7 @@ pub fn experiment<P: Plant>(
     let mut peak_before_brake = 0.0f32;
     let mut speed_at_brake = 0.0f32;
     let mut first_brake_volts = 0.0f32;
+    let mut braking = false;
     let mut idle_at = None;
     let mut events_seen = 0;
     while run.tick < EXP_MAX_TICKS {
@@ -770,7 +773,9 @@ pub fn experiment<P: Plant>(
             peak_before_brake = peak_before_brake.max(run.plant.omega());
             speed_at_brake = run.plant.omega();
         }
-        if tick == EXP_BRAKE_TICK {
+        if tick >= EXP_BRAKE_TICK && run.fw.phase() == Phase::Brake && !braking {
+            // The Brake's first tick (it is carried out in the tick after its bytes).
+            braking = true;
             first_brake_volts = run.io.driver.volts;
         }
         write_trace(run, tag, tick, events_seen, trace);
@@ -1149,7 +1154,9 @@ pub fn watchdog<P: Plant>(run: &mut Run<P>, stepper: &mut impl Stepper) -> Outco
     let mut fed_at = 0;
     for _ in 0..25 {
         run.ticks(79, stepper);
-        fed_at = run.tick;
+        // The Heartbeat is checked in the tick its bytes arrive and carried out in
+        // the next.
+        fed_at = run.tick + 1;
         let r = run.command(&HostMessage::Heartbeat, stepper);
         ensure!(r == Some(Reply::Ack), "Heartbeat: {:?}", r);
     }
