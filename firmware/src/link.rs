@@ -358,6 +358,13 @@ pub struct Link {
     /// The sample taken on the tick whose batch close was deferred: it follows the
     /// request's events, so it waits for the batch before them to close.
     held: Option<(Sample, u16)>,
+    /// A sample that goes into the batch before the next one pushed: the held one,
+    /// once its deferred close happened, so that the tick that closes the batch
+    /// takes one sample, not two ([`Link::settle_deferred`]).
+    lag: Option<(Sample, u16)>,
+    /// `lag` was set by the close of this tick: the tick's own sample then waits in
+    /// its place (it goes in at the next sample).
+    lag_waits: bool,
 }
 
 impl Default for Link {
@@ -388,6 +395,8 @@ impl Link {
             ahead: 0,
             close_due: false,
             held: None,
+            lag: None,
+            lag_waits: false,
         }
     }
 
@@ -486,15 +495,19 @@ impl Link {
         }
     }
 
-    /// Carries out a deferred close ([`Link::defer_close`]) and pushes the sample
-    /// that waited for it; nothing when none is due.
+    /// Carries out a deferred close ([`Link::defer_close`]); nothing when none is
+    /// due. The sample that waited for it goes into the next batch with the next
+    /// sample pushed, in its place (that one waits for the sample after it): the
+    /// closing tick encodes one sample, and the next one two, not the closing tick
+    /// a close and two samples.
     pub fn settle_deferred(&mut self, tx: &mut impl Transmit) {
         if !self.close_due {
             return;
         }
         self.close_batch(tx);
-        if let Some((sample, decimation)) = self.held.take() {
-            self.push_sample(sample, decimation, tx);
+        if let Some(held) = self.held.take() {
+            self.lag = Some(held);
+            self.lag_waits = true;
         }
     }
 
@@ -679,6 +692,11 @@ impl Link {
     /// first (they may wait a few ticks there), the later ones after it: a full batch
     /// or one that an event must follow does not wait.
     pub fn close_batch(&mut self, tx: &mut impl Transmit) {
+        if let Some((sample, decimation)) = self.lag.take() {
+            // Taken before what the close is for: it goes in first.
+            self.lag_waits = false;
+            self.push_one(sample, decimation, tx);
+        }
         if self.spread && !self.batch.is_empty() {
             while self.ahead > 0 && self.send_next(tx) {}
         }
@@ -722,6 +740,20 @@ impl Link {
             }
             self.settle_deferred(tx);
         }
+        if let Some((lagged, lagged_decimation)) = self.lag.take() {
+            self.push_one(lagged, lagged_decimation, tx);
+            if core::mem::take(&mut self.lag_waits) {
+                // The tick that closed the deferred batch: this sample goes in next.
+                self.lag = Some((sample, decimation));
+                return;
+            }
+        }
+        self.push_one(sample, decimation, tx);
+    }
+
+    /// Adds `sample` to the batch now, sending the batch when due.
+    #[inline(always)]
+    fn push_one(&mut self, sample: Sample, decimation: u16, tx: &mut impl Transmit) {
         // The sequence number the batch will most likely carry: the waiting replies
         // and events go first, and so does the reply to a request checked but not yet
         // carried out (a batch sent with another one costs more to close, and much

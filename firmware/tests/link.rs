@@ -1284,3 +1284,69 @@ fn spread_link_work_stops_at_the_next_tick_alone_and_within_the_decode_bound_beh
         5
     );
 }
+
+/// A request with events (a SpinUp, and later the Brake) closes the open batch before
+/// its events, at the next tick when the link's work is spread; the samples stay in
+/// order around each event, every tick's sample once and none dropped, the ones
+/// before the event's tick before it and the rest after. Spread, the sample of the
+/// request's tick goes into the next batch at the closing tick and the closing tick's
+/// own a tick later (so that tick encodes one sample besides the close); in both
+/// link modes.
+#[test]
+fn samples_stay_in_order_around_the_events_of_a_request_in_both_link_modes() {
+    for spread in [false, true] {
+        let mut b = if spread {
+            Bench::spread()
+        } else {
+            Bench::new()
+        };
+        let config = hopbench_protocol::Config {
+            telemetry_decimation: 1,
+            ..b.default_config()
+        };
+        b.configure(config);
+        b.ticks(5);
+        let before = b.wire.received.len();
+        let r = b.send(spin(100.0, 2000.0));
+        assert!(matches!(r, DeviceMessage::Ack { .. }), "{r:?}");
+        b.run_until(Phase::Hold, 400);
+        let r = b.send(HostMessage::Brake(hopbench_protocol::Brake::MaxEffort));
+        assert!(matches!(r, DeviceMessage::Ack { .. }), "{r:?}");
+        b.ticks(3 * TELEMETRY_BATCH_MAX);
+        // Samples and phase changes in the order they went out.
+        let mut samples = Vec::new();
+        let mut changes = Vec::new();
+        for (_, m) in &b.wire.received[before..] {
+            match m {
+                DeviceMessage::Telemetry(batch) => samples.extend(batch.samples.iter().copied()),
+                DeviceMessage::Event(e) => {
+                    if let hopbench_protocol::EventKind::PhaseChange { to, .. } = e.kind {
+                        changes.push((samples.len(), e.index, to));
+                    }
+                }
+                _ => {}
+            }
+        }
+        assert!(
+            samples.windows(2).all(|w| w[1].index == w[0].index + 1),
+            "spread {spread}: indices {:?}",
+            samples.iter().map(|s| s.index).collect::<Vec<_>>()
+        );
+        let tos: Vec<Phase> = changes.iter().map(|c| c.2).collect();
+        assert_eq!(
+            tos,
+            [Phase::SpinUp, Phase::Hold, Phase::Brake],
+            "spread {spread}"
+        );
+        for &(at, index, to) in &changes {
+            assert!(
+                at > 0 && at < samples.len(),
+                "spread {spread}: {to:?} at {at}"
+            );
+            assert!(samples[at - 1].index < index, "spread {spread}: {to:?}");
+            assert_eq!(samples[at].index, index, "spread {spread}: {to:?}");
+            assert_eq!(samples[at].phase, to, "spread {spread}");
+        }
+        assert_eq!(b.fw.counters().telemetry_dropped, 0, "spread {spread}");
+    }
+}
