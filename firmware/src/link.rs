@@ -29,8 +29,8 @@
 
 use heapless::Deque;
 use hopbench_protocol::{
-    encode_frame_with, Event, EventKind, FrameError, HelloAck, LinkCounters, NackReason, Sample,
-    SeqTracker, Status, TelemetryFrame, MAX_FRAME_LEN,
+    encode_frame_with, encode_raw_with, finish_raw_in_place, Event, EventKind, FrameError,
+    HelloAck, LinkCounters, NackReason, Sample, SeqTracker, Status, TelemetryFrame, MAX_FRAME_LEN,
 };
 
 // The messages the replies stand for (docs and tests; nothing builds one).
@@ -62,6 +62,17 @@ pub const RX_BUFFER_LEN: usize = 3 * MAX_FRAME_LEN;
 pub const RX_WORK_PER_TICK: usize = 64;
 /// Longest span of one telemetry batch, ticks (20 ms at 0.5 ms).
 pub const TELEMETRY_FLUSH_TICKS: u32 = 40;
+
+/// The front reply's frame, encoded over two ticks when the work is spread
+/// ([`Link::flush_one`]): its raw frame (postcard and CRC) in the scratch buffer, then
+/// its wire frame (COBS in place) once the next tick completes it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Staged {
+    /// The raw frame's length.
+    Raw(usize),
+    /// The wire frame's length (it did not fit the transmitter yet).
+    Wire(usize),
+}
 
 /// A run of refused requests waiting for their `Nack(Busy)`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -365,6 +376,9 @@ pub struct Link {
     /// `lag` was set by the close of this tick: the tick's own sample then waits in
     /// its place (it goes in at the next sample).
     lag_waits: bool,
+    /// The front of `pending`, half encoded in `scratch` with sequence number
+    /// `tx_seq`: nothing else goes out before it.
+    staged: Option<Staged>,
 }
 
 impl Default for Link {
@@ -397,6 +411,7 @@ impl Link {
             held: None,
             lag: None,
             lag_waits: false,
+            staged: None,
         }
     }
 
@@ -620,14 +635,71 @@ impl Link {
     /// Sends the oldest waiting reply or event, or else the next refused request's
     /// Nack, if any and if it fits; when the work is spread ([`Link::spread_work`]),
     /// only on a tick that has not yet sent a frame or carried out a request.
+    /// A long reply (a HelloAck, a Status) takes two such ticks when the work is
+    /// spread: its postcard and CRC on the first, its COBS and hand-over on the next.
     pub fn flush_one(&mut self, tx: &mut impl Transmit) {
-        if !(self.spread && self.busy_this_tick) {
-            self.send_next(tx);
+        if self.spread && self.busy_this_tick || self.pending.is_empty() && self.refused.is_none() {
+            // Nothing to send (a staged frame is in `pending`).
+            return;
+        }
+        if self.spread && self.staged.is_none() {
+            if let Some(next @ (Outgoing::HelloAck(_) | Outgoing::Status(_))) = self.pending.front()
+            {
+                let raw = encode_raw_with(self.tx_seq, &mut self.scratch, |room| {
+                    outgoing_postcard(next, room)
+                });
+                if let Ok(n) = raw {
+                    self.staged = Some(Staged::Raw(n));
+                    self.busy_this_tick = true;
+                    return;
+                }
+            }
+        }
+        self.send_next(tx);
+    }
+
+    /// Completes and sends the staged frame ([`Link::flush_one`]), if it fits; true
+    /// if it went out.
+    fn send_staged(&mut self, staged: Staged, tx: &mut impl Transmit) -> bool {
+        let n = match staged {
+            Staged::Raw(raw) => match finish_raw_in_place(&mut self.scratch, raw) {
+                Ok(n) => n,
+                Err(_) => {
+                    // Cannot happen (it was encoded into this buffer); drop it.
+                    self.staged = None;
+                    self.messages_dropped = self.messages_dropped.wrapping_add(1);
+                    self.pop_front();
+                    return false;
+                }
+            },
+            Staged::Wire(n) => n,
+        };
+        self.staged = Some(Staged::Wire(n));
+        let sent = match self.scratch.get(..n) {
+            Some(frame) => transmit(frame, tx, &mut self.tx_seq, &mut self.counters).is_ok(),
+            None => false,
+        };
+        if sent {
+            self.staged = None;
+            self.busy_this_tick = true;
+            self.ahead = self.ahead.saturating_sub(1);
+            self.pop_front();
+        }
+        sent
+    }
+
+    /// Drops the front of `pending` (sent), counting the replies.
+    fn pop_front(&mut self) {
+        if !matches!(self.pending.pop_front(), Some(Outgoing::Event(_)) | None) {
+            self.replies_waiting -= 1;
         }
     }
 
     /// Sends one waiting frame (see [`Link::flush_pending`]); true if one went out.
     fn send_next(&mut self, tx: &mut impl Transmit) -> bool {
+        if let Some(staged) = self.staged {
+            return self.send_staged(staged, tx);
+        }
         if let Some(next) = self.pending.front() {
             let sent = send(
                 next,
@@ -712,8 +784,12 @@ impl Link {
         let n = self.batch.len() as u32;
         // When the work is spread, the batch may overtake what was queued after its
         // first sample (see `ahead`); otherwise nothing waiting.
+        if let Some(staged) = self.staged {
+            // It carries the next sequence number: it goes first.
+            self.send_staged(staged, tx);
+        }
         let clear = if self.spread {
-            self.ahead == 0
+            self.ahead == 0 && self.staged.is_none()
         } else {
             self.pending.is_empty() && self.refused.is_none()
         };
@@ -987,6 +1063,12 @@ mod tests {
             let mut out = [0u8; MAX_FRAME_LEN];
             let n = encode_frame_with(seq, &mut out, |room| outgoing_postcard(o, room)).unwrap();
             assert_eq!(&out[..n], &want[..], "{o:?}");
+            // Encoded in two halves (a staged reply), into a buffer holding another
+            // frame: the same bytes.
+            let mut out = [0xA5u8; MAX_FRAME_LEN];
+            let raw = encode_raw_with(seq, &mut out, |room| outgoing_postcard(o, room)).unwrap();
+            let n = finish_raw_in_place(&mut out, raw).unwrap();
+            assert_eq!(&out[..n], &want[..], "{o:?} in two halves");
         }
     }
 

@@ -1350,3 +1350,70 @@ fn samples_stay_in_order_around_the_events_of_a_request_in_both_link_modes() {
         assert_eq!(b.fw.counters().telemetry_dropped, 0, "spread {spread}");
     }
 }
+
+/// With the link's work spread, a long reply (a Status, a HelloAck) is encoded over
+/// two ticks: the first sends no frame, the second sends it whole, as the bytes of its
+/// message; telemetry batches closed meanwhile go after it, with consecutive sequence
+/// numbers, none dropped. Unspread, it goes out from `receive`.
+#[test]
+fn a_long_reply_goes_out_over_two_ticks_when_the_link_work_is_spread() {
+    for spread in [false, true] {
+        let mut b = if spread {
+            Bench::spread()
+        } else {
+            Bench::new()
+        };
+        b.configure(b.default_config());
+        b.ticks(3);
+        let seq = b.host_seq;
+        b.host_seq += 1;
+        let frame = encode_frame_vec(seq, &HostMessage::GetStatus).unwrap();
+        let before = b.wire.received.len();
+        b.fw.receive(&frame, &mut b.wire);
+        b.wire.drain();
+        let replies = |b: &Bench| {
+            b.wire.received[before..]
+                .iter()
+                .filter(|(_, m)| reply_seq(m) == Some(seq))
+                .count()
+        };
+        if !spread {
+            assert_eq!(replies(&b), 1, "unspread: from receive");
+            continue;
+        }
+        // Checked, carried out, then half encoded: no reply for three ticks.
+        for k in 0..3 {
+            b.tick();
+            assert_eq!(replies(&b), 0, "a reply at tick {k}");
+        }
+        b.tick();
+        assert_eq!(replies(&b), 1, "no reply at the fourth tick");
+        let status = b.wire.received[before..]
+            .iter()
+            .find(|(_, m)| reply_seq(m) == Some(seq))
+            .map(|(_, m)| m.clone());
+        assert!(
+            matches!(status, Some(DeviceMessage::Status(ref s)) if s.seq == seq && s.configured),
+            "{status:?}"
+        );
+        // Many Status replies while batches close: consecutive device sequence numbers.
+        for _ in 0..12 {
+            let f = encode_frame_vec(b.host_seq, &HostMessage::GetStatus).unwrap();
+            b.host_seq += 1;
+            b.fw.receive(&f, &mut b.wire);
+            b.ticks(3);
+        }
+        b.ticks(40);
+        let seqs: Vec<u32> = b.wire.received.iter().map(|(s, _)| *s).collect();
+        assert!(seqs.windows(2).all(|w| w[1] == w[0] + 1), "{seqs:?}");
+        let statuses = b
+            .wire
+            .received
+            .iter()
+            .filter(|(_, m)| matches!(m, DeviceMessage::Status(_)))
+            .count();
+        assert_eq!(statuses, 13);
+        assert_eq!(b.fw.counters().telemetry_dropped, 0);
+        assert_eq!(b.fw.counters().bad_crc, 0);
+    }
+}

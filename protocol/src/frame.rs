@@ -102,11 +102,27 @@ const _: () = assert!(IN_PLACE_AT > MAX_RAW_LEN / 254);
 /// COBS in place and the trailing `0x00`; returns the frame's length.
 #[inline(always)]
 fn close_in_place(out: &mut [u8], body_len: usize) -> Result<usize, EncodeError> {
+    let raw_len = raw_in_place(out, body_len);
+    finish_raw_in_place(out, raw_len)
+}
+
+/// The version byte before the body at `out[IN_PLACE_AT + 1..]` and the CRC after
+/// it; returns the raw frame's length.
+#[inline(always)]
+fn raw_in_place(out: &mut [u8], body_len: usize) -> usize {
     out[IN_PLACE_AT] = PROTOCOL_VERSION;
     let crc_at = IN_PLACE_AT + 1 + body_len;
     let crc = crc_of(&out[IN_PLACE_AT..crc_at]);
     out[crc_at..crc_at + CRC_LEN].copy_from_slice(&crc.to_le_bytes());
-    let raw_len = 1 + body_len + CRC_LEN;
+    1 + body_len + CRC_LEN
+}
+
+/// The second half of [`encode_frame_with`] after [`encode_raw_with`]: COBS-encodes
+/// the raw frame of `raw_len` bytes that [`encode_raw_with`] left in `out`, in place,
+/// and appends the `0x00` delimiter; returns the wire frame's length. So that a
+/// device can spread a frame's encode over two calls (the same bytes: the tests
+/// compare).
+pub fn finish_raw_in_place(out: &mut [u8], raw_len: usize) -> Result<usize, EncodeError> {
     let n = cobs_in_place(out, IN_PLACE_AT, raw_len)?;
     let delim = out.get_mut(n).ok_or(EncodeError::BufferTooSmall)?;
     *delim = 0;
@@ -154,6 +170,19 @@ pub fn encode_frame_with(
     out: &mut [u8],
     body: impl FnOnce(&mut [u8]) -> Option<usize>,
 ) -> Result<usize, EncodeError> {
+    let raw_len = encode_raw_with(seq, out, body)?;
+    finish_raw_in_place(out, raw_len)
+}
+
+/// The first half of [`encode_frame_with`]: the raw frame (version byte, sequence
+/// number, the message `body` writes, CRC) in `out`, not yet COBS-encoded; returns
+/// its length, for [`finish_raw_in_place`]. Errors as [`encode_frame_with`].
+#[inline(always)]
+pub fn encode_raw_with(
+    seq: u32,
+    out: &mut [u8],
+    body: impl FnOnce(&mut [u8]) -> Option<usize>,
+) -> Result<usize, EncodeError> {
     let end = out.len().min(IN_PLACE_AT + MAX_RAW_LEN);
     let too_short = if end == IN_PLACE_AT + MAX_RAW_LEN {
         EncodeError::TooLong
@@ -170,7 +199,7 @@ pub fn encode_frame_with(
         .filter(|&n| seq_len + n <= room.len())
         .ok_or(too_short)?;
     let body_len = seq_len + msg_len;
-    close_in_place(out, body_len)
+    Ok(raw_in_place(out, body_len))
 }
 
 /// Whether `(seq, message)` fits a raw frame (only asked when `out` was too short to

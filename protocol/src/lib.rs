@@ -23,8 +23,8 @@ pub use counters::{LinkCounters, SeqTracker};
 pub use decoder::{Collect, Decoded, Decoder, FeedResult, Stage};
 pub use fingerprint::SCHEMA_FINGERPRINT;
 pub use frame::{
-    decode_raw, encode_frame, encode_frame_with, EncodeError, FrameError, MAX_FRAME_LEN,
-    PROTOCOL_VERSION,
+    decode_raw, encode_frame, encode_frame_with, encode_raw_with, finish_raw_in_place, EncodeError,
+    FrameError, MAX_FRAME_LEN, PROTOCOL_VERSION,
 };
 pub use message::*;
 pub use stream::{CobsWriter, TelemetryFrame};
