@@ -221,8 +221,9 @@ impl Firmware {
     /// Spreads the link's work over ticks (see [`Link::spread_work`]), for a device
     /// whose tick has a time budget (the board): the received bytes are decoded by
     /// the ticks, a bounded share each ([`Firmware::receive`]), each request carried
-    /// out as it is decoded, and the replies and events go out one frame per tick,
-    /// from the tick after, in the same order. Off by default: every request is
+    /// out as the first stage of the tick after its checks (an EmergencyStop at
+    /// once), and the replies and events go out one frame per tick (a long reply over
+    /// two), from the tick after, in the same order. Off by default: every request is
     /// decoded, carried out and answered in [`Firmware::receive`] itself.
     pub fn spread_link_work(&mut self, on: bool) {
         self.link.spread_work(on);
