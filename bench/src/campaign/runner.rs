@@ -37,7 +37,7 @@ use super::run_folder::{self, RunFolderError, RunInputs, StoredInput};
 use super::schedule::{next_round, recording_name, Task};
 use super::tally::{retried_and_still_invalid, PlanIndex, Tally};
 use crate::experiment::{ExperimentOutcome, ExperimentSpec};
-use crate::replay::{self, ModelChoice, ReplayOptions, Report, Verdict};
+use crate::replay::{self, ModelChoice, ReplayOptions, SpooledReport, Verdict};
 use hopbench_model::params::{Params, ParamsError};
 use hopbench_recording::writer::Recorder;
 use hopbench_recording::Outcome;
@@ -233,8 +233,9 @@ pub struct RunSummary {
     pub wall_s: f64,
     /// Concurrent workers used.
     pub workers: usize,
-    /// The replay of the output folder (absent when interrupted).
-    pub report: Option<Report>,
+    /// The replay of the output folder (absent when interrupted), its experiments in
+    /// a temporary file: a long campaign's closing report is not held in memory.
+    pub report: Option<SpooledReport>,
 }
 
 impl RunSummary {
@@ -814,9 +815,9 @@ mod tests {
         assert!(!s.interrupted);
         assert_eq!(s.flown, 1);
         assert!(s.device_time_s > 0.0 && s.samples > 0);
-        let report = s.report.as_ref().unwrap();
-        assert_eq!(report.experiments.len(), 1);
-        assert_eq!(report.experiments[0].id, p.plan.experiments[0].id);
+        let report = experiments_of(s.report.as_ref().unwrap());
+        assert_eq!(report.len(), 1);
+        assert_eq!(report[0].id, p.plan.experiments[0].id);
         for f in [CAMPAIGN_COPY, ROBOT_COPY, PLAN_FILE] {
             assert!(out.join(f).is_file(), "{f}");
         }
@@ -837,8 +838,8 @@ mod tests {
         assert_eq!(again.flown, 0);
         assert_eq!(again.resumed_attempts, 1);
         assert_eq!(
-            again.report.unwrap().experiments,
-            s.report.as_ref().unwrap().experiments
+            experiments_of(&again.report.unwrap()),
+            experiments_of(s.report.as_ref().unwrap())
         );
         // So does resuming a journal written before its header had a kind.
         let journal = out.join(super::super::journal::JOURNAL_FILE);
@@ -870,14 +871,27 @@ mod tests {
         ));
     }
 
-    /// The closing report is the replay of the folder afresh, to the byte of its
-    /// JSON and table.
-    fn assert_same_as_a_fresh_replay(p: &Prepared, out: &Path, report: &Report) {
+    /// Every experiment of a spooled report, read back.
+    fn experiments_of(r: &SpooledReport) -> Vec<replay::ExperimentResult> {
+        let mut all = Vec::new();
+        r.for_each_experiment(|e| all.push(e)).unwrap();
+        all
+    }
+
+    /// The closing report is the replay of the folder afresh in memory, to the byte
+    /// of its JSON, table and CSV.
+    fn assert_same_as_a_fresh_replay(p: &Prepared, out: &Path, report: &SpooledReport) {
         let fresh = replay::score_paths(&[out.to_path_buf()], &p.replay_options(None)).unwrap();
-        assert_eq!(report, &fresh);
-        assert_eq!(report.to_json(), fresh.to_json());
+        assert_eq!(experiments_of(report), fresh.experiments);
+        assert_eq!(report.summary, fresh.summary);
+        assert_eq!(report.to_json().unwrap(), fresh.to_json());
+        assert_eq!(
+            crate::replay::report::PrettyJson(report.json()).to_string(),
+            serde_json::to_string_pretty(&fresh.to_json()).unwrap()
+        );
         assert_eq!(report.render_table(), fresh.render_table());
-        assert_eq!(report.to_csv(), fresh.to_csv());
+        assert_eq!(report.csv().to_string(), fresh.to_csv());
+        assert_eq!(report.summary_csv(), fresh.summary_csv());
     }
 
     #[test]
@@ -896,7 +910,7 @@ mod tests {
         let s = run(&p, &o, &CancellationToken::new(), |_| {}).unwrap();
         assert_eq!(s.flown, 4);
         let report = s.report.as_ref().unwrap();
-        assert_eq!(report.experiments.len(), 4);
+        assert_eq!(report.experiments(), 4);
         assert!(report.scored() > 0, "{}", report.render_table());
         assert_same_as_a_fresh_replay(&p, &out, report);
         assert_json_is_the_whole_value(&p, &s);
@@ -917,7 +931,7 @@ mod tests {
             "workers": s.workers,
             "device_time_s": s.device_time_s,
             "wall_s": s.wall_s,
-            "report": s.report.as_ref().map(|r| r.to_json()),
+            "report": s.report.as_ref().map(|r| r.to_json().unwrap()),
         });
         let streamed = crate::replay::report::PrettyJson(s.json(p)).to_string();
         assert_eq!(streamed, serde_json::to_string_pretty(&whole).unwrap());
@@ -978,10 +992,10 @@ mod tests {
         assert_eq!(s.retried().unwrap().len(), 2);
         assert_eq!(s.tally.count(AttemptVerdict::Invalid), 2);
         // Every attempt's recording is in the report, invalid.
-        let report = s.report.clone().unwrap();
-        assert_eq!(report.experiments.len(), 4);
+        let report = s.report.as_ref().unwrap();
+        assert_eq!(report.experiments(), 4);
         assert_eq!(report.count(Verdict::Invalid), 4);
-        assert_same_as_a_fresh_replay(&p, &out, &report);
+        assert_same_as_a_fresh_replay(&p, &out, report);
         assert_json_is_the_whole_value(&p, &s);
         // Resuming does not retry beyond the limit.
         let again = run(&p, &options(&out, true), &CancellationToken::new(), |_| {}).unwrap();

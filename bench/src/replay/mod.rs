@@ -22,6 +22,7 @@ pub mod plots;
 pub mod report;
 pub mod score;
 pub mod sidecar;
+pub mod spooled;
 
 pub use closed_form::Landing;
 pub use hopbench_recording::measurement::{BrakeMeasurement, BrakeSample, Settle, Tracking};
@@ -29,6 +30,7 @@ pub use hopbench_recording::reader::{ReadStats, Truncation};
 pub use leverage::LeverageOutcome;
 pub use report::{Report, SummaryRow};
 pub use score::Verdict;
+pub use spooled::SpooledReport;
 
 /// Which model turns a braking response into a landing.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
@@ -128,6 +130,13 @@ pub enum ReplayError {
     /// The worker pool could not start.
     #[error("cannot start the replay workers: {0}")]
     Pool(#[source] rayon::ThreadPoolBuildError),
+    /// The temporary file that holds the files' results for the report could not
+    /// be written or read back.
+    #[error("cannot keep the replays in a temporary file: {source}")]
+    Spool {
+        /// What failed.
+        source: std::io::Error,
+    },
     /// Writing an output (plot, sidecar) failed.
     #[error("cannot write {path}: {source}")]
     Write {
@@ -495,28 +504,30 @@ impl From<std::collections::HashMap<PathBuf, Scored>> for KnownReplays {
     }
 }
 
-/// [`score_paths`] that takes each file's replay from `known` (by path) when the file
-/// is unchanged since (same size and modification time), and reads every other file:
-/// a campaign scores each recording as it is flown and its closing report is then
-/// the same as a fresh replay of the folder without reading every file twice. Each
-/// known replay is read back by the worker that needs it, so they are never all in
-/// memory besides the report.
+/// [`score_paths_spooled`] that takes each file's replay from `known` (by path) when
+/// the file is unchanged since (same size and modification time), and reads every
+/// other file: a campaign scores each recording as it is flown and its closing report
+/// is then the same as a fresh replay of the folder without reading every file
+/// twice. Each known replay is read back by the worker that needs it and goes to the
+/// report's spool, so they are never all in memory.
 ///
-/// Errors: as [`score_paths`].
+/// Errors: as [`score_paths_spooled`].
 pub fn score_paths_known(
     paths: &[PathBuf],
     options: &ReplayOptions,
     known: impl Into<KnownReplays>,
-) -> Result<Report, ReplayError> {
+) -> Result<SpooledReport, ReplayError> {
     let known = known.into();
-    score_paths_with(paths, options, |path| {
+    score_paths_spooled_with(paths, options, |path| {
         let k = known.get(path)?;
         (k.stamp.is_some() && k.stamp == stamp_of(path)).then_some(k.result)
     })
 }
 
 /// Replays every recording under `paths` (files or folders) in parallel and builds
-/// the report. This is the entry point for campaigns.
+/// the report in memory, every experiment held (with its trace when
+/// [`ReplayOptions::keep_traces`]): for plots, sidecars and comparisons.
+/// [`score_paths_spooled`] gives the same report without holding the experiments.
 ///
 /// Every readable file is scored; a file that cannot be read at all (not MCAP, an
 /// I/O error) is listed in [`Report::unreadable`] with its error and the others are
@@ -524,27 +535,8 @@ pub fn score_paths_known(
 ///
 /// Errors: see [`collect_paths`]; a tolerance out of range; the worker pool.
 pub fn score_paths(paths: &[PathBuf], options: &ReplayOptions) -> Result<Report, ReplayError> {
-    score_paths_with(paths, options, |_| None)
-}
-
-fn score_paths_with(
-    paths: &[PathBuf],
-    options: &ReplayOptions,
-    known: impl Fn(&Path) -> Option<FileResult> + Sync,
-) -> Result<Report, ReplayError> {
-    if !(0.0..1.0).contains(&options.tolerance) || options.tolerance == 0.0 {
-        return Err(ReplayError::BadTolerance(options.tolerance));
-    }
-    let files = collect_paths(paths)?;
-    let mut builder = rayon::ThreadPoolBuilder::new();
-    if let Some(n) = options.threads {
-        builder = builder.num_threads(n);
-    }
-    let pool = builder.build().map_err(ReplayError::Pool)?;
-    let results = score_in_pool(&pool, &files, |f| match known(f) {
-        Some(r) => Ok(r),
-        None => score_file(f, options),
-    });
+    let (files, pool) = prepare(paths, options)?;
+    let results = score_in_pool(&pool, &files, |f| score_file(f, options));
     let mut read = Vec::with_capacity(results.len());
     let mut unreadable = Vec::new();
     for (path, result) in files.iter().zip(results) {
@@ -561,16 +553,90 @@ fn score_paths_with(
     Ok(report)
 }
 
+/// [`score_paths`] with each file's result put in a temporary file as soon as it
+/// is scored instead of memory: the report (text, JSON, CSV) is the same to the
+/// byte, and memory stays that of one file's experiments per worker whatever the
+/// number of files and experiments. This is the entry point for campaigns and
+/// `hopbench replay`. Traces are not kept.
+///
+/// Errors: as [`score_paths`]; the temporary file cannot be written or read back.
+pub fn score_paths_spooled(
+    paths: &[PathBuf],
+    options: &ReplayOptions,
+) -> Result<SpooledReport, ReplayError> {
+    score_paths_spooled_with(paths, options, |_| None)
+}
+
+/// The files under `paths` and the worker pool, once the options are checked.
+fn prepare(
+    paths: &[PathBuf],
+    options: &ReplayOptions,
+) -> Result<(Vec<PathBuf>, rayon::ThreadPool), ReplayError> {
+    if !(0.0..1.0).contains(&options.tolerance) || options.tolerance == 0.0 {
+        return Err(ReplayError::BadTolerance(options.tolerance));
+    }
+    let files = collect_paths(paths)?;
+    let mut builder = rayon::ThreadPoolBuilder::new();
+    if let Some(n) = options.threads {
+        builder = builder.num_threads(n);
+    }
+    let pool = builder.build().map_err(ReplayError::Pool)?;
+    Ok((files, pool))
+}
+
+fn score_paths_spooled_with(
+    paths: &[PathBuf],
+    options: &ReplayOptions,
+    known: impl Fn(&Path) -> Option<FileResult> + Sync,
+) -> Result<SpooledReport, ReplayError> {
+    let (files, pool) = prepare(paths, options)?;
+    let spool_error = |source| ReplayError::Spool { source };
+    let options = ReplayOptions {
+        keep_traces: false,
+        ..options.clone()
+    };
+    let writer = std::sync::Mutex::new(spooled::SpoolWriter::new().map_err(spool_error)?);
+    let results = score_in_pool(&pool, &files, |f| {
+        let result = match known(f) {
+            Some(r) => r,
+            None => score_file(f, &options)?,
+        };
+        // Encoded on the worker's thread; only the append holds the lock.
+        let bytes = spooled::encode(&result).map_err(spool_error)?;
+        let slot = writer
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .append(&bytes);
+        Ok(slot.map_err(spool_error))
+    });
+    let mut slots = Vec::with_capacity(results.len());
+    let mut unreadable = Vec::new();
+    for (path, result) in files.iter().zip(results) {
+        match result {
+            Ok(slot) => slots.push(slot?),
+            Err(ReplayError::Spool { source }) => return Err(ReplayError::Spool { source }),
+            Err(e) => unreadable.push(Unreadable {
+                path: path.clone(),
+                error: e.to_string(),
+            }),
+        }
+    }
+    drop(files);
+    let writer = writer.into_inner().unwrap_or_else(|p| p.into_inner());
+    let file = writer.finish().map_err(spool_error)?;
+    SpooledReport::build(&options, Some(file), slots, unreadable)
+}
+
 /// Runs `score` on every file on the pool's threads and returns the results in the
 /// order of `files`. The work is handed out one file at a time, largest first, from
 /// one shared counter: a thread that finishes takes the next file, so the threads
 /// end within about one file of each other (the smallest ones come last) whatever
 /// the files' sizes, and no thread waits on a batch of files another one holds.
-fn score_in_pool(
+fn score_in_pool<T: Send>(
     pool: &rayon::ThreadPool,
     files: &[PathBuf],
-    score: impl Fn(&Path) -> Result<FileResult, ReplayError> + Sync,
-) -> Vec<Result<FileResult, ReplayError>> {
+    score: impl Fn(&Path) -> T + Sync,
+) -> Vec<T> {
     use std::sync::atomic::{AtomicUsize, Ordering};
     let mut order: Vec<(u64, usize)> = files
         .iter()
@@ -590,8 +656,7 @@ fn score_in_pool(
         }
         mine
     });
-    let mut results: Vec<Option<Result<FileResult, ReplayError>>> =
-        (0..files.len()).map(|_| None).collect();
+    let mut results: Vec<Option<T>> = (0..files.len()).map(|_| None).collect();
     for (i, r) in done.into_iter().flatten() {
         results[i] = Some(r);
     }
@@ -723,5 +788,7 @@ fn thin_trace(data: &hopbench_recording::measurement::ExperimentData) -> Trace {
 mod damaged_tests;
 #[cfg(test)]
 mod leverage_tests;
+#[cfg(test)]
+mod spooled_tests;
 #[cfg(test)]
 mod tests;

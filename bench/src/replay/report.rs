@@ -90,7 +90,7 @@ pub struct Report {
 }
 
 /// Group key: slope and target in thousandths, so that equal printed values group.
-fn key(slope: f64, target: f64) -> (i64, i64) {
+pub(super) fn key(slope: f64, target: f64) -> (i64, i64) {
     (
         (slope * 1000.0).round() as i64,
         (target * 1000.0).round() as i64,
@@ -201,49 +201,23 @@ impl Report {
     /// One line per file that could not be read, was cut, had excluded chunks,
     /// undecodable messages or stray samples, or held no experiment.
     pub fn file_notes(&self) -> Vec<String> {
-        let mut notes: Vec<String> = self
-            .unreadable
-            .iter()
-            .map(|u| format!("{}: not read: {}", u.path.display(), u.error))
-            .collect();
+        let mut notes: Vec<String> = self.unreadable.iter().map(unreadable_note).collect();
         for f in &self.files {
-            let p = f.stats.path.display();
-            for c in &f.stats.excluded_chunks {
-                notes.push(format!(
-                    "{p}: {}",
-                    hopbench_recording::measurement::describe_excluded(c)
-                ));
-            }
-            if f.experiments_read == 0 {
-                notes.push(format!(
-                    "{p}: no experiment in this file ({} messages, {} on hopbench's channels): \
-                     not a hopbench recording, or its start records were lost",
-                    f.stats.messages,
-                    f.stats.messages - f.stats.other_messages
-                ));
-            }
-            if let Some(t) = &f.stats.truncation {
-                notes.push(format!(
-                    "{p}: truncated or corrupt ({}): read up to byte {}, skipped the last {} bytes \
-                     (an incomplete chunk or record); {} messages read",
-                    t.error, t.last_good_offset, t.skipped_bytes, f.stats.messages
-                ));
-            }
-            if f.stats.undecodable > 0 {
-                notes.push(format!(
-                    "{p}: {} undecodable messages skipped (first: {})",
-                    f.stats.undecodable,
-                    f.stats.first_undecodable.as_deref().unwrap_or("?")
-                ));
-            }
-            if f.orphan_samples > 0 {
-                notes.push(format!(
-                    "{p}: {} telemetry samples outside any experiment ignored",
-                    f.orphan_samples
-                ));
-            }
+            file_notes_of(f, &mut notes);
         }
         notes
+    }
+
+    /// The counts of the overall line.
+    fn counts(&self) -> Counts {
+        Counts {
+            experiments: self.experiments.len(),
+            pass: self.count(Verdict::Pass),
+            marginal: self.count(Verdict::Marginal),
+            fail: self.count(Verdict::Fail),
+            invalid: self.count(Verdict::Invalid),
+            settle_timeouts: self.settle_timeouts(),
+        }
     }
 
     /// The human report: experiment rows, per-slope tables, pass rates, file notes.
@@ -252,151 +226,27 @@ impl Report {
         let both = self.model != ModelChoice::ClosedForm;
         let mut t = Table::new();
         t.load_preset(UTF8_FULL_CONDENSED);
-        let mut header = vec![
-            "experiment",
-            "slope [deg]",
-            "target [m]",
-            "omega_f [rad/s]",
-            "dt [s]",
-            "dt plan [s]",
-            "tracking rms/peak [rad/s]",
-            "settle",
-            "torque [N m]",
-            "peak I [A]",
-            "distance [m]",
-            "error",
-            "verdict",
-        ];
-        if both {
-            header.extend(["leverage [m]", "lift-off [s]"]);
-        }
-        header.push("note");
-        t.set_header(header);
+        t.set_header(table_header(both));
         for e in &self.experiments {
-            let m = e.measurement.as_ref();
-            let mut row = vec![
-                e.id.clone(),
-                opt(e.slope_deg, 1),
-                opt(e.target_m, 1),
-                opt(m.map(|m| m.omega_f_rad_s), 2),
-                opt(m.map(|m| m.brake_time_s), 3),
-                opt(m.and_then(|m| m.planned_brake_time_s), 3),
-                m.and_then(|m| m.tracking)
-                    .map(|t| format!("{:.2} / {:.2}", t.rms_error_rad_s, t.peak_error_rad_s))
-                    .unwrap_or_else(|| "-".into()),
-                settle_label(e.settle).to_string(),
-                opt(m.map(|m| m.avg_torque_nm), 4),
-                opt(m.map(|m| m.peak_current_a), 2),
-                opt(e.distance_m, 2),
-                pct(e.rel_error),
-                e.verdict.as_str().to_string(),
-            ];
-            if both {
-                row.push(opt(e.leverage.map(|l| l.landing.distance_m), 2));
-                row.push(opt(e.leverage.map(|l| l.lift_off_s), 3));
-            }
-            row.push(e.reason.clone().unwrap_or_default());
-            t.add_row(row);
+            t.add_row(experiment_cells(e, both));
         }
         let _ = writeln!(out, "{t}");
-        let mut by_slope: BTreeMap<i64, Vec<&SummaryRow>> = BTreeMap::new();
-        for r in &self.summary {
-            by_slope.entry(key(r.slope_deg, 0.0).0).or_default().push(r);
-        }
-        for rows in by_slope.values().rev() {
-            let mut t = Table::new();
-            t.load_preset(UTF8_FULL_CONDENSED);
-            t.set_header([
-                "Target Distance",
-                "Mean Distance",
-                "Std Deviation",
-                "Relative Error",
-                "n",
-                "pass rate",
-                "invalid",
-                "settle timeouts",
-                "tracking rms [rad/s]",
-                "dt vs plan",
-            ]);
-            for r in rows {
-                t.add_row([
-                    format!("{} m", trim(r.target_m)),
-                    r.mean_m.map(|v| format!("{v:.1} m")).unwrap_or("-".into()),
-                    r.std_m.map(|v| format!("±{v:.1} m")).unwrap_or("-".into()),
-                    pct(r.rel_error),
-                    r.n.to_string(),
-                    pct(r.pass_rate),
-                    r.invalid.to_string(),
-                    r.settle_timeouts.to_string(),
-                    opt(r.tracking_rms_rad_s, 2),
-                    signed_pct(r.brake_time_vs_plan),
-                ]);
-            }
-            let _ = writeln!(
-                out,
-                "\nSurface slope beta = {} deg",
-                trim(rows[0].slope_deg)
-            );
-            let _ = writeln!(out, "{t}");
-        }
-        let _ = writeln!(
-            out,
-            "\nmodel {}, tolerance {:.1} %: {} experiments, {} scored: {} pass, {} marginal, \
-             {} fail, {} invalid; overall pass rate {}; {} settle timeouts",
-            self.model.as_str(),
-            self.tolerance * 100.0,
-            self.experiments.len(),
-            self.scored(),
-            self.count(Verdict::Pass),
-            self.count(Verdict::Marginal),
-            self.count(Verdict::Fail),
-            self.count(Verdict::Invalid),
-            pct(self.overall_pass_rate()),
-            self.settle_timeouts()
-        );
-        let speeds = self.speed_at_brake_start();
-        if !speeds.is_empty() {
-            let _ = writeln!(
-                out,
-                "speed at brake start (mean over the last {:.0} ms of hold) within {:.0} % of its target:",
-                BRAKE_START_WINDOW_S * 1e3,
-                SPEED_TOLERANCE * 100.0
-            );
-            for r in &speeds {
-                let fallback = if r.first_brake_sample > 0 {
-                    format!(
-                        " ({} from the first brake sample: no hold before the brake)",
-                        r.first_brake_sample
-                    )
-                } else {
-                    String::new()
-                };
-                let _ = writeln!(
-                    out,
-                    "  {} m: {} of {} ({:.1} %), worst {:+.2} %, mean {:+.3} %{fallback}",
-                    trim(r.target_m),
-                    (r.within * r.n as f64).round(),
-                    r.n,
-                    r.within * 100.0,
-                    r.worst_deviation * 100.0,
-                    r.mean_deviation * 100.0
-                );
-            }
-        }
-        if self
+        let inferred = self
             .experiments
             .iter()
-            .any(|e| e.settle == Settle::TimeoutInferred)
-        {
-            let _ = writeln!(
-                out,
-                "note: \"timeout*\": no settle_timeout event in the recording (an older \
-                 host) and no settled event before the brake: it fired on the timeout"
-            );
-        }
-        for n in self.file_notes() {
-            let _ = writeln!(out, "note: {n}");
-        }
+            .any(|e| e.settle == Settle::TimeoutInferred);
+        let _ = write_closing(
+            &mut out,
+            &Closing {
+                model: self.model,
+                tolerance: self.tolerance,
+                summary: &self.summary,
+                counts: &self.counts(),
+                speeds: &self.speed_at_brake_start(),
+                inferred,
+                notes: &self.file_notes(),
+            },
+        );
         out
     }
 
@@ -415,80 +265,329 @@ impl Report {
         ReportJson(self)
     }
 
-    fn overall_json(&self) -> Value {
-        json!({
-            "experiments": self.experiments.len(),
-            "scored": self.scored(),
-            "pass": self.count(Verdict::Pass),
-            "marginal": self.count(Verdict::Marginal),
-            "fail": self.count(Verdict::Fail),
-            "invalid": self.count(Verdict::Invalid),
-            "pass_rate": self.overall_pass_rate(),
-            "settle_timeouts": self.settle_timeouts(),
-        })
-    }
-
     /// The experiment rows as CSV, same columns as the JSON `experiments`.
     pub fn to_csv(&self) -> String {
-        let mut out = String::from(
-            "id,slope_deg,target_m,omega_f_rad_s,brake_time_s,distance_m,rel_error,verdict,\
-             planned_brake_time_s,brake_time_vs_plan,tracking_rms_rad_s,tracking_peak_rad_s,\
-             settle,settle_timeout\n",
-        );
+        let mut out = String::from(CSV_HEADER);
         for e in &self.experiments {
-            let m = e.measurement.as_ref();
-            let t = m.and_then(|m| m.tracking);
-            let _ = writeln!(
-                out,
-                "{},{},{},{},{},{},{},{},{},{},{},{},{},{}",
-                csv_field(&e.id),
-                num(e.slope_deg),
-                num(e.target_m),
-                num(m.map(|m| m.omega_f_rad_s)),
-                num(m.map(|m| m.brake_time_s)),
-                num(e.distance_m),
-                num(e.rel_error),
-                e.verdict.as_str(),
-                num(m.and_then(|m| m.planned_brake_time_s)),
-                num(m.and_then(|m| m.brake_time_vs_plan)),
-                num(t.map(|t| t.rms_error_rad_s)),
-                num(t.map(|t| t.peak_error_rad_s)),
-                e.settle.as_str(),
-                e.settle.is_timeout()
-            );
+            let _ = write_csv_row(&mut out, e);
         }
         out
     }
 
     /// The summary rows as CSV, same columns as the JSON `summary`.
     pub fn summary_csv(&self) -> String {
-        let mut out = String::from(
-            "slope_deg,target_m,n,mean_m,std_m,rel_error,pass_rate,invalid,settle_timeouts,\
-             tracking_rms_rad_s,tracking_peak_rad_s,brake_time_vs_plan\n",
-        );
-        for r in &self.summary {
-            let _ = writeln!(
-                out,
-                "{},{},{},{},{},{},{},{},{},{},{},{}",
-                r.slope_deg,
-                r.target_m,
-                r.n,
-                num(r.mean_m),
-                num(r.std_m),
-                num(r.rel_error),
-                num(r.pass_rate),
-                r.invalid,
-                r.settle_timeouts,
-                num(r.tracking_rms_rad_s),
-                num(r.tracking_peak_rad_s),
-                num(r.brake_time_vs_plan)
-            );
-        }
-        out
+        summary_csv(&self.summary)
     }
 }
 
-fn experiment_row(e: &ExperimentResult) -> Value {
+/// The columns of the experiment table (`both`: with the leverage model's).
+pub(super) fn table_header(both: bool) -> Vec<&'static str> {
+    let mut header = vec![
+        "experiment",
+        "slope [deg]",
+        "target [m]",
+        "omega_f [rad/s]",
+        "dt [s]",
+        "dt plan [s]",
+        "tracking rms/peak [rad/s]",
+        "settle",
+        "torque [N m]",
+        "peak I [A]",
+        "distance [m]",
+        "error",
+        "verdict",
+    ];
+    if both {
+        header.extend(["leverage [m]", "lift-off [s]"]);
+    }
+    header.push("note");
+    header
+}
+
+/// One experiment's cells in the experiment table, [`table_header`]'s columns.
+pub(super) fn experiment_cells(e: &ExperimentResult, both: bool) -> Vec<String> {
+    let m = e.measurement.as_ref();
+    let mut row = vec![
+        e.id.clone(),
+        opt(e.slope_deg, 1),
+        opt(e.target_m, 1),
+        opt(m.map(|m| m.omega_f_rad_s), 2),
+        opt(m.map(|m| m.brake_time_s), 3),
+        opt(m.and_then(|m| m.planned_brake_time_s), 3),
+        m.and_then(|m| m.tracking)
+            .map(|t| format!("{:.2} / {:.2}", t.rms_error_rad_s, t.peak_error_rad_s))
+            .unwrap_or_else(|| "-".into()),
+        settle_label(e.settle).to_string(),
+        opt(m.map(|m| m.avg_torque_nm), 4),
+        opt(m.map(|m| m.peak_current_a), 2),
+        opt(e.distance_m, 2),
+        pct(e.rel_error),
+        e.verdict.as_str().to_string(),
+    ];
+    if both {
+        row.push(opt(e.leverage.map(|l| l.landing.distance_m), 2));
+        row.push(opt(e.leverage.map(|l| l.lift_off_s), 3));
+    }
+    row.push(e.reason.clone().unwrap_or_default());
+    row
+}
+
+/// The experiment counts of a report's overall line and JSON `overall`.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub(super) struct Counts {
+    pub experiments: usize,
+    pub pass: usize,
+    pub marginal: usize,
+    pub fail: usize,
+    pub invalid: usize,
+    pub settle_timeouts: usize,
+}
+
+impl Counts {
+    /// Experiments with a verdict other than invalid.
+    pub fn scored(&self) -> usize {
+        self.experiments - self.invalid
+    }
+
+    /// Share of scored experiments that passed (pass or marginal).
+    pub fn pass_rate(&self) -> Option<f64> {
+        let scored = self.scored();
+        (scored > 0).then(|| (self.pass + self.marginal) as f64 / scored as f64)
+    }
+
+    /// The JSON `overall`.
+    pub fn to_json(self) -> Value {
+        json!({
+            "experiments": self.experiments,
+            "scored": self.scored(),
+            "pass": self.pass,
+            "marginal": self.marginal,
+            "fail": self.fail,
+            "invalid": self.invalid,
+            "pass_rate": self.pass_rate(),
+            "settle_timeouts": self.settle_timeouts,
+        })
+    }
+}
+
+/// What the text report prints after its experiment table.
+pub(super) struct Closing<'a> {
+    pub model: ModelChoice,
+    pub tolerance: f64,
+    pub summary: &'a [SummaryRow],
+    pub counts: &'a Counts,
+    pub speeds: &'a [SpeedRow],
+    /// Whether any brake fired on an inferred settle timeout.
+    pub inferred: bool,
+    pub notes: &'a [String],
+}
+
+/// The text report after its experiment table: per-slope tables, the overall line,
+/// the speed at brake start, the notes.
+pub(super) fn write_closing(out: &mut impl std::fmt::Write, c: &Closing<'_>) -> std::fmt::Result {
+    let mut by_slope: BTreeMap<i64, Vec<&SummaryRow>> = BTreeMap::new();
+    for r in c.summary {
+        by_slope.entry(key(r.slope_deg, 0.0).0).or_default().push(r);
+    }
+    for rows in by_slope.values().rev() {
+        let mut t = Table::new();
+        t.load_preset(UTF8_FULL_CONDENSED);
+        t.set_header([
+            "Target Distance",
+            "Mean Distance",
+            "Std Deviation",
+            "Relative Error",
+            "n",
+            "pass rate",
+            "invalid",
+            "settle timeouts",
+            "tracking rms [rad/s]",
+            "dt vs plan",
+        ]);
+        for r in rows {
+            t.add_row([
+                format!("{} m", trim(r.target_m)),
+                r.mean_m.map(|v| format!("{v:.1} m")).unwrap_or("-".into()),
+                r.std_m.map(|v| format!("±{v:.1} m")).unwrap_or("-".into()),
+                pct(r.rel_error),
+                r.n.to_string(),
+                pct(r.pass_rate),
+                r.invalid.to_string(),
+                r.settle_timeouts.to_string(),
+                opt(r.tracking_rms_rad_s, 2),
+                signed_pct(r.brake_time_vs_plan),
+            ]);
+        }
+        writeln!(
+            out,
+            "\nSurface slope beta = {} deg",
+            trim(rows[0].slope_deg)
+        )?;
+        writeln!(out, "{t}")?;
+    }
+    let n = c.counts;
+    writeln!(
+        out,
+        "\nmodel {}, tolerance {:.1} %: {} experiments, {} scored: {} pass, {} marginal, \
+         {} fail, {} invalid; overall pass rate {}; {} settle timeouts",
+        c.model.as_str(),
+        c.tolerance * 100.0,
+        n.experiments,
+        n.scored(),
+        n.pass,
+        n.marginal,
+        n.fail,
+        n.invalid,
+        pct(n.pass_rate()),
+        n.settle_timeouts
+    )?;
+    if !c.speeds.is_empty() {
+        writeln!(
+            out,
+            "speed at brake start (mean over the last {:.0} ms of hold) within {:.0} % of its target:",
+            BRAKE_START_WINDOW_S * 1e3,
+            SPEED_TOLERANCE * 100.0
+        )?;
+        for r in c.speeds {
+            let fallback = if r.first_brake_sample > 0 {
+                format!(
+                    " ({} from the first brake sample: no hold before the brake)",
+                    r.first_brake_sample
+                )
+            } else {
+                String::new()
+            };
+            writeln!(
+                out,
+                "  {} m: {} of {} ({:.1} %), worst {:+.2} %, mean {:+.3} %{fallback}",
+                trim(r.target_m),
+                (r.within * r.n as f64).round(),
+                r.n,
+                r.within * 100.0,
+                r.worst_deviation * 100.0,
+                r.mean_deviation * 100.0
+            )?;
+        }
+    }
+    if c.inferred {
+        writeln!(
+            out,
+            "note: \"timeout*\": no settle_timeout event in the recording (an older \
+             host) and no settled event before the brake: it fired on the timeout"
+        )?;
+    }
+    for n in c.notes {
+        writeln!(out, "note: {n}")?;
+    }
+    Ok(())
+}
+
+/// The note on a recording that could not be read.
+pub(super) fn unreadable_note(u: &super::Unreadable) -> String {
+    format!("{}: not read: {}", u.path.display(), u.error)
+}
+
+/// The notes on one file read: cut, excluded chunks, undecodable messages, stray
+/// samples, no experiment.
+pub(super) fn file_notes_of(f: &FileResult, notes: &mut Vec<String>) {
+    let p = f.stats.path.display();
+    for c in &f.stats.excluded_chunks {
+        notes.push(format!(
+            "{p}: {}",
+            hopbench_recording::measurement::describe_excluded(c)
+        ));
+    }
+    if f.experiments_read == 0 {
+        notes.push(format!(
+            "{p}: no experiment in this file ({} messages, {} on hopbench's channels): \
+             not a hopbench recording, or its start records were lost",
+            f.stats.messages,
+            f.stats.messages - f.stats.other_messages
+        ));
+    }
+    if let Some(t) = &f.stats.truncation {
+        notes.push(format!(
+            "{p}: truncated or corrupt ({}): read up to byte {}, skipped the last {} bytes \
+             (an incomplete chunk or record); {} messages read",
+            t.error, t.last_good_offset, t.skipped_bytes, f.stats.messages
+        ));
+    }
+    if f.stats.undecodable > 0 {
+        notes.push(format!(
+            "{p}: {} undecodable messages skipped (first: {})",
+            f.stats.undecodable,
+            f.stats.first_undecodable.as_deref().unwrap_or("?")
+        ));
+    }
+    if f.orphan_samples > 0 {
+        notes.push(format!(
+            "{p}: {} telemetry samples outside any experiment ignored",
+            f.orphan_samples
+        ));
+    }
+}
+
+/// The header line of the experiment CSV.
+pub(super) const CSV_HEADER: &str =
+    "id,slope_deg,target_m,omega_f_rad_s,brake_time_s,distance_m,rel_error,verdict,\
+     planned_brake_time_s,brake_time_vs_plan,tracking_rms_rad_s,tracking_peak_rad_s,\
+     settle,settle_timeout\n";
+
+/// One experiment's line of the experiment CSV.
+pub(super) fn write_csv_row(
+    out: &mut impl std::fmt::Write,
+    e: &ExperimentResult,
+) -> std::fmt::Result {
+    let m = e.measurement.as_ref();
+    let t = m.and_then(|m| m.tracking);
+    writeln!(
+        out,
+        "{},{},{},{},{},{},{},{},{},{},{},{},{},{}",
+        csv_field(&e.id),
+        num(e.slope_deg),
+        num(e.target_m),
+        num(m.map(|m| m.omega_f_rad_s)),
+        num(m.map(|m| m.brake_time_s)),
+        num(e.distance_m),
+        num(e.rel_error),
+        e.verdict.as_str(),
+        num(m.and_then(|m| m.planned_brake_time_s)),
+        num(m.and_then(|m| m.brake_time_vs_plan)),
+        num(t.map(|t| t.rms_error_rad_s)),
+        num(t.map(|t| t.peak_error_rad_s)),
+        e.settle.as_str(),
+        e.settle.is_timeout()
+    )
+}
+
+/// The summary rows as CSV, same columns as the JSON `summary`.
+pub(super) fn summary_csv(summary: &[SummaryRow]) -> String {
+    let mut out = String::from(
+        "slope_deg,target_m,n,mean_m,std_m,rel_error,pass_rate,invalid,settle_timeouts,\
+         tracking_rms_rad_s,tracking_peak_rad_s,brake_time_vs_plan\n",
+    );
+    for r in summary {
+        let _ = writeln!(
+            out,
+            "{},{},{},{},{},{},{},{},{},{},{},{}",
+            r.slope_deg,
+            r.target_m,
+            r.n,
+            num(r.mean_m),
+            num(r.std_m),
+            num(r.rel_error),
+            num(r.pass_rate),
+            r.invalid,
+            r.settle_timeouts,
+            num(r.tracking_rms_rad_s),
+            num(r.tracking_peak_rad_s),
+            num(r.brake_time_vs_plan)
+        );
+    }
+    out
+}
+
+pub(super) fn experiment_row(e: &ExperimentResult) -> Value {
     let m = e.measurement.as_ref();
     json!({
         "id": e.id,
@@ -571,7 +670,7 @@ pub fn summarize(experiments: &[ExperimentResult]) -> Vec<SummaryRow> {
 }
 
 /// The mean of `values`, `None` when there are none.
-fn mean_of(values: impl Iterator<Item = f64>) -> Option<f64> {
+pub(super) fn mean_of(values: impl Iterator<Item = f64>) -> Option<f64> {
     let (sum, n) = values.fold((0.0, 0usize), |(s, n), v| (s + v, n + 1));
     (n > 0).then(|| sum / n as f64)
 }
@@ -637,7 +736,7 @@ impl<T, F: Fn(&T) -> Value> Serialize for Each<'_, T, F> {
 }
 
 /// The value of anything serializable, as `json!` makes it.
-fn value_of<T: Serialize + ?Sized, E: serde::ser::Error>(v: &T) -> Result<Value, E> {
+pub(super) fn value_of<T: Serialize + ?Sized, E: serde::ser::Error>(v: &T) -> Result<Value, E> {
     serde_json::to_value(v).map_err(E::custom)
 }
 
@@ -655,7 +754,7 @@ impl Serialize for ReportJson<'_> {
         m.serialize_entry("files", &Each(&r.files, file_json))?;
         m.serialize_entry("hopbench_version", env!("CARGO_PKG_VERSION"))?;
         m.serialize_entry("model", r.model.as_str())?;
-        m.serialize_entry("overall", &r.overall_json())?;
+        m.serialize_entry("overall", &r.counts().to_json())?;
         m.serialize_entry(
             "speed_at_brake_start",
             &value_of::<_, S::Error>(&r.speed_at_brake_start())?,
@@ -667,7 +766,7 @@ impl Serialize for ReportJson<'_> {
     }
 }
 
-fn detail_json(e: &ExperimentResult) -> Value {
+pub(super) fn detail_json(e: &ExperimentResult) -> Value {
     json!({
         "id": e.id,
         "file": e.file,
@@ -679,7 +778,7 @@ fn detail_json(e: &ExperimentResult) -> Value {
     })
 }
 
-fn file_json(f: &FileResult) -> Value {
+pub(super) fn file_json(f: &FileResult) -> Value {
     let mut v = serde_json::to_value(&f.stats).unwrap_or(Value::Null);
     v["orphan_samples"] = json!(f.orphan_samples);
     v

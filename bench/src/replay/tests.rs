@@ -19,6 +19,13 @@ fn write(dir: &Path, name: &str, exps: &[SyntheticExperiment]) -> PathBuf {
     path
 }
 
+/// Every experiment of a spooled report, read back.
+fn experiments_of(r: &SpooledReport) -> Vec<ExperimentResult> {
+    let mut all = Vec::new();
+    r.for_each_experiment(|e| all.push(e)).unwrap();
+    all
+}
+
 fn model_distance(omega: f64, dt: f64, slope: f64) -> f64 {
     forward(&Params::default_paper(), omega, BrakeSpec::Time(dt), slope)
         .expect("model")
@@ -469,15 +476,27 @@ fn a_known_replay_stands_for_its_file_only_while_the_file_is_unchanged() {
         std::collections::HashMap::from([(path.to_path_buf(), score_file_kept(path, &o).unwrap())])
     };
     let reused = score_paths_known(&[dir.path().to_path_buf()], &o, known(&a)).unwrap();
-    assert_eq!(reused.experiments, fresh.experiments);
-    assert_eq!(reused.files, fresh.files);
+    assert_eq!(experiments_of(&reused), fresh.experiments);
+    let mut files = Vec::new();
+    reused.for_each_file(|f| files.push(f)).unwrap();
+    let fresh_files: Vec<_> = fresh
+        .files
+        .iter()
+        .map(|f| (&f.stats, f.orphan_samples, f.experiments_read))
+        .collect();
+    let reused_files: Vec<_> = files
+        .iter()
+        .map(|f| (&f.stats, f.orphan_samples, f.experiments_read))
+        .collect();
+    assert_eq!(reused_files, fresh_files);
     // The known replay is what is used: the file is not read again.
     let mut kept = known(&a);
     let k = kept.get_mut(&a).unwrap();
     k.result.experiments[0].id = "from the known replay".into();
     let used = score_paths_known(&[dir.path().to_path_buf()], &o, kept.clone()).unwrap();
-    assert_eq!(used.experiments[0].id, "from the known replay");
-    assert_eq!(used.experiments[1].id, "b", "b is read");
+    let used = experiments_of(&used);
+    assert_eq!(used[0].id, "from the known replay");
+    assert_eq!(used[1].id, "b", "b is read");
     // Once the file changed, it is read again.
     write(
         dir.path(),
@@ -487,8 +506,8 @@ fn a_known_replay_stands_for_its_file_only_while_the_file_is_unchanged() {
             SyntheticExperiment::new("a3", 20.0, 50.0, 250.0, 0.80),
         ],
     );
-    let reread = score_paths_known(&[dir.path().to_path_buf()], &o, kept).unwrap();
-    let ids: Vec<&str> = reread.experiments.iter().map(|e| e.id.as_str()).collect();
+    let reread = experiments_of(&score_paths_known(&[dir.path().to_path_buf()], &o, kept).unwrap());
+    let ids: Vec<&str> = reread.iter().map(|e| e.id.as_str()).collect();
     assert_eq!(ids, ["a2", "a3", "b"]);
 }
 

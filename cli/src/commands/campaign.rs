@@ -214,7 +214,8 @@ fn show_progress(bar: &ProgressBar, p: Progress<'_>) {
 
 fn print_text(prepared: &Prepared, s: &RunSummary) -> anyhow::Result<()> {
     if let Some(report) = &s.report {
-        out!("{}", report.render_table());
+        // Written as it is rendered, a file's experiments at a time.
+        out!("{}", report.table());
     }
     if s.resumed_attempts > 0 {
         outln!(

@@ -5,7 +5,10 @@ use std::process::ExitCode;
 use anyhow::Context;
 
 use super::Global;
-use hopbench_bench::replay::{compare, plots, score_paths, sidecar, ModelChoice, ReplayOptions};
+use hopbench_bench::replay::report::PrettyJson;
+use hopbench_bench::replay::{
+    compare, plots, score_paths, score_paths_spooled, sidecar, ModelChoice, ReplayOptions,
+};
 use hopbench_model::params::Params;
 
 /// Parses `--model` by [`ModelChoice`]'s own names, which `--help` lists (the library
@@ -81,6 +84,10 @@ pub fn run(args: Args, global: &Global) -> anyhow::Result<ExitCode> {
     if args.compare {
         return run_compare(&args, &options);
     }
+    if args.plots.is_none() && !args.sidecar {
+        return run_spooled(&args, &options);
+    }
+    // Plots and sidecars need every experiment (and its trace) at hand.
     let report = score_paths(&args.paths, &options)?;
     if args.json {
         outln!("{}", serde_json::to_string_pretty(&report.to_json())?);
@@ -120,6 +127,42 @@ pub fn run(args: Args, global: &Global) -> anyhow::Result<ExitCode> {
             "hopbench: {} of {} recordings could not be read",
             report.unreadable.len(),
             report.unreadable.len() + report.files.len()
+        );
+        return Ok(ExitCode::from(EXIT_UNREADABLE));
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
+/// The report of a replay without plots or sidecars, each file's experiments in a
+/// temporary file and written out as they are read back: the same bytes as the
+/// in-memory report, in memory that does not grow with the recordings.
+fn run_spooled(args: &Args, options: &ReplayOptions) -> anyhow::Result<ExitCode> {
+    let report = score_paths_spooled(&args.paths, options)?;
+    if args.json {
+        outln!("{}", PrettyJson(report.json()));
+    } else if args.csv {
+        if args.summary {
+            out!("{}", report.summary_csv());
+        } else {
+            out!("{}", report.csv());
+        }
+    } else {
+        out!("{}", report.table());
+    }
+    if args.json || args.csv {
+        // The table carries the notes itself; machine formats get them on stderr.
+        for note in report.file_notes()? {
+            eprintln!("hopbench: note: {note}");
+        }
+    }
+    for u in &report.unreadable {
+        eprintln!("hopbench: error: {}: {}", u.path.display(), u.error);
+    }
+    if !report.unreadable.is_empty() {
+        eprintln!(
+            "hopbench: {} of {} recordings could not be read",
+            report.unreadable.len(),
+            report.unreadable.len() + report.files()
         );
         return Ok(ExitCode::from(EXIT_UNREADABLE));
     }
