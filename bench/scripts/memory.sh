@@ -1,10 +1,11 @@
 #!/usr/bin/env bash
 # Resident memory over a 10 000-experiment campaign on the mock, run by
-# `hopbench campaign run` and by the daemon, and the daemon's memory per queued job.
+# `hopbench campaign run` and by the daemon, of `hopbench replay` of its folder, and
+# the daemon's memory per queued job.
 #
 # Usage: bench/scripts/memory.sh [--baseline BIN] [EXPERIMENTS] [QUEUED_JOBS]
 #   --baseline BIN  a `hopbench` binary to compare with (or HOPBENCH_BASELINE=BIN)
-#   MEMORY_PARTS    (environment) which parts to run, of "campaign daemon queued"
+#   MEMORY_PARTS    (environment) which parts to run, of "campaign replay daemon queued"
 #   EXPERIMENTS     repetitions of the one-point campaign (default 10000)
 #   QUEUED_JOBS     brake jobs queued (paused) on a fresh daemon for the per-job
 #                   figure (default 2000): a daemon that ran the campaign first reuses
@@ -12,7 +13,11 @@
 # The campaign is one grid point (slope 0, 5 m) repeated EXPERIMENTS times with a
 # 20 ms hold: short brakes, so the run is about the per-experiment bookkeeping. RSS is
 # sampled from /proc/PID/status every 0.2 s; each line gives RSS after each tenth of
-# the experiments and the peak (VmHWM). Builds hopbench in release first.
+# the experiments and the peak: for a command, its maximum resident set from wait4
+# (exact, the closing report included, however short its peak); for the daemon, its
+# VmHWM read once the job is done. The replay part replays the new binary's campaign
+# folder (flown first if the campaign part did not run) with each binary, as a table
+# and as --json. Builds hopbench in release first.
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 baseline=${HOPBENCH_BASELINE:-}
@@ -65,17 +70,31 @@ sample() {
     done
 }
 
+# peak_of OUT PIDFILE CMD...: runs CMD, writes its pid to PIDFILE at once and, when it
+# has ended, its maximum resident set (kB, from wait4) to OUT; exits with its status.
+peak_of() {
+    python3 -c '
+import os, subprocess, sys
+p = subprocess.Popen(sys.argv[3:])
+open(sys.argv[2], "w").write(str(p.pid))
+_, status, usage = os.wait4(p.pid, 0)
+open(sys.argv[1], "w").write(str(usage.ru_maxrss))
+sys.exit(os.waitstatus_to_exitcode(status))' "$@"
+}
+
+# summarize NAME RSS_FILE [PEAK_KB]: the RSS after each tenth and the peak (PEAK_KB,
+# else the largest VmHWM sampled).
 summarize() {
-    python3 - "$1" "$2" "$experiments" "$(cut -d' ' -f1-3 /proc/loadavg)" <<'PY'
+    python3 - "$1" "$2" "$experiments" "$(cut -d' ' -f1-3 /proc/loadavg)" "${3:-}" <<'PY'
 import sys
-name, path, total, load = sys.argv[1], sys.argv[2], int(sys.argv[3]), sys.argv[4]
+name, path, total, load, exact = sys.argv[1], sys.argv[2], int(sys.argv[3]), sys.argv[4], sys.argv[5]
 rows = [tuple(int(x) for x in l.split()) for l in open(path) if len(l.split()) == 3]
 rows = [r for r in rows if r[1] > 0]
 marks = []
 for k in range(1, 11):
     at = [r for r in rows if r[0] >= total * k // 10]
     marks.append(f"{at[0][1] / 1024:.0f}" if at else "-")
-peak = max(r[2] for r in rows) / 1024
+peak = (int(exact) if exact else max(r[2] for r in rows)) / 1024
 print(f"{name:<24} RSS MiB after each tenth of the experiments: {' '.join(marks)}; peak {peak:.0f} MiB"
       f" (load average at the end {load})", flush=True)
 PY
@@ -83,12 +102,31 @@ PY
 
 campaign() {
     local name=$1 b=$2 out="$work/$1-run"
-    "$b" campaign run "$work/many.toml" --device mock --out "$out" --json >"$work/$name.json" &
-    local pid=$!
-    sample "$pid" "$work/$name.rss" "$out"
-    wait "$pid"
-    summarize "campaign $name" "$work/$name.rss"
-    rm -rf "$out"
+    rm -f "$work/$name.pid"
+    peak_of "$work/$name.peak" "$work/$name.pid" \
+        "$b" campaign run "$work/many.toml" --device mock --out "$out" --json >"$work/$name.json" &
+    local runner=$! i
+    for ((i = 0; i < 100; i++)); do [[ -s $work/$name.pid ]] && break; sleep 0.05; done
+    sample "$(cat "$work/$name.pid")" "$work/$name.rss" "$out"
+    wait "$runner"
+    summarize "campaign $name" "$work/$name.rss" "$(cat "$work/$name.peak")"
+    # The new binary's folder is what the replay part replays.
+    if [[ $name != new ]]; then rm -rf "$out"; fi
+}
+
+replay() { # replay NAME BIN: peak RSS of `replay` of the new binary's campaign folder
+    local name=$1 b=$2 dir="$work/new-run"
+    if [[ ! -d $dir ]]; then
+        "$bin" campaign run "$work/many.toml" --device mock --out "$dir" >/dev/null
+    fi
+    local n text json
+    n=$(find "$dir" -name '*.mcap' | wc -l)
+    peak_of "$work/$name-replay.peak" "$work/$name-replay.pid" "$b" replay "$dir" >/dev/null || true
+    text=$(cat "$work/$name-replay.peak")
+    peak_of "$work/$name-replay.peak" "$work/$name-replay.pid" "$b" replay "$dir" --json >/dev/null || true
+    json=$(cat "$work/$name-replay.peak")
+    python3 -c "import sys; t, j = (int(x) / 1024 for x in sys.argv[1:3]); print(f'replay $name of $n recordings: peak RSS {t:.0f} MiB (table), {j:.0f} MiB (--json) (load average at the end {sys.argv[3]})')" \
+        "$text" "$json" "$(cut -d' ' -f1-3 /proc/loadavg)"
 }
 
 api() { # api SOCKET JSON: one request, prints the reply
@@ -120,7 +158,8 @@ daemon() {
         sleep 1
     done
     kill "$sampler" 2>/dev/null || true
-    summarize "daemon $name" "$dir/rss"
+    # The job is done (its closing report included): VmHWM now is its peak.
+    summarize "daemon $name" "$dir/rss" "$(awk '/^VmHWM/ {print $2}' "/proc/$pid/status")"
     kill -TERM "$pid"
     wait "$pid" || true
     rm -rf "$dir"
@@ -156,7 +195,7 @@ PY
 }
 
 echo "machine: $(nproc) cores, load average $(cut -d' ' -f1-3 /proc/loadavg)"
-for part in ${MEMORY_PARTS:-campaign daemon queued}; do
+for part in ${MEMORY_PARTS:-campaign replay daemon queued}; do
     "$part" new "$bin"
     if [[ -n $baseline ]]; then "$part" baseline "$baseline"; fi
 done
