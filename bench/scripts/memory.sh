@@ -17,7 +17,8 @@
 # (exact, the closing report included, however short its peak); for the daemon, its
 # VmHWM read once the job is done. The replay part replays the new binary's campaign
 # folder (flown first if the campaign part did not run) with each binary, as a table
-# and as --json. Builds hopbench in release first.
+# and as --json (a binary that cannot read the folder's lz4 chunks, as fd3d0b6, reads
+# no experiment: its figure is not comparable). Builds hopbench in release first.
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 baseline=${HOPBENCH_BASELINE:-}
@@ -121,9 +122,9 @@ replay() { # replay NAME BIN: peak RSS of `replay` of the new binary's campaign 
     fi
     local n text json
     n=$(find "$dir" -name '*.mcap' | wc -l)
-    peak_of "$work/$name-replay.peak" "$work/$name-replay.pid" "$b" replay "$dir" >/dev/null || true
+    peak_of "$work/$name-replay.peak" "$work/$name-replay.pid" "$b" replay "$dir" >/dev/null 2>&1 || true
     text=$(cat "$work/$name-replay.peak")
-    peak_of "$work/$name-replay.peak" "$work/$name-replay.pid" "$b" replay "$dir" --json >/dev/null || true
+    peak_of "$work/$name-replay.peak" "$work/$name-replay.pid" "$b" replay "$dir" --json >/dev/null 2>&1 || true
     json=$(cat "$work/$name-replay.peak")
     python3 -c "import sys; t, j = (int(x) / 1024 for x in sys.argv[1:3]); print(f'replay $name of $n recordings: peak RSS {t:.0f} MiB (table), {j:.0f} MiB (--json) (load average at the end {sys.argv[3]})')" \
         "$text" "$json" "$(cut -d' ' -f1-3 /proc/loadavg)"
