@@ -46,9 +46,9 @@ use std::collections::VecDeque;
 
 use serde::{Deserialize, Serialize};
 
-use super::reader::ExcludedChunk;
+use super::reader::{ExcludedChunk, RecordItem};
 use super::telemetry_json::ReplaySample;
-use crate::{EventKindRecord, ExperimentEnd, ExperimentStart, Outcome, Phase};
+use crate::{EventKindRecord, ExperimentEnd, ExperimentRecord, ExperimentStart, Outcome, Phase};
 
 /// The stop threshold, as a fraction of omega_f.
 pub const STOP_FRACTION: f64 = 0.01;
@@ -592,6 +592,48 @@ impl ExperimentSplitter {
     /// Ends the recording; returns the experiment still open, if any.
     pub fn finish(&mut self) -> Option<ExperimentData> {
         self.current.take().map(|acc| acc.finish(None))
+    }
+}
+
+/// The experiments of one recording, split and measured from its items in file
+/// order: what a replay of the file does with every item it reads, and what the
+/// recorder's measurement ([`crate::writer::Recorder::measure`]) does with every
+/// message it writes, so that both end with the same [`ExperimentData`].
+#[derive(Debug, Default)]
+pub struct RecordingSplit {
+    splitter: ExperimentSplitter,
+    done: Vec<ExperimentData>,
+}
+
+impl RecordingSplit {
+    /// Takes the next item of the recording.
+    #[inline]
+    pub fn item(&mut self, item: RecordItem<ReplaySample>) {
+        match item {
+            RecordItem::Telemetry(t) => self.splitter.telemetry(&t),
+            RecordItem::Event(e) => self.splitter.event(&e.kind),
+            RecordItem::Experiment(ExperimentRecord::Start(s)) => {
+                self.done.extend(self.splitter.start(s));
+            }
+            RecordItem::Experiment(ExperimentRecord::End(e)) => {
+                self.done.extend(self.splitter.end(e));
+            }
+            RecordItem::ChunkExcluded(c) => self.splitter.chunk_excluded(&c),
+            RecordItem::Link(_) => {}
+        }
+    }
+
+    /// The experiments finished since the last call, in file order.
+    pub fn take_done(&mut self) -> std::vec::Drain<'_, ExperimentData> {
+        self.done.drain(..)
+    }
+
+    /// Ends the recording: the experiments finished and not yet taken, the one still
+    /// open last (it has no end record), and the telemetry samples outside any
+    /// experiment.
+    pub fn finish(mut self) -> (Vec<ExperimentData>, u64) {
+        self.done.extend(self.splitter.finish());
+        (self.done, self.splitter.orphan_samples)
     }
 }
 

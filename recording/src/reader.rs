@@ -161,7 +161,7 @@ impl ReadStats {
 
 /// Which of the schema's channels a channel id is.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
-enum Topic {
+pub(crate) enum Topic {
     Telemetry,
     Events,
     Experiment,
@@ -806,6 +806,44 @@ pub fn read_recording_bytes(
     read_from::<TelemetryRecord>(Path::new("<memory>"), Some(bytes), visit)
 }
 
+/// Decodes the payload `data` of message `sequence` on `topic` (the channel named
+/// `name`) as a reader of the file does, counts it in `stats` (a message, a telemetry
+/// sample, one on an unknown topic or an undecodable one) and hands the item to
+/// `visit`. The recorder's measurement ([`crate::writer::Recorder::measure`]) decodes
+/// what it writes with this, so that its statistics and items are a reader's.
+pub(crate) fn decode_message<T: TelemetryDecode>(
+    stats: &mut ReadStats,
+    topic: Topic,
+    name: &str,
+    sequence: u32,
+    data: &[u8],
+    visit: impl FnOnce(RecordItem<T>),
+) {
+    stats.messages += 1;
+    let item = match topic {
+        Topic::Telemetry => T::decode(data).map(|t| {
+            stats.telemetry_samples += 1;
+            RecordItem::Telemetry(t)
+        }),
+        Topic::Events => serde_json::from_slice(data).map(RecordItem::Event),
+        Topic::Experiment => serde_json::from_slice(data).map(RecordItem::Experiment),
+        Topic::Link => serde_json::from_slice(data).map(RecordItem::Link),
+        Topic::Other => {
+            stats.other_messages += 1;
+            return;
+        }
+    };
+    match item {
+        Ok(item) => visit(item),
+        Err(err) => {
+            stats.undecodable += 1;
+            if stats.first_undecodable.is_none() {
+                stats.first_undecodable = Some(format!("{name} message {sequence}: {err}"));
+            }
+        }
+    }
+}
+
 fn read_from<T: TelemetryDecode>(
     path: &Path,
     bytes: Option<&[u8]>,
@@ -818,34 +856,18 @@ fn read_from<T: TelemetryDecode>(
     }
     impl<T: TelemetryDecode, V: FnMut(RecordItem<T>)> Visit for Decoding<'_, T, V> {
         fn message(&mut self, channel: Option<&(Topic, String)>, sequence: u32, data: &[u8]) {
-            let stats = &mut self.stats;
-            stats.messages += 1;
             let (topic, name) = match channel {
                 Some((topic, name)) => (*topic, name.as_str()),
                 None => (Topic::Other, ""),
             };
-            let item = match topic {
-                Topic::Telemetry => T::decode(data).map(|t| {
-                    stats.telemetry_samples += 1;
-                    RecordItem::Telemetry(t)
-                }),
-                Topic::Events => serde_json::from_slice(data).map(RecordItem::Event),
-                Topic::Experiment => serde_json::from_slice(data).map(RecordItem::Experiment),
-                Topic::Link => serde_json::from_slice(data).map(RecordItem::Link),
-                Topic::Other => {
-                    stats.other_messages += 1;
-                    return;
-                }
-            };
-            match item {
-                Ok(item) => (self.visit)(item),
-                Err(err) => {
-                    stats.undecodable += 1;
-                    if stats.first_undecodable.is_none() {
-                        stats.first_undecodable = Some(format!("{name} message {sequence}: {err}"));
-                    }
-                }
-            }
+            decode_message(
+                &mut self.stats,
+                topic,
+                name,
+                sequence,
+                data,
+                &mut *self.visit,
+            );
         }
 
         fn excluded(&mut self, chunk: ExcludedChunk) {

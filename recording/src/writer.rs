@@ -24,7 +24,9 @@ use serde::Serialize;
 
 use mcap_file::McapFile;
 
-use crate::telemetry_json::write_telemetry;
+use crate::measurement::{ExperimentData, RecordingSplit};
+use crate::reader::{decode_message, ReadStats, RecordItem, Topic};
+use crate::telemetry_json::{write_telemetry, ReplaySample};
 use crate::{
     EventRecord, ExperimentRecord, LinkRecord, RunMetadata, TelemetryRecord, METADATA_ROBOT,
     METADATA_RUN, SCHEMA_EVENT, SCHEMA_EXPERIMENT, SCHEMA_LINK, SCHEMA_TELEMETRY, TOPIC_EVENTS,
@@ -250,6 +252,75 @@ pub struct Recorder {
     link: Channel,
     epoch_ns: u64,
     samples: u64,
+    /// Set by [`Recorder::measure`].
+    measuring: Option<Box<Measuring>>,
+}
+
+/// What [`Recorder::measure`] keeps: a reader's statistics and split of the
+/// messages written, each decoded as a reader decodes it.
+struct Measuring {
+    stats: ReadStats,
+    split: RecordingSplit,
+}
+
+impl Measuring {
+    /// Message `sequence` on `topic`, its payload `data` as written: decoded and
+    /// counted as a reader of the file does.
+    fn decoded(&mut self, topic: Topic, name: &str, sequence: u32, data: &[u8]) {
+        let split = &mut self.split;
+        decode_message::<ReplaySample>(&mut self.stats, topic, name, sequence, data, |item| {
+            split.item(item)
+        });
+    }
+
+    /// The telemetry sample `s`, written as `data`. A finite sample is taken as it
+    /// is: its JSON holds each field in the shortest form that parses back to the
+    /// same bits, and the reader's parser is exact (checked by this module's tests).
+    /// A sample with a non-finite field (written as `null`) is decoded from its
+    /// bytes, as the reader does.
+    #[inline]
+    fn telemetry(&mut self, s: &Sample, sequence: u32, data: &[u8]) {
+        let finite = s.speed_rad_s.is_finite()
+            && s.current_a.is_finite()
+            && s.voltage_v.is_finite()
+            && s.reference_rad_s.is_finite();
+        if finite {
+            self.stats.messages += 1;
+            self.stats.telemetry_samples += 1;
+            self.split
+                .item(RecordItem::Telemetry(ReplaySample::from(s)));
+        } else {
+            self.decoded(Topic::Telemetry, TOPIC_TELEMETRY, sequence, data);
+        }
+    }
+}
+
+/// What a recorder measured of the messages it wrote ([`Recorder::measure`]): the
+/// same as reading the finished file back, item for item
+/// ([`crate::reader::read_recording_as`] of [`ReplaySample`]s into a
+/// [`RecordingSplit`]), without reading it.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Measured {
+    /// The read statistics of the finished file: its path and size, the messages,
+    /// telemetry samples and undecodable payloads; no truncation, no excluded chunk.
+    pub stats: ReadStats,
+    /// Its experiments, in file order ([`RecordingSplit::finish`]).
+    pub experiments: Vec<ExperimentData>,
+    /// Telemetry samples outside any experiment.
+    pub orphan_samples: u64,
+}
+
+/// A finished recording ([`Recorder::finish_measured`]).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Finished {
+    /// Its final path.
+    pub path: PathBuf,
+    /// Its size, bytes.
+    pub bytes: u64,
+    /// The SHA-256 of its bytes, computed as they were written.
+    pub sha256: [u8; 32],
+    /// What was measured of it, if [`Recorder::measure`] was called.
+    pub measured: Option<Measured>,
 }
 
 /// The `.partial` name a recording is written under.
@@ -331,7 +402,24 @@ impl Recorder {
             link,
             epoch_ns: 0,
             samples: 0,
+            measuring: None,
         })
+    }
+
+    /// Measures every message from here on as a replay of the finished file would
+    /// read it ([`Measured`], handed back by [`Recorder::finish_measured`]), so that
+    /// the file need not be read back to be scored. Only before the first message:
+    /// once one is written this does nothing (the measurement would miss it).
+    pub fn measure(&mut self) {
+        let written = [self.telemetry, self.events, self.experiment, self.link]
+            .iter()
+            .any(|c| c.sequence != 0);
+        if !written && self.measuring.is_none() {
+            self.measuring = Some(Box::new(Measuring {
+                stats: ReadStats::default(),
+                split: RecordingSplit::default(),
+            }));
+        }
     }
 
     /// The final path (valid once finished).
@@ -359,26 +447,32 @@ impl Recorder {
     fn write<T: Serialize>(
         &mut self,
         which: fn(&mut Self) -> &mut Channel,
-        name: &'static str,
+        (name, topic, topic_name): (&'static str, Topic, &'static str),
         time_us: u64,
         value: &T,
     ) -> Result<(), RecorderError> {
-        self.write_with(which, time_us, |out| {
-            serde_json::to_writer(out, value).map_err(|source| RecorderError::Json {
+        self.write_with(which, time_us, |out, sequence, measuring| {
+            let at = out.len();
+            serde_json::to_writer(&mut *out, value).map_err(|source| RecorderError::Json {
                 channel: name,
                 source,
-            })
+            })?;
+            if let Some(m) = measuring {
+                m.decoded(topic, topic_name, sequence, &out[at..]);
+            }
+            Ok(())
         })
     }
 
     /// Writes a message on the channel `which` at device time `time_us`, its JSON
-    /// appended by `payload` straight into the open chunk.
+    /// appended by `payload` straight into the open chunk (given the message's
+    /// sequence number and the measurement, if any, to tell what it wrote).
     #[inline]
     fn write_with(
         &mut self,
         which: fn(&mut Self) -> &mut Channel,
         time_us: u64,
-        payload: impl FnOnce(&mut Vec<u8>) -> Result<(), RecorderError>,
+        payload: impl FnOnce(&mut Vec<u8>, u32, Option<&mut Measuring>) -> Result<(), RecorderError>,
     ) -> Result<(), RecorderError> {
         let t = self.epoch_ns.saturating_add(time_us.saturating_mul(1000));
         let ch = which(self);
@@ -387,7 +481,8 @@ impl Recorder {
         let Some(w) = self.writer.as_mut() else {
             unreachable!("the writer lives until finish() consumes the recorder")
         };
-        let r = w.message(id, sequence, t, payload)?;
+        let measuring = self.measuring.as_deref_mut();
+        let r = w.message(id, sequence, t, |out| payload(out, sequence, measuring))?;
         r.map_err(|e| self.io_err(e))
     }
 
@@ -398,8 +493,12 @@ impl Recorder {
         self.write_with(
             |s| &mut s.telemetry,
             sample.time_us,
-            |out| {
+            |out, sequence, measuring| {
+                let at = out.len();
                 write_telemetry(out, &TelemetryRecord::from(sample));
+                if let Some(m) = measuring {
+                    m.telemetry(sample, sequence, &out[at..]);
+                }
                 Ok(())
             },
         )
@@ -407,7 +506,12 @@ impl Recorder {
 
     /// Writes one event.
     pub fn event(&mut self, event: &EventRecord) -> Result<(), RecorderError> {
-        self.write(|s| &mut s.events, "event", event.time_us, event)
+        self.write(
+            |s| &mut s.events,
+            ("event", Topic::Events, TOPIC_EVENTS),
+            event.time_us,
+            event,
+        )
     }
 
     /// Writes an experiment start or end at device time `time_us`.
@@ -416,12 +520,22 @@ impl Recorder {
         record: &ExperimentRecord,
         time_us: u64,
     ) -> Result<(), RecorderError> {
-        self.write(|s| &mut s.experiment, "experiment", time_us, record)
+        self.write(
+            |s| &mut s.experiment,
+            ("experiment", Topic::Experiment, TOPIC_EXPERIMENT),
+            time_us,
+            record,
+        )
     }
 
     /// Writes link counters.
     pub fn link(&mut self, record: &LinkRecord) -> Result<(), RecorderError> {
-        self.write(|s| &mut s.link, "link", record.time_us, record)
+        self.write(
+            |s| &mut s.link,
+            ("link", Topic::Link, TOPIC_LINK),
+            record.time_us,
+            record,
+        )
     }
 
     /// Closes the current chunk and pushes it to the file (an interruption after
@@ -436,14 +550,21 @@ impl Recorder {
 
     /// Finishes the file: summary, flush, fsync, rename to the final name.
     pub fn finish(self) -> Result<PathBuf, RecorderError> {
+        self.finish_measured().map(|f| f.path)
+    }
+
+    /// [`Recorder::finish`], handing back the file's size and SHA-256 (computed as it
+    /// was written) and, after [`Recorder::measure`], what was measured of it.
+    pub fn finish_measured(self) -> Result<Finished, RecorderError> {
         self.finish_syncing(File::sync_all)
     }
 
-    /// [`Recorder::finish`] with `sync` making the file durable (tests make it fail).
+    /// [`Recorder::finish_measured`] with `sync` making the file durable (tests make
+    /// it fail).
     fn finish_syncing(
         mut self,
         sync: impl FnOnce(&File) -> std::io::Result<()>,
-    ) -> Result<PathBuf, RecorderError> {
+    ) -> Result<Finished, RecorderError> {
         let w = self
             .writer
             .take()
@@ -452,7 +573,7 @@ impl Recorder {
             path: self.partial.clone(),
             source,
         };
-        let file = w.finish().map_err(io)?;
+        let (file, bytes, sha256) = w.finish().map_err(io)?;
         sync(&file).map_err(io)?;
         drop(file);
         std::fs::rename(&self.partial, &self.path).map_err(|source| RecorderError::Io {
@@ -465,7 +586,23 @@ impl Recorder {
                 let _ = d.sync_all();
             }
         }
-        Ok(self.path.clone())
+        let measured = self.measuring.take().map(|m| {
+            let Measuring { mut stats, split } = *m;
+            stats.path = self.path.clone();
+            stats.file_bytes = bytes;
+            let (experiments, orphan_samples) = split.finish();
+            Measured {
+                stats,
+                experiments,
+                orphan_samples,
+            }
+        });
+        Ok(Finished {
+            path: self.path.clone(),
+            bytes,
+            sha256,
+            measured,
+        })
     }
 }
 
@@ -483,6 +620,8 @@ mod mcap_file;
 
 #[cfg(test)]
 mod failure_tests;
+#[cfg(test)]
+mod measure_tests;
 
 #[cfg(test)]
 mod tests {
@@ -794,7 +933,14 @@ mod tests {
         let mut r = Recorder::create(&dir.path().join("x.mcap"), &info()).unwrap();
         // JSON object keys must be strings.
         let bad = std::collections::BTreeMap::from([((1u8, 2u8), 3u8)]);
-        let e = r.write(|s| &mut s.events, "event", 0, &bad).unwrap_err();
+        let e = r
+            .write(
+                |s| &mut s.events,
+                ("event", Topic::Events, TOPIC_EVENTS),
+                0,
+                &bad,
+            )
+            .unwrap_err();
         assert!(
             matches!(
                 e,

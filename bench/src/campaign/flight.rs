@@ -238,14 +238,18 @@ impl Flyer {
         path: &Path,
         shutdown: &CancellationToken,
     ) -> Result<ExperimentOutcome, FlightError> {
-        let (outcome, recorder) = self.fly_unfinished(spec, mock_seed, path, shutdown).await?;
+        let (outcome, recorder) = self
+            .fly_recording(spec, mock_seed, path, shutdown, false)
+            .await?;
         recorder.finish()?;
         Ok(outcome)
     }
 
     /// [`Flyer::fly`] that hands back the recording unfinished: every message is
-    /// written, and [`Recorder::finish`] (the file's sync and rename) is the caller's,
-    /// so that a campaign can sync one recording while the device flies the next.
+    /// written, and [`Recorder::finish_measured`] (the file's sync and rename) is the
+    /// caller's, so that a campaign can sync one recording while the device flies the
+    /// next. The recorder measured every message it wrote ([`Recorder::measure`]):
+    /// the recording is scored without reading it back.
     pub async fn fly_unfinished(
         &mut self,
         spec: &ExperimentSpec,
@@ -253,9 +257,23 @@ impl Flyer {
         path: &Path,
         shutdown: &CancellationToken,
     ) -> Result<(ExperimentOutcome, Recorder), FlightError> {
+        self.fly_recording(spec, mock_seed, path, shutdown, true)
+            .await
+    }
+
+    /// Flies `spec` into a recorder left unfinished, measuring what it writes if
+    /// `measure`.
+    async fn fly_recording(
+        &mut self,
+        spec: &ExperimentSpec,
+        mock_seed: u64,
+        path: &Path,
+        shutdown: &CancellationToken,
+        measure: bool,
+    ) -> Result<(ExperimentOutcome, Recorder), FlightError> {
         let watch = self.target.watch.clone();
         if self.session.is_some() && !self.target.is_mock() {
-            return self.fly_kept(spec, path, shutdown).await;
+            return self.fly_kept(spec, path, shutdown, measure).await;
         }
         let stream: BoxStream = match &self.target.device {
             Device::Mock => {
@@ -281,7 +299,7 @@ impl Flyer {
                         spec.decimation,
                     )
                     .await?;
-                    record(&mut session, &params, spec, path, shutdown).await
+                    record(&mut session, &params, spec, path, shutdown, measure).await
                 }
                 .await;
                 stop.cancel();
@@ -302,7 +320,7 @@ impl Flyer {
         )
         .await?;
         self.session = Some(session);
-        self.fly_kept(spec, path, shutdown).await
+        self.fly_kept(spec, path, shutdown, measure).await
     }
 
     /// Flies on the session kept for the run.
@@ -311,9 +329,10 @@ impl Flyer {
         spec: &ExperimentSpec,
         path: &Path,
         shutdown: &CancellationToken,
+        measure: bool,
     ) -> Result<(ExperimentOutcome, Recorder), FlightError> {
         let session = self.session.as_mut().expect("connected before");
-        let result = record(session, &self.params, spec, path, shutdown).await;
+        let result = record(session, &self.params, spec, path, shutdown, measure).await;
         if session.closed().is_some() {
             // The device went away: reconnect before the next experiment.
             self.session = None;
@@ -328,12 +347,16 @@ async fn record(
     spec: &ExperimentSpec,
     path: &Path,
     shutdown: &CancellationToken,
+    measure: bool,
 ) -> Result<(ExperimentOutcome, Recorder), FlightError> {
     let info = RecordingInfo {
         run: session.run_metadata(),
         robot_toml: params.to_toml_string(),
     };
     let mut recorder = Recorder::create(path, &info)?;
+    if measure {
+        recorder.measure();
+    }
     let outcome = run_experiment(session, spec, &mut recorder, shutdown).await?;
     Ok((outcome, recorder))
 }

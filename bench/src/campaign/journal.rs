@@ -391,6 +391,11 @@ pub fn sha256_bytes(bytes: &[u8]) -> String {
     hex(&Sha256::digest(bytes))
 }
 
+/// A SHA-256 digest (or any bytes) in lower-case hex, as the journal writes it.
+pub fn sha256_hex(digest: &[u8]) -> String {
+    hex(digest)
+}
+
 fn hex(bytes: &[u8]) -> String {
     bytes.iter().map(|b| format!("{b:02x}")).collect()
 }

@@ -29,7 +29,7 @@ use tokio_util::sync::CancellationToken;
 use super::file::{Campaign, CampaignFileError};
 use super::flight::{spec_for_plan, FlightError, Flyer, Target};
 use super::journal::{
-    sha256_file, AttemptVerdict, Journal, JournalEntry, JournalError, RunKind, JOURNAL_FILE,
+    sha256_hex, AttemptVerdict, Journal, JournalEntry, JournalError, RunKind, JOURNAL_FILE,
 };
 use super::plan::{campaign_params, device_seed, PlannedExperiment, PlanningError, ResolvedPlan};
 use super::progress::{Progress, Step};
@@ -123,9 +123,6 @@ pub enum AttemptError {
         #[source]
         source: replay::ReplayError,
     },
-    /// The recording's checksum could not be computed.
-    #[error(transparent)]
-    Checksum(#[from] JournalError),
     /// A worker could not start its runtime.
     #[error("cannot start a runtime: {0}")]
     Runtime(#[source] std::io::Error),
@@ -485,8 +482,9 @@ async fn fly(ctx: &Ctx<'_>, task: Task, flyer: &mut Flyer) -> Result<Landed, Wor
     }
 }
 
-/// Finishes a flown attempt's recording (sync, rename), scores it and makes its
-/// journal entry: what the worker reports.
+/// Finishes a flown attempt's recording (sync, rename), scores it from what its
+/// recorder measured and makes its journal entry with the checksum computed while
+/// writing: what the worker reports.
 fn settle(ctx: &Ctx<'_>, landed: Landed) -> WorkerReport {
     let Landed {
         task,
@@ -500,21 +498,26 @@ fn settle(ctx: &Ctx<'_>, landed: Landed) -> WorkerReport {
         id: e.id.clone(),
         source,
     };
-    let path = match recorder.finish() {
-        Ok(path) => path,
+    let finished = match recorder.finish_measured() {
+        Ok(f) => f,
         Err(err) => return failed(FlightError::from(err).into()),
     };
     if ctx.shutdown.is_cancelled() && outcome.outcome == Outcome::Aborted {
         return WorkerReport::Interrupted;
     }
-    let kept = match replay::score_file_kept(&path, &ctx.replay) {
-        Ok(f) => f,
-        Err(source) => {
-            return failed(AttemptError::Score {
-                path: path.clone(),
-                source,
-            })
-        }
+    // Scored from what the recorder measured as it wrote the file (the same result
+    // as reading it back), or, should it hold no measurement, by reading it.
+    let kept = match finished.measured {
+        Some(measured) => replay::score_measured(measured, &ctx.replay),
+        None => match replay::score_file_kept(&finished.path, &ctx.replay) {
+            Ok(f) => f,
+            Err(source) => {
+                return failed(AttemptError::Score {
+                    path: finished.path.clone(),
+                    source,
+                })
+            }
+        },
     };
     let scored = kept.result();
     let scored_experiment = scored.experiments.iter().find(|r| r.id == e.id);
@@ -531,10 +534,8 @@ fn settle(ctx: &Ctx<'_>, landed: Landed) -> WorkerReport {
         verdict = AttemptVerdict::Invalid;
         reason = outcome.reason.clone().or(reason);
     }
-    let sha256 = match sha256_file(&path) {
-        Ok(s) => s,
-        Err(err) => return failed(err.into()),
-    };
+    // Computed as the file was written, not read back.
+    let sha256 = sha256_hex(&finished.sha256);
     let flown = Flown {
         experiment: task.experiment,
         entry: JournalEntry {
@@ -868,6 +869,108 @@ mod tests {
             run(&p, &options(&out, true), &none, |_| {}),
             Err(RunError::Folder(RunFolderError::RecordingChanged(_)))
         ));
+    }
+
+    /// Each attempt is scored from what its recorder measured while writing it: the
+    /// same kept replay, field by field and to the bit, as reading the finished file
+    /// back, and the checksum computed while writing is the file's. Over the paper
+    /// campaign's kinds of recording: passes and fails, a brake on the settle
+    /// timeout, an experiment aborted by a device reset, and links that corrupt and
+    /// duplicate frames.
+    #[test]
+    fn an_attempt_scored_from_its_recorder_is_its_file_read_back() {
+        use crate::campaign::journal::sha256_file;
+        let paper = Path::new(env!("CARGO_MANIFEST_DIR")).join("campaigns/paper.toml");
+        let p = Prepared::load(&paper, None).unwrap();
+        let options = p.replay_options(Some(1));
+        let dir = tempfile::tempdir().unwrap();
+        let rt = tokio::runtime::Builder::new_current_thread()
+            .enable_all()
+            .build()
+            .unwrap();
+        let none = CancellationToken::new();
+        let faults = [
+            ("plain", FaultConfig::default()),
+            (
+                "reset",
+                FaultConfig {
+                    reset_at_ms: Some(700),
+                    ..FaultConfig::default()
+                },
+            ),
+            (
+                "corrupt",
+                FaultConfig {
+                    corrupt_rate: 0.002,
+                    duplicate_rate: 0.01,
+                    ..FaultConfig::default()
+                },
+            ),
+        ];
+        let mut kinds = std::collections::BTreeSet::new();
+        let mut flown = 0;
+        for (name, fault) in faults {
+            let mut flyer = Flyer::new(Target::mock(), p.params.clone(), &p.campaign.controller)
+                .unwrap()
+                .with_mock_faults(fault);
+            let n = if name == "plain" { 8 } else { 1 };
+            for (k, e) in p.plan.experiments.iter().take(n + 1).enumerate() {
+                let mut spec = experiment_spec(&p.campaign, e);
+                if name == "plain" && k == n {
+                    // Never settles: braked on the settle timeout.
+                    spec.settle_tolerance_rad_s = 0.01;
+                    spec.settle_timeout_s = 0.05;
+                }
+                let path = dir.path().join(format!("{name}-{k}.mcap"));
+                let seed = device_seed(p.campaign.seed, &e.id, 1);
+                let (outcome, recorder) = rt
+                    .block_on(flyer.fly_unfinished(&spec, seed, &path, &none))
+                    .unwrap();
+                let finished = recorder.finish_measured().unwrap();
+                assert_eq!(finished.path, path);
+                assert_eq!(
+                    sha256_hex(&finished.sha256),
+                    sha256_file(&path).unwrap(),
+                    "{name}-{k}"
+                );
+                let measured = replay::score_measured(finished.measured.unwrap(), &options);
+                let read = replay::score_file_kept(&path, &options).unwrap();
+                assert_eq!(measured, read, "{name}-{k}");
+                assert_eq!(
+                    postcard::to_allocvec(&measured).unwrap(),
+                    postcard::to_allocvec(&read).unwrap(),
+                    "{name}-{k}: to the bit"
+                );
+                let r = &measured.result().experiments[0];
+                if outcome.outcome == Outcome::Aborted {
+                    kinds.insert("aborted");
+                } else if r.verdict.is_pass() {
+                    kinds.insert("pass");
+                } else if r.verdict == Verdict::Fail {
+                    kinds.insert("fail");
+                }
+                if r.settle_timeout() == Some(true) {
+                    kinds.insert("settle timeout");
+                }
+                if name == "corrupt" {
+                    let end = measured.result().stats.messages;
+                    assert!(end > 0);
+                    assert!(
+                        r.reason
+                            .as_deref()
+                            .is_some_and(|w| w.contains("received twice")),
+                        "{:?}",
+                        r.reason
+                    );
+                }
+                flown += 1;
+            }
+        }
+        assert_eq!(flown, 9 + 2 + 2);
+        assert_eq!(
+            kinds.into_iter().collect::<Vec<_>>(),
+            ["aborted", "fail", "pass", "settle timeout"]
+        );
     }
 
     /// The closing report is the replay of the folder afresh, to the byte of its

@@ -13,7 +13,8 @@ use std::path::{Path, PathBuf};
 use serde::{Deserialize, Serialize};
 
 use hopbench_model::params::Params;
-use hopbench_recording::ExperimentRecord;
+use hopbench_recording::measurement::RecordingSplit;
+use hopbench_recording::writer::Measured;
 
 pub mod closed_form;
 pub mod compare;
@@ -278,29 +279,50 @@ fn walk(dir: &Path, out: &mut Vec<PathBuf>) -> Result<(), ReplayError> {
 /// Errors: the file cannot be read or is not an MCAP file. A truncated file is not an
 /// error: see [`ReadStats::truncation`].
 pub fn score_file(path: &Path, options: &ReplayOptions) -> Result<FileResult, ReplayError> {
-    let mut splitter = hopbench_recording::measurement::ExperimentSplitter::default();
+    let mut split = RecordingSplit::default();
     let mut done = Vec::new();
     let stats = hopbench_recording::reader::read_recording_as::<
         hopbench_recording::telemetry_json::ReplaySample,
-    >(path, |item| match item {
-        hopbench_recording::reader::RecordItem::Telemetry(t) => splitter.telemetry(&t),
-        hopbench_recording::reader::RecordItem::Event(e) => splitter.event(&e.kind),
-        hopbench_recording::reader::RecordItem::Experiment(ExperimentRecord::Start(s)) => {
-            done.extend(splitter.start(s).map(|d| evaluate(d, path, options)));
-        }
-        hopbench_recording::reader::RecordItem::Experiment(ExperimentRecord::End(e)) => {
-            done.extend(splitter.end(e).map(|d| evaluate(d, path, options)));
-        }
-        hopbench_recording::reader::RecordItem::ChunkExcluded(c) => splitter.chunk_excluded(&c),
-        hopbench_recording::reader::RecordItem::Link(_) => {}
+    >(path, |item| {
+        split.item(item);
+        done.extend(split.take_done().map(|d| evaluate(d, path, options)));
     })?;
-    done.extend(splitter.finish().map(|d| evaluate(d, path, options)));
+    let (rest, orphan_samples) = split.finish();
+    done.extend(rest.into_iter().map(|d| evaluate(d, path, options)));
     Ok(FileResult {
         stats,
-        orphan_samples: splitter.orphan_samples,
+        orphan_samples,
         experiments_read: done.len(),
         experiments: done,
     })
+}
+
+/// Scores a recording from what its recorder measured as it wrote it
+/// ([`Recorder::measure`](hopbench_recording::writer::Recorder::measure)), without
+/// reading the file: the same [`FileResult`] as [`score_file`] of the finished file
+/// (the same items split the same way, the same read statistics), kept like
+/// [`score_file_kept`] with the file's size and modification time now.
+pub fn score_measured(measured: Measured, options: &ReplayOptions) -> Scored {
+    let Measured {
+        stats,
+        experiments,
+        orphan_samples,
+    } = measured;
+    let path = stats.path.clone();
+    let stamp = stamp_of(&path);
+    let experiments: Vec<ExperimentResult> = experiments
+        .into_iter()
+        .map(|d| evaluate(d, &path, options))
+        .collect();
+    Scored {
+        result: FileResult {
+            stats,
+            orphan_samples,
+            experiments_read: experiments.len(),
+            experiments,
+        },
+        stamp,
+    }
 }
 
 /// A recording that could not be read at all: not scored, listed in the report.

@@ -111,6 +111,9 @@ pub(super) struct McapFile {
     pos: u64,
     /// CRC-32 of every byte written so far (the data section until data end).
     crc: crc32fast::Hasher,
+    /// SHA-256 of every byte written so far: the file's checksum once finished,
+    /// without reading it back.
+    sha256: sha2::Sha256,
     compression: ChunkCompression,
     chunk_bytes: usize,
     /// The open chunk's records, uncompressed.
@@ -150,6 +153,7 @@ impl McapFile {
             out: BufWriter::with_capacity(256 * 1024, file),
             pos: 0,
             crc: crc32fast::Hasher::new(),
+            sha256: sha2::Sha256::default(),
             compression,
             chunk_bytes: usize::try_from(chunk_bytes).unwrap_or(usize::MAX),
             chunk: Vec::new(),
@@ -190,6 +194,7 @@ impl McapFile {
             return Err(e);
         }
         self.crc.update(bytes);
+        sha2::Digest::update(&mut self.sha256, bytes);
         self.pos += bytes.len() as u64;
         Ok(())
     }
@@ -431,8 +436,9 @@ impl McapFile {
     }
 
     /// Closes the open chunk and writes data end, the summary, the footer and the
-    /// closing magic; returns the file, flushed (not synced).
-    pub(super) fn finish(mut self) -> io::Result<File> {
+    /// closing magic; returns the file, flushed (not synced), its size and the SHA-256
+    /// of its bytes.
+    pub(super) fn finish(mut self) -> io::Result<(File, u64, [u8; 32])> {
         self.close_chunk()?;
         let mut r = std::mem::take(&mut self.record);
         let at = r.begin_record(op::DATA_END);
@@ -524,7 +530,9 @@ impl McapFile {
         r.extend_from_slice(MAGIC);
         self.emit(&r)?;
         self.failed = true; // nothing more goes into this file
-        self.out.into_inner().map_err(|e| e.into_error())
+        let file = self.out.into_inner().map_err(|e| e.into_error())?;
+        let sha256 = sha2::Digest::finalize(self.sha256);
+        Ok((file, self.pos, sha256.into()))
     }
 
     /// Closes the open chunk and flushes, ignoring errors (an unfinished file stays
