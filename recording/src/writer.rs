@@ -310,6 +310,30 @@ pub struct Measured {
     pub orphan_samples: u64,
 }
 
+/// Whether [`Recorder::finish_measured`] syncs the recording's folder after renaming
+/// the file into its final name.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum RenameSync {
+    /// Synced before returning: the final name is durable.
+    Now,
+    /// Left to the caller ([`sync_folder`]), who can sync the folder once for the
+    /// renames of several recordings.
+    Caller,
+}
+
+/// Syncs the folder `dir` (an empty path: the current one), making durable the
+/// renames into it done before.
+///
+/// Errors: the folder cannot be opened or synced.
+pub fn sync_folder(dir: &Path) -> std::io::Result<()> {
+    let dir = if dir.as_os_str().is_empty() {
+        Path::new(".")
+    } else {
+        dir
+    };
+    File::open(dir)?.sync_all()
+}
+
 /// A finished recording ([`Recorder::finish_measured`]).
 #[derive(Debug, Clone, PartialEq)]
 pub struct Finished {
@@ -548,15 +572,19 @@ impl Recorder {
         r.map_err(|e| self.io_err(e))
     }
 
-    /// Finishes the file: summary, flush, fsync, rename to the final name.
+    /// Finishes the file: summary, flush, fsync, rename to the final name, and a sync
+    /// of its folder (the rename durable).
     pub fn finish(self) -> Result<PathBuf, RecorderError> {
-        self.finish_measured().map(|f| f.path)
+        self.finish_measured(RenameSync::Now).map(|f| f.path)
     }
 
     /// [`Recorder::finish`], handing back the file's size and SHA-256 (computed as it
-    /// was written) and, after [`Recorder::measure`], what was measured of it.
-    pub fn finish_measured(self) -> Result<Finished, RecorderError> {
-        self.finish_syncing(File::sync_all)
+    /// was written) and, after [`Recorder::measure`], what was measured of it. With
+    /// [`RenameSync::Caller`] the folder is not synced: the file's contents are
+    /// durable on return, its final name only once the caller has synced the folder
+    /// ([`sync_folder`]), which it can do once for several files.
+    pub fn finish_measured(self, rename: RenameSync) -> Result<Finished, RecorderError> {
+        self.finish_syncing(File::sync_all, rename)
     }
 
     /// [`Recorder::finish_measured`] with `sync` making the file durable (tests make
@@ -564,6 +592,7 @@ impl Recorder {
     fn finish_syncing(
         mut self,
         sync: impl FnOnce(&File) -> std::io::Result<()>,
+        rename: RenameSync,
     ) -> Result<Finished, RecorderError> {
         let w = self
             .writer
@@ -580,10 +609,10 @@ impl Recorder {
             path: self.path.clone(),
             source,
         })?;
-        if let Some(dir) = self.path.parent().filter(|d| !d.as_os_str().is_empty()) {
-            // Make the rename itself durable.
-            if let Ok(d) = File::open(dir) {
-                let _ = d.sync_all();
+        if rename == RenameSync::Now {
+            if let Some(dir) = self.path.parent() {
+                // Make the rename itself durable.
+                let _ = sync_folder(dir);
             }
         }
         let measured = self.measuring.take().map(|m| {

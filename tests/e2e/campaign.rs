@@ -1,5 +1,6 @@
 //! Campaigns and traverses against the mock device: recordings, report, resume
 //! after SIGKILL, refusal of bad campaign files.
+use sha2::Digest;
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::process::Stdio;
@@ -87,10 +88,14 @@ fn quick_campaign_records_every_experiment_and_reports_like_replay() {
     for f in ["campaign.toml", "robot.toml", "plan.json", "journal.jsonl"] {
         assert!(out_dir.join(f).is_file(), "{f} missing");
     }
-    // The printed report is replay's on the same folder.
+    // The printed report is replay's on the same folder, whole: the rows, the
+    // summary and each file's read statistics (the campaign scored each attempt from
+    // what its recorder measured, not by reading the file).
     let replayed = replay_json(&out_dir);
     assert_eq!(report["experiments"], replayed["experiments"]);
     assert_eq!(report["summary"], replayed["summary"]);
+    assert_eq!(report["files"], replayed["files"]);
+    assert_eq!(report, &replayed);
     // Journal: one line per recording, with its checksum.
     let entries: Vec<Value> = journal(&out_dir)
         .into_iter()
@@ -98,8 +103,13 @@ fn quick_campaign_records_every_experiment_and_reports_like_replay() {
         .collect();
     assert_eq!(entries.len(), rows.len());
     for e in &entries {
-        assert_eq!(e["sha256"].as_str().unwrap().len(), 64);
-        assert!(out_dir.join(e["file"].as_str().unwrap()).is_file());
+        // Computed as the file was written: the SHA-256 of its bytes.
+        let bytes = std::fs::read(out_dir.join(e["file"].as_str().unwrap())).unwrap();
+        let sha: String = sha2::Sha256::digest(&bytes)
+            .iter()
+            .map(|b| format!("{b:02x}"))
+            .collect();
+        assert_eq!(e["sha256"].as_str().unwrap(), sha);
     }
     // A second run into the same folder is refused (it would mix campaigns).
     let again = run(&[

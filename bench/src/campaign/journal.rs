@@ -355,6 +355,27 @@ impl Journal {
         self.write_line(&Line::Experiment(entry.clone()))
     }
 
+    /// Appends finished attempts, in order, with one write and one sync to disk
+    /// before returning (a crash in between leaves whole lines and at most a torn
+    /// last one, cut off when the journal is read). Nothing is written for none.
+    pub fn append_all(&mut self, entries: &[JournalEntry]) -> Result<(), JournalError> {
+        if entries.is_empty() {
+            return Ok(());
+        }
+        let mut text = String::new();
+        for e in entries {
+            text.push_str(
+                &serde_json::to_string(&Line::Experiment(e.clone()))
+                    .expect("journal lines serialize"),
+            );
+            text.push('\n');
+        }
+        self.file
+            .write_all(text.as_bytes())
+            .and_then(|()| self.file.sync_data())
+            .map_err(io(&self.path))
+    }
+
     fn write_line(&mut self, line: &Line) -> Result<(), JournalError> {
         let mut text = serde_json::to_string(line).expect("journal lines serialize");
         text.push('\n');
@@ -443,6 +464,34 @@ mod tests {
         assert_eq!(a["a"].len(), 2);
         assert_eq!(a["a"][1].verdict, AttemptVerdict::Fail);
         assert_eq!(a["b"][0].verdict, AttemptVerdict::Pass);
+    }
+
+    #[test]
+    fn entries_appended_together_read_back_as_appended_one_by_one() {
+        let dir = tempfile::tempdir().unwrap();
+        let entries = [
+            entry("a", 1, AttemptVerdict::Invalid),
+            entry("b", 1, AttemptVerdict::Pass),
+            entry("a", 2, AttemptVerdict::Fail),
+        ];
+        let mut j = Journal::create(dir.path(), &header()).unwrap();
+        j.append(&entries[0]).unwrap();
+        let before = std::fs::read(j.path()).unwrap();
+        j.append_all(&[]).unwrap();
+        assert_eq!(std::fs::read(j.path()).unwrap(), before, "nothing for none");
+        j.append_all(&entries[1..]).unwrap();
+        let together = std::fs::read(j.path()).unwrap();
+        drop(j);
+        let (_, c) = Journal::reopen(dir.path()).unwrap();
+        assert_eq!(c.entries, entries);
+        assert_eq!(c.torn_bytes, 0);
+        // The same bytes as appending each.
+        let other = tempfile::tempdir().unwrap();
+        let mut j = Journal::create(other.path(), &header()).unwrap();
+        for e in &entries {
+            j.append(e).unwrap();
+        }
+        assert_eq!(std::fs::read(j.path()).unwrap(), together);
     }
 
     #[test]

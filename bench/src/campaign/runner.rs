@@ -39,7 +39,7 @@ use super::tally::{retried_and_still_invalid, PlanIndex, Tally};
 use crate::experiment::{ExperimentOutcome, ExperimentSpec};
 use crate::replay::{self, ModelChoice, ReplayOptions, Report, Verdict};
 use hopbench_model::params::{Params, ParamsError};
-use hopbench_recording::writer::Recorder;
+use hopbench_recording::writer::{sync_folder, Recorder, RenameSync};
 use hopbench_recording::Outcome;
 use hopbench_sim::FaultConfig;
 
@@ -498,7 +498,9 @@ fn settle(ctx: &Ctx<'_>, landed: Landed) -> WorkerReport {
         id: e.id.clone(),
         source,
     };
-    let finished = match recorder.finish_measured() {
+    // The folder is synced once for the renames of the attempts journaled together
+    // (`run`), before their journal entries are written.
+    let finished = match recorder.finish_measured(RenameSync::Caller) {
         Ok(f) => f,
         Err(err) => return failed(FlightError::from(err).into()),
     };
@@ -712,30 +714,46 @@ pub fn run(
                 scope.spawn(move || worker(ctx, queue, stop, tx));
             }
             drop(tx);
-            for r in rx {
-                match r {
-                    WorkerReport::Flown(report) => {
-                        let (f, scored) = *report;
-                        kept.keep(&out.join(&f.entry.file), &scored);
-                        journal.append(&f.entry)?;
-                        device_time_s += f.device_time_s;
-                        tally.record(Some(f.experiment), f.entry.attempt, f.entry.verdict);
-                        flown += 1;
-                        samples += f.samples;
-                        on_progress(Progress {
-                            done: tally.attempts(),
-                            total,
-                            step: Some(Step::Attempt {
-                                entry: &f.entry,
-                                tally: &tally,
-                            }),
-                        });
+            // The reports ready together are journaled together: one sync of the
+            // folder makes their recordings' renames durable (each file's contents
+            // were synced by its worker), then one write and sync of the journal.
+            while let Ok(first) = rx.recv() {
+                let mut landed = Vec::new();
+                for r in std::iter::once(first).chain(rx.try_iter()) {
+                    match r {
+                        WorkerReport::Flown(report) => {
+                            let (f, scored) = *report;
+                            kept.keep(&out.join(&f.entry.file), &scored);
+                            landed.push(f);
+                        }
+                        WorkerReport::Interrupted => {}
+                        WorkerReport::Failed { id, source } => {
+                            stop.cancel();
+                            failure.get_or_insert(RunError::Experiment { id, source });
+                        }
                     }
-                    WorkerReport::Interrupted => {}
-                    WorkerReport::Failed { id, source } => {
-                        stop.cancel();
-                        failure.get_or_insert(RunError::Experiment { id, source });
-                    }
+                }
+                if landed.is_empty() {
+                    continue;
+                }
+                // As a recorder finishing on its own does, a folder that cannot be
+                // synced is not an error.
+                let _ = sync_folder(out);
+                let entries: Vec<JournalEntry> = landed.iter().map(|f| f.entry.clone()).collect();
+                journal.append_all(&entries)?;
+                for f in &landed {
+                    device_time_s += f.device_time_s;
+                    tally.record(Some(f.experiment), f.entry.attempt, f.entry.verdict);
+                    flown += 1;
+                    samples += f.samples;
+                    on_progress(Progress {
+                        done: tally.attempts(),
+                        total,
+                        step: Some(Step::Attempt {
+                            entry: &f.entry,
+                            tally: &tally,
+                        }),
+                    });
                 }
             }
             Ok(())
@@ -926,7 +944,7 @@ mod tests {
                 let (outcome, recorder) = rt
                     .block_on(flyer.fly_unfinished(&spec, seed, &path, &none))
                     .unwrap();
-                let finished = recorder.finish_measured().unwrap();
+                let finished = recorder.finish_measured(RenameSync::Now).unwrap();
                 assert_eq!(finished.path, path);
                 assert_eq!(
                     sha256_hex(&finished.sha256),

@@ -81,7 +81,10 @@ fn a_failed_sync_is_an_error_and_nothing_is_renamed() {
     let path = dir.path().join("x.mcap");
     let r = recorder_with(&path, 10);
     let e = r
-        .finish_syncing(|_| Err(std::io::Error::other("injected sync failure")))
+        .finish_syncing(
+            |_| Err(std::io::Error::other("injected sync failure")),
+            RenameSync::Now,
+        )
         .unwrap_err();
     match &e {
         RecorderError::Io { path: p, source } => {

@@ -170,7 +170,7 @@ fn what_the_recorder_measures_is_what_a_reader_of_the_file_reads() {
         for s in brake(2000, 50.0, 100, odd) {
             r.telemetry(&s).unwrap();
         }
-        let finished = r.finish_measured().unwrap();
+        let finished = r.finish_measured(RenameSync::Now).unwrap();
         assert_eq!(finished.path, path);
         let bytes = std::fs::read(&path).unwrap();
         assert_eq!(finished.bytes, bytes.len() as u64);
@@ -201,7 +201,7 @@ fn a_recorder_not_measured_or_measured_too_late_hands_back_no_measurement() {
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join("x.mcap");
     let r = Recorder::create(&path, &info()).unwrap();
-    let f = r.finish_measured().unwrap();
+    let f = r.finish_measured(RenameSync::Now).unwrap();
     assert!(f.measured.is_none());
     let sha: [u8; 32] = Sha256::digest(std::fs::read(&path).unwrap()).into();
     assert_eq!(f.sha256, sha);
@@ -212,7 +212,11 @@ fn a_recorder_not_measured_or_measured_too_late_hands_back_no_measurement() {
     // The start record would be missing from the measurement.
     r.measure();
     r.telemetry(&brake(0, 1.0, 1, false)[0]).unwrap();
-    assert!(r.finish_measured().unwrap().measured.is_none());
+    assert!(r
+        .finish_measured(RenameSync::Now)
+        .unwrap()
+        .measured
+        .is_none());
 }
 
 #[test]
@@ -221,7 +225,11 @@ fn an_empty_measured_recording_reads_back_empty() {
     let path = dir.path().join("x.mcap");
     let mut r = Recorder::create(&path, &info()).unwrap();
     r.measure();
-    let measured = r.finish_measured().unwrap().measured.unwrap();
+    let measured = r
+        .finish_measured(RenameSync::Now)
+        .unwrap()
+        .measured
+        .unwrap();
     assert!(measured.experiments.is_empty());
     assert_eq!(measured.stats.messages, 0);
     assert_same(&measured, &path);
@@ -267,4 +275,18 @@ mod finite_samples {
             prop_assert_eq!(parsed.phase, direct.phase);
         }
     }
+}
+
+#[test]
+fn a_rename_left_to_the_caller_is_done_and_its_folder_synced_apart() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("x.mcap");
+    let mut r = Recorder::create(&path, &info()).unwrap();
+    r.telemetry(&brake(0, 1.0, 1, false)[0]).unwrap();
+    let f = r.finish_measured(RenameSync::Caller).unwrap();
+    assert_eq!(f.path, path);
+    assert!(path.is_file() && !partial_path(&path).exists());
+    sync_folder(dir.path()).unwrap();
+    let e = sync_folder(&dir.path().join("missing")).unwrap_err();
+    assert_eq!(e.kind(), std::io::ErrorKind::NotFound);
 }
