@@ -34,8 +34,27 @@ pub fn integral_law(
     current_a: f32,
     reference: f32,
 ) -> f32 {
+    law_with_reference_term(
+        config,
+        integral_v,
+        speed_rad_s,
+        current_a,
+        mul(config.g, reference),
+    )
+}
+
+/// [`integral_law`] with the reference's term `g r` given (`reference_v`, the same
+/// product): the control step takes it once per reference instead of every tick
+/// while the reference stays the same.
+pub fn law_with_reference_term(
+    config: &Config,
+    integral_v: f32,
+    speed_rad_s: f32,
+    current_a: f32,
+    reference_v: f32,
+) -> f32 {
     let x = add(mul(config.k1, speed_rad_s), mul(config.k2, current_a));
-    add(add(-x, mul(config.g, reference)), integral_v)
+    add(add(-x, reference_v), integral_v)
 }
 
 /// The integrator after one tick: `integral_v + per_tick (reference - speed)`, where

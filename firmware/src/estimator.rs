@@ -11,38 +11,71 @@
 //! 2 % settling to about 0.2 s; compensated it is about 0.13 s). Counts wrap as `i32`;
 //! the differences use wrapping arithmetic. The braking logic uses the acceleration to
 //! predict the zero crossing.
+//!
+//! The tick keeps the window's counts in integers until one conversion: the count
+//! difference `d` over the window and its change `c` over the last window are
+//! integers, so the extrapolated speed `(d + c / 2) * res` is
+//! `(2 d + c) * (res / 2)`, one conversion and one product (the half of the
+//! resolution is exact); the mean `d * res` and the extrapolation
+//! over a lead `t` ahead, `speed + c * res / (N Ts) * t`, are computed only where a
+//! tick uses them ([`SpeedEstimator::mean_rad_s`], [`SpeedEstimator::ahead_rad_s`]),
+//! and whether the speed falls is the sign of `c`.
 
 use core::f32::consts::PI;
 
-use crate::soft_f32::{add, from_i32, half, mul, sub};
+use crate::soft_f32::{add, from_i32, mul};
 
 /// Ticks in the counting window (N).
 pub const WINDOW: usize = 16;
 
-/// What the estimator knows after one tick.
+/// What the estimator knows after one tick, in counts where it can: the speed is
+/// converted once, the mean and the extrapolation ahead only when asked for.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct Estimate {
     /// Speed now: the window mean extrapolated over the lag, rad/s.
     pub speed_rad_s: f32,
-    /// Mean speed over the window (a multiple of the resolution), rad/s.
-    pub mean_rad_s: f32,
-    /// Speed change over the window divided by its length, rad/s^2.
-    pub accel_rad_s2: f32,
+    /// Counts over the window (`d`): the mean speed is this many resolutions
+    /// ([`SpeedEstimator::mean_rad_s`]).
+    pub window_counts: i32,
+    /// Change of the window's counts since the window before (`c`): the acceleration
+    /// is this many resolutions per window length, and its sign is the
+    /// acceleration's.
+    pub window_change: i32,
     /// Counts since the previous tick (for the encoder plausibility check).
     pub step_counts: i32,
+}
+
+impl Estimate {
+    /// Whether the speed falls over the last window (the acceleration is negative).
+    pub fn decelerating(&self) -> bool {
+        self.window_change < 0
+    }
+
+    /// The speed extrapolated `per_change` further per count of change (the
+    /// acceleration's [`SpeedEstimator::accel_per_change`] times the time ahead,
+    /// taken once by the caller): `speed + window_change * per_change`, rad/s.
+    pub fn ahead_rad_s(&self, per_change: f32) -> f32 {
+        add(
+            self.speed_rad_s,
+            mul(from_i32(self.window_change), per_change),
+        )
+    }
 }
 
 /// Sliding-window speed estimator; see the module docs.
 #[derive(Debug, Clone, PartialEq)]
 pub struct SpeedEstimator {
     counts: [i32; WINDOW],
-    speeds: [f32; WINDOW],
+    /// The window's count difference at each of the last `WINDOW` ticks.
+    diffs: [i32; WINDOW],
     pos: usize,
     primed: bool,
     rad_per_count_window: f32,
+    /// Half the resolution (exact): the extrapolated speed is `(2 d + c)` of these.
+    half_resolution: f32,
     window_s: f32,
-    /// `1 / window_s`, so that the tick multiplies instead of dividing.
-    per_window_s: f32,
+    /// The acceleration of one count of change, `res / window_s`, rad/s^2.
+    accel_per_change: f32,
     /// 1.5 resolutions: at most one count over the window, rad/s.
     at_rest_rad_s: f32,
 }
@@ -54,12 +87,13 @@ impl SpeedEstimator {
         let rad_per_count_window = 2.0 * PI / (counts_per_rev.max(1) as f32 * window_s);
         Self {
             counts: [0; WINDOW],
-            speeds: [0.0; WINDOW],
+            diffs: [0; WINDOW],
             pos: 0,
             primed: false,
             rad_per_count_window,
+            half_resolution: rad_per_count_window * 0.5,
             window_s,
-            per_window_s: 1.0 / window_s,
+            accel_per_change: rad_per_count_window * (1.0 / window_s),
             at_rest_rad_s: 1.5 * rad_per_count_window,
         }
     }
@@ -80,6 +114,23 @@ impl SpeedEstimator {
         self.window_s / 2.0
     }
 
+    /// The speed change per second squared of one count of `window_change`, rad/s^2
+    /// (the resolution over the window's length).
+    pub fn accel_per_change(&self) -> f32 {
+        self.accel_per_change
+    }
+
+    /// The mean speed over the window of `est`, rad/s: `window_counts` resolutions.
+    pub fn mean_rad_s(&self, est: &Estimate) -> f32 {
+        mul(from_i32(est.window_counts), self.rad_per_count_window)
+    }
+
+    /// The acceleration of `est`, rad/s^2: the change of the window mean over the last
+    /// window, divided by the window's length.
+    pub fn accel_rad_s2(&self, est: &Estimate) -> f32 {
+        mul(from_i32(est.window_change), self.accel_per_change)
+    }
+
     /// Takes this tick's count and returns the new estimate. The first call only
     /// primes the window (speed 0).
     pub fn update(&mut self, count: i32) -> Estimate {
@@ -91,17 +142,17 @@ impl SpeedEstimator {
         let step_counts = count.wrapping_sub(self.counts[last]);
         // counts[pos] is the oldest entry: exactly WINDOW ticks ago.
         let diff = count.wrapping_sub(self.counts[self.pos]);
-        let speed = mul(from_i32(diff), self.rad_per_count_window);
-        let change = sub(speed, self.speeds[self.pos]);
-        let accel = mul(change, self.per_window_s);
+        let change = diff.saturating_sub(self.diffs[self.pos]);
         self.counts[self.pos] = count;
-        self.speeds[self.pos] = speed;
+        self.diffs[self.pos] = diff;
         self.pos = (self.pos + 1) % WINDOW;
+        // (d + c / 2) resolutions, the half of the lag's extrapolation
+        // (accel * delay_s() with the delay half the window) in whole half-counts.
+        let halves = diff.saturating_mul(2).saturating_add(change);
         Estimate {
-            // accel * delay_s() with the delay half the window: half the change.
-            speed_rad_s: add(speed, half(change)),
-            mean_rad_s: speed,
-            accel_rad_s2: accel,
+            speed_rad_s: mul(from_i32(halves), self.half_resolution),
+            window_counts: diff,
+            window_change: change,
             step_counts,
         }
     }
@@ -109,6 +160,7 @@ impl SpeedEstimator {
 
 #[cfg(test)]
 mod tests {
+    extern crate std;
     use super::*;
 
     #[test]
@@ -122,8 +174,9 @@ mod tests {
             est = e.update(k * 3);
         }
         assert!((est.speed_rad_s - 3.0 * 16.0 * res).abs() < 1e-3);
-        assert!((est.mean_rad_s - 3.0 * 16.0 * res).abs() < 1e-3);
-        assert!(est.accel_rad_s2.abs() < 1e-3);
+        assert!((e.mean_rad_s(&est) - 3.0 * 16.0 * res).abs() < 1e-3);
+        assert_eq!(e.accel_rad_s2(&est), 0.0);
+        assert!(!est.decelerating());
         assert_eq!(est.step_counts, 3);
     }
 
@@ -151,7 +204,7 @@ mod tests {
             t += ts;
         }
         let now = a * (t - ts);
-        let mean_lag = (now - est.mean_rad_s as f64).abs();
+        let mean_lag = (now - e.mean_rad_s(&est) as f64).abs();
         let comp_err = (now - est.speed_rad_s as f64).abs();
         assert!(
             mean_lag > 3.0,
@@ -161,5 +214,39 @@ mod tests {
             comp_err < 1.5,
             "compensated within quantization: {comp_err}"
         );
+    }
+
+    /// The speed is `2 d + c` half-resolutions rounded once, the mean `d`
+    /// resolutions, the acceleration `c` resolutions per window length, on a
+    /// sequence with every sign of speed and change.
+    #[test]
+    fn the_speed_is_one_rounding_of_the_integer_counts() {
+        let mut e = SpeedEstimator::new(1024, 0.0005);
+        let res = e.resolution_rad_s();
+        let mut count = 0i32;
+        let mut history = std::vec::Vec::new();
+        for k in 0..400i32 {
+            count = count.wrapping_add((k % 37) - 14 + (k / 50));
+            history.push(count);
+            let est = e.update(count);
+            let n = history.len();
+            let at = |back: usize| history[n.saturating_sub(1 + back)];
+            let d = count.wrapping_sub(at(WINDOW));
+            let c = d - at(WINDOW).wrapping_sub(at(2 * WINDOW));
+            if n <= 2 * WINDOW {
+                continue;
+            }
+            assert_eq!((est.window_counts, est.window_change), (d, c), "tick {k}");
+            let exact = f64::from(2 * d + c) * f64::from(res * 0.5);
+            assert_eq!(est.speed_rad_s, exact as f32, "tick {k}");
+            assert_eq!(e.mean_rad_s(&est), (f64::from(d) * f64::from(res)) as f32);
+            let accel = e.accel_rad_s2(&est);
+            assert_eq!(accel < 0.0, est.decelerating());
+            let want = f64::from(c) * f64::from(res) / 0.008;
+            assert!(
+                (f64::from(accel) - want).abs() <= 1e-6 * want.abs(),
+                "tick {k}"
+            );
+        }
     }
 }

@@ -241,6 +241,20 @@ impl Profile {
         stopped: bool,
         events: &mut Events,
     ) -> Demand {
+        self.advance_with(|| speed, || predicted, stopped, events)
+    }
+
+    /// [`Self::advance`] with the two speeds computed only by the phases that use
+    /// them (`speed` by Hold, `predicted` by the brakes), each at most once: the
+    /// control step's estimate gives them on demand, so a tick that does not need
+    /// one skips its arithmetic.
+    pub fn advance_with(
+        &mut self,
+        speed: impl FnOnce() -> f32,
+        predicted: impl FnOnce() -> f32,
+        stopped: bool,
+        events: &mut Events,
+    ) -> Demand {
         match self.phase {
             Phase::Idle | Phase::Fault => Demand::Off,
             Phase::OpenLoop => match self.open_ticks.checked_sub(1) {
@@ -262,6 +276,7 @@ impl Profile {
                 Demand::Track(self.reference)
             }
             Phase::Hold => {
+                let speed = speed();
                 self.reference = self.target;
                 if le(sub(speed, self.target).abs(), self.tolerance) {
                     self.settled_ticks = self.settled_ticks.saturating_add(1);
@@ -275,6 +290,7 @@ impl Profile {
                 Demand::Track(self.reference)
             }
             Phase::Brake | Phase::Stopping => {
+                let predicted = predicted();
                 if !self.max_effort {
                     let down = sub(self.reference, self.down_per_tick);
                     self.reference = if lt(down, 0.0) { 0.0 } else { down };

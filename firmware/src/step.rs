@@ -21,11 +21,11 @@
 
 use hopbench_protocol::{Config, EventKind, Limits, Phase};
 
-use crate::controller::{integral_law, integrate, no_reverse, saturate};
+use crate::controller::{integrate, law_with_reference_term, no_reverse, saturate};
 use crate::estimator::{Estimate, SpeedEstimator};
 use crate::profile::{Demand, Events, Profile};
 use crate::safety::{SafetyInputs, SafetyLimits, SafetyMonitor};
-use crate::soft_f32::{add, le, lt, mul, sub};
+use crate::soft_f32::{add, lt, mul, sub};
 use crate::watchdog::Watchdog;
 
 /// Extra lead, beyond one period (the estimate is already compensated for its
@@ -67,9 +67,6 @@ pub struct StepContext {
     /// The integral gain times the control period (`config.ki * ts_s`), V per rad/s
     /// per tick: computed once per Configure so the tick multiplies once.
     pub integral_per_tick: f32,
-    /// How far ahead the speed is extrapolated when it falls (`ts_s + BRAKE_LEAD_S`),
-    /// s: the same sum, taken once here instead of on every decelerating tick.
-    pub lead_s: f32,
 }
 
 impl StepContext {
@@ -81,7 +78,6 @@ impl StepContext {
             ts_s,
             safety,
             integral_per_tick: config.ki * ts_s,
-            lead_s: add(ts_s, BRAKE_LEAD_S),
         }
     }
 }
@@ -105,13 +101,50 @@ pub struct Core {
     pub applied_v: f32,
     /// The speed controller's integrator, V (see the module docs for its resets).
     pub integral_v: f32,
+    /// How far the speed is extrapolated per count of the estimate's window change
+    /// when it falls: the estimator's acceleration per count times one period plus
+    /// [`BRAKE_LEAD_S`], rad/s, taken once here instead of on every decelerating tick.
+    pub ahead_per_change: f32,
+    /// The reference term `g r` of the last tracking tick, with the bits of the `g`
+    /// and the `r` it was taken for: a tick whose gain and reference are the same
+    /// (the whole Hold) reuses it instead of multiplying again.
+    pub reference_term: ReferenceTerm,
+}
+
+/// `g r` for one gain and reference (see [`Core::reference_term`]).
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct ReferenceTerm {
+    /// The bits of the gain `g`.
+    pub gain_bits: u32,
+    /// The bits of the reference `r`.
+    pub reference_bits: u32,
+    /// `g r` (`soft_f32::mul`), V.
+    pub value_v: f32,
+}
+
+impl ReferenceTerm {
+    /// `g * r`, the kept product when `g` and `r` are the ones it was taken for
+    /// (bit for bit: the same product), else taken and kept.
+    pub fn get(&mut self, g: f32, r: f32) -> f32 {
+        if self.gain_bits != g.to_bits() || self.reference_bits != r.to_bits() {
+            *self = Self {
+                gain_bits: g.to_bits(),
+                reference_bits: r.to_bits(),
+                value_v: mul(g, r),
+            };
+        }
+        self.value_v
+    }
 }
 
 impl Core {
     /// Initial state: Idle, nothing latched.
     pub fn new(counts_per_rev: u32, ts_s: f32, watchdog: Watchdog) -> Self {
+        let estimator = SpeedEstimator::new(counts_per_rev, ts_s);
         Self {
-            estimator: SpeedEstimator::new(counts_per_rev, ts_s),
+            ahead_per_change: mul(estimator.accel_per_change(), add(ts_s, BRAKE_LEAD_S)),
+            reference_term: ReferenceTerm::default(),
+            estimator,
             profile: Profile::default(),
             safety: SafetyMonitor::default(),
             watchdog,
@@ -122,12 +155,34 @@ impl Core {
         }
     }
 
-    /// Whether the flywheel is at rest: at most one count over the estimator window.
+    /// Whether the flywheel is at rest: at most one count over the estimator window
+    /// (the window mean at most [`SpeedEstimator::at_rest_rad_s`], 1.5 resolutions,
+    /// compared in counts: the same outcome).
     pub fn stopped(&self) -> bool {
-        le(
-            self.estimate.mean_rad_s.abs(),
-            self.estimator.at_rest_rad_s(),
-        )
+        self.estimate.window_counts.unsigned_abs() <= 1
+    }
+
+    /// The latest estimate's window mean, rad/s.
+    pub fn mean_rad_s(&self) -> f32 {
+        self.estimator.mean_rad_s(&self.estimate)
+    }
+
+    /// The latest estimate's speed extrapolated over one period and
+    /// [`BRAKE_LEAD_S`] with its deceleration, if it decelerates (else the speed
+    /// itself), rad/s.
+    pub fn predicted_rad_s(&self) -> f32 {
+        predict(&self.estimate, self.ahead_per_change)
+    }
+}
+
+/// The speed of `est` extrapolated `ahead` per count of window change when it
+/// decelerates, else the speed itself ([`Core::predicted_rad_s`]).
+#[inline(always)]
+fn predict(est: &Estimate, ahead: f32) -> f32 {
+    if est.decelerating() {
+        est.ahead_rad_s(ahead)
+    } else {
+        est.speed_rad_s
     }
 }
 
@@ -193,20 +248,26 @@ pub fn control_into(
     }
 
     // The speed extrapolated over the lag with the deceleration, if any (with none, the
-    // speed itself: no soft-float work on the ticks that do not slow down).
-    let predicted = if lt(est.accel_rad_s2, 0.0) {
-        add(est.speed_rad_s, mul(est.accel_rad_s2, ctx.lead_s))
-    } else {
-        est.speed_rad_s
-    };
+    // speed itself: no soft-float work on the ticks that do not slow down), and the
+    // window mean: each only on a tick that uses it (the mean in Hold, the
+    // extrapolation in the brakes and before a negative voltage), once.
+    let mut predicted = None;
     let stopped = c.stopped();
     // Settling is judged on the window mean, not on the extrapolated speed: in Hold
     // the reference is constant, so the extrapolation adds only its quantization
     // (two resolutions, 1.53 rad/s, against the mean's one), which at a 2 rad/s
     // tolerance restarted the hold time on a flywheel within 1.3 rad/s of its target.
-    let demand = c
-        .profile
-        .advance(est.mean_rad_s, predicted, stopped, events);
+    let ahead = c.ahead_per_change;
+    let demand = {
+        let estimator = &c.estimator;
+        c.profile.advance_with(
+            || estimator.mean_rad_s(&est),
+            || *predicted.get_or_insert_with(|| predict(&est, ahead)),
+            stopped,
+            events,
+        )
+    };
+    let mut predicted = || *predicted.get_or_insert_with(|| predict(&est, ahead));
     let out = match demand {
         Demand::Off => {
             c.integral_v = 0.0;
@@ -225,12 +286,19 @@ pub fn control_into(
         },
         Demand::FullInversion => Outputs {
             enabled: true,
-            voltage_v: no_reverse(-ctx.config.max_voltage_v, predicted),
+            voltage_v: no_reverse(-ctx.config.max_voltage_v, predicted()),
         },
         Demand::Track(r) => {
             let (w, i) = (est.speed_rad_s, inputs.current_a);
-            let wanted = integral_law(&ctx.config, c.integral_v, w, i, r);
-            let u = no_reverse(saturate(wanted, ctx.config.max_voltage_v), predicted);
+            let gr = c.reference_term.get(ctx.config.g, r);
+            let wanted = law_with_reference_term(&ctx.config, c.integral_v, w, i, gr);
+            let saturated = saturate(wanted, ctx.config.max_voltage_v);
+            // The no-reverse rule looks at the prediction only for a negative voltage.
+            let u = if lt(saturated, 0.0) {
+                no_reverse(saturated, predicted())
+            } else {
+                saturated
+            };
             if lt(0.0, ctx.integral_per_tick.abs()) {
                 let step = mul(ctx.integral_per_tick, sub(r, w));
                 let limit = ctx.limits.supply_current_a;
@@ -301,5 +369,41 @@ mod tests {
             events_seen >= 3,
             "a spin-up, a stop and a fault: {events_seen} events"
         );
+    }
+
+    /// The kept `g r` is the product of the gain and reference of the tick, when
+    /// either changes as when both stay.
+    #[test]
+    fn the_reference_term_is_the_product_of_the_tick() {
+        let mut term = ReferenceTerm::default();
+        for (g, r) in [
+            (0.0, 0.0),
+            (0.5, 3.0),
+            (0.5, 3.0),
+            (0.25, 3.0),
+            (0.25, -7.5),
+            (0.0, -7.5),
+        ] {
+            assert_eq!(term.get(g, r).to_bits(), (g * r).to_bits(), "{g} * {r}");
+        }
+    }
+
+    /// At rest in counts is at rest by the window mean against 1.5 resolutions.
+    #[test]
+    fn stopped_in_counts_is_the_mean_against_the_rest_threshold() {
+        let p = DeviceParams::mkr1000_default();
+        for cpr in [256, 1024, 4096, 100_000] {
+            let mut core = Core::new(cpr, p.sample_time_s(), Watchdog::new(50, p.sample_time_us));
+            for d in -6..=6 {
+                core.estimate.window_counts = d;
+                let mean = core.mean_rad_s();
+                let want = mean.abs() <= core.estimator.at_rest_rad_s();
+                assert_eq!(
+                    core.stopped(),
+                    want,
+                    "{d} counts at {cpr} counts a revolution"
+                );
+            }
+        }
     }
 }
