@@ -54,7 +54,14 @@ pub fn law_with_reference_term(
     reference_v: f32,
 ) -> f32 {
     let x = add(mul(config.k1, speed_rad_s), mul(config.k2, current_a));
-    add(add(-x, reference_v), integral_v)
+    let law = add(-x, reference_v);
+    // Adding +0 (an integrator that has not moved, or no integral gain) gives the
+    // law itself, except for a NaN or a -0 (which the sum makes +0): those add.
+    if integral_v.to_bits() == 0 && !is_nan(law) && law.to_bits() != 0x8000_0000 {
+        law
+    } else {
+        add(law, integral_v)
+    }
 }
 
 /// The integrator after one tick: `integral_v + per_tick (reference - speed)`, where
@@ -148,6 +155,28 @@ mod tests {
             ..cfg()
         };
         assert!((integral_law(&c, 1.5, 2.0, 0.5, 5.0) - 4.5).abs() < 1e-6);
+    }
+
+    /// The law with a +0 integrator is the sum with it, bit for bit: a -0 law
+    /// becomes +0, a -0 integrator is added.
+    #[test]
+    fn a_zero_integrator_is_added_as_the_sum_would() {
+        let zero_law = Config {
+            k1: 0.0,
+            k2: 0.0,
+            g: -1.0,
+            ..cfg()
+        };
+        assert_eq!(integral_law(&zero_law, 0.0, 1.0, 1.0, 0.0).to_bits(), 0);
+        assert_eq!(
+            integral_law(&zero_law, -0.0, 1.0, 1.0, 0.0).to_bits(),
+            0x8000_0000
+        );
+        let c = cfg();
+        for (w, i, r) in [(100.0, 0.3, 120.0), (-3.0, -0.1, 0.0), (250.0, 1.5, 10.0)] {
+            let sum = -(c.k1 * w + c.k2 * i) + c.g * r + 0.0;
+            assert_eq!(integral_law(&c, 0.0, w, i, r).to_bits(), sum.to_bits());
+        }
     }
 
     #[test]

@@ -19,7 +19,7 @@
 
 use hopbench_protocol::{Config, FaultCode, Limits};
 
-use crate::soft_f32::{le, lt, mul};
+use crate::soft_f32::{abs_above, abs_at_least, abs_below, lt, mul};
 
 /// An encoder step above this multiple of the maximum speed is a sensor fault.
 pub const SENSOR_SPEED_FACTOR: f32 = 4.0;
@@ -127,15 +127,15 @@ impl SafetyMonitor {
         if jump {
             return Some((FaultCode::Sensor, input.step_counts as f32));
         }
-        if lt(config.max_speed_rad_s, input.speed_rad_s.abs()) {
+        if abs_above(input.speed_rad_s, config.max_speed_rad_s) {
             return Some((FaultCode::Overspeed, input.speed_rad_s));
         }
-        if lt(config.max_current_a, input.current_a.abs()) {
+        if abs_above(input.current_a, config.max_current_a) {
             return Some((FaultCode::Overcurrent, input.current_a));
         }
         // Above the rating and drawing (voltage and current of the same sign); the
         // product only when the rating is passed.
-        if lt(limits.supply_current_a, input.current_a.abs())
+        if abs_above(input.current_a, limits.supply_current_a)
             && lt(0.0, mul(input.applied_v, input.current_a))
         {
             self.supply_over = self.supply_over.saturating_add(1);
@@ -146,8 +146,8 @@ impl SafetyMonitor {
             return Some((FaultCode::Supply, input.current_a));
         }
         // Not moving under a large voltage; the voltage's threshold only when not moving.
-        if lt(input.speed_rad_s.abs(), fixed.stall_speed)
-            && le(fixed.stall_voltage_v, input.applied_v.abs())
+        if abs_below(input.speed_rad_s, fixed.stall_speed)
+            && abs_at_least(input.applied_v, fixed.stall_voltage_v)
         {
             self.stalled = self.stalled.saturating_add(1);
         } else {
@@ -158,7 +158,7 @@ impl SafetyMonitor {
         }
         // Turning backwards under a forward voltage: the speed first, which is not
         // backwards on a sound bench, so most ticks pay one compare.
-        if input.speed_rad_s < fixed.reverse_speed && input.applied_v > REVERSE_VOLTAGE_V {
+        if lt(input.speed_rad_s, fixed.reverse_speed) && lt(REVERSE_VOLTAGE_V, input.applied_v) {
             self.reversed = self.reversed.saturating_add(1);
         } else {
             self.reversed = 0;

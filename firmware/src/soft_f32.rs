@@ -3,7 +3,8 @@
 //! the common case (normal operands or a zero, a normal result) in 32-bit integer
 //! arithmetic, and every other case (subnormals, infinities, NaN, overflow and
 //! underflow of the result, two zeros) through the compiler's own operation, so the
-//! result is the operator's bit for bit; and comparisons ([`lt`], [`le`], [`is_nan`])
+//! result is the operator's bit for bit; and comparisons ([`lt`], [`le`], [`is_nan`],
+//! and of a magnitude with a bound: [`abs_above`], [`abs_below`], [`abs_at_least`])
 //! as integer compares of the bits, exact for every input.
 //!
 //! compiler-builtins' multiply is generic over the float width and forms its 48-bit
@@ -153,6 +154,43 @@ pub fn lt(a: f32, b: f32) -> bool {
 #[inline(always)]
 pub fn le(a: f32, b: f32) -> bool {
     !unordered(a, b) && order_key(a) <= order_key(b)
+}
+
+/// `c < |x|`, exactly as [`lt`]`(c, x.abs())`: for a non-negative `c` (not NaN) one
+/// integer compare of the magnitude's bits after the NaN test of `x`; any other `c`
+/// through [`lt`].
+#[inline(always)]
+pub fn abs_above(x: f32, c: f32) -> bool {
+    let (m, cb) = (bits(x) & ABS, bits(c));
+    if cb <= INF {
+        m <= INF && m > cb
+    } else {
+        lt(c, f32::from_bits(m))
+    }
+}
+
+/// `|x| < c`, exactly as [`lt`]`(x.abs(), c)`: for a non-negative `c` (not NaN) one
+/// integer compare (a NaN `x`'s magnitude is above every such `c`'s bits, so it
+/// compares false as it must); any other `c` through [`lt`].
+#[inline(always)]
+pub fn abs_below(x: f32, c: f32) -> bool {
+    let (m, cb) = (bits(x) & ABS, bits(c));
+    if cb <= INF {
+        m < cb
+    } else {
+        lt(f32::from_bits(m), c)
+    }
+}
+
+/// `c <= |x|`, exactly as [`le`]`(c, x.abs())`; see [`abs_above`].
+#[inline(always)]
+pub fn abs_at_least(x: f32, c: f32) -> bool {
+    let (m, cb) = (bits(x) & ABS, bits(c));
+    if cb <= INF {
+        m <= INF && m >= cb
+    } else {
+        le(c, f32::from_bits(m))
+    }
 }
 
 /// Whether `x` is NaN, in integer compares (`f32::is_nan` is a call on this core).
@@ -408,6 +446,9 @@ mod tests {
         assert_eq!(lt(a, b), a < b, "{a:e} < {b:e}");
         assert_eq!(is_nan(a), a.is_nan(), "{a:e} is NaN");
         assert_eq!(le(a, b), a <= b, "{a:e} <= {b:e}");
+        assert_eq!(abs_above(a, b), b < a.abs(), "{b:e} < |{a:e}|");
+        assert_eq!(abs_below(a, b), a.abs() < b, "|{a:e}| < {b:e}");
+        assert_eq!(abs_at_least(a, b), b <= a.abs(), "{b:e} <= |{a:e}|");
         assert!(
             same(sub_soft(a, b), a - b),
             "{a:e} - {b:e} ({:#x} - {:#x}): {:e}, want {:e}",
