@@ -16,6 +16,19 @@
 //! an add 113 against 121; halving, the i32 conversion and the comparisons save more,
 //! being a few integer instructions where compiler-builtins makes a call.
 //!
+//! On bare-metal ARM without an FPU (the board's ARMv6-M) the multiply is a Thumb
+//! routine, `hopbench_fmul` (`global_asm!` below): the same algorithm as
+//! [`mul_soft`] with both operands, the four partial products and the rounding bits
+//! in the eight low registers, where the compiled Rust spills five of them to the
+//! stack; exact IEEE round-to-nearest-even, a zero times a finite number answered in
+//! place, and every other special case (a subnormal, infinite or NaN operand, a
+//! result outside the normal range before rounding) through compiler-builtins'
+//! `__aeabi_fmul`, the operator. Measured alone on the emulated M0 it is 69
+//! instructions against the Rust version's 101 (32 % fewer). The target tests compare
+//! it with `__aeabi_fmul` on 1 200 000 random pairs of every class and every pair of
+//! 160 edge values (`thumb_mul_exact`: subnormal and zero results, overflows and
+//! ties counted, each required).
+//!
 //! [`mul`], [`add`], [`sub`], [`half`] and [`from_i32`] use these on a core without an
 //! FPU and the operators elsewhere (the host, where the hardware is faster); the tick
 //! path calls them where it has an f32 product or sum. The tests compare the integer
@@ -36,15 +49,188 @@ const SOFT: bool = cfg!(all(
     not(any(target_feature = "vfp2", target_feature = "fp-armv8"))
 ));
 
+/// Whether the multiply is the Thumb routine `hopbench_fmul` (bare-metal ARM without
+/// an FPU: the ARMv6-M of the board, and every Thumb core, which runs its 16-bit
+/// instructions).
+const THUMB_MUL: bool = cfg!(all(
+    target_arch = "arm",
+    target_os = "none",
+    not(any(target_feature = "vfp2", target_feature = "fp-armv8"))
+));
+
 /// `a * b`, exactly; see the module docs.
 #[inline(always)]
 pub fn mul(a: f32, b: f32) -> f32 {
-    if SOFT {
+    if THUMB_MUL {
+        mul_thumb(a, b)
+    } else if SOFT {
         mul_soft(a, b)
     } else {
         a * b
     }
 }
+
+/// [`mul`] through the Thumb routine where it is built, else [`mul_soft`].
+#[inline(always)]
+fn mul_thumb(a: f32, b: f32) -> f32 {
+    #[cfg(all(
+        target_arch = "arm",
+        target_os = "none",
+        not(any(target_feature = "vfp2", target_feature = "fp-armv8"))
+    ))]
+    {
+        // SAFETY: `hopbench_fmul` follows the AAPCS (soft-float: the operands in r0
+        // and r1, the product in r0; r4 to r7 saved) and touches no memory but its
+        // own stack frame.
+        unsafe { hopbench_fmul(a, b) }
+    }
+    #[cfg(not(all(
+        target_arch = "arm",
+        target_os = "none",
+        not(any(target_feature = "vfp2", target_feature = "fp-armv8"))
+    )))]
+    {
+        mul_soft(a, b)
+    }
+}
+
+#[cfg(all(
+    target_arch = "arm",
+    target_os = "none",
+    not(any(target_feature = "vfp2", target_feature = "fp-armv8"))
+))]
+extern "C" {
+    /// `a * b` in ARMv6-M Thumb code (below): `mul_bits`'s algorithm with the
+    /// operands kept in registers; the cases `mul_bits` leaves to the operator
+    /// (a subnormal, infinite or NaN operand other than a zero times a finite
+    /// number, a result outside the normal range before rounding) call
+    /// compiler-builtins' `__aeabi_fmul`, the operator itself.
+    fn hopbench_fmul(a: f32, b: f32) -> f32;
+}
+
+// The multiply of `hopbench_fmul`. Registers: r0, r1 the operands (kept until the
+// result is known to be normal, for the operator's call), r2 the exponents' sum, r4
+// and r5 the significands and their 12-bit low halves, r6 and r7 the high halves;
+// the four products of halves (each under 2^24) give the 48-bit product as r6 (its
+// top 24 bits, P >> 24) and r4 (the low 24 bits, shifted up by 8: the rounding bits
+// start at bit 31).
+#[cfg(all(
+    target_arch = "arm",
+    target_os = "none",
+    not(any(target_feature = "vfp2", target_feature = "fp-armv8"))
+))]
+core::arch::global_asm!(
+    ".pushsection .text.hopbench_fmul,\"ax\",%progbits",
+    ".global hopbench_fmul",
+    ".type hopbench_fmul,%function",
+    ".p2align 1",
+    ".thumb",
+    ".thumb_func",
+    ".syntax unified",
+    "hopbench_fmul:",
+    // The biased exponents; 0 (zero or subnormal) and 255 (infinity or NaN) leave.
+    "    lsls r2, r0, #1",
+    "    lsrs r2, r2, #24",
+    "    beq 6f",
+    "    cmp r2, #255",
+    "    beq 6f",
+    "    lsls r3, r1, #1",
+    "    lsrs r3, r3, #24",
+    "    beq 6f",
+    "    cmp r3, #255",
+    "    beq 6f",
+    "    push {{r4, r5, r6, r7, lr}}",
+    "    adds r2, r2, r3",
+    // The 24-bit significands, the hidden bit set: (x << 8 | 2^31) >> 8.
+    "    movs r6, #1",
+    "    lsls r6, r6, #31",
+    "    lsls r4, r0, #8",
+    "    orrs r4, r6",
+    "    lsrs r4, r4, #8",
+    "    lsls r5, r1, #8",
+    "    orrs r5, r6",
+    "    lsrs r5, r5, #8",
+    // Halves: r6 = xh, r4 = xl, r7 = yh, r5 = yl (12 bits each).
+    "    lsrs r6, r4, #12",
+    "    lsls r4, r4, #20",
+    "    lsrs r4, r4, #20",
+    "    lsrs r7, r5, #12",
+    "    lsls r5, r5, #20",
+    "    lsrs r5, r5, #20",
+    // r3 = xh yl + xl yh (the middle), r6 = xh yh, r4 = xl yl.
+    "    mov r3, r6",
+    "    muls r3, r5, r3",
+    "    muls r6, r7, r6",
+    "    muls r7, r4, r7",
+    "    muls r4, r5, r4",
+    "    adds r3, r3, r7",
+    // P = r6 2^24 + r3 2^12 + r4: the middle's low 12 bits join the low word (its
+    // carry is one unit of the high part), its high bits the high part.
+    "    lsrs r5, r3, #12",
+    "    lsls r3, r3, #20",
+    "    lsls r4, r4, #8",
+    "    adds r4, r4, r3",
+    "    adcs r6, r5",
+    // P in [2^46, 2^48): below 2^47, one bit up (the exponent one less).
+    "    lsls r5, r6, #8",
+    "    bmi 2f",
+    "    adds r4, r4, r4",
+    "    adcs r6, r6",
+    "    subs r2, #1",
+    "2:",
+    // The result's exponent field less one (the leading bit adds it back): in
+    // 0..=253 for a normal result, else the operator (overflow, underflow).
+    "    subs r2, #127",
+    "    cmp r2, #253",
+    "    bhi 3f",
+    "    lsls r2, r2, #23",
+    "    adds r2, r2, r6",
+    // Round to nearest, ties to even: C = the half bit, Z = nothing below it. A
+    // carry out of the significand raises the exponent (to infinity past 254).
+    "    lsls r4, r4, #1",
+    "    bcc 5f",
+    "    bne 4f",
+    "    lsrs r5, r2, #1",
+    "    bcc 5f",
+    "4:",
+    "    adds r2, #1",
+    "5:",
+    "    eors r0, r1",
+    "    lsrs r0, r0, #31",
+    "    lsls r0, r0, #31",
+    "    orrs r0, r2",
+    "    pop {{r4, r5, r6, r7, pc}}",
+    "3:",
+    "    bl __aeabi_fmul",
+    "    pop {{r4, r5, r6, r7, pc}}",
+    // A zero times a finite number (zero, subnormal or normal) is a zero of the
+    // product's sign; every other special case is the operator's.
+    "6:",
+    "    lsls r2, r0, #1",
+    "    beq 7f",
+    "    lsls r3, r1, #1",
+    "    bne 8f",
+    "    lsrs r2, r2, #24",
+    "    cmp r2, #255",
+    "    beq 8f",
+    "    b 9f",
+    "7:",
+    "    lsls r3, r1, #1",
+    "    lsrs r3, r3, #24",
+    "    cmp r3, #255",
+    "    beq 8f",
+    "9:",
+    "    eors r0, r1",
+    "    lsrs r0, r0, #31",
+    "    lsls r0, r0, #31",
+    "    bx lr",
+    "8:",
+    "    push {{r7, lr}}",
+    "    bl __aeabi_fmul",
+    "    pop {{r7, pc}}",
+    ".size hopbench_fmul, . - hopbench_fmul",
+    ".popsection",
+);
 
 /// `a + b`, exactly; see the module docs.
 #[inline(always)]

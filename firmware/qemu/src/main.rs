@@ -575,6 +575,135 @@ fn other_scenarios(stepper: &mut Metered, tally: &mut Tally, out: &mut Out) {
     tally.report(out, "telemetry_encode", &outcome);
     let outcome = soft_f32_exact();
     tally.report(out, "soft_f32_exact", &outcome);
+    let outcome = thumb_mul_exact(out);
+    tally.report(out, "thumb_mul_exact", &outcome);
+}
+
+/// Random operand pairs [`thumb_mul_exact`] compares, besides every pair of its edge
+/// values.
+const THUMB_PAIRS: u32 = 1_200_000;
+
+/// Values at the edges of every class: zeros, subnormals, the smallest and largest
+/// normals, infinities, NaNs, powers of two and their neighbours, both signs.
+fn edge_values() -> heapless::Vec<u32, 160> {
+    let mut v = heapless::Vec::new();
+    let special = [
+        0u32,
+        1,
+        0x007f_ffff,
+        0x0040_0000,
+        0x0080_0000,
+        0x0080_0001,
+        0x7f7f_ffff,
+        0x7f80_0000,
+        0x7fc0_0000,
+        0x7f80_0001,
+        0x3f80_0000,
+        0x3f80_0001,
+        0x3fc0_0000,
+        0x3f7f_ffff,
+    ];
+    for x in special {
+        let _ = v.push(x);
+    }
+    for e in [1u32, 2, 63, 64, 126, 127, 128, 190, 191, 253, 254] {
+        for frac in [0, 1, 0x7f_ffff, 0x40_0000, 0x40_0001, 0x3f_ffff] {
+            let _ = v.push((e << 23) | frac);
+        }
+    }
+    let n = v.len();
+    for k in 0..n {
+        let x = v[k];
+        let _ = v.push(x | 0x8000_0000);
+    }
+    v
+}
+
+/// The Thumb multiply (`soft_f32::hopbench_fmul`, what the tick's `soft_f32::mul` runs
+/// on this core) against compiler-builtins' `__aeabi_fmul`, bit for bit (NaN as NaN):
+/// every pair of edge values and [`THUMB_PAIRS`] random pairs of every class (random
+/// bits; normals whose exponents sum near the range's ends: overflow, results
+/// rounding up to infinity, subnormal and underflowing results; significands of few
+/// bits: exact products and ties). Fails as well when a class was not reached.
+#[inline(never)]
+fn thumb_mul_exact(out: &mut Out) -> scenario::Outcome {
+    let same = |x: f32, y: f32| x.to_bits() == y.to_bits() || (x.is_nan() && y.is_nan());
+    let differ = |x: u32, y: u32| -> bool {
+        let (a, b) = (black_box(f32::from_bits(x)), black_box(f32::from_bits(y)));
+        !same(soft_f32::mul(a, b), black_box(a) * black_box(b))
+    };
+    let fail = |x: u32, y: u32| {
+        let mut d = scenario::Detail::new();
+        let _ = write!(d, "{x:#010x} * {y:#010x} differs from compiler-builtins");
+        Err(d)
+    };
+    let edges = edge_values();
+    for &x in &edges {
+        for &y in &edges {
+            if differ(x, y) {
+                return fail(x, y);
+            }
+        }
+    }
+    let mut state = 0x9e37_79b9u32;
+    let mut next = move || {
+        state ^= state << 13;
+        state ^= state >> 17;
+        state ^= state << 5;
+        state
+    };
+    // Results reached: subnormal or zero from normal operands, infinite from finite
+    // ones, and exact ties (the product's bits below the kept ones exactly a half).
+    let (mut tiny, mut huge, mut ties) = (0u32, 0u32, 0u32);
+    for k in 0..THUMB_PAIRS {
+        let (x, y) = match k % 3 {
+            0 => (next(), next()),
+            1 => {
+                // Exponents summing near 127 + 1 (underflow) or 127 + 254 (overflow).
+                let ex = next() % 256;
+                let end = if next() & 1 == 0 { 128u32 } else { 381 };
+                let ey = end
+                    .wrapping_sub(ex)
+                    .wrapping_add(next() % 5)
+                    .wrapping_sub(2)
+                    & 0xff;
+                (
+                    (next() & 0x807f_ffff) | (ex << 23),
+                    (next() & 0x807f_ffff) | (ey << 23),
+                )
+            }
+            _ => (
+                (next() & 0xffc0_0000) | (next() & 7),
+                (next() & 0xffc0_0000) | ((next() & 3) << 20),
+            ),
+        };
+        if differ(x, y) {
+            return fail(x, y);
+        }
+        let (ex, ey) = ((x >> 23) & 0xff, (y >> 23) & 0xff);
+        if ex.wrapping_sub(1) < 254 && ey.wrapping_sub(1) < 254 {
+            let r = (f32::from_bits(x) * f32::from_bits(y)).to_bits() & 0x7fff_ffff;
+            tiny += u32::from(r < 0x0080_0000);
+            huge += u32::from(r == 0x7f80_0000);
+            let p = u64::from((x & 0x7f_ffff) | 0x80_0000) * u64::from((y & 0x7f_ffff) | 0x80_0000);
+            let below = if p >> 47 != 0 { 24 } else { 23 };
+            ties += u32::from(p & ((1 << below) - 1) == 1 << (below - 1));
+        }
+    }
+    let _ = writeln!(
+        out,
+        "NOTE thumb_mul_exact: {} edge pairs, {THUMB_PAIRS} random pairs: {tiny} subnormal or zero results, {huge} overflows, {ties} ties",
+        edges.len() * edges.len()
+    );
+    if tiny == 0 || huge == 0 || ties == 0 {
+        let mut d = scenario::Detail::new();
+        let _ = write!(
+            d,
+            "a class not reached: {tiny} tiny, {huge} huge, {ties} ties"
+        );
+        return Err(d);
+    }
+    Ok(())
 }
 
 /// Operand pairs [`soft_f32_exact`] compares (random bit patterns, normals of nearby
