@@ -11,23 +11,29 @@
 //! product through a 64-bit multiply (`__aeabi_lmul`, four 32-bit multiplies and the
 //! carries). Here the 24-bit significands are split into 12-bit halves, whose four
 //! products the M0's 32-bit `MULS` gives exactly, and the special cases are one range
-//! check of the exponents. Measured alone on the emulated M0 (the target tests'
-//! `COMPONENT` lines) a multiply is 101 instructions against compiler-builtins' 128 and
-//! an add 113 against 121; halving, the i32 conversion and the comparisons save more,
-//! being a few integer instructions where compiler-builtins makes a call.
+//! check of the exponents. Measured alone on the emulated M0 the Rust versions were a
+//! multiply of 101 instructions against compiler-builtins' 128 and an add of 113
+//! against 121; halving, the i32 conversion and the comparisons save more, being a
+//! few integer instructions where compiler-builtins makes a call.
 //!
-//! On bare-metal ARM without an FPU (the board's ARMv6-M) the multiply is a Thumb
-//! routine, `hopbench_fmul` (`global_asm!` below): the same algorithm as
-//! [`mul_soft`] with both operands, the four partial products and the rounding bits
-//! in the eight low registers, where the compiled Rust spills five of them to the
-//! stack; exact IEEE round-to-nearest-even, a zero times a finite number answered in
-//! place, and every other special case (a subnormal, infinite or NaN operand, a
-//! result outside the normal range before rounding) through compiler-builtins'
-//! `__aeabi_fmul`, the operator. Measured alone on the emulated M0 it is 69
-//! instructions against the Rust version's 101 (32 % fewer). The target tests compare
-//! it with `__aeabi_fmul` on 1 200 000 random pairs of every class and every pair of
-//! 160 edge values (`thumb_mul_exact`: subnormal and zero results, overflows and
-//! ties counted, each required).
+//! On bare-metal ARM without an FPU (the board's ARMv6-M) the multiply and the add
+//! are Thumb routines, `hopbench_fmul` and `hopbench_fadd` (`global_asm!` below; a
+//! subtraction adds the negated operand): the same algorithms as [`mul_soft`] and
+//! [`add_soft`] with the operands, the partial products or aligned significands and
+//! the rounding bits in the eight low registers, where the compiled Rust spills
+//! several of them to the stack; exact IEEE round-to-nearest-even, a zero times a
+//! finite number or a zero added to a normal number answered in place, and every
+//! other special case (a subnormal, infinite or NaN operand, two zeros, a result
+//! outside the normal range) through compiler-builtins' `__aeabi_fmul` and
+//! `__aeabi_fadd`, the operators. Measured alone on the emulated M0 (the target
+//! tests' `COMPONENT` lines) a multiply is 69 instructions against the Rust
+//! version's 101 (32 % fewer), an add 70 against 113 (38 % fewer). The target tests
+//! compare them with compiler-builtins' multiply, add and subtract on 1 200 000
+//! random pairs of every class and every pair of 160 edge values
+//! (`thumb_arithmetic_exact`, which also requires subnormal and zero results,
+//! overflows, ties of products and of sums, exact cancellations and sums losing
+//! more than 8 leading bits to have been reached); the host tests keep testing the
+//! Rust integer versions against the hardware.
 //!
 //! [`mul`], [`add`], [`sub`], [`half`] and [`from_i32`] use these on a core without an
 //! FPU and the operators elsewhere (the host, where the hardware is faster); the tick
@@ -106,7 +112,141 @@ extern "C" {
     /// number, a result outside the normal range before rounding) call
     /// compiler-builtins' `__aeabi_fmul`, the operator itself.
     fn hopbench_fmul(a: f32, b: f32) -> f32;
+    /// `a + b` in ARMv6-M Thumb code (below): `add_bits`'s algorithm with seven
+    /// guard bits; the cases `add_bits` leaves to the operator (a subnormal,
+    /// infinite or NaN operand other than a zero added to a normal number, two zeros,
+    /// a result outside the normal range) call compiler-builtins' `__aeabi_fadd`.
+    fn hopbench_fadd(a: f32, b: f32) -> f32;
 }
+
+// The sum of `hopbench_fadd`. The operands are pushed with the saved registers (the
+// operator's call pops them back). r0 is the operand of the larger magnitude and r1
+// the other, r2 the larger's biased exponent, r4 their difference d, r6 and r7 the
+// significands with the hidden bit at bit 30 (seven guard bits below the 24), the
+// smaller's shifted right by d with its lost bits kept as a sticky bit 0.
+#[cfg(all(
+    target_arch = "arm",
+    target_os = "none",
+    not(any(target_feature = "vfp2", target_feature = "fp-armv8"))
+))]
+core::arch::global_asm!(
+    ".pushsection .text.hopbench_fadd,\"ax\",%progbits",
+    ".global hopbench_fadd",
+    ".type hopbench_fadd,%function",
+    ".p2align 1",
+    ".thumb",
+    ".thumb_func",
+    ".syntax unified",
+    "hopbench_fadd:",
+    "    push {{r0, r1, r4, r5, r6, r7, lr}}",
+    // The larger magnitude first (r0): its sign is the result's.
+    "    lsls r2, r0, #1",
+    "    lsls r3, r1, #1",
+    "    cmp r2, r3",
+    "    bhs 1f",
+    "    movs r4, r0",
+    "    movs r0, r1",
+    "    movs r1, r4",
+    "    movs r4, r2",
+    "    movs r2, r3",
+    "    movs r3, r4",
+    "1:",
+    "    lsrs r2, r2, #24",
+    "    beq 8f",
+    "    cmp r2, #255",
+    "    beq 8f",
+    "    lsrs r4, r3, #24",
+    "    beq 6f",
+    // d > 25: the smaller is under a quarter of the larger's ulp, the sum rounds to
+    // the larger.
+    "    subs r4, r2, r4",
+    "    cmp r4, #25",
+    "    bhi 5f",
+    "    movs r5, #1",
+    "    lsls r5, r5, #31",
+    "    lsls r6, r0, #8",
+    "    orrs r6, r5",
+    "    lsrs r6, r6, #1",
+    "    lsls r7, r1, #8",
+    "    orrs r7, r5",
+    "    lsrs r7, r7, #1",
+    // The bits the shift by d loses (a shift by 32 gives 0), as a sticky bit 0.
+    "    movs r3, #32",
+    "    subs r3, r3, r4",
+    "    movs r5, r7",
+    "    lsls r5, r3",
+    "    lsrs r7, r4",
+    "    cmp r5, #1",
+    "    sbcs r5, r5",
+    "    adds r5, #1",
+    "    orrs r7, r5",
+    "    movs r5, r0",
+    "    eors r5, r1",
+    "    bmi 3f",
+    // Same signs: the sum is below 2^32; from 2^31 one bit down (sticky kept).
+    "    adds r6, r6, r7",
+    "    bpl 2f",
+    "    movs r5, #1",
+    "    ands r5, r6",
+    "    lsrs r6, r6, #1",
+    "    orrs r6, r5",
+    "    adds r2, #1",
+    "    cmp r2, #255",
+    "    beq 8f",
+    // Round and pack: the significand is bits 30..7, the half bit 6, sticky below.
+    "2:",
+    "    lsls r5, r6, #25",
+    "    lsrs r6, r6, #7",
+    "    subs r2, #1",
+    "    lsls r2, r2, #23",
+    "    adds r2, r2, r6",
+    "    lsls r5, r5, #1",
+    "    bcc 4f",
+    "    bne 9f",
+    "    lsrs r3, r2, #1",
+    "    bcc 4f",
+    "9:",
+    "    adds r2, #1",
+    "4:",
+    "    lsrs r3, r0, #31",
+    "    lsls r3, r3, #31",
+    "    orrs r2, r3",
+    "    movs r0, r2",
+    "    add sp, #8",
+    "    pop {{r4, r5, r6, r7, pc}}",
+    // Opposite signs: the difference, normalized up to bit 30 (a result below the
+    // smallest normal goes to the operator); an exact cancellation is +0.
+    "3:",
+    "    subs r6, r6, r7",
+    "    beq 7f",
+    "10:",
+    "    lsls r5, r6, #1",
+    "    bmi 11f",
+    "    movs r6, r5",
+    "    subs r2, #1",
+    "    b 10b",
+    "11:",
+    "    cmp r2, #0",
+    "    ble 8f",
+    "    b 2b",
+    // A zero or subnormal smaller operand: the larger itself if it is a zero.
+    "6:",
+    "    cmp r3, #0",
+    "    bne 8f",
+    "5:",
+    "    add sp, #8",
+    "    pop {{r4, r5, r6, r7, pc}}",
+    "7:",
+    "    movs r0, #0",
+    "    add sp, #8",
+    "    pop {{r4, r5, r6, r7, pc}}",
+    "8:",
+    "    pop {{r0, r1}}",
+    "    bl __aeabi_fadd",
+    "    pop {{r4, r5, r6, r7, pc}}",
+    ".size hopbench_fadd, . - hopbench_fadd",
+    ".popsection",
+);
 
 // The multiply of `hopbench_fmul`. Registers: r0, r1 the operands (kept until the
 // result is known to be normal, for the operator's call), r2 the exponents' sum, r4
@@ -235,20 +375,49 @@ core::arch::global_asm!(
 /// `a + b`, exactly; see the module docs.
 #[inline(always)]
 pub fn add(a: f32, b: f32) -> f32 {
-    if SOFT {
+    if THUMB_MUL {
+        add_thumb(a, b)
+    } else if SOFT {
         add_soft(a, b)
     } else {
         a + b
     }
 }
 
-/// `a - b`, exactly; see the module docs.
+/// `a - b`, exactly; see the module docs: on the Thumb routine, `a + (-b)` (the
+/// same result; a NaN's payload may differ, a NaN still).
 #[inline(always)]
 pub fn sub(a: f32, b: f32) -> f32 {
-    if SOFT {
+    if THUMB_MUL {
+        add_thumb(a, f32::from_bits(b.to_bits() ^ SIGN))
+    } else if SOFT {
         sub_soft(a, b)
     } else {
         a - b
+    }
+}
+
+/// [`add`] through the Thumb routine where it is built, else [`add_soft`].
+#[inline(always)]
+fn add_thumb(a: f32, b: f32) -> f32 {
+    #[cfg(all(
+        target_arch = "arm",
+        target_os = "none",
+        not(any(target_feature = "vfp2", target_feature = "fp-armv8"))
+    ))]
+    {
+        // SAFETY: `hopbench_fadd` follows the AAPCS (soft-float: the operands in r0
+        // and r1, the sum in r0; r4 to r7 saved) and touches no memory but its own
+        // stack frame.
+        unsafe { hopbench_fadd(a, b) }
+    }
+    #[cfg(not(all(
+        target_arch = "arm",
+        target_os = "none",
+        not(any(target_feature = "vfp2", target_feature = "fp-armv8"))
+    )))]
+    {
+        add_soft(a, b)
     }
 }
 

@@ -575,11 +575,11 @@ fn other_scenarios(stepper: &mut Metered, tally: &mut Tally, out: &mut Out) {
     tally.report(out, "telemetry_encode", &outcome);
     let outcome = soft_f32_exact();
     tally.report(out, "soft_f32_exact", &outcome);
-    let outcome = thumb_mul_exact(out);
-    tally.report(out, "thumb_mul_exact", &outcome);
+    let outcome = thumb_arithmetic_exact(out);
+    tally.report(out, "thumb_arithmetic_exact", &outcome);
 }
 
-/// Random operand pairs [`thumb_mul_exact`] compares, besides every pair of its edge
+/// Random operand pairs [`thumb_arithmetic_exact`] compares, besides every pair of its edge
 /// values.
 const THUMB_PAIRS: u32 = 1_200_000;
 
@@ -619,29 +619,53 @@ fn edge_values() -> heapless::Vec<u32, 160> {
     v
 }
 
-/// The Thumb multiply (`soft_f32::hopbench_fmul`, what the tick's `soft_f32::mul` runs
-/// on this core) against compiler-builtins' `__aeabi_fmul`, bit for bit (NaN as NaN):
-/// every pair of edge values and [`THUMB_PAIRS`] random pairs of every class (random
-/// bits; normals whose exponents sum near the range's ends: overflow, results
-/// rounding up to infinity, subnormal and underflowing results; significands of few
-/// bits: exact products and ties). Fails as well when a class was not reached.
+/// Whether the exact sum of `a` and `b` (two normal f32, their exponents at most 29
+/// apart: exact in f64) lies halfway between two f32 (a tie for the rounding).
+fn sum_is_tie(a: f32, b: f32) -> bool {
+    let s = f64::from(a) + f64::from(b);
+    let r = s as f32;
+    if f64::from(r) == s || !r.is_finite() || r == 0.0 {
+        return false;
+    }
+    let toward = if s > f64::from(r) { 1i32 } else { -1 };
+    let mag = if r > 0.0 { toward } else { -toward };
+    let other = f32::from_bits((r.to_bits() as i32 + mag) as u32);
+    (s - f64::from(r)).abs() == (f64::from(other) - s).abs()
+}
+
+/// The Thumb multiply and add (`soft_f32::hopbench_fmul`, `hopbench_fadd`: what the
+/// tick's `soft_f32::mul`, `add` and `sub` run on this core) against
+/// compiler-builtins' `__aeabi_fmul`, `__aeabi_fadd` and `__aeabi_fsub`, bit for bit
+/// (NaN as NaN): every pair of edge values and [`THUMB_PAIRS`] random pairs of every
+/// class (random bits; normals whose exponents sum, or lie, near the range's ends:
+/// overflow, results rounding up to infinity, subnormal and underflowing results;
+/// nearby exponents: cancellation; significands of few bits: exact results and
+/// ties). Fails as well when a class was not reached.
 #[inline(never)]
-fn thumb_mul_exact(out: &mut Out) -> scenario::Outcome {
+fn thumb_arithmetic_exact(out: &mut Out) -> scenario::Outcome {
     let same = |x: f32, y: f32| x.to_bits() == y.to_bits() || (x.is_nan() && y.is_nan());
-    let differ = |x: u32, y: u32| -> bool {
+    let differ = |x: u32, y: u32| -> Option<&'static str> {
         let (a, b) = (black_box(f32::from_bits(x)), black_box(f32::from_bits(y)));
-        !same(soft_f32::mul(a, b), black_box(a) * black_box(b))
+        if !same(soft_f32::mul(a, b), black_box(a) * black_box(b)) {
+            Some("*")
+        } else if !same(soft_f32::add(a, b), black_box(a) + black_box(b)) {
+            Some("+")
+        } else if !same(soft_f32::sub(a, b), black_box(a) - black_box(b)) {
+            Some("-")
+        } else {
+            None
+        }
     };
-    let fail = |x: u32, y: u32| {
+    let fail = |x: u32, op: &str, y: u32| {
         let mut d = scenario::Detail::new();
-        let _ = write!(d, "{x:#010x} * {y:#010x} differs from compiler-builtins");
+        let _ = write!(d, "{x:#010x} {op} {y:#010x} differs from compiler-builtins");
         Err(d)
     };
     let edges = edge_values();
     for &x in &edges {
         for &y in &edges {
-            if differ(x, y) {
-                return fail(x, y);
+            if let Some(op) = differ(x, y) {
+                return fail(x, op, y);
             }
         }
     }
@@ -652,11 +676,13 @@ fn thumb_mul_exact(out: &mut Out) -> scenario::Outcome {
         state ^= state << 5;
         state
     };
-    // Results reached: subnormal or zero from normal operands, infinite from finite
-    // ones, and exact ties (the product's bits below the kept ones exactly a half).
-    let (mut tiny, mut huge, mut ties) = (0u32, 0u32, 0u32);
+    // Results reached from normal operands: subnormal or zero products and sums,
+    // infinite ones, exact ties (of the product and of the sum), sums cancelling to
+    // zero and sums losing more than 8 leading bits.
+    let (mut tiny, mut huge, mut ties, mut sum_ties) = (0u32, 0u32, 0u32, 0u32);
+    let (mut zeros, mut cancelled) = (0u32, 0u32);
     for k in 0..THUMB_PAIRS {
-        let (x, y) = match k % 3 {
+        let (x, y) = match k % 5 {
             0 => (next(), next()),
             1 => {
                 // Exponents summing near 127 + 1 (underflow) or 127 + 254 (overflow).
@@ -672,35 +698,63 @@ fn thumb_mul_exact(out: &mut Out) -> scenario::Outcome {
                     (next() & 0x807f_ffff) | (ey << 23),
                 )
             }
+            2 => {
+                // Nearby exponents, at either end of the range or anywhere:
+                // cancellation, subnormal differences, overflowing sums.
+                let e = match next() % 3 {
+                    0 => 1 + next() % 4,
+                    1 => 250 + next() % 5,
+                    _ => 1 + next() % 254,
+                };
+                let x = (next() & 0x807f_ffff) | (e << 23);
+                let ey = (e + 254 - 2 + next() % 5) % 254 + 1;
+                let y = if next() % 4 == 0 {
+                    // Equal or close magnitudes, opposite signs.
+                    (x ^ 0x8000_0000) ^ (next() & 0xff)
+                } else {
+                    (next() & 0x807f_ffff) | (ey << 23)
+                };
+                (x, y)
+            }
+            3 => {
+                let x = next();
+                let y = (x & 0xff80_0000).wrapping_sub((next() % 28) << 23);
+                (x, y ^ (next() & 0x807f_ffff))
+            }
             _ => (
                 (next() & 0xffc0_0000) | (next() & 7),
                 (next() & 0xffc0_0000) | ((next() & 3) << 20),
             ),
         };
-        if differ(x, y) {
-            return fail(x, y);
+        if let Some(op) = differ(x, y) {
+            return fail(x, op, y);
         }
         let (ex, ey) = ((x >> 23) & 0xff, (y >> 23) & 0xff);
         if ex.wrapping_sub(1) < 254 && ey.wrapping_sub(1) < 254 {
-            let r = (f32::from_bits(x) * f32::from_bits(y)).to_bits() & 0x7fff_ffff;
-            tiny += u32::from(r < 0x0080_0000);
-            huge += u32::from(r == 0x7f80_0000);
+            let (a, b) = (f32::from_bits(x), f32::from_bits(y));
+            let r = (a * b).to_bits() & 0x7fff_ffff;
+            let s = (a + b).to_bits() & 0x7fff_ffff;
+            tiny += u32::from(r < 0x0080_0000) + u32::from(s != 0 && s < 0x0080_0000);
+            huge += u32::from(r == 0x7f80_0000) + u32::from(s == 0x7f80_0000);
+            zeros += u32::from(s == 0);
+            let larger = (x & 0x7fff_ffff).max(y & 0x7fff_ffff);
+            cancelled += u32::from(s != 0 && (larger >> 23) > (s >> 23) + 8);
             let p = u64::from((x & 0x7f_ffff) | 0x80_0000) * u64::from((y & 0x7f_ffff) | 0x80_0000);
             let below = if p >> 47 != 0 { 24 } else { 23 };
             ties += u32::from(p & ((1 << below) - 1) == 1 << (below - 1));
+            if ex.abs_diff(ey) <= 29 && sum_is_tie(a, b) {
+                sum_ties += 1;
+            }
         }
     }
     let _ = writeln!(
         out,
-        "NOTE thumb_mul_exact: {} edge pairs, {THUMB_PAIRS} random pairs: {tiny} subnormal or zero results, {huge} overflows, {ties} ties",
+        "NOTE thumb_arithmetic_exact: {} edge pairs, {THUMB_PAIRS} random pairs: {tiny} subnormal or zero results, {huge} overflows, {ties} product ties, {sum_ties} sum ties, {zeros} exact cancellations, {cancelled} sums losing over 8 bits",
         edges.len() * edges.len()
     );
-    if tiny == 0 || huge == 0 || ties == 0 {
+    if [tiny, huge, ties, sum_ties, zeros, cancelled].contains(&0) {
         let mut d = scenario::Detail::new();
-        let _ = write!(
-            d,
-            "a class not reached: {tiny} tiny, {huge} huge, {ties} ties"
-        );
+        let _ = write!(d, "a class of result was not reached");
         return Err(d);
     }
     Ok(())
