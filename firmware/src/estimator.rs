@@ -17,13 +17,14 @@
 //! integers, so the extrapolated speed `(d + c / 2) * res` is
 //! `(2 d + c) * (res / 2)`, one conversion and one product (the half of the
 //! resolution is exact); the mean `d * res` and the extrapolation
-//! over a lead `t` ahead, `speed + c * res / (N Ts) * t`, are computed only where a
-//! tick uses them ([`SpeedEstimator::mean_rad_s`], [`SpeedEstimator::ahead_rad_s`]),
+//! over a lead `t` ahead, `speed + c * res / (N Ts) * t` (summed in integers with
+//! `t` in 256ths of a half-window, then converted once), are computed only where a
+//! tick uses them ([`SpeedEstimator::mean_rad_s`], [`Estimate::ahead_rad_s`]),
 //! and whether the speed falls is the sign of `c`.
 
 use core::f32::consts::PI;
 
-use crate::soft_f32::{add, from_i32, mul};
+use crate::soft_f32::{from_i32, mul};
 
 /// Ticks in the counting window (N).
 pub const WINDOW: usize = 16;
@@ -51,15 +52,32 @@ impl Estimate {
         self.window_change < 0
     }
 
-    /// The speed extrapolated `per_change` further per count of change (the
-    /// acceleration's [`SpeedEstimator::accel_per_change`] times the time ahead,
-    /// taken once by the caller): `speed + window_change * per_change`, rad/s.
-    pub fn ahead_rad_s(&self, per_change: f32) -> f32 {
-        add(
-            self.speed_rad_s,
-            mul(from_i32(self.window_change), per_change),
-        )
+    /// The speed extrapolated over a time ahead given as `lead`
+    /// ([`SpeedEstimator::lead`]): `(2 d + c + c l) half-resolutions` with `l` the
+    /// time ahead in half-windows, summed in integers (`l` in 256ths) and converted
+    /// once, rad/s. An extrapolation that is zero in exact arithmetic (the flywheel
+    /// predicted to stop on the tick) is exactly zero, whatever the rounding.
+    pub fn ahead_rad_s(&self, lead: Lead) -> f32 {
+        let halves = self
+            .window_counts
+            .saturating_mul(2)
+            .saturating_add(self.window_change);
+        let q8 = halves
+            .saturating_mul(256)
+            .saturating_add(self.window_change.saturating_mul(lead.half_windows_q8));
+        mul(from_i32(q8), lead.scale)
     }
+}
+
+/// A time ahead for [`Estimate::ahead_rad_s`], taken once
+/// ([`SpeedEstimator::lead`]).
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct Lead {
+    /// The time ahead in half-windows (how many half-resolutions one count of change
+    /// adds), in 256ths, rounded.
+    pub half_windows_q8: i32,
+    /// A 256th of a half-resolution, rad/s (exact: a power of two times it).
+    pub scale: f32,
 }
 
 /// Sliding-window speed estimator; see the module docs.
@@ -118,6 +136,16 @@ impl SpeedEstimator {
     /// (the resolution over the window's length).
     pub fn accel_per_change(&self) -> f32 {
         self.accel_per_change
+    }
+
+    /// `ahead_s` as a [`Lead`] for [`Estimate::ahead_rad_s`]: in half-windows, to a
+    /// 256th (exact for the default period's 2.5 ms: 0.625 half-windows).
+    pub fn lead(&self, ahead_s: f32) -> Lead {
+        let q8 = libm::roundf(2.0 * ahead_s / self.window_s * 256.0);
+        Lead {
+            half_windows_q8: q8.clamp(0.0, 1.0e6) as i32,
+            scale: self.half_resolution * (1.0 / 256.0),
+        }
     }
 
     /// The mean speed over the window of `est`, rad/s: `window_counts` resolutions.
@@ -248,5 +276,31 @@ mod tests {
                 "tick {k}"
             );
         }
+    }
+
+    /// The extrapolation ahead is the exact `(2 d + c + c l)` half-resolutions
+    /// rounded once (the default lead, 2.5 ms, is 0.625 half-windows exactly), and
+    /// exactly zero where that is.
+    #[test]
+    fn the_extrapolation_ahead_is_one_rounding_and_zero_where_exact() {
+        let e = SpeedEstimator::new(1024, 0.0005);
+        let lead = e.lead(0.0005 + 0.002);
+        assert_eq!(lead.half_windows_q8, 160);
+        let mut zeros = 0;
+        for d in -40..=40 {
+            for c in -40..=40 {
+                let est = Estimate {
+                    speed_rad_s: 0.0,
+                    window_counts: d,
+                    window_change: c,
+                    step_counts: 0,
+                };
+                let exact = (f64::from(2 * d + c) + f64::from(c) * 0.625)
+                    * f64::from(e.resolution_rad_s() * 0.5);
+                assert_eq!(est.ahead_rad_s(lead), exact as f32, "{d} {c}");
+                zeros += usize::from(exact == 0.0);
+            }
+        }
+        assert!(zeros > 1, "exact zeros reached: {zeros}");
     }
 }

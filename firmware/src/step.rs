@@ -22,7 +22,7 @@
 use hopbench_protocol::{Config, EventKind, Limits, Phase};
 
 use crate::controller::{integrate, law_with_reference_term, no_reverse, saturate};
-use crate::estimator::{Estimate, SpeedEstimator};
+use crate::estimator::{Estimate, Lead, SpeedEstimator};
 use crate::profile::{Demand, Events, Profile};
 use crate::safety::{SafetyInputs, SafetyLimits, SafetyMonitor};
 use crate::soft_f32::{add, lt, mul, sub};
@@ -101,10 +101,10 @@ pub struct Core {
     pub applied_v: f32,
     /// The speed controller's integrator, V (see the module docs for its resets).
     pub integral_v: f32,
-    /// How far the speed is extrapolated per count of the estimate's window change
-    /// when it falls: the estimator's acceleration per count times one period plus
-    /// [`BRAKE_LEAD_S`], rad/s, taken once here instead of on every decelerating tick.
-    pub ahead_per_change: f32,
+    /// How far the speed is extrapolated when it falls: one period plus
+    /// [`BRAKE_LEAD_S`], as the estimator's [`Lead`], taken once here instead of on
+    /// every decelerating tick.
+    pub ahead: Lead,
     /// The reference term `g r` of the last tracking tick, with the bits of the `g`
     /// and the `r` it was taken for: a tick whose gain and reference are the same
     /// (the whole Hold) reuses it instead of multiplying again.
@@ -142,7 +142,7 @@ impl Core {
     pub fn new(counts_per_rev: u32, ts_s: f32, watchdog: Watchdog) -> Self {
         let estimator = SpeedEstimator::new(counts_per_rev, ts_s);
         Self {
-            ahead_per_change: mul(estimator.accel_per_change(), add(ts_s, BRAKE_LEAD_S)),
+            ahead: estimator.lead(add(ts_s, BRAKE_LEAD_S)),
             reference_term: ReferenceTerm::default(),
             estimator,
             profile: Profile::default(),
@@ -171,14 +171,14 @@ impl Core {
     /// [`BRAKE_LEAD_S`] with its deceleration, if it decelerates (else the speed
     /// itself), rad/s.
     pub fn predicted_rad_s(&self) -> f32 {
-        predict(&self.estimate, self.ahead_per_change)
+        predict(&self.estimate, self.ahead)
     }
 }
 
-/// The speed of `est` extrapolated `ahead` per count of window change when it
-/// decelerates, else the speed itself ([`Core::predicted_rad_s`]).
+/// The speed of `est` extrapolated `ahead` when it decelerates, else the speed
+/// itself ([`Core::predicted_rad_s`]).
 #[inline(always)]
-fn predict(est: &Estimate, ahead: f32) -> f32 {
+fn predict(est: &Estimate, ahead: Lead) -> f32 {
     if est.decelerating() {
         est.ahead_rad_s(ahead)
     } else {
@@ -257,7 +257,7 @@ pub fn control_into(
     // the reference is constant, so the extrapolation adds only its quantization
     // (two resolutions, 1.53 rad/s, against the mean's one), which at a 2 rad/s
     // tolerance restarted the hold time on a flywheel within 1.3 rad/s of its target.
-    let ahead = c.ahead_per_change;
+    let ahead = c.ahead;
     let demand = {
         let estimator = &c.estimator;
         c.profile.advance_with(
