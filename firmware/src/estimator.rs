@@ -58,13 +58,12 @@ impl Estimate {
     /// once, rad/s. An extrapolation that is zero in exact arithmetic (the flywheel
     /// predicted to stop on the tick) is exactly zero, whatever the rounding.
     pub fn ahead_rad_s(&self, lead: Lead) -> f32 {
-        let halves = self
-            .window_counts
-            .saturating_mul(2)
-            .saturating_add(self.window_change);
-        let q8 = halves
-            .saturating_mul(256)
-            .saturating_add(self.window_change.saturating_mul(lead.half_windows_q8));
+        // Bounded so that the sum fits 31 bits without a 64-bit multiply (past
+        // 2^21 counts over the window or 2^14 of change, far beyond a sensor that
+        // passes the encoder check, it saturates).
+        let d = self.window_counts.clamp(-(1 << 21), 1 << 21);
+        let c = self.window_change.clamp(-(1 << 14), 1 << 14);
+        let q8 = ((2 * d + c) << 8) + c * lead.half_windows_q8;
         mul(from_i32(q8), lead.scale)
     }
 }
@@ -74,7 +73,7 @@ impl Estimate {
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct Lead {
     /// The time ahead in half-windows (how many half-resolutions one count of change
-    /// adds), in 256ths, rounded.
+    /// adds), in 256ths, rounded (at most 2^15: 128 half-windows).
     pub half_windows_q8: i32,
     /// A 256th of a half-resolution, rad/s (exact: a power of two times it).
     pub scale: f32,
@@ -143,7 +142,7 @@ impl SpeedEstimator {
     pub fn lead(&self, ahead_s: f32) -> Lead {
         let q8 = libm::roundf(2.0 * ahead_s / self.window_s * 256.0);
         Lead {
-            half_windows_q8: q8.clamp(0.0, 1.0e6) as i32,
+            half_windows_q8: q8.clamp(0.0, 32768.0) as i32,
             scale: self.half_resolution * (1.0 / 256.0),
         }
     }
