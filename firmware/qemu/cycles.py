@@ -181,6 +181,9 @@ def main():
         elif pc == RETURN:
             inside = False
             calls.append(tuple(cur))
+            if len(calls) >= CALLS:
+                # The experiment is over; the scenarios after it are not measured.
+                break
             continue
         b = blocks.get(pc)
         if b is None:

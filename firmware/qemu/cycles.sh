@@ -26,5 +26,8 @@ qemu-system-arm -M microbit -cpu cortex-m0 -nographic -monitor none -serial none
     -kernel "$ELF" >target/cycles.qemu.log 2>&1 &
 QEMU=$!
 python3 cycles.py "$ENTRY" "$RETURN" "${1:-1375}" <"$FIFO"
-wait "$QEMU" || true
+# cycles.py stops reading after the experiment's ticks: the emulator's later
+# scenarios (the arithmetic's million operand pairs among them) are not logged.
+kill "$QEMU" 2>/dev/null || true
+wait "$QEMU" 2>/dev/null || true
 rm -f "$FIFO"
