@@ -87,7 +87,7 @@ if ./check-no-f64.sh "$ELF"; then verdict no_f64_on_tick_path PASS; else verdict
 echo "== emulator (qemu-system-arm -M microbit, -icount shift=8)"
 LOG=$OUT/qemu.log
 rc=0
-timeout "${QEMU_TIMEOUT:-300}" qemu-system-arm -M microbit -cpu cortex-m0 -nographic \
+timeout "${QEMU_TIMEOUT:-300}" qemu-system-arm -M microbit -global nrf51-soc.sram-size=32768 -cpu cortex-m0 -nographic \
     -monitor none -serial none -semihosting-config enable=on,target=native \
     -icount shift=8,align=off,sleep=off -kernel "$ELF" >"$LOG" 2>&1 || rc=$?
 grep -Ev '^(Q [TE]|TARGET|COST|STACK) ' "$LOG" || true

@@ -3,17 +3,37 @@
 //! the common case (normal operands or a zero, a normal result) in 32-bit integer
 //! arithmetic, and every other case (subnormals, infinities, NaN, overflow and
 //! underflow of the result, two zeros) through the compiler's own operation, so the
-//! result is the operator's bit for bit; and comparisons ([`lt`], [`le`], [`is_nan`])
+//! result is the operator's bit for bit; and comparisons ([`lt`], [`le`], [`is_nan`],
+//! and of a magnitude with a bound: [`abs_above`], [`abs_below`], [`abs_at_least`])
 //! as integer compares of the bits, exact for every input.
 //!
 //! compiler-builtins' multiply is generic over the float width and forms its 48-bit
 //! product through a 64-bit multiply (`__aeabi_lmul`, four 32-bit multiplies and the
 //! carries). Here the 24-bit significands are split into 12-bit halves, whose four
 //! products the M0's 32-bit `MULS` gives exactly, and the special cases are one range
-//! check of the exponents. Measured alone on the emulated M0 (the target tests'
-//! `COMPONENT` lines) a multiply is 101 instructions against compiler-builtins' 128 and
-//! an add 113 against 121; halving, the i32 conversion and the comparisons save more,
-//! being a few integer instructions where compiler-builtins makes a call.
+//! check of the exponents. Measured alone on the emulated M0 the Rust versions were a
+//! multiply of 101 instructions against compiler-builtins' 128 and an add of 113
+//! against 121; halving, the i32 conversion and the comparisons save more, being a
+//! few integer instructions where compiler-builtins makes a call.
+//!
+//! On bare-metal ARM without an FPU (the board's ARMv6-M) the multiply and the add
+//! are Thumb routines, `hopbench_fmul` and `hopbench_fadd` (`global_asm!` below; a
+//! subtraction adds the negated operand): the same algorithms as [`mul_soft`] and
+//! [`add_soft`] with the operands, the partial products or aligned significands and
+//! the rounding bits in the eight low registers, where the compiled Rust spills
+//! several of them to the stack; exact IEEE round-to-nearest-even, a zero times a
+//! finite number or a zero added to a normal number answered in place, and every
+//! other special case (a subnormal, infinite or NaN operand, two zeros, a result
+//! outside the normal range) through compiler-builtins' `__aeabi_fmul` and
+//! `__aeabi_fadd`, the operators. Measured alone on the emulated M0 (the target
+//! tests' `COMPONENT` lines) a multiply is 69 instructions against the Rust
+//! version's 101 (32 % fewer), an add 70 against 113 (38 % fewer). The target tests
+//! compare them with compiler-builtins' multiply, add and subtract on 1 200 000
+//! random pairs of every class and every pair of 160 edge values
+//! (`thumb_arithmetic_exact`, which also requires subnormal and zero results,
+//! overflows, ties of products and of sums, exact cancellations and sums losing
+//! more than 8 leading bits to have been reached); the host tests keep testing the
+//! Rust integer versions against the hardware.
 //!
 //! [`mul`], [`add`], [`sub`], [`half`] and [`from_i32`] use these on a core without an
 //! FPU and the operators elsewhere (the host, where the hardware is faster); the tick
@@ -35,33 +55,369 @@ const SOFT: bool = cfg!(all(
     not(any(target_feature = "vfp2", target_feature = "fp-armv8"))
 ));
 
+/// Whether the multiply is the Thumb routine `hopbench_fmul` (bare-metal ARM without
+/// an FPU: the ARMv6-M of the board, and every Thumb core, which runs its 16-bit
+/// instructions).
+const THUMB_MUL: bool = cfg!(all(
+    target_arch = "arm",
+    target_os = "none",
+    not(any(target_feature = "vfp2", target_feature = "fp-armv8"))
+));
+
 /// `a * b`, exactly; see the module docs.
 #[inline(always)]
 pub fn mul(a: f32, b: f32) -> f32 {
-    if SOFT {
+    if THUMB_MUL {
+        mul_thumb(a, b)
+    } else if SOFT {
         mul_soft(a, b)
     } else {
         a * b
     }
 }
 
+/// [`mul`] through the Thumb routine where it is built, else [`mul_soft`].
+#[inline(always)]
+fn mul_thumb(a: f32, b: f32) -> f32 {
+    #[cfg(all(
+        target_arch = "arm",
+        target_os = "none",
+        not(any(target_feature = "vfp2", target_feature = "fp-armv8"))
+    ))]
+    {
+        // SAFETY: `hopbench_fmul` follows the AAPCS (soft-float: the operands in r0
+        // and r1, the product in r0; r4 to r7 saved) and touches no memory but its
+        // own stack frame.
+        unsafe { hopbench_fmul(a, b) }
+    }
+    #[cfg(not(all(
+        target_arch = "arm",
+        target_os = "none",
+        not(any(target_feature = "vfp2", target_feature = "fp-armv8"))
+    )))]
+    {
+        mul_soft(a, b)
+    }
+}
+
+#[cfg(all(
+    target_arch = "arm",
+    target_os = "none",
+    not(any(target_feature = "vfp2", target_feature = "fp-armv8"))
+))]
+extern "C" {
+    /// `a * b` in ARMv6-M Thumb code (below): `mul_bits`'s algorithm with the
+    /// operands kept in registers; the cases `mul_bits` leaves to the operator
+    /// (a subnormal, infinite or NaN operand other than a zero times a finite
+    /// number, a result outside the normal range before rounding) call
+    /// compiler-builtins' `__aeabi_fmul`, the operator itself.
+    fn hopbench_fmul(a: f32, b: f32) -> f32;
+    /// `a + b` in ARMv6-M Thumb code (below): `add_bits`'s algorithm with seven
+    /// guard bits; the cases `add_bits` leaves to the operator (a subnormal,
+    /// infinite or NaN operand other than a zero added to a normal number, two zeros,
+    /// a result outside the normal range) call compiler-builtins' `__aeabi_fadd`.
+    fn hopbench_fadd(a: f32, b: f32) -> f32;
+}
+
+// The sum of `hopbench_fadd`. The operands are pushed with the saved registers (the
+// operator's call pops them back). r0 is the operand of the larger magnitude and r1
+// the other, r2 the larger's biased exponent, r4 their difference d, r6 and r7 the
+// significands with the hidden bit at bit 30 (seven guard bits below the 24), the
+// smaller's shifted right by d with its lost bits kept as a sticky bit 0.
+#[cfg(all(
+    target_arch = "arm",
+    target_os = "none",
+    not(any(target_feature = "vfp2", target_feature = "fp-armv8"))
+))]
+core::arch::global_asm!(
+    ".pushsection .text.hopbench_fadd,\"ax\",%progbits",
+    ".global hopbench_fadd",
+    ".type hopbench_fadd,%function",
+    ".p2align 1",
+    ".thumb",
+    ".thumb_func",
+    ".syntax unified",
+    "hopbench_fadd:",
+    "    push {{r0, r1, r4, r5, r6, r7, lr}}",
+    // The larger magnitude first (r0): its sign is the result's.
+    "    lsls r2, r0, #1",
+    "    lsls r3, r1, #1",
+    "    cmp r2, r3",
+    "    bhs 1f",
+    "    movs r4, r0",
+    "    movs r0, r1",
+    "    movs r1, r4",
+    "    movs r4, r2",
+    "    movs r2, r3",
+    "    movs r3, r4",
+    "1:",
+    "    lsrs r2, r2, #24",
+    "    beq 8f",
+    "    cmp r2, #255",
+    "    beq 8f",
+    "    lsrs r4, r3, #24",
+    "    beq 6f",
+    // d > 25: the smaller is under a quarter of the larger's ulp, the sum rounds to
+    // the larger.
+    "    subs r4, r2, r4",
+    "    cmp r4, #25",
+    "    bhi 5f",
+    "    movs r5, #1",
+    "    lsls r5, r5, #31",
+    "    lsls r6, r0, #8",
+    "    orrs r6, r5",
+    "    lsrs r6, r6, #1",
+    "    lsls r7, r1, #8",
+    "    orrs r7, r5",
+    "    lsrs r7, r7, #1",
+    // The bits the shift by d loses (a shift by 32 gives 0), as a sticky bit 0.
+    "    movs r3, #32",
+    "    subs r3, r3, r4",
+    "    movs r5, r7",
+    "    lsls r5, r3",
+    "    lsrs r7, r4",
+    "    cmp r5, #1",
+    "    sbcs r5, r5",
+    "    adds r5, #1",
+    "    orrs r7, r5",
+    "    movs r5, r0",
+    "    eors r5, r1",
+    "    bmi 3f",
+    // Same signs: the sum is below 2^32; from 2^31 one bit down (sticky kept).
+    "    adds r6, r6, r7",
+    "    bpl 2f",
+    "    movs r5, #1",
+    "    ands r5, r6",
+    "    lsrs r6, r6, #1",
+    "    orrs r6, r5",
+    "    adds r2, #1",
+    "    cmp r2, #255",
+    "    beq 8f",
+    // Round and pack: the significand is bits 30..7, the half bit 6, sticky below.
+    "2:",
+    "    lsls r5, r6, #25",
+    "    lsrs r6, r6, #7",
+    "    subs r2, #1",
+    "    lsls r2, r2, #23",
+    "    adds r2, r2, r6",
+    "    lsls r5, r5, #1",
+    "    bcc 4f",
+    "    bne 9f",
+    "    lsrs r3, r2, #1",
+    "    bcc 4f",
+    "9:",
+    "    adds r2, #1",
+    "4:",
+    "    lsrs r3, r0, #31",
+    "    lsls r3, r3, #31",
+    "    orrs r2, r3",
+    "    movs r0, r2",
+    "    add sp, #8",
+    "    pop {{r4, r5, r6, r7, pc}}",
+    // Opposite signs: the difference, normalized up to bit 30 (a result below the
+    // smallest normal goes to the operator); an exact cancellation is +0.
+    "3:",
+    "    subs r6, r6, r7",
+    "    beq 7f",
+    "10:",
+    "    lsls r5, r6, #1",
+    "    bmi 11f",
+    "    movs r6, r5",
+    "    subs r2, #1",
+    "    b 10b",
+    "11:",
+    "    cmp r2, #0",
+    "    ble 8f",
+    "    b 2b",
+    // A zero or subnormal smaller operand: the larger itself if it is a zero.
+    "6:",
+    "    cmp r3, #0",
+    "    bne 8f",
+    "5:",
+    "    add sp, #8",
+    "    pop {{r4, r5, r6, r7, pc}}",
+    "7:",
+    "    movs r0, #0",
+    "    add sp, #8",
+    "    pop {{r4, r5, r6, r7, pc}}",
+    "8:",
+    "    pop {{r0, r1}}",
+    "    bl __aeabi_fadd",
+    "    pop {{r4, r5, r6, r7, pc}}",
+    ".size hopbench_fadd, . - hopbench_fadd",
+    ".popsection",
+);
+
+// The multiply of `hopbench_fmul`. Registers: r0, r1 the operands (kept until the
+// result is known to be normal, for the operator's call), r2 the exponents' sum, r4
+// and r5 the significands and their 12-bit low halves, r6 and r7 the high halves;
+// the four products of halves (each under 2^24) give the 48-bit product as r6 (its
+// top 24 bits, P >> 24) and r4 (the low 24 bits, shifted up by 8: the rounding bits
+// start at bit 31).
+#[cfg(all(
+    target_arch = "arm",
+    target_os = "none",
+    not(any(target_feature = "vfp2", target_feature = "fp-armv8"))
+))]
+core::arch::global_asm!(
+    ".pushsection .text.hopbench_fmul,\"ax\",%progbits",
+    ".global hopbench_fmul",
+    ".type hopbench_fmul,%function",
+    ".p2align 1",
+    ".thumb",
+    ".thumb_func",
+    ".syntax unified",
+    "hopbench_fmul:",
+    // The biased exponents; 0 (zero or subnormal) and 255 (infinity or NaN) leave.
+    "    lsls r2, r0, #1",
+    "    lsrs r2, r2, #24",
+    "    beq 6f",
+    "    cmp r2, #255",
+    "    beq 6f",
+    "    lsls r3, r1, #1",
+    "    lsrs r3, r3, #24",
+    "    beq 6f",
+    "    cmp r3, #255",
+    "    beq 6f",
+    "    push {{r4, r5, r6, r7, lr}}",
+    "    adds r2, r2, r3",
+    // The 24-bit significands, the hidden bit set: (x << 8 | 2^31) >> 8.
+    "    movs r6, #1",
+    "    lsls r6, r6, #31",
+    "    lsls r4, r0, #8",
+    "    orrs r4, r6",
+    "    lsrs r4, r4, #8",
+    "    lsls r5, r1, #8",
+    "    orrs r5, r6",
+    "    lsrs r5, r5, #8",
+    // Halves: r6 = xh, r4 = xl, r7 = yh, r5 = yl (12 bits each).
+    "    lsrs r6, r4, #12",
+    "    lsls r4, r4, #20",
+    "    lsrs r4, r4, #20",
+    "    lsrs r7, r5, #12",
+    "    lsls r5, r5, #20",
+    "    lsrs r5, r5, #20",
+    // r3 = xh yl + xl yh (the middle), r6 = xh yh, r4 = xl yl.
+    "    mov r3, r6",
+    "    muls r3, r5, r3",
+    "    muls r6, r7, r6",
+    "    muls r7, r4, r7",
+    "    muls r4, r5, r4",
+    "    adds r3, r3, r7",
+    // P = r6 2^24 + r3 2^12 + r4: the middle's low 12 bits join the low word (its
+    // carry is one unit of the high part), its high bits the high part.
+    "    lsrs r5, r3, #12",
+    "    lsls r3, r3, #20",
+    "    lsls r4, r4, #8",
+    "    adds r4, r4, r3",
+    "    adcs r6, r5",
+    // P in [2^46, 2^48): below 2^47, one bit up (the exponent one less).
+    "    lsls r5, r6, #8",
+    "    bmi 2f",
+    "    adds r4, r4, r4",
+    "    adcs r6, r6",
+    "    subs r2, #1",
+    "2:",
+    // The result's exponent field less one (the leading bit adds it back): in
+    // 0..=253 for a normal result, else the operator (overflow, underflow).
+    "    subs r2, #127",
+    "    cmp r2, #253",
+    "    bhi 3f",
+    "    lsls r2, r2, #23",
+    "    adds r2, r2, r6",
+    // Round to nearest, ties to even: C = the half bit, Z = nothing below it. A
+    // carry out of the significand raises the exponent (to infinity past 254).
+    "    lsls r4, r4, #1",
+    "    bcc 5f",
+    "    bne 4f",
+    "    lsrs r5, r2, #1",
+    "    bcc 5f",
+    "4:",
+    "    adds r2, #1",
+    "5:",
+    "    eors r0, r1",
+    "    lsrs r0, r0, #31",
+    "    lsls r0, r0, #31",
+    "    orrs r0, r2",
+    "    pop {{r4, r5, r6, r7, pc}}",
+    "3:",
+    "    bl __aeabi_fmul",
+    "    pop {{r4, r5, r6, r7, pc}}",
+    // A zero times a finite number (zero, subnormal or normal) is a zero of the
+    // product's sign; every other special case is the operator's.
+    "6:",
+    "    lsls r2, r0, #1",
+    "    beq 7f",
+    "    lsls r3, r1, #1",
+    "    bne 8f",
+    "    lsrs r2, r2, #24",
+    "    cmp r2, #255",
+    "    beq 8f",
+    "    b 9f",
+    "7:",
+    "    lsls r3, r1, #1",
+    "    lsrs r3, r3, #24",
+    "    cmp r3, #255",
+    "    beq 8f",
+    "9:",
+    "    eors r0, r1",
+    "    lsrs r0, r0, #31",
+    "    lsls r0, r0, #31",
+    "    bx lr",
+    "8:",
+    "    push {{r7, lr}}",
+    "    bl __aeabi_fmul",
+    "    pop {{r7, pc}}",
+    ".size hopbench_fmul, . - hopbench_fmul",
+    ".popsection",
+);
+
 /// `a + b`, exactly; see the module docs.
 #[inline(always)]
 pub fn add(a: f32, b: f32) -> f32 {
-    if SOFT {
+    if THUMB_MUL {
+        add_thumb(a, b)
+    } else if SOFT {
         add_soft(a, b)
     } else {
         a + b
     }
 }
 
-/// `a - b`, exactly; see the module docs.
+/// `a - b`, exactly; see the module docs: on the Thumb routine, `a + (-b)` (the
+/// same result; a NaN's payload may differ, a NaN still).
 #[inline(always)]
 pub fn sub(a: f32, b: f32) -> f32 {
-    if SOFT {
+    if THUMB_MUL {
+        add_thumb(a, f32::from_bits(b.to_bits() ^ SIGN))
+    } else if SOFT {
         sub_soft(a, b)
     } else {
         a - b
+    }
+}
+
+/// [`add`] through the Thumb routine where it is built, else [`add_soft`].
+#[inline(always)]
+fn add_thumb(a: f32, b: f32) -> f32 {
+    #[cfg(all(
+        target_arch = "arm",
+        target_os = "none",
+        not(any(target_feature = "vfp2", target_feature = "fp-armv8"))
+    ))]
+    {
+        // SAFETY: `hopbench_fadd` follows the AAPCS (soft-float: the operands in r0
+        // and r1, the sum in r0; r4 to r7 saved) and touches no memory but its own
+        // stack frame.
+        unsafe { hopbench_fadd(a, b) }
+    }
+    #[cfg(not(all(
+        target_arch = "arm",
+        target_os = "none",
+        not(any(target_feature = "vfp2", target_feature = "fp-armv8"))
+    )))]
+    {
+        add_soft(a, b)
     }
 }
 
@@ -153,6 +509,43 @@ pub fn lt(a: f32, b: f32) -> bool {
 #[inline(always)]
 pub fn le(a: f32, b: f32) -> bool {
     !unordered(a, b) && order_key(a) <= order_key(b)
+}
+
+/// `c < |x|`, exactly as [`lt`]`(c, x.abs())`: for a non-negative `c` (not NaN) one
+/// integer compare of the magnitude's bits after the NaN test of `x`; any other `c`
+/// through [`lt`].
+#[inline(always)]
+pub fn abs_above(x: f32, c: f32) -> bool {
+    let (m, cb) = (bits(x) & ABS, bits(c));
+    if cb <= INF {
+        m <= INF && m > cb
+    } else {
+        lt(c, f32::from_bits(m))
+    }
+}
+
+/// `|x| < c`, exactly as [`lt`]`(x.abs(), c)`: for a non-negative `c` (not NaN) one
+/// integer compare (a NaN `x`'s magnitude is above every such `c`'s bits, so it
+/// compares false as it must); any other `c` through [`lt`].
+#[inline(always)]
+pub fn abs_below(x: f32, c: f32) -> bool {
+    let (m, cb) = (bits(x) & ABS, bits(c));
+    if cb <= INF {
+        m < cb
+    } else {
+        lt(f32::from_bits(m), c)
+    }
+}
+
+/// `c <= |x|`, exactly as [`le`]`(c, x.abs())`; see [`abs_above`].
+#[inline(always)]
+pub fn abs_at_least(x: f32, c: f32) -> bool {
+    let (m, cb) = (bits(x) & ABS, bits(c));
+    if cb <= INF {
+        m <= INF && m >= cb
+    } else {
+        le(c, f32::from_bits(m))
+    }
 }
 
 /// Whether `x` is NaN, in integer compares (`f32::is_nan` is a call on this core).
@@ -408,6 +801,9 @@ mod tests {
         assert_eq!(lt(a, b), a < b, "{a:e} < {b:e}");
         assert_eq!(is_nan(a), a.is_nan(), "{a:e} is NaN");
         assert_eq!(le(a, b), a <= b, "{a:e} <= {b:e}");
+        assert_eq!(abs_above(a, b), b < a.abs(), "{b:e} < |{a:e}|");
+        assert_eq!(abs_below(a, b), a.abs() < b, "|{a:e}| < {b:e}");
+        assert_eq!(abs_at_least(a, b), b <= a.abs(), "{b:e} <= |{a:e}|");
         assert!(
             same(sub_soft(a, b), a - b),
             "{a:e} - {b:e} ({:#x} - {:#x}): {:e}, want {:e}",
