@@ -85,14 +85,19 @@ def load(path):
 n, b = load(new), load(base)
 med = lambda rows: statistics.median(r[0] for r in rows)
 device, flown, samples = n[0][2], int(n[0][3]), int(n[0][4])
-# Same campaign, same seeds: both versions record the same samples.
-assert all(int(r[4]) == samples for r in n + b), "sample counts differ between runs"
+# Same campaign, same seeds: each version records the same samples run after run
+# (two versions may differ where the firmware's timing changed between them).
+assert all(int(r[4]) == samples for r in n), "this build's sample counts differ between its runs"
+base_samples = int(b[0][4]) if b else samples
+assert all(int(r[4]) == base_samples for r in b), "the baseline's sample counts differ between its runs"
 line = (f"{name:<16} {len(n)} runs: median {med(n):7.3f} s (min {min(r[0] for r in n):.3f},"
         f" max {max(r[0] for r in n):.3f}), {flown} experiments, {samples} samples,"
         f" device time {device:7.1f} s: {device / med(n):6.1f}x real time")
 if b:
     line += (f"; baseline median {med(b):7.3f} s ({b[0][2] / med(b):6.1f}x),"
              f" baseline/new {med(b) / med(n):5.2f}x")
+    if base_samples != samples:
+        line += f" (the baseline records {base_samples} samples)"
 print(line + f"; load average {loadavg}", flush=True)
 PY
 }
