@@ -1169,7 +1169,14 @@ mod tests {
         })
         .unwrap();
         assert!(first.interrupted && first.report.is_none());
-        assert_eq!((first.flown, first.tally.attempts()), (2, 2));
+        // The attempt that landed while the second settled is settled and journaled
+        // too (a shutdown loses no flown attempt): two or three, as the threads ran.
+        let cut_at = first.flown;
+        assert!(
+            (2..=3).contains(&cut_at),
+            "{cut_at} attempts before the stop"
+        );
+        assert_eq!(first.tally.attempts(), cut_at as u64);
         let mut starts = Vec::new();
         let resumed = run(
             &p,
@@ -1178,8 +1185,15 @@ mod tests {
             |progress| starts.push((progress.done, progress.total)),
         )
         .unwrap();
-        assert_eq!(starts.first(), Some(&(2, 4)), "the resume starts at 2 of 4");
-        assert_eq!((resumed.resumed_attempts, resumed.flown), (2, 2));
+        assert_eq!(
+            starts.first(),
+            Some(&(cut_at as u64, 4)),
+            "the resume starts where the stop left it"
+        );
+        assert_eq!(
+            (resumed.resumed_attempts, resumed.flown),
+            (cut_at, 4 - cut_at)
+        );
         assert_eq!(resumed.tally, w.tally);
         let (a, b) = (resumed.report.as_ref().unwrap(), w.report.as_ref().unwrap());
         assert_eq!(a.summary, b.summary);
