@@ -716,15 +716,8 @@ fn thumb_arithmetic_exact(out: &mut Out) -> scenario::Outcome {
                 };
                 (x, y)
             }
-            3 => {
-                let x = next();
-                let y = (x & 0xff80_0000).wrapping_sub((next() % 28) << 23);
-                (x, y ^ (next() & 0x807f_ffff))
-            }
-            _ => (
-                (next() & 0xffc0_0000) | (next() & 7),
-                (next() & 0xffc0_0000) | ((next() & 3) << 20),
-            ),
+            3 => nearby_exponents(&mut next),
+            _ => few_bits(&mut next),
         };
         if let Some(op) = differ(x, y) {
             return fail(x, op, y);
@@ -760,6 +753,22 @@ fn thumb_arithmetic_exact(out: &mut Out) -> scenario::Outcome {
     Ok(())
 }
 
+/// An operand pair of normals whose exponents differ by less than 28 (and random
+/// signs and significands): sums that cancel and round.
+fn nearby_exponents(next: &mut impl FnMut() -> u32) -> (u32, u32) {
+    let x = next();
+    let y = (x & 0xff80_0000).wrapping_sub((next() % 28) << 23);
+    (x, y ^ (next() & 0x807f_ffff))
+}
+
+/// An operand pair whose significands have few bits set: exact results and ties.
+fn few_bits(next: &mut impl FnMut() -> u32) -> (u32, u32) {
+    (
+        (next() & 0xffc0_0000) | (next() & 7),
+        (next() & 0xffc0_0000) | ((next() & 3) << 20),
+    )
+}
+
 /// Operand pairs [`soft_f32_exact`] compares (random bit patterns, normals of nearby
 /// exponents, where sums cancel and round, and significands of few bits, where
 /// results are exact or ties).
@@ -781,16 +790,9 @@ fn soft_f32_exact() -> scenario::Outcome {
     for k in 0..SOFT_F32_PAIRS {
         let (x, y) = match k % 3 {
             0 => (next(), next()),
-            1 => {
-                let x = next();
-                let y = (x & 0xff80_0000).wrapping_sub((next() % 28) << 23);
-                (x, y ^ (next() & 0x807f_ffff))
-            }
+            1 => nearby_exponents(&mut next),
             // Significands with few bits set: exact results and ties.
-            _ => (
-                (next() & 0xffc0_0000) | (next() & 7),
-                (next() & 0xffc0_0000) | ((next() & 3) << 20),
-            ),
+            _ => few_bits(&mut next),
         };
         let (a, b) = (black_box(f32::from_bits(x)), black_box(f32::from_bits(y)));
         let ok = same(soft_f32::mul(a, b), black_box(a) * black_box(b))
