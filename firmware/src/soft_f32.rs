@@ -58,11 +58,7 @@ const SOFT: bool = cfg!(all(
 /// Whether the multiply is the Thumb routine `hopbench_fmul` (bare-metal ARM without
 /// an FPU: the ARMv6-M of the board, and every Thumb core, which runs its 16-bit
 /// instructions).
-const THUMB_MUL: bool = cfg!(all(
-    target_arch = "arm",
-    target_os = "none",
-    not(any(target_feature = "vfp2", target_feature = "fp-armv8"))
-));
+const THUMB_MUL: bool = cfg!(thumb_routines);
 
 /// `a * b`, exactly; see the module docs.
 #[inline(always)]
@@ -79,32 +75,20 @@ pub fn mul(a: f32, b: f32) -> f32 {
 /// [`mul`] through the Thumb routine where it is built, else [`mul_soft`].
 #[inline(always)]
 fn mul_thumb(a: f32, b: f32) -> f32 {
-    #[cfg(all(
-        target_arch = "arm",
-        target_os = "none",
-        not(any(target_feature = "vfp2", target_feature = "fp-armv8"))
-    ))]
+    #[cfg(thumb_routines)]
     {
         // SAFETY: `hopbench_fmul` follows the AAPCS (soft-float: the operands in r0
         // and r1, the product in r0; r4 to r7 saved) and touches no memory but its
         // own stack frame.
         unsafe { hopbench_fmul(a, b) }
     }
-    #[cfg(not(all(
-        target_arch = "arm",
-        target_os = "none",
-        not(any(target_feature = "vfp2", target_feature = "fp-armv8"))
-    )))]
+    #[cfg(not(thumb_routines))]
     {
         mul_soft(a, b)
     }
 }
 
-#[cfg(all(
-    target_arch = "arm",
-    target_os = "none",
-    not(any(target_feature = "vfp2", target_feature = "fp-armv8"))
-))]
+#[cfg(thumb_routines)]
 extern "C" {
     /// `a * b` in ARMv6-M Thumb code (below): `mul_bits`'s algorithm with the
     /// operands kept in registers; the cases `mul_bits` leaves to the operator
@@ -124,11 +108,7 @@ extern "C" {
 // the other, r2 the larger's biased exponent, r4 their difference d, r6 and r7 the
 // significands with the hidden bit at bit 30 (seven guard bits below the 24), the
 // smaller's shifted right by d with its lost bits kept as a sticky bit 0.
-#[cfg(all(
-    target_arch = "arm",
-    target_os = "none",
-    not(any(target_feature = "vfp2", target_feature = "fp-armv8"))
-))]
+#[cfg(thumb_routines)]
 core::arch::global_asm!(
     ".pushsection .text.hopbench_fadd,\"ax\",%progbits",
     ".global hopbench_fadd",
@@ -254,11 +234,7 @@ core::arch::global_asm!(
 // the four products of halves (each under 2^24) give the 48-bit product as r6 (its
 // top 24 bits, P >> 24) and r4 (the low 24 bits, shifted up by 8: the rounding bits
 // start at bit 31).
-#[cfg(all(
-    target_arch = "arm",
-    target_os = "none",
-    not(any(target_feature = "vfp2", target_feature = "fp-armv8"))
-))]
+#[cfg(thumb_routines)]
 core::arch::global_asm!(
     ".pushsection .text.hopbench_fmul,\"ax\",%progbits",
     ".global hopbench_fmul",
@@ -400,22 +376,14 @@ pub fn sub(a: f32, b: f32) -> f32 {
 /// [`add`] through the Thumb routine where it is built, else [`add_soft`].
 #[inline(always)]
 fn add_thumb(a: f32, b: f32) -> f32 {
-    #[cfg(all(
-        target_arch = "arm",
-        target_os = "none",
-        not(any(target_feature = "vfp2", target_feature = "fp-armv8"))
-    ))]
+    #[cfg(thumb_routines)]
     {
         // SAFETY: `hopbench_fadd` follows the AAPCS (soft-float: the operands in r0
         // and r1, the sum in r0; r4 to r7 saved) and touches no memory but its own
         // stack frame.
         unsafe { hopbench_fadd(a, b) }
     }
-    #[cfg(not(all(
-        target_arch = "arm",
-        target_os = "none",
-        not(any(target_feature = "vfp2", target_feature = "fp-armv8"))
-    )))]
+    #[cfg(not(thumb_routines))]
     {
         add_soft(a, b)
     }
