@@ -143,15 +143,22 @@ print(buf.decode().strip())
 PY
 }
 
-daemon() {
-    local name=$1 b=$2 dir="$work/$1-daemon"
+# start_daemon BIN DIR: a daemon on the mock with its data and socket in DIR, once its
+# socket answers; its pid in daemon_pid (and in pids, for the exit trap).
+start_daemon() {
+    local b=$1 dir=$2 i
     mkdir -p "$dir"
     "$b" daemon --device mock --data "$dir/data" --socket "$dir/sock" >"$dir/log" 2>&1 &
-    local pid=$!
-    pids+=("$pid")
-    local i
+    daemon_pid=$!
+    pids+=("$daemon_pid")
     for ((i = 0; i < 200; i++)); do [[ -S $dir/sock ]] && break; sleep 0.05; done
     sleep 1
+}
+
+daemon() {
+    local name=$1 b=$2 dir="$work/$1-daemon"
+    start_daemon "$b" "$dir"
+    local pid=$daemon_pid
     "$b" submit "$work/many.toml" --socket "$dir/sock" >/dev/null
     (sample "$pid" "$dir/rss" "$dir/data") &
     local sampler=$!
@@ -168,13 +175,8 @@ daemon() {
 
 queued() { # queued NAME BIN: RSS per job queued on a fresh daemon, its queue paused
     local name=$1 b=$2 dir="$work/$1-queued"
-    mkdir -p "$dir"
-    "$b" daemon --device mock --data "$dir/data" --socket "$dir/sock" >"$dir/log" 2>&1 &
-    local pid=$!
-    pids+=("$pid")
-    local i
-    for ((i = 0; i < 200; i++)); do [[ -S $dir/sock ]] && break; sleep 0.05; done
-    sleep 1
+    start_daemon "$b" "$dir"
+    local pid=$daemon_pid
     api "$dir/sock" '{"op":"pause"}' >/dev/null
     local before after
     before=$(awk '/^VmRSS/ {print $2}' "/proc/$pid/status")

@@ -572,6 +572,14 @@ mod tests {
             .collect()
     }
 
+    /// A queue opened in `dir` with two brakes submitted (jobs 1 and 2).
+    fn two_brakes_queued(dir: &Path) -> Queue {
+        let mut q = Queue::open(dir).unwrap();
+        q.submit(brake()).unwrap();
+        q.submit(brake()).unwrap();
+        q
+    }
+
     #[test]
     fn each_change_appends_one_record_and_the_log_is_the_queue() {
         let dir = tempfile::tempdir().unwrap();
@@ -601,9 +609,7 @@ mod tests {
     #[test]
     fn a_torn_last_record_is_cut_off_and_the_queue_goes_on() {
         let dir = tempfile::tempdir().unwrap();
-        let mut q = Queue::open(dir.path()).unwrap();
-        q.submit(brake()).unwrap();
-        q.submit(brake()).unwrap();
+        let mut q = two_brakes_queued(dir.path());
         q.start_next().unwrap();
         drop(q);
         let path = dir.path().join(QUEUE_LOG);
@@ -631,10 +637,7 @@ mod tests {
     #[test]
     fn a_whole_record_without_its_newline_was_not_acknowledged_and_is_cut() {
         let dir = tempfile::tempdir().unwrap();
-        let mut q = Queue::open(dir.path()).unwrap();
-        q.submit(brake()).unwrap();
-        q.submit(brake()).unwrap();
-        drop(q);
+        drop(two_brakes_queued(dir.path()));
         let path = dir.path().join(QUEUE_LOG);
         let len = fs::metadata(&path).unwrap().len();
         OpenOptions::new()
@@ -652,10 +655,7 @@ mod tests {
     #[test]
     fn a_damaged_record_before_the_last_is_refused_with_its_line() {
         let dir = tempfile::tempdir().unwrap();
-        let mut q = Queue::open(dir.path()).unwrap();
-        q.submit(brake()).unwrap();
-        q.submit(brake()).unwrap();
-        drop(q);
+        drop(two_brakes_queued(dir.path()));
         let path = dir.path().join(QUEUE_LOG);
         let text = fs::read_to_string(&path).unwrap();
         fs::write(&path, text.replacen("\"id\":1", "\"id\":", 1)).unwrap();
@@ -706,9 +706,7 @@ mod tests {
     #[test]
     fn a_queue_stored_whole_by_an_earlier_version_is_carried_into_the_log() {
         let dir = tempfile::tempdir().unwrap();
-        let mut q = Queue::open(dir.path()).unwrap();
-        q.submit(brake()).unwrap();
-        q.submit(brake()).unwrap();
+        let mut q = two_brakes_queued(dir.path());
         q.start_next().unwrap();
         let jobs = q.jobs().to_vec();
         drop(q);

@@ -628,6 +628,19 @@ mod tests {
         }
     }
 
+    /// The integral design for the bench's targets (0.1 s settling, no overshoot).
+    fn bench_targets_integral(plant: &Plant) -> Design {
+        design_integral(
+            plant,
+            &PoleSpec::Response {
+                settling_s: 0.1,
+                overshoot_pct: 0.0,
+            },
+            &sim(),
+        )
+        .unwrap()
+    }
+
     #[test]
     fn printed_k_from_printed_matrices() {
         let s = [C64::new(-38.85, 12.59), C64::new(-38.85, -12.59)];
@@ -795,15 +808,7 @@ mod tests {
             assert!(d.k[1].abs() < 0.1 * r, "{ts} s {os} %: k2 = {}", d.k[1]);
         }
         // The figures the module docs give for the bench's targets.
-        let d = design_integral(
-            &plant,
-            &PoleSpec::Response {
-                settling_s: 0.1,
-                overshoot_pct: 0.0,
-            },
-            &sim(),
-        )
-        .unwrap();
+        let d = bench_targets_integral(&plant);
         assert!((d.k[0] - 0.595).abs() < 1e-3, "{}", d.k);
         assert!((d.k[1] - 0.560).abs() < 1e-3, "{}", d.k);
         assert!((d.ki - 12.67).abs() < 1e-2, "{}", d.ki);
@@ -898,15 +903,7 @@ mod tests {
         // The bench's targets: G between the one that puts the reference's zero on
         // the pair (k_z Ts / (1 - z_p), where a step too small to clip would just not
         // overshoot) and dC21's.
-        let d = design_integral(
-            &plant,
-            &PoleSpec::Response {
-                settling_s: 0.1,
-                overshoot_pct: 0.0,
-            },
-            &sim(),
-        )
-        .unwrap();
+        let d = bench_targets_integral(&plant);
         let zp = (-40.0 * plant.ts).exp();
         let g_zero = d.ki * plant.ts / (1.0 - zp);
         assert!(
