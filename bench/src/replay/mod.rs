@@ -13,7 +13,7 @@ use std::path::{Path, PathBuf};
 use serde::{Deserialize, Serialize};
 
 use hopbench_model::params::Params;
-use hopbench_recording::measurement::RecordingSplit;
+use hopbench_recording::measurement::{OmegaFSource, RecordingSplit};
 use hopbench_recording::writer::Measured;
 
 pub mod closed_form;
@@ -209,6 +209,22 @@ pub struct ExperimentResult {
 }
 
 impl ExperimentResult {
+    /// The speed at brake start against the commanded speed, as the per-target table
+    /// counts it: the target distance, the relative deviation and whether the speed
+    /// was the first brake sample's; `None` without a target, a measurement or a
+    /// positive commanded speed.
+    pub fn brake_start_deviation(&self) -> Option<(f64, f64, bool)> {
+        let (Some(t), Some(m)) = (self.target_m, self.measurement.as_ref()) else {
+            return None;
+        };
+        if self.omega_target_rad_s.is_nan() || self.omega_target_rad_s <= 0.0 {
+            return None;
+        }
+        let dev = m.omega_f_rad_s / self.omega_target_rad_s - 1.0;
+        let first = m.omega_f_source == OmegaFSource::FirstBrakeSample;
+        Some((t, dev, first))
+    }
+
     /// Whether the brake fired on the settle timeout; `None` without a brake (the
     /// journal's `settle_timeout`).
     pub fn settle_timeout(&self) -> Option<bool> {

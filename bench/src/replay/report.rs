@@ -7,7 +7,7 @@ use comfy_table::{presets::UTF8_FULL_CONDENSED, Table};
 use serde::Serialize;
 use serde_json::{json, Value};
 
-use hopbench_recording::measurement::{OmegaFSource, BRAKE_START_WINDOW_S};
+use hopbench_recording::measurement::BRAKE_START_WINDOW_S;
 
 use super::{
     BrakeMeasurement, ExperimentResult, FileResult, ModelChoice, ReplayOptions, Settle, Tracking,
@@ -158,18 +158,14 @@ impl Report {
     pub fn speed_at_brake_start(&self) -> Vec<SpeedRow> {
         let mut groups: BTreeMap<i64, (f64, Vec<f64>, usize)> = BTreeMap::new();
         for e in &self.experiments {
-            let (Some(t), Some(m)) = (e.target_m, e.measurement.as_ref()) else {
+            let Some((t, dev, first)) = e.brake_start_deviation() else {
                 continue;
             };
-            if e.omega_target_rad_s.is_nan() || e.omega_target_rad_s <= 0.0 {
-                continue;
-            }
-            let dev = m.omega_f_rad_s / e.omega_target_rad_s - 1.0;
             let g = groups
                 .entry(key(0.0, t).1)
                 .or_insert_with(|| (t, Vec::new(), 0));
             g.1.push(dev);
-            g.2 += usize::from(m.omega_f_source == OmegaFSource::FirstBrakeSample);
+            g.2 += usize::from(first);
         }
         groups
             .into_values()

@@ -21,8 +21,6 @@ use comfy_table::{presets::UTF8_FULL_CONDENSED, ColumnConstraint, Table, Width};
 use serde::Serialize;
 use serde_json::Value;
 
-use hopbench_recording::measurement::OmegaFSource;
-
 use super::report::{
     detail_json, experiment_cells, experiment_row, file_json, file_notes_of, key, summary_csv,
     table_header, unreadable_note, value_of, write_closing, write_csv_row, Closing, Counts,
@@ -262,13 +260,9 @@ impl Totals {
                 }
             }
         }
-        let (Some(t), Some(m)) = (e.target_m, e.measurement.as_ref()) else {
+        let Some((t, dev, first)) = e.brake_start_deviation() else {
             return;
         };
-        if e.omega_target_rad_s.is_nan() || e.omega_target_rad_s <= 0.0 {
-            return;
-        }
-        let dev = m.omega_f_rad_s / e.omega_target_rad_s - 1.0;
         let g = self
             .speeds
             .entry(key(0.0, t).1)
@@ -286,7 +280,7 @@ impl Totals {
             g.worst = dev;
         }
         g.sum += dev;
-        g.first_brake_sample += usize::from(m.omega_f_source == OmegaFSource::FirstBrakeSample);
+        g.first_brake_sample += usize::from(first);
     }
 
     /// Second pass: one file's scored distances against their group's mean.
