@@ -305,7 +305,12 @@ impl Firmware {
         if self.link.rx_waiting() == 0 && self.link.decoder.stage() == Stage::Collecting {
             return;
         }
-        let mut left = RX_WORK_PER_TICK;
+        // A tick that completes a staged reply decodes half as much.
+        let mut left = if self.link.completes_staged() {
+            RX_WORK_PER_TICK / 2
+        } else {
+            RX_WORK_PER_TICK
+        };
         let mut first = true;
         while left > 0 {
             let cost = match self.link.decoder.stage() {
@@ -318,7 +323,16 @@ impl Firmware {
                         break;
                     }
                     match self.link.decoder.parse::<HostMessage>() {
-                        Some(Ok(frame)) => self.on_request(frame, tx),
+                        Some(Ok(frame)) => {
+                            // A Configure's carrying out (its checks, the controller's
+                            // and the profile's precomputed terms) costs about a
+                            // tick's share of decoding: nothing more on its tick.
+                            let configure = matches!(frame.message, HostMessage::Configure(_));
+                            self.on_request(frame, tx);
+                            if configure {
+                                break;
+                            }
+                        }
                         Some(Err(error)) => self.link.on_error(error),
                         None => {}
                     }

@@ -533,6 +533,12 @@ impl Link {
         }
     }
 
+    /// Whether a reply is half encoded ([`Link::flush_one`]): this tick completes
+    /// and sends it, so its other work is kept smaller.
+    pub fn completes_staged(&self) -> bool {
+        self.staged.is_some()
+    }
+
     /// Ends the tick's link work: the next tick may send a frame again.
     pub fn end_tick(&mut self) {
         self.busy_this_tick = false;

@@ -251,7 +251,7 @@ impl Decoder {
 /// (`buf` holds no zero: the decoder splits the input at them), without its search
 /// for a terminator and its per-byte bounds checks (the output never overtakes
 /// the input, being one byte behind it per block).
-fn cobs_decode_in_place(buf: &mut [u8]) -> Option<usize> {
+pub(crate) fn cobs_decode_in_place(buf: &mut [u8]) -> Option<usize> {
     let end = buf.len();
     if end == 0 {
         return None;

@@ -306,7 +306,7 @@ mod tests {
         }
     }
 
-    /// The frames' own CRC (seed register computed at compile time, byte-wise table)
+    /// The frames' own CRC (seed register computed at compile time, slicing by 4)
     /// is the crc crate's CRC of the fingerprint and the body.
     #[test]
     fn frame_crc_is_the_crc_of_fingerprint_and_body() {

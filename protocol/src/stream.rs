@@ -16,11 +16,15 @@
 //!   linear, so the register after `prefix | samples` is that after the assumed prefix
 //!   and the samples, XOR the difference of the two prefixes' registers advanced over
 //!   as many zero bytes as there are sample bytes (one table step per byte);
-//! - the COBS output holds the prefix bytes in place (a COBS code precedes the frame
-//!   and replaces each zero), so a prefix of the same length with its zero in the
-//!   same place (a sequence number of 0) is patched in place; only another layout
-//!   (the sequence number moved to another varint length, or to or from 0, because a
-//!   reply was sent while the batch was open) re-encodes the frame's COBS.
+//! - the COBS output is written with the prefix right-aligned before the samples, at
+//!   the same place in the output as in the raw bytes, with room before it for the
+//!   longest prefix: the samples' encoded bytes do not move when the prefix changes
+//!   length. Only the prefix's bytes and codes, and the code of its last block (whose
+//!   length is the distance to the samples' first zero, read from the code written
+//!   there), are rewritten: a dozen bytes, whatever the prefix (another varint length
+//!   of the sequence number, or to or from 0, because a reply was sent while the batch
+//!   was open). A frame long enough for a full COBS block (254 non-zero bytes) could
+//!   have its blocks' boundaries moved by another prefix length: it is re-encoded.
 
 use crate::fingerprint::SCHEMA_FINGERPRINT;
 use crate::frame::{EncodeError, CRC_LEN, MAX_FRAME_LEN, MAX_RAW_LEN, PROTOCOL_VERSION};
@@ -52,16 +56,50 @@ const fn crc_table() -> [u32; 256] {
 /// The byte-wise table of [`crate::frame::CRC`] (1 KiB, in flash on the device).
 static CRC_TABLE: [u32; 256] = crc_table();
 
+/// The tables of four bytes at a time ("slicing by 4"): `CRC_WORD[k][b]` is the
+/// register `b` leaves after it and `k` zero bytes (4 KiB of flash on the device).
+/// A word costs four table loads instead of four dependent byte steps: about half the
+/// instructions on the M0.
+static CRC_WORD: [[u32; 256]; 4] = {
+    let t0 = crc_table();
+    let mut t = [t0; 4];
+    let mut k = 1;
+    while k < 4 {
+        let mut i = 0;
+        while i < 256 {
+            let prev = t[k - 1][i];
+            t[k][i] = (prev >> 8) ^ t0[(prev & 0xff) as usize];
+            i += 1;
+        }
+        k += 1;
+    }
+    t
+};
+
 /// One byte into a CRC-32/ISO-HDLC register (reflected, no final XOR).
 #[inline(always)]
 fn crc_step(reg: u32, byte: u8) -> u32 {
     (reg >> 8) ^ CRC_TABLE[((reg ^ u32::from(byte)) & 0xff) as usize]
 }
 
-/// `bytes` into a CRC register.
+/// Four bytes, `word`'s little-endian bytes, into a CRC register.
+#[inline(always)]
+fn crc_word(reg: u32, word: u32) -> u32 {
+    let x = reg ^ word;
+    CRC_WORD[3][(x & 0xff) as usize]
+        ^ CRC_WORD[2][((x >> 8) & 0xff) as usize]
+        ^ CRC_WORD[1][((x >> 16) & 0xff) as usize]
+        ^ CRC_WORD[0][(x >> 24) as usize]
+}
+
+/// `bytes` into a CRC register, four at a time where it can.
 #[inline]
 pub(crate) fn crc_update(mut reg: u32, bytes: &[u8]) -> u32 {
-    for &b in bytes {
+    let mut words = bytes.chunks_exact(4);
+    for w in &mut words {
+        reg = crc_word(reg, u32::from_le_bytes([w[0], w[1], w[2], w[3]]));
+    }
+    for &b in words.remainder() {
         reg = crc_step(reg, b);
     }
     reg
@@ -179,9 +217,15 @@ const FULL_CODE: usize = 0xFF;
 impl CobsWriter {
     /// Nothing written yet; the first block's code byte goes at 0.
     pub const fn new() -> Self {
+        Self::starting_at(0)
+    }
+
+    /// Nothing written yet; the encoding starts at `out[at]` (its first code byte), so
+    /// the encoded bytes are `out[at..len]`.
+    pub(crate) const fn starting_at(at: usize) -> Self {
         Self {
-            code_at: 0,
-            len: 1,
+            code_at: at,
+            len: at + 1,
             rolled: false,
         }
     }
@@ -368,16 +412,29 @@ fn prefix(seq: u32, count: u8, into: &mut [u8; PREFIX_MAX]) -> usize {
 /// prefix.
 const RAW_CAP: usize = MAX_RAW_LEN;
 
+/// The encoded frame's buffer: a frame starts up to `PREFIX_MAX + 3` bytes in.
+const OUT_LEN: usize = PREFIX_MAX + 3 + MAX_FRAME_LEN;
+
+/// Where [`TelemetryFrame`] encodes, word-aligned: a frame starts on a word when
+/// sent with the prefix assumed, so the transmitter's copy of it moves words, not
+/// bytes (a third of the instructions on the M0).
+#[derive(Debug, Clone)]
+#[repr(align(4))]
+struct OutBuf([u8; OUT_LEN]);
+
 /// A [`crate::DeviceMessage::Telemetry`] frame encoded one sample at a time; see the
 /// module docs. [`TelemetryFrame::finish`] yields exactly the bytes
 /// [`crate::encode_frame`] gives for the same sequence number and batch.
 #[derive(Debug, Clone)]
 pub struct TelemetryFrame {
-    /// `PREFIX_MAX` bytes of prefix area (the prefix right-aligned), then the samples.
-    raw: [u8; RAW_CAP],
-    /// The COBS-encoded frame so far.
-    out: [u8; MAX_FRAME_LEN],
-    /// End of the samples in `raw`.
+    /// The COBS-encoded frame so far: raw byte `k` (or the code of the block a zero
+    /// there opens) at `out[k + 1 + shift]`, the frame's first code at the prefix's
+    /// start.
+    out: OutBuf,
+    /// 0 to 3: the assumed prefix's frame starts on a word.
+    shift: usize,
+    /// End of the samples in the raw frame, whose `PREFIX_MAX` bytes of prefix area
+    /// hold the prefix right-aligned (the raw bytes themselves are not kept).
     raw_end: usize,
     samples: u8,
     first_index: u32,
@@ -388,6 +445,9 @@ pub struct TelemetryFrame {
     assumed: [u8; PREFIX_MAX],
     assumed_start: usize,
     assumed_reg: u32,
+    /// Where the prefix's last block's code is in `out`: once a sample byte is a
+    /// zero, the code there is the distance to the first.
+    prefix_code_at: usize,
     /// CRC register after the fingerprint, the assumed prefix and the samples.
     reg: u32,
     cobs: CobsWriter,
@@ -403,8 +463,8 @@ impl TelemetryFrame {
     /// No samples.
     pub const fn new() -> Self {
         Self {
-            raw: [0; RAW_CAP],
-            out: [0; MAX_FRAME_LEN],
+            out: OutBuf([0; OUT_LEN]),
+            shift: 0,
             raw_end: PREFIX_MAX,
             samples: 0,
             first_index: 0,
@@ -412,8 +472,9 @@ impl TelemetryFrame {
             assumed: [0; PREFIX_MAX],
             assumed_start: PREFIX_MAX,
             assumed_reg: SEEDED,
+            prefix_code_at: PREFIX_MAX,
             reg: SEEDED,
-            cobs: CobsWriter::new(),
+            cobs: CobsWriter::starting_at(PREFIX_MAX),
         }
     }
 
@@ -454,36 +515,144 @@ impl TelemetryFrame {
             self.start(next_seq);
         }
         let at = self.raw_end;
-        let room = self
-            .raw
-            .get_mut(at..RAW_CAP - CRC_LEN)
-            .ok_or(EncodeError::TooLong)?;
-        let n = sample_postcard(sample, room)?;
-        let end = at + n;
-        let bytes = self.raw.get(at..end).ok_or(EncodeError::TooLong)?;
-        self.reg = crc_update(self.reg, bytes);
-        self.cobs.write(&mut self.out, bytes)?;
+        if at + SAMPLE_MAX_LEN > RAW_CAP - CRC_LEN {
+            return Err(EncodeError::TooLong);
+        }
+        let block = self.cobs.len - self.cobs.code_at;
+        if block + SAMPLE_MAX_LEN < FULL_CODE {
+            // No block fills up: the bytes go straight into the output.
+            let n = self.push_in_block(sample);
+            self.raw_end = at + n;
+        } else {
+            let mut bytes = [0u8; SAMPLE_MAX_LEN];
+            let n = sample_postcard(sample, &mut bytes)?;
+            let bytes = &bytes[..n];
+            self.reg = crc_update(self.reg, bytes);
+            self.cobs.write(&mut self.out.0, bytes)?;
+            self.raw_end = at + n;
+        }
         if self.samples == 0 {
             self.first_index = sample.index;
         }
-        self.raw_end = end;
         self.samples += 1;
         Ok(())
+    }
+
+    /// [`TelemetryFrame::push`]'s bytes when no COBS block can fill up on the way:
+    /// then a byte's place in the output is the next one, and each field is written
+    /// there from its register, CRC'd from it too (a float as one word, four table
+    /// loads) and, when none of its bytes is zero (almost always for a float; a
+    /// varint's bytes before its last never are), with no test per byte. Returns the
+    /// raw length.
+    #[inline(always)]
+    fn push_in_block(&mut self, s: &Sample) -> usize {
+        let start = self.cobs.len;
+        let out = &mut self.out.0;
+        if start + SAMPLE_MAX_LEN > out.len() {
+            // The output has room for a full batch of the longest samples: not reached.
+            return 0;
+        }
+        let mut reg = self.reg;
+        let mut code_at = self.cobs.code_at;
+        let mut p = start;
+        let mut v = s.index;
+        while v >= 0x80 {
+            let b = (v as u8) | 0x80;
+            out[p] = b;
+            reg = crc_step(reg, b);
+            p += 1;
+            v >>= 7;
+        }
+        // A varint's bytes before its last are never zero: only its last, the
+        // phase and a float's bytes can be. A zero's place takes the code of the
+        // block it opens once that block ends; it closes the open one.
+        out[p] = v as u8;
+        reg = crc_step(reg, v as u8);
+        if v == 0 {
+            out[code_at] = (p - code_at) as u8;
+            code_at = p;
+        }
+        p += 1;
+        // In 32 bits while it does not fit them (a u64 shift is several instructions).
+        let mut t = s.time_us;
+        while t > u64::from(u32::MAX) {
+            let b = (t as u8) | 0x80;
+            out[p] = b;
+            reg = crc_step(reg, b);
+            p += 1;
+            t >>= 7;
+        }
+        let mut t = t as u32;
+        while t >= 0x80 {
+            let b = (t as u8) | 0x80;
+            out[p] = b;
+            reg = crc_step(reg, b);
+            p += 1;
+            t >>= 7;
+        }
+        out[p] = t as u8;
+        reg = crc_step(reg, t as u8);
+        if t == 0 {
+            out[code_at] = (p - code_at) as u8;
+            code_at = p;
+        }
+        p += 1;
+        for w in [
+            s.speed_rad_s.to_bits(),
+            s.current_a.to_bits(),
+            s.voltage_v.to_bits(),
+            s.reference_rad_s.to_bits(),
+        ] {
+            let bytes = w.to_le_bytes();
+            out[p..p + 4].copy_from_slice(&bytes);
+            reg = crc_word(reg, w);
+            if w == 0 {
+                // Four zeros (a float 0.0): three one-byte blocks, the fourth open.
+                out[code_at] = (p - code_at) as u8;
+                out[p] = 1;
+                out[p + 1] = 1;
+                out[p + 2] = 1;
+                code_at = p + 3;
+            } else if w.wrapping_sub(0x0101_0101) & !w & 0x8080_8080 != 0 {
+                for (k, b) in bytes.into_iter().enumerate() {
+                    if b == 0 {
+                        out[code_at] = (p + k - code_at) as u8;
+                        code_at = p + k;
+                    }
+                }
+            }
+            p += 4;
+        }
+        // A unit variant: its index, a one-byte varint (six phases).
+        let phase = s.phase as u8;
+        out[p] = phase;
+        reg = crc_step(reg, phase);
+        if phase == 0 {
+            out[code_at] = (p - code_at) as u8;
+            code_at = p;
+        }
+        p += 1;
+        self.reg = reg;
+        self.cobs.code_at = code_at;
+        self.cobs.len = p;
+        self.cobs.rolled = false;
+        p - start
     }
 
     fn start(&mut self, seq: u32) {
         let mut p = [0u8; PREFIX_MAX];
         let start = prefix(seq, TELEMETRY_BATCH_MAX as u8, &mut p);
-        self.raw[..PREFIX_MAX].copy_from_slice(&p);
         self.raw_end = PREFIX_MAX;
         self.assumed_seq = seq;
         self.reg = crc_update(SEEDED, &p[start..]);
         self.assumed = p;
         self.assumed_start = start;
         self.assumed_reg = self.reg;
-        self.cobs = CobsWriter::new();
+        self.shift = (4 - start % 4) % 4;
+        self.cobs = CobsWriter::starting_at(start + self.shift);
         // The prefix is at most 8 bytes: it always fits.
-        let _ = self.cobs.write(&mut self.out, &p[start..]);
+        let _ = self.cobs.write(&mut self.out.0, &p[start..]);
+        self.prefix_code_at = self.cobs.code_at;
     }
 
     /// Closes the frame with sequence number `seq` and returns its wire bytes (COBS and
@@ -500,31 +669,54 @@ impl TelemetryFrame {
         let mut actual = [0u8; PREFIX_MAX];
         let start = prefix(seq, count, &mut actual);
         let mut reg = self.reg;
-        if actual != self.assumed {
+        let differs = actual != self.assumed;
+        if differs {
             let delta = crc_update(SEEDED, &actual[start..]) ^ self.assumed_reg;
             reg ^= crc_zeros(delta, body);
         }
-        // The COBS output holds raw byte i at 1 + i for the first 254 bytes, except
-        // where a zero was (there it holds a code): the same layout is patched.
-        let same_layout = start == a_start && (seq == 0) == (self.assumed_seq == 0);
-        if same_layout {
-            for (i, &b) in actual[start..].iter().enumerate() {
-                if b != 0 {
-                    self.out[1 + i] = b;
+        // Raw byte k is at out[k + 1 + shift] (a zero's place holding a code) unless a
+        // block filled up: then only the prefix's bytes and codes change.
+        let longest = self.raw_end - start.min(a_start);
+        let (out, o) = (&mut self.out.0, self.shift);
+        if !differs {
+            // The bytes encoded are the frame's.
+        } else if longest < FULL_CODE - 1 {
+            // The samples' first zero, if the prefix's last block was closed by one.
+            let first_zero = (self.cobs.code_at != self.prefix_code_at)
+                .then(|| self.prefix_code_at + usize::from(out[self.prefix_code_at]));
+            let mut code_at = start + o;
+            for k in start..PREFIX_MAX {
+                let b = actual[k];
+                out[k + 1 + o] = b;
+                if b == 0 {
+                    out[code_at] = (k + 1 + o - code_at) as u8;
+                    code_at = k + 1 + o;
                 }
             }
+            match first_zero {
+                Some(z) => out[code_at] = (z - code_at) as u8,
+                None => self.cobs.code_at = code_at,
+            }
         } else {
-            self.raw[..PREFIX_MAX].copy_from_slice(&actual);
-            self.cobs = CobsWriter::new();
-            let raw = &self.raw[start..self.raw_end];
-            self.cobs.write(&mut self.out, raw).ok()?;
+            // Long enough for a full block: the samples' raw bytes, decoded from the
+            // output, encoded again after the actual prefix.
+            let from = a_start + o;
+            let end = self.cobs.finish(out).ok()?;
+            let mut raw = [0u8; OUT_LEN];
+            let encoded = out.get(from..end)?;
+            raw.get_mut(..encoded.len())?.copy_from_slice(encoded);
+            let decoded = crate::decoder::cobs_decode_in_place(&mut raw[..encoded.len()])?;
+            let samples = raw.get(PREFIX_MAX - a_start..decoded)?;
+            self.cobs = CobsWriter::starting_at(start + o);
+            self.cobs.write(out, &actual[start..]).ok()?;
+            self.cobs.write(out, samples).ok()?;
         }
         let crc = crc_value(reg).to_le_bytes();
-        self.cobs.write(&mut self.out, &crc).ok()?;
-        let n = self.cobs.finish(&mut self.out).ok()?;
-        *self.out.get_mut(n)? = 0;
+        self.cobs.write(out, &crc).ok()?;
+        let n = self.cobs.finish(out).ok()?;
+        *out.get_mut(n)? = 0;
         self.raw_end = PREFIX_MAX;
-        self.out.get(..n + 1)
+        out.get(start + o..n + 1)
     }
 }
 
@@ -812,6 +1004,53 @@ mod tests {
                 reference_rad_s: x[3],
                 phase: Phase::ALL[p],
             })
+    }
+
+    /// The prefix rewritten in place whatever the samples' zeros: none at all (the
+    /// prefix's last block still open at the close), a zero as the first sample byte
+    /// (right after the prefix) and as the last; every pair of assumed and actual
+    /// sequence numbers. A frame with a full COBS block is re-encoded instead.
+    #[test]
+    fn a_prefix_of_another_length_is_patched_whatever_the_samples_zeros() {
+        // Index 0 and time 0 are zero bytes first; phase Idle a zero last; floats
+        // with no zero byte.
+        let x = [0x3fc1_2345, 0x4021_1111, 0xc0a1_0203, 0x3f01_0101].map(f32::from_bits);
+        let no_zero = sample(1, x, Phase::Hold);
+        let zero_first = sample(0, x, Phase::Hold);
+        let zero_last = sample(1, x, Phase::Idle);
+        let mut no_zero_bytes = [0u8; SAMPLE_MAX_LEN];
+        let n = sample_postcard(&no_zero, &mut no_zero_bytes).unwrap();
+        assert!(!no_zero_bytes[..n].contains(&0));
+        let mut frame = TelemetryFrame::new();
+        for samples in [
+            std::vec![no_zero],
+            std::vec![no_zero; 4],
+            std::vec![zero_first, no_zero],
+            std::vec![no_zero, zero_last],
+            std::vec![zero_last, zero_first],
+        ] {
+            for assumed in SEQS {
+                for seq in SEQS {
+                    check(&samples, assumed, seq, &mut frame);
+                }
+            }
+        }
+        // 254 non-zero bytes and more: blocks fill up, the frame is re-encoded.
+        let longest = Sample {
+            index: u32::MAX,
+            time_us: u64::MAX,
+            ..sample(1, x, Phase::Hold)
+        };
+        let mut bytes = [0u8; SAMPLE_MAX_LEN];
+        assert_eq!(sample_postcard(&longest, &mut bytes), Ok(SAMPLE_MAX_LEN));
+        assert!(!bytes.contains(&0));
+        let long = std::vec![longest; TELEMETRY_BATCH_MAX];
+        const { assert!(TELEMETRY_BATCH_MAX * SAMPLE_MAX_LEN >= FULL_CODE) };
+        for assumed in SEQS {
+            for seq in SEQS {
+                check(&long, assumed, seq, &mut frame);
+            }
+        }
     }
 
     proptest! {

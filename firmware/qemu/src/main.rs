@@ -38,7 +38,8 @@ use hopbench_firmware::step::{control, control_in_place, Core, Inputs, StepConte
 use hopbench_firmware::watchdog::Watchdog;
 use hopbench_firmware::{controller, soft_f32, DeviceParams, Firmware};
 use hopbench_protocol::{
-    encode_frame, CobsWriter, Decoder, DeviceMessage, FeedResult, HostMessage, TelemetryFrame,
+    encode_frame, CobsWriter, Decoder, DeviceMessage, FeedResult, HostMessage, Phase, Sample,
+    TelemetryFrame,
     MAX_FRAME_LEN,
 };
 use scenario::{Io, MotorF32, Options, Run, Stepper, TickKind, TxBuf};
@@ -539,6 +540,25 @@ fn components(cal: &Cal, out: &mut Out) {
             cal.measure(|| _ = black_box(open.finish(black_box(close_as)).map_or(0, |f| f.len()))),
         );
     }
+    // A sample as the experiment's are (an index of four digits, a time in seconds),
+    // the fourth into a batch.
+    let typical = |i: u32| Sample {
+        index: 1000 + i,
+        time_us: 500_000 + 500 * u64::from(i),
+        speed_rad_s: 123.45,
+        current_a: 1.25,
+        voltage_v: -3.5,
+        reference_rad_s: 125.0,
+        phase: Phase::Hold,
+    };
+    for i in 0..3 {
+        let _ = open.push(&typical(i), 77);
+    }
+    line(
+        "telemetry_sample_push_typical",
+        cal.measure(|| _ = black_box(open.push(black_box(&typical(3)), 77))),
+    );
+    open.clear();
     line(
         "zero_frame_buffer",
         cal.measure(|| _ = black_box([0u8; MAX_FRAME_LEN])),
@@ -846,6 +866,37 @@ struct Experiment {
     ticks: usize,
     stats: [KindStats; 4],
     worst: (u32, u32, TickKind),
+    /// The tick number of `COSTS[0]`.
+    first_tick: u32,
+}
+
+/// How many of the costliest ticks [`top_ticks`] names.
+const TOP_TICKS: usize = 6;
+
+/// Names the experiment's costliest ticks (tick number and instructions), costliest
+/// first: where to look when the worst case moves.
+fn top_ticks(costs: &[u16], first_tick: u32, out: &mut Out) {
+    let mut top: [(u16, u32); TOP_TICKS] = [(0, 0); TOP_TICKS];
+    for (i, &c) in costs.iter().enumerate() {
+        if c > top[TOP_TICKS - 1].0 {
+            let mut k = TOP_TICKS - 1;
+            while k > 0 && top[k - 1].0 < c {
+                top[k] = top[k - 1];
+                k -= 1;
+            }
+            top[k] = (c, first_tick + i as u32);
+        }
+    }
+    if cfg!(feature = "dump-costs") {
+        for (i, &c) in costs.iter().enumerate() {
+            let _ = writeln!(out, "TICKCOST {} {c}", first_tick + i as u32);
+        }
+    }
+    let _ = write!(out, "COST_TOP");
+    for (c, t) in top {
+        let _ = write!(out, " tick {t} {c}");
+    }
+    let _ = writeln!(out);
 }
 
 /// The full experiment, every tick measured.
@@ -858,9 +909,13 @@ fn experiment(stepper: &mut Metered, opts: &Options, out: &mut Out) -> Experimen
         ticks: 0,
         stats: [KindStats::default(); 4],
         worst: (0, 0, TickKind::Plain),
+        first_tick: 0,
     };
     let run = fresh_run();
     exp.outcome = scenario::experiment(run, opts, stepper, "Q", out, &mut |tick, cost, kind| {
+        if exp.ticks == 0 {
+            exp.first_tick = tick;
+        }
         if let Some(slot) = costs.get_mut(exp.ticks) {
             *slot = cost.min(u32::from(u16::MAX)) as u16;
             exp.ticks += 1;
@@ -883,6 +938,7 @@ fn cost_report(exp: &Experiment, out: &mut Out) -> scenario::Outcome {
     let costs = unsafe { &mut *addr_of_mut!(COSTS) };
     let ticks = exp.ticks;
     let costs = &mut costs[..ticks];
+    top_ticks(costs, exp.first_tick, out);
     costs.sort_unstable();
     let median = u32::from(costs.get(ticks / 2).copied().unwrap_or(0));
     let (worst_n, worst_tick, worst_kind) = exp.worst;
