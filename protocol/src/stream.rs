@@ -139,6 +139,66 @@ const fn mul_mod_poly(a: u32, mut b: u32) -> u32 {
     }
 }
 
+/// The register times `x` modulo the polynomial (reflected: a shift right, and the
+/// polynomial when a term left the top).
+#[inline(always)]
+const fn times_x(b: u32) -> u32 {
+    (b >> 1) ^ (POLY_REFLECTED & 0u32.wrapping_sub(b & 1))
+}
+
+/// `REDUCE4[v]`: what the four low bits `v` of a register become, modulo the
+/// polynomial, when it is multiplied by `x^4` (the rest is the register shifted right
+/// by four).
+static REDUCE4: [u32; 16] = {
+    let mut t = [0u32; 16];
+    let mut v = 0;
+    while v < 16 {
+        let mut r = v as u32;
+        let mut k = 0;
+        while k < 4 {
+            r = times_x(r);
+            k += 1;
+        }
+        t[v] = r;
+        v += 1;
+    }
+    t
+};
+
+/// [`mul_mod_poly`] four bits of `a` at a time: the sixteen multiples of `b` by a
+/// polynomial of degree under 4, then eight steps of Horner's rule (times `x^4`, one
+/// table load, and the nibble's multiple). About half the instructions of the bitwise
+/// loop on the M0; the tests compare the two.
+fn mul_mod_poly_nibbles(a: u32, b: u32) -> u32 {
+    // A nibble (a >> 28 - 4j) & 0xf holds x^4j in its bit 3 down to x^(4j+3) in bit 0.
+    let b1 = times_x(b);
+    let b2 = times_x(b1);
+    let b3 = times_x(b2);
+    let mut multiples = [0u32; 16];
+    multiples[8] = b;
+    multiples[4] = b1;
+    multiples[2] = b2;
+    multiples[1] = b3;
+    let mut i: usize = 3;
+    while i < 16 {
+        if i & (i - 1) != 0 {
+            // Not a power of two: its lowest set bit's multiple and the rest's.
+            let low = i & i.wrapping_neg();
+            multiples[i] = multiples[low] ^ multiples[i ^ low];
+        }
+        i += 1;
+    }
+    let mut p = 0u32;
+    let mut shift = 0;
+    while shift < 32 {
+        // The highest terms first.
+        p = (p >> 4) ^ REDUCE4[(p & 0xf) as usize];
+        p ^= multiples[((a >> shift) & 0xf) as usize];
+        shift += 4;
+    }
+    p
+}
+
 /// `x^(8n)` modulo the CRC polynomial for every `n` up to a raw frame's length: a
 /// register advanced over `n` zero bytes is the register times `X8N[n]` (1.2 KiB of
 /// flash on the device).
@@ -160,7 +220,7 @@ static X8N: [u32; RAW_CAP + 1] = {
 /// the batch's length.
 fn crc_zeros(reg: u32, n: usize) -> u32 {
     match X8N.get(n) {
-        Some(&x) => mul_mod_poly(x, reg),
+        Some(&x) => mul_mod_poly_nibbles(x, reg),
         None => {
             // Longer than any frame: not reached; the long way.
             let mut reg = reg;
@@ -1054,6 +1114,11 @@ mod tests {
     }
 
     proptest! {
+        #[test]
+        fn the_nibble_multiply_is_the_bitwise_one(a: u32, b: u32) {
+            prop_assert_eq!(mul_mod_poly_nibbles(a, b), mul_mod_poly(a, b));
+        }
+
         #[test]
         fn a_sample_is_written_as_postcard_writes_it(s in any_sample()) {
             let mut want = [0u8; 64];
