@@ -1209,6 +1209,91 @@ fn spread_link_work_refuses_beyond_the_waiting_bound_and_answers_each_once() {
     assert_eq!(b.fw.messages_dropped(), 0);
 }
 
+/// With the link's work spread, the tick that carries out a Configure decodes nothing
+/// more (its checks and precomputed terms cost about a tick's share of decoding): the
+/// request behind it waits whole for the next tick, and both are answered in order.
+#[test]
+fn spread_link_work_decodes_nothing_more_on_a_configures_tick() {
+    let mut b = Bench::spread();
+    let seq = b.host_seq;
+    let mut bytes = encode_frame_vec(seq, &HostMessage::Configure(b.default_config())).unwrap();
+    let ping = encode_frame_vec(seq + 1, &HostMessage::Ping { nonce: 7 }).unwrap();
+    bytes.extend(&ping);
+    b.host_seq = seq + 2;
+    b.fw.receive(&bytes, &mut b.wire);
+    let mut ticks = 0;
+    while !b.fw.configured() {
+        b.tick();
+        ticks += 1;
+        assert!(ticks < 20, "not configured after {ticks} ticks");
+    }
+    assert_eq!(
+        b.fw.received_bytes_waiting(),
+        ping.len(),
+        "the Ping's bytes were decoded on the Configure's tick"
+    );
+    assert!(b.fw.link_decoder_idle());
+    b.ticks(10);
+    let answered = answers(&b.wire.received, seq, 2);
+    assert_eq!(answered[0], vec![DeviceMessage::Ack { seq }]);
+    assert_eq!(
+        answered[1],
+        vec![DeviceMessage::Pong {
+            seq: seq + 1,
+            nonce: 7
+        }]
+    );
+}
+
+/// With the link's work spread, the tick that completes a reply encoded over two
+/// ticks (a HelloAck) decodes at most half a tick's share of the bytes behind it.
+#[test]
+fn spread_link_work_decodes_half_as_much_on_the_tick_completing_a_staged_reply() {
+    use hopbench_firmware::link::RX_WORK_PER_TICK;
+    let acks = |b: &Bench| {
+        b.wire
+            .received
+            .iter()
+            .filter(|(_, m)| matches!(m, DeviceMessage::HelloAck(_)))
+            .count()
+    };
+    let mut b = Bench::spread();
+    let hello = HostMessage::Hello {
+        protocol_version: u16::from(PROTOCOL_VERSION),
+    };
+    b.fw.receive(&encode_frame_vec(b.host_seq, &hello).unwrap(), &mut b.wire);
+    // Collected and checked on the first tick, carried out on the next.
+    b.ticks(2);
+    assert_eq!(acks(&b), 0);
+    // A long frame behind it, collected over ticks: noise ending in a delimiter.
+    let mut noise = vec![0x5a; 4 * RX_WORK_PER_TICK];
+    noise.push(0);
+    b.fw.receive(&noise, &mut b.wire);
+    let errors = |b: &Bench| {
+        let c = b.fw.counters();
+        c.bad_crc + c.bad_cobs + c.oversize + c.undecodable + c.wrong_version
+    };
+    let before = errors(&b);
+    let mut ticks = 0;
+    loop {
+        let waiting = b.fw.received_bytes_waiting();
+        let sent = acks(&b);
+        b.tick();
+        ticks += 1;
+        let decoded = waiting - b.fw.received_bytes_waiting();
+        if acks(&b) > sent {
+            assert!(decoded > 0, "nothing decoded");
+            assert!(decoded <= RX_WORK_PER_TICK / 2, "{decoded} bytes decoded");
+            break;
+        }
+        assert_eq!(decoded, RX_WORK_PER_TICK, "a tick's share on tick {ticks}");
+        assert!(ticks < 20, "no HelloAck after {ticks} ticks");
+    }
+    b.ticks(10);
+    assert_eq!(b.fw.received_bytes_waiting(), 0);
+    assert_eq!(errors(&b), before + 1, "the noise is one bad frame");
+}
+
 /// With the link's work spread, an EmergencyStop takes the outputs off at the next
 /// tick (the tick that runs after its bytes arrived) when no other request's bytes
 /// wait before it (unlike other requests, it does not wait for the next tick once
