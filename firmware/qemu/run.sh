@@ -5,24 +5,19 @@
 # experiment with the host's f64 test bench, prints every verdict, the tick's cost and
 # the stack's depth, and exits non-zero on any failure (2: could not run at all).
 #
-# Usage: firmware/qemu/run.sh [--broken-gain] [--f64-on-tick] [--budget-advisory]
+# Usage: firmware/qemu/run.sh [--broken-gain] [--f64-on-tick]
 #   --broken-gain       the speed gain with the wrong sign: the run must fail
 #   --f64-on-tick       an f64 multiply on the tick path: the f64 check must fail
-#   --budget-advisory   report the tick budget's verdict without failing on it (CI,
-#                       while the worst tick is known to be over it; every other
-#                       scenario still fails the run)
 # QEMU_TIMEOUT (seconds, default 300) bounds the emulator.
 set -eu
 cd "$(dirname "$0")"
 HERE=$(pwd)
 FEATURES=""
-ADVISORY=""
 for arg in "$@"; do
     case $arg in
         --broken-gain) FEATURES="$FEATURES broken-gain" ;;
         --f64-on-tick) FEATURES="$FEATURES f64-on-tick" ;;
-        --budget-advisory) ADVISORY=1 ;;
-        *) echo "usage: $0 [--broken-gain] [--f64-on-tick] [--budget-advisory]" >&2; exit 2 ;;
+        *) echo "usage: $0 [--broken-gain] [--f64-on-tick]" >&2; exit 2 ;;
     esac
 done
 FEATURES=$(echo $FEATURES)
@@ -149,9 +144,5 @@ fi
 
 echo "== result"
 grep -E '^(COST|STACK) ' "$LOG" || true
-if [ -n "$ADVISORY" ] && grep -q '^SCENARIO tick_budget FAIL' "$LOG"; then
-    failed=$((failed - 1))
-    echo "NOTE tick_budget FAILED: the worst tick is over its budget (advisory with --budget-advisory: not counted)"
-fi
 echo "target tests: $passed passed, $failed failed"
 [ "$failed" -eq 0 ]

@@ -758,18 +758,15 @@ impl TelemetryFrame {
                 None => self.cobs.code_at = code_at,
             }
         } else {
-            // Long enough for a full block: the samples' raw bytes, decoded from the
-            // output, encoded again after the actual prefix.
-            let from = a_start + o;
-            let end = self.cobs.finish(out).ok()?;
-            let mut raw = [0u8; OUT_LEN];
-            let encoded = out.get(from..end)?;
-            raw.get_mut(..encoded.len())?.copy_from_slice(encoded);
-            let decoded = crate::decoder::cobs_decode_in_place(&mut raw[..encoded.len()])?;
-            let samples = raw.get(PREFIX_MAX - a_start..decoded)?;
-            self.cobs = CobsWriter::starting_at(start + o);
-            self.cobs.write(out, &actual[start..]).ok()?;
-            self.cobs.write(out, samples).ok()?;
+            let assumed_len = PREFIX_MAX - a_start;
+            self.cobs = reencode(
+                out,
+                self.cobs,
+                a_start + o,
+                assumed_len,
+                start + o,
+                &actual[start..],
+            )?;
         }
         let crc = crc_value(reg).to_le_bytes();
         self.cobs.write(out, &crc).ok()?;
@@ -778,6 +775,33 @@ impl TelemetryFrame {
         self.raw_end = PREFIX_MAX;
         out.get(start + o..n + 1)
     }
+}
+
+/// A frame long enough for a full COBS block, closed under another prefix: its raw
+/// bytes decoded from the output (the frame so far, at `out[from..]`, starts with the
+/// assumed prefix of `assumed_len` bytes), the samples' encoded again at `out[to..]`
+/// after `prefix`; returns the writer that continues it. Apart, so that its buffer is
+/// on the stack only when it runs.
+#[cold]
+#[inline(never)]
+fn reencode(
+    out: &mut [u8],
+    mut cobs: CobsWriter,
+    from: usize,
+    assumed_len: usize,
+    to: usize,
+    prefix: &[u8],
+) -> Option<CobsWriter> {
+    let end = cobs.finish(out).ok()?;
+    let mut raw = [0u8; OUT_LEN];
+    let encoded = out.get(from..end)?;
+    raw.get_mut(..encoded.len())?.copy_from_slice(encoded);
+    let decoded = crate::decoder::cobs_decode_in_place(raw.get_mut(..encoded.len())?)?;
+    let samples = raw.get(assumed_len..decoded)?;
+    let mut cobs = CobsWriter::starting_at(to);
+    cobs.write(out, prefix).ok()?;
+    cobs.write(out, samples).ok()?;
+    Some(cobs)
 }
 
 /// Longest postcard encoding of a [`Sample`]: varints of a u32 (5 bytes) and a u64
