@@ -838,8 +838,8 @@ impl Link {
     fn push_one(&mut self, sample: Sample, decimation: u16, tx: &mut impl Transmit) {
         // The sequence number the batch will most likely carry: the waiting replies
         // and events go first, and so does the reply to a request checked but not yet
-        // carried out (a batch sent with another one costs more to close, and much
-        // more when the number moves to or from 0 or to another varint length).
+        // carried out (a batch sent with another one costs more to close: its prefix
+        // rewritten and its CRC corrected).
         let decoding = self.decoder.stage() != hopbench_protocol::Stage::Collecting;
         let next_seq = self
             .tx_seq

@@ -515,7 +515,7 @@ fn components(cal: &Cal, out: &mut Out) {
     );
     // The link's path: one sample into the open frame, a full batch's frame closed
     // (with the sequence number assumed at its first sample, and with one of another
-    // varint length, which re-encodes its COBS).
+    // varint length, whose prefix is rewritten and its CRC corrected).
     // SAFETY: the only reference to FRAME.
     let open = unsafe { &mut *addr_of_mut!(FRAME) };
     let batch = scenario::full_batch(4_000_000_000);
