@@ -39,8 +39,7 @@ use hopbench_firmware::watchdog::Watchdog;
 use hopbench_firmware::{controller, soft_f32, DeviceParams, Firmware};
 use hopbench_protocol::{
     encode_frame, CobsWriter, Decoder, DeviceMessage, FeedResult, HostMessage, Phase, Sample,
-    TelemetryFrame,
-    MAX_FRAME_LEN,
+    TelemetryFrame, MAX_FRAME_LEN,
 };
 use scenario::{Io, MotorF32, Options, Run, Stepper, TickKind, TxBuf};
 
