@@ -12,6 +12,7 @@ use crate::hardware::{CurrentSensor, Encoder, MotorDriver, Transmit};
 use crate::link::{Link, Outgoing, RX_WORK_PER_TICK};
 use crate::params::{validate_config, DeviceParams};
 use crate::profile::{validate_brake, validate_open_loop, validate_spin_up, Events};
+use crate::queues::{ByteSource, RECEIVE_CHUNK};
 use crate::safety::SafetyLimits;
 use crate::step::{control_into, Core, Inputs, StepContext};
 use crate::tick_timing::{TickClock, TickMonitor, TickTiming};
@@ -227,6 +228,35 @@ impl Firmware {
     /// decoded, carried out and answered in [`Firmware::receive`] itself.
     pub fn spread_link_work(&mut self, on: bool) {
         self.link.spread_work(on);
+    }
+
+    /// [`Firmware::receive`] of at most `max` bytes taken from `rx` (the board's
+    /// receive queue); returns how many. When the link's work is spread they go from
+    /// the queue straight into the link's buffer (never more than
+    /// [`Firmware::receive_room`]: the rest waits in the queue), one copy.
+    pub fn receive_from(
+        &mut self,
+        rx: &mut impl ByteSource,
+        max: usize,
+        tx: &mut impl Transmit,
+    ) -> usize {
+        if self.link.spreads_work() {
+            return self
+                .link
+                .buffer_received_from(max, |room| rx.pop_into(room));
+        }
+        let mut handed = 0;
+        let mut buf = [0u8; RECEIVE_CHUNK];
+        while handed < max {
+            let want = (max - handed).min(RECEIVE_CHUNK);
+            let n = rx.pop_into(&mut buf[..want]);
+            if n == 0 {
+                break;
+            }
+            self.receive(&buf[..n], tx);
+            handed += n;
+        }
+        handed
     }
 
     /// Feed bytes received from the host (any chunking). Decodes frames, dispatches

@@ -317,6 +317,23 @@ impl RxBuffer {
         n
     }
 
+    /// Appends what `take` writes into the room it is given (at most `max` bytes);
+    /// returns how much: the bytes go from their source straight into the buffer.
+    fn push_from(&mut self, max: usize, take: impl FnOnce(&mut [u8]) -> usize) -> usize {
+        let n = max.min(self.room());
+        if self.end + n > RX_BUFFER_LEN {
+            self.buf.copy_within(self.start..self.end, 0);
+            self.end -= self.start;
+            self.start = 0;
+        }
+        let Some(room) = self.buf.get_mut(self.end..self.end + n) else {
+            return 0;
+        };
+        let got = take(room).min(n);
+        self.end += got;
+        got
+    }
+
     /// The waiting bytes, oldest first.
     fn waiting(&self) -> &[u8] {
         &self.buf[self.start..self.end]
@@ -438,6 +455,17 @@ impl Link {
         let kept = self.rx.push(bytes);
         let lost = (bytes.len() - kept) as u32;
         self.rx_dropped = self.rx_dropped.wrapping_add(lost);
+    }
+
+    /// Keeps at most `max` received bytes (and no more than [`Link::rx_room`]) for
+    /// the ticks' decoding, taken by `take` straight into the link's buffer; returns
+    /// how many.
+    pub fn buffer_received_from(
+        &mut self,
+        max: usize,
+        take: impl FnOnce(&mut [u8]) -> usize,
+    ) -> usize {
+        self.rx.push_from(max, take)
     }
 
     /// Received bytes the link can still keep for decoding.

@@ -5,14 +5,13 @@
 mod common;
 
 use common::*;
-use heapless::spsc::Queue;
 use hopbench_firmware::bootloader::{
     touch_requested, DOUBLE_TAP_ADDRESS, DOUBLE_TAP_MAGIC, TOUCH_BAUD,
 };
 use hopbench_firmware::hw_watchdog::FeedRule;
 use hopbench_firmware::pwm::bridge_duty;
 use hopbench_firmware::quadrature::{ab, QuadDecoder};
-use hopbench_firmware::queues::{receive_queued, QueueTx};
+use hopbench_firmware::queues::{receive_queued, ByteQueue, Consumer};
 use hopbench_firmware::safe_state::{
     apply, enter_safe_state, SafeStateOutputs, SafeStep, SAFE_STATE_SEQUENCE,
 };
@@ -406,28 +405,91 @@ fn duty_saturates_at_full_and_is_off_for_anything_not_a_number() {
 
 // ---------------------------------------------------------------- queues
 
+/// As the tick's transmitter, a queue takes a frame whole or not at all, after at most
+/// three `0x00` fillers (which the decoder skips), and says it has room only for what
+/// fits with them.
 #[test]
 fn a_queue_takes_whole_frames_or_nothing() {
-    let mut q: Queue<u8, 17> = Queue::new();
+    let mut q: ByteQueue<32> = ByteQueue::new();
+    let (mut tx, mut cons) = q.split();
+    assert_eq!(tx.free(), 29, "room kept for the longest filler");
+    let a = [1u8; 10];
+    assert!(tx.send(&a));
+    let used = 32 - tx.room();
+    assert!((10..=13).contains(&used), "{used}");
+    assert!(!tx.send(&[2; 25]), "25 bytes and a filler do not fit");
+    assert_eq!(32 - tx.room(), used, "a refused frame writes nothing");
+    let b = [3u8; 7];
+    assert!(tx.send(&b[1..]), "from an odd address");
+    let mut got = [0u8; 64];
+    let n = cons.pop_into(&mut got);
+    let frames: Vec<&[u8]> = got[..n]
+        .split(|&x| x == 0)
+        .filter(|f| !f.is_empty())
+        .collect();
+    assert_eq!(frames, [&a[..], &b[1..]]);
+    assert!(n - 16 <= 6, "{} fillers", n - 16);
+    assert_eq!(cons.pop_into(&mut got), 0);
+    // The replies decode as if no filler were there.
+    let mut q: ByteQueue<256> = ByteQueue::new();
+    let (mut tx, mut cons) = q.split();
+    for nonce in 0..5u32 {
+        let frame = encode_frame_vec(nonce, &DeviceMessage::Pong { seq: nonce, nonce }).unwrap();
+        // From every place in a word.
+        let off = nonce as usize % 4;
+        let mut src = vec![0u8; off + frame.len()];
+        src[off..].copy_from_slice(&frame);
+        assert!(tx.send(&src[off..]));
+    }
+    let mut decoder = Decoder::new();
+    let replies = drain_replies(&mut cons, &mut decoder);
+    assert_eq!(replies.len(), 5, "{replies:?}");
+}
+
+/// The producer and the consumer on two threads, as the tick and the USB interrupt:
+/// every byte arrives once, in order, whatever the interleaving.
+#[test]
+fn a_byte_queue_between_two_threads_loses_and_reorders_nothing() {
+    let q: &'static mut ByteQueue<64> = Box::leak(Box::new(ByteQueue::new()));
     let (mut prod, mut cons) = q.split();
-    let mut tx = QueueTx(&mut prod);
-    assert_eq!(tx.free(), 16);
-    assert!(tx.send(&[1; 10]));
-    assert_eq!(tx.free(), 6);
-    assert!(!tx.send(&[2; 7]), "7 bytes do not fit in 6");
-    assert_eq!(tx.free(), 6, "a refused frame writes nothing");
-    assert!(tx.send(&[3; 6]));
-    assert_eq!(tx.free(), 0);
-    let got: Vec<u8> = std::iter::from_fn(|| cons.dequeue()).collect();
-    assert_eq!(got, [[1u8; 10].as_slice(), &[3; 6]].concat());
+    const TOTAL: usize = 200_000;
+    std::thread::scope(|s| {
+        s.spawn(move || {
+            let mut sent = 0usize;
+            while sent < TOTAL {
+                let n = (sent % 23 + 1).min(TOTAL - sent);
+                let frame: Vec<u8> = (sent..sent + n).map(|k| (k % 251) as u8).collect();
+                if prod.push(&frame) {
+                    sent += n;
+                } else {
+                    std::thread::yield_now();
+                }
+            }
+        });
+        let mut got = 0usize;
+        let mut buf = [0u8; 17];
+        while got < TOTAL {
+            let n = cons.pop_into(&mut buf);
+            for &b in &buf[..n] {
+                assert_eq!(b, (got % 251) as u8, "byte {got}");
+                got += 1;
+            }
+            if n == 0 {
+                std::thread::yield_now();
+            }
+        }
+        assert_eq!(cons.pop_into(&mut buf), 0);
+    });
 }
 
 /// Frames the device sent into a queue, decoded.
 fn drain_replies<const N: usize>(
-    cons: &mut heapless::spsc::Consumer<'_, u8, N>,
+    cons: &mut Consumer<'_, N>,
     decoder: &mut Decoder,
 ) -> Vec<DeviceMessage> {
-    let bytes: Vec<u8> = std::iter::from_fn(|| cons.dequeue()).collect();
+    let mut bytes = vec![0u8; N];
+    let n = cons.pop_into(&mut bytes);
+    bytes.truncate(n);
     let mut out = Vec::new();
     decoder.feed_all::<DeviceMessage>(&bytes, |r| out.push(r.expect("a good frame").message));
     out
@@ -436,30 +498,26 @@ fn drain_replies<const N: usize>(
 #[test]
 fn queued_bytes_reach_the_firmware_within_the_bound_and_the_rest_waits() {
     let mut fw = Firmware::new(hopbench_firmware::DeviceParams::mkr1000_default());
-    let mut rx_q: Queue<u8, 513> = Queue::new();
+    let mut rx_q: ByteQueue<512> = ByteQueue::new();
     let (mut rx_prod, mut rx_cons) = rx_q.split();
-    let mut tx_q: Queue<u8, 2049> = Queue::new();
+    let mut tx_q: ByteQueue<2048> = ByteQueue::new();
     let (mut tx_prod, mut tx_cons) = tx_q.split();
     // Ten Pings, 100 bytes or so in all, as the USB interrupt would queue them.
     let mut sent = 0;
     for nonce in 0..10 {
-        for b in encode_frame_vec(nonce, &HostMessage::Ping { nonce }).unwrap() {
-            rx_prod.enqueue(b).unwrap();
-            sent += 1;
-        }
+        let frame = encode_frame_vec(nonce, &HostMessage::Ping { nonce }).unwrap();
+        assert!(rx_prod.push(&frame));
+        sent += frame.len();
     }
-    let handed = receive_queued(&mut fw, &mut rx_cons, 40, &mut QueueTx(&mut tx_prod));
+    let handed = receive_queued(&mut fw, &mut rx_cons, 40, &mut tx_prod);
     assert_eq!(handed, 40, "at most the bound per call");
     assert_eq!(rx_cons.len(), sent - 40, "the rest waits in the queue");
     let mut decoder = Decoder::new();
     let first = drain_replies(&mut tx_cons, &mut decoder);
     assert!(!first.is_empty() && first.len() < 10, "{first:?}");
-    let rest = receive_queued(&mut fw, &mut rx_cons, 1000, &mut QueueTx(&mut tx_prod));
+    let rest = receive_queued(&mut fw, &mut rx_cons, 1000, &mut tx_prod);
     assert_eq!(rest, sent - 40);
-    assert_eq!(
-        receive_queued(&mut fw, &mut rx_cons, 1000, &mut QueueTx(&mut tx_prod)),
-        0
-    );
+    assert_eq!(receive_queued(&mut fw, &mut rx_cons, 1000, &mut tx_prod), 0);
     let all: Vec<DeviceMessage> = first
         .into_iter()
         .chain(drain_replies(&mut tx_cons, &mut decoder))

@@ -48,12 +48,11 @@ use hal::timer::TimerCounter4;
 use hal::timer_traits::InterruptDrivenTimer;
 use hal::usb::UsbBus;
 use hal::watchdog::WatchdogTimeout;
-use heapless::spsc::{Consumer, Producer, Queue};
 use hopbench_firmware::bootloader::{touch_requested, DOUBLE_TAP_ADDRESS, DOUBLE_TAP_MAGIC};
 use hopbench_firmware::hw_watchdog::FeedRule;
 use hopbench_firmware::pwm::bridge_duty;
 use hopbench_firmware::quadrature::{ab, QuadDecoder};
-use hopbench_firmware::queues::{receive_queued, QueueTx};
+use hopbench_firmware::queues::{receive_queued, ByteQueue, Consumer, Producer, RECEIVE_PER_TICK};
 use hopbench_firmware::{
     enter_safe_state, CurrentSensor, DeviceParams, Encoder, Firmware, MotorDriver,
     SafeStateOutputs, TickClock,
@@ -62,13 +61,10 @@ use usb_device::bus::UsbBusAllocator;
 use usb_device::prelude::*;
 use usbd_serial::{SerialPort, USB_CLASS_CDC};
 
-/// Transmit queue between the tick and the USB interrupt, bytes (one slot is kept
-/// free by the SPSC queue).
-const TX_QUEUE: usize = 2049;
-/// Receive queue between the USB interrupt and the tick, bytes.
-const RX_QUEUE: usize = 513;
-/// Most received bytes one tick hands to the firmware (bounds the tick's length).
-const RX_PER_TICK: usize = 256;
+/// Transmit queue between the tick and the USB interrupt, bytes (a power of two).
+const TX_QUEUE: usize = 2048;
+/// Receive queue between the USB interrupt and the tick, bytes (a power of two).
+const RX_QUEUE: usize = 512;
 /// One USB full-speed bulk packet, bytes.
 const USB_PACKET: usize = 64;
 /// Amperes per ADC count: 3.3 V / 4096 at the pin, times 1.5 for the 2/3 divider,
@@ -288,16 +284,16 @@ struct TickState {
     bridge: Bridge,
     current: Acs712,
     clock: Tc4Clock,
-    tx: Producer<'static, u8, TX_QUEUE>,
-    rx: Consumer<'static, u8, RX_QUEUE>,
+    tx: Producer<'static, TX_QUEUE>,
+    rx: Consumer<'static, RX_QUEUE>,
 }
 
 /// The USB device, its CDC class and the USB interrupt's ends of the queues.
 struct UsbState {
     device: UsbDevice<'static, UsbBus>,
     serial: SerialPort<'static, UsbBus>,
-    rx: Producer<'static, u8, RX_QUEUE>,
-    tx: Consumer<'static, u8, TX_QUEUE>,
+    rx: Producer<'static, RX_QUEUE>,
+    tx: Consumer<'static, TX_QUEUE>,
     /// Bytes taken from the transmit queue and not yet accepted by the CDC class.
     chunk: [u8; USB_PACKET],
     chunk_at: usize,
@@ -311,8 +307,8 @@ static mut TICK: MaybeUninit<TickState> = MaybeUninit::uninit();
 static mut USB_STATE: MaybeUninit<UsbState> = MaybeUninit::uninit();
 static mut DECODER: QuadDecoder = QuadDecoder::new(0);
 static mut USB_ALLOC: Option<UsbBusAllocator<UsbBus>> = None;
-static mut TX_Q: Queue<u8, TX_QUEUE> = Queue::new();
-static mut RX_Q: Queue<u8, RX_QUEUE> = Queue::new();
+static mut TX_Q: ByteQueue<TX_QUEUE> = ByteQueue::new();
+static mut RX_Q: ByteQueue<RX_QUEUE> = ByteQueue::new();
 
 fn serial_number() -> [u8; 16] {
     // SAMD21 128-bit serial number words.
@@ -611,16 +607,11 @@ fn TC4() {
     if BOOTLOADER.load(Ordering::Relaxed) {
         enter_safe_state(&mut RawBridge);
     } else {
-        let handed = receive_queued(&mut t.fw, &mut t.rx, RX_PER_TICK, &mut QueueTx(&mut t.tx));
-        t.fw.tick(
-            &mut t.bridge,
-            &mut QuadEncoder,
-            &mut t.current,
-            &mut QueueTx(&mut t.tx),
-        );
+        let handed = receive_queued(&mut t.fw, &mut t.rx, RECEIVE_PER_TICK, &mut t.tx);
+        t.fw.tick(&mut t.bridge, &mut QuadEncoder, &mut t.current, &mut t.tx);
         // The USB interrupt sends what was queued and reads what the host sent while
         // the receive queue was full; without this, both would wait for host traffic.
-        if t.tx.len() > 0 || handed > 0 {
+        if !t.tx.is_empty() || handed > 0 {
             NVIC::pend(interrupt::USB);
         }
     }
@@ -640,12 +631,11 @@ fn USB() {
     // Host to device: only as much as the queue can take, so the rest waits in the
     // USB stack (the host is held off, nothing is dropped).
     let mut buf = [0u8; USB_PACKET];
-    while u.rx.capacity() - u.rx.len() >= USB_PACKET {
+    while u.rx.room() >= USB_PACKET {
         match u.serial.read(&mut buf) {
             Ok(n) if n > 0 => {
-                for &b in &buf[..n] {
-                    let _ = u.rx.enqueue(b);
-                }
+                // Fits: the room was checked and only this end adds bytes.
+                let _ = u.rx.push(&buf[..n]);
             }
             _ => break,
         }
@@ -654,16 +644,7 @@ fn USB() {
     loop {
         if u.chunk_at == u.chunk_len {
             u.chunk_at = 0;
-            u.chunk_len = 0;
-            while u.chunk_len < USB_PACKET {
-                match u.tx.dequeue() {
-                    Some(b) => {
-                        u.chunk[u.chunk_len] = b;
-                        u.chunk_len += 1;
-                    }
-                    None => break,
-                }
-            }
+            u.chunk_len = u.tx.pop_into(&mut u.chunk);
             if u.chunk_len == 0 {
                 break;
             }

@@ -4,8 +4,10 @@
 //! hardware (`scenario.rs`, shared with the host reference test) and:
 //!
 //! - runs every scenario and prints `SCENARIO name PASS|FAIL detail`;
-//! - measures the whole tick path (`hopbench_tick_path`: receive the bytes of one
-//!   command, then `Firmware::tick`) in instructions, per tick of the full experiment,
+//! - measures the whole tick path as the board's timer interrupt runs it
+//!   (`hopbench_tick_path`: the received bytes from the board's receive queue, then
+//!   `Firmware::tick`, its frames into the board's transmit queue) in instructions,
+//!   per tick of the full experiment,
 //!   with SysTick under `-icount` (virtual time advances by 2^shift ns per executed
 //!   instruction, SysTick counts that time), calibrated against a loop of a known
 //!   instruction count; converts worst case and median to microseconds at 48 MHz with
@@ -41,7 +43,7 @@ use hopbench_protocol::{
     encode_frame, CobsWriter, Decoder, DeviceMessage, FeedResult, HostMessage, Phase, Sample,
     TelemetryFrame, MAX_FRAME_LEN,
 };
-use scenario::{Io, MotorF32, Options, Run, Stepper, TickKind, TxBuf};
+use scenario::{Io, MotorF32, Options, Run, RxQueue, Stepper, TickKind, TxBuf};
 
 /// Cycles per instruction for the board: a Cortex-M0+ (SAMD21G18A) at 48 MHz with one
 /// flash wait state (NVMCTRL RWS = 1, required above 24 MHz) and the NVM controller's
@@ -254,7 +256,7 @@ fn lowest_touched() -> usize {
 /// tick. Its own symbol, so that `check-no-f64.sh` can follow every call from it.
 #[no_mangle]
 #[inline(never)]
-pub fn hopbench_tick_path(fw: &mut Firmware, rx: &[u8], io: &mut Io, tx: &mut TxBuf) {
+pub fn hopbench_tick_path(fw: &mut Firmware, rx: &mut RxQueue, io: &mut Io, tx: &mut TxBuf) {
     scenario::tick_path(fw, rx, io, tx);
     #[cfg(feature = "f64-on-tick")]
     {
@@ -274,7 +276,7 @@ struct Metered {
 }
 
 impl Stepper for Metered {
-    fn step(&mut self, fw: &mut Firmware, rx: &[u8], io: &mut Io, tx: &mut TxBuf) -> u32 {
+    fn step(&mut self, fw: &mut Firmware, rx: &mut RxQueue, io: &mut Io, tx: &mut TxBuf) -> u32 {
         self.lowest = self.lowest.min(lowest_touched());
         paint();
         let sp = cortex_m::register::msp::read() as usize;

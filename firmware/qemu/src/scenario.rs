@@ -9,6 +9,7 @@
 use core::fmt::Write;
 
 use heapless::Vec;
+use hopbench_firmware::queues::{receive_queued, ByteQueue, RECEIVE_PER_TICK};
 use hopbench_firmware::{CurrentSensor, DeviceParams, Encoder, Firmware, MotorDriver, Transmit};
 use hopbench_protocol::{
     encode_frame, Brake, Config, Decoder, DeviceMessage, EventKind, FaultCode, FeedResult,
@@ -243,15 +244,21 @@ pub struct Io {
     pub amps: Amps,
 }
 
-/// Transmit buffer, emptied by the host after every tick as the USB interrupt empties
-/// the board's 2 KiB ring; one tick sends at most a few hundred bytes.
-pub const TX_CAPACITY: usize = 1024;
+/// The board's transmit queue's length, bytes (`firmware/mkr1000`'s `TX_QUEUE`),
+/// emptied by the host after every tick as the USB interrupt empties the board's; one
+/// tick sends at most a few hundred bytes.
+pub const TX_CAPACITY: usize = 2048;
 
-/// The device's transmitter: whole frames into a bounded buffer.
-#[derive(Debug, Clone)]
+/// The board's receive queue's length, bytes (`firmware/mkr1000`'s `RX_QUEUE`).
+pub const RX_CAPACITY: usize = 512;
+
+/// The board's receive queue: the host's bytes, put in by the harness as the USB
+/// interrupt puts them in, taken by the tick path.
+pub type RxQueue = ByteQueue<RX_CAPACITY>;
+
+/// The device's transmitter: the board's queue, whole frames or nothing.
 pub struct TxBuf {
-    buf: [u8; TX_CAPACITY],
-    len: usize,
+    queue: ByteQueue<TX_CAPACITY>,
     /// Frames refused for lack of room.
     pub refused: u32,
 }
@@ -260,8 +267,7 @@ impl TxBuf {
     /// Empty.
     pub const fn new() -> Self {
         Self {
-            buf: [0; TX_CAPACITY],
-            len: 0,
+            queue: ByteQueue::new(),
             refused: 0,
         }
     }
@@ -275,26 +281,23 @@ impl Default for TxBuf {
 
 impl Transmit for TxBuf {
     fn free(&self) -> usize {
-        TX_CAPACITY - self.len
+        self.queue.free()
     }
     fn send(&mut self, frame: &[u8]) -> bool {
-        let Some(room) = self.buf.get_mut(self.len..self.len + frame.len()) else {
+        let sent = self.queue.send(frame);
+        if !sent {
             self.refused += 1;
-            return false;
-        };
-        room.copy_from_slice(frame);
-        self.len += frame.len();
-        true
+        }
+        sent
     }
 }
 
-/// The whole tick path: the bytes that arrived since the last tick (at most one
-/// command here), then one control tick.
+/// The whole tick path as the board's timer interrupt runs it: the received bytes
+/// from the receive queue (at most [`RECEIVE_PER_TICK`]), then one control tick,
+/// its frames into the transmit queue.
 #[inline(never)]
-pub fn tick_path(fw: &mut Firmware, rx: &[u8], io: &mut Io, tx: &mut TxBuf) {
-    if !rx.is_empty() {
-        fw.receive(rx, tx);
-    }
+pub fn tick_path(fw: &mut Firmware, rx: &mut RxQueue, io: &mut Io, tx: &mut TxBuf) {
+    receive_queued(fw, rx, RECEIVE_PER_TICK, tx);
     fw.tick(&mut io.driver, &mut io.counts, &mut io.amps, tx);
 }
 
@@ -302,14 +305,14 @@ pub fn tick_path(fw: &mut Firmware, rx: &[u8], io: &mut Io, tx: &mut TxBuf) {
 pub trait Stepper {
     /// Runs [`tick_path`] (or the target's wrapper of it) and returns its cost in
     /// instructions (0 when not measured).
-    fn step(&mut self, fw: &mut Firmware, rx: &[u8], io: &mut Io, tx: &mut TxBuf) -> u32;
+    fn step(&mut self, fw: &mut Firmware, rx: &mut RxQueue, io: &mut Io, tx: &mut TxBuf) -> u32;
 }
 
 /// Runs the tick path unmeasured (the host).
 pub struct Unmetered;
 
 impl Stepper for Unmetered {
-    fn step(&mut self, fw: &mut Firmware, rx: &[u8], io: &mut Io, tx: &mut TxBuf) -> u32 {
+    fn step(&mut self, fw: &mut Firmware, rx: &mut RxQueue, io: &mut Io, tx: &mut TxBuf) -> u32 {
         tick_path(fw, rx, io, tx);
         0
     }
@@ -438,6 +441,11 @@ pub struct Run<P: Plant> {
     pub io: Io,
     /// The device's transmitter.
     pub tx: TxBuf,
+    /// The device's receive queue.
+    pub rx: RxQueue,
+    /// Received bytes that did not fit the receive queue (the board's USB would hold
+    /// them off; the harness counts them).
+    pub rx_refused: u32,
     host: Decoder,
     /// The next host sequence number.
     pub host_seq: u32,
@@ -474,6 +482,8 @@ impl<P: Plant> Run<P> {
             plant,
             io: Io::default(),
             tx: TxBuf::new(),
+            rx: ByteQueue::new(),
+            rx_refused: 0,
             host: Decoder::new(),
             host_seq: 100,
             tick: 0,
@@ -498,6 +508,8 @@ impl<P: Plant> Run<P> {
             addr_of_mut!((*dst).plant).write(plant);
             addr_of_mut!((*dst).io).write(Io::default());
             addr_of_mut!((*dst).tx).write(TxBuf::new());
+            addr_of_mut!((*dst).rx).write(ByteQueue::new());
+            addr_of_mut!((*dst).rx_refused).write(0);
             addr_of_mut!((*dst).host).write(Decoder::new());
             addr_of_mut!((*dst).host_seq).write(100);
             addr_of_mut!((*dst).tick).write(0);
@@ -529,7 +541,10 @@ impl<P: Plant> Run<P> {
     pub fn step(&mut self, rx: &[u8], stepper: &mut impl Stepper) -> u32 {
         self.io.counts = Counts(self.plant.count().wrapping_add(self.count_offset));
         self.io.amps = Amps(self.current_override.unwrap_or(self.plant.current_a()));
-        let cost = stepper.step(&mut self.fw, rx, &mut self.io, &mut self.tx);
+        if !self.rx.push(rx) {
+            self.rx_refused += 1;
+        }
+        let cost = stepper.step(&mut self.fw, &mut self.rx, &mut self.io, &mut self.tx);
         self.plant
             .drive(self.io.driver.enabled, self.io.driver.volts);
         self.plant.advance();
@@ -579,21 +594,27 @@ impl<P: Plant> Run<P> {
     #[inline(never)]
     fn drain(&mut self) {
         let Run { tx, host, log, .. } = self;
-        let mut input = &tx.buf[..tx.len];
+        let mut buf = [0u8; 256];
         loop {
-            match host.feed::<DeviceMessage>(input) {
-                FeedResult::Consumed => break,
-                FeedResult::Frame { frame, rest } => {
-                    log.record(frame.seq, frame.message);
-                    input = rest;
-                }
-                FeedResult::Error { rest, .. } => {
-                    log.bad_frames += 1;
-                    input = rest;
+            let n = tx.queue.pop_into(&mut buf);
+            if n == 0 {
+                break;
+            }
+            let mut input = &buf[..n];
+            loop {
+                match host.feed::<DeviceMessage>(input) {
+                    FeedResult::Consumed => break,
+                    FeedResult::Frame { frame, rest } => {
+                        log.record(frame.seq, frame.message);
+                        input = rest;
+                    }
+                    FeedResult::Error { rest, .. } => {
+                        log.bad_frames += 1;
+                        input = rest;
+                    }
                 }
             }
         }
-        tx.len = 0;
     }
 }
 
@@ -929,10 +950,11 @@ fn experiment_verdict<P: Plant>(run: &Run<P>, seen: &Seen) -> Outcome {
         c.rejected()
     );
     ensure!(
-        c.telemetry_dropped == 0 && run.tx.refused == 0,
-        "telemetry dropped {}, frames refused {}",
+        c.telemetry_dropped == 0 && run.tx.refused == 0 && run.rx_refused == 0,
+        "telemetry dropped {}, frames refused {}, received bytes refused {}",
         c.telemetry_dropped,
-        run.tx.refused
+        run.tx.refused,
+        run.rx_refused
     );
     ensure!(
         // The last batch may still be filling.
