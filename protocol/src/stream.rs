@@ -709,10 +709,15 @@ impl TelemetryFrame {
         self.assumed_start = start;
         self.assumed_reg = self.reg;
         self.shift = (4 - start % 4) % 4;
-        self.cobs = CobsWriter::starting_at(start + self.shift);
-        // The prefix is at most 8 bytes: it always fits.
-        let _ = self.cobs.write(&mut self.out.0, &p[start..]);
-        self.prefix_code_at = self.cobs.code_at;
+        let o = self.shift;
+        // The prefix is at most 8 bytes: no block fills up.
+        let code_at = write_prefix(&mut self.out.0, &p, start, o);
+        self.cobs = CobsWriter {
+            code_at,
+            len: PREFIX_MAX + 1 + o,
+            rolled: false,
+        };
+        self.prefix_code_at = code_at;
     }
 
     /// Closes the frame with sequence number `seq` and returns its wire bytes (COBS and
@@ -744,15 +749,7 @@ impl TelemetryFrame {
             // The samples' first zero, if the prefix's last block was closed by one.
             let first_zero = (self.cobs.code_at != self.prefix_code_at)
                 .then(|| self.prefix_code_at + usize::from(out[self.prefix_code_at]));
-            let mut code_at = start + o;
-            for k in start..PREFIX_MAX {
-                let b = actual[k];
-                out[k + 1 + o] = b;
-                if b == 0 {
-                    out[code_at] = (k + 1 + o - code_at) as u8;
-                    code_at = k + 1 + o;
-                }
-            }
+            let code_at = write_prefix(out, &actual, start, o);
             match first_zero {
                 Some(z) => out[code_at] = (z - code_at) as u8,
                 None => self.cobs.code_at = code_at,
@@ -768,13 +765,39 @@ impl TelemetryFrame {
                 &actual[start..],
             )?;
         }
-        let crc = crc_value(reg).to_le_bytes();
-        self.cobs.write(out, &crc).ok()?;
+        let crc = crc_value(reg);
+        let block = self.cobs.len - self.cobs.code_at;
+        if block + CRC_LEN < FULL_CODE && crc.wrapping_sub(0x0101_0101) & !crc & 0x8080_8080 == 0 {
+            // No zero among its bytes and no block filling up: they go in as they are.
+            let at = self.cobs.len;
+            out.get_mut(at..at + CRC_LEN)?
+                .copy_from_slice(&crc.to_le_bytes());
+            self.cobs.len = at + CRC_LEN;
+        } else {
+            self.cobs.write(out, &crc.to_le_bytes()).ok()?;
+        }
         let n = self.cobs.finish(out).ok()?;
         *out.get_mut(n)? = 0;
         self.raw_end = PREFIX_MAX;
         out.get(start + o..n + 1)
     }
+}
+
+/// Writes the prefix `p[start..]` (right-aligned in `PREFIX_MAX` bytes) into the
+/// output at `out[start + o]` on, its first code there and each zero's place holding
+/// the code of the block it ends (at most 8 bytes: no block fills up); returns where
+/// the open block's code goes.
+#[inline(always)]
+fn write_prefix(out: &mut [u8], p: &[u8; PREFIX_MAX], start: usize, o: usize) -> usize {
+    let mut code_at = start + o;
+    for (k, &b) in p.iter().enumerate().skip(start) {
+        out[k + 1 + o] = b;
+        if b == 0 {
+            out[code_at] = (k + 1 + o - code_at) as u8;
+            code_at = k + 1 + o;
+        }
+    }
+    code_at
 }
 
 /// A frame long enough for a full COBS block, closed under another prefix: its raw
