@@ -56,11 +56,11 @@ const fn crc_table() -> [u32; 256] {
 /// The byte-wise table of [`crate::frame::CRC`] (1 KiB, in flash on the device).
 static CRC_TABLE: [u32; 256] = crc_table();
 
-/// The tables of four bytes at a time ("slicing by 4"): `CRC_WORD[k][b]` is the
-/// register `b` leaves after it and `k` zero bytes (4 KiB of flash on the device).
-/// A word costs four table loads instead of four dependent byte steps: about half the
-/// instructions on the M0.
-static CRC_WORD: [[u32; 256]; 4] = {
+/// The tables of four bytes at a time ("slicing by 4"): `crc_word_tables()[k][b]` is
+/// the register `b` leaves after it and `k` zero bytes (4 KiB of flash on the
+/// device). A word costs four table loads instead of four dependent byte steps:
+/// about half the instructions on the M0.
+const fn crc_word_tables() -> [[u32; 256]; 4] {
     let t0 = crc_table();
     let mut t = [t0; 4];
     let mut k = 1;
@@ -74,7 +74,14 @@ static CRC_WORD: [[u32; 256]; 4] = {
         k += 1;
     }
     t
-};
+}
+
+/// [`crc_word_tables`], one static each: each table's address is then one literal
+/// load on the M0, not an offset built in registers it has few of.
+static CRC_WORD_0: [u32; 256] = crc_word_tables()[0];
+static CRC_WORD_1: [u32; 256] = crc_word_tables()[1];
+static CRC_WORD_2: [u32; 256] = crc_word_tables()[2];
+static CRC_WORD_3: [u32; 256] = crc_word_tables()[3];
 
 /// One byte into a CRC-32/ISO-HDLC register (reflected, no final XOR).
 #[inline(always)]
@@ -86,10 +93,10 @@ fn crc_step(reg: u32, byte: u8) -> u32 {
 #[inline(always)]
 fn crc_word(reg: u32, word: u32) -> u32 {
     let x = reg ^ word;
-    CRC_WORD[3][(x & 0xff) as usize]
-        ^ CRC_WORD[2][((x >> 8) & 0xff) as usize]
-        ^ CRC_WORD[1][((x >> 16) & 0xff) as usize]
-        ^ CRC_WORD[0][(x >> 24) as usize]
+    CRC_WORD_3[(x & 0xff) as usize]
+        ^ CRC_WORD_2[((x >> 8) & 0xff) as usize]
+        ^ CRC_WORD_1[((x >> 16) & 0xff) as usize]
+        ^ CRC_WORD_0[(x >> 24) as usize]
 }
 
 /// `bytes` into a CRC register, four at a time where it can.
@@ -674,11 +681,23 @@ impl TelemetryFrame {
                 out[p + 2] = 1;
                 code_at = p + 3;
             } else if w.wrapping_sub(0x0101_0101) & !w & 0x8080_8080 != 0 {
-                for (k, b) in bytes.into_iter().enumerate() {
-                    if b == 0 {
-                        out[code_at] = (p + k - code_at) as u8;
-                        code_at = p + k;
-                    }
+                // Some zero bytes (a float such as -24.0, 0xc1c00000): each tested.
+                let [b0, b1, b2, b3] = bytes;
+                if b0 == 0 {
+                    out[code_at] = (p - code_at) as u8;
+                    code_at = p;
+                }
+                if b1 == 0 {
+                    out[code_at] = (p + 1 - code_at) as u8;
+                    code_at = p + 1;
+                }
+                if b2 == 0 {
+                    out[code_at] = (p + 2 - code_at) as u8;
+                    code_at = p + 2;
+                }
+                if b3 == 0 {
+                    out[code_at] = (p + 3 - code_at) as u8;
+                    code_at = p + 3;
                 }
             }
             p += 4;
