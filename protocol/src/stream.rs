@@ -622,6 +622,9 @@ impl TelemetryFrame {
         let mut reg = self.reg;
         let mut code_at = self.cobs.code_at;
         let mut p = start;
+        // The two varints' loops are written out: as one helper (by reference or by
+        // value) the M0's register allocation made the worst tick 8 to 31
+        // instructions dearer (`firmware/qemu/run.sh`).
         let mut v = s.index;
         while v >= 0x80 {
             let b = (v as u8) | 0x80;
