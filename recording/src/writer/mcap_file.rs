@@ -125,6 +125,9 @@ pub(super) struct McapFile {
     chunk_messages: Vec<Vec<(u64, u64)>>,
     /// The compressed chunk and the records built around it.
     scratch: Vec<u8>,
+    /// The fast lz4 frame of the chunk ([`lz4_fast_frame`]): its length is kept
+    /// (the bytes initialized), so that it is not zeroed again for each chunk.
+    lz4_out: Vec<u8>,
     record: Vec<u8>,
     zstd: Option<zstd::bulk::Compressor<'static>>,
     /// Schema and channel records, repeated in the summary.
@@ -149,6 +152,7 @@ impl McapFile {
         compression: ChunkCompression,
         chunk_bytes: u64,
     ) -> io::Result<Self> {
+        let (chunk, lz4_out) = spare::take();
         let mut f = McapFile {
             out: BufWriter::with_capacity(256 * 1024, file),
             pos: 0,
@@ -156,10 +160,11 @@ impl McapFile {
             sha256: sha2::Sha256::default(),
             compression,
             chunk_bytes: usize::try_from(chunk_bytes).unwrap_or(usize::MAX),
-            chunk: Vec::new(),
+            chunk,
             chunk_bounds: None,
             chunk_messages: Vec::new(),
             scratch: Vec::new(),
+            lz4_out,
             record: Vec::new(),
             zstd: None,
             schemas: Vec::new(),
@@ -345,8 +350,13 @@ impl McapFile {
         let uncompressed_crc = crc32fast::hash(chunk);
         let mut scratch = std::mem::take(&mut self.scratch);
         scratch.clear();
+        let mut lz4_out = std::mem::take(&mut self.lz4_out);
         let compressed: &[u8] = match self.compression {
             ChunkCompression::None => chunk,
+            ChunkCompression::Lz4 { level } if level < LZ4HC_MIN_LEVEL => {
+                let len = lz4_fast_frame(chunk, &mut lz4_out)?;
+                &lz4_out[..len]
+            }
             ChunkCompression::Lz4 { level } => {
                 let mut enc = lz4::EncoderBuilder::new()
                     .level(level)
@@ -419,6 +429,7 @@ impl McapFile {
             uncompressed_size: chunk.len() as u64,
         });
         self.scratch = scratch;
+        self.lz4_out = lz4_out;
         result
     }
 
@@ -530,6 +541,10 @@ impl McapFile {
         r.extend_from_slice(MAGIC);
         self.emit(&r)?;
         self.failed = true; // nothing more goes into this file
+        spare::give(
+            std::mem::take(&mut self.chunk),
+            std::mem::take(&mut self.lz4_out),
+        );
         let file = self.out.into_inner().map_err(|e| e.into_error())?;
         let sha256 = sha2::Digest::finalize(self.sha256);
         Ok((file, self.pos, sha256.into()))
@@ -544,9 +559,104 @@ impl McapFile {
     }
 }
 
+/// The lowest level at which liblz4's frame API compresses with LZ4HC; below it, it
+/// runs the fast compressor at its default acceleration, as [`lz4_fast_frame`] does.
+const LZ4HC_MIN_LEVEL: u32 = 3;
+
+/// Largest uncompressed block of the frames [`lz4_fast_frame`] writes (4 MiB, the
+/// largest the LZ4 frame format allows).
+const LZ4_BLOCK_MAX: usize = 4 << 20;
+
+/// The frame header [`lz4_fast_frame`] writes: magic; FLG 0x60 (version 1,
+/// independent blocks, no block or content checksum, no content size, no dictionary);
+/// BD 0x70 (blocks of at most 4 MiB); the header checksum, the second byte of the
+/// xxHash-32 of FLG and BD (checked against liblz4's own header by a test).
+const LZ4_FAST_HEADER: [u8; 7] = [0x04, 0x22, 0x4d, 0x18, 0x60, 0x70, 0x73];
+
+/// The most bytes [`lz4_fast_frame`] writes for `src` bytes.
+fn lz4_frame_bound(src: usize) -> io::Result<usize> {
+    let blocks = src.div_ceil(LZ4_BLOCK_MAX).max(1);
+    let mut bound = LZ4_FAST_HEADER.len() + 4; // and the end mark
+    for b in 0..blocks {
+        let len = (src - b * LZ4_BLOCK_MAX).min(LZ4_BLOCK_MAX);
+        bound += 4 + lz4::block::compress_bound(len)?.max(len);
+    }
+    Ok(bound)
+}
+
+/// Writes `src` as one LZ4 frame of independent blocks of up to 4 MiB (a chunk below
+/// 4 MiB is one block), each compressed by `LZ4_compress_default` (or stored as it is
+/// should it not shrink), into the start of `out`, and returns the frame's length.
+/// `out` is only grown, never shortened, so its bytes are zeroed once, not per chunk.
+/// The same compressor the frame API runs at levels 0 to 2, without its streaming
+/// context: its blocks are not linked (a chunk's data compresses as well within one
+/// 4 MiB block as in linked 64 KiB blocks), nothing is copied into a block buffer
+/// first, and no context is allocated per chunk. Every lz4 reader decodes such frames
+/// (the Python `lz4` package, Foxglove's `wasm-lz4`, the `mcap` crate, [`crate::reader`]).
+fn lz4_fast_frame(src: &[u8], out: &mut Vec<u8>) -> io::Result<usize> {
+    let bound = lz4_frame_bound(src.len())?;
+    if out.len() < bound {
+        out.resize(bound, 0);
+    }
+    out[..LZ4_FAST_HEADER.len()].copy_from_slice(&LZ4_FAST_HEADER);
+    let mut n = LZ4_FAST_HEADER.len();
+    for block in src.chunks(LZ4_BLOCK_MAX) {
+        let len = lz4::block::compress_to_buffer(
+            block,
+            Some(lz4::block::CompressionMode::DEFAULT),
+            false,
+            &mut out[n + 4..],
+        )?;
+        let word = if len < block.len() {
+            len as u32
+        } else {
+            // Incompressible: stored as it is, flagged by the size word's high bit.
+            out[n + 4..n + 4 + block.len()].copy_from_slice(block);
+            block.len() as u32 | 0x8000_0000
+        };
+        out[n..n + 4].copy_from_slice(&word.to_le_bytes());
+        n += 4 + (word & 0x7FFF_FFFF) as usize;
+    }
+    out[n..n + 4].fill(0); // end mark
+    Ok(n + 4)
+}
+
+/// Buffers of finished files handed to the next files created, so that each
+/// recording's chunk buffer is not grown from empty again (copying what it held at
+/// each doubling) nor its lz4 buffer zeroed again. At most [`spare::MAX`] pairs are
+/// kept: as many as files were open at once, up to that.
+mod spare {
+    use std::sync::Mutex;
+
+    /// Most buffer pairs kept.
+    pub(super) const MAX: usize = 4;
+
+    static SPARE: Mutex<Vec<(Vec<u8>, Vec<u8>)>> = Mutex::new(Vec::new());
+
+    /// A chunk buffer (empty) and an lz4 buffer, reused if any were given back.
+    pub(super) fn take() -> (Vec<u8>, Vec<u8>) {
+        SPARE
+            .lock()
+            .ok()
+            .and_then(|mut s| s.pop())
+            .unwrap_or_default()
+    }
+
+    /// Gives a finished file's buffers back for the next file.
+    pub(super) fn give(mut chunk: Vec<u8>, lz4: Vec<u8>) {
+        chunk.clear();
+        if let Ok(mut s) = SPARE.lock() {
+            if s.len() < MAX {
+                s.push((chunk, lz4));
+            }
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+    use std::io::Read;
 
     #[test]
     fn a_failed_write_is_returned_and_every_later_write_refused() {
@@ -574,6 +684,52 @@ mod tests {
         let e = put(&mut f, 100).and_then(|()| f.flush()).unwrap_err();
         assert!(e.to_string().contains("an earlier write"), "{e}");
         assert!(f.finish().is_err());
+    }
+
+    #[test]
+    fn fast_lz4_frames_carry_liblz4s_header_and_decode_to_their_input() {
+        // The header: what liblz4's frame API writes for the same settings.
+        let mut enc = lz4::EncoderBuilder::new()
+            .block_size(lz4::BlockSize::Max4MB)
+            .block_mode(lz4::BlockMode::Independent)
+            .block_checksum(lz4::liblz4::BlockChecksum::NoBlockChecksum)
+            .checksum(lz4::ContentChecksum::NoChecksum)
+            .build(Vec::new())
+            .unwrap();
+        enc.write_all(b"x").unwrap();
+        let (frame, r) = enc.finish();
+        r.unwrap();
+        assert_eq!(frame[..7], LZ4_FAST_HEADER);
+        // Compressible, incompressible, empty, and over one block long: each decodes
+        // to its input with liblz4's own frame decoder, into a reused buffer.
+        let mut noise = Vec::with_capacity(300_000);
+        let mut x: u64 = 0x9E37_79B9_7F4A_7C15;
+        while noise.len() < 300_000 {
+            x ^= x << 13;
+            x ^= x >> 7;
+            x ^= x << 17;
+            noise.extend_from_slice(&x.to_le_bytes());
+        }
+        let json: Vec<u8> = (0..160_000u32)
+            .flat_map(|i| format!("{{\"index\":{i},\"speed\":{}}}", i % 977).into_bytes())
+            .collect();
+        assert!(json.len() > LZ4_BLOCK_MAX, "{}", json.len());
+        let mut out = Vec::new();
+        for input in [&json[..1000], &noise[..], &[][..], &json[..]] {
+            let len = lz4_fast_frame(input, &mut out).unwrap();
+            assert!(len <= lz4_frame_bound(input.len()).unwrap());
+            let mut back = Vec::new();
+            lz4::Decoder::new(&out[..len])
+                .unwrap()
+                .read_to_end(&mut back)
+                .unwrap();
+            assert_eq!(back, input);
+        }
+        // The incompressible input is stored as it is, flagged by the size word.
+        let len = lz4_fast_frame(&noise, &mut out).unwrap();
+        let word = u32::from_le_bytes(out[7..11].try_into().unwrap());
+        assert_eq!(word, noise.len() as u32 | 0x8000_0000);
+        assert_eq!(len, 7 + 4 + noise.len() + 4);
     }
 
     #[test]
