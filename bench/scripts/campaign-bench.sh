@@ -5,14 +5,22 @@
 # time) and with one worker per core, for this tree's build and, side by side, for a
 # baseline build of another version.
 #
-# Usage: bench/scripts/campaign-bench.sh [--baseline BIN] [QUICK_RUNS] [PAPER_RUNS]
+# Usage: bench/scripts/campaign-bench.sh [--baseline BIN] [--remove-each] [QUICK_RUNS] [PAPER_RUNS]
 #   --baseline BIN  a `hopbench` binary to compare with (or HOPBENCH_BASELINE=BIN);
 #                   e.g. an older commit built apart:
 #                     git archive fd3d0b6 | tar -x -C /tmp/base &&
 #                     (cd /tmp/base && cargo build --release -p hopbench)
 #                   and then --baseline /tmp/base/target/release/hopbench
 #   QUICK_RUNS      runs of bench/campaigns/quick.toml per binary (default 10)
+#   --remove-each   delete each run's folder right after it (before the next run)
+#                   instead of keeping every run's folder until the script ends
 #   PAPER_RUNS      runs of bench/campaigns/paper.toml per binary (default 3; 0 skips)
+# Each run's folder (a paper campaign's is about 270 MB) is kept until the script
+# ends: deleting a run's 1068 files right before the next run made the next run's
+# file creations slow on this project's machine (ext4 without a journal skips every
+# inode freed in the last minute, or five while its inode table is unwritten, on each
+# inode it allocates: 11-18 % of a paper campaign's CPU time in `recently_deleted`
+# under `openat`, by `perf record -g`), a cost of the benchmark, not of a campaign.
 # The two binaries run alternately (new, baseline, new, ...), so that other jobs on a
 # shared machine slow both alike; each line gives the median process wall time, the
 # device time it flew and device time / wall time ("x real time"), and, with a
@@ -23,10 +31,23 @@
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 baseline=${HOPBENCH_BASELINE:-}
-if [[ ${1:-} == --baseline ]]; then
-    baseline=${2:?--baseline needs a binary}
-    shift 2
-fi
+remove_each=
+while [[ ${1:-} == --* ]]; do
+    case $1 in
+    --baseline)
+        baseline=${2:?--baseline needs a binary}
+        shift 2
+        ;;
+    --remove-each)
+        remove_each=1
+        shift
+        ;;
+    *)
+        echo "campaign-bench: unknown option $1" >&2
+        exit 2
+        ;;
+    esac
+done
 quick_runs=${1:-10}
 paper_runs=${2:-3}
 if [[ -n $baseline && ! -x $baseline ]]; then
@@ -60,7 +81,10 @@ for f in files:
 samples = sum(f["telemetry_samples"] for f in files)
 print(float(sys.argv[3]) - float(sys.argv[2]), v["wall_s"], v["device_time_s"], v["flown"], samples)
 PY
-    rm -rf "$out" "$out.json"
+    rm -f "$out.json"
+    if [[ -n $remove_each ]]; then
+        rm -rf "$out"
+    fi
 }
 
 # bench_one NAME FILE RUNS [EXTRA ARGS...]: alternates this build and the baseline.
@@ -103,7 +127,9 @@ PY
 }
 
 cores=$(nproc)
-echo "machine: $cores cores, load average $(cut -d' ' -f1-3 /proc/loadavg); new: $("$bin" --version)${baseline:+; baseline: $baseline}"
+folders="kept until the end"
+[[ -z $remove_each ]] || folders="removed after each run"
+echo "machine: $cores cores, load average $(cut -d' ' -f1-3 /proc/loadavg); new: $("$bin" --version)${baseline:+; baseline: $baseline}; run folders $folders"
 bench_one quick-1-worker bench/campaigns/quick.toml "$quick_runs" --workers 1
 bench_one "quick-$cores-workers" bench/campaigns/quick.toml "$quick_runs"
 if ((paper_runs > 0)); then
