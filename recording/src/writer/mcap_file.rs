@@ -5,9 +5,11 @@
 //! `LZ4F_compressUpdate` per record and an xxHash-32 content checksum over every byte,
 //! which the chunk's own CRC-32 already covers). Here each message record is appended
 //! to the open chunk's uncompressed bytes (its JSON written in place, no copy), and a
-//! chunk is compressed once, whole, when it closes: an lz4 frame of linked 64 KiB
-//! blocks without content or block checksums (`lz4`, the same liblz4 the `mcap` crate
-//! uses), or a zstd frame. The layout is the one the `mcap` crate writes: magic,
+//! chunk is compressed once, whole, when it closes: at lz4's fast levels an lz4 frame
+//! of independent blocks of up to 4 MiB, each one `LZ4_compress_default` call
+//! ([`lz4_fast_frame`]; at its high-compression levels a frame of linked 64 KiB
+//! blocks by liblz4's frame API), without content or block checksums (`lz4`, the same
+//! liblz4 the `mcap` crate uses), or a zstd frame. The layout is the one the `mcap` crate writes: magic,
 //! header and metadata in the data section, then chunks (the first opening with the
 //! schemas and channels) each followed by its message indexes, data end with the data section's CRC-32, and a
 //! summary (schemas, channels, statistics, chunk and metadata indexes, summary
