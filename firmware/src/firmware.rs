@@ -9,7 +9,7 @@ use hopbench_protocol::{
 };
 
 use crate::hardware::{CurrentSensor, Encoder, MotorDriver, Transmit};
-use crate::link::{Link, Outgoing, RX_WORK_PER_TICK};
+use crate::link::{Link, Outgoing, CONFIGURE_WORK, RX_WORK_PER_TICK, STAGED_REPLY_WORK};
 use crate::params::{validate_config, DeviceParams};
 use crate::profile::{validate_brake, validate_open_loop, validate_spin_up, Events};
 use crate::queues::{ByteSource, RECEIVE_CHUNK};
@@ -231,15 +231,20 @@ impl Firmware {
     }
 
     /// [`Firmware::receive`] of at most `max` bytes taken from `rx` (the board's
-    /// receive queue); returns how many. When the link's work is spread they go from
-    /// the queue straight into the link's buffer (never more than
-    /// [`Firmware::receive_room`]: the rest waits in the queue), one copy.
+    /// receive queue), answering through `tx`; returns how many. When the link's work
+    /// is spread they go from the queue straight into the link's buffer, one copy,
+    /// never more than [`Firmware::receive_room`]: the rest waits in the queue, as
+    /// what `max` bounds does, for a later tick.
     pub fn receive_from(
         &mut self,
         rx: &mut impl ByteSource,
         max: usize,
         tx: &mut impl Transmit,
     ) -> usize {
+        if rx.is_empty() {
+            // The tick's usual case.
+            return 0;
+        }
         if self.link.spreads_work() {
             return self
                 .link
@@ -335,9 +340,9 @@ impl Firmware {
         if self.link.rx_waiting() == 0 && self.link.decoder.stage() == Stage::Collecting {
             return;
         }
-        // A tick that completes a staged reply decodes half as much.
+        // The tick's other link work comes out of the same share.
         let mut left = if self.link.completes_staged() {
-            RX_WORK_PER_TICK / 2
+            RX_WORK_PER_TICK - STAGED_REPLY_WORK
         } else {
             RX_WORK_PER_TICK
         };
@@ -354,19 +359,19 @@ impl Firmware {
                     }
                     match self.link.decoder.parse::<HostMessage>() {
                         Some(Ok(frame)) => {
-                            // A Configure's carrying out (its checks, the controller's
-                            // and the profile's precomputed terms) costs about a
-                            // tick's share of decoding: nothing more on its tick.
-                            let configure = matches!(frame.message, HostMessage::Configure(_));
+                            let work = match frame.message {
+                                HostMessage::Configure(_) => CONFIGURE_WORK,
+                                _ => len.max(1),
+                            };
                             self.on_request(frame, tx);
-                            if configure {
-                                break;
-                            }
+                            work
                         }
-                        Some(Err(error)) => self.link.on_error(error),
-                        None => {}
+                        Some(Err(error)) => {
+                            self.link.on_error(error);
+                            len.max(1)
+                        }
+                        None => len.max(1),
                     }
-                    len.max(1)
                 }
                 _ => self.link.decode_step(left, first),
             };

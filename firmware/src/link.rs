@@ -60,6 +60,15 @@ pub const RX_BUFFER_LEN: usize = 3 * MAX_FRAME_LEN;
 /// tick's first (so a long frame's decode takes about three ticks, a short one's
 /// one; see [`crate::Firmware::receive`]).
 pub const RX_WORK_PER_TICK: usize = 64;
+/// The decoding work completing a staged reply stands for in its tick's share (its
+/// COBS and hand-over: about 800 instructions on the M0 for a HelloAck), so that
+/// tick decodes half as much ([`Link::completes_staged`]).
+pub const STAGED_REPLY_WORK: usize = RX_WORK_PER_TICK / 2;
+/// The decoding work carrying out a Configure stands for (its checks, the
+/// controller's and the profile's precomputed terms: about 1300 instructions on the
+/// M0): a whole share, so nothing more is decoded on its tick. Any other request
+/// stands for its frame's length.
+pub const CONFIGURE_WORK: usize = RX_WORK_PER_TICK;
 /// Longest span of one telemetry batch, ticks (20 ms at 0.5 ms).
 pub const TELEMETRY_FLUSH_TICKS: u32 = 40;
 
@@ -304,17 +313,10 @@ impl RxBuffer {
 
     /// Appends as much of `bytes` as fits; returns how much.
     fn push(&mut self, bytes: &[u8]) -> usize {
-        let n = bytes.len().min(self.room());
-        if self.end + n > RX_BUFFER_LEN {
-            self.buf.copy_within(self.start..self.end, 0);
-            self.end -= self.start;
-            self.start = 0;
-        }
-        if let (Some(dst), Some(src)) = (self.buf.get_mut(self.end..self.end + n), bytes.get(..n)) {
-            dst.copy_from_slice(src);
-            self.end += n;
-        }
-        n
+        self.push_from(bytes.len(), |room| {
+            room.copy_from_slice(&bytes[..room.len()]);
+            room.len()
+        })
     }
 
     /// Appends what `take` writes into the room it is given (at most `max` bytes);

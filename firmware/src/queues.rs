@@ -1,7 +1,7 @@
 //! The byte queues between the board's USB interrupt and its control tick.
 //!
 //! The USB interrupt pushes the host's bytes into one single-producer single-consumer
-//! queue and takes the device's frames from another; the tick owns the [`Firmware`]
+//! queue and takes the device's frames from another; the tick owns the [`crate::Firmware`]
 //! and the other two ends. Neither side ever waits for the other or masks interrupts:
 //! [`ByteQueue`] needs only atomic loads and stores, which thumbv6m has, and moves a
 //! whole frame with at most two copies and one store of its count. (heapless's SPSC
@@ -14,14 +14,14 @@ use core::cell::UnsafeCell;
 use core::sync::atomic::{AtomicUsize, Ordering};
 
 use crate::hardware::Transmit;
-use crate::Firmware;
 
-/// Bytes handed to [`Firmware::receive`] at a time by [`Firmware::receive_from`]
+/// Bytes handed to [`crate::Firmware::receive`] at a time by [`crate::Firmware::receive_from`]
 /// when the link's work is not spread.
 pub const RECEIVE_CHUNK: usize = 64;
 
-/// Most received bytes the board's tick hands to the firmware ([`receive_queued`]'s
-/// `max` there): bounds the tick's length; the rest waits in the queue.
+/// Most received bytes the board's tick hands to the firmware
+/// ([`crate::Firmware::receive_from`]'s `max` there): bounds the tick's length; the rest
+/// waits in the queue.
 pub const RECEIVE_PER_TICK: usize = 256;
 
 /// A single-producer single-consumer queue of bytes, `N` of them (a power of two),
@@ -250,7 +250,7 @@ impl<const N: usize> Transmit for ByteQueue<N> {
     }
 }
 
-/// Where [`receive_queued`] takes the host's bytes from: a [`ByteQueue`]'s consumer
+/// Where [`crate::Firmware::receive_from`] takes the host's bytes from: a [`ByteQueue`]'s consumer
 /// end, or the queue itself.
 pub trait ByteSource {
     /// Takes up to `out.len()` bytes, oldest first; returns how many.
@@ -275,24 +275,6 @@ impl<const N: usize> ByteSource for ByteQueue<N> {
     fn is_empty(&self) -> bool {
         ByteQueue::is_empty(self)
     }
-}
-
-/// Hands at most `max` bytes waiting in `rx` to the firmware
-/// ([`Firmware::receive_from`]), and never more than it can keep
-/// ([`Firmware::receive_room`]), answering through `tx`; returns the bytes handed.
-/// The bound keeps one tick's work bounded: the rest waits in the queue for the next
-/// tick.
-pub fn receive_queued(
-    fw: &mut Firmware,
-    rx: &mut impl ByteSource,
-    max: usize,
-    tx: &mut impl Transmit,
-) -> usize {
-    if rx.is_empty() {
-        // The tick's usual case.
-        return 0;
-    }
-    fw.receive_from(rx, max.min(fw.receive_room()), tx)
 }
 
 #[cfg(test)]

@@ -11,7 +11,7 @@ use hopbench_firmware::bootloader::{
 use hopbench_firmware::hw_watchdog::FeedRule;
 use hopbench_firmware::pwm::bridge_duty;
 use hopbench_firmware::quadrature::{ab, QuadDecoder};
-use hopbench_firmware::queues::{receive_queued, ByteQueue, Consumer};
+use hopbench_firmware::queues::{ByteQueue, Consumer};
 use hopbench_firmware::safe_state::{
     apply, enter_safe_state, SafeStateOutputs, SafeStep, SAFE_STATE_SEQUENCE,
 };
@@ -509,15 +509,15 @@ fn queued_bytes_reach_the_firmware_within_the_bound_and_the_rest_waits() {
         assert!(rx_prod.push(&frame));
         sent += frame.len();
     }
-    let handed = receive_queued(&mut fw, &mut rx_cons, 40, &mut tx_prod);
+    let handed = fw.receive_from(&mut rx_cons, 40, &mut tx_prod);
     assert_eq!(handed, 40, "at most the bound per call");
     assert_eq!(rx_cons.len(), sent - 40, "the rest waits in the queue");
     let mut decoder = Decoder::new();
     let first = drain_replies(&mut tx_cons, &mut decoder);
     assert!(!first.is_empty() && first.len() < 10, "{first:?}");
-    let rest = receive_queued(&mut fw, &mut rx_cons, 1000, &mut tx_prod);
+    let rest = fw.receive_from(&mut rx_cons, 1000, &mut tx_prod);
     assert_eq!(rest, sent - 40);
-    assert_eq!(receive_queued(&mut fw, &mut rx_cons, 1000, &mut tx_prod), 0);
+    assert_eq!(fw.receive_from(&mut rx_cons, 1000, &mut tx_prod), 0);
     let all: Vec<DeviceMessage> = first
         .into_iter()
         .chain(drain_replies(&mut tx_cons, &mut decoder))

@@ -1098,12 +1098,7 @@ fn spread_link_work_decodes_a_long_request_over_ticks_and_bounds_what_it_keeps()
     assert!(2 * config.len() > RX_WORK_PER_TICK, "a short Configure");
     b.host_seq += 1;
     b.fw.receive(&config, &mut b.wire);
-    let mut ticks = 0;
-    while !b.fw.configured() {
-        b.tick();
-        ticks += 1;
-        assert!(ticks < 10, "not decoded");
-    }
+    let ticks = b.tick_until_configured(10);
     assert!(
         ticks >= 2,
         "a {} B Configure decoded in {ticks} tick",
@@ -1221,12 +1216,7 @@ fn spread_link_work_decodes_nothing_more_on_a_configures_tick() {
     bytes.extend(&ping);
     b.host_seq = seq + 2;
     b.fw.receive(&bytes, &mut b.wire);
-    let mut ticks = 0;
-    while !b.fw.configured() {
-        b.tick();
-        ticks += 1;
-        assert!(ticks < 20, "not configured after {ticks} ticks");
-    }
+    b.tick_until_configured(20);
     assert_eq!(
         b.fw.received_bytes_waiting(),
         ping.len(),

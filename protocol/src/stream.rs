@@ -639,8 +639,7 @@ impl TelemetryFrame {
         out[p] = v as u8;
         reg = crc_step(reg, v as u8);
         if v == 0 {
-            out[code_at] = (p - code_at) as u8;
-            code_at = p;
+            code_at = zero_at(out, code_at, p);
         }
         p += 1;
         // In 32 bits while it does not fit them (a u64 shift is several instructions).
@@ -663,8 +662,7 @@ impl TelemetryFrame {
         out[p] = t as u8;
         reg = crc_step(reg, t as u8);
         if t == 0 {
-            out[code_at] = (p - code_at) as u8;
-            code_at = p;
+            code_at = zero_at(out, code_at, p);
         }
         p += 1;
         for w in [
@@ -687,20 +685,16 @@ impl TelemetryFrame {
                 // Some zero bytes (a float such as -24.0, 0xc1c00000): each tested.
                 let [b0, b1, b2, b3] = bytes;
                 if b0 == 0 {
-                    out[code_at] = (p - code_at) as u8;
-                    code_at = p;
+                    code_at = zero_at(out, code_at, p);
                 }
                 if b1 == 0 {
-                    out[code_at] = (p + 1 - code_at) as u8;
-                    code_at = p + 1;
+                    code_at = zero_at(out, code_at, p + 1);
                 }
                 if b2 == 0 {
-                    out[code_at] = (p + 2 - code_at) as u8;
-                    code_at = p + 2;
+                    code_at = zero_at(out, code_at, p + 2);
                 }
                 if b3 == 0 {
-                    out[code_at] = (p + 3 - code_at) as u8;
-                    code_at = p + 3;
+                    code_at = zero_at(out, code_at, p + 3);
                 }
             }
             p += 4;
@@ -710,8 +704,7 @@ impl TelemetryFrame {
         out[p] = phase;
         reg = crc_step(reg, phase);
         if phase == 0 {
-            out[code_at] = (p - code_at) as u8;
-            code_at = p;
+            code_at = zero_at(out, code_at, p);
         }
         p += 1;
         self.reg = reg;
@@ -805,6 +798,15 @@ impl TelemetryFrame {
     }
 }
 
+/// A zero at `out[at]`: the open block, whose code goes at `code_at`, ends there;
+/// the block it opens has its code at `at` (written when that one ends). Returns the
+/// new open block's code slot.
+#[inline(always)]
+fn zero_at(out: &mut [u8], code_at: usize, at: usize) -> usize {
+    out[code_at] = (at - code_at) as u8;
+    at
+}
+
 /// Writes the prefix `p[start..]` (right-aligned in `PREFIX_MAX` bytes) into the
 /// output at `out[start + o]` on, its first code there and each zero's place holding
 /// the code of the block it ends (at most 8 bytes: no block fills up); returns where
@@ -815,8 +817,7 @@ fn write_prefix(out: &mut [u8], p: &[u8; PREFIX_MAX], start: usize, o: usize) ->
     for (k, &b) in p.iter().enumerate().skip(start) {
         out[k + 1 + o] = b;
         if b == 0 {
-            out[code_at] = (k + 1 + o - code_at) as u8;
-            code_at = k + 1 + o;
+            code_at = zero_at(out, code_at, k + 1 + o);
         }
     }
     code_at

@@ -52,7 +52,7 @@ use hopbench_firmware::bootloader::{touch_requested, DOUBLE_TAP_ADDRESS, DOUBLE_
 use hopbench_firmware::hw_watchdog::FeedRule;
 use hopbench_firmware::pwm::bridge_duty;
 use hopbench_firmware::quadrature::{ab, QuadDecoder};
-use hopbench_firmware::queues::{receive_queued, ByteQueue, Consumer, Producer, RECEIVE_PER_TICK};
+use hopbench_firmware::queues::{ByteQueue, Consumer, Producer, RECEIVE_PER_TICK};
 use hopbench_firmware::{
     enter_safe_state, CurrentSensor, DeviceParams, Encoder, Firmware, MotorDriver,
     SafeStateOutputs, TickClock,
@@ -607,7 +607,7 @@ fn TC4() {
     if BOOTLOADER.load(Ordering::Relaxed) {
         enter_safe_state(&mut RawBridge);
     } else {
-        let handed = receive_queued(&mut t.fw, &mut t.rx, RECEIVE_PER_TICK, &mut t.tx);
+        let handed = t.fw.receive_from(&mut t.rx, RECEIVE_PER_TICK, &mut t.tx);
         t.fw.tick(&mut t.bridge, &mut QuadEncoder, &mut t.current, &mut t.tx);
         // The USB interrupt sends what was queued and reads what the host sent while
         // the receive queue was full; without this, both would wait for host traffic.

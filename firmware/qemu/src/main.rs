@@ -690,13 +690,7 @@ fn thumb_arithmetic_exact(out: &mut Out) -> scenario::Outcome {
             }
         }
     }
-    let mut state = 0x9e37_79b9u32;
-    let mut next = move || {
-        state ^= state << 13;
-        state ^= state >> 17;
-        state ^= state << 5;
-        state
-    };
+    let mut next = xorshift32(0x9e37_79b9);
     // Results reached from normal operands: subnormal or zero products and sums,
     // infinite ones, exact ties (of the product and of the sum), sums cancelling to
     // zero and sums losing more than 8 leading bits.
@@ -795,18 +789,24 @@ fn few_bits(next: &mut impl FnMut() -> u32) -> (u32, u32) {
 /// results are exact or ties).
 const SOFT_F32_PAIRS: u32 = 100_000;
 
+/// Marsaglia's xorshift32 from `seed` (not 0): the operands' generator, the same on
+/// every run.
+fn xorshift32(seed: u32) -> impl FnMut() -> u32 {
+    let mut state = seed;
+    move || {
+        state ^= state << 13;
+        state ^= state >> 17;
+        state ^= state << 5;
+        state
+    }
+}
+
 /// The tick's integer f32 arithmetic (`soft_f32`) against compiler-builtins' on this
 /// core, bit for bit: the host tests compare it with the hardware on millions of
 /// operands; this checks the code as compiled for thumbv6m.
 #[inline(never)]
 fn soft_f32_exact() -> scenario::Outcome {
-    let mut state = 0x2545_f491u32;
-    let mut next = move || {
-        state ^= state << 13;
-        state ^= state >> 17;
-        state ^= state << 5;
-        state
-    };
+    let mut next = xorshift32(0x2545_f491);
     let same = |x: f32, y: f32| x.to_bits() == y.to_bits() || (x.is_nan() && y.is_nan());
     for k in 0..SOFT_F32_PAIRS {
         let (x, y) = match k % 3 {

@@ -9,7 +9,7 @@
 use core::fmt::Write;
 
 use heapless::Vec;
-use hopbench_firmware::queues::{receive_queued, ByteQueue, RECEIVE_PER_TICK};
+use hopbench_firmware::queues::{ByteQueue, RECEIVE_PER_TICK};
 use hopbench_firmware::{CurrentSensor, DeviceParams, Encoder, Firmware, MotorDriver, Transmit};
 use hopbench_protocol::{
     encode_frame, Brake, Config, Decoder, DeviceMessage, EventKind, FaultCode, FeedResult,
@@ -297,7 +297,7 @@ impl Transmit for TxBuf {
 /// its frames into the transmit queue.
 #[inline(never)]
 pub fn tick_path(fw: &mut Firmware, rx: &mut RxQueue, io: &mut Io, tx: &mut TxBuf) {
-    receive_queued(fw, rx, RECEIVE_PER_TICK, tx);
+    fw.receive_from(rx, RECEIVE_PER_TICK, tx);
     fw.tick(&mut io.driver, &mut io.counts, &mut io.amps, tx);
 }
 

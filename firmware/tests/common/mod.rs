@@ -299,6 +299,18 @@ impl Bench {
             self.fw.phase()
         );
     }
+
+    /// Ticks until the firmware is configured, fewer than `max` ticks; returns how
+    /// many it took (panics, naming `max`, if it is not).
+    pub fn tick_until_configured(&mut self, max: usize) -> usize {
+        let mut ticks = 0;
+        while !self.fw.configured() {
+            self.tick();
+            ticks += 1;
+            assert!(ticks < max, "not configured after {ticks} ticks");
+        }
+        ticks
+    }
 }
 
 pub struct EncoderView(pub i32);
